@@ -1,0 +1,3 @@
+//! RFLEX: the serial protocol of the RWI/iRobot RFLEX controller (Magellan Pro).
+//!
+//! Facts: `firmware-notes/rflex.md`, `firmware-notes/magellan-pro.md`.

@@ -1,0 +1,9 @@
+//! fusemap: online map building for a Magellan Pro by fusing laser and sonar.
+//!
+//! The library behind the `fusemapd` binary. Policy (CLI, logging set-up) is in
+//! `main.rs`; everything a test needs to drive the daemon in-process is here.
+
+pub mod io;
+pub mod mapping;
+
+pub use fusemap_hal as hal;

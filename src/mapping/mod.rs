@@ -1,0 +1,1 @@
+//! Mapping core: grids, sensor models, fusion, scan matching (pure, no I/O).

@@ -1,0 +1,1 @@
+//! Daemon end-to-end tests: one binary, a module per area.
