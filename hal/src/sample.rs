@@ -44,12 +44,18 @@ impl Stamp {
 
     /// `self + d`, saturating.
     pub fn add(self, d: Duration) -> Stamp {
-        Stamp(self.0.saturating_add(i64::try_from(d.as_nanos()).unwrap_or(i64::MAX)))
+        Stamp(
+            self.0
+                .saturating_add(i64::try_from(d.as_nanos()).unwrap_or(i64::MAX)),
+        )
     }
 
     /// `self - d`, saturating.
     pub fn sub(self, d: Duration) -> Stamp {
-        Stamp(self.0.saturating_sub(i64::try_from(d.as_nanos()).unwrap_or(i64::MAX)))
+        Stamp(
+            self.0
+                .saturating_sub(i64::try_from(d.as_nanos()).unwrap_or(i64::MAX)),
+        )
     }
 
     /// Time from `earlier` to `self`; zero if `earlier` is later.

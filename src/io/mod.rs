@@ -1,1 +1,10 @@
 //! Files in and out: map files, CARMEN logs, trajectories, evaluation.
+//!
+//! Everything the daemon writes goes through [`atomic::write_atomic`], so a
+//! crash or power cut never leaves a half-written file behind.
+
+pub mod atomic;
+pub mod carmen;
+pub mod eval;
+pub mod mapfile;
+pub mod tum;

@@ -1,0 +1,1 @@
+//! Placeholder: see the issue that owns this module.
