@@ -1,3 +1,15 @@
 //! RFLEX: the serial protocol of the RWI/iRobot RFLEX controller (Magellan Pro).
 //!
-//! Facts: `firmware-notes/rflex.md`, `firmware-notes/magellan-pro.md`.
+//! Layers, bottom up: [`frame`] (bytes ⇄ frames), [`message`] (frames ⇄
+//! typed commands and reports, device units ⇄ SI), [`session`] (the init,
+//! keep-alive, odometry and shutdown procedures as a state machine with time
+//! as an input), [`driver`] (the only I/O: runs a session over a
+//! [`crate::transport::Link`]) and [`mock`] (a simulated Magellan Pro base
+//! speaking the same codec from the other end). Facts:
+//! `firmware-notes/rflex.md`, `firmware-notes/magellan-pro.md`.
+
+pub mod frame;
+pub mod message;
+
+pub use frame::{DecoderStats, Frame, FrameDecoder, FrameError};
+pub use message::{Axis, Command, Conversions, Report};
