@@ -13,6 +13,8 @@
 //! Everything the rest of the daemon sees is in [`sample`]: SI units with
 //! timestamps, never bytes.
 
+pub mod clock;
+pub mod latest;
 pub mod lms2xx;
 pub mod rflex;
 pub mod sample;

@@ -10,6 +10,7 @@
 
 pub mod frame;
 pub mod message;
+pub mod session;
 
 pub use frame::{DecoderStats, Frame, FrameDecoder, FrameError};
 pub use message::{Axis, Command, Conversions, Report};

@@ -1,0 +1,1071 @@
+//! The RFLEX procedures as a state machine: init, keep-alive, odometry,
+//! sonar, bumpers, battery, silence detection and shutdown.
+//!
+//! Owns what the driver must do and when, but not how bytes move: input is
+//! decoded frames, velocity commands and `now`; output is [`Action`]s (bytes
+//! to send, samples and faults to publish). It never does I/O, never reads a
+//! clock and never sleeps, so every timeout is unit-tested by passing times.
+//! Implements `firmware-notes/rflex.md` §Session (the init sequence of the
+//! reference's §7.5, the keep-alive of §6.5, odometry of §4.3–4.4).
+
+use std::collections::VecDeque;
+use std::f64::consts::PI;
+use std::time::Duration;
+
+use super::frame::Frame;
+use super::message::{
+    Command, Conversions, Report, BUMPER_ADDR_HIGH, BUMPER_ADDR_LOW, SONAR_NO_ECHO,
+};
+use crate::sample::{
+    wrap_angle, BatteryState, Bumpers, Odometry, Pose2, SonarReading, SonarStatus, SonarSweep,
+    Stamp, VelocityCommand,
+};
+
+/// Sonar timing for SONAR_RUN, in microseconds.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct SonarTiming {
+    pub echo_delay_us: u32,
+    pub ping_delay_us: u32,
+    pub set_delay_us: u32,
+}
+
+impl Default for SonarTiming {
+    /// The Magellan Pro's: 30 ms listening, 1.25 ms between pings.
+    fn default() -> Self {
+        SonarTiming {
+            echo_delay_us: 30_000,
+            ping_delay_us: 1_250,
+            set_delay_us: 0,
+        }
+    }
+}
+
+/// Where the sonars are and how raw ids map onto them.
+#[derive(Clone, Debug, PartialEq)]
+pub struct SonarLayout {
+    /// Transducers in use per bank; raw id = bank × 16 + index in bank.
+    pub banks: Vec<u8>,
+    /// Pose of each transducer in the robot frame, in output order.
+    pub poses: Vec<Pose2>,
+    /// Ranges at or beyond this are "no echo" (the echo window's reach).
+    pub max_range_m: f64,
+}
+
+impl SonarLayout {
+    /// The Magellan Pro's ring: 16 sonars, 200 mm radius, 22.5° apart,
+    /// transducer k at 247.5° − 22.5°·k (Player's `magellan.cfg`).
+    pub fn magellan_pro() -> SonarLayout {
+        let poses = (0..16)
+            .map(|k| {
+                let yaw = (247.5 - 22.5 * k as f64).to_radians();
+                Pose2::new(0.2 * yaw.cos(), 0.2 * yaw.sin(), wrap_angle(yaw))
+            })
+            .collect();
+        SonarLayout {
+            banks: vec![8, 8],
+            poses,
+            max_range_m: 5.0,
+        }
+    }
+
+    /// Output index of a raw sonar id, if that transducer is in use.
+    pub fn index_of(&self, raw_id: u8) -> Option<usize> {
+        let bank = (raw_id / 16) as usize;
+        let within = raw_id % 16;
+        let count = *self.banks.get(bank)?;
+        if within >= count {
+            return None;
+        }
+        let before: usize = self.banks[..bank].iter().map(|&c| c as usize).sum();
+        Some(before + within as usize)
+    }
+
+    /// Raw id of an output index (what the mock sends).
+    pub fn raw_id_of(&self, index: usize) -> Option<u8> {
+        let mut rest = index;
+        for (bank, &count) in self.banks.iter().enumerate() {
+            if rest < count as usize {
+                return u8::try_from(bank * 16 + rest).ok();
+            }
+            rest -= count as usize;
+        }
+        None
+    }
+
+    /// Number of transducers in use.
+    pub fn count(&self) -> usize {
+        self.banks.iter().map(|&c| c as usize).sum()
+    }
+}
+
+/// Everything the session needs to know about the robot.
+#[derive(Clone, Debug, PartialEq)]
+pub struct SessionConfig {
+    pub conversions: Conversions,
+    /// Odometry report period asked of the base.
+    pub odometry_period_us: u32,
+    /// Bumper (digital I/O) report period asked of the base.
+    pub dio_period_us: u32,
+    /// Acceleration sent with every motion command.
+    pub trans_accel_mps2: f64,
+    pub rot_accel_radps2: f64,
+    /// Commands are clamped to these.
+    pub max_speed_mps: f64,
+    pub max_turn_radps: f64,
+    /// Release the brake during init (motors on).
+    pub release_brake: bool,
+    /// Sonar timing, or `None` to leave the sonar off.
+    pub sonar: Option<SonarTiming>,
+    pub sonar_layout: SonarLayout,
+    /// Turn the IR sensors on.
+    pub ir: bool,
+    /// Resend the velocity pair this often (the base's watchdog must stay fed).
+    pub command_period: Duration,
+    /// A command older than this is replaced by a stop.
+    pub command_timeout: Duration,
+    /// Ask for battery status this often.
+    pub status_period: Duration,
+    /// No odometry report for this long is a fault.
+    pub silence_timeout: Duration,
+    /// Minimum gap between two commands on the wire.
+    pub command_gap: Duration,
+    /// Odometry steps beyond `margin × max speed × Δt + slack` are rejected.
+    pub jump_margin: f64,
+    pub jump_slack_m: f64,
+    pub jump_slack_rad: f64,
+}
+
+impl Default for SessionConfig {
+    fn default() -> Self {
+        SessionConfig {
+            conversions: Conversions::default(),
+            odometry_period_us: 100_000,
+            dio_period_us: 100_000,
+            trans_accel_mps2: 0.5,
+            rot_accel_radps2: 1.5,
+            max_speed_mps: 0.6,
+            max_turn_radps: 1.5,
+            release_brake: true,
+            sonar: Some(SonarTiming::default()),
+            sonar_layout: SonarLayout::magellan_pro(),
+            ir: false,
+            command_period: Duration::from_millis(100),
+            command_timeout: Duration::from_millis(500),
+            status_period: Duration::from_secs(2),
+            silence_timeout: Duration::from_secs(1),
+            command_gap: Duration::from_millis(3),
+            jump_margin: 3.0,
+            jump_slack_m: 0.05,
+            jump_slack_rad: 0.1,
+        }
+    }
+}
+
+/// Something went wrong that the daemon must hear about.
+#[derive(Clone, Debug, PartialEq)]
+pub enum Fault {
+    /// No odometry report for `silent_for`.
+    Silent { silent_for: Duration },
+    /// An odometry step too large to be real was rejected.
+    OdometryJump { step_m: f64, turn_rad: f64 },
+    /// The link failed; the driver is reopening it.
+    Disconnected { reason: String },
+}
+
+/// What the session publishes.
+#[derive(Clone, Debug, PartialEq)]
+pub enum Event {
+    Odometry(Odometry),
+    Sonar(SonarSweep),
+    Bumpers(Bumpers),
+    Battery(BatteryState),
+    /// Init is done and the base reports odometry.
+    Ready,
+    /// Reports came back after a silence.
+    Recovered,
+    Fault(Fault),
+}
+
+/// What the driver must do.
+#[derive(Clone, Debug, PartialEq)]
+pub enum Action {
+    /// Write these bytes.
+    Send(Vec<u8>),
+    /// Publish this event.
+    Publish(Event),
+}
+
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+enum Phase {
+    Idle,
+    Init,
+    Running,
+    ShuttingDown,
+    Done,
+}
+
+/// Counters for logs and the run summary.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+pub struct SessionStats {
+    pub commands_sent: u64,
+    pub reports: u64,
+    pub odometry_published: u64,
+    pub odometry_jumps_rejected: u64,
+    pub sonar_readings: u64,
+    pub unknown_sonar_ids: u64,
+    pub unknown_messages: u64,
+    pub bad_messages: u64,
+    pub silences: u64,
+    pub stale_command_stops: u64,
+}
+
+#[derive(Clone, Copy, Debug, Default)]
+struct OdoState {
+    /// Last raw readings integrated: (distance, bearing).
+    base: Option<(i32, i32)>,
+    /// Latest raw translation reading and velocity, not yet integrated.
+    trans: Option<(i32, i32)>,
+    base_stamp: Stamp,
+    rejected_in_row: u32,
+    pose: Pose2,
+}
+
+/// The RFLEX host-side session.
+#[derive(Debug)]
+pub struct Session {
+    cfg: SessionConfig,
+    phase: Phase,
+    queue: VecDeque<Command>,
+    next_send_at: Stamp,
+    last_report_at: Option<Stamp>,
+    silent: bool,
+    ready: bool,
+    command: VelocityCommand,
+    command_at: Option<Stamp>,
+    stale_stop_sent: bool,
+    next_velocity_at: Stamp,
+    next_status_at: Stamp,
+    odo: OdoState,
+    sonar_pending: SonarSweep,
+    bumpers: u16,
+    stats: SessionStats,
+}
+
+impl Session {
+    pub fn new(cfg: SessionConfig) -> Session {
+        Session {
+            cfg,
+            phase: Phase::Idle,
+            queue: VecDeque::new(),
+            next_send_at: Stamp::ZERO,
+            last_report_at: None,
+            silent: false,
+            ready: false,
+            command: VelocityCommand::STOP,
+            command_at: None,
+            stale_stop_sent: false,
+            next_velocity_at: Stamp::ZERO,
+            next_status_at: Stamp::ZERO,
+            odo: OdoState::default(),
+            sonar_pending: SonarSweep::default(),
+            bumpers: 0,
+            stats: SessionStats::default(),
+        }
+    }
+
+    pub fn config(&self) -> &SessionConfig {
+        &self.cfg
+    }
+
+    pub fn stats(&self) -> SessionStats {
+        self.stats
+    }
+
+    /// The odometry pose integrated so far.
+    pub fn pose(&self) -> Pose2 {
+        self.odo.pose
+    }
+
+    /// True once the shutdown sequence has been sent.
+    pub fn is_done(&self) -> bool {
+        self.phase == Phase::Done
+    }
+
+    /// True while shutting down or done.
+    pub fn is_stopping(&self) -> bool {
+        matches!(self.phase, Phase::ShuttingDown | Phase::Done)
+    }
+
+    /// Starts (or restarts, after a reconnect) the init sequence.
+    ///
+    /// The integrated pose is kept across restarts; the raw counters are
+    /// re-baselined because a power-cycled base starts them again.
+    pub fn start(&mut self, now: Stamp) {
+        let c = &self.cfg;
+        let mut q = VecDeque::new();
+        q.push_back(Command::MotSystemReportReq {
+            raw_period_us: c.odometry_period_us,
+            axis_mask: 3,
+        });
+        q.push_back(Command::DioReportsReq {
+            raw_period_us: c.dio_period_us,
+        });
+        q.push_back(Command::MotSetDefaults);
+        q.extend(
+            c.conversions
+                .init_pair(c.trans_accel_mps2, c.rot_accel_radps2),
+        );
+        if c.release_brake {
+            q.push_back(Command::MotBrakeRelease);
+        }
+        if let Some(t) = c.sonar {
+            q.push_back(Command::SonarRun {
+                raw_echo_delay_us: t.echo_delay_us,
+                raw_ping_delay_us: t.ping_delay_us,
+                raw_set_delay_us: t.set_delay_us,
+                mode: 2,
+            });
+        }
+        if c.ir {
+            q.push_back(Command::IrRun {
+                raw_params: [0, 70, 10, 20, 150],
+                run: 2,
+            });
+        }
+        q.push_back(Command::SysStatusRequest);
+        self.queue = q;
+        self.phase = Phase::Init;
+        self.next_send_at = now;
+        self.last_report_at = Some(now);
+        self.silent = false;
+        self.ready = false;
+        self.odo.base = None;
+        self.odo.trans = None;
+        self.odo.rejected_in_row = 0;
+        self.next_velocity_at = now;
+        self.next_status_at = now.add(self.cfg.status_period);
+        self.sonar_pending = SonarSweep::default();
+    }
+
+    /// Starts the shutdown sequence: stop, brake, sensors and reports off.
+    pub fn begin_shutdown(&mut self, now: Stamp) {
+        if self.is_stopping() {
+            return;
+        }
+        let c = &self.cfg;
+        let mut q = VecDeque::new();
+        q.extend(
+            c.conversions
+                .velocity_pair(0.0, 0.0, c.trans_accel_mps2, c.rot_accel_radps2),
+        );
+        q.push_back(Command::MotBrakeSet);
+        q.push_back(Command::SonarRun {
+            raw_echo_delay_us: 0,
+            raw_ping_delay_us: 0,
+            raw_set_delay_us: 0,
+            mode: 0,
+        });
+        q.push_back(Command::IrRun {
+            raw_params: [0; 5],
+            run: 0,
+        });
+        q.push_back(Command::MotSystemReportReq {
+            raw_period_us: 0,
+            axis_mask: 0,
+        });
+        q.push_back(Command::DioReportsReq { raw_period_us: 0 });
+        q.push_back(Command::MotSetDefaults);
+        self.queue = q;
+        self.phase = Phase::ShuttingDown;
+        self.next_send_at = self.next_send_at.min(now);
+    }
+
+    /// A new velocity command from the control loop (clamped to the limits).
+    pub fn set_command(&mut self, cmd: VelocityCommand, now: Stamp) {
+        let clamp = |x: f64, lim: f64| {
+            if x.is_finite() {
+                x.clamp(-lim, lim)
+            } else {
+                0.0
+            }
+        };
+        let cmd = VelocityCommand {
+            v_mps: clamp(cmd.v_mps, self.cfg.max_speed_mps),
+            omega_radps: clamp(cmd.omega_radps, self.cfg.max_turn_radps),
+        };
+        let changed = cmd != self.command;
+        self.command = cmd;
+        self.command_at = Some(now);
+        self.stale_stop_sent = false;
+        if changed && self.phase == Phase::Running {
+            // Send at once rather than waiting for the next resend tick.
+            self.next_velocity_at = now;
+        }
+    }
+
+    /// The command currently sent to the base (a stop if the last is stale).
+    pub fn effective_command(&self, now: Stamp) -> VelocityCommand {
+        match self.command_at {
+            Some(at) if now.since(at) <= self.cfg.command_timeout => self.command,
+            _ => VelocityCommand::STOP,
+        }
+    }
+
+    /// When [`poll`](Self::poll) must be called next at the latest.
+    pub fn next_wakeup(&self) -> Stamp {
+        let mut t = match self.phase {
+            Phase::Idle | Phase::Done => return Stamp(i64::MAX),
+            Phase::Init | Phase::ShuttingDown => self.next_send_at,
+            Phase::Running => self.next_velocity_at.min(self.next_status_at),
+        };
+        if !self.queue.is_empty() {
+            t = t.min(self.next_send_at);
+        }
+        if let (Some(at), false) = (self.last_report_at, self.silent) {
+            t = t.min(at.add(self.cfg.silence_timeout));
+        }
+        t
+    }
+
+    /// Advances timers: sends what is due, detects silence.
+    pub fn poll(&mut self, now: Stamp, out: &mut Vec<Action>) {
+        if matches!(self.phase, Phase::Idle | Phase::Done) {
+            return;
+        }
+        if let Some(at) = self.last_report_at {
+            let silent_for = now.since(at);
+            if !self.silent && silent_for >= self.cfg.silence_timeout && !self.is_stopping() {
+                self.silent = true;
+                self.stats.silences += 1;
+                out.push(Action::Publish(Event::Fault(Fault::Silent { silent_for })));
+                // A base that went quiet may have been reset: run init again
+                // (keeping the silence flag so the fault is reported once).
+                let keep = self.last_report_at;
+                self.start(now);
+                self.silent = true;
+                self.last_report_at = keep;
+            }
+        }
+        if self.phase == Phase::Init && self.queue.is_empty() {
+            self.phase = Phase::Running;
+        }
+        if self.phase == Phase::Running {
+            if now >= self.next_velocity_at {
+                let cmd = self.effective_command(now);
+                if cmd == VelocityCommand::STOP
+                    && self.command_at.is_some()
+                    && !self.stale_stop_sent
+                    && self.command != VelocityCommand::STOP
+                {
+                    self.stats.stale_command_stops += 1;
+                    self.stale_stop_sent = true;
+                }
+                // Replace any pair still queued: only the newest matters.
+                self.queue
+                    .retain(|c| !matches!(c, Command::MotAxisSetDir { .. }));
+                self.queue.extend(self.cfg.conversions.velocity_pair(
+                    cmd.v_mps,
+                    cmd.omega_radps,
+                    self.cfg.trans_accel_mps2,
+                    self.cfg.rot_accel_radps2,
+                ));
+                self.next_velocity_at = now.add(self.cfg.command_period);
+            }
+            if now >= self.next_status_at {
+                if !self.queue.contains(&Command::SysStatusRequest) {
+                    self.queue.push_back(Command::SysStatusRequest);
+                }
+                self.next_status_at = now.add(self.cfg.status_period);
+            }
+        }
+        if now >= self.next_send_at {
+            if let Some(cmd) = self.queue.pop_front() {
+                self.stats.commands_sent += 1;
+                out.push(Action::Send(cmd.encode()));
+                self.next_send_at = now.add(self.cfg.command_gap);
+            }
+        }
+        if self.phase == Phase::ShuttingDown && self.queue.is_empty() {
+            self.phase = Phase::Done;
+        }
+    }
+
+    /// Handles one decoded frame from the base.
+    pub fn on_frame(&mut self, frame: &Frame, now: Stamp, out: &mut Vec<Action>) {
+        let report = match Report::from_frame(frame) {
+            Ok(r) => r,
+            Err(super::message::MessageError::Unknown { .. }) => {
+                self.stats.unknown_messages += 1;
+                return;
+            }
+            Err(_) => {
+                self.stats.bad_messages += 1;
+                return;
+            }
+        };
+        self.stats.reports += 1;
+        match report {
+            Report::Motor {
+                axis,
+                raw_position,
+                raw_velocity,
+                ..
+            } => {
+                self.last_report_at = Some(now);
+                if self.silent {
+                    self.silent = false;
+                    out.push(Action::Publish(Event::Recovered));
+                }
+                if !self.ready && self.phase == Phase::Running {
+                    self.ready = true;
+                    out.push(Action::Publish(Event::Ready));
+                }
+                match axis {
+                    0 => self.odo.trans = Some((raw_position, raw_velocity)),
+                    1 => self.integrate(raw_position, raw_velocity, now, out),
+                    _ => self.stats.bad_messages += 1,
+                }
+            }
+            Report::Sonar { readings, .. } => self.on_sonar(&readings, now, out),
+            Report::Dio {
+                address, raw_value, ..
+            } => {
+                let bits = (raw_value & 0xFF) as u16;
+                let before = self.bumpers;
+                match address {
+                    BUMPER_ADDR_LOW => self.bumpers = (self.bumpers & 0xFF00) | bits,
+                    BUMPER_ADDR_HIGH => self.bumpers = (self.bumpers & 0x00FF) | (bits << 8),
+                    _ => return,
+                }
+                let _ = before;
+                out.push(Action::Publish(Event::Bumpers(Bumpers {
+                    stamp: now,
+                    pressed: self.bumpers,
+                })));
+            }
+            Report::SysStatus {
+                raw_voltage,
+                brake_engaged,
+                ..
+            } => {
+                if let Some(v) = self.cfg.conversions.volts(raw_voltage) {
+                    out.push(Action::Publish(Event::Battery(BatteryState {
+                        stamp: now,
+                        volts: v as f32,
+                        brake_engaged,
+                    })));
+                }
+            }
+            Report::Ir { .. } | Report::Joystick { .. } => {}
+        }
+    }
+
+    fn integrate(&mut self, raw_b: i32, raw_w: i32, now: Stamp, out: &mut Vec<Action>) {
+        let Some((raw_d, raw_v)) = self.odo.trans else {
+            // Quirk: rotation follows translation in each period; without a
+            // translation reading there is nothing to pair it with yet.
+            return;
+        };
+        let conv = self.cfg.conversions;
+        let Some((base_d, base_b)) = self.odo.base else {
+            self.odo.base = Some((raw_d, raw_b));
+            self.odo.base_stamp = now;
+            return;
+        };
+        // Counters are 32-bit and wrap; consecutive differences do not.
+        let step_m = conv.distance_m(raw_d.wrapping_sub(base_d) as i64);
+        let turn_rad = conv.angle_rad(raw_b.wrapping_sub(base_b) as i64);
+        let dt = now
+            .secs_since(self.odo.base_stamp)
+            .max(self.cfg.odometry_period_us as f64 * 1e-6);
+        let lim_m = self.cfg.jump_margin * self.cfg.max_speed_mps * dt + self.cfg.jump_slack_m;
+        let lim_rad = self.cfg.jump_margin * self.cfg.max_turn_radps * dt + self.cfg.jump_slack_rad;
+        if step_m.abs() > lim_m || turn_rad.abs() > lim_rad {
+            self.stats.odometry_jumps_rejected += 1;
+            self.odo.rejected_in_row += 1;
+            out.push(Action::Publish(Event::Fault(Fault::OdometryJump {
+                step_m,
+                turn_rad,
+            })));
+            if self.odo.rejected_in_row >= 3 {
+                // Three implausible steps in a row: the counters were reset
+                // (or jumped for good). Take the new values as the baseline.
+                self.odo.base = Some((raw_d, raw_b));
+                self.odo.base_stamp = now;
+                self.odo.rejected_in_row = 0;
+            }
+            return;
+        }
+        self.odo.rejected_in_row = 0;
+        self.odo.base = Some((raw_d, raw_b));
+        self.odo.base_stamp = now;
+        let p = &mut self.odo.pose;
+        // Rotate first, then translate along the new heading (as Player does).
+        p.theta_rad = wrap_angle(p.theta_rad + turn_rad);
+        p.x_m += step_m * p.theta_rad.cos();
+        p.y_m += step_m * p.theta_rad.sin();
+        self.stats.odometry_published += 1;
+        out.push(Action::Publish(Event::Odometry(Odometry {
+            stamp: now,
+            pose: *p,
+            v_mps: conv.distance_m(raw_v as i64),
+            omega_radps: conv.angle_rad(raw_w as i64),
+        })));
+    }
+
+    fn on_sonar(&mut self, readings: &[(u8, u16)], now: Stamp, out: &mut Vec<Action>) {
+        for &(raw_id, raw_range) in readings {
+            let layout = &self.cfg.sonar_layout;
+            let Some(index) = layout.index_of(raw_id) else {
+                self.stats.unknown_sonar_ids += 1;
+                continue;
+            };
+            let Some(&mount) = layout.poses.get(index) else {
+                self.stats.unknown_sonar_ids += 1;
+                continue;
+            };
+            let range_m = self.cfg.conversions.sonar_range_m(raw_range);
+            let no_echo = raw_range >= SONAR_NO_ECHO || range_m >= layout.max_range_m;
+            let reading = SonarReading {
+                stamp: now,
+                index: index as u8,
+                mount,
+                range_m: if no_echo {
+                    layout.max_range_m as f32
+                } else {
+                    range_m as f32
+                },
+                status: if no_echo {
+                    SonarStatus::NoEcho
+                } else {
+                    SonarStatus::Echo
+                },
+            };
+            if self
+                .sonar_pending
+                .readings
+                .iter()
+                .any(|r| r.index == reading.index)
+            {
+                self.flush_sonar(out);
+            }
+            self.stats.sonar_readings += 1;
+            self.sonar_pending.readings.push(reading);
+            self.sonar_pending.stamp = now;
+        }
+        if self.sonar_pending.readings.len() >= self.cfg.sonar_layout.count() {
+            self.flush_sonar(out);
+        }
+    }
+
+    fn flush_sonar(&mut self, out: &mut Vec<Action>) {
+        if !self.sonar_pending.readings.is_empty() {
+            let sweep = std::mem::take(&mut self.sonar_pending);
+            out.push(Action::Publish(Event::Sonar(sweep)));
+        }
+    }
+}
+
+/// Normalises a heading into [0, 2π) (for display only).
+pub fn heading_0_2pi(theta: f64) -> f64 {
+    theta.rem_euclid(2.0 * PI)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::rflex::message::Axis;
+    use crate::rflex::FrameDecoder;
+
+    fn ms(n: i64) -> Stamp {
+        Stamp(n * 1_000_000)
+    }
+
+    fn sent_commands(actions: &[Action]) -> Vec<Command> {
+        let mut d = FrameDecoder::new();
+        let mut out = vec![];
+        for a in actions {
+            if let Action::Send(b) = a {
+                d.feed(b, |r| {
+                    out.push(Command::from_frame(&r.expect("frame")).expect("cmd"))
+                });
+            }
+        }
+        out
+    }
+
+    fn run_until(s: &mut Session, from: i64, to: i64) -> Vec<Action> {
+        let mut out = vec![];
+        for t in from..=to {
+            s.poll(ms(t), &mut out);
+        }
+        out
+    }
+
+    fn motor(s: &mut Session, now: Stamp, d: i32, b: i32, out: &mut Vec<Action>) {
+        for (axis, pos) in [(0u8, d), (1u8, b)] {
+            let f = Report::Motor {
+                raw_rv: 0,
+                raw_timestamp: 0,
+                axis,
+                raw_position: pos,
+                raw_velocity: 0,
+                raw_acceleration: 0,
+                raw_torque: 0,
+            }
+            .to_frame(0);
+            s.on_frame(&f, now, out);
+        }
+    }
+
+    #[test]
+    fn init_sends_the_documented_sequence_with_gaps() {
+        let mut s = Session::new(SessionConfig::default());
+        s.start(ms(0));
+        let mut out = vec![];
+        s.poll(ms(0), &mut out);
+        s.poll(ms(1), &mut out);
+        assert_eq!(
+            sent_commands(&out).len(),
+            1,
+            "the gap holds back the second command"
+        );
+        let out = run_until(&mut s, 2, 60);
+        let mut cmds = vec![Command::MotSystemReportReq {
+            raw_period_us: 100_000,
+            axis_mask: 3,
+        }];
+        cmds.extend(sent_commands(&out));
+        assert_eq!(
+            cmds[1],
+            Command::DioReportsReq {
+                raw_period_us: 100_000
+            }
+        );
+        assert_eq!(cmds[2], Command::MotSetDefaults);
+        assert!(matches!(
+            cmds[3],
+            Command::MotAxisSetDir {
+                axis: Axis::Translation,
+                raw_velocity: 0,
+                raw_torque: 0,
+                ..
+            }
+        ));
+        assert!(matches!(
+            cmds[4],
+            Command::MotAxisSetDir {
+                axis: Axis::Rotation,
+                raw_velocity: 0,
+                ..
+            }
+        ));
+        assert_eq!(cmds[5], Command::MotBrakeRelease);
+        assert!(matches!(
+            cmds[6],
+            Command::SonarRun {
+                raw_echo_delay_us: 30_000,
+                raw_ping_delay_us: 1_250,
+                mode: 2,
+                ..
+            }
+        ));
+        assert_eq!(cmds[7], Command::SysStatusRequest);
+        // Then the keep-alive velocity pair (a stop: no command yet).
+        assert!(matches!(
+            cmds[8],
+            Command::MotAxisSetDir {
+                raw_velocity: 0,
+                raw_torque: 30_000,
+                ..
+            }
+        ));
+    }
+
+    #[test]
+    fn velocity_pair_is_resent_at_the_command_period() {
+        let mut s = Session::new(SessionConfig::default());
+        s.start(ms(0));
+        run_until(&mut s, 0, 100);
+        s.set_command(
+            VelocityCommand {
+                v_mps: 0.3,
+                omega_radps: 0.0,
+            },
+            ms(100),
+        );
+        let mut out = vec![];
+        let mut report_t = 100;
+        for t in 101..=1000 {
+            if t % 100 == 0 {
+                report_t = t;
+                motor(&mut s, ms(t), 0, 0, &mut out);
+            }
+            if t % 50 == 0 {
+                s.set_command(
+                    VelocityCommand {
+                        v_mps: 0.3,
+                        omega_radps: 0.0,
+                    },
+                    ms(t),
+                );
+            }
+            s.poll(ms(t), &mut out);
+        }
+        let _ = report_t;
+        let pairs = sent_commands(&out)
+            .into_iter()
+            .filter(|c| {
+                matches!(
+                    c,
+                    Command::MotAxisSetDir {
+                        axis: Axis::Translation,
+                        raw_velocity: 9381,
+                        ..
+                    }
+                )
+            })
+            .count();
+        assert!(
+            (9..=11).contains(&pairs),
+            "about 10 Hz over 0.9 s, got {pairs}"
+        );
+    }
+
+    #[test]
+    fn stale_command_becomes_a_stop() {
+        let mut s = Session::new(SessionConfig::default());
+        s.start(ms(0));
+        run_until(&mut s, 0, 100);
+        s.set_command(
+            VelocityCommand {
+                v_mps: 0.3,
+                omega_radps: 0.2,
+            },
+            ms(100),
+        );
+        let mut out = vec![];
+        for t in 101..=900 {
+            if t % 100 == 0 {
+                motor(&mut s, ms(t), 0, 0, &mut out);
+            }
+            s.poll(ms(t), &mut out);
+        }
+        let trans: Vec<u32> = sent_commands(&out)
+            .into_iter()
+            .filter_map(|c| match c {
+                Command::MotAxisSetDir {
+                    axis: Axis::Translation,
+                    raw_velocity,
+                    ..
+                } => Some(raw_velocity),
+                _ => None,
+            })
+            .collect();
+        assert_eq!(trans.first(), Some(&9381));
+        assert_eq!(
+            trans.last(),
+            Some(&0),
+            "after 500 ms without commands the base is told to stop"
+        );
+        assert_eq!(s.stats().stale_command_stops, 1);
+    }
+
+    #[test]
+    fn odometry_integrates_rotate_then_translate_and_handles_wraparound() {
+        let cfg = SessionConfig::default();
+        let c = cfg.conversions;
+        let mut s = Session::new(cfg);
+        s.start(ms(0));
+        run_until(&mut s, 0, 50);
+        let mut out = vec![];
+        // Start near the top of the 32-bit range so the counter wraps.
+        let d0 = i32::MAX - 1000;
+        motor(&mut s, ms(100), d0, 0, &mut out);
+        let turn = (c.angle_units_per_rad * PI / 8.0).round() as i32;
+        let step = (0.05 * c.dist_units_per_m).round() as i32;
+        motor(&mut s, ms(200), d0.wrapping_add(step), turn, &mut out);
+        let odo: Vec<Odometry> = out
+            .iter()
+            .filter_map(|a| match a {
+                Action::Publish(Event::Odometry(o)) => Some(*o),
+                _ => None,
+            })
+            .collect();
+        assert_eq!(odo.len(), 1);
+        let p = odo[0].pose;
+        assert!((p.theta_rad - PI / 8.0).abs() < 1e-3);
+        let (sn, cs) = (PI / 8.0).sin_cos();
+        assert!(
+            (p.x_m - 0.05 * cs).abs() < 1e-4 && (p.y_m - 0.05 * sn).abs() < 1e-4,
+            "{p:?}"
+        );
+    }
+
+    #[test]
+    fn odometry_jump_is_rejected_then_rebaselined_after_three() {
+        let mut s = Session::new(SessionConfig::default());
+        s.start(ms(0));
+        run_until(&mut s, 0, 50);
+        let mut out = vec![];
+        motor(&mut s, ms(100), 0, 0, &mut out);
+        // 10 m in 0.1 s: impossible.
+        for k in 0..3 {
+            motor(&mut s, ms(200 + 100 * k), 312_718, 0, &mut out);
+        }
+        assert_eq!(s.stats().odometry_jumps_rejected, 3);
+        assert_eq!(s.pose(), Pose2::IDENTITY);
+        out.clear();
+        motor(&mut s, ms(500), 312_718 + 3127, 0, &mut out);
+        assert!(
+            (s.pose().x_m - 0.1).abs() < 1e-3,
+            "continues from the new baseline"
+        );
+    }
+
+    #[test]
+    fn silence_is_reported_once_reinitialises_and_recovery_is_reported() {
+        let mut s = Session::new(SessionConfig::default());
+        s.start(ms(0));
+        let mut out = run_until(&mut s, 0, 100);
+        motor(&mut s, ms(100), 0, 0, &mut out);
+        out.clear();
+        for t in 101..=2500 {
+            s.poll(ms(t), &mut out);
+        }
+        let faults: Vec<_> = out
+            .iter()
+            .filter(|a| matches!(a, Action::Publish(Event::Fault(Fault::Silent { .. }))))
+            .collect();
+        assert_eq!(faults.len(), 1);
+        assert!(sent_commands(&out).contains(&Command::MotSystemReportReq {
+            raw_period_us: 100_000,
+            axis_mask: 3
+        }));
+        out.clear();
+        motor(&mut s, ms(2600), 0, 0, &mut out);
+        assert!(out.contains(&Action::Publish(Event::Recovered)));
+    }
+
+    #[test]
+    fn shutdown_sends_stop_brake_sensors_off_reports_off_defaults() {
+        let mut s = Session::new(SessionConfig::default());
+        s.start(ms(0));
+        run_until(&mut s, 0, 100);
+        s.begin_shutdown(ms(101));
+        let out = run_until(&mut s, 101, 200);
+        assert!(s.is_done());
+        let cmds = sent_commands(&out);
+        let tail: Vec<_> = cmds.iter().rev().take(8).rev().cloned().collect();
+        assert!(matches!(
+            tail[0],
+            Command::MotAxisSetDir {
+                axis: Axis::Translation,
+                raw_velocity: 0,
+                ..
+            }
+        ));
+        assert!(matches!(
+            tail[1],
+            Command::MotAxisSetDir {
+                axis: Axis::Rotation,
+                raw_velocity: 0,
+                ..
+            }
+        ));
+        assert_eq!(tail[2], Command::MotBrakeSet);
+        assert!(matches!(tail[3], Command::SonarRun { mode: 0, .. }));
+        assert!(matches!(tail[4], Command::IrRun { run: 0, .. }));
+        assert_eq!(
+            tail[5],
+            Command::MotSystemReportReq {
+                raw_period_us: 0,
+                axis_mask: 0
+            }
+        );
+        assert_eq!(tail[6], Command::DioReportsReq { raw_period_us: 0 });
+        assert_eq!(tail[7], Command::MotSetDefaults);
+    }
+
+    #[test]
+    fn sonar_reports_are_mapped_by_bank_and_swept() {
+        let mut s = Session::new(SessionConfig::default());
+        s.start(ms(0));
+        let mut out = vec![];
+        let c = Conversions::default();
+        // Raw ids 3 (bank 0) and 19 (bank 1) are output indices 3 and 11.
+        for slot in 0..8u8 {
+            let f = Report::Sonar {
+                raw_retval: 0,
+                raw_timestamp: 0,
+                readings: vec![(slot, c.sonar_raw(1.0)), (16 + slot, SONAR_NO_ECHO)],
+            }
+            .to_frame(slot);
+            s.on_frame(&f, ms(slot as i64 * 31), &mut out);
+        }
+        let sweeps: Vec<&SonarSweep> = out
+            .iter()
+            .filter_map(|a| match a {
+                Action::Publish(Event::Sonar(sw)) => Some(sw),
+                _ => None,
+            })
+            .collect();
+        assert_eq!(sweeps.len(), 1);
+        let sw = sweeps[0];
+        assert_eq!(sw.readings.len(), 16);
+        let r3 = sw.readings.iter().find(|r| r.index == 3).expect("index 3");
+        assert!((r3.range_m - 1.0).abs() < 1e-3 && r3.status == SonarStatus::Echo);
+        assert!(
+            (r3.mount.theta_rad - PI).abs() < 1e-9,
+            "sonar 3 faces backwards"
+        );
+        let r11 = sw
+            .readings
+            .iter()
+            .find(|r| r.index == 11)
+            .expect("index 11");
+        assert_eq!(r11.status, SonarStatus::NoEcho);
+        assert!(r11.mount.theta_rad.abs() < 1e-9 && (r11.mount.x_m - 0.2).abs() < 1e-9);
+    }
+
+    #[test]
+    fn bumper_bits_from_both_addresses_combine() {
+        let mut s = Session::new(SessionConfig::default());
+        let mut out = vec![];
+        for (addr, v) in [(0x40u8, 0x0005u16), (0x41, 0x0080)] {
+            let f = Report::Dio {
+                raw_timestamp: 0,
+                address: addr,
+                raw_value: v,
+            }
+            .to_frame(1);
+            s.on_frame(&f, ms(1), &mut out);
+        }
+        assert_eq!(
+            out.last(),
+            Some(&Action::Publish(Event::Bumpers(Bumpers {
+                stamp: ms(1),
+                pressed: 0x8005
+            })))
+        );
+    }
+
+    #[test]
+    fn commands_are_clamped_to_limits() {
+        let mut s = Session::new(SessionConfig::default());
+        s.set_command(
+            VelocityCommand {
+                v_mps: 5.0,
+                omega_radps: f64::NAN,
+            },
+            ms(0),
+        );
+        assert_eq!(
+            s.effective_command(ms(0)),
+            VelocityCommand {
+                v_mps: 0.6,
+                omega_radps: 0.0
+            }
+        );
+    }
+}
