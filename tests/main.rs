@@ -1,1 +1,3 @@
 //! Daemon end-to-end tests: one binary, a module per area.
+
+mod io;
