@@ -512,3 +512,43 @@ fn raw_odometry_intel_subset_through_the_carmen_reader_scores_3_3_m() {
     assert_eq!(ms.used, 98, "{ms}");
     assert!(close(ms.trans_m.mean, 3.264, 0.0005), "{ms}");
 }
+
+#[test]
+fn classic_logs_parse_without_malformed_lines() {
+    // GMapping-corrected Intel log: NEFF lines are unknown and counted.
+    let path = shared_data("intel/intel-corrected.log.gz");
+    let mut r = CarmenReader::open(&path, &CarmenOptions::default()).expect("open");
+    let mut odom = 0usize;
+    for rec in r.by_ref() {
+        if let Record::Odom(_) = rec.expect("well-formed") {
+            odom += 1;
+        }
+    }
+    let c = r.counts();
+    assert_eq!(
+        (c.flaser, c.odom, c.param, c.malformed),
+        (910, 14_541, 2, 0)
+    );
+    assert_eq!(odom, 14_541);
+    assert_eq!(c.unknown_by_name.get("NEFF"), Some(&910));
+    assert_eq!(c.unknown, 910);
+
+    // MIT CSAIL raw log: 361 beams at 0.5°, 81.91 m for no return.
+    let path = shared_data("mit-csail/mit-csail.clf");
+    let mut r = CarmenReader::open(&path, &CarmenOptions::default()).expect("open");
+    let first = r
+        .by_ref()
+        .find_map(|rec| match rec.expect("well-formed") {
+            Record::Laser(l) => Some(l),
+            _ => None,
+        })
+        .expect("a scan");
+    assert_eq!(first.scan.len(), 361);
+    assert!(close(first.scan.beam_angle_rad(360), FRAC_PI_2, 1e-12));
+    assert_eq!(first.scan.status[24], BeamStatus::NoReturn, "81.91");
+    assert_eq!(first.scan.stamp, Stamp(1_134_864_629_895_182_000));
+    let rest = r.by_ref().filter(|x| x.is_ok()).count();
+    let c = r.counts();
+    assert_eq!((c.flaser, c.comment, c.malformed), (1988, 3, 0));
+    assert_eq!(rest, 1987);
+}
