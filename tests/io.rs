@@ -552,3 +552,40 @@ fn classic_logs_parse_without_malformed_lines() {
     assert_eq!((c.flaser, c.comment, c.malformed), (1988, 3, 0));
     assert_eq!(rest, 1987);
 }
+
+mod garbage {
+    use super::*;
+    use proptest::prelude::*;
+
+    fn line() -> impl Strategy<Value = String> {
+        prop_oneof![
+            "(FLASER|ODOM|SONAR|RAWLASER1|ROBOTLASER1|PARAM|NEFF|#)( [-0-9.e]{1,4}){0,24}",
+            any::<String>().prop_map(|s| s.replace('\n', " ")),
+        ]
+    }
+
+    proptest! {
+        #![proptest_config(ProptestConfig::with_cases(200))]
+
+        /// Garbage never panics, and every line is accounted for exactly once.
+        #[test]
+        fn arbitrary_lines_never_panic_and_are_all_counted(
+            lines in proptest::collection::vec(line(), 0..20)
+        ) {
+            let n = lines.len() as u64;
+            let text = lines.join("\n");
+            let mut r = CarmenReader::from_reader(
+                std::io::Cursor::new(text.into_bytes()),
+                &CarmenOptions::default(),
+            )
+            .expect("open");
+            let items = r.by_ref().count() as u64;
+            let c = r.counts();
+            let ok = c.lasers() + c.odom + c.sonar + c.param + c.comment;
+            prop_assert_eq!(items, ok + c.malformed);
+            prop_assert_eq!(c.lines, ok + c.malformed + c.unknown + c.blank);
+            // join() drops a trailing empty line; a final empty line never reaches the reader.
+            prop_assert!(c.lines <= n && c.lines + 1 >= n);
+        }
+    }
+}

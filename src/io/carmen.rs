@@ -547,7 +547,8 @@ fn parse_laser_head(f: &mut Fields<'_>, robot: bool) -> Result<LaserHead, LineEr
     let start = f.f64("start_angle")?;
     let _fov = f.f64("field_of_view")?;
     let res = f.f64("angular_resolution")?;
-    let max = f.f32("maximum_range")?;
+    // Finite, unlike a range reading: a NaN max would make every beam valid.
+    let max = f.f64("maximum_range")? as f32;
     let _accuracy = f.f64("accuracy")?;
     let _mode = f.next_token("remission_mode")?;
     // After the ranges: the remission count, then (robot) 11 fields, then 3.
