@@ -1,0 +1,470 @@
+//! The two maps and the selective method: m_l from the laser alone, m_f fused
+//! with the sonar by model.md Eq. 8.
+//!
+//! Owns the decision, per sonar reading, of whether the sonar's model or the
+//! laser's holds for the cells of its cone, and the bookkeeping that makes the
+//! choice stick across calls. It must never feed sonar into m_l (scan matching
+//! reads m_l and sonar would blur it), never let a sonar reading that is
+//! longer than what the laser saw change m_f, and never do I/O.
+//!
+//! Eq. 8, read per cell: for the cells of an accepted sonar reading (one that
+//! is shorter than every laser beam inside its cone, by a margin of the
+//! sonar's own range error), m_f takes the sonar's update *instead of* the
+//! laser's. Since scans and sweeps arrive in separate calls, an accepted
+//! reading's cone is remembered in world coordinates until the next sweep
+//! (or `sonar_hold_ms`), and laser beams leave m_f alone inside it. Otherwise
+//! the laser would clear a glass door in m_f at every scan while the sonar
+//! marked it at every sweep.
+//!
+//! Specular reflections make sonar readings long, never short, so a long
+//! reading is simply not used. As a second guard, `protect_laser_walls` stops
+//! an accepted reading's free part from lowering a cell that m_l holds
+//! occupied (walls the laser saw earlier and cannot see from here).
+
+use serde::Deserialize;
+
+use super::grid::{CellIndex, GridParams, Occupancy, OccupancyGrid};
+use super::raywalk::ConeTest;
+use super::sensor_model::{deserialize_laser, deserialize_sonar, SensorModelParams};
+use super::update::{laser_beam, reading_model, sonar_cone, sonar_reading, ReadingUse};
+use crate::hal::sample::{
+    wrap_angle, BeamStatus, LaserScan, Pose2, SonarReading, SonarStatus, SonarSweep, Stamp,
+};
+
+/// How sonar reaches m_f.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum FusionRule {
+    /// Eq. 8: a front sonar only where it is shorter than the laser.
+    Selective,
+    /// Every sonar reading into m_f, no comparison (the paper's Fig. 8: for
+    /// comparison only, it distorts the map).
+    All,
+}
+
+/// What sonars outside the laser's field of view do to m_f.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum OutsideViewSonar {
+    /// Nothing (the paper uses front sonars only).
+    Ignore,
+    /// Only the occupied part of their model: they can add obstacles, never
+    /// clear anything.
+    ObstaclesOnly,
+}
+
+/// Settings of the selective method.
+#[derive(Clone, Debug, PartialEq, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct FusionParams {
+    pub rule: FusionRule,
+    pub outside_view: OutsideViewSonar,
+    /// A sonar reading z counts as shorter than the laser's minimum when
+    /// z < min − shorter_by_sigmas · σ_r(z) (σ_r of the sonar), so a sonar and
+    /// a laser that both see the same wall do not flip-flop on noise.
+    pub shorter_by_sigmas: f64,
+    /// How long an accepted sonar cone keeps the laser out of m_f when no new
+    /// sweep replaces it, milliseconds (by the scans' stamps).
+    pub sonar_hold_ms: u64,
+    /// Accepted sonar readings never lower cells m_l holds occupied.
+    pub protect_laser_walls: bool,
+}
+
+impl Default for FusionParams {
+    fn default() -> Self {
+        FusionParams {
+            rule: FusionRule::Selective,
+            outside_view: OutsideViewSonar::Ignore,
+            shorter_by_sigmas: 2.0,
+            sonar_hold_ms: 1000,
+            protect_laser_walls: true,
+        }
+    }
+}
+
+/// Everything the mapping core is configured with.
+#[derive(Clone, Debug, PartialEq, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct MapperConfig {
+    pub grid: GridParams,
+    /// A partial `[laser]` table keeps the laser's defaults for other keys.
+    #[serde(deserialize_with = "deserialize_laser")]
+    pub laser: SensorModelParams,
+    /// A partial `[sonar]` table keeps the sonar's defaults for other keys.
+    #[serde(deserialize_with = "deserialize_sonar")]
+    pub sonar: SensorModelParams,
+    pub fusion: FusionParams,
+}
+
+impl Default for MapperConfig {
+    fn default() -> Self {
+        MapperConfig {
+            grid: GridParams::default(),
+            laser: SensorModelParams::laser(),
+            sonar: SensorModelParams::sonar(),
+            fusion: FusionParams::default(),
+        }
+    }
+}
+
+/// What Eq. 8 made of one sonar reading.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub enum SonarDecision {
+    /// Shorter than every laser beam in its cone: the sonar's model holds
+    /// for the cone's cells in m_f.
+    Shorter { laser_min_m: f64 },
+    /// The laser saw something as near or nearer in the cone: the laser's
+    /// update stands (this is where specular readings end up).
+    LaserStands { laser_min_m: f64 },
+    /// Not comparable: the cone is outside the laser's field of view, no
+    /// scan was given, or no valid beam falls inside the cone.
+    OutsideView,
+    /// Unusable (maximum range with the `Drop` policy, or a bad range).
+    Dropped,
+}
+
+/// Which of the two maps.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]
+pub enum MapLayer {
+    /// m_l, laser only.
+    Laser,
+    /// m_f, fused.
+    Fused,
+}
+
+/// Running counts, for logs and health.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+pub struct MapperStats {
+    pub scans: u64,
+    pub beams_hit: u64,
+    pub beams_free_only: u64,
+    pub beams_skipped: u64,
+    pub sweeps: u64,
+    pub sonar_shorter: u64,
+    pub sonar_laser_stands: u64,
+    pub sonar_outside_view: u64,
+    pub sonar_dropped: u64,
+}
+
+/// An accepted sonar cone, in world coordinates, that keeps the laser's
+/// updates out of m_f until it expires.
+#[derive(Clone, Copy, Debug)]
+struct SonarClaim {
+    cone: ConeTest,
+}
+
+/// Builds m_l and m_f from laser scans and sonar sweeps at given poses.
+#[derive(Clone, Debug)]
+pub struct Mapper {
+    config: MapperConfig,
+    laser_map: OccupancyGrid,
+    fused_map: OccupancyGrid,
+    claims: Vec<SonarClaim>,
+    claims_stamp: Stamp,
+    /// Scratch: the latest scan's beam end points in the robot frame.
+    endpoints: Vec<(f64, f64)>,
+    stats: MapperStats,
+}
+
+impl Mapper {
+    pub fn new(config: MapperConfig) -> Mapper {
+        Mapper {
+            laser_map: OccupancyGrid::new(&config.grid),
+            fused_map: OccupancyGrid::new(&config.grid),
+            config,
+            claims: Vec::new(),
+            claims_stamp: Stamp::ZERO,
+            endpoints: Vec::new(),
+            stats: MapperStats::default(),
+        }
+    }
+
+    pub fn config(&self) -> &MapperConfig {
+        &self.config
+    }
+
+    /// m_l: laser only (what scan matching uses).
+    pub fn laser_map(&self) -> &OccupancyGrid {
+        &self.laser_map
+    }
+
+    /// m_f: fused (what navigation and the obstacle display use).
+    pub fn fused_map(&self) -> &OccupancyGrid {
+        &self.fused_map
+    }
+
+    /// Either map.
+    pub fn map(&self, layer: MapLayer) -> &OccupancyGrid {
+        match layer {
+            MapLayer::Laser => &self.laser_map,
+            MapLayer::Fused => &self.fused_map,
+        }
+    }
+
+    pub fn stats(&self) -> &MapperStats {
+        &self.stats
+    }
+
+    /// True when m_f holds the cell occupied and m_l does not: only sonar can
+    /// have made it so (the two maps get identical laser updates elsewhere).
+    pub fn sonar_only_occupied(&self, c: CellIndex) -> bool {
+        self.fused_map.occupancy(c) == Occupancy::Occupied
+            && self.laser_map.occupancy(c) != Occupancy::Occupied
+    }
+
+    /// Adds one laser scan taken at `robot_pose` to m_l and m_f.
+    ///
+    /// Beams flagged dazzled or in error are skipped; beams with no return, or
+    /// at or past the usable maximum, follow the laser's `max_range` policy.
+    pub fn integrate_laser(&mut self, scan: &LaserScan, robot_pose: &Pose2) {
+        self.stats.scans += 1;
+        let hold_s = self.config.fusion.sonar_hold_ms as f64 * 1e-3;
+        if !self.claims.is_empty() && scan.stamp.secs_since(self.claims_stamp).abs() > hold_s {
+            self.claims.clear();
+        }
+        let sensor = robot_pose.compose(&scan.mount);
+        let origin = (sensor.x_m, sensor.y_m);
+        let cell = self.laser_map.cell_size_m();
+        let device_max = f64::from(scan.max_range_m);
+        let Mapper {
+            config,
+            laser_map,
+            fused_map,
+            claims,
+            stats,
+            ..
+        } = self;
+        let params = &config.laser;
+        for (i, (&range, &status)) in scan.ranges_m.iter().zip(scan.status.iter()).enumerate() {
+            let range = match status {
+                BeamStatus::Valid => f64::from(range),
+                BeamStatus::NoReturn => device_max,
+                BeamStatus::Dazzled | BeamStatus::Error => {
+                    stats.beams_skipped += 1;
+                    continue;
+                }
+            };
+            let (usage, model) = reading_model(params, cell, range, device_max);
+            let Some(model) = model else {
+                stats.beams_skipped += 1;
+                continue;
+            };
+            match usage {
+                ReadingUse::Hit => stats.beams_hit += 1,
+                ReadingUse::FreeOnly => stats.beams_free_only += 1,
+                ReadingUse::Dropped => {}
+            }
+            let heading = sensor.theta_rad + scan.beam_angle_rad(i);
+            if claims.is_empty() {
+                laser_beam(params, cell, origin, heading, &model, |c, u| {
+                    laser_map.add_units(c, u);
+                    fused_map.add_units(c, u);
+                });
+            } else {
+                laser_beam(params, cell, origin, heading, &model, |c, u| {
+                    laser_map.add_units(c, u);
+                    let (x, y) = laser_map.cell_center(c);
+                    if !claims.iter().any(|k| k.cone.contains(x, y)) {
+                        fused_map.add_units(c, u);
+                    }
+                });
+            }
+        }
+    }
+
+    /// Adds one sonar sweep taken at `robot_pose` to m_f by Eq. 8, comparing
+    /// each front sonar with `latest_scan` (assumed taken at the same pose;
+    /// only its geometry in the robot frame is used).
+    ///
+    /// Returns the decision per reading, in the sweep's order.
+    pub fn integrate_sonar(
+        &mut self,
+        sweep: &SonarSweep,
+        robot_pose: &Pose2,
+        latest_scan: Option<&LaserScan>,
+    ) -> Vec<SonarDecision> {
+        self.stats.sweeps += 1;
+        // A new sweep replaces the claims of the last one.
+        self.claims.clear();
+        self.claims_stamp = sweep.stamp;
+        let mut endpoints = std::mem::take(&mut self.endpoints);
+        endpoints.clear();
+        if let Some(scan) = latest_scan {
+            collect_endpoints(scan, &mut endpoints);
+        }
+        let mut decisions = Vec::with_capacity(sweep.readings.len());
+        for reading in &sweep.readings {
+            let d = judge(&self.config, reading, latest_scan, &endpoints);
+            match d {
+                SonarDecision::Shorter { .. } => self.stats.sonar_shorter += 1,
+                SonarDecision::LaserStands { .. } => self.stats.sonar_laser_stands += 1,
+                SonarDecision::OutsideView => self.stats.sonar_outside_view += 1,
+                SonarDecision::Dropped => self.stats.sonar_dropped += 1,
+            }
+            self.apply_sonar(reading, robot_pose, d);
+            decisions.push(d);
+        }
+        self.endpoints = endpoints;
+        decisions
+    }
+
+    /// Eq. 8 for one reading against a scan, without changing any map.
+    pub fn judge_sonar(
+        &self,
+        reading: &SonarReading,
+        latest_scan: Option<&LaserScan>,
+    ) -> SonarDecision {
+        let mut endpoints = Vec::new();
+        if let Some(scan) = latest_scan {
+            collect_endpoints(scan, &mut endpoints);
+        }
+        judge(&self.config, reading, latest_scan, &endpoints)
+    }
+
+    fn apply_sonar(&mut self, reading: &SonarReading, robot_pose: &Pose2, decision: SonarDecision) {
+        #[derive(PartialEq)]
+        enum Mode {
+            Full,
+            Protected,
+            ObstaclesOnly,
+        }
+        let fusion = &self.config.fusion;
+        let mode = match (fusion.rule, decision) {
+            (_, SonarDecision::Dropped) => return,
+            (FusionRule::All, _) => Mode::Full,
+            (FusionRule::Selective, SonarDecision::Shorter { .. }) => {
+                if fusion.protect_laser_walls {
+                    Mode::Protected
+                } else {
+                    Mode::Full
+                }
+            }
+            (FusionRule::Selective, SonarDecision::LaserStands { .. }) => return,
+            (FusionRule::Selective, SonarDecision::OutsideView) => match fusion.outside_view {
+                OutsideViewSonar::Ignore => return,
+                OutsideViewSonar::ObstaclesOnly => Mode::ObstaclesOnly,
+            },
+        };
+        let cell = self.fused_map.cell_size_m();
+        let (usage, model) = sonar_model(&self.config.sonar, cell, reading);
+        let Some(model) = model else { return };
+        if mode == Mode::ObstaclesOnly && usage != ReadingUse::Hit {
+            return;
+        }
+        let sensor = robot_pose.compose(&reading.mount);
+        let cone = sonar_cone(
+            &self.config.sonar,
+            (sensor.x_m, sensor.y_m),
+            sensor.theta_rad,
+            &model,
+        );
+        if fusion.rule == FusionRule::Selective && matches!(decision, SonarDecision::Shorter { .. })
+        {
+            self.claims.push(SonarClaim {
+                cone: ConeTest::new(&cone),
+            });
+        }
+        let Mapper {
+            laser_map,
+            fused_map,
+            config,
+            ..
+        } = self;
+        sonar_reading(&config.sonar, cell, &cone, &model, |c, u| match mode {
+            Mode::Full => fused_map.add_units(c, u),
+            Mode::Protected => {
+                if u > 0 || laser_map.occupancy(c) != Occupancy::Occupied {
+                    fused_map.add_units(c, u);
+                }
+            }
+            Mode::ObstaclesOnly => {
+                if u > 0 {
+                    fused_map.add_units(c, u);
+                }
+            }
+        });
+    }
+}
+
+/// The sonar model for a reading (no echo counts as maximum range).
+fn sonar_model(
+    params: &SensorModelParams,
+    cell: f64,
+    reading: &SonarReading,
+) -> (ReadingUse, Option<super::sensor_model::ReadingModel>) {
+    let range = f64::from(reading.range_m);
+    let device_max = match reading.status {
+        SonarStatus::Echo => f64::INFINITY,
+        SonarStatus::NoEcho => range,
+    };
+    reading_model(params, cell, range, device_max)
+}
+
+/// End points of the usable beams of a scan, in the robot frame (beams with
+/// no return end at the maximum range: the laser saw nothing nearer).
+fn collect_endpoints(scan: &LaserScan, out: &mut Vec<(f64, f64)>) {
+    for (i, (&r, &status)) in scan.ranges_m.iter().zip(scan.status.iter()).enumerate() {
+        let r = match status {
+            BeamStatus::Valid if r.is_finite() && r > 0.0 => f64::from(r),
+            BeamStatus::NoReturn => f64::from(scan.max_range_m),
+            _ => continue,
+        };
+        let (s, c) = scan.beam_angle_rad(i).sin_cos();
+        out.push(scan.mount.transform_point(r * c, r * s));
+    }
+}
+
+/// Eq. 8's test for one reading; `endpoints` are `scan`'s, robot frame.
+fn judge(
+    config: &MapperConfig,
+    reading: &SonarReading,
+    scan: Option<&LaserScan>,
+    endpoints: &[(f64, f64)],
+) -> SonarDecision {
+    let sonar = &config.sonar;
+    let (usage, model) = sonar_model(sonar, config.grid.cell_size_m, reading);
+    if model.is_none() || usage == ReadingUse::Dropped {
+        return SonarDecision::Dropped;
+    }
+    let Some(scan) = scan else {
+        return SonarDecision::OutsideView;
+    };
+    if scan.is_empty() {
+        return SonarDecision::OutsideView;
+    }
+    // Front sonar: its whole cone inside the scan's angular span.
+    let half = sonar.cone_half_angle_deg.to_radians();
+    let a0 = scan.beam_angle_rad(0);
+    let a1 = scan.beam_angle_rad(scan.len() - 1);
+    let (lo, hi) = (a0.min(a1), a0.max(a1));
+    let rel = wrap_angle(reading.mount.theta_rad - scan.mount.theta_rad);
+    if rel - half < lo || rel + half > hi {
+        return SonarDecision::OutsideView;
+    }
+    // Θ: laser end points inside the sonar's cone, seen from the sonar, so
+    // both ranges are measured from the same origin.
+    let cone = ConeTest::new(&super::raywalk::Cone {
+        apex_x_m: reading.mount.x_m,
+        apex_y_m: reading.mount.y_m,
+        axis_rad: reading.mount.theta_rad,
+        half_angle_rad: half,
+        radius_m: f64::MAX.sqrt(),
+    });
+    let laser_min = endpoints
+        .iter()
+        .filter_map(|&(x, y)| cone.locate(x, y).map(|(d, _)| d))
+        .fold(f64::INFINITY, f64::min);
+    if !laser_min.is_finite() {
+        return SonarDecision::OutsideView;
+    }
+    let z = f64::from(reading.range_m);
+    if z < laser_min - config.fusion.shorter_by_sigmas * sonar.sigma_r_at(z) {
+        SonarDecision::Shorter {
+            laser_min_m: laser_min,
+        }
+    } else {
+        SonarDecision::LaserStands {
+            laser_min_m: laser_min,
+        }
+    }
+}

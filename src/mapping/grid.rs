@@ -1,0 +1,496 @@
+//! The log-odds occupancy grid: unbounded, tiled, allocated on first touch.
+//!
+//! Owns cell storage, the world-to-cell convention, clamping of log-odds and
+//! the free / occupied / unknown classification. It must never know about
+//! sensors or fusion: callers hand it log-odds increments and it adds them
+//! (the Bayes update of model.md Eq. 6 written as a log-odds sum with the
+//! prior P(m) = 0.5, i.e. l_0 = 0). No I/O.
+//!
+//! Cell (ix, iy) covers the world square [ix·s, (ix+1)·s) × [iy·s, (iy+1)·s)
+//! for cell size s, so world (0, 0) is a cell corner and negative indices are
+//! ordinary. Cells live in 64 × 64 tiles; a dense, growable index of tiles
+//! (not a hash map) keeps a lookup to two shifts, a subtraction and an array
+//! read, which the ray walk needs at a few nanoseconds per cell.
+//!
+//! Log-odds are stored as `i16` fixed point, [`UNITS_PER_NAT`] units per nat.
+//! Integer addition is exactly associative and commutative, so the order in
+//! which readings arrive cannot change the map (as long as no clamp binds),
+//! and a 100 m × 100 m building at 0.05 m is 4 M cells = 8 MiB per map.
+
+use serde::Deserialize;
+
+/// Log-odds fixed point: this many `i16` units per nat (natural-log unit).
+pub const UNITS_PER_NAT: f64 = 1024.0;
+
+/// log2 of the tile side in cells.
+const TILE_SHIFT: u32 = 6;
+/// Tile side in cells.
+pub const TILE_SIDE: usize = 1 << TILE_SHIFT;
+const TILE_MASK: i32 = (TILE_SIDE as i32) - 1;
+const TILE_CELLS: usize = TILE_SIDE * TILE_SIDE;
+/// Marks an index slot with no tile behind it.
+const NO_TILE: u32 = u32::MAX;
+
+/// Grid settings. Keys carry units; defaults follow the issue and the ROS
+/// map_server thresholds (so the classes here and in a loaded PGM agree).
+#[derive(Clone, Debug, PartialEq, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct GridParams {
+    /// Side of one square cell, metres.
+    pub cell_size_m: f64,
+    /// Lower clamp of a cell's log-odds, nats. Finite so free space can be
+    /// re-occupied (a door closes) after a bounded number of hits.
+    pub log_odds_min: f64,
+    /// Upper clamp of a cell's log-odds, nats.
+    pub log_odds_max: f64,
+    /// A cell is occupied when its probability is above this.
+    pub occupied_threshold: f64,
+    /// A cell is free when its probability is below this.
+    pub free_threshold: f64,
+}
+
+impl Default for GridParams {
+    fn default() -> Self {
+        GridParams {
+            cell_size_m: 0.05,
+            log_odds_min: -4.0,
+            log_odds_max: 4.0,
+            occupied_threshold: 0.65,
+            free_threshold: 0.196,
+        }
+    }
+}
+
+/// Integer coordinates of one cell.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash, PartialOrd, Ord)]
+pub struct CellIndex {
+    pub ix: i32,
+    pub iy: i32,
+}
+
+impl CellIndex {
+    pub const fn new(ix: i32, iy: i32) -> CellIndex {
+        CellIndex { ix, iy }
+    }
+}
+
+/// An inclusive rectangle of cells.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct CellRect {
+    pub min: CellIndex,
+    pub max: CellIndex,
+}
+
+impl CellRect {
+    /// Width in cells.
+    pub fn width(&self) -> usize {
+        (i64::from(self.max.ix) - i64::from(self.min.ix) + 1).max(0) as usize
+    }
+
+    /// Height in cells.
+    pub fn height(&self) -> usize {
+        (i64::from(self.max.iy) - i64::from(self.min.iy) + 1).max(0) as usize
+    }
+
+    /// True when `c` lies inside.
+    pub fn contains(&self, c: CellIndex) -> bool {
+        c.ix >= self.min.ix && c.ix <= self.max.ix && c.iy >= self.min.iy && c.iy <= self.max.iy
+    }
+
+    /// The smallest rectangle holding both.
+    pub fn union(&self, other: &CellRect) -> CellRect {
+        CellRect {
+            min: CellIndex::new(self.min.ix.min(other.min.ix), self.min.iy.min(other.min.iy)),
+            max: CellIndex::new(self.max.ix.max(other.max.ix), self.max.iy.max(other.max.iy)),
+        }
+    }
+}
+
+/// What a cell is believed to be.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]
+pub enum Occupancy {
+    Free,
+    Occupied,
+    Unknown,
+}
+
+/// Log-odds of a probability, in nats.
+pub fn logit(p: f64) -> f64 {
+    (p / (1.0 - p)).ln()
+}
+
+/// Probability of a log-odds value in nats.
+pub fn probability_of(log_odds: f64) -> f64 {
+    1.0 / (1.0 + (-log_odds).exp())
+}
+
+/// Nats to fixed-point units, rounded and saturated to `i16`.
+pub fn nats_to_units(nats: f64) -> i16 {
+    let u = (nats * UNITS_PER_NAT).round();
+    if u.is_nan() {
+        0
+    } else {
+        u.clamp(f64::from(i16::MIN), f64::from(i16::MAX)) as i16
+    }
+}
+
+/// A log-odds grid that grows as it is touched.
+#[derive(Clone, Debug)]
+pub struct OccupancyGrid {
+    params: GridParams,
+    inv_cell: f64,
+    min_units: i16,
+    max_units: i16,
+    /// Occupied iff units > this (probability above the threshold).
+    occupied_above_units: i32,
+    /// Free iff units < this (probability below the threshold).
+    free_below_units: i32,
+    tiles: Vec<Box<[i16]>>,
+    /// Dense index over the tile rectangle [origin, origin + w) × [.., + h).
+    index: Vec<u32>,
+    index_origin_tx: i32,
+    index_origin_ty: i32,
+    index_w: usize,
+    index_h: usize,
+}
+
+impl OccupancyGrid {
+    /// An empty grid (every cell unknown, no memory for cells yet).
+    ///
+    /// Nonsensical parameters are repaired rather than refused here (config
+    /// validation belongs to the daemon's config layer): a non-positive or
+    /// non-finite cell size becomes the default, inverted clamps are swapped.
+    pub fn new(params: &GridParams) -> OccupancyGrid {
+        let mut params = params.clone();
+        if !(params.cell_size_m.is_finite() && params.cell_size_m > 0.0) {
+            params.cell_size_m = GridParams::default().cell_size_m;
+        }
+        if params.log_odds_min > params.log_odds_max {
+            std::mem::swap(&mut params.log_odds_min, &mut params.log_odds_max);
+        }
+        let min_units = nats_to_units(params.log_odds_min.min(0.0));
+        let max_units = nats_to_units(params.log_odds_max.max(0.0));
+        let occ = logit(params.occupied_threshold.clamp(1e-6, 1.0 - 1e-6)) * UNITS_PER_NAT;
+        let free = logit(params.free_threshold.clamp(1e-6, 1.0 - 1e-6)) * UNITS_PER_NAT;
+        OccupancyGrid {
+            inv_cell: 1.0 / params.cell_size_m,
+            min_units,
+            max_units,
+            occupied_above_units: occ.floor() as i32,
+            free_below_units: free.ceil() as i32,
+            params,
+            tiles: Vec::new(),
+            index: Vec::new(),
+            index_origin_tx: 0,
+            index_origin_ty: 0,
+            index_w: 0,
+            index_h: 0,
+        }
+    }
+
+    /// The (repaired) parameters in use.
+    pub fn params(&self) -> &GridParams {
+        &self.params
+    }
+
+    /// Side of one cell, metres.
+    pub fn cell_size_m(&self) -> f64 {
+        self.params.cell_size_m
+    }
+
+    /// The cell holding world point (x, y).
+    pub fn cell_of(&self, x_m: f64, y_m: f64) -> CellIndex {
+        CellIndex::new(
+            (x_m * self.inv_cell).floor() as i32,
+            (y_m * self.inv_cell).floor() as i32,
+        )
+    }
+
+    /// World coordinates of a cell's centre.
+    pub fn cell_center(&self, c: CellIndex) -> (f64, f64) {
+        let s = self.params.cell_size_m;
+        ((f64::from(c.ix) + 0.5) * s, (f64::from(c.iy) + 0.5) * s)
+    }
+
+    fn slot(&self, tx: i32, ty: i32) -> Option<usize> {
+        let lx = i64::from(tx) - i64::from(self.index_origin_tx);
+        let ly = i64::from(ty) - i64::from(self.index_origin_ty);
+        if lx < 0 || ly < 0 || lx >= self.index_w as i64 || ly >= self.index_h as i64 {
+            return None;
+        }
+        Some(ly as usize * self.index_w + lx as usize)
+    }
+
+    #[inline]
+    fn local(c: CellIndex) -> usize {
+        (((c.iy & TILE_MASK) as usize) << TILE_SHIFT) | (c.ix & TILE_MASK) as usize
+    }
+
+    /// The raw fixed-point log-odds of a cell (0 when never touched).
+    #[inline]
+    pub fn units(&self, c: CellIndex) -> i16 {
+        match self.slot(c.ix >> TILE_SHIFT, c.iy >> TILE_SHIFT) {
+            Some(s) => match self.index[s] {
+                NO_TILE => 0,
+                t => self.tiles[t as usize][Self::local(c)],
+            },
+            None => 0,
+        }
+    }
+
+    /// Log-odds of a cell in nats.
+    pub fn log_odds(&self, c: CellIndex) -> f64 {
+        f64::from(self.units(c)) / UNITS_PER_NAT
+    }
+
+    /// Occupancy probability of a cell (0.5 when unknown).
+    pub fn probability(&self, c: CellIndex) -> f64 {
+        probability_of(self.log_odds(c))
+    }
+
+    /// Class of a raw fixed-point value under this grid's thresholds.
+    pub fn classify_units(&self, units: i16) -> Occupancy {
+        let u = i32::from(units);
+        if u > self.occupied_above_units {
+            Occupancy::Occupied
+        } else if u < self.free_below_units {
+            Occupancy::Free
+        } else {
+            Occupancy::Unknown
+        }
+    }
+
+    /// Class of a cell under the configured thresholds.
+    pub fn occupancy(&self, c: CellIndex) -> Occupancy {
+        self.classify_units(self.units(c))
+    }
+
+    /// Adds a log-odds increment (fixed-point units) to a cell, clamped.
+    #[inline]
+    pub fn add_units(&mut self, c: CellIndex, delta: i16) {
+        if delta == 0 {
+            return;
+        }
+        let t = self.tile_for_write(c.ix >> TILE_SHIFT, c.iy >> TILE_SHIFT);
+        let (lo, hi) = (i32::from(self.min_units), i32::from(self.max_units));
+        let v = &mut self.tiles[t][Self::local(c)];
+        *v = (i32::from(*v) + i32::from(delta)).clamp(lo, hi) as i16;
+    }
+
+    /// Adds a log-odds increment in nats (quantised to units first).
+    pub fn add_log_odds(&mut self, c: CellIndex, nats: f64) {
+        self.add_units(c, nats_to_units(nats));
+    }
+
+    fn tile_for_write(&mut self, tx: i32, ty: i32) -> usize {
+        let slot = match self.slot(tx, ty) {
+            Some(s) => s,
+            None => {
+                self.grow_index(tx, ty);
+                // After growing, the tile is inside by construction; fall
+                // back to a fresh allocation in the impossible other case.
+                match self.slot(tx, ty) {
+                    Some(s) => s,
+                    None => return self.push_tile(),
+                }
+            }
+        };
+        match self.index[slot] {
+            NO_TILE => {
+                let t = self.push_tile();
+                self.index[slot] = t as u32;
+                t
+            }
+            t => t as usize,
+        }
+    }
+
+    fn push_tile(&mut self) -> usize {
+        self.tiles.push(vec![0i16; TILE_CELLS].into_boxed_slice());
+        self.tiles.len() - 1
+    }
+
+    /// Re-lays the tile index to include tile (tx, ty), with slack so a robot
+    /// driving steadily in one direction re-indexes only logarithmically often.
+    fn grow_index(&mut self, tx: i32, ty: i32) {
+        let (old_x0, old_y0) = (
+            i64::from(self.index_origin_tx),
+            i64::from(self.index_origin_ty),
+        );
+        let (old_w, old_h) = (self.index_w as i64, self.index_h as i64);
+        let (tx, ty) = (i64::from(tx), i64::from(ty));
+        let (mut x0, mut y0, mut x1, mut y1) = if old_w == 0 {
+            (tx, ty, tx + 1, ty + 1)
+        } else {
+            (old_x0, old_y0, old_x0 + old_w, old_y0 + old_h)
+        };
+        let slack_x = (x1 - x0).max(4);
+        let slack_y = (y1 - y0).max(4);
+        if tx < x0 {
+            x0 = tx - slack_x;
+        }
+        if tx >= x1 {
+            x1 = tx + 1 + slack_x;
+        }
+        if ty < y0 {
+            y0 = ty - slack_y;
+        }
+        if ty >= y1 {
+            y1 = ty + 1 + slack_y;
+        }
+        // Tile coordinates span at most 2^26 per axis for i32 cells; keep the
+        // index inside i32 as well.
+        let clamp = |v: i64| {
+            v.clamp(
+                i64::from(i32::MIN >> TILE_SHIFT),
+                i64::from(i32::MAX >> TILE_SHIFT) + 1,
+            )
+        };
+        let (x0, y0, x1, y1) = (clamp(x0), clamp(y0), clamp(x1), clamp(y1));
+        let (w, h) = ((x1 - x0) as usize, (y1 - y0) as usize);
+        let mut index = vec![NO_TILE; w * h];
+        for oy in 0..old_h {
+            for ox in 0..old_w {
+                let t = self.index[(oy * old_w + ox) as usize];
+                if t != NO_TILE {
+                    let nx = (old_x0 + ox - x0) as usize;
+                    let ny = (old_y0 + oy - y0) as usize;
+                    index[ny * w + nx] = t;
+                }
+            }
+        }
+        self.index = index;
+        self.index_origin_tx = x0 as i32;
+        self.index_origin_ty = y0 as i32;
+        self.index_w = w;
+        self.index_h = h;
+    }
+
+    /// Number of allocated tiles.
+    pub fn tile_count(&self) -> usize {
+        self.tiles.len()
+    }
+
+    /// Bytes held for cells and the tile index (not counting `Vec` headers).
+    pub fn memory_bytes(&self) -> usize {
+        self.tiles.len() * TILE_CELLS * std::mem::size_of::<i16>()
+            + self.index.len() * std::mem::size_of::<u32>()
+    }
+
+    /// Calls `f` for every cell whose log-odds is not zero (ever changed and
+    /// not back at the prior), in no particular order.
+    pub fn for_each_known<F: FnMut(CellIndex, i16)>(&self, mut f: F) {
+        for ty in 0..self.index_h {
+            for tx in 0..self.index_w {
+                let t = self.index[ty * self.index_w + tx];
+                if t == NO_TILE {
+                    continue;
+                }
+                let tile = &self.tiles[t as usize];
+                let base_x = (self.index_origin_tx + tx as i32) << TILE_SHIFT;
+                let base_y = (self.index_origin_ty + ty as i32) << TILE_SHIFT;
+                for (i, &v) in tile.iter().enumerate() {
+                    if v != 0 {
+                        let c = CellIndex::new(
+                            base_x + (i & (TILE_SIDE - 1)) as i32,
+                            base_y + (i >> TILE_SHIFT) as i32,
+                        );
+                        f(c, v);
+                    }
+                }
+            }
+        }
+    }
+
+    /// The tight rectangle around every known (non-prior) cell; `None` for a
+    /// grid that holds no information yet.
+    pub fn bounds(&self) -> Option<CellRect> {
+        let mut r: Option<CellRect> = None;
+        self.for_each_known(|c, _| {
+            let one = CellRect { min: c, max: c };
+            r = Some(match r {
+                Some(b) => b.union(&one),
+                None => one,
+            });
+        });
+        r
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn untouched_cells_are_unknown_and_cost_no_memory() {
+        let g = OccupancyGrid::new(&GridParams::default());
+        assert_eq!(g.occupancy(CellIndex::new(-5, 7)), Occupancy::Unknown);
+        assert_eq!(g.probability(CellIndex::new(100, -100)), 0.5);
+        assert_eq!(g.tile_count(), 0);
+        assert_eq!(g.bounds(), None);
+    }
+
+    #[test]
+    fn updates_clamp_at_the_configured_bounds_and_can_come_back() {
+        let mut g = OccupancyGrid::new(&GridParams::default());
+        let c = CellIndex::new(3, -2);
+        for _ in 0..100 {
+            g.add_log_odds(c, 1.0);
+        }
+        assert!((g.log_odds(c) - 4.0).abs() < 1e-3);
+        assert_eq!(g.occupancy(c), Occupancy::Occupied);
+        for _ in 0..5 {
+            g.add_log_odds(c, -1.0);
+        }
+        // Clamped at +4, five misses make it -1 (p 0.27): no longer occupied.
+        assert!((g.log_odds(c) + 1.0).abs() < 1e-3);
+        assert_eq!(g.occupancy(c), Occupancy::Unknown);
+        g.add_log_odds(c, -1.0);
+        assert_eq!(g.occupancy(c), Occupancy::Free);
+    }
+
+    #[test]
+    fn grid_grows_in_every_direction_and_keeps_old_cells() {
+        let mut g = OccupancyGrid::new(&GridParams::default());
+        let cells = [
+            CellIndex::new(0, 0),
+            CellIndex::new(-1, -1),
+            CellIndex::new(5000, 3),
+            CellIndex::new(-4000, -7000),
+            CellIndex::new(63, 64),
+        ];
+        for (i, c) in cells.iter().enumerate() {
+            g.add_units(*c, (i as i16 + 1) * 100);
+        }
+        for (i, c) in cells.iter().enumerate() {
+            assert_eq!(g.units(*c), (i as i16 + 1) * 100, "cell {c:?}");
+        }
+        let b = g.bounds().expect("bounds");
+        assert_eq!(b.min, CellIndex::new(-4000, -7000));
+        assert_eq!(b.max, CellIndex::new(5000, 64));
+        assert_eq!(g.tile_count(), 5);
+    }
+
+    #[test]
+    fn a_building_of_100_m_square_fits_in_tens_of_mib() {
+        let mut g = OccupancyGrid::new(&GridParams::default());
+        // Touch one cell in every tile of a 100 m × 100 m area (2000 cells).
+        for iy in (-1000..1000).step_by(TILE_SIDE) {
+            for ix in (-1000..1000).step_by(TILE_SIDE) {
+                g.add_units(CellIndex::new(ix, iy), 1);
+            }
+        }
+        let mib = g.memory_bytes() as f64 / (1024.0 * 1024.0);
+        assert!(mib < 12.0, "{mib:.1} MiB for one map");
+        assert!(mib > 7.0, "{mib:.1} MiB is less than the cells need");
+    }
+
+    #[test]
+    fn cell_of_and_center_agree_for_negative_coordinates() {
+        let g = OccupancyGrid::new(&GridParams::default());
+        let c = g.cell_of(-0.01, -0.051);
+        assert_eq!(c, CellIndex::new(-1, -2));
+        let (x, y) = g.cell_center(c);
+        assert!((x + 0.025).abs() < 1e-12 && (y + 0.075).abs() < 1e-12);
+    }
+}

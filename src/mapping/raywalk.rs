@@ -1,0 +1,259 @@
+//! Which cells a reading reaches: the exact cell walk of a ray and the cell
+//! sweep of a sonar cone.
+//!
+//! Owns geometry only: it enumerates cells with the distances and angles the
+//! sensor model needs, and never decides what value a cell gets (that is
+//! `sensor_model`) nor touches a grid. The walk is Amanatides & Woo's
+//! voxel traversal (1987): every cell the ray's centre line crosses, once, in
+//! order, with the exact interval of ray parameter spent inside it. The cone
+//! sweep scans the cone's bounding box and keeps each cell whose centre lies
+//! inside the sector, so each cell is visited exactly once per reading.
+//! Together they give the "cells in the sensor cone" of model.md Eq. 2.
+
+use super::grid::CellIndex;
+use crate::hal::sample::wrap_angle;
+
+/// Walks the cells crossed by the segment from `origin` along the unit
+/// direction `dir` for `length_m` metres, in order.
+///
+/// `visit(cell, t_enter_m, t_exit_m)` gets the part of the segment inside the
+/// cell; returning `false` stops the walk early. Degenerate input (NaN,
+/// non-positive length, zero direction) visits nothing.
+pub fn walk_ray<F>(
+    cell_size_m: f64,
+    origin: (f64, f64),
+    dir: (f64, f64),
+    length_m: f64,
+    mut visit: F,
+) where
+    F: FnMut(CellIndex, f64, f64) -> bool,
+{
+    let (x0, y0) = origin;
+    let (dx, dy) = dir;
+    if !(length_m > 0.0 && length_m.is_finite() && x0.is_finite() && y0.is_finite())
+        || !(dx.is_finite() && dy.is_finite())
+        || (dx == 0.0 && dy == 0.0)
+        || !(cell_size_m > 0.0)
+    {
+        return;
+    }
+    let inv = 1.0 / cell_size_m;
+    let (gx, gy) = (x0 * inv, y0 * inv);
+    let mut ix = gx.floor() as i32;
+    let mut iy = gy.floor() as i32;
+    // Distance along the ray to the next vertical / horizontal cell boundary,
+    // and the distance between consecutive ones.
+    let (step_x, mut t_max_x, t_delta_x) = if dx > 0.0 {
+        (
+            1,
+            (f64::from(ix) + 1.0 - gx) * cell_size_m / dx,
+            cell_size_m / dx,
+        )
+    } else if dx < 0.0 {
+        (
+            -1,
+            (gx - f64::from(ix)) * cell_size_m / -dx,
+            cell_size_m / -dx,
+        )
+    } else {
+        (0, f64::INFINITY, f64::INFINITY)
+    };
+    let (step_y, mut t_max_y, t_delta_y) = if dy > 0.0 {
+        (
+            1,
+            (f64::from(iy) + 1.0 - gy) * cell_size_m / dy,
+            cell_size_m / dy,
+        )
+    } else if dy < 0.0 {
+        (
+            -1,
+            (gy - f64::from(iy)) * cell_size_m / -dy,
+            cell_size_m / -dy,
+        )
+    } else {
+        (0, f64::INFINITY, f64::INFINITY)
+    };
+    let mut t_enter = 0.0;
+    loop {
+        let t_exit = t_max_x.min(t_max_y).min(length_m);
+        if !visit(CellIndex::new(ix, iy), t_enter, t_exit) || t_exit >= length_m {
+            return;
+        }
+        if t_max_x < t_max_y {
+            ix += step_x;
+            t_enter = t_max_x;
+            t_max_x += t_delta_x;
+        } else {
+            iy += step_y;
+            t_enter = t_max_y;
+            t_max_y += t_delta_y;
+        }
+    }
+}
+
+/// A planar sector: apex, axis heading, half opening angle, radius.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct Cone {
+    pub apex_x_m: f64,
+    pub apex_y_m: f64,
+    pub axis_rad: f64,
+    /// Half the opening angle; at most just under 90° (a sonar is ~15°).
+    pub half_angle_rad: f64,
+    pub radius_m: f64,
+}
+
+/// A cone prepared for many point tests.
+#[derive(Clone, Copy, Debug)]
+pub struct ConeTest {
+    apex: (f64, f64),
+    axis: (f64, f64),
+    tan_half: f64,
+    radius_sq: f64,
+}
+
+impl ConeTest {
+    pub fn new(cone: &Cone) -> ConeTest {
+        let half = cone.half_angle_rad.clamp(0.0, 89.0_f64.to_radians());
+        let (s, c) = cone.axis_rad.sin_cos();
+        ConeTest {
+            apex: (cone.apex_x_m, cone.apex_y_m),
+            axis: (c, s),
+            tan_half: half.tan(),
+            radius_sq: cone.radius_m.max(0.0).powi(2),
+        }
+    }
+
+    /// For a point inside the sector: its distance from the apex and its
+    /// signed angle off the axis (counter-clockwise positive).
+    #[inline]
+    pub fn locate(&self, x_m: f64, y_m: f64) -> Option<(f64, f64)> {
+        let (vx, vy) = (x_m - self.apex.0, y_m - self.apex.1);
+        let along = vx * self.axis.0 + vy * self.axis.1;
+        if along <= 0.0 {
+            return None;
+        }
+        let across = vy * self.axis.0 - vx * self.axis.1;
+        if across.abs() > self.tan_half * along {
+            return None;
+        }
+        let d_sq = vx * vx + vy * vy;
+        if d_sq > self.radius_sq {
+            return None;
+        }
+        Some((d_sq.sqrt(), across.atan2(along)))
+    }
+
+    /// True when the point is inside the sector.
+    #[inline]
+    pub fn contains(&self, x_m: f64, y_m: f64) -> bool {
+        self.locate(x_m, y_m).is_some()
+    }
+}
+
+/// Visits every cell whose centre lies inside the cone, once each:
+/// `visit(cell, distance_m, angle_off_axis_rad)` for the cell's centre.
+pub fn sweep_cone<F>(cell_size_m: f64, cone: &Cone, mut visit: F)
+where
+    F: FnMut(CellIndex, f64, f64),
+{
+    if !(cell_size_m > 0.0)
+        || !(cone.radius_m > 0.0 && cone.radius_m.is_finite())
+        || !(cone.apex_x_m.is_finite() && cone.apex_y_m.is_finite() && cone.axis_rad.is_finite())
+    {
+        return;
+    }
+    let test = ConeTest::new(cone);
+    let half = cone.half_angle_rad.clamp(0.0, 89.0_f64.to_radians());
+    // Bounding box: the apex, both arc ends, and any axis-aligned extreme of
+    // the arc that falls inside the opening.
+    let (ax, ay, r) = (cone.apex_x_m, cone.apex_y_m, cone.radius_m);
+    let (mut x_lo, mut x_hi, mut y_lo, mut y_hi) = (ax, ax, ay, ay);
+    let mut include = |a: f64| {
+        let (s, c) = a.sin_cos();
+        x_lo = x_lo.min(ax + r * c);
+        x_hi = x_hi.max(ax + r * c);
+        y_lo = y_lo.min(ay + r * s);
+        y_hi = y_hi.max(ay + r * s);
+    };
+    include(cone.axis_rad - half);
+    include(cone.axis_rad + half);
+    for k in -4..=4 {
+        let a = f64::from(k) * std::f64::consts::FRAC_PI_2;
+        let off = wrap_angle(a - cone.axis_rad);
+        if off.abs() <= half {
+            include(a);
+        }
+    }
+    let inv = 1.0 / cell_size_m;
+    let (ix0, ix1) = ((x_lo * inv).floor() as i32, (x_hi * inv).floor() as i32);
+    let (iy0, iy1) = ((y_lo * inv).floor() as i32, (y_hi * inv).floor() as i32);
+    for iy in iy0..=iy1 {
+        let cy = (f64::from(iy) + 0.5) * cell_size_m;
+        for ix in ix0..=ix1 {
+            let cx = (f64::from(ix) + 0.5) * cell_size_m;
+            if let Some((d, theta)) = test.locate(cx, cy) {
+                visit(CellIndex::new(ix, iy), d, theta);
+            }
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use std::collections::HashSet;
+
+    #[test]
+    fn axis_aligned_ray_visits_consecutive_cells_with_exact_intervals() {
+        let mut seen = Vec::new();
+        walk_ray(0.1, (0.05, 0.05), (1.0, 0.0), 0.42, |c, t0, t1| {
+            seen.push((c, t0, t1));
+            true
+        });
+        let ix: Vec<i32> = seen.iter().map(|s| s.0.ix).collect();
+        assert_eq!(ix, vec![0, 1, 2, 3, 4]);
+        assert!(seen.iter().all(|s| s.0.iy == 0));
+        assert!((seen[0].2 - 0.05).abs() < 1e-12);
+        assert!((seen[4].1 - 0.35).abs() < 1e-12 && (seen[4].2 - 0.42).abs() < 1e-12);
+    }
+
+    #[test]
+    fn diagonal_ray_in_negative_direction_steps_one_axis_at_a_time() {
+        let mut cells = Vec::new();
+        let (s, c) = (-2.5_f64).sin_cos();
+        walk_ray(0.05, (0.013, -0.021), (c, s), 1.0, |cell, t0, t1| {
+            assert!(t1 >= t0);
+            cells.push(cell);
+            true
+        });
+        for w in cells.windows(2) {
+            let step = (w[1].ix - w[0].ix).abs() + (w[1].iy - w[0].iy).abs();
+            assert_eq!(step, 1, "{:?} -> {:?}", w[0], w[1]);
+        }
+        let unique: HashSet<_> = cells.iter().collect();
+        assert_eq!(unique.len(), cells.len());
+    }
+
+    #[test]
+    fn cone_sweep_visits_each_cell_once_and_only_inside() {
+        let cone = Cone {
+            apex_x_m: 0.31,
+            apex_y_m: -0.2,
+            axis_rad: 2.0,
+            half_angle_rad: 15f64.to_radians(),
+            radius_m: 2.0,
+        };
+        let mut seen = HashSet::new();
+        sweep_cone(0.05, &cone, |c, d, theta| {
+            assert!(seen.insert(c), "visited twice: {c:?}");
+            assert!(d <= 2.0 && theta.abs() <= 15f64.to_radians() + 1e-9);
+        });
+        // Sector area / cell area: 0.5 · r² · 2h / s².
+        let expected = 0.5 * 4.0 * (30f64.to_radians()) / 0.0025;
+        let n = seen.len() as f64;
+        assert!(
+            (n - expected).abs() / expected < 0.05,
+            "{n} cells vs {expected}"
+        );
+    }
+}
