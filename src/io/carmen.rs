@@ -849,9 +849,9 @@ impl CarmenReader {
         self.line
     }
 
-    /// Reads one raw line into `buf`, at most [`MAX_LINE_BYTES`]. `Ok(false)`
-    /// at the end of input; `Ok(true)` with an over-long line's remainder
-    /// discarded is reported through `too_long`.
+    /// Reads one raw line into `buf`, keeping at most [`MAX_LINE_BYTES`].
+    /// `Ok(false)` at the end of input. An over-long line sets `too_long`,
+    /// and the rest of it is read and dropped so the next line starts clean.
     fn read_raw_line(&mut self, too_long: &mut bool) -> io::Result<bool> {
         self.buf.clear();
         *too_long = false;
