@@ -17,8 +17,10 @@ pub mod clock;
 pub mod latest;
 pub mod lms2xx;
 pub mod rflex;
+pub mod rng;
 pub mod sample;
 pub mod transport;
+pub mod world;
 
 pub use sample::{
     BatteryState, BeamStatus, Bumpers, LaserScan, Odometry, Pose2, SonarReading, SonarStatus,

@@ -1,0 +1,156 @@
+//! What the mock devices measure: a world the simulator can ray-cast.
+//!
+//! Owns the [`RangeWorld`] seam between the mocks and whatever world model
+//! feeds them (the daemon's simulator implements it with materials and
+//! sonar physics), plus [`WallWorld`], a plain set of segments that is enough
+//! for the HAL's own tests. Never does I/O.
+
+use crate::sample::Pose2;
+
+/// Ranges as the sensors would see them, from poses in the world frame.
+pub trait RangeWorld: Send + Sync {
+    /// The echo a sonar at `sensor` (pointing along its heading) hears inside
+    /// a cone of `half_angle_rad`; `None` if nothing within `max_range_m`.
+    fn sonar_range_m(&self, sensor: &Pose2, half_angle_rad: f64, max_range_m: f64) -> Option<f64>;
+
+    /// What a laser beam from `origin` at world angle `angle_rad` hits;
+    /// `None` if nothing within `max_range_m`.
+    fn laser_range_m(&self, origin: (f64, f64), angle_rad: f64, max_range_m: f64) -> Option<f64>;
+}
+
+/// A line segment with what sees it.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct Segment {
+    pub a: (f64, f64),
+    pub b: (f64, f64),
+    pub laser_visible: bool,
+    pub sonar_visible: bool,
+}
+
+impl Segment {
+    /// A wall: seen by both sensors.
+    pub fn wall(a: (f64, f64), b: (f64, f64)) -> Segment {
+        Segment {
+            a,
+            b,
+            laser_visible: true,
+            sonar_visible: true,
+        }
+    }
+}
+
+/// Distance along the ray `origin + t·(cos, sin)` to the segment, if hit.
+pub fn ray_segment(origin: (f64, f64), angle_rad: f64, s: &Segment) -> Option<f64> {
+    let (dx, dy) = (angle_rad.cos(), angle_rad.sin());
+    let (ex, ey) = (s.b.0 - s.a.0, s.b.1 - s.a.1);
+    let denom = dx * ey - dy * ex;
+    if denom.abs() < 1e-12 {
+        return None;
+    }
+    let (wx, wy) = (s.a.0 - origin.0, s.a.1 - origin.1);
+    let t = (wx * ey - wy * ex) / denom;
+    let u = (wx * dy - wy * dx) / denom;
+    (t >= 0.0 && (0.0..=1.0).contains(&u)).then_some(t)
+}
+
+/// A world of segments, no sonar physics beyond the nearest echo in the cone.
+#[derive(Clone, Debug, Default, PartialEq)]
+pub struct WallWorld {
+    pub segments: Vec<Segment>,
+}
+
+impl WallWorld {
+    /// An empty axis-aligned room of `w × h` metres centred on the origin.
+    pub fn room(w: f64, h: f64) -> WallWorld {
+        let (x, y) = (w / 2.0, h / 2.0);
+        WallWorld {
+            segments: vec![
+                Segment::wall((-x, -y), (x, -y)),
+                Segment::wall((x, -y), (x, y)),
+                Segment::wall((x, y), (-x, y)),
+                Segment::wall((-x, y), (-x, -y)),
+            ],
+        }
+    }
+
+    /// The mocks' default: a 10 m × 8 m room with a pillar off-centre.
+    pub fn default_room() -> WallWorld {
+        let mut w = WallWorld::room(10.0, 8.0);
+        let (cx, cy, r) = (2.5, 1.5, 0.25);
+        let corners = [
+            (cx - r, cy - r),
+            (cx + r, cy - r),
+            (cx + r, cy + r),
+            (cx - r, cy + r),
+        ];
+        for i in 0..4 {
+            w.segments
+                .push(Segment::wall(corners[i], corners[(i + 1) % 4]));
+        }
+        w
+    }
+
+    fn cast(&self, origin: (f64, f64), angle: f64, max: f64, sonar: bool) -> Option<f64> {
+        self.segments
+            .iter()
+            .filter(|s| {
+                if sonar {
+                    s.sonar_visible
+                } else {
+                    s.laser_visible
+                }
+            })
+            .filter_map(|s| ray_segment(origin, angle, s))
+            .filter(|&t| t <= max)
+            .min_by(f64::total_cmp)
+    }
+}
+
+impl RangeWorld for WallWorld {
+    fn sonar_range_m(&self, sensor: &Pose2, half_angle_rad: f64, max_range_m: f64) -> Option<f64> {
+        // The nearest echo anywhere in the cone, sampled every ~1°.
+        let n = ((2.0 * half_angle_rad).to_degrees().ceil() as usize).max(1);
+        (0..=n)
+            .filter_map(|i| {
+                let a =
+                    sensor.theta_rad - half_angle_rad + 2.0 * half_angle_rad * i as f64 / n as f64;
+                self.cast((sensor.x_m, sensor.y_m), a, max_range_m, true)
+            })
+            .min_by(f64::total_cmp)
+    }
+
+    fn laser_range_m(&self, origin: (f64, f64), angle_rad: f64, max_range_m: f64) -> Option<f64> {
+        self.cast(origin, angle_rad, max_range_m, false)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn rays_hit_the_nearest_wall_and_sonar_sees_the_cone() {
+        let w = WallWorld::room(10.0, 8.0);
+        let r = w.laser_range_m((0.0, 0.0), 0.0, 30.0).expect("hit");
+        assert!((r - 5.0).abs() < 1e-9);
+        assert_eq!(w.laser_range_m((0.0, 0.0), 0.0, 4.0), None);
+        // A sonar 1 m from a wall, turned 10° away, still hears it (15° cone).
+        let s = Pose2::new(4.0, 0.0, 10f64.to_radians());
+        let r = w.sonar_range_m(&s, 15f64.to_radians(), 5.0).expect("echo");
+        assert!(r < 1.02 && r > 0.99, "{r}");
+    }
+
+    #[test]
+    fn glass_is_invisible_to_the_laser_only() {
+        let mut w = WallWorld::room(10.0, 8.0);
+        w.segments.push(Segment {
+            a: (1.0, -1.0),
+            b: (1.0, 1.0),
+            laser_visible: false,
+            sonar_visible: true,
+        });
+        assert!((w.laser_range_m((0.0, 0.0), 0.0, 30.0).expect("wall") - 5.0).abs() < 1e-9);
+        let s = Pose2::new(0.0, 0.0, 0.0);
+        assert!((w.sonar_range_m(&s, 0.2, 5.0).expect("glass") - 1.0).abs() < 1e-3);
+    }
+}
