@@ -1,0 +1,1876 @@
+//! Typed LMS 2xx telegram payloads in both directions, and the conversion of
+//! measured values into SI [`LaserScan`]s.
+//!
+//! Owns the meaning of every payload byte: host-to-LMS [`Request`]s and
+//! LMS-to-host [`Reply`]s with encode and decode, the operating-mode, baud,
+//! variant, unit and measuring-mode codes, the `B0` count and value words
+//! with their special codes, the status byte and error-log meanings, and the
+//! line and scan timing the driver and the mock pace themselves by. Device
+//! units become metres and radians here and only here. It must never do I/O,
+//! read a clock, or frame bytes itself (that is `frame`). Implements
+//! `firmware-notes/lms291.md` §4 (commands), §5 (measured values), §6
+//! (timing) and §8 (status and errors).
+
+use std::f64::consts::PI;
+use std::fmt;
+use std::time::Duration;
+
+use thiserror::Error;
+
+use super::frame::{reply_address, FrameError, Telegram, HOST_ADDRESS};
+use crate::sample::{BeamStatus, LaserScan, Pose2, Stamp};
+
+/// Command and reply codes. A reply code is the command code | 0x80.
+pub mod code {
+    pub const RESET: u8 = 0x10;
+    pub const SET_MODE: u8 = 0x20;
+    pub const REQUEST_SCAN: u8 = 0x30;
+    pub const REQUEST_STATUS: u8 = 0x31;
+    pub const REQUEST_ERRORS: u8 = 0x32;
+    pub const REQUEST_OPERATING_DATA: u8 = 0x35;
+    pub const REQUEST_TYPE: u8 = 0x3A;
+    pub const SET_VARIANT: u8 = 0x3B;
+    pub const REQUEST_CONFIG: u8 = 0x74;
+    pub const WRITE_CONFIG: u8 = 0x77;
+
+    pub const POWER_ON: u8 = 0x90;
+    pub const RESET_ACK: u8 = 0x91;
+    pub const INCORRECT_COMMAND: u8 = 0x92;
+    pub const MODE_CHANGED: u8 = 0xA0;
+    pub const MEASURED_VALUES: u8 = 0xB0;
+    pub const STATUS: u8 = 0xB1;
+    pub const ERRORS: u8 = 0xB2;
+    pub const OPERATING_DATA: u8 = 0xB5;
+    pub const DEVICE_TYPE: u8 = 0xBA;
+    pub const VARIANT: u8 = 0xBB;
+    pub const CONFIG: u8 = 0xF4;
+    pub const CONFIG_WRITTEN: u8 = 0xF7;
+
+    /// The reply code that answers command `cmd`.
+    pub const fn reply_to(cmd: u8) -> u8 {
+        cmd | 0x80
+    }
+}
+
+/// Why a payload could not be decoded or turned into a scan.
+#[derive(Clone, Debug, PartialEq, Eq, Error)]
+pub enum MessageError {
+    #[error("empty payload")]
+    Empty,
+    #[error("{what}: {got} payload bytes, need at least {needed}")]
+    TooShort {
+        what: &'static str,
+        needed: usize,
+        got: usize,
+    },
+    #[error("{what}: {got} payload bytes, expected {expected}")]
+    WrongLength {
+        what: &'static str,
+        expected: usize,
+        got: usize,
+    },
+    #[error("B0 count word declares {declared} values; {data_bytes} value/index bytes follow")]
+    CountMismatch { declared: usize, data_bytes: usize },
+    #[error("measured-value unit bits {raw_unit_bits:#04b} are reserved")]
+    UnknownUnit { raw_unit_bits: u8 },
+    #[error("measuring mode {raw_mode:#04x} has no known range layout")]
+    UnsupportedMeasuringMode { raw_mode: u8 },
+    #[error(
+        "scan has {got} values; {angle_deg} deg at {resolution_cdeg}/100 deg expects {expected}"
+    )]
+    BeamCount {
+        expected: usize,
+        got: usize,
+        angle_deg: u16,
+        resolution_cdeg: u16,
+    },
+    #[error("configuration block of {got} bytes; expected 32 or 34")]
+    ConfigLength { got: usize },
+    #[error("telegram address {found:#04x} is not the {expected:#04x} this direction uses")]
+    Address { expected: u8, found: u8 },
+    #[error(transparent)]
+    Frame(#[from] FrameError),
+}
+
+// ---------------------------------------------------------------------------
+// Line and scan timing (notes §6)
+
+/// Bits on the wire per byte: the LMS uses 8N1 (start, 8 data, stop).
+pub const BITS_PER_BYTE: u32 = 10;
+
+/// Mirror revolutions per second.
+pub const MIRROR_HZ: f64 = 75.0;
+
+/// How long `bytes` take on the line at `baud_bps` (8N1). Zero baud gives
+/// `Duration::MAX` rather than a division by zero.
+pub fn transmission_time(bytes: usize, baud_bps: u32) -> Duration {
+    if baud_bps == 0 {
+        return Duration::MAX;
+    }
+    let bits = bytes as u128 * u128::from(BITS_PER_BYTE);
+    let nanos = bits * 1_000_000_000 / u128::from(baud_bps);
+    Duration::from_nanos(u64::try_from(nanos).unwrap_or(u64::MAX))
+}
+
+/// Size on the wire of a `B0` telegram with `values` range words.
+pub const fn b0_wire_len(values: usize, with_indices: bool) -> usize {
+    // STX, address, LEN(2), B0, count word(2), values, [2 indices], status, CRC(2)
+    10 + 2 * values + if with_indices { 2 } else { 0 }
+}
+
+// ---------------------------------------------------------------------------
+// Baud rates (notes §2.3)
+
+/// The four line rates an LMS 2xx supports.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash, PartialOrd, Ord)]
+pub enum BaudRate {
+    B9600,
+    B19200,
+    B38400,
+    B500000,
+}
+
+impl BaudRate {
+    /// Every rate, slowest first.
+    pub const ALL: [BaudRate; 4] = [
+        BaudRate::B9600,
+        BaudRate::B19200,
+        BaudRate::B38400,
+        BaudRate::B500000,
+    ];
+
+    /// Bits per second.
+    pub const fn bps(self) -> u32 {
+        match self {
+            BaudRate::B9600 => 9600,
+            BaudRate::B19200 => 19200,
+            BaudRate::B38400 => 38400,
+            BaudRate::B500000 => 500_000,
+        }
+    }
+
+    /// The rate with exactly `bps` bits per second.
+    pub fn from_bps(bps: u32) -> Option<BaudRate> {
+        BaudRate::ALL.into_iter().find(|b| b.bps() == bps)
+    }
+
+    /// Operating-mode byte of the `20` command that selects this rate.
+    pub const fn mode_code(self) -> u8 {
+        match self {
+            BaudRate::B9600 => 0x42,
+            BaudRate::B19200 => 0x41,
+            BaudRate::B38400 => 0x40,
+            BaudRate::B500000 => 0x48,
+        }
+    }
+
+    /// The rate a `20` mode byte selects.
+    pub fn from_mode_code(raw_mode: u8) -> Option<BaudRate> {
+        BaudRate::ALL
+            .into_iter()
+            .find(|b| b.mode_code() == raw_mode)
+    }
+
+    /// The baud word the `B1` status block reports for this rate.
+    pub const fn raw_status_code(self) -> u16 {
+        match self {
+            BaudRate::B9600 => 0x8067,
+            BaudRate::B19200 => 0x8033,
+            BaudRate::B38400 => 0x8019,
+            BaudRate::B500000 => 0x8001,
+        }
+    }
+
+    /// The rate a `B1` baud word names.
+    pub fn from_raw_status_code(raw: u16) -> Option<BaudRate> {
+        BaudRate::ALL
+            .into_iter()
+            .find(|b| b.raw_status_code() == raw)
+    }
+}
+
+impl fmt::Display for BaudRate {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        write!(f, "{} baud", self.bps())
+    }
+}
+
+// ---------------------------------------------------------------------------
+// Operating modes (command 20, notes §4.2)
+
+/// The factory installation-mode password.
+pub const DEFAULT_PASSWORD: [u8; 8] = *b"SICK_LMS";
+
+/// What a `20` command asks for.
+#[derive(Clone, Debug, PartialEq, Eq, Hash)]
+pub enum OperatingMode {
+    /// `00` + 8-byte password: allows configuration writes (`77`).
+    Installation { password: [u8; 8] },
+    /// `10`.
+    Diagnostic,
+    /// `24`: stream a `B0` of all values per complete scan.
+    ContinuousAll,
+    /// `25`: values only on request; the power-on mode. Stops streaming.
+    MonitorOnRequest,
+    /// `2A`: stream each interlaced partial scan as it is measured.
+    ContinuousPartial,
+    /// `40`/`41`/`42`/`48`: change the line rate.
+    SetBaud(BaudRate),
+    /// Any other mode byte, with its parameters as sent.
+    Other { raw_mode: u8, raw_params: Vec<u8> },
+}
+
+impl OperatingMode {
+    /// The mode byte.
+    pub fn raw_mode(&self) -> u8 {
+        match self {
+            OperatingMode::Installation { .. } => 0x00,
+            OperatingMode::Diagnostic => 0x10,
+            OperatingMode::ContinuousAll => 0x24,
+            OperatingMode::MonitorOnRequest => 0x25,
+            OperatingMode::ContinuousPartial => 0x2A,
+            OperatingMode::SetBaud(b) => b.mode_code(),
+            OperatingMode::Other { raw_mode, .. } => *raw_mode,
+        }
+    }
+
+    fn encode_data(&self, out: &mut Vec<u8>) {
+        out.push(self.raw_mode());
+        match self {
+            OperatingMode::Installation { password } => out.extend_from_slice(password),
+            OperatingMode::Other { raw_params, .. } => out.extend_from_slice(raw_params),
+            _ => {}
+        }
+    }
+
+    fn decode_data(data: &[u8]) -> Result<OperatingMode, MessageError> {
+        let (&raw_mode, params) = data.split_first().ok_or(MessageError::TooShort {
+            what: "operating mode 20",
+            needed: 2,
+            got: 1,
+        })?;
+        let bare = |m: OperatingMode| {
+            if params.is_empty() {
+                Ok(m)
+            } else {
+                Err(MessageError::WrongLength {
+                    what: "operating mode 20",
+                    expected: 2,
+                    got: data.len() + 1,
+                })
+            }
+        };
+        match raw_mode {
+            0x00 => {
+                let password: [u8; 8] =
+                    params.try_into().map_err(|_| MessageError::WrongLength {
+                        what: "installation mode 20 00",
+                        expected: 10,
+                        got: data.len() + 1,
+                    })?;
+                Ok(OperatingMode::Installation { password })
+            }
+            0x10 => bare(OperatingMode::Diagnostic),
+            0x24 => bare(OperatingMode::ContinuousAll),
+            0x25 => bare(OperatingMode::MonitorOnRequest),
+            0x2A => bare(OperatingMode::ContinuousPartial),
+            m => match BaudRate::from_mode_code(m) {
+                Some(b) => bare(OperatingMode::SetBaud(b)),
+                None => Ok(OperatingMode::Other {
+                    raw_mode,
+                    raw_params: params.to_vec(),
+                }),
+            },
+        }
+    }
+}
+
+// ---------------------------------------------------------------------------
+// Variants (command 3B, notes §4.3, §5.4)
+
+/// Width of the scanned field.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]
+pub enum FieldOfView {
+    Deg100,
+    Deg180,
+}
+
+impl FieldOfView {
+    /// Whole degrees, as sent in `3B`.
+    pub const fn degrees(self) -> u16 {
+        match self {
+            FieldOfView::Deg100 => 100,
+            FieldOfView::Deg180 => 180,
+        }
+    }
+}
+
+/// Angle between neighbouring beams.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]
+pub enum AngularResolution {
+    Deg0_25,
+    Deg0_5,
+    Deg1,
+}
+
+impl AngularResolution {
+    /// Hundredths of a degree, as sent in `3B` (25, 50, 100).
+    pub const fn centidegrees(self) -> u16 {
+        match self {
+            AngularResolution::Deg0_25 => 25,
+            AngularResolution::Deg0_5 => 50,
+            AngularResolution::Deg1 => 100,
+        }
+    }
+
+    /// Mirror turns the LMS interlaces into one complete scan.
+    pub const fn turns_per_scan(self) -> u32 {
+        match self {
+            AngularResolution::Deg0_25 => 4,
+            AngularResolution::Deg0_5 => 2,
+            AngularResolution::Deg1 => 1,
+        }
+    }
+}
+
+/// A valid field-of-view / resolution pair (180° at 0.25° is not one).
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]
+pub struct ScanVariant {
+    fov: FieldOfView,
+    resolution: AngularResolution,
+}
+
+impl ScanVariant {
+    /// The power-on variant, 180° at 0.5°.
+    pub const POWER_ON: ScanVariant = ScanVariant {
+        fov: FieldOfView::Deg180,
+        resolution: AngularResolution::Deg0_5,
+    };
+
+    /// The variant, if the LMS supports the pair.
+    pub fn new(fov: FieldOfView, resolution: AngularResolution) -> Option<ScanVariant> {
+        if fov == FieldOfView::Deg180 && resolution == AngularResolution::Deg0_25 {
+            return None;
+        }
+        Some(ScanVariant { fov, resolution })
+    }
+
+    /// From the raw angle (degrees) and resolution (1/100°) of `3B`/`BB`/`B1`.
+    pub fn from_raw(raw_angle_deg: u16, raw_resolution_cdeg: u16) -> Option<ScanVariant> {
+        let fov = match raw_angle_deg {
+            100 => FieldOfView::Deg100,
+            180 => FieldOfView::Deg180,
+            _ => return None,
+        };
+        let resolution = match raw_resolution_cdeg {
+            25 => AngularResolution::Deg0_25,
+            50 => AngularResolution::Deg0_5,
+            100 => AngularResolution::Deg1,
+            _ => return None,
+        };
+        ScanVariant::new(fov, resolution)
+    }
+
+    pub fn fov(self) -> FieldOfView {
+        self.fov
+    }
+
+    pub fn resolution(self) -> AngularResolution {
+        self.resolution
+    }
+
+    /// Values in a complete scan: angle / resolution + 1.
+    pub fn beam_count(self) -> usize {
+        usize::from(self.fov.degrees()) * 100 / usize::from(self.resolution.centidegrees()) + 1
+    }
+
+    /// Angle between beams.
+    pub fn resolution_rad(self) -> f64 {
+        f64::from(self.resolution.centidegrees()) * 0.01 * PI / 180.0
+    }
+
+    /// Angle of beam 0 (the right-most) with x forward, counter-clockwise
+    /// positive: −fov/2.
+    pub fn angle_min_rad(self) -> f64 {
+        -f64::from(self.fov.degrees()) * 0.5 * PI / 180.0
+    }
+
+    /// Time the mirror needs for one complete scan (1, 2 or 4 turns at 75 Hz).
+    pub fn scan_period(self) -> Duration {
+        Duration::from_secs_f64(f64::from(self.resolution.turns_per_scan()) / MIRROR_HZ)
+    }
+
+    /// Interval between `B0` telegrams in mode `24`: the slower of the scan
+    /// period and the line time of one telegram.
+    pub fn telegram_period(self, baud: BaudRate, with_indices: bool) -> Duration {
+        let line = transmission_time(b0_wire_len(self.beam_count(), with_indices), baud.bps());
+        line.max(self.scan_period())
+    }
+}
+
+impl fmt::Display for ScanVariant {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        write!(
+            f,
+            "{}°/{}°",
+            self.fov.degrees(),
+            f64::from(self.resolution.centidegrees()) / 100.0
+        )
+    }
+}
+
+// ---------------------------------------------------------------------------
+// Units and measuring modes (notes §5.2, §5.3)
+
+/// Measured-value unit.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]
+pub enum Unit {
+    Cm,
+    Mm,
+}
+
+impl Unit {
+    pub const fn metres_per_unit(self) -> f64 {
+        match self {
+            Unit::Cm => 0.01,
+            Unit::Mm => 0.001,
+        }
+    }
+
+    /// Code used in configuration byte 6, status offset 121 and the B0 count
+    /// word's bits 14–15.
+    pub const fn raw(self) -> u8 {
+        match self {
+            Unit::Cm => 0,
+            Unit::Mm => 1,
+        }
+    }
+
+    /// Quirk: some drivers write 2 for decimetres; TK and GB do not know it
+    /// and the count word calls 1x reserved, so anything but 0/1 is refused.
+    pub fn from_raw(raw: u8) -> Option<Unit> {
+        match raw {
+            0 => Some(Unit::Cm),
+            1 => Some(Unit::Mm),
+            _ => None,
+        }
+    }
+}
+
+/// Configuration byte 5: how a value word splits into distance and flags.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]
+pub enum MeasuringMode {
+    /// `00`: 13-bit distance (8 m / 80 m), bit13 field A, bit14 field B, bit15 dazzle.
+    R13FieldsAbDazzle,
+    /// `01`: 13-bit distance, bits 13–15 reflector level 0–7.
+    R13Reflector8,
+    /// `02`: 13-bit distance, bits 13–15 fields A, B, C.
+    R13FieldsAbc,
+    /// `03`: 14-bit distance (16 m), bits 14–15 reflector level 0–3.
+    R14Reflector4,
+    /// `04`: 14-bit distance, bits 14–15 fields A, B.
+    R14FieldsAb,
+    /// `05`: 15-bit distance (32 m), bit15 reflector.
+    R15Reflector2,
+    /// `06`: 15-bit distance, bit15 field A.
+    R15FieldA,
+    /// `0F`: 16-bit distance, no flags.
+    R16Immediate,
+    /// `3F`: echo amplitude instead of range.
+    Reflectivity,
+    /// Anything else (0D/0E remission modes, reserved codes).
+    Other(u8),
+}
+
+impl MeasuringMode {
+    pub fn from_raw(raw: u8) -> MeasuringMode {
+        match raw {
+            0x00 => MeasuringMode::R13FieldsAbDazzle,
+            0x01 => MeasuringMode::R13Reflector8,
+            0x02 => MeasuringMode::R13FieldsAbc,
+            0x03 => MeasuringMode::R14Reflector4,
+            0x04 => MeasuringMode::R14FieldsAb,
+            0x05 => MeasuringMode::R15Reflector2,
+            0x06 => MeasuringMode::R15FieldA,
+            0x0F => MeasuringMode::R16Immediate,
+            0x3F => MeasuringMode::Reflectivity,
+            r => MeasuringMode::Other(r),
+        }
+    }
+
+    pub fn raw(self) -> u8 {
+        match self {
+            MeasuringMode::R13FieldsAbDazzle => 0x00,
+            MeasuringMode::R13Reflector8 => 0x01,
+            MeasuringMode::R13FieldsAbc => 0x02,
+            MeasuringMode::R14Reflector4 => 0x03,
+            MeasuringMode::R14FieldsAb => 0x04,
+            MeasuringMode::R15Reflector2 => 0x05,
+            MeasuringMode::R15FieldA => 0x06,
+            MeasuringMode::R16Immediate => 0x0F,
+            MeasuringMode::Reflectivity => 0x3F,
+            MeasuringMode::Other(r) => r,
+        }
+    }
+
+    /// Width of the distance field; `None` when the mode carries no range.
+    pub fn distance_bits(self) -> Option<u32> {
+        match self {
+            MeasuringMode::R13FieldsAbDazzle
+            | MeasuringMode::R13Reflector8
+            | MeasuringMode::R13FieldsAbc => Some(13),
+            MeasuringMode::R14Reflector4 | MeasuringMode::R14FieldsAb => Some(14),
+            MeasuringMode::R15Reflector2 | MeasuringMode::R15FieldA => Some(15),
+            MeasuringMode::R16Immediate => Some(16),
+            MeasuringMode::Reflectivity | MeasuringMode::Other(_) => None,
+        }
+    }
+
+    /// Smallest distance-field value that is a special code rather than a
+    /// distance (0x1FF7 in 13-bit modes).
+    ///
+    /// Quirk: the codes are documented for 13 bits only; for 14 and 15 bits
+    /// one driver lists the same offsets from the top, and for 16 bits we
+    /// assume the pattern holds (unverified).
+    pub fn first_special_code(self) -> Option<u32> {
+        self.distance_bits().map(|bits| (1u32 << bits) - 9)
+    }
+
+    /// Largest valid distance in device units.
+    pub fn max_raw_distance(self) -> Option<u32> {
+        self.first_special_code().map(|c| c - 1)
+    }
+
+    /// Splits a value word and classifies it; `None` when the mode has no
+    /// range layout.
+    pub fn decode_value(self, raw_word: u16) -> Option<RangeValue> {
+        let bits = self.distance_bits()?;
+        let word = u32::from(raw_word);
+        let mask = (1u32 << bits) - 1;
+        let raw_distance = word & mask;
+        let raw_flags = (word >> bits) as u8;
+        let top = mask;
+        let status = if raw_distance >= top - 8 {
+            match top - raw_distance {
+                // No valid measurement / no stop: nothing within range.
+                0 => BeamStatus::NoReturn,
+                1 => BeamStatus::Dazzled,
+                // Measured value above maximum: free out to max range.
+                8 => BeamStatus::NoReturn,
+                // Overflow, signal-to-noise too low, read error, and the
+                // undocumented codes in between.
+                _ => BeamStatus::Error,
+            }
+        } else if self == MeasuringMode::R13FieldsAbDazzle && raw_flags & 0b100 != 0 {
+            // Quirk: in mode 00 bit 15 is the dazzle flag (TK, N3; CA reads
+            // the bits differently). The distance is not trusted.
+            BeamStatus::Dazzled
+        } else {
+            BeamStatus::Valid
+        };
+        Some(RangeValue {
+            // Cannot truncate: masked to at most 16 bits.
+            raw_distance: raw_distance as u16,
+            raw_flags,
+            status,
+        })
+    }
+}
+
+/// One value word split by its measuring mode.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct RangeValue {
+    /// The distance field in device units (a special code when not `Valid`).
+    pub raw_distance: u16,
+    /// The bits above the distance field (fields, dazzle, reflector level).
+    pub raw_flags: u8,
+    pub status: BeamStatus,
+}
+
+// ---------------------------------------------------------------------------
+// Measured values (B0, notes §5.1)
+
+/// Real-time scan and telegram counters, present when configuration
+/// availability bit 1 is set. Both wrap at 256.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]
+pub struct RealTimeIndices {
+    pub scan: u8,
+    pub telegram: u8,
+}
+
+/// A decoded `B0` measured-values reply (without its status byte).
+#[derive(Clone, Debug, PartialEq, Eq)]
+pub struct MeasuredValues {
+    /// Count-word bit 13: an interlaced partial scan (mode 2A).
+    pub partial: bool,
+    /// Count-word bits 11–12: partial scan p starts p × 0.25° further.
+    pub partial_index: u8,
+    /// Count-word bits 14–15: 00 cm, 01 mm, 1x reserved.
+    pub raw_unit_bits: u8,
+    /// The value words as sent.
+    pub raw_values: Vec<u16>,
+    pub indices: Option<RealTimeIndices>,
+}
+
+/// Ranges decoded from a `B0` without placing them in angle.
+#[derive(Clone, Debug, PartialEq)]
+pub struct DecodedRanges {
+    pub unit: Unit,
+    /// Largest valid range in this mode and unit.
+    pub max_range_m: f32,
+    /// Metres where `Valid`, `max_range_m` for `NoReturn`, NaN otherwise.
+    pub ranges_m: Vec<f32>,
+    pub status: Vec<BeamStatus>,
+}
+
+/// What a `B0` needs to become a [`LaserScan`].
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct ScanContext {
+    /// The variant the LMS was set to.
+    pub variant: ScanVariant,
+    /// The measuring mode from configuration byte 5.
+    pub measuring_mode: MeasuringMode,
+    /// The scanner's pose in the robot frame.
+    pub mount: Pose2,
+}
+
+impl MeasuredValues {
+    /// The unit the count word names, if it is a known one.
+    pub fn unit(&self) -> Option<Unit> {
+        Unit::from_raw(self.raw_unit_bits)
+    }
+
+    /// The count word as sent. Fields out of range are masked.
+    pub fn raw_count_word(&self) -> u16 {
+        let n = (self.raw_values.len() & 0x3FF) as u16;
+        n | (u16::from(self.partial_index & 0b11) << 11)
+            | (u16::from(self.partial) << 13)
+            | (u16::from(self.raw_unit_bits & 0b11) << 14)
+    }
+
+    fn encode_data(&self, out: &mut Vec<u8>) {
+        out.extend_from_slice(&self.raw_count_word().to_le_bytes());
+        for v in &self.raw_values {
+            out.extend_from_slice(&v.to_le_bytes());
+        }
+        if let Some(ix) = self.indices {
+            out.push(ix.scan);
+            out.push(ix.telegram);
+        }
+    }
+
+    fn decode_data(data: &[u8]) -> Result<MeasuredValues, MessageError> {
+        let [lo, hi, rest @ ..] = data else {
+            return Err(MessageError::TooShort {
+                what: "measured values B0",
+                needed: 4,
+                got: data.len() + 2,
+            });
+        };
+        let word = u16::from_le_bytes([*lo, *hi]);
+        let n = usize::from(word & 0x3FF);
+        // Whether the two index bytes are present is a configuration
+        // setting; the length tells us which, so both forms decode.
+        let indices = match rest.len().checked_sub(2 * n) {
+            Some(0) => None,
+            Some(2) => Some(RealTimeIndices {
+                scan: rest[2 * n],
+                telegram: rest[2 * n + 1],
+            }),
+            _ => {
+                return Err(MessageError::CountMismatch {
+                    declared: n,
+                    data_bytes: rest.len(),
+                })
+            }
+        };
+        let raw_values = rest[..2 * n]
+            .chunks_exact(2)
+            .map(|c| u16::from_le_bytes([c[0], c[1]]))
+            .collect();
+        Ok(MeasuredValues {
+            partial: word & (1 << 13) != 0,
+            partial_index: ((word >> 11) & 0b11) as u8,
+            raw_unit_bits: (word >> 14) as u8,
+            raw_values,
+            indices,
+        })
+    }
+
+    /// Converts every value to metres and a status, in telegram order.
+    pub fn decode_ranges(&self, mode: MeasuringMode) -> Result<DecodedRanges, MessageError> {
+        let unit = self.unit().ok_or(MessageError::UnknownUnit {
+            raw_unit_bits: self.raw_unit_bits,
+        })?;
+        let max_raw = mode
+            .max_raw_distance()
+            .ok_or(MessageError::UnsupportedMeasuringMode {
+                raw_mode: mode.raw(),
+            })?;
+        let scale = unit.metres_per_unit();
+        let max_range_m = (f64::from(max_raw) * scale) as f32;
+        let mut ranges_m = Vec::with_capacity(self.raw_values.len());
+        let mut status = Vec::with_capacity(self.raw_values.len());
+        for &w in &self.raw_values {
+            let v = mode
+                .decode_value(w)
+                .ok_or(MessageError::UnsupportedMeasuringMode {
+                    raw_mode: mode.raw(),
+                })?;
+            ranges_m.push(match v.status {
+                BeamStatus::Valid => (f64::from(v.raw_distance) * scale) as f32,
+                BeamStatus::NoReturn => max_range_m,
+                BeamStatus::Dazzled | BeamStatus::Error => f32::NAN,
+            });
+            status.push(v.status);
+        }
+        Ok(DecodedRanges {
+            unit,
+            max_range_m,
+            ranges_m,
+            status,
+        })
+    }
+
+    /// The scan in SI units: beam 0 right-most, counter-clockwise, angles
+    /// with x forward (−90°…+90° for 180°, −50°…+50° for 100°).
+    ///
+    /// A complete scan must carry exactly the variant's beam count; a partial
+    /// scan (mode 2A) one value per whole degree, starting p × 0.25° in.
+    pub fn to_laser_scan(
+        &self,
+        ctx: &ScanContext,
+        stamp: Stamp,
+    ) -> Result<LaserScan, MessageError> {
+        let v = ctx.variant;
+        let (expected, increment_rad) = if self.partial {
+            (usize::from(v.fov().degrees()) + 1, PI / 180.0)
+        } else {
+            (v.beam_count(), v.resolution_rad())
+        };
+        if self.raw_values.len() != expected {
+            return Err(MessageError::BeamCount {
+                expected,
+                got: self.raw_values.len(),
+                angle_deg: v.fov().degrees(),
+                resolution_cdeg: v.resolution().centidegrees(),
+            });
+        }
+        let offset_rad = if self.partial {
+            f64::from(self.partial_index) * 0.25 * PI / 180.0
+        } else {
+            0.0
+        };
+        let d = self.decode_ranges(ctx.measuring_mode)?;
+        Ok(LaserScan {
+            stamp,
+            mount: ctx.mount,
+            angle_min_rad: v.angle_min_rad() + offset_rad,
+            angle_increment_rad: increment_rad,
+            max_range_m: d.max_range_m,
+            ranges_m: d.ranges_m,
+            status: d.status,
+        })
+    }
+}
+
+// ---------------------------------------------------------------------------
+// Configuration block (74 / 77, notes §4.6)
+
+/// Length of the configuration block on current firmware.
+pub const CONFIG_LEN: usize = 34;
+/// Length on older firmware.
+pub const CONFIG_LEN_LEGACY: usize = 32;
+
+/// The configuration block as read with `74`, kept byte for byte so a
+/// read-modify-write never disturbs fields we do not understand.
+#[derive(Clone, Debug, PartialEq, Eq, Hash)]
+pub struct LmsConfig {
+    raw: Vec<u8>,
+}
+
+impl LmsConfig {
+    /// From 34 (or legacy 32) bytes.
+    pub fn from_raw(raw: &[u8]) -> Result<LmsConfig, MessageError> {
+        if raw.len() != CONFIG_LEN && raw.len() != CONFIG_LEN_LEGACY {
+            return Err(MessageError::ConfigLength { got: raw.len() });
+        }
+        Ok(LmsConfig { raw: raw.to_vec() })
+    }
+
+    /// A plausible start block for the mock (unit mm, mode 00, availability 0).
+    /// Synthetic: built from driver defaults, not a hardware dump.
+    pub fn mock_default() -> LmsConfig {
+        let mut raw = vec![0u8; CONFIG_LEN];
+        raw[2] = 0x46;
+        raw[6] = Unit::Mm.raw();
+        raw[9] = 2;
+        raw[10] = 2;
+        raw[11] = 2;
+        for contour in [13usize, 18, 23] {
+            raw[contour + 1] = 0x0A;
+            raw[contour + 2] = 0x0A;
+            raw[contour + 3] = 0x50;
+            raw[contour + 4] = 0x64;
+        }
+        raw[32] = 2;
+        LmsConfig { raw }
+    }
+
+    pub fn raw(&self) -> &[u8] {
+        &self.raw
+    }
+
+    /// Bytes 0–1: largest object diameter ignored, in cm.
+    pub fn blanking_cm(&self) -> u16 {
+        u16::from_le_bytes([self.raw[0], self.raw[1]])
+    }
+
+    /// Byte 3: sensitivity on the LMS 291 (0 standard, 1 medium, 2 low, 3 high).
+    pub fn raw_sensitivity(&self) -> u8 {
+        self.raw[3]
+    }
+
+    /// Byte 4: availability flags.
+    pub fn raw_availability(&self) -> u8 {
+        self.raw[4]
+    }
+
+    /// Availability bit 1: B0 telegrams carry real-time indices.
+    pub fn real_time_indices(&self) -> bool {
+        self.raw[4] & 0b10 != 0
+    }
+
+    /// Byte 5.
+    pub fn measuring_mode(&self) -> MeasuringMode {
+        MeasuringMode::from_raw(self.raw[5])
+    }
+
+    /// Byte 6 (`None` for the disputed decimetre code and anything else).
+    pub fn unit(&self) -> Option<Unit> {
+        Unit::from_raw(self.raw[6])
+    }
+
+    pub fn set_raw_availability(&mut self, raw: u8) {
+        self.raw[4] = raw;
+    }
+
+    pub fn set_real_time_indices(&mut self, on: bool) {
+        if on {
+            self.raw[4] |= 0b10;
+        } else {
+            self.raw[4] &= !0b10;
+        }
+    }
+
+    pub fn set_measuring_mode(&mut self, mode: MeasuringMode) {
+        self.raw[5] = mode.raw();
+    }
+
+    pub fn set_unit(&mut self, unit: Unit) {
+        self.raw[6] = unit.raw();
+    }
+}
+
+// ---------------------------------------------------------------------------
+// Status block (31 -> B1, notes §4.4)
+
+/// Data bytes in a `B1` reply as we read the drivers (not proven).
+pub const STATUS_LEN: usize = 152;
+/// Data bytes we need to read every field we use (up to offset 121).
+pub const STATUS_MIN_LEN: usize = 122;
+
+/// The `B1` status data, kept whole; fields at sicktoolbox's offsets.
+#[derive(Clone, Debug, PartialEq, Eq, Hash)]
+pub struct StatusBlock {
+    raw: Vec<u8>,
+}
+
+/// The status fields a driver acts on.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]
+pub struct StatusSummary {
+    /// Offsets 0–6: software version, ASCII.
+    pub software_version: [u8; 7],
+    /// Offset 7: the current `20` mode byte.
+    pub raw_operating_mode: u8,
+    /// Offset 8: 0 when the device is fine.
+    pub raw_device_status: u8,
+    /// Offset 101.
+    pub raw_measuring_mode: u8,
+    /// Offsets 106–107.
+    pub raw_angle_deg: u16,
+    /// Offsets 108–109.
+    pub raw_resolution_cdeg: u16,
+    /// Offsets 115–116.
+    pub raw_baud_code: u16,
+    /// Offset 118: the unit keeps its rate across power cycles.
+    pub permanent_baud: bool,
+    /// Offset 119.
+    pub address: u8,
+    /// Offset 121: 0 cm, 1 mm.
+    pub raw_unit: u8,
+}
+
+impl StatusSummary {
+    pub fn baud(&self) -> Option<BaudRate> {
+        BaudRate::from_raw_status_code(self.raw_baud_code)
+    }
+
+    pub fn variant(&self) -> Option<ScanVariant> {
+        ScanVariant::from_raw(self.raw_angle_deg, self.raw_resolution_cdeg)
+    }
+
+    pub fn unit(&self) -> Option<Unit> {
+        Unit::from_raw(self.raw_unit)
+    }
+
+    pub fn measuring_mode(&self) -> MeasuringMode {
+        MeasuringMode::from_raw(self.raw_measuring_mode)
+    }
+
+    pub fn device_ok(&self) -> bool {
+        self.raw_device_status == 0
+    }
+}
+
+impl StatusBlock {
+    /// From the data bytes after `B1` (at least [`STATUS_MIN_LEN`]).
+    pub fn from_raw(raw: &[u8]) -> Result<StatusBlock, MessageError> {
+        if raw.len() < STATUS_MIN_LEN {
+            return Err(MessageError::TooShort {
+                what: "status B1",
+                needed: STATUS_MIN_LEN + 2,
+                got: raw.len() + 2,
+            });
+        }
+        Ok(StatusBlock { raw: raw.to_vec() })
+    }
+
+    /// A 152-byte block carrying `s`, zeros elsewhere (for the mock).
+    pub fn from_summary(s: &StatusSummary) -> StatusBlock {
+        let mut raw = vec![0u8; STATUS_LEN];
+        raw[0..7].copy_from_slice(&s.software_version);
+        raw[7] = s.raw_operating_mode;
+        raw[8] = s.raw_device_status;
+        raw[101] = s.raw_measuring_mode;
+        raw[106..108].copy_from_slice(&s.raw_angle_deg.to_le_bytes());
+        raw[108..110].copy_from_slice(&s.raw_resolution_cdeg.to_le_bytes());
+        raw[115..117].copy_from_slice(&s.raw_baud_code.to_le_bytes());
+        raw[118] = u8::from(s.permanent_baud);
+        raw[119] = s.address;
+        raw[121] = s.raw_unit;
+        StatusBlock { raw }
+    }
+
+    pub fn raw(&self) -> &[u8] {
+        &self.raw
+    }
+
+    pub fn summary(&self) -> StatusSummary {
+        let r = &self.raw;
+        let u16_at = |i: usize| u16::from_le_bytes([r[i], r[i + 1]]);
+        let mut software_version = [0u8; 7];
+        software_version.copy_from_slice(&r[0..7]);
+        StatusSummary {
+            software_version,
+            raw_operating_mode: r[7],
+            raw_device_status: r[8],
+            raw_measuring_mode: r[101],
+            raw_angle_deg: u16_at(106),
+            raw_resolution_cdeg: u16_at(108),
+            raw_baud_code: u16_at(115),
+            permanent_baud: r[118] != 0,
+            address: r[119],
+            raw_unit: r[121],
+        }
+    }
+}
+
+// ---------------------------------------------------------------------------
+// Status byte and error log (notes §8)
+
+/// Severity in status-byte bits 0–2 and error-type bits 0–2.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash, PartialOrd, Ord)]
+pub enum Severity {
+    Ok,
+    Info,
+    Warning,
+    Error,
+    Fatal,
+    Reserved(u8),
+}
+
+impl Severity {
+    pub fn from_raw(raw: u8) -> Severity {
+        match raw & 0x07 {
+            0 => Severity::Ok,
+            1 => Severity::Info,
+            2 => Severity::Warning,
+            3 => Severity::Error,
+            4 => Severity::Fatal,
+            r => Severity::Reserved(r),
+        }
+    }
+
+    pub fn as_str(self) -> &'static str {
+        match self {
+            Severity::Ok => "ok",
+            Severity::Info => "info",
+            Severity::Warning => "warning",
+            Severity::Error => "error",
+            Severity::Fatal => "fatal error",
+            Severity::Reserved(_) => "reserved severity",
+        }
+    }
+}
+
+/// The status byte that ends every LMS telegram.
+///
+/// Quirk: every documented telegram carries 0x10 (bit 4 set) when all is
+/// well; bits 3–4 are said to name the data source and are ignored here.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]
+pub struct DeviceStatus(pub u8);
+
+impl DeviceStatus {
+    /// What a healthy unit sends.
+    pub const OK: DeviceStatus = DeviceStatus(0x10);
+
+    pub fn raw(self) -> u8 {
+        self.0
+    }
+
+    pub fn severity(self) -> Severity {
+        Severity::from_raw(self.0)
+    }
+
+    /// Bit 5: restart required / restart block active.
+    pub fn restart(self) -> bool {
+        self.0 & 0x20 != 0
+    }
+
+    /// Bit 6: implausible measured values.
+    pub fn implausible(self) -> bool {
+        self.0 & 0x40 != 0
+    }
+
+    /// Bit 7: front screen polluted.
+    pub fn pollution(self) -> bool {
+        self.0 & 0x80 != 0
+    }
+
+    /// No warning or worse and none of bits 5–7.
+    pub fn is_healthy(self) -> bool {
+        matches!(self.severity(), Severity::Ok | Severity::Info) && self.0 & 0xE0 == 0
+    }
+
+    /// At least error severity.
+    pub fn is_error(self) -> bool {
+        matches!(
+            self.severity(),
+            Severity::Error | Severity::Fatal | Severity::Reserved(_)
+        )
+    }
+}
+
+impl fmt::Display for DeviceStatus {
+    /// E.g. `warning, front screen polluted (status 0x92)`.
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        f.write_str(self.severity().as_str())?;
+        if self.restart() {
+            f.write_str(", restart")?;
+        }
+        if self.implausible() {
+            f.write_str(", implausible measured values")?;
+        }
+        if self.pollution() {
+            f.write_str(", front screen polluted")?;
+        }
+        write!(f, " (status {:#04x})", self.0)
+    }
+}
+
+/// What the bare NAK byte means, for logs.
+pub const NAK_MEANING: &str =
+    "LMS rejected the telegram (NAK 0x15): bad CRC, impossible length or garbled bytes";
+
+/// What the `92` telegram means, for logs.
+pub const INCORRECT_COMMAND_MEANING: &str =
+    "LMS refused the command (reply 0x92): unknown code or not allowed in this mode";
+
+/// Meaning of an error-log code from `B2` (GearBox's list), for logs.
+pub fn error_code_meaning(raw_code: u8) -> &'static str {
+    match raw_code {
+        5 => "dazzle test",
+        6 => "peak comparator test",
+        7 => "stop comparator test",
+        15 => "TDC initialisation / gate function",
+        17..=22 => "pollution evaluation channel fault",
+        27 => "output A defective",
+        28 => "output B defective",
+        29 => "number of motor revolutions",
+        37 => "pollution calibration",
+        39 => "timeout on TDC calibration",
+        45 => "one measured value missing",
+        46 => "one scan missing (scan took too long)",
+        47 => "reference target load pulse width implausible",
+        48 => "laser power calibration",
+        49 => "laser power outside 50-140 %",
+        50 => "TDC initialisation, channels 0/1",
+        51 => "D/A-A/D test, stop branch",
+        52 => "D/A-A/D test, peak branch",
+        53 => "flash written",
+        54 => "pollution channel measured without active transmitter",
+        55 => "no two different angles during laser power calibration",
+        56 => "hardware watchdog defective",
+        57 => "no zero-index signal",
+        58 => "slave cannot synchronise during initialisation",
+        59 => "synchronisation lost while operating",
+        60 => "synchronisation cycle from master missing",
+        61 => "hardware unsuitable for slave synchronisation",
+        62 => "wrong DIP switch position",
+        86..=89 | 91 | 92 => "reference target pulse width, table or teach-in problem",
+        124..=126 => "out of memory",
+        _ => "unknown error code",
+    }
+}
+
+/// One (type, code) pair from the `B2` error log.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]
+pub struct ErrorEntry {
+    pub raw_type: u8,
+    pub raw_code: u8,
+}
+
+impl ErrorEntry {
+    /// Type bit 7 clear: the error still applies.
+    pub fn is_current(self) -> bool {
+        self.raw_type & 0x80 == 0
+    }
+
+    pub fn severity(self) -> Severity {
+        Severity::from_raw(self.raw_type)
+    }
+
+    pub fn meaning(self) -> &'static str {
+        error_code_meaning(self.raw_code)
+    }
+}
+
+impl fmt::Display for ErrorEntry {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        write!(
+            f,
+            "{} {} ({}, code {})",
+            self.severity().as_str(),
+            self.meaning(),
+            if self.is_current() { "current" } else { "past" },
+            self.raw_code
+        )
+    }
+}
+
+/// Result byte of the `A0` reply. Quirk: 00 is success here, while `BB`
+/// and `F7` use 01 for success.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]
+pub enum ModeResult {
+    Ok,
+    /// 01 (GB): wrong installation password.
+    BadPassword,
+    /// 02 (GB): the LMS is faulty.
+    Fault,
+    Other(u8),
+}
+
+impl ModeResult {
+    pub fn from_raw(raw: u8) -> ModeResult {
+        match raw {
+            0 => ModeResult::Ok,
+            1 => ModeResult::BadPassword,
+            2 => ModeResult::Fault,
+            r => ModeResult::Other(r),
+        }
+    }
+
+    pub fn raw(self) -> u8 {
+        match self {
+            ModeResult::Ok => 0,
+            ModeResult::BadPassword => 1,
+            ModeResult::Fault => 2,
+            ModeResult::Other(r) => r,
+        }
+    }
+
+    pub fn meaning(self) -> &'static str {
+        match self {
+            ModeResult::Ok => "mode changed",
+            ModeResult::BadPassword => "mode change refused: wrong password",
+            ModeResult::Fault => "mode change refused: LMS fault",
+            ModeResult::Other(_) => "mode change refused: unknown reason",
+        }
+    }
+}
+
+// ---------------------------------------------------------------------------
+// Host -> LMS
+
+/// A telegram the host sends.
+#[derive(Clone, Debug, PartialEq, Eq, Hash)]
+pub enum Request {
+    /// `10`: software reset; answered by `91`, later `90`.
+    Reset,
+    /// `20 mode [params]`, answered by `A0`.
+    SetMode(OperatingMode),
+    /// `30 01`: one scan of all values, answered by `B0`.
+    RequestScan,
+    /// `31`, answered by `B1`.
+    RequestStatus,
+    /// `32`, answered by `B2`.
+    RequestErrors,
+    /// `35 00 00` (as GearBox sends it), answered by `B5`.
+    RequestOperatingData,
+    /// `3A`, answered by `BA`.
+    RequestType,
+    /// `3B angle res`, answered by `BB`. Raw so a mock can see what a host
+    /// asked for even when it is not a valid variant.
+    SetVariant {
+        raw_angle_deg: u16,
+        raw_resolution_cdeg: u16,
+    },
+    /// `74`, answered by `F4`.
+    RequestConfig,
+    /// `77 config`, answered by `F7` (needs installation mode).
+    WriteConfig(LmsConfig),
+    /// Any other command code with its data.
+    Other { code: u8, raw_data: Vec<u8> },
+}
+
+fn expect_len(what: &'static str, data: &[u8], expected: usize) -> Result<(), MessageError> {
+    if data.len() == expected {
+        Ok(())
+    } else {
+        Err(MessageError::WrongLength {
+            what,
+            expected: expected + 1,
+            got: data.len() + 1,
+        })
+    }
+}
+
+impl Request {
+    /// `3B` for a valid variant.
+    pub fn set_variant(v: ScanVariant) -> Request {
+        Request::SetVariant {
+            raw_angle_deg: v.fov().degrees(),
+            raw_resolution_cdeg: v.resolution().centidegrees(),
+        }
+    }
+
+    /// The command code.
+    pub fn code(&self) -> u8 {
+        match self {
+            Request::Reset => code::RESET,
+            Request::SetMode(_) => code::SET_MODE,
+            Request::RequestScan => code::REQUEST_SCAN,
+            Request::RequestStatus => code::REQUEST_STATUS,
+            Request::RequestErrors => code::REQUEST_ERRORS,
+            Request::RequestOperatingData => code::REQUEST_OPERATING_DATA,
+            Request::RequestType => code::REQUEST_TYPE,
+            Request::SetVariant { .. } => code::SET_VARIANT,
+            Request::RequestConfig => code::REQUEST_CONFIG,
+            Request::WriteConfig(_) => code::WRITE_CONFIG,
+            Request::Other { code, .. } => *code,
+        }
+    }
+
+    /// The reply code that answers this request. Quirk: reset is answered
+    /// by `91`, not `90`; `90` is the later power-on telegram.
+    pub fn reply_code(&self) -> u8 {
+        match self {
+            Request::Reset => code::RESET_ACK,
+            other => code::reply_to(other.code()),
+        }
+    }
+
+    /// The bytes LEN counts: command code and parameters.
+    pub fn payload(&self) -> Vec<u8> {
+        let mut out = vec![self.code()];
+        match self {
+            Request::SetMode(m) => m.encode_data(&mut out),
+            Request::RequestScan => out.push(0x01),
+            Request::RequestOperatingData => out.extend_from_slice(&[0x00, 0x00]),
+            Request::SetVariant {
+                raw_angle_deg,
+                raw_resolution_cdeg,
+            } => {
+                out.extend_from_slice(&raw_angle_deg.to_le_bytes());
+                out.extend_from_slice(&raw_resolution_cdeg.to_le_bytes());
+            }
+            Request::WriteConfig(c) => out.extend_from_slice(c.raw()),
+            Request::Other { raw_data, .. } => out.extend_from_slice(raw_data),
+            Request::Reset
+            | Request::RequestStatus
+            | Request::RequestErrors
+            | Request::RequestType
+            | Request::RequestConfig => {}
+        }
+        out
+    }
+
+    /// The framed telegram (address 0x00).
+    pub fn to_telegram(&self) -> Result<Telegram, FrameError> {
+        Telegram::new(HOST_ADDRESS, &self.payload())
+    }
+
+    /// The bytes to write to the line.
+    pub fn to_bytes(&self) -> Result<Vec<u8>, FrameError> {
+        Ok(self.to_telegram()?.to_bytes())
+    }
+
+    /// Decodes a host telegram (the mock's side).
+    pub fn decode(t: &Telegram) -> Result<Request, MessageError> {
+        if t.address() != HOST_ADDRESS {
+            return Err(MessageError::Address {
+                expected: HOST_ADDRESS,
+                found: t.address(),
+            });
+        }
+        Request::decode_payload(t.payload())
+    }
+
+    /// Decodes the bytes LEN counts.
+    pub fn decode_payload(payload: &[u8]) -> Result<Request, MessageError> {
+        let (&cmd, data) = payload.split_first().ok_or(MessageError::Empty)?;
+        let r = match cmd {
+            code::RESET => {
+                expect_len("reset 10", data, 0)?;
+                Request::Reset
+            }
+            code::SET_MODE => Request::SetMode(OperatingMode::decode_data(data)?),
+            code::REQUEST_SCAN if data == [0x01] => Request::RequestScan,
+            code::REQUEST_STATUS => {
+                expect_len("request status 31", data, 0)?;
+                Request::RequestStatus
+            }
+            code::REQUEST_ERRORS => {
+                expect_len("request errors 32", data, 0)?;
+                Request::RequestErrors
+            }
+            code::REQUEST_OPERATING_DATA => {
+                // Quirk: GearBox sends two zero bytes; accept the bare form too.
+                if !data.is_empty() {
+                    expect_len("request operating data 35", data, 2)?;
+                }
+                Request::RequestOperatingData
+            }
+            code::REQUEST_TYPE => {
+                expect_len("request type 3A", data, 0)?;
+                Request::RequestType
+            }
+            code::SET_VARIANT => {
+                expect_len("set variant 3B", data, 4)?;
+                Request::SetVariant {
+                    raw_angle_deg: u16::from_le_bytes([data[0], data[1]]),
+                    raw_resolution_cdeg: u16::from_le_bytes([data[2], data[3]]),
+                }
+            }
+            code::REQUEST_CONFIG => {
+                expect_len("request configuration 74", data, 0)?;
+                Request::RequestConfig
+            }
+            code::WRITE_CONFIG => Request::WriteConfig(LmsConfig::from_raw(data)?),
+            _ => Request::Other {
+                code: cmd,
+                raw_data: data.to_vec(),
+            },
+        };
+        Ok(r)
+    }
+}
+
+// ---------------------------------------------------------------------------
+// LMS -> host
+
+/// The content of an LMS telegram, without its status byte.
+#[derive(Clone, Debug, PartialEq, Eq)]
+pub enum ReplyBody {
+    /// `90`: sent unprompted after power-up or reset; text of unknown layout.
+    PowerOn { raw_text: Vec<u8> },
+    /// `91`: reset accepted.
+    ResetAck,
+    /// `92`: command refused (a telegram, unlike the NAK byte).
+    IncorrectCommand { raw_data: Vec<u8> },
+    /// `A0`: answer to any `20` request.
+    ModeChanged(ModeResult),
+    /// `B0`.
+    MeasuredValues(MeasuredValues),
+    /// `B1`.
+    Status(StatusBlock),
+    /// `B2`: the error log.
+    Errors(Vec<ErrorEntry>),
+    /// `B5`. Quirk: GearBox doubles the first word to get hours; why is
+    /// unknown, so it stays raw.
+    OperatingData {
+        raw_operating_time: u16,
+        raw_switch_ons: u16,
+    },
+    /// `BA`: type string such as `LMS291;S05…`.
+    DeviceType { raw_text: Vec<u8> },
+    /// `BB`: variant accepted (01) or refused (00), with the echo.
+    Variant {
+        accepted: bool,
+        raw_angle_deg: u16,
+        raw_resolution_cdeg: u16,
+    },
+    /// `F4`.
+    Config(LmsConfig),
+    /// `F7`: configuration written (01) or refused, with the echo.
+    ConfigWritten { accepted: bool, config: LmsConfig },
+    /// Any other reply code with its data.
+    Other { code: u8, raw_data: Vec<u8> },
+}
+
+/// A telegram from the LMS: body plus trailing status byte.
+#[derive(Clone, Debug, PartialEq, Eq)]
+pub struct Reply {
+    pub body: ReplyBody,
+    pub status: DeviceStatus,
+}
+
+impl ReplyBody {
+    pub fn code(&self) -> u8 {
+        match self {
+            ReplyBody::PowerOn { .. } => code::POWER_ON,
+            ReplyBody::ResetAck => code::RESET_ACK,
+            ReplyBody::IncorrectCommand { .. } => code::INCORRECT_COMMAND,
+            ReplyBody::ModeChanged(_) => code::MODE_CHANGED,
+            ReplyBody::MeasuredValues(_) => code::MEASURED_VALUES,
+            ReplyBody::Status(_) => code::STATUS,
+            ReplyBody::Errors(_) => code::ERRORS,
+            ReplyBody::OperatingData { .. } => code::OPERATING_DATA,
+            ReplyBody::DeviceType { .. } => code::DEVICE_TYPE,
+            ReplyBody::Variant { .. } => code::VARIANT,
+            ReplyBody::Config(_) => code::CONFIG,
+            ReplyBody::ConfigWritten { .. } => code::CONFIG_WRITTEN,
+            ReplyBody::Other { code, .. } => *code,
+        }
+    }
+
+    fn encode_data(&self, out: &mut Vec<u8>) {
+        match self {
+            ReplyBody::PowerOn { raw_text } | ReplyBody::DeviceType { raw_text } => {
+                out.extend_from_slice(raw_text)
+            }
+            ReplyBody::ResetAck => {}
+            ReplyBody::IncorrectCommand { raw_data } | ReplyBody::Other { raw_data, .. } => {
+                out.extend_from_slice(raw_data)
+            }
+            ReplyBody::ModeChanged(r) => out.push(r.raw()),
+            ReplyBody::MeasuredValues(m) => m.encode_data(out),
+            ReplyBody::Status(s) => out.extend_from_slice(s.raw()),
+            ReplyBody::Errors(list) => {
+                for e in list {
+                    out.push(e.raw_type);
+                    out.push(e.raw_code);
+                }
+            }
+            ReplyBody::OperatingData {
+                raw_operating_time,
+                raw_switch_ons,
+            } => {
+                out.extend_from_slice(&raw_operating_time.to_le_bytes());
+                out.extend_from_slice(&raw_switch_ons.to_le_bytes());
+            }
+            ReplyBody::Variant {
+                accepted,
+                raw_angle_deg,
+                raw_resolution_cdeg,
+            } => {
+                out.push(u8::from(*accepted));
+                out.extend_from_slice(&raw_angle_deg.to_le_bytes());
+                out.extend_from_slice(&raw_resolution_cdeg.to_le_bytes());
+            }
+            ReplyBody::Config(c) => out.extend_from_slice(c.raw()),
+            ReplyBody::ConfigWritten { accepted, config } => {
+                out.push(u8::from(*accepted));
+                out.extend_from_slice(config.raw());
+            }
+        }
+    }
+
+    fn decode_data(code: u8, data: &[u8]) -> Result<ReplyBody, MessageError> {
+        let b = match code {
+            code::POWER_ON => ReplyBody::PowerOn {
+                raw_text: data.to_vec(),
+            },
+            code::RESET_ACK => {
+                expect_reply_len("reset reply 91", data, 0)?;
+                ReplyBody::ResetAck
+            }
+            code::INCORRECT_COMMAND => ReplyBody::IncorrectCommand {
+                raw_data: data.to_vec(),
+            },
+            code::MODE_CHANGED => {
+                expect_reply_len("mode reply A0", data, 1)?;
+                ReplyBody::ModeChanged(ModeResult::from_raw(data[0]))
+            }
+            code::MEASURED_VALUES => ReplyBody::MeasuredValues(MeasuredValues::decode_data(data)?),
+            code::STATUS => ReplyBody::Status(StatusBlock::from_raw(data)?),
+            code::ERRORS => {
+                if data.len() % 2 != 0 {
+                    return Err(MessageError::WrongLength {
+                        what: "error log B2 (pairs)",
+                        expected: data.len() + 1 + 2,
+                        got: data.len() + 2,
+                    });
+                }
+                ReplyBody::Errors(
+                    data.chunks_exact(2)
+                        .map(|c| ErrorEntry {
+                            raw_type: c[0],
+                            raw_code: c[1],
+                        })
+                        .collect(),
+                )
+            }
+            code::OPERATING_DATA => {
+                expect_reply_len("operating data B5", data, 4)?;
+                ReplyBody::OperatingData {
+                    raw_operating_time: u16::from_le_bytes([data[0], data[1]]),
+                    raw_switch_ons: u16::from_le_bytes([data[2], data[3]]),
+                }
+            }
+            code::DEVICE_TYPE => ReplyBody::DeviceType {
+                raw_text: data.to_vec(),
+            },
+            code::VARIANT => {
+                expect_reply_len("variant reply BB", data, 5)?;
+                ReplyBody::Variant {
+                    accepted: data[0] == 1,
+                    raw_angle_deg: u16::from_le_bytes([data[1], data[2]]),
+                    raw_resolution_cdeg: u16::from_le_bytes([data[3], data[4]]),
+                }
+            }
+            code::CONFIG => ReplyBody::Config(LmsConfig::from_raw(data)?),
+            code::CONFIG_WRITTEN => {
+                let (&ok, rest) = data.split_first().ok_or(MessageError::TooShort {
+                    what: "configuration reply F7",
+                    needed: 3 + CONFIG_LEN_LEGACY,
+                    got: 2,
+                })?;
+                ReplyBody::ConfigWritten {
+                    accepted: ok == 1,
+                    config: LmsConfig::from_raw(rest)?,
+                }
+            }
+            _ => ReplyBody::Other {
+                code,
+                raw_data: data.to_vec(),
+            },
+        };
+        Ok(b)
+    }
+}
+
+fn expect_reply_len(what: &'static str, data: &[u8], expected: usize) -> Result<(), MessageError> {
+    if data.len() == expected {
+        Ok(())
+    } else {
+        Err(MessageError::WrongLength {
+            what,
+            expected: expected + 2,
+            got: data.len() + 2,
+        })
+    }
+}
+
+impl Reply {
+    /// A reply with the healthy status byte 0x10.
+    pub fn ok(body: ReplyBody) -> Reply {
+        Reply {
+            body,
+            status: DeviceStatus::OK,
+        }
+    }
+
+    pub fn code(&self) -> u8 {
+        self.body.code()
+    }
+
+    /// The bytes LEN counts: reply code, data, status.
+    pub fn payload(&self) -> Vec<u8> {
+        let mut out = vec![self.body.code()];
+        self.body.encode_data(&mut out);
+        out.push(self.status.0);
+        out
+    }
+
+    /// The framed telegram from the LMS with device address `unit`.
+    pub fn to_telegram(&self, unit: u8) -> Result<Telegram, FrameError> {
+        Telegram::new(reply_address(unit), &self.payload())
+    }
+
+    /// The bytes the LMS with device address `unit` writes to the line.
+    pub fn to_bytes(&self, unit: u8) -> Result<Vec<u8>, FrameError> {
+        Ok(self.to_telegram(unit)?.to_bytes())
+    }
+
+    /// Decodes an LMS telegram (the driver's side).
+    pub fn decode(t: &Telegram) -> Result<Reply, MessageError> {
+        if t.address() & 0x80 == 0 {
+            return Err(MessageError::Address {
+                expected: reply_address(0),
+                found: t.address(),
+            });
+        }
+        Reply::decode_payload(t.payload())
+    }
+
+    /// Decodes the bytes LEN counts (code, data, status).
+    pub fn decode_payload(payload: &[u8]) -> Result<Reply, MessageError> {
+        let [code, data @ .., status] = payload else {
+            return Err(MessageError::TooShort {
+                what: "reply",
+                needed: 2,
+                got: payload.len(),
+            });
+        };
+        Ok(Reply {
+            body: ReplyBody::decode_data(*code, data)?,
+            status: DeviceStatus(*status),
+        })
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use proptest::prelude::*;
+
+    fn mode_strategy() -> impl Strategy<Value = OperatingMode> {
+        prop_oneof![
+            any::<[u8; 8]>().prop_map(|password| OperatingMode::Installation { password }),
+            Just(OperatingMode::Diagnostic),
+            Just(OperatingMode::ContinuousAll),
+            Just(OperatingMode::MonitorOnRequest),
+            Just(OperatingMode::ContinuousPartial),
+            proptest::sample::select(BaudRate::ALL.to_vec()).prop_map(OperatingMode::SetBaud),
+            (
+                any::<u8>().prop_filter("named mode", |m| {
+                    !matches!(
+                        m,
+                        0x00 | 0x10 | 0x24 | 0x25 | 0x2A | 0x40 | 0x41 | 0x42 | 0x48
+                    )
+                }),
+                proptest::collection::vec(any::<u8>(), 0..10)
+            )
+                .prop_map(|(raw_mode, raw_params)| OperatingMode::Other {
+                    raw_mode,
+                    raw_params
+                }),
+        ]
+    }
+
+    fn config_strategy() -> impl Strategy<Value = LmsConfig> {
+        prop_oneof![
+            proptest::collection::vec(any::<u8>(), CONFIG_LEN),
+            proptest::collection::vec(any::<u8>(), CONFIG_LEN_LEGACY),
+        ]
+        .prop_map(|raw| LmsConfig { raw })
+    }
+
+    fn request_strategy() -> impl Strategy<Value = Request> {
+        prop_oneof![
+            Just(Request::Reset),
+            mode_strategy().prop_map(Request::SetMode),
+            Just(Request::RequestScan),
+            Just(Request::RequestStatus),
+            Just(Request::RequestErrors),
+            Just(Request::RequestOperatingData),
+            Just(Request::RequestType),
+            (any::<u16>(), any::<u16>()).prop_map(|(a, r)| Request::SetVariant {
+                raw_angle_deg: a,
+                raw_resolution_cdeg: r
+            }),
+            Just(Request::RequestConfig),
+            config_strategy().prop_map(Request::WriteConfig),
+            (
+                any::<u8>().prop_filter("named command", |c| {
+                    !matches!(
+                        c,
+                        0x10 | 0x20 | 0x30 | 0x31 | 0x32 | 0x35 | 0x3A | 0x3B | 0x74 | 0x77
+                    )
+                }),
+                proptest::collection::vec(any::<u8>(), 0..20)
+            )
+                .prop_map(|(code, raw_data)| Request::Other { code, raw_data }),
+        ]
+    }
+
+    fn measured_strategy() -> impl Strategy<Value = MeasuredValues> {
+        (
+            any::<bool>(),
+            0u8..4,
+            0u8..4,
+            proptest::collection::vec(any::<u16>(), 0..=403),
+            proptest::option::of(any::<(u8, u8)>()),
+        )
+            .prop_map(|(partial, partial_index, raw_unit_bits, raw_values, ix)| {
+                MeasuredValues {
+                    partial,
+                    partial_index,
+                    raw_unit_bits,
+                    raw_values,
+                    indices: ix.map(|(scan, telegram)| RealTimeIndices { scan, telegram }),
+                }
+            })
+    }
+
+    fn body_strategy() -> impl Strategy<Value = ReplyBody> {
+        let text = || proptest::collection::vec(any::<u8>(), 0..30);
+        prop_oneof![
+            text().prop_map(|raw_text| ReplyBody::PowerOn { raw_text }),
+            Just(ReplyBody::ResetAck),
+            text().prop_map(|raw_data| ReplyBody::IncorrectCommand { raw_data }),
+            any::<u8>().prop_map(|r| ReplyBody::ModeChanged(ModeResult::from_raw(r))),
+            measured_strategy().prop_map(ReplyBody::MeasuredValues),
+            proptest::collection::vec(any::<u8>(), STATUS_MIN_LEN..=STATUS_LEN)
+                .prop_map(|raw| ReplyBody::Status(StatusBlock { raw })),
+            proptest::collection::vec(any::<(u8, u8)>(), 0..20).prop_map(|v| ReplyBody::Errors(
+                v.into_iter()
+                    .map(|(raw_type, raw_code)| ErrorEntry { raw_type, raw_code })
+                    .collect()
+            )),
+            any::<(u16, u16)>().prop_map(|(a, b)| ReplyBody::OperatingData {
+                raw_operating_time: a,
+                raw_switch_ons: b
+            }),
+            text().prop_map(|raw_text| ReplyBody::DeviceType { raw_text }),
+            (any::<bool>(), any::<u16>(), any::<u16>()).prop_map(|(accepted, a, r)| {
+                ReplyBody::Variant {
+                    accepted,
+                    raw_angle_deg: a,
+                    raw_resolution_cdeg: r,
+                }
+            }),
+            config_strategy().prop_map(ReplyBody::Config),
+            (any::<bool>(), config_strategy())
+                .prop_map(|(accepted, config)| ReplyBody::ConfigWritten { accepted, config }),
+        ]
+    }
+
+    #[test]
+    fn mode_result_round_trips_every_byte() {
+        for r in 0..=255u8 {
+            assert_eq!(ModeResult::from_raw(r).raw(), r);
+        }
+    }
+
+    #[test]
+    fn measuring_mode_round_trips_every_byte() {
+        for r in 0..=255u8 {
+            assert_eq!(MeasuringMode::from_raw(r).raw(), r);
+        }
+    }
+
+    #[test]
+    fn variant_180_quarter_is_refused() {
+        assert!(ScanVariant::new(FieldOfView::Deg180, AngularResolution::Deg0_25).is_none());
+        assert!(ScanVariant::from_raw(180, 25).is_none());
+        assert!(ScanVariant::from_raw(100, 25).is_some());
+    }
+
+    #[test]
+    fn special_codes_in_14_bit_mode_follow_the_13_bit_pattern() {
+        let m = MeasuringMode::R14FieldsAb;
+        let v = m.decode_value(0x3FFE).expect("range mode");
+        assert_eq!(v.status, BeamStatus::Dazzled);
+        let v = m.decode_value(0x3FF6 | 0x8000).expect("range mode");
+        assert_eq!(
+            (v.status, v.raw_distance, v.raw_flags),
+            (BeamStatus::Valid, 0x3FF6, 2)
+        );
+    }
+
+    #[test]
+    fn reflectivity_mode_cannot_become_a_scan() {
+        let m = MeasuredValues {
+            partial: false,
+            partial_index: 0,
+            raw_unit_bits: 1,
+            raw_values: vec![0; 181],
+            indices: None,
+        };
+        let ctx = ScanContext {
+            variant: ScanVariant::from_raw(180, 100).expect("variant"),
+            measuring_mode: MeasuringMode::Reflectivity,
+            mount: Pose2::IDENTITY,
+        };
+        assert_eq!(
+            m.to_laser_scan(&ctx, Stamp::ZERO),
+            Err(MessageError::UnsupportedMeasuringMode { raw_mode: 0x3F })
+        );
+    }
+
+    #[test]
+    fn device_status_text_names_every_problem() {
+        let s = DeviceStatus(0x92).to_string();
+        assert!(
+            s.contains("warning") && s.contains("polluted") && s.contains("0x92"),
+            "{s}"
+        );
+        assert!(DeviceStatus::OK.is_healthy());
+        assert!(DeviceStatus(0x13).is_error());
+    }
+
+    proptest! {
+        #[test]
+        fn request_round_trips(r in request_strategy()) {
+            let bytes = r.to_bytes().expect("fits");
+            let t = crate::lms2xx::frame::decode_telegram(
+                &bytes, crate::lms2xx::frame::Direction::ToDevice, HOST_ADDRESS).expect("frame");
+            prop_assert_eq!(Request::decode(&t).expect("decode"), r);
+        }
+
+        #[test]
+        fn reply_round_trips(body in body_strategy(), status in any::<u8>(), unit in 0u8..0x7F) {
+            let reply = Reply { body, status: DeviceStatus(status) };
+            let bytes = reply.to_bytes(unit).expect("fits");
+            let t = crate::lms2xx::frame::decode_telegram(
+                &bytes, crate::lms2xx::frame::Direction::ToHost, reply_address(unit))
+                .expect("frame");
+            prop_assert_eq!(Reply::decode(&t).expect("decode"), reply);
+        }
+
+        #[test]
+        fn decoding_arbitrary_payloads_never_panics(p in proptest::collection::vec(any::<u8>(), 0..900)) {
+            let _ = Reply::decode_payload(&p);
+            let _ = Request::decode_payload(&p);
+        }
+
+        #[test]
+        fn scan_conversion_never_clamps_invalid_beams(
+            raw in proptest::collection::vec(any::<u16>(), 181),
+            mode in proptest::sample::select(vec![0u8, 1, 2, 3, 4, 5, 6, 0x0F]),
+            mm in any::<bool>(),
+        ) {
+            let m = MeasuredValues {
+                partial: false, partial_index: 0, raw_unit_bits: u8::from(mm),
+                raw_values: raw, indices: None,
+            };
+            let ctx = ScanContext {
+                variant: ScanVariant::from_raw(180, 100).expect("variant"),
+                measuring_mode: MeasuringMode::from_raw(mode),
+                mount: Pose2::IDENTITY,
+            };
+            let s = m.to_laser_scan(&ctx, Stamp::ZERO).expect("scan");
+            prop_assert_eq!(s.len(), 181);
+            for (r, st) in s.ranges_m.iter().zip(&s.status) {
+                match st {
+                    BeamStatus::Valid => prop_assert!(*r >= 0.0 && *r <= s.max_range_m),
+                    BeamStatus::NoReturn => prop_assert_eq!(*r, s.max_range_m),
+                    _ => prop_assert!(r.is_nan()),
+                }
+            }
+        }
+    }
+}
