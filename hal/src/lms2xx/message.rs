@@ -119,7 +119,7 @@ pub const fn b0_wire_len(values: usize, with_indices: bool) -> usize {
 }
 
 // ---------------------------------------------------------------------------
-// Baud rates (notes §2.3)
+// Baud rates (notes §1, §4.2)
 
 /// The four line rates an LMS 2xx supports.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Hash, PartialOrd, Ord)]
