@@ -1,3 +1,4 @@
 //! Daemon end-to-end tests: one binary, a module per area.
 
 mod io;
+mod mapping;

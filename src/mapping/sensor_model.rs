@@ -74,10 +74,12 @@ impl SensorModelParams {
             cone_half_angle_deg: 0.25,
             sigma_r_m: 0.05,
             sigma_r_per_m: 0.0,
-            // Δd3 = 2·Δd2 as in the paper's Fig. 1; thin, because the clamp
-            // makes every band of the laser model count at full strength.
-            band_sigmas: [1.0, 0.5, 1.0, 0.25],
-            band_min_cells: [1.0, 0.5, 0.5, 0.25],
+            // The clamp turns the Δd1 ramp into a step at its middle,
+            // Δd2 + Δd1/2 before the reading: 2.5 cm here, half a cell, so
+            // the free cell in front of a wall stays free. Δd3 (obstacle
+            // thickness) is the full σ_r behind the reading.
+            band_sigmas: [0.5, 0.25, 1.0, 0.25],
+            band_min_cells: [0.5, 0.25, 0.5, 0.25],
             p_min: 0.15,
             p_max: 0.95,
             max_usable_range_m: 30.0,
@@ -363,9 +365,9 @@ mod tests {
     fn bands_never_get_thinner_than_the_cell_floor() {
         let l = SensorModelParams::laser();
         let b = l.bands(1.0, 0.2);
-        assert!((b.d1_m - 0.2).abs() < 1e-12 && (b.d2_m - 0.1).abs() < 1e-12);
+        assert!((b.d1_m - 0.1).abs() < 1e-12 && (b.d2_m - 0.05).abs() < 1e-12);
         let b = l.bands(1.0, 0.01);
-        assert!((b.d1_m - 0.05).abs() < 1e-12 && (b.d3_m - 0.05).abs() < 1e-12);
+        assert!((b.d1_m - 0.025).abs() < 1e-12 && (b.d3_m - 0.05).abs() < 1e-12);
     }
 
     #[test]

@@ -1,0 +1,690 @@
+//! Mapping core against synthetic worlds with known walls: the laser map's
+//! accuracy, the selective fusion (glass, low obstacles, specular sonar),
+//! property tests of the update, and the map files read back.
+//!
+//! The worlds are line segments; a segment can be visible to the laser, to
+//! the sonar, or both (glass: sonar only; a low box: sonar only). The small
+//! ray-caster below is the ground truth the maps are compared with.
+
+use std::collections::HashSet;
+use std::f64::consts::PI;
+
+use fusemap::hal::sample::{
+    BeamStatus, LaserScan, Pose2, SonarReading, SonarStatus, SonarSweep, Stamp,
+};
+use fusemap::mapping::{
+    CellIndex, FusionRule, GridParams, Mapper, MapperConfig, Occupancy, OccupancyGrid,
+    OutsideViewSonar, SonarDecision,
+};
+use proptest::prelude::*;
+
+// ---------------------------------------------------------------- worlds
+
+#[derive(Clone, Copy, Debug)]
+struct Seg {
+    a: (f64, f64),
+    b: (f64, f64),
+    laser: bool,
+    sonar: bool,
+}
+
+fn wall(a: (f64, f64), b: (f64, f64)) -> Seg {
+    Seg {
+        a,
+        b,
+        laser: true,
+        sonar: true,
+    }
+}
+
+fn sonar_only(a: (f64, f64), b: (f64, f64)) -> Seg {
+    Seg {
+        a,
+        b,
+        laser: false,
+        sonar: true,
+    }
+}
+
+/// Distance along the unit ray to the nearest segment accepted by `keep`.
+fn cast(world: &[Seg], o: (f64, f64), d: (f64, f64), keep: impl Fn(&Seg) -> bool) -> Option<f64> {
+    let mut best: Option<f64> = None;
+    for s in world.iter().filter(|s| keep(s)) {
+        let e = (s.b.0 - s.a.0, s.b.1 - s.a.1);
+        let den = d.0 * e.1 - d.1 * e.0;
+        if den.abs() < 1e-12 {
+            continue;
+        }
+        let w = (s.a.0 - o.0, s.a.1 - o.1);
+        let t = (w.0 * e.1 - w.1 * e.0) / den;
+        let u = (w.0 * d.1 - w.1 * d.0) / den;
+        if t > 1e-9 && (0.0..=1.0).contains(&u) && best.is_none_or(|b| t < b) {
+            best = Some(t);
+        }
+    }
+    best
+}
+
+const LASER_MAX_M: f32 = 8.0;
+const SONAR_MAX_M: f32 = 5.0;
+
+fn laser_mount() -> Pose2 {
+    Pose2::new(0.1, 0.0, 0.0)
+}
+
+/// A 361-beam, 180° LMS 291 scan of `world` from `robot`.
+fn scan_of(world: &[Seg], robot: &Pose2, stamp: Stamp) -> LaserScan {
+    let mount = laser_mount();
+    let sensor = robot.compose(&mount);
+    let n = 361;
+    let angle_min = -PI / 2.0;
+    let inc = PI / 360.0;
+    let mut ranges = Vec::with_capacity(n);
+    let mut status = Vec::with_capacity(n);
+    for i in 0..n {
+        let a = sensor.theta_rad + angle_min + inc * i as f64;
+        match cast(world, (sensor.x_m, sensor.y_m), (a.cos(), a.sin()), |s| {
+            s.laser
+        }) {
+            Some(t) if t < f64::from(LASER_MAX_M) => {
+                ranges.push(t as f32);
+                status.push(BeamStatus::Valid);
+            }
+            _ => {
+                ranges.push(LASER_MAX_M);
+                status.push(BeamStatus::NoReturn);
+            }
+        }
+    }
+    LaserScan {
+        stamp,
+        mount,
+        angle_min_rad: angle_min,
+        angle_increment_rad: inc,
+        max_range_m: LASER_MAX_M,
+        ranges_m: ranges,
+        status,
+    }
+}
+
+/// The Magellan Pro's ring: 16 transducers every 22.5°, 0.2 m from the centre.
+fn sonar_mount(i: usize) -> Pose2 {
+    let a = i as f64 * PI / 8.0;
+    Pose2::new(0.2 * a.cos(), 0.2 * a.sin(), a)
+}
+
+/// A sweep: each transducer reports the nearest sonar-visible surface inside
+/// its 30° cone (sampled by 31 rays), or no echo.
+fn sweep_of(world: &[Seg], robot: &Pose2, stamp: Stamp) -> SonarSweep {
+    let readings = (0..16)
+        .map(|i| {
+            let mount = sonar_mount(i);
+            let s = robot.compose(&mount);
+            let best = (0..31)
+                .filter_map(|k| {
+                    let a = s.theta_rad + (f64::from(k) - 15.0).to_radians();
+                    cast(world, (s.x_m, s.y_m), (a.cos(), a.sin()), |g| g.sonar)
+                })
+                .fold(f64::INFINITY, f64::min);
+            let (range_m, status) = if best < f64::from(SONAR_MAX_M) {
+                (best as f32, SonarStatus::Echo)
+            } else {
+                (SONAR_MAX_M, SonarStatus::NoEcho)
+            };
+            SonarReading {
+                stamp,
+                index: i as u8,
+                mount,
+                range_m,
+                status,
+            }
+        })
+        .collect();
+    SonarSweep { stamp, readings }
+}
+
+/// A rectangular room, interior [x0, x1] × [y0, y1], its four inner faces.
+/// Corners sit off the cell boundaries on purpose.
+struct Room {
+    x0: f64,
+    y0: f64,
+    x1: f64,
+    y1: f64,
+}
+
+impl Room {
+    fn faces(&self) -> Vec<Seg> {
+        let (x0, y0, x1, y1) = (self.x0, self.y0, self.x1, self.y1);
+        vec![
+            wall((x0, y0), (x1, y0)),
+            wall((x1, y0), (x1, y1)),
+            wall((x1, y1), (x0, y1)),
+            wall((x0, y1), (x0, y0)),
+        ]
+    }
+
+    /// True when the cell's square overlaps the 0.1 m thick wall slab around
+    /// the interior (real walls have thickness, and Eq. 2's Δd3 models it).
+    fn in_wall(&self, g: &OccupancyGrid, c: CellIndex) -> bool {
+        let s = g.cell_size_m();
+        let (cx0, cy0) = (f64::from(c.ix) * s, f64::from(c.iy) * s);
+        let (cx1, cy1) = (cx0 + s, cy0 + s);
+        let t = 0.1;
+        let overlaps_outer =
+            cx1 > self.x0 - t && cx0 < self.x1 + t && cy1 > self.y0 - t && cy0 < self.y1 + t;
+        let inside_interior = cx0 >= self.x0 && cx1 <= self.x1 && cy0 >= self.y0 && cy1 <= self.y1;
+        overlaps_outer && !inside_interior
+    }
+
+    /// Cells whose square the inner faces pass through: what a laser can see.
+    fn face_cells(&self, g: &OccupancyGrid) -> HashSet<CellIndex> {
+        let mut out = HashSet::new();
+        let (x0, y0, x1, y1) = (self.x0, self.y0, self.x1, self.y1);
+        let n = 2000;
+        for k in 0..=n {
+            let f = f64::from(k) / f64::from(n);
+            let x = x0 + f * (x1 - x0);
+            let y = y0 + f * (y1 - y0);
+            out.insert(g.cell_of(x, y0));
+            out.insert(g.cell_of(x, y1 - 1e-9));
+            out.insert(g.cell_of(x0, y));
+            out.insert(g.cell_of(x1 - 1e-9, y));
+        }
+        out
+    }
+
+    /// Cells at least `margin_m` inside the interior.
+    fn deep_interior(&self, g: &OccupancyGrid, margin_m: f64) -> Vec<CellIndex> {
+        let s = g.cell_size_m();
+        let a = g.cell_of(self.x0 + margin_m, self.y0 + margin_m);
+        let b = g.cell_of(self.x1 - margin_m, self.y1 - margin_m);
+        let mut out = Vec::new();
+        for iy in a.iy + 1..b.iy {
+            for ix in a.ix + 1..b.ix {
+                let c = CellIndex::new(ix, iy);
+                let (cx, cy) = g.cell_center(c);
+                debug_assert!(cx - s / 2.0 >= self.x0 && cy - s / 2.0 >= self.y0);
+                out.push(c);
+            }
+        }
+        out
+    }
+}
+
+fn occupied_cells(g: &OccupancyGrid) -> Vec<CellIndex> {
+    let mut v = Vec::new();
+    g.for_each_known(|c, u| {
+        if g.classify_units(u) == Occupancy::Occupied {
+            v.push(c);
+        }
+    });
+    v
+}
+
+fn stamp_s(t: f64) -> Stamp {
+    Stamp::from_secs_f64(t)
+}
+
+/// Drives the mapper through `poses`, a scan then a sweep at each.
+fn drive(mapper: &mut Mapper, world: &[Seg], poses: &[Pose2]) -> Vec<Vec<SonarDecision>> {
+    let mut decisions = Vec::new();
+    for (k, p) in poses.iter().enumerate() {
+        let t = stamp_s(0.2 * k as f64);
+        let scan = scan_of(world, p, t);
+        mapper.integrate_laser(&scan, p);
+        let sweep = sweep_of(world, p, t);
+        decisions.push(mapper.integrate_sonar(&sweep, p, Some(&scan)));
+    }
+    decisions
+}
+
+fn room_poses() -> Vec<Pose2> {
+    let mut v = Vec::new();
+    for &(x, y) in &[(1.0, 1.0), (3.0, 2.0), (2.0, 1.5)] {
+        for k in 0..4 {
+            v.push(Pose2::new(x, y, f64::from(k) * PI / 2.0 + 0.1));
+        }
+    }
+    v
+}
+
+// ---------------------------------------------------------------- laser map
+
+#[test]
+fn laser_map_of_a_synthetic_room_matches_its_walls_and_its_floor_is_free() {
+    let room = Room {
+        x0: 0.013,
+        y0: 0.021,
+        x1: 4.013,
+        y1: 3.021,
+    };
+    let world = room.faces();
+    let mut mapper = Mapper::new(MapperConfig::default());
+    drive(&mut mapper, &world, &room_poses());
+    let m_l = mapper.laser_map();
+
+    let occupied = occupied_cells(m_l);
+    let true_pos = occupied.iter().filter(|c| room.in_wall(m_l, **c)).count();
+    let precision = true_pos as f64 / occupied.len() as f64;
+    let faces = room.face_cells(m_l);
+    let found = faces
+        .iter()
+        .filter(|c| m_l.occupancy(**c) == Occupancy::Occupied)
+        .count();
+    let recall = found as f64 / faces.len() as f64;
+    eprintln!(
+        "room: {} occupied cells, precision {precision:.3}, recall {recall:.3} ({found}/{})",
+        occupied.len(),
+        faces.len()
+    );
+    for c in occupied.iter().filter(|c| !room.in_wall(m_l, **c)).take(40) {
+        let (x, y) = m_l.cell_center(*c);
+        eprintln!("fp {c:?} at ({x:.3}, {y:.3}) l={:.2}", m_l.log_odds(*c));
+    }
+    assert!(precision > 0.95, "precision {precision:.3}");
+    assert!(recall > 0.95, "recall {recall:.3}");
+
+    let floor = room.deep_interior(m_l, 0.1);
+    let free = floor
+        .iter()
+        .filter(|c| m_l.occupancy(**c) == Occupancy::Free)
+        .count();
+    assert!(floor.len() > 4000);
+    assert_eq!(
+        free,
+        floor.len(),
+        "every floor cell away from the walls is free"
+    );
+    // No sonar reading here is shorter than the laser: m_f is m_l.
+    let mut differing = 0;
+    m_l.for_each_known(|c, u| differing += usize::from(mapper.fused_map().units(c) != u));
+    assert_eq!(differing, 0);
+}
+
+// ---------------------------------------------------------------- fusion
+
+/// A 2 m wide corridor ending at x = 6 m, with a closed glass door across it
+/// at x = 3 m.
+fn glass_corridor() -> Vec<Seg> {
+    let (y0, y1) = (-0.989, 1.011);
+    vec![
+        wall((-1.0, y0), (6.013, y0)),
+        wall((-1.0, y1), (6.013, y1)),
+        wall((6.013, y0), (6.013, y1)),
+        wall((-1.0, y0), (-1.0, y1)),
+        sonar_only((3.013, y0), (3.013, y1)),
+    ]
+}
+
+fn corridor_poses() -> Vec<Pose2> {
+    (0..12)
+        .map(|k| Pose2::new(0.2 + 0.1 * f64::from(k), 0.011, 0.0))
+        .collect()
+}
+
+/// Cells of the line x = `x`, |y| < `half_m`.
+fn column(g: &OccupancyGrid, x: f64, y_c: f64, half_m: f64) -> Vec<CellIndex> {
+    let a = g.cell_of(x, y_c - half_m);
+    let b = g.cell_of(x, y_c + half_m);
+    (a.iy..=b.iy).map(|iy| CellIndex::new(a.ix, iy)).collect()
+}
+
+#[test]
+fn glass_door_is_absent_from_the_laser_map_and_present_in_the_fused_map() {
+    let world = glass_corridor();
+    let mut mapper = Mapper::new(MapperConfig::default());
+    let decisions = drive(&mut mapper, &world, &corridor_poses());
+    assert!(decisions
+        .iter()
+        .all(|d| matches!(d[0], SonarDecision::Shorter { .. })));
+
+    let door = column(mapper.laser_map(), 3.013, 0.011, 0.35);
+    let m_l = mapper.laser_map();
+    let m_f = mapper.fused_map();
+    let l_free = door
+        .iter()
+        .filter(|c| m_l.occupancy(**c) == Occupancy::Free)
+        .count();
+    let l_occ = door
+        .iter()
+        .filter(|c| m_l.occupancy(**c) == Occupancy::Occupied)
+        .count();
+    let f_occ = door
+        .iter()
+        .filter(|c| m_f.occupancy(**c) == Occupancy::Occupied)
+        .count();
+    eprintln!(
+        "glass: {} door cells, m_l free {l_free} occupied {l_occ}, m_f occupied {f_occ}",
+        door.len()
+    );
+    assert_eq!(l_occ, 0, "the laser must not see glass");
+    assert!(
+        l_free * 10 >= door.len() * 9,
+        "the laser saw through the door"
+    );
+    assert!(f_occ * 10 >= door.len() * 9, "m_f holds the door");
+    assert!(
+        door.iter()
+            .filter(|c| mapper.sonar_only_occupied(**c))
+            .count()
+            == f_occ
+    );
+    // The laser saw the end wall behind the glass; it is in both maps.
+    let end = column(m_l, 6.02, 0.011, 0.3);
+    assert!(end.iter().all(|c| m_l.occupancy(*c) == Occupancy::Occupied));
+    assert!(end.iter().all(|c| m_f.occupancy(*c) == Occupancy::Occupied));
+}
+
+#[test]
+fn object_below_the_laser_plane_is_only_in_the_fused_map() {
+    let room = Room {
+        x0: 0.013,
+        y0: -1.989,
+        x1: 5.013,
+        y1: 2.011,
+    };
+    let mut world = room.faces();
+    // A 0.3 m low box 1.5 m ahead of the robot's path.
+    let (bx0, bx1, by0, by1) = (2.213, 2.513, -0.139, 0.161);
+    world.push(sonar_only((bx0, by0), (bx0, by1)));
+    world.push(sonar_only((bx0, by1), (bx1, by1)));
+    world.push(sonar_only((bx1, by1), (bx1, by0)));
+    world.push(sonar_only((bx1, by0), (bx0, by0)));
+    let poses: Vec<Pose2> = (0..10)
+        .map(|k| Pose2::new(0.6 + 0.05 * f64::from(k), 0.011, 0.0))
+        .collect();
+    let mut mapper = Mapper::new(MapperConfig::default());
+    drive(&mut mapper, &world, &poses);
+    let face = column(mapper.laser_map(), bx0, 0.011, 0.14);
+    let m_l = mapper.laser_map();
+    let m_f = mapper.fused_map();
+    assert!(face.iter().all(|c| m_l.occupancy(*c) == Occupancy::Free));
+    let f_occ = face
+        .iter()
+        .filter(|c| m_f.occupancy(**c) == Occupancy::Occupied)
+        .count();
+    assert_eq!(f_occ, face.len(), "the box's face is an obstacle in m_f");
+    // The room's walls are untouched by the sonar: m_f and m_l agree there.
+    let walls = room.face_cells(m_l);
+    let agree = walls
+        .iter()
+        .filter(|c| m_l.occupancy(**c) == m_f.occupancy(**c))
+        .count();
+    assert_eq!(agree, walls.len());
+}
+
+/// A wall 2 m ahead; the sonar readings pass through it (specular) and say
+/// 4.5 m. Returns the mapper and the wall's cells in front of the robot.
+fn specular_run(config: MapperConfig) -> (Mapper, Vec<CellIndex>, Vec<Vec<SonarDecision>>) {
+    let world = vec![wall((2.113, -3.0), (2.113, 3.0))];
+    let robot = Pose2::new(0.0, 0.011, 0.0);
+    let mut mapper = Mapper::new(config);
+    let scan = scan_of(&world, &robot, Stamp::ZERO);
+    for _ in 0..5 {
+        mapper.integrate_laser(&scan, &robot);
+    }
+    let mut decisions = Vec::new();
+    for k in 0..10 {
+        let t = stamp_s(0.1 * f64::from(k));
+        let mut sweep = sweep_of(&[], &robot, t);
+        for r in &mut sweep.readings {
+            r.range_m = 4.5;
+            r.status = SonarStatus::Echo;
+        }
+        decisions.push(mapper.integrate_sonar(&sweep, &robot, Some(&scan)));
+    }
+    let wall_cells = column(mapper.laser_map(), 2.113, 0.011, 0.8);
+    (mapper, wall_cells, decisions)
+}
+
+#[test]
+fn specular_long_sonar_readings_do_not_clear_a_laser_seen_wall() {
+    let mut config = MapperConfig::default();
+    config.fusion.outside_view = OutsideViewSonar::ObstaclesOnly;
+    let (mapper, wall_cells, decisions) = specular_run(config);
+    for d in &decisions {
+        for i in [0usize, 1, 2, 14, 15] {
+            assert!(
+                matches!(d[i], SonarDecision::LaserStands { .. }),
+                "sonar {i}: {:?}",
+                d[i]
+            );
+        }
+    }
+    let m_f = mapper.fused_map();
+    assert!(wall_cells
+        .iter()
+        .all(|c| m_f.occupancy(*c) == Occupancy::Occupied));
+    // No cell the laser knows was lowered in m_f (the rear sonars may add
+    // obstacles behind the robot, never remove anything).
+    let mut lowered = 0;
+    mapper
+        .laser_map()
+        .for_each_known(|c, u| lowered += usize::from(m_f.units(c) < u));
+    assert_eq!(lowered, 0);
+    let behind = m_f.occupancy(m_f.cell_of(-4.7, 0.011));
+    assert_eq!(
+        behind,
+        Occupancy::Occupied,
+        "obstacles-only rear sonar adds its echo"
+    );
+}
+
+#[test]
+fn naive_fusion_would_clear_that_wall_which_is_why_eq_8_exists() {
+    let mut config = MapperConfig::default();
+    config.fusion.rule = FusionRule::All;
+    let (mapper, wall_cells, _) = specular_run(config);
+    let m_f = mapper.fused_map();
+    let still = wall_cells
+        .iter()
+        .filter(|c| m_f.occupancy(**c) == Occupancy::Occupied)
+        .count();
+    assert!(
+        still * 2 < wall_cells.len(),
+        "{still} of {} survive",
+        wall_cells.len()
+    );
+    // m_l never sees sonar, whatever the rule.
+    assert!(wall_cells
+        .iter()
+        .all(|c| mapper.laser_map().occupancy(*c) == Occupancy::Occupied));
+}
+
+#[test]
+fn sonar_without_a_scan_is_not_compared_and_ignored_by_default() {
+    let world = glass_corridor();
+    let robot = Pose2::new(0.5, 0.011, 0.0);
+    let mut mapper = Mapper::new(MapperConfig::default());
+    let d = mapper.integrate_sonar(&sweep_of(&world, &robot, Stamp::ZERO), &robot, None);
+    assert!(d
+        .iter()
+        .all(|d| matches!(d, SonarDecision::OutsideView | SonarDecision::Dropped)));
+    assert_eq!(mapper.fused_map().tile_count(), 0);
+}
+
+// ---------------------------------------------------------------- properties
+
+fn wide_config() -> MapperConfig {
+    // Clamps far away, so only the order of additions could matter.
+    let mut c = MapperConfig::default();
+    c.grid = GridParams {
+        log_odds_min: -30.0,
+        log_odds_max: 30.0,
+        ..GridParams::default()
+    };
+    c.fusion.rule = FusionRule::All;
+    c
+}
+
+fn small_scan(ranges: &[f32], stamp: Stamp) -> LaserScan {
+    LaserScan {
+        stamp,
+        mount: laser_mount(),
+        angle_min_rad: -0.6,
+        angle_increment_rad: 1.2 / (ranges.len().max(2) - 1) as f64,
+        max_range_m: LASER_MAX_M,
+        status: ranges
+            .iter()
+            .map(|&r| {
+                if r >= LASER_MAX_M {
+                    BeamStatus::NoReturn
+                } else {
+                    BeamStatus::Valid
+                }
+            })
+            .collect(),
+        ranges_m: ranges.to_vec(),
+    }
+}
+
+fn cells_of(g: &OccupancyGrid) -> Vec<(CellIndex, i16)> {
+    let mut v = Vec::new();
+    g.for_each_known(|c, u| v.push((c, u)));
+    v.sort();
+    v
+}
+
+fn pose_strategy() -> impl Strategy<Value = Pose2> {
+    (-3.0..3.0f64, -3.0..3.0f64, -PI..PI).prop_map(|(x, y, t)| Pose2::new(x, y, t))
+}
+
+proptest! {
+    #![proptest_config(ProptestConfig { cases: 24, ..ProptestConfig::default() })]
+
+    #[test]
+    fn log_odds_updates_do_not_depend_on_their_order(
+        scans in proptest::collection::vec(
+            (pose_strategy(), proptest::collection::vec(0.2f32..9.0, 5..12)), 2..6),
+        sonars in proptest::collection::vec((pose_strategy(), 0.3f32..4.0, 0usize..16), 1..6),
+        rotate in 1usize..5,
+    ) {
+        let build = |order: &[usize], sonar_order: &[usize]| {
+            let mut m = Mapper::new(wide_config());
+            for &i in order {
+                let (pose, ranges) = &scans[i];
+                m.integrate_laser(&small_scan(ranges, Stamp::ZERO), pose);
+            }
+            for &i in sonar_order {
+                let (pose, r, idx) = sonars[i];
+                let sweep = SonarSweep {
+                    stamp: Stamp::ZERO,
+                    readings: vec![SonarReading {
+                        stamp: Stamp::ZERO,
+                        index: idx as u8,
+                        mount: sonar_mount(idx),
+                        range_m: r,
+                        status: SonarStatus::Echo,
+                    }],
+                };
+                m.integrate_sonar(&sweep, &pose, None);
+            }
+            m
+        };
+        let fwd: Vec<usize> = (0..scans.len()).collect();
+        let mut perm = fwd.clone();
+        perm.rotate_left(rotate % scans.len());
+        perm.reverse();
+        let s_fwd: Vec<usize> = (0..sonars.len()).collect();
+        let mut s_perm = s_fwd.clone();
+        s_perm.reverse();
+        let a = build(&fwd, &s_fwd);
+        let b = build(&perm, &s_perm);
+        prop_assert!(!cells_of(a.laser_map()).is_empty());
+        prop_assert_eq!(cells_of(a.laser_map()), cells_of(b.laser_map()));
+        prop_assert_eq!(cells_of(a.fused_map()), cells_of(b.fused_map()));
+    }
+
+    #[test]
+    fn one_laser_beam_touches_only_cells_its_segment_crosses(
+        pose in pose_strategy(),
+        range in 0.1f32..9.0,
+    ) {
+        let config = MapperConfig::default();
+        let reach = {
+            let b = config.laser.bands(f64::from(range), config.grid.cell_size_m);
+            if range >= LASER_MAX_M { f64::from(LASER_MAX_M) } else { f64::from(range) + b.d3_m + b.d4_m }
+        };
+        let mut m = Mapper::new(config);
+        let mut scan = small_scan(&[range], Stamp::ZERO);
+        scan.angle_min_rad = 0.3;
+        m.integrate_laser(&scan, &pose);
+        let sensor = pose.compose(&scan.mount);
+        let a = sensor.theta_rad + 0.3;
+        let p0 = (sensor.x_m, sensor.y_m);
+        let p1 = (p0.0 + reach * a.cos(), p0.1 + reach * a.sin());
+        let g = m.laser_map();
+        let cells = cells_of(g);
+        prop_assert!(!cells.is_empty());
+        for (c, _) in &cells {
+            prop_assert!(segment_meets_cell(g, *c, p0, p1), "cell {:?} off the beam", c);
+        }
+        if range < LASER_MAX_M {
+            let hit = g.cell_of(p0.0 + f64::from(range) * a.cos(), p0.1 + f64::from(range) * a.sin());
+            prop_assert_eq!(g.occupancy(hit), Occupancy::Occupied);
+        }
+    }
+
+    #[test]
+    fn one_sonar_reading_touches_only_cells_inside_its_cone(
+        pose in pose_strategy(),
+        range in 0.2f32..4.9,
+        idx in 0usize..16,
+    ) {
+        let config = wide_config();
+        let b = config.sonar.bands(f64::from(range), config.grid.cell_size_m);
+        let reach = f64::from(range) + b.d3_m + b.d4_m;
+        let half = config.sonar.cone_half_angle_deg.to_radians();
+        let mut m = Mapper::new(config);
+        let mount = sonar_mount(idx);
+        let sweep = SonarSweep {
+            stamp: Stamp::ZERO,
+            readings: vec![SonarReading { stamp: Stamp::ZERO, index: idx as u8, mount, range_m: range, status: SonarStatus::Echo }],
+        };
+        m.integrate_sonar(&sweep, &pose, None);
+        let s = pose.compose(&mount);
+        let g = m.fused_map();
+        let cells = cells_of(g);
+        prop_assert!(cells.len() > 3);
+        prop_assert!(cells_of(m.laser_map()).is_empty(), "sonar never reaches m_l");
+        for (c, _) in &cells {
+            let (x, y) = g.cell_center(*c);
+            let (dx, dy) = (x - s.x_m, y - s.y_m);
+            let d = dx.hypot(dy);
+            let off = fusemap::hal::sample::wrap_angle(dy.atan2(dx) - s.theta_rad);
+            prop_assert!(d <= reach + 1e-9, "cell {:?} at {} beyond {}", c, d, reach);
+            prop_assert!(off.abs() <= half + 1e-9, "cell {:?} at {} rad off axis", c, off);
+        }
+    }
+}
+
+/// Does the segment p0–p1 meet the closed square of cell `c`? (Liang–Barsky.)
+fn segment_meets_cell(g: &OccupancyGrid, c: CellIndex, p0: (f64, f64), p1: (f64, f64)) -> bool {
+    let s = g.cell_size_m();
+    let eps = 1e-9;
+    let (xmin, ymin) = (f64::from(c.ix) * s - eps, f64::from(c.iy) * s - eps);
+    let (xmax, ymax) = (xmin + s + 2.0 * eps, ymin + s + 2.0 * eps);
+    let (dx, dy) = (p1.0 - p0.0, p1.1 - p0.1);
+    let mut t0: f64 = 0.0;
+    let mut t1: f64 = 1.0;
+    for (p, q) in [
+        (-dx, p0.0 - xmin),
+        (dx, xmax - p0.0),
+        (-dy, p0.1 - ymin),
+        (dy, ymax - p0.1),
+    ] {
+        if p == 0.0 {
+            if q < 0.0 {
+                return false;
+            }
+        } else {
+            let r = q / p;
+            if p < 0.0 {
+                t0 = t0.max(r);
+            } else {
+                t1 = t1.min(r);
+            }
+        }
+    }
+    t0 <= t1
+}
