@@ -688,3 +688,92 @@ fn segment_meets_cell(g: &OccupancyGrid, c: CellIndex, p0: (f64, f64), p1: (f64,
     }
     t0 <= t1
 }
+
+// ---------------------------------------------------------------- map files
+
+fn scratch(name: &str) -> std::path::PathBuf {
+    let d = std::env::temp_dir().join(format!("fusemap-mapping-{name}-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&d);
+    std::fs::create_dir_all(&d).expect("scratch dir");
+    d
+}
+
+#[test]
+fn pgm_and_yaml_read_back_give_the_same_occupancy_classes() {
+    use fusemap::io::mapfile::{read_ros_map, write_ros_map};
+    let world = glass_corridor();
+    let mut mapper = Mapper::new(MapperConfig::default());
+    drive(&mut mapper, &world, &corridor_poses()[..4]);
+    let dir = scratch("roundtrip");
+    for (name, g) in [("m_l", mapper.laser_map()), ("m_f", mapper.fused_map())] {
+        let meta = write_ros_map(&dir, name, g).expect("write");
+        assert_eq!(meta.mode, "trinary");
+        let loaded = read_ros_map(&dir.join(format!("{name}.yaml"))).expect("read");
+        assert_eq!(loaded.meta, meta);
+        let b = g.bounds().expect("bounds");
+        assert_eq!((loaded.width, loaded.height), (b.width(), b.height()));
+        let mut counts = [0usize; 3];
+        for iy in b.min.iy..=b.max.iy {
+            for ix in b.min.ix..=b.max.ix {
+                let c = CellIndex::new(ix, iy);
+                let (x, y) = g.cell_center(c);
+                let want = g.occupancy(c);
+                assert_eq!(loaded.class_at(x, y), Some(want), "{name} cell {c:?}");
+                counts[want as usize] += 1;
+            }
+        }
+        assert!(
+            counts.iter().all(|&n| n > 100),
+            "{name}: all three classes present {counts:?}"
+        );
+    }
+    // The two maps differ exactly where the glass is.
+    let l = read_ros_map(&dir.join("m_l.yaml")).expect("m_l");
+    let f = read_ros_map(&dir.join("m_f.yaml")).expect("m_f");
+    assert_eq!(l.class_at(3.02, 0.011), Some(Occupancy::Free));
+    assert_eq!(f.class_at(3.02, 0.011), Some(Occupancy::Occupied));
+    std::fs::remove_dir_all(&dir).ok();
+}
+
+#[test]
+fn png_shows_sonar_only_obstacles_in_purple_and_the_trajectory() {
+    use fusemap::io::mapfile::{write_png, PNG_OCCUPIED, PNG_SONAR_ONLY, PNG_TRAJECTORY};
+    let world = glass_corridor();
+    let poses = corridor_poses();
+    let mut mapper = Mapper::new(MapperConfig::default());
+    drive(&mut mapper, &world, &poses);
+    let dir = scratch("png");
+    let path = dir.join("m_f.png");
+    write_png(&path, mapper.fused_map(), Some(mapper.laser_map()), &poses).expect("png");
+    let file = std::io::BufReader::new(std::fs::File::open(&path).expect("open"));
+    let mut reader = png::Decoder::new(file).read_info().expect("png header");
+    let mut buf = vec![0; reader.output_buffer_size().expect("size")];
+    let info = reader.next_frame(&mut buf).expect("frame");
+    let g = mapper.fused_map();
+    // The image covers the known cells and the trajectory (which starts
+    // behind the first scan's reach).
+    let mut b = g.bounds().expect("bounds");
+    for p in &poses {
+        let c = g.cell_of(p.x_m, p.y_m);
+        b = b.union(&fusemap::mapping::CellRect { min: c, max: c });
+    }
+    assert!(b.min.ix < g.bounds().expect("bounds").min.ix);
+    assert_eq!(
+        (info.width as usize, info.height as usize),
+        (b.width(), b.height())
+    );
+    let pixel = |x: f64, y: f64| {
+        let c = g.cell_of(x, y);
+        let (col, row) = ((c.ix - b.min.ix) as usize, (b.max.iy - c.iy) as usize);
+        let i = (row * b.width() + col) * 3;
+        [buf[i], buf[i + 1], buf[i + 2]]
+    };
+    assert_eq!(pixel(3.02, 0.011), PNG_SONAR_ONLY, "glass door");
+    assert_eq!(
+        pixel(6.02, 0.011),
+        PNG_OCCUPIED,
+        "end wall, seen by the laser"
+    );
+    assert_eq!(pixel(0.6, 0.011), PNG_TRAJECTORY);
+    std::fs::remove_dir_all(&dir).ok();
+}
