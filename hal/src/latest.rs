@@ -8,7 +8,7 @@
 use std::sync::atomic::{AtomicU64, Ordering};
 use std::sync::Arc;
 
-use crossbeam_channel::{bounded, Receiver, Sender, TryRecvError, TrySendError};
+use crossbeam_channel::{bounded, Receiver, Sender, TrySendError};
 
 /// Sending half.
 #[derive(Clone, Debug)]
@@ -63,10 +63,7 @@ impl<T> LatestSender<T> {
 impl<T> LatestReceiver<T> {
     /// The newest value not yet taken, if any.
     pub fn take(&self) -> Option<T> {
-        match self.rx.try_recv() {
-            Ok(v) => Some(v),
-            Err(TryRecvError::Empty | TryRecvError::Disconnected) => None,
-        }
+        self.rx.try_recv().ok()
     }
 
     /// The underlying receiver, for `select!` with timeouts.

@@ -43,7 +43,7 @@ impl Stamp {
     }
 
     /// `self + d`, saturating.
-    pub fn add(self, d: Duration) -> Stamp {
+    pub fn plus(self, d: Duration) -> Stamp {
         Stamp(
             self.0
                 .saturating_add(i64::try_from(d.as_nanos()).unwrap_or(i64::MAX)),
@@ -51,7 +51,7 @@ impl Stamp {
     }
 
     /// `self - d`, saturating.
-    pub fn sub(self, d: Duration) -> Stamp {
+    pub fn minus(self, d: Duration) -> Stamp {
         Stamp(
             self.0
                 .saturating_sub(i64::try_from(d.as_nanos()).unwrap_or(i64::MAX)),

@@ -77,6 +77,8 @@ struct Shared {
     pipes: [Pipe; 2],
     baud: [u32; 2],
     unplugged: bool,
+    /// Which ends were dropped (closed gracefully: bytes sent still arrive).
+    closed: [bool; 2],
     /// A tiny generator for garbling bytes sent at the wrong rate.
     noise: u32,
 }
@@ -135,6 +137,7 @@ impl MemLink {
             pipes: [Pipe::default(), Pipe::default()],
             baud: [baud, baud],
             unplugged: false,
+            closed: [false; 2],
             noise: 0x1234_5678,
         }));
         (
@@ -165,6 +168,9 @@ impl AsyncRead for MemLink {
         let my_baud = s.baud[side];
         // This end reads what the other end wrote.
         let inbound = 1 - side;
+        if s.pipes[inbound].bytes.is_empty() && s.closed[inbound] {
+            return Poll::Ready(Ok(()));
+        }
         if s.pipes[inbound].bytes.is_empty() {
             s.pipes[inbound].reader = Some(cx.waker().clone());
             return Poll::Pending;
@@ -201,7 +207,7 @@ impl AsyncWrite for MemLink {
     ) -> Poll<io::Result<usize>> {
         let side = self.side;
         let mut s = lock(&self.shared);
-        if s.unplugged {
+        if s.unplugged || s.closed[1 - side] {
             return Poll::Ready(Err(io::Error::new(
                 io::ErrorKind::BrokenPipe,
                 "in-memory link unplugged",
@@ -247,9 +253,11 @@ impl LineControl for MemLink {
 
 impl Drop for MemLink {
     fn drop(&mut self) {
-        // Dropping one end is an unplug for the other, as closing a port is.
+        // Dropping one end closes it: what it wrote can still be read, then
+        // the other end sees EOF, as with a closed port.
+        let side = self.side;
         let mut s = lock(&self.shared);
-        s.unplugged = true;
+        s.closed[side] = true;
         for p in s.pipes.iter_mut() {
             if let Some(w) = p.reader.take() {
                 w.wake();

@@ -215,6 +215,8 @@ fn player_init_pair_uses_player_constants() {
 }
 
 #[test]
+// The reference's worked figure is −1.5707 rad, written as such.
+#[allow(clippy::approx_constant)]
 fn motor_report_decodes_to_the_worked_values() {
     // §2.5(f), translation axis.
     let f = decode_one(&hex(

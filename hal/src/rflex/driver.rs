@@ -138,12 +138,12 @@ pub async fn run_link<L: Link>(
     let mut actions = Vec::with_capacity(16);
     decoder.reset();
     session.start(io.clock.now());
-    if shutdown_requested(&io.shutdown) {
-        session.begin_shutdown(io.clock.now());
-    }
     let mut logged = decoder.stats();
     loop {
         let now = io.clock.now();
+        if !session.is_stopping() && shutdown_requested(&io.shutdown) {
+            session.begin_shutdown(now);
+        }
         if let Some(cmd) = io.commands.take() {
             session.set_command(cmd, now);
         }
@@ -185,11 +185,8 @@ pub async fn run_link<L: Link>(
                 Err(e) => return LinkEnd::Lost(e),
             },
             _ = tokio::time::sleep(nap) => {}
-            _ = shutdown_signal(&mut io.shutdown, !session.is_stopping()) => {
-                if shutdown_requested(&io.shutdown) {
-                    session.begin_shutdown(io.clock.now());
-                }
-            }
+            // Only wakes the loop; the check at its top acts on it.
+            _ = shutdown_signal(&mut io.shutdown, !session.is_stopping()) => {}
         }
     }
 }

@@ -404,7 +404,7 @@ impl Report {
             (port::IR, opcode::IR_REPORT) => {
                 expect_len(f, !d.is_empty(), ">= 1")?;
                 let count = d[0] as usize;
-                expect_len(f, d.len() >= 1 + count * IR_BANK_LEN, "1 + 13 per bank")?;
+                expect_len(f, d.len() > count * IR_BANK_LEN, "1 + 13 per bank")?;
                 Report::Ir {
                     banks: d[1..1 + count * IR_BANK_LEN]
                         .chunks_exact(IR_BANK_LEN)

@@ -8,9 +8,14 @@
 //! speaking the same codec from the other end). Facts:
 //! `firmware-notes/rflex.md`, `firmware-notes/magellan-pro.md`.
 
+pub mod driver;
 pub mod frame;
 pub mod message;
+pub mod mock;
 pub mod session;
 
+pub use driver::{DriverConfig, DriverIo};
 pub use frame::{DecoderStats, Frame, FrameDecoder, FrameError};
 pub use message::{Axis, Command, Conversions, Report};
+pub use mock::{MockBase, MockBaseConfig, MockBaseHandle};
+pub use session::{Event, Fault, Session, SessionConfig, SonarLayout, SonarTiming};

@@ -343,7 +343,7 @@ impl Session {
         self.odo.trans = None;
         self.odo.rejected_in_row = 0;
         self.next_velocity_at = now;
-        self.next_status_at = now.add(self.cfg.status_period);
+        self.next_status_at = now.plus(self.cfg.status_period);
         self.sonar_pending = SonarSweep::default();
     }
 
@@ -421,8 +421,8 @@ impl Session {
         if !self.queue.is_empty() {
             t = t.min(self.next_send_at);
         }
-        if let (Some(at), false) = (self.last_report_at, self.silent) {
-            t = t.min(at.add(self.cfg.silence_timeout));
+        if let (Some(at), false, false) = (self.last_report_at, self.silent, self.is_stopping()) {
+            t = t.min(at.plus(self.cfg.silence_timeout));
         }
         t
     }
@@ -469,20 +469,20 @@ impl Session {
                     self.cfg.trans_accel_mps2,
                     self.cfg.rot_accel_radps2,
                 ));
-                self.next_velocity_at = now.add(self.cfg.command_period);
+                self.next_velocity_at = now.plus(self.cfg.command_period);
             }
             if now >= self.next_status_at {
                 if !self.queue.contains(&Command::SysStatusRequest) {
                     self.queue.push_back(Command::SysStatusRequest);
                 }
-                self.next_status_at = now.add(self.cfg.status_period);
+                self.next_status_at = now.plus(self.cfg.status_period);
             }
         }
         if now >= self.next_send_at {
             if let Some(cmd) = self.queue.pop_front() {
                 self.stats.commands_sent += 1;
                 out.push(Action::Send(cmd.encode()));
-                self.next_send_at = now.add(self.cfg.command_gap);
+                self.next_send_at = now.plus(self.cfg.command_gap);
             }
         }
         if self.phase == Phase::ShuttingDown && self.queue.is_empty() {
@@ -530,14 +530,12 @@ impl Session {
             Report::Dio {
                 address, raw_value, ..
             } => {
-                let bits = (raw_value & 0xFF) as u16;
-                let before = self.bumpers;
+                let bits = raw_value & 0xFF;
                 match address {
                     BUMPER_ADDR_LOW => self.bumpers = (self.bumpers & 0xFF00) | bits,
                     BUMPER_ADDR_HIGH => self.bumpers = (self.bumpers & 0x00FF) | (bits << 8),
                     _ => return,
                 }
-                let _ = before;
                 out.push(Action::Publish(Event::Bumpers(Bumpers {
                     stamp: now,
                     pressed: self.bumpers,
