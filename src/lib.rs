@@ -5,5 +5,6 @@
 
 pub mod io;
 pub mod mapping;
+pub mod tools;
 
 pub use fusemap_hal as hal;
