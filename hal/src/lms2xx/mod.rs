@@ -4,6 +4,7 @@
 
 pub mod frame;
 pub mod message;
+pub mod session;
 
 pub use frame::{
     crc16, decode_telegram, encode_telegram, reply_address, Direction, Event, FrameDecoder,
@@ -15,3 +16,4 @@ pub use message::{
     OperatingMode, Reply, ReplyBody, Request, ScanContext, ScanVariant, Severity, StatusBlock,
     StatusSummary, Unit,
 };
+pub use session::{Action, Fault, Session, SessionConfig, SessionStats};
