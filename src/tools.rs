@@ -20,16 +20,23 @@ use tracing::info;
 pub fn replace_symlink(target: &str, link: &Path) -> anyhow::Result<()> {
     if let Ok(meta) = std::fs::symlink_metadata(link) {
         if !meta.file_type().is_symlink() {
-            bail!("{} exists and is not a symlink; refusing to replace it", link.display());
+            bail!(
+                "{} exists and is not a symlink; refusing to replace it",
+                link.display()
+            );
         }
     }
-    let mut tmp_name = link.file_name().map(|n| n.to_os_string()).unwrap_or_default();
+    let mut tmp_name = link
+        .file_name()
+        .map(|n| n.to_os_string())
+        .unwrap_or_default();
     tmp_name.push(format!(".{}.tmp", std::process::id()));
     let tmp = link.with_file_name(tmp_name);
     let _ = std::fs::remove_file(&tmp);
     std::os::unix::fs::symlink(target, &tmp)
         .with_context(|| format!("creating symlink {}", tmp.display()))?;
-    std::fs::rename(&tmp, link).with_context(|| format!("renaming symlink to {}", link.display()))?;
+    std::fs::rename(&tmp, link)
+        .with_context(|| format!("renaming symlink to {}", link.display()))?;
     Ok(())
 }
 

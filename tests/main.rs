@@ -2,3 +2,4 @@
 
 mod io;
 mod mapping;
+mod mock_cli;
