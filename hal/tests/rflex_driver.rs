@@ -272,6 +272,16 @@ async fn sonar_sweeps_carry_ranges_from_the_world_and_bumpers_arrive() {
         .expect("left sonar");
     assert!((left.range_m - 3.8).abs() < 0.02, "{}", left.range_m);
 
+    let battery = rig.seen.iter().find_map(|e| match e {
+        Event::Battery(b) => Some(*b),
+        _ => None,
+    });
+    let battery = battery.expect("battery status after init");
+    assert!(
+        (battery.volts - 12.5).abs() < 0.01 && !battery.brake_engaged,
+        "{battery:?}"
+    );
+
     rig.mock.set_bumpers(0x0102);
     rig.wait_for(
         "bumpers",
