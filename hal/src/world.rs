@@ -18,6 +18,22 @@ pub trait RangeWorld: Send + Sync {
     fn laser_range_m(&self, origin: (f64, f64), angle_rad: f64, max_range_m: f64) -> Option<f64>;
 }
 
+/// Where a simulated robot really is: the base mock knows, the laser mock
+/// asks (so both sensors see the world from the same true pose).
+pub trait PoseSource: Send + Sync {
+    fn true_pose(&self) -> Pose2;
+}
+
+/// A robot that never moves.
+#[derive(Clone, Copy, Debug, Default, PartialEq)]
+pub struct FixedPose(pub Pose2);
+
+impl PoseSource for FixedPose {
+    fn true_pose(&self) -> Pose2 {
+        self.0
+    }
+}
+
 /// A line segment with what sees it.
 #[derive(Clone, Copy, Debug, PartialEq)]
 pub struct Segment {

@@ -178,6 +178,12 @@ impl AxisDrive {
     }
 }
 
+impl crate::world::PoseSource for MockBaseHandle {
+    fn true_pose(&self) -> Pose2 {
+        self.state().true_pose
+    }
+}
+
 /// A mock base, ready to run on a link.
 pub struct MockBase {
     cfg: MockBaseConfig,
