@@ -507,11 +507,13 @@ fn sonar_without_a_scan_is_not_compared_and_ignored_by_default() {
 
 fn wide_config() -> MapperConfig {
     // Clamps far away, so only the order of additions could matter.
-    let mut c = MapperConfig::default();
-    c.grid = GridParams {
-        log_odds_min: -30.0,
-        log_odds_max: 30.0,
-        ..GridParams::default()
+    let mut c = MapperConfig {
+        grid: GridParams {
+            log_odds_min: -30.0,
+            log_odds_max: 30.0,
+            ..GridParams::default()
+        },
+        ..MapperConfig::default()
     };
     c.fusion.rule = FusionRule::All;
     c

@@ -163,6 +163,8 @@ pub struct Mapper {
     claims_stamp: Stamp,
     /// Scratch: the latest scan's beam end points in the robot frame.
     endpoints: Vec<(f64, f64)>,
+    /// Scratch: one beam's cell increments.
+    run: Vec<(CellIndex, i16)>,
     stats: MapperStats,
 }
 
@@ -175,6 +177,7 @@ impl Mapper {
             claims: Vec::new(),
             claims_stamp: Stamp::ZERO,
             endpoints: Vec::new(),
+            run: Vec::new(),
             stats: MapperStats::default(),
         }
     }
@@ -232,6 +235,7 @@ impl Mapper {
             fused_map,
             claims,
             stats,
+            run,
             ..
         } = self;
         let params = &config.laser;
@@ -255,19 +259,42 @@ impl Mapper {
                 ReadingUse::Dropped => {}
             }
             let heading = sensor.theta_rad + scan.beam_angle_rad(i);
-            if claims.is_empty() {
-                laser_beam(params, cell, origin, heading, &model, |c, u| {
-                    laser_map.add_units(c, u);
-                    fused_map.add_units(c, u);
-                });
-            } else {
-                laser_beam(params, cell, origin, heading, &model, |c, u| {
-                    laser_map.add_units(c, u);
-                    let (x, y) = laser_map.cell_center(c);
+            run.clear();
+            laser_beam(params, cell, origin, heading, &model, |c, u| {
+                run.push((c, u))
+            });
+            laser_map.add_units_run(run);
+            // Cells an accepted sonar reading claims keep the laser out of
+            // m_f. Only the stretch of a beam near a claim pays for the exact
+            // test, and that stretch is one contiguous range of the run.
+            let (s, c) = heading.sin_cos();
+            let margin = cell * std::f64::consts::FRAC_1_SQRT_2;
+            let mut stretch: Option<(f64, f64)> = None;
+            for k in claims.iter() {
+                if let Some((a, b)) = k.cone.ray_interval(origin, (c, s), model.reach_m(), margin) {
+                    stretch = Some(stretch.map_or((a, b), |(x, y)| (x.min(a), y.max(b))));
+                }
+            }
+            if let Some((a, b)) = stretch {
+                let t_of = |cc: &CellIndex| {
+                    let (x, y) = laser_map.cell_center(*cc);
+                    (x - origin.0) * c + (y - origin.1) * s
+                };
+                // Centres project within half a diagonal of their chord, and
+                // the run is in walk order, so t rises along it (to within
+                // that half diagonal: hence the margins).
+                let i0 = run.partition_point(|e| t_of(&e.0) < a - margin);
+                let i1 = run.partition_point(|e| t_of(&e.0) <= b + margin).max(i0);
+                fused_map.add_units_run(&run[..i0]);
+                fused_map.add_units_run(&run[i1..]);
+                for &(cc, u) in &run[i0..i1] {
+                    let (x, y) = laser_map.cell_center(cc);
                     if !claims.iter().any(|k| k.cone.contains(x, y)) {
-                        fused_map.add_units(c, u);
+                        fused_map.add_units(cc, u);
                     }
-                });
+                }
+            } else {
+                fused_map.add_units_run(run);
             }
         }
     }

@@ -145,7 +145,8 @@ pub struct OccupancyGrid {
     occupied_above_units: i32,
     /// Free iff units < this (probability below the threshold).
     free_below_units: i32,
-    tiles: Vec<Box<[i16]>>,
+    /// Tile t's cells are `cells[t · TILE_CELLS ..][..TILE_CELLS]`, row-major.
+    cells: Vec<i16>,
     /// Dense index over the tile rectangle [origin, origin + w) × [.., + h).
     index: Vec<u32>,
     index_origin_tx: i32,
@@ -179,7 +180,7 @@ impl OccupancyGrid {
             occupied_above_units: occ.floor() as i32,
             free_below_units: free.ceil() as i32,
             params,
-            tiles: Vec::new(),
+            cells: Vec::new(),
             index: Vec::new(),
             index_origin_tx: 0,
             index_origin_ty: 0,
@@ -232,7 +233,7 @@ impl OccupancyGrid {
         match self.slot(c.ix >> TILE_SHIFT, c.iy >> TILE_SHIFT) {
             Some(s) => match self.index[s] {
                 NO_TILE => 0,
-                t => self.tiles[t as usize][Self::local(c)],
+                t => self.cells[t as usize * TILE_CELLS + Self::local(c)],
             },
             None => 0,
         }
@@ -273,8 +274,32 @@ impl OccupancyGrid {
         }
         let t = self.tile_for_write(c.ix >> TILE_SHIFT, c.iy >> TILE_SHIFT);
         let (lo, hi) = (i32::from(self.min_units), i32::from(self.max_units));
-        let v = &mut self.tiles[t][Self::local(c)];
+        let v = &mut self.cells[t * TILE_CELLS + Self::local(c)];
         *v = (i32::from(*v) + i32::from(delta)).clamp(lo, hi) as i16;
+    }
+
+    /// Adds a run of increments, as [`add_units`](Self::add_units) would one
+    /// by one. A ray's cells come in tile-sized stretches, so the tile found
+    /// for one cell is reused for the next: this is the hot path of a scan.
+    pub fn add_units_run(&mut self, run: &[(CellIndex, i16)]) {
+        let (lo, hi) = (i32::from(self.min_units), i32::from(self.max_units));
+        let mut cached: Option<(i32, i32, usize)> = None;
+        for &(c, delta) in run {
+            if delta == 0 {
+                continue;
+            }
+            let (tx, ty) = (c.ix >> TILE_SHIFT, c.iy >> TILE_SHIFT);
+            let t = match cached {
+                Some((cx, cy, t)) if cx == tx && cy == ty => t,
+                _ => {
+                    let t = self.tile_for_write(tx, ty);
+                    cached = Some((tx, ty, t));
+                    t
+                }
+            };
+            let v = &mut self.cells[t * TILE_CELLS + Self::local(c)];
+            *v = (i32::from(*v) + i32::from(delta)).clamp(lo, hi) as i16;
+        }
     }
 
     /// Adds a log-odds increment in nats (quantised to units first).
@@ -306,8 +331,15 @@ impl OccupancyGrid {
     }
 
     fn push_tile(&mut self) -> usize {
-        self.tiles.push(vec![0i16; TILE_CELLS].into_boxed_slice());
-        self.tiles.len() - 1
+        let t = self.tile_count();
+        if self.cells.len() == self.cells.capacity() {
+            // Grow by a quarter (at least 16 tiles): bounded over-allocation
+            // and few copies of the arena.
+            let extra_tiles = (t / 4).max(16);
+            self.cells.reserve_exact(extra_tiles * TILE_CELLS);
+        }
+        self.cells.resize(self.cells.len() + TILE_CELLS, 0);
+        t
     }
 
     /// Re-lays the tile index to include tile (tx, ty), with slack so a robot
@@ -368,12 +400,12 @@ impl OccupancyGrid {
 
     /// Number of allocated tiles.
     pub fn tile_count(&self) -> usize {
-        self.tiles.len()
+        self.cells.len() / TILE_CELLS
     }
 
     /// Bytes held for cells and the tile index (not counting `Vec` headers).
     pub fn memory_bytes(&self) -> usize {
-        self.tiles.len() * TILE_CELLS * std::mem::size_of::<i16>()
+        self.cells.capacity() * std::mem::size_of::<i16>()
             + self.index.len() * std::mem::size_of::<u32>()
     }
 
@@ -386,7 +418,7 @@ impl OccupancyGrid {
                 if t == NO_TILE {
                     continue;
                 }
-                let tile = &self.tiles[t as usize];
+                let tile = &self.cells[t as usize * TILE_CELLS..][..TILE_CELLS];
                 let base_x = (self.index_origin_tx + tx as i32) << TILE_SHIFT;
                 let base_y = (self.index_origin_ty + ty as i32) << TILE_SHIFT;
                 for (i, &v) in tile.iter().enumerate() {

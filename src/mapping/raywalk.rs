@@ -30,11 +30,10 @@ pub fn walk_ray<F>(
 {
     let (x0, y0) = origin;
     let (dx, dy) = dir;
-    if !(length_m > 0.0 && length_m.is_finite() && x0.is_finite() && y0.is_finite())
-        || !(dx.is_finite() && dy.is_finite())
-        || (dx == 0.0 && dy == 0.0)
-        || !(cell_size_m > 0.0)
-    {
+    // Positive and finite, written so that NaN fails too.
+    let usable = |v: f64| v > 0.0 && v.is_finite();
+    let finite = x0.is_finite() && y0.is_finite() && dx.is_finite() && dy.is_finite();
+    if !finite || !usable(length_m) || !usable(cell_size_m) || (dx == 0.0 && dy == 0.0) {
         return;
     }
     let inv = 1.0 / cell_size_m;
@@ -143,6 +142,55 @@ impl ConeTest {
         Some((d_sq.sqrt(), across.atan2(along)))
     }
 
+    /// The stretch [t_a, t_b] of the segment from `origin` along the unit
+    /// `dir` for `length_m` that lies within `margin_m` of the sector (its
+    /// two edges and its disc each pushed out by the margin), or `None`.
+    /// A cell whose centre is in the sector and which the segment crosses has
+    /// its chord inside the stretch when the margin is half the cell diagonal.
+    pub fn ray_interval(
+        &self,
+        origin: (f64, f64),
+        dir: (f64, f64),
+        length_m: f64,
+        margin_m: f64,
+    ) -> Option<(f64, f64)> {
+        let (mut lo, mut hi) = (0.0_f64, length_m);
+        let (ax, ay) = self.axis;
+        // Edge half-planes: ±across − tan_half · along ≤ margin · |n|.
+        for sign in [1.0, -1.0] {
+            let n = (
+                -sign * ay - self.tan_half * ax,
+                sign * ax - self.tan_half * ay,
+            );
+            let norm = n.0.hypot(n.1);
+            let f0 =
+                (origin.0 - self.apex.0) * n.0 + (origin.1 - self.apex.1) * n.1 - margin_m * norm;
+            let fd = dir.0 * n.0 + dir.1 * n.1;
+            if fd.abs() < 1e-15 {
+                if f0 > 0.0 {
+                    return None;
+                }
+            } else if fd > 0.0 {
+                hi = hi.min(-f0 / fd);
+            } else {
+                lo = lo.max(-f0 / fd);
+            }
+        }
+        // Disc of radius r + margin around the apex.
+        let r = self.radius_sq.sqrt() + margin_m;
+        let (wx, wy) = (origin.0 - self.apex.0, origin.1 - self.apex.1);
+        let b = wx * dir.0 + wy * dir.1;
+        let c = wx * wx + wy * wy - r * r;
+        let disc = b * b - c;
+        if disc < 0.0 {
+            return None;
+        }
+        let q = disc.sqrt();
+        lo = lo.max(-b - q);
+        hi = hi.min(-b + q);
+        (lo <= hi).then_some((lo, hi))
+    }
+
     /// True when the point is inside the sector.
     #[inline]
     pub fn contains(&self, x_m: f64, y_m: f64) -> bool {
@@ -156,10 +204,10 @@ pub fn sweep_cone<F>(cell_size_m: f64, cone: &Cone, mut visit: F)
 where
     F: FnMut(CellIndex, f64, f64),
 {
-    if !(cell_size_m > 0.0)
-        || !(cone.radius_m > 0.0 && cone.radius_m.is_finite())
-        || !(cone.apex_x_m.is_finite() && cone.apex_y_m.is_finite() && cone.axis_rad.is_finite())
-    {
+    let usable = |v: f64| v > 0.0 && v.is_finite();
+    let finite =
+        cone.apex_x_m.is_finite() && cone.apex_y_m.is_finite() && cone.axis_rad.is_finite();
+    if !finite || !usable(cell_size_m) || !usable(cone.radius_m) {
         return;
     }
     let test = ConeTest::new(cone);

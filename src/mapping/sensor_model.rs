@@ -145,7 +145,8 @@ impl SensorModelParams {
     /// `device_max_m` must be treated as a maximum-range reading.
     pub fn is_max_range(&self, range_m: f64, device_max_m: f64) -> bool {
         let limit = self.max_usable_range_m.min(device_max_m);
-        !(range_m < limit)
+        // NaN compares false everywhere: count it as maximum range too.
+        range_m >= limit || range_m.is_nan()
     }
 }
 

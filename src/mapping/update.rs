@@ -8,8 +8,9 @@
 //!
 //! Laser: the LMS 291 beam (σ_θ = 0.5°) is narrower than a 5 cm cell out to
 //! about 5.7 m, so every cell whose square the beam's centre line crosses is
-//! treated as on-axis (θ = 0) and scored at the middle of its chord; a Gaussian
-//! weight across a 0.5° beam would be meaningless at this resolution.
+//! treated as on-axis (θ = 0) and scored at the middle of its chord (the cell
+//! holding the measured point at that point); a Gaussian weight across a 0.5°
+//! beam would be meaningless at this resolution.
 //! Sonar: every cell whose centre is inside the cone gets Eq. 2 at its own
 //! distance and angle off the axis.
 
@@ -71,6 +72,7 @@ pub fn laser_beam<F>(
     // Every cell before the ramp gets the same value: compute it once.
     let free_units = model.units(0.0, n0);
     let free_end = model.free_end_m();
+    let z = model.z_m();
     let (s, c) = heading_rad.sin_cos();
     walk_ray(
         cell_size_m,
@@ -78,7 +80,13 @@ pub fn laser_beam<F>(
         (c, s),
         model.reach_m(),
         |cell, t0, t1| {
-            let d = 0.5 * (t0 + t1);
+            // The cell holding the measured point is scored at that point
+            // (the beam ended there); every other cell at its chord's middle.
+            let d = if t0 <= z && z < t1 {
+                z
+            } else {
+                0.5 * (t0 + t1)
+            };
             let u = if d < free_end {
                 free_units
             } else {
@@ -143,6 +151,23 @@ mod tests {
         assert!(hit.1 > 0, "hit cell {hit:?}");
         assert!(cells.iter().filter(|(c, _)| c.ix < 18).all(|(_, u)| *u < 0));
         assert!(cells.iter().all(|(c, _)| c.ix <= 21 && c.iy == 0));
+    }
+
+    #[test]
+    fn hit_just_inside_a_cell_boundary_still_marks_that_cell() {
+        // Found by the beam property test: the chord's middle of the hit cell
+        // fell in the ramp, so the cell holding the measured point stayed
+        // below occupied. The hit cell is now scored at the reading itself.
+        let p = SensorModelParams::laser();
+        let z = 1.0498;
+        let m = reading_model(&p, 0.05, z, 80.0).1.expect("a hit");
+        let mut hit = None;
+        laser_beam(&p, 0.05, (0.0, 0.0), 0.0, &m, |c, u| {
+            if c.ix == 20 {
+                hit = Some(u);
+            }
+        });
+        assert!(hit.is_some_and(|u| u > 2000), "hit cell got {hit:?}");
     }
 
     #[test]

@@ -1,0 +1,257 @@
+//! Bench: one update of both maps (m_l and m_f) by a 361-beam laser scan and
+//! a 16-reading sonar sweep at 0.05 m cells, indoors (ranges up to 8 m) and
+//! in a large hall (ranges up to 30 m).
+//!
+//! A plain `Instant` harness (no criterion): warm-up until the tiles the
+//! scenario touches exist, then time each update separately and print the
+//! median, p90 and max. Run with `cargo bench --bench mapping`.
+
+use std::f64::consts::PI;
+use std::hint::black_box;
+use std::time::{Duration, Instant};
+
+use fusemap::hal::sample::{
+    BeamStatus, LaserScan, Pose2, SonarReading, SonarStatus, SonarSweep, Stamp,
+};
+use fusemap::mapping::update::{laser_beam, reading_model};
+use fusemap::mapping::{Mapper, MapperConfig, SonarDecision};
+
+/// A segment; `laser` false means only the sonar sees it (a low obstacle).
+struct Seg {
+    a: (f64, f64),
+    b: (f64, f64),
+    laser: bool,
+}
+
+fn cast(world: &[Seg], o: (f64, f64), d: (f64, f64), sonar: bool) -> f64 {
+    let mut best = f64::INFINITY;
+    for s in world.iter().filter(|s| sonar || s.laser) {
+        let e = (s.b.0 - s.a.0, s.b.1 - s.a.1);
+        let den = d.0 * e.1 - d.1 * e.0;
+        if den.abs() < 1e-12 {
+            continue;
+        }
+        let w = (s.a.0 - o.0, s.a.1 - o.1);
+        let t = (w.0 * e.1 - w.1 * e.0) / den;
+        let u = (w.0 * d.1 - w.1 * d.0) / den;
+        if t > 1e-9 && (0.0..=1.0).contains(&u) && t < best {
+            best = t;
+        }
+    }
+    best
+}
+
+fn rect(x0: f64, y0: f64, x1: f64, y1: f64, laser: bool) -> Vec<Seg> {
+    let c = [(x0, y0), (x1, y0), (x1, y1), (x0, y1)];
+    (0..4)
+        .map(|i| Seg {
+            a: c[i],
+            b: c[(i + 1) % 4],
+            laser,
+        })
+        .collect()
+}
+
+fn scan(world: &[Seg], robot: &Pose2, max_m: f32, stamp: Stamp) -> LaserScan {
+    let mount = Pose2::new(0.1, 0.0, 0.0);
+    let s = robot.compose(&mount);
+    let (n, a0, inc) = (361, -PI / 2.0, PI / 360.0);
+    let mut ranges_m = Vec::with_capacity(n);
+    let mut status = Vec::with_capacity(n);
+    for i in 0..n {
+        let a = s.theta_rad + a0 + inc * i as f64;
+        let t = cast(world, (s.x_m, s.y_m), (a.cos(), a.sin()), false);
+        if t < f64::from(max_m) {
+            ranges_m.push(t as f32);
+            status.push(BeamStatus::Valid);
+        } else {
+            ranges_m.push(max_m);
+            status.push(BeamStatus::NoReturn);
+        }
+    }
+    LaserScan {
+        stamp,
+        mount,
+        angle_min_rad: a0,
+        angle_increment_rad: inc,
+        max_range_m: max_m,
+        ranges_m,
+        status,
+    }
+}
+
+fn sweep(world: &[Seg], robot: &Pose2, max_m: f32, stamp: Stamp) -> SonarSweep {
+    let readings = (0..16u8)
+        .map(|i| {
+            let a = f64::from(i) * PI / 8.0;
+            let mount = Pose2::new(0.2 * a.cos(), 0.2 * a.sin(), a);
+            let s = robot.compose(&mount);
+            let best = (0..31)
+                .map(|k| {
+                    let b = s.theta_rad + f64::from(k - 15).to_radians();
+                    cast(world, (s.x_m, s.y_m), (b.cos(), b.sin()), true)
+                })
+                .fold(f64::INFINITY, f64::min);
+            let (range_m, status) = if best < f64::from(max_m) {
+                (best as f32, SonarStatus::Echo)
+            } else {
+                (max_m, SonarStatus::NoEcho)
+            };
+            SonarReading {
+                stamp,
+                index: i,
+                mount,
+                range_m,
+                status,
+            }
+        })
+        .collect();
+    SonarSweep { stamp, readings }
+}
+
+struct Case {
+    name: &'static str,
+    frames: Vec<(Pose2, LaserScan, SonarSweep)>,
+    config: MapperConfig,
+}
+
+fn indoor() -> Case {
+    // A 12 m × 9 m room with a low box; poses along a loop so ranges reach
+    // the LMS's 8 m (mm mode) limit in places.
+    let mut world = rect(0.0, 0.0, 12.0, 9.0, true);
+    world.extend(rect(5.0, 4.2, 5.4, 4.6, false));
+    let frames = (0..16)
+        .map(|k| {
+            let a = f64::from(k) * 2.0 * PI / 16.0;
+            let pose = Pose2::new(6.0 + 3.5 * a.cos(), 4.5 + 2.5 * a.sin(), a + PI / 2.0 + 0.8);
+            let t = Stamp::from_secs_f64(0.1 * f64::from(k));
+            (
+                pose,
+                scan(&world, &pose, 8.0, t),
+                sweep(&world, &pose, 5.0, t),
+            )
+        })
+        .collect();
+    Case {
+        name: "indoor, ranges up to 8 m",
+        frames,
+        config: MapperConfig::default(),
+    }
+}
+
+fn hall() -> Case {
+    // A 60 m × 40 m hall seen with the LMS in cm mode (80 m device range,
+    // 30 m usable by the default laser model).
+    let mut world = rect(0.0, 0.0, 60.0, 40.0, true);
+    world.extend(rect(20.0, 19.0, 21.0, 21.0, true));
+    let frames = (0..16)
+        .map(|k| {
+            let a = f64::from(k) * 2.0 * PI / 16.0;
+            let pose = Pose2::new(30.0 + 2.0 * a.cos(), 20.0 + 2.0 * a.sin(), a);
+            let t = Stamp::from_secs_f64(0.1 * f64::from(k));
+            (
+                pose,
+                scan(&world, &pose, 80.0, t),
+                sweep(&world, &pose, 5.0, t),
+            )
+        })
+        .collect();
+    Case {
+        name: "hall, ranges up to 30 m",
+        frames,
+        config: MapperConfig::default(),
+    }
+}
+
+/// Mean number of cells the scans' beams reach (the laser's work).
+fn laser_cells_per_scan(case: &Case) -> f64 {
+    let cfg = &case.config;
+    let cell = cfg.grid.cell_size_m;
+    let mut total = 0usize;
+    for (pose, s, _) in &case.frames {
+        let sensor = pose.compose(&s.mount);
+        for i in 0..s.len() {
+            let (_, model) = reading_model(
+                &cfg.laser,
+                cell,
+                f64::from(s.ranges_m[i]),
+                f64::from(s.max_range_m),
+            );
+            if let Some(m) = model {
+                let h = sensor.theta_rad + s.beam_angle_rad(i);
+                laser_beam(&cfg.laser, cell, (sensor.x_m, sensor.y_m), h, &m, |_, _| {
+                    total += 1
+                });
+            }
+        }
+    }
+    total as f64 / case.frames.len() as f64
+}
+
+fn run(case: &Case) {
+    let mut mapper = Mapper::new(case.config.clone());
+    let n = case.frames.len();
+    let mut accepted = 0usize;
+    // Warm-up: every tile the loop touches is allocated before timing.
+    for (pose, s, w) in case.frames.iter().cycle().take(4 * n) {
+        mapper.integrate_laser(s, pose);
+        let d = mapper.integrate_sonar(w, pose, Some(s));
+        accepted += d
+            .iter()
+            .filter(|d| matches!(d, SonarDecision::Shorter { .. }))
+            .count();
+    }
+    let iters = 2000;
+    let mut times: Vec<Duration> = Vec::with_capacity(iters);
+    let mut laser_times: Vec<Duration> = Vec::with_capacity(iters);
+    let mut sonar_times: Vec<Duration> = Vec::with_capacity(iters);
+    for (pose, s, w) in case.frames.iter().cycle().take(iters) {
+        let t0 = Instant::now();
+        mapper.integrate_laser(black_box(s), black_box(pose));
+        let t1 = Instant::now();
+        let d = mapper.integrate_sonar(black_box(w), black_box(pose), Some(s));
+        let t2 = Instant::now();
+        times.push(t2 - t0);
+        laser_times.push(t1 - t0);
+        sonar_times.push(t2 - t1);
+        black_box(d);
+    }
+    times.sort();
+    laser_times.sort();
+    sonar_times.sort();
+    let q = |f: f64| times[((times.len() - 1) as f64 * f).round() as usize];
+    let median = |v: &[Duration]| v[v.len() / 2];
+    let ms = |d: Duration| d.as_secs_f64() * 1e3;
+    let beams: usize = case.frames.iter().map(|f| f.1.len()).sum::<usize>() / n;
+    let cells = laser_cells_per_scan(case);
+    let mib = (mapper.laser_map().memory_bytes() + mapper.fused_map().memory_bytes()) as f64
+        / (1 << 20) as f64;
+    println!(
+        "{:<26} median {:.3} ms  p90 {:.3} ms  max {:.3} ms  ({iters} updates of {beams} beams + 16 sonars; \
+         {:.1} accepted sonar readings per sweep; both maps {mib:.1} MiB)",
+        case.name,
+        ms(q(0.5)),
+        ms(q(0.9)),
+        ms(q(1.0)),
+        accepted as f64 / (4 * n) as f64,
+    );
+    println!(
+        "{:<26} of which laser median {:.3} ms ({cells:.0} beam-cell visits per scan, {:.1} ns each), sonar median {:.3} ms",
+        "",
+        ms(median(&laser_times)),
+        median(&laser_times).as_secs_f64() * 1e9 / cells,
+        ms(median(&sonar_times)),
+    );
+}
+
+fn main() {
+    // `cargo test --benches` runs this with no `--bench` flag: keep it quick.
+    let quick = !std::env::args().any(|a| a == "--bench");
+    if quick {
+        println!("mapping bench: pass --bench (cargo bench) for figures");
+        return;
+    }
+    for case in [indoor(), hall()] {
+        run(&case);
+    }
+}
