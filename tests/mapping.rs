@@ -779,3 +779,104 @@ fn png_shows_sonar_only_obstacles_in_purple_and_the_trajectory() {
     assert_eq!(pixel(0.6, 0.011), PNG_TRAJECTORY);
     std::fs::remove_dir_all(&dir).ok();
 }
+
+// ---------------------------------------------------------------- docs plot
+
+/// Renders Eq. 2 along the beam axis, like the paper's Fig. 1: P(m | z, x)
+/// against d − z for the sonar (on the axis and 10° off it) and the laser,
+/// at z = 3 m. Pixels: x from −0.5 m to +0.5 m, P from 0 to 1; grid lines
+/// every 0.1 m and every 0.1 in P, the prior 0.5 and d = z darker.
+fn sensor_model_plot() -> (u32, u32, Vec<u8>) {
+    use fusemap::mapping::SensorModelParams;
+    let (w, h) = (800u32, 400u32);
+    let (wu, hu) = (w as usize, h as usize);
+    let mut rgb = vec![255u8; wu * hu * 3];
+    let mut put = |x: usize, y: usize, c: [u8; 3], rgb: &mut Vec<u8>| {
+        if x < wu && y < hu {
+            let i = (y * wu + x) * 3;
+            rgb[i..i + 3].copy_from_slice(&c);
+        }
+    };
+    let px_of = |dz: f64| ((dz + 0.5) / 1.0 * f64::from(w - 1)).round() as usize;
+    let py_of = |p: f64| ((1.0 - p) * f64::from(h - 1)).round() as usize;
+    for k in 0..=10 {
+        let grey = if k == 5 {
+            [120, 120, 120]
+        } else {
+            [220, 220, 220]
+        };
+        let x = px_of(-0.5 + 0.1 * f64::from(k));
+        let y = py_of(0.1 * f64::from(k));
+        for t in 0..hu {
+            put(x, t, grey, &mut rgb);
+        }
+        for t in 0..wu {
+            put(t, y, grey, &mut rgb);
+        }
+    }
+    let z = 3.0;
+    let sonar = SensorModelParams::sonar();
+    let laser = SensorModelParams::laser();
+    let curves: [(&SensorModelParams, f64, [u8; 3]); 3] = [
+        (&sonar, 0.0, [40, 70, 200]),
+        (&sonar, 10f64.to_radians(), [120, 170, 240]),
+        (&laser, 0.0, [210, 40, 40]),
+    ];
+    for (params, theta, colour) in curves {
+        let mut last: Option<usize> = None;
+        for x in 0..wu {
+            let dz = -0.5 + x as f64 / f64::from(w - 1);
+            let p = params.probability(z + dz, theta, z, 0.05);
+            let y = py_of(p);
+            let (a, b) = match last {
+                Some(l) => (l.min(y), l.max(y)),
+                None => (y, y),
+            };
+            for yy in a..=b {
+                for t in 0..3 {
+                    put(x, yy + t, colour, &mut rgb);
+                }
+            }
+            last = Some(y);
+        }
+    }
+    (w, h, rgb)
+}
+
+#[test]
+fn sensor_model_plot_shows_the_free_ramp_occupied_and_unknown_parts() {
+    let (w, h, rgb) = sensor_model_plot();
+    assert_eq!(rgb.len(), (w * h * 3) as usize);
+    // The sonar curve (blue) is low before the reading and high at it.
+    let column_has = |x: usize, c: [u8; 3]| {
+        (0..h as usize).find(|&y| {
+            let i = (y * w as usize + x) * 3;
+            rgb[i..i + 3] == c
+        })
+    };
+    let blue = [40, 70, 200];
+    let before = column_has(50, blue).expect("curve before the reading");
+    let at = column_has(400, blue).expect("curve at the reading");
+    assert!(before > at + 100, "free part below the occupied part");
+}
+
+/// Writes `docs/sensor-model.png`. Run on purpose:
+/// `cargo test --test daemon mapping::write_sensor_model_plot -- --ignored`.
+#[test]
+#[ignore]
+fn write_sensor_model_plot() {
+    let (w, h, rgb) = sensor_model_plot();
+    let path = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("docs/sensor-model.png");
+    std::fs::create_dir_all(path.parent().expect("docs dir")).expect("mkdir docs");
+    fusemap::io::atomic::write_atomic_with(&path, |out| {
+        let mut enc = png::Encoder::new(out, w, h);
+        enc.set_color(png::ColorType::Rgb);
+        enc.set_depth(png::BitDepth::Eight);
+        let mut writer = enc.write_header().map_err(std::io::Error::other)?;
+        writer
+            .write_image_data(&rgb)
+            .map_err(std::io::Error::other)?;
+        writer.finish().map_err(std::io::Error::other)
+    })
+    .expect("write docs/sensor-model.png");
+}
