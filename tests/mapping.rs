@@ -791,7 +791,7 @@ fn sensor_model_plot() -> (u32, u32, Vec<u8>) {
     let (w, h) = (800u32, 400u32);
     let (wu, hu) = (w as usize, h as usize);
     let mut rgb = vec![255u8; wu * hu * 3];
-    let mut put = |x: usize, y: usize, c: [u8; 3], rgb: &mut Vec<u8>| {
+    let put = |x: usize, y: usize, c: [u8; 3], rgb: &mut Vec<u8>| {
         if x < wu && y < hu {
             let i = (y * wu + x) * 3;
             rgb[i..i + 3].copy_from_slice(&c);
