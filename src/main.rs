@@ -31,6 +31,14 @@ enum Cmd {
         #[arg(long, default_value_t = 1)]
         seed: u64,
     },
+    /// Check a configuration file (values and devices) and exit.
+    CheckConfig {
+        /// The robot's TOML file.
+        file: PathBuf,
+        /// Only check the values, not that the serial devices exist.
+        #[arg(long)]
+        no_devices: bool,
+    },
     /// Score a trajectory against ground-truth relations (Kümmerle et al. 2009).
     Eval {
         /// Estimated trajectory: a TUM file or a CARMEN log.
@@ -63,6 +71,23 @@ fn init_logging() {
         .init();
 }
 
+fn check_config(file: &std::path::Path, no_devices: bool) -> anyhow::Result<()> {
+    let cfg = fusemap::config::Config::load(file)?;
+    if !no_devices {
+        cfg.check_devices()?;
+    }
+    println!(
+        "{}: ok (robot {}, base {}, laser {} at {} baud, {} beams)",
+        file.display(),
+        cfg.robot_name,
+        cfg.base_device.display(),
+        cfg.laser.device.display(),
+        cfg.laser.baud.bps(),
+        cfg.laser.variant.beam_count()
+    );
+    Ok(())
+}
+
 fn main() -> ExitCode {
     let cli = Cli::parse();
     init_logging();
@@ -70,6 +95,7 @@ fn main() -> ExitCode {
         Cmd::Mock { device, link, seed } => match device {
             MockDevice::Rflex => fusemap::tools::serve_mock_rflex(&link, seed),
         },
+        Cmd::CheckConfig { file, no_devices } => check_config(&file, no_devices),
         Cmd::Eval {
             trajectory,
             relations,
