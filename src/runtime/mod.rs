@@ -7,6 +7,8 @@
 //! monotonic clock (the robot) and on one tokio runtime with paused,
 //! simulated time (deterministic tests, `fusemapd sim`).
 
+pub mod health;
 pub mod hub;
+pub mod notify;
 pub mod odom_buffer;
 pub mod stats;
