@@ -303,7 +303,12 @@ impl FrameDecoder {
                 _ => {
                     self.stats.bad_escapes += 1;
                     self.len = 0;
-                    self.state = State::Hunt;
+                    // A second ESC may begin the next frame (`1B 1B 02`).
+                    self.state = if byte == ESC {
+                        State::HuntEsc
+                    } else {
+                        State::Hunt
+                    };
                     Some(Err(FrameError::BadEscape { byte }))
                 }
             },
@@ -407,6 +412,16 @@ mod tests {
         bytes.extend(Frame::new(1, 0, 1, &[]).expect("f").encode_stuffed());
         let (frames, errs) = decode_all(&bytes);
         assert_eq!(errs, vec![FrameError::BadEscape { byte: 0x42 }]);
+        assert_eq!(frames.len(), 1);
+    }
+
+    #[test]
+    fn frame_right_after_a_stray_escape_inside_a_frame_is_found() {
+        // A frame whose end was lost, a stray ESC, then `1B 02 …` at once.
+        let mut bytes = vec![ESC, STX, 1, 0, ESC];
+        bytes.extend(Frame::new(1, 0, 1, &[]).expect("f").encode_stuffed());
+        let (frames, errs) = decode_all(&bytes);
+        assert_eq!(errs, vec![FrameError::BadEscape { byte: ESC }]);
         assert_eq!(frames.len(), 1);
     }
 
