@@ -7,6 +7,7 @@ pub mod config;
 pub mod io;
 pub mod mapping;
 pub mod runtime;
+pub mod sim;
 pub mod tools;
 
 pub use fusemap_hal as hal;
