@@ -9,6 +9,182 @@
 //! them, never does I/O beyond [`World::load`] reading a world file, and never
 //! advances a clock (it reads the one it is given).
 
+pub mod physics;
 pub mod world;
 
+pub use physics::{Side, SimConfig, SimConfigError, SimWorld, SIDE_WALL_MAX_M};
 pub use world::{Material, Person, Solid, Surface, World, WorldError, DEFAULT_WORLD_TOML};
+
+#[cfg(test)]
+mod tests {
+    use std::collections::{HashSet, VecDeque};
+    use std::sync::Arc;
+
+    use super::*;
+    use crate::hal::clock::Clock;
+    use crate::hal::sample::{Pose2, Stamp};
+
+    /// The Magellan Pro's radius (40.6 cm diameter).
+    const ROBOT_RADIUS_M: f64 = 0.203;
+
+    struct Frozen;
+    impl Clock for Frozen {
+        fn now(&self) -> Stamp {
+            Stamp::ZERO
+        }
+    }
+
+    fn default_sim() -> SimWorld {
+        let w = World::default_world().expect("the embedded world parses");
+        SimWorld::new(w, SimConfig::default(), Arc::new(Frozen)).expect("default config")
+    }
+
+    /// Cells of `step_m` a disc of `radius_m` reaches from `from` without
+    /// touching anything, flood-filled, bounded to the world's box plus 2 m.
+    fn reachable(sim: &SimWorld, from: (f64, f64), radius_m: f64, step_m: f64) -> Reach {
+        let ((x0, y0), (x1, y1)) = sim.world().bounds_m();
+        let (x0, y0, x1, y1) = (x0 - 2.0, y0 - 2.0, x1 + 2.0, y1 + 2.0);
+        let cell = |x: f64, y: f64| {
+            (
+                ((x - x0) / step_m).floor() as i64,
+                ((y - y0) / step_m).floor() as i64,
+            )
+        };
+        let centre = |c: (i64, i64)| {
+            (
+                x0 + (c.0 as f64 + 0.5) * step_m,
+                y0 + (c.1 as f64 + 0.5) * step_m,
+            )
+        };
+        let (nx, ny) = (((x1 - x0) / step_m) as i64, ((y1 - y0) / step_m) as i64);
+        let mut seen = HashSet::new();
+        let mut queue = VecDeque::new();
+        let start = cell(from.0, from.1);
+        seen.insert(start);
+        queue.push_back(start);
+        let mut escaped = false;
+        while let Some(c) = queue.pop_front() {
+            for d in [(1, 0), (-1, 0), (0, 1), (0, -1)] {
+                let n = (c.0 + d.0, c.1 + d.1);
+                if n.0 < 0 || n.1 < 0 || n.0 >= nx || n.1 >= ny {
+                    escaped = true;
+                    continue;
+                }
+                if seen.contains(&n) {
+                    continue;
+                }
+                let (x, y) = centre(n);
+                if sim.collides(&Pose2::new(x, y, 0.0), radius_m) {
+                    continue;
+                }
+                seen.insert(n);
+                queue.push_back(n);
+            }
+        }
+        Reach {
+            seen,
+            escaped,
+            x0,
+            y0,
+            step_m,
+        }
+    }
+
+    struct Reach {
+        seen: HashSet<(i64, i64)>,
+        escaped: bool,
+        x0: f64,
+        y0: f64,
+        step_m: f64,
+    }
+
+    impl Reach {
+        fn has(&self, x: f64, y: f64) -> bool {
+            let c = (
+                ((x - self.x0) / self.step_m).floor() as i64,
+                ((y - self.y0) / self.step_m).floor() as i64,
+            );
+            self.seen.contains(&c)
+        }
+    }
+
+    #[test]
+    fn default_world_parses_with_glass_and_low_obstacles() {
+        let w = World::default_world().expect("parses");
+        let count = |m: Material| w.surfaces().iter().filter(|s| s.material == m).count();
+        assert!(count(Material::Wall) > 10);
+        assert!(count(Material::Glass) >= 1);
+        assert!(count(Material::Low) >= 4);
+        assert!(!w.solids().is_empty());
+    }
+
+    #[test]
+    fn default_world_walls_are_closed() {
+        let w = World::default_world().expect("parses");
+        assert!(w.open_ends().is_empty(), "open ends: {:?}", w.open_ends());
+    }
+
+    #[test]
+    fn default_world_start_is_free_with_the_right_wall_at_0_8_m() {
+        let sim = default_sim();
+        let start = sim.world().start();
+        assert!(!sim.collides(&start, ROBOT_RADIUS_M));
+        let right = sim
+            .distance_to_wall_on_side_m(&start, Side::Right)
+            .expect("a wall on the right");
+        assert!((right - 0.8).abs() < 0.05, "{right}");
+        // The laser sees that wall; the robot has room ahead.
+        let r = sim
+            .laser_true_range_m(
+                (start.x_m, start.y_m),
+                start.theta_rad - std::f64::consts::FRAC_PI_2,
+                30.0,
+            )
+            .expect("wall");
+        assert!((r - 0.8).abs() < 0.05, "{r}");
+        assert!(sim.clearance_m(start.x_m, start.y_m) > 0.6);
+    }
+
+    #[test]
+    fn default_world_is_closed_and_its_doorway_passes_a_1_m_disc() {
+        let sim = default_sim();
+        let s = sim.world().start();
+        // The robot itself cannot leave: no gap in the outline.
+        let robot = reachable(&sim, (s.x_m, s.y_m), ROBOT_RADIUS_M, 0.1);
+        assert!(!robot.escaped, "the robot can leave the world");
+        // A 1 m disc still reaches the lab room (every doorway ≥ 1 m) and the
+        // glass door, but not the vestibule behind the glass.
+        let wide = reachable(&sim, (s.x_m, s.y_m), 0.5, 0.1);
+        assert!(!wide.escaped);
+        assert!(wide.has(10.5, -2.0), "lab room");
+        assert!(wide.has(24.0, 1.1), "before the glass door");
+        assert!(!wide.has(26.5, 1.1), "behind the glass door");
+        assert!(!robot.has(26.5, 1.1), "behind the glass door");
+    }
+
+    #[test]
+    fn default_world_shows_the_glass_door_and_tables_to_the_sonar_only() {
+        let sim = default_sim();
+        // Facing the glass door from 1 m: the laser reads the vestibule's far
+        // wall at x = 28, the sonar the glass at x = 25.
+        let at = Pose2::new(24.0, 1.1, 0.0);
+        let l = sim
+            .laser_true_range_m((at.x_m, at.y_m), 0.0, 80.0)
+            .expect("far wall");
+        assert!((l - 4.0).abs() < 1e-6, "{l}");
+        let s = sim
+            .sonar_true_range_m(&at, 15f64.to_radians(), 10.0)
+            .expect("glass");
+        assert!((s - 1.0).abs() < 0.01, "{s}");
+        // From the room's south side, facing north at the first table.
+        let below = Pose2::new(8.8, -5.4, std::f64::consts::FRAC_PI_2);
+        let l = sim
+            .laser_true_range_m((below.x_m, below.y_m), below.theta_rad, 80.0)
+            .expect("wall");
+        assert!((l - 5.2).abs() < 1e-6, "laser sees the north wall: {l}");
+        let s = sim
+            .sonar_true_range_m(&below, 15f64.to_radians(), 10.0)
+            .expect("table");
+        assert!((s - 1.4).abs() < 0.01, "sonar hears the table: {s}");
+    }
+}
