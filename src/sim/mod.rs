@@ -163,6 +163,41 @@ mod tests {
     }
 
     #[test]
+    fn default_world_magellan_ring_at_start_hears_the_side_wall_but_not_along_it() {
+        use crate::hal::rflex::SonarLayout;
+        let sim = default_sim();
+        let layout = SonarLayout::magellan_pro();
+        let start = sim.world().start();
+        let half = 15f64.to_radians();
+        let read = |yaw_deg: f64| {
+            let k = layout
+                .poses
+                .iter()
+                .position(|p| (p.theta_rad - yaw_deg.to_radians()).abs() < 1e-6)
+                .expect("a transducer at that yaw");
+            sim.sonar_true_range_m(&start.compose(&layout.poses[k]), half, layout.max_range_m)
+        };
+        // Straight at the right wall: 0.8 m from the centre, 0.2 m ring radius.
+        let right = read(-90.0).expect("right wall");
+        assert!((right - 0.6).abs() < 0.01, "{right}");
+        // Straight back at the west end wall.
+        let back = read(180.0).expect("end wall");
+        assert!((back - 1.8).abs() < 0.01, "{back}");
+        // Straight ahead along the corridor: the side walls are grazing and
+        // the glass door is 23 m away, beyond the 5 m echo window.
+        assert_eq!(read(0.0), None);
+        // 67.5° off the right wall's normal: only the rays within 60° of
+        // the normal echo, the steepest (37° below the heading) first, so
+        // it reads 1.2 m where the wall is 0.72 m from the transducer.
+        let slant = read(-22.5).expect("slant echo");
+        let height = 0.8 - 0.2 * 22.5f64.to_radians().sin();
+        assert!(
+            (slant - height / 37f64.to_radians().sin()).abs() < 1e-6,
+            "{slant}"
+        );
+    }
+
+    #[test]
     fn default_world_shows_the_glass_door_and_tables_to_the_sonar_only() {
         let sim = default_sim();
         // Facing the glass door from 1 m: the laser reads the vestibule's far
