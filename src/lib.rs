@@ -6,6 +6,8 @@
 pub mod config;
 pub mod io;
 pub mod mapping;
+pub mod matching;
+pub mod pipeline;
 pub mod runtime;
 pub mod sim;
 pub mod tools;

@@ -1,0 +1,565 @@
+//! The local map of Eq. 7: the N most recent laser scans at their estimated
+//! poses, as a smoothed likelihood field, kept up to date scan by scan.
+//!
+//! Owns a dense square window of cells that follows the robot, three grids
+//! over it and the ring of scans that feeds them:
+//! - `counts`: hits per fine cell, summed over the scans in the ring (so a
+//!   scan can be taken out again exactly);
+//! - `sum_m`: the sum of those hits' offsets from the cell centre, so each
+//!   occupied cell knows where its hits are to well under a cell (a wall on
+//!   a cell boundary would otherwise be moved half a cell, the same way in
+//!   every scan, and the pose with it);
+//! - `field`: the likelihood field at cell centres, exp(−d²/2σ²) of the
+//!   distance d to the nearest occupied cell's mean hit, zero beyond 3σ. A
+//!   maximum rather than a sum: a wall seen twice or from a slant is no
+//!   "more likely" than a wall seen once, so the peak stays on the wall;
+//! - `block` and `bound`: the coarse level for the search. `block` is the
+//!   maximum of `field` over 4 × 4 fine cells, `bound` the maximum of `block`
+//!   over 2 × 2 blocks, so `bound` at block (I, J) bounds `field` on every
+//!   fine cell of any 4 × 4 window starting inside block (I, J). That makes
+//!   the coarse search a true upper bound (branch and bound), not a guess.
+//!
+//! Adding a scan or dropping the oldest marks the field around the cells
+//! whose hits changed as dirty, and only those are recomputed (nearest mean
+//! hit, searching outwards with an early exit). When the robot nears the window's edge the window is
+//! re-centred and rebuilt from the ring (rare: a quarter of the extent of
+//! travel). This module never sees poses other than as given, never reads a
+//! clock and never does I/O.
+
+use std::collections::VecDeque;
+
+/// Fine cells per coarse block side.
+pub const BLOCK: i32 = 4;
+
+/// A field value's coarse level, 0..=255, rounded up.
+#[inline]
+pub fn coarse_level(v: u16) -> u8 {
+    // 65535 = 255 · 257.
+    (u32::from(v)).div_ceil(257) as u8
+}
+
+/// A field value's level for the exact score, 0..=255, rounded down (never
+/// above the coarse bound of the same value).
+#[inline]
+pub fn fine_level(v: u16) -> u8 {
+    (v / 257) as u8
+}
+
+/// One hit as counted: the cell and the offset from its centre, metres.
+#[derive(Clone, Copy, Debug)]
+struct Hit {
+    cell: u32,
+    dx_m: f32,
+    dy_m: f32,
+}
+
+/// One scan in the ring: its points in the world and the hits they counted
+/// as (so removal undoes exactly what adding did, even after the window
+/// moved).
+#[derive(Clone, Debug, Default)]
+struct RingScan {
+    points_m: Vec<(f64, f64)>,
+    hits: Vec<Hit>,
+}
+
+/// The smoothed local map.
+#[derive(Clone, Debug)]
+pub struct LocalMap {
+    cell_m: f64,
+    /// Side of the window in fine cells (a multiple of [`BLOCK`]).
+    side: i32,
+    /// World cell index of the window's cell (0, 0).
+    origin: (i32, i32),
+    counts: Vec<u16>,
+    /// Per cell, the sums of the hits' offsets from the centre, metres.
+    sum_m: Vec<(f32, f32)>,
+    /// Field values quantised to 0..=65535 (1.0 is 65535): half the memory
+    /// of f32, and fine enough that the crest has no dead zone (8 bits
+    /// would leave ±9 mm of flat top at σ = 0.1 m).
+    field: Vec<u16>,
+    /// Coarse levels in 0..=255 (the field's top byte, rounded up so a
+    /// bound stays a bound); the search turns them into log-likelihoods by a
+    /// table.
+    block: Vec<u8>,
+    bound: Vec<u8>,
+    /// Per cell, where its nearest mean hit is (offset from the cell centre,
+    /// metres; NaN when none is within 3σ). The refinement measures the
+    /// distance from a point to these exactly: bilinear interpolation of
+    /// the field between centres flattens the crest over a whole cell and
+    /// moves the optimum to a cell centre, up to half a cell off.
+    near: Vec<(f32, f32)>,
+    /// Kernel offsets and their centre distances, nearest first (the
+    /// recompute stops once no farther cell can hold a nearer hit).
+    kernel: Vec<(i32, i32, f64)>,
+    sigma_m: f64,
+    ring: VecDeque<RingScan>,
+    capacity: usize,
+    /// Scratch for the dirty-cell recompute.
+    dirty: Vec<u32>,
+    dirty_mark: Vec<bool>,
+    block_dirty: Vec<u32>,
+    block_mark: Vec<bool>,
+}
+
+impl LocalMap {
+    /// A map of `extent_m` × `extent_m` at `cell_m`, field width `sigma_m`,
+    /// holding the `capacity` most recent scans.
+    pub fn new(cell_m: f64, extent_m: f64, sigma_m: f64, capacity: usize) -> LocalMap {
+        let blocks = ((extent_m / cell_m) / f64::from(BLOCK)).ceil().max(4.0) as i32;
+        let side = blocks * BLOCK;
+        let n = (side as usize) * (side as usize);
+        let nb = (blocks as usize) * (blocks as usize);
+        let radius = (3.0 * sigma_m / cell_m).ceil().max(1.0) as i32;
+        let mut kernel = Vec::new();
+        for dy in -radius..=radius {
+            for dx in -radius..=radius {
+                let d = f64::from(dx).hypot(f64::from(dy)) * cell_m;
+                // Half a diagonal more: a hit within 3σ of a centre may sit
+                // in a cell whose centre is a little farther.
+                if d <= 3.0 * sigma_m + cell_m * std::f64::consts::FRAC_1_SQRT_2 {
+                    kernel.push((dx, dy, d));
+                }
+            }
+        }
+        kernel.sort_by(|a, b| a.2.total_cmp(&b.2));
+        LocalMap {
+            cell_m,
+            side,
+            origin: (-side / 2, -side / 2),
+            counts: vec![0; n],
+            sum_m: vec![(0.0, 0.0); n],
+            field: vec![0; n],
+            block: vec![0; nb],
+            bound: vec![0; nb],
+            near: vec![(f32::NAN, f32::NAN); n],
+            kernel,
+            sigma_m,
+            ring: VecDeque::with_capacity(capacity + 1),
+            capacity: capacity.max(1),
+            dirty: Vec::new(),
+            dirty_mark: vec![false; n],
+            block_dirty: Vec::new(),
+            block_mark: vec![false; nb],
+        }
+    }
+
+    pub fn cell_m(&self) -> f64 {
+        self.cell_m
+    }
+
+    /// Scans currently in the ring.
+    pub fn len(&self) -> usize {
+        self.ring.len()
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.ring.is_empty()
+    }
+
+    /// Side of the window, fine cells.
+    pub fn side(&self) -> i32 {
+        self.side
+    }
+
+    /// Fine cell (window coordinates) holding world point (x, y); may lie
+    /// outside the window.
+    #[inline]
+    pub fn cell_of(&self, x_m: f64, y_m: f64) -> (i32, i32) {
+        (
+            (x_m / self.cell_m).floor() as i32 - self.origin.0,
+            (y_m / self.cell_m).floor() as i32 - self.origin.1,
+        )
+    }
+
+    #[inline]
+    fn index(&self, ix: i32, iy: i32) -> Option<usize> {
+        (ix >= 0 && iy >= 0 && ix < self.side && iy < self.side)
+            .then(|| iy as usize * self.side as usize + ix as usize)
+    }
+
+    /// The field at a fine cell (window coordinates), 0..=65535; 0 outside.
+    #[inline]
+    pub fn field_at(&self, ix: i32, iy: i32) -> u16 {
+        match self.index(ix, iy) {
+            Some(i) => self.field[i],
+            None => 0,
+        }
+    }
+
+    /// The coarse bound at a block (window block coordinates), 0..=255; 0
+    /// outside.
+    #[inline]
+    pub fn bound_at(&self, bx: i32, by: i32) -> u8 {
+        let nb = self.side / BLOCK;
+        if bx >= 0 && by >= 0 && bx < nb && by < nb {
+            self.bound[by as usize * nb as usize + bx as usize]
+        } else {
+            0
+        }
+    }
+
+    /// The field at a world point, bilinear between cell centres, with its
+    /// gradient (per metre); values in 0..=1.
+    pub fn field_bilinear(&self, x_m: f64, y_m: f64) -> (f64, f64, f64) {
+        let u = x_m / self.cell_m - f64::from(self.origin.0) - 0.5;
+        let v = y_m / self.cell_m - f64::from(self.origin.1) - 0.5;
+        let (i0, j0) = (u.floor(), v.floor());
+        let (fx, fy) = (u - i0, v - j0);
+        let (i0, j0) = (i0 as i32, j0 as i32);
+        let q = |i, j| f64::from(self.field_at(i, j)) / 65535.0;
+        let (f00, f10, f01, f11) = (q(i0, j0), q(i0 + 1, j0), q(i0, j0 + 1), q(i0 + 1, j0 + 1));
+        let value = f00 * (1.0 - fx) * (1.0 - fy)
+            + f10 * fx * (1.0 - fy)
+            + f01 * (1.0 - fx) * fy
+            + f11 * fx * fy;
+        let dx = ((f10 - f00) * (1.0 - fy) + (f11 - f01) * fy) / self.cell_m;
+        let dy = ((f01 - f00) * (1.0 - fx) + (f11 - f10) * fx) / self.cell_m;
+        (value, dx, dy)
+    }
+
+    /// Moves the window so that (x, y) is near its centre when the point is
+    /// more than a quarter of the side from the centre, rebuilding from the
+    /// ring. Returns true when it moved.
+    pub fn recentre(&mut self, x_m: f64, y_m: f64) -> bool {
+        let (ix, iy) = self.cell_of(x_m, y_m);
+        let c = self.side / 2;
+        if (ix - c).abs() <= self.side / 4 && (iy - c).abs() <= self.side / 4 {
+            return false;
+        }
+        let wx = (x_m / self.cell_m).floor() as i32;
+        let wy = (y_m / self.cell_m).floor() as i32;
+        // Keep the origin on a block boundary so blocks stay aligned.
+        self.origin = (
+            (wx - c).div_euclid(BLOCK) * BLOCK,
+            (wy - c).div_euclid(BLOCK) * BLOCK,
+        );
+        self.counts.fill(0);
+        self.sum_m.fill((0.0, 0.0));
+        self.field.fill(0);
+        self.block.fill(0);
+        self.bound.fill(0);
+        self.near.fill((f32::NAN, f32::NAN));
+        let ring = std::mem::take(&mut self.ring);
+        for mut scan in ring {
+            scan.hits = self.hits_of(&scan.points_m);
+            for k in 0..scan.hits.len() {
+                self.count(scan.hits[k], 1);
+            }
+            self.ring.push_back(scan);
+        }
+        self.flush();
+        true
+    }
+
+    /// Adds a scan's points (world frame), dropping the oldest scan when the
+    /// ring is full.
+    pub fn push_scan(&mut self, points_m: Vec<(f64, f64)>) {
+        if self.ring.len() >= self.capacity {
+            if let Some(old) = self.ring.pop_front() {
+                for &h in &old.hits {
+                    self.count(h, -1);
+                }
+            }
+        }
+        let hits = self.hits_of(&points_m);
+        for &h in &hits {
+            self.count(h, 1);
+        }
+        self.ring.push_back(RingScan { points_m, hits });
+        self.flush();
+    }
+
+    /// The hits of world points that fall inside the window.
+    fn hits_of(&self, points_m: &[(f64, f64)]) -> Vec<Hit> {
+        let c = self.cell_m;
+        points_m
+            .iter()
+            .filter_map(|&(x, y)| {
+                let (ix, iy) = self.cell_of(x, y);
+                let i = self.index(ix, iy)?;
+                let cx = (f64::from(ix + self.origin.0) + 0.5) * c;
+                let cy = (f64::from(iy + self.origin.1) + 0.5) * c;
+                Some(Hit {
+                    cell: i as u32,
+                    dx_m: (x - cx) as f32,
+                    dy_m: (y - cy) as f32,
+                })
+            })
+            .collect()
+    }
+
+    /// Adds (`sign` 1) or removes (−1) one hit; the field around its cell
+    /// is marked for recomputation (its mean moved, or it appeared or went).
+    fn count(&mut self, h: Hit, sign: i32) {
+        let i = h.cell as usize;
+        let (sx, sy) = &mut self.sum_m[i];
+        if sign > 0 {
+            self.counts[i] = self.counts[i].saturating_add(1);
+            *sx += h.dx_m;
+            *sy += h.dy_m;
+        } else {
+            self.counts[i] = self.counts[i].saturating_sub(1);
+            *sx -= h.dx_m;
+            *sy -= h.dy_m;
+            if self.counts[i] == 0 {
+                // No drift of rounding left behind in an empty cell.
+                self.sum_m[i] = (0.0, 0.0);
+            }
+        }
+        let side = self.side;
+        let (ix, iy) = (i as i32 % side, i as i32 / side);
+        for k in 0..self.kernel.len() {
+            let (dx, dy, _) = self.kernel[k];
+            if let Some(j) = self.index(ix + dx, iy + dy) {
+                if !self.dirty_mark[j] {
+                    self.dirty_mark[j] = true;
+                    self.dirty.push(j as u32);
+                }
+            }
+        }
+    }
+
+    /// The field value at a cell centre from the hits around it, and where
+    /// the nearest mean hit is.
+    fn field_value(&self, ix: i32, iy: i32) -> (u16, (f32, f32)) {
+        let c = self.cell_m;
+        let half_diag = c * std::f64::consts::FRAC_1_SQRT_2;
+        let mut best = f64::INFINITY;
+        let mut at = (f32::NAN, f32::NAN);
+        for &(dx, dy, d) in &self.kernel {
+            if d - half_diag > best {
+                break;
+            }
+            let Some(n) = self.index(ix + dx, iy + dy) else {
+                continue;
+            };
+            let k = self.counts[n];
+            if k == 0 {
+                continue;
+            }
+            let (sx, sy) = self.sum_m[n];
+            let mx = f64::from(dx) * c + f64::from(sx) / f64::from(k);
+            let my = f64::from(dy) * c + f64::from(sy) / f64::from(k);
+            let d = mx.hypot(my);
+            if d < best {
+                best = d;
+                at = (mx as f32, my as f32);
+            }
+        }
+        if best > 3.0 * self.sigma_m {
+            return (0, (f32::NAN, f32::NAN));
+        }
+        let v = (-0.5 * (best / self.sigma_m).powi(2)).exp();
+        ((v * 65535.0).round() as u16, at)
+    }
+
+    /// The field at a world point from the exact distance to the nearest
+    /// mean hit known to the 2 × 2 cells around it, with its gradient (per
+    /// metre); values in 0..=1, 0 beyond 3σ.
+    pub fn field_smooth(&self, x_m: f64, y_m: f64) -> (f64, f64, f64) {
+        let c = self.cell_m;
+        let u = x_m / c - f64::from(self.origin.0) - 0.5;
+        let v = y_m / c - f64::from(self.origin.1) - 0.5;
+        let (i0, j0) = (u.floor() as i32, v.floor() as i32);
+        let mut best = (f64::INFINITY, 0.0, 0.0);
+        for (i, j) in [(i0, j0), (i0 + 1, j0), (i0, j0 + 1), (i0 + 1, j0 + 1)] {
+            let Some(k) = self.index(i, j) else { continue };
+            let (ox, oy) = self.near[k];
+            if ox.is_nan() {
+                continue;
+            }
+            // Point minus hit, metres.
+            let ex = (u - f64::from(i)) * c - f64::from(ox);
+            let ey = (v - f64::from(j)) * c - f64::from(oy);
+            let d2 = ex * ex + ey * ey;
+            if d2 < best.0 {
+                best = (d2, ex, ey);
+            }
+        }
+        let s2 = self.sigma_m * self.sigma_m;
+        if best.0 > 9.0 * s2 {
+            return (0.0, 0.0, 0.0);
+        }
+        let f = (-0.5 * best.0 / s2).exp();
+        (f, -f * best.1 / s2, -f * best.2 / s2)
+    }
+
+    fn mark_block(&mut self, ix: i32, iy: i32) {
+        let nb = self.side / BLOCK;
+        let b = (iy / BLOCK) as usize * nb as usize + (ix / BLOCK) as usize;
+        if !self.block_mark[b] {
+            self.block_mark[b] = true;
+            self.block_dirty.push(b as u32);
+        }
+    }
+
+    /// Recomputes dirty field cells, then the blocks and bounds they touch.
+    fn flush(&mut self) {
+        let side = self.side;
+        let dirty = std::mem::take(&mut self.dirty);
+        for &j in &dirty {
+            let j = j as usize;
+            self.dirty_mark[j] = false;
+            let (ix, iy) = (j as i32 % side, j as i32 / side);
+            let (v, at) = self.field_value(ix, iy);
+            self.near[j] = at;
+            if v != self.field[j] {
+                self.field[j] = v;
+                self.mark_block(ix, iy);
+            }
+        }
+        self.dirty = dirty;
+        self.dirty.clear();
+        let nb = side / BLOCK;
+        let blocks = std::mem::take(&mut self.block_dirty);
+        for &b in &blocks {
+            let b = b as usize;
+            self.block_mark[b] = false;
+            let (bx, by) = (b as i32 % nb, b as i32 / nb);
+            let mut m = 0u16;
+            for y in by * BLOCK..(by + 1) * BLOCK {
+                let row = y as usize * side as usize;
+                for x in bx * BLOCK..(bx + 1) * BLOCK {
+                    m = m.max(self.field[row + x as usize]);
+                }
+            }
+            self.block[b] = coarse_level(m);
+        }
+        // A block's value reaches the bounds of itself and the three blocks
+        // below and left of it.
+        for &b in &blocks {
+            let (bx, by) = (b as i32 % nb, b as i32 / nb);
+            for (ox, oy) in [(0, 0), (-1, 0), (0, -1), (-1, -1)] {
+                let (qx, qy) = (bx + ox, by + oy);
+                if qx < 0 || qy < 0 {
+                    continue;
+                }
+                let mut m = 0u8;
+                for (px, py) in [(qx, qy), (qx + 1, qy), (qx, qy + 1), (qx + 1, qy + 1)] {
+                    if px < nb && py < nb {
+                        m = m.max(self.block[py as usize * nb as usize + px as usize]);
+                    }
+                }
+                self.bound[qy as usize * nb as usize + qx as usize] = m;
+            }
+        }
+        self.block_dirty = blocks;
+        self.block_dirty.clear();
+    }
+
+    /// Recomputes everything from the counts (tests compare the incremental
+    /// grids with this).
+    #[cfg(test)]
+    fn rebuilt(&self) -> LocalMap {
+        let mut m = self.clone();
+        m.field.fill(0);
+        m.block.fill(0);
+        m.bound.fill(0);
+        for j in 0..m.field.len() {
+            let (ix, iy) = (j as i32 % m.side, j as i32 / m.side);
+            (m.field[j], m.near[j]) = m.field_value(ix, iy);
+        }
+        for b in 0..m.block.len() {
+            m.block_mark[b] = true;
+            m.block_dirty.push(b as u32);
+        }
+        m.flush();
+        m
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// A row of points at cell centres (0.05 m cells).
+    fn wall(x0: f64, y: f64, n: usize) -> Vec<(f64, f64)> {
+        (0..n)
+            .map(|k| (x0 + 0.025 + 0.05 * k as f64, y + 0.025))
+            .collect()
+    }
+
+    #[test]
+    fn field_follows_hits_inside_their_cell() {
+        let mut m = LocalMap::new(0.05, 10.0, 0.1, 3);
+        // A wall on a cell boundary: the field's crest must be on the
+        // boundary, not half a cell off.
+        m.push_scan((0..40).map(|k| (-1.0 + 0.05 * k as f64, 1.0)).collect());
+        let (above, _, _) = m.field_bilinear(0.0, 1.03);
+        let (below, _, _) = m.field_bilinear(0.0, 0.97);
+        assert!((above - below).abs() < 0.01, "{above} {below}");
+        let (on, _, g) = m.field_bilinear(0.0, 1.0);
+        assert!(on > 0.9 && g.abs() < 0.5, "{on} {g}");
+        // The exact field has its crest on the hits, with a gradient that
+        // points back to them from either side.
+        let (on, _, g) = m.field_smooth(0.0, 1.0);
+        assert!(on > 0.999 && g.abs() < 0.1, "{on} {g}");
+        let (a, _, ga) = m.field_smooth(0.0, 1.01);
+        let (b, _, gb) = m.field_smooth(0.0, 0.99);
+        assert!(
+            (a - b).abs() < 1e-3 && ga < 0.0 && gb > 0.0,
+            "{a} {b} {ga} {gb}"
+        );
+    }
+
+    #[test]
+    fn field_peaks_on_points_and_falls_off_with_distance() {
+        let mut m = LocalMap::new(0.05, 10.0, 0.1, 3);
+        m.push_scan(wall(-1.0, 1.0, 40));
+        let (ix, iy) = m.cell_of(0.0, 1.0);
+        assert_eq!(m.field_at(ix, iy), 65535);
+        let far = f64::from(m.field_at(ix, iy - 4)) / 65535.0;
+        assert!((far - (-0.5f64 * 4.0).exp()).abs() < 0.003);
+        assert_eq!(m.field_at(ix, iy - 7), 0);
+        let (v, _, gy) = m.field_bilinear(0.0, 0.9);
+        assert!(v > 0.3 && v < 0.9 && gy > 0.0, "v {v} gy {gy}");
+    }
+
+    #[test]
+    fn dropping_the_oldest_scan_matches_a_rebuild() {
+        let mut m = LocalMap::new(0.05, 10.0, 0.1, 2);
+        m.push_scan(wall(-1.0, 1.0, 40));
+        m.push_scan(wall(-1.0, -1.0, 40));
+        m.push_scan(wall(-1.0, 1.1, 40));
+        // The first wall is gone, its neighbour at 1.1 m remains.
+        let (ix, iy) = m.cell_of(0.0, 1.0);
+        assert!(m.field_at(ix, iy) < 65535 && m.field_at(ix, iy) > 32768);
+        let r = m.rebuilt();
+        assert_eq!(m.field, r.field);
+        assert_eq!(m.block, r.block);
+        assert_eq!(m.bound, r.bound);
+    }
+
+    #[test]
+    fn bound_dominates_field_over_every_four_by_four_window() {
+        let mut m = LocalMap::new(0.05, 4.0, 0.1, 4);
+        m.push_scan(vec![(0.33, 0.12), (-0.71, 0.4), (0.0, -0.9)]);
+        m.push_scan(wall(-1.5, 0.7, 30));
+        for by in 0..m.side / BLOCK {
+            for bx in 0..m.side / BLOCK {
+                let b = m.bound_at(bx, by);
+                for sy in 0..BLOCK {
+                    for sx in 0..BLOCK {
+                        for oy in 0..BLOCK {
+                            for ox in 0..BLOCK {
+                                let f = m.field_at(bx * BLOCK + sx + ox, by * BLOCK + sy + oy);
+                                assert!(coarse_level(f) <= b, "block ({bx},{by})");
+                            }
+                        }
+                    }
+                }
+            }
+        }
+    }
+
+    #[test]
+    fn recentring_keeps_the_points_that_still_fit() {
+        let mut m = LocalMap::new(0.05, 8.0, 0.1, 4);
+        m.push_scan(wall(1.0, 1.0, 20));
+        assert!(m.recentre(3.5, 0.0));
+        let (ix, iy) = m.cell_of(1.5, 1.0);
+        assert_eq!(m.field_at(ix, iy), 65535);
+        assert_eq!(m.field, m.rebuilt().field);
+        assert!(!m.recentre(3.6, 0.1));
+    }
+}
