@@ -4,6 +4,7 @@
 //! `main.rs`; everything a test needs to drive the daemon in-process is here.
 
 pub mod config;
+pub mod control;
 pub mod io;
 pub mod mapping;
 pub mod matching;

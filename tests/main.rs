@@ -1,5 +1,6 @@
 //! Daemon end-to-end tests: one binary, a module per area.
 
+mod control;
 mod io;
 mod mapping;
 mod mock_cli;
