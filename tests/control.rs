@@ -599,3 +599,149 @@ fn acceleration_and_speed_limits_hold_over_a_room_lap() {
         "the limit never bound: the test proves nothing"
     );
 }
+
+#[test]
+fn stale_sonar_stops_the_robot_and_single_old_readings_do_not() {
+    let (mut sim, mut ctl) = moving_robot();
+    let scan = sim.scan();
+    let mut sonar = sim.sonar();
+    let limit = ctl.config().stale_sonar_ms as f64 * 1e-3;
+    // One transducer long silent: ignored, still moving.
+    sonar[3].stamp = Stamp::from_secs_f64(sim.now.as_secs_f64() - 10.0);
+    let mut inp = ControlInputs {
+        now: sim.now,
+        laser: Some(&scan),
+        sonar: &sonar,
+        bumpers: Bumpers::default(),
+        velocity: sim.vel,
+        fault: None,
+    };
+    let out = ctl.step(&inp);
+    assert_eq!(out.mode, ControlMode::Follow);
+    assert!(out.cmd.v_mps > 0.2);
+    // Every reading past the limit (the laser still fresh): zero at once.
+    let old = Stamp::from_secs_f64(sim.now.as_secs_f64() - limit - 0.01);
+    let stale: Vec<SonarReading> = sonar
+        .iter()
+        .map(|s| SonarReading { stamp: old, ..*s })
+        .collect();
+    inp.sonar = &stale;
+    inp.now = Stamp::from_secs_f64(sim.now.as_secs_f64() + DT_S);
+    let scan2 = LaserScan {
+        stamp: inp.now,
+        ..scan.clone()
+    };
+    inp.laser = Some(&scan2);
+    let out = ctl.step(&inp);
+    assert_eq!(out.cmd, VelocityCommand::STOP);
+    assert_eq!(out.mode, ControlMode::Stop(StopReason::StaleSonar));
+}
+
+#[test]
+fn person_stepping_in_ahead_is_avoided_without_contact() {
+    let (mut sim, mut ctl) = moving_robot();
+    // A person (a 0.4 m wide segment, both sensors) 0.55 m ahead of the
+    // centre, across the robot's path.
+    let ahead = sim.pose.compose(&Pose2::new(0.55, 0.0, 0.0));
+    let (s, c) = sim.pose.theta_rad.sin_cos();
+    let person = Segment::wall(
+        (ahead.x_m + 0.2 * s, ahead.y_m - 0.2 * c),
+        (ahead.x_m - 0.2 * s, ahead.y_m + 0.2 * c),
+    );
+    sim.world.segments.push(person);
+    let trace = sim.run(&mut ctl, 40.0);
+    assert!(
+        trace.iter().any(|t| t.out.mode == ControlMode::Avoid),
+        "avoidance never took over"
+    );
+    let nearest = trace
+        .iter()
+        .map(|t| point_segment_m((t.pose.x_m, t.pose.y_m), &person))
+        .fold(f64::INFINITY, f64::min);
+    eprintln!("person: nearest approach {nearest:.3} m");
+    assert!(nearest > RADIUS_M + MARGIN_M, "came within {nearest:.3} m");
+    assert_no_collision("person", &trace);
+    assert_eq!(trace.last().expect("ran").out.mode, ControlMode::Follow);
+}
+
+#[test]
+fn glass_door_seen_by_sonar_only_is_a_wall_to_the_follower() {
+    // A corridor along y = 0 closed at x = 8 by glass: the laser sees
+    // through it (to a wall 6 m further), the sonar hears it.
+    let mut world = walls(&[(-2.0, 0.0), (14.0, 0.0), (14.0, 8.0)]);
+    world.segments.push(Segment {
+        a: (8.0, 0.0),
+        b: (8.0, 8.0),
+        laser_visible: false,
+        sonar_visible: true,
+    });
+    let glass = world.segments[world.segments.len() - 1];
+    let mut sim = Sim::new(world, Pose2::new(0.0, 0.8, 0.0));
+    let mut ctl = controller();
+    let trace = sim.run(&mut ctl, 40.0);
+    let nearest = trace
+        .iter()
+        .map(|t| point_segment_m((t.pose.x_m, t.pose.y_m), &glass))
+        .fold(f64::INFINITY, f64::min);
+    eprintln!("glass door: nearest approach {nearest:.3} m");
+    assert!(
+        nearest > RADIUS_M + MARGIN_M,
+        "came within {nearest:.3} m of the glass"
+    );
+    assert!(
+        trace.iter().all(|t| t.pose.x_m < 8.0),
+        "drove through the glass"
+    );
+    // It turned left at the glass as at any wall ahead, and follows it.
+    let last = trace.last().expect("ran");
+    assert!(
+        wrap_angle(last.pose.theta_rad - PI / 2.0).abs() < 10f64.to_radians(),
+        "heading {:.1}°",
+        last.pose.theta_rad.to_degrees()
+    );
+    // Known bias: with the sonar alone, d_F comes from the 0° transducer
+    // whose cone edge is at −15°, not the sector's −20°, so d_F reads long
+    // ("pointing away") and the follower leans in: about 0.72 m, not 0.8.
+    let along: Vec<f64> = trace
+        .iter()
+        .filter(|t| t.pose.y_m > 3.0)
+        .map(|t| 8.0 - t.pose.x_m)
+        .collect();
+    let (mean, sd) = stats(&along);
+    eprintln!("glass door: following the glass at mean {mean:.3} m, sd {sd:.3} m");
+    assert!(
+        along.len() > 50 && (0.6..0.85).contains(&mean),
+        "mean {mean:.3} m"
+    );
+    assert_no_collision("glass door", &trace);
+}
+
+#[test]
+fn pillar_beside_the_path_is_passed_without_collision() {
+    // A 0.3 m pillar 0.9 m out from the wall, right in the robot's lane.
+    let mut world = walls(&[(-2.0, 0.0), (30.0, 0.0)]);
+    let (cx, cy, r) = (6.0, 0.9, 0.15);
+    world.segments.extend(
+        walls(&[
+            (cx - r, cy - r),
+            (cx + r, cy - r),
+            (cx + r, cy + r),
+            (cx - r, cy + r),
+            (cx - r, cy - r),
+        ])
+        .segments,
+    );
+    let mut sim = Sim::new(world, Pose2::new(0.0, 0.8, 0.0));
+    let mut ctl = controller();
+    let trace = sim.run(&mut ctl, 60.0);
+    assert_no_collision("pillar", &trace);
+    let last = trace.last().expect("ran");
+    eprintln!("pillar: end pose {:?}", last.pose);
+    assert!(last.pose.x_m > 12.0, "did not get past the pillar");
+    let settled: Vec<f64> = trace
+        .iter()
+        .filter(|t| t.pose.x_m > 12.0)
+        .map(|t| t.pose.y_m)
+        .collect();
+    assert_holds_distance("after the pillar", &settled);
+}

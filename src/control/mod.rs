@@ -224,3 +224,211 @@ impl Controller {
         }
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use fusemap_hal::sample::{BeamStatus, Pose2, SonarStatus};
+    use proptest::prelude::*;
+    use std::f64::consts::PI;
+
+    /// A 181-beam scan of a wall parallel to the heading at `d` metres on the
+    /// right (or left), nothing else in range.
+    fn wall_scan(now: Stamp, d: f64, left: bool) -> LaserScan {
+        let n = 181;
+        let inc = PI / (n - 1) as f64;
+        let mut ranges = Vec::new();
+        let mut status = Vec::new();
+        for i in 0..n {
+            let a = -PI / 2.0 + inc * i as f64;
+            let toward = if left { a.sin() } else { -a.sin() };
+            if toward > 0.05 && d / toward < 8.0 {
+                ranges.push((d / toward) as f32);
+                status.push(BeamStatus::Valid);
+            } else {
+                ranges.push(8.0);
+                status.push(BeamStatus::NoReturn);
+            }
+        }
+        LaserScan {
+            stamp: now,
+            mount: Pose2::IDENTITY,
+            angle_min_rad: -PI / 2.0,
+            angle_increment_rad: inc,
+            max_range_m: 8.0,
+            ranges_m: ranges,
+            status,
+        }
+    }
+
+    fn far_sonar(now: Stamp) -> Vec<SonarReading> {
+        (0..16u8)
+            .map(|k| {
+                let yaw = (247.5 - 22.5 * f64::from(k)).to_radians();
+                SonarReading {
+                    stamp: now,
+                    index: k,
+                    mount: Pose2::new(0.2 * yaw.cos(), 0.2 * yaw.sin(), yaw),
+                    range_m: 5.0,
+                    status: SonarStatus::NoEcho,
+                }
+            })
+            .collect()
+    }
+
+    fn inputs<'a>(
+        now: Stamp,
+        laser: Option<&'a LaserScan>,
+        sonar: &'a [SonarReading],
+    ) -> ControlInputs<'a> {
+        ControlInputs {
+            now,
+            laser,
+            sonar,
+            bumpers: Bumpers::default(),
+            velocity: VelocityCommand::STOP,
+            fault: None,
+        }
+    }
+
+    #[test]
+    fn no_scan_or_no_sonar_yet_is_a_stop_for_no_data() {
+        let mut c = Controller::new(ControlConfig::default());
+        let now = Stamp::from_secs_f64(1.0);
+        let sonar = far_sonar(now);
+        let out = c.step(&inputs(now, None, &sonar));
+        assert_eq!(out.mode, ControlMode::Stop(StopReason::NoData));
+        assert_eq!(out.cmd, VelocityCommand::STOP);
+        let scan = wall_scan(now, 0.8, false);
+        let out = c.step(&inputs(now, Some(&scan), &[]));
+        assert_eq!(out.mode, ControlMode::Stop(StopReason::NoData));
+    }
+
+    #[test]
+    fn sectors_follow_the_configured_side() {
+        let now = Stamp::from_secs_f64(1.0);
+        let sonar = far_sonar(now);
+        let right = wall_scan(now, 0.8, false);
+        let mut c = Controller::new(ControlConfig::default());
+        let out = c.step(&inputs(now, Some(&right), &sonar));
+        assert_eq!(out.mode, ControlMode::Follow);
+        assert!((out.d_right_m.expect("wall") - 0.8).abs() < 0.01);
+        assert!((out.d_front_m.expect("wall") - 0.8 / 20f64.to_radians().sin()).abs() < 0.02);
+
+        // The same wall on the left, followed on the left: the same distances,
+        // and an error of the same kind turns the mirrored way.
+        let cfg = ControlConfig {
+            side: WallSide::Left,
+            ..ControlConfig::default()
+        };
+        let near_left = wall_scan(now, 0.6, true);
+        let near_right = wall_scan(now, 0.6, false);
+        let mut l = Controller::new(cfg);
+        let mut r = Controller::new(ControlConfig::default());
+        // Two steps each so dt > 0 lets the command move off zero.
+        let later = Stamp::from_secs_f64(1.05);
+        let (sl, sr) = (far_sonar(later), far_sonar(later));
+        l.step(&inputs(now, Some(&near_left), &sonar));
+        r.step(&inputs(now, Some(&near_right), &sonar));
+        let left_scan = LaserScan {
+            stamp: later,
+            ..near_left
+        };
+        let right_scan = LaserScan {
+            stamp: later,
+            ..near_right
+        };
+        let ol = l.step(&inputs(later, Some(&left_scan), &sl));
+        let or = r.step(&inputs(later, Some(&right_scan), &sr));
+        assert!((ol.d_right_m.expect("left wall") - 0.6).abs() < 0.01);
+        assert!(or.cmd.omega_radps > 0.0, "too near a right wall: turn left");
+        assert!(ol.cmd.omega_radps < 0.0, "too near a left wall: turn right");
+        assert!((ol.cmd.omega_radps + or.cmd.omega_radps).abs() < 1e-9);
+    }
+
+    #[test]
+    fn a_late_scan_within_the_limit_still_drives_and_past_it_stops() {
+        let cfg = ControlConfig::default();
+        let limit = cfg.stale_laser_ms as f64 * 1e-3;
+        let mut c = Controller::new(cfg);
+        let scan = wall_scan(Stamp::from_secs_f64(1.0), 0.8, false);
+        let at = |s: f64| Stamp::from_secs_f64(1.0 + s);
+        let sonar = far_sonar(at(limit));
+        let ok = c.step(&inputs(at(limit), Some(&scan), &sonar));
+        assert_eq!(ok.mode, ControlMode::Follow);
+        let sonar = far_sonar(at(limit + 0.001));
+        let stale = c.step(&inputs(at(limit + 0.001), Some(&scan), &sonar));
+        assert_eq!(stale.mode, ControlMode::Stop(StopReason::StaleLaser));
+        assert_eq!(stale.cmd, VelocityCommand::STOP);
+    }
+
+    fn arb_status() -> impl Strategy<Value = BeamStatus> {
+        prop_oneof![
+            Just(BeamStatus::Valid),
+            Just(BeamStatus::NoReturn),
+            Just(BeamStatus::Dazzled),
+            Just(BeamStatus::Error),
+        ]
+    }
+
+    proptest! {
+        #![proptest_config(ProptestConfig::with_cases(64))]
+
+        /// Whatever the sensors say, the command is finite and inside the
+        /// limits, and a stop is exactly zero.
+        #[test]
+        fn any_inputs_give_a_finite_command_within_the_limits(
+            beams in proptest::collection::vec((0.0f32..10.0, arb_status()), 1..50),
+            sonar_ranges in proptest::collection::vec(0.0f32..6.0, 0..16),
+            steps in proptest::collection::vec((1u64..300, any::<bool>(), -1.0f64..1.0), 1..20),
+        ) {
+            let cfg = ControlConfig::default();
+            let mut c = Controller::new(cfg.clone());
+            let mut now = Stamp::ZERO;
+            let mut prev: Option<VelocityCommand> = None;
+            for (dt_ms, bump, v) in steps {
+                now = now.plus(std::time::Duration::from_millis(dt_ms));
+                let n = beams.len();
+                let scan = LaserScan {
+                    stamp: now,
+                    mount: Pose2::new(0.05, 0.0, 0.0),
+                    angle_min_rad: -PI / 2.0,
+                    angle_increment_rad: PI / n.max(2) as f64,
+                    max_range_m: 8.0,
+                    ranges_m: beams.iter().map(|b| b.0).collect(),
+                    status: beams.iter().map(|b| b.1).collect(),
+                };
+                let mut sonar = far_sonar(now);
+                for (s, &r) in sonar.iter_mut().zip(&sonar_ranges) {
+                    s.range_m = r;
+                    s.status = SonarStatus::Echo;
+                }
+                let inp = ControlInputs {
+                    now,
+                    laser: Some(&scan),
+                    sonar: &sonar,
+                    bumpers: Bumpers { stamp: now, pressed: u16::from(bump) },
+                    velocity: VelocityCommand { v_mps: v * 0.4, omega_radps: v },
+                    fault: None,
+                };
+                let out = c.step(&inp);
+                // The first step ramps from the measured velocity.
+                let base = prev.unwrap_or(inp.velocity);
+                prop_assert!(out.cmd.v_mps.is_finite() && out.cmd.omega_radps.is_finite());
+                prop_assert!(out.cmd.v_mps.abs() <= cfg.max_speed_mps + 1e-12);
+                prop_assert!(out.cmd.omega_radps.abs() <= cfg.max_turn_radps + 1e-12);
+                if let ControlMode::Stop(_) = out.mode {
+                    prop_assert_eq!(out.cmd, VelocityCommand::STOP);
+                } else {
+                    let dt = (dt_ms as f64 * 1e-3).min(safety::MAX_DT_S);
+                    prop_assert!((out.cmd.v_mps - base.v_mps).abs() <= cfg.max_accel_mps2 * dt + 1e-9);
+                    prop_assert!(
+                        (out.cmd.omega_radps - base.omega_radps).abs()
+                            <= cfg.max_turn_accel_radps2 * dt + 1e-9
+                    );
+                }
+                prev = Some(out.cmd);
+            }
+        }
+    }
+}

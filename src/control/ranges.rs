@@ -100,12 +100,15 @@ impl RangeView {
     }
 
     /// The minimum range of laser and sonar (on axis) with a bearing inside
-    /// `[lo_rad, hi_rad]`: the paper's d_R and d_F.
+    /// `[lo_rad, hi_rad]`: the paper's d_R and d_F. The bounds are widened
+    /// by a nanoradian so a beam exactly on an edge (−20° of a 1° scan) does
+    /// not drop out on rounding.
     pub fn sector_min(&self, lo_rad: f64, hi_rad: f64) -> Option<f64> {
+        const EDGE_RAD: f64 = 1e-9;
         self.laser
             .iter()
             .chain(&self.sonar_axis)
-            .filter(|p| p.bearing_rad >= lo_rad && p.bearing_rad <= hi_rad)
+            .filter(|p| p.bearing_rad >= lo_rad - EDGE_RAD && p.bearing_rad <= hi_rad + EDGE_RAD)
             .map(|p| p.range_m)
             .min_by(f64::total_cmp)
     }
