@@ -745,3 +745,40 @@ fn pillar_beside_the_path_is_passed_without_collision() {
         .collect();
     assert_holds_distance("after the pillar", &settled);
 }
+
+#[test]
+fn narrow_corridor_is_driven_through_without_collision() {
+    // 1.3 m wide: the target 0.8 m would leave 0.5 m on the left, and the
+    // left wall would enter the front sector at the first turn towards it
+    // (read as an inside corner: the robot spun in place before the
+    // passage target existed).
+    let world = WallWorld {
+        segments: vec![
+            Segment::wall((-2.0, 0.0), (20.0, 0.0)),
+            Segment::wall((-2.0, 1.3), (20.0, 1.3)),
+        ],
+    };
+    let mut sim = Sim::new(world, Pose2::new(0.0, 0.65, 0.0));
+    let mut ctl = controller();
+    let trace = sim.run(&mut ctl, 60.0);
+    assert_no_collision("narrow corridor", &trace);
+    let last = trace.last().expect("ran");
+    eprintln!(
+        "narrow corridor: end pose {:?}, avoid steps {}",
+        last.pose,
+        trace
+            .iter()
+            .filter(|t| t.out.mode == ControlMode::Avoid)
+            .count()
+    );
+    assert!(last.pose.x_m > 12.0, "stuck at x = {:.2}", last.pose.x_m);
+    // It drives down the middle once settled.
+    let mid: Vec<f64> = trace
+        .iter()
+        .filter(|t| t.t_s > 15.0)
+        .map(|t| t.pose.y_m)
+        .collect();
+    let (mean, sd) = stats(&mid);
+    eprintln!("narrow corridor: distance to the right wall mean {mean:.3} m, sd {sd:.3} m");
+    assert!((mean - 0.65).abs() < 0.05, "mean {mean:.3} m");
+}

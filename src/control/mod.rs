@@ -165,6 +165,8 @@ impl Controller {
         let (flo, fhi) = sector(FRONT_SECTOR_DEG);
         let d_side = self.view.sector_min(slo, shi);
         let d_front = self.view.sector_min(flo, fhi);
+        // The same sector on the other side: the passage's other wall.
+        let d_other = self.view.sector_min(-shi, -slo);
 
         if let Some(reason) = safety::stop_reason(inp, &self.cfg) {
             return self.stop(reason, d_side, d_front);
@@ -189,7 +191,15 @@ impl Controller {
                 match a.takeover {
                     Some(cmd) => (ControlMode::Avoid, cmd),
                     None => {
-                        let c = self.follower.command(d_side, d_front);
+                        // Narrow passage: the fuzzy core reasons at the
+                        // nominal target; scaling both distances moves the
+                        // target to the passage's middle (d_F's heading
+                        // geometry, d / sin(20° − ψ), is scale-free).
+                        let k =
+                            self.cfg.wall_distance_m / passage_target_m(d_side, d_other, &self.cfg);
+                        let c = self
+                            .follower
+                            .command(d_side.map(|d| d * k), d_front.map(|d| d * k));
                         let cmd = VelocityCommand {
                             v_mps: c.v_mps * a.speed_scale,
                             omega_radps: m * c.omega_radps,
@@ -222,6 +232,20 @@ impl Controller {
             d_right_m: d_side,
             d_front_m: d_front,
         }
+    }
+}
+
+/// The distance to keep from the followed wall: `wall_distance_m`, or half
+/// the passage's width when the passage (followed wall to the wall
+/// opposite, both seen abeam) is narrower than twice that; never so little
+/// that sitting in the middle would hand control to avoidance.
+pub fn passage_target_m(d_side: Option<f64>, d_other: Option<f64>, cfg: &ControlConfig) -> f64 {
+    let floor = (cfg.safety_distance_m + avoid::RELEASE_MARGIN_M + 0.02).min(cfg.wall_distance_m);
+    match (d_side, d_other) {
+        (Some(a), Some(b)) if a + b < 2.0 * cfg.wall_distance_m => {
+            (0.5 * (a + b)).clamp(floor, cfg.wall_distance_m)
+        }
+        _ => cfg.wall_distance_m,
     }
 }
 
@@ -289,6 +313,17 @@ mod tests {
             velocity: VelocityCommand::STOP,
             fault: None,
         }
+    }
+
+    #[test]
+    fn passage_target_is_the_middle_of_narrow_passages_only() {
+        let c = ControlConfig::default();
+        assert_eq!(passage_target_m(Some(0.8), Some(3.0), &c), 0.8);
+        assert_eq!(passage_target_m(Some(0.8), None, &c), 0.8);
+        assert!((passage_target_m(Some(0.5), Some(0.8), &c) - 0.65).abs() < 1e-12);
+        // A doorway narrower than the safety distance allows: the floor.
+        let t = passage_target_m(Some(0.3), Some(0.3), &c);
+        assert!(t > c.safety_distance_m + avoid::RELEASE_MARGIN_M);
     }
 
     #[test]
