@@ -9,6 +9,7 @@ pub mod io;
 pub mod mapping;
 pub mod matching;
 pub mod pipeline;
+pub mod replay;
 pub mod runtime;
 pub mod sim;
 pub mod tools;

@@ -31,6 +31,24 @@ enum Cmd {
         #[arg(long, default_value_t = 1)]
         seed: u64,
     },
+    /// Run the daemon against the simulated robot (in simulated time).
+    Sim {
+        /// World file (TOML); default: the embedded corridor, lab and glass door.
+        #[arg(long)]
+        world: Option<PathBuf>,
+        /// Simulated seconds to run (default: once around the default world).
+        #[arg(long, default_value_t = 300.0)]
+        duration: f64,
+        /// Output directory.
+        #[arg(long, default_value = "sim-out")]
+        out: PathBuf,
+        /// Robot configuration; default: the embedded config/sim.toml.
+        #[arg(long)]
+        config: Option<PathBuf>,
+        /// Seed for every noise source.
+        #[arg(long, default_value_t = 1)]
+        seed: u64,
+    },
     /// Check a configuration file (values and devices) and exit.
     CheckConfig {
         /// The robot's TOML file.
@@ -51,6 +69,26 @@ enum Cmd {
         /// Seconds added to the relation timestamps.
         #[arg(long, default_value_t = 0.0)]
         offset: f64,
+    },
+    /// Replay a CARMEN log (plain or .gz) through the mapping pipeline.
+    Replay {
+        /// The log.
+        log: PathBuf,
+        /// Ignore odometry: constant-velocity prediction (laser only).
+        #[arg(long)]
+        no_odometry: bool,
+        /// Output directory.
+        #[arg(long, default_value = "replay-out")]
+        out: PathBuf,
+        /// Laser readings at or beyond this are "no return", metres.
+        #[arg(long, value_name = "M")]
+        laser_max_range: Option<f32>,
+        /// Sonar readings at or beyond this are "no echo", metres.
+        #[arg(long, value_name = "M", default_value_t = 5.0)]
+        sonar_max_range: f32,
+        /// Stop at the first malformed line (otherwise skip and count it).
+        #[arg(long)]
+        strict: bool,
     },
 }
 
@@ -88,6 +126,94 @@ fn check_config(file: &std::path::Path, no_devices: bool) -> anyhow::Result<()> 
     Ok(())
 }
 
+#[allow(clippy::too_many_arguments)]
+fn replay(
+    log: PathBuf,
+    no_odometry: bool,
+    out: PathBuf,
+    laser_max_range: Option<f32>,
+    sonar_max_range: f32,
+    strict: bool,
+) -> anyhow::Result<()> {
+    use std::io::IsTerminal;
+    let mut opts = fusemap::replay::ReplayOptions::new(&log, &out);
+    opts.pipeline.use_odometry = !no_odometry;
+    opts.laser_max_range_m = laser_max_range;
+    opts.sonar_max_range_m = sonar_max_range;
+    opts.strict = strict;
+    opts.progress = std::io::stderr().is_terminal();
+    let stop = fusemap::replay::stop_on_signals()?;
+    let s = fusemap::replay::run(&opts, &stop)
+        .with_context(|| format!("replaying {}", log.display()))?;
+    println!(
+        "{} scans in {:.2} s ({:.0}x real time), match p50 {:.2} ms p99 {:.2} ms, {} poor matches, {} malformed and {} unknown lines{}; wrote {} and summary.json",
+        s.scans,
+        s.wall_time_s,
+        s.real_time_factor,
+        s.match_latency_p50_ms,
+        s.match_latency_p99_ms,
+        s.poor_matches,
+        s.malformed_lines,
+        s.unknown_lines,
+        if s.interrupted { " (interrupted)" } else { "" },
+        s.files.join(", ")
+    );
+    Ok(())
+}
+
+fn sim(
+    world: Option<PathBuf>,
+    duration: f64,
+    out: PathBuf,
+    config: Option<PathBuf>,
+    seed: u64,
+) -> anyhow::Result<()> {
+    use std::io::IsTerminal;
+    if !(duration.is_finite() && duration > 0.0 && duration <= 86_400.0) {
+        anyhow::bail!("--duration: expected seconds in (0, 86400], got {duration}");
+    }
+    let cfg = match &config {
+        Some(p) => fusemap::config::Config::load(p)?,
+        None => fusemap::config::Config::from_toml_str(fusemap::runtime::simrun::SIM_CONFIG_TOML, "<embedded config/sim.toml>")?,
+    };
+    let world = match &world {
+        Some(p) => fusemap::sim::World::load(p)?,
+        None => fusemap::sim::World::default_world()?,
+    };
+    let opts = fusemap::runtime::simrun::SimOptions {
+        world,
+        duration: std::time::Duration::from_secs_f64(duration),
+        out_dir: out.clone(),
+        seed,
+        sim: fusemap::sim::SimConfig {
+            seed,
+            ..fusemap::sim::SimConfig::default()
+        },
+        odometry_noise_frac: 0.02,
+        progress: std::io::stderr().is_terminal(),
+        cut_laser_at: None,
+        stop: Some(fusemap::replay::stop_on_signals()?),
+    };
+    let o = fusemap::runtime::simrun::run_sim(&cfg, &opts)?;
+    let s = &o.summary;
+    let sim = s.sim.clone().unwrap_or_default();
+    println!(
+        "simulated {:.0} s in {:.1} s: {} scans, trajectory error rms {:.3} m max {:.3} m, wall distance {:.2} ± {:.2} m, {} collisions, {} loop overruns, {} dropped",
+        sim.sim_time_s,
+        s.wall_time_s,
+        s.mapping.scans,
+        sim.trajectory_rms_m,
+        sim.trajectory_max_m,
+        sim.true_wall_distance.mean_m,
+        sim.true_wall_distance.std_m,
+        sim.collisions,
+        s.mapping.timing.overruns + s.control.timing.overruns,
+        s.dropped.mapping_queue + s.dropped.control_sonar
+    );
+    println!("wrote {} files to {}", o.files.len(), out.display());
+    Ok(())
+}
+
 fn main() -> ExitCode {
     let cli = Cli::parse();
     init_logging();
@@ -96,6 +222,13 @@ fn main() -> ExitCode {
             MockDevice::Rflex => fusemap::tools::serve_mock_rflex(&link, seed),
         },
         Cmd::CheckConfig { file, no_devices } => check_config(&file, no_devices),
+        Cmd::Sim {
+            world,
+            duration,
+            out,
+            config,
+            seed,
+        } => sim(world, duration, out, config, seed),
         Cmd::Eval {
             trajectory,
             relations,
@@ -104,6 +237,21 @@ fn main() -> ExitCode {
         } => fusemap::io::eval::run_eval(&trajectory, &relations, window, offset)
             .with_context(|| format!("evaluating {}", trajectory.display()))
             .map(|report| println!("{report}")),
+        Cmd::Replay {
+            log,
+            no_odometry,
+            out,
+            laser_max_range,
+            sonar_max_range,
+            strict,
+        } => replay(
+            log,
+            no_odometry,
+            out,
+            laser_max_range,
+            sonar_max_range,
+            strict,
+        ),
     };
     match result {
         Ok(()) => ExitCode::SUCCESS,

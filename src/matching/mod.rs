@@ -99,7 +99,7 @@ impl Default for MatcherConfig {
     fn default() -> Self {
         MatcherConfig {
             cell_size_m: 0.05,
-            local_map_scans: 30,
+            local_map_scans: 100,
             local_map_extent_m: 64.0,
             field_sigma_m: 0.1,
             min_range_m: 0.1,
