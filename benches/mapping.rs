@@ -4,7 +4,10 @@
 //!
 //! A plain `Instant` harness (no criterion): warm-up until the tiles the
 //! scenario touches exist, then time each update separately and print the
-//! median, p90 and max. Run with `cargo bench --bench mapping`.
+//! median, p90 and max. Run with `cargo bench --bench mapping`;
+//! `MAPPING_BENCH_CASE=indoor` (or `hall`) runs one case and
+//! `MAPPING_BENCH_ITERS=n` sets the number of timed updates (2000), e.g. for
+//! `valgrind --tool=callgrind`.
 
 use std::f64::consts::PI;
 use std::hint::black_box;
@@ -201,7 +204,10 @@ fn run(case: &Case) {
             .filter(|d| matches!(d, SonarDecision::Shorter { .. }))
             .count();
     }
-    let iters = 2000;
+    let iters = std::env::var("MAPPING_BENCH_ITERS")
+        .ok()
+        .and_then(|v| v.parse().ok())
+        .unwrap_or(2000);
     let mut times: Vec<Duration> = Vec::with_capacity(iters);
     let mut laser_times: Vec<Duration> = Vec::with_capacity(iters);
     let mut sonar_times: Vec<Duration> = Vec::with_capacity(iters);
@@ -251,7 +257,11 @@ fn main() {
         println!("mapping bench: pass --bench (cargo bench) for figures");
         return;
     }
+    // MAPPING_BENCH_CASE=indoor|hall runs one case (for a profiler).
+    let only = std::env::var("MAPPING_BENCH_CASE").unwrap_or_default();
     for case in [indoor(), hall()] {
-        run(&case);
+        if only.is_empty() || case.name.starts_with(only.as_str()) {
+            run(&case);
+        }
     }
 }

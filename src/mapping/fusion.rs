@@ -23,10 +23,11 @@
 
 use serde::Deserialize;
 
+use super::beam::{integrate_beam, Beam};
 use super::grid::{CellIndex, GridParams, Occupancy, OccupancyGrid};
 use super::raywalk::ConeTest;
 use super::sensor_model::{deserialize_laser, deserialize_sonar, SensorModelParams};
-use super::update::{laser_beam, reading_model, sonar_cone, sonar_reading, ReadingUse};
+use super::update::{reading_model, sonar_cone, sonar_reading, ReadingUse, UnitsMemo};
 use crate::hal::sample::{
     wrap_angle, BeamStatus, LaserScan, Pose2, SonarReading, SonarStatus, SonarSweep, Stamp,
 };
@@ -163,8 +164,6 @@ pub struct Mapper {
     claims_stamp: Stamp,
     /// Scratch: the latest scan's beam end points in the robot frame.
     endpoints: Vec<(f64, f64)>,
-    /// Scratch: one beam's cell increments.
-    run: Vec<(CellIndex, i16)>,
     stats: MapperStats,
 }
 
@@ -177,7 +176,6 @@ impl Mapper {
             claims: Vec::new(),
             claims_stamp: Stamp::ZERO,
             endpoints: Vec::new(),
-            run: Vec::new(),
             stats: MapperStats::default(),
         }
     }
@@ -235,10 +233,12 @@ impl Mapper {
             fused_map,
             claims,
             stats,
-            run,
             ..
         } = self;
         let params = &config.laser;
+        let n0 = params.n_theta(0.0);
+        let margin = cell * std::f64::consts::FRAC_1_SQRT_2;
+        let mut memo = UnitsMemo::default();
         for (i, (&range, &status)) in scan.ranges_m.iter().zip(scan.status.iter()).enumerate() {
             let range = match status {
                 BeamStatus::Valid => f64::from(range),
@@ -259,42 +259,43 @@ impl Mapper {
                 ReadingUse::Dropped => {}
             }
             let heading = sensor.theta_rad + scan.beam_angle_rad(i);
-            run.clear();
-            laser_beam(params, cell, origin, heading, &model, |c, u| {
-                run.push((c, u))
-            });
-            laser_map.add_units_run(run);
+            let (s, c) = heading.sin_cos();
+            let free_units = memo.units(&model, 0.0, n0);
             // Cells an accepted sonar reading claims keep the laser out of
             // m_f. Only the stretch of a beam near a claim pays for the exact
-            // test, and that stretch is one contiguous range of the run.
-            let (s, c) = heading.sin_cos();
-            let margin = cell * std::f64::consts::FRAC_1_SQRT_2;
+            // test: cells whose centres project onto the beam within
+            // [a − margin, b + margin] (the projection never decreases along
+            // the walk, so this is one contiguous stretch of the beam).
             let mut stretch: Option<(f64, f64)> = None;
             for k in claims.iter() {
                 if let Some((a, b)) = k.cone.ray_interval(origin, (c, s), model.reach_m(), margin) {
                     stretch = Some(stretch.map_or((a, b), |(x, y)| (x.min(a), y.max(b))));
                 }
             }
-            if let Some((a, b)) = stretch {
-                let t_of = |cc: &CellIndex| {
-                    let (x, y) = laser_map.cell_center(*cc);
-                    (x - origin.0) * c + (y - origin.1) * s
-                };
-                // Centres project within half a diagonal of their chord, and
-                // the run is in walk order, so t rises along it (to within
-                // that half diagonal: hence the margins).
-                let i0 = run.partition_point(|e| t_of(&e.0) < a - margin);
-                let i1 = run.partition_point(|e| t_of(&e.0) <= b + margin).max(i0);
-                fused_map.add_units_run(&run[..i0]);
-                fused_map.add_units_run(&run[i1..]);
-                for &(cc, u) in &run[i0..i1] {
-                    let (x, y) = laser_map.cell_center(cc);
-                    if !claims.iter().any(|k| k.cone.contains(x, y)) {
-                        fused_map.add_units(cc, u);
-                    }
+            let beam = Beam {
+                cell_size_m: cell,
+                origin,
+                dir: (c, s),
+                model: &model,
+                n0,
+                free_units,
+            };
+            match stretch {
+                None => integrate_beam(&beam, &mut memo, laser_map, fused_map, false, |_| false),
+                Some((a, b)) => {
+                    let (lo, hi) = (a - margin, b + margin);
+                    let claimed = |cc: CellIndex| {
+                        let (x, y) = (
+                            (f64::from(cc.ix) + 0.5) * cell,
+                            (f64::from(cc.iy) + 0.5) * cell,
+                        );
+                        let t = (x - origin.0) * c + (y - origin.1) * s;
+                        // `partition_point`'s two tests in the reference.
+                        let near = !t.lt(&lo) && t <= hi;
+                        near && claims.iter().any(|k| k.cone.contains(x, y))
+                    };
+                    integrate_beam(&beam, &mut memo, laser_map, fused_map, true, claimed);
                 }
-            } else {
-                fused_map.add_units_run(run);
             }
         }
     }
@@ -479,7 +480,7 @@ fn judge(
     });
     let laser_min = endpoints
         .iter()
-        .filter_map(|&(x, y)| cone.locate(x, y).map(|(d, _)| d))
+        .filter_map(|&(x, y)| cone.distance(x, y))
         .fold(f64::INFINITY, f64::min);
     if !laser_min.is_finite() {
         return SonarDecision::OutsideView;
@@ -493,5 +494,362 @@ fn judge(
         SonarDecision::LaserStands {
             laser_min_m: laser_min,
         }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    //! The mapper's fast paths against the straightforward code they
+    //! replaced (kept here as the reference): the maps must agree cell for
+    //! cell, tile for tile, after every update.
+
+    use super::*;
+    use crate::mapping::update::laser_beam;
+    use std::f64::consts::PI;
+
+    /// The original `integrate_laser`: each beam's increments collected by
+    /// `laser_beam`, added to m_l as a run, then to m_f around the claims.
+    fn reference_integrate_laser(m: &mut Mapper, scan: &LaserScan, robot_pose: &Pose2) {
+        m.stats.scans += 1;
+        let hold_s = m.config.fusion.sonar_hold_ms as f64 * 1e-3;
+        if !m.claims.is_empty() && scan.stamp.secs_since(m.claims_stamp).abs() > hold_s {
+            m.claims.clear();
+        }
+        let sensor = robot_pose.compose(&scan.mount);
+        let origin = (sensor.x_m, sensor.y_m);
+        let cell = m.laser_map.cell_size_m();
+        let device_max = f64::from(scan.max_range_m);
+        let mut run: Vec<(CellIndex, i16)> = Vec::new();
+        let Mapper {
+            config,
+            laser_map,
+            fused_map,
+            claims,
+            stats,
+            ..
+        } = m;
+        let params = &config.laser;
+        for (i, (&range, &status)) in scan.ranges_m.iter().zip(scan.status.iter()).enumerate() {
+            let range = match status {
+                BeamStatus::Valid => f64::from(range),
+                BeamStatus::NoReturn => device_max,
+                BeamStatus::Dazzled | BeamStatus::Error => {
+                    stats.beams_skipped += 1;
+                    continue;
+                }
+            };
+            let (usage, model) = reading_model(params, cell, range, device_max);
+            let Some(model) = model else {
+                stats.beams_skipped += 1;
+                continue;
+            };
+            match usage {
+                ReadingUse::Hit => stats.beams_hit += 1,
+                ReadingUse::FreeOnly => stats.beams_free_only += 1,
+                ReadingUse::Dropped => {}
+            }
+            let heading = sensor.theta_rad + scan.beam_angle_rad(i);
+            run.clear();
+            laser_beam(params, cell, origin, heading, &model, |c, u| {
+                run.push((c, u))
+            });
+            laser_map.add_units_run(&run);
+            let (s, c) = heading.sin_cos();
+            let margin = cell * std::f64::consts::FRAC_1_SQRT_2;
+            let mut stretch: Option<(f64, f64)> = None;
+            for k in claims.iter() {
+                if let Some((a, b)) = k.cone.ray_interval(origin, (c, s), model.reach_m(), margin) {
+                    stretch = Some(stretch.map_or((a, b), |(x, y)| (x.min(a), y.max(b))));
+                }
+            }
+            if let Some((a, b)) = stretch {
+                let t_of = |cc: &CellIndex| {
+                    let (x, y) = laser_map.cell_center(*cc);
+                    (x - origin.0) * c + (y - origin.1) * s
+                };
+                let i0 = run.partition_point(|e| t_of(&e.0) < a - margin);
+                let i1 = run.partition_point(|e| t_of(&e.0) <= b + margin).max(i0);
+                fused_map.add_units_run(&run[..i0]);
+                fused_map.add_units_run(&run[i1..]);
+                for &(cc, u) in &run[i0..i1] {
+                    let (x, y) = laser_map.cell_center(cc);
+                    if !claims.iter().any(|k| k.cone.contains(x, y)) {
+                        fused_map.add_units(cc, u);
+                    }
+                }
+            } else {
+                fused_map.add_units_run(&run);
+            }
+        }
+    }
+
+    /// The original cone update of `apply_sonar`, one `add_units` per cell.
+    fn reference_integrate_sonar(
+        m: &mut Mapper,
+        sweep: &SonarSweep,
+        robot_pose: &Pose2,
+        latest_scan: Option<&LaserScan>,
+    ) -> Vec<SonarDecision> {
+        m.stats.sweeps += 1;
+        m.claims.clear();
+        m.claims_stamp = sweep.stamp;
+        let mut endpoints = Vec::new();
+        if let Some(scan) = latest_scan {
+            collect_endpoints(scan, &mut endpoints);
+        }
+        let mut decisions = Vec::new();
+        for reading in &sweep.readings {
+            let d = judge(&m.config, reading, latest_scan, &endpoints);
+            match d {
+                SonarDecision::Shorter { .. } => m.stats.sonar_shorter += 1,
+                SonarDecision::LaserStands { .. } => m.stats.sonar_laser_stands += 1,
+                SonarDecision::OutsideView => m.stats.sonar_outside_view += 1,
+                SonarDecision::Dropped => m.stats.sonar_dropped += 1,
+            }
+            reference_apply_sonar(m, reading, robot_pose, d);
+            decisions.push(d);
+        }
+        decisions
+    }
+
+    fn reference_apply_sonar(
+        m: &mut Mapper,
+        reading: &SonarReading,
+        robot_pose: &Pose2,
+        decision: SonarDecision,
+    ) {
+        #[derive(PartialEq)]
+        enum Mode {
+            Full,
+            Protected,
+            ObstaclesOnly,
+        }
+        let fusion = &m.config.fusion;
+        let mode = match (fusion.rule, decision) {
+            (_, SonarDecision::Dropped) => return,
+            (FusionRule::All, _) => Mode::Full,
+            (FusionRule::Selective, SonarDecision::Shorter { .. }) => {
+                if fusion.protect_laser_walls {
+                    Mode::Protected
+                } else {
+                    Mode::Full
+                }
+            }
+            (FusionRule::Selective, SonarDecision::LaserStands { .. }) => return,
+            (FusionRule::Selective, SonarDecision::OutsideView) => match fusion.outside_view {
+                OutsideViewSonar::Ignore => return,
+                OutsideViewSonar::ObstaclesOnly => Mode::ObstaclesOnly,
+            },
+        };
+        let cell = m.fused_map.cell_size_m();
+        let (usage, model) = sonar_model(&m.config.sonar, cell, reading);
+        let Some(model) = model else { return };
+        if mode == Mode::ObstaclesOnly && usage != ReadingUse::Hit {
+            return;
+        }
+        let sensor = robot_pose.compose(&reading.mount);
+        let cone = sonar_cone(
+            &m.config.sonar,
+            (sensor.x_m, sensor.y_m),
+            sensor.theta_rad,
+            &model,
+        );
+        if fusion.rule == FusionRule::Selective && matches!(decision, SonarDecision::Shorter { .. })
+        {
+            m.claims.push(SonarClaim {
+                cone: ConeTest::new(&cone),
+            });
+        }
+        let Mapper {
+            laser_map,
+            fused_map,
+            config,
+            ..
+        } = m;
+        crate::mapping::update::sonar_reading(
+            &config.sonar,
+            cell,
+            &cone,
+            &model,
+            |c, u| match mode {
+                Mode::Full => fused_map.add_units(c, u),
+                Mode::Protected => {
+                    if u > 0 || laser_map.occupancy(c) != Occupancy::Occupied {
+                        fused_map.add_units(c, u);
+                    }
+                }
+                Mode::ObstaclesOnly => {
+                    if u > 0 {
+                        fused_map.add_units(c, u);
+                    }
+                }
+            },
+        );
+    }
+
+    /// Segments; `laser` false: seen by sonar only (glass, a low box).
+    struct Seg {
+        a: (f64, f64),
+        b: (f64, f64),
+        laser: bool,
+    }
+
+    fn cast(world: &[Seg], o: (f64, f64), d: (f64, f64), sonar: bool) -> f64 {
+        let mut best = f64::INFINITY;
+        for s in world.iter().filter(|s| sonar || s.laser) {
+            let e = (s.b.0 - s.a.0, s.b.1 - s.a.1);
+            let den = d.0 * e.1 - d.1 * e.0;
+            if den.abs() < 1e-12 {
+                continue;
+            }
+            let w = (s.a.0 - o.0, s.a.1 - o.1);
+            let t = (w.0 * e.1 - w.1 * e.0) / den;
+            let u = (w.0 * d.1 - w.1 * d.0) / den;
+            if t > 1e-9 && (0.0..=1.0).contains(&u) && t < best {
+                best = t;
+            }
+        }
+        best
+    }
+
+    fn rect(x0: f64, y0: f64, x1: f64, y1: f64, laser: bool) -> Vec<Seg> {
+        let c = [(x0, y0), (x1, y0), (x1, y1), (x0, y1)];
+        (0..4)
+            .map(|i| Seg {
+                a: c[i],
+                b: c[(i + 1) % 4],
+                laser,
+            })
+            .collect()
+    }
+
+    /// A scan with a few dazzled beams and no-return beams past `max_m`.
+    fn scan(world: &[Seg], robot: &Pose2, max_m: f32, stamp: Stamp, k: usize) -> LaserScan {
+        let mount = Pose2::new(0.1, 0.02, 0.01);
+        let s = robot.compose(&mount);
+        let (n, a0, inc) = (361, -PI / 2.0, PI / 360.0);
+        let mut ranges_m = Vec::with_capacity(n);
+        let mut status = Vec::with_capacity(n);
+        for i in 0..n {
+            let a = s.theta_rad + a0 + inc * i as f64;
+            let t = cast(world, (s.x_m, s.y_m), (a.cos(), a.sin()), false);
+            if (i * 7 + k) % 53 == 0 {
+                ranges_m.push(f32::NAN);
+                status.push(BeamStatus::Dazzled);
+            } else if t < f64::from(max_m) {
+                // A little deterministic noise, so hits land anywhere in cells.
+                let noise = (((i * 31 + k * 17) % 11) as f64 - 5.0) * 0.004;
+                ranges_m.push((t + noise) as f32);
+                status.push(BeamStatus::Valid);
+            } else {
+                ranges_m.push(max_m);
+                status.push(BeamStatus::NoReturn);
+            }
+        }
+        LaserScan {
+            stamp,
+            mount,
+            angle_min_rad: a0,
+            angle_increment_rad: inc,
+            max_range_m: max_m,
+            ranges_m,
+            status,
+        }
+    }
+
+    fn sweep(world: &[Seg], robot: &Pose2, max_m: f32, stamp: Stamp) -> SonarSweep {
+        let readings = (0..16u8)
+            .map(|i| {
+                let a = f64::from(i) * PI / 8.0;
+                let mount = Pose2::new(0.2 * a.cos(), 0.2 * a.sin(), a);
+                let s = robot.compose(&mount);
+                let best = (0..31)
+                    .map(|k| {
+                        let b = s.theta_rad + f64::from(k - 15).to_radians();
+                        cast(world, (s.x_m, s.y_m), (b.cos(), b.sin()), true)
+                    })
+                    .fold(f64::INFINITY, f64::min);
+                let (range_m, status) = if best < f64::from(max_m) {
+                    (best as f32, SonarStatus::Echo)
+                } else {
+                    (max_m, SonarStatus::NoEcho)
+                };
+                SonarReading {
+                    stamp,
+                    index: i,
+                    mount,
+                    range_m,
+                    status,
+                }
+            })
+            .collect();
+        SonarSweep { stamp, readings }
+    }
+
+    fn cells(g: &OccupancyGrid) -> Vec<(CellIndex, i16)> {
+        let mut v = Vec::new();
+        g.for_each_known(|c, u| v.push((c, u)));
+        v.sort();
+        v
+    }
+
+    fn assert_same(fast: &Mapper, reference: &Mapper, when: &str) {
+        for layer in [MapLayer::Laser, MapLayer::Fused] {
+            let (a, b) = (fast.map(layer), reference.map(layer));
+            assert_eq!(a.tile_count(), b.tile_count(), "{layer:?} tiles {when}");
+            assert_eq!(a.memory_bytes(), b.memory_bytes(), "{layer:?} bytes {when}");
+            assert!(cells(a) == cells(b), "{layer:?} cells differ {when}");
+        }
+        assert_eq!(fast.stats(), reference.stats(), "stats {when}");
+    }
+
+    fn check_config(config: MapperConfig, label: &str, poses: usize) {
+        // A room with a sonar-only box and a glass pane; poses on a loop.
+        let mut world = rect(0.0, 0.0, 12.0, 9.0, true);
+        world.extend(rect(5.0, 4.2, 5.4, 4.6, false));
+        world.push(Seg {
+            a: (2.0, 1.0),
+            b: (2.0, 3.0),
+            laser: false,
+        });
+        world.extend(rect(8.0, 6.0, 8.7, 6.3, true));
+        let mut fast = Mapper::new(config.clone());
+        let mut reference = Mapper::new(config);
+        for k in 0..poses {
+            let a = k as f64 * 2.0 * PI / poses as f64;
+            let pose = Pose2::new(6.0 + 3.5 * a.cos(), 4.5 + 2.5 * a.sin(), a + PI / 2.0 + 0.8);
+            let t = Stamp::from_secs_f64(0.1 * k as f64);
+            let s = scan(&world, &pose, 8.0, t, k);
+            let w = sweep(&world, &pose, 5.0, t);
+            fast.integrate_laser(&s, &pose);
+            reference_integrate_laser(&mut reference, &s, &pose);
+            assert_same(&fast, &reference, &format!("{label}: after scan {k}"));
+            let d1 = fast.integrate_sonar(&w, &pose, Some(&s));
+            let d2 = reference_integrate_sonar(&mut reference, &w, &pose, Some(&s));
+            assert_eq!(d1, d2, "{label}: decisions {k}");
+            assert_same(&fast, &reference, &format!("{label}: after sweep {k}"));
+        }
+        assert!(fast.stats().sonar_shorter > 0, "{label}: no claims tested");
+    }
+
+    #[test]
+    fn fast_paths_give_the_reference_maps_exactly() {
+        check_config(MapperConfig::default(), "default", 16);
+        let mut c = MapperConfig::default();
+        c.grid.cell_size_m = 0.1;
+        c.fusion.outside_view = OutsideViewSonar::ObstaclesOnly;
+        check_config(c, "0.1 m cells, obstacles only", 6);
+        let mut c = MapperConfig::default();
+        c.grid.cell_size_m = 0.03;
+        c.grid.log_odds_min = -2.0;
+        c.grid.log_odds_max = 1.5;
+        c.fusion.protect_laser_walls = false;
+        c.laser.max_range = crate::mapping::MaxRangePolicy::Drop;
+        check_config(c, "0.03 m cells, tight clamps", 6);
+        let mut c = MapperConfig::default();
+        c.fusion.rule = FusionRule::All;
+        c.laser.p_min = 0.4;
+        c.laser.sigma_theta_deg = 30.0;
+        check_config(c, "all sonar, soft laser", 6);
     }
 }

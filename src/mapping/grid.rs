@@ -134,6 +134,59 @@ pub fn nats_to_units(nats: f64) -> i16 {
     }
 }
 
+/// Tile coordinate of a cell coordinate.
+pub(crate) const TILE_SHIFT_CELLS: u32 = TILE_SHIFT;
+
+/// Index of cell (ix, iy) inside its tile.
+#[inline(always)]
+pub(crate) fn tile_local(ix: i32, iy: i32) -> usize {
+    (((iy & TILE_MASK) as usize) << TILE_SHIFT) | (ix & TILE_MASK) as usize
+}
+
+/// Write access to one grid that remembers the tile of the last write, for
+/// walks that touch cells in tile-sized stretches (a laser beam, a cone row).
+/// Each [`add`](Self::add) is exactly [`OccupancyGrid::add_units`].
+pub(crate) struct GridWriter<'a> {
+    grid: &'a mut OccupancyGrid,
+    /// Tile coordinates of `tile`; `i32::MIN` (no tile can have it) at first.
+    tx: i32,
+    ty: i32,
+    /// Arena index of that tile.
+    tile: usize,
+    lo: i32,
+    hi: i32,
+}
+
+impl<'a> GridWriter<'a> {
+    pub(crate) fn new(grid: &'a mut OccupancyGrid) -> GridWriter<'a> {
+        let (lo, hi) = (i32::from(grid.min_units), i32::from(grid.max_units));
+        GridWriter {
+            grid,
+            tx: i32::MIN,
+            ty: i32::MIN,
+            tile: 0,
+            lo,
+            hi,
+        }
+    }
+
+    /// Adds `delta` (non-zero: the caller skips zero increments, as
+    /// `add_units` does) to cell `c`, clamped.
+    #[inline(always)]
+    pub(crate) fn add(&mut self, c: CellIndex, delta: i16) {
+        let (tx, ty) = (c.ix >> TILE_SHIFT, c.iy >> TILE_SHIFT);
+        if tx != self.tx || ty != self.ty {
+            self.tile = self.grid.tile_for_write(tx, ty);
+            self.tx = tx;
+            self.ty = ty;
+        }
+        if let Some(tile) = self.grid.cells.get_mut(self.tile) {
+            let v = &mut tile[OccupancyGrid::local(c)];
+            *v = (i32::from(*v) + i32::from(delta)).clamp(self.lo, self.hi) as i16;
+        }
+    }
+}
+
 /// A log-odds grid that grows as it is touched.
 #[derive(Clone, Debug)]
 pub struct OccupancyGrid {
@@ -145,8 +198,8 @@ pub struct OccupancyGrid {
     occupied_above_units: i32,
     /// Free iff units < this (probability below the threshold).
     free_below_units: i32,
-    /// Tile t's cells are `cells[t · TILE_CELLS ..][..TILE_CELLS]`, row-major.
-    cells: Vec<i16>,
+    /// Tile t's cells, row-major.
+    cells: Vec<[i16; TILE_CELLS]>,
     /// Dense index over the tile rectangle [origin, origin + w) × [.., + h).
     index: Vec<u32>,
     index_origin_tx: i32,
@@ -233,7 +286,7 @@ impl OccupancyGrid {
         match self.slot(c.ix >> TILE_SHIFT, c.iy >> TILE_SHIFT) {
             Some(s) => match self.index[s] {
                 NO_TILE => 0,
-                t => self.cells[t as usize * TILE_CELLS + Self::local(c)],
+                t => self.cells[t as usize][Self::local(c)],
             },
             None => 0,
         }
@@ -274,7 +327,7 @@ impl OccupancyGrid {
         }
         let t = self.tile_for_write(c.ix >> TILE_SHIFT, c.iy >> TILE_SHIFT);
         let (lo, hi) = (i32::from(self.min_units), i32::from(self.max_units));
-        let v = &mut self.cells[t * TILE_CELLS + Self::local(c)];
+        let v = &mut self.cells[t][Self::local(c)];
         *v = (i32::from(*v) + i32::from(delta)).clamp(lo, hi) as i16;
     }
 
@@ -297,7 +350,7 @@ impl OccupancyGrid {
                     t
                 }
             };
-            let v = &mut self.cells[t * TILE_CELLS + Self::local(c)];
+            let v = &mut self.cells[t][Self::local(c)];
             *v = (i32::from(*v) + i32::from(delta)).clamp(lo, hi) as i16;
         }
     }
@@ -305,6 +358,32 @@ impl OccupancyGrid {
     /// Adds a log-odds increment in nats (quantised to units first).
     pub fn add_log_odds(&mut self, c: CellIndex, nats: f64) {
         self.add_units(c, nats_to_units(nats));
+    }
+
+    /// The cells of tile (tx, ty), allocated if new, row-major: cell
+    /// (ix, iy) of the tile is at [`tile_local`]`(ix, iy)`.
+    #[inline]
+    pub(crate) fn tile_mut(&mut self, tx: i32, ty: i32) -> &mut [i16; TILE_CELLS] {
+        let t = self.tile_for_write(tx, ty);
+        &mut self.cells[t]
+    }
+
+    /// The arena index of tile (tx, ty), allocated if new.
+    #[inline]
+    pub(crate) fn tile_index_for_write(&mut self, tx: i32, ty: i32) -> usize {
+        self.tile_for_write(tx, ty)
+    }
+
+    /// The cells of the tile with arena index `t`.
+    #[inline(always)]
+    pub(crate) fn tile_at_mut(&mut self, t: usize) -> Option<&mut [i16; TILE_CELLS]> {
+        self.cells.get_mut(t)
+    }
+
+    /// The clamp bounds of a cell's units, as `i32`.
+    #[inline]
+    pub(crate) fn clamp_units(&self) -> (i32, i32) {
+        (i32::from(self.min_units), i32::from(self.max_units))
     }
 
     fn tile_for_write(&mut self, tx: i32, ty: i32) -> usize {
@@ -336,9 +415,9 @@ impl OccupancyGrid {
             // Grow by a quarter (at least 16 tiles): bounded over-allocation
             // and few copies of the arena.
             let extra_tiles = (t / 4).max(16);
-            self.cells.reserve_exact(extra_tiles * TILE_CELLS);
+            self.cells.reserve_exact(extra_tiles);
         }
-        self.cells.resize(self.cells.len() + TILE_CELLS, 0);
+        self.cells.push([0; TILE_CELLS]);
         t
     }
 
@@ -400,12 +479,12 @@ impl OccupancyGrid {
 
     /// Number of allocated tiles.
     pub fn tile_count(&self) -> usize {
-        self.cells.len() / TILE_CELLS
+        self.cells.len()
     }
 
     /// Bytes held for cells and the tile index (not counting `Vec` headers).
     pub fn memory_bytes(&self) -> usize {
-        self.cells.capacity() * std::mem::size_of::<i16>()
+        self.cells.capacity() * std::mem::size_of::<[i16; TILE_CELLS]>()
             + self.index.len() * std::mem::size_of::<u32>()
     }
 
@@ -418,7 +497,7 @@ impl OccupancyGrid {
                 if t == NO_TILE {
                     continue;
                 }
-                let tile = &self.cells[t as usize * TILE_CELLS..][..TILE_CELLS];
+                let tile = &self.cells[t as usize];
                 let base_x = (self.index_origin_tx + tx as i32) << TILE_SHIFT;
                 let base_y = (self.index_origin_ty + ty as i32) << TILE_SHIFT;
                 for (i, &v) in tile.iter().enumerate() {

@@ -14,6 +14,7 @@
 //! - [`update`]: one reading to per-cell increments.
 //! - [`fusion`]: [`Mapper`], the two maps and Eq. 8.
 
+mod beam;
 pub mod fusion;
 pub mod grid;
 pub mod raywalk;

@@ -191,10 +191,37 @@ impl ConeTest {
         (lo <= hi).then_some((lo, hi))
     }
 
-    /// True when the point is inside the sector.
+    /// True when the point is inside the sector: `locate(..).is_some()`
+    /// without the square root and the arctangent.
     #[inline]
     pub fn contains(&self, x_m: f64, y_m: f64) -> bool {
-        self.locate(x_m, y_m).is_some()
+        self.inside_sq(x_m, y_m).is_some()
+    }
+
+    /// For a point inside the sector, its distance from the apex (as
+    /// `locate` gives it, without the angle).
+    #[inline]
+    pub fn distance(&self, x_m: f64, y_m: f64) -> Option<f64> {
+        self.inside_sq(x_m, y_m).map(f64::sqrt)
+    }
+
+    /// `locate`'s tests; the squared distance of a point inside.
+    #[inline(always)]
+    fn inside_sq(&self, x_m: f64, y_m: f64) -> Option<f64> {
+        let (vx, vy) = (x_m - self.apex.0, y_m - self.apex.1);
+        let along = vx * self.axis.0 + vy * self.axis.1;
+        if along <= 0.0 {
+            return None;
+        }
+        let across = vy * self.axis.0 - vx * self.axis.1;
+        if across.abs() > self.tan_half * along {
+            return None;
+        }
+        let d_sq = vx * vx + vy * vy;
+        if d_sq > self.radius_sq {
+            return None;
+        }
+        Some(d_sq)
     }
 }
 

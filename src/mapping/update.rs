@@ -14,7 +14,7 @@
 //! Sonar: every cell whose centre is inside the cone gets Eq. 2 at its own
 //! distance and angle off the axis.
 
-use super::grid::CellIndex;
+use super::grid::{logit, nats_to_units, CellIndex};
 use super::raywalk::{sweep_cone, walk_ray, Cone};
 use super::sensor_model::{MaxRangePolicy, ReadingModel, SensorModelParams};
 
@@ -98,6 +98,45 @@ pub fn laser_beam<F>(
             true
         },
     );
+}
+
+/// `ReadingModel::units` with the last two probabilities remembered: the
+/// laser's clamp makes nearly every cell past the free part take p_min or
+/// p_max, so the logarithm is computed a few times per scan, not per cell.
+/// Same function, same result.
+#[derive(Clone, Copy, Debug)]
+pub(crate) struct UnitsMemo {
+    p: [f64; 2],
+    u: [i16; 2],
+}
+
+impl Default for UnitsMemo {
+    fn default() -> Self {
+        // 0.5 is the prior: its increment is 0, as `units` gives.
+        UnitsMemo {
+            p: [0.5, 0.5],
+            u: [0, 0],
+        }
+    }
+}
+
+impl UnitsMemo {
+    #[inline]
+    pub(crate) fn units(&mut self, model: &ReadingModel, d_m: f64, n_theta: f64) -> i16 {
+        let p = model.probability(d_m, n_theta);
+        if p == self.p[0] {
+            return self.u[0];
+        }
+        if p == self.p[1] {
+            self.p.swap(0, 1);
+            self.u.swap(0, 1);
+            return self.u[0];
+        }
+        let u = if p == 0.5 { 0 } else { nats_to_units(logit(p)) };
+        self.p = [p, self.p[0]];
+        self.u = [u, self.u[0]];
+        u
+    }
 }
 
 /// The cone a sonar reading updates.

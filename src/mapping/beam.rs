@@ -1,0 +1,266 @@
+//! The mapper's hot path: one laser beam into both maps at once.
+//!
+//! Owns speed only. Every cell gets exactly the increment that
+//! `update::laser_beam` gives it, in the same walk (the arithmetic of
+//! `raywalk::walk_ray`, step for step), added exactly as
+//! `OccupancyGrid::add_units` adds it; `fusion`'s tests hold these paths
+//! against that reference cell for cell. What is faster: the stretch of
+//! free cells before the reading (most of every beam) is walked in a tight
+//! loop that writes m_l and m_f through one tile of each, found once per tile
+//! rather than per cell, with no per-cell closure, buffer or logarithm; the
+//! few cells from the ramp on take the general path, with the model's
+//! logarithms memoised per scan.
+
+use super::grid::{tile_local, CellIndex, GridWriter, OccupancyGrid, TILE_SHIFT_CELLS};
+use super::sensor_model::ReadingModel;
+use super::update::UnitsMemo;
+
+/// Amanatides & Woo's walk as a state machine (`walk_ray`'s variables).
+#[derive(Clone, Copy, Debug)]
+struct Walk {
+    ix: i32,
+    iy: i32,
+    step_x: i32,
+    step_y: i32,
+    t_max_x: f64,
+    t_max_y: f64,
+    t_delta_x: f64,
+    t_delta_y: f64,
+    t_enter: f64,
+    length_m: f64,
+}
+
+impl Walk {
+    /// `walk_ray`'s set-up; `None` where it would visit nothing.
+    #[inline]
+    fn new(cell_size_m: f64, origin: (f64, f64), dir: (f64, f64), length_m: f64) -> Option<Walk> {
+        let (x0, y0) = origin;
+        let (dx, dy) = dir;
+        let usable = |v: f64| v > 0.0 && v.is_finite();
+        let finite = x0.is_finite() && y0.is_finite() && dx.is_finite() && dy.is_finite();
+        if !finite || !usable(length_m) || !usable(cell_size_m) || (dx == 0.0 && dy == 0.0) {
+            return None;
+        }
+        let inv = 1.0 / cell_size_m;
+        let (gx, gy) = (x0 * inv, y0 * inv);
+        let ix = gx.floor() as i32;
+        let iy = gy.floor() as i32;
+        let (step_x, t_max_x, t_delta_x) = if dx > 0.0 {
+            (
+                1,
+                (f64::from(ix) + 1.0 - gx) * cell_size_m / dx,
+                cell_size_m / dx,
+            )
+        } else if dx < 0.0 {
+            (
+                -1,
+                (gx - f64::from(ix)) * cell_size_m / -dx,
+                cell_size_m / -dx,
+            )
+        } else {
+            (0, f64::INFINITY, f64::INFINITY)
+        };
+        let (step_y, t_max_y, t_delta_y) = if dy > 0.0 {
+            (
+                1,
+                (f64::from(iy) + 1.0 - gy) * cell_size_m / dy,
+                cell_size_m / dy,
+            )
+        } else if dy < 0.0 {
+            (
+                -1,
+                (gy - f64::from(iy)) * cell_size_m / -dy,
+                cell_size_m / -dy,
+            )
+        } else {
+            (0, f64::INFINITY, f64::INFINITY)
+        };
+        Some(Walk {
+            ix,
+            iy,
+            step_x,
+            step_y,
+            t_max_x,
+            t_max_y,
+            t_delta_x,
+            t_delta_y,
+            t_enter: 0.0,
+            length_m,
+        })
+    }
+
+    /// Where the segment leaves the current cell.
+    #[inline(always)]
+    fn t_exit(&self) -> f64 {
+        self.t_max_x.min(self.t_max_y).min(self.length_m)
+    }
+
+    /// On to the next cell (`walk_ray`'s step).
+    #[inline(always)]
+    fn step(&mut self) {
+        if self.t_max_x < self.t_max_y {
+            self.ix += self.step_x;
+            self.t_enter = self.t_max_x;
+            self.t_max_x += self.t_delta_x;
+        } else {
+            self.iy += self.step_y;
+            self.t_enter = self.t_max_y;
+            self.t_max_y += self.t_delta_y;
+        }
+    }
+
+    #[inline(always)]
+    fn cell(&self) -> CellIndex {
+        CellIndex::new(self.ix, self.iy)
+    }
+}
+
+/// One beam's reading, prepared by the caller once per beam.
+pub(crate) struct Beam<'a> {
+    pub cell_size_m: f64,
+    pub origin: (f64, f64),
+    /// Unit direction: `sin_cos` of the heading, as `laser_beam` takes it.
+    pub dir: (f64, f64),
+    pub model: &'a ReadingModel,
+    /// N(0) of the laser.
+    pub n0: f64,
+    /// The model's increment at distance 0 (the free part's increment).
+    pub free_units: i16,
+}
+
+/// The distance `laser_beam` scores the current cell at.
+#[inline(always)]
+fn score_distance(t_enter: f64, t_exit: f64, z: f64) -> f64 {
+    if t_enter <= z && z < t_exit {
+        z
+    } else {
+        0.5 * (t_enter + t_exit)
+    }
+}
+
+/// `laser_beam`'s test for the free part (false for NaN, as there).
+#[inline(always)]
+fn is_free(d: f64, free_end: f64) -> bool {
+    d < free_end
+}
+
+#[inline(always)]
+fn add(v: &mut i16, delta: i32, lo: i32, hi: i32) {
+    *v = (i32::from(*v) + delta).clamp(lo, hi) as i16;
+}
+
+/// Adds the beam to m_l and m_f, as `laser_beam` + `add_units` per cell
+/// would, except that m_f skips cells for which `claimed` is true (a cell of
+/// an accepted sonar cone). `check_claims` false promises `claimed` is false
+/// everywhere, which lets the free part take the fast loop.
+pub(crate) fn integrate_beam<C>(
+    beam: &Beam<'_>,
+    memo: &mut UnitsMemo,
+    laser: &mut OccupancyGrid,
+    fused: &mut OccupancyGrid,
+    check_claims: bool,
+    claimed: C,
+) where
+    C: Fn(CellIndex) -> bool,
+{
+    let model = beam.model;
+    let Some(mut w) = Walk::new(beam.cell_size_m, beam.origin, beam.dir, model.reach_m()) else {
+        return;
+    };
+    let free_end = model.free_end_m();
+    let z = model.z_m();
+    let fu = i32::from(beam.free_units);
+    if fu != 0 {
+        let done = if check_claims {
+            free_part::<true, C>(&mut w, free_end, z, fu, laser, fused, &claimed)
+        } else {
+            free_part::<false, C>(&mut w, free_end, z, fu, laser, fused, &claimed)
+        };
+        if done {
+            return;
+        }
+    }
+    // From the current cell on, cell by cell (the ramp, the obstacle band,
+    // and whole beams that cross a claim).
+    let mut ml = GridWriter::new(laser);
+    let mut mf = GridWriter::new(fused);
+    loop {
+        let t_exit = w.t_exit();
+        let d = score_distance(w.t_enter, t_exit, z);
+        let u = if d < free_end {
+            beam.free_units
+        } else {
+            memo.units(model, d, beam.n0)
+        };
+        if u != 0 {
+            let c = w.cell();
+            ml.add(c, u);
+            if !(check_claims && claimed(c)) {
+                mf.add(c, u);
+            }
+        }
+        if t_exit >= w.length_m {
+            return;
+        }
+        w.step();
+    }
+}
+
+/// The free part of a beam from the walk's current cell on: every cell the
+/// walk reaches while `laser_beam` would score it below `free_end` gets
+/// `fu` in m_l, and in m_f unless `CHECK` and `claimed`. Tiles are found
+/// once per stretch of the walk inside one tile (and only when written, as
+/// `add_units` allocates them). True when the walk ended in the free part;
+/// otherwise the walk stands at the first cell past it.
+#[inline(always)]
+fn free_part<const CHECK: bool, C>(
+    w: &mut Walk,
+    free_end: f64,
+    z: f64,
+    fu: i32,
+    laser: &mut OccupancyGrid,
+    fused: &mut OccupancyGrid,
+    claimed: &C,
+) -> bool
+where
+    C: Fn(CellIndex) -> bool,
+{
+    let (lo, hi) = laser.clamp_units();
+    let (flo, fhi) = fused.clamp_units();
+    loop {
+        let mut t_exit = w.t_exit();
+        if !is_free(score_distance(w.t_enter, t_exit, z), free_end) {
+            return false;
+        }
+        let (tx, ty) = (w.ix >> TILE_SHIFT_CELLS, w.iy >> TILE_SHIFT_CELLS);
+        let tl = laser.tile_mut(tx, ty);
+        let mut tf = if CHECK {
+            usize::MAX
+        } else {
+            fused.tile_index_for_write(tx, ty)
+        };
+        loop {
+            let k = tile_local(w.ix, w.iy);
+            add(&mut tl[k], fu, lo, hi);
+            if !CHECK || !claimed(w.cell()) {
+                if CHECK && tf == usize::MAX {
+                    tf = fused.tile_index_for_write(tx, ty);
+                }
+                if let Some(v) = fused.tile_at_mut(tf).map(|t| &mut t[k]) {
+                    add(v, fu, flo, fhi);
+                }
+            }
+            if t_exit >= w.length_m {
+                return true;
+            }
+            w.step();
+            if (w.ix >> TILE_SHIFT_CELLS) != tx || (w.iy >> TILE_SHIFT_CELLS) != ty {
+                break;
+            }
+            t_exit = w.t_exit();
+            if !is_free(score_distance(w.t_enter, t_exit, z), free_end) {
+                return false;
+            }
+        }
+    }
+}
