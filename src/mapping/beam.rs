@@ -12,8 +12,22 @@
 //! logarithms memoised per scan.
 
 use super::grid::{tile_local, CellIndex, GridWriter, OccupancyGrid, TILE_SHIFT_CELLS};
+
+/// Cells in a tile.
+const CELLS: i32 = 1 << (2 * TILE_SHIFT_CELLS);
 use super::sensor_model::ReadingModel;
 use super::update::UnitsMemo;
+
+/// `f64::min` for the walk's operands, which are never NaN (finite or +∞,
+/// and positive): one `minsd` instead of `min`'s NaN handling.
+#[inline(always)]
+fn fmin(a: f64, b: f64) -> f64 {
+    if a < b {
+        a
+    } else {
+        b
+    }
+}
 
 /// Amanatides & Woo's walk as a state machine (`walk_ray`'s variables).
 #[derive(Clone, Copy, Debug)]
@@ -92,7 +106,7 @@ impl Walk {
     /// Where the segment leaves the current cell.
     #[inline(always)]
     fn t_exit(&self) -> f64 {
-        self.t_max_x.min(self.t_max_y).min(self.length_m)
+        fmin(fmin(self.t_max_x, self.t_max_y), self.length_m)
     }
 
     /// On to the next cell (`walk_ray`'s step).
@@ -173,6 +187,8 @@ pub(crate) fn integrate_beam<C>(
     if fu != 0 {
         let done = if check_claims {
             free_part::<true, C>(&mut w, free_end, z, fu, laser, fused, &claimed)
+        } else if fu < 0 && free_end <= z {
+            free_part_both(&mut w, free_end, z, fu, laser, fused)
         } else {
             free_part::<false, C>(&mut w, free_end, z, fu, laser, fused, &claimed)
         };
@@ -263,4 +279,99 @@ where
             }
         }
     }
+}
+
+/// `free_part` without claims, for the usual model: a free part that adds a
+/// negative increment (so only the lower clamp can bind) and ends before the
+/// reading (`free_end ≤ z`). Then a cell is free exactly when the middle of
+/// its chord is before `free_end` and its chord ends by `z` (past that it
+/// holds the reading and is scored there, at `z ≥ free_end`). The walk keeps
+/// the cell's index inside its tile and the steps left to the tile's edges,
+/// so a cell costs the step, two compares and two clamped adds.
+#[inline(always)]
+fn free_part_both(
+    w: &mut Walk,
+    free_end: f64,
+    z: f64,
+    fu: i32,
+    laser: &mut OccupancyGrid,
+    fused: &mut OccupancyGrid,
+) -> bool {
+    debug_assert!(fu < 0 && free_end <= z);
+    let (lo, _) = laser.clamp_units();
+    let (flo, _) = fused.clamp_units();
+    let Walk {
+        mut ix,
+        mut iy,
+        step_x,
+        step_y,
+        mut t_max_x,
+        mut t_max_y,
+        t_delta_x,
+        t_delta_y,
+        mut t_enter,
+        length_m,
+    } = *w;
+    let side = 1i32 << TILE_SHIFT_CELLS;
+    let mask = side - 1;
+    let dk_y = step_y << TILE_SHIFT_CELLS;
+    let done = 'tiles: loop {
+        let mut t_exit = fmin(fmin(t_max_x, t_max_y), length_m);
+        if !(is_free(0.5 * (t_enter + t_exit), free_end) && t_exit <= z) {
+            break 'tiles false;
+        }
+        let (tx, ty) = (ix >> TILE_SHIFT_CELLS, iy >> TILE_SHIFT_CELLS);
+        let tl = laser.tile_mut(tx, ty);
+        let tf = fused.tile_mut(tx, ty);
+        // Steps left along each axis before the walk leaves this tile (a
+        // zero step never leaves: i32::MAX).
+        let mut left_x = match step_x {
+            1 => side - (ix & mask),
+            -1 => (ix & mask) + 1,
+            _ => i32::MAX,
+        };
+        let mut left_y = match step_y {
+            1 => side - (iy & mask),
+            -1 => (iy & mask) + 1,
+            _ => i32::MAX,
+        };
+        let mut k = tile_local(ix, iy) as i32;
+        loop {
+            let kk = (k & (CELLS - 1)) as usize;
+            tl[kk] = (i32::from(tl[kk]) + fu).max(lo) as i16;
+            tf[kk] = (i32::from(tf[kk]) + fu).max(flo) as i16;
+            if t_exit >= length_m {
+                break 'tiles true;
+            }
+            if t_max_x < t_max_y {
+                ix += step_x;
+                t_enter = t_max_x;
+                t_max_x += t_delta_x;
+                k += step_x;
+                left_x -= 1;
+                if left_x == 0 {
+                    continue 'tiles;
+                }
+            } else {
+                iy += step_y;
+                t_enter = t_max_y;
+                t_max_y += t_delta_y;
+                k += dk_y;
+                left_y -= 1;
+                if left_y == 0 {
+                    continue 'tiles;
+                }
+            }
+            t_exit = fmin(fmin(t_max_x, t_max_y), length_m);
+            if !(is_free(0.5 * (t_enter + t_exit), free_end) && t_exit <= z) {
+                break 'tiles false;
+            }
+        }
+    };
+    w.ix = ix;
+    w.iy = iy;
+    w.t_max_x = t_max_x;
+    w.t_max_y = t_max_y;
+    w.t_enter = t_enter;
+    done
 }
