@@ -158,21 +158,19 @@ fn is_free(d: f64, free_end: f64) -> bool {
     d < free_end
 }
 
-#[inline(always)]
-fn add(v: &mut i16, delta: i32, lo: i32, hi: i32) {
-    *v = (i32::from(*v) + delta).clamp(lo, hi) as i16;
-}
-
 /// Adds the beam to m_l and m_f, as `laser_beam` + `add_units` per cell
 /// would, except that m_f skips cells for which `claimed` is true (a cell of
-/// an accepted sonar cone). `check_claims` false promises `claimed` is false
+/// an accepted sonar cone). `check` is where along the beam (walk
+/// parameter, metres) `claimed` can be true: `None` promises it is false
+/// everywhere, and cells whose chord lies wholly outside the range are not
+/// asked.
 /// everywhere, which lets the free part take the fast loop.
 pub(crate) fn integrate_beam<C>(
     beam: &Beam<'_>,
     memo: &mut UnitsMemo,
     laser: &mut OccupancyGrid,
     fused: &mut OccupancyGrid,
-    check_claims: bool,
+    check: Option<(f64, f64)>,
     claimed: C,
 ) where
     C: Fn(CellIndex) -> bool,
@@ -184,13 +182,16 @@ pub(crate) fn integrate_beam<C>(
     let free_end = model.free_end_m();
     let z = model.z_m();
     let fu = i32::from(beam.free_units);
-    if fu != 0 {
-        let done = if check_claims {
-            free_part::<true, C>(&mut w, free_end, z, fu, laser, fused, &claimed)
-        } else if fu < 0 && free_end <= z {
-            free_part_both(&mut w, free_end, z, fu, laser, fused)
-        } else {
-            free_part::<false, C>(&mut w, free_end, z, fu, laser, fused, &claimed)
+    // The free part in the tight loop, for the usual model (see
+    // `free_part`); anything else, cell by cell below.
+    if fu < 0 && free_end <= z {
+        let done = match check {
+            Some(range) => {
+                free_part::<true, C>(&mut w, free_end, z, fu, range, laser, fused, &claimed)
+            }
+            None => {
+                free_part::<false, C>(&mut w, free_end, z, fu, (0.0, 0.0), laser, fused, &claimed)
+            }
         };
         if done {
             return;
@@ -211,7 +212,8 @@ pub(crate) fn integrate_beam<C>(
         if u != 0 {
             let c = w.cell();
             ml.add(c, u);
-            if !(check_claims && claimed(c)) {
+            let asked = check.is_some_and(|(a, b)| t_exit >= a && w.t_enter <= b);
+            if !(asked && claimed(c)) {
                 mf.add(c, u);
             }
         }
@@ -223,17 +225,25 @@ pub(crate) fn integrate_beam<C>(
 }
 
 /// The free part of a beam from the walk's current cell on: every cell the
-/// walk reaches while `laser_beam` would score it below `free_end` gets
-/// `fu` in m_l, and in m_f unless `CHECK` and `claimed`. Tiles are found
-/// once per stretch of the walk inside one tile (and only when written, as
-/// `add_units` allocates them). True when the walk ended in the free part;
-/// otherwise the walk stands at the first cell past it.
+/// walk reaches while `laser_beam` would score it below `free_end` gets `fu`
+/// in m_l, and in m_f unless `CHECK` and `claimed`. For the usual model only:
+/// a free part that adds a negative increment (so only the lower clamp can
+/// bind) and ends before the reading (`free_end ≤ z`). Then a cell is free
+/// exactly when the middle of its chord is before `free_end` and its chord
+/// ends by `z` (past that it holds the reading and is scored there, at
+/// `z ≥ free_end`). The walk keeps the cell's index inside its tile and the
+/// steps left to the tile's edges, so a cell costs the step, two compares
+/// and two clamped adds; tiles are found once per stretch of the walk inside
+/// one tile. True when the walk ended in the free part; otherwise the walk
+/// stands at the first cell the caller must take cell by cell.
+#[allow(clippy::too_many_arguments)]
 #[inline(always)]
 fn free_part<const CHECK: bool, C>(
     w: &mut Walk,
     free_end: f64,
     z: f64,
     fu: i32,
+    (check_from, check_to): (f64, f64),
     laser: &mut OccupancyGrid,
     fused: &mut OccupancyGrid,
     claimed: &C,
@@ -241,63 +251,6 @@ fn free_part<const CHECK: bool, C>(
 where
     C: Fn(CellIndex) -> bool,
 {
-    let (lo, hi) = laser.clamp_units();
-    let (flo, fhi) = fused.clamp_units();
-    loop {
-        let mut t_exit = w.t_exit();
-        if !is_free(score_distance(w.t_enter, t_exit, z), free_end) {
-            return false;
-        }
-        let (tx, ty) = (w.ix >> TILE_SHIFT_CELLS, w.iy >> TILE_SHIFT_CELLS);
-        let tl = laser.tile_mut(tx, ty);
-        let mut tf = if CHECK {
-            usize::MAX
-        } else {
-            fused.tile_index_for_write(tx, ty)
-        };
-        loop {
-            let k = tile_local(w.ix, w.iy);
-            add(&mut tl[k], fu, lo, hi);
-            if !CHECK || !claimed(w.cell()) {
-                if CHECK && tf == usize::MAX {
-                    tf = fused.tile_index_for_write(tx, ty);
-                }
-                if let Some(v) = fused.tile_at_mut(tf).map(|t| &mut t[k]) {
-                    add(v, fu, flo, fhi);
-                }
-            }
-            if t_exit >= w.length_m {
-                return true;
-            }
-            w.step();
-            if (w.ix >> TILE_SHIFT_CELLS) != tx || (w.iy >> TILE_SHIFT_CELLS) != ty {
-                break;
-            }
-            t_exit = w.t_exit();
-            if !is_free(score_distance(w.t_enter, t_exit, z), free_end) {
-                return false;
-            }
-        }
-    }
-}
-
-/// `free_part` without claims, for the usual model: a free part that adds a
-/// negative increment (so only the lower clamp can bind) and ends before the
-/// reading (`free_end ≤ z`). Then a cell is free exactly when the middle of
-/// its chord is before `free_end` and its chord ends by `z` (past that it
-/// holds the reading and is scored there, at `z ≥ free_end`). The walk keeps
-/// the cell's index inside its tile and the steps left to the tile's edges,
-/// so a cell costs the step, two compares and two clamped adds.
-#[inline(always)]
-fn free_part_both(
-    w: &mut Walk,
-    free_end: f64,
-    z: f64,
-    fu: i32,
-    laser: &mut OccupancyGrid,
-    fused: &mut OccupancyGrid,
-) -> bool {
-    debug_assert!(fu < 0 && free_end <= z);
     let (lo, _) = laser.clamp_units();
     let (flo, _) = fused.clamp_units();
     let Walk {
@@ -321,6 +274,11 @@ fn free_part_both(
             break 'tiles false;
         }
         let (tx, ty) = (ix >> TILE_SHIFT_CELLS, iy >> TILE_SHIFT_CELLS);
+        if CHECK && !fused.has_tile(tx, ty) {
+            // m_f may skip every cell here: leave its allocation to the
+            // cell-by-cell path, as `add_units` would do it.
+            break 'tiles false;
+        }
         let tl = laser.tile_mut(tx, ty);
         let tf = fused.tile_mut(tx, ty);
         // Steps left along each axis before the walk leaves this tile (a
@@ -339,7 +297,10 @@ fn free_part_both(
         loop {
             let kk = (k & (CELLS - 1)) as usize;
             tl[kk] = (i32::from(tl[kk]) + fu).max(lo) as i16;
-            tf[kk] = (i32::from(tf[kk]) + fu).max(flo) as i16;
+            let asked = CHECK && t_exit >= check_from && t_enter <= check_to;
+            if !(asked && claimed(CellIndex::new(ix, iy))) {
+                tf[kk] = (i32::from(tf[kk]) + fu).max(flo) as i16;
+            }
             if t_exit >= length_m {
                 break 'tiles true;
             }

@@ -281,8 +281,10 @@ impl Mapper {
                 free_units,
             };
             match stretch {
-                None => integrate_beam(&beam, &mut memo, laser_map, fused_map, false, |_| false),
+                None => integrate_beam(&beam, &mut memo, laser_map, fused_map, None, |_| false),
                 Some((a, b)) => {
+                    // The reference's test, per cell: the centre projects
+                    // into [lo, hi] and lies in a claimed cone.
                     let (lo, hi) = (a - margin, b + margin);
                     let claimed = |cc: CellIndex| {
                         let (x, y) = (
@@ -294,7 +296,12 @@ impl Mapper {
                         let near = !t.lt(&lo) && t <= hi;
                         near && claims.iter().any(|k| k.cone.contains(x, y))
                     };
-                    integrate_beam(&beam, &mut memo, laser_map, fused_map, true, claimed);
+                    // A centre projects within half a diagonal (`margin`) of
+                    // its cell's chord, so a chord wholly outside
+                    // [lo − margin, hi + margin] (with a micrometre for the
+                    // walk's rounding) cannot hold a claimed cell.
+                    let check = (lo - margin - 1e-6, hi + margin + 1e-6);
+                    integrate_beam(&beam, &mut memo, laser_map, fused_map, Some(check), claimed);
                 }
             }
         }

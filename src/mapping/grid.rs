@@ -368,16 +368,10 @@ impl OccupancyGrid {
         &mut self.cells[t]
     }
 
-    /// The arena index of tile (tx, ty), allocated if new.
+    /// True when tile (tx, ty) has been allocated.
     #[inline]
-    pub(crate) fn tile_index_for_write(&mut self, tx: i32, ty: i32) -> usize {
-        self.tile_for_write(tx, ty)
-    }
-
-    /// The cells of the tile with arena index `t`.
-    #[inline(always)]
-    pub(crate) fn tile_at_mut(&mut self, t: usize) -> Option<&mut [i16; TILE_CELLS]> {
-        self.cells.get_mut(t)
+    pub(crate) fn has_tile(&self, tx: i32, ty: i32) -> bool {
+        self.slot(tx, ty).is_some_and(|s| self.index[s] != NO_TILE)
     }
 
     /// The clamp bounds of a cell's units, as `i32`.
