@@ -1,0 +1,886 @@
+//! A mock SICK LMS 291: the telegram codec used from the scanner's end.
+//!
+//! Owns a simulated scanner behind a byte link. It decodes host telegrams
+//! with [`FrameDecoder::for_requests`], answers each with the ACK byte and
+//! the reply telegram (or a bare NAK for a bad CRC or an impossible length),
+//! keeps the device state a driver can change (line rate, operating mode,
+//! variant, the 34-byte configuration, installation mode), switches its own
+//! line rate only after the `A0` of a baud change has gone out at the old
+//! rate, and in continuous mode streams `B0` scans at the pace a real unit
+//! would: complete scans at 75 Hz mirror turns (one, two or four turns per
+//! scan by resolution) and never faster than the line rate allows. Output is
+//! paced byte-for-byte at the emulated rate because neither a pty nor the
+//! in-memory link paces anything. Ranges come from a [`RangeWorld`] seen
+//! from `PoseSource::true_pose() ⊕ mount`, with Gaussian noise. The state
+//! lives in [`MockLmsHandle`], so a test can read the truth, inject faults,
+//! and plug the same unit into a new link (it stays powered, like a scanner
+//! whose USB adapter vanished). It must never panic on host bytes and never
+//! reuse the host's codec state. Implements `firmware-notes/lms291.md` §10
+//! (the mock), after the reference's §8 notes for a mock device.
+
+use std::sync::{Arc, Mutex, MutexGuard};
+use std::time::Duration;
+
+use tokio::io::{AsyncReadExt, AsyncWriteExt};
+use tokio::time::Instant;
+
+use super::frame::{Event, FrameDecoder, ACK, NAK};
+use super::message::{
+    code, transmission_time, BaudRate, DeviceStatus, ErrorEntry, LmsConfig, MeasuredValues,
+    ModeResult, OperatingMode, RealTimeIndices, Reply, ReplyBody, Request, ScanVariant,
+    StatusBlock, StatusSummary, DEFAULT_PASSWORD, MIRROR_HZ,
+};
+use crate::rng::Rng;
+use crate::sample::Pose2;
+use crate::transport::Link;
+use crate::world::{PoseSource, RangeWorld};
+
+/// Operating-mode bytes the mock keeps in its state (the `20` codes).
+pub mod mode {
+    pub const INSTALLATION: u8 = 0x00;
+    pub const DIAGNOSTIC: u8 = 0x10;
+    pub const CONTINUOUS_ALL: u8 = 0x24;
+    pub const ON_REQUEST: u8 = 0x25;
+    pub const CONTINUOUS_PARTIAL: u8 = 0x2A;
+}
+
+/// How the mock scanner is built and how it behaves.
+#[derive(Clone, Debug, PartialEq)]
+pub struct MockLmsConfig {
+    pub seed: u64,
+    /// The rate the unit talks at when the mock starts. Anything but 9600
+    /// also becomes its permanent rate (the unit keeps it over resets).
+    pub start_baud: BaudRate,
+    /// Start streaming, as a unit left in mode 24 by a previous program.
+    pub start_streaming: bool,
+    /// Variant at start (a real unit powers up at 180°/0.5°).
+    pub start_variant: ScanVariant,
+    /// The EEPROM configuration block at start.
+    pub config: LmsConfig,
+    /// Standard deviation of the range noise.
+    pub range_noise_m: f64,
+    /// Where the scanner sits on the robot.
+    pub mount: Pose2,
+    /// Device address; replies come from 0x80 | address.
+    pub unit_address: u8,
+    pub password: [u8; 8],
+    /// The `BA` type text.
+    pub type_text: Vec<u8>,
+    /// Time from the end of a host telegram to the ACK byte (< 60 ms on a
+    /// real unit).
+    pub reply_delay: Duration,
+    /// Extra time a `77` takes (a real unit writes EEPROM for seconds).
+    pub config_write_delay: Duration,
+    /// From the `91` after a reset to the `90` power-on telegram.
+    pub reset_duration: Duration,
+}
+
+impl Default for MockLmsConfig {
+    fn default() -> Self {
+        MockLmsConfig {
+            seed: 1,
+            start_baud: BaudRate::B9600,
+            start_streaming: false,
+            start_variant: ScanVariant::POWER_ON,
+            config: LmsConfig::mock_default(),
+            range_noise_m: 0.005,
+            mount: Pose2::IDENTITY,
+            unit_address: 0,
+            password: DEFAULT_PASSWORD,
+            type_text: b"LMS291;S05".to_vec(),
+            reply_delay: Duration::from_millis(2),
+            config_write_delay: Duration::from_millis(300),
+            reset_duration: Duration::from_millis(500),
+        }
+    }
+}
+
+/// What tests can see and change while the mock runs.
+#[derive(Debug)]
+pub struct MockLmsState {
+    /// The rate the unit talks at now.
+    pub baud: BaudRate,
+    /// The rate it returns to after a reset or power cycle.
+    pub permanent_baud: BaudRate,
+    /// The current `20` mode byte (see [`mode`]).
+    pub raw_mode: u8,
+    pub variant: ScanVariant,
+    pub config: LmsConfig,
+    /// The status byte that ends every telegram (0x10 when healthy).
+    pub status_byte: DeviceStatus,
+    /// What `32` answers with.
+    pub error_log: Vec<ErrorEntry>,
+    /// Every request decoded, in order (bounded to the newest 10 000).
+    pub requests: Vec<Request>,
+    /// Noise-free ranges of the last scan sent (`None`: no return).
+    pub last_scan_truth_m: Vec<Option<f64>>,
+    /// Fault injection: bytes to write before the next telegram.
+    pub garbage: Vec<u8>,
+    /// Fault injection: send the next n telegrams with a wrong CRC.
+    pub corrupt_next: u32,
+    /// Fault injection: silently drop the next n telegrams.
+    pub drop_next: u32,
+    /// Fault injection: answer the next n host telegrams with NAK only.
+    pub nak_next: u32,
+    /// Fault injection: hear and say nothing while true (a hung unit).
+    pub silent: bool,
+    /// Set to end the mock's run; its link is dropped.
+    pub unplugged: bool,
+    /// Ask for a power cycle (handled at the mock's next tick).
+    pub power_cycle: bool,
+    pub scans_sent: u64,
+    pub telegrams_sent: u64,
+    pub acks_sent: u64,
+    pub naks_sent: u64,
+    pub baud_changes: u64,
+    /// Mirror-complete scans, sent or not (the real-time scan index).
+    pub scans_completed: u64,
+}
+
+/// A handle on a mock scanner: truth and fault injection.
+#[derive(Clone, Debug)]
+pub struct MockLmsHandle {
+    state: Arc<Mutex<MockLmsState>>,
+}
+
+impl MockLmsHandle {
+    /// Locks the state for reading or changing.
+    pub fn state(&self) -> MutexGuard<'_, MockLmsState> {
+        // A poisoned lock only means a test thread panicked.
+        self.state.lock().unwrap_or_else(|e| e.into_inner())
+    }
+
+    pub fn baud(&self) -> BaudRate {
+        self.state().baud
+    }
+
+    pub fn raw_mode(&self) -> u8 {
+        self.state().raw_mode
+    }
+
+    pub fn is_streaming(&self) -> bool {
+        matches!(
+            self.state().raw_mode,
+            mode::CONTINUOUS_ALL | mode::CONTINUOUS_PARTIAL
+        )
+    }
+
+    pub fn requests(&self) -> Vec<Request> {
+        self.state().requests.clone()
+    }
+
+    /// Puts the unit at `baud` now and makes that its permanent rate, as a
+    /// unit configured by another program would be.
+    pub fn set_start_baud(&self, baud: BaudRate) {
+        let mut st = self.state();
+        st.baud = baud;
+        st.permanent_baud = baud;
+    }
+
+    /// Leaves the unit streaming (mode 24) or not, as a previous run would.
+    pub fn set_streaming(&self, on: bool) {
+        self.state().raw_mode = if on {
+            mode::CONTINUOUS_ALL
+        } else {
+            mode::ON_REQUEST
+        };
+    }
+
+    pub fn inject_garbage(&self, bytes: &[u8]) {
+        self.state().garbage.extend_from_slice(bytes);
+    }
+
+    pub fn corrupt_next(&self, n: u32) {
+        self.state().corrupt_next += n;
+    }
+
+    pub fn drop_next(&self, n: u32) {
+        self.state().drop_next += n;
+    }
+
+    pub fn nak_next(&self, n: u32) {
+        self.state().nak_next += n;
+    }
+
+    pub fn set_silent(&self, silent: bool) {
+        self.state().silent = silent;
+    }
+
+    pub fn set_status_byte(&self, status: DeviceStatus) {
+        self.state().status_byte = status;
+    }
+
+    /// Simulates a power cycle: back to the permanent rate, mode 25 and the
+    /// power-on variant, then a `90` telegram.
+    pub fn power_cycle(&self) {
+        self.state().power_cycle = true;
+    }
+
+    /// Ends the current run; the link is dropped like an unplugged cable.
+    /// The unit keeps its state for the next [`MockLms::run`].
+    pub fn unplug(&self) {
+        self.state().unplugged = true;
+    }
+}
+
+/// Reads the line rate the host set, for links that do not carry rates
+/// (a pty: the mock asks its own slave end, which shares the termios).
+pub type HostRate = Box<dyn Fn() -> Option<u32> + Send>;
+
+/// A mock LMS 291, ready to run on a link. Cheap to clone; clones share
+/// the unit's state.
+#[derive(Clone)]
+pub struct MockLms {
+    cfg: MockLmsConfig,
+    world: Arc<dyn RangeWorld>,
+    pose: Arc<dyn PoseSource>,
+    handle: MockLmsHandle,
+}
+
+/// One item of the mock's output, in order.
+enum Out {
+    Byte(u8),
+    /// Injected garbage, sent as is.
+    Raw(Vec<u8>),
+    Telegram(Reply),
+    Pause(Duration),
+    /// Change the line rate once everything before has gone out.
+    Switch(BaudRate),
+}
+
+/// Output is paced in slices of this much line time.
+const PACE_SLICE: Duration = Duration::from_millis(2);
+/// Longest gap between the bytes of one host telegram (notes §1).
+const IDLE_GAP: Duration = Duration::from_millis(15);
+/// How often the mock looks at its handle when nothing else happens.
+const HOUSEKEEPING: Duration = Duration::from_millis(10);
+
+impl MockLms {
+    pub fn new(
+        cfg: MockLmsConfig,
+        world: Arc<dyn RangeWorld>,
+        pose: Arc<dyn PoseSource>,
+    ) -> MockLms {
+        let permanent = cfg.start_baud;
+        let state = MockLmsState {
+            baud: cfg.start_baud,
+            permanent_baud: permanent,
+            raw_mode: if cfg.start_streaming {
+                mode::CONTINUOUS_ALL
+            } else {
+                mode::ON_REQUEST
+            },
+            variant: cfg.start_variant,
+            config: cfg.config.clone(),
+            status_byte: DeviceStatus::OK,
+            error_log: Vec::new(),
+            requests: Vec::new(),
+            last_scan_truth_m: Vec::new(),
+            garbage: Vec::new(),
+            corrupt_next: 0,
+            drop_next: 0,
+            nak_next: 0,
+            silent: false,
+            unplugged: false,
+            power_cycle: false,
+            scans_sent: 0,
+            telegrams_sent: 0,
+            acks_sent: 0,
+            naks_sent: 0,
+            baud_changes: 0,
+            scans_completed: 0,
+        };
+        MockLms {
+            cfg,
+            world,
+            pose,
+            handle: MockLmsHandle {
+                state: Arc::new(Mutex::new(state)),
+            },
+        }
+    }
+
+    pub fn handle(&self) -> MockLmsHandle {
+        self.handle.clone()
+    }
+
+    /// Serves a link that carries line rates itself (the in-memory link):
+    /// the mock sets its own end to the unit's rate, so a host at another
+    /// rate hears garbage and is not understood.
+    pub async fn run<L: Link>(self, link: L) -> std::io::Result<()> {
+        self.serve(link, None).await
+    }
+
+    /// Serves the master end of a pty. Quirk of ptys: bytes pass intact
+    /// whatever rate either side set, so the mock reads the host's rate from
+    /// `host_rate` and, when it differs from the unit's, ignores what it
+    /// hears and scrambles what it says, as a real UART pair would.
+    pub async fn run_pty<L: Link>(self, master: L, host_rate: HostRate) -> std::io::Result<()> {
+        self.serve(master, Some(host_rate)).await
+    }
+
+    async fn serve<L: Link>(self, mut link: L, host_rate: Option<HostRate>) -> std::io::Result<()> {
+        let mut dev = Device {
+            cfg: &self.cfg,
+            world: self.world.as_ref(),
+            pose: self.pose.as_ref(),
+            rng: Rng::new(self.cfg.seed),
+            origin: Instant::now(),
+            telegram_index: 0,
+        };
+        let mut line = Line {
+            host_rate,
+            free_at: Instant::now(),
+            noise: 0x2545_F491,
+        };
+        let mut decoder = FrameDecoder::for_requests();
+        let mut buf = [0u8; 512];
+        let mut next_scan: Option<Instant> = None;
+        let mut power_on_at: Option<Instant> = None;
+        let mut last_rx: Option<Instant> = None;
+        let start_baud = {
+            let mut st = self.handle.state();
+            st.unplugged = false;
+            st.baud
+        };
+        if line.host_rate.is_none() {
+            link.set_baud(start_baud.bps())?;
+        }
+        loop {
+            let mut out: Vec<Out> = Vec::new();
+            let mut scanned = false;
+            let now = Instant::now();
+            {
+                let mut st = self.handle.state();
+                if st.unplugged {
+                    return Ok(());
+                }
+                if st.power_cycle {
+                    st.power_cycle = false;
+                    power_on_at = Some(now + self.cfg.reset_duration);
+                    st.raw_mode = mode::ON_REQUEST;
+                }
+                if power_on_at.is_some_and(|t| now >= t) {
+                    power_on_at = None;
+                    let rate = st.permanent_baud;
+                    dev.power_on(&mut st);
+                    out.push(Out::Switch(rate));
+                    out.push(Out::Telegram(dev.power_on_telegram(&st)));
+                }
+                let streaming =
+                    matches!(st.raw_mode, mode::CONTINUOUS_ALL | mode::CONTINUOUS_PARTIAL);
+                if !streaming || power_on_at.is_some() {
+                    next_scan = None;
+                } else if next_scan.is_none() {
+                    next_scan = Some(dev.next_boundary(now, &st));
+                }
+                if let Some(t) = next_scan {
+                    if now >= t && !st.silent {
+                        out.push(Out::Telegram(dev.scan(&mut st, now)));
+                        scanned = true;
+                    }
+                }
+                if !st.garbage.is_empty() && !st.silent {
+                    out.push(Out::Raw(std::mem::take(&mut st.garbage)));
+                }
+            }
+            if last_rx.is_some_and(|t| now >= t + IDLE_GAP) {
+                last_rx = None;
+                decoder.mark_idle();
+                self.take_requests(&mut dev, &mut decoder, power_on_at.is_some(), &mut out);
+            }
+            if out.is_empty() {
+                let mut wake = now + HOUSEKEEPING;
+                for t in [next_scan, power_on_at, last_rx.map(|t| t + IDLE_GAP)]
+                    .into_iter()
+                    .flatten()
+                {
+                    wake = wake.min(t);
+                }
+                tokio::select! {
+                    r = link.read(&mut buf) => {
+                        let n = r?;
+                        if n == 0 {
+                            return Ok(());
+                        }
+                        let heard = {
+                            let st = self.handle.state();
+                            !st.silent && line.understands(st.baud)
+                        };
+                        if heard {
+                            last_rx = Some(Instant::now());
+                            let mut rest = &buf[..n];
+                            while !rest.is_empty() {
+                                let k = decoder.push(rest);
+                                rest = &rest[k..];
+                                self.take_requests(&mut dev, &mut decoder, power_on_at.is_some(), &mut out);
+                            }
+                        }
+                    }
+                    _ = tokio::time::sleep_until(wake) => {}
+                }
+            }
+            self.emit(&mut link, &mut line, &mut dev, out).await?;
+            if scanned || (next_scan.is_some() && self.handle.state().silent) {
+                // The next scan to go out is the first one the mirror
+                // completes after the line is free again (a silent unit
+                // keeps turning its mirror).
+                let st = self.handle.state();
+                let free = line.free_at.max(Instant::now());
+                next_scan = Some(dev.next_boundary(free + Duration::from_nanos(1), &st));
+            }
+        }
+    }
+
+    /// Pulls every complete host telegram out of the decoder and answers it.
+    fn take_requests(
+        &self,
+        dev: &mut Device<'_>,
+        decoder: &mut FrameDecoder,
+        resetting: bool,
+        out: &mut Vec<Out>,
+    ) {
+        loop {
+            let before = rejected(decoder);
+            let ev = decoder.next_event();
+            if rejected(decoder) > before && !self.handle.state().silent {
+                // §8: a bad CRC or impossible length gets the NAK byte and
+                // nothing else.
+                out.push(Out::Byte(NAK));
+                self.handle.state().naks_sent += 1;
+            }
+            let Some(ev) = ev else {
+                return;
+            };
+            let Event::Telegram(t) = ev else {
+                continue;
+            };
+            let mut st = self.handle.state();
+            if st.silent || resetting {
+                // Quirk (assumed): a unit busy resetting hears nothing.
+                continue;
+            }
+            dev.on_telegram(t.payload(), &mut st, out);
+        }
+    }
+
+    async fn emit<L: Link>(
+        &self,
+        link: &mut L,
+        line: &mut Line,
+        dev: &mut Device<'_>,
+        out: Vec<Out>,
+    ) -> std::io::Result<()> {
+        for item in out {
+            if self.handle.state().silent {
+                continue;
+            }
+            let bytes = match item {
+                Out::Byte(b) => vec![b],
+                Out::Raw(bytes) => bytes,
+                Out::Pause(d) => {
+                    line.free_at = line.free_at.max(Instant::now()) + d;
+                    tokio::time::sleep_until(line.free_at).await;
+                    continue;
+                }
+                Out::Switch(rate) => {
+                    // Quirk (§1.3): the unit answers a baud change at the
+                    // old rate and switches once that is out.
+                    tokio::time::sleep_until(line.free_at).await;
+                    {
+                        let mut st = self.handle.state();
+                        if st.baud != rate {
+                            st.baud_changes += 1;
+                        }
+                        st.baud = rate;
+                    }
+                    if line.host_rate.is_none() {
+                        link.set_baud(rate.bps())?;
+                    }
+                    continue;
+                }
+                Out::Telegram(reply) => {
+                    let mut st = self.handle.state();
+                    dev.frame(reply, &mut st)
+                }
+            };
+            if bytes.is_empty() {
+                continue;
+            }
+            let baud = self.handle.state().baud;
+            line.send(link, &bytes, baud).await?;
+        }
+        Ok(())
+    }
+}
+
+/// Candidates the decoder threw out for a bad CRC or length.
+fn rejected(d: &FrameDecoder) -> u64 {
+    let s = d.stats();
+    s.crc_errors + s.oversize + s.undersize
+}
+
+/// The wire: pacing and (for ptys) rate mismatch.
+struct Line {
+    host_rate: Option<HostRate>,
+    free_at: Instant,
+    noise: u32,
+}
+
+impl Line {
+    /// True when the host listens at the unit's rate (always, when the link
+    /// garbles mismatches itself).
+    fn understands(&self, baud: BaudRate) -> bool {
+        match &self.host_rate {
+            None => true,
+            Some(f) => f().is_none_or(|r| r == baud.bps()),
+        }
+    }
+
+    /// Writes `bytes` paced at `baud`: each slice goes out when its last
+    /// byte would have left a real UART, so the reader sees the telegram's
+    /// end at the right moment.
+    async fn send<L: Link>(
+        &mut self,
+        link: &mut L,
+        bytes: &[u8],
+        baud: BaudRate,
+    ) -> std::io::Result<()> {
+        let per_slice = ((u128::from(baud.bps()) * PACE_SLICE.as_micros()) / 10_000_000).max(1);
+        let per_slice = usize::try_from(per_slice).unwrap_or(usize::MAX);
+        for chunk in bytes.chunks(per_slice) {
+            self.free_at =
+                self.free_at.max(Instant::now()) + transmission_time(chunk.len(), baud.bps());
+            tokio::time::sleep_until(self.free_at).await;
+            if self.understands(baud) {
+                link.write_all(chunk).await?;
+            } else {
+                let scrambled: Vec<u8> = chunk
+                    .iter()
+                    .map(|b| {
+                        self.noise = self
+                            .noise
+                            .wrapping_mul(1_664_525)
+                            .wrapping_add(1_013_904_223);
+                        b ^ (self.noise >> 24) as u8 ^ 0x5A
+                    })
+                    .collect();
+                link.write_all(&scrambled).await?;
+            }
+        }
+        Ok(())
+    }
+}
+
+/// The simulated unit's behaviour (its state lives in the handle).
+struct Device<'a> {
+    cfg: &'a MockLmsConfig,
+    world: &'a dyn RangeWorld,
+    pose: &'a dyn PoseSource,
+    rng: Rng,
+    /// Mirror phase origin: complete scans end on multiples of the scan
+    /// period from here.
+    origin: Instant,
+    telegram_index: u8,
+}
+
+impl Device<'_> {
+    fn power_on(&self, st: &mut MockLmsState) {
+        st.baud = st.permanent_baud;
+        st.raw_mode = mode::ON_REQUEST;
+        st.variant = ScanVariant::POWER_ON;
+    }
+
+    fn power_on_telegram(&self, st: &MockLmsState) -> Reply {
+        // Quirk: the real text is unknown; N3 gives the payload 23 bytes,
+        // i.e. 21 bytes of text between the code and the status.
+        let mut raw_text = b"LMS291;S05 X01.27 mock".to_vec();
+        raw_text.resize(21, b' ');
+        Reply {
+            body: ReplyBody::PowerOn { raw_text },
+            status: st.status_byte,
+        }
+    }
+
+    /// The end of the first complete scan at or after `t`.
+    fn next_boundary(&self, t: Instant, st: &MockLmsState) -> Instant {
+        let period = st.variant.scan_period();
+        let since = t.saturating_duration_since(self.origin).as_nanos();
+        let p = period.as_nanos().max(1);
+        let k = since.div_ceil(p);
+        let nanos = u64::try_from(k * p).unwrap_or(u64::MAX);
+        self.origin + Duration::from_nanos(nanos)
+    }
+
+    /// Frames a reply, applying the telegram-level fault injection.
+    fn frame(&mut self, reply: Reply, st: &mut MockLmsState) -> Vec<u8> {
+        let mut bytes = std::mem::take(&mut st.garbage);
+        if st.drop_next > 0 {
+            st.drop_next -= 1;
+            return bytes;
+        }
+        let Ok(mut framed) = reply.to_bytes(self.cfg.unit_address) else {
+            return bytes;
+        };
+        if st.corrupt_next > 0 {
+            st.corrupt_next -= 1;
+            if let Some(last) = framed.last_mut() {
+                *last ^= 0x5A;
+            }
+        }
+        st.telegrams_sent += 1;
+        bytes.extend_from_slice(&framed);
+        bytes
+    }
+
+    fn reply(&self, st: &MockLmsState, body: ReplyBody) -> Reply {
+        Reply {
+            body,
+            status: st.status_byte,
+        }
+    }
+
+    fn status_block(&self, st: &MockLmsState) -> StatusBlock {
+        StatusBlock::from_summary(&StatusSummary {
+            software_version: *b"X01.27 ",
+            raw_operating_mode: st.raw_mode,
+            raw_device_status: 0,
+            raw_measuring_mode: st.config.measuring_mode().raw(),
+            raw_angle_deg: st.variant.fov().degrees(),
+            raw_resolution_cdeg: st.variant.resolution().centidegrees(),
+            raw_baud_code: st.baud.raw_status_code(),
+            permanent_baud: st.permanent_baud != BaudRate::B9600,
+            address: self.cfg.unit_address,
+            raw_unit: st.config.raw()[6],
+        })
+    }
+
+    /// Answers one host telegram (payload = the bytes LEN counts).
+    fn on_telegram(&mut self, payload: &[u8], st: &mut MockLmsState, out: &mut Vec<Out>) {
+        if st.nak_next > 0 {
+            st.nak_next -= 1;
+            st.naks_sent += 1;
+            out.push(Out::Byte(NAK));
+            return;
+        }
+        out.push(Out::Pause(self.cfg.reply_delay));
+        out.push(Out::Byte(ACK));
+        st.acks_sent += 1;
+        let request = match Request::decode_payload(payload) {
+            Ok(r) => r,
+            Err(_) => {
+                // Quirk (assumed): Player 3 writes only the first 7 bytes
+                // of the configuration. Whether a real unit accepts that is
+                // unknown; the mock takes the prefix so Player can start.
+                if payload.first() == Some(&code::WRITE_CONFIG) && payload.len() > 7 {
+                    self.write_config_prefix(&payload[1..], st, out);
+                } else {
+                    out.push(Out::Telegram(self.reply(
+                        st,
+                        ReplyBody::IncorrectCommand {
+                            raw_data: Vec::new(),
+                        },
+                    )));
+                }
+                return;
+            }
+        };
+        if st.requests.len() >= 10_000 {
+            st.requests.drain(..5_000);
+        }
+        st.requests.push(request.clone());
+        let streaming = matches!(st.raw_mode, mode::CONTINUOUS_ALL | mode::CONTINUOUS_PARTIAL);
+        let body = match request {
+            Request::Reset => {
+                out.push(Out::Telegram(self.reply(st, ReplyBody::ResetAck)));
+                st.power_cycle = true;
+                return;
+            }
+            Request::SetMode(m) => {
+                let mut switch = None;
+                let result = match m {
+                    OperatingMode::Installation { password } => {
+                        if password == self.cfg.password {
+                            st.raw_mode = mode::INSTALLATION;
+                            ModeResult::Ok
+                        } else {
+                            ModeResult::BadPassword
+                        }
+                    }
+                    OperatingMode::Diagnostic => {
+                        st.raw_mode = mode::DIAGNOSTIC;
+                        ModeResult::Ok
+                    }
+                    OperatingMode::ContinuousAll => {
+                        st.raw_mode = mode::CONTINUOUS_ALL;
+                        ModeResult::Ok
+                    }
+                    OperatingMode::MonitorOnRequest => {
+                        st.raw_mode = mode::ON_REQUEST;
+                        ModeResult::Ok
+                    }
+                    OperatingMode::ContinuousPartial => {
+                        st.raw_mode = mode::CONTINUOUS_PARTIAL;
+                        ModeResult::Ok
+                    }
+                    OperatingMode::SetBaud(b) => {
+                        switch = Some(b);
+                        ModeResult::Ok
+                    }
+                    // Quirk (assumed, after N3's simulator): modes the mock
+                    // does not emulate (means, subranges, reflectivity) are
+                    // refused with result 01 rather than silently ignored.
+                    OperatingMode::Other { .. } => ModeResult::BadPassword,
+                };
+                out.push(Out::Telegram(
+                    self.reply(st, ReplyBody::ModeChanged(result)),
+                ));
+                if let Some(b) = switch {
+                    out.push(Out::Switch(b));
+                }
+                return;
+            }
+            Request::RequestScan => {
+                let scan = self.scan_body(st, false, 0);
+                ReplyBody::MeasuredValues(scan)
+            }
+            Request::RequestStatus => ReplyBody::Status(self.status_block(st)),
+            Request::RequestErrors => ReplyBody::Errors(st.error_log.clone()),
+            Request::RequestOperatingData => ReplyBody::OperatingData {
+                raw_operating_time: 1234,
+                raw_switch_ons: 56,
+            },
+            Request::RequestType => ReplyBody::DeviceType {
+                raw_text: self.cfg.type_text.clone(),
+            },
+            Request::SetVariant {
+                raw_angle_deg,
+                raw_resolution_cdeg,
+            } => {
+                // Quirk: a variant change while streaming stops a real
+                // unit's output (TK); the mock refuses it instead.
+                let v = ScanVariant::from_raw(raw_angle_deg, raw_resolution_cdeg);
+                let accepted = match v {
+                    Some(v) if !streaming => {
+                        st.variant = v;
+                        true
+                    }
+                    _ => false,
+                };
+                ReplyBody::Variant {
+                    accepted,
+                    raw_angle_deg,
+                    raw_resolution_cdeg,
+                }
+            }
+            Request::RequestConfig => ReplyBody::Config(st.config.clone()),
+            Request::WriteConfig(c) => {
+                let accepted = st.raw_mode == mode::INSTALLATION;
+                if accepted {
+                    st.config = c.clone();
+                    out.push(Out::Pause(self.cfg.config_write_delay));
+                }
+                ReplyBody::ConfigWritten {
+                    accepted,
+                    config: c,
+                }
+            }
+            Request::Other { .. } => ReplyBody::IncorrectCommand {
+                raw_data: Vec::new(),
+            },
+        };
+        out.push(Out::Telegram(self.reply(st, body)));
+    }
+
+    fn write_config_prefix(&self, data: &[u8], st: &mut MockLmsState, out: &mut Vec<Out>) {
+        let accepted = st.raw_mode == mode::INSTALLATION && data.len() <= st.config.raw().len();
+        let mut raw = st.config.raw().to_vec();
+        if accepted {
+            raw[..data.len()].copy_from_slice(data);
+            if let Ok(c) = LmsConfig::from_raw(&raw) {
+                st.config = c;
+            }
+            out.push(Out::Pause(self.cfg.config_write_delay));
+        }
+        let config = st.config.clone();
+        out.push(Out::Telegram(
+            self.reply(st, ReplyBody::ConfigWritten { accepted, config }),
+        ));
+    }
+
+    /// The next streamed telegram: a complete scan in mode 24, the next
+    /// interlaced partial scan in mode 2A.
+    fn scan(&mut self, st: &mut MockLmsState, now: Instant) -> Reply {
+        let turns = st.variant.resolution().turns_per_scan();
+        let since = now.saturating_duration_since(self.origin);
+        let turn = (since.as_secs_f64() * MIRROR_HZ) as u64;
+        st.scans_completed = turn / u64::from(turns.max(1));
+        let body = if st.raw_mode == mode::CONTINUOUS_PARTIAL {
+            // Partial scan p starts p × 0.25° in; a 0.5° variant uses
+            // offsets 0 and 2, a 0.25° variant all four.
+            let step = 4 / turns.max(1);
+            let p = ((turn % u64::from(turns.max(1))) as u32 * step) as u8;
+            self.scan_body(st, true, p)
+        } else {
+            self.scan_body(st, false, 0)
+        };
+        st.scans_sent += 1;
+        Reply {
+            body: ReplyBody::MeasuredValues(body),
+            status: st.status_byte,
+        }
+    }
+
+    /// Ray-casts one scan from the scanner's world pose.
+    fn scan_body(&mut self, st: &mut MockLmsState, partial: bool, p: u8) -> MeasuredValues {
+        let v = st.variant;
+        let (n, inc, offset) = if partial {
+            (
+                usize::from(v.fov().degrees()) + 1,
+                1f64.to_radians(),
+                f64::from(p) * 0.25f64.to_radians(),
+            )
+        } else {
+            (v.beam_count(), v.resolution_rad(), 0.0)
+        };
+        let mm = st.config.measuring_mode();
+        let raw_unit = st.config.raw()[6];
+        let scale = if raw_unit == 1 { 0.001 } else { 0.01 };
+        let bits = mm.distance_bits().unwrap_or(13);
+        let no_return = ((1u32 << bits) - 1) as u16;
+        let max_raw = mm.max_raw_distance().unwrap_or(u32::from(no_return) - 9);
+        let max_m = f64::from(max_raw) * scale;
+        let pose = self.pose.true_pose().compose(&self.cfg.mount);
+        let mut truth = Vec::with_capacity(n);
+        let mut raw_values = Vec::with_capacity(n);
+        for i in 0..n {
+            let a = pose.theta_rad + v.angle_min_rad() + offset + i as f64 * inc;
+            let hit = self.world.laser_range_m((pose.x_m, pose.y_m), a, max_m);
+            truth.push(hit);
+            let raw = match hit {
+                Some(r) => {
+                    let noisy = r + self.cfg.range_noise_m * self.rng.gaussian();
+                    let units = (noisy / scale).round().clamp(0.0, f64::from(max_raw));
+                    units as u16
+                }
+                None => no_return,
+            };
+            raw_values.push(raw);
+        }
+        st.last_scan_truth_m = truth;
+        let indices = st.config.real_time_indices().then(|| {
+            self.telegram_index = self.telegram_index.wrapping_add(1);
+            RealTimeIndices {
+                scan: (st.scans_completed & 0xFF) as u8,
+                telegram: self.telegram_index,
+            }
+        });
+        MeasuredValues {
+            partial,
+            partial_index: p,
+            raw_unit_bits: raw_unit & 0b11,
+            raw_values,
+            indices,
+        }
+    }
+}

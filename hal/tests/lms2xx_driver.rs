@@ -1,0 +1,1151 @@
+//! The LMS 2xx driver against the mock LMS 291: in memory with paused time
+//! (deterministic, fast), the start-up sequences of other drivers replayed
+//! as raw bytes against the mock, and once over a real pseudo-terminal.
+
+use std::io;
+use std::sync::{Arc, Mutex};
+use std::time::Duration;
+
+use crossbeam_channel::{bounded, Receiver};
+use fusemap_hal::clock::{Clock, MonotonicClock, TokioClock};
+use fusemap_hal::lms2xx::driver::{self, DriverCounters, DriverSummary};
+use fusemap_hal::lms2xx::frame::{Event, FrameDecoder};
+use fusemap_hal::lms2xx::message::{
+    AngularResolution, BaudRate, FieldOfView, LmsConfig, ReplyBody, ScanVariant, Unit,
+};
+use fusemap_hal::lms2xx::mock::mode;
+use fusemap_hal::lms2xx::{
+    DriverConfig, DriverIo, Fault, LmsEvent, LmsFault, MockLms, MockLmsConfig, MockLmsHandle,
+    Reply, SessionConfig,
+};
+use fusemap_hal::sample::{BeamStatus, LaserScan, Pose2};
+use fusemap_hal::transport::{LineControl, MemLink};
+use fusemap_hal::world::{FixedPose, RangeWorld, WallWorld};
+use tokio::io::{AsyncReadExt, AsyncWriteExt};
+use tokio::sync::watch;
+use tokio::task::JoinHandle;
+
+type Slot = Arc<Mutex<Option<MemLink>>>;
+
+/// Where the robot stands in the default room (off-centre, turned), so
+/// ranges differ beam to beam.
+fn robot_pose() -> Pose2 {
+    Pose2::new(-1.0, 0.5, 0.3)
+}
+
+fn mount() -> Pose2 {
+    Pose2::new(0.1, 0.0, 0.0)
+}
+
+fn new_mock(cfg: MockLmsConfig) -> MockLms {
+    MockLms::new(
+        MockLmsConfig {
+            mount: mount(),
+            ..cfg
+        },
+        Arc::new(WallWorld::default_room()),
+        Arc::new(FixedPose(robot_pose())),
+    )
+}
+
+fn plug_in(slot: &Slot, mock: &MockLms) {
+    let (host, device, _h) = MemLink::pair(9600);
+    let m = mock.clone();
+    tokio::spawn(async move {
+        if let Err(e) = m.run(device).await {
+            eprintln!("mock ended: {e}");
+        }
+    });
+    *slot.lock().expect("slot") = Some(host);
+}
+
+struct Rig {
+    mock: MockLms,
+    handle: MockLmsHandle,
+    events: Receiver<LmsEvent>,
+    shutdown: watch::Sender<bool>,
+    driver: JoinHandle<io::Result<DriverSummary>>,
+    counters: Arc<DriverCounters>,
+    slot: Slot,
+    seen: Vec<LmsEvent>,
+}
+
+fn session_cfg(baud: BaudRate) -> SessionConfig {
+    SessionConfig {
+        baud,
+        probe_500k: true,
+        mount: mount(),
+        ..SessionConfig::default()
+    }
+}
+
+fn start(mock_cfg: MockLmsConfig, cfg: DriverConfig) -> Rig {
+    let slot: Slot = Arc::new(Mutex::new(None));
+    let mock = new_mock(mock_cfg);
+    let handle = mock.handle();
+    plug_in(&slot, &mock);
+    let (ev_tx, events) = bounded(4096);
+    let (shutdown, sd_rx) = watch::channel(false);
+    let counters = Arc::new(DriverCounters::default());
+    let io = DriverIo {
+        events: ev_tx,
+        shutdown: sd_rx,
+        clock: Arc::new(TokioClock::new()),
+        counters: counters.clone(),
+    };
+    let s = slot.clone();
+    let open = move || {
+        let link = s.lock().expect("slot").take();
+        async move { link.ok_or_else(|| io::Error::new(io::ErrorKind::NotFound, "no device")) }
+    };
+    let driver = tokio::spawn(driver::run(open, cfg, io));
+    Rig {
+        mock,
+        handle,
+        events,
+        shutdown,
+        driver,
+        counters,
+        slot,
+        seen: vec![],
+    }
+}
+
+impl Rig {
+    async fn run_for(&mut self, d: Duration) {
+        let deadline = tokio::time::Instant::now() + d;
+        while tokio::time::Instant::now() < deadline {
+            tokio::time::sleep(Duration::from_millis(50)).await;
+            self.seen.extend(self.events.try_iter());
+        }
+    }
+
+    /// Waits (simulated time) for an event after the ones seen so far.
+    async fn wait_for(&mut self, what: &str, timeout: Duration, f: impl Fn(&LmsEvent) -> bool) {
+        let start = self.seen.len();
+        let deadline = tokio::time::Instant::now() + timeout;
+        loop {
+            if self.seen[start..].iter().any(&f) {
+                return;
+            }
+            assert!(
+                tokio::time::Instant::now() < deadline,
+                "timed out waiting for {what}; events: {:?}",
+                self.seen[start..]
+                    .iter()
+                    .filter(|e| !matches!(e, LmsEvent::Scan(_)))
+                    .collect::<Vec<_>>()
+            );
+            tokio::time::sleep(Duration::from_millis(10)).await;
+            self.seen.extend(self.events.try_iter());
+        }
+    }
+
+    fn scans(&self) -> Vec<&LaserScan> {
+        self.seen
+            .iter()
+            .filter_map(|e| match e {
+                LmsEvent::Scan(s) => Some(s),
+                _ => None,
+            })
+            .collect()
+    }
+
+    fn faults(&self) -> Vec<&LmsFault> {
+        self.seen
+            .iter()
+            .filter_map(|e| match e {
+                LmsEvent::Fault(f) => Some(f),
+                _ => None,
+            })
+            .collect()
+    }
+
+    fn ready(&self) -> Option<(BaudRate, ScanVariant)> {
+        self.seen.iter().find_map(|e| match e {
+            LmsEvent::Ready { baud, variant } => Some((*baud, *variant)),
+            _ => None,
+        })
+    }
+
+    async fn stop(self) -> (DriverSummary, MockLmsHandle) {
+        self.shutdown.send(true).expect("driver alive");
+        let s = tokio::time::timeout(Duration::from_secs(10), self.driver)
+            .await
+            .expect("driver stops in time")
+            .expect("no panic")
+            .expect("clean stop");
+        // Let the mock act on what was sent last.
+        tokio::time::sleep(Duration::from_millis(100)).await;
+        (s, self.handle)
+    }
+}
+
+fn is_ready(e: &LmsEvent) -> bool {
+    matches!(e, LmsEvent::Ready { .. })
+}
+
+/// Every valid beam within `tol_m` of the noise-free ray cast from the
+/// scanner's true pose; beams beyond range reported as no return.
+fn assert_matches_world(scan: &LaserScan, tol_m: f64) {
+    let world = WallWorld::default_room();
+    let pose = robot_pose().compose(&scan.mount);
+    let mut valid = 0;
+    for i in 0..scan.len() {
+        let a = pose.theta_rad + scan.beam_angle_rad(i);
+        let truth = world.laser_range_m((pose.x_m, pose.y_m), a, f64::from(scan.max_range_m));
+        match (truth, scan.status[i]) {
+            (Some(t), BeamStatus::Valid) => {
+                valid += 1;
+                let r = f64::from(scan.ranges_m[i]);
+                assert!(
+                    (r - t).abs() <= tol_m,
+                    "beam {i} at {a:.3} rad: {r} m, world says {t} m"
+                );
+            }
+            (None, BeamStatus::NoReturn) => {}
+            (t, s) => {
+                // A wall right at the range limit may go either way.
+                let near_limit =
+                    t.is_some_and(|t| (t - f64::from(scan.max_range_m)).abs() < 3.0 * tol_m);
+                assert!(near_limit, "beam {i}: world {t:?}, scan {s:?}");
+            }
+        }
+    }
+    assert!(valid > scan.len() / 2, "{valid} valid of {}", scan.len());
+}
+
+async fn probe_and_stream(start_baud: BaudRate, streaming: bool, target: BaudRate) {
+    let mock = MockLmsConfig {
+        start_baud,
+        start_streaming: streaming,
+        ..MockLmsConfig::default()
+    };
+    let cfg = DriverConfig {
+        session: session_cfg(target),
+        ..DriverConfig::default()
+    };
+    let mut rig = start(mock, cfg);
+    rig.wait_for("ready", Duration::from_secs(40), is_ready)
+        .await;
+    assert_eq!(rig.ready(), Some((target, ScanVariant::POWER_ON)));
+    assert_eq!(rig.handle.baud(), target);
+    rig.run_for(Duration::from_secs(2)).await;
+    let scans = rig.scans();
+    let (sent, raw_mode) = {
+        let st = rig.handle.state();
+        (st.scans_sent, st.raw_mode)
+    };
+    assert!(
+        scans.len() >= 5,
+        "{} scans; mock sent {sent} in mode {raw_mode:#x}",
+        scans.len()
+    );
+    let last = scans.last().expect("a scan");
+    assert_eq!(last.len(), 361);
+    assert_matches_world(last, 0.03);
+    let (_, handle) = rig.stop().await;
+    assert_eq!(handle.raw_mode(), mode::ON_REQUEST, "shutdown stops output");
+    assert_eq!(handle.baud(), BaudRate::B9600, "shutdown restores 9600");
+}
+
+#[tokio::test(start_paused = true)]
+async fn driver_finds_a_unit_at_9600_and_switches_to_38400() {
+    probe_and_stream(BaudRate::B9600, false, BaudRate::B38400).await;
+}
+
+#[tokio::test(start_paused = true)]
+async fn driver_finds_a_unit_at_19200_and_switches_to_38400() {
+    probe_and_stream(BaudRate::B19200, false, BaudRate::B38400).await;
+}
+
+#[tokio::test(start_paused = true)]
+async fn driver_finds_a_unit_at_38400_and_keeps_it() {
+    probe_and_stream(BaudRate::B38400, false, BaudRate::B38400).await;
+}
+
+#[tokio::test(start_paused = true)]
+async fn driver_finds_a_unit_at_500k_and_switches_to_38400() {
+    probe_and_stream(BaudRate::B500000, false, BaudRate::B38400).await;
+}
+
+#[tokio::test(start_paused = true)]
+async fn driver_stops_a_unit_left_streaming_at_38400() {
+    probe_and_stream(BaudRate::B38400, true, BaudRate::B38400).await;
+}
+
+#[tokio::test(start_paused = true)]
+async fn driver_switches_a_unit_left_streaming_at_38400_to_500k() {
+    probe_and_stream(BaudRate::B38400, true, BaudRate::B500000).await;
+}
+
+#[tokio::test(start_paused = true)]
+async fn driver_switches_from_9600_to_500k() {
+    probe_and_stream(BaudRate::B9600, false, BaudRate::B500000).await;
+}
+
+#[tokio::test(start_paused = true)]
+async fn scan_rate_is_limited_by_the_line_at_38400_and_by_the_mirror_at_500k() {
+    for (baud, lo, hi) in [
+        (BaudRate::B38400, 4.0, 5.3),
+        (BaudRate::B500000, 34.0, 38.0),
+    ] {
+        let cfg = DriverConfig {
+            session: session_cfg(baud),
+            ..DriverConfig::default()
+        };
+        let mut rig = start(MockLmsConfig::default(), cfg);
+        rig.wait_for("ready", Duration::from_secs(20), is_ready)
+            .await;
+        rig.run_for(Duration::from_secs(1)).await;
+        let before = rig.scans().len();
+        rig.run_for(Duration::from_secs(4)).await;
+        let rate = (rig.scans().len() - before) as f64 / 4.0;
+        assert!((lo..=hi).contains(&rate), "{baud}: {rate} scans/s");
+        // Stamps: the scan's telegram began its line time before arrival,
+        // so consecutive stamps are spaced by the delivery period.
+        let s = rig.scans();
+        let dt = s[s.len() - 1].stamp.secs_since(s[s.len() - 2].stamp);
+        assert!((1.0 / hi - 0.01..=1.0 / lo + 0.01).contains(&dt), "{dt}");
+        rig.stop().await;
+    }
+}
+
+#[tokio::test(start_paused = true)]
+async fn scan_stamp_is_arrival_minus_line_time() {
+    let cfg = DriverConfig {
+        session: session_cfg(BaudRate::B38400),
+        ..DriverConfig::default()
+    };
+    let clock = TokioClock::new();
+    let mut rig = start(MockLmsConfig::default(), cfg);
+    rig.wait_for("ready", Duration::from_secs(20), is_ready)
+        .await;
+    // Take one scan as it arrives.
+    let scan = loop {
+        tokio::time::sleep(Duration::from_millis(1)).await;
+        if let Some(LmsEvent::Scan(s)) = rig.events.try_iter().last() {
+            break s;
+        }
+    };
+    let arrival = clock.now();
+    let line = 732.0 * 10.0 / 38400.0;
+    let age = arrival.secs_since(scan.stamp);
+    assert!((age - line).abs() < 0.006, "stamp {age} s before arrival");
+    rig.stop().await;
+}
+
+#[tokio::test(start_paused = true)]
+async fn variant_180_by_1_deg_in_cm_gives_181_beams_on_the_walls() {
+    let variant =
+        ScanVariant::new(FieldOfView::Deg180, AngularResolution::Deg1).expect("valid variant");
+    let cfg = DriverConfig {
+        session: SessionConfig {
+            variant,
+            unit: Unit::Cm,
+            ..session_cfg(BaudRate::B38400)
+        },
+        ..DriverConfig::default()
+    };
+    let mut rig = start(MockLmsConfig::default(), cfg);
+    rig.wait_for("ready", Duration::from_secs(40), is_ready)
+        .await;
+    assert_eq!(rig.ready(), Some((BaudRate::B38400, variant)));
+    rig.run_for(Duration::from_secs(1)).await;
+    let scan = *rig.scans().last().expect("scans");
+    assert_eq!(scan.len(), 181);
+    assert!((scan.angle_increment_rad - 1f64.to_radians()).abs() < 1e-9);
+    assert!(
+        (scan.max_range_m - 81.82).abs() < 0.01,
+        "{}",
+        scan.max_range_m
+    );
+    // cm quantisation adds up to 5 mm to the noise.
+    assert_matches_world(scan, 0.035);
+    let st = rig.handle.state();
+    assert_eq!(
+        st.config.unit(),
+        Some(Unit::Cm),
+        "the driver wrote the unit"
+    );
+    assert_eq!(st.variant, variant);
+}
+
+#[tokio::test(start_paused = true)]
+async fn variant_180_by_half_deg_in_mm_leaves_the_eeprom_alone() {
+    let mut rig = start(
+        MockLmsConfig::default(),
+        DriverConfig {
+            session: session_cfg(BaudRate::B38400),
+            ..DriverConfig::default()
+        },
+    );
+    rig.wait_for("ready", Duration::from_secs(20), is_ready)
+        .await;
+    rig.run_for(Duration::from_secs(1)).await;
+    let scan = *rig.scans().last().expect("scans");
+    assert_eq!(scan.len(), 361);
+    assert!((scan.max_range_m - 8.182).abs() < 1e-3);
+    assert_matches_world(scan, 0.03);
+    let writes = rig
+        .handle
+        .requests()
+        .iter()
+        .filter(|r| matches!(r, fusemap_hal::lms2xx::Request::WriteConfig(_)))
+        .count();
+    assert_eq!(writes, 0, "the configuration already matched");
+}
+
+#[tokio::test(start_paused = true)]
+async fn stalled_stream_is_reported_then_recovers_after_reprobing() {
+    let cfg = DriverConfig {
+        session: session_cfg(BaudRate::B38400),
+        ..DriverConfig::default()
+    };
+    let mut rig = start(MockLmsConfig::default(), cfg);
+    rig.wait_for("ready", Duration::from_secs(20), is_ready)
+        .await;
+    rig.handle.set_silent(true);
+    rig.wait_for("stall", Duration::from_secs(3), |e| {
+        matches!(e, LmsEvent::Fault(LmsFault::Session(Fault::Stalled { .. })))
+    })
+    .await;
+    rig.run_for(Duration::from_secs(2)).await;
+    rig.handle.set_silent(false);
+    rig.wait_for("recovered", Duration::from_secs(40), |e| {
+        *e == LmsEvent::Recovered
+    })
+    .await;
+    let n = rig.scans().len();
+    rig.run_for(Duration::from_secs(1)).await;
+    assert!(rig.scans().len() > n + 2, "scans flow again");
+    let (summary, _) = rig.stop().await;
+    assert!(summary.session.stalls >= 1);
+    assert!(summary.session.probe_cycles >= 2);
+}
+
+#[tokio::test(start_paused = true)]
+async fn naks_are_resent_and_too_many_reprobe() {
+    let cfg = DriverConfig {
+        session: session_cfg(BaudRate::B38400),
+        ..DriverConfig::default()
+    };
+    // Two NAKs: the session resends after each and carries on.
+    let mut rig = start(MockLmsConfig::default(), cfg.clone());
+    rig.handle.nak_next(2);
+    rig.wait_for("ready", Duration::from_secs(20), is_ready)
+        .await;
+    assert!(rig.faults().is_empty(), "{:?}", rig.faults());
+    assert_eq!(rig.handle.state().naks_sent, 2);
+    let (summary, _) = rig.stop().await;
+    assert_eq!(summary.session.naks, 2);
+
+    // Three in a row: reported with the command, then start-up again.
+    let mut rig = start(MockLmsConfig::default(), cfg);
+    rig.handle.nak_next(3);
+    rig.wait_for("ready", Duration::from_secs(30), is_ready)
+        .await;
+    assert!(
+        rig.faults()
+            .iter()
+            .any(|f| matches!(f, LmsFault::Session(Fault::Nak { naks: 3, .. }))),
+        "{:?}",
+        rig.faults()
+    );
+    assert!(rig.counters.naks.load(std::sync::atomic::Ordering::Relaxed) >= 1);
+}
+
+#[tokio::test(start_paused = true)]
+async fn corrupt_telegrams_and_garbage_are_skipped_while_streaming() {
+    let cfg = DriverConfig {
+        session: session_cfg(BaudRate::B500000),
+        ..DriverConfig::default()
+    };
+    let mut rig = start(MockLmsConfig::default(), cfg);
+    rig.wait_for("ready", Duration::from_secs(20), is_ready)
+        .await;
+    rig.run_for(Duration::from_millis(500)).await;
+    let before = rig.scans().len();
+    // Spread out: five lost in a row would be a stall at 37.5 scans/s.
+    rig.handle.corrupt_next(3);
+    rig.run_for(Duration::from_millis(300)).await;
+    rig.handle.drop_next(2);
+    rig.handle
+        .inject_garbage(&[0x02, 0x80, 0xFF, 0x02, 0x06, 0x15, 0x02, 0x80, 0x10, 0x00]);
+    rig.run_for(Duration::from_millis(700)).await;
+    let got = rig.scans().len() - before;
+    // 37.5 scans/s for 1 s, minus 5 lost.
+    assert!((28..=36).contains(&got), "{got} scans");
+    assert!(rig.faults().is_empty(), "{:?}", rig.faults());
+    let (summary, _) = rig.stop().await;
+    assert!(summary.decoder.crc_errors >= 3, "{:?}", summary.decoder);
+}
+
+#[tokio::test(start_paused = true)]
+async fn error_status_byte_is_reported_once() {
+    use fusemap_hal::lms2xx::DeviceStatus;
+    let cfg = DriverConfig {
+        session: session_cfg(BaudRate::B500000),
+        ..DriverConfig::default()
+    };
+    let mut rig = start(MockLmsConfig::default(), cfg);
+    rig.wait_for("ready", Duration::from_secs(20), is_ready)
+        .await;
+    rig.handle.set_status_byte(DeviceStatus(0x93));
+    rig.run_for(Duration::from_secs(1)).await;
+    let status_faults: Vec<_> = rig
+        .faults()
+        .into_iter()
+        .filter(|f| matches!(f, LmsFault::Session(Fault::Status(_))))
+        .collect();
+    assert_eq!(status_faults.len(), 1, "{status_faults:?}");
+    assert!(
+        status_faults[0].to_string().contains("polluted"),
+        "{}",
+        status_faults[0]
+    );
+}
+
+#[tokio::test(start_paused = true)]
+async fn unplugged_port_is_reported_reopened_and_reprobed() {
+    let cfg = DriverConfig {
+        session: session_cfg(BaudRate::B38400),
+        ..DriverConfig::default()
+    };
+    let mut rig = start(MockLmsConfig::default(), cfg);
+    rig.wait_for("ready", Duration::from_secs(20), is_ready)
+        .await;
+    rig.handle.unplug();
+    rig.wait_for("disconnect", Duration::from_secs(2), |e| {
+        matches!(e, LmsEvent::Fault(LmsFault::Disconnected { .. }))
+    })
+    .await;
+    // The port stays away for a while: reopen attempts fail and back off.
+    rig.run_for(Duration::from_secs(2)).await;
+    assert!(
+        rig.counters
+            .open_failures
+            .load(std::sync::atomic::Ordering::Relaxed)
+            >= 2
+    );
+    // The unit stayed powered, still streaming at 38400; a new host end
+    // starts at 9600 and must find it again.
+    assert!(rig.handle.is_streaming());
+    plug_in(&rig.slot, &rig.mock);
+    rig.wait_for("recovered", Duration::from_secs(40), |e| {
+        *e == LmsEvent::Recovered
+    })
+    .await;
+    let (summary, _) = rig.stop().await;
+    assert_eq!(summary.reconnects, 1);
+    assert!(summary.stopped_cleanly);
+}
+
+#[tokio::test(start_paused = true)]
+async fn shutdown_without_restore_keeps_the_rate_but_stops_output() {
+    let cfg = DriverConfig {
+        session: SessionConfig {
+            restore_9600_on_shutdown: false,
+            ..session_cfg(BaudRate::B38400)
+        },
+        ..DriverConfig::default()
+    };
+    let mut rig = start(MockLmsConfig::default(), cfg);
+    rig.wait_for("ready", Duration::from_secs(20), is_ready)
+        .await;
+    let (summary, handle) = rig.stop().await;
+    assert!(summary.stopped_cleanly);
+    assert_eq!(handle.raw_mode(), mode::ON_REQUEST);
+    assert_eq!(handle.baud(), BaudRate::B38400);
+}
+
+// ---------------------------------------------------------------------------
+// Other drivers' start-up sequences (reference §6.1), replayed as raw bytes.
+
+/// The SICK CRC as the reference's §2.2 describes it, written out again
+/// here so these telegrams do not depend on the code under test.
+fn sick_crc(bytes: &[u8]) -> [u8; 2] {
+    let mut r: u16 = 0;
+    let mut prev: u8 = 0;
+    for &b in bytes {
+        r = if r & 0x8000 != 0 {
+            (r << 1) ^ 0x8005
+        } else {
+            r << 1
+        };
+        r ^= (u16::from(prev) << 8) | u16::from(b);
+        prev = b;
+    }
+    r.to_le_bytes()
+}
+
+/// `02 00 LEN payload CRC`, for telegrams the reference does not list.
+fn host_telegram(payload: &[u8]) -> Vec<u8> {
+    let len = payload.len() as u16;
+    let mut t = vec![0x02, 0x00, len as u8, (len >> 8) as u8];
+    t.extend_from_slice(payload);
+    let crc = sick_crc(&t);
+    t.extend_from_slice(&crc);
+    t
+}
+
+fn hex(s: &str) -> Vec<u8> {
+    s.split_whitespace()
+        .map(|b| u8::from_str_radix(b, 16).expect("hex"))
+        .collect()
+}
+
+// Telegrams from the reference's §2.4 table, byte for byte.
+const STOP_OUTPUT: &str = "02 00 02 00 20 25 35 08";
+const START_OUTPUT: &str = "02 00 02 00 20 24 34 08";
+const TO_9600: &str = "02 00 02 00 20 42 52 08";
+const TO_38400: &str = "02 00 02 00 20 40 50 08";
+const TO_500K: &str = "02 00 02 00 20 48 58 08";
+const STATUS: &str = "02 00 01 00 31 15 12";
+const ERRORS: &str = "02 00 01 00 32 16 12";
+const TYPE: &str = "02 00 01 00 3A 1E 12";
+const CONFIG: &str = "02 00 01 00 74 50 12";
+const INSTALL: &str = "02 00 0A 00 20 00 53 49 43 4B 5F 4C 4D 53 BE C5";
+const VARIANT_180_1: &str = "02 00 05 00 3B B4 00 64 00 97 49";
+const VARIANT_180_05: &str = "02 00 05 00 3B B4 00 32 00 3B 1F";
+const OPERATING_DATA: &str = "02 00 03 00 35 00 00 64 32";
+
+/// A scripted host on the other end of an in-memory link.
+struct Host {
+    link: MemLink,
+    decoder: FrameDecoder,
+    acks: u32,
+    scans: u32,
+}
+
+impl Host {
+    fn baud(&mut self, b: u32) {
+        self.link.set_baud(b).expect("baud");
+        self.link.discard_input().expect("flush");
+        self.decoder.reset();
+    }
+
+    /// Sends `bytes` and waits up to `timeout` for a telegram whose code is
+    /// in `codes`, skipping scans and anything else (as TK, GB and PL do).
+    async fn ask(&mut self, bytes: &[u8], codes: &[u8], timeout: Duration) -> Option<Reply> {
+        self.link.write_all(bytes).await.expect("write");
+        let deadline = tokio::time::Instant::now() + timeout;
+        let mut buf = [0u8; 1024];
+        loop {
+            let left = deadline.saturating_duration_since(tokio::time::Instant::now());
+            let n = match tokio::time::timeout(left, self.link.read(&mut buf)).await {
+                Err(_) => return None,
+                Ok(r) => r.expect("read"),
+            };
+            let mut found = None;
+            self.decoder.feed(&buf[..n], |ev| match ev {
+                Event::Ack => self.acks += 1,
+                Event::Nak => {}
+                Event::Telegram(t) => {
+                    if let Ok(r) = Reply::decode(&t) {
+                        if matches!(r.body, ReplyBody::MeasuredValues(_)) {
+                            self.scans += 1;
+                        }
+                        if found.is_none() && codes.contains(&r.code()) {
+                            found = Some(r);
+                        }
+                    }
+                }
+            });
+            if found.is_some() {
+                return found;
+            }
+        }
+    }
+
+    /// Waits for `n` scans of `beams` values.
+    async fn scans(&mut self, n: u32, beams: usize, timeout: Duration) -> bool {
+        let deadline = tokio::time::Instant::now() + timeout;
+        let mut got = 0;
+        let mut buf = [0u8; 1024];
+        while got < n {
+            let left = deadline.saturating_duration_since(tokio::time::Instant::now());
+            let Ok(r) = tokio::time::timeout(left, self.link.read(&mut buf)).await else {
+                return false;
+            };
+            let k = r.expect("read");
+            self.decoder.feed(&buf[..k], |ev| {
+                if let Event::Telegram(t) = ev {
+                    if let Ok(Reply {
+                        body: ReplyBody::MeasuredValues(m),
+                        ..
+                    }) = Reply::decode(&t)
+                    {
+                        if m.raw_values.len() == beams {
+                            got += 1;
+                        }
+                    }
+                }
+            });
+        }
+        true
+    }
+}
+
+fn host_and_mock(start_baud: BaudRate, streaming: bool) -> (Host, MockLmsHandle) {
+    let (host, device, _h) = MemLink::pair(9600);
+    let mock = new_mock(MockLmsConfig {
+        start_baud,
+        start_streaming: streaming,
+        ..MockLmsConfig::default()
+    });
+    let handle = mock.handle();
+    tokio::spawn(mock.run(device));
+    (
+        Host {
+            link: host,
+            decoder: FrameDecoder::for_replies(0),
+            acks: 0,
+            scans: 0,
+        },
+        handle,
+    )
+}
+
+/// Every start state a unit can be found in.
+fn start_states() -> Vec<(BaudRate, bool)> {
+    vec![
+        (BaudRate::B9600, false),
+        (BaudRate::B19200, false),
+        (BaudRate::B38400, false),
+        (BaudRate::B500000, false),
+        (BaudRate::B38400, true),
+        (BaudRate::B500000, true),
+    ]
+}
+
+const SEC: Duration = Duration::from_secs(1);
+const A0: u8 = 0xA0;
+
+fn mode_ok(r: Option<Reply>) -> bool {
+    matches!(r, Some(Reply { body: ReplyBody::ModeChanged(m), .. }) if m.raw() == 0)
+}
+
+/// sicktoolbox `Initialize(38400)`, then `GetSickScan`, then `Uninitialize`.
+#[tokio::test(start_paused = true)]
+async fn sicktoolbox_start_up_succeeds_from_every_start_state() {
+    for (start, streaming) in start_states() {
+        let (mut h, lms) = host_and_mock(start, streaming);
+        let ctx = format!("{start} streaming={streaming}");
+        // 3. `20 40` at 9600, 1 s × 3 tries.
+        let mut switched = false;
+        for _ in 0..3 {
+            if mode_ok(h.ask(&hex(TO_38400), &[A0], SEC).await) {
+                switched = true;
+                break;
+            }
+        }
+        if switched {
+            h.baud(38400);
+            tokio::time::sleep(Duration::from_millis(250)).await;
+        } else {
+            // 4. Auto-detect with `32` at 19200, 38400, 500k.
+            let mut found = None;
+            for rate in [19200, 38400, 500_000] {
+                h.baud(rate);
+                if h.ask(&hex(ERRORS), &[0xB2], SEC).await.is_some() {
+                    found = Some(rate);
+                    break;
+                }
+            }
+            let found = found.unwrap_or_else(|| panic!("{ctx}: TK finds no rate"));
+            assert_eq!(found, start.bps(), "{ctx}");
+            assert!(mode_ok(h.ask(&hex(TO_38400), &[A0], SEC).await), "{ctx}");
+            h.baud(38400);
+            tokio::time::sleep(Duration::from_millis(250)).await;
+        }
+        // 5. `20 25`; 6. `3A`, `31`, `74`.
+        assert!(
+            mode_ok(h.ask(&hex(STOP_OUTPUT), &[A0], 3 * SEC).await),
+            "{ctx}"
+        );
+        let t = h.ask(&hex(TYPE), &[0xBA], SEC).await;
+        assert!(
+            matches!(&t, Some(Reply { body: ReplyBody::DeviceType { raw_text }, .. })
+                if raw_text.starts_with(b"LMS291;S05")),
+            "{ctx}: {t:?}"
+        );
+        let s = h.ask(&hex(STATUS), &[0xB1], SEC).await;
+        let Some(Reply {
+            body: ReplyBody::Status(block),
+            ..
+        }) = s
+        else {
+            panic!("{ctx}: no status");
+        };
+        assert_eq!(block.summary().baud(), Some(BaudRate::B38400), "{ctx}");
+        assert!(h.ask(&hex(CONFIG), &[0xF4], SEC).await.is_some(), "{ctx}");
+        // 8. Variant change on request, after `20 25`.
+        let v = h.ask(&hex(VARIANT_180_1), &[0xBB], SEC).await;
+        assert!(
+            matches!(
+                v,
+                Some(Reply {
+                    body: ReplyBody::Variant {
+                        accepted: true,
+                        raw_angle_deg: 180,
+                        raw_resolution_cdeg: 100
+                    },
+                    ..
+                })
+            ),
+            "{ctx}: {v:?}"
+        );
+        // 7. `20 24`, then B0s with a 1 s timeout.
+        assert!(
+            mode_ok(h.ask(&hex(START_OUTPUT), &[A0], 3 * SEC).await),
+            "{ctx}"
+        );
+        assert!(h.scans(3, 181, 3 * SEC).await, "{ctx}: TK reads scans");
+        // Uninitialize: `20 25`, then `20 42` with the host following.
+        assert!(
+            mode_ok(h.ask(&hex(STOP_OUTPUT), &[A0], 3 * SEC).await),
+            "{ctx}"
+        );
+        assert!(mode_ok(h.ask(&hex(TO_9600), &[A0], 3 * SEC).await), "{ctx}");
+        h.baud(9600);
+        tokio::time::sleep(Duration::from_millis(50)).await;
+        assert_eq!(lms.baud(), BaudRate::B9600, "{ctx}");
+        assert_eq!(lms.raw_mode(), mode::ON_REQUEST, "{ctx}");
+        lms.unplug();
+    }
+}
+
+/// Player 3 `MainSetup` (connect_rate listing all four rates) and its
+/// thread: it never stops the stream.
+#[tokio::test(start_paused = true)]
+async fn player_start_up_succeeds_from_every_start_state_and_leaves_it_streaming() {
+    for (start, streaming) in start_states() {
+        let (mut h, lms) = host_and_mock(start, streaming);
+        let ctx = format!("{start} streaming={streaming}");
+        // 2. For each rate: `20 25`, up to 3 s for A0 or 92.
+        let mut found = None;
+        for rate in [9600, 19200, 38400, 500_000] {
+            h.baud(rate);
+            if h.ask(&hex(STOP_OUTPUT), &[A0, 0x92], 3 * SEC)
+                .await
+                .is_some()
+            {
+                found = Some(rate);
+                break;
+            }
+        }
+        assert_eq!(found, Some(start.bps()), "{ctx}");
+        // 3. Sleep 1 s, then `20 48` to 500k, switch as soon as A0 arrives.
+        tokio::time::sleep(SEC).await;
+        if start != BaudRate::B500000 {
+            assert!(
+                mode_ok(h.ask(&hex(TO_500K), &[A0], 20 * SEC).await),
+                "{ctx}"
+            );
+            h.baud(500_000);
+            tokio::time::sleep(SEC).await;
+        }
+        // 4. `3A`; 5. installation mode; 6. `31`, `3B` when different.
+        assert!(h.ask(&hex(TYPE), &[0xBA], SEC).await.is_some(), "{ctx}");
+        assert!(mode_ok(h.ask(&hex(INSTALL), &[A0], 3 * SEC).await), "{ctx}");
+        assert!(h.ask(&hex(STATUS), &[0xB1], SEC).await.is_some(), "{ctx}");
+        let v = h.ask(&hex(VARIANT_180_05), &[0xBB], SEC).await;
+        assert!(
+            matches!(
+                v,
+                Some(Reply {
+                    body: ReplyBody::Variant { accepted: true, .. },
+                    ..
+                })
+            ),
+            "{ctx}: {v:?}"
+        );
+        // 7. `74`; unit cm differs, so `77` with only the first 7 bytes.
+        let Some(Reply {
+            body: ReplyBody::Config(c),
+            ..
+        }) = h.ask(&hex(CONFIG), &[0xF4], SEC).await
+        else {
+            panic!("{ctx}: no config");
+        };
+        let mut seven = c.raw()[..7].to_vec();
+        seven[6] = 0x00;
+        let mut payload = vec![0x77];
+        payload.extend_from_slice(&seven);
+        let w = h.ask(&host_telegram(&payload), &[0xF7], 25 * SEC).await;
+        assert!(
+            matches!(
+                w,
+                Some(Reply {
+                    body: ReplyBody::ConfigWritten { accepted: true, .. },
+                    ..
+                })
+            ),
+            "{ctx}: {w:?}"
+        );
+        // Thread: `20 24`, then the stream (cm now).
+        assert!(
+            mode_ok(h.ask(&hex(START_OUTPUT), &[A0], 3 * SEC).await),
+            "{ctx}"
+        );
+        assert!(h.scans(3, 361, 2 * SEC).await, "{ctx}: Player reads scans");
+        assert!(lms.is_streaming(), "{ctx}");
+        assert_eq!(lms.baud(), BaudRate::B500000, "{ctx}");
+        assert_eq!(lms.state().config.unit(), Some(Unit::Cm), "{ctx}");
+        lms.unplug();
+    }
+}
+
+/// GearBox `initLaser` for 38400, 180°/1°, unit mm, mode 00.
+#[tokio::test(start_paused = true)]
+async fn gearbox_start_up_succeeds_from_every_start_state() {
+    for (start, streaming) in start_states() {
+        let (mut h, lms) = host_and_mock(start, streaming);
+        let ctx = format!("{start} streaming={streaming}");
+        // The first mock config is cm, so GearBox has to write it.
+        lms.state().config = {
+            let mut raw = LmsConfig::mock_default().raw().to_vec();
+            raw[6] = 0;
+            LmsConfig::from_raw(&raw).expect("config")
+        };
+        // 1. Guess: the configured rate first, then 9600, 19200, 38400, 500k,
+        // each probed with `31`.
+        let mut found = None;
+        for rate in [38400, 9600, 19200, 38400, 500_000] {
+            h.baud(rate);
+            if h.ask(&hex(STATUS), &[0xB1], SEC).await.is_some() {
+                found = Some(rate);
+                break;
+            }
+        }
+        assert_eq!(found, Some(start.bps()), "{ctx}");
+        // 2. `20 25`; 3. baud if needed (GB does not wait after switching).
+        assert!(
+            mode_ok(h.ask(&hex(STOP_OUTPUT), &[A0], 3 * SEC).await),
+            "{ctx}"
+        );
+        if start != BaudRate::B38400 {
+            assert!(
+                mode_ok(h.ask(&hex(TO_38400), &[A0], 3 * SEC).await),
+                "{ctx}"
+            );
+            h.baud(38400);
+        }
+        // 4. `32`; 5. `35 00 00`; 6. `31`; 7. `74`.
+        assert!(h.ask(&hex(ERRORS), &[0xB2], SEC).await.is_some(), "{ctx}");
+        assert!(
+            matches!(
+                h.ask(&hex(OPERATING_DATA), &[0xB5], SEC).await,
+                Some(Reply {
+                    body: ReplyBody::OperatingData { .. },
+                    ..
+                })
+            ),
+            "{ctx}"
+        );
+        assert!(h.ask(&hex(STATUS), &[0xB1], SEC).await.is_some(), "{ctx}");
+        let Some(Reply {
+            body: ReplyBody::Config(c),
+            ..
+        }) = h.ask(&hex(CONFIG), &[0xF4], SEC).await
+        else {
+            panic!("{ctx}: no config");
+        };
+        // 8. Installation mode, always; 9. `77` (full block) since the unit
+        // differs, checking the echo.
+        assert!(mode_ok(h.ask(&hex(INSTALL), &[A0], 3 * SEC).await), "{ctx}");
+        let mut block = c.raw().to_vec();
+        block[6] = 0x01;
+        let mut payload = vec![0x77];
+        payload.extend_from_slice(&block);
+        let w = h.ask(&host_telegram(&payload), &[0xF7], 15 * SEC).await;
+        match w {
+            Some(Reply {
+                body: ReplyBody::ConfigWritten { accepted, config },
+                ..
+            }) => assert!(accepted && config.raw() == &block[..], "{ctx}"),
+            other => panic!("{ctx}: {other:?}"),
+        }
+        // 10. `3B 180 1°`, checking the echo; 11. `20 24`.
+        let v = h.ask(&hex(VARIANT_180_1), &[0xBB], SEC).await;
+        assert!(
+            matches!(
+                v,
+                Some(Reply {
+                    body: ReplyBody::Variant {
+                        accepted: true,
+                        raw_angle_deg: 180,
+                        raw_resolution_cdeg: 100
+                    },
+                    ..
+                })
+            ),
+            "{ctx}: {v:?}"
+        );
+        assert!(
+            mode_ok(h.ask(&hex(START_OUTPUT), &[A0], 3 * SEC).await),
+            "{ctx}"
+        );
+        assert!(h.scans(3, 181, 2 * SEC).await, "{ctx}: GearBox reads scans");
+        assert!(h.acks > 8, "{ctx}: an ACK before every reply");
+        lms.unplug();
+    }
+}
+
+#[tokio::test(start_paused = true)]
+async fn mock_naks_a_bad_crc_and_answers_unknown_codes_with_92() {
+    let (mut h, lms) = host_and_mock(BaudRate::B9600, false);
+    let mut bad = hex(STATUS);
+    bad[6] ^= 0xFF;
+    h.link.write_all(&bad).await.expect("write");
+    let mut buf = [0u8; 16];
+    let n = tokio::time::timeout(SEC, h.link.read(&mut buf))
+        .await
+        .expect("an answer")
+        .expect("read");
+    assert_eq!(&buf[..n], &[0x15], "NAK byte only");
+    // Unknown command 0x7C: ACK, then 92 with status 10 (reference §2.4).
+    let r = h.ask(&host_telegram(&[0x7C]), &[0x92], SEC).await;
+    assert!(r.is_some());
+    // Wrong password: A0 01.
+    let r = h.ask(&host_telegram(b"\x20\x00SICK_PLS"), &[A0], SEC).await;
+    assert!(
+        matches!(r, Some(Reply { body: ReplyBody::ModeChanged(m), .. }) if m.raw() == 1),
+        "{r:?}"
+    );
+    // 180°/0.25° refused with BB 00 and the echo.
+    let r = h
+        .ask(
+            &host_telegram(&[0x3B, 0xB4, 0x00, 0x19, 0x00]),
+            &[0xBB],
+            SEC,
+        )
+        .await;
+    assert!(
+        matches!(
+            r,
+            Some(Reply {
+                body: ReplyBody::Variant {
+                    accepted: false,
+                    raw_resolution_cdeg: 25,
+                    ..
+                },
+                ..
+            })
+        ),
+        "{r:?}"
+    );
+    // `77` outside installation mode: refused.
+    let mut payload = vec![0x77];
+    payload.extend_from_slice(LmsConfig::mock_default().raw());
+    let r = h.ask(&host_telegram(&payload), &[0xF7], 2 * SEC).await;
+    assert!(
+        matches!(
+            r,
+            Some(Reply {
+                body: ReplyBody::ConfigWritten {
+                    accepted: false,
+                    ..
+                },
+                ..
+            })
+        ),
+        "{r:?}"
+    );
+    // Reset: 91 at once, then the 90 power-on telegram.
+    let r = h.ask(&hex("02 00 01 00 10 34 12"), &[0x91], SEC).await;
+    assert!(r.is_some());
+    let r = h.ask(&[], &[0x90], 2 * SEC).await;
+    assert!(r.is_some(), "power-on telegram");
+    assert_eq!(lms.raw_mode(), mode::ON_REQUEST);
+}
+
+/// Over a real pseudo-terminal, in real time: the mock reads the host's
+/// rate from its own slave end, so probing and the switch are real.
+#[tokio::test(flavor = "current_thread")]
+async fn driver_over_a_pty_probes_switches_and_streams() {
+    use tokio_serial::SerialPort;
+    let (master, slave) = tokio_serial::SerialStream::pair().expect("pty pair");
+    let slave_path = slave.name().expect("slave has a path");
+    let dir = std::env::temp_dir().join(format!("fusemap-lms-pty-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).expect("dir");
+    let link = dir.join("lms");
+    let _ = std::fs::remove_file(&link);
+    std::os::unix::fs::symlink(&slave_path, &link).expect("symlink");
+
+    // Left streaming at 38400 by a previous run; the driver wants 500k.
+    let mock = new_mock(MockLmsConfig {
+        start_baud: BaudRate::B38400,
+        start_streaming: true,
+        ..MockLmsConfig::default()
+    });
+    let handle = mock.handle();
+    let host_rate: fusemap_hal::lms2xx::HostRate = Box::new(move || slave.baud().ok());
+    let mock_task = tokio::spawn(mock.run_pty(master, host_rate));
+
+    let (ev_tx, events) = bounded(4096);
+    let (shutdown, sd_rx) = watch::channel(false);
+    let io = DriverIo {
+        events: ev_tx,
+        shutdown: sd_rx,
+        clock: Arc::new(MonotonicClock::new()),
+        counters: Arc::new(DriverCounters::default()),
+    };
+    let cfg = DriverConfig {
+        session: SessionConfig {
+            // Short patience so a wrong rate costs little real time.
+            mode_timeout: Duration::from_millis(300),
+            reply_timeout: Duration::from_millis(300),
+            baud_settle: Duration::from_millis(100),
+            ..session_cfg(BaudRate::B500000)
+        },
+        ..DriverConfig::default()
+    };
+    let path = link.to_string_lossy().to_string();
+    let open = move || {
+        let p = path.clone();
+        async move { fusemap_hal::transport::open_serial(&p, 9600) }
+    };
+    let drv = tokio::spawn(driver::run(open, cfg, io));
+
+    let mut seen = vec![];
+    let deadline = tokio::time::Instant::now() + Duration::from_secs(5);
+    let mut scans = 0;
+    while scans < 10 {
+        assert!(
+            tokio::time::Instant::now() < deadline,
+            "scans over the pty in time: {:?}",
+            seen.iter()
+                .filter(|e| !matches!(e, LmsEvent::Scan(_)))
+                .collect::<Vec<_>>()
+        );
+        tokio::time::sleep(Duration::from_millis(20)).await;
+        for e in events.try_iter() {
+            if let LmsEvent::Scan(s) = &e {
+                scans += 1;
+                assert_matches_world(s, 0.03);
+            } else {
+                seen.push(e);
+            }
+        }
+    }
+    assert!(seen.contains(&LmsEvent::Ready {
+        baud: BaudRate::B500000,
+        variant: ScanVariant::POWER_ON
+    }));
+    assert_eq!(handle.baud(), BaudRate::B500000);
+    shutdown.send(true).expect("driver alive");
+    let summary = tokio::time::timeout(Duration::from_secs(3), drv)
+        .await
+        .expect("stops in time")
+        .expect("no panic")
+        .expect("clean");
+    assert!(summary.stopped_cleanly);
+    tokio::time::sleep(Duration::from_millis(50)).await;
+    assert_eq!(handle.raw_mode(), mode::ON_REQUEST);
+    assert_eq!(handle.baud(), BaudRate::B9600);
+    handle.unplug();
+    let _ = tokio::time::timeout(Duration::from_secs(1), mock_task).await;
+    let _ = std::fs::remove_dir_all(&dir);
+}
