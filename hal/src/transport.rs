@@ -175,6 +175,7 @@ impl AsyncRead for MemLink {
             s.pipes[inbound].reader = Some(cx.waker().clone());
             return Poll::Pending;
         }
+        let filled_before = buf.filled().len();
         while buf.remaining() > 0 {
             let Some((byte, baud)) = s.pipes[inbound].bytes.pop_front() else {
                 break;
@@ -194,6 +195,12 @@ impl AsyncRead for MemLink {
                     buf.put_slice(&[byte ^ (s.noise >> 24) as u8 ^ 0xA5]);
                 }
             }
+        }
+        if buf.filled().len() == filled_before {
+            // Every byte was lost to the rate mismatch. Returning now would
+            // read as EOF (0 bytes), so wait for more instead.
+            s.pipes[inbound].reader = Some(cx.waker().clone());
+            return Poll::Pending;
         }
         Poll::Ready(Ok(()))
     }
