@@ -4,3 +4,4 @@ mod control;
 mod io;
 mod mapping;
 mod mock_cli;
+mod replay;

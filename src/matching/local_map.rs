@@ -31,6 +31,11 @@ use std::collections::VecDeque;
 /// Fine cells per coarse block side.
 pub const BLOCK: i32 = 4;
 
+/// A cell's published mean hit is moved once the running mean is this many
+/// cells away from it (a quarter of a millimetre of error is not worth a
+/// recompute; half a centimetre starts to be).
+pub const REPUBLISH_CELLS: f32 = 0.1;
+
 /// A field value's coarse level, 0..=255, rounded up.
 #[inline]
 pub fn coarse_level(v: u16) -> u8 {
@@ -73,6 +78,9 @@ pub struct LocalMap {
     counts: Vec<u16>,
     /// Per cell, the sums of the hits' offsets from the centre, metres.
     sum_m: Vec<(f32, f32)>,
+    /// Per occupied cell, the mean hit the field was last computed from
+    /// (offset from the centre, metres); see [`LocalMap::count`].
+    pub_m: Vec<(f32, f32)>,
     /// Field values quantised to 0..=65535 (1.0 is 65535): half the memory
     /// of f32, and fine enough that the crest has no dead zone (8 bits
     /// would leave ±9 mm of flat top at σ = 0.1 m).
@@ -88,8 +96,9 @@ pub struct LocalMap {
     /// the field between centres flattens the crest over a whole cell and
     /// moves the optimum to a cell centre, up to half a cell off.
     near: Vec<(f32, f32)>,
-    /// Kernel offsets and their centre distances, nearest first (the
-    /// recompute stops once no farther cell can hold a nearer hit).
+    /// Kernel offsets and the least squared distance (m²) from a centre to
+    /// a hit in that cell, nearest first (the recompute stops once no
+    /// farther cell can hold a nearer hit).
     kernel: Vec<(i32, i32, f64)>,
     sigma_m: f64,
     ring: VecDeque<RingScan>,
@@ -116,8 +125,10 @@ impl LocalMap {
                 let d = f64::from(dx).hypot(f64::from(dy)) * cell_m;
                 // Half a diagonal more: a hit within 3σ of a centre may sit
                 // in a cell whose centre is a little farther.
-                if d <= 3.0 * sigma_m + cell_m * std::f64::consts::FRAC_1_SQRT_2 {
-                    kernel.push((dx, dy, d));
+                let half_diag = cell_m * std::f64::consts::FRAC_1_SQRT_2;
+                if d <= 3.0 * sigma_m + half_diag {
+                    // The nearest a hit inside that cell can be, squared.
+                    kernel.push((dx, dy, (d - half_diag).max(0.0).powi(2)));
                 }
             }
         }
@@ -128,6 +139,7 @@ impl LocalMap {
             origin: (-side / 2, -side / 2),
             counts: vec![0; n],
             sum_m: vec![(0.0, 0.0); n],
+            pub_m: vec![(0.0, 0.0); n],
             field: vec![0; n],
             block: vec![0; nb],
             bound: vec![0; nb],
@@ -235,6 +247,7 @@ impl LocalMap {
         );
         self.counts.fill(0);
         self.sum_m.fill((0.0, 0.0));
+        self.pub_m.fill((0.0, 0.0));
         self.field.fill(0);
         self.block.fill(0);
         self.bound.fill(0);
@@ -288,32 +301,106 @@ impl LocalMap {
             .collect()
     }
 
-    /// Adds (`sign` 1) or removes (−1) one hit; the field around its cell
-    /// is marked for recomputation (its mean moved, or it appeared or went).
+    /// Adds (`sign` 1) or removes (−1) one hit. The field only follows a
+    /// cell's *published* mean hit: published when the cell gains its first
+    /// hit (the field around it rises at once), withdrawn when it loses its
+    /// last (only the cells whose nearest hit it was are recomputed), and
+    /// republished when the running mean has drifted more than
+    /// [`REPUBLISH_CELLS`] of a cell. Most hits land in cells that already
+    /// have some and change nothing, which keeps a scan's update cheap.
     fn count(&mut self, h: Hit, sign: i32) {
         let i = h.cell as usize;
+        let was = self.counts[i];
         let (sx, sy) = &mut self.sum_m[i];
         if sign > 0 {
-            self.counts[i] = self.counts[i].saturating_add(1);
+            self.counts[i] = was.saturating_add(1);
             *sx += h.dx_m;
             *sy += h.dy_m;
         } else {
-            self.counts[i] = self.counts[i].saturating_sub(1);
+            self.counts[i] = was.saturating_sub(1);
             *sx -= h.dx_m;
             *sy -= h.dy_m;
-            if self.counts[i] == 0 {
-                // No drift of rounding left behind in an empty cell.
-                self.sum_m[i] = (0.0, 0.0);
-            }
         }
+        let now = self.counts[i];
+        if now == 0 {
+            // No drift of rounding left behind in an empty cell.
+            self.sum_m[i] = (0.0, 0.0);
+            if was > 0 {
+                self.withdraw(i);
+            }
+            return;
+        }
+        let inv = 1.0 / f32::from(now);
+        let mean = (self.sum_m[i].0 * inv, self.sum_m[i].1 * inv);
+        if was == 0 {
+            self.publish(i, mean);
+            return;
+        }
+        let (px, py) = self.pub_m[i];
+        let tol = REPUBLISH_CELLS * self.cell_m as f32;
+        if (mean.0 - px).powi(2) + (mean.1 - py).powi(2) > tol * tol {
+            self.withdraw(i);
+            self.publish(i, mean);
+        }
+    }
+
+    /// Marks for recomputation the cells whose nearest hit is cell `i`'s.
+    fn withdraw(&mut self, i: usize) {
         let side = self.side;
+        let c = self.cell_m as f32;
+        let half = 0.5 * c + 1e-4;
         let (ix, iy) = (i as i32 % side, i as i32 / side);
         for k in 0..self.kernel.len() {
             let (dx, dy, _) = self.kernel[k];
-            if let Some(j) = self.index(ix + dx, iy + dy) {
-                if !self.dirty_mark[j] {
-                    self.dirty_mark[j] = true;
-                    self.dirty.push(j as u32);
+            let Some(j) = self.index(ix + dx, iy + dy) else {
+                continue;
+            };
+            let (ox, oy) = self.near[j];
+            if ox.is_nan() || self.dirty_mark[j] {
+                continue;
+            }
+            // j's nearest hit relative to i's centre: inside cell i?
+            let (rx, ry) = (dx as f32 * c + ox, dy as f32 * c + oy);
+            if rx.abs() <= half && ry.abs() <= half {
+                self.dirty_mark[j] = true;
+                self.dirty.push(j as u32);
+            }
+        }
+    }
+
+    /// Publishes `mean` (offset from cell `i`'s centre) and lowers the
+    /// distance of every cell around for which it is the nearest hit now.
+    fn publish(&mut self, i: usize, mean: (f32, f32)) {
+        self.pub_m[i] = mean;
+        let side = self.side;
+        let c = self.cell_m;
+        let s2 = self.sigma_m * self.sigma_m;
+        let (ix, iy) = (i as i32 % side, i as i32 / side);
+        for k in 0..self.kernel.len() {
+            let (dx, dy, _) = self.kernel[k];
+            let Some(j) = self.index(ix + dx, iy + dy) else {
+                continue;
+            };
+            // From j's centre to the hit.
+            let ex = f64::from(mean.0) - f64::from(dx) * c;
+            let ey = f64::from(mean.1) - f64::from(dy) * c;
+            let d2 = ex * ex + ey * ey;
+            if d2 > 9.0 * s2 {
+                continue;
+            }
+            let (ox, oy) = self.near[j];
+            let current = if ox.is_nan() {
+                f64::INFINITY
+            } else {
+                f64::from(ox).powi(2) + f64::from(oy).powi(2)
+            };
+            if d2 < current {
+                self.near[j] = (ex as f32, ey as f32);
+                let v = (-0.5 * d2 / s2).exp();
+                let q = (v * 65535.0).round() as u16;
+                if self.field[j] != q {
+                    self.field[j] = q;
+                    self.mark_block(ix + dx, iy + dy);
                 }
             }
         }
@@ -323,11 +410,12 @@ impl LocalMap {
     /// the nearest mean hit is.
     fn field_value(&self, ix: i32, iy: i32) -> (u16, (f32, f32)) {
         let c = self.cell_m;
-        let half_diag = c * std::f64::consts::FRAC_1_SQRT_2;
-        let mut best = f64::INFINITY;
+        let mut best2 = f64::INFINITY;
         let mut at = (f32::NAN, f32::NAN);
-        for &(dx, dy, d) in &self.kernel {
-            if d - half_diag > best {
+        for &(dx, dy, lower2) in &self.kernel {
+            // Offsets come nearest first; no farther cell can hold a hit
+            // nearer than its own lower bound.
+            if lower2 > best2 {
                 break;
             }
             let Some(n) = self.index(ix + dx, iy + dy) else {
@@ -337,20 +425,51 @@ impl LocalMap {
             if k == 0 {
                 continue;
             }
-            let (sx, sy) = self.sum_m[n];
-            let mx = f64::from(dx) * c + f64::from(sx) / f64::from(k);
-            let my = f64::from(dy) * c + f64::from(sy) / f64::from(k);
-            let d = mx.hypot(my);
-            if d < best {
-                best = d;
+            let (px, py) = self.pub_m[n];
+            let mx = f64::from(dx) * c + f64::from(px);
+            let my = f64::from(dy) * c + f64::from(py);
+            let d2 = mx * mx + my * my;
+            if d2 < best2 {
+                best2 = d2;
                 at = (mx as f32, my as f32);
             }
         }
-        if best > 3.0 * self.sigma_m {
+        let s2 = self.sigma_m * self.sigma_m;
+        if best2 > 9.0 * s2 {
             return (0, (f32::NAN, f32::NAN));
         }
-        let v = (-0.5 * (best / self.sigma_m).powi(2)).exp();
+        let v = (-0.5 * best2 / s2).exp();
         ((v * 65535.0).round() as u16, at)
+    }
+
+    /// The vector from the nearest mean hit known to the 2 × 2 cells around
+    /// a world point to the point, metres; `None` beyond 3σ.
+    pub fn nearest_hit(&self, x_m: f64, y_m: f64) -> Option<(f64, f64)> {
+        let c = self.cell_m;
+        let u = x_m / c - f64::from(self.origin.0) - 0.5;
+        let v = y_m / c - f64::from(self.origin.1) - 0.5;
+        let (i0, j0) = (u.floor() as i32, v.floor() as i32);
+        let mut best: Option<(f64, f64, f64)> = None;
+        for (i, j) in [(i0, j0), (i0 + 1, j0), (i0, j0 + 1), (i0 + 1, j0 + 1)] {
+            let Some(k) = self.index(i, j) else { continue };
+            let (ox, oy) = self.near[k];
+            if ox.is_nan() {
+                continue;
+            }
+            let ex = (u - f64::from(i)) * c - f64::from(ox);
+            let ey = (v - f64::from(j)) * c - f64::from(oy);
+            let d2 = ex * ex + ey * ey;
+            if best.is_none_or(|b| d2 < b.0) {
+                best = Some((d2, ex, ey));
+            }
+        }
+        let s2 = self.sigma_m * self.sigma_m;
+        best.filter(|b| b.0 <= 9.0 * s2).map(|b| (b.1, b.2))
+    }
+
+    /// σ of the field, metres.
+    pub fn sigma_m(&self) -> f64 {
+        self.sigma_m
     }
 
     /// The field at a world point from the exact distance to the nearest
@@ -477,6 +596,20 @@ mod tests {
         (0..n)
             .map(|k| (x0 + 0.025 + 0.05 * k as f64, y + 0.025))
             .collect()
+    }
+
+    #[test]
+    fn field_is_symmetric_across_a_wall_in_x_and_in_y() {
+        let mut m = LocalMap::new(0.05, 20.0, 0.1, 3);
+        let mut pts: Vec<(f64, f64)> = (0..100).map(|k| (5.013, 0.013 + 0.05 * k as f64)).collect();
+        pts.extend((0..100).map(|k| (0.013 + 0.05 * k as f64, 7.013)));
+        m.push_scan(pts);
+        for (x, y, ex, ey) in [(5.013, 2.0, 0.03, 0.0), (2.0, 7.013, 0.0, 0.03)] {
+            let (on, _, _) = m.field_smooth(x, y);
+            let (a, _, _) = m.field_smooth(x + ex, y + ey);
+            let (b, _, _) = m.field_smooth(x - ex, y - ey);
+            assert!(on > 0.99 && (a - b).abs() < 0.01, "{x} {y}: {on} {a} {b}");
+        }
     }
 
     #[test]

@@ -33,7 +33,12 @@ use search::{Prior, SearchParams, Window};
 pub struct MatcherConfig {
     /// Side of a local-map cell, metres.
     pub cell_size_m: f64,
-    /// N: scans in the local map.
+    /// N: scans in the local map. Scans join only after the robot moved
+    /// (`insert_min_*`), so N is at least N × 0.1 m of travel; the default
+    /// keeps the last ~100 m or more, which on the Intel benchmark is what
+    /// brings the error under GMapping's (30 scans: 0.28 m; see
+    /// BENCHMARKS.md), while the field's cost does not grow with N (only
+    /// the window's cells are stored).
     pub local_map_scans: usize,
     /// Side of the square local map around the robot, metres.
     pub local_map_extent_m: f64,
@@ -47,6 +52,11 @@ pub struct MatcherConfig {
     /// Matched points are thinned to at least this spacing along the scan,
     /// metres (near walls give many more returns per metre than far ones).
     pub point_spacing_m: f64,
+    /// Neighbouring end points closer than this are one surface: the local
+    /// map gets points along the chord between them, metres.
+    pub surface_max_gap_m: f64,
+    /// ...or closer than this many metres per metre of range.
+    pub surface_gap_per_m: f64,
     /// ε of ln(ε + f): the floor of one point's likelihood, so a point far
     /// from anything in the local map costs at most ln(1/ε) and stops pulling.
     pub likelihood_floor: f64,
@@ -99,12 +109,14 @@ impl Default for MatcherConfig {
     fn default() -> Self {
         MatcherConfig {
             cell_size_m: 0.05,
-            local_map_scans: 100,
+            local_map_scans: 1000,
             local_map_extent_m: 64.0,
             field_sigma_m: 0.1,
             min_range_m: 0.1,
             max_range_m: 30.0,
             point_spacing_m: 0.1,
+            surface_max_gap_m: 0.3,
+            surface_gap_per_m: 0.1,
             likelihood_floor: 0.05,
             likelihood_weight: 1.0,
             insert_min_travel_m: 0.1,
@@ -301,10 +313,7 @@ impl ScanMatcher {
                 || d.theta_rad.abs() >= cfg.insert_min_turn_deg.to_radians()
         });
         if moved && !points.is_empty() {
-            let world: Vec<(f64, f64)> = points
-                .iter()
-                .map(|&(x, y)| pose.transform_point(x, y))
-                .collect();
+            let world = surface_points(scan, cfg, &pose);
             self.map.recentre(pose.x_m, pose.y_m);
             self.map.push_scan(world);
             self.last_inserted = Some(pose);
@@ -352,6 +361,47 @@ impl ScanMatcher {
             cfg.cv_sigma_theta_deg.to_radians(),
         )
     }
+}
+
+/// What the scan adds to the local map, world frame: its end points and,
+/// between neighbouring beams whose end points are close (the same
+/// surface), points every cell along the chord. The field is then the
+/// distance to the surface rather than to the beams' end points: with
+/// points alone it dips between them, and a new scan's points, which fall
+/// elsewhere along the wall, pull the pose along it.
+fn surface_points(scan: &LaserScan, cfg: &MatcherConfig, pose: &Pose2) -> Vec<(f64, f64)> {
+    let robot = pose;
+    let mut out = Vec::new();
+    let mut last: Option<(f64, f64)> = None;
+    let step = cfg.cell_size_m;
+    for (i, (&r, &st)) in scan.ranges_m.iter().zip(&scan.status).enumerate() {
+        let r = f64::from(r);
+        if st != BeamStatus::Valid
+            || !(r.is_finite() && r >= cfg.min_range_m && r <= cfg.max_range_m)
+        {
+            last = None;
+            continue;
+        }
+        let (s, c) = scan.beam_angle_rad(i).sin_cos();
+        let (lx, ly) = scan.mount.transform_point(r * c, r * s);
+        let p = robot.transform_point(lx, ly);
+        if let Some(q) = last {
+            let gap = (p.0 - q.0).hypot(p.1 - q.1);
+            // A wall seen at a slant has its end points r·δ/sin(incidence)
+            // apart; up to `surface_gap_per_m` of the range they still count
+            // as one surface (about 10° incidence at 1° beams).
+            if gap <= cfg.surface_max_gap_m.max(cfg.surface_gap_per_m * r) {
+                let n = (gap / step).floor() as usize;
+                for k in 1..=n {
+                    let f = k as f64 / (n + 1) as f64;
+                    out.push((q.0 + f * (p.0 - q.0), q.1 + f * (p.1 - q.1)));
+                }
+            }
+        }
+        out.push(p);
+        last = Some(p);
+    }
+    out
 }
 
 /// The scan's matchable end points in the robot frame, thinned along the

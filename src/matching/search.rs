@@ -239,14 +239,16 @@ pub fn quality(map: &LocalMap, points_m: &[(f64, f64)], pose: &Pose2) -> f64 {
     sum / points_m.len() as f64
 }
 
-/// Levenberg-Marquardt refinement. The log-likelihood's own curvature is
-/// badly estimated by gradients alone near a peak (the steps overshoot), so
-/// the refinement minimises the least-squares form of the same idea, as
-/// Hector SLAM does: E = w Σ (1 − f_i)² + ½ Mahalanobis² of the prior, whose
-/// Gauss-Newton Hessian is good. A point far from the map has f = 0 and zero
-/// gradient, so it keeps its bounded cost and no pull. Steps that leave a
-/// two-cell, two-angle-step box around the grid optimum are refused: the
-/// grid already chose the basin.
+/// Levenberg-Marquardt refinement of E = w Σ (1 − f_i) + ½ Mahalanobis²
+/// of the prior, f_i = exp(−d_i²/2σ²) and d_i the distance from point i to
+/// its nearest mean hit: maximising the summed field is the Welsch robust
+/// loss, solved as iteratively reweighted point-to-hit least squares with
+/// weights f_i. Near points (f ≈ 1) carry the fit; a point far from the map
+/// has a tiny weight, and none beyond 3σ, so it neither pulls nor pushes.
+/// (Gauss-Newton on the field's own gradient is the wrong way round: that
+/// gradient vanishes at the crest, so the points that fit best would count
+/// least.) Steps that leave a two-cell, two-angle-step box around the grid
+/// optimum are refused: the grid already chose the basin.
 fn refine(
     map: &LocalMap,
     points_m: &[(f64, f64)],
@@ -256,19 +258,20 @@ fn refine(
     cell: f64,
     dtheta: f64,
 ) -> Pose2 {
-    let w = p.likelihood_weight;
+    let s2 = map.sigma_m() * map.sigma_m();
+    let w = p.likelihood_weight / s2;
     let energy = |pose: &Pose2| -> f64 {
         let (s, c) = pose.theta_rad.sin_cos();
         let mut e = 0.0;
         for &(x, y) in points_m {
             let (v, _, _) = map.field_smooth(pose.x_m + c * x - s * y, pose.y_m + s * x + c * y);
-            e += (1.0 - v) * (1.0 - v);
+            e += 1.0 - v;
         }
-        w * e - prior.log_density(pose)
+        p.likelihood_weight * e - prior.log_density(pose)
     };
     let mut pose = start;
     let mut e = energy(&pose);
-    let mut lambda = 1e-3;
+    let mut lambda = 1e-4;
     let (isx, ist) = (
         1.0 / (prior.sigma_xy_m * prior.sigma_xy_m),
         1.0 / (prior.sigma_theta_rad * prior.sigma_theta_rad),
@@ -280,10 +283,15 @@ fn refine(
         let mut h = Matrix3::zeros();
         for &(x, y) in points_m {
             let (qx, qy) = (c * x - s * y, s * x + c * y);
-            let (v, gx, gy) = map.field_smooth(pose.x_m + qx, pose.y_m + qy);
-            let j = Vector3::new(gx, gy, -gx * qy + gy * qx);
-            g += (2.0 * w * (1.0 - v)) * j;
-            h += (2.0 * w) * j * j.transpose();
+            let Some((ex, ey)) = map.nearest_hit(pose.x_m + qx, pose.y_m + qy) else {
+                continue;
+            };
+            let f = (-0.5 * (ex * ex + ey * ey) / s2).exp();
+            // Rows of ∂(point)/∂(x, y, θ).
+            let jx = Vector3::new(1.0, 0.0, -qy);
+            let jy = Vector3::new(0.0, 1.0, qx);
+            g -= (w * f) * (jx * ex + jy * ey);
+            h += (w * f) * (jx * jx.transpose() + jy * jy.transpose());
         }
         g -= Vector3::new(
             (pose.x_m - prior.mean.x_m) * isx,
@@ -310,7 +318,7 @@ fn refine(
                 && (cand.y_m - start.y_m).abs() <= 2.0 * cell
                 && wrap_angle(cand.theta_rad - start.theta_rad).abs() <= 2.0 * dtheta;
             let ce = if inside { energy(&cand) } else { f64::INFINITY };
-            if ce < e {
+            if ce <= e {
                 let moved = step[0].hypot(step[1]) + step[2].abs();
                 pose = cand;
                 e = ce;
