@@ -13,5 +13,6 @@ pub mod replay;
 pub mod runtime;
 pub mod sim;
 pub mod tools;
+pub mod tools_lms;
 
 pub use fusemap_hal as hal;

@@ -30,6 +30,9 @@ enum Cmd {
         /// Seed for the mock's noise.
         #[arg(long, default_value_t = 1)]
         seed: u64,
+        /// Line rate the mock LMS starts at (9600, 19200, 38400, 500000).
+        #[arg(long, default_value_t = 9600)]
+        baud: u32,
     },
     /// Run the daemon against the simulated robot (in simulated time).
     Sim {
@@ -96,6 +99,8 @@ enum Cmd {
 enum MockDevice {
     /// The Magellan Pro base (RFLEX: odometry, sonar, bumpers, battery).
     Rflex,
+    /// The SICK LMS 291 laser (telegrams, baud switching, B0 scans).
+    Lms,
 }
 
 fn init_logging() {
@@ -218,9 +223,15 @@ fn main() -> ExitCode {
     let cli = Cli::parse();
     init_logging();
     let result = match cli.command {
-        Cmd::Mock { device, link, seed } => match device {
+        Cmd::Mock {
+            device,
+            link,
+            seed,
+            baud,
+        } => match device {
             MockDevice::Rflex => fusemap::tools::serve_mock_rflex(&link, seed),
         },
+            MockDevice::Lms => fusemap::tools_lms::serve_mock_lms(&link, seed, baud),
         Cmd::CheckConfig { file, no_devices } => check_config(&file, no_devices),
         Cmd::Sim {
             world,
