@@ -126,12 +126,19 @@ pub fn probability_of(log_odds: f64) -> f64 {
 
 /// Nats to fixed-point units, rounded and saturated to `i16`.
 pub fn nats_to_units(nats: f64) -> i16 {
-    let u = (nats * UNITS_PER_NAT).round();
+    let u = nats * UNITS_PER_NAT;
     if u.is_nan() {
-        0
-    } else {
-        u.clamp(f64::from(i16::MIN), f64::from(i16::MAX)) as i16
+        return 0;
     }
+    // Saturate, then round half away from zero as `f64::round` does (the
+    // same result in the other order: the bounds are integers), without the
+    // libm call that `round` is on baseline x86-64. |c| ≤ 2^15, so the
+    // truncation and the fraction are exact.
+    let c = u.clamp(f64::from(i16::MIN), f64::from(i16::MAX));
+    let t = c as i32;
+    let frac = c - f64::from(t);
+    // Without branches: the fraction is unpredictable.
+    (t + i32::from(frac >= 0.5) - i32::from(frac <= -0.5)) as i16
 }
 
 /// Tile coordinate of a cell coordinate.
@@ -588,6 +595,31 @@ mod tests {
         let mib = g.memory_bytes() as f64 / (1024.0 * 1024.0);
         assert!(mib < 12.0, "{mib:.1} MiB for one map");
         assert!(mib > 7.0, "{mib:.1} MiB is less than the cells need");
+    }
+
+    #[test]
+    fn nats_to_units_rounds_and_saturates_as_round_then_clamp() {
+        let reference = |nats: f64| {
+            let u = (nats * UNITS_PER_NAT).round();
+            if u.is_nan() {
+                0
+            } else {
+                u.clamp(f64::from(i16::MIN), f64::from(i16::MAX)) as i16
+            }
+        };
+        let mut cases = vec![0.0, -0.0, f64::NAN, f64::INFINITY, f64::NEG_INFINITY, 1e300];
+        for k in -70_000i32..70_000 {
+            let u = f64::from(k) * 0.5;
+            for v in [u, u + 1e-9, u - 1e-9, u + 1e-12, u - 1e-12] {
+                cases.push(v / UNITS_PER_NAT);
+            }
+        }
+        for i in 0..20_000 {
+            cases.push((f64::from(i) * 0.618_033_988_75).sin() * 40.0);
+        }
+        for nats in cases {
+            assert_eq!(nats_to_units(nats), reference(nats), "{nats:e}");
+        }
     }
 
     #[test]

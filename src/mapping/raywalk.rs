@@ -108,17 +108,27 @@ pub struct ConeTest {
     axis: (f64, f64),
     tan_half: f64,
     radius_sq: f64,
+    /// The outward normals of the two edges (for `sign` = 1, −1) and their
+    /// lengths, as `ray_interval` uses them.
+    edges: [((f64, f64), f64); 2],
 }
 
 impl ConeTest {
     pub fn new(cone: &Cone) -> ConeTest {
         let half = cone.half_angle_rad.clamp(0.0, 89.0_f64.to_radians());
         let (s, c) = cone.axis_rad.sin_cos();
+        let (ax, ay) = (c, s);
+        let tan_half = half.tan();
+        let edge = |sign: f64| {
+            let n = (-sign * ay - tan_half * ax, sign * ax - tan_half * ay);
+            (n, n.0.hypot(n.1))
+        };
         ConeTest {
             apex: (cone.apex_x_m, cone.apex_y_m),
             axis: (c, s),
-            tan_half: half.tan(),
+            tan_half,
             radius_sq: cone.radius_m.max(0.0).powi(2),
+            edges: [edge(1.0), edge(-1.0)],
         }
     }
 
@@ -155,14 +165,8 @@ impl ConeTest {
         margin_m: f64,
     ) -> Option<(f64, f64)> {
         let (mut lo, mut hi) = (0.0_f64, length_m);
-        let (ax, ay) = self.axis;
         // Edge half-planes: ±across − tan_half · along ≤ margin · |n|.
-        for sign in [1.0, -1.0] {
-            let n = (
-                -sign * ay - self.tan_half * ax,
-                sign * ax - self.tan_half * ay,
-            );
-            let norm = n.0.hypot(n.1);
+        for &(n, norm) in &self.edges {
             let f0 =
                 (origin.0 - self.apex.0) * n.0 + (origin.1 - self.apex.1) * n.1 - margin_m * norm;
             let fd = dir.0 * n.0 + dir.1 * n.1;
