@@ -142,6 +142,25 @@ pub(crate) struct Beam<'a> {
     pub free_units: i16,
 }
 
+/// Where along a beam (walk parameter, metres) the cells of accepted sonar
+/// cones can lie; see [`integrate_beam`].
+#[derive(Clone, Copy, Debug)]
+pub(crate) struct ClaimRange {
+    pub from: f64,
+    pub to: f64,
+    pub sure_from: f64,
+    pub sure_to: f64,
+}
+
+impl ClaimRange {
+    const NONE: ClaimRange = ClaimRange {
+        from: 0.0,
+        to: 0.0,
+        sure_from: 0.0,
+        sure_to: 0.0,
+    };
+}
+
 /// The distance `laser_beam` scores the current cell at.
 #[inline(always)]
 fn score_distance(t_enter: f64, t_exit: f64, z: f64) -> f64 {
@@ -160,20 +179,22 @@ fn is_free(d: f64, free_end: f64) -> bool {
 
 /// Adds the beam to m_l and m_f, as `laser_beam` + `add_units` per cell
 /// would, except that m_f skips cells for which `claimed` is true (a cell of
-/// an accepted sonar cone). `check` is where along the beam (walk
+/// an accepted sonar cone). `check` says where along the beam (walk
 /// parameter, metres) `claimed` can be true: `None` promises it is false
-/// everywhere, and cells whose chord lies wholly outside the range are not
-/// asked.
+/// everywhere; cells whose chord lies wholly outside `[from, to]` are not
+/// asked, and `claimed(c, false)` tells the closure that the chord lies
+/// wholly inside `[sure_from, sure_to]` (where its own range test on the
+/// cell's centre cannot fail).
 /// everywhere, which lets the free part take the fast loop.
 pub(crate) fn integrate_beam<C>(
     beam: &Beam<'_>,
     memo: &mut UnitsMemo,
     laser: &mut OccupancyGrid,
     fused: &mut OccupancyGrid,
-    check: Option<(f64, f64)>,
+    check: Option<ClaimRange>,
     claimed: C,
 ) where
-    C: Fn(CellIndex) -> bool,
+    C: Fn(CellIndex, bool) -> bool,
 {
     let model = beam.model;
     let Some(mut w) = Walk::new(beam.cell_size_m, beam.origin, beam.dir, model.reach_m()) else {
@@ -189,9 +210,16 @@ pub(crate) fn integrate_beam<C>(
             Some(range) => {
                 free_part::<true, C>(&mut w, free_end, z, fu, range, laser, fused, &claimed)
             }
-            None => {
-                free_part::<false, C>(&mut w, free_end, z, fu, (0.0, 0.0), laser, fused, &claimed)
-            }
+            None => free_part::<false, C>(
+                &mut w,
+                free_end,
+                z,
+                fu,
+                ClaimRange::NONE,
+                laser,
+                fused,
+                &claimed,
+            ),
         };
         if done {
             return;
@@ -212,8 +240,8 @@ pub(crate) fn integrate_beam<C>(
         if u != 0 {
             let c = w.cell();
             ml.add(c, u);
-            let asked = check.is_some_and(|(a, b)| t_exit >= a && w.t_enter <= b);
-            if !(asked && claimed(c)) {
+            let asked = check.is_some_and(|r| t_exit >= r.from && w.t_enter <= r.to);
+            if !(asked && claimed(c, true)) {
                 mf.add(c, u);
             }
         }
@@ -243,13 +271,13 @@ fn free_part<const CHECK: bool, C>(
     free_end: f64,
     z: f64,
     fu: i32,
-    (check_from, check_to): (f64, f64),
+    range: ClaimRange,
     laser: &mut OccupancyGrid,
     fused: &mut OccupancyGrid,
     claimed: &C,
 ) -> bool
 where
-    C: Fn(CellIndex) -> bool,
+    C: Fn(CellIndex, bool) -> bool,
 {
     let (lo, _) = laser.clamp_units();
     let (flo, _) = fused.clamp_units();
@@ -297,8 +325,13 @@ where
         loop {
             let kk = (k & (CELLS - 1)) as usize;
             tl[kk] = (i32::from(tl[kk]) + fu).max(lo) as i16;
-            let asked = CHECK && t_exit >= check_from && t_enter <= check_to;
-            if !(asked && claimed(CellIndex::new(ix, iy))) {
+            let asked = CHECK && t_exit >= range.from && t_enter <= range.to;
+            if asked {
+                let test_range = !(t_enter >= range.sure_from && t_exit <= range.sure_to);
+                if !claimed(CellIndex::new(ix, iy), test_range) {
+                    tf[kk] = (i32::from(tf[kk]) + fu).max(flo) as i16;
+                }
+            } else {
                 tf[kk] = (i32::from(tf[kk]) + fu).max(flo) as i16;
             }
             if t_exit >= length_m {

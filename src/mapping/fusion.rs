@@ -23,8 +23,8 @@
 
 use serde::Deserialize;
 
-use super::beam::{integrate_beam, Beam};
-use super::grid::{CellIndex, GridParams, Occupancy, OccupancyGrid};
+use super::beam::{integrate_beam, Beam, ClaimRange};
+use super::grid::{CellIndex, GridParams, GridWriter, Occupancy, OccupancyGrid};
 use super::raywalk::ConeTest;
 use super::sensor_model::{deserialize_laser, deserialize_sonar, SensorModelParams};
 use super::update::{reading_model, sonar_cone, sonar_reading, ReadingUse, UnitsMemo};
@@ -281,26 +281,36 @@ impl Mapper {
                 free_units,
             };
             match stretch {
-                None => integrate_beam(&beam, &mut memo, laser_map, fused_map, None, |_| false),
+                None => integrate_beam(&beam, &mut memo, laser_map, fused_map, None, |_, _| false),
                 Some((a, b)) => {
                     // The reference's test, per cell: the centre projects
                     // into [lo, hi] and lies in a claimed cone.
                     let (lo, hi) = (a - margin, b + margin);
-                    let claimed = |cc: CellIndex| {
+                    let claimed = |cc: CellIndex, test_range: bool| {
                         let (x, y) = (
                             (f64::from(cc.ix) + 0.5) * cell,
                             (f64::from(cc.iy) + 0.5) * cell,
                         );
-                        let t = (x - origin.0) * c + (y - origin.1) * s;
-                        // `partition_point`'s two tests in the reference.
-                        let near = !t.lt(&lo) && t <= hi;
+                        let near = !test_range || {
+                            let t = (x - origin.0) * c + (y - origin.1) * s;
+                            // `partition_point`'s two tests in the reference.
+                            !t.lt(&lo) && t <= hi
+                        };
                         near && claims.iter().any(|k| k.cone.contains(x, y))
                     };
                     // A centre projects within half a diagonal (`margin`) of
                     // its cell's chord, so a chord wholly outside
-                    // [lo − margin, hi + margin] (with a micrometre for the
-                    // walk's rounding) cannot hold a claimed cell.
-                    let check = (lo - margin - 1e-6, hi + margin + 1e-6);
+                    // [lo − margin, hi + margin] cannot hold a claimed cell,
+                    // and one wholly inside [lo + margin, hi − margin] has its
+                    // centre in [lo, hi] (a micrometre spare for the walk's
+                    // rounding).
+                    let eps = 1e-6;
+                    let check = ClaimRange {
+                        from: lo - margin - eps,
+                        to: hi + margin + eps,
+                        sure_from: lo + margin + eps,
+                        sure_to: hi - margin - eps,
+                    };
                     integrate_beam(&beam, &mut memo, laser_map, fused_map, Some(check), claimed);
                 }
             }
@@ -405,16 +415,19 @@ impl Mapper {
             config,
             ..
         } = self;
+        // The cone comes row by row: one tile lookup per stretch of a row
+        // inside one tile.
+        let mut mf = GridWriter::new(fused_map);
         sonar_reading(&config.sonar, cell, &cone, &model, |c, u| match mode {
-            Mode::Full => fused_map.add_units(c, u),
+            Mode::Full => mf.add(c, u),
             Mode::Protected => {
                 if u > 0 || laser_map.occupancy(c) != Occupancy::Occupied {
-                    fused_map.add_units(c, u);
+                    mf.add(c, u);
                 }
             }
             Mode::ObstaclesOnly => {
                 if u > 0 {
-                    fused_map.add_units(c, u);
+                    mf.add(c, u);
                 }
             }
         });
