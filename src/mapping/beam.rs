@@ -161,6 +161,10 @@ impl ClaimRange {
     };
 }
 
+/// The tile coordinates and arena indices of the last tiles `free_part`
+/// wrote, in m_l and in m_f.
+type LastTiles = ((i32, i32, usize), (i32, i32, usize));
+
 /// The distance `laser_beam` scores the current cell at.
 #[inline(always)]
 fn score_distance(t_enter: f64, t_exit: f64, z: f64) -> f64 {
@@ -205,11 +209,12 @@ pub(crate) fn integrate_beam<C>(
     let fu = i32::from(beam.free_units);
     // The free part in the tight loop, for the usual model (see
     // `free_part`); anything else, cell by cell below.
+    let mut last = None;
     if fu < 0 && free_end <= z {
         let done = match check {
-            Some(range) => {
-                free_part::<true, C>(&mut w, free_end, z, fu, range, laser, fused, &claimed)
-            }
+            Some(range) => free_part::<true, C>(
+                &mut w, free_end, z, fu, range, laser, fused, &claimed, &mut last,
+            ),
             None => free_part::<false, C>(
                 &mut w,
                 free_end,
@@ -219,6 +224,7 @@ pub(crate) fn integrate_beam<C>(
                 laser,
                 fused,
                 &claimed,
+                &mut last,
             ),
         };
         if done {
@@ -227,8 +233,15 @@ pub(crate) fn integrate_beam<C>(
     }
     // From the current cell on, cell by cell (the ramp, the obstacle band,
     // and whole beams that cross a claim).
-    let mut ml = GridWriter::new(laser);
-    let mut mf = GridWriter::new(fused);
+    // Writers that start with the free part's last tiles (usually the
+    // tiles of the rest of the beam too).
+    let (mut ml, mut mf) = match last {
+        Some((l, f)) => (
+            GridWriter::starting_at(laser, l),
+            GridWriter::starting_at(fused, f),
+        ),
+        None => (GridWriter::new(laser), GridWriter::new(fused)),
+    };
     loop {
         let t_exit = w.t_exit();
         let d = score_distance(w.t_enter, t_exit, z);
@@ -275,6 +288,7 @@ fn free_part<const CHECK: bool, C>(
     laser: &mut OccupancyGrid,
     fused: &mut OccupancyGrid,
     claimed: &C,
+    last: &mut Option<LastTiles>,
 ) -> bool
 where
     C: Fn(CellIndex, bool) -> bool,
@@ -307,8 +321,9 @@ where
             // cell-by-cell path, as `add_units` would do it.
             break 'tiles false;
         }
-        let tl = laser.tile_mut(tx, ty);
-        let tf = fused.tile_mut(tx, ty);
+        let (il, tl) = laser.tile_mut(tx, ty);
+        let (if_, tf) = fused.tile_mut(tx, ty);
+        *last = Some(((tx, ty, il), (tx, ty, if_)));
         // Steps left along each axis before the walk leaves this tile (a
         // zero step never leaves: i32::MAX).
         let mut left_x = match step_x {

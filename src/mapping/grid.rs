@@ -177,6 +177,19 @@ impl<'a> GridWriter<'a> {
         }
     }
 
+    /// A writer whose cached tile is (tx, ty) at arena index `tile`, as
+    /// `tile_mut` gave it.
+    pub(crate) fn starting_at(
+        grid: &'a mut OccupancyGrid,
+        (tx, ty, tile): (i32, i32, usize),
+    ) -> GridWriter<'a> {
+        let mut w = GridWriter::new(grid);
+        if w.grid.cells.get(tile).is_some() {
+            (w.tx, w.ty, w.tile) = (tx, ty, tile);
+        }
+        w
+    }
+
     /// Adds `delta` (non-zero: the caller skips zero increments, as
     /// `add_units` does) to cell `c`, clamped.
     #[inline(always)]
@@ -369,10 +382,11 @@ impl OccupancyGrid {
 
     /// The cells of tile (tx, ty), allocated if new, row-major: cell
     /// (ix, iy) of the tile is at [`tile_local`]`(ix, iy)`.
+    /// With the tile's arena index (for [`GridWriter::starting_at`]).
     #[inline]
-    pub(crate) fn tile_mut(&mut self, tx: i32, ty: i32) -> &mut [i16; TILE_CELLS] {
+    pub(crate) fn tile_mut(&mut self, tx: i32, ty: i32) -> (usize, &mut [i16; TILE_CELLS]) {
         let t = self.tile_for_write(tx, ty);
-        &mut self.cells[t]
+        (t, &mut self.cells[t])
     }
 
     /// True when tile (tx, ty) has been allocated.

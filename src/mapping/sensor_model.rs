@@ -129,9 +129,17 @@ impl SensorModelParams {
 
     /// N(θ) of Eq. 2 (θ in radians off the beam axis).
     pub fn n_theta(&self, theta_rad: f64) -> f64 {
+        self.gaussian().at(theta_rad)
+    }
+
+    /// N(θ) with its constants worked out once (the same operations on the
+    /// same values as `n_theta`, so the same results).
+    pub(crate) fn gaussian(&self) -> Gaussian {
         let s = self.sigma_theta_deg.to_radians().max(1e-9);
-        self.alpha / ((2.0 * std::f64::consts::PI).sqrt() * s)
-            * (-theta_rad * theta_rad / (2.0 * s * s)).exp()
+        Gaussian {
+            peak: self.alpha / ((2.0 * std::f64::consts::PI).sqrt() * s),
+            two_var: 2.0 * s * s,
+        }
     }
 
     /// P(m | z, x) of Eq. 2 for a cell at distance `d_m` and angle `theta_rad`
@@ -147,6 +155,21 @@ impl SensorModelParams {
         let limit = self.max_usable_range_m.min(device_max_m);
         // NaN compares false everywhere: count it as maximum range too.
         range_m >= limit || range_m.is_nan()
+    }
+}
+
+/// N(θ) = peak · exp(−θ² / two_var), prepared by
+/// [`SensorModelParams::gaussian`].
+#[derive(Clone, Copy, Debug)]
+pub(crate) struct Gaussian {
+    peak: f64,
+    two_var: f64,
+}
+
+impl Gaussian {
+    #[inline]
+    pub(crate) fn at(&self, theta_rad: f64) -> f64 {
+        self.peak * (-theta_rad * theta_rad / self.two_var).exp()
     }
 }
 

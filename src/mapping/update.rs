@@ -166,8 +166,9 @@ pub fn sonar_reading<F>(
 ) where
     F: FnMut(CellIndex, i16),
 {
+    let n = params.gaussian();
     sweep_cone(cell_size_m, cone, |cell, d, theta| {
-        let u = model.units(d, params.n_theta(theta));
+        let u = model.units(d, n.at(theta));
         if u != 0 {
             emit(cell, u);
         }
