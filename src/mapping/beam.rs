@@ -349,7 +349,9 @@ where
             } else {
                 tf[kk] = (i32::from(tf[kk]) + fu).max(flo) as i16;
             }
-            if t_exit >= length_m {
+            // The end of the walk can only come where t_exit ≥ free_end
+            // (free_end ≤ z ≤ length).
+            if !is_free(t_exit, free_end) && t_exit >= length_m {
                 break 'tiles true;
             }
             if t_max_x < t_max_y {
@@ -371,9 +373,15 @@ where
                     continue 'tiles;
                 }
             }
-            t_exit = fmin(fmin(t_max_x, t_max_y), length_m);
-            if !(is_free(0.5 * (t_enter + t_exit), free_end) && t_exit <= z) {
-                break 'tiles false;
+            // A cell that ends before free_end is free (its chord's middle
+            // is before it, and it ends before z and the segment's end):
+            // one compare. Otherwise the exact test.
+            t_exit = fmin(t_max_x, t_max_y);
+            if !is_free(t_exit, free_end) {
+                t_exit = fmin(t_exit, length_m);
+                if !(is_free(0.5 * (t_enter + t_exit), free_end) && t_exit <= z) {
+                    break 'tiles false;
+                }
             }
         }
     };

@@ -24,7 +24,7 @@
 use serde::Deserialize;
 
 use super::beam::{integrate_beam, Beam, ClaimRange};
-use super::grid::{CellIndex, GridParams, GridWriter, Occupancy, OccupancyGrid};
+use super::grid::{CellIndex, GridParams, GridReader, GridWriter, Occupancy, OccupancyGrid};
 use super::raywalk::ConeTest;
 use super::sensor_model::{deserialize_laser, deserialize_sonar, SensorModelParams};
 use super::update::{reading_model, sonar_cone, sonar_reading, ReadingUse, UnitsMemo};
@@ -418,10 +418,11 @@ impl Mapper {
         // The cone comes row by row: one tile lookup per stretch of a row
         // inside one tile.
         let mut mf = GridWriter::new(fused_map);
+        let mut ml = GridReader::new(laser_map);
         sonar_reading(&config.sonar, cell, &cone, &model, |c, u| match mode {
             Mode::Full => mf.add(c, u),
             Mode::Protected => {
-                if u > 0 || laser_map.occupancy(c) != Occupancy::Occupied {
+                if u > 0 || ml.occupancy(c) != Occupancy::Occupied {
                     mf.add(c, u);
                 }
             }

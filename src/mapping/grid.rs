@@ -207,6 +207,48 @@ impl<'a> GridWriter<'a> {
     }
 }
 
+/// Read access to one grid that remembers the tile of the last read (the
+/// reading counterpart of [`GridWriter`]); the same values as
+/// [`OccupancyGrid::units`].
+pub(crate) struct GridReader<'a> {
+    grid: &'a OccupancyGrid,
+    tx: i32,
+    ty: i32,
+    /// Arena index of tile (tx, ty), or `None` when it has no cells.
+    tile: Option<usize>,
+}
+
+impl<'a> GridReader<'a> {
+    pub(crate) fn new(grid: &'a OccupancyGrid) -> GridReader<'a> {
+        GridReader {
+            grid,
+            tx: i32::MIN,
+            ty: i32::MIN,
+            tile: None,
+        }
+    }
+
+    #[inline]
+    pub(crate) fn occupancy(&mut self, c: CellIndex) -> Occupancy {
+        let (tx, ty) = (c.ix >> TILE_SHIFT, c.iy >> TILE_SHIFT);
+        if tx != self.tx || ty != self.ty {
+            self.tile = self
+                .grid
+                .slot(tx, ty)
+                .map(|s| self.grid.index[s])
+                .filter(|&t| t != NO_TILE)
+                .map(|t| t as usize);
+            self.tx = tx;
+            self.ty = ty;
+        }
+        let u = match self.tile.and_then(|t| self.grid.cells.get(t)) {
+            Some(tile) => tile[OccupancyGrid::local(c)],
+            None => 0,
+        };
+        self.grid.classify_units(u)
+    }
+}
+
 /// A log-odds grid that grows as it is touched.
 #[derive(Clone, Debug)]
 pub struct OccupancyGrid {
