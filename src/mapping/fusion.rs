@@ -164,6 +164,10 @@ pub struct Mapper {
     claims_stamp: Stamp,
     /// Scratch: the latest scan's beam end points in the robot frame.
     endpoints: Vec<(f64, f64)>,
+    /// Cache: `sin_cos` of each beam angle of the scans' geometry (angle of
+    /// beam 0, increment and count, as bits), which rarely changes.
+    beam_dirs: Vec<(f64, f64)>,
+    beam_dirs_key: (u64, u64, usize),
     stats: MapperStats,
 }
 
@@ -176,6 +180,8 @@ impl Mapper {
             claims: Vec::new(),
             claims_stamp: Stamp::ZERO,
             endpoints: Vec::new(),
+            beam_dirs: Vec::new(),
+            beam_dirs_key: (0, 0, 0),
             stats: MapperStats::default(),
         }
     }
@@ -335,7 +341,18 @@ impl Mapper {
         let mut endpoints = std::mem::take(&mut self.endpoints);
         endpoints.clear();
         if let Some(scan) = latest_scan {
-            collect_endpoints(scan, &mut endpoints);
+            let key = (
+                scan.angle_min_rad.to_bits(),
+                scan.angle_increment_rad.to_bits(),
+                scan.len(),
+            );
+            if key != self.beam_dirs_key || self.beam_dirs.len() != scan.len() {
+                self.beam_dirs.clear();
+                self.beam_dirs
+                    .extend((0..scan.len()).map(|i| scan.beam_angle_rad(i).sin_cos()));
+                self.beam_dirs_key = key;
+            }
+            collect_endpoints_with(scan, &self.beam_dirs, &mut endpoints);
         }
         let mut decisions = Vec::with_capacity(sweep.readings.len());
         for reading in &sweep.readings {
@@ -459,6 +476,19 @@ fn collect_endpoints(scan: &LaserScan, out: &mut Vec<(f64, f64)>) {
             _ => continue,
         };
         let (s, c) = scan.beam_angle_rad(i).sin_cos();
+        out.push(scan.mount.transform_point(r * c, r * s));
+    }
+}
+
+/// [`collect_endpoints`] with the beams' `sin_cos` given (the same values).
+fn collect_endpoints_with(scan: &LaserScan, dirs: &[(f64, f64)], out: &mut Vec<(f64, f64)>) {
+    let beams = scan.ranges_m.iter().zip(scan.status.iter()).zip(dirs);
+    for ((&r, &status), &(s, c)) in beams {
+        let r = match status {
+            BeamStatus::Valid if r.is_finite() && r > 0.0 => f64::from(r),
+            BeamStatus::NoReturn => f64::from(scan.max_range_m),
+            _ => continue,
+        };
         out.push(scan.mount.transform_point(r * c, r * s));
     }
 }
