@@ -328,6 +328,7 @@ impl OccupancyGrid {
         ((f64::from(c.ix) + 0.5) * s, (f64::from(c.iy) + 0.5) * s)
     }
 
+    #[inline]
     fn slot(&self, tx: i32, ty: i32) -> Option<usize> {
         let lx = i64::from(tx) - i64::from(self.index_origin_tx);
         let ly = i64::from(ty) - i64::from(self.index_origin_ty);
@@ -443,7 +444,21 @@ impl OccupancyGrid {
         (i32::from(self.min_units), i32::from(self.max_units))
     }
 
+    /// The arena index of tile (tx, ty), allocated (and the index grown)
+    /// if new. The common case, an existing tile, is inlined.
+    #[inline]
     fn tile_for_write(&mut self, tx: i32, ty: i32) -> usize {
+        if let Some(&t) = self.slot(tx, ty).and_then(|s| self.index.get(s)) {
+            if t != NO_TILE {
+                return t as usize;
+            }
+        }
+        self.tile_for_write_new(tx, ty)
+    }
+
+    #[cold]
+    #[inline(never)]
+    fn tile_for_write_new(&mut self, tx: i32, ty: i32) -> usize {
         let slot = match self.slot(tx, ty) {
             Some(s) => s,
             None => {
