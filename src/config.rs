@@ -14,12 +14,14 @@ use std::time::Duration;
 
 use serde::Deserialize;
 
+use crate::control::ControlConfig;
 use crate::hal::lms2xx::message::{AngularResolution, BaudRate, FieldOfView, ScanVariant, Unit};
 use crate::hal::rflex::driver::DriverConfig as BaseDriverConfig;
 use crate::hal::rflex::message::Conversions;
 use crate::hal::rflex::{SessionConfig as BaseSessionConfig, SonarLayout, SonarTiming};
 use crate::hal::sample::{wrap_angle, Pose2};
 use crate::mapping::fusion::MapperConfig;
+use crate::matching::MatcherConfig;
 
 /// A configuration file that cannot be used, with where and why.
 #[derive(Debug, Clone, PartialEq)]
@@ -55,6 +57,10 @@ struct RawConfig {
     laser: RawLaser,
     #[serde(default)]
     mapping: MapperConfig,
+    #[serde(default)]
+    matcher: MatcherConfig,
+    #[serde(default)]
+    control: ControlConfig,
     #[serde(default)]
     runtime: RawRuntime,
     #[serde(default)]
@@ -260,6 +266,8 @@ pub struct Config {
     pub base: BaseDriverConfig,
     pub laser: LaserSettings,
     pub mapping: MapperConfig,
+    pub matcher: MatcherConfig,
+    pub control: ControlConfig,
     pub mapping_period: Duration,
     pub control_period: Duration,
     pub output_dir: PathBuf,
@@ -582,6 +590,51 @@ impl Config {
         let m = &raw.mapping;
         c.within("mapping.grid.cell_size_m", m.grid.cell_size_m, 0.01, 1.0)?;
 
+        // The control limits may not exceed what the base accepts.
+        let ctl = &raw.control;
+        if let Err(m) = ctl.validate() {
+            let key = m.split_whitespace().next().unwrap_or("control").to_string();
+            return Err(ConfigError {
+                source: source.to_string(),
+                key: Some(key),
+                message: m,
+            });
+        }
+        if ctl.max_speed_mps > raw.base.max_speed_mps {
+            return Err(c.err(
+                "control.max_speed_mps",
+                format!(
+                    "expected at most base.max_speed_mps ({}), got {}",
+                    raw.base.max_speed_mps, ctl.max_speed_mps
+                ),
+            ));
+        }
+        if ctl.max_turn_radps > raw.base.max_turn_radps {
+            return Err(c.err(
+                "control.max_turn_radps",
+                format!(
+                    "expected at most base.max_turn_radps ({}), got {}",
+                    raw.base.max_turn_radps, ctl.max_turn_radps
+                ),
+            ));
+        }
+
+        // A scan is one line time old on arrival and the next comes a
+        // telegram period later: a smaller limit would stop a healthy robot.
+        let period = variant.telegram_period(baud, false);
+        let floor_ms = (2 * period.as_millis() as u64) + 100;
+        if ctl.stale_laser_ms < floor_ms {
+            return Err(c.err(
+                "control.stale_laser_ms",
+                format!(
+                    "expected at least {floor_ms} ms for {} beams at {} baud (two telegram periods + 100 ms), got {}",
+                    variant.beam_count(),
+                    baud.bps(),
+                    ctl.stale_laser_ms
+                ),
+            ));
+        }
+
         let mapping_hz = c.within(
             "runtime.mapping_rate_hz",
             raw.runtime.mapping_rate_hz,
@@ -609,6 +662,8 @@ impl Config {
             base,
             laser,
             mapping: raw.mapping.clone(),
+            matcher: raw.matcher.clone(),
+            control: raw.control.clone(),
             mapping_period: Duration::from_secs_f64(1.0 / mapping_hz),
             control_period: Duration::from_secs_f64(1.0 / control_hz),
             output_dir: c.path("output.dir", &raw.output.dir)?,

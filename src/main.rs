@@ -51,6 +51,9 @@ enum Cmd {
         /// Seed for every noise source.
         #[arg(long, default_value_t = 1)]
         seed: u64,
+        /// Odometry noise of the simulated base (relative, per 5 ms step).
+        #[arg(long, default_value_t = 0.02)]
+        odometry_noise: f64,
     },
     /// Check a configuration file (values and devices) and exit.
     CheckConfig {
@@ -172,14 +175,21 @@ fn sim(
     out: PathBuf,
     config: Option<PathBuf>,
     seed: u64,
+    odometry_noise: f64,
 ) -> anyhow::Result<()> {
     use std::io::IsTerminal;
+    if !(0.0..=0.5).contains(&odometry_noise) {
+        anyhow::bail!("--odometry-noise: expected a fraction in [0, 0.5], got {odometry_noise}");
+    }
     if !(duration.is_finite() && duration > 0.0 && duration <= 86_400.0) {
         anyhow::bail!("--duration: expected seconds in (0, 86400], got {duration}");
     }
     let cfg = match &config {
         Some(p) => fusemap::config::Config::load(p)?,
-        None => fusemap::config::Config::from_toml_str(fusemap::runtime::simrun::SIM_CONFIG_TOML, "<embedded config/sim.toml>")?,
+        None => fusemap::config::Config::from_toml_str(
+            fusemap::runtime::simrun::SIM_CONFIG_TOML,
+            "<embedded config/sim.toml>",
+        )?,
     };
     let world = match &world {
         Some(p) => fusemap::sim::World::load(p)?,
@@ -194,9 +204,10 @@ fn sim(
             seed,
             ..fusemap::sim::SimConfig::default()
         },
-        odometry_noise_frac: 0.02,
+        odometry_noise_frac: odometry_noise,
         progress: std::io::stderr().is_terminal(),
         cut_laser_at: None,
+        bump_at: None,
         stop: Some(fusemap::replay::stop_on_signals()?),
     };
     let o = fusemap::runtime::simrun::run_sim(&cfg, &opts)?;
@@ -239,7 +250,8 @@ fn main() -> ExitCode {
             out,
             config,
             seed,
-        } => sim(world, duration, out, config, seed),
+            odometry_noise,
+        } => sim(world, duration, out, config, seed, odometry_noise),
         Cmd::Eval {
             trajectory,
             relations,

@@ -733,7 +733,9 @@ fn pillar_beside_the_path_is_passed_without_collision() {
     );
     let mut sim = Sim::new(world, Pose2::new(0.0, 0.8, 0.0));
     let mut ctl = controller();
-    let trace = sim.run(&mut ctl, 60.0);
+    // Passing the pillar, the wall on the right is lost behind it and the
+    // follower turns towards where it was (as at a doorway): allow for it.
+    let trace = sim.run(&mut ctl, 75.0);
     assert_no_collision("pillar", &trace);
     let last = trace.last().expect("ran");
     eprintln!("pillar: end pose {:?}", last.pose);

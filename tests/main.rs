@@ -5,3 +5,4 @@ mod io;
 mod mapping;
 mod mock_cli;
 mod replay;
+mod sim;

@@ -86,8 +86,11 @@ impl Default for ControlConfig {
             max_turn_radps: 1.0,
             max_accel_mps2: 0.5,
             max_turn_accel_radps2: 2.0,
-            // LMS 291 scans arrive at 37.5-75 Hz: 200 ms is several lost scans.
-            stale_laser_ms: 200,
+            // At 38400 baud a 361-beam telegram takes ~190 ms on the line, so
+            // a scan is ~0.2 s old when it arrives and the next one comes
+            // ~0.2 s later: 600 ms is about one lost scan. At 500 kbaud,
+            // 200 ms would do (the daemon's config check enforces a floor).
+            stale_laser_ms: 600,
             // The ring fires in banks; a full sweep of 16 takes ~0.3 s.
             stale_sonar_ms: 500,
             robot_radius_m: 0.203,

@@ -168,7 +168,9 @@ pub const RULES: [[Rule; 5]; 5] = [
     [
         r(V::S, W::PB),
         r(V::MS, W::PS),
-        r(V::M, W::Z),
+        // A doorway on the right: the wall beyond it shows in the front
+        // sector at about 2 m, but the opening must still be taken.
+        r(V::M, W::NS),
         r(V::M, W::NS),
         r(V::M, W::NS),
     ],

@@ -226,6 +226,27 @@ pub fn from_base(e: crate::hal::rflex::Event) -> Option<SensorEvent> {
     })
 }
 
+/// The daemon's view of an LMS driver event.
+pub fn from_laser(e: crate::hal::lms2xx::driver::LmsEvent) -> Option<SensorEvent> {
+    use crate::hal::lms2xx::driver::LmsEvent;
+    use crate::hal::lms2xx::session::Fault;
+    Some(match e {
+        LmsEvent::Scan(s) => SensorEvent::Scan(Arc::new(s)),
+        LmsEvent::Ready { .. } | LmsEvent::Recovered => SensorEvent::Up(Device::Laser),
+        LmsEvent::Fault(f) => {
+            let text = f.to_string();
+            match f {
+                // Scans may still flow; the control loop's staleness check
+                // stops the robot if they do not.
+                crate::hal::lms2xx::driver::LmsFault::Session(
+                    Fault::Nak { .. } | Fault::Status(_),
+                ) => SensorEvent::Warning(Device::Laser, text),
+                _ => SensorEvent::Down(Device::Laser, text),
+            }
+        }
+    })
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

@@ -7,8 +7,12 @@
 //! monotonic clock (the robot) and on one tokio runtime with paused,
 //! simulated time (deterministic tests, `fusemapd sim`).
 
+pub mod daemon;
 pub mod health;
 pub mod hub;
 pub mod notify;
 pub mod odom_buffer;
+pub mod simrun;
 pub mod stats;
+pub mod summary;
+pub mod workers;

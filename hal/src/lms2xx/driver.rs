@@ -315,6 +315,8 @@ impl<L: Link> Conn<'_, L> {
                 .unwrap_or(Duration::from_secs(1));
             let mut actions = Vec::new();
             tokio::select! {
+                // Polled in order, not at random: simulated runs repeat exactly.
+                biased;
                 r = self.link.read(&mut buf) => match r {
                     Ok(0) => {
                         return LinkEnd::Lost(io::Error::new(
@@ -459,6 +461,8 @@ where
             }
         }
         tokio::select! {
+            // Polled in order, not at random: simulated runs repeat exactly.
+            biased;
             _ = tokio::time::sleep(backoff) => {}
             _ = shutdown_signal(&mut io.shutdown, true) => {}
         }

@@ -398,6 +398,8 @@ impl MockLms {
                     wake = wake.min(t);
                 }
                 tokio::select! {
+                    // Polled in order, not at random: simulated runs repeat exactly.
+                    biased;
                     r = link.read(&mut buf) => {
                         let n = r?;
                         if n == 0 {

@@ -172,6 +172,8 @@ pub async fn run_link<L: Link>(
         let nap = Duration::from_nanos(u64::try_from(wake.0.saturating_sub(now.0)).unwrap_or(0))
             .min(cfg.poll_interval);
         tokio::select! {
+            // Polled in order, not at random: simulated runs repeat exactly.
+            biased;
             r = link.read(&mut buf) => match r {
                 Ok(0) => return LinkEnd::Lost(io::Error::new(io::ErrorKind::UnexpectedEof, "port closed")),
                 Ok(n) => {
@@ -302,6 +304,8 @@ where
             }
         }
         tokio::select! {
+            // Polled in order, not at random: simulated runs repeat exactly.
+            biased;
             _ = tokio::time::sleep(backoff) => {}
             _ = shutdown_signal(&mut io.shutdown, true) => {}
         }

@@ -254,6 +254,8 @@ impl MockBase {
         loop {
             let mut out: Vec<Frame> = vec![];
             tokio::select! {
+                // Polled in order, not at random: simulated runs repeat exactly.
+                biased;
                 r = link.read(&mut buf) => {
                     let n = r?;
                     if n == 0 {

@@ -1,0 +1,330 @@
+//! The bodies of the two fixed-rate loops: mapping and control.
+//!
+//! Owns what one tick of each loop does, as plain `tick(now)` functions that
+//! never sleep and never block (they drain their inboxes with `try_recv`), so
+//! the same code runs on real threads and under simulated time. Mapping:
+//! odometry into a short history, each scan matched and integrated by the
+//! shared [`Pipeline`] at its own stamp, sonar integrated at each reading's
+//! pose, the pose published. Control: the newest sensor data into the
+//! [`Controller`], whose command goes to the base driver; any fault (a device
+//! down, the mapping loop stalled) stops the robot in the same tick.
+
+use std::collections::VecDeque;
+use std::sync::atomic::Ordering;
+use std::sync::Arc;
+use std::time::{Duration, Instant};
+
+use crossbeam_channel::Receiver;
+use serde::Serialize;
+
+use super::health::{Beat, Health};
+use super::hub::{ControlFeed, Device, DeviceFlags, MapInput};
+use super::odom_buffer::OdomBuffer;
+use super::stats::LoopStats;
+use crate::control::{ControlInputs, ControlMode, ControlOutput, Controller};
+use crate::hal::latest::LatestSender;
+use crate::hal::sample::{
+    Bumpers, LaserScan, Odometry, Pose2, SonarReading, SonarSweep, Stamp, VelocityCommand,
+};
+use crate::pipeline::{Pipeline, ScanOutcome};
+
+/// The pose estimate the mapping loop publishes.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct PoseEstimate {
+    pub stamp: Stamp,
+    pub pose: Pose2,
+    pub poor_match: bool,
+}
+
+/// How long a scan may wait for the odometry that covers its stamp.
+const ODOM_WAIT: Duration = Duration::from_millis(250);
+
+/// The mapping loop.
+pub struct MappingWorker {
+    pub pipeline: Pipeline,
+    inbox: Receiver<MapInput>,
+    odom: OdomBuffer,
+    scans: VecDeque<Arc<LaserScan>>,
+    sonar: VecDeque<Arc<SonarSweep>>,
+    pose_tx: LatestSender<PoseEstimate>,
+    health: Arc<Health>,
+    pub stats: LoopStats,
+    pub period: Duration,
+    pub last: Option<ScanOutcome>,
+}
+
+impl MappingWorker {
+    pub fn new(
+        pipeline: Pipeline,
+        inbox: Receiver<MapInput>,
+        pose_tx: LatestSender<PoseEstimate>,
+        health: Arc<Health>,
+        period: Duration,
+    ) -> MappingWorker {
+        MappingWorker {
+            pipeline,
+            inbox,
+            // 20 s of 10 Hz odometry; extrapolate at most 0.3 s.
+            odom: OdomBuffer::new(200, 300_000_000),
+            scans: VecDeque::new(),
+            sonar: VecDeque::new(),
+            pose_tx,
+            health,
+            stats: LoopStats::default(),
+            period,
+            last: None,
+        }
+    }
+
+    /// One tick: take what arrived, match and map what is ready.
+    pub fn tick(&mut self, now: Stamp) {
+        let started = Instant::now();
+        for m in self.inbox.try_iter() {
+            match m {
+                MapInput::Odometry(o) => self.odom.push(o),
+                MapInput::Scan(s) => self.scans.push_back(s),
+                MapInput::Sonar(s) => self.sonar.push_back(s),
+            }
+        }
+        self.process(now, false);
+        self.health.beat(Beat::Mapping, now);
+        self.stats.record(started.elapsed(), self.period);
+    }
+
+    /// Processes everything still queued (at shutdown).
+    pub fn flush(&mut self, now: Stamp) {
+        for m in self.inbox.try_iter() {
+            match m {
+                MapInput::Odometry(o) => self.odom.push(o),
+                MapInput::Scan(s) => self.scans.push_back(s),
+                MapInput::Sonar(s) => self.sonar.push_back(s),
+            }
+        }
+        self.process(now, true);
+    }
+
+    fn ready(&self, stamp: Stamp, now: Stamp, all: bool) -> bool {
+        all || self.odom.newest().is_some_and(|o| o.stamp >= stamp) || now.since(stamp) >= ODOM_WAIT
+    }
+
+    fn process(&mut self, now: Stamp, all: bool) {
+        // Scans and sweeps in time order, each once the odometry covers it.
+        loop {
+            let next_scan = self.scans.front().map(|s| s.stamp);
+            let next_sonar = self.sonar.front().map(|s| s.stamp);
+            let take_scan = match (next_scan, next_sonar) {
+                (Some(a), Some(b)) => a <= b,
+                (Some(_), None) => true,
+                (None, Some(_)) => false,
+                (None, None) => break,
+            };
+            if take_scan {
+                let Some(scan) = self.scans.front().cloned() else {
+                    break;
+                };
+                if !self.ready(scan.stamp, now, all) {
+                    break;
+                }
+                self.scans.pop_front();
+                let odom = self.odom.pose_at(scan.stamp);
+                let out = self.pipeline.on_scan(&scan, odom);
+                self.pose_tx.send(PoseEstimate {
+                    stamp: out.stamp,
+                    pose: out.pose,
+                    poor_match: out.poor_match,
+                });
+                self.last = Some(out);
+            } else {
+                let Some(sweep) = self.sonar.front().cloned() else {
+                    break;
+                };
+                if !self.ready(sweep.stamp, now, all) {
+                    break;
+                }
+                self.sonar.pop_front();
+                let odom = &self.odom;
+                self.pipeline.on_sonar(&sweep, &|t| odom.pose_at(t));
+            }
+        }
+    }
+}
+
+/// Distances to the followed wall seen while following, for the summary.
+#[derive(Clone, Debug, Default, Serialize, PartialEq)]
+pub struct WallStats {
+    pub samples: u64,
+    pub mean_m: f64,
+    pub std_m: f64,
+    pub min_m: f64,
+    pub max_m: f64,
+}
+
+#[derive(Clone, Debug, Default)]
+pub struct WallStatsBuilder {
+    n: u64,
+    mean: f64,
+    m2: f64,
+    min: f64,
+    max: f64,
+}
+
+impl WallStatsBuilder {
+    pub fn add(&mut self, x: f64) {
+        if self.n == 0 {
+            self.min = x;
+            self.max = x;
+        }
+        self.n += 1;
+        let d = x - self.mean;
+        self.mean += d / self.n as f64;
+        self.m2 += d * (x - self.mean);
+        self.min = self.min.min(x);
+        self.max = self.max.max(x);
+    }
+
+    pub fn report(&self) -> WallStats {
+        WallStats {
+            samples: self.n,
+            mean_m: self.mean,
+            std_m: if self.n > 1 {
+                (self.m2 / (self.n - 1) as f64).sqrt()
+            } else {
+                0.0
+            },
+            min_m: self.min,
+            max_m: self.max,
+        }
+    }
+}
+
+/// The control loop.
+pub struct ControlWorker {
+    pub controller: Controller,
+    feed: ControlFeed,
+    flags: Arc<DeviceFlags>,
+    health: Arc<Health>,
+    cmd_tx: LatestSender<VelocityCommand>,
+    scan: Option<Arc<LaserScan>>,
+    sonar: Vec<Option<SonarReading>>,
+    bumpers: Bumpers,
+    odometry: Option<Odometry>,
+    /// The mapping loop's heartbeat older than this stops the robot.
+    pub mapping_stale: Duration,
+    pub stats: LoopStats,
+    pub period: Duration,
+    pub last: Option<ControlOutput>,
+    follow: WallStatsBuilder,
+    pub safety_stops: u64,
+    pub bumper_hits: u64,
+    last_bumped: bool,
+}
+
+impl ControlWorker {
+    pub fn new(
+        controller: Controller,
+        feed: ControlFeed,
+        flags: Arc<DeviceFlags>,
+        health: Arc<Health>,
+        cmd_tx: LatestSender<VelocityCommand>,
+        period: Duration,
+    ) -> ControlWorker {
+        ControlWorker {
+            controller,
+            feed,
+            flags,
+            health,
+            cmd_tx,
+            scan: None,
+            sonar: vec![],
+            bumpers: Bumpers::default(),
+            odometry: None,
+            mapping_stale: (period * 10).max(Duration::from_secs(1)),
+            stats: LoopStats::default(),
+            period,
+            last: None,
+            follow: WallStatsBuilder::default(),
+            safety_stops: 0,
+            bumper_hits: 0,
+            last_bumped: false,
+        }
+    }
+
+    /// What stops motion right now, if anything.
+    fn fault(&self, now: Stamp) -> Option<String> {
+        if !self.flags.is_up(Device::Base) {
+            return Some("base down".into());
+        }
+        if !self.flags.is_up(Device::Laser) {
+            return Some("laser down".into());
+        }
+        if self.health.mapping_failed.load(Ordering::Acquire) {
+            return Some("mapping failed".into());
+        }
+        let age = self.health.age(Beat::Mapping, now);
+        (age > self.mapping_stale)
+            .then(|| format!("mapping loop stalled for {} ms", age.as_millis()))
+    }
+
+    /// One tick: newest data in, one command out.
+    pub fn tick(&mut self, now: Stamp) -> ControlOutput {
+        let started = Instant::now();
+        if let Some(s) = self.feed.scan.take() {
+            self.scan = Some(s);
+        }
+        if let Some(o) = self.feed.odometry.take() {
+            self.odometry = Some(o);
+        }
+        if let Some(b) = self.feed.bumpers.take() {
+            self.bumpers = b;
+        }
+        for sweep in self.feed.sonar.try_iter() {
+            for r in &sweep.readings {
+                let i = r.index as usize;
+                if self.sonar.len() <= i {
+                    self.sonar.resize(i + 1, None);
+                }
+                self.sonar[i] = Some(*r);
+            }
+        }
+        let sonar: Vec<SonarReading> = self.sonar.iter().flatten().copied().collect();
+        let fault = self.fault(now);
+        let velocity = self
+            .odometry
+            .map(|o| VelocityCommand {
+                v_mps: o.v_mps,
+                omega_radps: o.omega_radps,
+            })
+            .unwrap_or(VelocityCommand::STOP);
+        let out = self.controller.step(&ControlInputs {
+            now,
+            laser: self.scan.as_deref(),
+            sonar: &sonar,
+            bumpers: self.bumpers,
+            velocity,
+            fault: fault.as_deref(),
+        });
+        self.cmd_tx.send(out.cmd);
+        match &out.mode {
+            ControlMode::Follow => {
+                if let Some(d) = out.d_right_m {
+                    self.follow.add(d);
+                }
+            }
+            ControlMode::Stop(_) => self.safety_stops += 1,
+            _ => {}
+        }
+        if self.bumpers.any() && !self.last_bumped {
+            self.bumper_hits += 1;
+        }
+        self.last_bumped = self.bumpers.any();
+        self.health.beat(Beat::Control, now);
+        self.last = Some(out.clone());
+        self.stats.record(started.elapsed(), self.period);
+        out
+    }
+
+    /// The followed-wall distance statistics so far.
+    pub fn wall_stats(&self) -> WallStats {
+        self.follow.report()
+    }
+}

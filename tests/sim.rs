@@ -1,0 +1,191 @@
+//! The whole daemon against the simulated robot in simulated time: the real
+//! drivers talk to the HAL's mock base and mock LMS over in-memory links,
+//! the mapping and control loops run at their rates, and the default world
+//! (corridor, lab room with tables below the laser, glass door) is measured
+//! by the simulator's sensor physics. Deterministic: time only moves when
+//! every task waits.
+
+use std::path::PathBuf;
+use std::sync::OnceLock;
+use std::time::Duration;
+
+use fusemap::config::Config;
+use fusemap::hal::sample::{Pose2, Stamp};
+use fusemap::runtime::simrun::{run_sim, SimOptions, SimOutcome, SIM_CONFIG_TOML};
+use fusemap::sim::{SimConfig, World};
+
+fn out_dir(name: &str) -> PathBuf {
+    let d = std::env::temp_dir().join(format!("fusemap-sim-{name}-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&d);
+    d
+}
+
+fn options(name: &str, duration_s: f64) -> SimOptions {
+    SimOptions {
+        world: World::default_world().expect("default world"),
+        duration: Duration::from_secs_f64(duration_s),
+        out_dir: out_dir(name),
+        seed: 7,
+        sim: SimConfig {
+            seed: 7,
+            ..SimConfig::default()
+        },
+        odometry_noise_frac: 0.02,
+        progress: false,
+        cut_laser_at: None,
+        bump_at: None,
+        stop: None,
+    }
+}
+
+fn config() -> Config {
+    Config::from_toml_str(SIM_CONFIG_TOML, "config/sim.toml").expect("shipped sim config")
+}
+
+/// One long run around the default world, shared by the tests that read it.
+fn tour() -> &'static SimOutcome {
+    static TOUR: OnceLock<SimOutcome> = OnceLock::new();
+    TOUR.get_or_init(|| run_sim(&config(), &options("tour", 300.0)).expect("simulation runs"))
+}
+
+#[test]
+fn the_robot_follows_the_right_wall_around_without_collisions() {
+    let o = tour();
+    let s = o.summary.sim.as_ref().expect("sim report");
+    assert_eq!(s.collisions, 0, "{s:?}");
+    let w = &s.true_wall_distance;
+    assert!(
+        w.samples > 1000,
+        "it followed a wall for a good while: {w:?}"
+    );
+    assert!(
+        (w.mean_m - 0.8).abs() < 0.15,
+        "mean distance to the right wall {w:?}"
+    );
+    assert!(
+        w.std_m < 0.15,
+        "spread of the distance to the right wall {w:?}"
+    );
+    // It went round: it entered the room (south of the corridor) and came
+    // back out into the corridor.
+    let world = World::default_world().expect("world");
+    let start = world.start();
+    let in_room = o.truth.iter().any(|(_, p)| start.compose(p).y_m < -2.0);
+    assert!(in_room, "the robot entered the lab room");
+    let last = start.compose(&o.truth.last().expect("truth").1);
+    assert!(last.y_m > -0.2, "and left it again: ended at {last:?}");
+}
+
+#[test]
+fn the_trajectory_error_stays_within_centimetres() {
+    let o = tour();
+    let s = o.summary.sim.as_ref().expect("sim report");
+    assert!(s.poses_compared > 500, "{s:?}");
+    assert!(s.trajectory_rms_m < 0.05, "rms {:.3} m", s.trajectory_rms_m);
+    assert!(s.trajectory_max_m < 0.15, "max {:.3} m", s.trajectory_max_m);
+    assert!(
+        s.heading_rms_deg < 2.0,
+        "heading rms {:.2}°",
+        s.heading_rms_deg
+    );
+}
+
+#[test]
+fn the_run_writes_maps_trajectory_truth_and_summary() {
+    let o = tour();
+    let names: Vec<String> = o
+        .files
+        .iter()
+        .filter_map(|p| p.file_name().map(|n| n.to_string_lossy().to_string()))
+        .collect();
+    for want in [
+        "laser.pgm",
+        "laser.yaml",
+        "fused.pgm",
+        "fused.yaml",
+        "map.png",
+        "trajectory.tum",
+        "truth.tum",
+        "summary.json",
+    ] {
+        assert!(
+            names.iter().any(|n| n == want),
+            "{want} missing from {names:?}"
+        );
+    }
+    let dir = o.files[0].parent().expect("dir").to_path_buf();
+    let summary: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(dir.join("summary.json")).expect("read"))
+            .expect("json");
+    assert!(summary["sim"]["trajectory_rms_m"].as_f64().is_some());
+    assert!(summary["mapping"]["timing"]["overruns"].as_u64().is_some());
+    assert!(summary["dropped"]["mapping_queue"].as_u64().is_some());
+    let traj = fusemap::io::tum::read(&dir.join("trajectory.tum")).expect("tum");
+    assert_eq!(traj.len(), o.trajectory.len());
+}
+
+#[test]
+fn cutting_the_laser_stops_the_robot_within_one_control_period() {
+    let cfg = config();
+    let mut opts = options("cut", 40.0);
+    let cut = Duration::from_secs(25);
+    opts.cut_laser_at = Some(cut);
+    let o = run_sim(&cfg, &opts).expect("simulation runs");
+    let t0 = o.commands.first().map(|(t, _)| *t).expect("commands");
+    let moving_before = o
+        .commands
+        .iter()
+        .any(|(t, c)| t.since(t0) < cut && c.v_mps > 0.05);
+    assert!(moving_before, "the robot was driving before the cut");
+    // The last scan arrived before the cut; once it is older than the
+    // staleness limit, the very next control tick commands zero.
+    let limit = Duration::from_millis(cfg.control.stale_laser_ms);
+    let deadline = cut + limit + cfg.control_period;
+    let late: Vec<_> = o
+        .commands
+        .iter()
+        .filter(|(t, c)| t.since(t0) >= deadline && (c.v_mps != 0.0 || c.omega_radps != 0.0))
+        .collect();
+    assert!(
+        late.is_empty(),
+        "commands after the laser went stale: {:?}",
+        &late[..late.len().min(3)]
+    );
+    let s = o.summary.sim.as_ref().expect("sim");
+    assert_eq!(s.collisions, 0);
+}
+
+#[test]
+fn a_bumper_hit_stops_the_robot_and_backs_off() {
+    let cfg = config();
+    let mut opts = options("bump", 30.0);
+    let bump = Duration::from_secs(20);
+    opts.bump_at = Some(bump);
+    let o = run_sim(&cfg, &opts).expect("simulation runs");
+    let t0 = o.commands.first().map(|(t, _)| *t).expect("commands");
+    let after: Vec<_> = o
+        .commands
+        .iter()
+        .filter(|(t, _)| t.since(t0) >= bump && t.since(t0) < bump + Duration::from_secs(3))
+        .collect();
+    // The bumper report reaches the control loop within a couple of ticks;
+    // from then on it does not drive forward, and it reverses.
+    let first_reverse = after.iter().position(|(_, c)| c.v_mps < -0.01);
+    assert!(first_reverse.is_some(), "it backs off after the hit");
+    let react = after
+        .iter()
+        .position(|(_, c)| c.v_mps <= 0.0)
+        .expect("it stops");
+    assert!(react <= 4, "stopped within {react} control ticks");
+    assert!(after[react..].iter().take(10).all(|(_, c)| c.v_mps <= 0.0));
+}
+
+#[test]
+fn two_runs_with_the_same_seed_are_identical() {
+    let cfg = config();
+    let a = run_sim(&cfg, &options("det-a", 15.0)).expect("run a");
+    let b = run_sim(&cfg, &options("det-b", 15.0)).expect("run b");
+    let pa: Vec<(Stamp, Pose2)> = a.trajectory.clone();
+    assert!(pa.len() > 20);
+    assert_eq!(pa, b.trajectory, "same seed, same simulated run");
+}
