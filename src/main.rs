@@ -34,6 +34,18 @@ enum Cmd {
         #[arg(long, default_value_t = 9600)]
         baud: u32,
     },
+    /// Run the daemon on the robot: real serial ports, one config file.
+    Run {
+        /// The robot's TOML file (e.g. config/magellan-pro.toml).
+        #[arg(long)]
+        config: PathBuf,
+        /// Output directory; default: the config's output.dir.
+        #[arg(long)]
+        out: Option<PathBuf>,
+        /// Stop after this many seconds (default: run until SIGTERM/SIGINT).
+        #[arg(long)]
+        duration: Option<f64>,
+    },
     /// Run the daemon against the simulated robot (in simulated time).
     Sim {
         /// World file (TOML); default: the embedded corridor, lab and glass door.
@@ -169,6 +181,41 @@ fn replay(
     Ok(())
 }
 
+fn run(
+    config: &std::path::Path,
+    out: Option<PathBuf>,
+    duration: Option<f64>,
+) -> anyhow::Result<()> {
+    // Everything is checked before anything moves.
+    let cfg = fusemap::config::Config::load(config)?;
+    cfg.check_devices()?;
+    if let Some(d) = duration {
+        if !(d.is_finite() && d > 0.0) {
+            anyhow::bail!("--duration: expected seconds > 0, got {d}");
+        }
+    }
+    let opts = fusemap::runtime::daemon::RunOptions {
+        base_path: cfg.base_device.clone(),
+        laser_path: cfg.laser.device.clone(),
+        out_dir: out.unwrap_or_else(|| cfg.output_dir.clone()),
+        duration: duration.map(std::time::Duration::from_secs_f64),
+        notify: true,
+    };
+    let stop = fusemap::runtime::daemon::StopFlag::from_shared(fusemap::replay::stop_on_signals()?);
+    let s = fusemap::runtime::daemon::run(&cfg, &opts, stop)?;
+    println!(
+        "ran {:.0} s: {} scans mapped, {} poor matches, {} base and {} laser outages, {} loop overruns; maps in {}",
+        s.wall_time_s,
+        s.mapping.scans,
+        s.mapping.poor_matches,
+        s.devices.base_outages,
+        s.devices.laser_outages,
+        s.mapping.timing.overruns + s.control.timing.overruns,
+        opts.out_dir.display()
+    );
+    Ok(())
+}
+
 fn sim(
     world: Option<PathBuf>,
     duration: f64,
@@ -244,6 +291,11 @@ fn main() -> ExitCode {
             MockDevice::Lms => fusemap::tools_lms::serve_mock_lms(&link, seed, baud),
         },
         Cmd::CheckConfig { file, no_devices } => check_config(&file, no_devices),
+        Cmd::Run {
+            config,
+            out,
+            duration,
+        } => run(&config, out, duration),
         Cmd::Sim {
             world,
             duration,

@@ -1,6 +1,7 @@
 //! Daemon end-to-end tests: one binary, a module per area.
 
 mod control;
+mod e2e;
 mod io;
 mod mapping;
 mod mock_cli;

@@ -55,6 +55,11 @@ impl StopFlag {
         StopFlag::default()
     }
 
+    /// Wraps a flag someone else sets (e.g. a signal handler's).
+    pub fn from_shared(flag: Arc<AtomicBool>) -> StopFlag {
+        StopFlag(flag)
+    }
+
     pub fn request(&self) {
         self.0.store(true, Ordering::Release);
     }
