@@ -7,16 +7,17 @@
 //! against that reference cell for cell. What is faster: the stretch of
 //! free cells before the reading (most of every beam) is walked in a tight
 //! loop that writes m_l and m_f through one tile of each, found once per tile
-//! rather than per cell, with no per-cell closure, buffer or logarithm; the
+//! rather than per cell, with no per-cell closure, buffer or logarithm, and
+//! asks about accepted sonar claims only where a claimed cell can be; the
 //! few cells from the ramp on take the general path, with the model's
-//! logarithms memoised per scan.
+//! logarithms memoised per scan (`docs/mapping.md`, "Speed").
 
 use super::grid::{tile_local, CellIndex, GridWriter, OccupancyGrid, TILE_SHIFT_CELLS};
+use super::sensor_model::ReadingModel;
+use super::update::UnitsMemo;
 
 /// Cells in a tile.
 const CELLS: i32 = 1 << (2 * TILE_SHIFT_CELLS);
-use super::sensor_model::ReadingModel;
-use super::update::UnitsMemo;
 
 /// `f64::min` for the walk's operands, which are never NaN (finite or +∞,
 /// and positive): one `minsd` instead of `min`'s NaN handling.
@@ -189,7 +190,6 @@ fn is_free(d: f64, free_end: f64) -> bool {
 /// asked, and `claimed(c, false)` tells the closure that the chord lies
 /// wholly inside `[sure_from, sure_to]` (where its own range test on the
 /// cell's centre cannot fail).
-/// everywhere, which lets the free part take the fast loop.
 pub(crate) fn integrate_beam<C>(
     beam: &Beam<'_>,
     memo: &mut UnitsMemo,
@@ -231,9 +231,9 @@ pub(crate) fn integrate_beam<C>(
             return;
         }
     }
-    // From the current cell on, cell by cell (the ramp, the obstacle band,
-    // and whole beams that cross a claim).
-    // Writers that start with the free part's last tiles (usually the
+    // From the current cell on, cell by cell: the ramp and the obstacle
+    // band, and what the tight loop leaves (an unusual model, a tile m_f
+    // lacks under a claim). Writers that start with the free part's last tiles (usually the
     // tiles of the rest of the beam too).
     let (mut ml, mut mf) = match last {
         Some((l, f)) => (
