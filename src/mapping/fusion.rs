@@ -212,6 +212,12 @@ impl Mapper {
         &self.stats
     }
 
+    /// Both maps, (m_l, m_f), for loading a checkpoint into them (resuming
+    /// a run); mapping itself goes through `integrate_*`.
+    pub fn maps_mut(&mut self) -> (&mut OccupancyGrid, &mut OccupancyGrid) {
+        (&mut self.laser_map, &mut self.fused_map)
+    }
+
     /// True when m_f holds the cell occupied and m_l does not: only sonar can
     /// have made it so (the two maps get identical laser updates elsewhere).
     pub fn sonar_only_occupied(&self, c: CellIndex) -> bool {
