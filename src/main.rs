@@ -52,7 +52,7 @@ enum Cmd {
         #[arg(long)]
         world: Option<PathBuf>,
         /// Simulated seconds to run (default: once around the default world).
-        #[arg(long, default_value_t = 300.0)]
+        #[arg(long, default_value_t = 600.0)]
         duration: f64,
         /// Output directory.
         #[arg(long, default_value = "sim-out")]

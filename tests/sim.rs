@@ -11,6 +11,7 @@ use std::time::Duration;
 
 use fusemap::config::Config;
 use fusemap::hal::sample::{Pose2, Stamp};
+use fusemap::mapping::grid::Occupancy;
 use fusemap::runtime::simrun::{run_sim, SimOptions, SimOutcome, SIM_CONFIG_TOML};
 use fusemap::sim::{SimConfig, World};
 
@@ -45,7 +46,26 @@ fn config() -> Config {
 /// One long run around the default world, shared by the tests that read it.
 fn tour() -> &'static SimOutcome {
     static TOUR: OnceLock<SimOutcome> = OnceLock::new();
-    TOUR.get_or_init(|| run_sim(&config(), &options("tour", 300.0)).expect("simulation runs"))
+    TOUR.get_or_init(|| run_sim(&config(), &options("tour", 600.0)).expect("simulation runs"))
+}
+
+/// The world frame's point in the map frame (the start pose's frame).
+fn to_map(world: &World, x: f64, y: f64) -> (f64, f64) {
+    world.start().inverse().transform_point(x, y)
+}
+
+fn occupied_near(grid: &fusemap::mapping::grid::OccupancyGrid, x: f64, y: f64, r: f64) -> bool {
+    let n = (r / grid.cell_size_m()).ceil() as i64;
+    let c = grid.cell_of(x, y);
+    (-n..=n).any(|dx| {
+        (-n..=n).any(|dy| {
+            let cc = fusemap::mapping::grid::CellIndex {
+                ix: c.ix + dx as i32,
+                iy: c.iy + dy as i32,
+            };
+            grid.occupancy(cc) == Occupancy::Occupied
+        })
+    })
 }
 
 #[test]
@@ -88,6 +108,57 @@ fn the_trajectory_error_stays_within_centimetres() {
         "heading rms {:.2}°",
         s.heading_rms_deg
     );
+}
+
+#[test]
+fn the_fused_map_shows_the_glass_door_the_laser_map_does_not() {
+    let o = tour();
+    let world = World::default_world().expect("world");
+    let m = o.pipeline.mapper();
+    // The glass door spans the corridor at x = 25 m, y 0 .. 2.2 m.
+    let door: Vec<(f64, f64)> = (2..=9)
+        .map(|i| to_map(&world, 25.0, 0.2 * i as f64))
+        .collect();
+    let seen_f = door
+        .iter()
+        .filter(|(x, y)| occupied_near(m.fused_map(), *x, *y, 0.1))
+        .count();
+    let seen_l = door
+        .iter()
+        .filter(|(x, y)| occupied_near(m.laser_map(), *x, *y, 0.1))
+        .count();
+    assert!(
+        seen_f >= door.len() / 2,
+        "glass door in m_f at {seen_f} of {} points",
+        door.len()
+    );
+    assert_eq!(seen_l, 0, "the laser never sees glass");
+}
+
+#[test]
+fn the_fused_map_shows_the_tables_the_laser_map_does_not() {
+    let o = tour();
+    let world = World::default_world().expect("world");
+    let m = o.pipeline.mapper();
+    // The tables' edges facing the room: y = -3.2 m, x 8.0-9.6 and 11.4-13.0.
+    let tables: Vec<(f64, f64)> = [8.2, 8.8, 9.4, 11.6, 12.2, 12.8]
+        .iter()
+        .map(|&x| to_map(&world, x, -3.2))
+        .collect();
+    let t_f = tables
+        .iter()
+        .filter(|(x, y)| occupied_near(m.fused_map(), *x, *y, 0.15))
+        .count();
+    let t_l = tables
+        .iter()
+        .filter(|(x, y)| occupied_near(m.laser_map(), *x, *y, 0.15))
+        .count();
+    assert!(
+        t_f >= 2,
+        "tables in m_f at {t_f} of {} points",
+        tables.len()
+    );
+    assert_eq!(t_l, 0, "the tables are below the laser's plane");
 }
 
 #[test]

@@ -167,9 +167,11 @@ pub const RULES: [[Rule; 5]; 5] = [
     // side VF
     [
         r(V::S, W::PB),
-        r(V::MS, W::PS),
-        // A doorway on the right: the wall beyond it shows in the front
-        // sector at about 2 m, but the opening must still be taken.
+        // A doorway on the right (going in: the far jamb and the wall
+        // beyond show ahead at 1.3-2 m; coming out into a corridor: its far
+        // wall does): the opening is still taken, turning right. Only a very
+        // near front turns left.
+        r(V::MS, W::NS),
         r(V::M, W::NS),
         r(V::M, W::NS),
         r(V::M, W::NS),

@@ -184,18 +184,38 @@ fn is_free(d: f64, free_end: f64) -> bool {
 
 /// Adds the beam to m_l and m_f, as `laser_beam` + `add_units` per cell
 /// would, except that m_f skips cells for which `claimed` is true (a cell of
-/// an accepted sonar cone). `check` says where along the beam (walk
+/// an accepted sonar cone), and, with `protect`, free-space increments on
+/// cells only the sonar holds occupied (see [`Protect`]). `check` says where along the beam (walk
 /// parameter, metres) `claimed` can be true: `None` promises it is false
 /// everywhere; cells whose chord lies wholly outside `[from, to]` are not
 /// asked, and `claimed(c, false)` tells the closure that the chord lies
 /// wholly inside `[sure_from, sure_to]` (where its own range test on the
 /// cell's centre cannot fail).
+/// Keeps the laser's free space out of m_f on cells that only the sonar holds
+/// occupied: m_f above `fused_occ` while m_l, before this beam, is at or
+/// below zero (the laser never had them occupied on balance). The laser
+/// cannot see glass or a table top, so its free reading there is no
+/// evidence against the sonar's (model.md, Eq. 8). Cells the laser itself
+/// marked occupied (m_l > 0) are cleared by it in both maps alike.
+#[derive(Clone, Copy, Debug)]
+pub(crate) struct Protect {
+    pub(crate) fused_occ: i32,
+}
+
+impl Protect {
+    #[inline(always)]
+    pub(crate) fn keeps(p: Option<Protect>, fused: i32, laser_before: i32) -> bool {
+        p.is_some_and(|p| fused > p.fused_occ && laser_before <= 0)
+    }
+}
+
 pub(crate) fn integrate_beam<C>(
     beam: &Beam<'_>,
     memo: &mut UnitsMemo,
     laser: &mut OccupancyGrid,
     fused: &mut OccupancyGrid,
     check: Option<ClaimRange>,
+    protect: Option<Protect>,
     claimed: C,
 ) where
     C: Fn(CellIndex, bool) -> bool,
@@ -213,7 +233,7 @@ pub(crate) fn integrate_beam<C>(
     if fu < 0 && free_end <= z {
         let done = match check {
             Some(range) => free_part::<true, C>(
-                &mut w, free_end, z, fu, range, laser, fused, &claimed, &mut last,
+                &mut w, free_end, z, fu, range, protect, laser, fused, &claimed, &mut last,
             ),
             None => free_part::<false, C>(
                 &mut w,
@@ -221,6 +241,7 @@ pub(crate) fn integrate_beam<C>(
                 z,
                 fu,
                 ClaimRange::NONE,
+                protect,
                 laser,
                 fused,
                 &claimed,
@@ -252,9 +273,10 @@ pub(crate) fn integrate_beam<C>(
         };
         if u != 0 {
             let c = w.cell();
+            let kept = u < 0 && protect.is_some() && Protect::keeps(protect, mf.get(c), ml.get(c));
             ml.add(c, u);
             let asked = check.is_some_and(|r| t_exit >= r.from && w.t_enter <= r.to);
-            if !(asked && claimed(c, true)) {
+            if !(asked && claimed(c, true)) && !kept {
                 mf.add(c, u);
             }
         }
@@ -285,6 +307,7 @@ fn free_part<const CHECK: bool, C>(
     z: f64,
     fu: i32,
     range: ClaimRange,
+    protect: Option<Protect>,
     laser: &mut OccupancyGrid,
     fused: &mut OccupancyGrid,
     claimed: &C,
@@ -339,9 +362,12 @@ where
         let mut k = tile_local(ix, iy) as i32;
         loop {
             let kk = (k & (CELLS - 1)) as usize;
+            let kept = Protect::keeps(protect, i32::from(tf[kk]), i32::from(tl[kk]));
             tl[kk] = (i32::from(tl[kk]) + fu).max(lo) as i16;
             let asked = CHECK && t_exit >= range.from && t_enter <= range.to;
-            if asked {
+            if kept {
+                // A cell only the sonar sees: the laser leaves it in m_f.
+            } else if asked {
                 let test_range = !(t_enter >= range.sure_from && t_exit <= range.sure_to);
                 if !claimed(CellIndex::new(ix, iy), test_range) {
                     tf[kk] = (i32::from(tf[kk]) + fu).max(flo) as i16;

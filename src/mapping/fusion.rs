@@ -23,7 +23,7 @@
 
 use serde::Deserialize;
 
-use super::beam::{integrate_beam, Beam, ClaimRange};
+use super::beam::{integrate_beam, Beam, ClaimRange, Protect};
 use super::grid::{CellIndex, GridParams, GridReader, GridWriter, Occupancy, OccupancyGrid};
 use super::raywalk::ConeTest;
 use super::sensor_model::{deserialize_laser, deserialize_sonar, SensorModelParams};
@@ -69,6 +69,13 @@ pub struct FusionParams {
     pub sonar_hold_ms: u64,
     /// Accepted sonar readings never lower cells m_l holds occupied.
     pub protect_laser_walls: bool,
+    /// Laser free space never lowers cells of m_f that only the sonar holds
+    /// occupied (occupied in m_f, not in m_l): the laser cannot see glass
+    /// or a table below its plane, so passing "through" one is no evidence.
+    /// The price: an obstacle only sonar saw (a person walking by close to
+    /// the robot, shorter than the laser in that cone) stays in m_f until
+    /// the sonar itself clears it. m_l, used for matching, is unaffected.
+    pub protect_sonar_obstacles: bool,
 }
 
 impl Default for FusionParams {
@@ -79,6 +86,7 @@ impl Default for FusionParams {
             shorter_by_sigmas: 2.0,
             sonar_hold_ms: 1000,
             protect_laser_walls: true,
+            protect_sonar_obstacles: true,
         }
     }
 }
@@ -251,6 +259,9 @@ impl Mapper {
         let n0 = params.n_theta(0.0);
         let margin = cell * std::f64::consts::FRAC_1_SQRT_2;
         let mut memo = UnitsMemo::default();
+        let protect = config.fusion.protect_sonar_obstacles.then(|| Protect {
+            fused_occ: fused_map.occupied_above_units(),
+        });
         for (i, (&range, &status)) in scan.ranges_m.iter().zip(scan.status.iter()).enumerate() {
             let range = match status {
                 BeamStatus::Valid => f64::from(range),
@@ -293,7 +304,15 @@ impl Mapper {
                 free_units,
             };
             match stretch {
-                None => integrate_beam(&beam, &mut memo, laser_map, fused_map, None, |_, _| false),
+                None => integrate_beam(
+                    &beam,
+                    &mut memo,
+                    laser_map,
+                    fused_map,
+                    None,
+                    protect,
+                    |_, _| false,
+                ),
                 Some((a, b)) => {
                     // The reference's test, per cell: the centre projects
                     // into [lo, hi] and lies in a claimed cone.
@@ -323,7 +342,15 @@ impl Mapper {
                         sure_from: lo + margin + eps,
                         sure_to: hi - margin - eps,
                     };
-                    integrate_beam(&beam, &mut memo, laser_map, fused_map, Some(check), claimed);
+                    integrate_beam(
+                        &beam,
+                        &mut memo,
+                        laser_map,
+                        fused_map,
+                        Some(check),
+                        protect,
+                        claimed,
+                    );
                 }
             }
         }
@@ -610,7 +637,24 @@ mod tests {
             laser_beam(params, cell, origin, heading, &model, |c, u| {
                 run.push((c, u))
             });
+            // Cells only the sonar holds occupied (m_f occupied, m_l not
+            // above zero before this beam) keep the laser's free space out
+            // of m_f.
+            let kept: Vec<bool> = run
+                .iter()
+                .map(|&(cc, u)| {
+                    config.fusion.protect_sonar_obstacles
+                        && u < 0
+                        && i32::from(fused_map.units(cc)) > fused_map.occupied_above_units()
+                        && laser_map.units(cc) <= 0
+                })
+                .collect();
             laser_map.add_units_run(&run);
+            let mut k = 0;
+            run.retain(|_| {
+                k += 1;
+                !kept[k - 1]
+            });
             let (s, c) = heading.sin_cos();
             let margin = cell * std::f64::consts::FRAC_1_SQRT_2;
             let mut stretch: Option<(f64, f64)> = None;

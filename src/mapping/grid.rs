@@ -190,6 +190,24 @@ impl<'a> GridWriter<'a> {
         w
     }
 
+    /// The cell's value now (0 for a cell never written).
+    #[inline]
+    pub(crate) fn get(&mut self, c: CellIndex) -> i32 {
+        let (tx, ty) = (c.ix >> TILE_SHIFT, c.iy >> TILE_SHIFT);
+        if tx != self.tx || ty != self.ty {
+            if !self.grid.has_tile(tx, ty) {
+                return 0;
+            }
+            self.tile = self.grid.tile_for_write(tx, ty);
+            self.tx = tx;
+            self.ty = ty;
+        }
+        self.grid
+            .cells
+            .get(self.tile)
+            .map_or(0, |tile| i32::from(tile[OccupancyGrid::local(c)]))
+    }
+
     /// Adds `delta` (non-zero: the caller skips zero increments, as
     /// `add_units` does) to cell `c`, clamped.
     #[inline(always)]
@@ -375,6 +393,11 @@ impl OccupancyGrid {
         } else {
             Occupancy::Unknown
         }
+    }
+
+    /// Values above this are `Occupied`.
+    pub(crate) fn occupied_above_units(&self) -> i32 {
+        self.occupied_above_units
     }
 
     /// Class of a cell under the configured thresholds.
