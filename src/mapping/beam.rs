@@ -318,6 +318,8 @@ where
 {
     let (lo, _) = laser.clamp_units();
     let (flo, _) = fused.clamp_units();
+    // Without protection no cell is kept: a threshold no value exceeds.
+    let focc = protect.map_or(i32::MAX, |p| p.fused_occ);
     let Walk {
         mut ix,
         mut iy,
@@ -362,18 +364,20 @@ where
         let mut k = tile_local(ix, iy) as i32;
         loop {
             let kk = (k & (CELLS - 1)) as usize;
-            let kept = Protect::keeps(protect, i32::from(tf[kk]), i32::from(tl[kk]));
-            tl[kk] = (i32::from(tl[kk]) + fu).max(lo) as i16;
+            let (l_old, f_old) = (i32::from(tl[kk]), i32::from(tf[kk]));
+            // A cell only the sonar holds occupied keeps its m_f value (a
+            // select, not a branch: the walk's own branch is the costly one).
+            let kept = f_old > focc && l_old <= 0;
+            tl[kk] = (l_old + fu).max(lo) as i16;
+            let f_new = if kept { f_old } else { (f_old + fu).max(flo) };
             let asked = CHECK && t_exit >= range.from && t_enter <= range.to;
-            if kept {
-                // A cell only the sonar sees: the laser leaves it in m_f.
-            } else if asked {
+            if asked {
                 let test_range = !(t_enter >= range.sure_from && t_exit <= range.sure_to);
-                if !claimed(CellIndex::new(ix, iy), test_range) {
-                    tf[kk] = (i32::from(tf[kk]) + fu).max(flo) as i16;
+                if !kept && !claimed(CellIndex::new(ix, iy), test_range) {
+                    tf[kk] = f_new as i16;
                 }
             } else {
-                tf[kk] = (i32::from(tf[kk]) + fu).max(flo) as i16;
+                tf[kk] = f_new as i16;
             }
             // The end of the walk can only come where t_exit ≥ free_end
             // (free_end ≤ z ≤ length).
