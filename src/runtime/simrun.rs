@@ -233,16 +233,7 @@ async fn simulate(cfg: &Config, opts: &SimOptions) -> anyhow::Result<SimOutcome>
         let next = s_map.next_ns().min(s_ctl.next_ns()).min(s_sup.next_ns());
         tokio::time::sleep_until(clock.instant_of(Stamp(next))).await;
         let now = clock.now();
-        for e in base_ev_rx.try_iter() {
-            if let Some(ev) = from_base(e) {
-                router.route(ev);
-            }
-        }
-        for e in laser_ev_rx.try_iter() {
-            if let Some(ev) = from_laser(e) {
-                router.route(ev);
-            }
-        }
+        drain(&router, &base_ev_rx, &laser_ev_rx);
         if now >= Stamp(s_sup.next_ns()) {
             s_sup.advance(now.0);
             let pose = base_handle.true_pose();
@@ -325,16 +316,7 @@ async fn simulate(cfg: &Config, opts: &SimOptions) -> anyhow::Result<SimOutcome>
     let stop_deadline = Duration::from_secs(5);
     let _ = tokio::time::timeout(stop_deadline, base_driver).await;
     let _ = tokio::time::timeout(stop_deadline, laser_driver).await;
-    for e in base_ev_rx.try_iter() {
-        if let Some(ev) = from_base(e) {
-            router.route(ev);
-        }
-    }
-    for e in laser_ev_rx.try_iter() {
-        if let Some(ev) = from_laser(e) {
-            router.route(ev);
-        }
-    }
+    drain(&router, &base_ev_rx, &laser_ev_rx);
     mapping.flush(clock.now());
     base_handle.unplug();
     let _ = tokio::time::timeout(Duration::from_secs(1), base_task).await;
@@ -393,6 +375,21 @@ async fn simulate(cfg: &Config, opts: &SimOptions) -> anyhow::Result<SimOutcome>
         files,
         pipeline: mapping.pipeline,
     })
+}
+
+/// Routes everything both drivers have published so far (the simulated
+/// counterpart of the daemon's router thread, which blocks instead).
+fn drain(
+    router: &Router,
+    base: &crossbeam_channel::Receiver<rflex::Event>,
+    laser: &crossbeam_channel::Receiver<lms2xx::driver::LmsEvent>,
+) {
+    for ev in base.try_iter().filter_map(from_base) {
+        router.route(ev);
+    }
+    for ev in laser.try_iter().filter_map(from_laser) {
+        router.route(ev);
+    }
 }
 
 /// Which bumper bits a contact presses: the Magellan Pro's bumpers ring the
