@@ -45,6 +45,11 @@ enum Cmd {
         /// Stop after this many seconds (default: run until SIGTERM/SIGINT).
         #[arg(long)]
         duration: Option<f64>,
+        /// Continue the checkpoint in the output directory (maps and
+        /// trajectory kept, the robot found again in the laser map); a new
+        /// map when there is none.
+        #[arg(long)]
+        resume: bool,
     },
     /// Run the daemon against the simulated robot (in simulated time).
     Sim {
@@ -185,6 +190,7 @@ fn run(
     config: &std::path::Path,
     out: Option<PathBuf>,
     duration: Option<f64>,
+    resume: bool,
 ) -> anyhow::Result<()> {
     // Everything is checked before anything moves.
     let cfg = fusemap::config::Config::load(config)?;
@@ -200,6 +206,7 @@ fn run(
         out_dir: out.unwrap_or_else(|| cfg.output_dir.clone()),
         duration: duration.map(std::time::Duration::from_secs_f64),
         notify: true,
+        resume,
     };
     let stop = fusemap::runtime::daemon::StopFlag::from_shared(fusemap::replay::stop_on_signals()?);
     let s = fusemap::runtime::daemon::run(&cfg, &opts, stop)?;
@@ -295,7 +302,8 @@ fn main() -> ExitCode {
             config,
             out,
             duration,
-        } => run(&config, out, duration),
+            resume,
+        } => run(&config, out, duration, resume),
         Cmd::Sim {
             world,
             duration,

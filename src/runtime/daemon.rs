@@ -32,7 +32,9 @@ use crate::hal::latest::latest;
 use crate::hal::sample::{Stamp, VelocityCommand};
 use crate::hal::transport::open_serial;
 use crate::hal::{lms2xx, rflex};
-use crate::pipeline::{Pipeline, PipelineConfig};
+use crate::pipeline::{
+    checkpoint_presence, CheckpointPresence, Pipeline, PipelineConfig, RelocaliseConfig,
+};
 
 /// Where the daemon's devices are and where its files go.
 #[derive(Clone, Debug)]
@@ -44,6 +46,9 @@ pub struct RunOptions {
     pub duration: Option<Duration>,
     /// Send systemd notifications (READY, WATCHDOG, STATUS, STOPPING).
     pub notify: bool,
+    /// Continue the checkpoint in `out_dir`, if there is one: keep its maps
+    /// and trajectory and find the robot in the laser map again.
+    pub resume: bool,
 }
 
 /// A shared "please stop" flag, set by signals or by the caller.
@@ -92,6 +97,9 @@ pub fn run(cfg: &Config, opts: &RunOptions, stop: StopFlag) -> anyhow::Result<Ru
         Notifier::new(None)
     });
     notifier.status("starting: opening the base and the laser");
+    for p in remove_stale_temp_files(&opts.out_dir) {
+        info!(file = %p.display(), "removed a temp file left by an earlier run");
+    }
 
     let health = Arc::new(Health::new(clock.now()));
     let (router, outputs) = Router::new(256);
@@ -187,11 +195,53 @@ pub fn run(cfg: &Config, opts: &RunOptions, stop: StopFlag) -> anyhow::Result<Ru
         .context("starting the router thread")?;
 
     // Mapping thread.
-    let pipeline = Pipeline::new(PipelineConfig {
+    let mut pipeline = Pipeline::new(PipelineConfig {
         mapper: cfg.mapping.clone(),
         matcher: cfg.matcher.clone(),
         use_odometry: true,
     });
+    match (opts.resume, checkpoint_presence(&opts.out_dir)) {
+        (true, CheckpointPresence::Complete) => {
+            // A checkpoint that does not load stops the start: mapping on
+            // from nothing would overwrite it at the first checkpoint.
+            let r = pipeline
+                .resume_from(&opts.out_dir, &RelocaliseConfig::default())
+                .with_context(|| {
+                    format!(
+                        "resuming from the checkpoint in {} (move it away to start a new map)",
+                        opts.out_dir.display()
+                    )
+                })?;
+            info!(
+                poses = r.poses,
+                laser_occupied = r.laser_cells.0,
+                laser_free = r.laser_cells.1,
+                fused_occupied = r.fused_cells.0,
+                "resumed from the checkpoint; relocalising on the first scans"
+            );
+            notifier.status(&format!(
+                "starting: resumed {} poses from {}; opening the base and the laser",
+                r.poses,
+                opts.out_dir.display()
+            ));
+        }
+        (true, CheckpointPresence::Absent) => {
+            info!(dir = %opts.out_dir.display(), "no checkpoint to resume: starting a new map");
+        }
+        (true, CheckpointPresence::Partial(missing)) => {
+            // Only a run killed during its very first checkpoint leaves this.
+            warn!(
+                dir = %opts.out_dir.display(),
+                missing = missing.join(", "),
+                "incomplete checkpoint: starting a new map"
+            );
+        }
+        (false, CheckpointPresence::Absent) => {}
+        (false, _) => warn!(
+            dir = %opts.out_dir.display(),
+            "the output directory holds a checkpoint; this run replaces it (--resume continues it)"
+        ),
+    }
     let mut mapping = MappingWorker::new(
         pipeline,
         outputs.map,
@@ -334,6 +384,47 @@ pub fn run(cfg: &Config, opts: &RunOptions, stop: StopFlag) -> anyhow::Result<Ru
     Ok(summary)
 }
 
+/// Whether `name` is one of [`crate::io::atomic`]'s temp names,
+/// `NAME.PID.N.tmp` (NAME non-empty, PID and N decimal), and the PID in it.
+fn temp_file_pid(name: &str) -> Option<u32> {
+    let rest = name.strip_suffix(".tmp")?;
+    let (rest, n) = rest.rsplit_once('.')?;
+    let (stem, pid) = rest.rsplit_once('.')?;
+    let decimal = |s: &str| !s.is_empty() && s.bytes().all(|b| b.is_ascii_digit());
+    if stem.is_empty() || !decimal(n) || !decimal(pid) {
+        return None;
+    }
+    pid.parse().ok()
+}
+
+/// Removes the temp files a killed run left in `dir` (ours by name, from
+/// another process); returns those removed. Anything else is left alone.
+pub fn remove_stale_temp_files(dir: &std::path::Path) -> Vec<PathBuf> {
+    let Ok(entries) = std::fs::read_dir(dir) else {
+        return Vec::new();
+    };
+    let me = std::process::id();
+    let mut removed = Vec::new();
+    for e in entries.flatten() {
+        let name = e.file_name();
+        let stale = name
+            .to_str()
+            .and_then(temp_file_pid)
+            .is_some_and(|pid| pid != me);
+        let file = e.file_type().is_ok_and(|t| t.is_file());
+        if stale && file {
+            let p = e.path();
+            match std::fs::remove_file(&p) {
+                Ok(()) => removed.push(p),
+                Err(err) => {
+                    warn!(file = %p.display(), error = %err, "cannot remove a stale temp file")
+                }
+            }
+        }
+    }
+    removed
+}
+
 /// The laser driver's settings from the config.
 pub fn laser_driver_config(cfg: &Config) -> lms2xx::driver::DriverConfig {
     let l = &cfg.laser;
@@ -378,5 +469,48 @@ fn route_forever(
                 }
             }
         }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn temp_names_are_recognised_only_in_the_atomic_writers_pattern() {
+        assert_eq!(temp_file_pid("laser.pgm.4242.7.tmp"), Some(4242));
+        assert_eq!(temp_file_pid("trajectory.tum.1.0.tmp"), Some(1));
+        for other in [
+            "notes.tmp",
+            ".1.2.tmp",
+            "laser.pgm.x.7.tmp",
+            "laser.pgm.12..tmp",
+            "laser.pgm.12.3",
+            "laser.pgm",
+        ] {
+            assert_eq!(temp_file_pid(other), None, "{other}");
+        }
+    }
+
+    #[test]
+    fn stale_temp_files_are_removed_and_nothing_else() {
+        let d = std::env::temp_dir().join(format!("fusemap-stale-{}", std::process::id()));
+        let _ = std::fs::remove_dir_all(&d);
+        std::fs::create_dir_all(&d).expect("dir");
+        let mine = format!("fused.pgm.{}.3.tmp", std::process::id());
+        for f in [
+            "laser.pgm.99999999.1.tmp",
+            "notes.tmp",
+            "laser.pgm",
+            mine.as_str(),
+        ] {
+            std::fs::write(d.join(f), b"x").expect("write");
+        }
+        let removed = remove_stale_temp_files(&d);
+        assert_eq!(removed, vec![d.join("laser.pgm.99999999.1.tmp")]);
+        for f in ["notes.tmp", "laser.pgm", mine.as_str()] {
+            assert!(d.join(f).exists(), "{f} kept");
+        }
+        let _ = std::fs::remove_dir_all(&d);
     }
 }
