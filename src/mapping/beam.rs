@@ -276,7 +276,7 @@ pub(crate) fn integrate_beam<C>(
             let kept = u < 0 && protect.is_some() && Protect::keeps(protect, mf.get(c), ml.get(c));
             ml.add(c, u);
             let asked = check.is_some_and(|r| t_exit >= r.from && w.t_enter <= r.to);
-            if !(asked && claimed(c, true)) && !kept {
+            if !(kept || asked && claimed(c, true)) {
                 mf.add(c, u);
             }
         }
