@@ -671,6 +671,15 @@ impl Config {
         })
     }
 
+    /// The mapping pipeline this robot runs (the same for `run` and `sim`).
+    pub fn pipeline_config(&self) -> crate::pipeline::PipelineConfig {
+        crate::pipeline::PipelineConfig {
+            mapper: self.mapping.clone(),
+            matcher: self.matcher.clone(),
+            use_odometry: true,
+        }
+    }
+
     /// Checks that both serial devices exist (for `run` and `check-config`).
     pub fn check_devices(&self) -> Result<(), ConfigError> {
         for (key, p) in [

@@ -32,9 +32,7 @@ use crate::hal::latest::latest;
 use crate::hal::sample::{Stamp, VelocityCommand};
 use crate::hal::transport::open_serial;
 use crate::hal::{lms2xx, rflex};
-use crate::pipeline::{
-    checkpoint_presence, CheckpointPresence, Pipeline, PipelineConfig, RelocaliseConfig,
-};
+use crate::pipeline::{checkpoint_presence, CheckpointPresence, Pipeline, RelocaliseConfig};
 
 /// Where the daemon's devices are and where its files go.
 #[derive(Clone, Debug)]
@@ -195,11 +193,7 @@ pub fn run(cfg: &Config, opts: &RunOptions, stop: StopFlag) -> anyhow::Result<Ru
         .context("starting the router thread")?;
 
     // Mapping thread.
-    let mut pipeline = Pipeline::new(PipelineConfig {
-        mapper: cfg.mapping.clone(),
-        matcher: cfg.matcher.clone(),
-        use_odometry: true,
-    });
+    let mut pipeline = Pipeline::new(cfg.pipeline_config());
     match (opts.resume, checkpoint_presence(&opts.out_dir)) {
         (true, CheckpointPresence::Complete) => {
             // A checkpoint that does not load stops the start: mapping on

@@ -34,7 +34,7 @@ use crate::hal::sample::{Pose2, Stamp, VelocityCommand};
 use crate::hal::transport::MemLink;
 use crate::hal::{lms2xx, rflex};
 use crate::io::tum;
-use crate::pipeline::{Pipeline, PipelineConfig};
+use crate::pipeline::Pipeline;
 use crate::sim::{Side, SimConfig, SimWorld, World};
 
 /// The simulated robot's configuration, `config/sim.toml`, built in.
@@ -189,11 +189,7 @@ async fn simulate(cfg: &Config, opts: &SimOptions) -> anyhow::Result<SimOutcome>
         },
     ));
 
-    let pipeline = Pipeline::new(PipelineConfig {
-        mapper: cfg.mapping.clone(),
-        matcher: cfg.matcher.clone(),
-        use_odometry: true,
-    });
+    let pipeline = Pipeline::new(cfg.pipeline_config());
     let mut mapping = MappingWorker::new(
         pipeline,
         outputs.map,
