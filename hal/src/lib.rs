@@ -19,6 +19,7 @@ pub mod lms2xx;
 pub mod rflex;
 pub mod rng;
 pub mod sample;
+pub mod shutdown;
 pub mod transport;
 pub mod world;
 

@@ -129,18 +129,8 @@ enum LinkEnd {
     Lost(io::Error),
 }
 
-/// True once shutdown was asked for, or whoever could ask has gone away.
-pub fn shutdown_requested(rx: &watch::Receiver<bool>) -> bool {
-    *rx.borrow() || rx.has_changed().is_err()
-}
-
-async fn shutdown_signal(rx: &mut watch::Receiver<bool>, listen: bool) {
-    if listen && !shutdown_requested(rx) {
-        let _ = rx.changed().await;
-    } else {
-        std::future::pending::<()>().await;
-    }
-}
+pub use crate::shutdown::shutdown_requested;
+use crate::shutdown::shutdown_signal;
 
 fn publish(io: &DriverIo, e: LmsEvent) {
     match io.events.try_send(e) {

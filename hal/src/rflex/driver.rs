@@ -109,18 +109,8 @@ fn publish(io: &DriverIo, e: Event) {
     }
 }
 
-/// True once shutdown was asked for, or whoever could ask has gone away.
-pub fn shutdown_requested(rx: &watch::Receiver<bool>) -> bool {
-    *rx.borrow() || rx.has_changed().is_err()
-}
-
-async fn shutdown_signal(rx: &mut watch::Receiver<bool>, listen: bool) {
-    if listen && !shutdown_requested(rx) {
-        let _ = rx.changed().await;
-    } else {
-        std::future::pending::<()>().await;
-    }
-}
+pub use crate::shutdown::shutdown_requested;
+use crate::shutdown::shutdown_signal;
 
 fn timed_out(what: &str) -> io::Error {
     io::Error::new(io::ErrorKind::TimedOut, format!("{what} timed out"))
