@@ -17,13 +17,21 @@
 //! (iv) the scan joins the local map at the chosen pose (when the robot has
 //! moved enough since the last one joined, so a robot standing still does
 //! not fill the ring with copies of one view).
+//!
+//! Only the scan's points that some scan in the local map could have seen
+//! (at the prediction, [`coverage`]) are matched: a point beyond everything
+//! the local map observed would score as a contradiction at every pose,
+//! and fewer of them at poses that move less, which in a corridor longer
+//! than the laser's range biased every step towards standing still.
 
+pub mod coverage;
 pub mod local_map;
 pub mod search;
 
 use serde::Deserialize;
 
 use crate::hal::sample::{wrap_angle, BeamStatus, LaserScan, Pose2, Stamp};
+use coverage::Coverage;
 use local_map::LocalMap;
 use search::{Prior, SearchParams, Window};
 
@@ -174,7 +182,7 @@ pub struct MatchOutcome {
     /// Mean field value of the matched points at the search's optimum, 0..1
     /// (also reported for a poor match: it says how poor).
     pub quality: f64,
-    /// Points matched, after thinning.
+    /// Points matched, after thinning: those the local map covers.
     pub points: usize,
     /// The search's half-widths, metres and radians.
     pub window_xy_m: f64,
@@ -188,6 +196,8 @@ pub struct MatchOutcome {
 pub struct ScanMatcher {
     config: MatcherConfig,
     map: LocalMap,
+    /// What the local map's scans observed (same ring as `map`'s).
+    coverage: Coverage,
     /// Last estimate and its stamp.
     last: Option<(Stamp, Pose2)>,
     /// The estimate before that (constant velocity).
@@ -197,6 +207,8 @@ pub struct ScanMatcher {
     /// Pose at which the last scan joined the local map.
     last_inserted: Option<Pose2>,
     points: Vec<(f64, f64)>,
+    /// The points matched: those the local map covers.
+    covered: Vec<(f64, f64)>,
 }
 
 impl ScanMatcher {
@@ -208,6 +220,7 @@ impl ScanMatcher {
             config.local_map_scans,
         );
         ScanMatcher {
+            coverage: Coverage::new(config.local_map_scans),
             config,
             map,
             last: None,
@@ -215,6 +228,7 @@ impl ScanMatcher {
             last_odom: None,
             last_inserted: None,
             points: Vec::new(),
+            covered: Vec::new(),
         }
     }
 
@@ -249,6 +263,12 @@ impl ScanMatcher {
                 cfg.window_max_theta_deg.to_radians(),
             ),
         };
+        let mut covered = std::mem::take(&mut self.covered);
+        covered.clear();
+        covered.extend(points.iter().copied().filter(|&(x, y)| {
+            let (wx, wy) = predicted.transform_point(x, y);
+            self.coverage.covers(wx, wy, window.xy_m)
+        }));
         let prior = Prior {
             mean: predicted,
             sigma_xy_m: sigma_xy,
@@ -267,16 +287,16 @@ impl ScanMatcher {
             source,
             status: MatchStatus::NoMap,
             quality: 0.0,
-            points: points.len(),
+            points: covered.len(),
             window_xy_m: window.xy_m,
             window_theta_rad: window.theta_rad,
             inserted: false,
         };
         if !self.map.is_empty() {
             self.map.recentre(predicted.x_m, predicted.y_m);
-            let enough = points.len() >= cfg.min_points;
+            let enough = covered.len() >= cfg.min_points;
             let mut found =
-                enough.then(|| search::search(&self.map, &points, &prior, &window, &params));
+                enough.then(|| search::search(&self.map, &covered, &prior, &window, &params));
             let poor = |q: f64| !enough || q < cfg.min_quality;
             if found.is_some_and(|f| poor(f.quality)) && cfg.retry_window_scale > 1.0 {
                 let wide = Window {
@@ -285,7 +305,7 @@ impl ScanMatcher {
                         .min(cfg.window_max_theta_deg.to_radians()),
                 };
                 if wide != window {
-                    let retry = search::search(&self.map, &points, &prior, &wide, &params);
+                    let retry = search::search(&self.map, &covered, &prior, &wide, &params);
                     outcome.window_xy_m = wide.xy_m;
                     outcome.window_theta_rad = wide.theta_rad;
                     if found.is_none_or(|f| retry.quality > f.quality) {
@@ -316,12 +336,14 @@ impl ScanMatcher {
             let world = surface_points(scan, cfg, &pose);
             self.map.recentre(pose.x_m, pose.y_m);
             self.map.push_scan(world);
+            self.coverage.push(scan, &pose, cfg);
             self.last_inserted = Some(pose);
             outcome.inserted = true;
         }
         self.before = self.last;
         self.last = Some((scan.stamp, pose));
         self.points = points;
+        self.covered = covered;
         outcome
     }
 
