@@ -12,6 +12,7 @@ pub mod pipeline;
 pub mod replay;
 pub mod runtime;
 pub mod sim;
+pub mod stats;
 pub mod tools;
 pub mod tools_lms;
 

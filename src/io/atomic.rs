@@ -11,7 +11,9 @@ use std::sync::atomic::{AtomicU64, Ordering};
 
 static COUNTER: AtomicU64 = AtomicU64::new(0);
 
-fn temp_path(path: &Path) -> io::Result<PathBuf> {
+/// A fresh temp name beside `path`: `NAME.PID.N.tmp` (this process's id
+/// and a counter), which [`temp_file_pid`] recognises.
+pub fn temp_path(path: &Path) -> io::Result<PathBuf> {
     let name = path
         .file_name()
         .ok_or_else(|| io::Error::new(io::ErrorKind::InvalidInput, "path has no file name"))?;
@@ -19,6 +21,19 @@ fn temp_path(path: &Path) -> io::Result<PathBuf> {
     let mut tmp = name.to_os_string();
     tmp.push(format!(".{}.{}.tmp", std::process::id(), n));
     Ok(path.with_file_name(tmp))
+}
+
+/// Whether `name` is one of [`temp_path`]'s names, `NAME.PID.N.tmp` (NAME
+/// non-empty, PID and N decimal), and the PID in it.
+pub fn temp_file_pid(name: &str) -> Option<u32> {
+    let rest = name.strip_suffix(".tmp")?;
+    let (rest, n) = rest.rsplit_once('.')?;
+    let (stem, pid) = rest.rsplit_once('.')?;
+    let decimal = |s: &str| !s.is_empty() && s.bytes().all(|b| b.is_ascii_digit());
+    if stem.is_empty() || !decimal(n) || !decimal(pid) {
+        return None;
+    }
+    pid.parse().ok()
 }
 
 /// Writes a file atomically; `fill` writes the contents into the temp file.
@@ -84,6 +99,25 @@ mod tests {
             .collect();
         assert_eq!(names.len(), 1, "temp files left behind: {names:?}");
         fs::remove_dir_all(&d).ok();
+    }
+
+    #[test]
+    fn temp_names_are_recognised_only_in_their_own_pattern() {
+        let made = temp_path(Path::new("/x/laser.pgm")).expect("name");
+        let made = made.file_name().and_then(|n| n.to_str()).expect("utf-8");
+        assert_eq!(temp_file_pid(made), Some(std::process::id()));
+        assert_eq!(temp_file_pid("laser.pgm.4242.7.tmp"), Some(4242));
+        assert_eq!(temp_file_pid("00000003.1.0.tmp"), Some(1));
+        for other in [
+            "notes.tmp",
+            ".1.2.tmp",
+            "laser.pgm.x.7.tmp",
+            "laser.pgm.12..tmp",
+            "laser.pgm.12.3",
+            "laser.pgm",
+        ] {
+            assert_eq!(temp_file_pid(other), None, "{other}");
+        }
     }
 
     #[test]

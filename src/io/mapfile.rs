@@ -87,6 +87,24 @@ impl LoadedMap {
         }
         Some(self.classes[(self.height - 1 - rb) * self.width + col])
     }
+
+    /// World coordinates of the centre of every occupied pixel.
+    pub fn occupied_centres(&self) -> Vec<(f64, f64)> {
+        let res = self.meta.resolution_m;
+        self.classes
+            .iter()
+            .enumerate()
+            .filter(|(_, c)| **c == Occupancy::Occupied)
+            .map(|(i, _)| {
+                let (row, col) = (i / self.width, i % self.width);
+                let rb = self.height - 1 - row;
+                (
+                    self.meta.origin[0] + (col as f64 + 0.5) * res,
+                    self.meta.origin[1] + (rb as f64 + 0.5) * res,
+                )
+            })
+            .collect()
+    }
 }
 
 /// The rectangle a map file covers: the grid's known cells, or one unknown

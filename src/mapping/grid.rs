@@ -286,6 +286,31 @@ pub struct OccupancyGrid {
     index_origin_ty: i32,
     index_w: usize,
     index_h: usize,
+    /// Tile coordinates of each arena tile.
+    coords: Vec<(i32, i32)>,
+    /// Per arena tile: handed out for writing since the last
+    /// [`take_changes`](Self::take_changes), and the list of those tiles.
+    dirty: Vec<bool>,
+    dirty_list: Vec<u32>,
+}
+
+/// The tiles of a grid written since the previous delta, copied: what a
+/// mirror of the grid (the writer thread's) needs to catch up, without
+/// copying the whole grid.
+#[derive(Clone, Debug, Default)]
+pub struct GridDelta {
+    tiles: Vec<(i32, i32, Box<[i16; TILE_CELLS]>)>,
+}
+
+impl GridDelta {
+    /// Tiles in the delta.
+    pub fn len(&self) -> usize {
+        self.tiles.len()
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.tiles.is_empty()
+    }
 }
 
 impl OccupancyGrid {
@@ -319,7 +344,46 @@ impl OccupancyGrid {
             index_origin_ty: 0,
             index_w: 0,
             index_h: 0,
+            coords: Vec::new(),
+            dirty: Vec::new(),
+            dirty_list: Vec::new(),
         }
+    }
+
+    /// Copies of the tiles written since the last call (every tile, the
+    /// first time), and forgets that they were written.
+    pub fn take_changes(&mut self) -> GridDelta {
+        let tiles = self
+            .dirty_list
+            .iter()
+            .filter_map(|&t| {
+                let t = t as usize;
+                let (tx, ty) = *self.coords.get(t)?;
+                Some((tx, ty, Box::new(*self.cells.get(t)?)))
+            })
+            .collect();
+        self.forget_changes();
+        GridDelta { tiles }
+    }
+
+    /// Brings a mirror of another grid (made with the same parameters) up
+    /// to date with a delta taken from it. The mirror's own change list is
+    /// left empty.
+    pub fn apply(&mut self, delta: &GridDelta) {
+        for (tx, ty, cells) in &delta.tiles {
+            let t = self.tile_for_write(*tx, *ty);
+            self.cells[t] = **cells;
+        }
+        self.forget_changes();
+    }
+
+    fn forget_changes(&mut self) {
+        for &t in &self.dirty_list {
+            if let Some(d) = self.dirty.get_mut(t as usize) {
+                *d = false;
+            }
+        }
+        self.dirty_list.clear();
     }
 
     /// The (repaired) parameters in use.
@@ -473,10 +537,25 @@ impl OccupancyGrid {
     fn tile_for_write(&mut self, tx: i32, ty: i32) -> usize {
         if let Some(&t) = self.slot(tx, ty).and_then(|s| self.index.get(s)) {
             if t != NO_TILE {
-                return t as usize;
+                let t = t as usize;
+                self.mark(t);
+                return t;
             }
         }
-        self.tile_for_write_new(tx, ty)
+        let t = self.tile_for_write_new(tx, ty);
+        self.mark(t);
+        t
+    }
+
+    /// Notes that tile `t` may be written (for [`take_changes`](Self::take_changes)).
+    #[inline]
+    fn mark(&mut self, t: usize) {
+        if let Some(d) = self.dirty.get_mut(t) {
+            if !*d {
+                *d = true;
+                self.dirty_list.push(t as u32);
+            }
+        }
     }
 
     #[cold]
@@ -490,13 +569,13 @@ impl OccupancyGrid {
                 // back to a fresh allocation in the impossible other case.
                 match self.slot(tx, ty) {
                     Some(s) => s,
-                    None => return self.push_tile(),
+                    None => return self.push_tile(tx, ty),
                 }
             }
         };
         match self.index[slot] {
             NO_TILE => {
-                let t = self.push_tile();
+                let t = self.push_tile(tx, ty);
                 self.index[slot] = t as u32;
                 t
             }
@@ -504,7 +583,7 @@ impl OccupancyGrid {
         }
     }
 
-    fn push_tile(&mut self) -> usize {
+    fn push_tile(&mut self, tx: i32, ty: i32) -> usize {
         let t = self.tile_count();
         if self.cells.len() == self.cells.capacity() {
             // Grow by a quarter (at least 16 tiles): bounded over-allocation
@@ -513,6 +592,8 @@ impl OccupancyGrid {
             self.cells.reserve_exact(extra_tiles);
         }
         self.cells.push([0; TILE_CELLS]);
+        self.coords.push((tx, ty));
+        self.dirty.push(false);
         t
     }
 
@@ -689,6 +770,36 @@ mod tests {
         let mib = g.memory_bytes() as f64 / (1024.0 * 1024.0);
         assert!(mib < 12.0, "{mib:.1} MiB for one map");
         assert!(mib > 7.0, "{mib:.1} MiB is less than the cells need");
+    }
+
+    #[test]
+    fn a_mirror_fed_the_deltas_equals_the_grid() {
+        let mut g = OccupancyGrid::new(&GridParams::default());
+        let mut mirror = OccupancyGrid::new(g.params());
+        let known = |g: &OccupancyGrid| {
+            let mut v = Vec::new();
+            g.for_each_known(|c, u| v.push((c, u)));
+            v.sort();
+            v
+        };
+        for round in 0..4i32 {
+            for k in 0..300i32 {
+                let c = CellIndex::new((k * 37 + round * 11) % 400 - 200, (k * 53) % 300 - 150);
+                g.add_units(c, if k % 3 == 0 { -200 } else { 150 });
+            }
+            let d = g.take_changes();
+            assert!(!d.is_empty());
+            mirror.apply(&d);
+            assert_eq!(known(&mirror), known(&g), "after round {round}");
+            assert!(g.take_changes().is_empty(), "nothing written since");
+        }
+        // Only what was written travels.
+        g.add_units(CellIndex::new(1000, 1000), 5);
+        assert_eq!(g.take_changes().len(), 1);
+        assert!(
+            mirror.take_changes().is_empty(),
+            "a mirror keeps no change list"
+        );
     }
 
     #[test]

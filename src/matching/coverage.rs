@@ -169,6 +169,30 @@ impl Coverage {
         });
     }
 
+    /// Adds a view that saw everything within `radius_m` of (x, y): a map
+    /// loaded from a checkpoint, whose points may be compared anywhere
+    /// near where it was made.
+    pub fn push_disc(&mut self, x_m: f64, y_m: f64, radius_m: f64) {
+        const SLIVERS: usize = 360;
+        if self.views.len() >= self.capacity {
+            self.views.pop_front();
+        }
+        self.views.push_back(View {
+            x_m,
+            y_m,
+            heading_rad: 0.0,
+            angle_first_rad: -std::f64::consts::PI,
+            increment_rad: TAU / SLIVERS as f64,
+            reach: vec![
+                Reach {
+                    range_m: radius_m as f32,
+                    surface: true,
+                };
+                SLIVERS
+            ],
+        });
+    }
+
     /// Whether some view saw world point (x, y), `margin_m` (the
     /// prediction's uncertainty) inside the edge of what it saw: a point
     /// nearer the edge than that may be just outside, where nothing was

@@ -26,6 +26,7 @@
 
 pub mod coverage;
 pub mod local_map;
+pub mod relocalise;
 pub mod search;
 
 use serde::Deserialize;
@@ -151,6 +152,19 @@ impl Default for MatcherConfig {
     }
 }
 
+impl MatcherConfig {
+    /// What the search takes from these settings.
+    pub fn search_params(&self) -> SearchParams {
+        SearchParams {
+            floor: self.likelihood_floor,
+            likelihood_weight: self.likelihood_weight,
+            angle_step_min_rad: self.angle_step_min_deg.to_radians(),
+            angle_step_max_rad: self.angle_step_max_deg.to_radians(),
+            refine_iterations: self.refine_iterations,
+        }
+    }
+}
+
 /// How a scan's pose was chosen.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub enum MatchStatus {
@@ -248,6 +262,22 @@ impl ScanMatcher {
         self.before = None;
     }
 
+    /// Puts a map made before (the occupied cells of a checkpoint's m_l,
+    /// world frame) into the local map as its oldest scan, seen from
+    /// everywhere within `radius_m` of `centre`: after a resume the next
+    /// scans match against the old walls as well as against the new scans,
+    /// so the new map stays on the old one. It leaves the ring like any
+    /// scan once N newer ones have joined.
+    pub fn seed(&mut self, points_m: Vec<(f64, f64)>, centre: &Pose2, radius_m: f64) {
+        if points_m.is_empty() {
+            return;
+        }
+        self.map.recentre(centre.x_m, centre.y_m);
+        self.map.push_scan(points_m);
+        self.coverage.push_disc(centre.x_m, centre.y_m, radius_m);
+        self.last_inserted = None;
+    }
+
     /// One step of Eq. 7 for `scan`; `odom` is the odometry pose at the
     /// scan's stamp, if there is one.
     pub fn step(&mut self, scan: &LaserScan, odom: Option<Pose2>) -> MatchOutcome {
@@ -274,13 +304,7 @@ impl ScanMatcher {
             sigma_xy_m: sigma_xy,
             sigma_theta_rad: sigma_theta,
         };
-        let params = SearchParams {
-            floor: cfg.likelihood_floor,
-            likelihood_weight: cfg.likelihood_weight,
-            angle_step_min_rad: cfg.angle_step_min_deg.to_radians(),
-            angle_step_max_rad: cfg.angle_step_max_deg.to_radians(),
-            refine_iterations: cfg.refine_iterations,
-        };
+        let params = cfg.search_params();
         let mut outcome = MatchOutcome {
             pose: predicted,
             predicted,
@@ -428,7 +452,7 @@ fn surface_points(scan: &LaserScan, cfg: &MatcherConfig, pose: &Pose2) -> Vec<(f
 
 /// The scan's matchable end points in the robot frame, thinned along the
 /// scan.
-fn scan_points(scan: &LaserScan, cfg: &MatcherConfig, out: &mut Vec<(f64, f64)>) {
+pub(crate) fn scan_points(scan: &LaserScan, cfg: &MatcherConfig, out: &mut Vec<(f64, f64)>) {
     out.clear();
     let min_gap2 = cfg.point_spacing_m * cfg.point_spacing_m;
     let mut last: Option<(f64, f64)> = None;

@@ -1,0 +1,512 @@
+//! The daemon's output directory: the maps written as whole generations,
+//! and a checkpoint read back to resume from.
+//!
+//! Owns the directory's layout and the order of its writes. Each write is a
+//! generation, `gen/NNNNNNNN/`, holding every file of that moment (both map
+//! pairs, `map.png`, `trajectory.tum`, and at the end of a run the summary
+//! and whatever else the caller adds). A generation is written into a temp
+//! directory, each file fsync'd, and renamed into place whole; then the
+//! symlink `current` is swapped to it in one rename. The names people and
+//! nav2 open (`laser.yaml`, `fused.pgm`, ...) are symlinks at the top of the
+//! directory through `current`. So a full disk or a kill in the middle of a
+//! write leaves the previous generation current and untouched, and a reader
+//! going through `current/` always sees one consistent set; one going
+//! through the top-level names sees one too unless a new generation lands
+//! between two of its opens. The generation before the current one is kept
+//! (a reader that opened it keeps a valid set); older ones are removed.
+//!
+//! A directory from before generations (regular files at the top) still
+//! reads as a checkpoint; its files are replaced by the links at the first
+//! write. Temp files and half-written generations that a killed process
+//! left are removed by [`remove_stale`]. Never decides when to write.
+
+use std::fs;
+use std::io;
+use std::os::unix::fs::symlink;
+use std::path::{Path, PathBuf};
+
+use anyhow::{ensure, Context};
+
+use crate::hal::sample::{Pose2, Stamp};
+use crate::io::atomic::{temp_file_pid, temp_path};
+use crate::io::mapfile::{self, LoadedMap};
+use crate::io::tum;
+use crate::mapping::{CellIndex, Occupancy, OccupancyGrid};
+
+/// The files a checkpoint needs to be resumed from.
+pub const CHECKPOINT_FILES: [&str; 5] = [
+    "laser.yaml",
+    "laser.pgm",
+    "fused.yaml",
+    "fused.pgm",
+    "trajectory.tum",
+];
+
+/// Every name a generation may hold, for the top-level links: the map
+/// files and the trajectory first, then what a caller may add.
+const KNOWN_FILES: [&str; 9] = [
+    "laser.yaml",
+    "laser.pgm",
+    "fused.yaml",
+    "fused.pgm",
+    "map.png",
+    "trajectory.tum",
+    "trajectory-online.tum",
+    "truth.tum",
+    "summary.json",
+];
+
+/// Generations live here, under the output directory.
+const GEN_DIR: &str = "gen";
+/// The link to the current generation.
+const CURRENT: &str = "current";
+
+/// What one generation holds.
+pub struct Outputs<'a> {
+    pub laser: &'a OccupancyGrid,
+    /// m_f; `None` writes no fused pair (a log without sonar), and the
+    /// PNG shows m_l.
+    pub fused: Option<&'a OccupancyGrid>,
+    pub trajectory: &'a [(Stamp, Pose2)],
+    /// More files, by name (one of the known names, e.g. `summary.json`).
+    pub extras: &'a [(&'a str, Vec<u8>)],
+}
+
+impl Outputs<'_> {
+    /// The names of the files a generation of these outputs holds, in the
+    /// order they are written.
+    pub fn file_names(&self) -> Vec<&str> {
+        let mut v = vec!["laser.pgm", "laser.yaml"];
+        if self.fused.is_some() {
+            v.extend(["fused.pgm", "fused.yaml"]);
+        }
+        v.extend(["map.png", "trajectory.tum"]);
+        v.extend(self.extras.iter().map(|(n, _)| *n));
+        v
+    }
+}
+
+/// A generation that was written.
+#[derive(Clone, Debug, PartialEq, Eq)]
+pub struct Written {
+    pub generation: u64,
+    /// Its directory.
+    pub dir: PathBuf,
+    /// The top-level names of its files, in the order written.
+    pub files: Vec<PathBuf>,
+}
+
+/// Writes `o` as a new generation in `out_dir` and makes it current. On an
+/// error the previous generation stays current and the new one is removed;
+/// the message says which file failed.
+pub fn write(out_dir: &Path, o: &Outputs<'_>) -> anyhow::Result<Written> {
+    let gens = out_dir.join(GEN_DIR);
+    fs::create_dir_all(&gens).with_context(|| format!("creating {}", gens.display()))?;
+    let n = generations(&gens).last().map_or(1, |&(g, _)| g + 1);
+    let name = format!("{n:08}");
+    let tmp = temp_path(&gens.join(&name))?;
+    fs::create_dir(&tmp).with_context(|| format!("creating {}", tmp.display()))?;
+    let filled = fill(&tmp, o);
+    let names = match filled.and_then(|names| {
+        sync_dir(&tmp)?;
+        let dir = gens.join(&name);
+        fs::rename(&tmp, &dir).with_context(|| format!("renaming {}", tmp.display()))?;
+        sync_dir(&gens)?;
+        Ok(names)
+    }) {
+        Ok(names) => names,
+        Err(e) => {
+            let _ = fs::remove_dir_all(&tmp);
+            return Err(e);
+        }
+    };
+    replace_link(&out_dir.join(CURRENT), &Path::new(GEN_DIR).join(&name))?;
+    for known in KNOWN_FILES {
+        let top = out_dir.join(known);
+        if names.iter().any(|n| n == known) {
+            let target = Path::new(CURRENT).join(known);
+            if fs::read_link(&top).ok().as_deref() != Some(target.as_path()) {
+                replace_link(&top, &target)?;
+            }
+        } else if fs::read_link(&top).is_ok_and(|t| t.starts_with(CURRENT)) {
+            // A link into `current` for a file this generation lacks.
+            let _ = fs::remove_file(&top);
+        }
+    }
+    sync_dir(out_dir)?;
+    // Keep the current generation and the one before it.
+    for (g, path) in generations(&gens) {
+        if g + 1 < n {
+            let _ = fs::remove_dir_all(path);
+        }
+    }
+    Ok(Written {
+        generation: n,
+        dir: gens.join(&name),
+        files: names.iter().map(|f| out_dir.join(f)).collect(),
+    })
+}
+
+/// Writes every file of `o` into `dir`; returns their names.
+fn fill(dir: &Path, o: &Outputs<'_>) -> anyhow::Result<Vec<String>> {
+    for (name, _) in o.extras {
+        ensure!(
+            KNOWN_FILES.contains(name) && !KNOWN_FILES[..6].contains(name),
+            "{name}: not an extra file the output directory knows"
+        );
+    }
+    mapfile::write_ros_map(dir, "laser", o.laser)?;
+    if let Some(f) = o.fused {
+        mapfile::write_ros_map(dir, "fused", f)?;
+    }
+    let poses: Vec<Pose2> = o.trajectory.iter().map(|s| s.1).collect();
+    let png = dir.join("map.png");
+    match o.fused {
+        Some(f) => mapfile::write_png(&png, f, Some(o.laser), &poses),
+        None => mapfile::write_png(&png, o.laser, None, &poses),
+    }?;
+    let traj = dir.join("trajectory.tum");
+    tum::write(&traj, o.trajectory).with_context(|| format!("writing {}", traj.display()))?;
+    for (name, bytes) in o.extras {
+        let p = dir.join(name);
+        crate::io::atomic::write_atomic(&p, bytes)
+            .with_context(|| format!("writing {}", p.display()))?;
+    }
+    Ok(o.file_names().into_iter().map(String::from).collect())
+}
+
+/// The finished generations under `gens`, oldest first.
+fn generations(gens: &Path) -> Vec<(u64, PathBuf)> {
+    let mut v: Vec<(u64, PathBuf)> = fs::read_dir(gens)
+        .map(|rd| {
+            rd.flatten()
+                .filter_map(|e| {
+                    let name = e.file_name();
+                    let name = name.to_str()?;
+                    let digits = !name.is_empty() && name.bytes().all(|b| b.is_ascii_digit());
+                    let dir = e.file_type().is_ok_and(|t| t.is_dir());
+                    (digits && dir)
+                        .then(|| name.parse().ok())
+                        .flatten()
+                        .map(|g| (g, e.path()))
+                })
+                .collect()
+        })
+        .unwrap_or_default();
+    v.sort();
+    v
+}
+
+/// Points the symlink `link` at `target` in one rename.
+fn replace_link(link: &Path, target: &Path) -> anyhow::Result<()> {
+    let tmp = temp_path(link)?;
+    symlink(target, &tmp).with_context(|| format!("creating the link {}", tmp.display()))?;
+    fs::rename(&tmp, link).with_context(|| {
+        let _ = fs::remove_file(&tmp);
+        format!("replacing {}", link.display())
+    })
+}
+
+fn sync_dir(dir: &Path) -> anyhow::Result<()> {
+    fs::File::open(dir)
+        .and_then(|d| d.sync_all())
+        .with_context(|| format!("syncing the directory {}", dir.display()))
+}
+
+/// Where a checkpoint's files are read from: the current generation, or
+/// the top of a directory from before generations.
+fn checkpoint_dir(out_dir: &Path) -> PathBuf {
+    let current = out_dir.join(CURRENT);
+    if current.is_dir() {
+        current
+    } else {
+        out_dir.to_path_buf()
+    }
+}
+
+/// How much of a checkpoint a directory holds.
+#[derive(Clone, Debug, PartialEq, Eq)]
+pub enum Presence {
+    /// None of its files.
+    Absent,
+    /// Some of them: these are missing.
+    Partial(Vec<&'static str>),
+    Complete,
+}
+
+/// Looks for a checkpoint's files in `out_dir`.
+pub fn presence(out_dir: &Path) -> Presence {
+    let dir = checkpoint_dir(out_dir);
+    let missing: Vec<&'static str> = CHECKPOINT_FILES
+        .iter()
+        .copied()
+        .filter(|f| !dir.join(f).is_file())
+        .collect();
+    match missing.len() {
+        0 => Presence::Complete,
+        n if n == CHECKPOINT_FILES.len() => Presence::Absent,
+        _ => Presence::Partial(missing),
+    }
+}
+
+/// A checkpoint read back.
+#[derive(Clone, Debug)]
+pub struct Checkpoint {
+    /// The directory its files came from.
+    pub dir: PathBuf,
+    pub laser: LoadedMap,
+    pub fused: LoadedMap,
+    pub trajectory: Vec<(Stamp, Pose2)>,
+}
+
+/// Reads the checkpoint in `out_dir`; errors name the file.
+pub fn read(out_dir: &Path) -> anyhow::Result<Checkpoint> {
+    let dir = checkpoint_dir(out_dir);
+    let laser = mapfile::read_ros_map(&dir.join("laser.yaml"))?;
+    let fused = mapfile::read_ros_map(&dir.join("fused.yaml"))?;
+    let trajectory = tum::read(&dir.join("trajectory.tum"))?;
+    ensure!(
+        (laser.meta.resolution_m - fused.meta.resolution_m).abs() <= 1e-9 * laser.meta.resolution_m,
+        "{}: the laser and fused maps have different resolutions ({} m, {} m)",
+        dir.display(),
+        laser.meta.resolution_m,
+        fused.meta.resolution_m
+    );
+    Ok(Checkpoint {
+        dir,
+        laser,
+        fused,
+        trajectory,
+    })
+}
+
+/// Writes a loaded map's classes into an empty grid: occupied at the upper
+/// clamp, free at the lower one, unknown left at 0 (a PGM keeps only each
+/// cell's class, so this is lossy). Returns (occupied, free).
+pub fn fill_grid(grid: &mut OccupancyGrid, map: &LoadedMap) -> (usize, usize) {
+    let res = map.meta.resolution_m;
+    let ix0 = (map.meta.origin[0] / res).round() as i32;
+    let iy0 = (map.meta.origin[1] / res).round() as i32;
+    let (mut occ, mut free) = (0, 0);
+    for (i, class) in map.classes.iter().enumerate() {
+        let (row, col) = (i / map.width, i % map.width);
+        let c = CellIndex::new(ix0 + col as i32, iy0 + (map.height - 1 - row) as i32);
+        // add_units clamps, so these land exactly on the bounds.
+        match class {
+            Occupancy::Occupied => {
+                grid.add_units(c, i16::MAX);
+                occ += 1;
+            }
+            Occupancy::Free => {
+                grid.add_units(c, i16::MIN);
+                free += 1;
+            }
+            Occupancy::Unknown => {}
+        }
+    }
+    (occ, free)
+}
+
+/// Removes what a killed process left in `out_dir`: temp files and links
+/// (ours by name, from another process) at the top and in the current
+/// generation, and half-written generations. Returns what was removed;
+/// anything else is left alone.
+pub fn remove_stale(out_dir: &Path) -> Vec<PathBuf> {
+    let mut removed = Vec::new();
+    for dir in [
+        out_dir.to_path_buf(),
+        out_dir.join(GEN_DIR),
+        out_dir.join(CURRENT),
+    ] {
+        let Ok(entries) = fs::read_dir(&dir) else {
+            continue;
+        };
+        let me = std::process::id();
+        for e in entries.flatten() {
+            let name = e.file_name();
+            let stale = name
+                .to_str()
+                .and_then(temp_file_pid)
+                .is_some_and(|pid| pid != me);
+            if !stale {
+                continue;
+            }
+            let p = e.path();
+            let gone = match e.file_type() {
+                Ok(t) if t.is_dir() => fs::remove_dir_all(&p),
+                Ok(_) => fs::remove_file(&p),
+                Err(err) => Err(err),
+            };
+            match gone {
+                Ok(()) => removed.push(p),
+                Err(err) => {
+                    tracing::warn!(file = %p.display(), error = %err, "cannot remove a stale temp file")
+                }
+            }
+        }
+    }
+    removed
+}
+
+/// Whether an error from [`write`] was the disk (full, read-only, gone),
+/// as opposed to a bug: for the log's wording.
+pub fn is_io(e: &anyhow::Error) -> bool {
+    e.chain().any(|c| c.downcast_ref::<io::Error>().is_some())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::mapping::GridParams;
+
+    fn scratch(name: &str) -> PathBuf {
+        let d = std::env::temp_dir().join(format!("fusemap-ckpt-{name}-{}", std::process::id()));
+        let _ = fs::remove_dir_all(&d);
+        fs::create_dir_all(&d).expect("scratch");
+        d
+    }
+
+    fn grid(occupied: &[(i32, i32)]) -> OccupancyGrid {
+        let mut g = OccupancyGrid::new(&GridParams::default());
+        for &(x, y) in occupied {
+            g.add_units(CellIndex::new(x, y), 4000);
+        }
+        g.add_units(CellIndex::new(0, 0), -4000);
+        g
+    }
+
+    #[test]
+    fn generations_replace_each_other_and_two_are_kept() {
+        let d = scratch("gens");
+        let traj = [(Stamp(1_000), Pose2::new(0.1, 0.2, 0.3))];
+        for k in 1..=4 {
+            let l = grid(&[(k, 0)]);
+            let w = write(
+                &d,
+                &Outputs {
+                    laser: &l,
+                    fused: Some(&l),
+                    trajectory: &traj,
+                    extras: &[],
+                },
+            )
+            .expect("write");
+            assert_eq!(w.generation, k as u64);
+        }
+        assert_eq!(presence(&d), Presence::Complete);
+        let c = read(&d).expect("read");
+        assert_eq!(c.trajectory.len(), 1);
+        // The latest generation's map: occupied at (4, 0).
+        assert_eq!(
+            c.laser.class_at(4.0 * 0.05 + 0.01, 0.01),
+            Some(Occupancy::Occupied)
+        );
+        let gens: Vec<u64> = generations(&d.join(GEN_DIR)).iter().map(|g| g.0).collect();
+        assert_eq!(gens, vec![3, 4]);
+        // The top-level names read through `current`.
+        let top = fs::read(d.join("laser.pgm")).expect("top");
+        let cur = fs::read(d.join("gen/00000004/laser.pgm")).expect("gen");
+        assert_eq!(top, cur);
+        fs::remove_dir_all(&d).ok();
+    }
+
+    #[test]
+    fn a_failed_write_leaves_the_previous_generation_current() {
+        let d = scratch("fail");
+        let l = grid(&[(1, 1)]);
+        let traj = [(Stamp(5), Pose2::IDENTITY)];
+        let ok = Outputs {
+            laser: &l,
+            fused: Some(&l),
+            trajectory: &traj,
+            extras: &[],
+        };
+        write(&d, &ok).expect("first");
+        let before = fs::read(d.join("trajectory.tum")).expect("traj");
+        // An extra with a name the directory does not know fails the
+        // generation after the maps were written into it.
+        let l2 = grid(&[(2, 2)]);
+        let traj2 = [(Stamp(5), Pose2::IDENTITY), (Stamp(6), Pose2::IDENTITY)];
+        let bad = Outputs {
+            laser: &l2,
+            fused: Some(&l2),
+            trajectory: &traj2,
+            extras: &[("../escape", b"x".to_vec())],
+        };
+        assert!(write(&d, &bad).is_err());
+        assert_eq!(fs::read(d.join("trajectory.tum")).expect("traj"), before);
+        let gens = generations(&d.join(GEN_DIR));
+        assert_eq!(gens.len(), 1, "{gens:?}");
+        let leftovers: Vec<_> = fs::read_dir(d.join(GEN_DIR))
+            .expect("ls")
+            .flatten()
+            .map(|e| e.file_name())
+            .collect();
+        assert_eq!(leftovers.len(), 1, "{leftovers:?}");
+        fs::remove_dir_all(&d).ok();
+    }
+
+    #[test]
+    fn a_directory_from_before_generations_reads_and_is_taken_over() {
+        let d = scratch("old");
+        let l = grid(&[(3, 3)]);
+        mapfile::write_ros_map(&d, "laser", &l).expect("laser");
+        mapfile::write_ros_map(&d, "fused", &l).expect("fused");
+        tum::write(&d.join("trajectory.tum"), &[(Stamp(9), Pose2::IDENTITY)]).expect("tum");
+        assert_eq!(presence(&d), Presence::Complete);
+        assert_eq!(read(&d).expect("old layout").trajectory.len(), 1);
+        let traj = [(Stamp(10), Pose2::IDENTITY), (Stamp(11), Pose2::IDENTITY)];
+        write(
+            &d,
+            &Outputs {
+                laser: &l,
+                fused: Some(&l),
+                trajectory: &traj,
+                extras: &[("summary.json", b"{}".to_vec())],
+            },
+        )
+        .expect("write");
+        assert!(fs::symlink_metadata(d.join("laser.pgm"))
+            .expect("meta")
+            .file_type()
+            .is_symlink());
+        assert_eq!(read(&d).expect("new layout").trajectory.len(), 2);
+        assert_eq!(fs::read(d.join("summary.json")).expect("summary"), b"{}");
+        fs::remove_dir_all(&d).ok();
+    }
+
+    #[test]
+    fn stale_temps_and_half_written_generations_are_removed() {
+        let d = scratch("stale");
+        let l = grid(&[(1, 1)]);
+        let traj = [(Stamp(1), Pose2::IDENTITY)];
+        write(
+            &d,
+            &Outputs {
+                laser: &l,
+                fused: None,
+                trajectory: &traj,
+                extras: &[],
+            },
+        )
+        .expect("write");
+        fs::create_dir_all(d.join("gen/00000002.99999999.0.tmp")).expect("half gen");
+        fs::write(d.join("laser.pgm.99999999.1.tmp"), b"x").expect("temp");
+        fs::write(d.join("notes.tmp"), b"x").expect("other");
+        let mut removed = remove_stale(&d);
+        removed.sort();
+        assert_eq!(
+            removed,
+            vec![
+                d.join("gen/00000002.99999999.0.tmp"),
+                d.join("laser.pgm.99999999.1.tmp"),
+            ]
+        );
+        assert!(d.join("notes.tmp").exists());
+        assert_eq!(
+            presence(&d),
+            Presence::Partial(vec!["fused.yaml", "fused.pgm"])
+        );
+        fs::remove_dir_all(&d).ok();
+    }
+}
