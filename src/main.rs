@@ -71,6 +71,10 @@ enum Cmd {
         /// Odometry noise of the simulated base (relative, per 5 ms step).
         #[arg(long, default_value_t = 0.02)]
         odometry_noise: f64,
+        /// Run on the robot's threads in real time (the same wiring as
+        /// `run`, against the mocks) instead of in simulated time.
+        #[arg(long)]
+        real_time: bool,
     },
     /// Check a configuration file (values and devices) and exit.
     CheckConfig {
@@ -167,7 +171,7 @@ fn replay(
     opts.sonar_max_range_m = sonar_max_range;
     opts.strict = strict;
     opts.progress = std::io::stderr().is_terminal();
-    let stop = fusemap::replay::stop_on_signals()?;
+    let stop = fusemap::runtime::signals::stop_on_signals("writing what the replay has so far")?;
     let s = fusemap::replay::run(&opts, &stop)
         .with_context(|| format!("replaying {}", log.display()))?;
     println!(
@@ -208,7 +212,9 @@ fn run(
         notify: true,
         resume,
     };
-    let stop = fusemap::runtime::daemon::StopFlag::from_shared(fusemap::replay::stop_on_signals()?);
+    let stop = fusemap::runtime::StopFlag::from_shared(fusemap::runtime::signals::stop_on_signals(
+        "stopping the robot, then writing the maps",
+    )?);
     let s = fusemap::runtime::daemon::run(&cfg, &opts, stop)?;
     println!(
         "ran {:.0} s: {} scans mapped, {} poor matches, {} base and {} laser outages, {} loop overruns; maps in {}",
@@ -230,6 +236,7 @@ fn sim(
     config: Option<PathBuf>,
     seed: u64,
     odometry_noise: f64,
+    real_time: bool,
 ) -> anyhow::Result<()> {
     use std::io::IsTerminal;
     if !(0.0..=0.5).contains(&odometry_noise) {
@@ -262,7 +269,11 @@ fn sim(
         progress: std::io::stderr().is_terminal(),
         cut_laser_at: None,
         bump_at: None,
-        stop: Some(fusemap::replay::stop_on_signals()?),
+        stop: Some(fusemap::runtime::signals::stop_on_signals(
+            "writing what the simulation has so far",
+        )?),
+        real_time,
+        write: fusemap::runtime::writer::disk_writer(),
     };
     let o = fusemap::runtime::simrun::run_sim(&cfg, &opts)?;
     let s = &o.summary;
@@ -311,7 +322,16 @@ fn main() -> ExitCode {
             config,
             seed,
             odometry_noise,
-        } => sim(world, duration, out, config, seed, odometry_noise),
+            real_time,
+        } => sim(
+            world,
+            duration,
+            out,
+            config,
+            seed,
+            odometry_noise,
+            real_time,
+        ),
         Cmd::Eval {
             trajectory,
             relations,

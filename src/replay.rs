@@ -9,7 +9,7 @@
 //! and skipped; a malformed line is an error naming its line number that
 //! stops the replay with `strict` (and nothing is written) or is skipped
 //! and counted. Every file is written atomically; a stop request (SIGINT or
-//! SIGTERM, through [`stop_on_signals`]) ends the replay early and still
+//! SIGTERM, through [`crate::runtime::signals::stop_on_signals`]) ends the replay early and still
 //! writes what it has. It never changes the pipeline's results: the maps and
 //! trajectory are exactly those of a live run over the same samples.
 
@@ -17,17 +17,16 @@ use std::collections::BTreeMap;
 use std::io::{IsTerminal, Write};
 use std::path::{Path, PathBuf};
 use std::sync::atomic::{AtomicBool, Ordering};
-use std::sync::Arc;
 use std::time::{Duration, Instant};
 
 use anyhow::{bail, Context};
 use serde::Serialize;
 
 use crate::hal::sample::Stamp;
-use crate::io::atomic::write_atomic;
 use crate::io::carmen::{
     CarmenOptions, CarmenReader, OdomSource, OdometryTrack, Record, DEFAULT_SONAR_MAX_RANGE_M,
 };
+use crate::io::checkpoint;
 use crate::pipeline::{Pipeline, PipelineConfig};
 
 /// Malformed lines whose messages are kept for the summary.
@@ -206,59 +205,19 @@ pub fn run(opts: &ReplayOptions, stop: &AtomicBool) -> anyhow::Result<ReplaySumm
     summary.scan_latency_p50_ms = ms(stats.scan_p50);
     summary.scan_latency_p99_ms = ms(stats.scan_p99);
     summary.poor_matches = stats.poor_matches;
-    let files = pipeline
-        .write_outputs(&opts.out_dir, stats.sweeps > 0)
-        .with_context(|| format!("writing the outputs to {}", opts.out_dir.display()))?;
-    summary.files = files.iter().map(|p| p.display().to_string()).collect();
+    let with_fused = stats.sweeps > 0;
+    summary.files = pipeline
+        .outputs(with_fused, &[])
+        .file_names()
+        .into_iter()
+        .chain(["summary.json"])
+        .map(|n| opts.out_dir.join(n).display().to_string())
+        .collect();
     let json = serde_json::to_vec_pretty(&summary).context("encoding summary.json")?;
-    let path = opts.out_dir.join("summary.json");
-    write_atomic(&path, &json).with_context(|| {
-        format!(
-            "writing {} (written before it: {})",
-            path.display(),
-            summary.files.join(", ")
-        )
-    })?;
+    let extras = [("summary.json", json)];
+    checkpoint::write(&opts.out_dir, &pipeline.outputs(with_fused, &extras))
+        .with_context(|| format!("writing the outputs to {}", opts.out_dir.display()))?;
     Ok(summary)
-}
-
-/// A stop flag set by SIGINT or SIGTERM, from a thread running a small
-/// current-thread tokio runtime. A second signal exits at once (status 130),
-/// for a replay that does not stop soon enough.
-pub fn stop_on_signals() -> anyhow::Result<Arc<AtomicBool>> {
-    use tokio::signal::unix::{signal, SignalKind};
-    let flag = Arc::new(AtomicBool::new(false));
-    let rt = tokio::runtime::Builder::new_current_thread()
-        .enable_all()
-        .build()
-        .context("starting the signal thread's runtime")?;
-    // Registered before returning, so a signal straight after is caught.
-    let (mut int, mut term) = {
-        let _guard = rt.enter();
-        (
-            signal(SignalKind::interrupt()).context("listening for SIGINT")?,
-            signal(SignalKind::terminate()).context("listening for SIGTERM")?,
-        )
-    };
-    let f = Arc::clone(&flag);
-    std::thread::Builder::new()
-        .name("signals".into())
-        .spawn(move || {
-            rt.block_on(async move {
-                loop {
-                    tokio::select! {
-                        _ = int.recv() => {}
-                        _ = term.recv() => {}
-                    }
-                    if f.swap(true, Ordering::SeqCst) {
-                        std::process::exit(130);
-                    }
-                    eprintln!("fusemapd: stopping; writing what the replay has so far");
-                }
-            })
-        })
-        .context("spawning the signal thread")?;
-    Ok(flag)
 }
 
 /// A one-line progress bar on stderr, redrawn at most every percent.

@@ -571,7 +571,15 @@ fn sigkill_mid_run_leaves_a_valid_checkpoint_and_resume_keeps_the_map_and_finds_
     let log2 = rig.dir.join("run2.log");
     let mut child = start_daemon(&cfg, &notify, &log2, &["--resume"]);
     notify.wait("READY=1", Duration::from_secs(30), |m| m == "READY=1");
-    std::thread::sleep(Duration::from_secs(2));
+    let t0 = Instant::now();
+    while fusemap::io::tum::read(&traj_path).map_or(0, |t| t.len()) <= traj1.len() + 5 {
+        assert!(
+            t0.elapsed() < Duration::from_secs(20),
+            "the resumed run maps; log:\n{}",
+            log_of(&log2)
+        );
+        std::thread::sleep(Duration::from_millis(100));
+    }
     kill(&child, "-TERM");
     let status = wait_exit(&mut child, Duration::from_secs(10));
     let log2_text = log_of(&log2);
@@ -605,6 +613,11 @@ fn sigkill_mid_run_leaves_a_valid_checkpoint_and_resume_keeps_the_map_and_finds_
         "first resumed pose {first2:?} within the search window around the last checkpoint pose {last1:?}"
     );
     let err = truth.between(&first2);
+    eprintln!(
+        "relocalised {:.3} m {:.2} deg from the truth",
+        err.x_m.hypot(err.y_m),
+        err.theta_rad.to_degrees()
+    );
     assert!(
         err.x_m.hypot(err.y_m) < 0.3 && err.theta_rad.abs() < 0.1,
         "first resumed pose {first2:?} where the robot stood ({truth:?})"
@@ -650,6 +663,13 @@ fn unplugged_base_stops_the_robot_and_a_new_one_is_initialised_and_driven_then_t
     let log = rig.dir.join("run.log");
     let mut child = start_daemon(&cfg, &notify, &log, &[]);
     notify.wait("READY=1", Duration::from_secs(30), |m| m == "READY=1");
+    // Mapping has begun (checkpoints every second show it on disk).
+    let traj_path = out.join("trajectory.tum");
+    let t0 = Instant::now();
+    while fusemap::io::tum::read(&traj_path).map_or(0, |t| t.len()) < 3 {
+        assert!(t0.elapsed() < Duration::from_secs(20), "mapping begins");
+        std::thread::sleep(Duration::from_millis(100));
+    }
     let old = rig.base.clone();
     let t0 = Instant::now();
     while old.state().true_velocity.v_mps.abs() < 0.01 {
@@ -663,7 +683,6 @@ fn unplugged_base_stops_the_robot_and_a_new_one_is_initialised_and_driven_then_t
         status_says(m, "base DOWN")
     });
     assert!(m.contains("mode Stop("), "the robot is stopped: {m}");
-    let traj_path = out.join("trajectory.tum");
     let before = fusemap::io::tum::read(&traj_path)
         .expect("trajectory")
         .len();
@@ -711,7 +730,17 @@ fn unplugged_base_stops_the_robot_and_a_new_one_is_initialised_and_driven_then_t
     });
     assert!(rig.laser.is_streaming(), "the laser streams again");
 
-    std::thread::sleep(Duration::from_millis(1500));
+    // STATUS changes are sent at once: give mapping the time to go on
+    // (checkpoints every second show it on disk).
+    let t0 = Instant::now();
+    while fusemap::io::tum::read(&traj_path).map_or(0, |t| t.len()) <= before + 10 {
+        assert!(
+            t0.elapsed() < Duration::from_secs(20),
+            "mapping goes on after the return; log:\n{}",
+            log_of(&log)
+        );
+        std::thread::sleep(Duration::from_millis(200));
+    }
     kill(&child, "-TERM");
     let status = wait_exit(&mut child, Duration::from_secs(10));
     assert!(status.success(), "{status:?}; log:\n{}", log_of(&log));

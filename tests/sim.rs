@@ -6,13 +6,16 @@
 //! every task waits.
 
 use std::path::PathBuf;
-use std::sync::OnceLock;
+use std::sync::{Arc, OnceLock};
 use std::time::Duration;
 
 use fusemap::config::Config;
+use fusemap::hal::clock::Clock;
 use fusemap::hal::sample::{Pose2, Stamp};
+use fusemap::io::checkpoint::{self, Outputs};
 use fusemap::mapping::grid::Occupancy;
 use fusemap::runtime::simrun::{run_sim, SimOptions, SimOutcome, SIM_CONFIG_TOML};
+use fusemap::runtime::writer::WriteFn;
 use fusemap::sim::{SimConfig, World};
 
 fn out_dir(name: &str) -> PathBuf {
@@ -23,19 +26,16 @@ fn out_dir(name: &str) -> PathBuf {
 
 fn options(name: &str, duration_s: f64) -> SimOptions {
     SimOptions {
-        world: World::default_world().expect("default world"),
-        duration: Duration::from_secs_f64(duration_s),
-        out_dir: out_dir(name),
         seed: 7,
         sim: SimConfig {
             seed: 7,
             ..SimConfig::default()
         },
-        odometry_noise_frac: 0.02,
-        progress: false,
-        cut_laser_at: None,
-        bump_at: None,
-        stop: None,
+        ..SimOptions::new(
+            World::default_world().expect("default world"),
+            Duration::from_secs_f64(duration_s),
+            out_dir(name),
+        )
     }
 }
 
@@ -259,4 +259,101 @@ fn two_runs_with_the_same_seed_are_identical() {
     let pa: Vec<(Stamp, Pose2)> = a.trajectory.clone();
     assert!(pa.len() > 20);
     assert_eq!(pa, b.trajectory, "same seed, same simulated run");
+}
+
+/// A writer that takes `per_file` of the run's time for each file.
+fn slow_disk(per_file: Duration) -> Arc<WriteFn> {
+    Arc::new(
+        move |dir: &std::path::Path, o: &Outputs<'_>, clock: &dyn Clock| {
+            let until = clock.now().plus(per_file * o.file_names().len() as u32);
+            while clock.now() < until {
+                std::thread::sleep(Duration::from_millis(2));
+            }
+            checkpoint::write(dir, o)
+        },
+    )
+}
+
+/// No loop tick waited for the disk: none took anywhere near the time a
+/// file takes, and the control loop never stopped the robot for a stalled
+/// mapping loop. (Ticks are timed in wall time; an overrun of the 100 ms
+/// period on a loaded, shared machine says nothing about the disk, so the
+/// bound is a second.)
+fn assert_loops_never_waited(s: &fusemap::runtime::summary::RunSummary) {
+    assert!(
+        s.mapping.timing.work_max_ms < 1000.0 && s.control.timing.work_max_ms < 1000.0,
+        "mapping {:?}, control {:?}",
+        s.mapping.timing,
+        s.control.timing
+    );
+    assert_eq!(s.control.mapping_stall_stop_ticks, 0, "{:?}", s.control);
+    assert!(
+        s.checkpoints.written >= 1 && s.checkpoints.failed == 0,
+        "checkpoints while the run went on: {:?}",
+        s.checkpoints
+    );
+}
+
+#[test]
+fn a_disk_that_takes_two_seconds_a_file_never_stalls_the_loops() {
+    let mut cfg = config();
+    cfg.checkpoint_interval = Duration::from_secs(10);
+    // A checkpoint of six files takes 12 s: longer than the interval.
+    let o = run_sim(
+        &cfg,
+        &SimOptions {
+            write: slow_disk(Duration::from_secs(2)),
+            ..options("slow-disk", 60.0)
+        },
+    )
+    .expect("simulation runs");
+    assert_loops_never_waited(&o.summary);
+    eprintln!(
+        "slow disk: overruns mapping {} control {}",
+        o.summary.mapping.timing.overruns, o.summary.control.timing.overruns
+    );
+    // The loops did exactly what they do with a fast disk: same commands,
+    // same stops, same trajectory.
+    let fast = run_sim(&cfg, &options("fast-disk", 60.0)).expect("simulation runs");
+    assert_eq!(
+        o.summary.control.safety_stop_ticks,
+        fast.summary.control.safety_stop_ticks
+    );
+    assert_eq!(o.commands, fast.commands);
+    assert_eq!(o.trajectory, fast.trajectory);
+    let on_disk =
+        fusemap::io::tum::read(&o.files[0].with_file_name("trajectory.tum")).expect("trajectory");
+    assert_eq!(
+        on_disk.len(),
+        o.trajectory.len(),
+        "the last generation is whole"
+    );
+}
+
+#[test]
+fn on_the_robots_threads_in_real_time_a_slow_disk_never_stops_the_robot() {
+    let mut cfg = config();
+    cfg.checkpoint_interval = Duration::from_secs(1);
+    // 0.4 s a file: a checkpoint takes 2.4 s of wall time, more than twice
+    // the mapping loop's one-second staleness limit.
+    let o = run_sim(
+        &cfg,
+        &SimOptions {
+            write: slow_disk(Duration::from_millis(400)),
+            real_time: true,
+            ..options("slow-disk-rt", 10.0)
+        },
+    )
+    .expect("real-time run");
+    assert_loops_never_waited(&o.summary);
+    assert!(
+        o.trajectory.len() > 5,
+        "it mapped: {} poses",
+        o.trajectory.len()
+    );
+    assert!(
+        o.truth.len() > 100,
+        "the world was watched from the control thread: {} samples",
+        o.truth.len()
+    );
 }

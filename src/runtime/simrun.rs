@@ -1,38 +1,35 @@
-//! The daemon against the simulated robot, in simulated time.
+//! The simulated robot: `fusemapd sim`.
 //!
-//! Owns `fusemapd sim` and the deterministic end-to-end tests: the mock
-//! Magellan base and the mock LMS 291 (the HAL's own mocks, measuring a
-//! [`SimWorld`]) on in-memory links, the real drivers on the other ends, and
-//! the same router, mapping and control ticks the robot runs, all on one
-//! tokio runtime whose clock is paused: simulated time advances only when
-//! every task waits, so a run is deterministic and as fast as the CPU allows.
-//! It also plays the world's part the mocks cannot: it presses the bumpers
-//! on contact, counts collisions, and records the true trajectory.
+//! Owns what is particular to the simulation: the world ([`SimWorld`]), the
+//! HAL's mock Magellan base and mock LMS 291 measuring it on in-memory links
+//! (the real drivers on the other ends), and the world's part the mocks
+//! cannot play, as an [`Observer`] of the run: it presses the bumpers on
+//! contact, counts collisions, records the true trajectory and scores the
+//! estimate against it. Everything else is the shared [`House`]: in
+//! simulated time by default (one tokio runtime with a paused clock, so a
+//! run is deterministic and as fast as the CPU allows), or on the robot's
+//! threads in real time.
 
 use std::path::PathBuf;
-use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::atomic::AtomicBool;
 use std::sync::Arc;
-use std::time::{Duration, Instant};
+use std::time::Duration;
 
 use anyhow::Context;
-use crossbeam_channel::bounded;
 use tracing::info;
 
-use super::daemon::laser_driver_config;
-use super::health::Health;
-use super::hub::{from_base, from_laser, Router};
-use super::stats::Schedule;
-use super::summary::{write_summary, RunSummary, SimReport};
-use super::workers::{ControlWorker, MappingWorker, PoseEstimate};
+use super::devices::{IoTask, Links};
+use super::house::{House, Observer, Spec, StopFlag};
+use super::summary::{RunSummary, SimReport};
+use super::workers::WallStatsBuilder;
+use super::writer::{disk_writer, WriteFn};
 use crate::config::Config;
-use crate::control::{ControlMode, Controller};
-use crate::hal::clock::{Clock, TokioClock};
-use crate::hal::latest::latest;
+use crate::control::{ControlMode, ControlOutput};
+use crate::hal::clock::{Clock, MonotonicClock, TokioClock};
 use crate::hal::lms2xx::mock::{MockLms, MockLmsConfig};
-use crate::hal::rflex::{MockBase, MockBaseConfig};
-use crate::hal::sample::{Pose2, Stamp, VelocityCommand};
-use crate::hal::transport::MemLink;
-use crate::hal::{lms2xx, rflex};
+use crate::hal::rflex::{MockBase, MockBaseConfig, MockBaseHandle};
+use crate::hal::sample::{wrap_angle, Pose2, Stamp, VelocityCommand};
+use crate::hal::transport::{MemLink, MemLinkHandle};
 use crate::io::tum;
 use crate::pipeline::Pipeline;
 use crate::sim::{Side, SimConfig, SimWorld, World};
@@ -41,7 +38,7 @@ use crate::sim::{Side, SimConfig, SimWorld, World};
 pub const SIM_CONFIG_TOML: &str = include_str!("../../config/sim.toml");
 
 /// How to run the simulation.
-#[derive(Clone, Debug)]
+#[derive(Clone)]
 pub struct SimOptions {
     pub world: World,
     pub duration: Duration,
@@ -58,6 +55,31 @@ pub struct SimOptions {
     pub bump_at: Option<Duration>,
     /// Set (by a signal) to end the run early; what was mapped is written.
     pub stop: Option<Arc<AtomicBool>>,
+    /// Run on the robot's threads in real time instead of in simulated time.
+    pub real_time: bool,
+    /// How the files are written (tests inject slow or failing writers).
+    pub write: Arc<WriteFn>,
+}
+
+impl SimOptions {
+    /// A run of `world` for `duration` into `out_dir`, seed 1, the default
+    /// noise, in simulated time.
+    pub fn new(world: World, duration: Duration, out_dir: PathBuf) -> SimOptions {
+        SimOptions {
+            world,
+            duration,
+            out_dir,
+            seed: 1,
+            sim: SimConfig::default(),
+            odometry_noise_frac: 0.02,
+            progress: false,
+            cut_laser_at: None,
+            bump_at: None,
+            stop: None,
+            real_time: false,
+            write: disk_writer(),
+        }
+    }
 }
 
 /// What a simulated run leaves behind, for tests.
@@ -73,46 +95,58 @@ pub struct SimOutcome {
     pub pipeline: Pipeline,
 }
 
-/// Runs the daemon against the simulated robot for `opts.duration` of
-/// simulated time, writes the outputs, and returns what happened.
+/// Runs the daemon against the simulated robot for `opts.duration`, writes
+/// the outputs, and returns what happened.
 pub fn run_sim(cfg: &Config, opts: &SimOptions) -> anyhow::Result<SimOutcome> {
-    std::fs::create_dir_all(&opts.out_dir)
-        .with_context(|| format!("creating the output directory {}", opts.out_dir.display()))?;
+    if opts.real_time {
+        let clock: Arc<dyn Clock> = Arc::new(MonotonicClock::new());
+        let (spec, observer) = prepare(cfg, opts, clock.clone())?;
+        let done = House::build(cfg, spec, clock)?.run_threads(observer)?;
+        return Ok(outcome(done));
+    }
     let rt = tokio::runtime::Builder::new_current_thread()
         .enable_all()
         .start_paused(true)
         .build()
         .context("starting the simulation runtime")?;
-    rt.block_on(simulate(cfg, opts))
+    rt.block_on(async {
+        let clock: Arc<dyn Clock> = Arc::new(TokioClock::new());
+        let (spec, observer) = prepare(cfg, opts, clock.clone())?;
+        let done = House::build(cfg, spec, clock)?
+            .run_simulated(observer)
+            .await?;
+        info!(
+            sim_s = done.summary.sim.as_ref().map(|s| s.sim_time_s),
+            wall_s = done.summary.wall_time_s,
+            "simulation finished"
+        );
+        Ok(outcome(done))
+    })
 }
 
-fn truth_at(truth: &[(Stamp, Pose2)], t: Stamp) -> Option<Pose2> {
-    let i = truth.partition_point(|(s, _)| *s <= t);
-    if i == 0 || i >= truth.len() {
-        return None;
+fn outcome(done: super::house::Finished<WorldObserver>) -> SimOutcome {
+    SimOutcome {
+        summary: done.summary,
+        trajectory: done.pipeline.trajectory().to_vec(),
+        truth: done.observer.truth,
+        commands: done.observer.commands,
+        files: done.written.files,
+        pipeline: done.pipeline,
     }
-    let ((ta, a), (tb, b)) = (truth[i - 1], truth[i]);
-    let f = t.secs_since(ta) / tb.secs_since(ta).max(1e-9);
-    let dth = crate::hal::sample::wrap_angle(b.theta_rad - a.theta_rad);
-    Some(Pose2::new(
-        a.x_m + f * (b.x_m - a.x_m),
-        a.y_m + f * (b.y_m - a.y_m),
-        crate::hal::sample::wrap_angle(a.theta_rad + f * dth),
-    ))
 }
 
-async fn simulate(cfg: &Config, opts: &SimOptions) -> anyhow::Result<SimOutcome> {
-    let wall = Instant::now();
-    let clock = Arc::new(TokioClock::new());
-    let dyn_clock: Arc<dyn Clock> = clock.clone();
+/// The world, the mock devices on in-memory links, and the observer.
+fn prepare(
+    cfg: &Config,
+    opts: &SimOptions,
+    clock: Arc<dyn Clock>,
+) -> anyhow::Result<(Spec, WorldObserver)> {
     let start = opts.world.start();
     let world = Arc::new(
-        SimWorld::new(opts.world.clone(), opts.sim.clone(), dyn_clock.clone())
+        SimWorld::new(opts.world.clone(), opts.sim.clone(), clock.clone())
             .map_err(|e| anyhow::anyhow!("simulation settings: {e:?}"))?,
     );
-
-    // The simulated robot: the HAL's mocks measuring the world.
-    let (base_host, base_dev, _base_link) = MemLink::pair(rflex::driver::RFLEX_BAUD);
+    let (base_host, base_dev, _base_link) = MemLink::pair(crate::hal::rflex::driver::RFLEX_BAUD);
     let mock_base = MockBase::new(
         MockBaseConfig {
             conversions: cfg.base.session.conversions,
@@ -126,7 +160,6 @@ async fn simulate(cfg: &Config, opts: &SimOptions) -> anyhow::Result<SimOutcome>
         world.clone(),
     );
     let base_handle = mock_base.handle();
-    let base_task = tokio::spawn(mock_base.run(base_dev));
     let (laser_host, laser_dev, laser_link) = MemLink::pair(9600);
     let mock_lms = MockLms::new(
         MockLmsConfig {
@@ -137,255 +170,182 @@ async fn simulate(cfg: &Config, opts: &SimOptions) -> anyhow::Result<SimOutcome>
         world.clone(),
         Arc::new(base_handle.clone()),
     );
-    let lms_task = tokio::spawn(mock_lms.run(laser_dev));
-
-    // The daemon: drivers, router, loops.
-    let health = Arc::new(Health::new(clock.now()));
-    let (router, outputs) = Router::new(256);
-    let flags = router.flags.clone();
-    let (cmd_tx, cmd_rx) = latest::<VelocityCommand>();
-    let (pose_tx, _pose_rx) = latest::<PoseEstimate>();
-    let (shutdown_tx, shutdown_rx) = tokio::sync::watch::channel(false);
-    let (base_ev_tx, base_ev_rx) = bounded(4096);
-    let (laser_ev_tx, laser_ev_rx) = bounded(1024);
-    let mut base_link = Some(base_host);
-    let base_driver = tokio::spawn(rflex::driver::run(
-        move || {
-            let l = base_link.take();
-            async move {
-                l.ok_or_else(|| std::io::Error::new(std::io::ErrorKind::NotFound, "base gone"))
-            }
+    let io_tasks: Vec<IoTask> = vec![
+        Box::pin(async move {
+            let _ = mock_base.run(base_dev).await;
+        }),
+        Box::pin(async move {
+            let _ = mock_lms.run(laser_dev).await;
+        }),
+    ];
+    let spec = Spec {
+        out_dir: opts.out_dir.clone(),
+        resume: false,
+        notify: false,
+        duration: Some(opts.duration),
+        stop: opts
+            .stop
+            .clone()
+            .map_or_else(StopFlag::new, StopFlag::from_shared),
+        links: Links::Memory {
+            base: base_host,
+            laser: laser_host,
         },
-        rflex::DriverConfig {
-            session: cfg.base.session.clone(),
-            max_reopen_attempts: Some(3),
-            ..cfg.base.clone()
-        },
-        rflex::DriverIo {
-            events: base_ev_tx,
-            commands: cmd_rx,
-            shutdown: shutdown_rx.clone(),
-            clock: dyn_clock.clone(),
-            counters: Arc::new(rflex::driver::DriverCounters::default()),
-        },
-    ));
-    let mut laser_link_slot = Some(laser_host);
-    let laser_driver = tokio::spawn(lms2xx::driver::run(
-        move || {
-            let l = laser_link_slot.take();
-            async move {
-                l.ok_or_else(|| std::io::Error::new(std::io::ErrorKind::NotFound, "laser gone"))
-            }
-        },
-        lms2xx::driver::DriverConfig {
-            max_reopen_attempts: Some(3),
-            ..laser_driver_config(cfg)
-        },
-        lms2xx::driver::DriverIo {
-            events: laser_ev_tx,
-            shutdown: shutdown_rx,
-            clock: dyn_clock.clone(),
-            counters: Arc::new(lms2xx::driver::DriverCounters::default()),
-        },
-    ));
-
-    let pipeline = Pipeline::new(cfg.pipeline_config());
-    let mut mapping = MappingWorker::new(
-        pipeline,
-        outputs.map,
-        pose_tx,
-        health.clone(),
-        cfg.mapping_period,
-    );
-    let mut control = ControlWorker::new(
-        Controller::new(cfg.control.clone()),
-        outputs.control,
-        flags.clone(),
-        health.clone(),
-        cmd_tx.clone(),
-        cfg.control_period,
-    );
-
-    let t0 = clock.now();
-    let end = t0.plus(opts.duration);
-    let sup_period = Duration::from_millis(20);
-    let mut s_map = Schedule::new(cfg.mapping_period, t0.0);
-    let mut s_ctl = Schedule::new(cfg.control_period, t0.0);
-    let mut s_sup = Schedule::new(sup_period, t0.0);
-    let start_inv = start.inverse();
-    let mut truth = vec![];
-    let mut commands = vec![];
-    let mut collisions = 0u64;
-    let mut in_contact = false;
-    let mut true_wall = super::workers::WallStatsBuilder::default();
-    let side = match cfg.control.side {
-        crate::control::WallSide::Right => Side::Right,
-        crate::control::WallSide::Left => Side::Left,
+        io_tasks,
+        write: opts.write.clone(),
+        progress: opts.progress,
     };
-    let radius = cfg.robot_radius_m;
-    let mut last_progress = Instant::now();
-    let mut laser_cut = false;
-    loop {
-        let next = s_map.next_ns().min(s_ctl.next_ns()).min(s_sup.next_ns());
-        tokio::time::sleep_until(clock.instant_of(Stamp(next))).await;
-        let now = clock.now();
-        drain(&router, &base_ev_rx, &laser_ev_rx);
-        if now >= Stamp(s_sup.next_ns()) {
-            s_sup.advance(now.0);
-            let pose = base_handle.true_pose();
-            truth.push((now, start_inv.compose(&pose)));
-            let contact = world.collides(&pose, radius);
-            if contact && !in_contact {
-                collisions += 1;
-            }
-            in_contact = contact;
-            // Bumpers: front half (bits 0-7) or back half, by where the
-            // nearest obstacle is relative to the heading.
-            let forced = opts.bump_at.is_some_and(|b| {
-                let t = now.since(t0);
-                t >= b && t < b + Duration::from_millis(200)
-            });
-            base_handle.set_bumpers(if contact {
-                bumper_bits(&world, &pose, radius)
-            } else if forced {
-                0x00FF
-            } else {
-                0
-            });
-            // The true distance to the followed wall, sampled along straight
-            // walls only (the same distance half a metre behind and ahead),
-            // so corners and doorways do not count as following errors.
-            if matches!(
-                control.last.as_ref().map(|o| &o.mode),
-                Some(ControlMode::Follow)
-            ) {
-                let along = |k: f64| pose.compose(&Pose2::new(k, 0.0, 0.0));
-                let d = [
-                    world.distance_to_wall_on_side_m(&along(-0.5), side),
-                    world.distance_to_wall_on_side_m(&pose, side),
-                    world.distance_to_wall_on_side_m(&along(0.5), side),
-                ];
-                if let [Some(a), Some(b), Some(c)] = d {
-                    if (a - b).abs() < 0.05 && (c - b).abs() < 0.05 {
-                        true_wall.add(b);
-                    }
-                }
-            }
-            if let Some(cut) = opts.cut_laser_at {
-                if !laser_cut && now.since(t0) >= cut {
-                    laser_cut = true;
-                    laser_link.unplug();
-                }
-            }
-        }
-        if now >= Stamp(s_ctl.next_ns()) {
-            control.stats.skipped(s_ctl.advance(now.0));
-            let out = control.tick(now);
-            commands.push((now, out.cmd));
-        }
-        if now >= Stamp(s_map.next_ns()) {
-            mapping.stats.skipped(s_map.advance(now.0));
-            mapping.tick(now);
-        }
-        if opts.progress && last_progress.elapsed() >= Duration::from_secs(1) {
-            last_progress = Instant::now();
-            eprintln!(
-                "sim: {:>6.1} / {:.0} s simulated, {} scans mapped",
-                now.secs_since(t0),
-                opts.duration.as_secs_f64(),
-                mapping.pipeline.stats().scans
-            );
-        }
-        if now >= end
-            || opts
-                .stop
-                .as_ref()
-                .is_some_and(|f| f.load(Ordering::Acquire))
-        {
-            break;
-        }
-    }
-
-    // Stop: robot first, then the drivers' stop sequences, then the maps.
-    cmd_tx.send(VelocityCommand::STOP);
-    let _ = shutdown_tx.send(true);
-    let stop_deadline = Duration::from_secs(5);
-    let _ = tokio::time::timeout(stop_deadline, base_driver).await;
-    let _ = tokio::time::timeout(stop_deadline, laser_driver).await;
-    drain(&router, &base_ev_rx, &laser_ev_rx);
-    mapping.flush(clock.now());
-    base_handle.unplug();
-    let _ = tokio::time::timeout(Duration::from_secs(1), base_task).await;
-    lms_task.abort();
-
-    // Trajectory error against the truth, at every estimated pose.
-    let trajectory = mapping.pipeline.trajectory().to_vec();
-    let (mut sq, mut sq_th, mut max, mut n) = (0.0, 0.0, 0.0f64, 0u64);
-    for (t, est) in &trajectory {
-        if let Some(tr) = truth_at(&truth, *t) {
-            let e = (est.x_m - tr.x_m).hypot(est.y_m - tr.y_m);
-            let eth = crate::hal::sample::wrap_angle(est.theta_rad - tr.theta_rad);
-            sq += e * e;
-            sq_th += eth * eth;
-            max = max.max(e);
-            n += 1;
-        }
-    }
-    let nf = (n.max(1)) as f64;
-    let sim = SimReport {
-        sim_time_s: clock.now().secs_since(t0),
-        trajectory_rms_m: (sq / nf).sqrt(),
-        trajectory_max_m: max,
-        heading_rms_deg: (sq_th / nf).sqrt().to_degrees(),
-        poses_compared: n,
-        collisions,
-        true_wall_distance: true_wall.report(),
+    let observer = WorldObserver {
+        world,
+        base: base_handle,
+        laser_link,
+        start_inv: start.inverse(),
+        side: match cfg.control.side {
+            crate::control::WallSide::Right => Side::Right,
+            crate::control::WallSide::Left => Side::Left,
+        },
+        radius_m: cfg.robot_radius_m,
+        t0: None,
+        last: Stamp::ZERO,
+        truth: Vec::new(),
+        commands: Vec::new(),
+        collisions: 0,
+        in_contact: false,
+        true_wall: WallStatsBuilder::default(),
+        cut_laser_at: opts.cut_laser_at,
+        laser_cut: false,
+        bump_at: opts.bump_at,
     };
-    let summary = RunSummary::collect(
-        wall.elapsed(),
-        &mapping,
-        &control,
-        &router.counters,
-        &flags,
-        Some(sim),
-    );
-    let mut files = mapping
-        .pipeline
-        .write_outputs(&opts.out_dir, true)
-        .with_context(|| format!("writing the maps to {}", opts.out_dir.display()))?;
-    let truth_path = opts.out_dir.join("truth.tum");
-    tum::write(&truth_path, &truth).with_context(|| format!("writing {}", truth_path.display()))?;
-    files.push(truth_path);
-    write_summary(&opts.out_dir, &summary)?;
-    files.push(opts.out_dir.join("summary.json"));
-    info!(
-        sim_s = summary.sim.as_ref().map(|s| s.sim_time_s),
-        wall_s = summary.wall_time_s,
-        "simulation finished"
-    );
-    Ok(SimOutcome {
-        summary,
-        trajectory,
-        truth,
-        commands,
-        files,
-        pipeline: mapping.pipeline,
-    })
+    Ok((spec, observer))
 }
 
-/// Routes everything both drivers have published so far (the simulated
-/// counterpart of the daemon's router thread, which blocks instead).
-fn drain(
-    router: &Router,
-    base: &crossbeam_channel::Receiver<rflex::Event>,
-    laser: &crossbeam_channel::Receiver<lms2xx::driver::LmsEvent>,
-) {
-    for ev in base.try_iter().filter_map(from_base) {
-        router.route(ev);
+/// The world's side of a simulated run.
+struct WorldObserver {
+    world: Arc<SimWorld>,
+    base: MockBaseHandle,
+    laser_link: MemLinkHandle,
+    start_inv: Pose2,
+    side: Side,
+    radius_m: f64,
+    /// The first and the latest sample.
+    t0: Option<Stamp>,
+    last: Stamp,
+    truth: Vec<(Stamp, Pose2)>,
+    commands: Vec<(Stamp, VelocityCommand)>,
+    collisions: u64,
+    in_contact: bool,
+    true_wall: WallStatsBuilder,
+    cut_laser_at: Option<Duration>,
+    laser_cut: bool,
+    bump_at: Option<Duration>,
+}
+
+impl Observer for WorldObserver {
+    fn period(&self) -> Duration {
+        Duration::from_millis(20)
     }
-    for ev in laser.try_iter().filter_map(from_laser) {
-        router.route(ev);
+
+    fn sample(&mut self, now: Stamp, last: Option<&ControlOutput>) {
+        let t0 = *self.t0.get_or_insert(now);
+        self.last = now;
+        let pose = self.base.true_pose();
+        self.truth.push((now, self.start_inv.compose(&pose)));
+        let contact = self.world.collides(&pose, self.radius_m);
+        if contact && !self.in_contact {
+            self.collisions += 1;
+        }
+        self.in_contact = contact;
+        // Bumpers: front half (bits 0-7) or back half, by where the nearest
+        // obstacle is relative to the heading.
+        let forced = self.bump_at.is_some_and(|b| {
+            let t = now.since(t0);
+            t >= b && t < b + Duration::from_millis(200)
+        });
+        self.base.set_bumpers(if contact {
+            bumper_bits(&self.world, &pose, self.radius_m)
+        } else if forced {
+            0x00FF
+        } else {
+            0
+        });
+        // The true distance to the followed wall, sampled along straight
+        // walls only (the same distance half a metre behind and ahead), so
+        // corners and doorways do not count as following errors.
+        if matches!(last.map(|o| &o.mode), Some(ControlMode::Follow)) {
+            let along = |k: f64| pose.compose(&Pose2::new(k, 0.0, 0.0));
+            let d = [
+                self.world
+                    .distance_to_wall_on_side_m(&along(-0.5), self.side),
+                self.world.distance_to_wall_on_side_m(&pose, self.side),
+                self.world
+                    .distance_to_wall_on_side_m(&along(0.5), self.side),
+            ];
+            if let [Some(a), Some(b), Some(c)] = d {
+                if (a - b).abs() < 0.05 && (c - b).abs() < 0.05 {
+                    self.true_wall.add(b);
+                }
+            }
+        }
+        if let Some(cut) = self.cut_laser_at {
+            if !self.laser_cut && now.since(t0) >= cut {
+                self.laser_cut = true;
+                self.laser_link.unplug();
+            }
+        }
     }
+
+    fn after_control(&mut self, now: Stamp, out: &ControlOutput) {
+        self.commands.push((now, out.cmd));
+    }
+
+    fn report(&self, trajectory: &[(Stamp, Pose2)]) -> Option<SimReport> {
+        // Trajectory error against the truth, at every estimated pose.
+        let (mut sq, mut sq_th, mut max, mut n) = (0.0, 0.0, 0.0f64, 0u64);
+        for (t, est) in trajectory {
+            if let Some(tr) = truth_at(&self.truth, *t) {
+                let e = (est.x_m - tr.x_m).hypot(est.y_m - tr.y_m);
+                let eth = wrap_angle(est.theta_rad - tr.theta_rad);
+                sq += e * e;
+                sq_th += eth * eth;
+                max = max.max(e);
+                n += 1;
+            }
+        }
+        let nf = (n.max(1)) as f64;
+        Some(SimReport {
+            sim_time_s: self.t0.map_or(0.0, |t0| self.last.secs_since(t0)),
+            trajectory_rms_m: (sq / nf).sqrt(),
+            trajectory_max_m: max,
+            heading_rms_deg: (sq_th / nf).sqrt().to_degrees(),
+            poses_compared: n,
+            collisions: self.collisions,
+            true_wall_distance: self.true_wall.report(),
+        })
+    }
+
+    fn files(&self) -> Vec<(&'static str, Vec<u8>)> {
+        let mut v = Vec::new();
+        for (t, p) in &self.truth {
+            // Writing into a Vec cannot fail.
+            let _ = tum::write_line(&mut v, *t, p);
+        }
+        vec![("truth.tum", v)]
+    }
+}
+
+fn truth_at(truth: &[(Stamp, Pose2)], t: Stamp) -> Option<Pose2> {
+    let i = truth.partition_point(|(s, _)| *s <= t);
+    if i == 0 || i >= truth.len() {
+        return None;
+    }
+    let ((ta, a), (tb, b)) = (truth[i - 1], truth[i]);
+    let f = t.secs_since(ta) / tb.secs_since(ta).max(1e-9);
+    let dth = wrap_angle(b.theta_rad - a.theta_rad);
+    Some(Pose2::new(
+        a.x_m + f * (b.x_m - a.x_m),
+        a.y_m + f * (b.y_m - a.y_m),
+        wrap_angle(a.theta_rad + f * dth),
+    ))
 }
 
 /// Which bumper bits a contact presses: the Magellan Pro's bumpers ring the

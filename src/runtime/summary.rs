@@ -3,10 +3,9 @@
 //! Owns the figures a person reads after a run (loop timing and overruns,
 //! dropped messages, device outages, wall following, and in simulation the
 //! trajectory error against the truth and the collisions), gathered from
-//! the loops at the end and written atomically. Never measures anything
-//! itself.
+//! the loops at the end; the writer thread puts it into the last
+//! generation of files. Never measures anything itself.
 
-use std::path::Path;
 use std::sync::atomic::Ordering;
 use std::time::Duration;
 
@@ -15,7 +14,7 @@ use serde::Serialize;
 use super::hub::{DeviceFlags, RouterCounters};
 use super::stats::LoopReport;
 use super::workers::{ControlWorker, MappingWorker, WallStats};
-use crate::io::atomic::write_atomic;
+use super::writer::WriterCounters;
 
 /// Simulation-only figures.
 #[derive(Clone, Debug, Default, Serialize, PartialEq)]
@@ -49,6 +48,8 @@ pub struct ControlReport {
     /// Wall distance as the controller measured it while following.
     pub wall_distance: WallStats,
     pub safety_stop_ticks: u64,
+    /// Of those, ticks stopped because the mapping loop had stalled.
+    pub mapping_stall_stop_ticks: u64,
     pub bumper_hits: u64,
 }
 
@@ -56,6 +57,15 @@ pub struct ControlReport {
 pub struct DroppedReport {
     pub mapping_queue: u64,
     pub control_sonar: u64,
+}
+
+/// What the writer thread did while the run went on.
+#[derive(Clone, Debug, Default, Serialize, PartialEq)]
+pub struct CheckpointReport {
+    pub written: u64,
+    pub failed: u64,
+    /// Merged into the next one because the writer was still busy.
+    pub merged: u64,
 }
 
 #[derive(Clone, Debug, Default, Serialize, PartialEq)]
@@ -72,6 +82,7 @@ pub struct RunSummary {
     pub control: ControlReport,
     pub dropped: DroppedReport,
     pub devices: DeviceReport,
+    pub checkpoints: CheckpointReport,
     #[serde(skip_serializing_if = "Option::is_none")]
     pub sim: Option<SimReport>,
 }
@@ -83,6 +94,7 @@ impl RunSummary {
         control: &ControlWorker,
         router: &RouterCounters,
         flags: &DeviceFlags,
+        writer: &WriterCounters,
         sim: Option<SimReport>,
     ) -> RunSummary {
         let ps = mapping.pipeline.stats();
@@ -101,6 +113,7 @@ impl RunSummary {
                 timing: control.stats.report(),
                 wall_distance: control.wall_stats(),
                 safety_stop_ticks: control.safety_stops,
+                mapping_stall_stop_ticks: control.mapping_stall_stops,
                 bumper_hits: control.bumper_hits,
             },
             dropped: DroppedReport {
@@ -111,14 +124,21 @@ impl RunSummary {
                 base_outages: flags.base_downs.load(Ordering::Relaxed),
                 laser_outages: flags.laser_downs.load(Ordering::Relaxed),
             },
+            checkpoints: CheckpointReport {
+                written: writer.checkpoints_written.load(Ordering::Relaxed),
+                failed: writer.checkpoints_failed.load(Ordering::Relaxed),
+                merged: writer.checkpoints_merged.load(Ordering::Relaxed),
+            },
             sim,
         }
     }
 }
 
-/// Writes `summary.json` into `dir`, atomically.
-pub fn write_summary(dir: &Path, s: &RunSummary) -> anyhow::Result<()> {
-    let text = serde_json::to_string_pretty(s)?;
-    write_atomic(&dir.join("summary.json"), text.as_bytes())?;
-    Ok(())
+impl RunSummary {
+    /// `summary.json`'s contents.
+    pub fn to_json(&self) -> anyhow::Result<Vec<u8>> {
+        let mut v = serde_json::to_vec_pretty(self)?;
+        v.push(b'\n');
+        Ok(v)
+    }
 }

@@ -21,12 +21,13 @@ use super::health::{Beat, Health};
 use super::hub::{ControlFeed, Device, DeviceFlags, MapInput};
 use super::odom_buffer::OdomBuffer;
 use super::stats::LoopStats;
+use super::writer::WriterHandle;
 use crate::control::{ControlInputs, ControlMode, ControlOutput, Controller};
 use crate::hal::latest::LatestSender;
 use crate::hal::sample::{
     Bumpers, LaserScan, Odometry, Pose2, SonarReading, SonarSweep, Stamp, VelocityCommand,
 };
-use crate::pipeline::{Pipeline, ScanOutcome};
+use crate::pipeline::{Changes, Pipeline, ScanOutcome};
 
 /// The pose estimate the mapping loop publishes.
 #[derive(Clone, Copy, Debug, PartialEq)]
@@ -39,6 +40,14 @@ pub struct PoseEstimate {
 /// How long a scan may wait for the odometry that covers its stamp.
 const ODOM_WAIT: Duration = Duration::from_millis(250);
 
+/// When checkpoints come due, and whether one is waiting for the writer.
+#[derive(Clone, Copy, Debug)]
+struct CheckpointClock {
+    interval: Duration,
+    next: Option<Stamp>,
+    due: bool,
+}
+
 /// The mapping loop.
 pub struct MappingWorker {
     pub pipeline: Pipeline,
@@ -48,18 +57,25 @@ pub struct MappingWorker {
     sonar: VecDeque<Arc<SonarSweep>>,
     pose_tx: LatestSender<PoseEstimate>,
     health: Arc<Health>,
+    writer: WriterHandle,
+    checkpoint: CheckpointClock,
     pub stats: LoopStats,
     pub period: Duration,
     pub last: Option<ScanOutcome>,
 }
 
 impl MappingWorker {
+    /// A loop ticking every `period`, handing a checkpoint to `writer`
+    /// every `checkpoint_interval` (the first one interval after the first
+    /// tick).
     pub fn new(
         pipeline: Pipeline,
         inbox: Receiver<MapInput>,
         pose_tx: LatestSender<PoseEstimate>,
         health: Arc<Health>,
+        writer: WriterHandle,
         period: Duration,
+        checkpoint_interval: Duration,
     ) -> MappingWorker {
         MappingWorker {
             pipeline,
@@ -70,13 +86,20 @@ impl MappingWorker {
             sonar: VecDeque::new(),
             pose_tx,
             health,
+            writer,
+            checkpoint: CheckpointClock {
+                interval: checkpoint_interval,
+                next: None,
+                due: false,
+            },
             stats: LoopStats::default(),
             period,
             last: None,
         }
     }
 
-    /// One tick: take what arrived, match and map what is ready.
+    /// One tick: take what arrived, match and map what is ready, offer a
+    /// checkpoint to the writer when one is due. Never touches the disk.
     pub fn tick(&mut self, now: Stamp) {
         let started = Instant::now();
         for m in self.inbox.try_iter() {
@@ -87,8 +110,39 @@ impl MappingWorker {
             }
         }
         self.process(now, false);
+        self.offer_checkpoint(now);
         self.health.beat(Beat::Mapping, now);
         self.stats.record(started.elapsed(), self.period);
+    }
+
+    /// Hands the changes since the last checkpoint to the writer when one
+    /// is due and the writer is free; a checkpoint that finds it busy
+    /// waits (the changes stay in the grids) and is offered again next tick.
+    fn offer_checkpoint(&mut self, now: Stamp) {
+        let ck = &mut self.checkpoint;
+        let next = *ck.next.get_or_insert(now.plus(ck.interval));
+        if now >= next {
+            if ck.due {
+                // The one before never got out: it and this one are one.
+                self.writer
+                    .counters
+                    .checkpoints_merged
+                    .fetch_add(1, Ordering::Relaxed);
+            }
+            ck.due = true;
+            ck.next = Some(now.plus(ck.interval));
+        }
+        if ck.due {
+            let pipeline = &mut self.pipeline;
+            if self.writer.offer_checkpoint(|| pipeline.take_changes()) {
+                ck.due = false;
+            }
+        }
+    }
+
+    /// Everything the writer has not had yet (for the final generation).
+    pub fn take_changes(&mut self) -> Changes {
+        self.pipeline.take_changes()
     }
 
     /// Processes everything still queued (at shutdown).
@@ -197,6 +251,9 @@ impl WallStatsBuilder {
     }
 }
 
+/// How a stop for a stale mapping heartbeat is worded.
+const MAPPING_STALLED: &str = "mapping loop stalled";
+
 /// The control loop.
 pub struct ControlWorker {
     pub controller: Controller,
@@ -215,6 +272,8 @@ pub struct ControlWorker {
     pub last: Option<ControlOutput>,
     follow: WallStatsBuilder,
     pub safety_stops: u64,
+    /// Ticks stopped because the mapping loop's heartbeat was stale.
+    pub mapping_stall_stops: u64,
     pub bumper_hits: u64,
     last_bumped: bool,
 }
@@ -244,6 +303,7 @@ impl ControlWorker {
             last: None,
             follow: WallStatsBuilder::default(),
             safety_stops: 0,
+            mapping_stall_stops: 0,
             bumper_hits: 0,
             last_bumped: false,
         }
@@ -261,8 +321,7 @@ impl ControlWorker {
             return Some("mapping failed".into());
         }
         let age = self.health.age(Beat::Mapping, now);
-        (age > self.mapping_stale)
-            .then(|| format!("mapping loop stalled for {} ms", age.as_millis()))
+        (age > self.mapping_stale).then(|| format!("{MAPPING_STALLED} for {} ms", age.as_millis()))
     }
 
     /// One tick: newest data in, one command out.
@@ -288,6 +347,12 @@ impl ControlWorker {
         }
         let sonar: Vec<SonarReading> = self.sonar.iter().flatten().copied().collect();
         let fault = self.fault(now);
+        if fault
+            .as_deref()
+            .is_some_and(|f| f.starts_with(MAPPING_STALLED))
+        {
+            self.mapping_stall_stops += 1;
+        }
         let velocity = self
             .odometry
             .map(|o| VelocityCommand {

@@ -1,0 +1,729 @@
+//! One runtime for the robot and the simulator.
+//!
+//! Owns the daemon's wiring, built once by [`House::build`] whatever runs
+//! it: the drivers (over serial ports or in-memory links, [`Links`]), the
+//! router, the mapping loop (which hands checkpoints to the writer thread),
+//! the control loop with the status step after it, the writer, and the
+//! shutdown order (stop the robot first, then the drivers' stop sequences,
+//! then the last maps and the summary). Two executors run that same house:
+//!
+//! - [`House::run_threads`] (the robot, and real-time runs against the
+//!   mocks): an I/O thread with a current-thread tokio runtime for both
+//!   drivers, a router thread, the mapping and control loops on their own
+//!   threads at fixed rates (late loops skip ticks, never burst), the
+//!   writer thread. Monotonic clock.
+//! - [`House::run_simulated`] (`fusemapd sim`, deterministic tests): the
+//!   drivers and the mock devices as tasks on one tokio runtime whose clock
+//!   is paused, the loops stepped in a fixed order at their own rates, so
+//!   simulated time passes only when every task waits and a run repeats
+//!   exactly. The writer is the same thread as on the robot.
+//!
+//! Only the clock and the links are handed in; an [`Observer`] (the
+//! simulator's world: truth, bumpers, collisions) may watch either.
+
+use std::path::PathBuf;
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::Arc;
+use std::thread;
+use std::time::{Duration, Instant};
+
+use anyhow::Context;
+use crossbeam_channel::select;
+use tracing::{error, info, warn};
+
+use super::devices::{DriverEvents, Drivers, IoTask, Links};
+use super::health::{Beat, Health};
+use super::hub::{DeviceFlags, Router, RouterCounters};
+use super::notify::Notifier;
+use super::stats::Schedule;
+use super::status::StatusWorker;
+use super::summary::{RunSummary, SimReport};
+use super::workers::{ControlWorker, MappingWorker, PoseEstimate};
+use super::writer::{LastGeneration, WriteFn, Writer};
+use crate::config::Config;
+use crate::control::{ControlOutput, Controller};
+use crate::hal::clock::Clock;
+use crate::hal::latest::{latest, LatestSender};
+use crate::hal::sample::{Pose2, Stamp, VelocityCommand};
+use crate::io::checkpoint::{self, Presence, Written};
+use crate::matching::relocalise::RelocaliseConfig;
+use crate::pipeline::Pipeline;
+
+/// A shared "please stop" flag, set by signals or by the caller.
+#[derive(Clone, Debug, Default)]
+pub struct StopFlag(Arc<AtomicBool>);
+
+impl StopFlag {
+    pub fn new() -> StopFlag {
+        StopFlag::default()
+    }
+
+    /// Wraps a flag someone else sets (e.g. a signal handler's).
+    pub fn from_shared(flag: Arc<AtomicBool>) -> StopFlag {
+        StopFlag(flag)
+    }
+
+    pub fn request(&self) {
+        self.0.store(true, Ordering::Release);
+    }
+
+    pub fn requested(&self) -> bool {
+        self.0.load(Ordering::Acquire)
+    }
+}
+
+/// The run's time as its loops last saw it, readable from any thread: the
+/// writer's clock (a thread outside the simulation's runtime cannot read
+/// simulated time itself). Set by the executors.
+#[derive(Debug, Default)]
+pub struct RelayClock(std::sync::atomic::AtomicI64);
+
+impl RelayClock {
+    fn set(&self, now: Stamp) {
+        self.0.store(now.0, Ordering::Release);
+    }
+}
+
+impl Clock for RelayClock {
+    fn now(&self) -> Stamp {
+        Stamp(self.0.load(Ordering::Acquire))
+    }
+}
+
+/// Something that watches a run from outside the daemon (the simulator's
+/// world): sampled at its own period, told every control output.
+pub trait Observer: Send {
+    /// How often [`sample`](Self::sample) runs.
+    fn period(&self) -> Duration;
+    /// One look at the world; `last` is the latest control output.
+    fn sample(&mut self, now: Stamp, last: Option<&ControlOutput>);
+    /// After every control tick.
+    fn after_control(&mut self, _now: Stamp, _out: &ControlOutput) {}
+    /// The figures for the summary, given the estimated trajectory.
+    fn report(&self, _trajectory: &[(Stamp, Pose2)]) -> Option<SimReport> {
+        None
+    }
+    /// More files for the last generation (by name).
+    fn files(&self) -> Vec<(&'static str, Vec<u8>)> {
+        Vec::new()
+    }
+}
+
+/// No observer: the robot.
+pub struct Unobserved;
+
+impl Observer for Unobserved {
+    fn period(&self) -> Duration {
+        Duration::from_secs(3600)
+    }
+
+    fn sample(&mut self, _now: Stamp, _last: Option<&ControlOutput>) {}
+}
+
+/// How a run is set up, beyond the config.
+pub struct Spec {
+    /// Where the maps, checkpoints and summary go.
+    pub out_dir: PathBuf,
+    /// Continue the checkpoint in `out_dir`, if there is one.
+    pub resume: bool,
+    /// Send systemd notifications (READY, WATCHDOG, STATUS, STOPPING).
+    pub notify: bool,
+    /// Stop after this long on the run's clock; `None` runs until `stop`.
+    pub duration: Option<Duration>,
+    pub stop: StopFlag,
+    pub links: Links,
+    /// More tasks for the I/O runtime (the mock devices in simulation);
+    /// stopped after the drivers.
+    pub io_tasks: Vec<IoTask>,
+    /// How files are written: [`super::writer::disk_writer`] but in tests.
+    pub write: Arc<WriteFn>,
+    /// Print progress on stderr once a second (simulation).
+    pub progress: bool,
+}
+
+/// What a run leaves behind.
+pub struct Finished<O> {
+    pub summary: RunSummary,
+    /// The last generation of files.
+    pub written: Written,
+    pub pipeline: Pipeline,
+    pub observer: O,
+}
+
+/// The daemon's parts, wired.
+pub struct House {
+    cfg: Config,
+    clock: Arc<dyn Clock>,
+    health: Arc<Health>,
+    flags: Arc<DeviceFlags>,
+    router_counters: Arc<RouterCounters>,
+    router: Router,
+    events: DriverEvents,
+    drivers: Drivers,
+    mapping: MappingWorker,
+    control: ControlWorker,
+    status: StatusWorker,
+    notifier: Arc<Notifier>,
+    writer: Writer,
+    relay: Arc<RelayClock>,
+    cmd_tx: LatestSender<VelocityCommand>,
+    shutdown_tx: tokio::sync::watch::Sender<bool>,
+    spec: Spec,
+    started: Instant,
+}
+
+impl House {
+    /// Wires the daemon for `cfg` and `spec` on `clock`: output directory
+    /// ready (stale temp files removed, a checkpoint resumed when asked),
+    /// nothing started yet.
+    pub fn build(cfg: &Config, mut spec: Spec, clock: Arc<dyn Clock>) -> anyhow::Result<House> {
+        let started = Instant::now();
+        let out = spec.out_dir.clone();
+        std::fs::create_dir_all(&out)
+            .with_context(|| format!("creating the output directory {}", out.display()))?;
+        let notifier = Arc::new(if spec.notify {
+            Notifier::from_env()
+        } else {
+            Notifier::new(None)
+        });
+        notifier.status("starting: opening the base and the laser");
+        for p in checkpoint::remove_stale(&out) {
+            info!(file = %p.display(), "removed a temp file left by an earlier run");
+        }
+        let pipeline = resume_or_new(cfg, &spec, &notifier)?;
+        let health = Arc::new(Health::new(clock.now()));
+        let (router, outputs) = Router::new(256);
+        let flags = router.flags.clone();
+        let router_counters = router.counters.clone();
+        let (cmd_tx, cmd_rx) = latest::<VelocityCommand>();
+        let (pose_tx, pose_rx) = latest::<PoseEstimate>();
+        let (shutdown_tx, shutdown_rx) = tokio::sync::watch::channel(false);
+        let links = std::mem::replace(
+            &mut spec.links,
+            Links::Serial {
+                base: PathBuf::new(),
+                laser: PathBuf::new(),
+            },
+        );
+        let (drivers, events) = Drivers::futures(cfg, links, cmd_rx, shutdown_rx, clock.clone());
+        let relay = Arc::new(RelayClock::default());
+        relay.set(clock.now());
+        let writer = Writer::start(
+            out,
+            &cfg.mapping.grid,
+            true,
+            spec.write.clone(),
+            relay.clone(),
+        )?;
+        let mapping = MappingWorker::new(
+            pipeline,
+            outputs.map,
+            pose_tx,
+            health.clone(),
+            writer.handle(),
+            cfg.mapping_period,
+            cfg.checkpoint_interval,
+        );
+        let control = ControlWorker::new(
+            Controller::new(cfg.control.clone()),
+            outputs.control,
+            flags.clone(),
+            health.clone(),
+            cmd_tx.clone(),
+            cfg.control_period,
+        );
+        let status = StatusWorker::new(
+            notifier.clone(),
+            flags.clone(),
+            health.clone(),
+            outputs.battery,
+            pose_rx,
+            (cfg.control_period * 10).max(Duration::from_millis(500)),
+        );
+        Ok(House {
+            cfg: cfg.clone(),
+            clock,
+            health,
+            flags,
+            router_counters,
+            router,
+            events,
+            drivers,
+            mapping,
+            control,
+            status,
+            notifier,
+            writer,
+            relay,
+            cmd_tx,
+            shutdown_tx,
+            spec,
+            started,
+        })
+    }
+
+    fn end(&self) -> Option<Stamp> {
+        self.spec.duration.map(|d| Stamp::ZERO.plus(d))
+    }
+
+    /// Runs on real threads until the stop flag or the duration.
+    pub fn run_threads<O: Observer + 'static>(self, observer: O) -> anyhow::Result<Finished<O>> {
+        let House {
+            cfg,
+            clock,
+            health,
+            flags,
+            router_counters,
+            router,
+            events,
+            drivers,
+            mut mapping,
+            mut control,
+            mut status,
+            notifier,
+            writer,
+            relay,
+            cmd_tx,
+            shutdown_tx,
+            mut spec,
+            started,
+        } = self;
+        let stop = spec.stop.clone();
+        let end = spec.duration.map(|d| clock.now().plus(d));
+
+        // I/O thread: both drivers (and any mock devices) on one runtime.
+        let io_tasks = std::mem::take(&mut spec.io_tasks);
+        let (io_health, io_clock, io_stop) = (health.clone(), clock.clone(), stop.clone());
+        let io_thread = thread::Builder::new()
+            .name("fusemap-io".into())
+            .spawn(move || -> anyhow::Result<()> {
+                let rt = tokio::runtime::Builder::new_current_thread()
+                    .enable_all()
+                    .build()
+                    .context("starting the I/O runtime")?;
+                rt.block_on(async move {
+                    let extra: Vec<_> = io_tasks.into_iter().map(tokio::spawn).collect();
+                    let base = tokio::spawn(drivers.base);
+                    let laser = tokio::spawn(drivers.laser);
+                    let beat = tokio::spawn(async move {
+                        let mut t = tokio::time::interval(Duration::from_millis(100));
+                        loop {
+                            t.tick().await;
+                            io_health.beat(Beat::Io, io_clock.now());
+                            if io_stop.requested() {
+                                break;
+                            }
+                        }
+                    });
+                    for (what, r) in [("base", base.await), ("laser", laser.await)] {
+                        if let Err(e) = r {
+                            error!(error = %e, "{what} driver panicked");
+                        }
+                    }
+                    beat.abort();
+                    for t in extra {
+                        t.abort();
+                    }
+                });
+                Ok(())
+            })
+            .context("starting the I/O thread")?;
+
+        // Router thread: blocks on both drivers' channels, never on a loop.
+        let router_stop = stop.clone();
+        let router_thread = thread::Builder::new()
+            .name("fusemap-router".into())
+            .spawn(move || route_forever(router, events, router_stop))
+            .context("starting the router thread")?;
+
+        // Mapping thread. A panic in a tick stops the robot at once (the
+        // control loop reads `mapping_failed`) and ends the loop; the
+        // watchdog then lets systemd restart the daemon.
+        let (map_clock, map_stop, map_health) = (clock.clone(), stop.clone(), health.clone());
+        let mapping_thread = thread::Builder::new()
+            .name("fusemap-mapping".into())
+            .spawn(move || {
+                let mut sch = Schedule::new(mapping.period, map_clock.now().0);
+                while !map_stop.requested() {
+                    sleep_until(map_clock.as_ref(), sch.next_ns(), &map_stop);
+                    let now = map_clock.now();
+                    mapping.stats.skipped(sch.advance(now.0));
+                    let ticked = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| {
+                        mapping.tick(now)
+                    }));
+                    if ticked.is_err() {
+                        map_health.mapping_failed.store(true, Ordering::Release);
+                        error!("the mapping loop failed: the robot stops");
+                        break;
+                    }
+                }
+                mapping
+            })
+            .context("starting the mapping thread")?;
+
+        // Control thread, with the status step and the observer.
+        let (ctl_clock, ctl_stop) = (clock.clone(), stop.clone());
+        let mut observer = observer;
+        let control_thread = thread::Builder::new()
+            .name("fusemap-control".into())
+            .spawn(move || {
+                let t0 = ctl_clock.now().0;
+                let mut sch = Schedule::new(control.period, t0);
+                let mut obs = Schedule::new(observer.period(), t0);
+                while !ctl_stop.requested() {
+                    let next = sch.next_ns().min(obs.next_ns());
+                    sleep_until(ctl_clock.as_ref(), next, &ctl_stop);
+                    if ctl_stop.requested() {
+                        break;
+                    }
+                    let now = ctl_clock.now();
+                    if now.0 >= obs.next_ns() {
+                        obs.advance(now.0);
+                        observer.sample(now, control.last.as_ref());
+                    }
+                    if now.0 >= sch.next_ns() {
+                        control.stats.skipped(sch.advance(now.0));
+                        let out = control.tick(now);
+                        status.tick(now, &out.mode);
+                        observer.after_control(now, &out);
+                    }
+                }
+                (control, status, observer)
+            })
+            .context("starting the control thread")?;
+
+        // Wait for a signal or the duration.
+        while !stop.requested() {
+            relay.set(clock.now());
+            if end.is_some_and(|e| clock.now() >= e) {
+                stop.request();
+                break;
+            }
+            thread::sleep(Duration::from_millis(20));
+        }
+        info!("stopping: robot first, then devices, then maps");
+        notifier.stopping();
+        // 1. The robot: the control loop has stopped; command zero at once.
+        cmd_tx.send(VelocityCommand::STOP);
+        let (control, status, observer) = control_thread
+            .join()
+            .map_err(|_| anyhow::anyhow!("control thread panicked"))?;
+        cmd_tx.send(VelocityCommand::STOP);
+        // 2. The drivers' stop sequences (stop + brake; laser output off).
+        let _ = shutdown_tx.send(true);
+        io_thread
+            .join()
+            .map_err(|_| anyhow::anyhow!("I/O thread panicked"))??;
+        let _ = router_thread.join();
+        // 3. The maps.
+        let mut mapping = mapping_thread
+            .join()
+            .map_err(|_| anyhow::anyhow!("mapping thread panicked"))?;
+        mapping.flush(clock.now());
+        let _ = (cfg, health, status);
+        let (last, job) = prepare_last(
+            mapping,
+            &control,
+            observer,
+            &writer,
+            &router_counters,
+            &flags,
+            started,
+        )?;
+        // The writer's clock is the relay: keep it going while the writer
+        // takes the last generation and writes it.
+        let handle = writer.handle();
+        let mut job = Some(job);
+        while let Some(j) = job.take() {
+            if let Err(back) = handle.try_finish(j) {
+                job = Some(back);
+                thread::sleep(Duration::from_millis(5));
+                relay.set(clock.now());
+            }
+        }
+        drop(handle);
+        while !writer.is_finished() {
+            relay.set(clock.now());
+            thread::sleep(Duration::from_millis(5));
+        }
+        last.written_by(writer)
+    }
+
+    /// Runs in simulated time on the current tokio runtime, whose clock
+    /// must be paused and be the house's clock (a
+    /// [`crate::hal::clock::TokioClock`] made on it).
+    pub async fn run_simulated<O: Observer>(self, observer: O) -> anyhow::Result<Finished<O>> {
+        let end = self.end();
+        let House {
+            cfg,
+            clock,
+            health,
+            flags,
+            router_counters,
+            router,
+            events,
+            drivers,
+            mut mapping,
+            mut control,
+            mut status,
+            notifier,
+            writer,
+            relay,
+            cmd_tx,
+            shutdown_tx,
+            mut spec,
+            started,
+        } = self;
+        let mut observer = observer;
+        let extra: Vec<_> = std::mem::take(&mut spec.io_tasks)
+            .into_iter()
+            .map(tokio::spawn)
+            .collect();
+        let base_driver = tokio::spawn(drivers.base);
+        let laser_driver = tokio::spawn(drivers.laser);
+        let t0 = clock.now();
+        let end = end.map(|e| t0.plus(Duration::from_nanos(e.0.max(0) as u64)));
+        let mut s_map = Schedule::new(cfg.mapping_period, t0.0);
+        let mut s_ctl = Schedule::new(cfg.control_period, t0.0);
+        let mut s_obs = Schedule::new(observer.period(), t0.0);
+        let mut last_progress = Instant::now();
+        loop {
+            let next = s_map.next_ns().min(s_ctl.next_ns()).min(s_obs.next_ns());
+            sleep_until_sim(clock.as_ref(), next).await;
+            let now = clock.now();
+            relay.set(now);
+            for ev in events.drain() {
+                router.route(ev);
+            }
+            health.beat(Beat::Io, now);
+            if now.0 >= s_obs.next_ns() {
+                s_obs.advance(now.0);
+                observer.sample(now, control.last.as_ref());
+            }
+            if now.0 >= s_ctl.next_ns() {
+                control.stats.skipped(s_ctl.advance(now.0));
+                let out = control.tick(now);
+                status.tick(now, &out.mode);
+                observer.after_control(now, &out);
+            }
+            if now.0 >= s_map.next_ns() {
+                mapping.stats.skipped(s_map.advance(now.0));
+                mapping.tick(now);
+            }
+            if spec.progress && last_progress.elapsed() >= Duration::from_secs(1) {
+                last_progress = Instant::now();
+                eprintln!(
+                    "sim: {:>6.1} / {} s simulated, {} scans mapped",
+                    now.secs_since(t0),
+                    spec.duration
+                        .map_or("-".to_string(), |d| format!("{:.0}", d.as_secs_f64())),
+                    mapping.pipeline.stats().scans
+                );
+            }
+            if end.is_some_and(|e| now >= e) || spec.stop.requested() {
+                break;
+            }
+        }
+        notifier.stopping();
+        // Stop: robot first, then the drivers' stop sequences, then the maps.
+        cmd_tx.send(VelocityCommand::STOP);
+        let _ = shutdown_tx.send(true);
+        let stop_deadline = Duration::from_secs(5);
+        let _ = tokio::time::timeout(stop_deadline, base_driver).await;
+        let _ = tokio::time::timeout(stop_deadline, laser_driver).await;
+        for ev in events.drain() {
+            router.route(ev);
+        }
+        mapping.flush(clock.now());
+        for t in extra {
+            t.abort();
+        }
+        let _ = (cfg, health, status);
+        let (last, job) = prepare_last(
+            mapping,
+            &control,
+            observer,
+            &writer,
+            &router_counters,
+            &flags,
+            started,
+        )?;
+        // The writer works in the daemon's clock's time (a test's slow
+        // writer waits on it): let simulated time pass while it takes the
+        // last generation and while it writes it.
+        let handle = writer.handle();
+        let mut job = Some(job);
+        while let Some(j) = job.take() {
+            if let Err(back) = handle.try_finish(j) {
+                job = Some(back);
+                tokio::time::sleep(Duration::from_millis(5)).await;
+                relay.set(clock.now());
+            }
+        }
+        drop(handle);
+        while !writer.is_finished() {
+            tokio::time::sleep(Duration::from_millis(5)).await;
+            relay.set(clock.now());
+        }
+        last.written_by(writer)
+    }
+}
+
+/// A run's end, handed to the writer and waiting for it.
+struct Last<O> {
+    summary: RunSummary,
+    pipeline: Pipeline,
+    observer: O,
+}
+
+impl<O> Last<O> {
+    /// Waits for the writer's last generation.
+    fn written_by(self, writer: Writer) -> anyhow::Result<Finished<O>> {
+        let written = writer
+            .join()?
+            .ok_or_else(|| anyhow::anyhow!("the writer ended without writing the maps"))?;
+        Ok(Finished {
+            summary: self.summary,
+            written,
+            pipeline: self.pipeline,
+            observer: self.observer,
+        })
+    }
+}
+
+/// The last steps of every run once the loops and drivers have stopped:
+/// the summary, and the last generation for the writer (the last changes,
+/// the summary, the observer's files).
+fn prepare_last<O: Observer>(
+    mut mapping: MappingWorker,
+    control: &ControlWorker,
+    observer: O,
+    writer: &Writer,
+    router: &RouterCounters,
+    flags: &DeviceFlags,
+    started: Instant,
+) -> anyhow::Result<(Last<O>, LastGeneration)> {
+    let sim = observer.report(mapping.pipeline.trajectory());
+    let summary = RunSummary::collect(
+        started.elapsed(),
+        &mapping,
+        control,
+        router,
+        flags,
+        &writer.handle().counters,
+        sim,
+    );
+    let mut extras = observer.files();
+    extras.push(("summary.json", summary.to_json()?));
+    let job = LastGeneration {
+        changes: mapping.take_changes(),
+        extras,
+    };
+    Ok((
+        Last {
+            summary,
+            pipeline: mapping.pipeline,
+            observer,
+        },
+        job,
+    ))
+}
+
+/// Sleeps on `clock` until `t_ns` or a stop (real time, short naps).
+fn sleep_until(clock: &dyn Clock, t_ns: i64, stop: &StopFlag) {
+    loop {
+        let now = clock.now().0;
+        if now >= t_ns || stop.requested() {
+            return;
+        }
+        let left = Duration::from_nanos((t_ns - now) as u64);
+        thread::sleep(left.min(Duration::from_millis(20)));
+    }
+}
+
+/// Sleeps in tokio time until `clock` reads `t_ns`.
+async fn sleep_until_sim(clock: &dyn Clock, t_ns: i64) {
+    let left = t_ns - clock.now().0;
+    if left > 0 {
+        tokio::time::sleep(Duration::from_nanos(left as u64)).await;
+    }
+}
+
+fn route_forever(router: Router, events: DriverEvents, stop: StopFlag) {
+    // A closed channel is swapped for one that never fires, so the select
+    // does not spin on it.
+    let DriverEvents {
+        mut base,
+        mut laser,
+    } = events;
+    let (mut base_open, mut laser_open) = (true, true);
+    while base_open || laser_open {
+        select! {
+            recv(base) -> m => match m {
+                Ok(e) => if let Some(ev) = super::hub::from_base(e) { router.route(ev) },
+                Err(_) => { base_open = false; base = crossbeam_channel::never(); }
+            },
+            recv(laser) -> m => match m {
+                Ok(e) => if let Some(ev) = super::hub::from_laser(e) { router.route(ev) },
+                Err(_) => { laser_open = false; laser = crossbeam_channel::never(); }
+            },
+            default(Duration::from_millis(100)) => {
+                if stop.requested() && !base_open && !laser_open {
+                    break;
+                }
+            }
+        }
+    }
+}
+
+/// The pipeline the run maps with: the checkpoint's when resuming and one
+/// is there, else a new one.
+fn resume_or_new(cfg: &Config, spec: &Spec, notifier: &Notifier) -> anyhow::Result<Pipeline> {
+    let mut pipeline = Pipeline::new(cfg.pipeline_config());
+    let dir = &spec.out_dir;
+    match (spec.resume, checkpoint::presence(dir)) {
+        (true, Presence::Complete) => {
+            // A checkpoint that does not load stops the start: mapping on
+            // from nothing would overwrite it at the first checkpoint.
+            let again = || {
+                format!(
+                    "resuming from the checkpoint in {} (move it away to start a new map)",
+                    dir.display()
+                )
+            };
+            let ckpt = checkpoint::read(dir).with_context(again)?;
+            let r = pipeline
+                .resume(&ckpt, &RelocaliseConfig::default())
+                .with_context(again)?;
+            info!(
+                poses = r.poses,
+                laser_occupied = r.laser_cells.0,
+                laser_free = r.laser_cells.1,
+                fused_occupied = r.fused_cells.0,
+                "resumed from the checkpoint; relocalising on the first scans"
+            );
+            notifier.status(&format!(
+                "starting: resumed {} poses from {}; opening the base and the laser",
+                r.poses,
+                dir.display()
+            ));
+        }
+        (true, Presence::Absent) => {
+            info!(dir = %dir.display(), "no checkpoint to resume: starting a new map");
+        }
+        (true, Presence::Partial(missing)) => {
+            // Only a run killed during its very first checkpoint leaves this.
+            warn!(
+                dir = %dir.display(),
+                missing = missing.join(", "),
+                "incomplete checkpoint: starting a new map"
+            );
+        }
+        (false, Presence::Absent) => {}
+        (false, _) => warn!(
+            dir = %dir.display(),
+            "the output directory holds a checkpoint; this run replaces it (--resume continues it)"
+        ),
+    }
+    Ok(pipeline)
+}
