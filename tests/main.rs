@@ -2,6 +2,7 @@
 
 mod control;
 mod e2e;
+mod hardening_input;
 mod io;
 mod mapping;
 mod mock_cli;
