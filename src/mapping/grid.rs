@@ -1,4 +1,4 @@
-//! The log-odds occupancy grid: unbounded, tiled, allocated on first touch.
+//! The log-odds occupancy grid: tiled, allocated on first touch, bounded.
 //!
 //! Owns cell storage, the world-to-cell convention, clamping of log-odds and
 //! the free / occupied / unknown classification. It must never know about
@@ -16,6 +16,15 @@
 //! Integer addition is exactly associative and commutative, so the order in
 //! which readings arrive cannot change the map (as long as no clamp binds),
 //! and a 100 m × 100 m building at 0.05 m is 4 M cells = 8 MiB per map.
+//!
+//! The grid grows only inside its extent ([`GridParams::max_extent_m`]: the
+//! square of that half-width around world (0, 0), rounded out to whole
+//! tiles). A write beyond it is refused and counted
+//! ([`OccupancyGrid::refused_writes`]), never allocated: the tile index is a
+//! dense rectangle, so one absurd pose (1e5 m in a corrupt log) would
+//! otherwise ask for gigabytes. The index is at most
+//! (2 · max_extent_m / cell_size_m / 64)² slots of 4 bytes, and the cells
+//! only what was touched.
 
 use serde::Deserialize;
 
@@ -30,6 +39,9 @@ const TILE_MASK: i32 = (TILE_SIDE as i32) - 1;
 const TILE_CELLS: usize = TILE_SIDE * TILE_SIDE;
 /// Marks an index slot with no tile behind it.
 const NO_TILE: u32 = u32::MAX;
+/// The arena index handed out for a tile beyond the extent: no tile has it,
+/// so every `cells.get(SINK)` is `None` and the write goes nowhere.
+const SINK: usize = usize::MAX;
 
 /// Grid settings. Keys carry units; defaults follow the issue and the ROS
 /// map_server thresholds (so the classes here and in a loaded PGM agree).
@@ -47,6 +59,10 @@ pub struct GridParams {
     pub occupied_threshold: f64,
     /// A cell is free when its probability is below this.
     pub free_threshold: f64,
+    /// Half-width of the square the map may cover, centred on world (0, 0)
+    /// (the odometry frame's origin), metres. Cells beyond are never
+    /// stored: writes there are refused and counted.
+    pub max_extent_m: f64,
 }
 
 impl Default for GridParams {
@@ -57,9 +73,19 @@ impl Default for GridParams {
             log_odds_max: 4.0,
             occupied_threshold: 0.65,
             free_threshold: 0.196,
+            max_extent_m: DEFAULT_MAX_EXTENT_M,
         }
     }
 }
+
+/// Default [`GridParams::max_extent_m`]: a 2 km square, larger than any
+/// building or campus log we replay, with a tile index of 2.4 MiB at
+/// 0.05 m cells.
+pub const DEFAULT_MAX_EXTENT_M: f64 = 1000.0;
+
+/// The largest extent any cell size can be given: cell indices are `i32`,
+/// and this keeps them a factor of 4 inside at the smallest cell (1 mm).
+pub const MAX_EXTENT_LIMIT_M: f64 = 500_000.0;
 
 /// Integer coordinates of one cell.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Hash, PartialOrd, Ord)]
@@ -286,6 +312,14 @@ pub struct OccupancyGrid {
     index_origin_ty: i32,
     index_w: usize,
     index_h: usize,
+    /// Tile coordinates (both axes) the extent allows, inclusive.
+    tile_lo: i32,
+    tile_hi: i32,
+    /// A scratch tile for callers that write through a tile slice beyond
+    /// the extent (see [`OccupancyGrid::tile_mut`]); zeroed on every hand-out,
+    /// never indexed, so nothing written there is ever read back as a map.
+    sink: Box<[i16; TILE_CELLS]>,
+    refused: u64,
 }
 
 impl OccupancyGrid {
@@ -293,12 +327,26 @@ impl OccupancyGrid {
     ///
     /// Nonsensical parameters are repaired rather than refused here (config
     /// validation belongs to the daemon's config layer): a non-positive or
-    /// non-finite cell size becomes the default, inverted clamps are swapped.
+    /// non-finite cell size becomes the default, inverted clamps are swapped,
+    /// a non-positive or non-finite extent becomes the default and a larger
+    /// one than [`MAX_EXTENT_LIMIT_M`] (or than `i32` cell indices hold at
+    /// this cell size) is cut to it.
     pub fn new(params: &GridParams) -> OccupancyGrid {
         let mut params = params.clone();
         if !(params.cell_size_m.is_finite() && params.cell_size_m > 0.0) {
             params.cell_size_m = GridParams::default().cell_size_m;
         }
+        if !(params.max_extent_m.is_finite() && params.max_extent_m > 0.0) {
+            params.max_extent_m = DEFAULT_MAX_EXTENT_M;
+        }
+        let index_limit_m = f64::from(1u32 << 29) * params.cell_size_m;
+        params.max_extent_m = params
+            .max_extent_m
+            .min(MAX_EXTENT_LIMIT_M)
+            .min(index_limit_m);
+        // Whole tiles: the tile holding the extent's edge cells is allowed.
+        let edge = (params.max_extent_m / params.cell_size_m).floor() as i32;
+        let (tile_lo, tile_hi) = ((-edge - 1) >> TILE_SHIFT, edge >> TILE_SHIFT);
         if params.log_odds_min > params.log_odds_max {
             std::mem::swap(&mut params.log_odds_min, &mut params.log_odds_max);
         }
@@ -319,7 +367,54 @@ impl OccupancyGrid {
             index_origin_ty: 0,
             index_w: 0,
             index_h: 0,
+            tile_lo,
+            tile_hi,
+            sink: Box::new([0; TILE_CELLS]),
+            refused: 0,
         }
+    }
+
+    /// True when cell `c` lies inside the grid's extent (its tile may be
+    /// stored).
+    #[inline]
+    pub fn in_extent(&self, c: CellIndex) -> bool {
+        self.tile_in_extent(c.ix >> TILE_SHIFT, c.iy >> TILE_SHIFT)
+    }
+
+    #[inline]
+    fn tile_in_extent(&self, tx: i32, ty: i32) -> bool {
+        (self.tile_lo..=self.tile_hi).contains(&tx) && (self.tile_lo..=self.tile_hi).contains(&ty)
+    }
+
+    /// True when something within `reach_m` of world point (x, y) can lie
+    /// inside the extent: a reading taken there may touch the map. False for
+    /// non-finite input. Callers that walk cells from a pose (which must
+    /// stay inside `i32` cell indices) check this first.
+    pub fn within_reach(&self, x_m: f64, y_m: f64, reach_m: f64) -> bool {
+        let r = self.extent_cells();
+        let s = self.params.cell_size_m;
+        let reach = reach_m.max(0.0);
+        let lo = f64::from(r.min.ix) * s - reach;
+        let hi = f64::from(r.max.ix + 1) * s + reach;
+        (lo..=hi).contains(&x_m) && (lo..=hi).contains(&y_m)
+    }
+
+    /// The cells the grid may store, inclusive (the extent rounded out to
+    /// whole tiles).
+    pub fn extent_cells(&self) -> CellRect {
+        let lo = self.tile_lo << TILE_SHIFT;
+        let hi = ((self.tile_hi + 1) << TILE_SHIFT) - 1;
+        CellRect {
+            min: CellIndex::new(lo, lo),
+            max: CellIndex::new(hi, hi),
+        }
+    }
+
+    /// Writes refused because they lay beyond the extent: one per cell
+    /// for [`add_units`](Self::add_units), one per stretch of cells inside
+    /// one tile for the runs and walks.
+    pub fn refused_writes(&self) -> u64 {
+        self.refused
     }
 
     /// The (repaired) parameters in use.
@@ -413,8 +508,10 @@ impl OccupancyGrid {
         }
         let t = self.tile_for_write(c.ix >> TILE_SHIFT, c.iy >> TILE_SHIFT);
         let (lo, hi) = (i32::from(self.min_units), i32::from(self.max_units));
-        let v = &mut self.cells[t][Self::local(c)];
-        *v = (i32::from(*v) + i32::from(delta)).clamp(lo, hi) as i16;
+        if let Some(tile) = self.cells.get_mut(t) {
+            let v = &mut tile[Self::local(c)];
+            *v = (i32::from(*v) + i32::from(delta)).clamp(lo, hi) as i16;
+        }
     }
 
     /// Adds a run of increments, as [`add_units`](Self::add_units) would one
@@ -436,8 +533,10 @@ impl OccupancyGrid {
                     t
                 }
             };
-            let v = &mut self.cells[t][Self::local(c)];
-            *v = (i32::from(*v) + i32::from(delta)).clamp(lo, hi) as i16;
+            if let Some(tile) = self.cells.get_mut(t) {
+                let v = &mut tile[Self::local(c)];
+                *v = (i32::from(*v) + i32::from(delta)).clamp(lo, hi) as i16;
+            }
         }
     }
 
@@ -449,10 +548,17 @@ impl OccupancyGrid {
     /// The cells of tile (tx, ty), allocated if new, row-major: cell
     /// (ix, iy) of the tile is at [`tile_local`]`(ix, iy)`.
     /// With the tile's arena index (for [`GridWriter::starting_at`]).
+    /// Beyond the extent: a zeroed scratch tile that no read ever sees.
     #[inline]
     pub(crate) fn tile_mut(&mut self, tx: i32, ty: i32) -> (usize, &mut [i16; TILE_CELLS]) {
         let t = self.tile_for_write(tx, ty);
-        (t, &mut self.cells[t])
+        match self.cells.get_mut(t) {
+            Some(tile) => (t, tile),
+            None => {
+                self.sink.fill(0);
+                (SINK, &mut self.sink)
+            }
+        }
     }
 
     /// True when tile (tx, ty) has been allocated.
@@ -468,7 +574,8 @@ impl OccupancyGrid {
     }
 
     /// The arena index of tile (tx, ty), allocated (and the index grown)
-    /// if new. The common case, an existing tile, is inlined.
+    /// if new; [`SINK`] (counted) beyond the extent. The common case, an
+    /// existing tile, is inlined.
     #[inline]
     fn tile_for_write(&mut self, tx: i32, ty: i32) -> usize {
         if let Some(&t) = self.slot(tx, ty).and_then(|s| self.index.get(s)) {
@@ -482,15 +589,22 @@ impl OccupancyGrid {
     #[cold]
     #[inline(never)]
     fn tile_for_write_new(&mut self, tx: i32, ty: i32) -> usize {
+        if !self.tile_in_extent(tx, ty) {
+            self.refused = self.refused.saturating_add(1);
+            return SINK;
+        }
         let slot = match self.slot(tx, ty) {
             Some(s) => s,
             None => {
                 self.grow_index(tx, ty);
-                // After growing, the tile is inside by construction; fall
-                // back to a fresh allocation in the impossible other case.
+                // After growing, the tile is inside by construction; refuse
+                // the write in the impossible other case.
                 match self.slot(tx, ty) {
                     Some(s) => s,
-                    None => return self.push_tile(),
+                    None => {
+                        self.refused = self.refused.saturating_add(1);
+                        return SINK;
+                    }
                 }
             }
         };
@@ -544,14 +658,10 @@ impl OccupancyGrid {
         if ty >= y1 {
             y1 = ty + 1 + slack_y;
         }
-        // Tile coordinates span at most 2^26 per axis for i32 cells; keep the
-        // index inside i32 as well.
-        let clamp = |v: i64| {
-            v.clamp(
-                i64::from(i32::MIN >> TILE_SHIFT),
-                i64::from(i32::MAX >> TILE_SHIFT) + 1,
-            )
-        };
+        // The slack never reaches past the extent: the index covers at most
+        // the extent's tiles.
+        let (lo, hi) = (i64::from(self.tile_lo), i64::from(self.tile_hi) + 1);
+        let clamp = |v: i64| v.clamp(lo, hi);
         let (x0, y0, x1, y1) = (clamp(x0), clamp(y0), clamp(x1), clamp(y1));
         let (w, h) = ((x1 - x0) as usize, (y1 - y0) as usize);
         let mut index = vec![NO_TILE; w * h];
@@ -713,6 +823,118 @@ mod tests {
         }
         for nats in cases {
             assert_eq!(nats_to_units(nats), reference(nats), "{nats:e}");
+        }
+    }
+
+    #[test]
+    fn writes_beyond_the_extent_are_refused_counted_and_allocate_nothing() {
+        let params = GridParams {
+            max_extent_m: 100.0,
+            ..GridParams::default()
+        };
+        let mut g = OccupancyGrid::new(&params);
+        let origin = CellIndex::new(0, 0);
+        g.add_units(origin, 100);
+        let before = g.memory_bytes();
+        // 1e5 m and 1e20 m away (the cast saturates at i32::MAX), on both
+        // axes: what a corrupt pose in a log asks for.
+        for (x, y) in [
+            (1e5, 1e5),
+            (-1e5, 3.0),
+            (1e20, -1e20),
+            (3.0, 101.0 + 64.0 * 0.05),
+        ] {
+            let c = g.cell_of(x, y);
+            assert!(!g.in_extent(c), "{x} {y}");
+            g.add_units(c, 100);
+            g.add_units_run(&[(c, 50), (CellIndex::new(c.ix, c.iy), 50)]);
+            let (t, tile) = g.tile_mut(c.ix >> TILE_SHIFT, c.iy >> TILE_SHIFT);
+            assert_eq!(t, SINK);
+            assert!(
+                tile.iter().all(|&v| v == 0),
+                "the scratch tile comes zeroed"
+            );
+            tile[0] = 7;
+            let mut w = GridWriter::new(&mut g);
+            w.add(c, 100);
+            assert_eq!(w.get(c), 0);
+            assert_eq!(g.units(c), 0);
+        }
+        assert_eq!(g.tile_count(), 1);
+        assert_eq!(
+            g.memory_bytes(),
+            before,
+            "nothing allocated beyond the extent"
+        );
+        // 4 points × (a cell, a run in one tile, a tile slice, a writer).
+        assert_eq!(g.refused_writes(), 4 * 4);
+        assert_eq!(g.units(origin), 100);
+        assert_eq!(
+            g.bounds(),
+            Some(CellRect {
+                min: origin,
+                max: origin
+            })
+        );
+        // The edge of the extent still maps (whole tiles: a little beyond).
+        for (x, y) in [(99.99, -99.99), (-100.0, 100.0)] {
+            let c = g.cell_of(x, y);
+            assert!(g.in_extent(c), "{x} {y}");
+            g.add_units(c, 10);
+            assert_eq!(g.units(c), 10);
+        }
+        let r = g.extent_cells();
+        assert!(r.min.ix <= -2000 && r.max.ix >= 1999 && r.width() <= 4000 + 2 * TILE_SIDE);
+    }
+
+    #[test]
+    fn within_reach_grows_the_extent_by_the_reach() {
+        let g = OccupancyGrid::new(&GridParams {
+            max_extent_m: 100.0,
+            ..GridParams::default()
+        });
+        let edge = f64::from(g.extent_cells().max.ix + 1) * 0.05;
+        assert!(g.within_reach(0.0, 0.0, 0.0));
+        assert!(g.within_reach(edge + 79.0, -3.0, 80.0));
+        assert!(!g.within_reach(edge + 81.0, -3.0, 80.0));
+        assert!(!g.within_reach(1e9, 1e9, 80.0));
+        assert!(!g.within_reach(f64::NAN, 0.0, 80.0));
+        assert!(!g.within_reach(0.0, f64::INFINITY, 80.0));
+    }
+
+    #[test]
+    fn the_tile_index_never_grows_past_the_extent() {
+        let mut g = OccupancyGrid::new(&GridParams::default());
+        // Corners of the default extent, then far beyond them.
+        let e = DEFAULT_MAX_EXTENT_M - 0.01;
+        for (x, y) in [(-e, -e), (e, e), (5e5, 5e5), (-5e5, -5e5)] {
+            g.add_log_odds(g.cell_of(x, y), 1.0);
+        }
+        let tiles_per_axis = (2.0 * DEFAULT_MAX_EXTENT_M / 0.05 / TILE_SIDE as f64).ceil() + 2.0;
+        // The index over the whole extent, and the arena's first reserve.
+        let most = tiles_per_axis * tiles_per_axis * 4.0 + 16.0 * (TILE_CELLS * 2) as f64;
+        assert!(
+            (g.memory_bytes() as f64) <= most,
+            "{} bytes for two tiles",
+            g.memory_bytes()
+        );
+        assert_eq!(g.refused_writes(), 2);
+    }
+
+    #[test]
+    fn bad_extents_are_repaired() {
+        for (asked, cell, got) in [
+            (f64::NAN, 0.05, DEFAULT_MAX_EXTENT_M),
+            (-3.0, 0.05, DEFAULT_MAX_EXTENT_M),
+            (1e300, 0.05, MAX_EXTENT_LIMIT_M),
+            (1e6, 1e-6, f64::from(1u32 << 29) * 1e-6),
+        ] {
+            let g = OccupancyGrid::new(&GridParams {
+                max_extent_m: asked,
+                cell_size_m: cell,
+                ..GridParams::default()
+            });
+            assert_eq!(g.params().max_extent_m, got, "{asked}");
         }
     }
 

@@ -8,7 +8,8 @@
 //! It must never do I/O, read a clock, or block: map files are written by
 //! `crate::io::mapfile`, poses come from the caller. Pieces, from the bottom:
 //!
-//! - [`grid`]: unbounded tiled log-odds grid (Eq. 6 as a sum), classes.
+//! - [`grid`]: tiled log-odds grid (Eq. 6 as a sum), classes, bounded to an
+//!   extent (`[mapping.grid] max_extent_m`) it never allocates beyond.
 //! - [`raywalk`]: which cells a beam or a cone reaches.
 //! - [`sensor_model`]: Eq. 2 with its per-sensor parameters.
 //! - [`update`]: one reading to per-cell increments.
