@@ -4,11 +4,21 @@
 //! mirror the file exactly and refuse unknown keys; [`Config::from_toml_str`]
 //! turns them into the typed settings of the drivers, the mapping core and
 //! the loops, checking every value's range. Every error names the file, the
-//! key and what was expected, so a bad file is refused before any motion.
-//! Keys carry their units (`_ms`, `_m`, `_deg`, `_mps`). It never opens a
-//! device; [`Config::check_devices`] only looks that the paths exist.
+//! line (when the key is in the file rather than a default), the key and
+//! what was expected, so a bad file is refused before any motion. Keys carry
+//! their units (`_ms`, `_m`, `_deg`, `_mps`). Every key of every section is
+//! checked, and so are the products of keys that size memory (the matcher's
+//! local map, its search, the grid's tile index): a value that passes cannot
+//! make the daemon ask for gigabytes and abort.
+//!
+//! Lines and keys come from toml's spanned parse tree, not from the text
+//! around an error, so a comment after a table header never leaks into a
+//! key's name. It never opens a device: [`Config::check_devices`] looks that
+//! each path is a character device (or a link to one), and
+//! [`Config::check_output_dir`] that `output.dir` can be written.
 
 use std::fmt;
+use std::ops::Range;
 use std::path::{Path, PathBuf};
 use std::time::Duration;
 
@@ -21,6 +31,8 @@ use crate::hal::rflex::message::Conversions;
 use crate::hal::rflex::{SessionConfig as BaseSessionConfig, SonarLayout, SonarTiming};
 use crate::hal::sample::{wrap_angle, Pose2};
 use crate::mapping::fusion::MapperConfig;
+use crate::mapping::grid::{MAX_EXTENT_LIMIT_M, TILE_SIDE};
+use crate::mapping::SensorModelParams;
 use crate::matching::MatcherConfig;
 
 /// A configuration file that cannot be used, with where and why.
@@ -28,6 +40,9 @@ use crate::matching::MatcherConfig;
 pub struct ConfigError {
     /// The file (or "<memory>").
     pub source: String,
+    /// The 1-based line of the key (or of the error), when it is in the
+    /// text; `None` for a key left at its default.
+    pub line: Option<usize>,
     /// The dotted key, when known (e.g. `base.trans_accel_mps2`).
     pub key: Option<String>,
     pub message: String,
@@ -35,10 +50,14 @@ pub struct ConfigError {
 
 impl fmt::Display for ConfigError {
     fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
-        match &self.key {
-            Some(k) => write!(f, "{}: key `{}`: {}", self.source, k, self.message),
-            None => write!(f, "{}: {}", self.source, self.message),
+        write!(f, "{}: ", self.source)?;
+        if let Some(n) = self.line {
+            write!(f, "line {n}: ")?;
         }
+        if let Some(k) = &self.key {
+            write!(f, "key `{k}`: ")?;
+        }
+        write!(f, "{}", self.message)
     }
 }
 
@@ -276,22 +295,44 @@ pub struct Config {
 
 struct Checker<'a> {
     source: &'a str,
+    keys: &'a KeyIndex<'a>,
 }
 
 impl Checker<'_> {
     fn err(&self, key: &str, message: impl Into<String>) -> ConfigError {
         ConfigError {
             source: self.source.to_string(),
+            line: self.keys.line_of(key),
             key: Some(key.to_string()),
             message: message.into(),
         }
     }
 
-    fn positive(&self, key: &str, v: f64) -> Result<f64, ConfigError> {
-        if v.is_finite() && v > 0.0 {
+    /// `v` in [lo, hi] for an integer key.
+    fn int(&self, key: &str, v: u64, lo: u64, hi: u64) -> Result<u64, ConfigError> {
+        if (lo..=hi).contains(&v) {
             Ok(v)
         } else {
-            Err(self.err(key, format!("expected a number > 0, got {v}")))
+            Err(self.err(key, format!("expected an integer in [{lo}, {hi}], got {v}")))
+        }
+    }
+
+    /// `v` in (lo, hi]: for values that must be above a bound they may not
+    /// reach (a zero σ, a zero step).
+    fn above(&self, key: &str, v: f64, lo: f64, hi: f64) -> Result<f64, ConfigError> {
+        if v.is_finite() && v > lo && v <= hi {
+            Ok(v)
+        } else {
+            Err(self.err(key, format!("expected a number in ({lo}, {hi}], got {v}")))
+        }
+    }
+
+    /// `v` in (lo, hi): probabilities that may touch neither end.
+    fn open(&self, key: &str, v: f64, lo: f64, hi: f64) -> Result<f64, ConfigError> {
+        if v.is_finite() && v > lo && v < hi {
+            Ok(v)
+        } else {
+            Err(self.err(key, format!("expected a number in ({lo}, {hi}), got {v}")))
         }
     }
 
@@ -323,49 +364,155 @@ impl Checker<'_> {
     }
 }
 
-fn toml_error(source: &str, text: &str, e: &toml::de::Error) -> ConfigError {
-    // Name the line and, from the text around it, the dotted key: the last
-    // `[table]` header above the line plus the key on the line.
-    let msg = e.message().trim().to_string();
+/// Where each key of a TOML text is: its dotted path (`laser.baud`,
+/// `sonar.transducer[0].x_m`) with the byte spans of the key and of its
+/// value, from toml's spanned parse tree. Empty when the text does not
+/// parse (a syntax error has its own span).
+struct KeyIndex<'t> {
+    text: &'t str,
+    entries: Vec<(String, Range<usize>, Range<usize>)>,
+}
+
+impl<'t> KeyIndex<'t> {
+    fn new(text: &'t str) -> KeyIndex<'t> {
+        let mut entries = Vec::new();
+        if let Ok(root) = toml::de::DeTable::parse(text) {
+            Self::collect(root.get_ref(), "", &mut entries);
+        }
+        KeyIndex { text, entries }
+    }
+
+    fn collect(
+        table: &toml::de::DeTable<'_>,
+        prefix: &str,
+        out: &mut Vec<(String, Range<usize>, Range<usize>)>,
+    ) {
+        use toml::de::DeValue;
+        for (k, v) in table.iter() {
+            let path = if prefix.is_empty() {
+                k.get_ref().to_string()
+            } else {
+                format!("{prefix}.{}", k.get_ref())
+            };
+            out.push((path.clone(), k.span(), v.span()));
+            match v.get_ref() {
+                DeValue::Table(t) => Self::collect(t, &path, out),
+                DeValue::Array(a) => {
+                    for (i, e) in a.iter().enumerate() {
+                        if let DeValue::Table(t) = e.get_ref() {
+                            Self::collect(t, &format!("{path}[{i}]"), out);
+                        }
+                    }
+                }
+                _ => {}
+            }
+        }
+    }
+
+    /// The 1-based line holding byte `offset`.
+    fn line_at(&self, offset: usize) -> usize {
+        let end = offset.min(self.text.len());
+        self.text.as_bytes()[..end]
+            .iter()
+            .filter(|&&b| b == b'\n')
+            .count()
+            + 1
+    }
+
+    /// The line where `key` is set, if the text sets it.
+    fn line_of(&self, key: &str) -> Option<usize> {
+        self.entries
+            .iter()
+            .find(|(p, _, _)| p == key)
+            .map(|(_, k, _)| self.line_at(k.start))
+    }
+
+    /// The deepest key whose name or value covers byte `offset`.
+    fn key_at(&self, offset: usize) -> Option<&str> {
+        let covers = |r: &Range<usize>| r.start <= offset && (offset < r.end || offset == r.start);
+        self.entries
+            .iter()
+            .filter(|(_, k, v)| covers(k) || covers(v))
+            .max_by_key(|(p, _, _)| p.matches(['.', '[']).count())
+            .map(|(p, _, _)| p.as_str())
+    }
+}
+
+/// The name of a table header line (`[a.b]   # note` is `a.b`), if it is one.
+fn header_name(line: &str) -> Option<&str> {
+    let inner = line.trim().strip_prefix('[')?;
+    let inner = inner.strip_prefix('[').unwrap_or(inner);
+    Some(inner.split(']').next().unwrap_or("").trim())
+}
+
+/// A key for a syntax error, from the text around it (the spanned tree is
+/// not there when the text does not parse): the last table header above the
+/// line, plus the key before `=` on the line.
+fn key_near(text: &str, line_no: usize) -> Option<String> {
+    let line = text
+        .lines()
+        .nth(line_no.saturating_sub(1))
+        .unwrap_or("")
+        .trim();
+    if let Some(h) = header_name(line) {
+        return (!h.is_empty()).then(|| h.to_string());
+    }
+    let key = line
+        .split_once('=')
+        .map(|(k, _)| k.trim())
+        .filter(|k| !k.is_empty() && !k.starts_with('#'))?;
+    let table = text
+        .lines()
+        .take(line_no.saturating_sub(1))
+        .filter_map(header_name)
+        .last()
+        .filter(|t| !t.is_empty());
+    Some(match table {
+        Some(t) => format!("{t}.{key}"),
+        None => key.to_string(),
+    })
+}
+
+fn toml_error(source: &str, keys: &KeyIndex<'_>, e: &toml::de::Error) -> ConfigError {
+    let message = e.message().trim().to_string();
     let Some(span) = e.span() else {
         return ConfigError {
             source: source.to_string(),
+            line: None,
             key: None,
-            message: msg,
+            message,
         };
     };
-    let start = span.start.min(text.len());
-    let line_no = text[..start].matches('\n').count() + 1;
-    let line = text.lines().nth(line_no - 1).unwrap_or("").trim();
-    let above: Vec<&str> = text.lines().take(line_no).collect();
-    let table = above
-        .iter()
-        .rev()
-        .map(|l| l.trim())
-        .find(|l| l.starts_with('['))
-        .map(|l| l.trim_matches(|c| c == '[' || c == ']').trim().to_string());
-    let key = if line.starts_with('[') {
-        Some(
-            line.trim_matches(|c| c == '[' || c == ']')
-                .trim()
-                .to_string(),
-        )
-    } else {
-        line.split('=')
-            .next()
-            .map(str::trim)
-            .filter(|k| !k.is_empty())
-            .map(|k| match &table {
-                Some(t) => format!("{t}.{k}"),
-                None => k.to_string(),
-            })
+    let line = keys.line_at(span.start);
+    let key = match keys.key_at(span.start) {
+        Some(k) => Some(k.to_string()),
+        None => key_near(keys.text, line),
     };
     ConfigError {
         source: source.to_string(),
+        line: Some(line),
         key,
-        message: format!("line {line_no}: {msg}"),
+        message,
     }
 }
+
+/// Bytes per cell of the matcher's local map: hit counts (2), hit offset
+/// sums (8), published means (8), field (2), nearest hits (8) and a dirty
+/// mark (1), as `crate::matching::local_map` lays them out.
+const LOCAL_MAP_BYTES_PER_CELL: f64 = 29.0;
+
+/// The most memory the matcher's local map may take: 256 MiB (the default,
+/// 64 m at 0.05 m, takes 45 MiB).
+const MAX_LOCAL_MAP_BYTES: f64 = 256.0 * 1024.0 * 1024.0;
+
+/// The most candidates the matcher's coarse search may hold at once (one
+/// per 4 × 4 cell block of the position window and per angle step, 16 bytes
+/// each); the defaults give 0.4 M.
+const MAX_SEARCH_CANDIDATES: f64 = 1e7;
+
+/// The most memory both maps' tile indices may take at their extent (the
+/// default, ±1000 m at 0.05 m, takes 3 MiB).
+const MAX_TILE_INDEX_BYTES: f64 = 64.0 * 1024.0 * 1024.0;
 
 impl Config {
     /// Reads and validates a file.
@@ -373,6 +520,7 @@ impl Config {
         let source = path.display().to_string();
         let text = std::fs::read_to_string(path).map_err(|e| ConfigError {
             source: source.clone(),
+            line: None,
             key: None,
             message: format!("cannot read: {e}"),
         })?;
@@ -381,12 +529,13 @@ impl Config {
 
     /// Parses and validates TOML text; `source` names it in errors.
     pub fn from_toml_str(text: &str, source: &str) -> Result<Config, ConfigError> {
-        let raw: RawConfig = toml::from_str(text).map_err(|e| toml_error(source, text, &e))?;
-        Config::validate(raw, source)
+        let keys = KeyIndex::new(text);
+        let raw: RawConfig = toml::from_str(text).map_err(|e| toml_error(source, &keys, &e))?;
+        Config::validate(raw, source, &keys)
     }
 
-    fn validate(raw: RawConfig, source: &str) -> Result<Config, ConfigError> {
-        let c = Checker { source };
+    fn validate(raw: RawConfig, source: &str, keys: &KeyIndex<'_>) -> Result<Config, ConfigError> {
+        let c = Checker { source, keys };
         let robot_radius_m = c.within("robot.radius_m", raw.robot.radius_m, 0.05, 2.0)?;
         if raw.robot.name.trim().is_empty() {
             return Err(c.err("robot.name", "expected a non-empty name"));
@@ -394,9 +543,19 @@ impl Config {
 
         let b = &raw.base;
         let conversions = Conversions {
-            dist_units_per_m: c.positive("base.dist_units_per_m", b.dist_units_per_m)?,
-            angle_units_per_rad: c.positive("base.angle_units_per_rad", b.angle_units_per_rad)?,
-            sonar_units_per_mm: c.positive("base.sonar_units_per_mm", b.sonar_units_per_mm)?,
+            dist_units_per_m: c.above("base.dist_units_per_m", b.dist_units_per_m, 0.0, 1e7)?,
+            angle_units_per_rad: c.above(
+                "base.angle_units_per_rad",
+                b.angle_units_per_rad,
+                0.0,
+                1e7,
+            )?,
+            sonar_units_per_mm: c.above(
+                "base.sonar_units_per_mm",
+                b.sonar_units_per_mm,
+                0.0,
+                1e4,
+            )?,
             power_offset_v: c.within("base.power_offset_v", b.power_offset_v, -50.0, 50.0)?,
         };
         let odo_ms = c.ms(
@@ -484,6 +643,11 @@ impl Config {
                 format!("expected at least 1000 µs, got {}", s.echo_delay_us),
             ));
         }
+        // A second or more per ping would leave the ring silent for the
+        // control loop's whole stale_sonar_ms many times over.
+        c.int("sonar.echo_delay_us", s.echo_delay_us.into(), 0, 1_000_000)?;
+        c.int("sonar.ping_delay_us", s.ping_delay_us.into(), 0, 1_000_000)?;
+        c.int("sonar.set_delay_us", s.set_delay_us.into(), 0, 1_000_000)?;
 
         let session = BaseSessionConfig {
             conversions,
@@ -587,8 +751,8 @@ impl Config {
                 as u32,
         };
 
-        let m = &raw.mapping;
-        c.within("mapping.grid.cell_size_m", m.grid.cell_size_m, 0.01, 1.0)?;
+        validate_mapping(&c, &raw.mapping)?;
+        validate_matcher(&c, &raw.matcher)?;
 
         // The control limits may not exceed what the base accepts.
         let ctl = &raw.control;
@@ -596,10 +760,12 @@ impl Config {
             let key = m.split_whitespace().next().unwrap_or("control").to_string();
             return Err(ConfigError {
                 source: source.to_string(),
+                line: keys.line_of(&key),
                 key: Some(key),
                 message: m,
             });
         }
+        validate_control_ranges(&c, ctl)?;
         if ctl.max_speed_mps > raw.base.max_speed_mps {
             return Err(c.err(
                 "control.max_speed_mps",
@@ -680,25 +846,415 @@ impl Config {
         }
     }
 
-    /// Checks that both serial devices exist (for `run` and `check-config`).
+    /// Checks that both serial devices are character devices, or links to
+    /// one (for `run` and `check-config`).
     pub fn check_devices(&self) -> Result<(), ConfigError> {
+        use std::os::unix::fs::FileTypeExt;
         for (key, p) in [
             ("base.device", &self.base_device),
             ("laser.device", &self.laser.device),
         ] {
-            if !p.exists() {
-                return Err(ConfigError {
-                    source: self.source.clone(),
-                    key: Some(key.into()),
-                    message: format!(
-                        "device {} does not exist (is the adapter plugged in?)",
-                        p.display()
-                    ),
-                });
-            }
+            // metadata follows links: /dev/serial/by-id/... is one.
+            let problem = match std::fs::metadata(p) {
+                Ok(m) if m.file_type().is_char_device() => continue,
+                Ok(m) => format!(
+                    "{} is {}, not a character device (a serial port such as /dev/ttyUSB0)",
+                    p.display(),
+                    kind_of(&m.file_type())
+                ),
+                Err(e) if e.kind() == std::io::ErrorKind::NotFound => format!(
+                    "device {} does not exist (is the adapter plugged in?)",
+                    p.display()
+                ),
+                Err(e) => format!("device {} cannot be examined: {e}", p.display()),
+            };
+            return Err(ConfigError {
+                source: self.source.clone(),
+                line: None,
+                key: Some(key.into()),
+                message: problem,
+            });
         }
         Ok(())
     }
+
+    /// Checks that `output.dir` is a directory this process can write, or
+    /// can be created (for `check-config`).
+    pub fn check_output_dir(&self) -> Result<(), ConfigError> {
+        check_writable_dir(&self.output_dir).map_err(|e| ConfigError {
+            source: self.source.clone(),
+            line: None,
+            key: Some("output.dir".into()),
+            message: format!("{}: {e}", self.output_dir.display()),
+        })
+    }
+}
+
+/// What a file type is, for a message.
+fn kind_of(t: &std::fs::FileType) -> &'static str {
+    use std::os::unix::fs::FileTypeExt;
+    if t.is_dir() {
+        "a directory"
+    } else if t.is_file() {
+        "a regular file"
+    } else if t.is_block_device() {
+        "a block device"
+    } else if t.is_fifo() {
+        "a FIFO"
+    } else if t.is_socket() {
+        "a socket"
+    } else {
+        "not a device"
+    }
+}
+
+/// Checks that `dir` is a directory in which this process can create files,
+/// or does not exist yet and can be created: its nearest existing ancestor
+/// is such a directory. Leaves nothing behind (the probe file, named
+/// `*.tmp` like every temp file here, is removed at once). The error says
+/// why, without the path.
+pub fn check_writable_dir(dir: &Path) -> Result<(), String> {
+    let mut probe_in = dir;
+    let mut creatable = false;
+    loop {
+        let at = if probe_in.as_os_str().is_empty() {
+            Path::new(".")
+        } else {
+            probe_in
+        };
+        match std::fs::metadata(at) {
+            Ok(m) if m.is_dir() => break,
+            Ok(m) if creatable => {
+                return Err(format!(
+                    "cannot be created: {} is {}",
+                    at.display(),
+                    kind_of(&m.file_type())
+                ))
+            }
+            Ok(m) => return Err(format!("is {}, not a directory", kind_of(&m.file_type()))),
+            Err(e) if e.kind() == std::io::ErrorKind::NotFound => match at.parent() {
+                Some(parent) => {
+                    probe_in = parent;
+                    creatable = true;
+                }
+                None => return Err(format!("cannot be examined: {e}")),
+            },
+            Err(e) => return Err(format!("cannot be examined: {e}")),
+        }
+    }
+    let at = if probe_in.as_os_str().is_empty() {
+        Path::new(".")
+    } else {
+        probe_in
+    };
+    let probe = at.join(format!(".fusemap-write-probe.{}.tmp", std::process::id()));
+    match std::fs::OpenOptions::new()
+        .write(true)
+        .create_new(true)
+        .open(&probe)
+    {
+        Ok(f) => {
+            drop(f);
+            let _ = std::fs::remove_file(&probe);
+            Ok(())
+        }
+        Err(e) if creatable => Err(format!(
+            "does not exist and cannot be created in {}: {e}",
+            at.display()
+        )),
+        Err(e) => Err(format!("is not writable: {e}")),
+    }
+}
+
+/// `[mapping]`: the grid, both sensor models and the fusion settings.
+fn validate_mapping(c: &Checker<'_>, m: &MapperConfig) -> Result<(), ConfigError> {
+    let g = &m.grid;
+    let cell = c.within("mapping.grid.cell_size_m", g.cell_size_m, 0.01, 1.0)?;
+    // i16 units at 1024 per nat hold ±32 nats.
+    c.within("mapping.grid.log_odds_min", g.log_odds_min, -31.0, -0.01)?;
+    c.within("mapping.grid.log_odds_max", g.log_odds_max, 0.01, 31.0)?;
+    c.open(
+        "mapping.grid.occupied_threshold",
+        g.occupied_threshold,
+        0.5,
+        1.0,
+    )?;
+    c.open("mapping.grid.free_threshold", g.free_threshold, 0.0, 0.5)?;
+    let extent = c.within(
+        "mapping.grid.max_extent_m",
+        g.max_extent_m,
+        10.0,
+        MAX_EXTENT_LIMIT_M,
+    )?;
+    let tiles = 2.0 * extent / (cell * TILE_SIDE as f64) + 2.0;
+    let index_bytes = 2.0 * tiles * tiles * 4.0;
+    if index_bytes > MAX_TILE_INDEX_BYTES {
+        return Err(c.err(
+            "mapping.grid.max_extent_m",
+            format!(
+                "±{extent} m at {cell} m cells needs {:.0} MiB of tile index for the two maps \
+                 (at most {:.0} MiB): a smaller extent or larger cells",
+                index_bytes / 1048576.0,
+                MAX_TILE_INDEX_BYTES / 1048576.0
+            ),
+        ));
+    }
+    for (name, p) in [("laser", &m.laser), ("sonar", &m.sonar)] {
+        validate_sensor_model(c, &format!("mapping.{name}"), p)?;
+    }
+    let f = &m.fusion;
+    c.within(
+        "mapping.fusion.shorter_by_sigmas",
+        f.shorter_by_sigmas,
+        0.0,
+        10.0,
+    )?;
+    c.int("mapping.fusion.sonar_hold_ms", f.sonar_hold_ms, 0, 60_000)?;
+    Ok(())
+}
+
+/// `[mapping.laser]` or `[mapping.sonar]`: Eq. 2's parameters.
+fn validate_sensor_model(
+    c: &Checker<'_>,
+    table: &str,
+    p: &SensorModelParams,
+) -> Result<(), ConfigError> {
+    let k = |f: &str| format!("{table}.{f}");
+    c.above(&k("alpha"), p.alpha, 0.0, 1.0)?;
+    c.above(&k("sigma_theta_deg"), p.sigma_theta_deg, 0.0, 90.0)?;
+    c.within(&k("cone_half_angle_deg"), p.cone_half_angle_deg, 0.0, 90.0)?;
+    c.within(&k("sigma_r_m"), p.sigma_r_m, 0.0, 1.0)?;
+    c.within(&k("sigma_r_per_m"), p.sigma_r_per_m, 0.0, 0.5)?;
+    for (field, bands) in [
+        ("band_sigmas", &p.band_sigmas),
+        ("band_min_cells", &p.band_min_cells),
+    ] {
+        let bad = bands
+            .iter()
+            .enumerate()
+            .find(|(_, v)| !(v.is_finite() && (0.0..=20.0).contains(*v)));
+        if let Some((i, v)) = bad {
+            return Err(c.err(
+                &k(field),
+                format!("expected 4 numbers in [0, 20], got {v} at index {i}"),
+            ));
+        }
+    }
+    c.open(&k("p_min"), p.p_min, 0.0, 0.5)?;
+    c.open(&k("p_max"), p.p_max, 0.5, 1.0)?;
+    c.above(&k("max_usable_range_m"), p.max_usable_range_m, 0.0, 100.0)?;
+    Ok(())
+}
+
+/// `[matcher]`: every key, the local map's memory and the search's size.
+fn validate_matcher(c: &Checker<'_>, m: &MatcherConfig) -> Result<(), ConfigError> {
+    let cell = c.within("matcher.cell_size_m", m.cell_size_m, 0.01, 1.0)?;
+    c.int(
+        "matcher.local_map_scans",
+        m.local_map_scans as u64,
+        1,
+        10_000,
+    )?;
+    let extent = c.within(
+        "matcher.local_map_extent_m",
+        m.local_map_extent_m,
+        4.0,
+        1000.0,
+    )?;
+    let side = (extent / cell / 4.0).ceil().max(4.0) * 4.0;
+    let bytes = side * side * LOCAL_MAP_BYTES_PER_CELL;
+    if bytes > MAX_LOCAL_MAP_BYTES {
+        return Err(c.err(
+            "matcher.local_map_extent_m",
+            format!(
+                "a local map of {extent} m at {cell} m cells (matcher.cell_size_m) is {side:.0} × \
+                 {side:.0} cells, {:.0} MiB (at most {:.0} MiB): a smaller extent or larger cells",
+                bytes / 1048576.0,
+                MAX_LOCAL_MAP_BYTES / 1048576.0
+            ),
+        ));
+    }
+    let sigma = c.within("matcher.field_sigma_m", m.field_sigma_m, 0.01, 1.0)?;
+    if sigma / cell > 20.0 {
+        return Err(c.err(
+            "matcher.field_sigma_m",
+            format!(
+                "expected at most 20 cells (matcher.cell_size_m {cell} m), got {sigma} m: the \
+                 field's kernel would be {:.0} cells wide",
+                6.0 * sigma / cell
+            ),
+        ));
+    }
+    let min_range = c.within("matcher.min_range_m", m.min_range_m, 0.0, 10.0)?;
+    let max_range = c.within("matcher.max_range_m", m.max_range_m, 0.1, 100.0)?;
+    if max_range <= min_range {
+        return Err(c.err(
+            "matcher.max_range_m",
+            format!("expected more than matcher.min_range_m ({min_range}), got {max_range}"),
+        ));
+    }
+    c.within("matcher.point_spacing_m", m.point_spacing_m, 0.0, 5.0)?;
+    c.within("matcher.surface_max_gap_m", m.surface_max_gap_m, 0.0, 5.0)?;
+    c.within("matcher.surface_gap_per_m", m.surface_gap_per_m, 0.0, 1.0)?;
+    c.open("matcher.likelihood_floor", m.likelihood_floor, 0.0, 1.0)?;
+    c.above("matcher.likelihood_weight", m.likelihood_weight, 0.0, 100.0)?;
+    c.within(
+        "matcher.insert_min_travel_m",
+        m.insert_min_travel_m,
+        0.0,
+        100.0,
+    )?;
+    c.within(
+        "matcher.insert_min_turn_deg",
+        m.insert_min_turn_deg,
+        0.0,
+        360.0,
+    )?;
+    c.above("matcher.odom_sigma_xy_m", m.odom_sigma_xy_m, 0.0, 10.0)?;
+    c.within(
+        "matcher.odom_sigma_xy_per_m",
+        m.odom_sigma_xy_per_m,
+        0.0,
+        10.0,
+    )?;
+    c.above(
+        "matcher.odom_sigma_theta_deg",
+        m.odom_sigma_theta_deg,
+        0.0,
+        180.0,
+    )?;
+    c.within(
+        "matcher.odom_sigma_theta_per_turn",
+        m.odom_sigma_theta_per_turn,
+        0.0,
+        10.0,
+    )?;
+    c.within(
+        "matcher.odom_sigma_theta_deg_per_m",
+        m.odom_sigma_theta_deg_per_m,
+        0.0,
+        180.0,
+    )?;
+    c.above("matcher.cv_sigma_xy_m", m.cv_sigma_xy_m, 0.0, 10.0)?;
+    c.above(
+        "matcher.cv_sigma_theta_deg",
+        m.cv_sigma_theta_deg,
+        0.0,
+        180.0,
+    )?;
+    c.above("matcher.window_sigmas", m.window_sigmas, 0.0, 20.0)?;
+    let wmax_xy = c.above("matcher.window_max_xy_m", m.window_max_xy_m, 0.0, 20.0)?;
+    c.above("matcher.window_min_xy_m", m.window_min_xy_m, 0.0, wmax_xy)
+        .map_err(|e| ConfigError {
+            message: format!("{} (at most matcher.window_max_xy_m)", e.message),
+            ..e
+        })?;
+    let wmax_th = c.above(
+        "matcher.window_max_theta_deg",
+        m.window_max_theta_deg,
+        0.0,
+        180.0,
+    )?;
+    c.above(
+        "matcher.window_min_theta_deg",
+        m.window_min_theta_deg,
+        0.0,
+        wmax_th,
+    )
+    .map_err(|e| ConfigError {
+        message: format!("{} (at most matcher.window_max_theta_deg)", e.message),
+        ..e
+    })?;
+    c.within(
+        "matcher.retry_window_scale",
+        m.retry_window_scale,
+        1.0,
+        10.0,
+    )?;
+    let step_max = c.above(
+        "matcher.angle_step_max_deg",
+        m.angle_step_max_deg,
+        0.0,
+        10.0,
+    )?;
+    let step_min = c
+        .within(
+            "matcher.angle_step_min_deg",
+            m.angle_step_min_deg,
+            0.01,
+            step_max,
+        )
+        .map_err(|e| ConfigError {
+            message: format!("{} (at most matcher.angle_step_max_deg)", e.message),
+            ..e
+        })?;
+    // The coarse search's candidates: every 4 × 4 block of the widest
+    // position window, at every angle step of the widest heading window.
+    let blocks = (2.0 * (wmax_xy / cell).ceil() / 4.0).floor() + 1.0;
+    let angles = 2.0 * (wmax_th / step_min).ceil() + 1.0;
+    let candidates = blocks * blocks * angles;
+    if candidates > MAX_SEARCH_CANDIDATES {
+        return Err(c.err(
+            "matcher.window_max_xy_m",
+            format!(
+                "a search of ±{wmax_xy} m at {cell} m cells and ±{wmax_th}° in steps of \
+                 {step_min}° (matcher.angle_step_min_deg) holds {candidates:.0} candidates (at \
+                 most {MAX_SEARCH_CANDIDATES:.0}): a smaller window, larger cells or steps"
+            ),
+        ));
+    }
+    c.int(
+        "matcher.refine_iterations",
+        m.refine_iterations as u64,
+        0,
+        1000,
+    )?;
+    c.within("matcher.min_quality", m.min_quality, 0.0, 1.0)?;
+    c.int("matcher.min_points", m.min_points as u64, 1, 100_000)?;
+    Ok(())
+}
+
+/// `[control]`: the upper ends that `ControlConfig::validate` (which checks
+/// signs and orderings) leaves open.
+fn validate_control_ranges(c: &Checker<'_>, k: &ControlConfig) -> Result<(), ConfigError> {
+    c.within("control.wall_distance_m", k.wall_distance_m, 0.0, 5.0)?;
+    c.within("control.max_accel_mps2", k.max_accel_mps2, 0.0, 10.0)?;
+    c.within(
+        "control.max_turn_accel_radps2",
+        k.max_turn_accel_radps2,
+        0.0,
+        50.0,
+    )?;
+    c.int("control.stale_laser_ms", k.stale_laser_ms, 1, 10_000)?;
+    c.int("control.stale_sonar_ms", k.stale_sonar_ms, 1, 10_000)?;
+    c.within("control.robot_radius_m", k.robot_radius_m, 0.0, 2.0)?;
+    c.within("control.safety_distance_m", k.safety_distance_m, 0.0, 5.0)?;
+    c.within("control.slow_distance_m", k.slow_distance_m, 0.0, 10.0)?;
+    c.within("control.backoff_distance_m", k.backoff_distance_m, 0.0, 2.0)?;
+    c.within(
+        "control.backoff_turn_radps",
+        k.backoff_turn_radps,
+        0.0,
+        k.max_turn_radps,
+    )
+    .map_err(|e| ConfigError {
+        message: format!("{} (at most control.max_turn_radps)", e.message),
+        ..e
+    })?;
+    for (key, peaks) in [
+        ("control.fuzzy_side_peaks_m", &k.fuzzy_side_peaks_m),
+        ("control.fuzzy_front_peaks_m", &k.fuzzy_front_peaks_m),
+    ] {
+        if let Some(p) = peaks {
+            if p.iter().any(|&v| v > 50.0) {
+                return Err(c.err(
+                    key,
+                    format!("expected distances of at most 50 m, got {p:?}"),
+                ));
+            }
+        }
+    }
+    Ok(())
 }
 
 #[cfg(test)]
@@ -784,6 +1340,248 @@ mod tests {
         assert!(s.contains("line 5") && s.contains("invalid type"), "{s}");
         let e = err_of("[colour]\nred = 1\n");
         assert!(e.to_string().contains("colour"), "{e}");
+    }
+
+    #[test]
+    fn a_comment_after_a_table_header_never_leaks_into_the_key() {
+        let e = err_of("[laser]   # SICK LMS 291\nbaud = \"fast\"\n");
+        assert_eq!(e.key.as_deref(), Some("laser.baud"), "{e}");
+        assert_eq!(e.line, Some(2), "{e}");
+        let e = err_of("[mapping.grid]  # cells\ncell = 0.05\n");
+        assert_eq!(e.key.as_deref(), Some("mapping.grid.cell"), "{e}");
+        let e = err_of(
+            "[sonar] # ring\nbanks = [1]\n[[sonar.transducer]]  # one\nx_m = 0.0\nyaw = 1\n",
+        );
+        assert_eq!(e.key.as_deref(), Some("sonar.transducer[0].yaw"), "{e}");
+        assert_eq!(e.line, Some(5), "{e}");
+        // A syntax error (no tree to look in) still gets a clean key.
+        let e = err_of("[laser]   # SICK LMS 291\nbaud = [38400\n");
+        assert_eq!(e.key.as_deref(), Some("laser.baud"), "{e}");
+        assert_eq!(e.line, Some(2), "{e}");
+    }
+
+    #[test]
+    fn value_errors_name_their_line_as_syntax_errors_do() {
+        let text = "[robot]\nname = \"m\"\n\n[base]   # RFLEX\n# accel\ntrans_accel_mps2 = -1.0\n";
+        let e = err_of(text);
+        assert_eq!(e.line, Some(6), "{e}");
+        assert!(
+            e.to_string()
+                .starts_with("robot.toml: line 6: key `base.trans_accel_mps2`: "),
+            "{e}"
+        );
+        let e = err_of(
+            "[sonar]\nbanks = [1]\n[[sonar.transducer]]\nx_m = 9.0\ny_m = 0.0\nyaw_deg = 0.0\n",
+        );
+        assert_eq!(e.line, Some(4), "{e}");
+        let e = err_of("[matcher]\n\n\ncell_size_m = 0.0\n");
+        assert_eq!(
+            (e.line, e.key.as_deref()),
+            (Some(4), Some("matcher.cell_size_m")),
+            "{e}"
+        );
+        let e = err_of("[control]\nmax_speed_mps = 0.0\n");
+        assert_eq!(
+            (e.line, e.key.as_deref()),
+            (Some(2), Some("control.max_speed_mps")),
+            "{e}"
+        );
+        // A key left at its default has no line to name.
+        let e = err_of("[base]\ncommand_period_ms = 900\n");
+        assert_eq!(e.key.as_deref(), Some("base.command_timeout_ms"), "{e}");
+        assert_eq!(e.line, None, "{e}");
+    }
+
+    #[test]
+    fn every_section_refuses_values_out_of_range() {
+        // (text, the key it must name): one or more keys per section that
+        // the first validation never looked at.
+        let cases: &[(&str, &str)] = &[
+            (
+                "[base]\ndist_units_per_m = 1e300\n",
+                "base.dist_units_per_m",
+            ),
+            (
+                "[sonar]\nping_delay_us = 4000000000\n",
+                "sonar.ping_delay_us",
+            ),
+            ("[sonar]\nset_delay_us = 2000000\n", "sonar.set_delay_us"),
+            (
+                "[mapping.grid]\nlog_odds_max = 40.0\n",
+                "mapping.grid.log_odds_max",
+            ),
+            (
+                "[mapping.grid]\nlog_odds_min = 0.0\n",
+                "mapping.grid.log_odds_min",
+            ),
+            (
+                "[mapping.grid]\noccupied_threshold = 0.4\n",
+                "mapping.grid.occupied_threshold",
+            ),
+            (
+                "[mapping.grid]\nfree_threshold = 0.7\n",
+                "mapping.grid.free_threshold",
+            ),
+            (
+                "[mapping.grid]\nmax_extent_m = 0.0\n",
+                "mapping.grid.max_extent_m",
+            ),
+            (
+                "[mapping.grid]\nmax_extent_m = 1e9\n",
+                "mapping.grid.max_extent_m",
+            ),
+            ("[mapping.laser]\nalpha = 0.0\n", "mapping.laser.alpha"),
+            ("[mapping.laser]\np_max = 1.0\n", "mapping.laser.p_max"),
+            (
+                "[mapping.sonar]\nsigma_theta_deg = -1.0\n",
+                "mapping.sonar.sigma_theta_deg",
+            ),
+            (
+                "[mapping.sonar]\nband_sigmas = [1.0, 1.0, 1e9, 1.0]\n",
+                "mapping.sonar.band_sigmas",
+            ),
+            (
+                "[mapping.sonar]\nmax_usable_range_m = 1e6\n",
+                "mapping.sonar.max_usable_range_m",
+            ),
+            (
+                "[mapping.fusion]\nsonar_hold_ms = 100000000\n",
+                "mapping.fusion.sonar_hold_ms",
+            ),
+            ("[matcher]\ncell_size_m = 0.0\n", "matcher.cell_size_m"),
+            (
+                "[matcher]\nlocal_map_scans = 0\n",
+                "matcher.local_map_scans",
+            ),
+            ("[matcher]\nfield_sigma_m = 0.0\n", "matcher.field_sigma_m"),
+            ("[matcher]\nmax_range_m = 0.05\n", "matcher.max_range_m"),
+            (
+                "[matcher]\nlikelihood_floor = 0.0\n",
+                "matcher.likelihood_floor",
+            ),
+            (
+                "[matcher]\nodom_sigma_xy_m = 0.0\n",
+                "matcher.odom_sigma_xy_m",
+            ),
+            (
+                "[matcher]\nwindow_min_xy_m = 3.0\n",
+                "matcher.window_min_xy_m",
+            ),
+            (
+                "[matcher]\nangle_step_min_deg = 0.0\n",
+                "matcher.angle_step_min_deg",
+            ),
+            (
+                "[matcher]\nretry_window_scale = 0.5\n",
+                "matcher.retry_window_scale",
+            ),
+            ("[matcher]\nmin_points = 0\n", "matcher.min_points"),
+            ("[matcher]\nmin_quality = 2.0\n", "matcher.min_quality"),
+            (
+                "[control]\nstale_sonar_ms = 100000000\n",
+                "control.stale_sonar_ms",
+            ),
+            (
+                "[control]\nwall_distance_m = 500.0\n",
+                "control.wall_distance_m",
+            ),
+            (
+                "[control]\nbackoff_turn_radps = 3.0\n",
+                "control.backoff_turn_radps",
+            ),
+        ];
+        for (text, key) in cases {
+            let e = err_of(text);
+            assert_eq!(e.key.as_deref(), Some(*key), "{text:?} gave {e}");
+            assert_eq!(e.line, Some(2), "{text:?} gave {e}");
+        }
+    }
+
+    #[test]
+    fn products_that_size_memory_are_bounded() {
+        // Each key alone is in range; together they would ask for gigabytes.
+        let e = err_of("[matcher]\ncell_size_m = 0.01\nlocal_map_extent_m = 100.0\n");
+        assert_eq!(e.key.as_deref(), Some("matcher.local_map_extent_m"), "{e}");
+        assert!(e.message.contains("MiB"), "{e}");
+        let e = err_of("[matcher]\ncell_size_m = 0.02\nlocal_map_extent_m = 16.0\nwindow_max_xy_m = 20.0\nwindow_max_theta_deg = 180.0\nangle_step_min_deg = 0.01\n");
+        assert_eq!(e.key.as_deref(), Some("matcher.window_max_xy_m"), "{e}");
+        assert!(e.message.contains("candidates"), "{e}");
+        let e = err_of("[matcher]\ncell_size_m = 0.04\nfield_sigma_m = 1.0\n");
+        assert_eq!(e.key.as_deref(), Some("matcher.field_sigma_m"), "{e}");
+        let e = err_of("[mapping.grid]\ncell_size_m = 0.01\nmax_extent_m = 100000.0\n");
+        assert_eq!(e.key.as_deref(), Some("mapping.grid.max_extent_m"), "{e}");
+        assert!(e.message.contains("tile index"), "{e}");
+        // The shipped files pass.
+        for (name, text) in [
+            (
+                "magellan-pro.toml",
+                include_str!("../config/magellan-pro.toml"),
+            ),
+            ("sim.toml", include_str!("../config/sim.toml")),
+        ] {
+            Config::from_toml_str(text, name).unwrap_or_else(|e| panic!("{e}"));
+        }
+    }
+
+    #[test]
+    fn devices_must_be_character_devices_or_links_to_one() {
+        let dir = std::env::temp_dir().join(format!("fusemap-config-dev-{}", std::process::id()));
+        let _ = std::fs::remove_dir_all(&dir);
+        std::fs::create_dir_all(&dir).expect("dir");
+        let file = dir.join("not-a-port");
+        std::fs::write(&file, b"").expect("file");
+        let link = dir.join("by-id-link");
+        std::os::unix::fs::symlink("/dev/null", &link).expect("link");
+        let dangling = dir.join("gone");
+        std::os::unix::fs::symlink(dir.join("nothing"), &dangling).expect("link");
+        let with = |base: &Path, laser: &Path| {
+            Config::from_toml_str(
+                &format!(
+                    "[base]\ndevice = \"{}\"\n[laser]\ndevice = \"{}\"\n",
+                    base.display(),
+                    laser.display()
+                ),
+                "r.toml",
+            )
+            .expect("valid values")
+            .check_devices()
+        };
+        with(Path::new("/dev/null"), &link).expect("a character device and a link to one");
+        let e = with(&file, &link).expect_err("a regular file");
+        assert_eq!(e.key.as_deref(), Some("base.device"));
+        assert!(e.message.contains("not a character device"), "{e}");
+        let e = with(Path::new("/dev/null"), &dir).expect_err("a directory");
+        assert_eq!(e.key.as_deref(), Some("laser.device"));
+        assert!(e.message.contains("a directory"), "{e}");
+        let e = with(&dangling, &link).expect_err("a dangling link");
+        assert!(e.message.contains("does not exist"), "{e}");
+        let _ = std::fs::remove_dir_all(&dir);
+    }
+
+    #[test]
+    fn output_dir_must_be_a_writable_directory_or_creatable() {
+        let dir = std::env::temp_dir().join(format!("fusemap-config-out-{}", std::process::id()));
+        let _ = std::fs::remove_dir_all(&dir);
+        std::fs::create_dir_all(&dir).expect("dir");
+        let file = dir.join("a-file");
+        std::fs::write(&file, b"x").expect("file");
+        check_writable_dir(&dir).expect("an existing directory");
+        check_writable_dir(&dir.join("new/deeper")).expect("creatable");
+        assert!(!dir.join("new").exists(), "checking creates nothing");
+        let e = check_writable_dir(&file).expect_err("a file");
+        assert!(e.contains("not a directory"), "{e}");
+        let e = check_writable_dir(&file.join("sub")).expect_err("under a file");
+        assert!(e.contains("cannot"), "{e}");
+        let left: Vec<_> = std::fs::read_dir(&dir).expect("ls").collect();
+        assert_eq!(left.len(), 1, "the probe is removed: {left:?}");
+        let c = Config::from_toml_str(
+            &format!("[output]\ndir = \"{}\"\n", file.display()),
+            "r.toml",
+        )
+        .expect("valid values");
+        let e = c.check_output_dir().expect_err("a file");
+        assert_eq!(e.key.as_deref(), Some("output.dir"));
+        let _ = std::fs::remove_dir_all(&dir);
     }
 
     #[test]

@@ -72,11 +72,13 @@ enum Cmd {
         #[arg(long, default_value_t = 0.02)]
         odometry_noise: f64,
     },
-    /// Check a configuration file (values and devices) and exit.
+    /// Check a configuration file (values, devices, output directory) and
+    /// exit.
     CheckConfig {
         /// The robot's TOML file.
         file: PathBuf,
-        /// Only check the values, not that the serial devices exist.
+        /// Only check the values, not the machine: neither that the serial
+        /// devices are character devices nor that output.dir is writable.
         #[arg(long)]
         no_devices: bool,
     },
@@ -138,6 +140,7 @@ fn check_config(file: &std::path::Path, no_devices: bool) -> anyhow::Result<()> 
     let cfg = fusemap::config::Config::load(file)?;
     if !no_devices {
         cfg.check_devices()?;
+        cfg.check_output_dir()?;
     }
     println!(
         "{}: ok (robot {}, base {}, laser {} at {} baud, {} beams)",
@@ -193,18 +196,17 @@ fn run(
     resume: bool,
 ) -> anyhow::Result<()> {
     // Everything is checked before anything moves.
+    let duration = duration.map(run_duration).transpose()?;
     let cfg = fusemap::config::Config::load(config)?;
     cfg.check_devices()?;
-    if let Some(d) = duration {
-        if !(d.is_finite() && d > 0.0) {
-            anyhow::bail!("--duration: expected seconds > 0, got {d}");
-        }
-    }
+    let out_dir = out.unwrap_or_else(|| cfg.output_dir.clone());
+    fusemap::config::check_writable_dir(&out_dir)
+        .map_err(|e| anyhow::anyhow!("output directory {}: {e}", out_dir.display()))?;
     let opts = fusemap::runtime::daemon::RunOptions {
         base_path: cfg.base_device.clone(),
         laser_path: cfg.laser.device.clone(),
-        out_dir: out.unwrap_or_else(|| cfg.output_dir.clone()),
-        duration: duration.map(std::time::Duration::from_secs_f64),
+        out_dir,
+        duration,
         notify: true,
         resume,
     };
@@ -221,6 +223,21 @@ fn run(
         opts.out_dir.display()
     );
     Ok(())
+}
+
+/// The longest `run --duration`: ten years (a longer run is one without
+/// `--duration`).
+const MAX_RUN_DURATION_S: f64 = 10.0 * 365.25 * 86_400.0;
+
+/// `run --duration` as a `Duration`, refused unless in (0, ten years].
+fn run_duration(d: f64) -> anyhow::Result<std::time::Duration> {
+    if !(d.is_finite() && d > 0.0 && d <= MAX_RUN_DURATION_S) {
+        anyhow::bail!(
+            "--duration: expected seconds in (0, {MAX_RUN_DURATION_S}] (ten years), got {d}; \
+             leave it out to run until stopped"
+        );
+    }
+    std::time::Duration::try_from_secs_f64(d).map_err(|e| anyhow::anyhow!("--duration {d}: {e}"))
 }
 
 fn sim(

@@ -142,3 +142,106 @@ fn units_verify_and_score_at_most_2_in_systemd_analyze_security() {
         assert!(score <= 2.0, "{name} scores {score} (> 2.0):\n{out}");
     }
 }
+
+// ------------------------------------------------------------------- config
+
+/// A config whose devices are /dev/null (a character device) unless given.
+fn robot_toml(dir: &Path, extra: &str) -> PathBuf {
+    let out = dir.join("maps");
+    let p = dir.join("robot.toml");
+    std::fs::write(
+        &p,
+        format!(
+            "[base]\ndevice = \"/dev/null\"\n[laser]\ndevice = \"/dev/null\"\n[output]\ndir = \"{}\"\n{extra}",
+            out.display()
+        ),
+    )
+    .expect("config");
+    p
+}
+
+#[test]
+fn check_config_refuses_a_device_that_is_not_a_character_device_and_an_unwritable_output_dir() {
+    let dir = scratch("check-config");
+    let good = robot_toml(&dir, "");
+    let r = fusemapd(&["check-config", good.to_str().expect("path")], &[]);
+    assert!(r.status.success(), "{}", text(&r.stderr));
+
+    let regular = dir.join("ttyFAKE");
+    std::fs::write(&regular, b"").expect("file");
+    let bad_dev = dir.join("bad-dev.toml");
+    std::fs::write(
+        &bad_dev,
+        format!(
+            "[base]\ndevice = \"{}\"\n[laser]\ndevice = \"/dev/null\"\n",
+            regular.display()
+        ),
+    )
+    .expect("config");
+    let r = fusemapd(&["check-config", bad_dev.to_str().expect("path")], &[]);
+    let err = text(&r.stderr);
+    assert_eq!(r.status.code(), Some(1), "{err}");
+    assert!(
+        err.contains("base.device") && err.contains("not a character device"),
+        "{err}"
+    );
+    let r = fusemapd(
+        &[
+            "check-config",
+            "--no-devices",
+            bad_dev.to_str().expect("path"),
+        ],
+        &[],
+    );
+    assert!(
+        r.status.success(),
+        "--no-devices checks values only: {}",
+        text(&r.stderr)
+    );
+
+    let bad_out = dir.join("bad-out.toml");
+    std::fs::write(
+        &bad_out,
+        format!(
+            "[base]\ndevice = \"/dev/null\"\n[laser]\ndevice = \"/dev/null\"\n[output]\ndir = \"{}\"\n",
+            regular.display()
+        ),
+    )
+    .expect("config");
+    let r = fusemapd(&["check-config", bad_out.to_str().expect("path")], &[]);
+    let err = text(&r.stderr);
+    assert_eq!(r.status.code(), Some(1), "{err}");
+    assert!(
+        err.contains("output.dir") && err.contains("not a directory"),
+        "{err}"
+    );
+}
+
+#[test]
+fn check_config_refuses_a_matcher_cell_of_zero_naming_its_line() {
+    let dir = scratch("matcher-zero");
+    let cfg = robot_toml(&dir, "[matcher]   # the scan matcher\ncell_size_m = 0.0\n");
+    let r = fusemapd(
+        &["check-config", "--no-devices", cfg.to_str().expect("path")],
+        &[],
+    );
+    let err = text(&r.stderr);
+    assert_eq!(r.status.code(), Some(1), "{err}");
+    assert!(err.contains("line 8: key `matcher.cell_size_m`"), "{err}");
+}
+
+#[test]
+fn run_refuses_a_duration_it_cannot_represent_without_panicking() {
+    let dir = scratch("duration");
+    let cfg = robot_toml(&dir, "");
+    for d in ["1e20", "inf", "-1", "0"] {
+        let arg = format!("--duration={d}");
+        let r = fusemapd(&["run", "--config", cfg.to_str().expect("path"), &arg], &[]);
+        let err = text(&r.stderr);
+        assert_eq!(r.status.code(), Some(1), "--duration {d}: {err}");
+        assert!(
+            err.contains("--duration") && !err.contains("panicked"),
+            "{err}"
+        );
+    }
+}
