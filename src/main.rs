@@ -114,6 +114,11 @@ enum Cmd {
         /// Stop at the first malformed line (otherwise skip and count it).
         #[arg(long)]
         strict: bool,
+        /// The map's extent: odometry poses farther than this from the
+        /// origin on either axis are left out, metres (default: the
+        /// `[mapping.grid] max_extent_m` default).
+        #[arg(long, value_name = "M")]
+        max_extent: Option<f64>,
     },
 }
 
@@ -162,10 +167,18 @@ fn replay(
     laser_max_range: Option<f32>,
     sonar_max_range: f32,
     strict: bool,
+    max_extent: Option<f64>,
 ) -> anyhow::Result<()> {
     use std::io::IsTerminal;
     let mut opts = fusemap::replay::ReplayOptions::new(&log, &out);
     opts.pipeline.use_odometry = !no_odometry;
+    if let Some(m) = max_extent {
+        let limit = fusemap::mapping::grid::MAX_EXTENT_LIMIT_M;
+        if !(m.is_finite() && m > 0.0 && m <= limit) {
+            anyhow::bail!("--max-extent: expected metres in (0, {limit}], got {m}");
+        }
+        opts.pipeline.mapper.grid.max_extent_m = m;
+    }
     opts.laser_max_range_m = laser_max_range;
     opts.sonar_max_range_m = sonar_max_range;
     opts.strict = strict;
@@ -173,8 +186,18 @@ fn replay(
     let stop = fusemap::replay::stop_on_signals()?;
     let s = fusemap::replay::run(&opts, &stop)
         .with_context(|| format!("replaying {}", log.display()))?;
+    let mut doubts = String::new();
+    if s.stamps_backwards > 0 {
+        doubts += &format!(", {} stamps going backwards", s.stamps_backwards);
+    }
+    if s.refused_poses > 0 {
+        doubts += &format!(", {} odometry poses refused", s.refused_poses);
+    }
+    if s.scans_beyond_extent > 0 {
+        doubts += &format!(", {} scans beyond the map", s.scans_beyond_extent);
+    }
     println!(
-        "{} scans in {:.2} s ({:.0}x real time), match p50 {:.2} ms p99 {:.2} ms, {} poor matches, {} malformed and {} unknown lines{}; wrote {} and summary.json",
+        "{} scans in {:.2} s ({:.0}x real time), match p50 {:.2} ms p99 {:.2} ms, {} poor matches, {} malformed and {} unknown lines{doubts}{}; wrote {} and summary.json",
         s.scans,
         s.wall_time_s,
         s.real_time_factor,
@@ -344,6 +367,7 @@ fn main() -> ExitCode {
             laser_max_range,
             sonar_max_range,
             strict,
+            max_extent,
         } => replay(
             log,
             no_odometry,
@@ -351,6 +375,7 @@ fn main() -> ExitCode {
             laser_max_range,
             sonar_max_range,
             strict,
+            max_extent,
         ),
     };
     match result {

@@ -12,6 +12,17 @@
 //! SIGTERM, through [`stop_on_signals`]) ends the replay early and still
 //! writes what it has. It never changes the pipeline's results: the maps and
 //! trajectory are exactly those of a live run over the same samples.
+//!
+//! Bad logs, as policy: an output directory that cannot be written is
+//! refused before the log is opened; a log without a single laser scan
+//! (an empty file, `/etc/passwd`) is an error that says what the file held;
+//! timestamps that go backwards within one message stream are warned about
+//! and counted; an odometry pose beyond the map's extent
+//! ([`crate::mapping::GridParams::max_extent_m`]), or one that jumps farther
+//! than that extent from the pose before it, is left out of the track with a
+//! warning naming its line (the scans around it are interpolated from the
+//! poses kept). Warnings of one kind stop after the first few; the summary
+//! counts them all.
 
 use std::collections::BTreeMap;
 use std::io::{IsTerminal, Write};
@@ -23,15 +34,20 @@ use std::time::{Duration, Instant};
 use anyhow::{bail, Context};
 use serde::Serialize;
 
-use crate::hal::sample::Stamp;
+use crate::hal::sample::{Pose2, Stamp};
 use crate::io::atomic::write_atomic;
 use crate::io::carmen::{
-    CarmenOptions, CarmenReader, OdomSource, OdometryTrack, Record, DEFAULT_SONAR_MAX_RANGE_M,
+    CarmenCounts, CarmenOptions, CarmenReader, OdometryTrack, Record, DEFAULT_SONAR_MAX_RANGE_M,
 };
+use crate::mapping::OccupancyGrid;
 use crate::pipeline::{Pipeline, PipelineConfig};
 
 /// Malformed lines whose messages are kept for the summary.
 const MAX_REPORTED_ERRORS: usize = 20;
+
+/// Warnings of one kind (backward stamps, refused poses) printed before
+/// the rest are only counted.
+const MAX_WARNINGS: u64 = 20;
 
 /// What to replay and how.
 #[derive(Clone, Debug)]
@@ -93,6 +109,15 @@ pub struct ReplaySummary {
     pub malformed_lines: u64,
     /// The first malformed lines' errors, each naming its line.
     pub malformed: Vec<String>,
+    /// Records whose stamp is earlier than the previous record of the same
+    /// kind (laser, odometry, sonar) in the log.
+    pub stamps_backwards: u64,
+    /// Odometry poses left out: beyond the map's extent, or a jump longer
+    /// than it from the pose before.
+    pub refused_poses: u64,
+    /// Scans whose estimated pose still lay beyond the map's extent (their
+    /// cells there were refused by the grid).
+    pub scans_beyond_extent: u64,
     /// A stop was requested: the outputs cover the log up to that point.
     pub interrupted: bool,
     /// Files written (summary.json last, not listed).
@@ -102,7 +127,12 @@ pub struct ReplaySummary {
 /// Replays `opts.log`; `stop` ends it early (outputs are still written).
 pub fn run(opts: &ReplayOptions, stop: &AtomicBool) -> anyhow::Result<ReplaySummary> {
     let log = opts.log.display().to_string();
+    // Before the log is read: a replay of an hour must not end in "cannot
+    // write". Nothing is created here.
+    crate::config::check_writable_dir(&opts.out_dir)
+        .map_err(|e| anyhow::anyhow!("--out {}: {e}", opts.out_dir.display()))?;
     let started = Instant::now();
+    tracing::info!(log = %log, out = %opts.out_dir.display(), "replaying");
     let carmen = CarmenOptions {
         laser_max_range_m: opts.laser_max_range_m,
         sonar_max_range_m: opts.sonar_max_range_m,
@@ -118,13 +148,17 @@ pub fn run(opts: &ReplayOptions, stop: &AtomicBool) -> anyhow::Result<ReplaySumm
     // and the biggest benchmark log is a few MB of samples.
     let mut records = Vec::new();
     let mut reader = reader;
+    let mut order = StampOrder::default();
     for item in reader.by_ref() {
         if stop.load(Ordering::Relaxed) {
             summary.interrupted = true;
             break;
         }
         match item {
-            Ok(r @ (Record::Laser(_) | Record::Odom(_) | Record::Sonar(_))) => records.push(r),
+            Ok(r @ (Record::Laser(_) | Record::Odom(_) | Record::Sonar(_))) => {
+                order.check(&log, &r);
+                records.push(r);
+            }
             Ok(_) => {}
             Err(e) => {
                 if opts.strict {
@@ -141,12 +175,35 @@ pub fn run(opts: &ReplayOptions, stop: &AtomicBool) -> anyhow::Result<ReplaySumm
         }
     }
     let counts = reader.counts().clone();
+    tracing::debug!(
+        lines = counts.lines,
+        lasers = counts.lasers(),
+        odom = counts.odom,
+        sonar = counts.sonar,
+        malformed = counts.malformed,
+        unknown = counts.unknown,
+        "read the log"
+    );
+    order.finish(&log);
+    summary.stamps_backwards = order.backwards;
     summary.unknown_lines = counts.unknown;
     summary.unknown_by_name = counts.unknown_by_name.clone();
     summary.malformed_lines = counts.malformed;
+    if counts.lasers() == 0 && !summary.interrupted {
+        bail!(
+            "{log}: {}; nothing to map, nothing written to {}",
+            describe_scanless(&counts),
+            opts.out_dir.display()
+        );
+    }
     let use_odom = opts.pipeline.use_odometry;
+    let extent_m = OccupancyGrid::new(&opts.pipeline.mapper.grid)
+        .params()
+        .max_extent_m;
     let track = if use_odom {
-        OdometryTrack::from_records(&records, OdomSource::Auto)
+        let (track, refused) = bounded_track(&log, &records, extent_m);
+        summary.refused_poses = refused;
+        track
     } else {
         OdometryTrack::default()
     };
@@ -175,9 +232,23 @@ pub fn run(opts: &ReplayOptions, stop: &AtomicBool) -> anyhow::Result<ReplaySumm
             Record::Laser(l) => {
                 let odom = track.at(l.scan.stamp);
                 summary.scans_without_odometry += u64::from(use_odom && odom.is_none());
-                pipeline.on_scan(&l.scan, odom);
-                first.get_or_insert(l.scan.stamp);
-                last = Some(l.scan.stamp);
+                let out = pipeline.on_scan(&l.scan, odom);
+                if !within(&out.pose, extent_m) {
+                    summary.scans_beyond_extent += 1;
+                    if summary.scans_beyond_extent <= MAX_WARNINGS {
+                        tracing::warn!(
+                            "{log}: line {}: the scan's estimated pose ({:.1}, {:.1}) m lies beyond \
+                             the map's extent (±{extent_m} m): its cells there are not mapped",
+                            l.line,
+                            out.pose.x_m,
+                            out.pose.y_m
+                        );
+                    }
+                }
+                // The log's span, whatever order its stamps come in.
+                let t = l.scan.stamp;
+                first = Some(first.map_or(t, |f: Stamp| f.min(t)));
+                last = Some(last.map_or(t, |f: Stamp| f.max(t)));
                 bar.tick(started.elapsed());
             }
             Record::Sonar(s) => pipeline.on_sonar(&s.sweep, &odom_at),
@@ -200,6 +271,12 @@ pub fn run(opts: &ReplayOptions, stop: &AtomicBool) -> anyhow::Result<ReplaySumm
     } else {
         0.0
     };
+    if summary.scans_beyond_extent > MAX_WARNINGS {
+        tracing::warn!(
+            "{log}: {} scans in all lay beyond the map's extent",
+            summary.scans_beyond_extent
+        );
+    }
     summary.match_latency_p50_ms = ms(stats.match_p50);
     summary.match_latency_p99_ms = ms(stats.match_p99);
     summary.match_latency_max_ms = ms(stats.match_max);
@@ -220,6 +297,159 @@ pub fn run(opts: &ReplayOptions, stop: &AtomicBool) -> anyhow::Result<ReplaySumm
         )
     })?;
     Ok(summary)
+}
+
+/// What a log without laser scans held, for the error.
+fn describe_scanless(c: &CarmenCounts) -> String {
+    let content = c.lines - c.blank;
+    if content == 0 {
+        return if c.lines == 0 {
+            "the log is empty".to_string()
+        } else {
+            format!("the log is empty (only {} blank lines)", c.lines)
+        };
+    }
+    let mut parts = Vec::new();
+    for (n, what) in [
+        (c.odom, "ODOM"),
+        (c.sonar, "SONAR"),
+        (c.param, "PARAM"),
+        (c.comment, "comment"),
+        (c.malformed, "malformed"),
+    ] {
+        if n > 0 {
+            parts.push(format!("{n} {what}"));
+        }
+    }
+    if c.unknown > 0 {
+        let names: Vec<String> = c
+            .unknown_by_name
+            .iter()
+            .take(5)
+            .map(|(k, _)| format!("`{}`", k.chars().take(24).collect::<String>()))
+            .collect();
+        let more = if c.unknown_by_name.len() > 5 {
+            ", …"
+        } else {
+            ""
+        };
+        parts.push(format!(
+            "{} lines of unknown messages ({}{more})",
+            c.unknown,
+            names.join(", ")
+        ));
+    }
+    format!(
+        "no laser scans (FLASER, ROBOTLASER1 or RAWLASER1) in {} lines: {}",
+        c.lines,
+        parts.join(", ")
+    )
+}
+
+/// True when the pose lies inside the square of half-width `extent_m`.
+fn within(p: &Pose2, extent_m: f64) -> bool {
+    p.x_m.abs() <= extent_m && p.y_m.abs() <= extent_m
+}
+
+/// The odometry track of `records` (as
+/// [`OdomSource::Auto`](crate::io::carmen::OdomSource::Auto) picks it),
+/// without the poses beyond the extent or jumping farther than it from the
+/// previous kept pose (in time order). Returns it with the number refused;
+/// each refusal is warned about with its line (the first few).
+fn bounded_track(log: &str, records: &[Record], extent_m: f64) -> (OdometryTrack, u64) {
+    let from_odom = records.iter().any(|r| matches!(r, Record::Odom(_)));
+    let mut samples: Vec<(Stamp, Pose2, u64, &'static str)> = records
+        .iter()
+        .filter_map(|r| match r {
+            Record::Odom(o) if from_odom => {
+                Some((o.odometry.stamp, o.odometry.pose, o.line, "ODOM"))
+            }
+            Record::Laser(l) if !from_odom => l
+                .odom_pose
+                .map(|p| (l.scan.stamp, p, l.line, l.kind.name())),
+            _ => None,
+        })
+        .collect();
+    samples.sort_by_key(|s| s.0);
+    let mut kept: Vec<(Stamp, Pose2)> = Vec::with_capacity(samples.len());
+    let mut last: Option<(Pose2, u64)> = None;
+    let mut refused = 0u64;
+    for (t, p, line, what) in samples {
+        let reason = if !within(&p, extent_m) {
+            Some(format!(
+                "{what} pose ({:.1}, {:.1}) m lies beyond the map's extent (±{extent_m} m)",
+                p.x_m, p.y_m
+            ))
+        } else {
+            last.and_then(|(q, qline)| {
+                let jump = (p.x_m - q.x_m).hypot(p.y_m - q.y_m);
+                (jump > extent_m).then(|| {
+                    format!(
+                        "{what} pose jumps {jump:.1} m from line {qline}'s, more than the map's \
+                         extent (±{extent_m} m)"
+                    )
+                })
+            })
+        };
+        match reason {
+            Some(why) => {
+                refused += 1;
+                if refused <= MAX_WARNINGS {
+                    tracing::warn!("{log}: line {line}: {why}: pose left out of the odometry");
+                }
+            }
+            None => {
+                kept.push((t, p));
+                last = Some((p, line));
+            }
+        }
+    }
+    if refused > MAX_WARNINGS {
+        tracing::warn!("{log}: {refused} odometry poses in all left out (beyond the map's extent)");
+    }
+    (OdometryTrack::new(kept), refused)
+}
+
+/// Counts records whose stamp goes back from the previous record of the
+/// same stream, and warns about the first few.
+#[derive(Default)]
+struct StampOrder {
+    /// (stamp, line) of the latest laser, odometry and sonar record.
+    last: [Option<(Stamp, u64)>; 3],
+    backwards: u64,
+}
+
+impl StampOrder {
+    fn check(&mut self, log: &str, r: &Record) {
+        let (slot, name, line) = match r {
+            Record::Laser(l) => (0, l.kind.name(), l.line),
+            Record::Odom(o) => (1, "ODOM", o.line),
+            Record::Sonar(s) => (2, "SONAR", s.line),
+            _ => return,
+        };
+        let Some(t) = r.stamp() else { return };
+        if let Some((prev, prev_line)) = self.last[slot] {
+            if t < prev {
+                self.backwards += 1;
+                if self.backwards <= MAX_WARNINGS {
+                    tracing::warn!(
+                        "{log}: line {line}: {name} stamp goes back {:.6} s from line {prev_line}'s",
+                        prev.secs_since(t)
+                    );
+                }
+            }
+        }
+        self.last[slot] = Some((t, line));
+    }
+
+    fn finish(&self, log: &str) {
+        if self.backwards > MAX_WARNINGS {
+            tracing::warn!(
+                "{log}: {} records in all have a stamp earlier than the one before",
+                self.backwards
+            );
+        }
+    }
 }
 
 /// A stop flag set by SIGINT or SIGTERM, from a thread running a small

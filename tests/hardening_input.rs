@@ -143,6 +143,322 @@ fn units_verify_and_score_at_most_2_in_systemd_analyze_security() {
     }
 }
 
+// ------------------------------------------------------------- replay input
+
+/// A 10 × 8 m room with a box and a pillar, so scans pin the pose.
+fn room_range(x: f64, y: f64, a: f64) -> f64 {
+    let segs: [((f64, f64), (f64, f64)); 8] = [
+        ((0.0, 0.0), (10.0, 0.0)),
+        ((10.0, 0.0), (10.0, 8.0)),
+        ((10.0, 8.0), (0.0, 8.0)),
+        ((0.0, 8.0), (0.0, 0.0)),
+        ((6.0, 5.5), (7.5, 5.5)),
+        ((7.5, 5.5), (7.5, 6.5)),
+        ((2.0, 1.0), (2.4, 1.0)),
+        ((2.4, 1.0), (2.4, 1.4)),
+    ];
+    let d = (a.cos(), a.sin());
+    let mut best = 80.0f64;
+    for (p, q) in segs {
+        let e = (q.0 - p.0, q.1 - p.1);
+        let den = d.0 * e.1 - d.1 * e.0;
+        if den.abs() < 1e-12 {
+            continue;
+        }
+        let w = (p.0 - x, p.1 - y);
+        let t = (w.0 * e.1 - w.1 * e.0) / den;
+        let u = (w.0 * d.1 - w.1 * d.0) / den;
+        if t > 1e-9 && (0.0..=1.0).contains(&u) {
+            best = best.min(t);
+        }
+    }
+    best
+}
+
+/// One FLASER line (181 beams, 1°) seen from (x, y, θ), with that pose as
+/// both the laser pose and the odometry, stamped `t` seconds.
+fn flaser_at(x: f64, y: f64, theta: f64, t: f64) -> String {
+    let mut s = String::from("FLASER 181");
+    for i in 0..181 {
+        let a = theta + (f64::from(i) - 90.0).to_radians();
+        s += &format!(" {:.3}", room_range(x, y, a));
+    }
+    s += &format!(" {x:.4} {y:.4} {theta:.5} {x:.4} {y:.4} {theta:.5} {t:.6} host {t:.6}");
+    s
+}
+
+/// The robot's straight run through the room: scan k at (2 + 0.05 k, 4).
+fn room_log(scans: usize) -> Vec<String> {
+    (0..scans)
+        .map(|k| flaser_at(2.0 + 0.05 * k as f64, 4.0, 0.0, 100.0 + 0.2 * k as f64))
+        .collect()
+}
+
+fn write_lines(path: &Path, lines: &[String]) {
+    std::fs::write(path, lines.join("\n") + "\n").expect("log");
+}
+
+fn summary(out: &Path) -> serde_json::Value {
+    let text = std::fs::read_to_string(out.join("summary.json")).expect("summary.json");
+    serde_json::from_str(&text).expect("json")
+}
+
+fn tum_positions(out: &Path) -> Vec<(f64, f64)> {
+    std::fs::read_to_string(out.join("trajectory.tum"))
+        .expect("trajectory")
+        .lines()
+        .filter(|l| !l.starts_with('#'))
+        .map(|l| {
+            let v: Vec<f64> = l
+                .split_whitespace()
+                .filter_map(|t| t.parse().ok())
+                .collect();
+            (v[1], v[2])
+        })
+        .collect()
+}
+
+#[test]
+fn replay_refuses_an_absurd_pose_with_a_warning_naming_its_line_and_maps_on() {
+    let dir = scratch("absurd-pose");
+    let log = dir.join("absurd.log");
+    let mut lines = room_log(40);
+    // Line 21: a FLASER whose poses say 100 km on both axes (as a corrupt
+    // log did: the grid's dense index asked for ~16 GB and aborted).
+    lines[20] = flaser_at(2.0 + 0.05 * 20.0, 4.0, 0.0, 104.0).replace(
+        " 3.0000 4.0000 0.00000 3.0000 4.0000 0.00000",
+        " 100000.0 100000.0 0.0 100000.0 100000.0 0.0",
+    );
+    assert!(lines[20].contains("100000.0"), "{}", lines[20]);
+    write_lines(&log, &lines);
+    let out = dir.join("out");
+    let r = fusemapd(
+        &[
+            "replay",
+            log.to_str().expect("path"),
+            "--out",
+            out.to_str().expect("path"),
+        ],
+        &[],
+    );
+    let err = text(&r.stderr);
+    assert!(r.status.success(), "replay failed ({:?}): {err}", r.status);
+    assert!(
+        err.lines()
+            .any(|l| l.contains("line 21") && l.contains("beyond the map's extent")),
+        "no warning naming line 21:\n{err}"
+    );
+    let s = summary(&out);
+    assert_eq!(s["scans"], 40);
+    assert_eq!(s["refused_poses"], 1);
+    assert_eq!(s["scans_beyond_extent"], 0);
+    for (x, y) in tum_positions(&out) {
+        assert!(
+            x.abs() < 20.0 && y.abs() < 20.0,
+            "pose ({x}, {y}) in the trajectory"
+        );
+    }
+}
+
+#[test]
+fn replay_refuses_a_jump_longer_than_the_extent() {
+    let dir = scratch("jump");
+    let log = dir.join("jump.log");
+    let mut lines = room_log(30);
+    // Inside a 50 m extent, but 60 m from the pose before it.
+    lines[10] = lines[10].replace(
+        " 2.5000 4.0000 0.00000 2.5000 4.0000 0.00000",
+        " 2.5 4.0 0.0 -40.0 -40.0 0.0",
+    );
+    assert!(lines[10].contains("-40.0"), "{}", lines[10]);
+    write_lines(&log, &lines);
+    let out = dir.join("out");
+    let r = fusemapd(
+        &[
+            "replay",
+            log.to_str().expect("path"),
+            "--out",
+            out.to_str().expect("path"),
+            "--max-extent",
+            "50",
+        ],
+        &[],
+    );
+    let err = text(&r.stderr);
+    assert!(r.status.success(), "{err}");
+    assert!(
+        err.lines()
+            .any(|l| l.contains("line 11") && l.contains("jumps")),
+        "no jump warning naming line 11:\n{err}"
+    );
+    assert_eq!(summary(&out)["refused_poses"], 1);
+    let r = fusemapd(&["replay", "x.log", "--max-extent", "nan"], &[]);
+    assert_eq!(r.status.code(), Some(1), "{}", text(&r.stderr));
+}
+
+#[test]
+fn the_mapper_never_allocates_for_a_pose_beyond_its_extent() {
+    use fusemap::hal::sample::{BeamStatus, LaserScan, Pose2, Stamp};
+    use fusemap::mapping::{Mapper, MapperConfig};
+    let mut mapper = Mapper::new(MapperConfig::default());
+    let ranges: Vec<f32> = (0..181)
+        .map(|i| room_range(3.0, 4.0, (f64::from(i) - 90.0).to_radians()) as f32)
+        .collect();
+    let scan = LaserScan {
+        stamp: Stamp(0),
+        mount: Pose2::IDENTITY,
+        angle_min_rad: -std::f64::consts::FRAC_PI_2,
+        angle_increment_rad: std::f64::consts::PI / 180.0,
+        max_range_m: 80.0,
+        status: vec![BeamStatus::Valid; ranges.len()],
+        ranges_m: ranges,
+    };
+    mapper.integrate_laser(&scan, &Pose2::new(3.0, 4.0, 0.0));
+    let laser = mapper.laser_map().memory_bytes();
+    let fused = mapper.fused_map().memory_bytes();
+    // Far, but with cell indices inside i32 (the ray walk's own limit).
+    for p in [
+        Pose2::new(1e5, 1e5, 0.3),
+        Pose2::new(-3e6, 2e6, 1.0),
+        Pose2::new(1e7, -1e7, 2.0),
+    ] {
+        mapper.integrate_laser(&scan, &p);
+    }
+    assert_eq!(mapper.laser_map().memory_bytes(), laser);
+    assert_eq!(mapper.fused_map().memory_bytes(), fused);
+    assert!(mapper.laser_map().refused_writes() > 0);
+}
+
+#[test]
+fn replay_of_a_file_without_scans_or_an_empty_log_exits_1_saying_what_it_found() {
+    let dir = scratch("no-scans");
+    let empty = dir.join("empty.log");
+    std::fs::write(&empty, b"").expect("empty");
+    let blank = dir.join("blank.log");
+    std::fs::write(&blank, b"\n\n  \n").expect("blank");
+    let odom_only = dir.join("odom.log");
+    std::fs::write(
+        &odom_only,
+        "# a comment\nODOM 1 2 0.1 0 0 0 5.0 h 5.0\nPARAM a b\n",
+    )
+    .expect("odom");
+    for (log, says) in [
+        (Path::new("/etc/passwd"), "unknown messages"),
+        (empty.as_path(), "empty"),
+        (blank.as_path(), "blank lines"),
+        (odom_only.as_path(), "1 ODOM, 1 PARAM, 1 comment"),
+    ] {
+        let out = dir.join("out");
+        let r = fusemapd(
+            &[
+                "replay",
+                log.to_str().expect("path"),
+                "--out",
+                out.to_str().expect("path"),
+            ],
+            &[],
+        );
+        let err = text(&r.stderr);
+        assert_eq!(r.status.code(), Some(1), "{}: {err}", log.display());
+        assert!(
+            err.contains("no laser scans") || err.contains("empty"),
+            "{err}"
+        );
+        assert!(
+            err.contains(says),
+            "{}: expected {says:?} in {err}",
+            log.display()
+        );
+        assert!(!out.exists(), "nothing written for {}", log.display());
+    }
+}
+
+#[test]
+fn replay_refuses_an_unwritable_out_before_reading_the_log() {
+    let dir = scratch("bad-out");
+    let file = dir.join("a-file");
+    std::fs::write(&file, b"x").expect("file");
+    for out in [file.clone(), file.join("sub")] {
+        // The log does not exist: an error about it would mean it was read first.
+        let r = fusemapd(
+            &[
+                "replay",
+                "/nonexistent/fusemap.log",
+                "--out",
+                out.to_str().expect("path"),
+            ],
+            &[],
+        );
+        let err = text(&r.stderr);
+        assert_eq!(r.status.code(), Some(1), "{err}");
+        assert!(err.contains("--out"), "{err}");
+        assert!(
+            !err.contains("opening") && !err.contains("No such file"),
+            "the log was opened first: {err}"
+        );
+    }
+}
+
+#[test]
+fn replay_counts_and_warns_about_timestamps_going_backwards() {
+    let dir = scratch("backwards");
+    let log = dir.join("back.log");
+    let mut lines = room_log(30);
+    // Line 16 claims to be 50 s older than the scans around it.
+    lines[15] = flaser_at(2.75, 4.0, 0.0, 53.0);
+    write_lines(&log, &lines);
+    let out = dir.join("out");
+    let r = fusemapd(
+        &[
+            "replay",
+            log.to_str().expect("path"),
+            "--out",
+            out.to_str().expect("path"),
+        ],
+        &[],
+    );
+    let err = text(&r.stderr);
+    assert!(r.status.success(), "{err}");
+    assert!(
+        err.lines()
+            .any(|l| l.contains("line 16") && l.contains("back")),
+        "no warning naming line 16:\n{err}"
+    );
+    assert!(
+        text(&r.stdout).contains("1 stamps going backwards"),
+        "{}",
+        text(&r.stdout)
+    );
+    let s = summary(&out);
+    assert_eq!(s["stamps_backwards"], 1);
+    // The span of the log, not last minus first (which the stamp at line 16
+    // does not change) nor anything negative.
+    let span = s["log_duration_s"].as_f64().expect("duration");
+    assert!((span - (105.8 - 53.0)).abs() < 1e-6, "{span}");
+    assert!(s["real_time_factor"].as_f64().expect("factor") >= 0.0);
+}
+
+#[test]
+fn odometry_interpolates_between_stamps_292_years_apart() {
+    use fusemap::hal::sample::Pose2;
+    use fusemap::io::carmen::{parse_stamp, OdometryTrack};
+    let (a, b) = (
+        parse_stamp("-9000000000.0").expect("stamp"),
+        parse_stamp("9000000000.0").expect("stamp"),
+    );
+    let track = OdometryTrack::new(vec![
+        (a, Pose2::new(0.0, 0.0, 0.0)),
+        (b, Pose2::new(10.0, 2.0, 0.0)),
+    ]);
+    let mid = track
+        .at(parse_stamp("0").expect("stamp"))
+        .expect("inside the track");
+    assert!(
+        (mid.x_m - 5.0).abs() < 1e-9 && (mid.y_m - 1.0).abs() < 1e-9,
+        "{mid:?}"
+    );
+}
+
 // ------------------------------------------------------------------- config
 
 /// A config whose devices are /dev/null (a character device) unless given.

@@ -1014,8 +1014,11 @@ impl OdometryTrack {
             return Some(p1);
         }
         let (t0, p0) = *self.samples.get(i.checked_sub(1)?)?;
-        // Stamps as integers keep the fraction exact even for epoch times.
-        let a = (t.0 - t0.0) as f64 / (t1.0 - t0.0) as f64;
+        // Stamps as integers keep the fraction exact even for epoch times;
+        // as i128, two stamps up to ±292 years apart (all `parse_stamp`
+        // gives) subtract without overflow.
+        let a = (i128::from(t.0) - i128::from(t0.0)) as f64
+            / (i128::from(t1.0) - i128::from(t0.0)) as f64;
         let dtheta = wrap_angle(p1.theta_rad - p0.theta_rad);
         Some(Pose2::new(
             p0.x_m + a * (p1.x_m - p0.x_m),
