@@ -3,6 +3,14 @@
 //! Thin by design: parse arguments, set up logging, then call into the
 //! library. Policy lives here (which subcommand, which defaults); mechanism
 //! lives in `fusemap` and `fusemap-hal`.
+//!
+//! Logging goes to stderr in one of three forms: under systemd, when stderr
+//! is the journal stream that `JOURNAL_STREAM` names, each line starts with
+//! its syslog priority as sd-daemon(3) describes (`<3>` error, `<4>`
+//! warning, `<6>` info, `<7>` debug and trace) and carries no timestamp (the
+//! journal stamps it); on a terminal, with colour unless `NO_COLOR` is set
+//! to anything; anywhere else, plain with timestamps. `RUST_LOG` sets the
+//! filter; one that does not parse is reported and `info` used instead.
 
 use std::path::PathBuf;
 use std::process::ExitCode;
@@ -130,15 +138,133 @@ enum MockDevice {
     Lms,
 }
 
-fn init_logging() {
-    use std::io::IsTerminal;
-    let filter = tracing_subscriber::EnvFilter::try_from_default_env()
-        .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("info"));
-    tracing_subscriber::fmt()
+/// Where stderr goes, which decides the log's form.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+enum LogSink {
+    /// The journal: priority prefixes, no timestamps, no colour.
+    Journal,
+    /// A terminal that may have colour.
+    Terminal,
+    /// A file, a pipe, a terminal with `NO_COLOR`.
+    Plain,
+}
+
+impl LogSink {
+    fn detect() -> LogSink {
+        use std::io::IsTerminal;
+        let no_color = std::env::var_os("NO_COLOR").is_some_and(|v| !v.is_empty());
+        if stderr_is_journal() {
+            LogSink::Journal
+        } else if std::io::stderr().is_terminal() && !no_color {
+            LogSink::Terminal
+        } else {
+            LogSink::Plain
+        }
+    }
+
+    /// What starts an error line of our own (not through `tracing`).
+    fn error_prefix(self) -> &'static str {
+        match self {
+            LogSink::Journal => "<3>",
+            _ => "",
+        }
+    }
+}
+
+/// True when `JOURNAL_STREAM` (`device:inode`) names the file stderr is:
+/// systemd sets it for a service whose output goes to the journal, and a
+/// child whose stderr was redirected inherits the variable but not the
+/// stream, so the variable alone is not enough.
+fn stderr_is_journal() -> bool {
+    use std::os::fd::AsFd;
+    use std::os::unix::fs::MetadataExt;
+    let Some(var) = std::env::var_os("JOURNAL_STREAM") else {
+        return false;
+    };
+    let Some((dev, ino)) = var.to_str().and_then(|v| v.split_once(':')) else {
+        return false;
+    };
+    let (Ok(dev), Ok(ino)) = (dev.trim().parse::<u64>(), ino.trim().parse::<u64>()) else {
+        return false;
+    };
+    let Ok(fd) = std::io::stderr().as_fd().try_clone_to_owned() else {
+        return false;
+    };
+    std::fs::File::from(fd)
+        .metadata()
+        .is_ok_and(|m| m.dev() == dev && m.ino() == ino)
+}
+
+/// Formats each event as the inner format does, then writes every line of
+/// it after the event's syslog priority (`<N>`), so the journal files each
+/// line (a multi-line message too) at the event's level.
+struct JournalPriority<F>(F);
+
+impl<S, N, F> tracing_subscriber::fmt::FormatEvent<S, N> for JournalPriority<F>
+where
+    S: tracing::Subscriber + for<'a> tracing_subscriber::registry::LookupSpan<'a>,
+    N: for<'a> tracing_subscriber::fmt::FormatFields<'a> + 'static,
+    F: tracing_subscriber::fmt::FormatEvent<S, N>,
+{
+    fn format_event(
+        &self,
+        ctx: &tracing_subscriber::fmt::FmtContext<'_, S, N>,
+        mut writer: tracing_subscriber::fmt::format::Writer<'_>,
+        event: &tracing::Event<'_>,
+    ) -> std::fmt::Result {
+        let priority = match *event.metadata().level() {
+            tracing::Level::ERROR => 3,
+            tracing::Level::WARN => 4,
+            tracing::Level::INFO => 6,
+            _ => 7,
+        };
+        let mut text = String::new();
+        self.0.format_event(
+            ctx,
+            tracing_subscriber::fmt::format::Writer::new(&mut text),
+            event,
+        )?;
+        for line in text.lines() {
+            writeln!(writer, "<{priority}>{line}")?;
+        }
+        Ok(())
+    }
+}
+
+/// Sets up logging on stderr for `sink`; returns it for our own messages.
+fn init_logging(sink: LogSink) -> LogSink {
+    use tracing_subscriber::EnvFilter;
+    let (filter, bad) = match std::env::var("RUST_LOG") {
+        Ok(v) if !v.trim().is_empty() => match EnvFilter::try_new(&v) {
+            Ok(f) => (f, None),
+            Err(e) => (EnvFilter::new("info"), Some(format!("{v:?}: {e}"))),
+        },
+        Ok(_) | Err(std::env::VarError::NotPresent) => (EnvFilter::new("info"), None),
+        Err(std::env::VarError::NotUnicode(v)) => (
+            EnvFilter::new("info"),
+            Some(format!("{v:?}: not valid UTF-8")),
+        ),
+    };
+    let builder = tracing_subscriber::fmt()
         .with_env_filter(filter)
-        .with_writer(std::io::stderr)
-        .with_ansi(std::io::stderr().is_terminal())
-        .init();
+        .with_writer(std::io::stderr);
+    match sink {
+        LogSink::Journal => builder
+            .with_ansi(false)
+            .event_format(JournalPriority(
+                tracing_subscriber::fmt::format()
+                    .without_time()
+                    .with_level(false)
+                    .with_ansi(false),
+            ))
+            .init(),
+        LogSink::Terminal => builder.with_ansi(true).init(),
+        LogSink::Plain => builder.with_ansi(false).init(),
+    }
+    if let Some(bad) = bad {
+        tracing::warn!("RUST_LOG {bad}; logging at info instead");
+    }
+    sink
 }
 
 fn check_config(file: &std::path::Path, no_devices: bool) -> anyhow::Result<()> {
@@ -326,7 +452,7 @@ fn sim(
 
 fn main() -> ExitCode {
     let cli = Cli::parse();
-    init_logging();
+    let sink = init_logging(LogSink::detect());
     let result = match cli.command {
         Cmd::Mock {
             device,
@@ -381,7 +507,7 @@ fn main() -> ExitCode {
     match result {
         Ok(()) => ExitCode::SUCCESS,
         Err(e) => {
-            eprintln!("fusemapd: error: {e:#}");
+            eprintln!("{}fusemapd: error: {e:#}", sink.error_prefix());
             ExitCode::FAILURE
         }
     }

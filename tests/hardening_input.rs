@@ -561,3 +561,167 @@ fn run_refuses_a_duration_it_cannot_represent_without_panicking() {
         );
     }
 }
+
+// ------------------------------------------------------------------ logging
+
+/// Runs `fusemapd` with stderr into a file, that file named by
+/// `JOURNAL_STREAM` as systemd names the journal's stream (or a wrong
+/// inode when `matching` is false); returns stderr.
+fn under_journald(args: &[&str], rust_log: &str, matching: bool) -> (Option<i32>, String) {
+    use std::os::unix::fs::MetadataExt;
+    let dir = scratch(&format!("journal-{}", args.len() + usize::from(matching)));
+    let path = dir.join("stderr");
+    let file = std::fs::File::create(&path).expect("stderr file");
+    let m = file.metadata().expect("stat");
+    let stream = format!("{}:{}", m.dev(), m.ino() + u64::from(!matching));
+    let status = Command::new(env!("CARGO_BIN_EXE_fusemapd"))
+        .args(args)
+        .env("JOURNAL_STREAM", stream)
+        .env("RUST_LOG", rust_log)
+        .stdout(std::process::Stdio::null())
+        .stderr(file)
+        .status()
+        .expect("fusemapd runs");
+    (
+        status.code(),
+        std::fs::read_to_string(&path).expect("stderr"),
+    )
+}
+
+#[test]
+fn under_journald_every_line_carries_its_priority_and_no_timestamp() {
+    let dir = scratch("journal-log");
+    let log = dir.join("one-bad-line.log");
+    let mut lines = room_log(12);
+    lines.insert(3, "ODOM 1 2".to_string());
+    write_lines(&log, &lines);
+    let out = dir.join("out");
+    let args = [
+        "replay",
+        log.to_str().expect("path"),
+        "--out",
+        out.to_str().expect("path"),
+    ];
+    let (code, err) = under_journald(&args, "debug", true);
+    assert_eq!(code, Some(0), "{err}");
+    let lines: Vec<&str> = err.lines().collect();
+    assert!(!lines.is_empty());
+    for l in &lines {
+        let prio = l
+            .strip_prefix('<')
+            .and_then(|r| r.split_once('>'))
+            .map(|(p, _)| p);
+        assert!(
+            matches!(prio, Some("3" | "4" | "6" | "7")),
+            "no priority: {l:?}"
+        );
+        let rest = &l[3..];
+        assert!(
+            !rest.starts_with(|c: char| c.is_ascii_digit()) && !rest.contains("Z "),
+            "a timestamp: {l:?}"
+        );
+        assert!(!l.contains('\u{1b}'), "colour in the journal: {l:?}");
+    }
+    assert!(
+        lines
+            .iter()
+            .any(|l| l.starts_with("<4>") && l.contains("line 4")),
+        "{err}"
+    );
+    assert!(
+        lines
+            .iter()
+            .any(|l| l.starts_with("<6>") && l.contains("replaying")),
+        "{err}"
+    );
+    assert!(
+        lines
+            .iter()
+            .any(|l| l.starts_with("<7>") && l.contains("read the log")),
+        "{err}"
+    );
+
+    // Our own error line too.
+    let (code, err) = under_journald(
+        &[
+            "replay",
+            "/etc/passwd",
+            "--out",
+            out.to_str().expect("path"),
+        ],
+        "info",
+        true,
+    );
+    assert_eq!(code, Some(1));
+    assert!(
+        err.lines().any(|l| l.starts_with("<3>fusemapd: error:")),
+        "{err}"
+    );
+
+    // JOURNAL_STREAM naming another file (a child's redirected stderr):
+    // the plain format, with timestamps.
+    let (_, err) = under_journald(&args, "info", false);
+    assert!(err.lines().all(|l| !l.starts_with('<')), "{err}");
+    assert!(
+        err.lines()
+            .any(|l| l.starts_with(|c: char| c.is_ascii_digit())),
+        "{err}"
+    );
+}
+
+#[test]
+fn an_invalid_rust_log_is_reported_not_ignored() {
+    let r = fusemapd(
+        &["replay", "/nonexistent.log"],
+        &[("RUST_LOG", Some("fusemap=loud"))],
+    );
+    let err = text(&r.stderr);
+    assert!(
+        err.contains("RUST_LOG") && err.contains("fusemap=loud") && err.contains("info"),
+        "{err}"
+    );
+    let r = fusemapd(
+        &["replay", "/nonexistent.log"],
+        &[("RUST_LOG", Some("warn"))],
+    );
+    assert!(!text(&r.stderr).contains("RUST_LOG"), "{}", text(&r.stderr));
+}
+
+#[test]
+fn no_color_turns_colour_off_on_a_terminal() {
+    // `script` gives the child a terminal; without NO_COLOR the warning of
+    // a bad RUST_LOG comes in colour, with it in plain text.
+    if Command::new("script").arg("--version").output().is_err() {
+        eprintln!("script (util-linux) is not installed: skipped");
+        return;
+    }
+    let bin = env!("CARGO_BIN_EXE_fusemapd");
+    let run = |no_color: Option<&str>| {
+        let mut cmd = Command::new("script");
+        cmd.args([
+            "-q",
+            "-e",
+            "-c",
+            &format!("{bin} replay /nonexistent.log"),
+            "/dev/null",
+        ])
+        .env("RUST_LOG", "fusemap=loud")
+        .env_remove("JOURNAL_STREAM")
+        .env_remove("NO_COLOR");
+        if let Some(v) = no_color {
+            cmd.env("NO_COLOR", v);
+        }
+        text(&cmd.output().expect("script").stdout)
+    };
+    let coloured = run(None);
+    assert!(coloured.contains("RUST_LOG"), "{coloured}");
+    assert!(
+        coloured.contains('\u{1b}'),
+        "a terminal without NO_COLOR gets colour: {coloured:?}"
+    );
+    let plain = run(Some("1"));
+    assert!(plain.contains("RUST_LOG"), "{plain}");
+    assert!(!plain.contains('\u{1b}'), "NO_COLOR=1: {plain:?}");
+    // An empty NO_COLOR does not count (no-color.org).
+    assert!(run(Some("")).contains('\u{1b}'));
+}
