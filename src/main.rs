@@ -3,6 +3,14 @@
 //! Thin by design: parse arguments, set up logging, then call into the
 //! library. Policy lives here (which subcommand, which defaults); mechanism
 //! lives in `fusemap` and `fusemap-hal`.
+//!
+//! Logging goes to stderr in one of three forms: under systemd, when stderr
+//! is the journal stream that `JOURNAL_STREAM` names, each line starts with
+//! its syslog priority as sd-daemon(3) describes (`<3>` error, `<4>`
+//! warning, `<6>` info, `<7>` debug and trace) and carries no timestamp (the
+//! journal stamps it); on a terminal, with colour unless `NO_COLOR` is set
+//! to anything; anywhere else, plain with timestamps. `RUST_LOG` sets the
+//! filter; one that does not parse is reported and `info` used instead.
 
 use std::path::PathBuf;
 use std::process::ExitCode;
@@ -76,11 +84,13 @@ enum Cmd {
         #[arg(long)]
         real_time: bool,
     },
-    /// Check a configuration file (values and devices) and exit.
+    /// Check a configuration file (values, devices, output directory) and
+    /// exit.
     CheckConfig {
         /// The robot's TOML file.
         file: PathBuf,
-        /// Only check the values, not that the serial devices exist.
+        /// Only check the values, not the machine: neither that the serial
+        /// devices are character devices nor that output.dir is writable.
         #[arg(long)]
         no_devices: bool,
     },
@@ -116,6 +126,11 @@ enum Cmd {
         /// Stop at the first malformed line (otherwise skip and count it).
         #[arg(long)]
         strict: bool,
+        /// The map's extent: odometry poses farther than this from the
+        /// origin on either axis are left out, metres (default: the
+        /// `[mapping.grid] max_extent_m` default).
+        #[arg(long, value_name = "M")]
+        max_extent: Option<f64>,
     },
 }
 
@@ -127,21 +142,140 @@ enum MockDevice {
     Lms,
 }
 
-fn init_logging() {
-    use std::io::IsTerminal;
-    let filter = tracing_subscriber::EnvFilter::try_from_default_env()
-        .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("info"));
-    tracing_subscriber::fmt()
+/// Where stderr goes, which decides the log's form.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+enum LogSink {
+    /// The journal: priority prefixes, no timestamps, no colour.
+    Journal,
+    /// A terminal that may have colour.
+    Terminal,
+    /// A file, a pipe, a terminal with `NO_COLOR`.
+    Plain,
+}
+
+impl LogSink {
+    fn detect() -> LogSink {
+        use std::io::IsTerminal;
+        let no_color = std::env::var_os("NO_COLOR").is_some_and(|v| !v.is_empty());
+        if stderr_is_journal() {
+            LogSink::Journal
+        } else if std::io::stderr().is_terminal() && !no_color {
+            LogSink::Terminal
+        } else {
+            LogSink::Plain
+        }
+    }
+
+    /// What starts an error line of our own (not through `tracing`).
+    fn error_prefix(self) -> &'static str {
+        match self {
+            LogSink::Journal => "<3>",
+            _ => "",
+        }
+    }
+}
+
+/// True when `JOURNAL_STREAM` (`device:inode`) names the file stderr is:
+/// systemd sets it for a service whose output goes to the journal, and a
+/// child whose stderr was redirected inherits the variable but not the
+/// stream, so the variable alone is not enough.
+fn stderr_is_journal() -> bool {
+    use std::os::fd::AsFd;
+    use std::os::unix::fs::MetadataExt;
+    let Some(var) = std::env::var_os("JOURNAL_STREAM") else {
+        return false;
+    };
+    let Some((dev, ino)) = var.to_str().and_then(|v| v.split_once(':')) else {
+        return false;
+    };
+    let (Ok(dev), Ok(ino)) = (dev.trim().parse::<u64>(), ino.trim().parse::<u64>()) else {
+        return false;
+    };
+    let Ok(fd) = std::io::stderr().as_fd().try_clone_to_owned() else {
+        return false;
+    };
+    std::fs::File::from(fd)
+        .metadata()
+        .is_ok_and(|m| m.dev() == dev && m.ino() == ino)
+}
+
+/// Formats each event as the inner format does, then writes every line of
+/// it after the event's syslog priority (`<N>`), so the journal files each
+/// line (a multi-line message too) at the event's level.
+struct JournalPriority<F>(F);
+
+impl<S, N, F> tracing_subscriber::fmt::FormatEvent<S, N> for JournalPriority<F>
+where
+    S: tracing::Subscriber + for<'a> tracing_subscriber::registry::LookupSpan<'a>,
+    N: for<'a> tracing_subscriber::fmt::FormatFields<'a> + 'static,
+    F: tracing_subscriber::fmt::FormatEvent<S, N>,
+{
+    fn format_event(
+        &self,
+        ctx: &tracing_subscriber::fmt::FmtContext<'_, S, N>,
+        mut writer: tracing_subscriber::fmt::format::Writer<'_>,
+        event: &tracing::Event<'_>,
+    ) -> std::fmt::Result {
+        let priority = match *event.metadata().level() {
+            tracing::Level::ERROR => 3,
+            tracing::Level::WARN => 4,
+            tracing::Level::INFO => 6,
+            _ => 7,
+        };
+        let mut text = String::new();
+        self.0.format_event(
+            ctx,
+            tracing_subscriber::fmt::format::Writer::new(&mut text),
+            event,
+        )?;
+        for line in text.lines() {
+            writeln!(writer, "<{priority}>{line}")?;
+        }
+        Ok(())
+    }
+}
+
+/// Sets up logging on stderr for `sink`; returns it for our own messages.
+fn init_logging(sink: LogSink) -> LogSink {
+    use tracing_subscriber::EnvFilter;
+    let (filter, bad) = match std::env::var("RUST_LOG") {
+        Ok(v) if !v.trim().is_empty() => match EnvFilter::try_new(&v) {
+            Ok(f) => (f, None),
+            Err(e) => (EnvFilter::new("info"), Some(format!("{v:?}: {e}"))),
+        },
+        Ok(_) | Err(std::env::VarError::NotPresent) => (EnvFilter::new("info"), None),
+        Err(std::env::VarError::NotUnicode(v)) => (
+            EnvFilter::new("info"),
+            Some(format!("{v:?}: not valid UTF-8")),
+        ),
+    };
+    let builder = tracing_subscriber::fmt()
         .with_env_filter(filter)
-        .with_writer(std::io::stderr)
-        .with_ansi(std::io::stderr().is_terminal())
-        .init();
+        .with_writer(std::io::stderr);
+    match sink {
+        LogSink::Journal => builder
+            .with_ansi(false)
+            .event_format(JournalPriority(
+                tracing_subscriber::fmt::format()
+                    .without_time()
+                    .with_level(false)
+                    .with_ansi(false),
+            ))
+            .init(),
+        LogSink::Terminal => builder.with_ansi(true).init(),
+        LogSink::Plain => builder.with_ansi(false).init(),
+    }
+    if let Some(bad) = bad {
+        tracing::warn!("RUST_LOG {bad}; logging at info instead");
+    }
+    sink
 }
 
 fn check_config(file: &std::path::Path, no_devices: bool) -> anyhow::Result<()> {
     let cfg = fusemap::config::Config::load(file)?;
     if !no_devices {
         cfg.check_devices()?;
+        cfg.check_output_dir()?;
     }
     println!(
         "{}: ok (robot {}, base {}, laser {} at {} baud, {} beams)",
@@ -163,10 +297,18 @@ fn replay(
     laser_max_range: Option<f32>,
     sonar_max_range: f32,
     strict: bool,
+    max_extent: Option<f64>,
 ) -> anyhow::Result<()> {
     use std::io::IsTerminal;
     let mut opts = fusemap::replay::ReplayOptions::new(&log, &out);
     opts.pipeline.use_odometry = !no_odometry;
+    if let Some(m) = max_extent {
+        let limit = fusemap::mapping::grid::MAX_EXTENT_LIMIT_M;
+        if !(m.is_finite() && m > 0.0 && m <= limit) {
+            anyhow::bail!("--max-extent: expected metres in (0, {limit}], got {m}");
+        }
+        opts.pipeline.mapper.grid.max_extent_m = m;
+    }
     opts.laser_max_range_m = laser_max_range;
     opts.sonar_max_range_m = sonar_max_range;
     opts.strict = strict;
@@ -174,8 +316,18 @@ fn replay(
     let stop = fusemap::runtime::signals::stop_on_signals("writing what the replay has so far")?;
     let s = fusemap::replay::run(&opts, &stop)
         .with_context(|| format!("replaying {}", log.display()))?;
+    let mut doubts = String::new();
+    if s.stamps_backwards > 0 {
+        doubts += &format!(", {} stamps going backwards", s.stamps_backwards);
+    }
+    if s.refused_poses > 0 {
+        doubts += &format!(", {} odometry poses refused", s.refused_poses);
+    }
+    if s.scans_beyond_extent > 0 {
+        doubts += &format!(", {} scans beyond the map", s.scans_beyond_extent);
+    }
     println!(
-        "{} scans in {:.2} s ({:.0}x real time), match p50 {:.2} ms p99 {:.2} ms, {} poor matches, {} malformed and {} unknown lines{}; wrote {} and summary.json",
+        "{} scans in {:.2} s ({:.0}x real time), match p50 {:.2} ms p99 {:.2} ms, {} poor matches, {} malformed and {} unknown lines{doubts}{}; wrote {} and summary.json",
         s.scans,
         s.wall_time_s,
         s.real_time_factor,
@@ -197,18 +349,17 @@ fn run(
     resume: bool,
 ) -> anyhow::Result<()> {
     // Everything is checked before anything moves.
+    let duration = duration.map(run_duration).transpose()?;
     let cfg = fusemap::config::Config::load(config)?;
     cfg.check_devices()?;
-    if let Some(d) = duration {
-        if !(d.is_finite() && d > 0.0) {
-            anyhow::bail!("--duration: expected seconds > 0, got {d}");
-        }
-    }
+    let out_dir = out.unwrap_or_else(|| cfg.output_dir.clone());
+    fusemap::config::check_writable_dir(&out_dir)
+        .map_err(|e| anyhow::anyhow!("output directory {}: {e}", out_dir.display()))?;
     let opts = fusemap::runtime::daemon::RunOptions {
         base_path: cfg.base_device.clone(),
         laser_path: cfg.laser.device.clone(),
-        out_dir: out.unwrap_or_else(|| cfg.output_dir.clone()),
-        duration: duration.map(std::time::Duration::from_secs_f64),
+        out_dir,
+        duration,
         notify: true,
         resume,
     };
@@ -227,6 +378,21 @@ fn run(
         opts.out_dir.display()
     );
     Ok(())
+}
+
+/// The longest `run --duration`: ten years (a longer run is one without
+/// `--duration`).
+const MAX_RUN_DURATION_S: f64 = 10.0 * 365.25 * 86_400.0;
+
+/// `run --duration` as a `Duration`, refused unless in (0, ten years].
+fn run_duration(d: f64) -> anyhow::Result<std::time::Duration> {
+    if !(d.is_finite() && d > 0.0 && d <= MAX_RUN_DURATION_S) {
+        anyhow::bail!(
+            "--duration: expected seconds in (0, {MAX_RUN_DURATION_S}] (ten years), got {d}; \
+             leave it out to run until stopped"
+        );
+    }
+    std::time::Duration::try_from_secs_f64(d).map_err(|e| anyhow::anyhow!("--duration {d}: {e}"))
 }
 
 fn sim(
@@ -297,7 +463,7 @@ fn sim(
 
 fn main() -> ExitCode {
     let cli = Cli::parse();
-    init_logging();
+    let sink = init_logging(LogSink::detect());
     let result = match cli.command {
         Cmd::Mock {
             device,
@@ -347,6 +513,7 @@ fn main() -> ExitCode {
             laser_max_range,
             sonar_max_range,
             strict,
+            max_extent,
         } => replay(
             log,
             no_odometry,
@@ -354,12 +521,13 @@ fn main() -> ExitCode {
             laser_max_range,
             sonar_max_range,
             strict,
+            max_extent,
         ),
     };
     match result {
         Ok(()) => ExitCode::SUCCESS,
         Err(e) => {
-            eprintln!("fusemapd: error: {e:#}");
+            eprintln!("{}fusemapd: error: {e:#}", sink.error_prefix());
             ExitCode::FAILURE
         }
     }

@@ -153,6 +153,9 @@ pub struct MapperStats {
     pub sonar_laser_stands: u64,
     pub sonar_outside_view: u64,
     pub sonar_dropped: u64,
+    /// Scans and sweeps taken from so far out that nothing of them could
+    /// land inside the map's extent: left out.
+    pub out_of_extent: u64,
 }
 
 /// An accepted sonar cone, in world coordinates, that keeps the laser's
@@ -247,6 +250,15 @@ impl Mapper {
         let origin = (sensor.x_m, sensor.y_m);
         let cell = self.laser_map.cell_size_m();
         let device_max = f64::from(scan.max_range_m);
+        // A scan from so far out that none of it can land inside the map's
+        // extent changes nothing (and must not walk cell indices there).
+        if !self
+            .laser_map
+            .within_reach(sensor.x_m, sensor.y_m, device_max.max(0.0))
+        {
+            self.stats.out_of_extent += 1;
+            return;
+        }
         let Mapper {
             config,
             laser_map,
@@ -371,6 +383,18 @@ impl Mapper {
         // A new sweep replaces the claims of the last one.
         self.claims.clear();
         self.claims_stamp = sweep.stamp;
+        let reach = sweep
+            .readings
+            .iter()
+            .map(|r| f64::from(r.range_m).max(0.0) + r.mount.x_m.hypot(r.mount.y_m))
+            .fold(0.0, f64::max);
+        if !self
+            .fused_map
+            .within_reach(robot_pose.x_m, robot_pose.y_m, reach)
+        {
+            self.stats.out_of_extent += 1;
+            return Vec::new();
+        }
         let mut endpoints = std::mem::take(&mut self.endpoints);
         endpoints.clear();
         if let Some(scan) = latest_scan {
