@@ -423,9 +423,6 @@ fn sim(
         None => fusemap::sim::World::default_world()?,
     };
     let opts = fusemap::runtime::simrun::SimOptions {
-        world,
-        duration: std::time::Duration::from_secs_f64(duration),
-        out_dir: out.clone(),
         seed,
         sim: fusemap::sim::SimConfig {
             seed,
@@ -433,13 +430,15 @@ fn sim(
         },
         odometry_noise_frac: odometry_noise,
         progress: std::io::stderr().is_terminal(),
-        cut_laser_at: None,
-        bump_at: None,
         stop: Some(fusemap::runtime::signals::stop_on_signals(
             "writing what the simulation has so far",
         )?),
         real_time,
-        write: fusemap::runtime::writer::disk_writer(),
+        ..fusemap::runtime::simrun::SimOptions::new(
+            world,
+            std::time::Duration::from_secs_f64(duration),
+            out.clone(),
+        )
     };
     let o = fusemap::runtime::simrun::run_sim(&cfg, &opts)?;
     let s = &o.summary;

@@ -130,6 +130,9 @@ pub fn run(opts: &ReplayOptions, stop: &AtomicBool) -> anyhow::Result<ReplaySumm
     // write". Nothing is created here.
     crate::config::check_writable_dir(&opts.out_dir)
         .map_err(|e| anyhow::anyhow!("--out {}: {e}", opts.out_dir.display()))?;
+    for p in checkpoint::remove_stale(&opts.out_dir) {
+        tracing::info!(file = %p.display(), "removed a temp file left by an earlier run");
+    }
     let started = Instant::now();
     tracing::info!(log = %log, out = %opts.out_dir.display(), "replaying");
     let carmen = CarmenOptions {

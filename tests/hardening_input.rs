@@ -726,3 +726,39 @@ fn no_color_turns_colour_off_on_a_terminal() {
     // An empty NO_COLOR does not count (no-color.org).
     assert!(run(Some("")).contains('\u{1b}'));
 }
+
+#[test]
+fn replay_and_sim_remove_the_temp_files_a_killed_run_left() {
+    let dir = scratch("stale-temps");
+    let log = dir.join("x.log");
+    let mut lines = String::new();
+    for i in 0..30 {
+        let t = 100.0 + f64::from(i) * 0.2;
+        let ranges: Vec<String> = (0..181).map(|_| "3.0".to_string()).collect();
+        lines.push_str(&format!(
+            "FLASER 181 {} 0.0 0.0 0.0 0.0 0.0 0.0 {t:.3} host {t:.3}\n",
+            ranges.join(" ")
+        ));
+    }
+    std::fs::write(&log, lines).expect("log");
+    for sub in ["replay", "sim"] {
+        let out = dir.join(format!("out-{sub}"));
+        std::fs::create_dir_all(out.join("gen/00000007.4000000000.1.tmp")).expect("half gen");
+        std::fs::write(out.join("laser.pgm.4000000000.2.tmp"), b"half").expect("temp");
+        let args: Vec<String> = match sub {
+            "replay" => vec!["replay".into(), log.display().to_string()],
+            _ => vec!["sim".into(), "--duration".into(), "5".into()],
+        };
+        let mut argv: Vec<&str> = args.iter().map(String::as_str).collect();
+        let o = out.display().to_string();
+        argv.extend(["--out", o.as_str()]);
+        let r = fusemapd(&argv, &[]);
+        assert!(r.status.success(), "{sub}: {}", text(&r.stderr));
+        assert!(!out.join("laser.pgm.4000000000.2.tmp").exists(), "{sub}");
+        assert!(!out.join("gen/00000007.4000000000.1.tmp").exists(), "{sub}");
+        assert!(
+            out.join("current").is_dir(),
+            "{sub}: a generation was written"
+        );
+    }
+}

@@ -357,3 +357,41 @@ fn on_the_robots_threads_in_real_time_a_slow_disk_never_stops_the_robot() {
         o.truth.len()
     );
 }
+
+#[test]
+fn a_battery_below_the_configured_stop_keeps_the_robot_standing() {
+    let mut cfg = config();
+    cfg.control.low_battery_stop_v = 13.0;
+    let o = run_sim(
+        &cfg,
+        &SimOptions {
+            battery_v: 12.5,
+            ..options("low-battery", 20.0)
+        },
+    )
+    .expect("simulation runs");
+    // The first battery report comes with the base's first status (every
+    // 2 s); from then on nothing moves the robot.
+    let t0 = o.commands.first().map(|(t, _)| *t).expect("commands");
+    let moving: Vec<_> = o
+        .commands
+        .iter()
+        .filter(|(t, c)| t.since(t0) > Duration::from_secs(4) && c.v_mps.abs() > 1e-9)
+        .collect();
+    assert!(
+        moving.is_empty(),
+        "driving on a low battery: {:?}",
+        &moving[..moving.len().min(3)]
+    );
+    // A battery above the stop drives as usual.
+    cfg.control.low_battery_stop_v = 12.0;
+    let o = run_sim(
+        &cfg,
+        &SimOptions {
+            battery_v: 12.5,
+            ..options("ok-battery", 20.0)
+        },
+    )
+    .expect("simulation runs");
+    assert!(o.commands.iter().any(|(_, c)| c.v_mps > 0.05), "it drives");
+}

@@ -48,6 +48,12 @@ pub struct ControlConfig {
     pub max_accel_mps2: f64,
     /// Largest change of commanded turn rate per second.
     pub max_turn_accel_radps2: f64,
+    /// A battery below this many volts stops the robot until it reads at
+    /// least 0.5 V more (charged; a battery sags under load and recovers at
+    /// rest, so without the margin it would stop and start); 0 disables.
+    /// Off by default: the Magellan's battery reading has no confirmed
+    /// calibration (firmware-notes/magellan-pro.md).
+    pub low_battery_stop_v: f64,
     /// A laser scan older than this stops the robot.
     pub stale_laser_ms: u64,
     /// When the newest sonar reading is older than this the robot stops;
@@ -90,6 +96,7 @@ impl Default for ControlConfig {
             // a scan is ~0.2 s old when it arrives and the next one comes
             // ~0.2 s later: 600 ms is about one lost scan. At 500 kbaud,
             // 200 ms would do (the daemon's config check enforces a floor).
+            low_battery_stop_v: 0.0,
             stale_laser_ms: 600,
             // The ring fires in banks; a full sweep of 16 takes ~0.3 s.
             stale_sonar_ms: 500,
@@ -144,6 +151,13 @@ impl ControlConfig {
             return Err(format!(
                 "control.backoff_turn_deg must be within 0..=180, got {}",
                 self.backoff_turn_deg
+            ));
+        }
+        if !(self.low_battery_stop_v.is_finite() && (0.0..=60.0).contains(&self.low_battery_stop_v))
+        {
+            return Err(format!(
+                "control.low_battery_stop_v must be within 0..=60 (0: off), got {}",
+                self.low_battery_stop_v
             ));
         }
         if self.stale_laser_ms == 0 {

@@ -236,7 +236,6 @@ impl House {
             notifier.clone(),
             flags.clone(),
             health.clone(),
-            outputs.battery,
             pose_rx,
             (cfg.control_period * 10).max(Duration::from_millis(500)),
         );
@@ -384,7 +383,7 @@ impl House {
                     if now.0 >= sch.next_ns() {
                         control.stats.skipped(sch.advance(now.0));
                         let out = control.tick(now);
-                        status.tick(now, &out.mode);
+                        status.tick(now, &out.mode, control.battery.as_ref());
                         observer.after_control(now, &out);
                     }
                 }
@@ -503,7 +502,7 @@ impl House {
             if now.0 >= s_ctl.next_ns() {
                 control.stats.skipped(s_ctl.advance(now.0));
                 let out = control.tick(now);
-                status.tick(now, &out.mode);
+                status.tick(now, &out.mode, control.battery.as_ref());
                 observer.after_control(now, &out);
             }
             if now.0 >= s_map.next_ns() {

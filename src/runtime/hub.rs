@@ -101,6 +101,7 @@ pub struct ControlFeed {
     pub scan: LatestReceiver<Arc<LaserScan>>,
     pub odometry: LatestReceiver<Odometry>,
     pub bumpers: LatestReceiver<Bumpers>,
+    pub battery: LatestReceiver<BatteryState>,
     pub sonar: Receiver<Arc<SonarSweep>>,
 }
 
@@ -120,7 +121,6 @@ pub struct Router {
 pub struct RouterOutputs {
     pub map: Receiver<MapInput>,
     pub control: ControlFeed,
-    pub battery: LatestReceiver<BatteryState>,
 }
 
 impl Router {
@@ -149,9 +149,9 @@ impl Router {
                     scan: scan_rx,
                     odometry: odom_rx,
                     bumpers: bump_rx,
+                    battery: battery_rx,
                     sonar: sonar_rx,
                 },
-                battery: battery_rx,
             },
         )
     }

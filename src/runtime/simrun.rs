@@ -57,6 +57,8 @@ pub struct SimOptions {
     pub stop: Option<Arc<AtomicBool>>,
     /// Run on the robot's threads in real time instead of in simulated time.
     pub real_time: bool,
+    /// What the mock base reports as its battery voltage.
+    pub battery_v: f64,
     /// How the files are written (tests inject slow or failing writers).
     pub write: Arc<WriteFn>,
 }
@@ -77,6 +79,7 @@ impl SimOptions {
             bump_at: None,
             stop: None,
             real_time: false,
+            battery_v: MockBaseConfig::default().battery_v,
             write: disk_writer(),
         }
     }
@@ -155,6 +158,7 @@ fn prepare(
             seed: opts.seed,
             trans_noise_frac: opts.odometry_noise_frac,
             rot_noise_frac: opts.odometry_noise_frac,
+            battery_v: opts.battery_v,
             ..MockBaseConfig::default()
         },
         world.clone(),

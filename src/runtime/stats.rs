@@ -2,14 +2,15 @@
 //!
 //! Owns the numbers the run summary and the watchdog need: ticks, overruns
 //! (work longer than the period), skipped ticks (a late loop skips rather
-//! than bursting), and work-time percentiles from a bounded sample ring.
-//! Never reads a clock itself: callers pass the times.
+//! than bursting), and work-time percentiles from a fixed-size histogram
+//! ([`crate::stats::Histogram`]) over the whole run. Never reads a clock
+//! itself: callers pass the times.
 
 use std::time::Duration;
 
 use serde::Serialize;
 
-const RING: usize = 8192;
+use crate::stats::Histogram;
 
 /// Timing of one loop.
 #[derive(Clone, Debug, Default)]
@@ -18,8 +19,7 @@ pub struct LoopStats {
     pub overruns: u64,
     pub skipped_ticks: u64,
     pub max_work: Duration,
-    work_us: Vec<u32>,
-    next: usize,
+    work: Histogram,
 }
 
 /// What goes into `summary.json` for a loop.
@@ -41,13 +41,7 @@ impl LoopStats {
             self.overruns += 1;
         }
         self.max_work = self.max_work.max(work);
-        let us = work.as_micros().min(u32::MAX as u128) as u32;
-        if self.work_us.len() < RING {
-            self.work_us.push(us);
-        } else {
-            self.work_us[self.next] = us;
-            self.next = (self.next + 1) % RING;
-        }
+        self.work.record(work);
     }
 
     /// Records ticks that were skipped because the loop ran late.
@@ -55,9 +49,9 @@ impl LoopStats {
         self.skipped_ticks += n;
     }
 
-    /// Work-time percentile (0..=100) over the recent ticks.
+    /// Work-time percentile (0..=100) over all ticks, within 1/16.
     pub fn work_percentile(&self, p: f64) -> Duration {
-        percentile_us(&self.work_us, p)
+        self.work.percentile(p)
     }
 
     pub fn report(&self) -> LoopReport {
@@ -70,17 +64,6 @@ impl LoopStats {
             work_max_ms: self.max_work.as_secs_f64() * 1e3,
         }
     }
-}
-
-/// Nearest-rank percentile of microsecond samples.
-pub fn percentile_us(samples: &[u32], p: f64) -> Duration {
-    if samples.is_empty() {
-        return Duration::ZERO;
-    }
-    let mut v = samples.to_vec();
-    v.sort_unstable();
-    let rank = ((p / 100.0) * v.len() as f64).ceil() as usize;
-    Duration::from_micros(v[rank.clamp(1, v.len()) - 1] as u64)
 }
 
 /// A fixed-rate schedule that skips missed ticks instead of bursting.
@@ -132,8 +115,20 @@ mod tests {
         }
         assert_eq!(s.ticks, 100);
         assert_eq!(s.overruns, 50);
-        assert_eq!(s.work_percentile(50.0), Duration::from_millis(50));
-        assert_eq!(s.work_percentile(99.0), Duration::from_millis(99));
+        let near = |got: Duration, want_ms: f64| {
+            let g = got.as_secs_f64() * 1e3;
+            g >= want_ms && g <= want_ms * (1.0 + 1.0 / 16.0)
+        };
+        assert!(
+            near(s.work_percentile(50.0), 50.0),
+            "{:?}",
+            s.work_percentile(50.0)
+        );
+        assert!(
+            near(s.work_percentile(99.0), 99.0),
+            "{:?}",
+            s.work_percentile(99.0)
+        );
         assert_eq!(s.report().work_max_ms, 100.0);
     }
 

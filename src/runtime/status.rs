@@ -3,7 +3,7 @@
 //! Owns the systemd notifications after start-up: `READY=1` once both
 //! devices are initialised, `WATCHDOG=1` only while every loop's heartbeat
 //! is fresh, and the `STATUS=` line (devices, the controller's mode, the
-//! pose the mapping loop published, the battery), sent at once whenever the
+//! pose the mapping loop published, the battery voltage), sent at once whenever the
 //! devices or the mode change and refreshed every couple of seconds for
 //! the pose. Runs inside the control loop's tick, after the controller:
 //! cheap, never blocks (the notifier's socket is non-blocking).
@@ -29,10 +29,8 @@ pub struct StatusWorker {
     notifier: Arc<Notifier>,
     flags: Arc<DeviceFlags>,
     health: Arc<Health>,
-    battery: LatestReceiver<BatteryState>,
     pose: LatestReceiver<PoseEstimate>,
-    /// The newest of each.
-    pub last_battery: Option<BatteryState>,
+    /// The newest pose the mapping loop published.
     pub last_pose: Option<PoseEstimate>,
     ready_sent: bool,
     /// Devices and mode as last sent, and when.
@@ -48,7 +46,6 @@ impl StatusWorker {
         notifier: Arc<Notifier>,
         flags: Arc<DeviceFlags>,
         health: Arc<Health>,
-        battery: LatestReceiver<BatteryState>,
         pose: LatestReceiver<PoseEstimate>,
         watchdog_limit: Duration,
     ) -> StatusWorker {
@@ -56,9 +53,7 @@ impl StatusWorker {
             notifier,
             flags,
             health,
-            battery,
             pose,
-            last_battery: None,
             last_pose: None,
             ready_sent: false,
             last_key: String::new(),
@@ -78,11 +73,9 @@ impl StatusWorker {
         self.ready_sent
     }
 
-    /// One step, after the control tick that chose `mode`.
-    pub fn tick(&mut self, now: Stamp, mode: &ControlMode) {
-        if let Some(b) = self.battery.take() {
-            self.last_battery = Some(b);
-        }
+    /// One step, after the control tick that chose `mode`, with the newest
+    /// battery report the control loop has.
+    pub fn tick(&mut self, now: Stamp, mode: &ControlMode, battery: Option<&BatteryState>) {
         if let Some(p) = self.pose.take() {
             self.last_pose = Some(p);
         }
@@ -112,7 +105,7 @@ impl StatusWorker {
                     if p.poor_match { " (poor match)" } else { "" }
                 ));
             }
-            if let Some(b) = &self.last_battery {
+            if let Some(b) = battery {
                 text.push_str(&format!(", battery {:.1} V", b.volts));
             }
             self.notifier.status(&text);
@@ -120,5 +113,83 @@ impl StatusWorker {
             self.last_key = key;
             self.last_sent = Some(now);
         }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::control::StopReason;
+    use crate::hal::latest::latest;
+    use std::os::unix::net::UnixDatagram;
+
+    fn received(sock: &UnixDatagram) -> Vec<String> {
+        let mut out = Vec::new();
+        let mut buf = [0u8; 512];
+        while let Ok(n) = sock.recv(&mut buf) {
+            out.push(String::from_utf8_lossy(&buf[..n]).to_string());
+        }
+        out
+    }
+
+    #[test]
+    fn status_goes_out_at_once_on_a_device_or_mode_change_and_is_refreshed_otherwise() {
+        let path = std::env::temp_dir().join(format!("fusemap-status-{}.sock", std::process::id()));
+        let _ = std::fs::remove_file(&path);
+        let sock = UnixDatagram::bind(&path).expect("bind");
+        sock.set_nonblocking(true).expect("nonblocking");
+        let notifier = Arc::new(Notifier::new(path.to_str()));
+        let flags = Arc::new(DeviceFlags::default());
+        let ms = |m: i64| Stamp(m * 1_000_000);
+        let health = Arc::new(Health::new(ms(0)));
+        let (_pose_tx, pose_rx) = latest::<PoseEstimate>();
+        let mut st = StatusWorker::new(
+            notifier,
+            flags.clone(),
+            health,
+            pose_rx,
+            Duration::from_millis(500),
+        );
+        let stop = ControlMode::Stop(StopReason::NoData);
+        st.tick(ms(0), &stop, None);
+        let first = received(&sock);
+        assert_eq!(first.len(), 1, "{first:?}");
+        assert!(first[0].contains("base DOWN, laser DOWN"), "{first:?}");
+        st.tick(ms(50), &stop, None);
+        assert!(received(&sock).is_empty(), "nothing changed");
+        flags
+            .base_up
+            .store(true, std::sync::atomic::Ordering::Release);
+        flags
+            .laser_up
+            .store(true, std::sync::atomic::Ordering::Release);
+        st.tick(ms(100), &ControlMode::Follow, None);
+        let up = received(&sock);
+        assert!(up.iter().any(|m| m == "READY=1"), "{up:?}");
+        assert!(
+            up.iter()
+                .any(|m| m.contains("base up, laser up, mode Follow")),
+            "{up:?}"
+        );
+        st.tick(ms(150), &ControlMode::Avoid, None);
+        let avoid = received(&sock);
+        assert!(avoid.iter().any(|m| m.contains("mode Avoid")), "{avoid:?}");
+        st.tick(ms(200), &ControlMode::Avoid, None);
+        assert!(
+            received(&sock).iter().all(|m| !m.starts_with("STATUS=")),
+            "no STATUS without a change"
+        );
+        let battery = BatteryState {
+            stamp: ms(2000),
+            volts: 12.3,
+            brake_engaged: false,
+        };
+        st.tick(ms(2200), &ControlMode::Avoid, Some(&battery));
+        let refresh = received(&sock);
+        assert!(
+            refresh.iter().any(|m| m.contains("battery 12.3 V")),
+            "refreshed after 2 s: {refresh:?}"
+        );
+        let _ = std::fs::remove_file(&path);
     }
 }

@@ -25,7 +25,8 @@ use super::writer::WriterHandle;
 use crate::control::{ControlInputs, ControlMode, ControlOutput, Controller};
 use crate::hal::latest::LatestSender;
 use crate::hal::sample::{
-    Bumpers, LaserScan, Odometry, Pose2, SonarReading, SonarSweep, Stamp, VelocityCommand,
+    BatteryState, Bumpers, LaserScan, Odometry, Pose2, SonarReading, SonarSweep, Stamp,
+    VelocityCommand,
 };
 use crate::pipeline::{Changes, Pipeline, ScanOutcome};
 
@@ -265,6 +266,9 @@ pub struct ControlWorker {
     sonar: Vec<Option<SonarReading>>,
     bumpers: Bumpers,
     odometry: Option<Odometry>,
+    /// The newest battery report, and whether it has stopped the robot.
+    pub battery: Option<BatteryState>,
+    battery_low: bool,
     /// The mapping loop's heartbeat older than this stops the robot.
     pub mapping_stale: Duration,
     pub stats: LoopStats,
@@ -297,6 +301,8 @@ impl ControlWorker {
             sonar: vec![],
             bumpers: Bumpers::default(),
             odometry: None,
+            battery: None,
+            battery_low: false,
             mapping_stale: (period * 10).max(Duration::from_secs(1)),
             stats: LoopStats::default(),
             period,
@@ -311,6 +317,13 @@ impl ControlWorker {
 
     /// What stops motion right now, if anything.
     fn fault(&self, now: Stamp) -> Option<String> {
+        if self.battery_low {
+            let v = self.battery.map_or(f32::NAN, |b| b.volts);
+            return Some(format!(
+                "battery low: {v:.1} V (stops below {:.1} V)",
+                self.controller.config().low_battery_stop_v
+            ));
+        }
         if !self.flags.is_up(Device::Base) {
             return Some("base down".into());
         }
@@ -335,6 +348,19 @@ impl ControlWorker {
         }
         if let Some(b) = self.feed.bumpers.take() {
             self.bumpers = b;
+        }
+        if let Some(b) = self.feed.battery.take() {
+            self.battery = Some(b);
+            let stop_v = self.controller.config().low_battery_stop_v;
+            let v = f64::from(b.volts);
+            // Latched: a sagging battery recovers a little at rest.
+            if stop_v > 0.0 && v < stop_v && !self.battery_low {
+                self.battery_low = true;
+                tracing::warn!(volts = v, stop_v, "battery low: the robot stops");
+            } else if self.battery_low && (stop_v <= 0.0 || v >= stop_v + 0.5) {
+                self.battery_low = false;
+                tracing::info!(volts = v, "battery charged again: driving on");
+            }
         }
         for sweep in self.feed.sonar.try_iter() {
             for r in &sweep.readings {
