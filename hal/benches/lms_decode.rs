@@ -12,7 +12,7 @@
 use std::hint::black_box;
 use std::time::Instant;
 
-use fusemap_hal::lms2xx::frame::{Event, FrameDecoder};
+use fusemap_hal::lms2xx::frame::{Frame, FrameDecoder};
 use fusemap_hal::lms2xx::message::{
     MeasuredValues, MeasuringMode, Reply, ReplyBody, ScanContext, ScanVariant,
 };
@@ -56,7 +56,7 @@ fn decode(bytes: &[u8], ctx: &ScanContext) -> (usize, usize) {
     let mut beams = 0;
     for chunk in bytes.chunks(READ_CHUNK) {
         dec.feed(chunk, |ev| {
-            if let Event::Telegram(t) = ev {
+            if let Frame::Telegram(t) = ev {
                 if let Ok(Reply {
                     body: ReplyBody::MeasuredValues(m),
                     ..

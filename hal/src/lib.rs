@@ -14,6 +14,8 @@
 //! timestamps, never bytes.
 
 pub mod clock;
+pub mod device;
+pub mod driver;
 pub mod latest;
 pub mod lms2xx;
 pub mod rflex;

@@ -8,14 +8,14 @@ use std::time::Duration;
 
 use crossbeam_channel::{bounded, Receiver};
 use fusemap_hal::clock::{Clock, MonotonicClock, TokioClock};
-use fusemap_hal::lms2xx::driver::{self, DriverCounters, DriverSummary};
-use fusemap_hal::lms2xx::frame::{Event, FrameDecoder};
+use fusemap_hal::driver::{self, DriverCounters};
+use fusemap_hal::lms2xx::frame::{Frame, FrameDecoder};
 use fusemap_hal::lms2xx::message::{
     AngularResolution, BaudRate, FieldOfView, LmsConfig, ReplyBody, ScanVariant, Unit,
 };
 use fusemap_hal::lms2xx::mock::mode;
 use fusemap_hal::lms2xx::{
-    DriverConfig, DriverIo, Fault, LmsEvent, LmsFault, MockLms, MockLmsConfig, MockLmsHandle,
+    DriverConfig, DriverIo, DriverSummary, Event, Fault, MockLms, MockLmsConfig, MockLmsHandle,
     Reply, SessionConfig,
 };
 use fusemap_hal::sample::{BeamStatus, LaserScan, Pose2};
@@ -62,12 +62,12 @@ fn plug_in(slot: &Slot, mock: &MockLms) {
 struct Rig {
     mock: MockLms,
     handle: MockLmsHandle,
-    events: Receiver<LmsEvent>,
+    events: Receiver<Event>,
     shutdown: watch::Sender<bool>,
     driver: JoinHandle<io::Result<DriverSummary>>,
     counters: Arc<DriverCounters>,
     slot: Slot,
-    seen: Vec<LmsEvent>,
+    seen: Vec<Event>,
 }
 
 fn session_cfg(baud: BaudRate) -> SessionConfig {
@@ -89,6 +89,7 @@ fn start(mock_cfg: MockLmsConfig, cfg: DriverConfig) -> Rig {
     let counters = Arc::new(DriverCounters::default());
     let io = DriverIo {
         events: ev_tx,
+        commands: None,
         shutdown: sd_rx,
         clock: Arc::new(TokioClock::new()),
         counters: counters.clone(),
@@ -121,7 +122,7 @@ impl Rig {
     }
 
     /// Waits (simulated time) for an event after the ones seen so far.
-    async fn wait_for(&mut self, what: &str, timeout: Duration, f: impl Fn(&LmsEvent) -> bool) {
+    async fn wait_for(&mut self, what: &str, timeout: Duration, f: impl Fn(&Event) -> bool) {
         let start = self.seen.len();
         let deadline = tokio::time::Instant::now() + timeout;
         loop {
@@ -133,7 +134,7 @@ impl Rig {
                 "timed out waiting for {what}; events: {:?}",
                 self.seen[start..]
                     .iter()
-                    .filter(|e| !matches!(e, LmsEvent::Scan(_)))
+                    .filter(|e| !matches!(e, Event::Data(_)))
                     .collect::<Vec<_>>()
             );
             tokio::time::sleep(Duration::from_millis(10)).await;
@@ -145,25 +146,26 @@ impl Rig {
         self.seen
             .iter()
             .filter_map(|e| match e {
-                LmsEvent::Scan(s) => Some(s),
+                Event::Data(s) => Some(s),
                 _ => None,
             })
             .collect()
     }
 
-    fn faults(&self) -> Vec<&LmsFault> {
+    fn faults(&self) -> Vec<&Fault> {
         self.seen
             .iter()
             .filter_map(|e| match e {
-                LmsEvent::Fault(f) => Some(f),
+                Event::Down(f) | Event::Warning(f) => Some(f),
                 _ => None,
             })
             .collect()
     }
 
-    fn ready(&self) -> Option<(BaudRate, ScanVariant)> {
+    /// How the first `Up` described the stream.
+    fn ready(&self) -> Option<&str> {
         self.seen.iter().find_map(|e| match e {
-            LmsEvent::Ready { baud, variant } => Some((*baud, *variant)),
+            Event::Up(how) => Some(how.as_str()),
             _ => None,
         })
     }
@@ -181,8 +183,8 @@ impl Rig {
     }
 }
 
-fn is_ready(e: &LmsEvent) -> bool {
-    matches!(e, LmsEvent::Ready { .. })
+fn is_ready(e: &Event) -> bool {
+    matches!(e, Event::Up(_))
 }
 
 /// Every valid beam within `tol_m` of the noise-free ray cast from the
@@ -228,7 +230,8 @@ async fn probe_and_stream(start_baud: BaudRate, streaming: bool, target: BaudRat
     let mut rig = start(mock, cfg);
     rig.wait_for("ready", Duration::from_secs(40), is_ready)
         .await;
-    assert_eq!(rig.ready(), Some((target, ScanVariant::POWER_ON)));
+    let up = format!("{} baud, 180°/0.5°", target.bps());
+    assert_eq!(rig.ready(), Some(up.as_str()));
     assert_eq!(rig.handle.baud(), target);
     rig.run_for(Duration::from_secs(2)).await;
     let scans = rig.scans();
@@ -324,7 +327,7 @@ async fn scan_stamp_is_arrival_minus_line_time() {
     // Take one scan as it arrives.
     let scan = loop {
         tokio::time::sleep(Duration::from_millis(1)).await;
-        if let Some(LmsEvent::Scan(s)) = rig.events.try_iter().last() {
+        if let Some(Event::Data(s)) = rig.events.try_iter().last() {
             break s;
         }
     };
@@ -350,7 +353,7 @@ async fn variant_180_by_1_deg_in_cm_gives_181_beams_on_the_walls() {
     let mut rig = start(MockLmsConfig::default(), cfg);
     rig.wait_for("ready", Duration::from_secs(40), is_ready)
         .await;
-    assert_eq!(rig.ready(), Some((BaudRate::B38400, variant)));
+    assert_eq!(rig.ready(), Some("38400 baud, 180°/1°"));
     rig.run_for(Duration::from_secs(1)).await;
     let scan = *rig.scans().last().expect("scans");
     assert_eq!(scan.len(), 181);
@@ -407,15 +410,13 @@ async fn stalled_stream_is_reported_then_recovers_after_reprobing() {
         .await;
     rig.handle.set_silent(true);
     rig.wait_for("stall", Duration::from_secs(3), |e| {
-        matches!(e, LmsEvent::Fault(LmsFault::Session(Fault::Stalled { .. })))
+        matches!(e, Event::Down(Fault::Stalled { .. }))
     })
     .await;
     rig.run_for(Duration::from_secs(2)).await;
     rig.handle.set_silent(false);
-    rig.wait_for("recovered", Duration::from_secs(40), |e| {
-        *e == LmsEvent::Recovered
-    })
-    .await;
+    rig.wait_for("recovered", Duration::from_secs(40), is_ready)
+        .await;
     let n = rig.scans().len();
     rig.run_for(Duration::from_secs(1)).await;
     assert!(rig.scans().len() > n + 2, "scans flow again");
@@ -448,11 +449,12 @@ async fn naks_are_resent_and_too_many_reprobe() {
     assert!(
         rig.faults()
             .iter()
-            .any(|f| matches!(f, LmsFault::Session(Fault::Nak { naks: 3, .. }))),
+            .any(|f| matches!(f, Fault::Nak { naks: 3, .. })),
         "{:?}",
         rig.faults()
     );
-    assert!(rig.counters.naks.load(std::sync::atomic::Ordering::Relaxed) >= 1);
+    let (summary, _) = rig.stop().await;
+    assert!(summary.session.naks >= 3, "{:?}", summary.session);
 }
 
 #[tokio::test(start_paused = true)]
@@ -496,7 +498,7 @@ async fn error_status_byte_is_reported_once() {
     let status_faults: Vec<_> = rig
         .faults()
         .into_iter()
-        .filter(|f| matches!(f, LmsFault::Session(Fault::Status(_))))
+        .filter(|f| matches!(f, Fault::Status(_)))
         .collect();
     assert_eq!(status_faults.len(), 1, "{status_faults:?}");
     assert!(
@@ -517,7 +519,7 @@ async fn unplugged_port_is_reported_reopened_and_reprobed() {
         .await;
     rig.handle.unplug();
     rig.wait_for("disconnect", Duration::from_secs(2), |e| {
-        matches!(e, LmsEvent::Fault(LmsFault::Disconnected { .. }))
+        matches!(e, Event::Down(Fault::Disconnected { .. }))
     })
     .await;
     // The port stays away for a while: reopen attempts fail and back off.
@@ -532,10 +534,8 @@ async fn unplugged_port_is_reported_reopened_and_reprobed() {
     // starts at 9600 and must find it again.
     assert!(rig.handle.is_streaming());
     plug_in(&rig.slot, &rig.mock);
-    rig.wait_for("recovered", Duration::from_secs(40), |e| {
-        *e == LmsEvent::Recovered
-    })
-    .await;
+    rig.wait_for("recovered", Duration::from_secs(40), is_ready)
+        .await;
     let (summary, _) = rig.stop().await;
     assert_eq!(summary.reconnects, 1);
     assert!(summary.stopped_cleanly);
@@ -639,9 +639,9 @@ impl Host {
             };
             let mut found = None;
             self.decoder.feed(&buf[..n], |ev| match ev {
-                Event::Ack => self.acks += 1,
-                Event::Nak => {}
-                Event::Telegram(t) => {
+                Frame::Ack => self.acks += 1,
+                Frame::Nak => {}
+                Frame::Telegram(t) => {
                     if let Ok(r) = Reply::decode(&t) {
                         if matches!(r.body, ReplyBody::MeasuredValues(_)) {
                             self.scans += 1;
@@ -670,7 +670,7 @@ impl Host {
             };
             let k = r.expect("read");
             self.decoder.feed(&buf[..k], |ev| {
-                if let Event::Telegram(t) = ev {
+                if let Frame::Telegram(t) = ev {
                     if let Ok(Reply {
                         body: ReplyBody::MeasuredValues(m),
                         ..
@@ -1088,6 +1088,7 @@ async fn driver_over_a_pty_probes_switches_and_streams() {
     let (shutdown, sd_rx) = watch::channel(false);
     let io = DriverIo {
         events: ev_tx,
+        commands: None,
         shutdown: sd_rx,
         clock: Arc::new(MonotonicClock::new()),
         counters: Arc::new(DriverCounters::default()),
@@ -1117,12 +1118,12 @@ async fn driver_over_a_pty_probes_switches_and_streams() {
             tokio::time::Instant::now() < deadline,
             "scans over the pty in time: {:?}",
             seen.iter()
-                .filter(|e| !matches!(e, LmsEvent::Scan(_)))
+                .filter(|e| !matches!(e, Event::Data(_)))
                 .collect::<Vec<_>>()
         );
         tokio::time::sleep(Duration::from_millis(20)).await;
         for e in events.try_iter() {
-            if let LmsEvent::Scan(s) = &e {
+            if let Event::Data(s) = &e {
                 scans += 1;
                 assert_matches_world(s, 0.03);
             } else {
@@ -1130,10 +1131,7 @@ async fn driver_over_a_pty_probes_switches_and_streams() {
             }
         }
     }
-    assert!(seen.contains(&LmsEvent::Ready {
-        baud: BaudRate::B500000,
-        variant: ScanVariant::POWER_ON
-    }));
+    assert!(seen.contains(&Event::Up("500000 baud, 180°/0.5°".into())));
     assert_eq!(handle.baud(), BaudRate::B500000);
     shutdown.send(true).expect("driver alive");
     let summary = tokio::time::timeout(Duration::from_secs(3), drv)

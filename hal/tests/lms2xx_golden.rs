@@ -87,7 +87,7 @@ mod lms2xx {
     mod frame {
         use super::hex;
         use fusemap_hal::lms2xx::frame::{
-            decode_telegram, encode_telegram, Direction, Event, FrameDecoder, FrameError,
+            decode_telegram, encode_telegram, Direction, Frame, FrameDecoder, FrameError,
         };
 
         #[test]
@@ -146,10 +146,10 @@ mod lms2xx {
             let mut events = Vec::new();
             dec.feed(&stream, |e| events.push(e));
             assert_eq!(events.len(), 4);
-            assert_eq!(events[0], Event::Ack);
-            assert!(matches!(&events[1], Event::Telegram(t) if t.code() == 0xA0));
-            assert_eq!(events[2], Event::Ack);
-            assert!(matches!(&events[3], Event::Telegram(t) if t.code() == 0xBB));
+            assert_eq!(events[0], Frame::Ack);
+            assert!(matches!(&events[1], Frame::Telegram(t) if t.code() == 0xA0));
+            assert_eq!(events[2], Frame::Ack);
+            assert!(matches!(&events[3], Frame::Telegram(t) if t.code() == 0xBB));
         }
 
         #[test]
@@ -158,7 +158,7 @@ mod lms2xx {
             let mut dec = FrameDecoder::for_replies(0);
             let mut events = Vec::new();
             dec.feed(&hex("15"), |e| events.push(e));
-            assert_eq!(events, vec![Event::Nak]);
+            assert_eq!(events, vec![Frame::Nak]);
         }
 
         #[test]
@@ -173,7 +173,7 @@ mod lms2xx {
             let mut events = Vec::new();
             dec.feed(&stream, |e| events.push(e));
             assert_eq!(events.len(), 1);
-            assert!(matches!(&events[0], Event::Telegram(t) if t.code() == 0xB0));
+            assert!(matches!(&events[0], Frame::Telegram(t) if t.code() == 0xB0));
             assert_eq!(dec.stats().crc_errors, 1);
             assert_eq!(dec.stats().bytes_skipped, 8);
         }
@@ -184,7 +184,7 @@ mod lms2xx {
             let mut dec = FrameDecoder::for_requests();
             let mut events = Vec::new();
             dec.feed(&hex("02 00 01 00 31 15 12"), |e| events.push(e));
-            assert!(matches!(&events[..], [Event::Telegram(t)] if t.payload() == [0x31]));
+            assert!(matches!(&events[..], [Frame::Telegram(t)] if t.payload() == [0x31]));
         }
     }
 

@@ -8,11 +8,12 @@ use std::time::Duration;
 
 use crossbeam_channel::{bounded, Receiver};
 use fusemap_hal::clock::{MonotonicClock, TokioClock};
+use fusemap_hal::driver::{self, DriverCounters};
 use fusemap_hal::latest::{latest, LatestSender};
-use fusemap_hal::rflex::driver::{self, DriverCounters, DriverSummary};
 use fusemap_hal::rflex::message::{Axis, Command};
 use fusemap_hal::rflex::{
-    DriverConfig, DriverIo, Event, Fault, MockBase, MockBaseConfig, MockBaseHandle,
+    DriverConfig, DriverIo, DriverSummary, Event, Fault, MockBase, MockBaseConfig, MockBaseHandle,
+    Sample,
 };
 use fusemap_hal::sample::{Odometry, Pose2, SonarStatus, VelocityCommand};
 use fusemap_hal::transport::{open_serial, MemLink};
@@ -51,7 +52,7 @@ fn start(mock_cfg: MockBaseConfig, cfg: DriverConfig) -> Rig {
     let counters = Arc::new(DriverCounters::default());
     let io = DriverIo {
         events: ev_tx,
-        commands: cmd_rx,
+        commands: Some(cmd_rx),
         shutdown: sd_rx,
         clock: Arc::new(TokioClock::new()),
         counters: counters.clone(),
@@ -109,7 +110,7 @@ impl Rig {
             .iter()
             .rev()
             .find_map(|e| match e {
-                Event::Odometry(o) => Some(o),
+                Event::Data(Sample::Odometry(o)) => Some(o),
                 _ => None,
             })
             .expect("some odometry")
@@ -119,7 +120,7 @@ impl Rig {
         self.seen
             .iter()
             .filter_map(|e| match e {
-                Event::Fault(f) => Some(f.clone()),
+                Event::Down(f) | Event::Warning(f) => Some(f.clone()),
                 _ => None,
             })
             .collect()
@@ -136,6 +137,10 @@ impl Rig {
         tokio::time::sleep(Duration::from_millis(50)).await;
         (s, self.mock)
     }
+}
+
+fn is_up(e: &Event) -> bool {
+    matches!(e, Event::Up(_))
 }
 
 fn pose_close(a: &Pose2, b: &Pose2, tol_m: f64, tol_rad: f64) -> bool {
@@ -171,8 +176,7 @@ async fn drive_square(rig: &mut Rig, side_m: f64) {
 #[tokio::test(start_paused = true)]
 async fn driver_initialises_releases_brake_and_odometry_follows_a_square() {
     let mut rig = start(MockBaseConfig::default(), DriverConfig::default());
-    rig.wait_for("ready", Duration::from_secs(2), |e| *e == Event::Ready)
-        .await;
+    rig.wait_for("ready", Duration::from_secs(2), is_up).await;
     assert!(!rig.mock.state().brake_engaged, "init releases the brake");
     assert!(rig.mock.state().sonar_on);
     assert_eq!(rig.mock.state().odometry_period_us, 100_000);
@@ -184,7 +188,7 @@ async fn driver_initialises_releases_brake_and_odometry_follows_a_square() {
         .seen
         .iter()
         .filter_map(|e| match e {
-            Event::Odometry(o) => Some(o.pose),
+            Event::Data(Sample::Odometry(o)) => Some(o.pose),
             _ => None,
         })
         .collect();
@@ -214,8 +218,7 @@ async fn odometry_survives_32_bit_counter_wraparound() {
         ..MockBaseConfig::default()
     };
     let mut rig = start(mock, DriverConfig::default());
-    rig.wait_for("ready", Duration::from_secs(2), |e| *e == Event::Ready)
-        .await;
+    rig.wait_for("ready", Duration::from_secs(2), is_up).await;
     rig.run_for(
         Duration::from_secs(3),
         Some(VelocityCommand {
@@ -243,15 +246,14 @@ async fn odometry_survives_32_bit_counter_wraparound() {
 #[tokio::test(start_paused = true)]
 async fn sonar_sweeps_carry_ranges_from_the_world_and_bumpers_arrive() {
     let mut rig = start(MockBaseConfig::default(), DriverConfig::default());
-    rig.wait_for("ready", Duration::from_secs(2), |e| *e == Event::Ready)
-        .await;
+    rig.wait_for("ready", Duration::from_secs(2), is_up).await;
     rig.run_for(Duration::from_secs(1), None).await;
     let sweep = rig
         .seen
         .iter()
         .rev()
         .find_map(|e| match e {
-            Event::Sonar(s) if s.readings.len() == 16 => Some(s.clone()),
+            Event::Data(Sample::Sonar(s)) if s.readings.len() == 16 => Some(s.clone()),
             _ => None,
         })
         .expect("a full sweep");
@@ -273,7 +275,7 @@ async fn sonar_sweeps_carry_ranges_from_the_world_and_bumpers_arrive() {
     assert!((left.range_m - 3.8).abs() < 0.02, "{}", left.range_m);
 
     let battery = rig.seen.iter().find_map(|e| match e {
-        Event::Battery(b) => Some(*b),
+        Event::Data(Sample::Battery(b)) => Some(*b),
         _ => None,
     });
     let battery = battery.expect("battery status after init");
@@ -286,7 +288,7 @@ async fn sonar_sweeps_carry_ranges_from_the_world_and_bumpers_arrive() {
     rig.wait_for(
         "bumpers",
         Duration::from_secs(1),
-        |e| matches!(e, Event::Bumpers(b) if b.pressed == 0x0102),
+        |e| matches!(e, Event::Data(Sample::Bumpers(b)) if b.pressed == 0x0102),
     )
     .await;
 }
@@ -294,8 +296,7 @@ async fn sonar_sweeps_carry_ranges_from_the_world_and_bumpers_arrive() {
 #[tokio::test(start_paused = true)]
 async fn corrupt_frames_and_garbage_are_counted_and_skipped() {
     let mut rig = start(MockBaseConfig::default(), DriverConfig::default());
-    rig.wait_for("ready", Duration::from_secs(2), |e| *e == Event::Ready)
-        .await;
+    rig.wait_for("ready", Duration::from_secs(2), is_up).await;
     rig.mock.corrupt_next(5);
     rig.mock
         .inject_garbage(&[0x00, 0x1B, 0x55, 0x1B, 0x03, 0xFF, 0x1B]);
@@ -324,18 +325,15 @@ async fn corrupt_frames_and_garbage_are_counted_and_skipped() {
 #[tokio::test(start_paused = true)]
 async fn silent_base_is_reported_then_recovers() {
     let mut rig = start(MockBaseConfig::default(), DriverConfig::default());
-    rig.wait_for("ready", Duration::from_secs(2), |e| *e == Event::Ready)
-        .await;
+    rig.wait_for("ready", Duration::from_secs(2), is_up).await;
     rig.mock.set_silent(true);
     rig.wait_for("silence", Duration::from_secs(3), |e| {
-        matches!(e, Event::Fault(Fault::Silent { .. }))
+        matches!(e, Event::Down(Fault::Silent { .. }))
     })
     .await;
     rig.mock.set_silent(false);
-    rig.wait_for("recovery", Duration::from_secs(3), |e| {
-        *e == Event::Recovered
-    })
-    .await;
+    rig.wait_for("recovery", Duration::from_secs(3), is_up)
+        .await;
     let silences = rig
         .faults()
         .iter()
@@ -347,8 +345,7 @@ async fn silent_base_is_reported_then_recovers() {
 #[tokio::test(start_paused = true)]
 async fn stale_commands_make_the_base_stop() {
     let mut rig = start(MockBaseConfig::default(), DriverConfig::default());
-    rig.wait_for("ready", Duration::from_secs(2), |e| *e == Event::Ready)
-        .await;
+    rig.wait_for("ready", Duration::from_secs(2), is_up).await;
     rig.run_for(
         Duration::from_secs(1),
         Some(VelocityCommand {
@@ -372,11 +369,10 @@ async fn stale_commands_make_the_base_stop() {
 #[tokio::test(start_paused = true)]
 async fn unplugged_port_is_reported_reopened_and_reinitialised() {
     let mut rig = start(MockBaseConfig::default(), DriverConfig::default());
-    rig.wait_for("ready", Duration::from_secs(2), |e| *e == Event::Ready)
-        .await;
+    rig.wait_for("ready", Duration::from_secs(2), is_up).await;
     rig.mock.unplug();
     rig.wait_for("disconnect", Duration::from_secs(2), |e| {
-        matches!(e, Event::Fault(Fault::Disconnected { .. }))
+        matches!(e, Event::Down(Fault::Disconnected { .. }))
     })
     .await;
     // Nothing to open for a while: the driver keeps retrying with backoff.
@@ -390,10 +386,8 @@ async fn unplugged_port_is_reported_reopened_and_reinitialised() {
     let slot = rig.slot.clone();
     let mock2 = plug_in(&slot, MockBaseConfig::default());
     rig.mock = mock2;
-    rig.wait_for("ready again", Duration::from_secs(10), |e| {
-        *e == Event::Ready
-    })
-    .await;
+    rig.wait_for("ready again", Duration::from_secs(10), is_up)
+        .await;
     assert!(
         !rig.mock.state().brake_engaged,
         "init ran again on the new link"
@@ -405,8 +399,7 @@ async fn unplugged_port_is_reported_reopened_and_reinitialised() {
 #[tokio::test(start_paused = true)]
 async fn shutdown_stops_brakes_and_turns_sensors_and_reports_off() {
     let mut rig = start(MockBaseConfig::default(), DriverConfig::default());
-    rig.wait_for("ready", Duration::from_secs(2), |e| *e == Event::Ready)
-        .await;
+    rig.wait_for("ready", Duration::from_secs(2), is_up).await;
     rig.run_for(
         Duration::from_millis(500),
         Some(VelocityCommand {
@@ -487,7 +480,7 @@ async fn driver_over_a_pty_initialises_and_tracks_a_short_drive() {
     let (shutdown, sd_rx) = watch::channel(false);
     let io = DriverIo {
         events: ev_tx,
-        commands: cmd_rx,
+        commands: Some(cmd_rx),
         shutdown: sd_rx,
         clock: Arc::new(MonotonicClock::new()),
         counters: Arc::new(DriverCounters::default()),
@@ -495,13 +488,13 @@ async fn driver_over_a_pty_initialises_and_tracks_a_short_drive() {
     let path = link.to_string_lossy().to_string();
     let open = move || {
         let p = path.clone();
-        async move { open_serial(&p, driver::RFLEX_BAUD) }
+        async move { open_serial(&p, fusemap_hal::rflex::BAUD) }
     };
     let drv = tokio::spawn(driver::run(open, DriverConfig::default(), io));
 
     let mut seen = vec![];
     let deadline = tokio::time::Instant::now() + Duration::from_secs(10);
-    while !seen.contains(&Event::Ready) {
+    while !seen.iter().any(is_up) {
         assert!(
             tokio::time::Instant::now() < deadline,
             "ready over the pty in time"
@@ -525,7 +518,7 @@ async fn driver_over_a_pty_initialises_and_tracks_a_short_drive() {
         .iter()
         .rev()
         .find_map(|e| match e {
-            Event::Odometry(o) => Some(o.pose),
+            Event::Data(Sample::Odometry(o)) => Some(o.pose),
             _ => None,
         })
         .expect("odometry over the pty");

@@ -263,12 +263,12 @@ fn check_crc(whole: &[u8]) -> Result<(), FrameError> {
     Ok(())
 }
 
-/// What the decoder found in the stream.
-// Why allow: the telegram is inline so the decoder never allocates; events
+/// What the decoder found in the stream: a telegram or a bare handshake byte.
+// Why allow: the telegram is inline so the decoder never allocates; frames
 // are moved to the caller one at a time, never stored in bulk.
 #[allow(clippy::large_enum_variant)]
 #[derive(Clone, Debug, PartialEq, Eq)]
-pub enum Event {
+pub enum Frame {
     /// A telegram whose address, length and CRC all checked out.
     Telegram(Telegram),
     /// A bare 0x06 seen between telegrams.
@@ -284,9 +284,9 @@ pub struct FrameStats {
     pub bytes_in: u64,
     /// Valid telegrams returned.
     pub telegrams: u64,
-    /// Bare ACK bytes returned as events.
+    /// Bare ACK bytes returned as frames.
     pub acks: u64,
-    /// Bare NAK bytes returned as events.
+    /// Bare NAK bytes returned as frames.
     pub naks: u64,
     /// Candidates (STX + address + plausible LEN) whose CRC failed.
     pub crc_errors: u64,
@@ -303,7 +303,7 @@ pub struct FrameStats {
     pub bytes_discarded: u64,
 }
 
-/// Streaming telegram decoder: push bytes in, pull [`Event`]s out.
+/// Streaming telegram decoder: push bytes in, pull [`Frame`]s out.
 ///
 /// Resynchronisation: at an STX with the expected address and a plausible
 /// LEN it waits for the whole telegram and checks the CRC; on any failure it
@@ -358,8 +358,8 @@ impl FrameDecoder {
     }
 
     /// Copies as much of `input` as fits into the buffer and returns how many
-    /// bytes were taken. Call [`next_event`](Self::next_event) until it gives
-    /// `None`, then push the rest; with an empty event queue there is always
+    /// bytes were taken. Call [`next_frame`](Self::next_frame) until it gives
+    /// `None`, then push the rest; with no frame left to take there is always
     /// room for at least one byte.
     pub fn push(&mut self, input: &[u8]) -> usize {
         if self.start > 0 {
@@ -378,13 +378,13 @@ impl FrameDecoder {
         n
     }
 
-    /// Pushes all of `input`, handing every event to `on_event`.
-    pub fn feed(&mut self, mut input: &[u8], mut on_event: impl FnMut(Event)) {
+    /// Pushes all of `input`, handing every frame to `on_frame`.
+    pub fn feed(&mut self, mut input: &[u8], mut on_frame: impl FnMut(Frame)) {
         loop {
             let n = self.push(input);
             input = &input[n..];
-            while let Some(ev) = self.next_event() {
-                on_event(ev);
+            while let Some(ev) = self.next_frame() {
+                on_frame(ev);
             }
             if input.is_empty() {
                 return;
@@ -437,7 +437,7 @@ impl FrameDecoder {
 
     /// The next telegram or handshake byte, or `None` when more bytes are
     /// needed.
-    pub fn next_event(&mut self) -> Option<Event> {
+    pub fn next_frame(&mut self) -> Option<Frame> {
         loop {
             let avail = &self.buf[self.start..self.end];
             let Some(&first) = avail.first() else {
@@ -451,10 +451,10 @@ impl FrameDecoder {
                     self.start += 1;
                     return Some(if first == ACK {
                         self.stats.acks += 1;
-                        Event::Ack
+                        Frame::Ack
                     } else {
                         self.stats.naks += 1;
-                        Event::Nak
+                        Frame::Nak
                     });
                 }
                 let junk = avail.iter().position(|&b| b == STX).unwrap_or(avail.len());
@@ -470,7 +470,7 @@ impl FrameDecoder {
                     match telegram {
                         Ok(t) => {
                             self.stats.telegrams += 1;
-                            return Some(Event::Telegram(t));
+                            return Some(Frame::Telegram(t));
                         }
                         // Unreachable: the length was checked; kept so a
                         // bug cannot become a panic.
@@ -557,7 +557,7 @@ mod tests {
     use super::*;
     use proptest::prelude::*;
 
-    fn decode_all(dec: &mut FrameDecoder, bytes: &[u8]) -> Vec<Event> {
+    fn decode_all(dec: &mut FrameDecoder, bytes: &[u8]) -> Vec<Frame> {
         let mut out = Vec::new();
         dec.feed(bytes, |e| out.push(e));
         out
@@ -579,8 +579,8 @@ mod tests {
         bytes.extend(reply(&[0xA0, 0x00, 0x10]));
         let ev = decode_all(&mut dec, &bytes);
         assert_eq!(ev.len(), 2);
-        assert_eq!(ev[0], Event::Ack);
-        assert!(matches!(&ev[1], Event::Telegram(t) if t.payload() == [0xA0, 0x00, 0x10]));
+        assert_eq!(ev[0], Frame::Ack);
+        assert!(matches!(&ev[1], Frame::Telegram(t) if t.payload() == [0xA0, 0x00, 0x10]));
     }
 
     #[test]
@@ -612,7 +612,7 @@ mod tests {
         assert!(decode_all(&mut dec, &bytes).is_empty());
         dec.mark_idle();
         let mut ev = Vec::new();
-        while let Some(e) = dec.next_event() {
+        while let Some(e) = dec.next_frame() {
             ev.push(e);
         }
         assert_eq!(ev.len(), 1);
@@ -660,11 +660,11 @@ mod tests {
         ]
     }
 
-    fn telegrams_of(events: &[Event]) -> Vec<Vec<u8>> {
+    fn telegrams_of(events: &[Frame]) -> Vec<Vec<u8>> {
         events
             .iter()
             .filter_map(|e| match e {
-                Event::Telegram(t) => Some(t.payload().to_vec()),
+                Frame::Telegram(t) => Some(t.payload().to_vec()),
                 _ => None,
             })
             .collect()
@@ -699,7 +699,7 @@ mod tests {
             let reference = decode_all(&mut whole, &stream);
             prop_assert_eq!(telegrams_of(&reference), payloads.clone());
             let n_acks = acks.iter().take(payloads.len()).filter(|a| **a).count();
-            prop_assert_eq!(reference.iter().filter(|e| **e == Event::Ack).count(), n_acks);
+            prop_assert_eq!(reference.iter().filter(|e| **e == Frame::Ack).count(), n_acks);
 
             let mut chunked = FrameDecoder::for_replies(0);
             let mut events = Vec::new();
@@ -728,7 +728,7 @@ mod tests {
             let mut seen = Vec::new();
             dec.feed(&bytes, |e| seen.push(e));
             for e in &seen {
-                if let Event::Telegram(t) = e {
+                if let Frame::Telegram(t) = e {
                     // Whatever came out of garbage must be a real telegram.
                     let wire = t.to_bytes();
                     prop_assert!(decode_telegram(&wire, Direction::ToHost, 0x80).is_ok());
@@ -738,7 +738,7 @@ mod tests {
             prop_assert!(dec.buffered() <= MAX_TELEGRAM_BYTES);
             // Silence, then a real reply: it must be found.
             dec.mark_idle();
-            while dec.next_event().is_some() {}
+            while dec.next_frame().is_some() {}
             let good = reply(&payload);
             let mut after = Vec::new();
             dec.feed(&good, |e| after.push(e));
@@ -762,7 +762,7 @@ mod tests {
             }
             let mut events = decode_all(&mut dec, &bytes);
             dec.mark_idle();
-            while let Some(e) = dec.next_event() {
+            while let Some(e) = dec.next_frame() {
                 events.push(e);
             }
             let got = telegrams_of(&events);

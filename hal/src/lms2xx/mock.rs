@@ -24,7 +24,7 @@ use std::time::Duration;
 use tokio::io::{AsyncReadExt, AsyncWriteExt};
 use tokio::time::Instant;
 
-use super::frame::{Event, FrameDecoder, ACK, NAK};
+use super::frame::{Frame, FrameDecoder, ACK, NAK};
 use super::message::{
     code, transmission_time, BaudRate, DeviceStatus, ErrorEntry, LmsConfig, MeasuredValues,
     ModeResult, OperatingMode, RealTimeIndices, Reply, ReplyBody, Request, ScanVariant,
@@ -444,7 +444,7 @@ impl MockLms {
     ) {
         loop {
             let before = rejected(decoder);
-            let ev = decoder.next_event();
+            let ev = decoder.next_frame();
             if rejected(decoder) > before && !self.handle.state().silent {
                 // §8: a bad CRC or impossible length gets the NAK byte and
                 // nothing else.
@@ -454,7 +454,7 @@ impl MockLms {
             let Some(ev) = ev else {
                 return;
             };
-            let Event::Telegram(t) = ev else {
+            let Frame::Telegram(t) = ev else {
                 continue;
             };
             let mut st = self.handle.state();

@@ -3,21 +3,19 @@
 //! Layers, bottom up: [`frame`] (bytes ⇄ telegrams, CRC, resync),
 //! [`message`] (telegrams ⇄ typed requests and replies, device units ⇄ SI),
 //! [`session`] (start-up, probing, streaming and shutdown as a state machine
-//! with time as an input), [`driver`] (the only I/O: runs a session over a
-//! [`crate::transport::Link`]) and [`mock`] (a simulated LMS 291 speaking the
-//! same codec from the scanner's end). Facts: `firmware-notes/lms291.md`.
+//! with time as an input, run over a link by [`crate::driver`]) and
+//! [`mock`] (a simulated LMS 291 speaking the same codec from the scanner's
+//! end). Facts: `firmware-notes/lms291.md`.
 
-pub mod driver;
 pub mod frame;
 pub mod message;
 pub mod mock;
 pub mod session;
 
-pub use driver::{DriverConfig, DriverCounters, DriverIo, DriverSummary, LmsEvent, LmsFault};
 pub use mock::{HostRate, MockLms, MockLmsConfig, MockLmsHandle, MockLmsState};
 
 pub use frame::{
-    crc16, decode_telegram, encode_telegram, reply_address, Direction, Event, FrameDecoder,
+    crc16, decode_telegram, encode_telegram, reply_address, Direction, Frame, FrameDecoder,
     FrameError, FrameStats, Telegram,
 };
 pub use message::{
@@ -26,4 +24,11 @@ pub use message::{
     OperatingMode, Reply, ReplyBody, Request, ScanContext, ScanVariant, Severity, StatusBlock,
     StatusSummary, Unit,
 };
-pub use session::{Action, Fault, Session, SessionConfig, SessionStats};
+pub use session::{Event, Fault, Session, SessionConfig, SessionStats};
+
+/// The driver's settings for an LMS.
+pub type DriverConfig = crate::driver::DriverConfig<SessionConfig>;
+/// The driver's channels for an LMS.
+pub type DriverIo = crate::driver::DriverIo<Session>;
+/// What the driver of an LMS reports when it returns.
+pub type DriverSummary = crate::driver::DriverSummary<SessionStats, FrameStats>;

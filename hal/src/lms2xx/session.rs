@@ -5,10 +5,13 @@
 //! line rates (a unit may be at any of them, possibly still streaming),
 //! switching to the configured rate with `20 4x` and its `A0`, settling,
 //! then type, configuration, variant and continuous output, stall detection
-//! while streaming, and the stop sequence. Input is decoded frame events and
-//! `now` (time since the driver started, on the daemon clock); output is a
-//! list of [`Action`]s for the driver to carry out. It must never do I/O,
-//! read a clock, sleep, or touch bytes below the telegram level.
+//! while streaming, and the stop sequence. It also owns the reply decoder
+//! and the idle-line rule of §1 (after `idle_gap` of silence a half-received
+//! telegram is abandoned). Input is the bytes that arrived with their
+//! arrival time on the daemon clock, and `now`; output is
+//! [`Action`](crate::device::Action)s and [`Event`]s through the
+//! [`device::Session`] trait. It must never do I/O, read a clock, sleep, or
+//! look at bytes below the telegram level itself (that is `frame`).
 //!
 //! Policy on retries (notes §4.2, §7): reads and the idempotent mode changes
 //! (`20 24`, `20 25`) are retried on timeout; commands that change state
@@ -16,17 +19,22 @@
 //! the device state unknown: the session reprobes instead. A NAK means the
 //! device did not act on the telegram, so any request is resent after it.
 
+use std::convert::Infallible;
 use std::time::Duration;
 
 use thiserror::Error;
 
-use super::frame::Event;
+use super::frame::{Frame, FrameDecoder, FrameStats};
 use super::message::{
     code, transmission_time, BaudRate, DeviceStatus, LmsConfig, MeasuringMode, ModeResult,
     OperatingMode, Reply, ReplyBody, Request, ScanContext, ScanVariant, StatusSummary, Unit,
-    DEFAULT_PASSWORD,
+    DEFAULT_PASSWORD, INCORRECT_COMMAND_MEANING, NAK_MEANING,
 };
+use crate::device::{self, Action, EventOf, LinkStats, Outbox};
 use crate::sample::{LaserScan, Pose2, Stamp};
+
+/// What the LMS driver publishes.
+pub type Event = device::Event<LaserScan, Fault>;
 
 /// What the session wants from the LMS and how patient it is.
 #[derive(Clone, Debug, PartialEq)]
@@ -35,8 +43,11 @@ pub struct SessionConfig {
     pub baud: BaudRate,
     /// Try 500 kbaud while probing (only works over RS-422).
     pub probe_500k: bool,
+    /// Field of view and resolution to scan with.
     pub variant: ScanVariant,
+    /// Unit of the measured values (configuration byte 6).
     pub unit: Unit,
+    /// How a value word splits into distance and flags (configuration byte 5).
     pub measuring_mode: MeasuringMode,
     /// Ask for the two real-time index bytes in every scan.
     pub real_time_indices: bool,
@@ -44,6 +55,11 @@ pub struct SessionConfig {
     pub password: [u8; 8],
     /// The scanner's pose in the robot frame, copied into every scan.
     pub mount: Pose2,
+    /// Device address of the unit (replies come from 0x80 | address).
+    pub unit_address: u8,
+    /// Line silence after which a half-received telegram is abandoned
+    /// (the LMS leaves at most about 14 ms between bytes, notes §1).
+    pub idle_gap: Duration,
     /// Patience for ordinary replies (`31`, `3A`, `74`).
     pub reply_timeout: Duration,
     /// Patience for `A0` after a `20` (also bounds each probed rate).
@@ -73,6 +89,8 @@ impl Default for SessionConfig {
             real_time_indices: false,
             password: DEFAULT_PASSWORD,
             mount: Pose2::IDENTITY,
+            unit_address: 0,
+            idle_gap: Duration::from_millis(15),
             reply_timeout: Duration::from_secs(1),
             mode_timeout: Duration::from_secs(3),
             config_write_timeout: Duration::from_secs(15),
@@ -85,62 +103,90 @@ impl Default for SessionConfig {
     }
 }
 
-/// Something the driver must do, in order.
-#[derive(Clone, Debug, PartialEq)]
-pub enum Action {
-    /// Write these bytes.
-    Send(Vec<u8>),
-    /// Set the host line rate, discard pending input, and reset the
-    /// `FrameDecoder` (bytes at the old rate are garbage now).
-    SetBaud(u32),
-    /// A complete scan, stamped at the moment its telegram started to arrive.
-    Publish(LaserScan),
-    /// Report this; the session has already decided how to recover.
-    Fault(Fault),
-    /// Call [`Session::tick`] at this time (since driver start) unless an
-    /// event comes first.
-    Wait(Duration),
-    /// The stop sequence is over; the port can be closed.
-    Stopped,
-}
-
 /// What went wrong, for logs and health.
 #[derive(Clone, Debug, PartialEq, Eq, Error)]
 pub enum Fault {
+    /// A whole probe cycle found nobody.
     #[error("no LMS answered at any of {rates_tried} line rates; probing again")]
-    NoDevice { rates_tried: usize },
+    NoDevice {
+        /// How many rates the cycle tried.
+        rates_tried: usize,
+    },
+    /// A request went unanswered.
     #[error("no reply {expected_reply:#04x} within {timeout_ms} ms after {tries} tries")]
     Timeout {
+        /// The reply code that was awaited.
         expected_reply: u8,
+        /// Patience per send.
         timeout_ms: u64,
+        /// Sends made.
         tries: u32,
     },
-    #[error("LMS sent NAK for command {command:#04x} {naks} times")]
-    Nak { command: u8, naks: u32 },
-    #[error("LMS refused command {command:#04x} with an incorrect-command telegram (0x92)")]
-    Refused { command: u8 },
+    /// Too many NAKs in a row for one request.
+    #[error("{naks} NAKs for command {command:#04x}: {}", NAK_MEANING)]
+    Nak {
+        /// The command code.
+        command: u8,
+        /// NAKs received for it.
+        naks: u32,
+    },
+    /// A `92` answer.
+    #[error("command {command:#04x} refused: {}", INCORRECT_COMMAND_MEANING)]
+    Refused {
+        /// The command code.
+        command: u8,
+    },
+    /// An `A0` with a result other than success.
     #[error("operating mode {raw_mode:#04x}: {}", .result.meaning())]
-    ModeRefused { raw_mode: u8, result: ModeResult },
+    ModeRefused {
+        /// The mode byte asked for.
+        raw_mode: u8,
+        /// What the unit answered.
+        result: ModeResult,
+    },
+    /// A `BB` refusing the variant or echoing another one.
     #[error("variant {angle_deg} deg / {resolution_cdeg}/100 deg refused or not echoed")]
     VariantRefused {
+        /// Field of view asked for.
         angle_deg: u16,
+        /// Resolution asked for, hundredths of a degree.
         resolution_cdeg: u16,
     },
+    /// An `F7` refusing the block, or a read-back that differs.
     #[error("configuration write refused or read back different")]
     ConfigRejected,
+    /// The status after a rate change names another rate.
     #[error("LMS does not confirm {bps} baud after the switch")]
-    BaudSwitchFailed { bps: u32 },
+    BaudSwitchFailed {
+        /// The rate switched to.
+        bps: u32,
+    },
+    /// No scan for too long while streaming.
     #[error("no scan for {silent_ms} ms (one expected every {period_ms} ms); re-initialising")]
-    Stalled { silent_ms: u64, period_ms: u64 },
+    Stalled {
+        /// Time since the last scan.
+        silent_ms: u64,
+        /// The expected telegram period.
+        period_ms: u64,
+    },
+    /// An unhealthy status byte (reported once per change).
     #[error("LMS status: {0}")]
     Status(DeviceStatus),
+    /// A `90` after start-up.
     #[error("LMS sent a power-on telegram (it reset); re-initialising")]
     DeviceRestarted,
+    /// The link failed; the driver is reopening it.
+    #[error("LMS link lost: {reason}")]
+    Disconnected {
+        /// What the link said.
+        reason: String,
+    },
 }
 
 /// Counters for health reporting.
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
 pub struct SessionStats {
+    /// Scans handed to the daemon.
     pub scans_published: u64,
     /// `B0`s that did not fit the variant or measuring mode.
     pub scans_rejected: u64,
@@ -151,10 +197,13 @@ pub struct SessionStats {
     pub stray_replies: u64,
     /// Telegrams the message layer could not decode.
     pub undecodable: u64,
+    /// Bare ACK bytes received.
     pub acks: u64,
+    /// Bare NAK bytes received.
     pub naks: u64,
     /// Complete probe cycles started.
     pub probe_cycles: u64,
+    /// Stalls detected while streaming.
     pub stalls: u64,
 }
 
@@ -191,19 +240,19 @@ struct Pending {
     request: Request,
     expect: u8,
     timeout: Duration,
-    deadline: Duration,
+    deadline: Stamp,
     tries: u32,
     naks: u32,
-    resend_at: Option<Duration>,
+    resend_at: Option<Stamp>,
 }
 
 /// The LMS start-up / streaming / shutdown state machine.
-#[derive(Clone, Debug)]
+#[derive(Debug)]
 pub struct Session {
     cfg: SessionConfig,
     phase: Phase,
     pending: Option<Pending>,
-    settle_until: Option<Duration>,
+    settle_until: Option<Stamp>,
     rates: Vec<BaudRate>,
     rate_index: usize,
     baud: BaudRate,
@@ -212,14 +261,27 @@ pub struct Session {
     config: Option<LmsConfig>,
     wanted_config: Option<LmsConfig>,
     context: Option<ScanContext>,
-    last_scan: Duration,
+    last_scan: Stamp,
     last_status: DeviceStatus,
+    decoder: FrameDecoder,
+    last_rx: Option<Stamp>,
+    rate_changes: u64,
+    out: Outbox<LaserScan, Fault>,
     stats: SessionStats,
 }
 
-impl Session {
-    pub fn new(cfg: SessionConfig) -> Session {
+impl device::Session for Session {
+    const NAME: &'static str = "lms";
+    type Config = SessionConfig;
+    type Command = Infallible;
+    type Sample = LaserScan;
+    type Fault = Fault;
+    type Stats = SessionStats;
+    type DecoderStats = FrameStats;
+
+    fn new(cfg: SessionConfig) -> Session {
         Session {
+            decoder: FrameDecoder::for_replies(cfg.unit_address),
             cfg,
             phase: Phase::Idle,
             pending: None,
@@ -232,29 +294,76 @@ impl Session {
             config: None,
             wanted_config: None,
             context: None,
-            last_scan: Duration::ZERO,
+            last_scan: Stamp::ZERO,
             last_status: DeviceStatus::OK,
+            last_rx: None,
+            rate_changes: 0,
+            out: Outbox::default(),
             stats: SessionStats::default(),
         }
     }
 
     /// Begins (or restarts) initialisation from probing.
-    pub fn start(&mut self, now: Duration) -> Vec<Action> {
-        let mut out = Vec::new();
-        self.probe_from(self.cfg.baud, now, &mut out);
-        self.finish(&mut out);
-        out
+    fn start(&mut self, now: Stamp) {
+        self.decoder.reset();
+        self.last_rx = None;
+        self.probe_from(self.cfg.baud, now);
+    }
+
+    fn receive(&mut self, bytes: &[u8], at: Stamp) {
+        self.last_rx = Some(at);
+        let mut rest = bytes;
+        while !rest.is_empty() {
+            let k = self.decoder.push(rest);
+            rest = &rest[k..];
+            if self.drain_decoder(at) {
+                // The rate changed: what follows was sent at the other rate.
+                return;
+            }
+        }
+    }
+
+    fn command(&mut self, cmd: Infallible, _now: Stamp) {
+        match cmd {}
+    }
+
+    /// Advances timers: the idle line, retries, timeouts, settling, stalls.
+    fn poll(&mut self, now: Stamp) {
+        if let Some(t) = self.last_rx {
+            if now >= t.plus(self.cfg.idle_gap) {
+                self.last_rx = None;
+                self.decoder.mark_idle();
+                self.drain_decoder(now);
+            }
+        }
+        self.tick(now);
+    }
+
+    fn next_deadline(&self) -> Option<Stamp> {
+        let pending = self
+            .pending
+            .as_ref()
+            .map(|p| p.resend_at.unwrap_or(p.deadline));
+        let stall = (self.phase == Phase::Streaming).then(|| {
+            self.last_scan
+                .plus(self.expected_period() * self.cfg.stall_periods.max(1))
+                .plus(Duration::from_millis(1))
+        });
+        let idle = self.last_rx.map(|t| t.plus(self.cfg.idle_gap));
+        [pending, self.settle_until, stall, idle]
+            .into_iter()
+            .flatten()
+            .min()
     }
 
     /// Begins the stop sequence from whatever state the session is in.
-    pub fn shutdown(&mut self, now: Duration) -> Vec<Action> {
-        let mut out = Vec::new();
+    fn begin_shutdown(&mut self, now: Stamp) {
         match self.phase {
             Phase::Idle | Phase::Stopped | Phase::Failed => {
                 self.phase = Phase::Stopped;
                 self.pending = None;
-                out.push(Action::Stopped);
             }
+            Phase::StopStream | Phase::RestoreBaud => {}
             _ => {
                 self.settle_until = None;
                 self.send(
@@ -262,111 +371,74 @@ impl Session {
                     Request::SetMode(OperatingMode::MonitorOnRequest),
                     self.cfg.mode_timeout,
                     now,
-                    &mut out,
                 );
             }
         }
-        self.finish(&mut out);
-        out
     }
 
-    /// Feeds one decoded frame event that arrived at `now`.
-    pub fn handle(&mut self, event: &Event, now: Duration) -> Vec<Action> {
-        let mut out = Vec::new();
-        match event {
-            Event::Ack => self.stats.acks += 1,
-            Event::Nak => self.on_nak(now, &mut out),
-            Event::Telegram(t) => match Reply::decode(t) {
-                Ok(r) => self.on_reply(r, t.wire_len(), now, &mut out),
+    fn is_done(&self) -> bool {
+        self.phase == Phase::Stopped
+    }
+
+    fn is_failed(&self) -> bool {
+        self.phase == Phase::Failed
+    }
+
+    fn link_lost(&mut self, reason: &str, _now: Stamp) {
+        self.pending = None;
+        self.settle_until = None;
+        self.context = None;
+        if !matches!(self.phase, Phase::Stopped | Phase::Failed) {
+            self.phase = Phase::Idle;
+        }
+        self.out.clear_actions();
+        self.out.down(Fault::Disconnected {
+            reason: reason.to_string(),
+        });
+    }
+
+    fn next_action(&mut self) -> Option<Action> {
+        self.out.next_action()
+    }
+
+    fn next_event(&mut self) -> Option<EventOf<Self>> {
+        self.out.next_event()
+    }
+
+    fn stats(&self) -> SessionStats {
+        self.stats
+    }
+
+    fn decoder_stats(&self) -> FrameStats {
+        *self.decoder.stats()
+    }
+
+    fn link_stats(&self) -> LinkStats {
+        let s = self.decoder.stats();
+        LinkStats {
+            frames: s.telegrams + s.acks + s.naks,
+            frames_rejected: s.crc_errors + s.oversize + s.undersize + s.truncated,
+            bytes_skipped: s.bytes_skipped,
+        }
+    }
+}
+
+impl Session {
+    /// Feeds one decoded frame that arrived at `now`.
+    pub fn on_frame(&mut self, frame: &Frame, now: Stamp) {
+        match frame {
+            Frame::Ack => self.stats.acks += 1,
+            Frame::Nak => self.on_nak(now),
+            Frame::Telegram(t) => match Reply::decode(t) {
+                Ok(r) => self.on_reply(r, t.wire_len(), now),
                 Err(_) => self.stats.undecodable += 1,
             },
         }
-        self.finish(&mut out);
-        out
-    }
-
-    /// Advances timers: retries, timeouts, settling, stall detection.
-    pub fn tick(&mut self, now: Duration) -> Vec<Action> {
-        let mut out = Vec::new();
-        if let Some(until) = self.settle_until {
-            if now >= until {
-                self.settle_until = None;
-                self.send(
-                    Phase::SwitchVerify,
-                    Request::RequestStatus,
-                    self.cfg.reply_timeout,
-                    now,
-                    &mut out,
-                );
-            }
-        }
-        let mut resend = None;
-        let mut timed_out = false;
-        if let Some(p) = &mut self.pending {
-            match p.resend_at {
-                Some(at) if now >= at => {
-                    p.resend_at = None;
-                    p.deadline = now + p.timeout;
-                    resend = p.request.to_bytes().ok();
-                }
-                Some(_) => {}
-                None => timed_out = now >= p.deadline,
-            }
-        }
-        if let Some(bytes) = resend {
-            out.push(Action::Send(bytes));
-        }
-        if timed_out {
-            self.on_timeout(now, &mut out);
-        }
-        if self.phase == Phase::Streaming {
-            let period = self.expected_period();
-            let limit = period * self.cfg.stall_periods.max(1);
-            let silent = now.saturating_sub(self.last_scan);
-            if silent > limit {
-                self.stats.stalls += 1;
-                out.push(Action::Fault(Fault::Stalled {
-                    silent_ms: silent.as_millis() as u64,
-                    period_ms: period.as_millis() as u64,
-                }));
-                self.probe_from(self.baud, now, &mut out);
-            }
-        }
-        self.finish(&mut out);
-        out
-    }
-
-    /// When the driver should call `tick` next, if anything is timed.
-    pub fn deadline(&self) -> Option<Duration> {
-        let pending = self
-            .pending
-            .as_ref()
-            .map(|p| p.resend_at.unwrap_or(p.deadline));
-        let stall = (self.phase == Phase::Streaming).then(|| {
-            self.last_scan
-                + self.expected_period() * self.cfg.stall_periods.max(1)
-                + Duration::from_millis(1)
-        });
-        [pending, self.settle_until, stall]
-            .into_iter()
-            .flatten()
-            .min()
     }
 
     /// True while scans are being published.
     pub fn is_streaming(&self) -> bool {
         self.phase == Phase::Streaming
-    }
-
-    /// True once the stop sequence has finished.
-    pub fn is_stopped(&self) -> bool {
-        self.phase == Phase::Stopped
-    }
-
-    /// True after a fault that retrying cannot fix (refused variant or
-    /// configuration, wrong password); `start` again to retry anyway.
-    pub fn is_failed(&self) -> bool {
-        self.phase == Phase::Failed
     }
 
     /// The rate the host is (or should be) at.
@@ -389,10 +461,6 @@ impl Session {
         self.config.as_ref()
     }
 
-    pub fn stats(&self) -> &SessionStats {
-        &self.stats
-    }
-
     /// Time between `B0`s the stream should deliver.
     pub fn expected_period(&self) -> Duration {
         self.cfg
@@ -402,27 +470,74 @@ impl Session {
 
     // -- internals ---------------------------------------------------------
 
-    fn finish(&self, out: &mut Vec<Action>) {
-        if let Some(d) = self.deadline() {
-            out.push(Action::Wait(d));
+    /// Hands every complete frame in the decoder to the session; true when
+    /// one of them changed the line rate (the decoder was reset).
+    fn drain_decoder(&mut self, at: Stamp) -> bool {
+        while let Some(frame) = self.decoder.next_frame() {
+            let epoch = self.rate_changes;
+            self.on_frame(&frame, at);
+            if self.rate_changes != epoch {
+                return true;
+            }
+        }
+        false
+    }
+
+    /// Timers: retries, timeouts, settling, stall detection.
+    fn tick(&mut self, now: Stamp) {
+        if let Some(until) = self.settle_until {
+            if now >= until {
+                self.settle_until = None;
+                self.send(
+                    Phase::SwitchVerify,
+                    Request::RequestStatus,
+                    self.cfg.reply_timeout,
+                    now,
+                );
+            }
+        }
+        let mut resend = None;
+        let mut timed_out = false;
+        if let Some(p) = &mut self.pending {
+            match p.resend_at {
+                Some(at) if now >= at => {
+                    p.resend_at = None;
+                    p.deadline = now.plus(p.timeout);
+                    resend = p.request.to_bytes().ok();
+                }
+                Some(_) => {}
+                None => timed_out = now >= p.deadline,
+            }
+        }
+        if let Some(bytes) = resend {
+            self.out.send(bytes);
+        }
+        if timed_out {
+            self.on_timeout(now);
+        }
+        if self.phase == Phase::Streaming {
+            let period = self.expected_period();
+            let limit = period * self.cfg.stall_periods.max(1);
+            let silent = now.since(self.last_scan);
+            if silent > limit {
+                self.stats.stalls += 1;
+                self.out.down(Fault::Stalled {
+                    silent_ms: silent.as_millis() as u64,
+                    period_ms: period.as_millis() as u64,
+                });
+                self.probe_from(self.baud, now);
+            }
         }
     }
 
-    fn send(
-        &mut self,
-        phase: Phase,
-        request: Request,
-        timeout: Duration,
-        now: Duration,
-        out: &mut Vec<Action>,
-    ) {
+    fn send(&mut self, phase: Phase, request: Request, timeout: Duration, now: Stamp) {
         self.phase = phase;
         match request.to_bytes() {
-            Ok(bytes) => out.push(Action::Send(bytes)),
+            Ok(bytes) => self.out.send(bytes),
             // Cannot happen for the requests the session builds (at most 35
             // bytes); fail loudly rather than wait forever.
             Err(_) => {
-                self.fail(Fault::ConfigRejected, out);
+                self.fail(Fault::ConfigRejected);
                 return;
             }
         }
@@ -430,23 +545,32 @@ impl Session {
             expect: request.reply_code(),
             request,
             timeout,
-            deadline: now + timeout,
+            deadline: now.plus(timeout),
             tries: 1,
             naks: 0,
             resend_at: None,
         });
     }
 
-    fn fail(&mut self, fault: Fault, out: &mut Vec<Action>) {
-        out.push(Action::Fault(fault));
+    fn fail(&mut self, fault: Fault) {
+        self.out.down(fault);
         self.pending = None;
         self.settle_until = None;
         self.phase = Phase::Failed;
     }
 
+    /// Changes the rate the host listens at; bytes buffered or still to
+    /// come from the same read were sent at the old rate and are dropped.
+    fn set_baud(&mut self, rate: BaudRate) {
+        self.baud = rate;
+        self.rate_changes += 1;
+        self.out.set_baud(rate.bps());
+        self.decoder.reset();
+    }
+
     /// Starts a probe cycle with `first`, then the configured rate, then
     /// 9600, 38400, 19200 and (if allowed) 500 k.
-    fn probe_from(&mut self, first: BaudRate, now: Duration, out: &mut Vec<Action>) {
+    fn probe_from(&mut self, first: BaudRate, now: Stamp) {
         let mut rates = Vec::with_capacity(5);
         let mut candidates = vec![
             first,
@@ -467,33 +591,31 @@ impl Session {
         self.stats.probe_cycles += 1;
         self.settle_until = None;
         self.context = None;
-        self.probe_rate(0, now, out);
+        self.probe_rate(0, now);
     }
 
-    fn probe_rate(&mut self, index: usize, now: Duration, out: &mut Vec<Action>) {
+    fn probe_rate(&mut self, index: usize, now: Stamp) {
         let Some(&rate) = self.rates.get(index) else {
-            out.push(Action::Fault(Fault::NoDevice {
+            self.out.down(Fault::NoDevice {
                 rates_tried: self.rates.len(),
-            }));
+            });
             let first = self.rates.first().copied().unwrap_or(self.cfg.baud);
-            self.probe_from(first, now, out);
+            self.probe_from(first, now);
             return;
         };
         self.rate_index = index;
-        self.baud = rate;
-        out.push(Action::SetBaud(rate.bps()));
+        self.set_baud(rate);
         // `20 25` first: it also silences a unit left streaming.
         self.send(
             Phase::ProbeStop,
             Request::SetMode(OperatingMode::MonitorOnRequest),
             self.cfg.mode_timeout,
             now,
-            out,
         );
     }
 
-    fn next_rate(&mut self, now: Duration, out: &mut Vec<Action>) {
-        self.probe_rate(self.rate_index + 1, now, out);
+    fn next_rate(&mut self, now: Stamp) {
+        self.probe_rate(self.rate_index + 1, now);
     }
 
     /// Reads and the idempotent mode changes; never baud, variant,
@@ -510,7 +632,7 @@ impl Session {
         )
     }
 
-    fn on_timeout(&mut self, now: Duration, out: &mut Vec<Action>) {
+    fn on_timeout(&mut self, now: Stamp) {
         let Some(p) = self.pending.take() else {
             return;
         };
@@ -519,26 +641,25 @@ impl Session {
             && self.phase != Phase::ProbeStop
         {
             if let Ok(bytes) = p.request.to_bytes() {
-                out.push(Action::Send(bytes));
+                self.out.send(bytes);
             }
             self.pending = Some(Pending {
                 tries: p.tries + 1,
-                deadline: now + p.timeout,
+                deadline: now.plus(p.timeout),
                 ..p
             });
             return;
         }
         match self.phase {
             // Nobody at this rate (or only garbage): try the next one.
-            Phase::ProbeStop | Phase::ProbeStatus => self.next_rate(now, out),
+            Phase::ProbeStop | Phase::ProbeStatus => self.next_rate(now),
             Phase::StopStream | Phase::RestoreBaud => {
-                out.push(Action::Fault(self.timeout_fault(&p)));
+                self.out.warn(self.timeout_fault(&p));
                 self.phase = Phase::Stopped;
-                out.push(Action::Stopped);
             }
             _ => {
-                out.push(Action::Fault(self.timeout_fault(&p)));
-                self.probe_from(self.baud, now, out);
+                self.out.down(self.timeout_fault(&p));
+                self.probe_from(self.baud, now);
             }
         }
     }
@@ -551,7 +672,7 @@ impl Session {
         }
     }
 
-    fn on_nak(&mut self, now: Duration, out: &mut Vec<Action>) {
+    fn on_nak(&mut self, now: Stamp) {
         self.stats.naks += 1;
         let Some(p) = &mut self.pending else {
             return;
@@ -559,24 +680,23 @@ impl Session {
         p.naks += 1;
         if p.naks < self.cfg.max_tries {
             // The LMS did not act on the telegram, so resending is safe.
-            p.resend_at = Some(now + self.cfg.nak_backoff);
+            p.resend_at = Some(now.plus(self.cfg.nak_backoff));
             return;
         }
         let fault = Fault::Nak {
             command: p.request.code(),
             naks: p.naks,
         };
-        out.push(Action::Fault(fault));
+        self.out.warn(fault);
         self.pending = None;
         if matches!(self.phase, Phase::StopStream | Phase::RestoreBaud) {
             self.phase = Phase::Stopped;
-            out.push(Action::Stopped);
         } else {
-            self.probe_from(self.baud, now, out);
+            self.probe_from(self.baud, now);
         }
     }
 
-    fn on_reply(&mut self, r: Reply, wire_len: usize, now: Duration, out: &mut Vec<Action>) {
+    fn on_reply(&mut self, r: Reply, wire_len: usize, now: Stamp) {
         let code = r.code();
         if code == code::POWER_ON {
             // Quirk: after a reset or power cycle the unit is back in mode
@@ -589,14 +709,14 @@ impl Session {
                     | Phase::Stopped
                     | Phase::Failed
             ) {
-                out.push(Action::Fault(Fault::DeviceRestarted));
-                self.probe_from(self.baud, now, out);
+                self.out.down(Fault::DeviceRestarted);
+                self.probe_from(self.baud, now);
             }
             return;
         }
         if let ReplyBody::MeasuredValues(m) = &r.body {
             if self.phase == Phase::Streaming {
-                self.on_scan(m, r.status, wire_len, now, out);
+                self.on_scan(m, r.status, wire_len, now);
             } else {
                 self.stats.scans_ignored += 1;
             }
@@ -616,10 +736,9 @@ impl Session {
                     Request::RequestStatus,
                     self.cfg.reply_timeout,
                     now,
-                    out,
                 );
             } else {
-                self.fail(Fault::Refused { command }, out);
+                self.fail(Fault::Refused { command });
             }
             return;
         }
@@ -628,7 +747,7 @@ impl Session {
             return;
         }
         self.pending = None;
-        self.advance(r, now, out);
+        self.advance(r, now);
     }
 
     fn on_scan(
@@ -636,13 +755,12 @@ impl Session {
         m: &super::message::MeasuredValues,
         status: DeviceStatus,
         wire_len: usize,
-        now: Duration,
-        out: &mut Vec<Action>,
+        now: Stamp,
     ) {
         self.last_scan = now;
         if status != self.last_status {
             if !status.is_healthy() {
-                out.push(Action::Fault(Fault::Status(status)));
+                self.out.warn(Fault::Status(status));
             }
             self.last_status = status;
         }
@@ -651,77 +769,64 @@ impl Session {
             return;
         };
         // The scan was complete when its telegram started to arrive.
-        let started = now.saturating_sub(transmission_time(wire_len, self.baud.bps()));
-        let stamp = Stamp(i64::try_from(started.as_nanos()).unwrap_or(i64::MAX));
+        let stamp = now.minus(transmission_time(wire_len, self.baud.bps()));
         match m.to_laser_scan(&ctx, stamp) {
             Ok(scan) => {
                 self.stats.scans_published += 1;
-                out.push(Action::Publish(scan));
+                self.out.data(scan);
             }
             Err(_) => self.stats.scans_rejected += 1,
         }
     }
 
-    fn advance(&mut self, r: Reply, now: Duration, out: &mut Vec<Action>) {
+    fn advance(&mut self, r: Reply, now: Stamp) {
         let cfg_reply = self.cfg.reply_timeout;
         let cfg_mode = self.cfg.mode_timeout;
         match (self.phase, r.body) {
-            (Phase::ProbeStop, _) => self.send(
-                Phase::ProbeStatus,
-                Request::RequestStatus,
-                cfg_reply,
-                now,
-                out,
-            ),
+            (Phase::ProbeStop, _) => {
+                self.send(Phase::ProbeStatus, Request::RequestStatus, cfg_reply, now)
+            }
             (Phase::ProbeStatus, ReplyBody::Status(block)) => {
                 let s = block.summary();
                 // A stale reply to something sent at another rate would
                 // name that other rate.
                 if s.baud() != Some(self.baud) {
-                    self.next_rate(now, out);
+                    self.next_rate(now);
                     return;
                 }
                 self.status = Some(s);
                 if self.baud == self.cfg.baud {
-                    self.send(Phase::ReadType, Request::RequestType, cfg_reply, now, out);
+                    self.send(Phase::ReadType, Request::RequestType, cfg_reply, now);
                 } else {
                     self.send(
                         Phase::SwitchCommand,
                         Request::SetMode(OperatingMode::SetBaud(self.cfg.baud)),
                         cfg_mode,
                         now,
-                        out,
                     );
                 }
             }
             (Phase::SwitchCommand, ReplyBody::ModeChanged(ModeResult::Ok)) => {
                 // The LMS answered at the old rate and switches now.
-                self.baud = self.cfg.baud;
-                out.push(Action::SetBaud(self.baud.bps()));
+                self.set_baud(self.cfg.baud);
                 self.phase = Phase::SwitchSettle;
-                self.settle_until = Some(now + self.cfg.baud_settle);
+                self.settle_until = Some(now.plus(self.cfg.baud_settle));
             }
             (Phase::SwitchVerify, ReplyBody::Status(block)) => {
                 let s = block.summary();
                 if s.baud() == Some(self.cfg.baud) {
                     self.status = Some(s);
-                    self.send(Phase::ReadType, Request::RequestType, cfg_reply, now, out);
+                    self.send(Phase::ReadType, Request::RequestType, cfg_reply, now);
                 } else {
-                    out.push(Action::Fault(Fault::BaudSwitchFailed {
+                    self.out.down(Fault::BaudSwitchFailed {
                         bps: self.cfg.baud.bps(),
-                    }));
-                    self.probe_from(self.baud, now, out);
+                    });
+                    self.probe_from(self.baud, now);
                 }
             }
             (Phase::ReadType, ReplyBody::DeviceType { raw_text }) => {
                 self.device_type = Some(raw_text);
-                self.send(
-                    Phase::ReadConfig,
-                    Request::RequestConfig,
-                    cfg_reply,
-                    now,
-                    out,
-                );
+                self.send(Phase::ReadConfig, Request::RequestConfig, cfg_reply, now);
             }
             (Phase::ReadConfig, ReplyBody::Config(c)) => {
                 let mut wanted = c.clone();
@@ -732,14 +837,13 @@ impl Session {
                 self.wanted_config = Some(wanted);
                 let current = self.status.as_ref().and_then(StatusSummary::variant);
                 if current == Some(self.cfg.variant) {
-                    self.configure_or_stream(now, out);
+                    self.configure_or_stream(now);
                 } else {
                     self.send(
                         Phase::SetVariant,
                         Request::set_variant(self.cfg.variant),
                         cfg_reply,
                         now,
-                        out,
                     );
                 }
             }
@@ -755,15 +859,12 @@ impl Session {
                 let echo_ok = raw_angle_deg == v.fov().degrees()
                     && raw_resolution_cdeg == v.resolution().centidegrees();
                 if accepted && echo_ok {
-                    self.configure_or_stream(now, out);
+                    self.configure_or_stream(now);
                 } else {
-                    self.fail(
-                        Fault::VariantRefused {
-                            angle_deg: v.fov().degrees(),
-                            resolution_cdeg: v.resolution().centidegrees(),
-                        },
-                        out,
-                    );
+                    self.fail(Fault::VariantRefused {
+                        angle_deg: v.fov().degrees(),
+                        resolution_cdeg: v.resolution().centidegrees(),
+                    });
                 }
             }
             (Phase::EnterInstall, ReplyBody::ModeChanged(ModeResult::Ok)) => {
@@ -773,9 +874,8 @@ impl Session {
                         Request::WriteConfig(w),
                         self.cfg.config_write_timeout,
                         now,
-                        out,
                     ),
-                    None => self.fail(Fault::ConfigRejected, out),
+                    None => self.fail(Fault::ConfigRejected),
                 }
             }
             (Phase::WriteConfig, ReplyBody::ConfigWritten { accepted, config }) => {
@@ -785,25 +885,20 @@ impl Session {
                         Request::SetMode(OperatingMode::MonitorOnRequest),
                         cfg_mode,
                         now,
-                        out,
                     );
                 } else {
-                    self.fail(Fault::ConfigRejected, out);
+                    self.fail(Fault::ConfigRejected);
                 }
             }
-            (Phase::LeaveInstall, ReplyBody::ModeChanged(ModeResult::Ok)) => self.send(
-                Phase::VerifyConfig,
-                Request::RequestConfig,
-                cfg_reply,
-                now,
-                out,
-            ),
+            (Phase::LeaveInstall, ReplyBody::ModeChanged(ModeResult::Ok)) => {
+                self.send(Phase::VerifyConfig, Request::RequestConfig, cfg_reply, now)
+            }
             (Phase::VerifyConfig, ReplyBody::Config(c)) => {
                 if Some(&c) == self.wanted_config.as_ref() {
                     self.config = Some(c);
-                    self.start_stream(now, out);
+                    self.start_stream(now);
                 } else {
-                    self.fail(Fault::ConfigRejected, out);
+                    self.fail(Fault::ConfigRejected);
                 }
             }
             (Phase::StartStream, ReplyBody::ModeChanged(ModeResult::Ok)) => {
@@ -819,6 +914,8 @@ impl Session {
                 });
                 self.phase = Phase::Streaming;
                 self.last_scan = now;
+                let (baud, variant) = (self.baud, self.cfg.variant);
+                self.out.up(|| format!("{baud}, {variant}"));
             }
             (Phase::StopStream, ReplyBody::ModeChanged(_)) => {
                 if self.cfg.restore_9600_on_shutdown && self.baud != BaudRate::B9600 {
@@ -827,20 +924,16 @@ impl Session {
                         Request::SetMode(OperatingMode::SetBaud(BaudRate::B9600)),
                         cfg_mode,
                         now,
-                        out,
                     );
                 } else {
                     self.phase = Phase::Stopped;
-                    out.push(Action::Stopped);
                 }
             }
             (Phase::RestoreBaud, ReplyBody::ModeChanged(result)) => {
                 if result == ModeResult::Ok {
-                    self.baud = BaudRate::B9600;
-                    out.push(Action::SetBaud(self.baud.bps()));
+                    self.set_baud(BaudRate::B9600);
                 }
                 self.phase = Phase::Stopped;
-                out.push(Action::Stopped);
             }
             (phase, ReplyBody::ModeChanged(result)) => {
                 let raw_mode = match phase {
@@ -851,22 +944,22 @@ impl Session {
                 let fault = Fault::ModeRefused { raw_mode, result };
                 if phase == Phase::EnterInstall {
                     // A wrong password will not fix itself.
-                    self.fail(fault, out);
+                    self.fail(fault);
                 } else {
-                    out.push(Action::Fault(fault));
-                    self.probe_from(self.baud, now, out);
+                    self.out.down(fault);
+                    self.probe_from(self.baud, now);
                 }
             }
             (_, _) => {
                 // The expected code with a body we cannot use (cannot happen
                 // with the pairs above); start over rather than hang.
                 self.stats.stray_replies += 1;
-                self.probe_from(self.baud, now, out);
+                self.probe_from(self.baud, now);
             }
         }
     }
 
-    fn configure_or_stream(&mut self, now: Duration, out: &mut Vec<Action>) {
+    fn configure_or_stream(&mut self, now: Stamp) {
         if self.wanted_config.is_some() && self.wanted_config != self.config {
             self.send(
                 Phase::EnterInstall,
@@ -875,20 +968,18 @@ impl Session {
                 }),
                 self.cfg.mode_timeout,
                 now,
-                out,
             );
         } else {
-            self.start_stream(now, out);
+            self.start_stream(now);
         }
     }
 
-    fn start_stream(&mut self, now: Duration, out: &mut Vec<Action>) {
+    fn start_stream(&mut self, now: Stamp) {
         self.send(
             Phase::StartStream,
             Request::SetMode(OperatingMode::ContinuousAll),
             self.cfg.mode_timeout,
             now,
-            out,
         );
     }
 }
@@ -896,6 +987,7 @@ impl Session {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::device::Session as _;
     use crate::lms2xx::frame::{decode_telegram, Direction, Telegram, HOST_ADDRESS};
     use crate::lms2xx::message::{MeasuredValues, StatusBlock};
 
@@ -943,7 +1035,7 @@ mod tests {
             })
         }
 
-        fn scan(&self) -> Event {
+        fn scan(&self) -> Frame {
             let m = MeasuredValues {
                 partial: false,
                 partial_index: 0,
@@ -956,7 +1048,7 @@ mod tests {
 
         /// Events the host sees after sending `bytes` at `host_baud`, and
         /// whether the fake switches rate afterwards.
-        fn receive(&mut self, bytes: &[u8], host_baud: u32) -> Vec<Event> {
+        fn receive(&mut self, bytes: &[u8], host_baud: u32) -> Vec<Frame> {
             if host_baud != self.baud.bps() || self.silent {
                 return Vec::new();
             }
@@ -965,9 +1057,9 @@ mod tests {
             self.sent_codes.push(req.code());
             if self.nak_next > 0 {
                 self.nak_next -= 1;
-                return vec![Event::Nak];
+                return vec![Frame::Nak];
             }
-            let mut ev = vec![Event::Ack];
+            let mut ev = vec![Frame::Ack];
             let body = match req {
                 Request::SetMode(OperatingMode::MonitorOnRequest) => {
                     self.streaming = false;
@@ -1026,9 +1118,17 @@ mod tests {
         }
     }
 
-    fn reply_event(body: ReplyBody) -> Event {
+    fn reply_event(body: ReplyBody) -> Frame {
         let t: Telegram = Reply::ok(body).to_telegram(0).expect("fits");
-        Event::Telegram(t)
+        Frame::Telegram(t)
+    }
+
+    fn ms(n: u64) -> Duration {
+        Duration::from_millis(n)
+    }
+
+    fn secs(s: i64) -> Stamp {
+        Stamp(s * 1_000_000_000)
     }
 
     /// Wires a session to a fake: replies arrive 5 ms after each send; when
@@ -1036,25 +1136,34 @@ mod tests {
     struct Rig {
         session: Session,
         lms: FakeLms,
-        now: Duration,
+        now: Stamp,
         host_baud: u32,
-        inbox: Vec<Event>,
+        inbox: Vec<Frame>,
         actions: Vec<Action>,
+        events: Vec<Event>,
     }
 
     impl Rig {
         fn new(cfg: SessionConfig, lms: FakeLms) -> Rig {
             Rig {
-                session: Session::new(cfg),
+                session: <Session as device::Session>::new(cfg),
                 lms,
-                now: Duration::ZERO,
+                now: Stamp::ZERO,
                 host_baud: 0,
                 inbox: Vec::new(),
                 actions: Vec::new(),
+                events: Vec::new(),
             }
         }
 
-        fn apply(&mut self, actions: Vec<Action>) {
+        /// What the session queued, taken out.
+        fn take(&mut self) -> (Vec<Action>, Vec<Event>) {
+            let a = std::iter::from_fn(|| self.session.next_action()).collect();
+            let e = std::iter::from_fn(|| self.session.next_event()).collect();
+            (a, e)
+        }
+
+        fn apply(&mut self, actions: Vec<Action>, events: Vec<Event>) {
             for a in actions {
                 match &a {
                     Action::Send(bytes) => {
@@ -1066,47 +1175,47 @@ mod tests {
                         // The driver discards input on a rate change.
                         self.inbox.clear();
                     }
-                    _ => {}
                 }
                 self.actions.push(a);
             }
+            self.events.extend(events);
+        }
+
+        fn pump(&mut self) {
+            let (a, e) = self.take();
+            self.apply(a, e);
         }
 
         /// Runs until `done` holds or `limit` of simulated time passes.
-        fn run_until(&mut self, limit: Duration, done: impl Fn(&Rig) -> bool) {
+        fn run_until(&mut self, limit: Stamp, done: impl Fn(&Rig) -> bool) {
             while !done(self) && self.now < limit {
                 if !self.inbox.is_empty() {
-                    self.now += Duration::from_millis(5);
+                    self.now = self.now.plus(ms(5));
                     let ev = self.inbox.remove(0);
-                    let a = self.session.handle(&ev, self.now);
-                    self.apply(a);
+                    self.session.on_frame(&ev, self.now);
                 } else {
-                    let next = self.session.deadline().unwrap_or(limit).max(self.now);
+                    let next = self.session.next_deadline().unwrap_or(limit).max(self.now);
                     self.now = next;
-                    let a = self.session.tick(self.now);
-                    self.apply(a);
+                    self.session.poll(self.now);
                 }
+                self.pump();
             }
         }
 
         fn start(&mut self) {
-            let a = self.session.start(self.now);
-            self.apply(a);
+            self.session.start(self.now);
+            self.pump();
         }
 
         fn faults(&self) -> Vec<&Fault> {
-            self.actions
+            self.events
                 .iter()
-                .filter_map(|a| match a {
-                    Action::Fault(f) => Some(f),
+                .filter_map(|e| match e {
+                    Event::Down(f) | Event::Warning(f) => Some(f),
                     _ => None,
                 })
                 .collect()
         }
-    }
-
-    fn secs(s: u64) -> Duration {
-        Duration::from_secs(s)
     }
 
     #[test]
@@ -1121,6 +1230,11 @@ mod tests {
         assert!(rig.lms.streaming);
         assert_eq!(rig.session.device_type(), Some(&b"LMS291;S05"[..]));
         assert!(rig.faults().is_empty(), "{:?}", rig.faults());
+        assert_eq!(
+            rig.events,
+            vec![Event::Up("38400 baud, 180°/0.5°".into())],
+            "the session itself says it is up, and how"
+        );
     }
 
     #[test]
@@ -1168,18 +1282,15 @@ mod tests {
         rig.start();
         rig.run_until(secs(30), |r| r.session.is_streaming());
         let scan = rig.lms.scan();
-        let at = rig.now + Duration::from_millis(200);
-        let out = rig.session.handle(&scan, at);
-        let Some(Action::Publish(s)) = out.first() else {
-            panic!("no publish: {out:?}");
+        let at = rig.now.plus(ms(200));
+        rig.session.on_frame(&scan, at);
+        let (_, events) = rig.take();
+        let Some(Event::Data(s)) = events.first() else {
+            panic!("no scan: {events:?}");
         };
         assert_eq!(s.len(), 361);
         // 732 bytes at 38400 baud take 190.6 ms.
-        let line = Duration::from_nanos(190_625_000);
-        assert_eq!(
-            s.stamp,
-            Stamp(i64::try_from((at - line).as_nanos()).expect("fits"))
-        );
+        assert_eq!(s.stamp, Stamp(at.0 - 190_625_000));
         assert!((s.ranges_m[0] - 1.234).abs() < 1e-6);
     }
 
@@ -1189,22 +1300,28 @@ mod tests {
         rig.start();
         rig.run_until(secs(30), |r| r.session.is_streaming());
         let t0 = rig.now;
-        let deadline = rig.session.deadline().expect("stall deadline");
+        let deadline = rig.session.next_deadline().expect("stall deadline");
         // Five periods of 190.6 ms, plus the 1 ms margin.
-        assert!(deadline - t0 > Duration::from_millis(950));
-        assert!(deadline - t0 < Duration::from_millis(960));
-        let out = rig.session.tick(deadline);
+        assert!(deadline.since(t0) > ms(950));
+        assert!(deadline.since(t0) < ms(960));
+        rig.session.poll(deadline);
+        let (actions, events) = rig.take();
         assert!(
-            matches!(out.first(), Some(Action::Fault(Fault::Stalled { .. }))),
-            "{out:?}"
+            matches!(events.first(), Some(Event::Down(Fault::Stalled { .. }))),
+            "{events:?}"
         );
-        assert!(out.contains(&Action::SetBaud(38400)));
+        assert!(actions.contains(&Action::SetBaud(38400)));
         assert!(!rig.session.is_streaming());
         rig.now = deadline;
-        rig.apply(out);
+        rig.apply(actions, events);
         rig.run_until(secs(60), |r| r.session.is_streaming());
         assert!(rig.session.is_streaming());
         assert_eq!(rig.session.stats().stalls, 1);
+        assert!(
+            matches!(rig.events.last(), Some(Event::Up(_))),
+            "up again after the stall: {:?}",
+            rig.events
+        );
     }
 
     #[test]
@@ -1250,6 +1367,10 @@ mod tests {
         rig.run_until(secs(30), |r| r.session.is_failed());
         assert!(rig.session.is_failed());
         assert!(matches!(rig.faults()[..], [Fault::VariantRefused { .. }]));
+        assert!(matches!(
+            rig.events[..],
+            [Event::Down(Fault::VariantRefused { .. })]
+        ));
     }
 
     #[test]
@@ -1284,14 +1405,14 @@ mod tests {
         let mut rig = Rig::new(SessionConfig::default(), FakeLms::new(BaudRate::B9600));
         rig.start();
         rig.run_until(secs(30), |r| r.session.is_streaming());
-        let out = rig.session.shutdown(rig.now);
-        rig.apply(out);
-        rig.run_until(secs(60), |r| r.session.is_stopped());
-        assert!(rig.session.is_stopped());
+        rig.session.begin_shutdown(rig.now);
+        rig.pump();
+        rig.run_until(secs(60), |r| r.session.is_done());
+        assert!(rig.session.is_done());
         assert!(!rig.lms.streaming);
         assert_eq!(rig.lms.baud, BaudRate::B9600);
         assert_eq!(rig.host_baud, 9600);
-        assert_eq!(rig.actions.last(), Some(&Action::Stopped));
+        assert_eq!(rig.actions.last(), Some(&Action::SetBaud(9600)));
     }
 
     #[test]
@@ -1302,10 +1423,11 @@ mod tests {
         let ev = reply_event(ReplyBody::PowerOn {
             raw_text: b"LMS291".to_vec(),
         });
-        let out = rig.session.handle(&ev, rig.now);
+        rig.session.on_frame(&ev, rig.now);
+        let (_, events) = rig.take();
         assert!(matches!(
-            out.first(),
-            Some(Action::Fault(Fault::DeviceRestarted))
+            events.first(),
+            Some(Event::Down(Fault::DeviceRestarted))
         ));
         assert!(!rig.session.is_streaming());
     }
@@ -1315,19 +1437,46 @@ mod tests {
         let mut rig = Rig::new(SessionConfig::default(), FakeLms::new(BaudRate::B38400));
         rig.start();
         rig.run_until(secs(30), |r| r.session.is_streaming());
-        let Event::Telegram(t) = rig.lms.scan() else {
+        let Frame::Telegram(t) = rig.lms.scan() else {
             panic!("scan is a telegram");
         };
         let mut r = Reply::decode(&t).expect("reply");
         r.status = DeviceStatus(0x92);
-        let ev = Event::Telegram(r.to_telegram(0).expect("fits"));
-        let first = rig.session.handle(&ev, rig.now);
-        let second = rig.session.handle(&ev, rig.now);
-        let count = |v: &[Action]| {
+        let ev = Frame::Telegram(r.to_telegram(0).expect("fits"));
+        let count = |v: &[Event]| {
             v.iter()
-                .filter(|a| matches!(a, Action::Fault(Fault::Status(_))))
+                .filter(|a| matches!(a, Event::Warning(Fault::Status(_))))
                 .count()
         };
+        rig.session.on_frame(&ev, rig.now);
+        let (_, first) = rig.take();
+        rig.session.on_frame(&ev, rig.now);
+        let (_, second) = rig.take();
         assert_eq!((count(&first), count(&second)), (1, 0));
+    }
+
+    #[test]
+    fn bytes_split_anywhere_and_an_idle_line_give_the_same_session() {
+        // The session's own decoder: a reply cut in two reads, then a false
+        // start that only the idle line resolves, then the real reply.
+        let mut rig = Rig::new(SessionConfig::default(), FakeLms::new(BaudRate::B38400));
+        rig.start();
+        rig.run_until(secs(30), |r| r.session.is_streaming());
+        let Frame::Telegram(t) = rig.lms.scan() else {
+            panic!("scan is a telegram");
+        };
+        let wire = t.to_bytes();
+        let t0 = rig.now;
+        rig.session.receive(&wire[..100], t0);
+        rig.session.receive(&wire[100..], t0.plus(ms(5)));
+        rig.session
+            .receive(&[0x02, 0x80, 0x2C, 0x01], t0.plus(ms(6)));
+        assert_eq!(rig.session.stats().scans_published, 1);
+        let idle = rig.session.next_deadline().expect("idle deadline");
+        assert_eq!(idle, t0.plus(ms(6)).plus(ms(15)));
+        rig.session.poll(idle);
+        rig.session.receive(&wire, idle.plus(ms(1)));
+        assert_eq!(rig.session.stats().scans_published, 2);
+        assert_eq!(rig.session.decoder_stats().truncated, 1);
     }
 }

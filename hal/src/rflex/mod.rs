@@ -3,19 +3,28 @@
 //! Layers, bottom up: [`frame`] (bytes ⇄ frames), [`message`] (frames ⇄
 //! typed commands and reports, device units ⇄ SI), [`session`] (the init,
 //! keep-alive, odometry and shutdown procedures as a state machine with time
-//! as an input), [`driver`] (the only I/O: runs a session over a
-//! [`crate::transport::Link`]) and [`mock`] (a simulated Magellan Pro base
-//! speaking the same codec from the other end). Facts:
-//! `firmware-notes/rflex.md`, `firmware-notes/magellan-pro.md`.
+//! as an input, run over a link by [`crate::driver`]) and [`mock`] (a
+//! simulated Magellan Pro base speaking the same codec from the other end).
+//! Facts: `firmware-notes/rflex.md`, `firmware-notes/magellan-pro.md`.
 
-pub mod driver;
 pub mod frame;
 pub mod message;
 pub mod mock;
 pub mod session;
 
-pub use driver::{DriverConfig, DriverIo};
 pub use frame::{DecoderStats, Frame, FrameDecoder, FrameError};
 pub use message::{Axis, Command, Conversions, Report};
 pub use mock::{MockBase, MockBaseConfig, MockBaseHandle};
-pub use session::{Event, Fault, Session, SessionConfig, SonarLayout, SonarTiming};
+pub use session::{
+    Event, Fault, Sample, Session, SessionConfig, SessionStats, SonarLayout, SonarTiming,
+};
+
+/// The line rate of every RFLEX controller (8N1).
+pub const BAUD: u32 = 115_200;
+
+/// The driver's settings for an RFLEX base.
+pub type DriverConfig = crate::driver::DriverConfig<SessionConfig>;
+/// The driver's channels for an RFLEX base.
+pub type DriverIo = crate::driver::DriverIo<Session>;
+/// What the driver of an RFLEX base reports when it returns.
+pub type DriverSummary = crate::driver::DriverSummary<SessionStats, DecoderStats>;

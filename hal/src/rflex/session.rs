@@ -2,20 +2,23 @@
 //! sonar, bumpers, battery, silence detection and shutdown.
 //!
 //! Owns what the driver must do and when, but not how bytes move: input is
-//! decoded frames, velocity commands and `now`; output is [`Action`]s (bytes
-//! to send, samples and faults to publish). It never does I/O, never reads a
-//! clock and never sleeps, so every timeout is unit-tested by passing times.
-//! Implements `firmware-notes/rflex.md` §Session (the init sequence of the
-//! reference's §7.5, the keep-alive of §6.5, odometry of §4.3–4.4).
+//! the bytes that arrived (decoded here with [`FrameDecoder`]), velocity
+//! commands and `now`; output is [`Action`]s (bytes to send) and [`Event`]s
+//! (samples, up, down, warnings) through the [`device::Session`] trait. It
+//! never does I/O, never reads a clock and never sleeps, so every timeout is
+//! unit-tested by passing times. Implements `firmware-notes/rflex.md`
+//! §Session (the init sequence, the keep-alive, odometry integration).
 
 use std::collections::VecDeque;
-use std::f64::consts::PI;
 use std::time::Duration;
 
-use super::frame::Frame;
+use thiserror::Error;
+
+use super::frame::{DecoderStats, Frame, FrameDecoder};
 use super::message::{
     Command, Conversions, Report, BUMPER_ADDR_HIGH, BUMPER_ADDR_LOW, SONAR_NO_ECHO,
 };
+use crate::device::{self, Action, EventOf, LinkStats, Outbox};
 use crate::sample::{
     wrap_angle, BatteryState, Bumpers, Odometry, Pose2, SonarReading, SonarStatus, SonarSweep,
     Stamp, VelocityCommand,
@@ -162,38 +165,45 @@ impl Default for SessionConfig {
 }
 
 /// Something went wrong that the daemon must hear about.
-#[derive(Clone, Debug, PartialEq)]
+#[derive(Clone, Debug, PartialEq, Error)]
 pub enum Fault {
-    /// No odometry report for `silent_for`.
-    Silent { silent_for: Duration },
-    /// An odometry step too large to be real was rejected.
-    OdometryJump { step_m: f64, turn_rad: f64 },
-    /// The link failed; the driver is reopening it.
-    Disconnected { reason: String },
+    /// No odometry report for `silent_for` (a `Down`).
+    #[error("no report for {} ms; re-running init", .silent_for.as_millis())]
+    Silent {
+        /// How long the base has been quiet.
+        silent_for: Duration,
+    },
+    /// An odometry step too large to be real was rejected (a `Warning`).
+    #[error("odometry step of {step_m:.3} m / {turn_rad:.3} rad rejected")]
+    OdometryJump {
+        /// The translation the counters claimed.
+        step_m: f64,
+        /// The rotation the counters claimed.
+        turn_rad: f64,
+    },
+    /// The link failed; the driver is reopening it (a `Down`).
+    #[error("link lost: {reason}")]
+    Disconnected {
+        /// What the link said.
+        reason: String,
+    },
 }
 
-/// What the session publishes.
+/// What the base measures.
 #[derive(Clone, Debug, PartialEq)]
-pub enum Event {
+pub enum Sample {
+    /// Integrated wheel odometry.
     Odometry(Odometry),
+    /// The sonar readings of one sweep.
     Sonar(SonarSweep),
+    /// The bumper contacts, when they change.
     Bumpers(Bumpers),
+    /// Battery voltage and brake state.
     Battery(BatteryState),
-    /// Init is done and the base reports odometry.
-    Ready,
-    /// Reports came back after a silence.
-    Recovered,
-    Fault(Fault),
 }
 
-/// What the driver must do.
-#[derive(Clone, Debug, PartialEq)]
-pub enum Action {
-    /// Write these bytes.
-    Send(Vec<u8>),
-    /// Publish this event.
-    Publish(Event),
-}
+/// What the RFLEX driver publishes.
+pub type Event = device::Event<Sample, Fault>;
 
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 enum Phase {
@@ -207,15 +217,25 @@ enum Phase {
 /// Counters for logs and the run summary.
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
 pub struct SessionStats {
+    /// Commands written to the base.
     pub commands_sent: u64,
+    /// Reports decoded from the base.
     pub reports: u64,
+    /// Odometry samples published.
     pub odometry_published: u64,
+    /// Odometry steps rejected as implausible.
     pub odometry_jumps_rejected: u64,
+    /// Sonar readings taken into sweeps.
     pub sonar_readings: u64,
+    /// Sonar readings from transducers not in the layout.
     pub unknown_sonar_ids: u64,
+    /// Frames with a port/opcode the session does not know.
     pub unknown_messages: u64,
+    /// Frames that did not decode as their message.
     pub bad_messages: u64,
+    /// Silences detected.
     pub silences: u64,
+    /// Stops sent because the daemon's command went stale.
     pub stale_command_stops: u64,
 }
 
@@ -239,7 +259,6 @@ pub struct Session {
     next_send_at: Stamp,
     last_report_at: Option<Stamp>,
     silent: bool,
-    ready: bool,
     command: VelocityCommand,
     command_at: Option<Stamp>,
     stale_stop_sent: bool,
@@ -248,11 +267,21 @@ pub struct Session {
     odo: OdoState,
     sonar_pending: SonarSweep,
     bumpers: u16,
+    decoder: FrameDecoder,
+    out: Outbox<Sample, Fault>,
     stats: SessionStats,
 }
 
-impl Session {
-    pub fn new(cfg: SessionConfig) -> Session {
+impl device::Session for Session {
+    const NAME: &'static str = "rflex";
+    type Config = SessionConfig;
+    type Command = VelocityCommand;
+    type Sample = Sample;
+    type Fault = Fault;
+    type Stats = SessionStats;
+    type DecoderStats = DecoderStats;
+
+    fn new(cfg: SessionConfig) -> Session {
         Session {
             cfg,
             phase: Phase::Idle,
@@ -260,7 +289,6 @@ impl Session {
             next_send_at: Stamp::ZERO,
             last_report_at: None,
             silent: false,
-            ready: false,
             command: VelocityCommand::STOP,
             command_at: None,
             stale_stop_sent: false,
@@ -269,38 +297,18 @@ impl Session {
             odo: OdoState::default(),
             sonar_pending: SonarSweep::default(),
             bumpers: 0,
+            decoder: FrameDecoder::new(),
+            out: Outbox::default(),
             stats: SessionStats::default(),
         }
     }
 
-    pub fn config(&self) -> &SessionConfig {
-        &self.cfg
-    }
-
-    pub fn stats(&self) -> SessionStats {
-        self.stats
-    }
-
-    /// The odometry pose integrated so far.
-    pub fn pose(&self) -> Pose2 {
-        self.odo.pose
-    }
-
-    /// True once the shutdown sequence has been sent.
-    pub fn is_done(&self) -> bool {
-        self.phase == Phase::Done
-    }
-
-    /// True while shutting down or done.
-    pub fn is_stopping(&self) -> bool {
-        matches!(self.phase, Phase::ShuttingDown | Phase::Done)
-    }
-
-    /// Starts (or restarts, after a reconnect) the init sequence.
+    /// Starts (or restarts, after a reconnect or a silence) the init
+    /// sequence.
     ///
     /// The integrated pose is kept across restarts; the raw counters are
     /// re-baselined because a power-cycled base starts them again.
-    pub fn start(&mut self, now: Stamp) {
+    fn start(&mut self, now: Stamp) {
         let c = &self.cfg;
         let mut q = VecDeque::new();
         q.push_back(Command::MotSystemReportReq {
@@ -338,50 +346,26 @@ impl Session {
         self.next_send_at = now;
         self.last_report_at = Some(now);
         self.silent = false;
-        self.ready = false;
         self.odo.base = None;
         self.odo.trans = None;
         self.odo.rejected_in_row = 0;
         self.next_velocity_at = now;
         self.next_status_at = now.plus(self.cfg.status_period);
         self.sonar_pending = SonarSweep::default();
+        self.decoder.reset();
     }
 
-    /// Starts the shutdown sequence: stop, brake, sensors and reports off.
-    pub fn begin_shutdown(&mut self, now: Stamp) {
-        if self.is_stopping() {
-            return;
+    fn receive(&mut self, bytes: &[u8], at: Stamp) {
+        for &b in bytes {
+            // Dropped frames are counted by the decoder; the driver logs them.
+            if let Some(Ok(f)) = self.decoder.push(b) {
+                self.on_frame(&f, at);
+            }
         }
-        let c = &self.cfg;
-        let mut q = VecDeque::new();
-        q.extend(
-            c.conversions
-                .velocity_pair(0.0, 0.0, c.trans_accel_mps2, c.rot_accel_radps2),
-        );
-        q.push_back(Command::MotBrakeSet);
-        q.push_back(Command::SonarRun {
-            raw_echo_delay_us: 0,
-            raw_ping_delay_us: 0,
-            raw_set_delay_us: 0,
-            mode: 0,
-        });
-        q.push_back(Command::IrRun {
-            raw_params: [0; 5],
-            run: 0,
-        });
-        q.push_back(Command::MotSystemReportReq {
-            raw_period_us: 0,
-            axis_mask: 0,
-        });
-        q.push_back(Command::DioReportsReq { raw_period_us: 0 });
-        q.push_back(Command::MotSetDefaults);
-        self.queue = q;
-        self.phase = Phase::ShuttingDown;
-        self.next_send_at = self.next_send_at.min(now);
     }
 
     /// A new velocity command from the control loop (clamped to the limits).
-    pub fn set_command(&mut self, cmd: VelocityCommand, now: Stamp) {
+    fn command(&mut self, cmd: VelocityCommand, now: Stamp) {
         let clamp = |x: f64, lim: f64| {
             if x.is_finite() {
                 x.clamp(-lim, lim)
@@ -403,45 +387,20 @@ impl Session {
         }
     }
 
-    /// The command currently sent to the base (a stop if the last is stale).
-    pub fn effective_command(&self, now: Stamp) -> VelocityCommand {
-        match self.command_at {
-            Some(at) if now.since(at) <= self.cfg.command_timeout => self.command,
-            _ => VelocityCommand::STOP,
-        }
-    }
-
-    /// When [`poll`](Self::poll) must be called next at the latest.
-    pub fn next_wakeup(&self) -> Stamp {
-        let mut t = match self.phase {
-            Phase::Idle | Phase::Done => return Stamp(i64::MAX),
-            Phase::Init | Phase::ShuttingDown => self.next_send_at,
-            Phase::Running => self.next_velocity_at.min(self.next_status_at),
-        };
-        if !self.queue.is_empty() {
-            t = t.min(self.next_send_at);
-        }
-        if let (Some(at), false, false) = (self.last_report_at, self.silent, self.is_stopping()) {
-            t = t.min(at.plus(self.cfg.silence_timeout));
-        }
-        t
-    }
-
     /// Advances timers: sends what is due, detects silence.
-    pub fn poll(&mut self, now: Stamp, out: &mut Vec<Action>) {
+    fn poll(&mut self, now: Stamp) {
         if matches!(self.phase, Phase::Idle | Phase::Done) {
             return;
         }
         if let Some(at) = self.last_report_at {
             let silent_for = now.since(at);
             if !self.silent && silent_for >= self.cfg.silence_timeout && !self.is_stopping() {
-                self.silent = true;
                 self.stats.silences += 1;
-                out.push(Action::Publish(Event::Fault(Fault::Silent { silent_for })));
+                self.out.down(Fault::Silent { silent_for });
                 // A base that went quiet may have been reset: run init again
                 // (keeping the silence flag so the fault is reported once).
                 let keep = self.last_report_at;
-                self.start(now);
+                device::Session::start(self, now);
                 self.silent = true;
                 self.last_report_at = keep;
             }
@@ -481,7 +440,7 @@ impl Session {
         if now >= self.next_send_at {
             if let Some(cmd) = self.queue.pop_front() {
                 self.stats.commands_sent += 1;
-                out.push(Action::Send(cmd.encode()));
+                self.out.send(cmd.encode());
                 self.next_send_at = now.plus(self.cfg.command_gap);
             }
         }
@@ -490,8 +449,127 @@ impl Session {
         }
     }
 
+    fn next_deadline(&self) -> Option<Stamp> {
+        let mut t = match self.phase {
+            Phase::Idle | Phase::Done => return None,
+            Phase::Init | Phase::ShuttingDown => self.next_send_at,
+            Phase::Running => self.next_velocity_at.min(self.next_status_at),
+        };
+        if !self.queue.is_empty() {
+            t = t.min(self.next_send_at);
+        }
+        if let (Some(at), false, false) = (self.last_report_at, self.silent, self.is_stopping()) {
+            t = t.min(at.plus(self.cfg.silence_timeout));
+        }
+        Some(t)
+    }
+
+    /// Starts the shutdown sequence: stop, brake, sensors and reports off.
+    fn begin_shutdown(&mut self, now: Stamp) {
+        if self.is_stopping() {
+            return;
+        }
+        let c = &self.cfg;
+        let mut q = VecDeque::new();
+        q.extend(
+            c.conversions
+                .velocity_pair(0.0, 0.0, c.trans_accel_mps2, c.rot_accel_radps2),
+        );
+        q.push_back(Command::MotBrakeSet);
+        q.push_back(Command::SonarRun {
+            raw_echo_delay_us: 0,
+            raw_ping_delay_us: 0,
+            raw_set_delay_us: 0,
+            mode: 0,
+        });
+        q.push_back(Command::IrRun {
+            raw_params: [0; 5],
+            run: 0,
+        });
+        q.push_back(Command::MotSystemReportReq {
+            raw_period_us: 0,
+            axis_mask: 0,
+        });
+        q.push_back(Command::DioReportsReq { raw_period_us: 0 });
+        q.push_back(Command::MotSetDefaults);
+        self.queue = q;
+        self.phase = Phase::ShuttingDown;
+        self.next_send_at = self.next_send_at.min(now);
+    }
+
+    /// True once the shutdown sequence has been sent.
+    fn is_done(&self) -> bool {
+        self.phase == Phase::Done
+    }
+
+    /// Never: every RFLEX fault is recovered by re-running init.
+    fn is_failed(&self) -> bool {
+        false
+    }
+
+    fn link_lost(&mut self, reason: &str, _now: Stamp) {
+        if !self.is_stopping() {
+            self.phase = Phase::Idle;
+        }
+        self.queue.clear();
+        self.out.clear_actions();
+        self.out.down(Fault::Disconnected {
+            reason: reason.to_string(),
+        });
+    }
+
+    fn next_action(&mut self) -> Option<Action> {
+        self.out.next_action()
+    }
+
+    fn next_event(&mut self) -> Option<EventOf<Self>> {
+        self.out.next_event()
+    }
+
+    fn stats(&self) -> SessionStats {
+        self.stats
+    }
+
+    fn decoder_stats(&self) -> DecoderStats {
+        self.decoder.stats()
+    }
+
+    fn link_stats(&self) -> LinkStats {
+        let s = self.decoder.stats();
+        LinkStats {
+            frames: s.frames,
+            frames_rejected: s.frames_dropped(),
+            bytes_skipped: s.bytes_skipped,
+        }
+    }
+}
+
+impl Session {
+    /// What the session was built with.
+    pub fn config(&self) -> &SessionConfig {
+        &self.cfg
+    }
+
+    /// The odometry pose integrated so far.
+    pub fn pose(&self) -> Pose2 {
+        self.odo.pose
+    }
+
+    /// True while shutting down or done.
+    pub fn is_stopping(&self) -> bool {
+        matches!(self.phase, Phase::ShuttingDown | Phase::Done)
+    }
+
+    /// The command currently sent to the base (a stop if the last is stale).
+    pub fn effective_command(&self, now: Stamp) -> VelocityCommand {
+        match self.command_at {
+            Some(at) if now.since(at) <= self.cfg.command_timeout => self.command,
+            _ => VelocityCommand::STOP,
+        }
+    }
+
     /// Handles one decoded frame from the base.
-    pub fn on_frame(&mut self, frame: &Frame, now: Stamp, out: &mut Vec<Action>) {
+    pub fn on_frame(&mut self, frame: &Frame, now: Stamp) {
         let report = match Report::from_frame(frame) {
             Ok(r) => r,
             Err(super::message::MessageError::Unknown { .. }) => {
@@ -512,21 +590,24 @@ impl Session {
                 ..
             } => {
                 self.last_report_at = Some(now);
-                if self.silent {
-                    self.silent = false;
-                    out.push(Action::Publish(Event::Recovered));
-                }
-                if !self.ready && self.phase == Phase::Running {
-                    self.ready = true;
-                    out.push(Action::Publish(Event::Ready));
+                self.silent = false;
+                if self.phase == Phase::Running {
+                    let c = &self.cfg;
+                    let (period_ms, sonar) = (c.odometry_period_us / 1000, c.sonar.is_some());
+                    self.out.up(|| {
+                        format!(
+                            "odometry every {period_ms} ms, sonar {}",
+                            if sonar { "on" } else { "off" }
+                        )
+                    });
                 }
                 match axis {
                     0 => self.odo.trans = Some((raw_position, raw_velocity)),
-                    1 => self.integrate(raw_position, raw_velocity, now, out),
+                    1 => self.integrate(raw_position, raw_velocity, now),
                     _ => self.stats.bad_messages += 1,
                 }
             }
-            Report::Sonar { readings, .. } => self.on_sonar(&readings, now, out),
+            Report::Sonar { readings, .. } => self.on_sonar(&readings, now),
             Report::Dio {
                 address, raw_value, ..
             } => {
@@ -536,10 +617,10 @@ impl Session {
                     BUMPER_ADDR_HIGH => self.bumpers = (self.bumpers & 0x00FF) | (bits << 8),
                     _ => return,
                 }
-                out.push(Action::Publish(Event::Bumpers(Bumpers {
+                self.out.data(Sample::Bumpers(Bumpers {
                     stamp: now,
                     pressed: self.bumpers,
-                })));
+                }));
             }
             Report::SysStatus {
                 raw_voltage,
@@ -547,18 +628,18 @@ impl Session {
                 ..
             } => {
                 if let Some(v) = self.cfg.conversions.volts(raw_voltage) {
-                    out.push(Action::Publish(Event::Battery(BatteryState {
+                    self.out.data(Sample::Battery(BatteryState {
                         stamp: now,
                         volts: v as f32,
                         brake_engaged,
-                    })));
+                    }));
                 }
             }
             Report::Ir { .. } | Report::Joystick { .. } => {}
         }
     }
 
-    fn integrate(&mut self, raw_b: i32, raw_w: i32, now: Stamp, out: &mut Vec<Action>) {
+    fn integrate(&mut self, raw_b: i32, raw_w: i32, now: Stamp) {
         let Some((raw_d, raw_v)) = self.odo.trans else {
             // Quirk: rotation follows translation in each period; without a
             // translation reading there is nothing to pair it with yet.
@@ -581,10 +662,7 @@ impl Session {
         if step_m.abs() > lim_m || turn_rad.abs() > lim_rad {
             self.stats.odometry_jumps_rejected += 1;
             self.odo.rejected_in_row += 1;
-            out.push(Action::Publish(Event::Fault(Fault::OdometryJump {
-                step_m,
-                turn_rad,
-            })));
+            self.out.warn(Fault::OdometryJump { step_m, turn_rad });
             if self.odo.rejected_in_row >= 3 {
                 // Three implausible steps in a row: the counters were reset
                 // (or jumped for good). Take the new values as the baseline.
@@ -603,15 +681,15 @@ impl Session {
         p.x_m += step_m * p.theta_rad.cos();
         p.y_m += step_m * p.theta_rad.sin();
         self.stats.odometry_published += 1;
-        out.push(Action::Publish(Event::Odometry(Odometry {
+        self.out.data(Sample::Odometry(Odometry {
             stamp: now,
             pose: *p,
             v_mps: conv.distance_m(raw_v as i64),
             omega_radps: conv.angle_rad(raw_w as i64),
-        })));
+        }));
     }
 
-    fn on_sonar(&mut self, readings: &[(u8, u16)], now: Stamp, out: &mut Vec<Action>) {
+    fn on_sonar(&mut self, readings: &[(u8, u16)], now: Stamp) {
         for &(raw_id, raw_range) in readings {
             let layout = &self.cfg.sonar_layout;
             let Some(index) = layout.index_of(raw_id) else {
@@ -645,35 +723,31 @@ impl Session {
                 .iter()
                 .any(|r| r.index == reading.index)
             {
-                self.flush_sonar(out);
+                self.flush_sonar();
             }
             self.stats.sonar_readings += 1;
             self.sonar_pending.readings.push(reading);
             self.sonar_pending.stamp = now;
         }
         if self.sonar_pending.readings.len() >= self.cfg.sonar_layout.count() {
-            self.flush_sonar(out);
+            self.flush_sonar();
         }
     }
 
-    fn flush_sonar(&mut self, out: &mut Vec<Action>) {
+    fn flush_sonar(&mut self) {
         if !self.sonar_pending.readings.is_empty() {
             let sweep = std::mem::take(&mut self.sonar_pending);
-            out.push(Action::Publish(Event::Sonar(sweep)));
+            self.out.data(Sample::Sonar(sweep));
         }
     }
-}
-
-/// Normalises a heading into [0, 2π) (for display only).
-pub fn heading_0_2pi(theta: f64) -> f64 {
-    theta.rem_euclid(2.0 * PI)
 }
 
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::device::Session as _;
     use crate::rflex::message::Axis;
-    use crate::rflex::FrameDecoder;
+    use std::f64::consts::PI;
 
     fn ms(n: i64) -> Stamp {
         Stamp(n * 1_000_000)
@@ -692,15 +766,43 @@ mod tests {
         out
     }
 
-    fn run_until(s: &mut Session, from: i64, to: i64) -> Vec<Action> {
-        let mut out = vec![];
+    /// Everything the session queued, in order.
+    #[derive(Default)]
+    struct Out {
+        actions: Vec<Action>,
+        events: Vec<Event>,
+    }
+
+    impl Out {
+        fn take(&mut self, s: &mut Session) {
+            self.actions.extend(std::iter::from_fn(|| s.next_action()));
+            self.events.extend(std::iter::from_fn(|| s.next_event()));
+        }
+
+        fn clear(&mut self) {
+            *self = Out::default();
+        }
+    }
+
+    fn poll(s: &mut Session, now: Stamp, out: &mut Out) {
+        s.poll(now);
+        out.take(s);
+    }
+
+    fn frame(s: &mut Session, f: &Frame, now: Stamp, out: &mut Out) {
+        s.on_frame(f, now);
+        out.take(s);
+    }
+
+    fn run_until(s: &mut Session, from: i64, to: i64) -> Out {
+        let mut out = Out::default();
         for t in from..=to {
-            s.poll(ms(t), &mut out);
+            poll(s, ms(t), &mut out);
         }
         out
     }
 
-    fn motor(s: &mut Session, now: Stamp, d: i32, b: i32, out: &mut Vec<Action>) {
+    fn motor(s: &mut Session, now: Stamp, d: i32, b: i32, out: &mut Out) {
         for (axis, pos) in [(0u8, d), (1u8, b)] {
             let f = Report::Motor {
                 raw_rv: 0,
@@ -712,7 +814,7 @@ mod tests {
                 raw_torque: 0,
             }
             .to_frame(0);
-            s.on_frame(&f, now, out);
+            frame(s, &f, now, out);
         }
     }
 
@@ -720,11 +822,11 @@ mod tests {
     fn init_sends_the_documented_sequence_with_gaps() {
         let mut s = Session::new(SessionConfig::default());
         s.start(ms(0));
-        let mut out = vec![];
-        s.poll(ms(0), &mut out);
-        s.poll(ms(1), &mut out);
+        let mut out = Out::default();
+        poll(&mut s, ms(0), &mut out);
+        poll(&mut s, ms(1), &mut out);
         assert_eq!(
-            sent_commands(&out).len(),
+            sent_commands(&out.actions).len(),
             1,
             "the gap holds back the second command"
         );
@@ -733,7 +835,7 @@ mod tests {
             raw_period_us: 100_000,
             axis_mask: 3,
         }];
-        cmds.extend(sent_commands(&out));
+        cmds.extend(sent_commands(&out.actions));
         assert_eq!(
             cmds[1],
             Command::DioReportsReq {
@@ -785,14 +887,14 @@ mod tests {
         let mut s = Session::new(SessionConfig::default());
         s.start(ms(0));
         run_until(&mut s, 0, 100);
-        s.set_command(
+        s.command(
             VelocityCommand {
                 v_mps: 0.3,
                 omega_radps: 0.0,
             },
             ms(100),
         );
-        let mut out = vec![];
+        let mut out = Out::default();
         let mut report_t = 100;
         for t in 101..=1000 {
             if t % 100 == 0 {
@@ -800,7 +902,7 @@ mod tests {
                 motor(&mut s, ms(t), 0, 0, &mut out);
             }
             if t % 50 == 0 {
-                s.set_command(
+                s.command(
                     VelocityCommand {
                         v_mps: 0.3,
                         omega_radps: 0.0,
@@ -808,10 +910,10 @@ mod tests {
                     ms(t),
                 );
             }
-            s.poll(ms(t), &mut out);
+            poll(&mut s, ms(t), &mut out);
         }
         let _ = report_t;
-        let pairs = sent_commands(&out)
+        let pairs = sent_commands(&out.actions)
             .into_iter()
             .filter(|c| {
                 matches!(
@@ -835,21 +937,21 @@ mod tests {
         let mut s = Session::new(SessionConfig::default());
         s.start(ms(0));
         run_until(&mut s, 0, 100);
-        s.set_command(
+        s.command(
             VelocityCommand {
                 v_mps: 0.3,
                 omega_radps: 0.2,
             },
             ms(100),
         );
-        let mut out = vec![];
+        let mut out = Out::default();
         for t in 101..=900 {
             if t % 100 == 0 {
                 motor(&mut s, ms(t), 0, 0, &mut out);
             }
-            s.poll(ms(t), &mut out);
+            poll(&mut s, ms(t), &mut out);
         }
-        let trans: Vec<u32> = sent_commands(&out)
+        let trans: Vec<u32> = sent_commands(&out.actions)
             .into_iter()
             .filter_map(|c| match c {
                 Command::MotAxisSetDir {
@@ -876,7 +978,7 @@ mod tests {
         let mut s = Session::new(cfg);
         s.start(ms(0));
         run_until(&mut s, 0, 50);
-        let mut out = vec![];
+        let mut out = Out::default();
         // Start near the top of the 32-bit range so the counter wraps.
         let d0 = i32::MAX - 1000;
         motor(&mut s, ms(100), d0, 0, &mut out);
@@ -884,9 +986,10 @@ mod tests {
         let step = (0.05 * c.dist_units_per_m).round() as i32;
         motor(&mut s, ms(200), d0.wrapping_add(step), turn, &mut out);
         let odo: Vec<Odometry> = out
+            .events
             .iter()
             .filter_map(|a| match a {
-                Action::Publish(Event::Odometry(o)) => Some(*o),
+                Event::Data(Sample::Odometry(o)) => Some(*o),
                 _ => None,
             })
             .collect();
@@ -905,7 +1008,7 @@ mod tests {
         let mut s = Session::new(SessionConfig::default());
         s.start(ms(0));
         run_until(&mut s, 0, 50);
-        let mut out = vec![];
+        let mut out = Out::default();
         motor(&mut s, ms(100), 0, 0, &mut out);
         // 10 m in 0.1 s: impossible.
         for k in 0..3 {
@@ -929,20 +1032,27 @@ mod tests {
         motor(&mut s, ms(100), 0, 0, &mut out);
         out.clear();
         for t in 101..=2500 {
-            s.poll(ms(t), &mut out);
+            poll(&mut s, ms(t), &mut out);
         }
         let faults: Vec<_> = out
+            .events
             .iter()
-            .filter(|a| matches!(a, Action::Publish(Event::Fault(Fault::Silent { .. }))))
+            .filter(|a| matches!(a, Event::Down(Fault::Silent { .. })))
             .collect();
         assert_eq!(faults.len(), 1);
-        assert!(sent_commands(&out).contains(&Command::MotSystemReportReq {
-            raw_period_us: 100_000,
-            axis_mask: 3
-        }));
+        assert!(
+            sent_commands(&out.actions).contains(&Command::MotSystemReportReq {
+                raw_period_us: 100_000,
+                axis_mask: 3
+            })
+        );
         out.clear();
         motor(&mut s, ms(2600), 0, 0, &mut out);
-        assert!(out.contains(&Action::Publish(Event::Recovered)));
+        assert!(
+            out.events.iter().any(|e| matches!(e, Event::Up(_))),
+            "up again once reports return: {:?}",
+            out.events
+        );
     }
 
     #[test]
@@ -953,7 +1063,7 @@ mod tests {
         s.begin_shutdown(ms(101));
         let out = run_until(&mut s, 101, 200);
         assert!(s.is_done());
-        let cmds = sent_commands(&out);
+        let cmds = sent_commands(&out.actions);
         let tail: Vec<_> = cmds.iter().rev().take(8).rev().cloned().collect();
         assert!(matches!(
             tail[0],
@@ -989,7 +1099,7 @@ mod tests {
     fn sonar_reports_are_mapped_by_bank_and_swept() {
         let mut s = Session::new(SessionConfig::default());
         s.start(ms(0));
-        let mut out = vec![];
+        let mut out = Out::default();
         let c = Conversions::default();
         // Raw ids 3 (bank 0) and 19 (bank 1) are output indices 3 and 11.
         for slot in 0..8u8 {
@@ -999,12 +1109,13 @@ mod tests {
                 readings: vec![(slot, c.sonar_raw(1.0)), (16 + slot, SONAR_NO_ECHO)],
             }
             .to_frame(slot);
-            s.on_frame(&f, ms(slot as i64 * 31), &mut out);
+            frame(&mut s, &f, ms(slot as i64 * 31), &mut out);
         }
         let sweeps: Vec<&SonarSweep> = out
+            .events
             .iter()
             .filter_map(|a| match a {
-                Action::Publish(Event::Sonar(sw)) => Some(sw),
+                Event::Data(Sample::Sonar(sw)) => Some(sw),
                 _ => None,
             })
             .collect();
@@ -1029,7 +1140,7 @@ mod tests {
     #[test]
     fn bumper_bits_from_both_addresses_combine() {
         let mut s = Session::new(SessionConfig::default());
-        let mut out = vec![];
+        let mut out = Out::default();
         for (addr, v) in [(0x40u8, 0x0005u16), (0x41, 0x0080)] {
             let f = Report::Dio {
                 raw_timestamp: 0,
@@ -1037,11 +1148,11 @@ mod tests {
                 raw_value: v,
             }
             .to_frame(1);
-            s.on_frame(&f, ms(1), &mut out);
+            frame(&mut s, &f, ms(1), &mut out);
         }
         assert_eq!(
-            out.last(),
-            Some(&Action::Publish(Event::Bumpers(Bumpers {
+            out.events.last(),
+            Some(&Event::Data(Sample::Bumpers(Bumpers {
                 stamp: ms(1),
                 pressed: 0x8005
             })))
@@ -1051,7 +1162,7 @@ mod tests {
     #[test]
     fn commands_are_clamped_to_limits() {
         let mut s = Session::new(SessionConfig::default());
-        s.set_command(
+        s.command(
             VelocityCommand {
                 v_mps: 5.0,
                 omega_radps: f64::NAN,
