@@ -44,11 +44,13 @@ impl Clock for MonotonicClock {
 }
 
 /// tokio's clock (pausable in tests) since the clock was made.
+#[cfg(feature = "tokio")]
 #[derive(Clone, Copy, Debug)]
 pub struct TokioClock {
     origin: tokio::time::Instant,
 }
 
+#[cfg(feature = "tokio")]
 impl TokioClock {
     /// Must be called inside a tokio runtime when time is paused.
     pub fn new() -> TokioClock {
@@ -63,12 +65,14 @@ impl TokioClock {
     }
 }
 
+#[cfg(feature = "tokio")]
 impl Default for TokioClock {
     fn default() -> Self {
         Self::new()
     }
 }
 
+#[cfg(feature = "tokio")]
 impl Clock for TokioClock {
     fn now(&self) -> Stamp {
         Stamp(i64::try_from(self.origin.elapsed().as_nanos()).unwrap_or(i64::MAX))

@@ -15,14 +15,19 @@
 
 pub mod clock;
 pub mod device;
+#[cfg(feature = "tokio")]
 pub mod driver;
 pub mod latest;
 pub mod lms2xx;
 pub mod rflex;
+#[cfg(feature = "mock")]
 pub mod rng;
 pub mod sample;
+#[cfg(feature = "tokio")]
 pub mod shutdown;
+#[cfg(feature = "tokio")]
 pub mod transport;
+#[cfg(feature = "mock")]
 pub mod world;
 
 pub use sample::{

@@ -9,9 +9,11 @@
 
 pub mod frame;
 pub mod message;
+#[cfg(feature = "mock")]
 pub mod mock;
 pub mod session;
 
+#[cfg(feature = "mock")]
 pub use mock::{HostRate, MockLms, MockLmsConfig, MockLmsHandle, MockLmsState};
 
 pub use frame::{
@@ -26,9 +28,12 @@ pub use message::{
 };
 pub use session::{Event, Fault, Session, SessionConfig, SessionStats};
 
+#[cfg(feature = "tokio")]
 /// The driver's settings for an LMS.
 pub type DriverConfig = crate::driver::DriverConfig<SessionConfig>;
+#[cfg(feature = "tokio")]
 /// The driver's channels for an LMS.
 pub type DriverIo = crate::driver::DriverIo<Session>;
+#[cfg(feature = "tokio")]
 /// What the driver of an LMS reports when it returns.
 pub type DriverSummary = crate::driver::DriverSummary<SessionStats, FrameStats>;

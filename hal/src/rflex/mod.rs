@@ -9,11 +9,13 @@
 
 pub mod frame;
 pub mod message;
+#[cfg(feature = "mock")]
 pub mod mock;
 pub mod session;
 
 pub use frame::{DecoderStats, Frame, FrameDecoder, FrameError};
 pub use message::{Axis, Command, Conversions, Report};
+#[cfg(feature = "mock")]
 pub use mock::{MockBase, MockBaseConfig, MockBaseHandle};
 pub use session::{
     Event, Fault, Sample, Session, SessionConfig, SessionStats, SonarLayout, SonarTiming,
@@ -22,9 +24,12 @@ pub use session::{
 /// The line rate of every RFLEX controller (8N1).
 pub const BAUD: u32 = 115_200;
 
+#[cfg(feature = "tokio")]
 /// The driver's settings for an RFLEX base.
 pub type DriverConfig = crate::driver::DriverConfig<SessionConfig>;
+#[cfg(feature = "tokio")]
 /// The driver's channels for an RFLEX base.
 pub type DriverIo = crate::driver::DriverIo<Session>;
+#[cfg(feature = "tokio")]
 /// What the driver of an RFLEX base reports when it returns.
 pub type DriverSummary = crate::driver::DriverSummary<SessionStats, DecoderStats>;
