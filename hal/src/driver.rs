@@ -9,8 +9,12 @@
 //! loop; a line-rate change with the unread input discarded), passing it
 //! the newest command, publishing its events with `try_send` (never
 //! blocking; drops counted), logging every event and the decoder's drops,
-//! reopening a vanished port with exponential backoff, and running the
-//! session's shutdown sequence when the shutdown watch says so. It never
+//! reopening a vanished port with exponential backoff, starting a failed
+//! session again after the same backoff (a refusal that will not fix itself
+//! at once may fix itself later: a unit reconfigured, a cable reseated), and
+//! running the session's shutdown sequence when the shutdown watch says so,
+//! whatever state the session is in. The backoff resets when the device
+//! comes up. It never
 //! decides protocol timing, retries or recovery: that is each session's
 //! job. Every `select!` is biased, so runs on paused tokio time repeat
 //! exactly.
@@ -29,6 +33,7 @@ use tracing::{debug, info, warn};
 use crate::clock::Clock;
 use crate::device::{Action, Event, EventOf, LinkStats, Session};
 use crate::latest::LatestReceiver;
+use crate::sample::Stamp;
 use crate::shutdown::{shutdown_requested, shutdown_signal};
 use crate::transport::Link;
 
@@ -76,6 +81,8 @@ pub struct DriverCounters {
     pub reconnects: AtomicU64,
     /// Opens that failed.
     pub open_failures: AtomicU64,
+    /// Failed sessions started again after a backoff.
+    pub restarts: AtomicU64,
 }
 
 /// The channels a driver publishes on and listens to.
@@ -196,6 +203,7 @@ where
                     session: &mut session,
                     cfg: &cfg,
                     io: &mut io,
+                    backoff: &mut backoff,
                     logged,
                 }
                 .run()
@@ -204,7 +212,9 @@ where
                     End::Stopped => return Ok(summary(&session, &io.counters, true)),
                     End::Lost(e) => {
                         session.link_lost(&e.to_string(), io.clock.now());
-                        publish_events(&mut session, &io);
+                        if publish_events(&mut session, &io) {
+                            backoff.reset();
+                        }
                         if shutdown_requested(&io.shutdown) {
                             return Ok(summary(&session, &io.counters, false));
                         }
@@ -234,11 +244,16 @@ where
     }
 }
 
-/// Publishes every queued event: logged, sent with `try_send`, drops counted.
-fn publish_events<S: Session>(session: &mut S, io: &DriverIo<S>) {
+/// Publishes every queued event: logged, sent with `try_send`, drops
+/// counted. True when one of them was `Up`.
+fn publish_events<S: Session>(session: &mut S, io: &DriverIo<S>) -> bool {
+    let mut up = false;
     while let Some(e) = session.next_event() {
         match &e {
-            Event::Up(how) => info!(device = S::NAME, %how, "device up"),
+            Event::Up(how) => {
+                up = true;
+                info!(device = S::NAME, %how, "device up")
+            }
             Event::Down(f) => warn!(device = S::NAME, fault = %f, "device down"),
             Event::Warning(f) => warn!(device = S::NAME, fault = %f, "device warning"),
             Event::Data(_) => {}
@@ -258,6 +273,7 @@ fn publish_events<S: Session>(session: &mut S, io: &DriverIo<S>) {
             Err(TrySendError::Disconnected(_)) => {}
         }
     }
+    up
 }
 
 fn timed_out(what: &str) -> io::Error {
@@ -270,6 +286,7 @@ struct Conn<'a, S: Session, L> {
     session: &'a mut S,
     cfg: &'a DriverConfig<S::Config>,
     io: &'a mut DriverIo<S>,
+    backoff: &'a mut Backoff,
     logged: LinkStats,
 }
 
@@ -277,6 +294,7 @@ impl<S: Session, L: Link> Conn<'_, S, L> {
     async fn run(&mut self) -> End {
         let mut buf = [0u8; 1024];
         let mut stopping = false;
+        let mut retry_at: Option<Stamp> = None;
         self.session.start(self.io.clock.now());
         loop {
             let now = self.io.clock.now();
@@ -293,22 +311,44 @@ impl<S: Session, L: Link> Conn<'_, S, L> {
             if let Some(end) = self.carry_out().await {
                 return end;
             }
-            publish_events(self.session, self.io);
+            if publish_events(self.session, self.io) {
+                self.backoff.reset();
+            }
             self.log_link_stats();
             if self.session.is_done() {
                 let _ = tokio::time::timeout(self.cfg.write_timeout, self.link.flush()).await;
                 return End::Stopped;
             }
             let now = self.io.clock.now();
+            if !stopping && self.session.is_failed() {
+                let at = *retry_at.get_or_insert_with(|| {
+                    let wait = self.backoff.next();
+                    info!(
+                        device = S::NAME,
+                        wait_ms = wait.as_millis() as u64,
+                        "session failed; starting again after a pause"
+                    );
+                    now.plus(wait)
+                });
+                if now >= at {
+                    retry_at = None;
+                    self.io.counters.restarts.fetch_add(1, Ordering::Relaxed);
+                    self.session.start(now);
+                    continue;
+                }
+            } else {
+                retry_at = None;
+            }
             let cap = if self.io.commands.is_some() {
                 self.cfg.command_poll
             } else {
                 Duration::from_secs(1)
             };
-            let nap = self
-                .session
-                .next_deadline()
-                .map_or(cap, |d| d.since(now).min(cap));
+            let wake = [self.session.next_deadline(), retry_at]
+                .into_iter()
+                .flatten()
+                .min();
+            let nap = wake.map_or(cap, |d| d.since(now).min(cap));
             tokio::select! {
                 // Polled in order, not at random: simulated runs repeat exactly.
                 biased;

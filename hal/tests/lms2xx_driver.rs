@@ -509,6 +509,63 @@ async fn error_status_byte_is_reported_once() {
 }
 
 #[tokio::test(start_paused = true)]
+async fn a_unit_that_refuses_the_type_request_still_streams() {
+    let cfg = DriverConfig {
+        session: session_cfg(BaudRate::B38400),
+        ..DriverConfig::default()
+    };
+    let mut rig = start(MockLmsConfig::default(), cfg);
+    rig.handle.refuse(0x3A, u32::MAX);
+    rig.wait_for("ready", Duration::from_secs(20), is_ready)
+        .await;
+    rig.run_for(Duration::from_secs(1)).await;
+    assert!(rig.scans().len() >= 4, "{} scans", rig.scans().len());
+    assert!(
+        matches!(rig.faults()[..], [Fault::Refused { command: 0x3A }]),
+        "{:?}",
+        rig.faults()
+    );
+}
+
+#[tokio::test(start_paused = true)]
+async fn a_failed_start_up_is_retried_with_backoff_until_it_succeeds() {
+    // 180°/1° needs a `3B`; the unit refuses the first two.
+    let variant =
+        ScanVariant::new(FieldOfView::Deg180, AngularResolution::Deg1).expect("valid variant");
+    let cfg = DriverConfig {
+        session: SessionConfig {
+            variant,
+            ..session_cfg(BaudRate::B38400)
+        },
+        ..DriverConfig::default()
+    };
+    let mut rig = start(MockLmsConfig::default(), cfg);
+    rig.handle.refuse(0x3B, 2);
+    let refused = |e: &Event| matches!(e, Event::Down(Fault::Refused { command: 0x3B }));
+    rig.wait_for("first refusal", Duration::from_secs(20), refused)
+        .await;
+    let t1 = tokio::time::Instant::now();
+    rig.wait_for("second refusal", Duration::from_secs(20), refused)
+        .await;
+    let t2 = tokio::time::Instant::now();
+    rig.wait_for("ready", Duration::from_secs(20), is_ready)
+        .await;
+    let t3 = tokio::time::Instant::now();
+    // The waits double: 250 ms, then 500 ms, on top of the start-up itself.
+    assert!(t2 - t1 >= Duration::from_millis(250), "{:?}", t2 - t1);
+    assert!(t3 - t2 >= Duration::from_millis(500), "{:?}", t3 - t2);
+    assert!(t3 - t2 > t2 - t1, "{:?} then {:?}", t2 - t1, t3 - t2);
+    rig.run_for(Duration::from_secs(1)).await;
+    assert_eq!(rig.scans().last().map(|s| s.len()), Some(181));
+    assert_eq!(
+        rig.counters
+            .restarts
+            .load(std::sync::atomic::Ordering::Relaxed),
+        2
+    );
+}
+
+#[tokio::test(start_paused = true)]
 async fn unplugged_port_is_reported_reopened_and_reprobed() {
     let cfg = DriverConfig {
         session: session_cfg(BaudRate::B38400),

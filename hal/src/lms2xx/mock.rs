@@ -122,6 +122,8 @@ pub struct MockLmsState {
     pub drop_next: u32,
     /// Fault injection: answer the next n host telegrams with NAK only.
     pub nak_next: u32,
+    /// Fault injection: (command code, times) answered with `92` instead.
+    pub refuse: Vec<(u8, u32)>,
     /// Fault injection: hear and say nothing while true (a hung unit).
     pub silent: bool,
     /// Set to end the mock's run; its link is dropped.
@@ -202,6 +204,12 @@ impl MockLmsHandle {
         self.state().nak_next += n;
     }
 
+    /// Answers the next `times` requests with command `code` with `92`
+    /// (incorrect command), as a unit that does not implement it would.
+    pub fn refuse(&self, code: u8, times: u32) {
+        self.state().refuse.push((code, times));
+    }
+
     pub fn set_silent(&self, silent: bool) {
         self.state().silent = silent;
     }
@@ -280,6 +288,7 @@ impl MockLms {
             corrupt_next: 0,
             drop_next: 0,
             nak_next: 0,
+            refuse: Vec::new(),
             silent: false,
             unplugged: false,
             power_cycle: false,
@@ -691,6 +700,20 @@ impl Device<'_> {
             st.requests.drain(..5_000);
         }
         st.requests.push(request.clone());
+        if let Some(slot) = st
+            .refuse
+            .iter_mut()
+            .find(|(c, n)| *c == request.code() && *n > 0)
+        {
+            slot.1 -= 1;
+            out.push(Out::Telegram(self.reply(
+                st,
+                ReplyBody::IncorrectCommand {
+                    raw_data: Vec::new(),
+                },
+            )));
+            return;
+        }
         let streaming = matches!(st.raw_mode, mode::CONTINUOUS_ALL | mode::CONTINUOUS_PARTIAL);
         let body = match request {
             Request::Reset => {

@@ -728,18 +728,8 @@ impl Session {
         };
         if code == code::INCORRECT_COMMAND {
             let command = p.request.code();
-            if self.phase == Phase::ProbeStop {
-                // Player accepts a 92 as proof of life while probing.
-                self.pending = None;
-                self.send(
-                    Phase::ProbeStatus,
-                    Request::RequestStatus,
-                    self.cfg.reply_timeout,
-                    now,
-                );
-            } else {
-                self.fail(Fault::Refused { command });
-            }
+            self.pending = None;
+            self.on_refused(command, now);
             return;
         }
         if code != p.expect {
@@ -835,17 +825,7 @@ impl Session {
                 wanted.set_real_time_indices(self.cfg.real_time_indices);
                 self.config = Some(c);
                 self.wanted_config = Some(wanted);
-                let current = self.status.as_ref().and_then(StatusSummary::variant);
-                if current == Some(self.cfg.variant) {
-                    self.configure_or_stream(now);
-                } else {
-                    self.send(
-                        Phase::SetVariant,
-                        Request::set_variant(self.cfg.variant),
-                        cfg_reply,
-                        now,
-                    );
-                }
+                self.set_variant_or_go_on(now);
             }
             (
                 Phase::SetVariant,
@@ -959,6 +939,59 @@ impl Session {
         }
     }
 
+    /// A `92` to the pending request. Optional reads are skipped (the type
+    /// is only logged; without the configuration nothing is written and the
+    /// configured measuring mode is assumed); anything else fails.
+    fn on_refused(&mut self, command: u8, now: Stamp) {
+        let refused = Fault::Refused { command };
+        match self.phase {
+            // Player accepts a 92 as proof of life while probing.
+            Phase::ProbeStop => self.send(
+                Phase::ProbeStatus,
+                Request::RequestStatus,
+                self.cfg.reply_timeout,
+                now,
+            ),
+            Phase::ReadType => {
+                self.out.warn(refused);
+                self.send(
+                    Phase::ReadConfig,
+                    Request::RequestConfig,
+                    self.cfg.reply_timeout,
+                    now,
+                );
+            }
+            Phase::ReadConfig => {
+                self.out.warn(refused);
+                self.config = None;
+                self.wanted_config = None;
+                self.set_variant_or_go_on(now);
+            }
+            Phase::VerifyConfig => {
+                // The `F7` echoed the block, so it was written.
+                self.out.warn(refused);
+                self.config = self.wanted_config.clone();
+                self.start_stream(now);
+            }
+            _ => self.fail(refused),
+        }
+    }
+
+    /// After the configuration: `3B` if the variant differs, then on.
+    fn set_variant_or_go_on(&mut self, now: Stamp) {
+        let current = self.status.as_ref().and_then(StatusSummary::variant);
+        if current == Some(self.cfg.variant) {
+            self.configure_or_stream(now);
+        } else {
+            self.send(
+                Phase::SetVariant,
+                Request::set_variant(self.cfg.variant),
+                self.cfg.reply_timeout,
+                now,
+            );
+        }
+    }
+
     fn configure_or_stream(&mut self, now: Stamp) {
         if self.wanted_config.is_some() && self.wanted_config != self.config {
             self.send(
@@ -1002,6 +1035,8 @@ mod tests {
         refuse_variant: bool,
         silent: bool,
         nak_next: u32,
+        /// Command codes answered with `92`.
+        refuse: Vec<u8>,
         sent_codes: Vec<u8>,
     }
 
@@ -1016,6 +1051,7 @@ mod tests {
                 refuse_variant: false,
                 silent: false,
                 nak_next: 0,
+                refuse: Vec::new(),
                 sent_codes: Vec::new(),
             }
         }
@@ -1060,6 +1096,12 @@ mod tests {
                 return vec![Frame::Nak];
             }
             let mut ev = vec![Frame::Ack];
+            if self.refuse.contains(&req.code()) {
+                ev.push(reply_event(ReplyBody::IncorrectCommand {
+                    raw_data: vec![],
+                }));
+                return ev;
+            }
             let body = match req {
                 Request::SetMode(OperatingMode::MonitorOnRequest) => {
                     self.streaming = false;
@@ -1371,6 +1413,58 @@ mod tests {
             rig.events[..],
             [Event::Down(Fault::VariantRefused { .. })]
         ));
+    }
+
+    #[test]
+    fn refused_type_and_configuration_requests_are_not_fatal() {
+        // A unit that answers `3A` and `74` with `92` still streams: the type
+        // is only logged, and without the configuration nothing is written.
+        let mut lms = FakeLms::new(BaudRate::B38400);
+        lms.refuse = vec![0x3A, 0x74];
+        let cfg = SessionConfig {
+            unit: Unit::Cm,
+            ..SessionConfig::default()
+        };
+        let mut rig = Rig::new(cfg, lms);
+        rig.start();
+        rig.run_until(secs(30), |r| {
+            r.session.is_streaming() || r.session.is_failed()
+        });
+        assert!(rig.session.is_streaming(), "{:?}", rig.events);
+        assert_eq!(rig.session.device_type(), None);
+        assert!(!rig.lms.sent_codes.contains(&0x77), "no blind write");
+        assert!(matches!(
+            rig.events[..],
+            [
+                Event::Warning(Fault::Refused { command: 0x3A }),
+                Event::Warning(Fault::Refused { command: 0x74 }),
+                Event::Up(_)
+            ]
+        ));
+    }
+
+    #[test]
+    fn a_refused_variant_fails_and_a_new_start_tries_again() {
+        let mut lms = FakeLms::new(BaudRate::B38400);
+        lms.refuse = vec![0x3B];
+        let cfg = SessionConfig {
+            variant: ScanVariant::from_raw(180, 100).expect("variant"),
+            ..SessionConfig::default()
+        };
+        let mut rig = Rig::new(cfg, lms);
+        rig.start();
+        rig.run_until(secs(30), |r| r.session.is_failed());
+        assert!(rig.session.is_failed());
+        assert!(matches!(
+            rig.events[..],
+            [Event::Down(Fault::Refused { command: 0x3B })]
+        ));
+        // Nothing is timed while failed: the driver decides when to retry.
+        assert_eq!(rig.session.next_deadline(), None);
+        rig.lms.refuse.clear();
+        rig.start();
+        rig.run_until(secs(60), |r| r.session.is_streaming());
+        assert!(rig.session.is_streaming());
     }
 
     #[test]
