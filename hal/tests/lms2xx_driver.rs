@@ -599,6 +599,32 @@ async fn unplugged_port_is_reported_reopened_and_reprobed() {
 }
 
 #[tokio::test(start_paused = true)]
+async fn shutdown_while_failed_still_stops_the_unit_and_restores_9600() {
+    // The unit refuses the variant for good: the session fails at 38400 and
+    // the driver waits to try again when the daemon stops.
+    let variant =
+        ScanVariant::new(FieldOfView::Deg180, AngularResolution::Deg1).expect("valid variant");
+    let cfg = DriverConfig {
+        session: SessionConfig {
+            variant,
+            ..session_cfg(BaudRate::B38400)
+        },
+        ..DriverConfig::default()
+    };
+    let mut rig = start(MockLmsConfig::default(), cfg);
+    rig.handle.refuse(0x3B, u32::MAX);
+    rig.wait_for("refusal", Duration::from_secs(20), |e| {
+        matches!(e, Event::Down(Fault::Refused { command: 0x3B }))
+    })
+    .await;
+    assert_eq!(rig.handle.baud(), BaudRate::B38400);
+    let (summary, handle) = rig.stop().await;
+    assert!(summary.stopped_cleanly);
+    assert_eq!(handle.raw_mode(), mode::ON_REQUEST);
+    assert_eq!(handle.baud(), BaudRate::B9600, "shutdown restores 9600");
+}
+
+#[tokio::test(start_paused = true)]
 async fn shutdown_without_restore_keeps_the_rate_but_stops_output() {
     let cfg = DriverConfig {
         session: SessionConfig {

@@ -356,10 +356,14 @@ impl device::Session for Session {
             .min()
     }
 
-    /// Begins the stop sequence from whatever state the session is in.
+    /// Begins the stop sequence from whatever state the session is in
+    /// (failed included: the unit may still stream, or sit at another
+    /// rate): `20 25`, then `20 42` if asked to restore 9600, each tried
+    /// even when the one before went unanswered. Only a session that never
+    /// started has nothing to say.
     fn begin_shutdown(&mut self, now: Stamp) {
         match self.phase {
-            Phase::Idle | Phase::Stopped | Phase::Failed => {
+            Phase::Idle | Phase::Stopped => {
                 self.phase = Phase::Stopped;
                 self.pending = None;
             }
@@ -655,7 +659,7 @@ impl Session {
             Phase::ProbeStop | Phase::ProbeStatus => self.next_rate(now),
             Phase::StopStream | Phase::RestoreBaud => {
                 self.out.warn(self.timeout_fault(&p));
-                self.phase = Phase::Stopped;
+                self.next_stop_step(now);
             }
             _ => {
                 self.out.down(self.timeout_fault(&p));
@@ -690,7 +694,7 @@ impl Session {
         self.out.warn(fault);
         self.pending = None;
         if matches!(self.phase, Phase::StopStream | Phase::RestoreBaud) {
-            self.phase = Phase::Stopped;
+            self.next_stop_step(now);
         } else {
             self.probe_from(self.baud, now);
         }
@@ -897,18 +901,7 @@ impl Session {
                 let (baud, variant) = (self.baud, self.cfg.variant);
                 self.out.up(|| format!("{baud}, {variant}"));
             }
-            (Phase::StopStream, ReplyBody::ModeChanged(_)) => {
-                if self.cfg.restore_9600_on_shutdown && self.baud != BaudRate::B9600 {
-                    self.send(
-                        Phase::RestoreBaud,
-                        Request::SetMode(OperatingMode::SetBaud(BaudRate::B9600)),
-                        cfg_mode,
-                        now,
-                    );
-                } else {
-                    self.phase = Phase::Stopped;
-                }
-            }
+            (Phase::StopStream, ReplyBody::ModeChanged(_)) => self.next_stop_step(now),
             (Phase::RestoreBaud, ReplyBody::ModeChanged(result)) => {
                 if result == ModeResult::Ok {
                     self.set_baud(BaudRate::B9600);
@@ -973,7 +966,30 @@ impl Session {
                 self.config = self.wanted_config.clone();
                 self.start_stream(now);
             }
+            Phase::StopStream | Phase::RestoreBaud => {
+                self.out.warn(refused);
+                self.next_stop_step(now);
+            }
             _ => self.fail(refused),
+        }
+    }
+
+    /// The stop sequence after `20 25` (answered or not): `20 42` if the
+    /// unit is to go back to 9600 and is not there, else done.
+    fn next_stop_step(&mut self, now: Stamp) {
+        if self.phase == Phase::StopStream
+            && self.cfg.restore_9600_on_shutdown
+            && self.baud != BaudRate::B9600
+        {
+            self.send(
+                Phase::RestoreBaud,
+                Request::SetMode(OperatingMode::SetBaud(BaudRate::B9600)),
+                self.cfg.mode_timeout,
+                now,
+            );
+        } else {
+            self.pending = None;
+            self.phase = Phase::Stopped;
         }
     }
 
@@ -1507,6 +1523,69 @@ mod tests {
         assert_eq!(rig.lms.baud, BaudRate::B9600);
         assert_eq!(rig.host_baud, 9600);
         assert_eq!(rig.actions.last(), Some(&Action::SetBaud(9600)));
+    }
+
+    /// The host requests among `actions`, decoded.
+    fn requests(actions: &[Action]) -> Vec<Request> {
+        actions
+            .iter()
+            .filter_map(|a| match a {
+                Action::Send(b) => decode_telegram(b, Direction::ToDevice, HOST_ADDRESS)
+                    .ok()
+                    .and_then(|t| Request::decode(&t).ok()),
+                Action::SetBaud(_) => None,
+            })
+            .collect()
+    }
+
+    #[test]
+    fn shutdown_from_the_failed_state_stops_the_stream_and_returns_to_9600() {
+        // Failed at 38400 (the variant is refused), then told to stop.
+        let mut lms = FakeLms::new(BaudRate::B9600);
+        lms.refuse = vec![0x3B];
+        let cfg = SessionConfig {
+            variant: ScanVariant::from_raw(180, 100).expect("variant"),
+            ..SessionConfig::default()
+        };
+        let mut rig = Rig::new(cfg, lms);
+        rig.start();
+        rig.run_until(secs(30), |r| r.session.is_failed());
+        assert!(rig.session.is_failed());
+        assert_eq!(rig.lms.baud, BaudRate::B38400);
+        let sent_before = rig.actions.len();
+        rig.session.begin_shutdown(rig.now);
+        rig.pump();
+        rig.run_until(secs(60), |r| r.session.is_done());
+        assert!(rig.session.is_done());
+        assert_eq!(
+            requests(&rig.actions[sent_before..]),
+            vec![
+                Request::SetMode(OperatingMode::MonitorOnRequest),
+                Request::SetMode(OperatingMode::SetBaud(BaudRate::B9600)),
+            ]
+        );
+        assert_eq!(rig.lms.baud, BaudRate::B9600);
+        assert_eq!(rig.host_baud, 9600);
+    }
+
+    #[test]
+    fn shutdown_tries_the_rate_restore_even_when_the_stop_is_not_answered() {
+        let mut rig = Rig::new(SessionConfig::default(), FakeLms::new(BaudRate::B38400));
+        rig.start();
+        rig.run_until(secs(30), |r| r.session.is_streaming());
+        rig.lms.silent = true;
+        let sent_before = rig.actions.len();
+        rig.session.begin_shutdown(rig.now);
+        rig.pump();
+        rig.run_until(secs(60), |r| r.session.is_done());
+        assert!(rig.session.is_done());
+        let stop = Request::SetMode(OperatingMode::MonitorOnRequest);
+        let restore = Request::SetMode(OperatingMode::SetBaud(BaudRate::B9600));
+        assert_eq!(
+            requests(&rig.actions[sent_before..]),
+            vec![stop.clone(), stop.clone(), stop, restore],
+            "three tries of 20 25, then 20 42 all the same"
+        );
     }
 
     #[test]
