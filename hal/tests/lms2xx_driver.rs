@@ -770,6 +770,31 @@ impl Host {
     }
 }
 
+impl Host {
+    /// When each of the next `n` complete `B0` telegrams finished arriving.
+    async fn b0_arrivals(&mut self, n: usize, timeout: Duration) -> Vec<tokio::time::Instant> {
+        let deadline = tokio::time::Instant::now() + timeout;
+        let mut at = Vec::new();
+        let mut buf = [0u8; 1024];
+        while at.len() < n {
+            let left = deadline.saturating_duration_since(tokio::time::Instant::now());
+            let Ok(r) = tokio::time::timeout(left, self.link.read(&mut buf)).await else {
+                break;
+            };
+            let k = r.expect("read");
+            let now = tokio::time::Instant::now();
+            self.decoder.feed(&buf[..k], |f| {
+                if let Frame::Telegram(t) = f {
+                    if t.code() == 0xB0 {
+                        at.push(now);
+                    }
+                }
+            });
+        }
+        at
+    }
+}
+
 fn host_and_mock(start_baud: BaudRate, streaming: bool) -> (Host, MockLmsHandle) {
     let (host, device, _h) = MemLink::pair(9600);
     let mock = new_mock(MockLmsConfig {
@@ -1072,6 +1097,41 @@ async fn gearbox_start_up_succeeds_from_every_start_state() {
         );
         assert!(h.scans(3, 181, 2 * SEC).await, "{ctx}: GearBox reads scans");
         assert!(h.acks > 8, "{ctx}: an ACK before every reply");
+        lms.unplug();
+    }
+}
+
+/// The mock streams at the rate a real unit does: one 180°/0.5° scan per
+/// max(two mirror turns, the telegram's line time), on an absolute schedule,
+/// so the intervals stay within 5 % of that and lateness never adds up.
+#[tokio::test(start_paused = true)]
+async fn mock_scan_intervals_follow_the_line_time_at_every_rate() {
+    // Line times of a 732-byte telegram (reference table, worked by hand),
+    // or two turns of a 75 Hz mirror when the line is faster.
+    for (rate, period_s) in [
+        (BaudRate::B9600, 0.7625),
+        (BaudRate::B19200, 0.38125),
+        (BaudRate::B38400, 0.190_625),
+        (BaudRate::B500000, 2.0 / 75.0),
+    ] {
+        let (mut h, lms) = host_and_mock(rate, true);
+        h.baud(rate.bps());
+        let n = 12;
+        let at = h.b0_arrivals(n + 1, Duration::from_secs(20)).await;
+        assert_eq!(at.len(), n + 1, "{rate}: scans arrive");
+        for w in at.windows(2) {
+            let dt = (w[1] - w[0]).as_secs_f64();
+            assert!(
+                (dt - period_s).abs() <= 0.05 * period_s,
+                "{rate}: interval {dt:.4} s, expected {period_s:.4} s"
+            );
+        }
+        let total = (at[n] - at[0]).as_secs_f64();
+        assert!(
+            (total - n as f64 * period_s).abs() <= 0.01 * n as f64 * period_s,
+            "{rate}: {n} intervals took {total:.4} s, expected {:.4} s",
+            n as f64 * period_s
+        );
         lms.unplug();
     }
 }

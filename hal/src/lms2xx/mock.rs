@@ -7,10 +7,14 @@
 //! variant, the 34-byte configuration, installation mode), switches its own
 //! line rate only after the `A0` of a baud change has gone out at the old
 //! rate, and in continuous mode streams `B0` scans at the pace a real unit
-//! would: complete scans at 75 Hz mirror turns (one, two or four turns per
-//! scan by resolution) and never faster than the line rate allows. Output is
-//! paced byte-for-byte at the emulated rate because neither a pty nor the
-//! in-memory link paces anything. Ranges come from a [`RangeWorld`] seen
+//! would: scans complete on a 75 Hz mirror (one, two or four turns per
+//! scan by resolution), and whenever the line is free the newest complete
+//! scan goes out, so one telegram arrives every max(scan period, line
+//! time) (`firmware-notes/lms291.md` §6). Output is paced at the emulated
+//! rate on an absolute schedule (a late wake-up sends more bytes at once,
+//! it never delays what follows), because neither a pty nor the in-memory
+//! link paces anything. Host telegrams heard during a scan are answered
+//! when it ends, before the next one. Ranges come from a [`RangeWorld`] seen
 //! from `PoseSource::true_pose() ⊕ mount`, with Gaussian noise. The state
 //! lives in [`MockLmsHandle`], so a test can read the truth, inject faults,
 //! and plug the same unit into a new link (it stays powered, like a scanner
@@ -251,12 +255,15 @@ enum Out {
     /// Injected garbage, sent as is.
     Raw(Vec<u8>),
     Telegram(Reply),
+    /// A streamed telegram and when its scan was complete: it goes out at
+    /// that moment or as soon as the line is free, on the line's schedule.
+    Scan(Reply, Instant),
     Pause(Duration),
     /// Change the line rate once everything before has gone out.
     Switch(BaudRate),
 }
 
-/// Output is paced in slices of this much line time.
+/// Output is written in slices of at least this much line time.
 const PACE_SLICE: Duration = Duration::from_millis(2);
 /// Longest gap between the bytes of one host telegram (notes §1).
 const IDLE_GAP: Duration = Duration::from_millis(15);
@@ -342,11 +349,13 @@ impl MockLms {
             free_at: Instant::now(),
             noise: 0x2545_F491,
         };
-        let mut decoder = FrameDecoder::for_requests();
+        let mut ear = Ear {
+            decoder: FrameDecoder::for_requests(),
+            last_rx: None,
+        };
         let mut buf = [0u8; 512];
         let mut next_scan: Option<Instant> = None;
         let mut power_on_at: Option<Instant> = None;
-        let mut last_rx: Option<Instant> = None;
         let start_baud = {
             let mut st = self.handle.state();
             st.unplugged = false;
@@ -357,7 +366,22 @@ impl MockLms {
         }
         loop {
             let mut out: Vec<Out> = Vec::new();
-            let mut scanned = false;
+            let mut scanned: Option<Instant> = None;
+            // What the host said while the line was busy is answered before
+            // the next scan goes out (a stream leaves no gap of its own).
+            for _ in 0..8 {
+                tokio::select! {
+                    biased;
+                    r = link.read(&mut buf) => {
+                        let n = r?;
+                        if n == 0 {
+                            return Ok(());
+                        }
+                        self.hear(&mut ear, &buf[..n], &line, &mut dev, power_on_at.is_some(), &mut out);
+                    }
+                    _ = std::future::ready(()) => break,
+                }
+            }
             let now = Instant::now();
             {
                 let mut st = self.handle.state();
@@ -385,22 +409,22 @@ impl MockLms {
                 }
                 if let Some(t) = next_scan {
                     if now >= t && !st.silent {
-                        out.push(Out::Telegram(dev.scan(&mut st, now)));
-                        scanned = true;
+                        out.push(Out::Scan(dev.scan(&mut st, t), t));
+                        scanned = Some(t);
                     }
                 }
                 if !st.garbage.is_empty() && !st.silent {
                     out.push(Out::Raw(std::mem::take(&mut st.garbage)));
                 }
             }
-            if last_rx.is_some_and(|t| now >= t + IDLE_GAP) {
-                last_rx = None;
-                decoder.mark_idle();
-                self.take_requests(&mut dev, &mut decoder, power_on_at.is_some(), &mut out);
+            if ear.last_rx.is_some_and(|t| now >= t + IDLE_GAP) {
+                ear.last_rx = None;
+                ear.decoder.mark_idle();
+                self.take_requests(&mut dev, &mut ear.decoder, power_on_at.is_some(), &mut out);
             }
             if out.is_empty() {
                 let mut wake = now + HOUSEKEEPING;
-                for t in [next_scan, power_on_at, last_rx.map(|t| t + IDLE_GAP)]
+                for t in [next_scan, power_on_at, ear.last_rx.map(|t| t + IDLE_GAP)]
                     .into_iter()
                     .flatten()
                 {
@@ -414,32 +438,50 @@ impl MockLms {
                         if n == 0 {
                             return Ok(());
                         }
-                        let heard = {
-                            let st = self.handle.state();
-                            !st.silent && line.understands(st.baud)
-                        };
-                        if heard {
-                            last_rx = Some(Instant::now());
-                            let mut rest = &buf[..n];
-                            while !rest.is_empty() {
-                                let k = decoder.push(rest);
-                                rest = &rest[k..];
-                                self.take_requests(&mut dev, &mut decoder, power_on_at.is_some(), &mut out);
-                            }
-                        }
+                        self.hear(&mut ear, &buf[..n], &line, &mut dev, power_on_at.is_some(), &mut out);
                     }
                     _ = tokio::time::sleep_until(wake) => {}
                 }
             }
             self.emit(&mut link, &mut line, &mut dev, out).await?;
-            if scanned || (next_scan.is_some() && self.handle.state().silent) {
-                // The next scan to go out is the first one the mirror
-                // completes after the line is free again (a silent unit
-                // keeps turning its mirror).
-                let st = self.handle.state();
-                let free = line.free_at.max(Instant::now());
-                next_scan = Some(dev.next_boundary(free + Duration::from_nanos(1), &st));
+            let st = self.handle.state();
+            if let Some(sent) = scanned {
+                // The next scan to go out is the newest one the mirror has
+                // completed when the line is free again, or the next one to
+                // complete: all on the mirror's and the line's own clocks,
+                // never on when this loop happened to wake up.
+                next_scan = Some(dev.next_scan(sent, line.free_at, &st));
+            } else if next_scan.is_some() && st.silent {
+                // A silent unit keeps turning its mirror.
+                next_scan = Some(dev.next_boundary(Instant::now(), &st));
             }
+        }
+    }
+
+    /// Bytes from the host: decoded and answered, unless the unit is silent
+    /// or the host talks at another rate.
+    fn hear(
+        &self,
+        ear: &mut Ear,
+        bytes: &[u8],
+        line: &Line,
+        dev: &mut Device<'_>,
+        resetting: bool,
+        out: &mut Vec<Out>,
+    ) {
+        let heard = {
+            let st = self.handle.state();
+            !st.silent && line.understands(st.baud)
+        };
+        if !heard {
+            return;
+        }
+        ear.last_rx = Some(Instant::now());
+        let mut rest = bytes;
+        while !rest.is_empty() {
+            let k = ear.decoder.push(rest);
+            rest = &rest[k..];
+            self.take_requests(dev, &mut ear.decoder, resetting, out);
         }
     }
 
@@ -494,6 +536,14 @@ impl MockLms {
                     tokio::time::sleep_until(line.free_at).await;
                     continue;
                 }
+                Out::Scan(reply, due) => {
+                    let (bytes, baud) = {
+                        let mut st = self.handle.state();
+                        (dev.frame(reply, &mut st), st.baud)
+                    };
+                    line.send(link, &bytes, baud, due).await?;
+                    continue;
+                }
                 Out::Switch(rate) => {
                     // Quirk (§1.3): the unit answers a baud change at the
                     // old rate and switches once that is out.
@@ -519,10 +569,16 @@ impl MockLms {
                 continue;
             }
             let baud = self.handle.state().baud;
-            line.send(link, &bytes, baud).await?;
+            line.send(link, &bytes, baud, Instant::now()).await?;
         }
         Ok(())
     }
+}
+
+/// The mock's receiving side: its decoder and when it last heard a byte.
+struct Ear {
+    decoder: FrameDecoder,
+    last_rx: Option<Instant>,
 }
 
 /// Candidates the decoder threw out for a bad CRC or length.
@@ -548,38 +604,61 @@ impl Line {
         }
     }
 
-    /// Writes `bytes` paced at `baud`: each slice goes out when its last
-    /// byte would have left a real UART, so the reader sees the telegram's
-    /// end at the right moment.
+    /// Writes `bytes` paced at `baud`, starting when the line is free but
+    /// not before `not_before`. The schedule is absolute: byte i is due when
+    /// its last bit would leave a real UART, counted from the start, and
+    /// each wake-up writes every byte due by then. A late wake-up therefore
+    /// sends more at once instead of pushing the rest of the telegram (and
+    /// every later one) back, so the reader sees each telegram end when a
+    /// real unit's would.
     async fn send<L: Link>(
         &mut self,
         link: &mut L,
         bytes: &[u8],
         baud: BaudRate,
+        not_before: Instant,
     ) -> std::io::Result<()> {
-        let per_slice = ((u128::from(baud.bps()) * PACE_SLICE.as_micros()) / 10_000_000).max(1);
+        let bps = baud.bps();
+        let start = self.free_at.max(not_before);
+        let per_slice = ((u128::from(bps) * PACE_SLICE.as_micros()) / 10_000_000).max(1);
         let per_slice = usize::try_from(per_slice).unwrap_or(usize::MAX);
-        for chunk in bytes.chunks(per_slice) {
-            self.free_at =
-                self.free_at.max(Instant::now()) + transmission_time(chunk.len(), baud.bps());
-            tokio::time::sleep_until(self.free_at).await;
-            if self.understands(baud) {
-                link.write_all(chunk).await?;
-            } else {
-                let scrambled: Vec<u8> = chunk
-                    .iter()
-                    .map(|b| {
-                        self.noise = self
-                            .noise
-                            .wrapping_mul(1_664_525)
-                            .wrapping_add(1_013_904_223);
-                        b ^ (self.noise >> 24) as u8 ^ 0x5A
-                    })
-                    .collect();
-                link.write_all(&scrambled).await?;
-            }
+        let mut sent = 0;
+        while sent < bytes.len() {
+            let target = (sent + per_slice).min(bytes.len());
+            tokio::time::sleep_until(start + transmission_time(target, bps)).await;
+            let elapsed = Instant::now().saturating_duration_since(start);
+            let due = usize::try_from(elapsed.as_nanos() * u128::from(bps) / 10_000_000_000)
+                .unwrap_or(usize::MAX)
+                .clamp(target, bytes.len());
+            self.write(link, &bytes[sent..due], baud).await?;
+            sent = due;
         }
+        self.free_at = start + transmission_time(bytes.len(), bps);
         Ok(())
+    }
+
+    /// Writes as is, or scrambled when the host listens at another rate.
+    async fn write<L: Link>(
+        &mut self,
+        link: &mut L,
+        chunk: &[u8],
+        baud: BaudRate,
+    ) -> std::io::Result<()> {
+        if self.understands(baud) {
+            link.write_all(chunk).await
+        } else {
+            let scrambled: Vec<u8> = chunk
+                .iter()
+                .map(|b| {
+                    self.noise = self
+                        .noise
+                        .wrapping_mul(1_664_525)
+                        .wrapping_add(1_013_904_223);
+                    b ^ (self.noise >> 24) as u8 ^ 0x5A
+                })
+                .collect();
+            link.write_all(&scrambled).await
+        }
     }
 }
 
@@ -613,14 +692,37 @@ impl Device<'_> {
         }
     }
 
-    /// The end of the first complete scan at or after `t`.
-    fn next_boundary(&self, t: Instant, st: &MockLmsState) -> Instant {
-        let period = st.variant.scan_period();
+    /// Time between two streamed telegrams' scans: a complete scan (one,
+    /// two or four mirror turns).
+    fn stream_period(&self, st: &MockLmsState) -> Duration {
+        st.variant.scan_period()
+    }
+
+    /// The end of the `k`-th streamed scan from the mirror's origin, for
+    /// the `k` that `round` picks from the (fractional) count at `t`.
+    fn boundary(&self, t: Instant, st: &MockLmsState, round: fn(u128, u128) -> u128) -> Instant {
+        let p = self.stream_period(st).as_nanos().max(1);
         let since = t.saturating_duration_since(self.origin).as_nanos();
-        let p = period.as_nanos().max(1);
-        let k = since.div_ceil(p);
-        let nanos = u64::try_from(k * p).unwrap_or(u64::MAX);
+        let nanos = u64::try_from(round(since, p) * p).unwrap_or(u64::MAX);
         self.origin + Duration::from_nanos(nanos)
+    }
+
+    /// The end of the first scan at or after `t`.
+    fn next_boundary(&self, t: Instant, st: &MockLmsState) -> Instant {
+        self.boundary(t, st, u128::div_ceil)
+    }
+
+    /// After the scan completed at `sent` went out, with the line free at
+    /// `free`: the newest scan complete by then if it is a new one (it goes
+    /// out at once), else the next one to complete. So a line-limited stream
+    /// sends one telegram per line time, a mirror-limited one per scan.
+    fn next_scan(&self, sent: Instant, free: Instant, st: &MockLmsState) -> Instant {
+        let newest = self.boundary(free, st, |a, b| a / b);
+        if newest > sent {
+            newest
+        } else {
+            self.next_boundary(sent + Duration::from_nanos(1), st)
+        }
     }
 
     /// Frames a reply, applying the telegram-level fault injection.
