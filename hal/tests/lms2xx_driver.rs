@@ -11,14 +11,15 @@ use fusemap_hal::clock::{Clock, MonotonicClock, TokioClock};
 use fusemap_hal::driver::{self, DriverCounters};
 use fusemap_hal::lms2xx::frame::{Frame, FrameDecoder};
 use fusemap_hal::lms2xx::message::{
-    AngularResolution, BaudRate, FieldOfView, LmsConfig, ReplyBody, ScanVariant, Unit,
+    AngularResolution, BaudRate, FieldOfView, LmsConfig, MeasuredValues, MeasuringMode, ReplyBody,
+    ScanContext, ScanVariant, Unit,
 };
 use fusemap_hal::lms2xx::mock::mode;
 use fusemap_hal::lms2xx::{
     DriverConfig, DriverIo, DriverSummary, Event, Fault, MockLms, MockLmsConfig, MockLmsHandle,
     Reply, SessionConfig,
 };
-use fusemap_hal::sample::{BeamStatus, LaserScan, Pose2};
+use fusemap_hal::sample::{BeamStatus, LaserScan, Pose2, Stamp};
 use fusemap_hal::transport::{LineControl, MemLink};
 use fusemap_hal::world::{FixedPose, RangeWorld, WallWorld};
 use tokio::io::{AsyncReadExt, AsyncWriteExt};
@@ -691,6 +692,7 @@ const CONFIG: &str = "02 00 01 00 74 50 12";
 const INSTALL: &str = "02 00 0A 00 20 00 53 49 43 4B 5F 4C 4D 53 BE C5";
 const VARIANT_180_1: &str = "02 00 05 00 3B B4 00 64 00 97 49";
 const VARIANT_180_05: &str = "02 00 05 00 3B B4 00 32 00 3B 1F";
+const VARIANT_100_025: &str = "02 00 05 00 3B 64 00 19 00 E7 72";
 const OPERATING_DATA: &str = "02 00 03 00 35 00 00 64 32";
 
 /// A scripted host on the other end of an in-memory link.
@@ -1132,6 +1134,108 @@ async fn mock_scan_intervals_follow_the_line_time_at_every_rate() {
             "{rate}: {n} intervals took {total:.4} s, expected {:.4} s",
             n as f64 * period_s
         );
+        lms.unplug();
+    }
+}
+
+impl Host {
+    /// The next `n` `B0` telegrams and when each finished arriving.
+    async fn b0s(
+        &mut self,
+        n: usize,
+        timeout: Duration,
+    ) -> Vec<(tokio::time::Instant, MeasuredValues)> {
+        let deadline = tokio::time::Instant::now() + timeout;
+        let mut got = Vec::new();
+        let mut buf = [0u8; 1024];
+        while got.len() < n {
+            let left = deadline.saturating_duration_since(tokio::time::Instant::now());
+            let Ok(r) = tokio::time::timeout(left, self.link.read(&mut buf)).await else {
+                break;
+            };
+            let k = r.expect("read");
+            let now = tokio::time::Instant::now();
+            self.decoder.feed(&buf[..k], |f| {
+                if let Frame::Telegram(t) = f {
+                    if let Ok(Reply {
+                        body: ReplyBody::MeasuredValues(m),
+                        ..
+                    }) = Reply::decode(&t)
+                    {
+                        got.push((now, m));
+                    }
+                }
+            });
+        }
+        got
+    }
+}
+
+/// Mode 2A at 500 kbaud: one partial scan per mirror turn (75 Hz), each a
+/// 1° grid shifted by p × 0.25°, p cycling through the variant's offsets.
+#[tokio::test(start_paused = true)]
+async fn mock_interlaces_partial_scans_every_mirror_turn() {
+    // 100°/0.25° (reference §2.4 telegram): four turns, p = 0, 1, 2, 3.
+    // 180°/0.5°: two turns, p = 0, 2.
+    for (variant_bytes, fov, cycle) in [
+        (Some(VARIANT_100_025), 100u16, vec![0u8, 1, 2, 3]),
+        (None, 180, vec![0, 2]),
+    ] {
+        let (mut h, lms) = host_and_mock(BaudRate::B500000, false);
+        h.baud(500_000);
+        if let Some(v) = variant_bytes {
+            let r = h.ask(&hex(v), &[0xBB], SEC).await;
+            assert!(
+                matches!(
+                    r,
+                    Some(Reply {
+                        body: ReplyBody::Variant { accepted: true, .. },
+                        ..
+                    })
+                ),
+                "{r:?}"
+            );
+        }
+        assert!(mode_ok(
+            h.ask(&host_telegram(&[0x20, 0x2A]), &[A0], SEC).await
+        ));
+        let got = h.b0s(13, 2 * SEC).await;
+        assert_eq!(got.len(), 13, "{fov}°: partial scans arrive");
+        let variant = ScanVariant::from_raw(fov, if fov == 100 { 25 } else { 50 }).expect("v");
+        let ctx = ScanContext {
+            variant,
+            measuring_mode: MeasuringMode::R13FieldsAbDazzle,
+            mount: mount(),
+        };
+        // The first may still be the turn in progress when 2A was answered.
+        let p: Vec<u8> = got[1..].iter().map(|(_, m)| m.partial_index).collect();
+        let start = cycle
+            .iter()
+            .position(|&c| c == p[0])
+            .expect("p in the cycle");
+        for (k, &pk) in p.iter().enumerate() {
+            assert_eq!(
+                pk,
+                cycle[(start + k) % cycle.len()],
+                "{fov}°: p sequence {p:?}"
+            );
+        }
+        let turn = 1.0 / 75.0;
+        for w in got[1..].windows(2) {
+            let dt = (w[1].0 - w[0].0).as_secs_f64();
+            assert!(
+                (dt - turn).abs() <= 0.05 * turn,
+                "{fov}°: partial scans {dt:.5} s apart, one turn is {turn:.5} s"
+            );
+        }
+        for (_, m) in &got[1..] {
+            assert!(m.partial);
+            assert_eq!(m.raw_values.len(), usize::from(fov) + 1);
+            let scan = m.to_laser_scan(&ctx, Stamp::ZERO).expect("partial scan");
+            let first = -f64::from(fov) / 2.0 + 0.25 * f64::from(m.partial_index);
+            assert!((scan.angle_min_rad - first.to_radians()).abs() < 1e-9);
+            assert_matches_world(&scan, 0.03);
+        }
         lms.unplug();
     }
 }

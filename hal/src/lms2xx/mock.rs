@@ -692,10 +692,15 @@ impl Device<'_> {
         }
     }
 
-    /// Time between two streamed telegrams' scans: a complete scan (one,
-    /// two or four mirror turns).
+    /// Time between two streamed telegrams' scans: one mirror turn for the
+    /// partial scans of mode 2A, else a complete scan (one, two or four
+    /// turns).
     fn stream_period(&self, st: &MockLmsState) -> Duration {
-        st.variant.scan_period()
+        if st.raw_mode == mode::CONTINUOUS_PARTIAL {
+            Duration::from_secs_f64(1.0 / MIRROR_HZ)
+        } else {
+            st.variant.scan_period()
+        }
     }
 
     /// The end of the `k`-th streamed scan from the mirror's origin, for
@@ -937,10 +942,12 @@ impl Device<'_> {
 
     /// The next streamed telegram: a complete scan in mode 24, the next
     /// interlaced partial scan in mode 2A.
-    fn scan(&mut self, st: &mut MockLmsState, now: Instant) -> Reply {
+    fn scan(&mut self, st: &mut MockLmsState, done: Instant) -> Reply {
         let turns = st.variant.resolution().turns_per_scan();
-        let since = now.saturating_duration_since(self.origin);
-        let turn = (since.as_secs_f64() * MIRROR_HZ) as u64;
+        let since = done.saturating_duration_since(self.origin);
+        // `done` ends a turn; rounding keeps nanosecond steps from landing
+        // it in the turn before.
+        let turn = (since.as_secs_f64() * MIRROR_HZ).round() as u64;
         st.scans_completed = turn / u64::from(turns.max(1));
         let body = if st.raw_mode == mode::CONTINUOUS_PARTIAL {
             // Partial scan p starts p × 0.25° in; a 0.5° variant uses
