@@ -12,7 +12,7 @@ use fusemap_hal::driver::{self, DriverCounters};
 use fusemap_hal::lms2xx::frame::{Frame, FrameDecoder};
 use fusemap_hal::lms2xx::message::{
     AngularResolution, BaudRate, FieldOfView, LmsConfig, MeasuredValues, MeasuringMode, ReplyBody,
-    ScanContext, ScanVariant, Unit,
+    ScanContext, ScanVariant, StreamMode, Unit,
 };
 use fusemap_hal::lms2xx::mock::mode;
 use fusemap_hal::lms2xx::{
@@ -1238,6 +1238,161 @@ async fn mock_interlaces_partial_scans_every_mirror_turn() {
         }
         lms.unplug();
     }
+}
+
+impl Host {
+    /// The next `n` measurement telegrams (`B0`, `B6`, `B7`, `BF`) and when
+    /// each finished arriving.
+    async fn measurements(
+        &mut self,
+        n: usize,
+        timeout: Duration,
+    ) -> Vec<(tokio::time::Instant, ReplyBody)> {
+        let deadline = tokio::time::Instant::now() + timeout;
+        let mut got = Vec::new();
+        let mut buf = [0u8; 1024];
+        while got.len() < n {
+            let left = deadline.saturating_duration_since(tokio::time::Instant::now());
+            let Ok(r) = tokio::time::timeout(left, self.link.read(&mut buf)).await else {
+                break;
+            };
+            let k = r.expect("read");
+            let now = tokio::time::Instant::now();
+            self.decoder.feed(&buf[..k], |f| {
+                if let Frame::Telegram(t) = f {
+                    if let Ok(r) = Reply::decode(&t) {
+                        if r.body.is_scan() {
+                            got.push((now, r.body));
+                        }
+                    }
+                }
+            });
+        }
+        got
+    }
+}
+
+/// Modes 26, 27 and 28 as the reference lists them (§3.2, §4.5): means of
+/// n scans (`B6`), a range of beams (`B7`), both (`BF`); bad parameters are
+/// refused.
+#[tokio::test(start_paused = true)]
+async fn mock_streams_means_and_subranges() {
+    let variant = ScanVariant::POWER_ON;
+    let ctx = ScanContext {
+        variant,
+        measuring_mode: MeasuringMode::R13FieldsAbDazzle,
+        mount: mount(),
+    };
+    let scan_s = 2.0 / 75.0;
+    // (request, code, beams, first beam's angle in degrees, scans per telegram)
+    let cases: Vec<(Vec<u8>, u8, usize, f64, f64)> = vec![
+        // §2.4 worked telegram: mean of 10 scans.
+        (hex("02 00 03 00 20 26 0A 76 3E"), 0xB6, 361, -90.0, 10.0),
+        // Beams 91..=271: the middle 90°.
+        (
+            host_telegram(&[0x20, 0x27, 91, 0, 0x0F, 0x01]),
+            0xB7,
+            181,
+            -45.0,
+            1.0,
+        ),
+        (
+            host_telegram(&[0x20, 0x28, 4, 91, 0, 0x0F, 0x01]),
+            0xBF,
+            181,
+            -45.0,
+            4.0,
+        ),
+    ];
+    for (request, code, beams, first_deg, scans) in cases {
+        let (mut h, lms) = host_and_mock(BaudRate::B500000, false);
+        h.baud(500_000);
+        assert!(mode_ok(h.ask(&request, &[A0], SEC).await), "{code:#x}");
+        let got = h.measurements(6, 5 * SEC).await;
+        assert_eq!(got.len(), 6, "{code:#x}: telegrams arrive");
+        for w in got[1..].windows(2) {
+            let dt = (w[1].0 - w[0].0).as_secs_f64();
+            let period = scans * scan_s;
+            assert!(
+                (dt - period).abs() <= 0.05 * period,
+                "{code:#x}: {dt:.4} s apart, expected {period:.4} s"
+            );
+        }
+        for (_, body) in &got[1..] {
+            assert_eq!(body.code(), code);
+            let scan = body
+                .to_laser_scan(&ctx, Stamp::ZERO)
+                .expect("a measurement")
+                .expect("fits the variant");
+            assert_eq!(scan.len(), beams);
+            assert!((scan.angle_min_rad - first_deg.to_radians()).abs() < 1e-9);
+            assert_matches_world(&scan, 0.03);
+        }
+        lms.unplug();
+    }
+    // One sample is no mean, beam 0 does not exist, 362 is past the end.
+    let (mut h, lms) = host_and_mock(BaudRate::B9600, false);
+    for bad in [
+        host_telegram(&[0x20, 0x26, 1]),
+        host_telegram(&[0x20, 0x27, 0, 0, 5, 0]),
+        host_telegram(&[0x20, 0x28, 4, 1, 0, 0x6A, 0x01]),
+    ] {
+        let r = h.ask(&bad, &[A0], SEC).await;
+        assert!(
+            matches!(r, Some(Reply { body: ReplyBody::ModeChanged(m), .. }) if m.raw() == 1),
+            "{r:?}"
+        );
+    }
+    assert!(!lms.is_streaming());
+}
+
+#[tokio::test(start_paused = true)]
+async fn driver_streams_a_subrange_and_means_when_configured() {
+    let sub = StreamMode::Subrange {
+        first: 91,
+        last: 271,
+    };
+    let cfg = DriverConfig {
+        session: SessionConfig {
+            stream: sub,
+            ..session_cfg(BaudRate::B38400)
+        },
+        ..DriverConfig::default()
+    };
+    let mut rig = start(MockLmsConfig::default(), cfg);
+    rig.wait_for("ready", Duration::from_secs(20), is_ready)
+        .await;
+    assert_eq!(rig.ready(), Some("38400 baud, 180°/0.5°, beams 91..=271"));
+    rig.run_for(Duration::from_secs(1)).await;
+    let scan = *rig.scans().last().expect("scans");
+    assert_eq!(scan.len(), 181);
+    assert!((scan.angle_min_rad + 45f64.to_radians()).abs() < 1e-9);
+    assert_matches_world(scan, 0.03);
+    rig.stop().await;
+
+    // Means of 4 scans at 500k: one telegram every 4 × 26.7 ms.
+    let cfg = DriverConfig {
+        session: SessionConfig {
+            stream: StreamMode::Mean { samples: 4 },
+            ..session_cfg(BaudRate::B500000)
+        },
+        ..DriverConfig::default()
+    };
+    let mut rig = start(MockLmsConfig::default(), cfg);
+    rig.wait_for("ready", Duration::from_secs(20), is_ready)
+        .await;
+    rig.run_for(Duration::from_secs(1)).await;
+    let before = rig.scans().len();
+    rig.run_for(Duration::from_secs(4)).await;
+    let rate = (rig.scans().len() - before) as f64 / 4.0;
+    assert!(
+        (9.0..=9.8).contains(&rate),
+        "{rate} telegrams/s, 9.375 expected"
+    );
+    let scan = *rig.scans().last().expect("scans");
+    assert_eq!(scan.len(), 361);
+    assert_matches_world(scan, 0.03);
+    assert!(rig.faults().is_empty(), "{:?}", rig.faults());
 }
 
 #[tokio::test(start_paused = true)]

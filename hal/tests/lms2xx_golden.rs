@@ -273,17 +273,11 @@ mod lms2xx {
                 ),
                 (Request::RequestScan, "02 00 02 00 30 01 31 18"),
                 (
-                    Request::SetMode(OperatingMode::Other {
-                        raw_mode: 0x27,
-                        raw_params: hex("01 00 05 00"),
-                    }),
+                    Request::SetMode(OperatingMode::Subrange { first: 1, last: 5 }),
                     "02 00 06 00 20 27 01 00 05 00 72 B8",
                 ),
                 (
-                    Request::SetMode(OperatingMode::Other {
-                        raw_mode: 0x26,
-                        raw_params: hex("0A"),
-                    }),
+                    Request::SetMode(OperatingMode::MeanValues { samples: 10 }),
                     "02 00 03 00 20 26 0A 76 3E",
                 ),
                 (Request::RequestOperatingData, "02 00 03 00 35 00 00 64 32"),
@@ -469,17 +463,70 @@ mod lms2xx {
         }
 
         #[test]
-        fn subrange_telegram_is_kept_raw() {
-            // §2.4: B7 continuous-subrange reply; not modelled, kept whole.
-            let r =
-                reply("02 80 12 00 B7 01 00 05 00 05 40 E8 03 DC 05 FF 1F C4 29 FE 1F 10 4D 19");
+        fn subrange_telegram_decodes_its_range_and_values() {
+            // §2.4: B7 continuous-subrange reply, beams 1..=5 in mm.
+            let wire = "02 80 12 00 B7 01 00 05 00 05 40 E8 03 DC 05 FF 1F C4 29 FE 1F 10 4D 19";
+            let r = reply(wire);
             assert_eq!(
                 r.body,
-                ReplyBody::Other {
-                    code: 0xB7,
-                    raw_data: hex("01 00 05 00 05 40 E8 03 DC 05 FF 1F C4 29 FE 1F")
+                ReplyBody::Subrange {
+                    first: 1,
+                    last: 5,
+                    values: five_values_mm()
                 }
             );
+            assert_eq!(Reply::ok(r.body).to_bytes(0).expect("encode"), hex(wire));
+        }
+
+        #[test]
+        fn mean_and_mean_subrange_telegrams_decode_by_the_layout() {
+            // §4.5 layouts around the same five values (count word 05 40):
+            // B6 = samples, values; BF = samples, first, last, values.
+            let values = "05 40 E8 03 DC 05 FF 1F C4 29 FE 1F";
+            let b6 = hex(&format!("B6 0A {values} 10"));
+            assert_eq!(
+                Reply::decode_payload(&b6).expect("B6").body,
+                ReplyBody::MeanValues {
+                    samples: 10,
+                    values: five_values_mm()
+                }
+            );
+            let bf = hex(&format!("BF 04 5B 00 5F 00 {values} 10"));
+            assert_eq!(
+                Reply::decode_payload(&bf).expect("BF").body,
+                ReplyBody::MeanSubrange {
+                    samples: 4,
+                    first: 91,
+                    last: 95,
+                    values: five_values_mm()
+                }
+            );
+            // A subrange scan is placed from its first beam: 180°/1°, beams
+            // 91..=95 start straight ahead.
+            let ctx = ScanContext {
+                variant: variant(180, 100),
+                measuring_mode: MeasuringMode::R13FieldsAbDazzle,
+                mount: Pose2::IDENTITY,
+            };
+            let ReplyBody::MeanSubrange {
+                first,
+                last,
+                values,
+                ..
+            } = Reply::decode_payload(&bf).expect("BF").body
+            else {
+                panic!("not BF");
+            };
+            let scan = values
+                .to_subrange_scan(&ctx, first, last, Stamp::ZERO)
+                .expect("scan");
+            assert!(scan.angle_min_rad.abs() < 1e-12);
+            assert!((scan.ranges_m[1] - 1.5).abs() < 1e-6);
+            assert!(values.to_subrange_scan(&ctx, 0, 4, Stamp::ZERO).is_err());
+            assert!(values
+                .to_subrange_scan(&ctx, 178, 182, Stamp::ZERO)
+                .is_err());
+            assert!(values.to_subrange_scan(&ctx, 91, 96, Stamp::ZERO).is_err());
         }
 
         #[test]

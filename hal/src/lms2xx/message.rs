@@ -38,6 +38,9 @@ pub mod code {
     pub const INCORRECT_COMMAND: u8 = 0x92;
     pub const MODE_CHANGED: u8 = 0xA0;
     pub const MEASURED_VALUES: u8 = 0xB0;
+    pub const MEAN_VALUES: u8 = 0xB6;
+    pub const SUBRANGE: u8 = 0xB7;
+    pub const MEAN_SUBRANGE: u8 = 0xBF;
     pub const STATUS: u8 = 0xB1;
     pub const ERRORS: u8 = 0xB2;
     pub const OPERATING_DATA: u8 = 0xB5;
@@ -84,6 +87,8 @@ pub enum MessageError {
         angle_deg: u16,
         resolution_cdeg: u16,
     },
+    #[error("subrange {first}..={last} does not lie within the scan's {beams} beams (1-based)")]
+    Subrange { first: u16, last: u16, beams: usize },
     #[error("configuration block of {got} bytes; expected 32 or 34")]
     ConfigLength { got: usize },
     #[error("telegram address {found:#04x} is not the {expected:#04x} this direction uses")]
@@ -214,6 +219,29 @@ pub enum OperatingMode {
     MonitorOnRequest,
     /// `2A`: stream each interlaced partial scan as it is measured.
     ContinuousPartial,
+    /// `26 n`: stream the mean of every `samples` scans (`B6`).
+    MeanValues {
+        /// Scans averaged per telegram (2..=250 on a real unit).
+        samples: u8,
+    },
+    /// `27 first last`: stream beams `first..=last` (1-based) of each scan
+    /// (`B7`).
+    Subrange {
+        /// First beam sent, counting from 1.
+        first: u16,
+        /// Last beam sent, inclusive.
+        last: u16,
+    },
+    /// `28 n first last`: stream the mean of beams `first..=last` over
+    /// every `samples` scans (`BF`).
+    MeanSubrange {
+        /// Scans averaged per telegram.
+        samples: u8,
+        /// First beam sent, counting from 1.
+        first: u16,
+        /// Last beam sent, inclusive.
+        last: u16,
+    },
     /// `40`/`41`/`42`/`48`: change the line rate.
     SetBaud(BaudRate),
     /// Any other mode byte, with its parameters as sent.
@@ -229,6 +257,9 @@ impl OperatingMode {
             OperatingMode::ContinuousAll => 0x24,
             OperatingMode::MonitorOnRequest => 0x25,
             OperatingMode::ContinuousPartial => 0x2A,
+            OperatingMode::MeanValues { .. } => 0x26,
+            OperatingMode::Subrange { .. } => 0x27,
+            OperatingMode::MeanSubrange { .. } => 0x28,
             OperatingMode::SetBaud(b) => b.mode_code(),
             OperatingMode::Other { raw_mode, .. } => *raw_mode,
         }
@@ -239,6 +270,20 @@ impl OperatingMode {
         match self {
             OperatingMode::Installation { password } => out.extend_from_slice(password),
             OperatingMode::Other { raw_params, .. } => out.extend_from_slice(raw_params),
+            OperatingMode::MeanValues { samples } => out.push(*samples),
+            OperatingMode::Subrange { first, last } => {
+                out.extend_from_slice(&first.to_le_bytes());
+                out.extend_from_slice(&last.to_le_bytes());
+            }
+            OperatingMode::MeanSubrange {
+                samples,
+                first,
+                last,
+            } => {
+                out.push(*samples);
+                out.extend_from_slice(&first.to_le_bytes());
+                out.extend_from_slice(&last.to_le_bytes());
+            }
             _ => {}
         }
     }
@@ -274,6 +319,33 @@ impl OperatingMode {
             0x24 => bare(OperatingMode::ContinuousAll),
             0x25 => bare(OperatingMode::MonitorOnRequest),
             0x2A => bare(OperatingMode::ContinuousPartial),
+            0x26..=0x28 => {
+                let u16_at = |i: usize| u16::from_le_bytes([params[i], params[i + 1]]);
+                let expected = match raw_mode {
+                    0x26 => 1,
+                    0x27 => 4,
+                    _ => 5,
+                };
+                if params.len() != expected {
+                    return Err(MessageError::WrongLength {
+                        what: "operating mode 20 26/27/28",
+                        expected: expected + 2,
+                        got: data.len() + 1,
+                    });
+                }
+                Ok(match raw_mode {
+                    0x26 => OperatingMode::MeanValues { samples: params[0] },
+                    0x27 => OperatingMode::Subrange {
+                        first: u16_at(0),
+                        last: u16_at(2),
+                    },
+                    _ => OperatingMode::MeanSubrange {
+                        samples: params[0],
+                        first: u16_at(1),
+                        last: u16_at(3),
+                    },
+                })
+            }
             m => match BaudRate::from_mode_code(m) {
                 Some(b) => bare(OperatingMode::SetBaud(b)),
                 None => Ok(OperatingMode::Other {
@@ -282,6 +354,139 @@ impl OperatingMode {
                 }),
             },
         }
+    }
+}
+
+// ---------------------------------------------------------------------------
+// Streaming output (modes 24, 26, 27, 28)
+
+/// What a streaming unit sends: every value of each scan (`24`), the mean
+/// of several scans (`26`), a range of beams (`27`), or both (`28`).
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Hash)]
+pub enum StreamMode {
+    /// `24`: a `B0` per complete scan.
+    #[default]
+    All,
+    /// `26 n`: a `B6` with the mean of every `samples` scans.
+    Mean {
+        /// Scans averaged per telegram.
+        samples: u8,
+    },
+    /// `27`: a `B7` with beams `first..=last` (1-based) of each scan.
+    Subrange {
+        /// First beam, counting from 1.
+        first: u16,
+        /// Last beam, inclusive.
+        last: u16,
+    },
+    /// `28`: a `BF` with the mean of beams `first..=last` over `samples`.
+    MeanSubrange {
+        /// Scans averaged per telegram.
+        samples: u8,
+        /// First beam, counting from 1.
+        first: u16,
+        /// Last beam, inclusive.
+        last: u16,
+    },
+}
+
+impl fmt::Display for StreamMode {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        match *self {
+            StreamMode::All => f.write_str("all values"),
+            StreamMode::Mean { samples } => write!(f, "mean of {samples} scans"),
+            StreamMode::Subrange { first, last } => write!(f, "beams {first}..={last}"),
+            StreamMode::MeanSubrange {
+                samples,
+                first,
+                last,
+            } => write!(f, "mean of {samples} scans of beams {first}..={last}"),
+        }
+    }
+}
+
+impl StreamMode {
+    /// The `20` request that starts this output.
+    pub fn operating_mode(self) -> OperatingMode {
+        match self {
+            StreamMode::All => OperatingMode::ContinuousAll,
+            StreamMode::Mean { samples } => OperatingMode::MeanValues { samples },
+            StreamMode::Subrange { first, last } => OperatingMode::Subrange { first, last },
+            StreamMode::MeanSubrange {
+                samples,
+                first,
+                last,
+            } => OperatingMode::MeanSubrange {
+                samples,
+                first,
+                last,
+            },
+        }
+    }
+
+    /// The output a `20` request asks for, if it is one of these.
+    pub fn from_operating_mode(m: &OperatingMode) -> Option<StreamMode> {
+        Some(match *m {
+            OperatingMode::ContinuousAll => StreamMode::All,
+            OperatingMode::MeanValues { samples } => StreamMode::Mean { samples },
+            OperatingMode::Subrange { first, last } => StreamMode::Subrange { first, last },
+            OperatingMode::MeanSubrange {
+                samples,
+                first,
+                last,
+            } => StreamMode::MeanSubrange {
+                samples,
+                first,
+                last,
+            },
+            _ => return None,
+        })
+    }
+
+    /// Scans that go into one telegram.
+    pub fn samples(self) -> u32 {
+        match self {
+            StreamMode::All | StreamMode::Subrange { .. } => 1,
+            StreamMode::Mean { samples } | StreamMode::MeanSubrange { samples, .. } => {
+                u32::from(samples.max(1))
+            }
+        }
+    }
+
+    /// The beams one telegram carries with `variant`, if the range fits it.
+    pub fn beams(self, variant: ScanVariant) -> Option<usize> {
+        match self {
+            StreamMode::All | StreamMode::Mean { .. } => Some(variant.beam_count()),
+            StreamMode::Subrange { first, last } | StreamMode::MeanSubrange { first, last, .. } => {
+                let (f, l) = (usize::from(first), usize::from(last));
+                (f >= 1 && f <= l && l <= variant.beam_count()).then(|| l - f + 1)
+            }
+        }
+    }
+
+    /// Size on the wire of one telegram of this output (0 if the range does
+    /// not fit the variant).
+    pub fn wire_len(self, variant: ScanVariant, with_indices: bool) -> usize {
+        let head = match self {
+            StreamMode::All => 0,
+            StreamMode::Mean { .. } => 1,
+            StreamMode::Subrange { .. } => 4,
+            StreamMode::MeanSubrange { .. } => 5,
+        };
+        self.beams(variant)
+            .map_or(0, |n| b0_wire_len(n, with_indices) + head)
+    }
+
+    /// Interval between telegrams: the slower of the scans that go into
+    /// one and its line time.
+    pub fn telegram_period(
+        self,
+        variant: ScanVariant,
+        baud: BaudRate,
+        with_indices: bool,
+    ) -> Duration {
+        let line = transmission_time(self.wire_len(variant, with_indices), baud.bps());
+        line.max(variant.scan_period() * self.samples())
     }
 }
 
@@ -761,12 +966,55 @@ impl MeasuredValues {
         } else {
             0.0
         };
+        self.place(ctx, v.angle_min_rad() + offset_rad, increment_rad, stamp)
+    }
+
+    /// The beams `first..=last` (1-based) of a complete scan, as sent in
+    /// mode 27 or 28; the count must match the range and the range must lie
+    /// inside the variant.
+    pub fn to_subrange_scan(
+        &self,
+        ctx: &ScanContext,
+        first: u16,
+        last: u16,
+        stamp: Stamp,
+    ) -> Result<LaserScan, MessageError> {
+        let v = ctx.variant;
+        let (first_i, last_i) = (usize::from(first), usize::from(last));
+        if first_i == 0 || first_i > last_i || last_i > v.beam_count() {
+            return Err(MessageError::Subrange {
+                first,
+                last,
+                beams: v.beam_count(),
+            });
+        }
+        let expected = last_i - first_i + 1;
+        if self.raw_values.len() != expected {
+            return Err(MessageError::BeamCount {
+                expected,
+                got: self.raw_values.len(),
+                angle_deg: v.fov().degrees(),
+                resolution_cdeg: v.resolution().centidegrees(),
+            });
+        }
+        let inc = v.resolution_rad();
+        let angle_min = v.angle_min_rad() + (first_i - 1) as f64 * inc;
+        self.place(ctx, angle_min, inc, stamp)
+    }
+
+    fn place(
+        &self,
+        ctx: &ScanContext,
+        angle_min_rad: f64,
+        angle_increment_rad: f64,
+        stamp: Stamp,
+    ) -> Result<LaserScan, MessageError> {
         let d = self.decode_ranges(ctx.measuring_mode)?;
         Ok(LaserScan {
             stamp,
             mount: ctx.mount,
-            angle_min_rad: v.angle_min_rad() + offset_rad,
-            angle_increment_rad: increment_rad,
+            angle_min_rad,
+            angle_increment_rad,
             max_range_m: d.max_range_m,
             ranges_m: d.ranges_m,
             status: d.status,
@@ -1403,6 +1651,33 @@ pub enum ReplyBody {
     ModeChanged(ModeResult),
     /// `B0`.
     MeasuredValues(MeasuredValues),
+    /// `B6` (mode 26): the mean of `samples` scans.
+    MeanValues {
+        /// Scans averaged.
+        samples: u8,
+        /// The averaged values, laid out as in `B0`.
+        values: MeasuredValues,
+    },
+    /// `B7` (mode 27): beams `first..=last` (1-based) of one scan.
+    Subrange {
+        /// First beam, counting from 1.
+        first: u16,
+        /// Last beam, inclusive.
+        last: u16,
+        /// The values, laid out as in `B0`.
+        values: MeasuredValues,
+    },
+    /// `BF` (mode 28): the mean of beams `first..=last` over `samples` scans.
+    MeanSubrange {
+        /// Scans averaged.
+        samples: u8,
+        /// First beam, counting from 1.
+        first: u16,
+        /// Last beam, inclusive.
+        last: u16,
+        /// The averaged values, laid out as in `B0`.
+        values: MeasuredValues,
+    },
     /// `B1`.
     Status(StatusBlock),
     /// `B2`: the error log.
@@ -1437,6 +1712,46 @@ pub struct Reply {
 }
 
 impl ReplyBody {
+    /// True for the telegrams that carry range values (`B0`, `B6`, `B7`,
+    /// `BF`).
+    pub fn is_scan(&self) -> bool {
+        matches!(
+            self,
+            ReplyBody::MeasuredValues(_)
+                | ReplyBody::MeanValues { .. }
+                | ReplyBody::Subrange { .. }
+                | ReplyBody::MeanSubrange { .. }
+        )
+    }
+
+    /// The scan a measurement telegram carries, placed in angle: a complete
+    /// or partial scan for `B0`, a complete one for `B6`, the subrange's
+    /// beams for `B7` and `BF`. `None` for any other telegram.
+    pub fn to_laser_scan(
+        &self,
+        ctx: &ScanContext,
+        stamp: Stamp,
+    ) -> Option<Result<LaserScan, MessageError>> {
+        Some(match self {
+            ReplyBody::MeasuredValues(m) | ReplyBody::MeanValues { values: m, .. } => {
+                m.to_laser_scan(ctx, stamp)
+            }
+            ReplyBody::Subrange {
+                first,
+                last,
+                values,
+            }
+            | ReplyBody::MeanSubrange {
+                first,
+                last,
+                values,
+                ..
+            } => values.to_subrange_scan(ctx, *first, *last, stamp),
+            _ => return None,
+        })
+    }
+
+    /// The reply code.
     pub fn code(&self) -> u8 {
         match self {
             ReplyBody::PowerOn { .. } => code::POWER_ON,
@@ -1444,6 +1759,9 @@ impl ReplyBody {
             ReplyBody::IncorrectCommand { .. } => code::INCORRECT_COMMAND,
             ReplyBody::ModeChanged(_) => code::MODE_CHANGED,
             ReplyBody::MeasuredValues(_) => code::MEASURED_VALUES,
+            ReplyBody::MeanValues { .. } => code::MEAN_VALUES,
+            ReplyBody::Subrange { .. } => code::SUBRANGE,
+            ReplyBody::MeanSubrange { .. } => code::MEAN_SUBRANGE,
             ReplyBody::Status(_) => code::STATUS,
             ReplyBody::Errors(_) => code::ERRORS,
             ReplyBody::OperatingData { .. } => code::OPERATING_DATA,
@@ -1466,6 +1784,30 @@ impl ReplyBody {
             }
             ReplyBody::ModeChanged(r) => out.push(r.raw()),
             ReplyBody::MeasuredValues(m) => m.encode_data(out),
+            ReplyBody::MeanValues { samples, values } => {
+                out.push(*samples);
+                values.encode_data(out);
+            }
+            ReplyBody::Subrange {
+                first,
+                last,
+                values,
+            } => {
+                out.extend_from_slice(&first.to_le_bytes());
+                out.extend_from_slice(&last.to_le_bytes());
+                values.encode_data(out);
+            }
+            ReplyBody::MeanSubrange {
+                samples,
+                first,
+                last,
+                values,
+            } => {
+                out.push(*samples);
+                out.extend_from_slice(&first.to_le_bytes());
+                out.extend_from_slice(&last.to_le_bytes());
+                values.encode_data(out);
+            }
             ReplyBody::Status(s) => out.extend_from_slice(s.raw()),
             ReplyBody::Errors(list) => {
                 for e in list {
@@ -1514,6 +1856,37 @@ impl ReplyBody {
                 ReplyBody::ModeChanged(ModeResult::from_raw(data[0]))
             }
             code::MEASURED_VALUES => ReplyBody::MeasuredValues(MeasuredValues::decode_data(data)?),
+            code::MEAN_VALUES | code::SUBRANGE | code::MEAN_SUBRANGE => {
+                let head = match code {
+                    code::MEAN_VALUES => 1,
+                    code::SUBRANGE => 4,
+                    _ => 5,
+                };
+                let (h, rest) = data.split_at_checked(head).ok_or(MessageError::TooShort {
+                    what: "mean or subrange values B6/B7/BF",
+                    needed: head + 4,
+                    got: data.len() + 2,
+                })?;
+                let values = MeasuredValues::decode_data(rest)?;
+                let u16_at = |i: usize| u16::from_le_bytes([h[i], h[i + 1]]);
+                match code {
+                    code::MEAN_VALUES => ReplyBody::MeanValues {
+                        samples: h[0],
+                        values,
+                    },
+                    code::SUBRANGE => ReplyBody::Subrange {
+                        first: u16_at(0),
+                        last: u16_at(2),
+                        values,
+                    },
+                    _ => ReplyBody::MeanSubrange {
+                        samples: h[0],
+                        first: u16_at(1),
+                        last: u16_at(3),
+                        values,
+                    },
+                }
+            }
             code::STATUS => ReplyBody::Status(StatusBlock::from_raw(data)?),
             code::ERRORS => {
                 if data.len() % 2 != 0 {
@@ -1654,11 +2027,30 @@ mod tests {
             Just(OperatingMode::MonitorOnRequest),
             Just(OperatingMode::ContinuousPartial),
             proptest::sample::select(BaudRate::ALL.to_vec()).prop_map(OperatingMode::SetBaud),
+            any::<u8>().prop_map(|samples| OperatingMode::MeanValues { samples }),
+            any::<(u16, u16)>().prop_map(|(first, last)| OperatingMode::Subrange { first, last }),
+            any::<(u8, u16, u16)>().prop_map(|(samples, first, last)| {
+                OperatingMode::MeanSubrange {
+                    samples,
+                    first,
+                    last,
+                }
+            }),
             (
                 any::<u8>().prop_filter("named mode", |m| {
                     !matches!(
                         m,
-                        0x00 | 0x10 | 0x24 | 0x25 | 0x2A | 0x40 | 0x41 | 0x42 | 0x48
+                        0x00 | 0x10
+                            | 0x24
+                            | 0x25
+                            | 0x26
+                            | 0x27
+                            | 0x28
+                            | 0x2A
+                            | 0x40
+                            | 0x41
+                            | 0x42
+                            | 0x48
                     )
                 }),
                 proptest::collection::vec(any::<u8>(), 0..10)
@@ -1706,12 +2098,14 @@ mod tests {
         ]
     }
 
-    fn measured_strategy() -> impl Strategy<Value = MeasuredValues> {
+    /// Up to `max_values` values: 403 fill a `B0`, 400 leave room for the
+    /// headers of `B6`, `B7` and `BF`.
+    fn measured_strategy_max(max_values: usize) -> impl Strategy<Value = MeasuredValues> {
         (
             any::<bool>(),
             0u8..4,
             0u8..4,
-            proptest::collection::vec(any::<u16>(), 0..=403),
+            proptest::collection::vec(any::<u16>(), 0..=max_values),
             proptest::option::of(any::<(u8, u8)>()),
         )
             .prop_map(|(partial, partial_index, raw_unit_bits, raw_values, ix)| {
@@ -1725,6 +2119,10 @@ mod tests {
             })
     }
 
+    fn measured_strategy() -> impl Strategy<Value = MeasuredValues> {
+        measured_strategy_max(403)
+    }
+
     fn body_strategy() -> impl Strategy<Value = ReplyBody> {
         let text = || proptest::collection::vec(any::<u8>(), 0..30);
         prop_oneof![
@@ -1733,6 +2131,25 @@ mod tests {
             text().prop_map(|raw_data| ReplyBody::IncorrectCommand { raw_data }),
             any::<u8>().prop_map(|r| ReplyBody::ModeChanged(ModeResult::from_raw(r))),
             measured_strategy().prop_map(ReplyBody::MeasuredValues),
+            (any::<u8>(), measured_strategy_max(400))
+                .prop_map(|(samples, values)| ReplyBody::MeanValues { samples, values }),
+            (any::<(u16, u16)>(), measured_strategy_max(400)).prop_map(
+                |((first, last), values)| {
+                    ReplyBody::Subrange {
+                        first,
+                        last,
+                        values,
+                    }
+                }
+            ),
+            (any::<(u8, u16, u16)>(), measured_strategy_max(400)).prop_map(
+                |((samples, first, last), values)| ReplyBody::MeanSubrange {
+                    samples,
+                    first,
+                    last,
+                    values,
+                }
+            ),
             proptest::collection::vec(any::<u8>(), STATUS_MIN_LEN..=STATUS_LEN)
                 .prop_map(|raw| ReplyBody::Status(StatusBlock { raw })),
             proptest::collection::vec(any::<(u8, u8)>(), 0..20).prop_map(|v| ReplyBody::Errors(

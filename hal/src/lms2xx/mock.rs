@@ -32,7 +32,7 @@ use super::frame::{Frame, FrameDecoder, ACK, NAK};
 use super::message::{
     code, transmission_time, BaudRate, DeviceStatus, ErrorEntry, LmsConfig, MeasuredValues,
     ModeResult, OperatingMode, RealTimeIndices, Reply, ReplyBody, Request, ScanVariant,
-    StatusBlock, StatusSummary, DEFAULT_PASSWORD, MIRROR_HZ,
+    StatusBlock, StatusSummary, StreamMode, DEFAULT_PASSWORD, MIRROR_HZ,
 };
 use crate::rng::Rng;
 use crate::sample::Pose2;
@@ -46,6 +46,17 @@ pub mod mode {
     pub const CONTINUOUS_ALL: u8 = 0x24;
     pub const ON_REQUEST: u8 = 0x25;
     pub const CONTINUOUS_PARTIAL: u8 = 0x2A;
+    pub const MEAN: u8 = 0x26;
+    pub const SUBRANGE: u8 = 0x27;
+    pub const MEAN_SUBRANGE: u8 = 0x28;
+
+    /// True for the modes in which the unit streams on its own.
+    pub fn is_streaming(raw_mode: u8) -> bool {
+        matches!(
+            raw_mode,
+            CONTINUOUS_ALL | CONTINUOUS_PARTIAL | MEAN | SUBRANGE | MEAN_SUBRANGE
+        )
+    }
 }
 
 /// How the mock scanner is built and how it behaves.
@@ -108,6 +119,8 @@ pub struct MockLmsState {
     pub permanent_baud: BaudRate,
     /// The current `20` mode byte (see [`mode`]).
     pub raw_mode: u8,
+    /// What the unit streams in modes 24, 26, 27 and 28.
+    pub stream: StreamMode,
     pub variant: ScanVariant,
     pub config: LmsConfig,
     /// The status byte that ends every telegram (0x10 when healthy).
@@ -165,10 +178,7 @@ impl MockLmsHandle {
     }
 
     pub fn is_streaming(&self) -> bool {
-        matches!(
-            self.state().raw_mode,
-            mode::CONTINUOUS_ALL | mode::CONTINUOUS_PARTIAL
-        )
+        mode::is_streaming(self.state().raw_mode)
     }
 
     pub fn requests(&self) -> Vec<Request> {
@@ -185,7 +195,9 @@ impl MockLmsHandle {
 
     /// Leaves the unit streaming (mode 24) or not, as a previous run would.
     pub fn set_streaming(&self, on: bool) {
-        self.state().raw_mode = if on {
+        let mut st = self.state();
+        st.stream = StreamMode::All;
+        st.raw_mode = if on {
             mode::CONTINUOUS_ALL
         } else {
             mode::ON_REQUEST
@@ -285,6 +297,7 @@ impl MockLms {
             } else {
                 mode::ON_REQUEST
             },
+            stream: StreamMode::All,
             variant: cfg.start_variant,
             config: cfg.config.clone(),
             status_byte: DeviceStatus::OK,
@@ -400,8 +413,7 @@ impl MockLms {
                     out.push(Out::Switch(rate));
                     out.push(Out::Telegram(dev.power_on_telegram(&st)));
                 }
-                let streaming =
-                    matches!(st.raw_mode, mode::CONTINUOUS_ALL | mode::CONTINUOUS_PARTIAL);
+                let streaming = mode::is_streaming(st.raw_mode);
                 if !streaming || power_on_at.is_some() {
                     next_scan = None;
                 } else if next_scan.is_none() {
@@ -662,6 +674,42 @@ impl Line {
     }
 }
 
+/// Which beams one telegram carries, and how much noise they get.
+#[derive(Clone, Copy, Debug)]
+struct Beams {
+    n: usize,
+    /// Angle of the first beam in the scanner frame.
+    first_rad: f64,
+    inc_rad: f64,
+    /// The partial-scan number p of mode 2A.
+    partial: Option<u8>,
+    /// Noise relative to one measurement (a mean of n has 1/√n of it).
+    noise_scale: f64,
+}
+
+impl Beams {
+    /// Every beam of a complete scan.
+    fn all(v: ScanVariant) -> Beams {
+        Beams {
+            n: v.beam_count(),
+            first_rad: v.angle_min_rad(),
+            inc_rad: v.resolution_rad(),
+            partial: None,
+            noise_scale: 1.0,
+        }
+    }
+}
+
+/// The sample counts a unit averages over (TK accepts 2..=250).
+fn samples_ok(out: StreamMode) -> bool {
+    match out {
+        StreamMode::Mean { samples } | StreamMode::MeanSubrange { samples, .. } => {
+            (2..=250).contains(&samples)
+        }
+        StreamMode::All | StreamMode::Subrange { .. } => true,
+    }
+}
+
 /// The simulated unit's behaviour (its state lives in the handle).
 struct Device<'a> {
     cfg: &'a MockLmsConfig,
@@ -678,6 +726,7 @@ impl Device<'_> {
     fn power_on(&self, st: &mut MockLmsState) {
         st.baud = st.permanent_baud;
         st.raw_mode = mode::ON_REQUEST;
+        st.stream = StreamMode::All;
         st.variant = ScanVariant::POWER_ON;
     }
 
@@ -694,12 +743,12 @@ impl Device<'_> {
 
     /// Time between two streamed telegrams' scans: one mirror turn for the
     /// partial scans of mode 2A, else a complete scan (one, two or four
-    /// turns).
+    /// turns), times the scans a mean of mode 26 or 28 takes.
     fn stream_period(&self, st: &MockLmsState) -> Duration {
         if st.raw_mode == mode::CONTINUOUS_PARTIAL {
             Duration::from_secs_f64(1.0 / MIRROR_HZ)
         } else {
-            st.variant.scan_period()
+            st.variant.scan_period() * st.stream.samples()
         }
     }
 
@@ -821,7 +870,7 @@ impl Device<'_> {
             )));
             return;
         }
-        let streaming = matches!(st.raw_mode, mode::CONTINUOUS_ALL | mode::CONTINUOUS_PARTIAL);
+        let streaming = mode::is_streaming(st.raw_mode);
         let body = match request {
             Request::Reset => {
                 out.push(Out::Telegram(self.reply(st, ReplyBody::ResetAck)));
@@ -845,7 +894,23 @@ impl Device<'_> {
                     }
                     OperatingMode::ContinuousAll => {
                         st.raw_mode = mode::CONTINUOUS_ALL;
+                        st.stream = StreamMode::All;
                         ModeResult::Ok
+                    }
+                    OperatingMode::MeanValues { .. }
+                    | OperatingMode::Subrange { .. }
+                    | OperatingMode::MeanSubrange { .. } => {
+                        // Quirk (assumed): TK accepts 2..=250 samples and a
+                        // range inside the scan; the mock refuses anything
+                        // else with result 01, as for a mode it lacks.
+                        match StreamMode::from_operating_mode(&m) {
+                            Some(out) if out.beams(st.variant).is_some() && samples_ok(out) => {
+                                st.raw_mode = m.raw_mode();
+                                st.stream = out;
+                                ModeResult::Ok
+                            }
+                            _ => ModeResult::BadPassword,
+                        }
                     }
                     OperatingMode::MonitorOnRequest => {
                         st.raw_mode = mode::ON_REQUEST;
@@ -860,7 +925,7 @@ impl Device<'_> {
                         ModeResult::Ok
                     }
                     // Quirk (assumed, after N3's simulator): modes the mock
-                    // does not emulate (means, subranges, reflectivity) are
+                    // does not emulate (minima, fields, reflectivity) are
                     // refused with result 01 rather than silently ignored.
                     OperatingMode::Other { .. } => ModeResult::BadPassword,
                 };
@@ -873,8 +938,8 @@ impl Device<'_> {
                 return;
             }
             Request::RequestScan => {
-                let scan = self.scan_body(st, false, 0);
-                ReplyBody::MeasuredValues(scan)
+                let all = Beams::all(st.variant);
+                ReplyBody::MeasuredValues(self.scan_body(st, all))
             }
             Request::RequestStatus => ReplyBody::Status(self.status_block(st)),
             Request::RequestErrors => ReplyBody::Errors(st.error_log.clone()),
@@ -949,34 +1014,68 @@ impl Device<'_> {
         // it in the turn before.
         let turn = (since.as_secs_f64() * MIRROR_HZ).round() as u64;
         st.scans_completed = turn / u64::from(turns.max(1));
+        let v = st.variant;
         let body = if st.raw_mode == mode::CONTINUOUS_PARTIAL {
             // Partial scan p starts p × 0.25° in; a 0.5° variant uses
             // offsets 0 and 2, a 0.25° variant all four.
             let step = 4 / turns.max(1);
             let p = ((turn % u64::from(turns.max(1))) as u32 * step) as u8;
-            self.scan_body(st, true, p)
+            let beams = Beams {
+                n: usize::from(v.fov().degrees()) + 1,
+                first_rad: v.angle_min_rad() + f64::from(p) * 0.25f64.to_radians(),
+                inc_rad: 1f64.to_radians(),
+                partial: Some(p),
+                noise_scale: 1.0,
+            };
+            ReplyBody::MeasuredValues(self.scan_body(st, beams))
         } else {
-            self.scan_body(st, false, 0)
+            // The means of modes 26 and 28 average the noise of `samples`
+            // scans of a robot standing still (the truth is cast once).
+            let out = st.stream;
+            let mut beams = Beams::all(v);
+            beams.noise_scale = 1.0 / f64::from(out.samples()).sqrt();
+            if let StreamMode::Subrange { first, .. } | StreamMode::MeanSubrange { first, .. } = out
+            {
+                beams.n = out.beams(v).unwrap_or(0);
+                beams.first_rad += f64::from(first.saturating_sub(1)) * beams.inc_rad;
+            }
+            let values = self.scan_body(st, beams);
+            match out {
+                StreamMode::All => ReplyBody::MeasuredValues(values),
+                StreamMode::Mean { samples } => ReplyBody::MeanValues { samples, values },
+                StreamMode::Subrange { first, last } => ReplyBody::Subrange {
+                    first,
+                    last,
+                    values,
+                },
+                StreamMode::MeanSubrange {
+                    samples,
+                    first,
+                    last,
+                } => ReplyBody::MeanSubrange {
+                    samples,
+                    first,
+                    last,
+                    values,
+                },
+            }
         };
         st.scans_sent += 1;
         Reply {
-            body: ReplyBody::MeasuredValues(body),
+            body,
             status: st.status_byte,
         }
     }
 
-    /// Ray-casts one scan from the scanner's world pose.
-    fn scan_body(&mut self, st: &mut MockLmsState, partial: bool, p: u8) -> MeasuredValues {
-        let v = st.variant;
-        let (n, inc, offset) = if partial {
-            (
-                usize::from(v.fov().degrees()) + 1,
-                1f64.to_radians(),
-                f64::from(p) * 0.25f64.to_radians(),
-            )
-        } else {
-            (v.beam_count(), v.resolution_rad(), 0.0)
-        };
+    /// Ray-casts the beams of one telegram from the scanner's world pose.
+    fn scan_body(&mut self, st: &mut MockLmsState, beams: Beams) -> MeasuredValues {
+        let Beams {
+            n,
+            first_rad,
+            inc_rad: inc,
+            partial,
+            noise_scale,
+        } = beams;
         let mm = st.config.measuring_mode();
         let raw_unit = st.config.raw()[6];
         let scale = if raw_unit == 1 { 0.001 } else { 0.01 };
@@ -988,12 +1087,12 @@ impl Device<'_> {
         let mut truth = Vec::with_capacity(n);
         let mut raw_values = Vec::with_capacity(n);
         for i in 0..n {
-            let a = pose.theta_rad + v.angle_min_rad() + offset + i as f64 * inc;
+            let a = pose.theta_rad + first_rad + i as f64 * inc;
             let hit = self.world.laser_range_m((pose.x_m, pose.y_m), a, max_m);
             truth.push(hit);
             let raw = match hit {
                 Some(r) => {
-                    let noisy = r + self.cfg.range_noise_m * self.rng.gaussian();
+                    let noisy = r + noise_scale * self.cfg.range_noise_m * self.rng.gaussian();
                     let units = (noisy / scale).round().clamp(0.0, f64::from(max_raw));
                     units as u16
                 }
@@ -1010,8 +1109,8 @@ impl Device<'_> {
             }
         });
         MeasuredValues {
-            partial,
-            partial_index: p,
+            partial: partial.is_some(),
+            partial_index: partial.unwrap_or(0),
             raw_unit_bits: raw_unit & 0b11,
             raw_values,
             indices,

@@ -24,7 +24,7 @@ pub use message::{
     b0_wire_len, error_code_meaning, transmission_time, AngularResolution, BaudRate, DeviceStatus,
     ErrorEntry, FieldOfView, LmsConfig, MeasuredValues, MeasuringMode, MessageError, ModeResult,
     OperatingMode, Reply, ReplyBody, Request, ScanContext, ScanVariant, Severity, StatusBlock,
-    StatusSummary, Unit,
+    StatusSummary, StreamMode, Unit,
 };
 pub use session::{Event, Fault, Session, SessionConfig, SessionStats};
 

@@ -27,8 +27,8 @@ use thiserror::Error;
 use super::frame::{Frame, FrameDecoder, FrameStats};
 use super::message::{
     code, transmission_time, BaudRate, DeviceStatus, LmsConfig, MeasuringMode, ModeResult,
-    OperatingMode, Reply, ReplyBody, Request, ScanContext, ScanVariant, StatusSummary, Unit,
-    DEFAULT_PASSWORD, INCORRECT_COMMAND_MEANING, NAK_MEANING,
+    OperatingMode, Reply, ReplyBody, Request, ScanContext, ScanVariant, StatusSummary, StreamMode,
+    Unit, DEFAULT_PASSWORD, INCORRECT_COMMAND_MEANING, NAK_MEANING,
 };
 use crate::device::{self, Action, EventOf, LinkStats, Outbox};
 use crate::sample::{LaserScan, Pose2, Stamp};
@@ -51,6 +51,9 @@ pub struct SessionConfig {
     pub measuring_mode: MeasuringMode,
     /// Ask for the two real-time index bytes in every scan.
     pub real_time_indices: bool,
+    /// What to stream: every value (`20 24`), means (`26`), a range of
+    /// beams (`27`) or both (`28`).
+    pub stream: StreamMode,
     /// Installation-mode password.
     pub password: [u8; 8],
     /// The scanner's pose in the robot frame, copied into every scan.
@@ -87,6 +90,7 @@ impl Default for SessionConfig {
             unit: Unit::Mm,
             measuring_mode: MeasuringMode::R13FieldsAbDazzle,
             real_time_indices: false,
+            stream: StreamMode::All,
             password: DEFAULT_PASSWORD,
             mount: Pose2::IDENTITY,
             unit_address: 0,
@@ -465,11 +469,11 @@ impl Session {
         self.config.as_ref()
     }
 
-    /// Time between `B0`s the stream should deliver.
+    /// Time between telegrams the stream should deliver.
     pub fn expected_period(&self) -> Duration {
         self.cfg
-            .variant
-            .telegram_period(self.baud, self.cfg.real_time_indices)
+            .stream
+            .telegram_period(self.cfg.variant, self.baud, self.cfg.real_time_indices)
     }
 
     // -- internals ---------------------------------------------------------
@@ -632,7 +636,13 @@ impl Session {
                 | Request::RequestConfig
                 | Request::RequestErrors
                 | Request::RequestOperatingData
-                | Request::SetMode(OperatingMode::ContinuousAll | OperatingMode::MonitorOnRequest)
+                | Request::SetMode(
+                    OperatingMode::ContinuousAll
+                        | OperatingMode::MonitorOnRequest
+                        | OperatingMode::MeanValues { .. }
+                        | OperatingMode::Subrange { .. }
+                        | OperatingMode::MeanSubrange { .. }
+                )
         )
     }
 
@@ -718,9 +728,9 @@ impl Session {
             }
             return;
         }
-        if let ReplyBody::MeasuredValues(m) = &r.body {
+        if r.body.is_scan() {
             if self.phase == Phase::Streaming {
-                self.on_scan(m, r.status, wire_len, now);
+                self.on_scan(&r.body, r.status, wire_len, now);
             } else {
                 self.stats.scans_ignored += 1;
             }
@@ -744,13 +754,7 @@ impl Session {
         self.advance(r, now);
     }
 
-    fn on_scan(
-        &mut self,
-        m: &super::message::MeasuredValues,
-        status: DeviceStatus,
-        wire_len: usize,
-        now: Stamp,
-    ) {
+    fn on_scan(&mut self, body: &ReplyBody, status: DeviceStatus, wire_len: usize, now: Stamp) {
         self.last_scan = now;
         if status != self.last_status {
             if !status.is_healthy() {
@@ -764,12 +768,12 @@ impl Session {
         };
         // The scan was complete when its telegram started to arrive.
         let stamp = now.minus(transmission_time(wire_len, self.baud.bps()));
-        match m.to_laser_scan(&ctx, stamp) {
-            Ok(scan) => {
+        match body.to_laser_scan(&ctx, stamp) {
+            Some(Ok(scan)) => {
                 self.stats.scans_published += 1;
                 self.out.data(scan);
             }
-            Err(_) => self.stats.scans_rejected += 1,
+            Some(Err(_)) | None => self.stats.scans_rejected += 1,
         }
     }
 
@@ -898,8 +902,11 @@ impl Session {
                 });
                 self.phase = Phase::Streaming;
                 self.last_scan = now;
-                let (baud, variant) = (self.baud, self.cfg.variant);
-                self.out.up(|| format!("{baud}, {variant}"));
+                let (baud, variant, stream) = (self.baud, self.cfg.variant, self.cfg.stream);
+                self.out.up(|| match stream {
+                    StreamMode::All => format!("{baud}, {variant}"),
+                    _ => format!("{baud}, {variant}, {stream}"),
+                });
             }
             (Phase::StopStream, ReplyBody::ModeChanged(_)) => self.next_stop_step(now),
             (Phase::RestoreBaud, ReplyBody::ModeChanged(result)) => {
@@ -912,7 +919,7 @@ impl Session {
                 let raw_mode = match phase {
                     Phase::SwitchCommand => self.cfg.baud.mode_code(),
                     Phase::EnterInstall => 0x00,
-                    _ => 0x24,
+                    _ => self.cfg.stream.operating_mode().raw_mode(),
                 };
                 let fault = Fault::ModeRefused { raw_mode, result };
                 if phase == Phase::EnterInstall {
@@ -1026,7 +1033,7 @@ impl Session {
     fn start_stream(&mut self, now: Stamp) {
         self.send(
             Phase::StartStream,
-            Request::SetMode(OperatingMode::ContinuousAll),
+            Request::SetMode(self.cfg.stream.operating_mode()),
             self.cfg.mode_timeout,
             now,
         );
