@@ -2,20 +2,16 @@
 //!
 //! Owns the [`Clock`] seam. Drivers stamp frames on arrival with it; the
 //! daemon uses the monotonic clock on the robot and a simulated clock in
-//! tests. [`TokioClock`] follows tokio's clock, so tests with paused tokio
+//! tests. `TokioClock` (feature `tokio`) follows tokio's clock, so tests with paused tokio
 //! time get deterministic stamps. Nothing here sleeps.
-
-use std::sync::Arc;
 
 use crate::sample::Stamp;
 
 /// A source of the current time.
 pub trait Clock: Send + Sync {
+    /// The current time on this clock.
     fn now(&self) -> Stamp;
 }
-
-/// Shared clock handle.
-pub type SharedClock = Arc<dyn Clock>;
 
 /// `std::time::Instant` since the clock was made.
 #[derive(Clone, Copy, Debug)]
@@ -30,6 +26,7 @@ impl Default for MonotonicClock {
 }
 
 impl MonotonicClock {
+    /// A clock whose zero is now.
     pub fn new() -> MonotonicClock {
         MonotonicClock {
             origin: std::time::Instant::now(),

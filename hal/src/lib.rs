@@ -1,17 +1,39 @@
-//! Hardware abstraction layer for fusemap.
+//! Hardware abstraction for fusemap: the RFLEX base of a Magellan Pro and
+//! the SICK LMS 2xx laser, as codecs, sans-IO sessions, one driver and mock
+//! devices.
 //!
-//! Two device families, each split the same way (see `../shared/STYLE.md` and
-//! `firmware-notes/`): a sans-IO `frame` codec, typed `message`s, a `session`
-//! state machine that takes time as an argument, a `driver` that is the only
-//! place with I/O, and a `mock` device that speaks the same codec from the other
-//! end of the link.
+//! Every device is split the same way (`hal/README.md` shows how a third
+//! one is added):
+//!
+//! - `frame`: bytes ⇄ frames, sans-IO, bounded, resynchronising after
+//!   garbage;
+//! - `message`: frames ⇄ typed messages, device units ⇄ SI units;
+//! - `session`: the protocol as a state machine with time as an input,
+//!   implementing [`device::Session`]: bytes and times in,
+//!   [`device::Action`]s and [`device::Event`]s (`Up`, `Down`, `Warning`,
+//!   `Data`) out;
+//! - `mock` (feature `mock`): a simulated device speaking the same codec from
+//!   the other end of the link.
+//!
+//! One generic driver, `driver::run` (feature `tokio`), runs any session over
+//! a `transport::Link` (a serial port, a pty or an in-memory link): it opens,
+//! initialises, watches, reopens with backoff, restarts a failed session and
+//! shuts down. It is the only code here with I/O.
 //!
 //! - [`rflex`]: the RWI/iRobot RFLEX controller of the Magellan Pro (base
-//!   odometry, velocity, brake, sonar, bumpers, IR, battery).
-//! - [`lms2xx`]: the SICK LMS 2xx laser (LMS 291) telegram protocol.
+//!   odometry, velocity, brake, sonar, bumpers, IR, battery);
+//!   `firmware-notes/rflex.md`, `firmware-notes/magellan-pro.md`.
+//! - [`lms2xx`]: the SICK LMS 2xx laser (LMS 291) telegram protocol;
+//!   `firmware-notes/lms291.md`.
 //!
-//! Everything the rest of the daemon sees is in [`sample`]: SI units with
+//! What the rest of a program sees is in [`sample`]: SI units with
 //! timestamps, never bytes.
+//!
+//! Features: `tokio` (the driver, the transports, the tokio clock) and
+//! `mock` (the mock devices, the `world` they measure, their noise); both
+//! on by default. Without them the crate is the sans-IO core alone.
+
+#![warn(missing_docs)]
 
 pub mod clock;
 pub mod device;
@@ -24,7 +46,7 @@ pub mod rflex;
 pub mod rng;
 pub mod sample;
 #[cfg(feature = "tokio")]
-pub mod shutdown;
+mod shutdown;
 #[cfg(feature = "tokio")]
 pub mod transport;
 #[cfg(feature = "mock")]

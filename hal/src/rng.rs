@@ -12,6 +12,7 @@ pub struct Rng {
 }
 
 impl Rng {
+    /// A generator; the same seed gives the same sequence.
     pub fn new(seed: u64) -> Rng {
         Rng {
             state: seed ^ 0x9E37_79B9_7F4A_7C15,
@@ -19,6 +20,7 @@ impl Rng {
         }
     }
 
+    /// The next 64 random bits.
     pub fn next_u64(&mut self) -> u64 {
         self.state = self.state.wrapping_add(0x9E37_79B9_7F4A_7C15);
         let mut z = self.state;

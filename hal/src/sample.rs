@@ -84,8 +84,11 @@ pub fn wrap_angle(a: f64) -> f64 {
 /// A planar pose: position in metres, heading in radians (counter-clockwise).
 #[derive(Clone, Copy, Debug, Default, PartialEq)]
 pub struct Pose2 {
+    /// Forward (x), metres.
     pub x_m: f64,
+    /// Left (y), metres.
     pub y_m: f64,
+    /// Heading, radians counter-clockwise from x.
     pub theta_rad: f64,
 }
 
@@ -97,6 +100,7 @@ impl Pose2 {
         theta_rad: 0.0,
     };
 
+    /// A pose from its parts.
     pub fn new(x_m: f64, y_m: f64, theta_rad: f64) -> Pose2 {
         Pose2 {
             x_m,
@@ -207,6 +211,7 @@ pub struct SonarReading {
     pub mount: Pose2,
     /// Range in metres; for `NoEcho` it is the echo window's maximum range.
     pub range_m: f32,
+    /// Whether an echo came back.
     pub status: SonarStatus,
 }
 
@@ -215,12 +220,14 @@ pub struct SonarReading {
 pub struct SonarSweep {
     /// When the newest reading arrived.
     pub stamp: Stamp,
+    /// The readings, at most one per transducer.
     pub readings: Vec<SonarReading>,
 }
 
 /// Integrated wheel odometry.
 #[derive(Clone, Copy, Debug, Default, PartialEq)]
 pub struct Odometry {
+    /// When the odometry report arrived.
     pub stamp: Stamp,
     /// Pose in the odometry frame (starts at the identity when the driver starts).
     pub pose: Pose2,
@@ -233,7 +240,9 @@ pub struct Odometry {
 /// Bumper contacts: bit `i` set means bumper `i` is pressed.
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
 pub struct Bumpers {
+    /// When the bumper report arrived.
     pub stamp: Stamp,
+    /// Bit `i` set: bumper `i` is pressed.
     pub pressed: u16,
 }
 
@@ -247,8 +256,11 @@ impl Bumpers {
 /// Battery voltage and brake state from the base's system status.
 #[derive(Clone, Copy, Debug, Default, PartialEq)]
 pub struct BatteryState {
+    /// When the status report arrived.
     pub stamp: Stamp,
+    /// Battery voltage, volts.
     pub volts: f32,
+    /// True while the motors are braked (unpowered).
     pub brake_engaged: bool,
 }
 

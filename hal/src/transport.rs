@@ -114,11 +114,6 @@ impl MemLinkHandle {
         }
     }
 
-    /// True once [`unplug`](Self::unplug) was called.
-    pub fn is_unplugged(&self) -> bool {
-        lock(&self.shared).unplugged
-    }
-
     /// The baud rate each end is set to (`[a, b]`).
     pub fn bauds(&self) -> [u32; 2] {
         lock(&self.shared).baud

@@ -21,6 +21,7 @@ pub trait RangeWorld: Send + Sync {
 /// Where a simulated robot really is: the base mock knows, the laser mock
 /// asks (so both sensors see the world from the same true pose).
 pub trait PoseSource: Send + Sync {
+    /// The robot's pose in the world frame now.
     fn true_pose(&self) -> Pose2;
 }
 
@@ -37,9 +38,13 @@ impl PoseSource for FixedPose {
 /// A line segment with what sees it.
 #[derive(Clone, Copy, Debug, PartialEq)]
 pub struct Segment {
+    /// One end, world frame, metres.
     pub a: (f64, f64),
+    /// The other end.
     pub b: (f64, f64),
+    /// The laser sees it (false for glass).
     pub laser_visible: bool,
+    /// The sonar hears it (false for thin rails or open mesh).
     pub sonar_visible: bool,
 }
 
@@ -72,6 +77,7 @@ pub fn ray_segment(origin: (f64, f64), angle_rad: f64, s: &Segment) -> Option<f6
 /// A world of segments, no sonar physics beyond the nearest echo in the cone.
 #[derive(Clone, Debug, Default, PartialEq)]
 pub struct WallWorld {
+    /// The segments, in no particular order.
     pub segments: Vec<Segment>,
 }
 

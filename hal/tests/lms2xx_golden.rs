@@ -1,9 +1,11 @@
 //! Golden vectors for the LMS 2xx codec.
 //!
-//! Every byte string here was copied by hand from the worked examples in
-//! `shared/reference/lms291.md` (the § named on each vector), never produced
-//! by the code under test. Those examples were themselves checked in the
-//! reference against public driver sources (SL, N3, MR, TL/QM quotes).
+//! Every byte string here was copied by hand from the worked examples of the
+//! project's clean-room LMS 2xx reference, the document
+//! `firmware-notes/lms291.md` distils (the § named on each vector is the
+//! reference's), never produced by the code under test. Those examples were
+//! checked there against public driver sources (the SL, N3, MR and TL/QM of
+//! `firmware-notes/lms291.md`, Sources).
 
 mod lms2xx {
     /// Parses "02 00 01 00 31 15 12" into bytes.

@@ -1,8 +1,10 @@
 //! Golden RFLEX byte vectors.
 //!
-//! Every hex string below is copied from the worked examples of
-//! `shared/reference/rflex.md` (section named on each vector), where the
-//! checksums were worked by hand. None is produced by the code under test.
+//! Every hex string below is copied from the worked examples of the
+//! project's clean-room RFLEX reference, the document
+//! `firmware-notes/rflex.md` distils (section named on each vector), where
+//! the checksums were worked by hand. None is produced by the code under
+//! test.
 
 use fusemap_hal::rflex::message::{Axis, Command, Conversions, IrBank, Report};
 use fusemap_hal::rflex::{Frame, FrameDecoder};

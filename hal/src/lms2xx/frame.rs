@@ -75,24 +75,62 @@ impl Direction {
 /// Why a telegram could not be encoded or was rejected while decoding.
 #[derive(Clone, Debug, PartialEq, Eq, Error)]
 pub enum FrameError {
+    /// A payload too short or too long to frame.
     #[error("payload of {len} bytes is outside the legal {min}..={max}")]
-    PayloadLength { len: usize, min: usize, max: usize },
-    #[error("telegram starts with {found:#04x}, not STX 0x02")]
-    NoStx { found: u8 },
-    #[error("telegram address {found:#04x}, expected {expected:#04x}")]
-    WrongAddress { expected: u8, found: u8 },
-    #[error("declared LEN {declared} is outside the legal {min}..={max}")]
-    BadLength {
-        declared: usize,
+    PayloadLength {
+        /// Its length.
+        len: usize,
+        /// The smallest legal length.
         min: usize,
+        /// The largest legal length.
         max: usize,
     },
+    /// The first byte is not STX.
+    #[error("telegram starts with {found:#04x}, not STX 0x02")]
+    NoStx {
+        /// The byte found instead.
+        found: u8,
+    },
+    /// The telegram comes from (or goes to) another address.
+    #[error("telegram address {found:#04x}, expected {expected:#04x}")]
+    WrongAddress {
+        /// The address wanted.
+        expected: u8,
+        /// The address found.
+        found: u8,
+    },
+    /// LEN outside what the direction allows.
+    #[error("declared LEN {declared} is outside the legal {min}..={max}")]
+    BadLength {
+        /// What LEN says.
+        declared: usize,
+        /// The smallest legal LEN in this direction.
+        min: usize,
+        /// The largest LEN accepted.
+        max: usize,
+    },
+    /// Fewer bytes than LEN promises.
     #[error("telegram needs {needed} bytes, only {available} available")]
-    Truncated { needed: usize, available: usize },
+    Truncated {
+        /// Bytes the whole telegram takes.
+        needed: usize,
+        /// Bytes there are.
+        available: usize,
+    },
+    /// More bytes than one telegram.
     #[error("{extra} bytes follow the telegram")]
-    TrailingBytes { extra: usize },
+    TrailingBytes {
+        /// How many.
+        extra: usize,
+    },
+    /// The CRC does not match.
     #[error("CRC mismatch: telegram carries {expected:#06x}, bytes give {computed:#06x}")]
-    Crc { expected: u16, computed: u16 },
+    Crc {
+        /// The CRC the telegram carries.
+        expected: u16,
+        /// The CRC of the bytes received.
+        computed: u16,
+    },
 }
 
 /// One checked telegram: address plus payload (the bytes LEN counts, i.e.

@@ -22,31 +22,56 @@ use crate::sample::{BeamStatus, LaserScan, Pose2, Stamp};
 
 /// Command and reply codes. A reply code is the command code | 0x80.
 pub mod code {
+    /// `10` software reset.
     pub const RESET: u8 = 0x10;
+    /// `20` operating mode or line rate.
     pub const SET_MODE: u8 = 0x20;
+    /// `30` one scan on request.
     pub const REQUEST_SCAN: u8 = 0x30;
+    /// `31` status.
     pub const REQUEST_STATUS: u8 = 0x31;
+    /// `32` error log.
     pub const REQUEST_ERRORS: u8 = 0x32;
+    /// `35` operating counters.
     pub const REQUEST_OPERATING_DATA: u8 = 0x35;
+    /// `3A` type string.
     pub const REQUEST_TYPE: u8 = 0x3A;
+    /// `3B` variant.
     pub const SET_VARIANT: u8 = 0x3B;
+    /// `74` read the configuration.
     pub const REQUEST_CONFIG: u8 = 0x74;
+    /// `77` write the configuration.
     pub const WRITE_CONFIG: u8 = 0x77;
 
+    /// `90` power-on telegram.
     pub const POWER_ON: u8 = 0x90;
+    /// `91` reset accepted.
     pub const RESET_ACK: u8 = 0x91;
+    /// `92` incorrect command.
     pub const INCORRECT_COMMAND: u8 = 0x92;
+    /// `A0` mode changed (or not).
     pub const MODE_CHANGED: u8 = 0xA0;
+    /// `B0` measured values.
     pub const MEASURED_VALUES: u8 = 0xB0;
+    /// `B6` mean values (mode 26).
     pub const MEAN_VALUES: u8 = 0xB6;
+    /// `B7` subrange values (mode 27).
     pub const SUBRANGE: u8 = 0xB7;
+    /// `BF` mean subrange values (mode 28).
     pub const MEAN_SUBRANGE: u8 = 0xBF;
+    /// `B1` status block.
     pub const STATUS: u8 = 0xB1;
+    /// `B2` error log.
     pub const ERRORS: u8 = 0xB2;
+    /// `B5` operating counters.
     pub const OPERATING_DATA: u8 = 0xB5;
+    /// `BA` type string.
     pub const DEVICE_TYPE: u8 = 0xBA;
+    /// `BB` variant accepted or refused.
     pub const VARIANT: u8 = 0xBB;
+    /// `F4` configuration block.
     pub const CONFIG: u8 = 0xF4;
+    /// `F7` configuration written or refused.
     pub const CONFIG_WRITTEN: u8 = 0xF7;
 
     /// The reply code that answers command `cmd`.
@@ -59,41 +84,88 @@ pub mod code {
 #[derive(Clone, Debug, PartialEq, Eq, Error)]
 pub enum MessageError {
     #[error("empty payload")]
+    /// A payload with no byte at all.
     Empty,
     #[error("{what}: {got} payload bytes, need at least {needed}")]
+    /// Fewer bytes than the message needs.
     TooShort {
+        /// Which message.
         what: &'static str,
+        /// Payload bytes (what LEN counts) it needs.
         needed: usize,
+        /// Payload bytes it got.
         got: usize,
     },
     #[error("{what}: {got} payload bytes, expected {expected}")]
+    /// Not the one length the message has.
     WrongLength {
+        /// Which message.
         what: &'static str,
+        /// Payload bytes (what LEN counts) it has.
         expected: usize,
+        /// Payload bytes it got.
         got: usize,
     },
     #[error("B0 count word declares {declared} values; {data_bytes} value/index bytes follow")]
-    CountMismatch { declared: usize, data_bytes: usize },
+    /// The count word disagrees with the bytes that follow.
+    CountMismatch {
+        /// Values the count word declares.
+        declared: usize,
+        /// Bytes that follow it (values and indices).
+        data_bytes: usize,
+    },
     #[error("measured-value unit bits {raw_unit_bits:#04b} are reserved")]
-    UnknownUnit { raw_unit_bits: u8 },
+    /// Count-word unit bits that name no unit.
+    UnknownUnit {
+        /// Count-word bits 14–15.
+        raw_unit_bits: u8,
+    },
     #[error("measuring mode {raw_mode:#04x} has no known range layout")]
-    UnsupportedMeasuringMode { raw_mode: u8 },
+    /// A measuring mode without a known range layout.
+    UnsupportedMeasuringMode {
+        /// Configuration byte 5.
+        raw_mode: u8,
+    },
     #[error(
         "scan has {got} values; {angle_deg} deg at {resolution_cdeg}/100 deg expects {expected}"
     )]
+    /// A scan with another number of values than its variant or range.
     BeamCount {
+        /// Values expected.
         expected: usize,
+        /// Values received.
         got: usize,
+        /// The variant's field of view.
         angle_deg: u16,
+        /// The variant's resolution, hundredths of a degree.
         resolution_cdeg: u16,
     },
     #[error("subrange {first}..={last} does not lie within the scan's {beams} beams (1-based)")]
-    Subrange { first: u16, last: u16, beams: usize },
+    /// A beam range outside the scan.
+    Subrange {
+        /// First beam, counting from 1.
+        first: u16,
+        /// Last beam, inclusive.
+        last: u16,
+        /// Beams in the variant's complete scan.
+        beams: usize,
+    },
     #[error("configuration block of {got} bytes; expected 32 or 34")]
-    ConfigLength { got: usize },
+    /// A configuration block of neither known length.
+    ConfigLength {
+        /// Bytes received.
+        got: usize,
+    },
     #[error("telegram address {found:#04x} is not the {expected:#04x} this direction uses")]
-    Address { expected: u8, found: u8 },
+    /// A telegram from an address this direction does not use.
+    Address {
+        /// The address this direction uses.
+        expected: u8,
+        /// The address found.
+        found: u8,
+    },
     #[error(transparent)]
+    /// The framing itself was wrong.
     Frame(#[from] FrameError),
 }
 
@@ -129,9 +201,13 @@ pub const fn b0_wire_len(values: usize, with_indices: bool) -> usize {
 /// The four line rates an LMS 2xx supports.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Hash, PartialOrd, Ord)]
 pub enum BaudRate {
+    /// 9600 baud, the power-on rate.
     B9600,
+    /// 19 200 baud.
     B19200,
+    /// 38 400 baud.
     B38400,
+    /// 500 000 baud (RS-422 only).
     B500000,
 }
 
@@ -210,7 +286,10 @@ pub const DEFAULT_PASSWORD: [u8; 8] = *b"SICK_LMS";
 #[derive(Clone, Debug, PartialEq, Eq, Hash)]
 pub enum OperatingMode {
     /// `00` + 8-byte password: allows configuration writes (`77`).
-    Installation { password: [u8; 8] },
+    Installation {
+        /// Eight ASCII bytes.
+        password: [u8; 8],
+    },
     /// `10`.
     Diagnostic,
     /// `24`: stream a `B0` of all values per complete scan.
@@ -245,7 +324,12 @@ pub enum OperatingMode {
     /// `40`/`41`/`42`/`48`: change the line rate.
     SetBaud(BaudRate),
     /// Any other mode byte, with its parameters as sent.
-    Other { raw_mode: u8, raw_params: Vec<u8> },
+    Other {
+        /// The mode byte.
+        raw_mode: u8,
+        /// The parameters after it, as sent.
+        raw_params: Vec<u8>,
+    },
 }
 
 impl OperatingMode {
@@ -496,7 +580,9 @@ impl StreamMode {
 /// Width of the scanned field.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]
 pub enum FieldOfView {
+    /// 100°.
     Deg100,
+    /// 180°.
     Deg180,
 }
 
@@ -513,8 +599,11 @@ impl FieldOfView {
 /// Angle between neighbouring beams.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]
 pub enum AngularResolution {
+    /// 0.25° (100° field only).
     Deg0_25,
+    /// 0.5°.
     Deg0_5,
+    /// 1°.
     Deg1,
 }
 
@@ -576,10 +665,12 @@ impl ScanVariant {
         ScanVariant::new(fov, resolution)
     }
 
+    /// The field of view.
     pub fn fov(self) -> FieldOfView {
         self.fov
     }
 
+    /// The angular resolution.
     pub fn resolution(self) -> AngularResolution {
         self.resolution
     }
@@ -630,11 +721,14 @@ impl fmt::Display for ScanVariant {
 /// Measured-value unit.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]
 pub enum Unit {
+    /// Centimetres (ranges to about 80 m).
     Cm,
+    /// Millimetres (ranges to about 8 m).
     Mm,
 }
 
 impl Unit {
+    /// Metres in one unit.
     pub const fn metres_per_unit(self) -> f64 {
         match self {
             Unit::Cm => 0.01,
@@ -688,6 +782,7 @@ pub enum MeasuringMode {
 }
 
 impl MeasuringMode {
+    /// The mode a configuration byte 5 names (unknown codes kept as `Other`).
     pub fn from_raw(raw: u8) -> MeasuringMode {
         match raw {
             0x00 => MeasuringMode::R13FieldsAbDazzle,
@@ -703,6 +798,7 @@ impl MeasuringMode {
         }
     }
 
+    /// The configuration byte.
     pub fn raw(self) -> u8 {
         match self {
             MeasuringMode::R13FieldsAbDazzle => 0x00,
@@ -789,6 +885,7 @@ pub struct RangeValue {
     pub raw_distance: u16,
     /// The bits above the distance field (fields, dazzle, reflector level).
     pub raw_flags: u8,
+    /// What the value means.
     pub status: BeamStatus,
 }
 
@@ -799,7 +896,9 @@ pub struct RangeValue {
 /// availability bit 1 is set. Both wrap at 256.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]
 pub struct RealTimeIndices {
+    /// The real-time scan counter.
     pub scan: u8,
+    /// The telegram counter.
     pub telegram: u8,
 }
 
@@ -814,17 +913,20 @@ pub struct MeasuredValues {
     pub raw_unit_bits: u8,
     /// The value words as sent.
     pub raw_values: Vec<u16>,
+    /// The real-time indices, when the configuration asks for them.
     pub indices: Option<RealTimeIndices>,
 }
 
 /// Ranges decoded from a `B0` without placing them in angle.
 #[derive(Clone, Debug, PartialEq)]
 pub struct DecodedRanges {
+    /// The unit of the ranges.
     pub unit: Unit,
     /// Largest valid range in this mode and unit.
     pub max_range_m: f32,
     /// Metres where `Valid`, `max_range_m` for `NoReturn`, NaN otherwise.
     pub ranges_m: Vec<f32>,
+    /// What each value means; same length as `ranges_m`.
     pub status: Vec<BeamStatus>,
 }
 
@@ -1065,23 +1167,9 @@ impl LmsConfig {
         LmsConfig { raw }
     }
 
+    /// The block, byte for byte.
     pub fn raw(&self) -> &[u8] {
         &self.raw
-    }
-
-    /// Bytes 0–1: largest object diameter ignored, in cm.
-    pub fn blanking_cm(&self) -> u16 {
-        u16::from_le_bytes([self.raw[0], self.raw[1]])
-    }
-
-    /// Byte 3: sensitivity on the LMS 291 (0 standard, 1 medium, 2 low, 3 high).
-    pub fn raw_sensitivity(&self) -> u8 {
-        self.raw[3]
-    }
-
-    /// Byte 4: availability flags.
-    pub fn raw_availability(&self) -> u8 {
-        self.raw[4]
     }
 
     /// Availability bit 1: B0 telegrams carry real-time indices.
@@ -1099,10 +1187,7 @@ impl LmsConfig {
         Unit::from_raw(self.raw[6])
     }
 
-    pub fn set_raw_availability(&mut self, raw: u8) {
-        self.raw[4] = raw;
-    }
-
+    /// Sets availability bit 1 (real-time indices in every scan).
     pub fn set_real_time_indices(&mut self, on: bool) {
         if on {
             self.raw[4] |= 0b10;
@@ -1111,10 +1196,12 @@ impl LmsConfig {
         }
     }
 
+    /// Sets byte 5.
     pub fn set_measuring_mode(&mut self, mode: MeasuringMode) {
         self.raw[5] = mode.raw();
     }
 
+    /// Sets byte 6.
     pub fn set_unit(&mut self, unit: Unit) {
         self.raw[6] = unit.raw();
     }
@@ -1160,24 +1247,24 @@ pub struct StatusSummary {
 }
 
 impl StatusSummary {
+    /// The rate the baud word names.
     pub fn baud(&self) -> Option<BaudRate> {
         BaudRate::from_raw_status_code(self.raw_baud_code)
     }
 
+    /// The variant at offsets 106–109, if it is a valid one.
     pub fn variant(&self) -> Option<ScanVariant> {
         ScanVariant::from_raw(self.raw_angle_deg, self.raw_resolution_cdeg)
     }
 
+    /// The unit at offset 121.
     pub fn unit(&self) -> Option<Unit> {
         Unit::from_raw(self.raw_unit)
     }
 
+    /// The measuring mode at offset 101.
     pub fn measuring_mode(&self) -> MeasuringMode {
         MeasuringMode::from_raw(self.raw_measuring_mode)
-    }
-
-    pub fn device_ok(&self) -> bool {
-        self.raw_device_status == 0
     }
 }
 
@@ -1210,10 +1297,12 @@ impl StatusBlock {
         StatusBlock { raw }
     }
 
+    /// The data bytes as received.
     pub fn raw(&self) -> &[u8] {
         &self.raw
     }
 
+    /// The fields a driver acts on.
     pub fn summary(&self) -> StatusSummary {
         let r = &self.raw;
         let u16_at = |i: usize| u16::from_le_bytes([r[i], r[i + 1]]);
@@ -1240,15 +1329,22 @@ impl StatusBlock {
 /// Severity in status-byte bits 0–2 and error-type bits 0–2.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Hash, PartialOrd, Ord)]
 pub enum Severity {
+    /// 0: all well.
     Ok,
+    /// 1: information.
     Info,
+    /// 2: warning.
     Warning,
+    /// 3: error.
     Error,
+    /// 4: fatal error.
     Fatal,
+    /// 5–7: undefined.
     Reserved(u8),
 }
 
 impl Severity {
+    /// From bits 0–2 of `raw`.
     pub fn from_raw(raw: u8) -> Severity {
         match raw & 0x07 {
             0 => Severity::Ok,
@@ -1260,6 +1356,7 @@ impl Severity {
         }
     }
 
+    /// A word for logs.
     pub fn as_str(self) -> &'static str {
         match self {
             Severity::Ok => "ok",
@@ -1283,10 +1380,12 @@ impl DeviceStatus {
     /// What a healthy unit sends.
     pub const OK: DeviceStatus = DeviceStatus(0x10);
 
+    /// The byte as sent.
     pub fn raw(self) -> u8 {
         self.0
     }
 
+    /// Its severity (bits 0–2).
     pub fn severity(self) -> Severity {
         Severity::from_raw(self.0)
     }
@@ -1385,7 +1484,9 @@ pub fn error_code_meaning(raw_code: u8) -> &'static str {
 /// One (type, code) pair from the `B2` error log.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]
 pub struct ErrorEntry {
+    /// Type: severity in bits 0–2, bit 7 set when the error is past.
     pub raw_type: u8,
+    /// The error code (see [`error_code_meaning`]).
     pub raw_code: u8,
 }
 
@@ -1395,10 +1496,12 @@ impl ErrorEntry {
         self.raw_type & 0x80 == 0
     }
 
+    /// The severity in the type byte.
     pub fn severity(self) -> Severity {
         Severity::from_raw(self.raw_type)
     }
 
+    /// What the code means, for logs.
     pub fn meaning(self) -> &'static str {
         error_code_meaning(self.raw_code)
     }
@@ -1421,15 +1524,18 @@ impl fmt::Display for ErrorEntry {
 /// and `F7` use 01 for success.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]
 pub enum ModeResult {
+    /// 00: mode changed.
     Ok,
     /// 01 (GB): wrong installation password.
     BadPassword,
     /// 02 (GB): the LMS is faulty.
     Fault,
+    /// Any other result byte.
     Other(u8),
 }
 
 impl ModeResult {
+    /// From the result byte.
     pub fn from_raw(raw: u8) -> ModeResult {
         match raw {
             0 => ModeResult::Ok,
@@ -1439,6 +1545,7 @@ impl ModeResult {
         }
     }
 
+    /// The result byte.
     pub fn raw(self) -> u8 {
         match self {
             ModeResult::Ok => 0,
@@ -1448,6 +1555,7 @@ impl ModeResult {
         }
     }
 
+    /// What the result means, for logs.
     pub fn meaning(self) -> &'static str {
         match self {
             ModeResult::Ok => "mode changed",
@@ -1481,7 +1589,9 @@ pub enum Request {
     /// `3B angle res`, answered by `BB`. Raw so a mock can see what a host
     /// asked for even when it is not a valid variant.
     SetVariant {
+        /// Field of view asked for, degrees.
         raw_angle_deg: u16,
+        /// Resolution asked for, hundredths of a degree.
         raw_resolution_cdeg: u16,
     },
     /// `74`, answered by `F4`.
@@ -1489,7 +1599,12 @@ pub enum Request {
     /// `77 config`, answered by `F7` (needs installation mode).
     WriteConfig(LmsConfig),
     /// Any other command code with its data.
-    Other { code: u8, raw_data: Vec<u8> },
+    Other {
+        /// The command code.
+        code: u8,
+        /// The data after it, as sent.
+        raw_data: Vec<u8>,
+    },
 }
 
 fn expect_len(what: &'static str, data: &[u8], expected: usize) -> Result<(), MessageError> {
@@ -1642,11 +1757,17 @@ impl Request {
 #[derive(Clone, Debug, PartialEq, Eq)]
 pub enum ReplyBody {
     /// `90`: sent unprompted after power-up or reset; text of unknown layout.
-    PowerOn { raw_text: Vec<u8> },
+    PowerOn {
+        /// The text, as sent.
+        raw_text: Vec<u8>,
+    },
     /// `91`: reset accepted.
     ResetAck,
     /// `92`: command refused (a telegram, unlike the NAK byte).
-    IncorrectCommand { raw_data: Vec<u8> },
+    IncorrectCommand {
+        /// Whatever data followed the code.
+        raw_data: Vec<u8>,
+    },
     /// `A0`: answer to any `20` request.
     ModeChanged(ModeResult),
     /// `B0`.
@@ -1685,29 +1806,49 @@ pub enum ReplyBody {
     /// `B5`. Quirk: GearBox doubles the first word to get hours; why is
     /// unknown, so it stays raw.
     OperatingData {
+        /// Operating time counter, raw.
         raw_operating_time: u16,
+        /// Power-on counter.
         raw_switch_ons: u16,
     },
     /// `BA`: type string such as `LMS291;S05…`.
-    DeviceType { raw_text: Vec<u8> },
+    DeviceType {
+        /// The ASCII text, as sent.
+        raw_text: Vec<u8>,
+    },
     /// `BB`: variant accepted (01) or refused (00), with the echo.
     Variant {
+        /// The ok byte was 01.
         accepted: bool,
+        /// Field of view echoed, degrees.
         raw_angle_deg: u16,
+        /// Resolution echoed, hundredths of a degree.
         raw_resolution_cdeg: u16,
     },
     /// `F4`.
     Config(LmsConfig),
     /// `F7`: configuration written (01) or refused, with the echo.
-    ConfigWritten { accepted: bool, config: LmsConfig },
+    ConfigWritten {
+        /// The ok byte was 01.
+        accepted: bool,
+        /// The block echoed.
+        config: LmsConfig,
+    },
     /// Any other reply code with its data.
-    Other { code: u8, raw_data: Vec<u8> },
+    Other {
+        /// The reply code.
+        code: u8,
+        /// The data after it, as sent.
+        raw_data: Vec<u8>,
+    },
 }
 
 /// A telegram from the LMS: body plus trailing status byte.
 #[derive(Clone, Debug, PartialEq, Eq)]
 pub struct Reply {
+    /// What the telegram says.
     pub body: ReplyBody,
+    /// The status byte it ends with.
     pub status: DeviceStatus,
 }
 
@@ -1965,6 +2106,7 @@ impl Reply {
         }
     }
 
+    /// The reply code.
     pub fn code(&self) -> u8 {
         self.body.code()
     }

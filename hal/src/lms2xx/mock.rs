@@ -20,7 +20,7 @@
 //! and plug the same unit into a new link (it stays powered, like a scanner
 //! whose USB adapter vanished). It must never panic on host bytes and never
 //! reuse the host's codec state. Implements `firmware-notes/lms291.md` §10
-//! (the mock), after the reference's §8 notes for a mock device.
+//! (the mock).
 
 use std::sync::{Arc, Mutex, MutexGuard};
 use std::time::Duration;
@@ -41,13 +41,21 @@ use crate::world::{PoseSource, RangeWorld};
 
 /// Operating-mode bytes the mock keeps in its state (the `20` codes).
 pub mod mode {
+    /// `00`: installation mode (configuration writes allowed).
     pub const INSTALLATION: u8 = 0x00;
+    /// `10`: diagnostic mode.
     pub const DIAGNOSTIC: u8 = 0x10;
+    /// `24`: streaming every value of each complete scan.
     pub const CONTINUOUS_ALL: u8 = 0x24;
+    /// `25`: values only on request (the power-on mode).
     pub const ON_REQUEST: u8 = 0x25;
+    /// `2A`: streaming interlaced partial scans.
     pub const CONTINUOUS_PARTIAL: u8 = 0x2A;
+    /// `26`: streaming means.
     pub const MEAN: u8 = 0x26;
+    /// `27`: streaming a range of beams.
     pub const SUBRANGE: u8 = 0x27;
+    /// `28`: streaming means of a range of beams.
     pub const MEAN_SUBRANGE: u8 = 0x28;
 
     /// True for the modes in which the unit streams on its own.
@@ -62,6 +70,7 @@ pub mod mode {
 /// How the mock scanner is built and how it behaves.
 #[derive(Clone, Debug, PartialEq)]
 pub struct MockLmsConfig {
+    /// Seed of the range noise; the same seed gives the same run.
     pub seed: u64,
     /// The rate the unit talks at when the mock starts. Anything but 9600
     /// also becomes its permanent rate (the unit keeps it over resets).
@@ -78,6 +87,7 @@ pub struct MockLmsConfig {
     pub mount: Pose2,
     /// Device address; replies come from 0x80 | address.
     pub unit_address: u8,
+    /// The installation-mode password it accepts.
     pub password: [u8; 8],
     /// The `BA` type text.
     pub type_text: Vec<u8>,
@@ -121,7 +131,9 @@ pub struct MockLmsState {
     pub raw_mode: u8,
     /// What the unit streams in modes 24, 26, 27 and 28.
     pub stream: StreamMode,
+    /// Field of view and resolution now.
     pub variant: ScanVariant,
+    /// The configuration block in EEPROM.
     pub config: LmsConfig,
     /// The status byte that ends every telegram (0x10 when healthy).
     pub status_byte: DeviceStatus,
@@ -147,10 +159,15 @@ pub struct MockLmsState {
     pub unplugged: bool,
     /// Ask for a power cycle (handled at the mock's next tick).
     pub power_cycle: bool,
+    /// Measurement telegrams sent.
     pub scans_sent: u64,
+    /// Telegrams of any kind sent.
     pub telegrams_sent: u64,
+    /// ACK bytes sent.
     pub acks_sent: u64,
+    /// NAK bytes sent.
     pub naks_sent: u64,
+    /// Times the line rate changed.
     pub baud_changes: u64,
     /// Mirror-complete scans, sent or not (the real-time scan index).
     pub scans_completed: u64,
@@ -169,18 +186,22 @@ impl MockLmsHandle {
         self.state.lock().unwrap_or_else(|e| e.into_inner())
     }
 
+    /// The rate the unit talks at now.
     pub fn baud(&self) -> BaudRate {
         self.state().baud
     }
 
+    /// The current `20` mode byte (see [`mode`]).
     pub fn raw_mode(&self) -> u8 {
         self.state().raw_mode
     }
 
+    /// True in any streaming mode (24, 26, 27, 28, 2A).
     pub fn is_streaming(&self) -> bool {
         mode::is_streaming(self.state().raw_mode)
     }
 
+    /// Every request decoded so far (the newest 10 000 at most).
     pub fn requests(&self) -> Vec<Request> {
         self.state().requests.clone()
     }
@@ -204,18 +225,22 @@ impl MockLmsHandle {
         };
     }
 
+    /// Writes these bytes before the next telegram (garbage on the line).
     pub fn inject_garbage(&self, bytes: &[u8]) {
         self.state().garbage.extend_from_slice(bytes);
     }
 
+    /// Sends the next `n` telegrams with a wrong CRC.
     pub fn corrupt_next(&self, n: u32) {
         self.state().corrupt_next += n;
     }
 
+    /// Drops the next `n` telegrams silently.
     pub fn drop_next(&self, n: u32) {
         self.state().drop_next += n;
     }
 
+    /// Answers the next `n` host telegrams with a NAK byte only.
     pub fn nak_next(&self, n: u32) {
         self.state().nak_next += n;
     }
@@ -226,10 +251,12 @@ impl MockLmsHandle {
         self.state().refuse.push((code, times));
     }
 
+    /// Hears and says nothing while true (a hung unit; the mirror turns on).
     pub fn set_silent(&self, silent: bool) {
         self.state().silent = silent;
     }
 
+    /// The status byte every telegram ends with from now on.
     pub fn set_status_byte(&self, status: DeviceStatus) {
         self.state().status_byte = status;
     }
@@ -283,6 +310,7 @@ const IDLE_GAP: Duration = Duration::from_millis(15);
 const HOUSEKEEPING: Duration = Duration::from_millis(10);
 
 impl MockLms {
+    /// A unit measuring `world` from where `pose` says the robot is, powered up as `cfg` says; run it with [`run`](Self::run) or [`run_pty`](Self::run_pty).
     pub fn new(
         cfg: MockLmsConfig,
         world: Arc<dyn RangeWorld>,
@@ -329,6 +357,7 @@ impl MockLms {
         }
     }
 
+    /// A handle on the unit's state, for truth and fault injection.
     pub fn handle(&self) -> MockLmsHandle {
         self.handle.clone()
     }
@@ -509,7 +538,7 @@ impl MockLms {
             let before = rejected(decoder);
             let ev = decoder.next_frame();
             if rejected(decoder) > before && !self.handle.state().silent {
-                // §8: a bad CRC or impossible length gets the NAK byte and
+                // Notes §3: a bad CRC or impossible length gets the NAK byte and
                 // nothing else.
                 out.push(Out::Byte(NAK));
                 self.handle.state().naks_sent += 1;
@@ -557,7 +586,7 @@ impl MockLms {
                     continue;
                 }
                 Out::Switch(rate) => {
-                    // Quirk (§1.3): the unit answers a baud change at the
+                    // Quirk (notes §4.2): the unit answers a baud change at the
                     // old rate and switches once that is out.
                     tokio::time::sleep_until(line.free_at).await;
                     {

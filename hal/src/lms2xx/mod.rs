@@ -3,8 +3,8 @@
 //! Layers, bottom up: [`frame`] (bytes ⇄ telegrams, CRC, resync),
 //! [`message`] (telegrams ⇄ typed requests and replies, device units ⇄ SI),
 //! [`session`] (start-up, probing, streaming and shutdown as a state machine
-//! with time as an input, run over a link by [`crate::driver`]) and
-//! [`mock`] (a simulated LMS 291 speaking the same codec from the scanner's
+//! with time as an input, run over a link by `crate::driver`) and
+//! `mock` (a simulated LMS 291 speaking the same codec from the scanner's
 //! end). Facts: `firmware-notes/lms291.md`.
 
 pub mod frame;

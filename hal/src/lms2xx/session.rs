@@ -9,7 +9,7 @@
 //! and the idle-line rule of §1 (after `idle_gap` of silence a half-received
 //! telegram is abandoned). Input is the bytes that arrived with their
 //! arrival time on the daemon clock, and `now`; output is
-//! [`Action`](crate::device::Action)s and [`Event`]s through the
+//! [`Action`]s and [`Event`]s through the
 //! [`device::Session`] trait. It must never do I/O, read a clock, sleep, or
 //! look at bytes below the telegram level itself (that is `frame`).
 //!

@@ -27,8 +27,11 @@ const MAX_BODY: usize = MAX_DATA + 5;
 /// One RFLEX frame, delimiters and escapes removed.
 #[derive(Clone, PartialEq, Eq)]
 pub struct Frame {
+    /// The subsystem: system, motor, joystick, sonar, digital I/O, IR.
     pub port: u8,
+    /// A packet counter the base ignores (the host may pick any value).
     pub id: u8,
+    /// What the message is, within its port.
     pub opcode: u8,
     len: u8,
     data: [u8; MAX_DATA],
@@ -144,25 +147,54 @@ impl Frame {
 /// Why a frame could not be encoded for the host direction.
 #[derive(Debug, Clone, PartialEq, Eq, Error)]
 pub enum EncodeError {
+    /// A 0x1B byte the host may not send.
     #[error(
         "byte 0x1B at frame offset {offset} would need stuffing, which the base may not accept"
     )]
-    EscapeInBody { offset: usize },
+    EscapeInBody {
+        /// Where in the frame, counting the `1B 02` start.
+        offset: usize,
+    },
 }
 
 /// Why bytes were dropped by the decoder.
 #[derive(Debug, Clone, PartialEq, Eq, Error)]
 pub enum FrameError {
+    /// The XOR checksum does not match.
     #[error("checksum mismatch: frame says 0x{expected:02X}, computed 0x{computed:02X}")]
-    Checksum { expected: u8, computed: u8 },
+    Checksum {
+        /// The checksum byte the frame carries.
+        expected: u8,
+        /// The checksum of the bytes received.
+        computed: u8,
+    },
+    /// LEN disagrees with the bytes between the delimiters.
     #[error("length mismatch: LEN says {declared} data bytes, frame holds {available}")]
-    Length { declared: usize, available: usize },
+    Length {
+        /// What LEN says.
+        declared: usize,
+        /// Data bytes actually received.
+        available: usize,
+    },
+    /// Fewer bytes than the header and checksum need.
     #[error("frame too short: {len} body bytes, at least 5 needed")]
-    TooShort { len: usize },
+    TooShort {
+        /// Body bytes received.
+        len: usize,
+    },
+    /// A new `1B 02` arrived before the end delimiter.
     #[error("frame truncated after {len} body bytes by a new start of frame")]
-    Truncated { len: usize },
+    Truncated {
+        /// Body bytes received before the new start.
+        len: usize,
+    },
+    /// `1B` followed by a byte that is no escape.
     #[error("invalid escape 1B {byte:02X} inside a frame")]
-    BadEscape { byte: u8 },
+    BadEscape {
+        /// The byte after the `1B`.
+        byte: u8,
+    },
+    /// No end delimiter within the largest possible body.
     #[error("frame body over {max} bytes without an end delimiter", max = MAX_BODY)]
     Overflow,
 }
@@ -174,10 +206,15 @@ pub struct DecoderStats {
     pub frames: u64,
     /// Bytes discarded while hunting for a start of frame.
     pub bytes_skipped: u64,
+    /// Frames dropped for a wrong checksum.
     pub checksum_errors: u64,
+    /// Frames dropped for a length that does not add up.
     pub length_errors: u64,
+    /// Frames cut short by a new start.
     pub truncated: u64,
+    /// Frames dropped for an invalid escape.
     pub bad_escapes: u64,
+    /// Frames dropped for running past the largest body.
     pub overflows: u64,
 }
 
@@ -216,6 +253,7 @@ impl Default for FrameDecoder {
 }
 
 impl FrameDecoder {
+    /// A decoder hunting for the first start of frame.
     pub fn new() -> FrameDecoder {
         FrameDecoder {
             state: State::Hunt,

@@ -11,32 +11,53 @@ use thiserror::Error;
 
 use super::frame::{Frame, ESC};
 
-/// Module addresses.
+/// Module addresses (the frame's port byte).
 pub mod port {
+    /// System: status and battery.
     pub const SYS: u8 = 1;
+    /// Motion controller: velocity, brake, odometry reports.
     pub const MOT: u8 = 2;
+    /// The on-board joystick.
     pub const JSTK: u8 = 3;
+    /// The sonar ring.
     pub const SONAR: u8 = 4;
+    /// Digital I/O (the bumpers).
     pub const DIO: u8 = 5;
+    /// Infrared sensors.
     pub const IR: u8 = 6;
 }
 
 /// Opcodes per port.
 pub mod opcode {
+    /// SYS: status request and report.
     pub const SYS_STATUS: u8 = 1;
+    /// MOT: drive one axis at a speed.
     pub const MOT_AXIS_SET_DIR: u8 = 7;
+    /// MOT: restore the controller's defaults.
     pub const MOT_SET_DEFAULTS: u8 = 10;
+    /// MOT: engage the brake.
     pub const MOT_BRAKE_SET: u8 = 11;
+    /// MOT: release the brake.
     pub const MOT_BRAKE_RELEASE: u8 = 12;
+    /// MOT: an odometry report.
     pub const MOT_SYSTEM_REPORT: u8 = 33;
+    /// MOT: ask for periodic odometry reports.
     pub const MOT_SYSTEM_REPORT_REQ: u8 = 34;
+    /// JSTK: ask for the joystick state (also its report).
     pub const JSTK_GET_STATE: u8 = 0;
+    /// SONAR: start or stop the ring.
     pub const SONAR_RUN: u8 = 0;
+    /// SONAR: a report of readings.
     pub const SONAR_REPORT: u8 = 2;
+    /// DIO: ask for periodic reports.
     pub const DIO_REPORTS_REQ: u8 = 0;
+    /// DIO: a report.
     pub const DIO_REPORT: u8 = 1;
+    /// DIO: a report sent on change.
     pub const DIO_UPDATE: u8 = 3;
+    /// IR: start or stop the sensors.
     pub const IR_RUN: u8 = 0;
+    /// IR: a report of readings.
     pub const IR_REPORT: u8 = 1;
 }
 
@@ -48,8 +69,9 @@ pub const STD_TRANS_TORQUE: u32 = 30_000;
 pub const STD_ROT_TORQUE: u32 = 35_000;
 /// Raw sonar value meaning "no echo inside the window".
 pub const SONAR_NO_ECHO: u16 = 0x7FFE;
-/// Digital I/O addresses of the Magellan Pro's bumpers (bit style).
+/// Digital I/O address of the Magellan Pro's bumpers 0–7 (one bit each).
 pub const BUMPER_ADDR_LOW: u8 = 0x40;
+/// Digital I/O address of bumpers 8–15.
 pub const BUMPER_ADDR_HIGH: u8 = 0x41;
 /// IR bank block: timestamp, 8 values, one reserved byte.
 pub const IR_BANK_LEN: usize = 13;
@@ -57,11 +79,14 @@ pub const IR_BANK_LEN: usize = 13;
 /// Motion axis.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]
 pub enum Axis {
+    /// Forward and back.
     Translation = 0,
+    /// Turning on the spot.
     Rotation = 1,
 }
 
 impl Axis {
+    /// The axis a raw axis byte names.
     pub fn from_raw(raw: u8) -> Option<Axis> {
         match raw {
             0 => Some(Axis::Translation),
@@ -103,26 +128,47 @@ pub enum Command {
     MotBrakeRelease,
     /// Drive one axis at a speed: magnitude plus a direction flag.
     MotAxisSetDir {
+        /// Which axis.
         axis: Axis,
+        /// Speed magnitude, device units per second.
         raw_velocity: u32,
+        /// Acceleration, device units per second squared.
         raw_acceleration: u32,
+        /// Torque limit, device units.
         raw_torque: u32,
         /// True for forward / counter-clockwise (and for zero).
         positive: bool,
     },
-    /// Periodic odometry reports: period in µs, bit k of the mask for axis k.
-    MotSystemReportReq { raw_period_us: u32, axis_mask: u32 },
-    /// Start (mode 2) or stop (mode 0) the sonar with its timing in µs.
+    /// Periodic odometry reports.
+    MotSystemReportReq {
+        /// Report period, µs (0 stops them).
+        raw_period_us: u32,
+        /// Bit k set: report axis k.
+        axis_mask: u32,
+    },
+    /// Start (mode 2) or stop (mode 0) the sonar.
     SonarRun {
+        /// Listening time per transducer, µs.
         raw_echo_delay_us: u32,
+        /// Pause between pings, µs.
         raw_ping_delay_us: u32,
+        /// Pause after a whole set, µs.
         raw_set_delay_us: u32,
+        /// 2 runs, 0 stops.
         mode: u8,
     },
-    /// Digital I/O (bumper) reports with a period in µs; 0 turns them off.
-    DioReportsReq { raw_period_us: u32 },
-    /// IR on (run 2) or off (all zero); the five values' meaning is unknown.
-    IrRun { raw_params: [u32; 5], run: u8 },
+    /// Digital I/O (bumper) reports.
+    DioReportsReq {
+        /// Report period, µs; 0 turns them off.
+        raw_period_us: u32,
+    },
+    /// IR on (run 2) or off (all zero).
+    IrRun {
+        /// Five values Player sends; their meaning is unknown.
+        raw_params: [u32; 5],
+        /// 2 runs, 0 stops.
+        run: u8,
+    },
     /// Ask for the joystick state.
     JoystickGetState,
 }
@@ -130,17 +176,34 @@ pub enum Command {
 /// Why a frame is not a message we understand.
 #[derive(Debug, Clone, PartialEq, Eq, Error)]
 pub enum MessageError {
+    /// A port/opcode pair this layer does not know.
     #[error("unknown message: port {port} opcode {opcode}")]
-    Unknown { port: u8, opcode: u8 },
+    Unknown {
+        /// The frame's port.
+        port: u8,
+        /// The frame's opcode.
+        opcode: u8,
+    },
+    /// A known message with a payload of the wrong size.
     #[error("port {port} opcode {opcode}: payload of {len} bytes, expected {expected}")]
     BadLength {
+        /// The frame's port.
         port: u8,
+        /// The frame's opcode.
         opcode: u8,
+        /// Payload bytes received.
         len: usize,
+        /// What the message needs, in words.
         expected: &'static str,
     },
+    /// A field with a value the message cannot carry.
     #[error("invalid field {field}: {value}")]
-    BadField { field: &'static str, value: u32 },
+    BadField {
+        /// The field's name.
+        field: &'static str,
+        /// Its value.
+        value: u32,
+    },
 }
 
 fn be32(d: &[u8], at: usize) -> u32 {
@@ -303,7 +366,9 @@ impl Command {
 /// One bank of an IR report.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub struct IrBank {
+    /// The controller's clock when it measured, milliseconds.
     pub raw_timestamp: u32,
+    /// One byte per sensor.
     pub raw_values: [u8; 8],
 }
 
@@ -312,39 +377,62 @@ pub struct IrBank {
 pub enum Report {
     /// Battery voltage and brake.
     SysStatus {
+        /// The controller's clock, milliseconds.
         raw_timestamp: u32,
+        /// Battery voltage, hundredths of a volt above the power offset.
         raw_voltage: u32,
+        /// True while the motors are braked.
         brake_engaged: bool,
     },
     /// Odometry of one axis.
     Motor {
+        /// A return value of unknown meaning.
         raw_rv: u32,
+        /// The controller's clock, milliseconds.
         raw_timestamp: u32,
+        /// 0 translation, 1 rotation.
         axis: u8,
+        /// The axis counter (32 bits, wrapping).
         raw_position: i32,
+        /// Its speed, device units per second.
         raw_velocity: i32,
+        /// Its acceleration as commanded.
         raw_acceleration: u32,
+        /// Its torque limit as commanded.
         raw_torque: u32,
     },
     /// Zero or more sonar readings `(raw id, raw range)`.
     Sonar {
+        /// A return value of unknown meaning.
         raw_retval: u32,
+        /// The controller's clock, milliseconds.
         raw_timestamp: u32,
+        /// `(raw id, raw range)` pairs; id = bank × 16 + index in bank.
         readings: Vec<(u8, u16)>,
     },
     /// A digital I/O event; bumpers are at addresses 0x40 and 0x41.
     Dio {
+        /// The controller's clock, milliseconds.
         raw_timestamp: u32,
+        /// The I/O address.
         address: u8,
+        /// Its bits (the low byte carries eight bumpers).
         raw_value: u16,
     },
     /// IR readings per bank.
-    Ir { banks: Vec<IrBank> },
+    Ir {
+        /// One block per bank.
+        banks: Vec<IrBank>,
+    },
     /// The on-board joystick.
     Joystick {
+        /// The controller's clock, milliseconds.
         raw_timestamp: u32,
+        /// Stick x, device units.
         raw_x: i32,
+        /// Stick y, device units.
         raw_y: i32,
+        /// Button bits.
         buttons: u8,
     },
 }

@@ -30,7 +30,9 @@ use crate::world::RangeWorld;
 /// How the mock base behaves.
 #[derive(Clone, Debug, PartialEq)]
 pub struct MockBaseConfig {
+    /// Device units of the base (as the session uses them).
     pub conversions: Conversions,
+    /// Which sonars exist and where they sit.
     pub sonar_layout: SonarLayout,
     /// Half-angle of each sonar's cone (the Magellan's sonars are 30° wide).
     pub sonar_half_angle_rad: f64,
@@ -38,18 +40,24 @@ pub struct MockBaseConfig {
     pub sonar_parallel_banks: bool,
     /// Wheels stop when no motion command arrives for this long.
     pub watchdog: Duration,
-    /// Odometry noise: relative standard deviation per simulation step.
+    /// Translation noise of the odometry: relative standard deviation per
+    /// simulation step.
     pub trans_noise_frac: f64,
+    /// Rotation noise: relative standard deviation per simulation step.
     pub rot_noise_frac: f64,
+    /// Seed of the noise; the same seed gives the same run.
     pub seed: u64,
     /// Brake engaged at power-up.
     pub brake_at_start: bool,
+    /// Battery voltage reported.
     pub battery_v: f64,
+    /// Where the base starts in the world.
     pub start_pose: Pose2,
     /// Raw counter values at power-up (to exercise wraparound).
     pub start_counts: (i32, i32),
     /// Acceleration used when a command asks for zero.
     pub default_trans_accel_mps2: f64,
+    /// Rotational acceleration used when a command asks for zero.
     pub default_rot_accel_radps2: f64,
     /// Simulation step.
     pub step: Duration,
@@ -86,15 +94,21 @@ impl Default for MockBaseConfig {
 /// What tests can see and change while the mock runs.
 #[derive(Debug)]
 pub struct MockBaseState {
+    /// Where the base really is (the odometry drifts from it).
     pub true_pose: Pose2,
     /// The wheel speeds right now.
     pub true_velocity: VelocityCommand,
+    /// True while the brake is on (wheels held at zero).
     pub brake_engaged: bool,
+    /// The sonar is firing.
     pub sonar_on: bool,
+    /// The IR sensors are on.
     pub ir_on: bool,
     /// Odometry report period (µs) and axis mask, as last requested.
     pub odometry_period_us: u32,
+    /// Axis mask of the odometry reports, as last requested.
     pub odometry_mask: u32,
+    /// Digital I/O report period (µs), as last requested.
     pub dio_period_us: u32,
     /// Every command received, in order (bounded to the newest 20 000).
     pub commands: Vec<Command>,
@@ -112,6 +126,7 @@ pub struct MockBaseState {
     pub unplugged: bool,
     /// Frames sent, and times the watchdog stopped the wheels.
     pub frames_sent: u64,
+    /// Times the watchdog stopped the wheels.
     pub watchdog_stops: u64,
 }
 
@@ -127,30 +142,37 @@ impl MockBaseHandle {
         self.state.lock().unwrap_or_else(|e| e.into_inner())
     }
 
+    /// Where the base really is.
     pub fn true_pose(&self) -> Pose2 {
         self.state().true_pose
     }
 
+    /// Every command received so far (the newest 20 000 at most).
     pub fn commands(&self) -> Vec<Command> {
         self.state().commands.clone()
     }
 
+    /// Sets the bumper bits to report (bit i = bumper i).
     pub fn set_bumpers(&self, bits: u16) {
         self.state().bumpers = bits;
     }
 
+    /// Writes these bytes before the next frame (garbage on the line).
     pub fn inject_garbage(&self, bytes: &[u8]) {
         self.state().garbage.extend_from_slice(bytes);
     }
 
+    /// Sends the next `n` frames with a wrong checksum.
     pub fn corrupt_next(&self, n: u32) {
         self.state().corrupt_next += n;
     }
 
+    /// Drops the next `n` frames silently.
     pub fn drop_next(&self, n: u32) {
         self.state().drop_next += n;
     }
 
+    /// Stops (or resumes) sending anything.
     pub fn set_silent(&self, silent: bool) {
         self.state().silent = silent;
     }
@@ -209,6 +231,7 @@ fn stuff_with_checksum(f: &Frame, chk: u8) -> Vec<u8> {
 }
 
 impl MockBase {
+    /// A base in `world`, powered up as `cfg` says; run it with [`run`](Self::run).
     pub fn new(cfg: MockBaseConfig, world: Arc<dyn RangeWorld>) -> MockBase {
         let state = MockBaseState {
             true_pose: cfg.start_pose,
@@ -238,6 +261,7 @@ impl MockBase {
         }
     }
 
+    /// A handle on the base's state, for truth and fault injection.
     pub fn handle(&self) -> MockBaseHandle {
         self.handle.clone()
     }

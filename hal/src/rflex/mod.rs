@@ -3,7 +3,7 @@
 //! Layers, bottom up: [`frame`] (bytes ⇄ frames), [`message`] (frames ⇄
 //! typed commands and reports, device units ⇄ SI), [`session`] (the init,
 //! keep-alive, odometry and shutdown procedures as a state machine with time
-//! as an input, run over a link by [`crate::driver`]) and [`mock`] (a
+//! as an input, run over a link by `crate::driver`) and `mock` (a
 //! simulated Magellan Pro base speaking the same codec from the other end).
 //! Facts: `firmware-notes/rflex.md`, `firmware-notes/magellan-pro.md`.
 

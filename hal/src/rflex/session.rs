@@ -27,8 +27,11 @@ use crate::sample::{
 /// Sonar timing for SONAR_RUN, in microseconds.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub struct SonarTiming {
+    /// How long each transducer listens for its echo.
     pub echo_delay_us: u32,
+    /// Pause between two pings.
     pub ping_delay_us: u32,
+    /// Pause after a whole set has fired.
     pub set_delay_us: u32,
 }
 
@@ -104,21 +107,25 @@ impl SonarLayout {
 /// Everything the session needs to know about the robot.
 #[derive(Clone, Debug, PartialEq)]
 pub struct SessionConfig {
+    /// Device units of the base (odometry, sonar, battery).
     pub conversions: Conversions,
     /// Odometry report period asked of the base.
     pub odometry_period_us: u32,
     /// Bumper (digital I/O) report period asked of the base.
     pub dio_period_us: u32,
-    /// Acceleration sent with every motion command.
+    /// Translational acceleration sent with every motion command.
     pub trans_accel_mps2: f64,
+    /// Rotational acceleration sent with every motion command.
     pub rot_accel_radps2: f64,
-    /// Commands are clamped to these.
+    /// Speed commands are clamped to, metres per second.
     pub max_speed_mps: f64,
+    /// Turn rate commands are clamped to, radians per second.
     pub max_turn_radps: f64,
     /// Release the brake during init (motors on).
     pub release_brake: bool,
     /// Sonar timing, or `None` to leave the sonar off.
     pub sonar: Option<SonarTiming>,
+    /// Where the sonars are and how their raw ids map.
     pub sonar_layout: SonarLayout,
     /// Turn the IR sensors on.
     pub ir: bool,
@@ -134,7 +141,9 @@ pub struct SessionConfig {
     pub command_gap: Duration,
     /// Odometry steps beyond `margin × max speed × Δt + slack` are rejected.
     pub jump_margin: f64,
+    /// Slack added to the translation bound, metres.
     pub jump_slack_m: f64,
+    /// Slack added to the rotation bound, radians.
     pub jump_slack_rad: f64,
 }
 
