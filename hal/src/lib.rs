@@ -56,3 +56,8 @@ pub use sample::{
     BatteryState, BeamStatus, Bumpers, LaserScan, Odometry, Pose2, SonarReading, SonarStatus,
     SonarSweep, Stamp, VelocityCommand,
 };
+
+/// The README's example, compiled as a doctest so it cannot rot.
+#[cfg(all(doctest, feature = "tokio"))]
+#[doc = include_str!("../README.md")]
+pub struct ReadmeDoctests;
