@@ -88,7 +88,9 @@ fn main() -> std::io::Result<()> {
         match driver.await {
             Ok(Ok(s)) => println!(
                 "stopped (clean: {}): {} scans published, {} telegrams rejected",
-                s.stopped_cleanly, s.session.scans_published, s.decoder.crc_errors
+                s.stopped_cleanly,
+                s.session.stats().scans_published,
+                s.session.decoder_stats().crc_errors
             ),
             Ok(Err(e)) => println!("driver failed: {e}"),
             Err(e) => println!("driver panicked: {e}"),

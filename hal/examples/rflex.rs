@@ -110,8 +110,8 @@ fn main() -> std::io::Result<()> {
         match driver.await {
             Ok(Ok(s)) => println!(
                 "stopped and braked: {} odometry samples, {} frames dropped",
-                s.session.odometry_published,
-                s.decoder.frames_dropped()
+                s.session.stats().odometry_published,
+                s.session.decoder_stats().frames_dropped()
             ),
             Ok(Err(e)) => println!("driver failed: {e}"),
             Err(e) => println!("driver panicked: {e}"),

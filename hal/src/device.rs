@@ -61,7 +61,8 @@ pub struct LinkStats {
 
 /// A device's protocol as a state machine with time as an input.
 ///
-/// The driver calls, in any order and as often as it likes: [`receive`]
+/// A session is built from its configuration (`From<Config>`, which the
+/// driver uses). The driver calls, in any order and as often as it likes: [`receive`]
 /// with each chunk read from the link, [`command`] with the newest command,
 /// [`poll`] at least by [`next_deadline`], then drains [`next_action`] and
 /// [`next_event`] (actions in order). A session is created once and kept
@@ -77,23 +78,13 @@ pub struct LinkStats {
 /// [`start`]: Session::start
 /// [`link_lost`]: Session::link_lost
 pub trait Session {
-    /// The device's name in logs ("rflex", "lms").
-    const NAME: &'static str;
-    /// Everything the session needs to know about the device.
-    type Config: Clone;
     /// What the daemon tells the device (a velocity; nothing for a sensor).
     type Command;
     /// What the device measures, in SI units with stamps.
     type Sample;
     /// What goes wrong, for `Down` and `Warning`.
     type Fault: fmt::Display;
-    /// Protocol counters for the run summary.
-    type Stats: Copy + Default + fmt::Debug;
-    /// The frame decoder's own counters.
-    type DecoderStats: Copy + Default + fmt::Debug;
 
-    /// A session that has not started.
-    fn new(cfg: Self::Config) -> Self;
     /// Begins (or, after a reconnection or a failure, begins again) the
     /// initialisation, knowing nothing about the device's state.
     fn start(&mut self, now: Stamp);
@@ -114,16 +105,31 @@ pub trait Session {
     fn is_failed(&self) -> bool;
     /// The link failed (EOF, an error, a write timeout); the driver reopens it.
     fn link_lost(&mut self, reason: &str, now: Stamp);
-    /// The next thing to do with the link.
-    fn next_action(&mut self) -> Option<Action>;
-    /// The next event to publish.
-    fn next_event(&mut self) -> Option<EventOf<Self>>;
-    /// Protocol counters.
-    fn stats(&self) -> Self::Stats;
-    /// The decoder's counters.
-    fn decoder_stats(&self) -> Self::DecoderStats;
+    /// The queues the session fills.
+    fn outbox(&mut self) -> &mut Outbox<Self::Sample, Self::Fault>;
     /// The decoder's counters in the common shape.
     fn link_stats(&self) -> LinkStats;
+
+    /// The device's name in logs: unless a device says otherwise, the
+    /// module its session lives in (`rflex`, `lms2xx`), read from the type's
+    /// path (only ever shown to people, so its exact form does not matter).
+    fn name() -> &'static str
+    where
+        Self: Sized,
+    {
+        let path = std::any::type_name::<Self>();
+        path.split("::").nth(1).unwrap_or(path)
+    }
+
+    /// The next thing to do with the link.
+    fn next_action(&mut self) -> Option<Action> {
+        self.outbox().next_action()
+    }
+
+    /// The next event to publish.
+    fn next_event(&mut self) -> Option<EventOf<Self>> {
+        self.outbox().next_event()
+    }
 }
 
 /// The queues a session fills and the driver drains: actions in order,

@@ -100,12 +100,10 @@ pub struct DriverIo<S: Session> {
 }
 
 /// What the driver reports when it returns.
-#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
-pub struct DriverSummary<T, D> {
-    /// The session's counters.
-    pub session: T,
-    /// The frame decoder's counters.
-    pub decoder: D,
+#[derive(Debug)]
+pub struct DriverSummary<S> {
+    /// The session as it ended: its counters, its decoder's, its state.
+    pub session: S,
     /// Successful reopens after the first open.
     pub reconnects: u64,
     /// The shutdown sequence ran to its end.
@@ -157,24 +155,24 @@ impl Backoff {
 /// `|| async { open_serial(path, 9600) }`; a session that needs another
 /// rate sets it. Returns the open error once `max_reopen_attempts` opens in
 /// a row have failed.
-pub async fn run<S, L, F, Fut>(
+pub async fn run<S, C, L, F, Fut>(
     mut open: F,
-    cfg: DriverConfig<S::Config>,
+    cfg: DriverConfig<C>,
     mut io: DriverIo<S>,
-) -> io::Result<DriverSummary<S::Stats, S::DecoderStats>>
+) -> io::Result<DriverSummary<S>>
 where
-    S: Session,
+    S: Session + From<C>,
+    C: Clone,
     L: Link,
     F: FnMut() -> Fut,
     Fut: Future<Output = io::Result<L>>,
 {
-    let mut session = S::new(cfg.session.clone());
+    let mut session = S::from(cfg.session.clone());
     let mut backoff = Backoff::new(cfg.reconnect_min, cfg.reconnect_max);
     let mut failures = 0u32;
     let mut connected_once = false;
-    let summary = |s: &S, c: &DriverCounters, clean: bool| DriverSummary {
-        session: s.stats(),
-        decoder: s.decoder_stats(),
+    let summary = |session: S, c: &DriverCounters, clean: bool| DriverSummary {
+        session,
         reconnects: c.reconnects.load(Ordering::Relaxed),
         stopped_cleanly: clean,
     };
@@ -182,14 +180,14 @@ where
         // A device that was connected gets one more open at shutdown, so a
         // port that came back just then still hears the stop sequence.
         if shutdown_requested(&io.shutdown) && !connected_once {
-            return Ok(summary(&session, &io.counters, false));
+            return Ok(summary(session, &io.counters, false));
         }
         match open().await {
             Ok(mut link) => {
                 if connected_once {
                     io.counters.reconnects.fetch_add(1, Ordering::Relaxed);
                     info!(
-                        device = S::NAME,
+                        device = S::name(),
                         attempts = failures,
                         "port reopened, initialising again"
                     );
@@ -209,14 +207,14 @@ where
                 .run()
                 .await;
                 match end {
-                    End::Stopped => return Ok(summary(&session, &io.counters, true)),
+                    End::Stopped => return Ok(summary(session, &io.counters, true)),
                     End::Lost(e) => {
                         session.link_lost(&e.to_string(), io.clock.now());
                         if publish_events(&mut session, &io) {
                             backoff.reset();
                         }
                         if shutdown_requested(&io.shutdown) {
-                            return Ok(summary(&session, &io.counters, false));
+                            return Ok(summary(session, &io.counters, false));
                         }
                     }
                 }
@@ -225,13 +223,13 @@ where
                 failures += 1;
                 io.counters.open_failures.fetch_add(1, Ordering::Relaxed);
                 if failures == 1 || failures.is_power_of_two() {
-                    warn!(device = S::NAME, attempt = failures, error = %e, "cannot open port, retrying");
+                    warn!(device = S::name(), attempt = failures, error = %e, "cannot open port, retrying");
                 }
                 if cfg.max_reopen_attempts.is_some_and(|m| failures >= m) {
                     return Err(e);
                 }
                 if shutdown_requested(&io.shutdown) {
-                    return Ok(summary(&session, &io.counters, false));
+                    return Ok(summary(session, &io.counters, false));
                 }
             }
         }
@@ -252,10 +250,10 @@ fn publish_events<S: Session>(session: &mut S, io: &DriverIo<S>) -> bool {
         match &e {
             Event::Up(how) => {
                 up = true;
-                info!(device = S::NAME, %how, "device up")
+                info!(device = S::name(), %how, "device up")
             }
-            Event::Down(f) => warn!(device = S::NAME, fault = %f, "device down"),
-            Event::Warning(f) => warn!(device = S::NAME, fault = %f, "device warning"),
+            Event::Down(f) => warn!(device = S::name(), fault = %f, "device down"),
+            Event::Warning(f) => warn!(device = S::name(), fault = %f, "device warning"),
             Event::Data(_) => {}
         }
         match io.events.try_send(e) {
@@ -264,7 +262,7 @@ fn publish_events<S: Session>(session: &mut S, io: &DriverIo<S>) -> bool {
                 let n = io.counters.events_dropped.fetch_add(1, Ordering::Relaxed) + 1;
                 if n.is_power_of_two() {
                     warn!(
-                        device = S::NAME,
+                        device = S::name(),
                         dropped = n,
                         "event queue full, events dropped"
                     );
@@ -281,16 +279,16 @@ fn timed_out(what: &str) -> io::Error {
 }
 
 /// One open link and the session running on it.
-struct Conn<'a, S: Session, L> {
+struct Conn<'a, S: Session, C, L> {
     link: &'a mut L,
     session: &'a mut S,
-    cfg: &'a DriverConfig<S::Config>,
+    cfg: &'a DriverConfig<C>,
     io: &'a mut DriverIo<S>,
     backoff: &'a mut Backoff,
     logged: LinkStats,
 }
 
-impl<S: Session, L: Link> Conn<'_, S, L> {
+impl<S: Session, C, L: Link> Conn<'_, S, C, L> {
     async fn run(&mut self) -> End {
         let mut buf = [0u8; 1024];
         let mut stopping = false;
@@ -324,7 +322,7 @@ impl<S: Session, L: Link> Conn<'_, S, L> {
                 let at = *retry_at.get_or_insert_with(|| {
                     let wait = self.backoff.next();
                     info!(
-                        device = S::NAME,
+                        device = S::name(),
                         wait_ms = wait.as_millis() as u64,
                         "session failed; starting again after a pause"
                     );
@@ -394,7 +392,7 @@ impl<S: Session, L: Link> Conn<'_, S, L> {
                     if let Err(e) = self.link.discard_input() {
                         return Some(End::Lost(e));
                     }
-                    debug!(device = S::NAME, bps, "host line rate set");
+                    debug!(device = S::name(), bps, "host line rate set");
                 }
             }
         }
@@ -416,13 +414,13 @@ impl<S: Session, L: Link> Conn<'_, S, L> {
             let bits = |x: u64| u64::BITS - x.leading_zeros();
             if bits(now.frames_rejected) != bits(before.frames_rejected) {
                 warn!(
-                    device = S::NAME,
+                    device = S::name(),
                     rejected_total = now.frames_rejected,
                     "corrupt frames skipped"
                 );
             } else {
                 debug!(
-                    device = S::NAME,
+                    device = S::name(),
                     rejected_total = now.frames_rejected,
                     "corrupt frames skipped"
                 );
@@ -434,7 +432,7 @@ impl<S: Session, L: Link> Conn<'_, S, L> {
                 .bytes_skipped
                 .fetch_add(skipped, Ordering::Relaxed);
             debug!(
-                device = S::NAME,
+                device = S::name(),
                 skipped_total = now.bytes_skipped,
                 "garbage between frames skipped"
             );

@@ -41,6 +41,8 @@ pub mod device;
 pub mod driver;
 pub mod latest;
 pub mod lms2xx;
+#[cfg(feature = "mock")]
+pub mod mock;
 pub mod rflex;
 #[cfg(feature = "mock")]
 pub mod rng;

@@ -26,7 +26,8 @@ use fusemap_hal::lms2xx::frame::{
 };
 use fusemap_hal::lms2xx::message::{
     BaudRate, DeviceStatus, ErrorEntry, LmsConfig, MeasuredValues, ModeResult, OperatingMode,
-    Reply, ReplyBody, Request, ScanVariant, StatusBlock, StatusSummary, DEFAULT_PASSWORD,
+    Reduction, Reply, ReplyBody, Request, ScanVariant, StatusBlock, StatusSummary,
+    DEFAULT_PASSWORD,
 };
 use fusemap_hal::rflex::message::{Axis, Command, IrBank, Report};
 use fusemap_hal::rflex::{Frame as RflexFrame, FrameDecoder as RflexDecoder};
@@ -411,13 +412,14 @@ fn random_reply(rng: &mut Rng) -> Reply {
             raw_type: rng.byte(),
             raw_code: rng.byte(),
         }]),
-        6 => ReplyBody::Subrange {
-            first: 1,
-            last: 5,
+        6 => ReplyBody::Reduced {
+            reduction: Reduction::Subrange { first: 1, last: 5 },
             values: random_values(rng, 5),
         },
-        7 => ReplyBody::MeanValues {
-            samples: rng.byte(),
+        7 => ReplyBody::Reduced {
+            reduction: Reduction::Mean {
+                samples: rng.byte(),
+            },
             values: random_values(rng, 181),
         },
         _ => ReplyBody::IncorrectCommand { raw_data: vec![] },
@@ -439,10 +441,11 @@ fn random_request(rng: &mut Rng) -> Request {
         }),
         5 => Request::set_variant(ScanVariant::POWER_ON),
         6 => Request::WriteConfig(LmsConfig::mock_default()),
-        _ => Request::SetMode(OperatingMode::Subrange {
+        _ => Request::SetMode(OperatingMode::Reduced(Reduction::MeanSubrange {
+            samples: rng.byte(),
             first: rng.next() as u16,
             last: rng.next() as u16,
-        }),
+        })),
     }
 }
 

@@ -11,13 +11,13 @@ use fusemap_hal::clock::{Clock, MonotonicClock, TokioClock};
 use fusemap_hal::driver::{self, DriverCounters};
 use fusemap_hal::lms2xx::frame::{Frame, FrameDecoder};
 use fusemap_hal::lms2xx::message::{
-    AngularResolution, BaudRate, FieldOfView, LmsConfig, MeasuredValues, MeasuringMode, ReplyBody,
-    ScanContext, ScanVariant, StreamMode, Unit,
+    AngularResolution, BaudRate, FieldOfView, LmsConfig, MeasuredValues, MeasuringMode, Reduction,
+    ReplyBody, ScanContext, ScanVariant, StreamMode, Unit,
 };
 use fusemap_hal::lms2xx::mock::mode;
 use fusemap_hal::lms2xx::{
-    DriverConfig, DriverIo, DriverSummary, Event, Fault, MockLms, MockLmsConfig, MockLmsHandle,
-    Reply, SessionConfig,
+    DriverConfig, DriverIo, Event, Fault, MockLms, MockLmsConfig, MockLmsHandle, Reply,
+    SessionConfig,
 };
 use fusemap_hal::sample::{BeamStatus, LaserScan, Pose2, Stamp};
 use fusemap_hal::transport::{LineControl, MemLink};
@@ -27,6 +27,7 @@ use tokio::sync::watch;
 use tokio::task::JoinHandle;
 
 type Slot = Arc<Mutex<Option<MemLink>>>;
+type DriverSummary = driver::DriverSummary<fusemap_hal::lms2xx::Session>;
 
 /// Where the robot stands in the default room (off-centre, turned), so
 /// ranges differ beam to beam.
@@ -422,8 +423,8 @@ async fn stalled_stream_is_reported_then_recovers_after_reprobing() {
     rig.run_for(Duration::from_secs(1)).await;
     assert!(rig.scans().len() > n + 2, "scans flow again");
     let (summary, _) = rig.stop().await;
-    assert!(summary.session.stalls >= 1);
-    assert!(summary.session.probe_cycles >= 2);
+    assert!(summary.session.stats().stalls >= 1);
+    assert!(summary.session.stats().probe_cycles >= 2);
 }
 
 #[tokio::test(start_paused = true)]
@@ -440,7 +441,7 @@ async fn naks_are_resent_and_too_many_reprobe() {
     assert!(rig.faults().is_empty(), "{:?}", rig.faults());
     assert_eq!(rig.handle.state().naks_sent, 2);
     let (summary, _) = rig.stop().await;
-    assert_eq!(summary.session.naks, 2);
+    assert_eq!(summary.session.stats().naks, 2);
 
     // Three in a row: reported with the command, then start-up again.
     let mut rig = start(MockLmsConfig::default(), cfg);
@@ -455,7 +456,11 @@ async fn naks_are_resent_and_too_many_reprobe() {
         rig.faults()
     );
     let (summary, _) = rig.stop().await;
-    assert!(summary.session.naks >= 3, "{:?}", summary.session);
+    assert!(
+        summary.session.stats().naks >= 3,
+        "{:?}",
+        summary.session.stats()
+    );
 }
 
 #[tokio::test(start_paused = true)]
@@ -481,7 +486,11 @@ async fn corrupt_telegrams_and_garbage_are_skipped_while_streaming() {
     assert!((28..=36).contains(&got), "{got} scans");
     assert!(rig.faults().is_empty(), "{:?}", rig.faults());
     let (summary, _) = rig.stop().await;
-    assert!(summary.decoder.crc_errors >= 3, "{:?}", summary.decoder);
+    assert!(
+        summary.session.decoder_stats().crc_errors >= 3,
+        "{:?}",
+        summary.session.decoder_stats()
+    );
 }
 
 #[tokio::test(start_paused = true)]
@@ -1348,10 +1357,10 @@ async fn mock_streams_means_and_subranges() {
 
 #[tokio::test(start_paused = true)]
 async fn driver_streams_a_subrange_and_means_when_configured() {
-    let sub = StreamMode::Subrange {
+    let sub = StreamMode::Reduced(Reduction::Subrange {
         first: 91,
         last: 271,
-    };
+    });
     let cfg = DriverConfig {
         session: SessionConfig {
             stream: sub,
@@ -1373,7 +1382,7 @@ async fn driver_streams_a_subrange_and_means_when_configured() {
     // Means of 4 scans at 500k: one telegram every 4 × 26.7 ms.
     let cfg = DriverConfig {
         session: SessionConfig {
-            stream: StreamMode::Mean { samples: 4 },
+            stream: StreamMode::Reduced(Reduction::Mean { samples: 4 }),
             ..session_cfg(BaudRate::B500000)
         },
         ..DriverConfig::default()

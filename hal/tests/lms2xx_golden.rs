@@ -195,8 +195,8 @@ mod lms2xx {
         use fusemap_hal::lms2xx::frame::{decode_telegram, Direction};
         use fusemap_hal::lms2xx::message::{
             b0_wire_len, transmission_time, BaudRate, DeviceStatus, LmsConfig, MeasuredValues,
-            MeasuringMode, ModeResult, OperatingMode, RealTimeIndices, Reply, ReplyBody, Request,
-            ScanContext, ScanVariant, DEFAULT_PASSWORD,
+            MeasuringMode, ModeResult, OperatingMode, RealTimeIndices, Reduction, Reply, ReplyBody,
+            Request, ScanContext, ScanVariant, DEFAULT_PASSWORD,
         };
         use fusemap_hal::{BeamStatus, Pose2, Stamp};
         use std::time::Duration;
@@ -275,11 +275,14 @@ mod lms2xx {
                 ),
                 (Request::RequestScan, "02 00 02 00 30 01 31 18"),
                 (
-                    Request::SetMode(OperatingMode::Subrange { first: 1, last: 5 }),
+                    Request::SetMode(OperatingMode::Reduced(Reduction::Subrange {
+                        first: 1,
+                        last: 5,
+                    })),
                     "02 00 06 00 20 27 01 00 05 00 72 B8",
                 ),
                 (
-                    Request::SetMode(OperatingMode::MeanValues { samples: 10 }),
+                    Request::SetMode(OperatingMode::Reduced(Reduction::Mean { samples: 10 })),
                     "02 00 03 00 20 26 0A 76 3E",
                 ),
                 (Request::RequestOperatingData, "02 00 03 00 35 00 00 64 32"),
@@ -471,9 +474,8 @@ mod lms2xx {
             let r = reply(wire);
             assert_eq!(
                 r.body,
-                ReplyBody::Subrange {
-                    first: 1,
-                    last: 5,
+                ReplyBody::Reduced {
+                    reduction: Reduction::Subrange { first: 1, last: 5 },
                     values: five_values_mm()
                 }
             );
@@ -488,18 +490,20 @@ mod lms2xx {
             let b6 = hex(&format!("B6 0A {values} 10"));
             assert_eq!(
                 Reply::decode_payload(&b6).expect("B6").body,
-                ReplyBody::MeanValues {
-                    samples: 10,
+                ReplyBody::Reduced {
+                    reduction: Reduction::Mean { samples: 10 },
                     values: five_values_mm()
                 }
             );
             let bf = hex(&format!("BF 04 5B 00 5F 00 {values} 10"));
             assert_eq!(
                 Reply::decode_payload(&bf).expect("BF").body,
-                ReplyBody::MeanSubrange {
-                    samples: 4,
-                    first: 91,
-                    last: 95,
+                ReplyBody::Reduced {
+                    reduction: Reduction::MeanSubrange {
+                        samples: 4,
+                        first: 91,
+                        last: 95
+                    },
                     values: five_values_mm()
                 }
             );
@@ -510,11 +514,9 @@ mod lms2xx {
                 measuring_mode: MeasuringMode::R13FieldsAbDazzle,
                 mount: Pose2::IDENTITY,
             };
-            let ReplyBody::MeanSubrange {
-                first,
-                last,
+            let ReplyBody::Reduced {
+                reduction: Reduction::MeanSubrange { first, last, .. },
                 values,
-                ..
             } = Reply::decode_payload(&bf).expect("BF").body
             else {
                 panic!("not BF");

@@ -12,8 +12,7 @@ use fusemap_hal::driver::{self, DriverCounters};
 use fusemap_hal::latest::{latest, LatestSender};
 use fusemap_hal::rflex::message::{Axis, Command};
 use fusemap_hal::rflex::{
-    DriverConfig, DriverIo, DriverSummary, Event, Fault, MockBase, MockBaseConfig, MockBaseHandle,
-    Sample,
+    DriverConfig, DriverIo, Event, Fault, MockBase, MockBaseConfig, MockBaseHandle, Sample,
 };
 use fusemap_hal::sample::{Odometry, Pose2, SonarStatus, VelocityCommand};
 use fusemap_hal::transport::{open_serial, MemLink};
@@ -22,6 +21,7 @@ use tokio::sync::watch;
 use tokio::task::JoinHandle;
 
 type Slot = Arc<Mutex<Option<MemLink>>>;
+type DriverSummary = driver::DriverSummary<fusemap_hal::rflex::Session>;
 
 struct Rig {
     mock: MockBaseHandle,
@@ -207,8 +207,8 @@ async fn driver_initialises_releases_brake_and_odometry_follows_a_square() {
     );
     assert!(rig.faults().is_empty(), "no faults: {:?}", rig.faults());
     let (summary, _) = rig.stop().await;
-    assert!(summary.session.odometry_published > 100);
-    assert_eq!(summary.decoder.frames_dropped(), 0);
+    assert!(summary.session.stats().odometry_published > 100);
+    assert_eq!(summary.session.decoder_stats().frames_dropped(), 0);
 }
 
 #[tokio::test(start_paused = true)]
@@ -315,11 +315,11 @@ async fn corrupt_frames_and_garbage_are_counted_and_skipped() {
     assert!(pose_close(&odo, &truth, 0.03, 0.03), "{odo:?} vs {truth:?}");
     let (summary, _) = rig.stop().await;
     assert!(
-        summary.decoder.checksum_errors >= 5,
+        summary.session.decoder_stats().checksum_errors >= 5,
         "{:?}",
-        summary.decoder
+        summary.session.decoder_stats()
     );
-    assert!(summary.decoder.frames_dropped() >= 5);
+    assert!(summary.session.decoder_stats().frames_dropped() >= 5);
 }
 
 #[tokio::test(start_paused = true)]

@@ -341,6 +341,16 @@ pub struct FrameStats {
     pub bytes_discarded: u64,
 }
 
+impl From<FrameStats> for crate::device::LinkStats {
+    fn from(s: FrameStats) -> Self {
+        crate::device::LinkStats {
+            frames: s.telegrams + s.acks + s.naks,
+            frames_rejected: s.crc_errors + s.oversize + s.undersize + s.truncated,
+            bytes_skipped: s.bytes_skipped,
+        }
+    }
+}
+
 /// Streaming telegram decoder: push bytes in, pull [`Frame`]s out.
 ///
 /// Resynchronisation: at an STX with the expected address and a plausible

@@ -172,6 +172,13 @@ pub enum MessageError {
 // ---------------------------------------------------------------------------
 // Line and scan timing (notes §6)
 
+/// Appends 16-bit words, least significant byte first (as every LMS word).
+fn push_le(out: &mut Vec<u8>, words: &[u16]) {
+    for w in words {
+        out.extend_from_slice(&w.to_le_bytes());
+    }
+}
+
 /// Bits on the wire per byte: the LMS uses 8N1 (start, 8 data, stop).
 pub const BITS_PER_BYTE: u32 = 10;
 
@@ -298,29 +305,9 @@ pub enum OperatingMode {
     MonitorOnRequest,
     /// `2A`: stream each interlaced partial scan as it is measured.
     ContinuousPartial,
-    /// `26 n`: stream the mean of every `samples` scans (`B6`).
-    MeanValues {
-        /// Scans averaged per telegram (2..=250 on a real unit).
-        samples: u8,
-    },
-    /// `27 first last`: stream beams `first..=last` (1-based) of each scan
-    /// (`B7`).
-    Subrange {
-        /// First beam sent, counting from 1.
-        first: u16,
-        /// Last beam sent, inclusive.
-        last: u16,
-    },
-    /// `28 n first last`: stream the mean of beams `first..=last` over
-    /// every `samples` scans (`BF`).
-    MeanSubrange {
-        /// Scans averaged per telegram.
-        samples: u8,
-        /// First beam sent, counting from 1.
-        first: u16,
-        /// Last beam sent, inclusive.
-        last: u16,
-    },
+    /// `26`, `27`, `28`: stream fewer values than `24` does (means over
+    /// several scans, a range of beams, or both).
+    Reduced(Reduction),
     /// `40`/`41`/`42`/`48`: change the line rate.
     SetBaud(BaudRate),
     /// Any other mode byte, with its parameters as sent.
@@ -341,9 +328,7 @@ impl OperatingMode {
             OperatingMode::ContinuousAll => 0x24,
             OperatingMode::MonitorOnRequest => 0x25,
             OperatingMode::ContinuousPartial => 0x2A,
-            OperatingMode::MeanValues { .. } => 0x26,
-            OperatingMode::Subrange { .. } => 0x27,
-            OperatingMode::MeanSubrange { .. } => 0x28,
+            OperatingMode::Reduced(r) => r.mode_code(),
             OperatingMode::SetBaud(b) => b.mode_code(),
             OperatingMode::Other { raw_mode, .. } => *raw_mode,
         }
@@ -354,20 +339,7 @@ impl OperatingMode {
         match self {
             OperatingMode::Installation { password } => out.extend_from_slice(password),
             OperatingMode::Other { raw_params, .. } => out.extend_from_slice(raw_params),
-            OperatingMode::MeanValues { samples } => out.push(*samples),
-            OperatingMode::Subrange { first, last } => {
-                out.extend_from_slice(&first.to_le_bytes());
-                out.extend_from_slice(&last.to_le_bytes());
-            }
-            OperatingMode::MeanSubrange {
-                samples,
-                first,
-                last,
-            } => {
-                out.push(*samples);
-                out.extend_from_slice(&first.to_le_bytes());
-                out.extend_from_slice(&last.to_le_bytes());
-            }
+            OperatingMode::Reduced(r) => r.encode(out),
             _ => {}
         }
     }
@@ -403,33 +375,14 @@ impl OperatingMode {
             0x24 => bare(OperatingMode::ContinuousAll),
             0x25 => bare(OperatingMode::MonitorOnRequest),
             0x2A => bare(OperatingMode::ContinuousPartial),
-            0x26..=0x28 => {
-                let u16_at = |i: usize| u16::from_le_bytes([params[i], params[i + 1]]);
-                let expected = match raw_mode {
-                    0x26 => 1,
-                    0x27 => 4,
-                    _ => 5,
-                };
-                if params.len() != expected {
-                    return Err(MessageError::WrongLength {
-                        what: "operating mode 20 26/27/28",
-                        expected: expected + 2,
-                        got: data.len() + 1,
-                    });
-                }
-                Ok(match raw_mode {
-                    0x26 => OperatingMode::MeanValues { samples: params[0] },
-                    0x27 => OperatingMode::Subrange {
-                        first: u16_at(0),
-                        last: u16_at(2),
-                    },
-                    _ => OperatingMode::MeanSubrange {
-                        samples: params[0],
-                        first: u16_at(1),
-                        last: u16_at(3),
-                    },
-                })
-            }
+            0x26..=0x28 => match Reduction::decode(raw_mode, params) {
+                Some(r) if params.len() == r.params_len() => Ok(OperatingMode::Reduced(r)),
+                _ => Err(MessageError::WrongLength {
+                    what: "operating mode 20 26/27/28",
+                    expected: Reduction::params_len_of(raw_mode) + 2,
+                    got: data.len() + 1,
+                }),
+            },
             m => match BaudRate::from_mode_code(m) {
                 Some(b) => bare(OperatingMode::SetBaud(b)),
                 None => Ok(OperatingMode::Other {
@@ -444,26 +397,26 @@ impl OperatingMode {
 // ---------------------------------------------------------------------------
 // Streaming output (modes 24, 26, 27, 28)
 
-/// What a streaming unit sends: every value of each scan (`24`), the mean
-/// of several scans (`26`), a range of beams (`27`), or both (`28`).
-#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Hash)]
-pub enum StreamMode {
-    /// `24`: a `B0` per complete scan.
-    #[default]
-    All,
-    /// `26 n`: a `B6` with the mean of every `samples` scans.
+/// What modes 26, 27 and 28 send instead of every value of every scan: the
+/// mean of several scans, a range of beams, or the mean of a range. The
+/// same parameters travel in the `20` request and at the head of the reply
+/// (`B6`, `B7`, `BF`), so one type serves both.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]
+pub enum Reduction {
+    /// `26 n` → `B6`: the mean of every `samples` scans.
     Mean {
-        /// Scans averaged per telegram.
+        /// Scans averaged per telegram (2..=250 on a real unit).
         samples: u8,
     },
-    /// `27`: a `B7` with beams `first..=last` (1-based) of each scan.
+    /// `27 first last` → `B7`: beams `first..=last` (1-based) of each scan.
     Subrange {
         /// First beam, counting from 1.
         first: u16,
         /// Last beam, inclusive.
         last: u16,
     },
-    /// `28`: a `BF` with the mean of beams `first..=last` over `samples`.
+    /// `28 n first last` → `BF`: the mean of beams `first..=last` over
+    /// every `samples` scans.
     MeanSubrange {
         /// Scans averaged per telegram.
         samples: u8,
@@ -474,17 +427,137 @@ pub enum StreamMode {
     },
 }
 
-impl fmt::Display for StreamMode {
+impl Reduction {
+    /// The `20` mode byte that asks for it.
+    pub fn mode_code(self) -> u8 {
+        match self {
+            Reduction::Mean { .. } => 0x26,
+            Reduction::Subrange { .. } => 0x27,
+            Reduction::MeanSubrange { .. } => 0x28,
+        }
+    }
+
+    /// The code of the telegrams it streams.
+    pub fn reply_code(self) -> u8 {
+        match self {
+            Reduction::Mean { .. } => code::MEAN_VALUES,
+            Reduction::Subrange { .. } => code::SUBRANGE,
+            Reduction::MeanSubrange { .. } => code::MEAN_SUBRANGE,
+        }
+    }
+
+    /// The mode byte of the reduction a reply code carries.
+    pub fn mode_code_of_reply(reply_code: u8) -> Option<u8> {
+        match reply_code {
+            code::MEAN_VALUES => Some(0x26),
+            code::SUBRANGE => Some(0x27),
+            code::MEAN_SUBRANGE => Some(0x28),
+            _ => None,
+        }
+    }
+
+    /// Bytes of its parameters.
+    pub fn params_len(self) -> usize {
+        Self::params_len_of(self.mode_code())
+    }
+
+    /// Bytes of the parameters of mode byte `mode_code` (26, 27 or 28).
+    pub fn params_len_of(mode_code: u8) -> usize {
+        match mode_code {
+            0x26 => 1,
+            0x27 => 4,
+            _ => 5,
+        }
+    }
+
+    /// Appends the parameters (count u8, first and last u16 LE).
+    pub fn encode(self, out: &mut Vec<u8>) {
+        match self {
+            Reduction::Mean { samples } => out.push(samples),
+            Reduction::Subrange { first, last } => push_le(out, &[first, last]),
+            Reduction::MeanSubrange {
+                samples,
+                first,
+                last,
+            } => {
+                out.push(samples);
+                Reduction::Subrange { first, last }.encode(out);
+            }
+        }
+    }
+
+    /// The parameters of mode byte `mode_code` at the start of `bytes`
+    /// (`None` if the mode is none of 26, 27, 28 or the bytes are short).
+    pub fn decode(mode_code: u8, bytes: &[u8]) -> Option<Reduction> {
+        let u16_at = |i: usize| Some(u16::from_le_bytes([*bytes.get(i)?, *bytes.get(i + 1)?]));
+        Some(match mode_code {
+            0x26 => Reduction::Mean {
+                samples: *bytes.first()?,
+            },
+            0x27 => Reduction::Subrange {
+                first: u16_at(0)?,
+                last: u16_at(2)?,
+            },
+            0x28 => Reduction::MeanSubrange {
+                samples: *bytes.first()?,
+                first: u16_at(1)?,
+                last: u16_at(3)?,
+            },
+            _ => return None,
+        })
+    }
+
+    /// Scans that go into one telegram.
+    pub fn samples(self) -> u32 {
+        match self {
+            Reduction::Subrange { .. } => 1,
+            Reduction::Mean { samples } | Reduction::MeanSubrange { samples, .. } => {
+                u32::from(samples.max(1))
+            }
+        }
+    }
+
+    /// The beam range, for the subrange modes.
+    pub fn range(self) -> Option<(u16, u16)> {
+        match self {
+            Reduction::Mean { .. } => None,
+            Reduction::Subrange { first, last } | Reduction::MeanSubrange { first, last, .. } => {
+                Some((first, last))
+            }
+        }
+    }
+}
+
+impl fmt::Display for Reduction {
     fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
         match *self {
-            StreamMode::All => f.write_str("all values"),
-            StreamMode::Mean { samples } => write!(f, "mean of {samples} scans"),
-            StreamMode::Subrange { first, last } => write!(f, "beams {first}..={last}"),
-            StreamMode::MeanSubrange {
+            Reduction::Mean { samples } => write!(f, "mean of {samples} scans"),
+            Reduction::Subrange { first, last } => write!(f, "beams {first}..={last}"),
+            Reduction::MeanSubrange {
                 samples,
                 first,
                 last,
             } => write!(f, "mean of {samples} scans of beams {first}..={last}"),
+        }
+    }
+}
+
+/// What a streaming unit sends: every value of each scan (`24`) or a
+/// [`Reduction`] of them (`26`, `27`, `28`).
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Hash)]
+pub enum StreamMode {
+    /// `24`: a `B0` per complete scan.
+    #[default]
+    All,
+    /// `26`, `27` or `28`.
+    Reduced(Reduction),
+}
+
+impl fmt::Display for StreamMode {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        match self {
+            StreamMode::All => f.write_str("all values"),
+            StreamMode::Reduced(r) => r.fmt(f),
         }
     }
 }
@@ -494,58 +567,28 @@ impl StreamMode {
     pub fn operating_mode(self) -> OperatingMode {
         match self {
             StreamMode::All => OperatingMode::ContinuousAll,
-            StreamMode::Mean { samples } => OperatingMode::MeanValues { samples },
-            StreamMode::Subrange { first, last } => OperatingMode::Subrange { first, last },
-            StreamMode::MeanSubrange {
-                samples,
-                first,
-                last,
-            } => OperatingMode::MeanSubrange {
-                samples,
-                first,
-                last,
-            },
+            StreamMode::Reduced(r) => OperatingMode::Reduced(r),
         }
-    }
-
-    /// The output a `20` request asks for, if it is one of these.
-    pub fn from_operating_mode(m: &OperatingMode) -> Option<StreamMode> {
-        Some(match *m {
-            OperatingMode::ContinuousAll => StreamMode::All,
-            OperatingMode::MeanValues { samples } => StreamMode::Mean { samples },
-            OperatingMode::Subrange { first, last } => StreamMode::Subrange { first, last },
-            OperatingMode::MeanSubrange {
-                samples,
-                first,
-                last,
-            } => StreamMode::MeanSubrange {
-                samples,
-                first,
-                last,
-            },
-            _ => return None,
-        })
     }
 
     /// Scans that go into one telegram.
     pub fn samples(self) -> u32 {
         match self {
-            StreamMode::All | StreamMode::Subrange { .. } => 1,
-            StreamMode::Mean { samples } | StreamMode::MeanSubrange { samples, .. } => {
-                u32::from(samples.max(1))
-            }
+            StreamMode::All => 1,
+            StreamMode::Reduced(r) => r.samples(),
         }
     }
 
     /// The beams one telegram carries with `variant`, if the range fits it.
     pub fn beams(self, variant: ScanVariant) -> Option<usize> {
-        match self {
-            StreamMode::All | StreamMode::Mean { .. } => Some(variant.beam_count()),
-            StreamMode::Subrange { first, last } | StreamMode::MeanSubrange { first, last, .. } => {
-                let (f, l) = (usize::from(first), usize::from(last));
-                (f >= 1 && f <= l && l <= variant.beam_count()).then(|| l - f + 1)
-            }
-        }
+        let Some((first, last)) = (match self {
+            StreamMode::All => None,
+            StreamMode::Reduced(r) => r.range(),
+        }) else {
+            return Some(variant.beam_count());
+        };
+        let (f, l) = (usize::from(first), usize::from(last));
+        (f >= 1 && f <= l && l <= variant.beam_count()).then(|| l - f + 1)
     }
 
     /// Size on the wire of one telegram of this output (0 if the range does
@@ -553,9 +596,7 @@ impl StreamMode {
     pub fn wire_len(self, variant: ScanVariant, with_indices: bool) -> usize {
         let head = match self {
             StreamMode::All => 0,
-            StreamMode::Mean { .. } => 1,
-            StreamMode::Subrange { .. } => 4,
-            StreamMode::MeanSubrange { .. } => 5,
+            StreamMode::Reduced(r) => r.params_len(),
         };
         self.beams(variant)
             .map_or(0, |n| b0_wire_len(n, with_indices) + head)
@@ -956,10 +997,8 @@ impl MeasuredValues {
     }
 
     fn encode_data(&self, out: &mut Vec<u8>) {
-        out.extend_from_slice(&self.raw_count_word().to_le_bytes());
-        for v in &self.raw_values {
-            out.extend_from_slice(&v.to_le_bytes());
-        }
+        push_le(out, &[self.raw_count_word()]);
+        push_le(out, &self.raw_values);
         if let Some(ix) = self.indices {
             out.push(ix.scan);
             out.push(ix.telegram);
@@ -1055,14 +1094,7 @@ impl MeasuredValues {
         } else {
             (v.beam_count(), v.resolution_rad())
         };
-        if self.raw_values.len() != expected {
-            return Err(MessageError::BeamCount {
-                expected,
-                got: self.raw_values.len(),
-                angle_deg: v.fov().degrees(),
-                resolution_cdeg: v.resolution().centidegrees(),
-            });
-        }
+        self.expect_beams(v, expected)?;
         let offset_rad = if self.partial {
             f64::from(self.partial_index) * 0.25 * PI / 180.0
         } else {
@@ -1090,18 +1122,23 @@ impl MeasuredValues {
                 beams: v.beam_count(),
             });
         }
-        let expected = last_i - first_i + 1;
-        if self.raw_values.len() != expected {
-            return Err(MessageError::BeamCount {
-                expected,
-                got: self.raw_values.len(),
-                angle_deg: v.fov().degrees(),
-                resolution_cdeg: v.resolution().centidegrees(),
-            });
-        }
+        self.expect_beams(v, last_i - first_i + 1)?;
         let inc = v.resolution_rad();
         let angle_min = v.angle_min_rad() + (first_i - 1) as f64 * inc;
         self.place(ctx, angle_min, inc, stamp)
+    }
+
+    /// The scan must carry `expected` values.
+    fn expect_beams(&self, v: ScanVariant, expected: usize) -> Result<(), MessageError> {
+        if self.raw_values.len() == expected {
+            return Ok(());
+        }
+        Err(MessageError::BeamCount {
+            expected,
+            got: self.raw_values.len(),
+            angle_deg: v.fov().degrees(),
+            resolution_cdeg: v.resolution().centidegrees(),
+        })
     }
 
     fn place(
@@ -1607,14 +1644,26 @@ pub enum Request {
     },
 }
 
-fn expect_len(what: &'static str, data: &[u8], expected: usize) -> Result<(), MessageError> {
+/// Payload bytes besides the data: the command code of a request.
+const REQUEST_EXTRA: usize = 1;
+/// Payload bytes besides the data: the code and status byte of a reply.
+const REPLY_EXTRA: usize = 2;
+
+/// `data` must be `expected` bytes; the error counts whole payloads
+/// (`extra` more bytes).
+fn expect_len(
+    what: &'static str,
+    data: &[u8],
+    expected: usize,
+    extra: usize,
+) -> Result<(), MessageError> {
     if data.len() == expected {
         Ok(())
     } else {
         Err(MessageError::WrongLength {
             what,
-            expected: expected + 1,
-            got: data.len() + 1,
+            expected: expected + extra,
+            got: data.len() + extra,
         })
     }
 }
@@ -1664,10 +1713,7 @@ impl Request {
             Request::SetVariant {
                 raw_angle_deg,
                 raw_resolution_cdeg,
-            } => {
-                out.extend_from_slice(&raw_angle_deg.to_le_bytes());
-                out.extend_from_slice(&raw_resolution_cdeg.to_le_bytes());
-            }
+            } => push_le(&mut out, &[*raw_angle_deg, *raw_resolution_cdeg]),
             Request::WriteConfig(c) => out.extend_from_slice(c.raw()),
             Request::Other { raw_data, .. } => out.extend_from_slice(raw_data),
             Request::Reset
@@ -1703,43 +1749,30 @@ impl Request {
     /// Decodes the bytes LEN counts.
     pub fn decode_payload(payload: &[u8]) -> Result<Request, MessageError> {
         let (&cmd, data) = payload.split_first().ok_or(MessageError::Empty)?;
+        // A command without parameters must come without data.
+        let bare = |what, r| expect_len(what, data, 0, REQUEST_EXTRA).map(|()| r);
         let r = match cmd {
-            code::RESET => {
-                expect_len("reset 10", data, 0)?;
-                Request::Reset
-            }
+            code::RESET => bare("reset 10", Request::Reset)?,
             code::SET_MODE => Request::SetMode(OperatingMode::decode_data(data)?),
             code::REQUEST_SCAN if data == [0x01] => Request::RequestScan,
-            code::REQUEST_STATUS => {
-                expect_len("request status 31", data, 0)?;
-                Request::RequestStatus
-            }
-            code::REQUEST_ERRORS => {
-                expect_len("request errors 32", data, 0)?;
-                Request::RequestErrors
-            }
+            code::REQUEST_STATUS => bare("request status 31", Request::RequestStatus)?,
+            code::REQUEST_ERRORS => bare("request errors 32", Request::RequestErrors)?,
             code::REQUEST_OPERATING_DATA => {
                 // Quirk: GearBox sends two zero bytes; accept the bare form too.
                 if !data.is_empty() {
-                    expect_len("request operating data 35", data, 2)?;
+                    expect_len("request operating data 35", data, 2, REQUEST_EXTRA)?;
                 }
                 Request::RequestOperatingData
             }
-            code::REQUEST_TYPE => {
-                expect_len("request type 3A", data, 0)?;
-                Request::RequestType
-            }
+            code::REQUEST_TYPE => bare("request type 3A", Request::RequestType)?,
             code::SET_VARIANT => {
-                expect_len("set variant 3B", data, 4)?;
+                expect_len("set variant 3B", data, 4, REQUEST_EXTRA)?;
                 Request::SetVariant {
                     raw_angle_deg: u16::from_le_bytes([data[0], data[1]]),
                     raw_resolution_cdeg: u16::from_le_bytes([data[2], data[3]]),
                 }
             }
-            code::REQUEST_CONFIG => {
-                expect_len("request configuration 74", data, 0)?;
-                Request::RequestConfig
-            }
+            code::REQUEST_CONFIG => bare("request configuration 74", Request::RequestConfig)?,
             code::WRITE_CONFIG => Request::WriteConfig(LmsConfig::from_raw(data)?),
             _ => Request::Other {
                 code: cmd,
@@ -1772,31 +1805,12 @@ pub enum ReplyBody {
     ModeChanged(ModeResult),
     /// `B0`.
     MeasuredValues(MeasuredValues),
-    /// `B6` (mode 26): the mean of `samples` scans.
-    MeanValues {
-        /// Scans averaged.
-        samples: u8,
-        /// The averaged values, laid out as in `B0`.
-        values: MeasuredValues,
-    },
-    /// `B7` (mode 27): beams `first..=last` (1-based) of one scan.
-    Subrange {
-        /// First beam, counting from 1.
-        first: u16,
-        /// Last beam, inclusive.
-        last: u16,
-        /// The values, laid out as in `B0`.
-        values: MeasuredValues,
-    },
-    /// `BF` (mode 28): the mean of beams `first..=last` over `samples` scans.
-    MeanSubrange {
-        /// Scans averaged.
-        samples: u8,
-        /// First beam, counting from 1.
-        first: u16,
-        /// Last beam, inclusive.
-        last: u16,
-        /// The averaged values, laid out as in `B0`.
+    /// `B6`, `B7`, `BF` (modes 26, 27, 28): the reduction's parameters,
+    /// then values laid out as in `B0`.
+    Reduced {
+        /// What was reduced, and how (it fixes the reply code).
+        reduction: Reduction,
+        /// The values (means, or the range's beams).
         values: MeasuredValues,
     },
     /// `B1`.
@@ -1858,10 +1872,7 @@ impl ReplyBody {
     pub fn is_scan(&self) -> bool {
         matches!(
             self,
-            ReplyBody::MeasuredValues(_)
-                | ReplyBody::MeanValues { .. }
-                | ReplyBody::Subrange { .. }
-                | ReplyBody::MeanSubrange { .. }
+            ReplyBody::MeasuredValues(_) | ReplyBody::Reduced { .. }
         )
     }
 
@@ -1874,20 +1885,11 @@ impl ReplyBody {
         stamp: Stamp,
     ) -> Option<Result<LaserScan, MessageError>> {
         Some(match self {
-            ReplyBody::MeasuredValues(m) | ReplyBody::MeanValues { values: m, .. } => {
-                m.to_laser_scan(ctx, stamp)
-            }
-            ReplyBody::Subrange {
-                first,
-                last,
-                values,
-            }
-            | ReplyBody::MeanSubrange {
-                first,
-                last,
-                values,
-                ..
-            } => values.to_subrange_scan(ctx, *first, *last, stamp),
+            ReplyBody::MeasuredValues(m) => m.to_laser_scan(ctx, stamp),
+            ReplyBody::Reduced { reduction, values } => match reduction.range() {
+                None => values.to_laser_scan(ctx, stamp),
+                Some((first, last)) => values.to_subrange_scan(ctx, first, last, stamp),
+            },
             _ => return None,
         })
     }
@@ -1900,9 +1902,7 @@ impl ReplyBody {
             ReplyBody::IncorrectCommand { .. } => code::INCORRECT_COMMAND,
             ReplyBody::ModeChanged(_) => code::MODE_CHANGED,
             ReplyBody::MeasuredValues(_) => code::MEASURED_VALUES,
-            ReplyBody::MeanValues { .. } => code::MEAN_VALUES,
-            ReplyBody::Subrange { .. } => code::SUBRANGE,
-            ReplyBody::MeanSubrange { .. } => code::MEAN_SUBRANGE,
+            ReplyBody::Reduced { reduction, .. } => reduction.reply_code(),
             ReplyBody::Status(_) => code::STATUS,
             ReplyBody::Errors(_) => code::ERRORS,
             ReplyBody::OperatingData { .. } => code::OPERATING_DATA,
@@ -1925,28 +1925,8 @@ impl ReplyBody {
             }
             ReplyBody::ModeChanged(r) => out.push(r.raw()),
             ReplyBody::MeasuredValues(m) => m.encode_data(out),
-            ReplyBody::MeanValues { samples, values } => {
-                out.push(*samples);
-                values.encode_data(out);
-            }
-            ReplyBody::Subrange {
-                first,
-                last,
-                values,
-            } => {
-                out.extend_from_slice(&first.to_le_bytes());
-                out.extend_from_slice(&last.to_le_bytes());
-                values.encode_data(out);
-            }
-            ReplyBody::MeanSubrange {
-                samples,
-                first,
-                last,
-                values,
-            } => {
-                out.push(*samples);
-                out.extend_from_slice(&first.to_le_bytes());
-                out.extend_from_slice(&last.to_le_bytes());
+            ReplyBody::Reduced { reduction, values } => {
+                reduction.encode(out);
                 values.encode_data(out);
             }
             ReplyBody::Status(s) => out.extend_from_slice(s.raw()),
@@ -1959,18 +1939,14 @@ impl ReplyBody {
             ReplyBody::OperatingData {
                 raw_operating_time,
                 raw_switch_ons,
-            } => {
-                out.extend_from_slice(&raw_operating_time.to_le_bytes());
-                out.extend_from_slice(&raw_switch_ons.to_le_bytes());
-            }
+            } => push_le(out, &[*raw_operating_time, *raw_switch_ons]),
             ReplyBody::Variant {
                 accepted,
                 raw_angle_deg,
                 raw_resolution_cdeg,
             } => {
                 out.push(u8::from(*accepted));
-                out.extend_from_slice(&raw_angle_deg.to_le_bytes());
-                out.extend_from_slice(&raw_resolution_cdeg.to_le_bytes());
+                push_le(out, &[*raw_angle_deg, *raw_resolution_cdeg]);
             }
             ReplyBody::Config(c) => out.extend_from_slice(c.raw()),
             ReplyBody::ConfigWritten { accepted, config } => {
@@ -1986,46 +1962,28 @@ impl ReplyBody {
                 raw_text: data.to_vec(),
             },
             code::RESET_ACK => {
-                expect_reply_len("reset reply 91", data, 0)?;
+                expect_len("reset reply 91", data, 0, REPLY_EXTRA)?;
                 ReplyBody::ResetAck
             }
             code::INCORRECT_COMMAND => ReplyBody::IncorrectCommand {
                 raw_data: data.to_vec(),
             },
             code::MODE_CHANGED => {
-                expect_reply_len("mode reply A0", data, 1)?;
+                expect_len("mode reply A0", data, 1, REPLY_EXTRA)?;
                 ReplyBody::ModeChanged(ModeResult::from_raw(data[0]))
             }
             code::MEASURED_VALUES => ReplyBody::MeasuredValues(MeasuredValues::decode_data(data)?),
             code::MEAN_VALUES | code::SUBRANGE | code::MEAN_SUBRANGE => {
-                let head = match code {
-                    code::MEAN_VALUES => 1,
-                    code::SUBRANGE => 4,
-                    _ => 5,
-                };
-                let (h, rest) = data.split_at_checked(head).ok_or(MessageError::TooShort {
+                let mode = Reduction::mode_code_of_reply(code).unwrap_or(0x26);
+                let head = Reduction::params_len_of(mode);
+                let reduction = Reduction::decode(mode, data).ok_or(MessageError::TooShort {
                     what: "mean or subrange values B6/B7/BF",
                     needed: head + 4,
                     got: data.len() + 2,
                 })?;
-                let values = MeasuredValues::decode_data(rest)?;
-                let u16_at = |i: usize| u16::from_le_bytes([h[i], h[i + 1]]);
-                match code {
-                    code::MEAN_VALUES => ReplyBody::MeanValues {
-                        samples: h[0],
-                        values,
-                    },
-                    code::SUBRANGE => ReplyBody::Subrange {
-                        first: u16_at(0),
-                        last: u16_at(2),
-                        values,
-                    },
-                    _ => ReplyBody::MeanSubrange {
-                        samples: h[0],
-                        first: u16_at(1),
-                        last: u16_at(3),
-                        values,
-                    },
+                ReplyBody::Reduced {
+                    reduction,
+                    values: MeasuredValues::decode_data(&data[head..])?,
                 }
             }
             code::STATUS => ReplyBody::Status(StatusBlock::from_raw(data)?),
@@ -2047,7 +2005,7 @@ impl ReplyBody {
                 )
             }
             code::OPERATING_DATA => {
-                expect_reply_len("operating data B5", data, 4)?;
+                expect_len("operating data B5", data, 4, REPLY_EXTRA)?;
                 ReplyBody::OperatingData {
                     raw_operating_time: u16::from_le_bytes([data[0], data[1]]),
                     raw_switch_ons: u16::from_le_bytes([data[2], data[3]]),
@@ -2057,7 +2015,7 @@ impl ReplyBody {
                 raw_text: data.to_vec(),
             },
             code::VARIANT => {
-                expect_reply_len("variant reply BB", data, 5)?;
+                expect_len("variant reply BB", data, 5, REPLY_EXTRA)?;
                 ReplyBody::Variant {
                     accepted: data[0] == 1,
                     raw_angle_deg: u16::from_le_bytes([data[1], data[2]]),
@@ -2082,18 +2040,6 @@ impl ReplyBody {
             },
         };
         Ok(b)
-    }
-}
-
-fn expect_reply_len(what: &'static str, data: &[u8], expected: usize) -> Result<(), MessageError> {
-    if data.len() == expected {
-        Ok(())
-    } else {
-        Err(MessageError::WrongLength {
-            what,
-            expected: expected + 2,
-            got: data.len() + 2,
-        })
     }
 }
 
@@ -2169,15 +2115,7 @@ mod tests {
             Just(OperatingMode::MonitorOnRequest),
             Just(OperatingMode::ContinuousPartial),
             proptest::sample::select(BaudRate::ALL.to_vec()).prop_map(OperatingMode::SetBaud),
-            any::<u8>().prop_map(|samples| OperatingMode::MeanValues { samples }),
-            any::<(u16, u16)>().prop_map(|(first, last)| OperatingMode::Subrange { first, last }),
-            any::<(u8, u16, u16)>().prop_map(|(samples, first, last)| {
-                OperatingMode::MeanSubrange {
-                    samples,
-                    first,
-                    last,
-                }
-            }),
+            reduction_strategy().prop_map(OperatingMode::Reduced),
             (
                 any::<u8>().prop_filter("named mode", |m| {
                     !matches!(
@@ -2201,6 +2139,20 @@ mod tests {
                     raw_mode,
                     raw_params
                 }),
+        ]
+    }
+
+    fn reduction_strategy() -> impl Strategy<Value = Reduction> {
+        prop_oneof![
+            any::<u8>().prop_map(|samples| Reduction::Mean { samples }),
+            any::<(u16, u16)>().prop_map(|(first, last)| Reduction::Subrange { first, last }),
+            any::<(u8, u16, u16)>().prop_map(|(samples, first, last)| {
+                Reduction::MeanSubrange {
+                    samples,
+                    first,
+                    last,
+                }
+            }),
         ]
     }
 
@@ -2273,25 +2225,8 @@ mod tests {
             text().prop_map(|raw_data| ReplyBody::IncorrectCommand { raw_data }),
             any::<u8>().prop_map(|r| ReplyBody::ModeChanged(ModeResult::from_raw(r))),
             measured_strategy().prop_map(ReplyBody::MeasuredValues),
-            (any::<u8>(), measured_strategy_max(400))
-                .prop_map(|(samples, values)| ReplyBody::MeanValues { samples, values }),
-            (any::<(u16, u16)>(), measured_strategy_max(400)).prop_map(
-                |((first, last), values)| {
-                    ReplyBody::Subrange {
-                        first,
-                        last,
-                        values,
-                    }
-                }
-            ),
-            (any::<(u8, u16, u16)>(), measured_strategy_max(400)).prop_map(
-                |((samples, first, last), values)| ReplyBody::MeanSubrange {
-                    samples,
-                    first,
-                    last,
-                    values,
-                }
-            ),
+            (reduction_strategy(), measured_strategy_max(400))
+                .prop_map(|(reduction, values)| ReplyBody::Reduced { reduction, values }),
             proptest::collection::vec(any::<u8>(), STATUS_MIN_LEN..=STATUS_LEN)
                 .prop_map(|raw| ReplyBody::Status(StatusBlock { raw })),
             proptest::collection::vec(any::<(u8, u8)>(), 0..20).prop_map(|v| ReplyBody::Errors(

@@ -22,18 +22,19 @@
 //! reuse the host's codec state. Implements `firmware-notes/lms291.md` §10
 //! (the mock).
 
-use std::sync::{Arc, Mutex, MutexGuard};
+use std::sync::Arc;
 use std::time::Duration;
 
-use tokio::io::{AsyncReadExt, AsyncWriteExt};
+use tokio::io::AsyncWriteExt;
 use tokio::time::Instant;
 
 use super::frame::{Frame, FrameDecoder, ACK, NAK};
 use super::message::{
     code, transmission_time, BaudRate, DeviceStatus, ErrorEntry, LmsConfig, MeasuredValues,
-    ModeResult, OperatingMode, RealTimeIndices, Reply, ReplyBody, Request, ScanVariant,
+    ModeResult, OperatingMode, RealTimeIndices, Reduction, Reply, ReplyBody, Request, ScanVariant,
     StatusBlock, StatusSummary, StreamMode, DEFAULT_PASSWORD, MIRROR_HZ,
 };
+use crate::mock::{read_chunk, Handle, State};
 use crate::rng::Rng;
 use crate::sample::Pose2;
 use crate::transport::Link;
@@ -143,20 +144,10 @@ pub struct MockLmsState {
     pub requests: Vec<Request>,
     /// Noise-free ranges of the last scan sent (`None`: no return).
     pub last_scan_truth_m: Vec<Option<f64>>,
-    /// Fault injection: bytes to write before the next telegram.
-    pub garbage: Vec<u8>,
-    /// Fault injection: send the next n telegrams with a wrong CRC.
-    pub corrupt_next: u32,
-    /// Fault injection: silently drop the next n telegrams.
-    pub drop_next: u32,
     /// Fault injection: answer the next n host telegrams with NAK only.
     pub nak_next: u32,
     /// Fault injection: (command code, times) answered with `92` instead.
     pub refuse: Vec<(u8, u32)>,
-    /// Fault injection: hear and say nothing while true (a hung unit).
-    pub silent: bool,
-    /// Set to end the mock's run; its link is dropped.
-    pub unplugged: bool,
     /// Ask for a power cycle (handled at the mock's next tick).
     pub power_cycle: bool,
     /// Measurement telegrams sent.
@@ -174,18 +165,9 @@ pub struct MockLmsState {
 }
 
 /// A handle on a mock scanner: truth and fault injection.
-#[derive(Clone, Debug)]
-pub struct MockLmsHandle {
-    state: Arc<Mutex<MockLmsState>>,
-}
+pub type MockLmsHandle = Handle<MockLmsState>;
 
-impl MockLmsHandle {
-    /// Locks the state for reading or changing.
-    pub fn state(&self) -> MutexGuard<'_, MockLmsState> {
-        // A poisoned lock only means a test thread panicked.
-        self.state.lock().unwrap_or_else(|e| e.into_inner())
-    }
-
+impl Handle<MockLmsState> {
     /// The rate the unit talks at now.
     pub fn baud(&self) -> BaudRate {
         self.state().baud
@@ -225,21 +207,6 @@ impl MockLmsHandle {
         };
     }
 
-    /// Writes these bytes before the next telegram (garbage on the line).
-    pub fn inject_garbage(&self, bytes: &[u8]) {
-        self.state().garbage.extend_from_slice(bytes);
-    }
-
-    /// Sends the next `n` telegrams with a wrong CRC.
-    pub fn corrupt_next(&self, n: u32) {
-        self.state().corrupt_next += n;
-    }
-
-    /// Drops the next `n` telegrams silently.
-    pub fn drop_next(&self, n: u32) {
-        self.state().drop_next += n;
-    }
-
     /// Answers the next `n` host telegrams with a NAK byte only.
     pub fn nak_next(&self, n: u32) {
         self.state().nak_next += n;
@@ -251,11 +218,6 @@ impl MockLmsHandle {
         self.state().refuse.push((code, times));
     }
 
-    /// Hears and says nothing while true (a hung unit; the mirror turns on).
-    pub fn set_silent(&self, silent: bool) {
-        self.state().silent = silent;
-    }
-
     /// The status byte every telegram ends with from now on.
     pub fn set_status_byte(&self, status: DeviceStatus) {
         self.state().status_byte = status;
@@ -265,12 +227,6 @@ impl MockLmsHandle {
     /// power-on variant, then a `90` telegram.
     pub fn power_cycle(&self) {
         self.state().power_cycle = true;
-    }
-
-    /// Ends the current run; the link is dropped like an unplugged cable.
-    /// The unit keeps its state for the next [`MockLms::run`].
-    pub fn unplug(&self) {
-        self.state().unplugged = true;
     }
 }
 
@@ -332,13 +288,8 @@ impl MockLms {
             error_log: Vec::new(),
             requests: Vec::new(),
             last_scan_truth_m: Vec::new(),
-            garbage: Vec::new(),
-            corrupt_next: 0,
-            drop_next: 0,
             nak_next: 0,
             refuse: Vec::new(),
-            silent: false,
-            unplugged: false,
             power_cycle: false,
             scans_sent: 0,
             telegrams_sent: 0,
@@ -351,9 +302,7 @@ impl MockLms {
             cfg,
             world,
             pose,
-            handle: MockLmsHandle {
-                state: Arc::new(Mutex::new(state)),
-            },
+            handle: Handle::new(state),
         }
     }
 
@@ -400,7 +349,7 @@ impl MockLms {
         let mut power_on_at: Option<Instant> = None;
         let start_baud = {
             let mut st = self.handle.state();
-            st.unplugged = false;
+            st.faults.unplugged = false;
             st.baud
         };
         if line.host_rate.is_none() {
@@ -409,25 +358,29 @@ impl MockLms {
         loop {
             let mut out: Vec<Out> = Vec::new();
             let mut scanned: Option<Instant> = None;
-            // What the host said while the line was busy is answered before
-            // the next scan goes out (a stream leaves no gap of its own).
-            for _ in 0..8 {
-                tokio::select! {
-                    biased;
-                    r = link.read(&mut buf) => {
-                        let n = r?;
-                        if n == 0 {
-                            return Ok(());
-                        }
-                        self.hear(&mut ear, &buf[..n], &line, &mut dev, power_on_at.is_some(), &mut out);
-                    }
-                    _ = std::future::ready(()) => break,
-                }
+            // Wait for the host or for what is due next. What the host said
+            // is answered before anything else goes out, so a stream (which
+            // leaves no gap of its own) cannot starve it.
+            let mut wake = Instant::now() + HOUSEKEEPING;
+            for t in [next_scan, power_on_at, ear.last_rx.map(|t| t + IDLE_GAP)]
+                .into_iter()
+                .flatten()
+            {
+                wake = wake.min(t);
+            }
+            tokio::select! {
+                // Polled in order, not at random: simulated runs repeat exactly.
+                biased;
+                r = read_chunk(&mut link, &mut buf) => match r? {
+                    None => return Ok(()),
+                    Some(n) => self.hear(&mut ear, &buf[..n], &line, &mut dev, power_on_at.is_some(), &mut out),
+                },
+                _ = tokio::time::sleep_until(wake) => {}
             }
             let now = Instant::now();
             {
                 let mut st = self.handle.state();
-                if st.unplugged {
+                if st.faults.unplugged {
                     return Ok(());
                 }
                 if st.power_cycle {
@@ -449,40 +402,19 @@ impl MockLms {
                     next_scan = Some(dev.next_boundary(now, &st));
                 }
                 if let Some(t) = next_scan {
-                    if now >= t && !st.silent {
+                    if now >= t && !st.faults.silent {
                         out.push(Out::Scan(dev.scan(&mut st, t), t));
                         scanned = Some(t);
                     }
                 }
-                if !st.garbage.is_empty() && !st.silent {
-                    out.push(Out::Raw(std::mem::take(&mut st.garbage)));
+                if !st.faults.garbage.is_empty() && !st.faults.silent {
+                    out.push(Out::Raw(std::mem::take(&mut st.faults.garbage)));
                 }
             }
             if ear.last_rx.is_some_and(|t| now >= t + IDLE_GAP) {
                 ear.last_rx = None;
                 ear.decoder.mark_idle();
                 self.take_requests(&mut dev, &mut ear.decoder, power_on_at.is_some(), &mut out);
-            }
-            if out.is_empty() {
-                let mut wake = now + HOUSEKEEPING;
-                for t in [next_scan, power_on_at, ear.last_rx.map(|t| t + IDLE_GAP)]
-                    .into_iter()
-                    .flatten()
-                {
-                    wake = wake.min(t);
-                }
-                tokio::select! {
-                    // Polled in order, not at random: simulated runs repeat exactly.
-                    biased;
-                    r = link.read(&mut buf) => {
-                        let n = r?;
-                        if n == 0 {
-                            return Ok(());
-                        }
-                        self.hear(&mut ear, &buf[..n], &line, &mut dev, power_on_at.is_some(), &mut out);
-                    }
-                    _ = tokio::time::sleep_until(wake) => {}
-                }
             }
             self.emit(&mut link, &mut line, &mut dev, out).await?;
             let st = self.handle.state();
@@ -492,7 +424,7 @@ impl MockLms {
                 // complete: all on the mirror's and the line's own clocks,
                 // never on when this loop happened to wake up.
                 next_scan = Some(dev.next_scan(sent, line.free_at, &st));
-            } else if next_scan.is_some() && st.silent {
+            } else if next_scan.is_some() && st.faults.silent {
                 // A silent unit keeps turning its mirror.
                 next_scan = Some(dev.next_boundary(Instant::now(), &st));
             }
@@ -512,7 +444,7 @@ impl MockLms {
     ) {
         let heard = {
             let st = self.handle.state();
-            !st.silent && line.understands(st.baud)
+            !st.faults.silent && line.understands(st.baud)
         };
         if !heard {
             return;
@@ -537,7 +469,7 @@ impl MockLms {
         loop {
             let before = rejected(decoder);
             let ev = decoder.next_frame();
-            if rejected(decoder) > before && !self.handle.state().silent {
+            if rejected(decoder) > before && !self.handle.state().faults.silent {
                 // Notes §3: a bad CRC or impossible length gets the NAK byte and
                 // nothing else.
                 out.push(Out::Byte(NAK));
@@ -550,7 +482,7 @@ impl MockLms {
                 continue;
             };
             let mut st = self.handle.state();
-            if st.silent || resetting {
+            if st.faults.silent || resetting {
                 // Quirk (assumed): a unit busy resetting hears nothing.
                 continue;
             }
@@ -566,7 +498,7 @@ impl MockLms {
         out: Vec<Out>,
     ) -> std::io::Result<()> {
         for item in out {
-            if self.handle.state().silent {
+            if self.handle.state().faults.silent {
                 continue;
             }
             let bytes = match item {
@@ -730,12 +662,12 @@ impl Beams {
 }
 
 /// The sample counts a unit averages over (TK accepts 2..=250).
-fn samples_ok(out: StreamMode) -> bool {
-    match out {
-        StreamMode::Mean { samples } | StreamMode::MeanSubrange { samples, .. } => {
+fn samples_ok(r: Reduction) -> bool {
+    match r {
+        Reduction::Mean { samples } | Reduction::MeanSubrange { samples, .. } => {
             (2..=250).contains(&samples)
         }
-        StreamMode::All | StreamMode::Subrange { .. } => true,
+        Reduction::Subrange { .. } => true,
     }
 }
 
@@ -809,17 +741,16 @@ impl Device<'_> {
     }
 
     /// Frames a reply, applying the telegram-level fault injection.
-    fn frame(&mut self, reply: Reply, st: &mut MockLmsState) -> Vec<u8> {
-        let mut bytes = std::mem::take(&mut st.garbage);
-        if st.drop_next > 0 {
-            st.drop_next -= 1;
+    fn frame(&mut self, reply: Reply, st: &mut State<MockLmsState>) -> Vec<u8> {
+        let next = st.faults.next_frame();
+        let mut bytes = next.garbage;
+        if !next.send {
             return bytes;
         }
         let Ok(mut framed) = reply.to_bytes(self.cfg.unit_address) else {
             return bytes;
         };
-        if st.corrupt_next > 0 {
-            st.corrupt_next -= 1;
+        if next.corrupt {
             if let Some(last) = framed.last_mut() {
                 *last ^= 0x5A;
             }
@@ -907,56 +838,39 @@ impl Device<'_> {
                 return;
             }
             Request::SetMode(m) => {
+                // Quirk (assumed, after N3's simulator): modes the mock does
+                // not emulate (minima, fields, reflectivity) are refused
+                // with result 01 rather than silently ignored, and so are
+                // means and ranges TK would not send (2..=250 samples, a
+                // range inside the scan). A wrong password is 01 too.
+                let accepted = match &m {
+                    OperatingMode::Installation { password } => *password == self.cfg.password,
+                    OperatingMode::Reduced(r) => {
+                        StreamMode::Reduced(*r).beams(st.variant).is_some() && samples_ok(*r)
+                    }
+                    OperatingMode::Other { .. } => false,
+                    _ => true,
+                };
                 let mut switch = None;
-                let result = match m {
-                    OperatingMode::Installation { password } => {
-                        if password == self.cfg.password {
-                            st.raw_mode = mode::INSTALLATION;
-                            ModeResult::Ok
-                        } else {
-                            ModeResult::BadPassword
+                if accepted {
+                    match m {
+                        // The rate changes once the answer is out.
+                        OperatingMode::SetBaud(b) => switch = Some(b),
+                        OperatingMode::ContinuousAll => {
+                            st.raw_mode = m.raw_mode();
+                            st.stream = StreamMode::All;
                         }
-                    }
-                    OperatingMode::Diagnostic => {
-                        st.raw_mode = mode::DIAGNOSTIC;
-                        ModeResult::Ok
-                    }
-                    OperatingMode::ContinuousAll => {
-                        st.raw_mode = mode::CONTINUOUS_ALL;
-                        st.stream = StreamMode::All;
-                        ModeResult::Ok
-                    }
-                    OperatingMode::MeanValues { .. }
-                    | OperatingMode::Subrange { .. }
-                    | OperatingMode::MeanSubrange { .. } => {
-                        // Quirk (assumed): TK accepts 2..=250 samples and a
-                        // range inside the scan; the mock refuses anything
-                        // else with result 01, as for a mode it lacks.
-                        match StreamMode::from_operating_mode(&m) {
-                            Some(out) if out.beams(st.variant).is_some() && samples_ok(out) => {
-                                st.raw_mode = m.raw_mode();
-                                st.stream = out;
-                                ModeResult::Ok
-                            }
-                            _ => ModeResult::BadPassword,
+                        OperatingMode::Reduced(r) => {
+                            st.raw_mode = m.raw_mode();
+                            st.stream = StreamMode::Reduced(r);
                         }
+                        _ => st.raw_mode = m.raw_mode(),
                     }
-                    OperatingMode::MonitorOnRequest => {
-                        st.raw_mode = mode::ON_REQUEST;
-                        ModeResult::Ok
-                    }
-                    OperatingMode::ContinuousPartial => {
-                        st.raw_mode = mode::CONTINUOUS_PARTIAL;
-                        ModeResult::Ok
-                    }
-                    OperatingMode::SetBaud(b) => {
-                        switch = Some(b);
-                        ModeResult::Ok
-                    }
-                    // Quirk (assumed, after N3's simulator): modes the mock
-                    // does not emulate (minima, fields, reflectivity) are
-                    // refused with result 01 rather than silently ignored.
-                    OperatingMode::Other { .. } => ModeResult::BadPassword,
+                }
+                let result = if accepted {
+                    ModeResult::Ok
+                } else {
+                    ModeResult::BadPassword
                 };
                 out.push(Out::Telegram(
                     self.reply(st, ReplyBody::ModeChanged(result)),
@@ -1063,30 +977,16 @@ impl Device<'_> {
             let out = st.stream;
             let mut beams = Beams::all(v);
             beams.noise_scale = 1.0 / f64::from(out.samples()).sqrt();
-            if let StreamMode::Subrange { first, .. } | StreamMode::MeanSubrange { first, .. } = out
-            {
-                beams.n = out.beams(v).unwrap_or(0);
-                beams.first_rad += f64::from(first.saturating_sub(1)) * beams.inc_rad;
+            if let StreamMode::Reduced(r) = out {
+                if let Some((first, _)) = r.range() {
+                    beams.n = out.beams(v).unwrap_or(0);
+                    beams.first_rad += f64::from(first.saturating_sub(1)) * beams.inc_rad;
+                }
             }
             let values = self.scan_body(st, beams);
             match out {
                 StreamMode::All => ReplyBody::MeasuredValues(values),
-                StreamMode::Mean { samples } => ReplyBody::MeanValues { samples, values },
-                StreamMode::Subrange { first, last } => ReplyBody::Subrange {
-                    first,
-                    last,
-                    values,
-                },
-                StreamMode::MeanSubrange {
-                    samples,
-                    first,
-                    last,
-                } => ReplyBody::MeanSubrange {
-                    samples,
-                    first,
-                    last,
-                    values,
-                },
+                StreamMode::Reduced(reduction) => ReplyBody::Reduced { reduction, values },
             }
         };
         st.scans_sent += 1;

@@ -23,8 +23,8 @@ pub use frame::{
 pub use message::{
     b0_wire_len, error_code_meaning, transmission_time, AngularResolution, BaudRate, DeviceStatus,
     ErrorEntry, FieldOfView, LmsConfig, MeasuredValues, MeasuringMode, MessageError, ModeResult,
-    OperatingMode, Reply, ReplyBody, Request, ScanContext, ScanVariant, Severity, StatusBlock,
-    StatusSummary, StreamMode, Unit,
+    OperatingMode, Reduction, Reply, ReplyBody, Request, ScanContext, ScanVariant, Severity,
+    StatusBlock, StatusSummary, StreamMode, Unit,
 };
 pub use session::{Event, Fault, Session, SessionConfig, SessionStats};
 
@@ -34,6 +34,3 @@ pub type DriverConfig = crate::driver::DriverConfig<SessionConfig>;
 #[cfg(feature = "tokio")]
 /// The driver's channels for an LMS.
 pub type DriverIo = crate::driver::DriverIo<Session>;
-#[cfg(feature = "tokio")]
-/// What the driver of an LMS reports when it returns.
-pub type DriverSummary = crate::driver::DriverSummary<SessionStats, FrameStats>;

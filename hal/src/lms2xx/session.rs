@@ -9,7 +9,7 @@
 //! and the idle-line rule of §1 (after `idle_gap` of silence a half-received
 //! telegram is abandoned). Input is the bytes that arrived with their
 //! arrival time on the daemon clock, and `now`; output is
-//! [`Action`]s and [`Event`]s through the
+//! [`Action`](crate::device::Action)s and [`Event`]s through the
 //! [`device::Session`] trait. It must never do I/O, read a clock, sleep, or
 //! look at bytes below the telegram level itself (that is `frame`).
 //!
@@ -30,7 +30,7 @@ use super::message::{
     OperatingMode, Reply, ReplyBody, Request, ScanContext, ScanVariant, StatusSummary, StreamMode,
     Unit, DEFAULT_PASSWORD, INCORRECT_COMMAND_MEANING, NAK_MEANING,
 };
-use crate::device::{self, Action, EventOf, LinkStats, Outbox};
+use crate::device::{self, LinkStats, Outbox};
 use crate::sample::{LaserScan, Pose2, Stamp};
 
 /// What the LMS driver publishes.
@@ -274,16 +274,8 @@ pub struct Session {
     stats: SessionStats,
 }
 
-impl device::Session for Session {
-    const NAME: &'static str = "lms";
-    type Config = SessionConfig;
-    type Command = Infallible;
-    type Sample = LaserScan;
-    type Fault = Fault;
-    type Stats = SessionStats;
-    type DecoderStats = FrameStats;
-
-    fn new(cfg: SessionConfig) -> Session {
+impl From<SessionConfig> for Session {
+    fn from(cfg: SessionConfig) -> Session {
         Session {
             decoder: FrameDecoder::for_replies(cfg.unit_address),
             cfg,
@@ -306,6 +298,13 @@ impl device::Session for Session {
             stats: SessionStats::default(),
         }
     }
+}
+
+impl device::Session for Session {
+    // A sensor: the daemon has nothing to tell it.
+    type Command = Infallible;
+    type Sample = LaserScan;
+    type Fault = Fault;
 
     /// Begins (or restarts) initialisation from probing.
     fn start(&mut self, now: Stamp) {
@@ -405,33 +404,21 @@ impl device::Session for Session {
         });
     }
 
-    fn next_action(&mut self) -> Option<Action> {
-        self.out.next_action()
-    }
-
-    fn next_event(&mut self) -> Option<EventOf<Self>> {
-        self.out.next_event()
-    }
-
-    fn stats(&self) -> SessionStats {
-        self.stats
-    }
-
-    fn decoder_stats(&self) -> FrameStats {
-        *self.decoder.stats()
+    fn outbox(&mut self) -> &mut Outbox<LaserScan, Fault> {
+        &mut self.out
     }
 
     fn link_stats(&self) -> LinkStats {
-        let s = self.decoder.stats();
-        LinkStats {
-            frames: s.telegrams + s.acks + s.naks,
-            frames_rejected: s.crc_errors + s.oversize + s.undersize + s.truncated,
-            bytes_skipped: s.bytes_skipped,
-        }
+        (*self.decoder.stats()).into()
     }
 }
 
 impl Session {
+    /// A session that has not started.
+    pub fn new(cfg: SessionConfig) -> Session {
+        Session::from(cfg)
+    }
+
     /// Feeds one decoded frame that arrived at `now`.
     pub fn on_frame(&mut self, frame: &Frame, now: Stamp) {
         match frame {
@@ -442,6 +429,16 @@ impl Session {
                 Err(_) => self.stats.undecodable += 1,
             },
         }
+    }
+
+    /// Protocol counters.
+    pub fn stats(&self) -> SessionStats {
+        self.stats
+    }
+
+    /// The reply decoder's counters.
+    pub fn decoder_stats(&self) -> FrameStats {
+        *self.decoder.stats()
     }
 
     /// True while scans are being published.
@@ -639,9 +636,7 @@ impl Session {
                 | Request::SetMode(
                     OperatingMode::ContinuousAll
                         | OperatingMode::MonitorOnRequest
-                        | OperatingMode::MeanValues { .. }
-                        | OperatingMode::Subrange { .. }
-                        | OperatingMode::MeanSubrange { .. }
+                        | OperatingMode::Reduced(_)
                 )
         )
     }
@@ -1043,7 +1038,7 @@ impl Session {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::device::Session as _;
+    use crate::device::{Action, Session as _};
     use crate::lms2xx::frame::{decode_telegram, Direction, Telegram, HOST_ADDRESS};
     use crate::lms2xx::message::{MeasuredValues, StatusBlock};
 
@@ -1211,7 +1206,7 @@ mod tests {
     impl Rig {
         fn new(cfg: SessionConfig, lms: FakeLms) -> Rig {
             Rig {
-                session: <Session as device::Session>::new(cfg),
+                session: Session::new(cfg),
                 lms,
                 now: Stamp::ZERO,
                 host_baud: 0,
@@ -1270,6 +1265,30 @@ mod tests {
         fn start(&mut self) {
             self.session.start(self.now);
             self.pump();
+        }
+
+        /// A rig whose session has failed at the unit's refusal of the
+        /// variant it needs.
+        fn failed(lms: FakeLms, variant: ScanVariant) -> Rig {
+            let cfg = SessionConfig {
+                variant,
+                ..SessionConfig::default()
+            };
+            let mut rig = Rig::new(cfg, lms);
+            rig.start();
+            rig.run_until(secs(30), |r| r.session.is_failed());
+            assert!(rig.session.is_failed(), "{:?}", rig.events);
+            rig
+        }
+
+        /// Runs the shutdown sequence to its end; the requests it sent.
+        fn shut_down(&mut self) -> Vec<Request> {
+            let before = self.actions.len();
+            self.session.begin_shutdown(self.now);
+            self.pump();
+            self.run_until(secs(60), |r| r.session.is_done());
+            assert!(self.session.is_done());
+            requests(&self.actions[before..])
         }
 
         fn faults(&self) -> Vec<&Fault> {
@@ -1423,14 +1442,7 @@ mod tests {
     fn session_fails_when_the_variant_is_refused() {
         let mut lms = FakeLms::new(BaudRate::B38400);
         lms.refuse_variant = true;
-        let cfg = SessionConfig {
-            variant: ScanVariant::from_raw(100, 25).expect("variant"),
-            ..SessionConfig::default()
-        };
-        let mut rig = Rig::new(cfg, lms);
-        rig.start();
-        rig.run_until(secs(30), |r| r.session.is_failed());
-        assert!(rig.session.is_failed());
+        let rig = Rig::failed(lms, ScanVariant::from_raw(100, 25).expect("variant"));
         assert!(matches!(rig.faults()[..], [Fault::VariantRefused { .. }]));
         assert!(matches!(
             rig.events[..],
@@ -1470,14 +1482,7 @@ mod tests {
     fn a_refused_variant_fails_and_a_new_start_tries_again() {
         let mut lms = FakeLms::new(BaudRate::B38400);
         lms.refuse = vec![0x3B];
-        let cfg = SessionConfig {
-            variant: ScanVariant::from_raw(180, 100).expect("variant"),
-            ..SessionConfig::default()
-        };
-        let mut rig = Rig::new(cfg, lms);
-        rig.start();
-        rig.run_until(secs(30), |r| r.session.is_failed());
-        assert!(rig.session.is_failed());
+        let mut rig = Rig::failed(lms, ScanVariant::from_raw(180, 100).expect("variant"));
         assert!(matches!(
             rig.events[..],
             [Event::Down(Fault::Refused { command: 0x3B })]
@@ -1522,10 +1527,7 @@ mod tests {
         let mut rig = Rig::new(SessionConfig::default(), FakeLms::new(BaudRate::B9600));
         rig.start();
         rig.run_until(secs(30), |r| r.session.is_streaming());
-        rig.session.begin_shutdown(rig.now);
-        rig.pump();
-        rig.run_until(secs(60), |r| r.session.is_done());
-        assert!(rig.session.is_done());
+        rig.shut_down();
         assert!(!rig.lms.streaming);
         assert_eq!(rig.lms.baud, BaudRate::B9600);
         assert_eq!(rig.host_baud, 9600);
@@ -1550,22 +1552,10 @@ mod tests {
         // Failed at 38400 (the variant is refused), then told to stop.
         let mut lms = FakeLms::new(BaudRate::B9600);
         lms.refuse = vec![0x3B];
-        let cfg = SessionConfig {
-            variant: ScanVariant::from_raw(180, 100).expect("variant"),
-            ..SessionConfig::default()
-        };
-        let mut rig = Rig::new(cfg, lms);
-        rig.start();
-        rig.run_until(secs(30), |r| r.session.is_failed());
-        assert!(rig.session.is_failed());
+        let mut rig = Rig::failed(lms, ScanVariant::from_raw(180, 100).expect("variant"));
         assert_eq!(rig.lms.baud, BaudRate::B38400);
-        let sent_before = rig.actions.len();
-        rig.session.begin_shutdown(rig.now);
-        rig.pump();
-        rig.run_until(secs(60), |r| r.session.is_done());
-        assert!(rig.session.is_done());
         assert_eq!(
-            requests(&rig.actions[sent_before..]),
+            rig.shut_down(),
             vec![
                 Request::SetMode(OperatingMode::MonitorOnRequest),
                 Request::SetMode(OperatingMode::SetBaud(BaudRate::B9600)),
@@ -1581,15 +1571,10 @@ mod tests {
         rig.start();
         rig.run_until(secs(30), |r| r.session.is_streaming());
         rig.lms.silent = true;
-        let sent_before = rig.actions.len();
-        rig.session.begin_shutdown(rig.now);
-        rig.pump();
-        rig.run_until(secs(60), |r| r.session.is_done());
-        assert!(rig.session.is_done());
         let stop = Request::SetMode(OperatingMode::MonitorOnRequest);
         let restore = Request::SetMode(OperatingMode::SetBaud(BaudRate::B9600));
         assert_eq!(
-            requests(&rig.actions[sent_before..]),
+            rig.shut_down(),
             vec![stop.clone(), stop.clone(), stop, restore],
             "three tries of 20 25, then 20 42 all the same"
         );

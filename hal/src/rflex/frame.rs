@@ -218,6 +218,16 @@ pub struct DecoderStats {
     pub overflows: u64,
 }
 
+impl From<DecoderStats> for crate::device::LinkStats {
+    fn from(s: DecoderStats) -> Self {
+        crate::device::LinkStats {
+            frames: s.frames,
+            frames_rejected: s.frames_dropped(),
+            bytes_skipped: s.bytes_skipped,
+        }
+    }
+}
+
 impl DecoderStats {
     /// All frames dropped for any reason.
     pub fn frames_dropped(&self) -> u64 {

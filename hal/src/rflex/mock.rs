@@ -11,10 +11,10 @@
 //! the line rate (a pty does not pace bytes). Follows the "mock device" notes
 //! in `firmware-notes/rflex.md`.
 
-use std::sync::{Arc, Mutex, MutexGuard};
+use std::sync::Arc;
 use std::time::Duration;
 
-use tokio::io::{AsyncReadExt, AsyncWriteExt};
+use tokio::io::AsyncWriteExt;
 use tokio::time::Instant;
 
 use super::frame::{Frame, FrameDecoder, ESC, ESC_LITERAL, ETX, STX};
@@ -22,6 +22,7 @@ use super::message::{
     Axis, Command, Conversions, IrBank, Report, BUMPER_ADDR_HIGH, BUMPER_ADDR_LOW, SONAR_NO_ECHO,
 };
 use super::session::SonarLayout;
+use crate::mock::{read_chunk, Handle};
 use crate::rng::Rng;
 use crate::sample::{wrap_angle, Pose2, VelocityCommand};
 use crate::transport::Link;
@@ -114,34 +115,16 @@ pub struct MockBaseState {
     pub commands: Vec<Command>,
     /// Bumper bits to report (bit i = bumper i).
     pub bumpers: u16,
-    /// Fault injection: bytes to write before the next frame.
-    pub garbage: Vec<u8>,
-    /// Fault injection: send the next n frames with a wrong checksum.
-    pub corrupt_next: u32,
-    /// Fault injection: silently drop the next n frames.
-    pub drop_next: u32,
-    /// Fault injection: send nothing while true.
-    pub silent: bool,
-    /// Set to end the mock (it drops the link, like an unplugged cable).
-    pub unplugged: bool,
     /// Frames sent, and times the watchdog stopped the wheels.
     pub frames_sent: u64,
     /// Times the watchdog stopped the wheels.
     pub watchdog_stops: u64,
 }
 
-/// A handle on a running mock base.
-#[derive(Clone, Debug)]
-pub struct MockBaseHandle {
-    state: Arc<Mutex<MockBaseState>>,
-}
+/// A handle on a mock base: truth and fault injection.
+pub type MockBaseHandle = Handle<MockBaseState>;
 
-impl MockBaseHandle {
-    /// Locks the state for reading or changing.
-    pub fn state(&self) -> MutexGuard<'_, MockBaseState> {
-        self.state.lock().unwrap_or_else(|e| e.into_inner())
-    }
-
+impl Handle<MockBaseState> {
     /// Where the base really is.
     pub fn true_pose(&self) -> Pose2 {
         self.state().true_pose
@@ -155,31 +138,6 @@ impl MockBaseHandle {
     /// Sets the bumper bits to report (bit i = bumper i).
     pub fn set_bumpers(&self, bits: u16) {
         self.state().bumpers = bits;
-    }
-
-    /// Writes these bytes before the next frame (garbage on the line).
-    pub fn inject_garbage(&self, bytes: &[u8]) {
-        self.state().garbage.extend_from_slice(bytes);
-    }
-
-    /// Sends the next `n` frames with a wrong checksum.
-    pub fn corrupt_next(&self, n: u32) {
-        self.state().corrupt_next += n;
-    }
-
-    /// Drops the next `n` frames silently.
-    pub fn drop_next(&self, n: u32) {
-        self.state().drop_next += n;
-    }
-
-    /// Stops (or resumes) sending anything.
-    pub fn set_silent(&self, silent: bool) {
-        self.state().silent = silent;
-    }
-
-    /// Ends the mock's run; its link is dropped.
-    pub fn unplug(&self) {
-        self.state().unplugged = true;
     }
 }
 
@@ -200,7 +158,7 @@ impl AxisDrive {
     }
 }
 
-impl crate::world::PoseSource for MockBaseHandle {
+impl crate::world::PoseSource for Handle<MockBaseState> {
     fn true_pose(&self) -> Pose2 {
         self.state().true_pose
     }
@@ -244,20 +202,13 @@ impl MockBase {
             dio_period_us: 0,
             commands: vec![],
             bumpers: 0,
-            garbage: vec![],
-            corrupt_next: 0,
-            drop_next: 0,
-            silent: false,
-            unplugged: false,
             frames_sent: 0,
             watchdog_stops: 0,
         };
         MockBase {
             cfg,
             world,
-            handle: MockBaseHandle {
-                state: Arc::new(Mutex::new(state)),
-            },
+            handle: Handle::new(state),
         }
     }
 
@@ -280,11 +231,10 @@ impl MockBase {
             tokio::select! {
                 // Polled in order, not at random: simulated runs repeat exactly.
                 biased;
-                r = link.read(&mut buf) => {
-                    let n = r?;
-                    if n == 0 {
+                r = read_chunk(&mut link, &mut buf) => {
+                    let Some(n) = r? else {
                         return Ok(());
-                    }
+                    };
                     let now = Instant::now();
                     let mut st = self.handle.state();
                     decoder.feed(&buf[..n], |r| {
@@ -302,7 +252,7 @@ impl MockBase {
                 _ = ticker.tick() => {
                     let now = Instant::now();
                     let mut st = self.handle.state();
-                    if st.unplugged {
+                    if st.faults.unplugged {
                         return Ok(());
                     }
                     sim.step(now, &self.cfg, self.world.as_ref(), &mut st, &mut out);
@@ -313,26 +263,23 @@ impl MockBase {
             {
                 let mut st = self.handle.state();
                 for f in out {
-                    if st.silent {
+                    if st.faults.silent {
                         continue;
                     }
-                    if st.drop_next > 0 {
-                        st.drop_next -= 1;
+                    let next = st.faults.next_frame();
+                    bytes.extend(next.garbage);
+                    if !next.send {
                         continue;
                     }
-                    if !st.garbage.is_empty() {
-                        bytes.append(&mut st.garbage);
-                    }
-                    if st.corrupt_next > 0 {
-                        st.corrupt_next -= 1;
+                    if next.corrupt {
                         bytes.extend(stuff_with_checksum(&f, f.checksum() ^ 0x5A));
                     } else {
                         bytes.extend(f.encode_stuffed());
                     }
                     st.frames_sent += 1;
                 }
-                if !st.silent && !st.garbage.is_empty() {
-                    bytes.append(&mut st.garbage);
+                if !st.faults.silent && !st.faults.garbage.is_empty() {
+                    bytes.append(&mut st.faults.garbage);
                 }
             }
             if !bytes.is_empty() {
@@ -442,10 +389,10 @@ impl Sim {
             Command::MotBrakeRelease => st.brake_engaged = false,
             Command::MotAxisSetDir {
                 axis,
+                positive,
                 raw_velocity,
                 raw_acceleration,
                 raw_torque,
-                positive,
             } => {
                 self.last_motion_cmd = now;
                 let (drive, units) = match axis {

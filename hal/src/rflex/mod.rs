@@ -30,6 +30,3 @@ pub type DriverConfig = crate::driver::DriverConfig<SessionConfig>;
 #[cfg(feature = "tokio")]
 /// The driver's channels for an RFLEX base.
 pub type DriverIo = crate::driver::DriverIo<Session>;
-#[cfg(feature = "tokio")]
-/// What the driver of an RFLEX base reports when it returns.
-pub type DriverSummary = crate::driver::DriverSummary<SessionStats, DecoderStats>;

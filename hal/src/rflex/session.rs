@@ -3,7 +3,7 @@
 //!
 //! Owns what the driver must do and when, but not how bytes move: input is
 //! the bytes that arrived (decoded here with [`FrameDecoder`]), velocity
-//! commands and `now`; output is [`Action`]s (bytes to send) and [`Event`]s
+//! commands and `now`; output is [`Action`](crate::device::Action)s (bytes to send) and [`Event`]s
 //! (samples, up, down, warnings) through the [`device::Session`] trait. It
 //! never does I/O, never reads a clock and never sleeps, so every timeout is
 //! unit-tested by passing times. Implements `firmware-notes/rflex.md`
@@ -18,7 +18,7 @@ use super::frame::{DecoderStats, Frame, FrameDecoder};
 use super::message::{
     Command, Conversions, Report, BUMPER_ADDR_HIGH, BUMPER_ADDR_LOW, SONAR_NO_ECHO,
 };
-use crate::device::{self, Action, EventOf, LinkStats, Outbox};
+use crate::device::{self, LinkStats, Outbox};
 use crate::sample::{
     wrap_angle, BatteryState, Bumpers, Odometry, Pose2, SonarReading, SonarStatus, SonarSweep,
     Stamp, VelocityCommand,
@@ -281,16 +281,8 @@ pub struct Session {
     stats: SessionStats,
 }
 
-impl device::Session for Session {
-    const NAME: &'static str = "rflex";
-    type Config = SessionConfig;
-    type Command = VelocityCommand;
-    type Sample = Sample;
-    type Fault = Fault;
-    type Stats = SessionStats;
-    type DecoderStats = DecoderStats;
-
-    fn new(cfg: SessionConfig) -> Session {
+impl From<SessionConfig> for Session {
+    fn from(cfg: SessionConfig) -> Session {
         Session {
             cfg,
             phase: Phase::Idle,
@@ -311,6 +303,12 @@ impl device::Session for Session {
             stats: SessionStats::default(),
         }
     }
+}
+
+impl device::Session for Session {
+    type Command = VelocityCommand;
+    type Sample = Sample;
+    type Fault = Fault;
 
     /// Starts (or restarts, after a reconnect or a silence) the init
     /// sequence.
@@ -527,33 +525,31 @@ impl device::Session for Session {
         });
     }
 
-    fn next_action(&mut self) -> Option<Action> {
-        self.out.next_action()
-    }
-
-    fn next_event(&mut self) -> Option<EventOf<Self>> {
-        self.out.next_event()
-    }
-
-    fn stats(&self) -> SessionStats {
-        self.stats
-    }
-
-    fn decoder_stats(&self) -> DecoderStats {
-        self.decoder.stats()
+    fn outbox(&mut self) -> &mut Outbox<Sample, Fault> {
+        &mut self.out
     }
 
     fn link_stats(&self) -> LinkStats {
-        let s = self.decoder.stats();
-        LinkStats {
-            frames: s.frames,
-            frames_rejected: s.frames_dropped(),
-            bytes_skipped: s.bytes_skipped,
-        }
+        self.decoder.stats().into()
     }
 }
 
 impl Session {
+    /// A session that has not started.
+    pub fn new(cfg: SessionConfig) -> Session {
+        Session::from(cfg)
+    }
+
+    /// Protocol counters.
+    pub fn stats(&self) -> SessionStats {
+        self.stats
+    }
+
+    /// The frame decoder's counters.
+    pub fn decoder_stats(&self) -> DecoderStats {
+        self.decoder.stats()
+    }
+
     /// What the session was built with.
     pub fn config(&self) -> &SessionConfig {
         &self.cfg
@@ -754,7 +750,7 @@ impl Session {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::device::Session as _;
+    use crate::device::{Action, Session as _};
     use crate::rflex::message::Axis;
     use std::f64::consts::PI;
 
@@ -827,6 +823,31 @@ mod tests {
         }
     }
 
+    /// A default session, initialised and running by 100 ms.
+    fn running() -> Session {
+        let mut s = Session::new(SessionConfig::default());
+        s.start(ms(0));
+        run_until(&mut s, 0, 100);
+        s
+    }
+
+    fn vel(v_mps: f64, omega_radps: f64) -> VelocityCommand {
+        VelocityCommand { v_mps, omega_radps }
+    }
+
+    /// A motion command's (axis, raw velocity, raw torque).
+    fn drive(c: &Command) -> Option<(Axis, u32, u32)> {
+        match *c {
+            Command::MotAxisSetDir {
+                axis,
+                raw_velocity,
+                raw_torque,
+                ..
+            } => Some((axis, raw_velocity, raw_torque)),
+            _ => None,
+        }
+    }
+
     #[test]
     fn init_sends_the_documented_sequence_with_gaps() {
         let mut s = Session::new(SessionConfig::default());
@@ -852,23 +873,11 @@ mod tests {
             }
         );
         assert_eq!(cmds[2], Command::MotSetDefaults);
-        assert!(matches!(
-            cmds[3],
-            Command::MotAxisSetDir {
-                axis: Axis::Translation,
-                raw_velocity: 0,
-                raw_torque: 0,
-                ..
-            }
-        ));
-        assert!(matches!(
-            cmds[4],
-            Command::MotAxisSetDir {
-                axis: Axis::Rotation,
-                raw_velocity: 0,
-                ..
-            }
-        ));
+        assert_eq!(drive(&cmds[3]), Some((Axis::Translation, 0, 0)));
+        assert_eq!(
+            drive(&cmds[4]).map(|(a, v, _)| (a, v)),
+            Some((Axis::Rotation, 0))
+        );
         assert_eq!(cmds[5], Command::MotBrakeRelease);
         assert!(matches!(
             cmds[6],
@@ -881,59 +890,26 @@ mod tests {
         ));
         assert_eq!(cmds[7], Command::SysStatusRequest);
         // Then the keep-alive velocity pair (a stop: no command yet).
-        assert!(matches!(
-            cmds[8],
-            Command::MotAxisSetDir {
-                raw_velocity: 0,
-                raw_torque: 30_000,
-                ..
-            }
-        ));
+        assert_eq!(drive(&cmds[8]).map(|(_, v, t)| (v, t)), Some((0, 30_000)));
     }
 
     #[test]
     fn velocity_pair_is_resent_at_the_command_period() {
-        let mut s = Session::new(SessionConfig::default());
-        s.start(ms(0));
-        run_until(&mut s, 0, 100);
-        s.command(
-            VelocityCommand {
-                v_mps: 0.3,
-                omega_radps: 0.0,
-            },
-            ms(100),
-        );
+        let mut s = running();
+        s.command(vel(0.3, 0.0), ms(100));
         let mut out = Out::default();
-        let mut report_t = 100;
         for t in 101..=1000 {
             if t % 100 == 0 {
-                report_t = t;
                 motor(&mut s, ms(t), 0, 0, &mut out);
             }
             if t % 50 == 0 {
-                s.command(
-                    VelocityCommand {
-                        v_mps: 0.3,
-                        omega_radps: 0.0,
-                    },
-                    ms(t),
-                );
+                s.command(vel(0.3, 0.0), ms(t));
             }
             poll(&mut s, ms(t), &mut out);
         }
-        let _ = report_t;
         let pairs = sent_commands(&out.actions)
-            .into_iter()
-            .filter(|c| {
-                matches!(
-                    c,
-                    Command::MotAxisSetDir {
-                        axis: Axis::Translation,
-                        raw_velocity: 9381,
-                        ..
-                    }
-                )
-            })
+            .iter()
+            .filter(|c| matches!(drive(c), Some((Axis::Translation, 9381, _))))
             .count();
         assert!(
             (9..=11).contains(&pairs),
@@ -943,16 +919,8 @@ mod tests {
 
     #[test]
     fn stale_command_becomes_a_stop() {
-        let mut s = Session::new(SessionConfig::default());
-        s.start(ms(0));
-        run_until(&mut s, 0, 100);
-        s.command(
-            VelocityCommand {
-                v_mps: 0.3,
-                omega_radps: 0.2,
-            },
-            ms(100),
-        );
+        let mut s = running();
+        s.command(vel(0.3, 0.2), ms(100));
         let mut out = Out::default();
         for t in 101..=900 {
             if t % 100 == 0 {
@@ -961,15 +929,9 @@ mod tests {
             poll(&mut s, ms(t), &mut out);
         }
         let trans: Vec<u32> = sent_commands(&out.actions)
-            .into_iter()
-            .filter_map(|c| match c {
-                Command::MotAxisSetDir {
-                    axis: Axis::Translation,
-                    raw_velocity,
-                    ..
-                } => Some(raw_velocity),
-                _ => None,
-            })
+            .iter()
+            .filter_map(drive)
+            .filter_map(|(a, v, _)| (a == Axis::Translation).then_some(v))
             .collect();
         assert_eq!(trans.first(), Some(&9381));
         assert_eq!(
@@ -1066,30 +1028,20 @@ mod tests {
 
     #[test]
     fn shutdown_sends_stop_brake_sensors_off_reports_off_defaults() {
-        let mut s = Session::new(SessionConfig::default());
-        s.start(ms(0));
-        run_until(&mut s, 0, 100);
+        let mut s = running();
         s.begin_shutdown(ms(101));
         let out = run_until(&mut s, 101, 200);
         assert!(s.is_done());
         let cmds = sent_commands(&out.actions);
         let tail: Vec<_> = cmds.iter().rev().take(8).rev().cloned().collect();
-        assert!(matches!(
-            tail[0],
-            Command::MotAxisSetDir {
-                axis: Axis::Translation,
-                raw_velocity: 0,
-                ..
-            }
-        ));
-        assert!(matches!(
-            tail[1],
-            Command::MotAxisSetDir {
-                axis: Axis::Rotation,
-                raw_velocity: 0,
-                ..
-            }
-        ));
+        assert_eq!(
+            drive(&tail[0]).map(|(a, v, _)| (a, v)),
+            Some((Axis::Translation, 0))
+        );
+        assert_eq!(
+            drive(&tail[1]).map(|(a, v, _)| (a, v)),
+            Some((Axis::Rotation, 0))
+        );
         assert_eq!(tail[2], Command::MotBrakeSet);
         assert!(matches!(tail[3], Command::SonarRun { mode: 0, .. }));
         assert!(matches!(tail[4], Command::IrRun { run: 0, .. }));
