@@ -305,6 +305,10 @@ impl<S: Session, C, L: Link> Conn<'_, S, C, L> {
             if let Some(cmd) = self.io.commands.as_ref().and_then(LatestReceiver::take) {
                 self.session.command(cmd, now);
             }
+            if let Some(end) = self.take_pending(&mut buf).await {
+                return end;
+            }
+            let now = self.io.clock.now();
             self.session.poll(now);
             if let Some(end) = self.carry_out().await {
                 return end;
@@ -350,24 +354,53 @@ impl<S: Session, C, L: Link> Conn<'_, S, C, L> {
             tokio::select! {
                 // Polled in order, not at random: simulated runs repeat exactly.
                 biased;
-                r = self.link.read(&mut buf) => match r {
-                    Ok(0) => {
-                        return End::Lost(io::Error::new(
-                            io::ErrorKind::UnexpectedEof,
-                            "port closed",
-                        ))
+                r = self.link.read(&mut buf) => {
+                    if let Some(end) = self.received(r, &buf) {
+                        return end;
                     }
-                    Ok(n) => {
-                        let at = self.io.clock.now();
-                        self.session.receive(&buf[..n], at);
-                    }
-                    Err(e) => return End::Lost(e),
-                },
+                }
                 _ = tokio::time::sleep(nap) => {}
                 // Only wakes the loop; the check at its top acts on it.
                 _ = shutdown_signal(&mut self.io.shutdown, !stopping) => {}
             }
         }
+    }
+
+    /// Hands a read's bytes to the session, stamped now; `Some` ends the
+    /// connection (EOF or an error).
+    fn received(&mut self, r: io::Result<usize>, buf: &[u8]) -> Option<End> {
+        match r {
+            Ok(0) => Some(End::Lost(io::Error::new(
+                io::ErrorKind::UnexpectedEof,
+                "port closed",
+            ))),
+            Ok(n) => {
+                let at = self.io.clock.now();
+                self.session.receive(&buf[..n], at);
+                None
+            }
+            Err(e) => Some(End::Lost(e)),
+        }
+    }
+
+    /// Reads whatever has arrived without waiting for more. A loop delayed
+    /// by a busy machine must hand its bytes over before the session's
+    /// timers run, or a silence that was only this loop's delay would look
+    /// like an idle line (and cut a telegram in two).
+    async fn take_pending(&mut self, buf: &mut [u8]) -> Option<End> {
+        // Bounded: a link that never runs dry still lets the timers run.
+        for _ in 0..64 {
+            tokio::select! {
+                biased;
+                r = self.link.read(buf) => {
+                    if let Some(end) = self.received(r, buf) {
+                        return Some(end);
+                    }
+                }
+                _ = std::future::ready(()) => return None,
+            }
+        }
+        None
     }
 
     /// Carries out the session's actions in order; `Some` ends the connection.
