@@ -16,8 +16,8 @@ use serde::Deserialize;
 
 use crate::control::ControlConfig;
 use crate::hal::lms2xx::message::{AngularResolution, BaudRate, FieldOfView, ScanVariant, Unit};
-use crate::hal::rflex::driver::DriverConfig as BaseDriverConfig;
 use crate::hal::rflex::message::Conversions;
+use crate::hal::rflex::DriverConfig as BaseDriverConfig;
 use crate::hal::rflex::{SessionConfig as BaseSessionConfig, SonarLayout, SonarTiming};
 use crate::hal::sample::{wrap_angle, Pose2};
 use crate::mapping::fusion::MapperConfig;

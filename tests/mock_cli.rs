@@ -8,9 +8,9 @@ use std::time::{Duration, Instant};
 
 use crossbeam_channel::bounded;
 use fusemap::hal::clock::MonotonicClock;
+use fusemap::hal::driver::{self, DriverCounters};
 use fusemap::hal::latest::latest;
-use fusemap::hal::rflex::driver::{self, DriverCounters};
-use fusemap::hal::rflex::{DriverConfig, DriverIo, Event};
+use fusemap::hal::rflex::{DriverConfig, DriverIo, Event, Sample, BAUD};
 use fusemap::hal::sample::VelocityCommand;
 use fusemap::hal::transport::open_serial;
 
@@ -42,7 +42,7 @@ fn mock_rflex_subprocess_serves_a_base_that_our_driver_drives() {
         let (shutdown, sd_rx) = tokio::sync::watch::channel(false);
         let io = DriverIo {
             events: ev_tx,
-            commands: cmd_rx,
+            commands: Some(cmd_rx),
             shutdown: sd_rx,
             clock: Arc::new(MonotonicClock::new()),
             counters: Arc::new(DriverCounters::default()),
@@ -50,12 +50,12 @@ fn mock_rflex_subprocess_serves_a_base_that_our_driver_drives() {
         let path = link.to_string_lossy().to_string();
         let open = move || {
             let p = path.clone();
-            async move { open_serial(&p, driver::RFLEX_BAUD) }
+            async move { open_serial(&p, BAUD) }
         };
         let drv = tokio::spawn(driver::run(open, DriverConfig::default(), io));
         let mut seen = vec![];
         let deadline = tokio::time::Instant::now() + Duration::from_secs(10);
-        while !seen.contains(&Event::Ready) {
+        while !seen.iter().any(|e| matches!(e, Event::Up(_))) {
             assert!(
                 tokio::time::Instant::now() < deadline,
                 "ready in time: {seen:?}"
@@ -80,7 +80,7 @@ fn mock_rflex_subprocess_serves_a_base_that_our_driver_drives() {
         seen
     });
     let moved = seen.iter().rev().find_map(|e| match e {
-        Event::Odometry(o) => Some(o.pose.x_m),
+        Event::Data(Sample::Odometry(o)) => Some(o.pose.x_m),
         _ => None,
     });
     assert!(
@@ -88,7 +88,8 @@ fn mock_rflex_subprocess_serves_a_base_that_our_driver_drives() {
         "the mock base moved forward: {moved:?}"
     );
     assert!(
-        seen.iter().any(|e| matches!(e, Event::Sonar(_))),
+        seen.iter()
+            .any(|e| matches!(e, Event::Data(Sample::Sonar(_)))),
         "sonar sweeps arrive"
     );
 

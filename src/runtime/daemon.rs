@@ -28,6 +28,7 @@ use super::workers::{ControlWorker, MappingWorker, PoseEstimate};
 use crate::config::Config;
 use crate::control::Controller;
 use crate::hal::clock::{Clock, MonotonicClock};
+use crate::hal::driver::{self, DriverCounters};
 use crate::hal::latest::latest;
 use crate::hal::sample::{Stamp, VelocityCommand};
 use crate::hal::transport::open_serial;
@@ -109,18 +110,19 @@ pub fn run(cfg: &Config, opts: &RunOptions, stop: StopFlag) -> anyhow::Result<Ru
 
     // I/O thread: both drivers on one current-thread runtime.
     let (base_ev_tx, base_ev_rx) = bounded::<rflex::Event>(1024);
-    let (laser_ev_tx, laser_ev_rx) = bounded::<lms2xx::driver::LmsEvent>(256);
-    let base_counters = Arc::new(rflex::driver::DriverCounters::default());
-    let laser_counters = Arc::new(lms2xx::driver::DriverCounters::default());
+    let (laser_ev_tx, laser_ev_rx) = bounded::<lms2xx::Event>(256);
+    let base_counters = Arc::new(DriverCounters::default());
+    let laser_counters = Arc::new(DriverCounters::default());
     let base_io = rflex::DriverIo {
         events: base_ev_tx,
-        commands: cmd_rx,
+        commands: Some(cmd_rx),
         shutdown: shutdown_rx.clone(),
         clock: clock.clone(),
         counters: base_counters.clone(),
     };
-    let laser_io = lms2xx::driver::DriverIo {
+    let laser_io = lms2xx::DriverIo {
         events: laser_ev_tx,
+        commands: None,
         shutdown: shutdown_rx,
         clock: clock.clone(),
         counters: laser_counters.clone(),
@@ -141,16 +143,16 @@ pub fn run(cfg: &Config, opts: &RunOptions, stop: StopFlag) -> anyhow::Result<Ru
                 .context("starting the I/O runtime")?;
             rt.block_on(async move {
                 let bp = base_path.clone();
-                let base = tokio::spawn(rflex::driver::run(
+                let base = tokio::spawn(driver::run(
                     move || {
                         let p = bp.clone();
-                        async move { open_serial(&p, rflex::driver::RFLEX_BAUD) }
+                        async move { open_serial(&p, rflex::BAUD) }
                     },
                     base_cfg,
                     base_io,
                 ));
                 let lp = laser_path.clone();
-                let laser = tokio::spawn(lms2xx::driver::run(
+                let laser = tokio::spawn(driver::run(
                     move || {
                         let p = lp.clone();
                         async move { open_serial(&p, 9600) }
@@ -420,9 +422,9 @@ pub fn remove_stale_temp_files(dir: &std::path::Path) -> Vec<PathBuf> {
 }
 
 /// The laser driver's settings from the config.
-pub fn laser_driver_config(cfg: &Config) -> lms2xx::driver::DriverConfig {
+pub fn laser_driver_config(cfg: &Config) -> lms2xx::DriverConfig {
     let l = &cfg.laser;
-    lms2xx::driver::DriverConfig {
+    lms2xx::DriverConfig {
         session: lms2xx::session::SessionConfig {
             baud: l.baud,
             probe_500k: l.probe_500k,
@@ -433,14 +435,14 @@ pub fn laser_driver_config(cfg: &Config) -> lms2xx::driver::DriverConfig {
             restore_9600_on_shutdown: l.restore_9600_on_shutdown,
             ..lms2xx::session::SessionConfig::default()
         },
-        ..lms2xx::driver::DriverConfig::default()
+        ..lms2xx::DriverConfig::default()
     }
 }
 
 fn route_forever(
     router: Router,
     base: Receiver<rflex::Event>,
-    laser: Receiver<lms2xx::driver::LmsEvent>,
+    laser: Receiver<lms2xx::Event>,
     stop: StopFlag,
 ) {
     // A closed channel is swapped for one that never fires, so the select

@@ -207,43 +207,30 @@ impl Router {
 
 /// The daemon's view of an RFLEX driver event.
 pub fn from_base(e: crate::hal::rflex::Event) -> Option<SensorEvent> {
-    use crate::hal::rflex::{Event, Fault};
+    use crate::hal::device::Event;
+    use crate::hal::rflex::Sample;
     Some(match e {
-        Event::Odometry(o) => SensorEvent::Odometry(o),
-        Event::Sonar(s) => SensorEvent::Sonar(Arc::new(s)),
-        Event::Bumpers(b) => SensorEvent::Bumpers(b),
-        Event::Battery(b) => SensorEvent::Battery(b),
-        Event::Ready | Event::Recovered => SensorEvent::Up(Device::Base),
-        Event::Fault(Fault::Silent { silent_for }) => SensorEvent::Down(
-            Device::Base,
-            format!("no report for {} ms", silent_for.as_millis()),
-        ),
-        Event::Fault(Fault::Disconnected { reason }) => SensorEvent::Down(Device::Base, reason),
-        Event::Fault(Fault::OdometryJump { step_m, turn_rad }) => SensorEvent::Warning(
-            Device::Base,
-            format!("odometry step of {step_m:.3} m / {turn_rad:.3} rad rejected"),
-        ),
+        Event::Data(Sample::Odometry(o)) => SensorEvent::Odometry(o),
+        Event::Data(Sample::Sonar(s)) => SensorEvent::Sonar(Arc::new(s)),
+        Event::Data(Sample::Bumpers(b)) => SensorEvent::Bumpers(b),
+        Event::Data(Sample::Battery(b)) => SensorEvent::Battery(b),
+        Event::Up(_) => SensorEvent::Up(Device::Base),
+        Event::Down(f) => SensorEvent::Down(Device::Base, f.to_string()),
+        Event::Warning(f) => SensorEvent::Warning(Device::Base, f.to_string()),
     })
 }
 
-/// The daemon's view of an LMS driver event.
-pub fn from_laser(e: crate::hal::lms2xx::driver::LmsEvent) -> Option<SensorEvent> {
-    use crate::hal::lms2xx::driver::LmsEvent;
-    use crate::hal::lms2xx::session::Fault;
+/// The daemon's view of an LMS driver event. The session says which faults
+/// stop motion (`Down`) and which do not (`Warning`: a NAK, a status byte;
+/// scans may still flow, and the control loop's staleness check stops the
+/// robot if they do not).
+pub fn from_laser(e: crate::hal::lms2xx::Event) -> Option<SensorEvent> {
+    use crate::hal::device::Event;
     Some(match e {
-        LmsEvent::Scan(s) => SensorEvent::Scan(Arc::new(s)),
-        LmsEvent::Ready { .. } | LmsEvent::Recovered => SensorEvent::Up(Device::Laser),
-        LmsEvent::Fault(f) => {
-            let text = f.to_string();
-            match f {
-                // Scans may still flow; the control loop's staleness check
-                // stops the robot if they do not.
-                crate::hal::lms2xx::driver::LmsFault::Session(
-                    Fault::Nak { .. } | Fault::Status(_),
-                ) => SensorEvent::Warning(Device::Laser, text),
-                _ => SensorEvent::Down(Device::Laser, text),
-            }
-        }
+        Event::Data(s) => SensorEvent::Scan(Arc::new(s)),
+        Event::Up(_) => SensorEvent::Up(Device::Laser),
+        Event::Down(f) => SensorEvent::Down(Device::Laser, f.to_string()),
+        Event::Warning(f) => SensorEvent::Warning(Device::Laser, f.to_string()),
     })
 }
 

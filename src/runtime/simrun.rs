@@ -27,6 +27,7 @@ use super::workers::{ControlWorker, MappingWorker, PoseEstimate};
 use crate::config::Config;
 use crate::control::{ControlMode, Controller};
 use crate::hal::clock::{Clock, TokioClock};
+use crate::hal::driver::{self, DriverCounters};
 use crate::hal::latest::latest;
 use crate::hal::lms2xx::mock::{MockLms, MockLmsConfig};
 use crate::hal::rflex::{MockBase, MockBaseConfig};
@@ -112,7 +113,7 @@ async fn simulate(cfg: &Config, opts: &SimOptions) -> anyhow::Result<SimOutcome>
     );
 
     // The simulated robot: the HAL's mocks measuring the world.
-    let (base_host, base_dev, _base_link) = MemLink::pair(rflex::driver::RFLEX_BAUD);
+    let (base_host, base_dev, _base_link) = MemLink::pair(rflex::BAUD);
     let mock_base = MockBase::new(
         MockBaseConfig {
             conversions: cfg.base.session.conversions,
@@ -149,7 +150,7 @@ async fn simulate(cfg: &Config, opts: &SimOptions) -> anyhow::Result<SimOutcome>
     let (base_ev_tx, base_ev_rx) = bounded(4096);
     let (laser_ev_tx, laser_ev_rx) = bounded(1024);
     let mut base_link = Some(base_host);
-    let base_driver = tokio::spawn(rflex::driver::run(
+    let base_driver = tokio::spawn(driver::run(
         move || {
             let l = base_link.take();
             async move {
@@ -163,29 +164,30 @@ async fn simulate(cfg: &Config, opts: &SimOptions) -> anyhow::Result<SimOutcome>
         },
         rflex::DriverIo {
             events: base_ev_tx,
-            commands: cmd_rx,
+            commands: Some(cmd_rx),
             shutdown: shutdown_rx.clone(),
             clock: dyn_clock.clone(),
-            counters: Arc::new(rflex::driver::DriverCounters::default()),
+            counters: Arc::new(DriverCounters::default()),
         },
     ));
     let mut laser_link_slot = Some(laser_host);
-    let laser_driver = tokio::spawn(lms2xx::driver::run(
+    let laser_driver = tokio::spawn(driver::run(
         move || {
             let l = laser_link_slot.take();
             async move {
                 l.ok_or_else(|| std::io::Error::new(std::io::ErrorKind::NotFound, "laser gone"))
             }
         },
-        lms2xx::driver::DriverConfig {
+        lms2xx::DriverConfig {
             max_reopen_attempts: Some(3),
             ..laser_driver_config(cfg)
         },
-        lms2xx::driver::DriverIo {
+        lms2xx::DriverIo {
             events: laser_ev_tx,
+            commands: None,
             shutdown: shutdown_rx,
             clock: dyn_clock.clone(),
-            counters: Arc::new(lms2xx::driver::DriverCounters::default()),
+            counters: Arc::new(DriverCounters::default()),
         },
     ));
 
@@ -378,7 +380,7 @@ async fn simulate(cfg: &Config, opts: &SimOptions) -> anyhow::Result<SimOutcome>
 fn drain(
     router: &Router,
     base: &crossbeam_channel::Receiver<rflex::Event>,
-    laser: &crossbeam_channel::Receiver<lms2xx::driver::LmsEvent>,
+    laser: &crossbeam_channel::Receiver<lms2xx::Event>,
 ) {
     for ev in base.try_iter().filter_map(from_base) {
         router.route(ev);
