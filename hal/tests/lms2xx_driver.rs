@@ -8,17 +8,18 @@ use std::time::Duration;
 
 use crossbeam_channel::{bounded, Receiver};
 use fusemap_hal::clock::{Clock, MonotonicClock, TokioClock};
-use fusemap_hal::lms2xx::driver::{self, DriverCounters, DriverSummary};
-use fusemap_hal::lms2xx::frame::{Event, FrameDecoder};
+use fusemap_hal::driver::{self, DriverCounters};
+use fusemap_hal::lms2xx::frame::{Frame, FrameDecoder};
 use fusemap_hal::lms2xx::message::{
-    AngularResolution, BaudRate, FieldOfView, LmsConfig, ReplyBody, ScanVariant, Unit,
+    AngularResolution, BaudRate, FieldOfView, LmsConfig, MeasuredValues, MeasuringMode, Reduction,
+    ReplyBody, ScanContext, ScanVariant, StreamMode, Unit,
 };
 use fusemap_hal::lms2xx::mock::mode;
 use fusemap_hal::lms2xx::{
-    DriverConfig, DriverIo, Fault, LmsEvent, LmsFault, MockLms, MockLmsConfig, MockLmsHandle,
-    Reply, SessionConfig,
+    DriverConfig, DriverIo, Event, Fault, MockLms, MockLmsConfig, MockLmsHandle, Reply,
+    SessionConfig,
 };
-use fusemap_hal::sample::{BeamStatus, LaserScan, Pose2};
+use fusemap_hal::sample::{BeamStatus, LaserScan, Pose2, Stamp};
 use fusemap_hal::transport::{LineControl, MemLink};
 use fusemap_hal::world::{FixedPose, RangeWorld, WallWorld};
 use tokio::io::{AsyncReadExt, AsyncWriteExt};
@@ -26,6 +27,7 @@ use tokio::sync::watch;
 use tokio::task::JoinHandle;
 
 type Slot = Arc<Mutex<Option<MemLink>>>;
+type DriverSummary = driver::DriverSummary<fusemap_hal::lms2xx::Session>;
 
 /// Where the robot stands in the default room (off-centre, turned), so
 /// ranges differ beam to beam.
@@ -62,12 +64,12 @@ fn plug_in(slot: &Slot, mock: &MockLms) {
 struct Rig {
     mock: MockLms,
     handle: MockLmsHandle,
-    events: Receiver<LmsEvent>,
+    events: Receiver<Event>,
     shutdown: watch::Sender<bool>,
     driver: JoinHandle<io::Result<DriverSummary>>,
     counters: Arc<DriverCounters>,
     slot: Slot,
-    seen: Vec<LmsEvent>,
+    seen: Vec<Event>,
 }
 
 fn session_cfg(baud: BaudRate) -> SessionConfig {
@@ -89,6 +91,7 @@ fn start(mock_cfg: MockLmsConfig, cfg: DriverConfig) -> Rig {
     let counters = Arc::new(DriverCounters::default());
     let io = DriverIo {
         events: ev_tx,
+        commands: None,
         shutdown: sd_rx,
         clock: Arc::new(TokioClock::new()),
         counters: counters.clone(),
@@ -121,7 +124,7 @@ impl Rig {
     }
 
     /// Waits (simulated time) for an event after the ones seen so far.
-    async fn wait_for(&mut self, what: &str, timeout: Duration, f: impl Fn(&LmsEvent) -> bool) {
+    async fn wait_for(&mut self, what: &str, timeout: Duration, f: impl Fn(&Event) -> bool) {
         let start = self.seen.len();
         let deadline = tokio::time::Instant::now() + timeout;
         loop {
@@ -133,7 +136,7 @@ impl Rig {
                 "timed out waiting for {what}; events: {:?}",
                 self.seen[start..]
                     .iter()
-                    .filter(|e| !matches!(e, LmsEvent::Scan(_)))
+                    .filter(|e| !matches!(e, Event::Data(_)))
                     .collect::<Vec<_>>()
             );
             tokio::time::sleep(Duration::from_millis(10)).await;
@@ -145,25 +148,26 @@ impl Rig {
         self.seen
             .iter()
             .filter_map(|e| match e {
-                LmsEvent::Scan(s) => Some(s),
+                Event::Data(s) => Some(s),
                 _ => None,
             })
             .collect()
     }
 
-    fn faults(&self) -> Vec<&LmsFault> {
+    fn faults(&self) -> Vec<&Fault> {
         self.seen
             .iter()
             .filter_map(|e| match e {
-                LmsEvent::Fault(f) => Some(f),
+                Event::Down(f) | Event::Warning(f) => Some(f),
                 _ => None,
             })
             .collect()
     }
 
-    fn ready(&self) -> Option<(BaudRate, ScanVariant)> {
+    /// How the first `Up` described the stream.
+    fn ready(&self) -> Option<&str> {
         self.seen.iter().find_map(|e| match e {
-            LmsEvent::Ready { baud, variant } => Some((*baud, *variant)),
+            Event::Up(how) => Some(how.as_str()),
             _ => None,
         })
     }
@@ -181,8 +185,8 @@ impl Rig {
     }
 }
 
-fn is_ready(e: &LmsEvent) -> bool {
-    matches!(e, LmsEvent::Ready { .. })
+fn is_ready(e: &Event) -> bool {
+    matches!(e, Event::Up(_))
 }
 
 /// Every valid beam within `tol_m` of the noise-free ray cast from the
@@ -228,7 +232,8 @@ async fn probe_and_stream(start_baud: BaudRate, streaming: bool, target: BaudRat
     let mut rig = start(mock, cfg);
     rig.wait_for("ready", Duration::from_secs(40), is_ready)
         .await;
-    assert_eq!(rig.ready(), Some((target, ScanVariant::POWER_ON)));
+    let up = format!("{} baud, 180°/0.5°", target.bps());
+    assert_eq!(rig.ready(), Some(up.as_str()));
     assert_eq!(rig.handle.baud(), target);
     rig.run_for(Duration::from_secs(2)).await;
     let scans = rig.scans();
@@ -324,7 +329,7 @@ async fn scan_stamp_is_arrival_minus_line_time() {
     // Take one scan as it arrives.
     let scan = loop {
         tokio::time::sleep(Duration::from_millis(1)).await;
-        if let Some(LmsEvent::Scan(s)) = rig.events.try_iter().last() {
+        if let Some(Event::Data(s)) = rig.events.try_iter().last() {
             break s;
         }
     };
@@ -350,7 +355,7 @@ async fn variant_180_by_1_deg_in_cm_gives_181_beams_on_the_walls() {
     let mut rig = start(MockLmsConfig::default(), cfg);
     rig.wait_for("ready", Duration::from_secs(40), is_ready)
         .await;
-    assert_eq!(rig.ready(), Some((BaudRate::B38400, variant)));
+    assert_eq!(rig.ready(), Some("38400 baud, 180°/1°"));
     rig.run_for(Duration::from_secs(1)).await;
     let scan = *rig.scans().last().expect("scans");
     assert_eq!(scan.len(), 181);
@@ -407,21 +412,19 @@ async fn stalled_stream_is_reported_then_recovers_after_reprobing() {
         .await;
     rig.handle.set_silent(true);
     rig.wait_for("stall", Duration::from_secs(3), |e| {
-        matches!(e, LmsEvent::Fault(LmsFault::Session(Fault::Stalled { .. })))
+        matches!(e, Event::Down(Fault::Stalled { .. }))
     })
     .await;
     rig.run_for(Duration::from_secs(2)).await;
     rig.handle.set_silent(false);
-    rig.wait_for("recovered", Duration::from_secs(40), |e| {
-        *e == LmsEvent::Recovered
-    })
-    .await;
+    rig.wait_for("recovered", Duration::from_secs(40), is_ready)
+        .await;
     let n = rig.scans().len();
     rig.run_for(Duration::from_secs(1)).await;
     assert!(rig.scans().len() > n + 2, "scans flow again");
     let (summary, _) = rig.stop().await;
-    assert!(summary.session.stalls >= 1);
-    assert!(summary.session.probe_cycles >= 2);
+    assert!(summary.session.stats().stalls >= 1);
+    assert!(summary.session.stats().probe_cycles >= 2);
 }
 
 #[tokio::test(start_paused = true)]
@@ -438,7 +441,7 @@ async fn naks_are_resent_and_too_many_reprobe() {
     assert!(rig.faults().is_empty(), "{:?}", rig.faults());
     assert_eq!(rig.handle.state().naks_sent, 2);
     let (summary, _) = rig.stop().await;
-    assert_eq!(summary.session.naks, 2);
+    assert_eq!(summary.session.stats().naks, 2);
 
     // Three in a row: reported with the command, then start-up again.
     let mut rig = start(MockLmsConfig::default(), cfg);
@@ -448,11 +451,16 @@ async fn naks_are_resent_and_too_many_reprobe() {
     assert!(
         rig.faults()
             .iter()
-            .any(|f| matches!(f, LmsFault::Session(Fault::Nak { naks: 3, .. }))),
+            .any(|f| matches!(f, Fault::Nak { naks: 3, .. })),
         "{:?}",
         rig.faults()
     );
-    assert!(rig.counters.naks.load(std::sync::atomic::Ordering::Relaxed) >= 1);
+    let (summary, _) = rig.stop().await;
+    assert!(
+        summary.session.stats().naks >= 3,
+        "{:?}",
+        summary.session.stats()
+    );
 }
 
 #[tokio::test(start_paused = true)]
@@ -478,7 +486,11 @@ async fn corrupt_telegrams_and_garbage_are_skipped_while_streaming() {
     assert!((28..=36).contains(&got), "{got} scans");
     assert!(rig.faults().is_empty(), "{:?}", rig.faults());
     let (summary, _) = rig.stop().await;
-    assert!(summary.decoder.crc_errors >= 3, "{:?}", summary.decoder);
+    assert!(
+        summary.session.decoder_stats().crc_errors >= 3,
+        "{:?}",
+        summary.session.decoder_stats()
+    );
 }
 
 #[tokio::test(start_paused = true)]
@@ -496,13 +508,70 @@ async fn error_status_byte_is_reported_once() {
     let status_faults: Vec<_> = rig
         .faults()
         .into_iter()
-        .filter(|f| matches!(f, LmsFault::Session(Fault::Status(_))))
+        .filter(|f| matches!(f, Fault::Status(_)))
         .collect();
     assert_eq!(status_faults.len(), 1, "{status_faults:?}");
     assert!(
         status_faults[0].to_string().contains("polluted"),
         "{}",
         status_faults[0]
+    );
+}
+
+#[tokio::test(start_paused = true)]
+async fn a_unit_that_refuses_the_type_request_still_streams() {
+    let cfg = DriverConfig {
+        session: session_cfg(BaudRate::B38400),
+        ..DriverConfig::default()
+    };
+    let mut rig = start(MockLmsConfig::default(), cfg);
+    rig.handle.refuse(0x3A, u32::MAX);
+    rig.wait_for("ready", Duration::from_secs(20), is_ready)
+        .await;
+    rig.run_for(Duration::from_secs(1)).await;
+    assert!(rig.scans().len() >= 4, "{} scans", rig.scans().len());
+    assert!(
+        matches!(rig.faults()[..], [Fault::Refused { command: 0x3A }]),
+        "{:?}",
+        rig.faults()
+    );
+}
+
+#[tokio::test(start_paused = true)]
+async fn a_failed_start_up_is_retried_with_backoff_until_it_succeeds() {
+    // 180°/1° needs a `3B`; the unit refuses the first two.
+    let variant =
+        ScanVariant::new(FieldOfView::Deg180, AngularResolution::Deg1).expect("valid variant");
+    let cfg = DriverConfig {
+        session: SessionConfig {
+            variant,
+            ..session_cfg(BaudRate::B38400)
+        },
+        ..DriverConfig::default()
+    };
+    let mut rig = start(MockLmsConfig::default(), cfg);
+    rig.handle.refuse(0x3B, 2);
+    let refused = |e: &Event| matches!(e, Event::Down(Fault::Refused { command: 0x3B }));
+    rig.wait_for("first refusal", Duration::from_secs(20), refused)
+        .await;
+    let t1 = tokio::time::Instant::now();
+    rig.wait_for("second refusal", Duration::from_secs(20), refused)
+        .await;
+    let t2 = tokio::time::Instant::now();
+    rig.wait_for("ready", Duration::from_secs(20), is_ready)
+        .await;
+    let t3 = tokio::time::Instant::now();
+    // The waits double: 250 ms, then 500 ms, on top of the start-up itself.
+    assert!(t2 - t1 >= Duration::from_millis(250), "{:?}", t2 - t1);
+    assert!(t3 - t2 >= Duration::from_millis(500), "{:?}", t3 - t2);
+    assert!(t3 - t2 > t2 - t1, "{:?} then {:?}", t2 - t1, t3 - t2);
+    rig.run_for(Duration::from_secs(1)).await;
+    assert_eq!(rig.scans().last().map(|s| s.len()), Some(181));
+    assert_eq!(
+        rig.counters
+            .restarts
+            .load(std::sync::atomic::Ordering::Relaxed),
+        2
     );
 }
 
@@ -517,7 +586,7 @@ async fn unplugged_port_is_reported_reopened_and_reprobed() {
         .await;
     rig.handle.unplug();
     rig.wait_for("disconnect", Duration::from_secs(2), |e| {
-        matches!(e, LmsEvent::Fault(LmsFault::Disconnected { .. }))
+        matches!(e, Event::Down(Fault::Disconnected { .. }))
     })
     .await;
     // The port stays away for a while: reopen attempts fail and back off.
@@ -532,13 +601,37 @@ async fn unplugged_port_is_reported_reopened_and_reprobed() {
     // starts at 9600 and must find it again.
     assert!(rig.handle.is_streaming());
     plug_in(&rig.slot, &rig.mock);
-    rig.wait_for("recovered", Duration::from_secs(40), |e| {
-        *e == LmsEvent::Recovered
-    })
-    .await;
+    rig.wait_for("recovered", Duration::from_secs(40), is_ready)
+        .await;
     let (summary, _) = rig.stop().await;
     assert_eq!(summary.reconnects, 1);
     assert!(summary.stopped_cleanly);
+}
+
+#[tokio::test(start_paused = true)]
+async fn shutdown_while_failed_still_stops_the_unit_and_restores_9600() {
+    // The unit refuses the variant for good: the session fails at 38400 and
+    // the driver waits to try again when the daemon stops.
+    let variant =
+        ScanVariant::new(FieldOfView::Deg180, AngularResolution::Deg1).expect("valid variant");
+    let cfg = DriverConfig {
+        session: SessionConfig {
+            variant,
+            ..session_cfg(BaudRate::B38400)
+        },
+        ..DriverConfig::default()
+    };
+    let mut rig = start(MockLmsConfig::default(), cfg);
+    rig.handle.refuse(0x3B, u32::MAX);
+    rig.wait_for("refusal", Duration::from_secs(20), |e| {
+        matches!(e, Event::Down(Fault::Refused { command: 0x3B }))
+    })
+    .await;
+    assert_eq!(rig.handle.baud(), BaudRate::B38400);
+    let (summary, handle) = rig.stop().await;
+    assert!(summary.stopped_cleanly);
+    assert_eq!(handle.raw_mode(), mode::ON_REQUEST);
+    assert_eq!(handle.baud(), BaudRate::B9600, "shutdown restores 9600");
 }
 
 #[tokio::test(start_paused = true)]
@@ -608,6 +701,7 @@ const CONFIG: &str = "02 00 01 00 74 50 12";
 const INSTALL: &str = "02 00 0A 00 20 00 53 49 43 4B 5F 4C 4D 53 BE C5";
 const VARIANT_180_1: &str = "02 00 05 00 3B B4 00 64 00 97 49";
 const VARIANT_180_05: &str = "02 00 05 00 3B B4 00 32 00 3B 1F";
+const VARIANT_100_025: &str = "02 00 05 00 3B 64 00 19 00 E7 72";
 const OPERATING_DATA: &str = "02 00 03 00 35 00 00 64 32";
 
 /// A scripted host on the other end of an in-memory link.
@@ -639,9 +733,9 @@ impl Host {
             };
             let mut found = None;
             self.decoder.feed(&buf[..n], |ev| match ev {
-                Event::Ack => self.acks += 1,
-                Event::Nak => {}
-                Event::Telegram(t) => {
+                Frame::Ack => self.acks += 1,
+                Frame::Nak => {}
+                Frame::Telegram(t) => {
                     if let Ok(r) = Reply::decode(&t) {
                         if matches!(r.body, ReplyBody::MeasuredValues(_)) {
                             self.scans += 1;
@@ -670,7 +764,7 @@ impl Host {
             };
             let k = r.expect("read");
             self.decoder.feed(&buf[..k], |ev| {
-                if let Event::Telegram(t) = ev {
+                if let Frame::Telegram(t) = ev {
                     if let Ok(Reply {
                         body: ReplyBody::MeasuredValues(m),
                         ..
@@ -684,6 +778,31 @@ impl Host {
             });
         }
         true
+    }
+}
+
+impl Host {
+    /// When each of the next `n` complete `B0` telegrams finished arriving.
+    async fn b0_arrivals(&mut self, n: usize, timeout: Duration) -> Vec<tokio::time::Instant> {
+        let deadline = tokio::time::Instant::now() + timeout;
+        let mut at = Vec::new();
+        let mut buf = [0u8; 1024];
+        while at.len() < n {
+            let left = deadline.saturating_duration_since(tokio::time::Instant::now());
+            let Ok(r) = tokio::time::timeout(left, self.link.read(&mut buf)).await else {
+                break;
+            };
+            let k = r.expect("read");
+            let now = tokio::time::Instant::now();
+            self.decoder.feed(&buf[..k], |f| {
+                if let Frame::Telegram(t) = f {
+                    if t.code() == 0xB0 {
+                        at.push(now);
+                    }
+                }
+            });
+        }
+        at
     }
 }
 
@@ -993,6 +1112,298 @@ async fn gearbox_start_up_succeeds_from_every_start_state() {
     }
 }
 
+/// The mock streams at the rate a real unit does: one 180°/0.5° scan per
+/// max(two mirror turns, the telegram's line time), on an absolute schedule,
+/// so the intervals stay within 5 % of that and lateness never adds up.
+#[tokio::test(start_paused = true)]
+async fn mock_scan_intervals_follow_the_line_time_at_every_rate() {
+    // Line times of a 732-byte telegram (reference table, worked by hand),
+    // or two turns of a 75 Hz mirror when the line is faster.
+    for (rate, period_s) in [
+        (BaudRate::B9600, 0.7625),
+        (BaudRate::B19200, 0.38125),
+        (BaudRate::B38400, 0.190_625),
+        (BaudRate::B500000, 2.0 / 75.0),
+    ] {
+        let (mut h, lms) = host_and_mock(rate, true);
+        h.baud(rate.bps());
+        let n = 12;
+        let at = h.b0_arrivals(n + 1, Duration::from_secs(20)).await;
+        assert_eq!(at.len(), n + 1, "{rate}: scans arrive");
+        for w in at.windows(2) {
+            let dt = (w[1] - w[0]).as_secs_f64();
+            assert!(
+                (dt - period_s).abs() <= 0.05 * period_s,
+                "{rate}: interval {dt:.4} s, expected {period_s:.4} s"
+            );
+        }
+        let total = (at[n] - at[0]).as_secs_f64();
+        assert!(
+            (total - n as f64 * period_s).abs() <= 0.01 * n as f64 * period_s,
+            "{rate}: {n} intervals took {total:.4} s, expected {:.4} s",
+            n as f64 * period_s
+        );
+        lms.unplug();
+    }
+}
+
+impl Host {
+    /// The next `n` `B0` telegrams and when each finished arriving.
+    async fn b0s(
+        &mut self,
+        n: usize,
+        timeout: Duration,
+    ) -> Vec<(tokio::time::Instant, MeasuredValues)> {
+        let deadline = tokio::time::Instant::now() + timeout;
+        let mut got = Vec::new();
+        let mut buf = [0u8; 1024];
+        while got.len() < n {
+            let left = deadline.saturating_duration_since(tokio::time::Instant::now());
+            let Ok(r) = tokio::time::timeout(left, self.link.read(&mut buf)).await else {
+                break;
+            };
+            let k = r.expect("read");
+            let now = tokio::time::Instant::now();
+            self.decoder.feed(&buf[..k], |f| {
+                if let Frame::Telegram(t) = f {
+                    if let Ok(Reply {
+                        body: ReplyBody::MeasuredValues(m),
+                        ..
+                    }) = Reply::decode(&t)
+                    {
+                        got.push((now, m));
+                    }
+                }
+            });
+        }
+        got
+    }
+}
+
+/// Mode 2A at 500 kbaud: one partial scan per mirror turn (75 Hz), each a
+/// 1° grid shifted by p × 0.25°, p cycling through the variant's offsets.
+#[tokio::test(start_paused = true)]
+async fn mock_interlaces_partial_scans_every_mirror_turn() {
+    // 100°/0.25° (reference §2.4 telegram): four turns, p = 0, 1, 2, 3.
+    // 180°/0.5°: two turns, p = 0, 2.
+    for (variant_bytes, fov, cycle) in [
+        (Some(VARIANT_100_025), 100u16, vec![0u8, 1, 2, 3]),
+        (None, 180, vec![0, 2]),
+    ] {
+        let (mut h, lms) = host_and_mock(BaudRate::B500000, false);
+        h.baud(500_000);
+        if let Some(v) = variant_bytes {
+            let r = h.ask(&hex(v), &[0xBB], SEC).await;
+            assert!(
+                matches!(
+                    r,
+                    Some(Reply {
+                        body: ReplyBody::Variant { accepted: true, .. },
+                        ..
+                    })
+                ),
+                "{r:?}"
+            );
+        }
+        assert!(mode_ok(
+            h.ask(&host_telegram(&[0x20, 0x2A]), &[A0], SEC).await
+        ));
+        let got = h.b0s(13, 2 * SEC).await;
+        assert_eq!(got.len(), 13, "{fov}°: partial scans arrive");
+        let variant = ScanVariant::from_raw(fov, if fov == 100 { 25 } else { 50 }).expect("v");
+        let ctx = ScanContext {
+            variant,
+            measuring_mode: MeasuringMode::R13FieldsAbDazzle,
+            mount: mount(),
+        };
+        // The first may still be the turn in progress when 2A was answered.
+        let p: Vec<u8> = got[1..].iter().map(|(_, m)| m.partial_index).collect();
+        let start = cycle
+            .iter()
+            .position(|&c| c == p[0])
+            .expect("p in the cycle");
+        for (k, &pk) in p.iter().enumerate() {
+            assert_eq!(
+                pk,
+                cycle[(start + k) % cycle.len()],
+                "{fov}°: p sequence {p:?}"
+            );
+        }
+        let turn = 1.0 / 75.0;
+        for w in got[1..].windows(2) {
+            let dt = (w[1].0 - w[0].0).as_secs_f64();
+            assert!(
+                (dt - turn).abs() <= 0.05 * turn,
+                "{fov}°: partial scans {dt:.5} s apart, one turn is {turn:.5} s"
+            );
+        }
+        for (_, m) in &got[1..] {
+            assert!(m.partial);
+            assert_eq!(m.raw_values.len(), usize::from(fov) + 1);
+            let scan = m.to_laser_scan(&ctx, Stamp::ZERO).expect("partial scan");
+            let first = -f64::from(fov) / 2.0 + 0.25 * f64::from(m.partial_index);
+            assert!((scan.angle_min_rad - first.to_radians()).abs() < 1e-9);
+            assert_matches_world(&scan, 0.03);
+        }
+        lms.unplug();
+    }
+}
+
+impl Host {
+    /// The next `n` measurement telegrams (`B0`, `B6`, `B7`, `BF`) and when
+    /// each finished arriving.
+    async fn measurements(
+        &mut self,
+        n: usize,
+        timeout: Duration,
+    ) -> Vec<(tokio::time::Instant, ReplyBody)> {
+        let deadline = tokio::time::Instant::now() + timeout;
+        let mut got = Vec::new();
+        let mut buf = [0u8; 1024];
+        while got.len() < n {
+            let left = deadline.saturating_duration_since(tokio::time::Instant::now());
+            let Ok(r) = tokio::time::timeout(left, self.link.read(&mut buf)).await else {
+                break;
+            };
+            let k = r.expect("read");
+            let now = tokio::time::Instant::now();
+            self.decoder.feed(&buf[..k], |f| {
+                if let Frame::Telegram(t) = f {
+                    if let Ok(r) = Reply::decode(&t) {
+                        if r.body.is_scan() {
+                            got.push((now, r.body));
+                        }
+                    }
+                }
+            });
+        }
+        got
+    }
+}
+
+/// Modes 26, 27 and 28 as the reference lists them (§3.2, §4.5): means of
+/// n scans (`B6`), a range of beams (`B7`), both (`BF`); bad parameters are
+/// refused.
+#[tokio::test(start_paused = true)]
+async fn mock_streams_means_and_subranges() {
+    let variant = ScanVariant::POWER_ON;
+    let ctx = ScanContext {
+        variant,
+        measuring_mode: MeasuringMode::R13FieldsAbDazzle,
+        mount: mount(),
+    };
+    let scan_s = 2.0 / 75.0;
+    // (request, code, beams, first beam's angle in degrees, scans per telegram)
+    let cases: Vec<(Vec<u8>, u8, usize, f64, f64)> = vec![
+        // §2.4 worked telegram: mean of 10 scans.
+        (hex("02 00 03 00 20 26 0A 76 3E"), 0xB6, 361, -90.0, 10.0),
+        // Beams 91..=271: the middle 90°.
+        (
+            host_telegram(&[0x20, 0x27, 91, 0, 0x0F, 0x01]),
+            0xB7,
+            181,
+            -45.0,
+            1.0,
+        ),
+        (
+            host_telegram(&[0x20, 0x28, 4, 91, 0, 0x0F, 0x01]),
+            0xBF,
+            181,
+            -45.0,
+            4.0,
+        ),
+    ];
+    for (request, code, beams, first_deg, scans) in cases {
+        let (mut h, lms) = host_and_mock(BaudRate::B500000, false);
+        h.baud(500_000);
+        assert!(mode_ok(h.ask(&request, &[A0], SEC).await), "{code:#x}");
+        let got = h.measurements(6, 5 * SEC).await;
+        assert_eq!(got.len(), 6, "{code:#x}: telegrams arrive");
+        for w in got[1..].windows(2) {
+            let dt = (w[1].0 - w[0].0).as_secs_f64();
+            let period = scans * scan_s;
+            assert!(
+                (dt - period).abs() <= 0.05 * period,
+                "{code:#x}: {dt:.4} s apart, expected {period:.4} s"
+            );
+        }
+        for (_, body) in &got[1..] {
+            assert_eq!(body.code(), code);
+            let scan = body
+                .to_laser_scan(&ctx, Stamp::ZERO)
+                .expect("a measurement")
+                .expect("fits the variant");
+            assert_eq!(scan.len(), beams);
+            assert!((scan.angle_min_rad - first_deg.to_radians()).abs() < 1e-9);
+            assert_matches_world(&scan, 0.03);
+        }
+        lms.unplug();
+    }
+    // One sample is no mean, beam 0 does not exist, 362 is past the end.
+    let (mut h, lms) = host_and_mock(BaudRate::B9600, false);
+    for bad in [
+        host_telegram(&[0x20, 0x26, 1]),
+        host_telegram(&[0x20, 0x27, 0, 0, 5, 0]),
+        host_telegram(&[0x20, 0x28, 4, 1, 0, 0x6A, 0x01]),
+    ] {
+        let r = h.ask(&bad, &[A0], SEC).await;
+        assert!(
+            matches!(r, Some(Reply { body: ReplyBody::ModeChanged(m), .. }) if m.raw() == 1),
+            "{r:?}"
+        );
+    }
+    assert!(!lms.is_streaming());
+}
+
+#[tokio::test(start_paused = true)]
+async fn driver_streams_a_subrange_and_means_when_configured() {
+    let sub = StreamMode::Reduced(Reduction::Subrange {
+        first: 91,
+        last: 271,
+    });
+    let cfg = DriverConfig {
+        session: SessionConfig {
+            stream: sub,
+            ..session_cfg(BaudRate::B38400)
+        },
+        ..DriverConfig::default()
+    };
+    let mut rig = start(MockLmsConfig::default(), cfg);
+    rig.wait_for("ready", Duration::from_secs(20), is_ready)
+        .await;
+    assert_eq!(rig.ready(), Some("38400 baud, 180°/0.5°, beams 91..=271"));
+    rig.run_for(Duration::from_secs(1)).await;
+    let scan = *rig.scans().last().expect("scans");
+    assert_eq!(scan.len(), 181);
+    assert!((scan.angle_min_rad + 45f64.to_radians()).abs() < 1e-9);
+    assert_matches_world(scan, 0.03);
+    rig.stop().await;
+
+    // Means of 4 scans at 500k: one telegram every 4 × 26.7 ms.
+    let cfg = DriverConfig {
+        session: SessionConfig {
+            stream: StreamMode::Reduced(Reduction::Mean { samples: 4 }),
+            ..session_cfg(BaudRate::B500000)
+        },
+        ..DriverConfig::default()
+    };
+    let mut rig = start(MockLmsConfig::default(), cfg);
+    rig.wait_for("ready", Duration::from_secs(20), is_ready)
+        .await;
+    rig.run_for(Duration::from_secs(1)).await;
+    let before = rig.scans().len();
+    rig.run_for(Duration::from_secs(4)).await;
+    let rate = (rig.scans().len() - before) as f64 / 4.0;
+    assert!(
+        (9.0..=9.8).contains(&rate),
+        "{rate} telegrams/s, 9.375 expected"
+    );
+    let scan = *rig.scans().last().expect("scans");
+    assert_eq!(scan.len(), 361);
+    assert_matches_world(scan, 0.03);
+    assert!(rig.faults().is_empty(), "{:?}", rig.faults());
+}
+
 #[tokio::test(start_paused = true)]
 async fn mock_naks_a_bad_crc_and_answers_unknown_codes_with_92() {
     let (mut h, lms) = host_and_mock(BaudRate::B9600, false);
@@ -1088,6 +1499,7 @@ async fn driver_over_a_pty_probes_switches_and_streams() {
     let (shutdown, sd_rx) = watch::channel(false);
     let io = DriverIo {
         events: ev_tx,
+        commands: None,
         shutdown: sd_rx,
         clock: Arc::new(MonotonicClock::new()),
         counters: Arc::new(DriverCounters::default()),
@@ -1117,12 +1529,12 @@ async fn driver_over_a_pty_probes_switches_and_streams() {
             tokio::time::Instant::now() < deadline,
             "scans over the pty in time: {:?}",
             seen.iter()
-                .filter(|e| !matches!(e, LmsEvent::Scan(_)))
+                .filter(|e| !matches!(e, Event::Data(_)))
                 .collect::<Vec<_>>()
         );
         tokio::time::sleep(Duration::from_millis(20)).await;
         for e in events.try_iter() {
-            if let LmsEvent::Scan(s) = &e {
+            if let Event::Data(s) = &e {
                 scans += 1;
                 assert_matches_world(s, 0.03);
             } else {
@@ -1130,10 +1542,7 @@ async fn driver_over_a_pty_probes_switches_and_streams() {
             }
         }
     }
-    assert!(seen.contains(&LmsEvent::Ready {
-        baud: BaudRate::B500000,
-        variant: ScanVariant::POWER_ON
-    }));
+    assert!(seen.contains(&Event::Up("500000 baud, 180°/0.5°".into())));
     assert_eq!(handle.baud(), BaudRate::B500000);
     shutdown.send(true).expect("driver alive");
     let summary = tokio::time::timeout(Duration::from_secs(3), drv)

@@ -1,9 +1,11 @@
 //! Golden vectors for the LMS 2xx codec.
 //!
-//! Every byte string here was copied by hand from the worked examples in
-//! `shared/reference/lms291.md` (the § named on each vector), never produced
-//! by the code under test. Those examples were themselves checked in the
-//! reference against public driver sources (SL, N3, MR, TL/QM quotes).
+//! Every byte string here was copied by hand from the worked examples of the
+//! project's clean-room LMS 2xx reference, the document
+//! `firmware-notes/lms291.md` distils (the § named on each vector is the
+//! reference's), never produced by the code under test. Those examples were
+//! checked there against public driver sources (the SL, N3, MR and TL/QM of
+//! `firmware-notes/lms291.md`, Sources).
 
 mod lms2xx {
     /// Parses "02 00 01 00 31 15 12" into bytes.
@@ -87,7 +89,7 @@ mod lms2xx {
     mod frame {
         use super::hex;
         use fusemap_hal::lms2xx::frame::{
-            decode_telegram, encode_telegram, Direction, Event, FrameDecoder, FrameError,
+            decode_telegram, encode_telegram, Direction, Frame, FrameDecoder, FrameError,
         };
 
         #[test]
@@ -146,10 +148,10 @@ mod lms2xx {
             let mut events = Vec::new();
             dec.feed(&stream, |e| events.push(e));
             assert_eq!(events.len(), 4);
-            assert_eq!(events[0], Event::Ack);
-            assert!(matches!(&events[1], Event::Telegram(t) if t.code() == 0xA0));
-            assert_eq!(events[2], Event::Ack);
-            assert!(matches!(&events[3], Event::Telegram(t) if t.code() == 0xBB));
+            assert_eq!(events[0], Frame::Ack);
+            assert!(matches!(&events[1], Frame::Telegram(t) if t.code() == 0xA0));
+            assert_eq!(events[2], Frame::Ack);
+            assert!(matches!(&events[3], Frame::Telegram(t) if t.code() == 0xBB));
         }
 
         #[test]
@@ -158,7 +160,7 @@ mod lms2xx {
             let mut dec = FrameDecoder::for_replies(0);
             let mut events = Vec::new();
             dec.feed(&hex("15"), |e| events.push(e));
-            assert_eq!(events, vec![Event::Nak]);
+            assert_eq!(events, vec![Frame::Nak]);
         }
 
         #[test]
@@ -173,7 +175,7 @@ mod lms2xx {
             let mut events = Vec::new();
             dec.feed(&stream, |e| events.push(e));
             assert_eq!(events.len(), 1);
-            assert!(matches!(&events[0], Event::Telegram(t) if t.code() == 0xB0));
+            assert!(matches!(&events[0], Frame::Telegram(t) if t.code() == 0xB0));
             assert_eq!(dec.stats().crc_errors, 1);
             assert_eq!(dec.stats().bytes_skipped, 8);
         }
@@ -184,7 +186,7 @@ mod lms2xx {
             let mut dec = FrameDecoder::for_requests();
             let mut events = Vec::new();
             dec.feed(&hex("02 00 01 00 31 15 12"), |e| events.push(e));
-            assert!(matches!(&events[..], [Event::Telegram(t)] if t.payload() == [0x31]));
+            assert!(matches!(&events[..], [Frame::Telegram(t)] if t.payload() == [0x31]));
         }
     }
 
@@ -193,8 +195,8 @@ mod lms2xx {
         use fusemap_hal::lms2xx::frame::{decode_telegram, Direction};
         use fusemap_hal::lms2xx::message::{
             b0_wire_len, transmission_time, BaudRate, DeviceStatus, LmsConfig, MeasuredValues,
-            MeasuringMode, ModeResult, OperatingMode, RealTimeIndices, Reply, ReplyBody, Request,
-            ScanContext, ScanVariant, DEFAULT_PASSWORD,
+            MeasuringMode, ModeResult, OperatingMode, RealTimeIndices, Reduction, Reply, ReplyBody,
+            Request, ScanContext, ScanVariant, DEFAULT_PASSWORD,
         };
         use fusemap_hal::{BeamStatus, Pose2, Stamp};
         use std::time::Duration;
@@ -273,17 +275,14 @@ mod lms2xx {
                 ),
                 (Request::RequestScan, "02 00 02 00 30 01 31 18"),
                 (
-                    Request::SetMode(OperatingMode::Other {
-                        raw_mode: 0x27,
-                        raw_params: hex("01 00 05 00"),
-                    }),
+                    Request::SetMode(OperatingMode::Reduced(Reduction::Subrange {
+                        first: 1,
+                        last: 5,
+                    })),
                     "02 00 06 00 20 27 01 00 05 00 72 B8",
                 ),
                 (
-                    Request::SetMode(OperatingMode::Other {
-                        raw_mode: 0x26,
-                        raw_params: hex("0A"),
-                    }),
+                    Request::SetMode(OperatingMode::Reduced(Reduction::Mean { samples: 10 })),
                     "02 00 03 00 20 26 0A 76 3E",
                 ),
                 (Request::RequestOperatingData, "02 00 03 00 35 00 00 64 32"),
@@ -469,17 +468,69 @@ mod lms2xx {
         }
 
         #[test]
-        fn subrange_telegram_is_kept_raw() {
-            // §2.4: B7 continuous-subrange reply; not modelled, kept whole.
-            let r =
-                reply("02 80 12 00 B7 01 00 05 00 05 40 E8 03 DC 05 FF 1F C4 29 FE 1F 10 4D 19");
+        fn subrange_telegram_decodes_its_range_and_values() {
+            // §2.4: B7 continuous-subrange reply, beams 1..=5 in mm.
+            let wire = "02 80 12 00 B7 01 00 05 00 05 40 E8 03 DC 05 FF 1F C4 29 FE 1F 10 4D 19";
+            let r = reply(wire);
             assert_eq!(
                 r.body,
-                ReplyBody::Other {
-                    code: 0xB7,
-                    raw_data: hex("01 00 05 00 05 40 E8 03 DC 05 FF 1F C4 29 FE 1F")
+                ReplyBody::Reduced {
+                    reduction: Reduction::Subrange { first: 1, last: 5 },
+                    values: five_values_mm()
                 }
             );
+            assert_eq!(Reply::ok(r.body).to_bytes(0).expect("encode"), hex(wire));
+        }
+
+        #[test]
+        fn mean_and_mean_subrange_telegrams_decode_by_the_layout() {
+            // §4.5 layouts around the same five values (count word 05 40):
+            // B6 = samples, values; BF = samples, first, last, values.
+            let values = "05 40 E8 03 DC 05 FF 1F C4 29 FE 1F";
+            let b6 = hex(&format!("B6 0A {values} 10"));
+            assert_eq!(
+                Reply::decode_payload(&b6).expect("B6").body,
+                ReplyBody::Reduced {
+                    reduction: Reduction::Mean { samples: 10 },
+                    values: five_values_mm()
+                }
+            );
+            let bf = hex(&format!("BF 04 5B 00 5F 00 {values} 10"));
+            assert_eq!(
+                Reply::decode_payload(&bf).expect("BF").body,
+                ReplyBody::Reduced {
+                    reduction: Reduction::MeanSubrange {
+                        samples: 4,
+                        first: 91,
+                        last: 95
+                    },
+                    values: five_values_mm()
+                }
+            );
+            // A subrange scan is placed from its first beam: 180°/1°, beams
+            // 91..=95 start straight ahead.
+            let ctx = ScanContext {
+                variant: variant(180, 100),
+                measuring_mode: MeasuringMode::R13FieldsAbDazzle,
+                mount: Pose2::IDENTITY,
+            };
+            let ReplyBody::Reduced {
+                reduction: Reduction::MeanSubrange { first, last, .. },
+                values,
+            } = Reply::decode_payload(&bf).expect("BF").body
+            else {
+                panic!("not BF");
+            };
+            let scan = values
+                .to_subrange_scan(&ctx, first, last, Stamp::ZERO)
+                .expect("scan");
+            assert!(scan.angle_min_rad.abs() < 1e-12);
+            assert!((scan.ranges_m[1] - 1.5).abs() < 1e-6);
+            assert!(values.to_subrange_scan(&ctx, 0, 4, Stamp::ZERO).is_err());
+            assert!(values
+                .to_subrange_scan(&ctx, 178, 182, Stamp::ZERO)
+                .is_err());
+            assert!(values.to_subrange_scan(&ctx, 91, 96, Stamp::ZERO).is_err());
         }
 
         #[test]

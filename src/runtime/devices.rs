@@ -21,6 +21,8 @@ use tracing::{error, info};
 use super::hub::{from_base, from_laser, SensorEvent};
 use crate::config::Config;
 use crate::hal::clock::Clock;
+use crate::hal::device::Session;
+use crate::hal::driver::{self, DriverConfig, DriverCounters, DriverIo};
 use crate::hal::latest::LatestReceiver;
 use crate::hal::sample::VelocityCommand;
 use crate::hal::transport::{open_serial, MemLink};
@@ -43,7 +45,7 @@ pub enum Links {
 /// The events both drivers publish, for the router.
 pub struct DriverEvents {
     pub base: Receiver<rflex::Event>,
-    pub laser: Receiver<lms2xx::driver::LmsEvent>,
+    pub laser: Receiver<lms2xx::Event>,
 }
 
 impl DriverEvents {
@@ -62,10 +64,16 @@ pub struct Drivers {
     pub laser: IoTask,
 }
 
+/// Where one device's link comes from.
+enum Port {
+    Serial(String, u32),
+    Memory(Option<MemLink>),
+}
+
 impl Drivers {
     /// The two drivers' futures over `links`, publishing into the returned
-    /// channels, taking commands from `commands`, stopping (with their
-    /// shutdown sequences) when `shutdown` turns true.
+    /// channels, the base taking commands from `commands`, both stopping
+    /// (with their shutdown sequences) when `shutdown` turns true.
     pub fn futures(
         cfg: &Config,
         links: Links,
@@ -74,73 +82,34 @@ impl Drivers {
         clock: Arc<dyn Clock>,
     ) -> (Drivers, DriverEvents) {
         let (base_tx, base_rx) = bounded::<rflex::Event>(4096);
-        let (laser_tx, laser_rx) = bounded::<lms2xx::driver::LmsEvent>(1024);
+        let (laser_tx, laser_rx) = bounded::<lms2xx::Event>(1024);
         let base_io = rflex::DriverIo {
             events: base_tx,
-            commands,
+            commands: Some(commands),
             shutdown: shutdown.clone(),
             clock: clock.clone(),
-            counters: Arc::new(rflex::driver::DriverCounters::default()),
+            counters: Arc::new(DriverCounters::default()),
         };
-        let laser_io = lms2xx::driver::DriverIo {
+        let laser_io = lms2xx::DriverIo {
             events: laser_tx,
+            commands: None,
             shutdown,
             clock,
-            counters: Arc::new(lms2xx::driver::DriverCounters::default()),
+            counters: Arc::new(DriverCounters::default()),
         };
-        let mut base_cfg = cfg.base.clone();
-        let mut laser_cfg = laser_driver_config(cfg);
-        let (base, laser): (IoTask, IoTask) = match links {
-            Links::Serial { base, laser } => {
-                let (bp, lp) = (
-                    base.to_string_lossy().to_string(),
-                    laser.to_string_lossy().to_string(),
-                );
-                (
-                    Box::pin(report_base(rflex::driver::run(
-                        move || {
-                            let p = bp.clone();
-                            async move { open_serial(&p, rflex::driver::RFLEX_BAUD) }
-                        },
-                        base_cfg,
-                        base_io,
-                    ))),
-                    Box::pin(report_laser(lms2xx::driver::run(
-                        move || {
-                            let p = lp.clone();
-                            async move { open_serial(&p, 9600) }
-                        },
-                        laser_cfg,
-                        laser_io,
-                    ))),
-                )
-            }
-            Links::Memory { base, laser } => {
-                base_cfg.max_reopen_attempts = Some(3);
-                laser_cfg.max_reopen_attempts = Some(3);
-                let (mut b, mut l) = (Some(base), Some(laser));
-                (
-                    Box::pin(report_base(rflex::driver::run(
-                        move || {
-                            let link = b.take();
-                            async move { link.ok_or_else(|| gone("base")) }
-                        },
-                        base_cfg,
-                        base_io,
-                    ))),
-                    Box::pin(report_laser(lms2xx::driver::run(
-                        move || {
-                            let link = l.take();
-                            async move { link.ok_or_else(|| gone("laser")) }
-                        },
-                        laser_cfg,
-                        laser_io,
-                    ))),
-                )
-            }
+        let (base_port, laser_port) = match links {
+            Links::Serial { base, laser } => (
+                Port::Serial(base.to_string_lossy().to_string(), rflex::BAUD),
+                // The session probes and sets the rate; a unit starts at 9600.
+                Port::Serial(laser.to_string_lossy().to_string(), 9600),
+            ),
+            Links::Memory { base, laser } => (Port::Memory(Some(base)), Port::Memory(Some(laser))),
         };
         (
-            Drivers { base, laser },
+            Drivers {
+                base: drive("base", base_port, cfg.base.clone(), base_io),
+                laser: drive("laser", laser_port, laser_driver_config(cfg), laser_io),
+            },
             DriverEvents {
                 base: base_rx,
                 laser: laser_rx,
@@ -149,29 +118,68 @@ impl Drivers {
     }
 }
 
+/// One driver over its port, logging how it ended. An in-memory link opens
+/// once: a link that is gone stays gone, so the driver gives up after a few
+/// attempts instead of retrying for ever.
+fn drive<S, C>(what: &'static str, port: Port, mut cfg: DriverConfig<C>, io: DriverIo<S>) -> IoTask
+where
+    S: Session + From<C> + Send + 'static,
+    C: Clone + Send + Sync + 'static,
+    S::Command: Send,
+    DriverIo<S>: Send,
+{
+    match port {
+        Port::Serial(path, baud) => Box::pin(report(
+            what,
+            driver::run(
+                move || {
+                    let p = path.clone();
+                    async move { open_serial(&p, baud) }
+                },
+                cfg,
+                io,
+            ),
+        )),
+        Port::Memory(mut link) => {
+            cfg.max_reopen_attempts = Some(3);
+            Box::pin(report(
+                what,
+                driver::run(
+                    move || {
+                        let l = link.take();
+                        async move { l.ok_or_else(|| gone(what)) }
+                    },
+                    cfg,
+                    io,
+                ),
+            ))
+        }
+    }
+}
+
 fn gone(what: &str) -> std::io::Error {
     std::io::Error::new(std::io::ErrorKind::NotFound, format!("{what} link gone"))
 }
 
-async fn report_base(f: impl Future<Output = std::io::Result<rflex::driver::DriverSummary>>) {
+async fn report<S>(
+    what: &'static str,
+    f: impl Future<Output = std::io::Result<driver::DriverSummary<S>>>,
+) {
     match f.await {
-        Ok(s) => info!(reconnects = s.reconnects, "base driver stopped"),
-        Err(e) => error!(error = %e, "base driver failed"),
-    }
-}
-
-async fn report_laser(f: impl Future<Output = std::io::Result<lms2xx::driver::DriverSummary>>) {
-    match f.await {
-        Ok(s) => info!(clean = s.stopped_cleanly, "laser driver stopped"),
-        Err(e) => error!(error = %e, "laser driver failed"),
+        Ok(s) => info!(
+            reconnects = s.reconnects,
+            clean = s.stopped_cleanly,
+            "{what} driver stopped"
+        ),
+        Err(e) => error!(error = %e, "{what} driver failed"),
     }
 }
 
 /// The laser driver's settings from the config.
-fn laser_driver_config(cfg: &Config) -> lms2xx::driver::DriverConfig {
+fn laser_driver_config(cfg: &Config) -> lms2xx::DriverConfig {
     let l = &cfg.laser;
-    lms2xx::driver::DriverConfig {
-        session: lms2xx::session::SessionConfig {
+    lms2xx::DriverConfig {
+        session: lms2xx::SessionConfig {
             baud: l.baud,
             probe_500k: l.probe_500k,
             variant: l.variant,
@@ -179,8 +187,8 @@ fn laser_driver_config(cfg: &Config) -> lms2xx::driver::DriverConfig {
             mount: l.mount,
             stall_periods: l.stall_periods,
             restore_9600_on_shutdown: l.restore_9600_on_shutdown,
-            ..lms2xx::session::SessionConfig::default()
+            ..lms2xx::SessionConfig::default()
         },
-        ..lms2xx::driver::DriverConfig::default()
+        ..lms2xx::DriverConfig::default()
     }
 }

@@ -149,7 +149,7 @@ fn prepare(
         SimWorld::new(opts.world.clone(), opts.sim.clone(), clock.clone())
             .map_err(|e| anyhow::anyhow!("simulation settings: {e:?}"))?,
     );
-    let (base_host, base_dev, _base_link) = MemLink::pair(crate::hal::rflex::driver::RFLEX_BAUD);
+    let (base_host, base_dev, _base_link) = MemLink::pair(crate::hal::rflex::BAUD);
     let mock_base = MockBase::new(
         MockBaseConfig {
             conversions: cfg.base.session.conversions,

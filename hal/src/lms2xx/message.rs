@@ -22,28 +22,56 @@ use crate::sample::{BeamStatus, LaserScan, Pose2, Stamp};
 
 /// Command and reply codes. A reply code is the command code | 0x80.
 pub mod code {
+    /// `10` software reset.
     pub const RESET: u8 = 0x10;
+    /// `20` operating mode or line rate.
     pub const SET_MODE: u8 = 0x20;
+    /// `30` one scan on request.
     pub const REQUEST_SCAN: u8 = 0x30;
+    /// `31` status.
     pub const REQUEST_STATUS: u8 = 0x31;
+    /// `32` error log.
     pub const REQUEST_ERRORS: u8 = 0x32;
+    /// `35` operating counters.
     pub const REQUEST_OPERATING_DATA: u8 = 0x35;
+    /// `3A` type string.
     pub const REQUEST_TYPE: u8 = 0x3A;
+    /// `3B` variant.
     pub const SET_VARIANT: u8 = 0x3B;
+    /// `74` read the configuration.
     pub const REQUEST_CONFIG: u8 = 0x74;
+    /// `77` write the configuration.
     pub const WRITE_CONFIG: u8 = 0x77;
 
+    /// `90` power-on telegram.
     pub const POWER_ON: u8 = 0x90;
+    /// `91` reset accepted.
     pub const RESET_ACK: u8 = 0x91;
+    /// `92` incorrect command.
     pub const INCORRECT_COMMAND: u8 = 0x92;
+    /// `A0` mode changed (or not).
     pub const MODE_CHANGED: u8 = 0xA0;
+    /// `B0` measured values.
     pub const MEASURED_VALUES: u8 = 0xB0;
+    /// `B6` mean values (mode 26).
+    pub const MEAN_VALUES: u8 = 0xB6;
+    /// `B7` subrange values (mode 27).
+    pub const SUBRANGE: u8 = 0xB7;
+    /// `BF` mean subrange values (mode 28).
+    pub const MEAN_SUBRANGE: u8 = 0xBF;
+    /// `B1` status block.
     pub const STATUS: u8 = 0xB1;
+    /// `B2` error log.
     pub const ERRORS: u8 = 0xB2;
+    /// `B5` operating counters.
     pub const OPERATING_DATA: u8 = 0xB5;
+    /// `BA` type string.
     pub const DEVICE_TYPE: u8 = 0xBA;
+    /// `BB` variant accepted or refused.
     pub const VARIANT: u8 = 0xBB;
+    /// `F4` configuration block.
     pub const CONFIG: u8 = 0xF4;
+    /// `F7` configuration written or refused.
     pub const CONFIG_WRITTEN: u8 = 0xF7;
 
     /// The reply code that answers command `cmd`.
@@ -56,44 +84,100 @@ pub mod code {
 #[derive(Clone, Debug, PartialEq, Eq, Error)]
 pub enum MessageError {
     #[error("empty payload")]
+    /// A payload with no byte at all.
     Empty,
     #[error("{what}: {got} payload bytes, need at least {needed}")]
+    /// Fewer bytes than the message needs.
     TooShort {
+        /// Which message.
         what: &'static str,
+        /// Payload bytes (what LEN counts) it needs.
         needed: usize,
+        /// Payload bytes it got.
         got: usize,
     },
     #[error("{what}: {got} payload bytes, expected {expected}")]
+    /// Not the one length the message has.
     WrongLength {
+        /// Which message.
         what: &'static str,
+        /// Payload bytes (what LEN counts) it has.
         expected: usize,
+        /// Payload bytes it got.
         got: usize,
     },
     #[error("B0 count word declares {declared} values; {data_bytes} value/index bytes follow")]
-    CountMismatch { declared: usize, data_bytes: usize },
+    /// The count word disagrees with the bytes that follow.
+    CountMismatch {
+        /// Values the count word declares.
+        declared: usize,
+        /// Bytes that follow it (values and indices).
+        data_bytes: usize,
+    },
     #[error("measured-value unit bits {raw_unit_bits:#04b} are reserved")]
-    UnknownUnit { raw_unit_bits: u8 },
+    /// Count-word unit bits that name no unit.
+    UnknownUnit {
+        /// Count-word bits 14–15.
+        raw_unit_bits: u8,
+    },
     #[error("measuring mode {raw_mode:#04x} has no known range layout")]
-    UnsupportedMeasuringMode { raw_mode: u8 },
+    /// A measuring mode without a known range layout.
+    UnsupportedMeasuringMode {
+        /// Configuration byte 5.
+        raw_mode: u8,
+    },
     #[error(
         "scan has {got} values; {angle_deg} deg at {resolution_cdeg}/100 deg expects {expected}"
     )]
+    /// A scan with another number of values than its variant or range.
     BeamCount {
+        /// Values expected.
         expected: usize,
+        /// Values received.
         got: usize,
+        /// The variant's field of view.
         angle_deg: u16,
+        /// The variant's resolution, hundredths of a degree.
         resolution_cdeg: u16,
     },
+    #[error("subrange {first}..={last} does not lie within the scan's {beams} beams (1-based)")]
+    /// A beam range outside the scan.
+    Subrange {
+        /// First beam, counting from 1.
+        first: u16,
+        /// Last beam, inclusive.
+        last: u16,
+        /// Beams in the variant's complete scan.
+        beams: usize,
+    },
     #[error("configuration block of {got} bytes; expected 32 or 34")]
-    ConfigLength { got: usize },
+    /// A configuration block of neither known length.
+    ConfigLength {
+        /// Bytes received.
+        got: usize,
+    },
     #[error("telegram address {found:#04x} is not the {expected:#04x} this direction uses")]
-    Address { expected: u8, found: u8 },
+    /// A telegram from an address this direction does not use.
+    Address {
+        /// The address this direction uses.
+        expected: u8,
+        /// The address found.
+        found: u8,
+    },
     #[error(transparent)]
+    /// The framing itself was wrong.
     Frame(#[from] FrameError),
 }
 
 // ---------------------------------------------------------------------------
 // Line and scan timing (notes §6)
+
+/// Appends 16-bit words, least significant byte first (as every LMS word).
+fn push_le(out: &mut Vec<u8>, words: &[u16]) {
+    for w in words {
+        out.extend_from_slice(&w.to_le_bytes());
+    }
+}
 
 /// Bits on the wire per byte: the LMS uses 8N1 (start, 8 data, stop).
 pub const BITS_PER_BYTE: u32 = 10;
@@ -124,9 +208,13 @@ pub const fn b0_wire_len(values: usize, with_indices: bool) -> usize {
 /// The four line rates an LMS 2xx supports.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Hash, PartialOrd, Ord)]
 pub enum BaudRate {
+    /// 9600 baud, the power-on rate.
     B9600,
+    /// 19 200 baud.
     B19200,
+    /// 38 400 baud.
     B38400,
+    /// 500 000 baud (RS-422 only).
     B500000,
 }
 
@@ -205,7 +293,10 @@ pub const DEFAULT_PASSWORD: [u8; 8] = *b"SICK_LMS";
 #[derive(Clone, Debug, PartialEq, Eq, Hash)]
 pub enum OperatingMode {
     /// `00` + 8-byte password: allows configuration writes (`77`).
-    Installation { password: [u8; 8] },
+    Installation {
+        /// Eight ASCII bytes.
+        password: [u8; 8],
+    },
     /// `10`.
     Diagnostic,
     /// `24`: stream a `B0` of all values per complete scan.
@@ -214,10 +305,18 @@ pub enum OperatingMode {
     MonitorOnRequest,
     /// `2A`: stream each interlaced partial scan as it is measured.
     ContinuousPartial,
+    /// `26`, `27`, `28`: stream fewer values than `24` does (means over
+    /// several scans, a range of beams, or both).
+    Reduced(Reduction),
     /// `40`/`41`/`42`/`48`: change the line rate.
     SetBaud(BaudRate),
     /// Any other mode byte, with its parameters as sent.
-    Other { raw_mode: u8, raw_params: Vec<u8> },
+    Other {
+        /// The mode byte.
+        raw_mode: u8,
+        /// The parameters after it, as sent.
+        raw_params: Vec<u8>,
+    },
 }
 
 impl OperatingMode {
@@ -229,6 +328,7 @@ impl OperatingMode {
             OperatingMode::ContinuousAll => 0x24,
             OperatingMode::MonitorOnRequest => 0x25,
             OperatingMode::ContinuousPartial => 0x2A,
+            OperatingMode::Reduced(r) => r.mode_code(),
             OperatingMode::SetBaud(b) => b.mode_code(),
             OperatingMode::Other { raw_mode, .. } => *raw_mode,
         }
@@ -239,6 +339,7 @@ impl OperatingMode {
         match self {
             OperatingMode::Installation { password } => out.extend_from_slice(password),
             OperatingMode::Other { raw_params, .. } => out.extend_from_slice(raw_params),
+            OperatingMode::Reduced(r) => r.encode(out),
             _ => {}
         }
     }
@@ -274,6 +375,14 @@ impl OperatingMode {
             0x24 => bare(OperatingMode::ContinuousAll),
             0x25 => bare(OperatingMode::MonitorOnRequest),
             0x2A => bare(OperatingMode::ContinuousPartial),
+            0x26..=0x28 => match Reduction::decode(raw_mode, params) {
+                Some(r) if params.len() == r.params_len() => Ok(OperatingMode::Reduced(r)),
+                _ => Err(MessageError::WrongLength {
+                    what: "operating mode 20 26/27/28",
+                    expected: Reduction::params_len_of(raw_mode) + 2,
+                    got: data.len() + 1,
+                }),
+            },
             m => match BaudRate::from_mode_code(m) {
                 Some(b) => bare(OperatingMode::SetBaud(b)),
                 None => Ok(OperatingMode::Other {
@@ -286,12 +395,235 @@ impl OperatingMode {
 }
 
 // ---------------------------------------------------------------------------
+// Streaming output (modes 24, 26, 27, 28)
+
+/// What modes 26, 27 and 28 send instead of every value of every scan: the
+/// mean of several scans, a range of beams, or the mean of a range. The
+/// same parameters travel in the `20` request and at the head of the reply
+/// (`B6`, `B7`, `BF`), so one type serves both.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]
+pub enum Reduction {
+    /// `26 n` → `B6`: the mean of every `samples` scans.
+    Mean {
+        /// Scans averaged per telegram (2..=250 on a real unit).
+        samples: u8,
+    },
+    /// `27 first last` → `B7`: beams `first..=last` (1-based) of each scan.
+    Subrange {
+        /// First beam, counting from 1.
+        first: u16,
+        /// Last beam, inclusive.
+        last: u16,
+    },
+    /// `28 n first last` → `BF`: the mean of beams `first..=last` over
+    /// every `samples` scans.
+    MeanSubrange {
+        /// Scans averaged per telegram.
+        samples: u8,
+        /// First beam, counting from 1.
+        first: u16,
+        /// Last beam, inclusive.
+        last: u16,
+    },
+}
+
+impl Reduction {
+    /// The `20` mode byte that asks for it.
+    pub fn mode_code(self) -> u8 {
+        match self {
+            Reduction::Mean { .. } => 0x26,
+            Reduction::Subrange { .. } => 0x27,
+            Reduction::MeanSubrange { .. } => 0x28,
+        }
+    }
+
+    /// The code of the telegrams it streams.
+    pub fn reply_code(self) -> u8 {
+        match self {
+            Reduction::Mean { .. } => code::MEAN_VALUES,
+            Reduction::Subrange { .. } => code::SUBRANGE,
+            Reduction::MeanSubrange { .. } => code::MEAN_SUBRANGE,
+        }
+    }
+
+    /// The mode byte of the reduction a reply code carries.
+    pub fn mode_code_of_reply(reply_code: u8) -> Option<u8> {
+        match reply_code {
+            code::MEAN_VALUES => Some(0x26),
+            code::SUBRANGE => Some(0x27),
+            code::MEAN_SUBRANGE => Some(0x28),
+            _ => None,
+        }
+    }
+
+    /// Bytes of its parameters.
+    pub fn params_len(self) -> usize {
+        Self::params_len_of(self.mode_code())
+    }
+
+    /// Bytes of the parameters of mode byte `mode_code` (26, 27 or 28).
+    pub fn params_len_of(mode_code: u8) -> usize {
+        match mode_code {
+            0x26 => 1,
+            0x27 => 4,
+            _ => 5,
+        }
+    }
+
+    /// Appends the parameters (count u8, first and last u16 LE).
+    pub fn encode(self, out: &mut Vec<u8>) {
+        match self {
+            Reduction::Mean { samples } => out.push(samples),
+            Reduction::Subrange { first, last } => push_le(out, &[first, last]),
+            Reduction::MeanSubrange {
+                samples,
+                first,
+                last,
+            } => {
+                out.push(samples);
+                Reduction::Subrange { first, last }.encode(out);
+            }
+        }
+    }
+
+    /// The parameters of mode byte `mode_code` at the start of `bytes`
+    /// (`None` if the mode is none of 26, 27, 28 or the bytes are short).
+    pub fn decode(mode_code: u8, bytes: &[u8]) -> Option<Reduction> {
+        let u16_at = |i: usize| Some(u16::from_le_bytes([*bytes.get(i)?, *bytes.get(i + 1)?]));
+        Some(match mode_code {
+            0x26 => Reduction::Mean {
+                samples: *bytes.first()?,
+            },
+            0x27 => Reduction::Subrange {
+                first: u16_at(0)?,
+                last: u16_at(2)?,
+            },
+            0x28 => Reduction::MeanSubrange {
+                samples: *bytes.first()?,
+                first: u16_at(1)?,
+                last: u16_at(3)?,
+            },
+            _ => return None,
+        })
+    }
+
+    /// Scans that go into one telegram.
+    pub fn samples(self) -> u32 {
+        match self {
+            Reduction::Subrange { .. } => 1,
+            Reduction::Mean { samples } | Reduction::MeanSubrange { samples, .. } => {
+                u32::from(samples.max(1))
+            }
+        }
+    }
+
+    /// The beam range, for the subrange modes.
+    pub fn range(self) -> Option<(u16, u16)> {
+        match self {
+            Reduction::Mean { .. } => None,
+            Reduction::Subrange { first, last } | Reduction::MeanSubrange { first, last, .. } => {
+                Some((first, last))
+            }
+        }
+    }
+}
+
+impl fmt::Display for Reduction {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        match *self {
+            Reduction::Mean { samples } => write!(f, "mean of {samples} scans"),
+            Reduction::Subrange { first, last } => write!(f, "beams {first}..={last}"),
+            Reduction::MeanSubrange {
+                samples,
+                first,
+                last,
+            } => write!(f, "mean of {samples} scans of beams {first}..={last}"),
+        }
+    }
+}
+
+/// What a streaming unit sends: every value of each scan (`24`) or a
+/// [`Reduction`] of them (`26`, `27`, `28`).
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Hash)]
+pub enum StreamMode {
+    /// `24`: a `B0` per complete scan.
+    #[default]
+    All,
+    /// `26`, `27` or `28`.
+    Reduced(Reduction),
+}
+
+impl fmt::Display for StreamMode {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        match self {
+            StreamMode::All => f.write_str("all values"),
+            StreamMode::Reduced(r) => r.fmt(f),
+        }
+    }
+}
+
+impl StreamMode {
+    /// The `20` request that starts this output.
+    pub fn operating_mode(self) -> OperatingMode {
+        match self {
+            StreamMode::All => OperatingMode::ContinuousAll,
+            StreamMode::Reduced(r) => OperatingMode::Reduced(r),
+        }
+    }
+
+    /// Scans that go into one telegram.
+    pub fn samples(self) -> u32 {
+        match self {
+            StreamMode::All => 1,
+            StreamMode::Reduced(r) => r.samples(),
+        }
+    }
+
+    /// The beams one telegram carries with `variant`, if the range fits it.
+    pub fn beams(self, variant: ScanVariant) -> Option<usize> {
+        let Some((first, last)) = (match self {
+            StreamMode::All => None,
+            StreamMode::Reduced(r) => r.range(),
+        }) else {
+            return Some(variant.beam_count());
+        };
+        let (f, l) = (usize::from(first), usize::from(last));
+        (f >= 1 && f <= l && l <= variant.beam_count()).then(|| l - f + 1)
+    }
+
+    /// Size on the wire of one telegram of this output (0 if the range does
+    /// not fit the variant).
+    pub fn wire_len(self, variant: ScanVariant, with_indices: bool) -> usize {
+        let head = match self {
+            StreamMode::All => 0,
+            StreamMode::Reduced(r) => r.params_len(),
+        };
+        self.beams(variant)
+            .map_or(0, |n| b0_wire_len(n, with_indices) + head)
+    }
+
+    /// Interval between telegrams: the slower of the scans that go into
+    /// one and its line time.
+    pub fn telegram_period(
+        self,
+        variant: ScanVariant,
+        baud: BaudRate,
+        with_indices: bool,
+    ) -> Duration {
+        let line = transmission_time(self.wire_len(variant, with_indices), baud.bps());
+        line.max(variant.scan_period() * self.samples())
+    }
+}
+
+// ---------------------------------------------------------------------------
 // Variants (command 3B, notes §4.3, §5.4)
 
 /// Width of the scanned field.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]
 pub enum FieldOfView {
+    /// 100°.
     Deg100,
+    /// 180°.
     Deg180,
 }
 
@@ -308,8 +640,11 @@ impl FieldOfView {
 /// Angle between neighbouring beams.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]
 pub enum AngularResolution {
+    /// 0.25° (100° field only).
     Deg0_25,
+    /// 0.5°.
     Deg0_5,
+    /// 1°.
     Deg1,
 }
 
@@ -371,10 +706,12 @@ impl ScanVariant {
         ScanVariant::new(fov, resolution)
     }
 
+    /// The field of view.
     pub fn fov(self) -> FieldOfView {
         self.fov
     }
 
+    /// The angular resolution.
     pub fn resolution(self) -> AngularResolution {
         self.resolution
     }
@@ -425,11 +762,14 @@ impl fmt::Display for ScanVariant {
 /// Measured-value unit.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]
 pub enum Unit {
+    /// Centimetres (ranges to about 80 m).
     Cm,
+    /// Millimetres (ranges to about 8 m).
     Mm,
 }
 
 impl Unit {
+    /// Metres in one unit.
     pub const fn metres_per_unit(self) -> f64 {
         match self {
             Unit::Cm => 0.01,
@@ -483,6 +823,7 @@ pub enum MeasuringMode {
 }
 
 impl MeasuringMode {
+    /// The mode a configuration byte 5 names (unknown codes kept as `Other`).
     pub fn from_raw(raw: u8) -> MeasuringMode {
         match raw {
             0x00 => MeasuringMode::R13FieldsAbDazzle,
@@ -498,6 +839,7 @@ impl MeasuringMode {
         }
     }
 
+    /// The configuration byte.
     pub fn raw(self) -> u8 {
         match self {
             MeasuringMode::R13FieldsAbDazzle => 0x00,
@@ -584,6 +926,7 @@ pub struct RangeValue {
     pub raw_distance: u16,
     /// The bits above the distance field (fields, dazzle, reflector level).
     pub raw_flags: u8,
+    /// What the value means.
     pub status: BeamStatus,
 }
 
@@ -594,7 +937,9 @@ pub struct RangeValue {
 /// availability bit 1 is set. Both wrap at 256.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]
 pub struct RealTimeIndices {
+    /// The real-time scan counter.
     pub scan: u8,
+    /// The telegram counter.
     pub telegram: u8,
 }
 
@@ -609,17 +954,20 @@ pub struct MeasuredValues {
     pub raw_unit_bits: u8,
     /// The value words as sent.
     pub raw_values: Vec<u16>,
+    /// The real-time indices, when the configuration asks for them.
     pub indices: Option<RealTimeIndices>,
 }
 
 /// Ranges decoded from a `B0` without placing them in angle.
 #[derive(Clone, Debug, PartialEq)]
 pub struct DecodedRanges {
+    /// The unit of the ranges.
     pub unit: Unit,
     /// Largest valid range in this mode and unit.
     pub max_range_m: f32,
     /// Metres where `Valid`, `max_range_m` for `NoReturn`, NaN otherwise.
     pub ranges_m: Vec<f32>,
+    /// What each value means; same length as `ranges_m`.
     pub status: Vec<BeamStatus>,
 }
 
@@ -649,10 +997,8 @@ impl MeasuredValues {
     }
 
     fn encode_data(&self, out: &mut Vec<u8>) {
-        out.extend_from_slice(&self.raw_count_word().to_le_bytes());
-        for v in &self.raw_values {
-            out.extend_from_slice(&v.to_le_bytes());
-        }
+        push_le(out, &[self.raw_count_word()]);
+        push_le(out, &self.raw_values);
         if let Some(ix) = self.indices {
             out.push(ix.scan);
             out.push(ix.telegram);
@@ -748,25 +1094,66 @@ impl MeasuredValues {
         } else {
             (v.beam_count(), v.resolution_rad())
         };
-        if self.raw_values.len() != expected {
-            return Err(MessageError::BeamCount {
-                expected,
-                got: self.raw_values.len(),
-                angle_deg: v.fov().degrees(),
-                resolution_cdeg: v.resolution().centidegrees(),
-            });
-        }
+        self.expect_beams(v, expected)?;
         let offset_rad = if self.partial {
             f64::from(self.partial_index) * 0.25 * PI / 180.0
         } else {
             0.0
         };
+        self.place(ctx, v.angle_min_rad() + offset_rad, increment_rad, stamp)
+    }
+
+    /// The beams `first..=last` (1-based) of a complete scan, as sent in
+    /// mode 27 or 28; the count must match the range and the range must lie
+    /// inside the variant.
+    pub fn to_subrange_scan(
+        &self,
+        ctx: &ScanContext,
+        first: u16,
+        last: u16,
+        stamp: Stamp,
+    ) -> Result<LaserScan, MessageError> {
+        let v = ctx.variant;
+        let (first_i, last_i) = (usize::from(first), usize::from(last));
+        if first_i == 0 || first_i > last_i || last_i > v.beam_count() {
+            return Err(MessageError::Subrange {
+                first,
+                last,
+                beams: v.beam_count(),
+            });
+        }
+        self.expect_beams(v, last_i - first_i + 1)?;
+        let inc = v.resolution_rad();
+        let angle_min = v.angle_min_rad() + (first_i - 1) as f64 * inc;
+        self.place(ctx, angle_min, inc, stamp)
+    }
+
+    /// The scan must carry `expected` values.
+    fn expect_beams(&self, v: ScanVariant, expected: usize) -> Result<(), MessageError> {
+        if self.raw_values.len() == expected {
+            return Ok(());
+        }
+        Err(MessageError::BeamCount {
+            expected,
+            got: self.raw_values.len(),
+            angle_deg: v.fov().degrees(),
+            resolution_cdeg: v.resolution().centidegrees(),
+        })
+    }
+
+    fn place(
+        &self,
+        ctx: &ScanContext,
+        angle_min_rad: f64,
+        angle_increment_rad: f64,
+        stamp: Stamp,
+    ) -> Result<LaserScan, MessageError> {
         let d = self.decode_ranges(ctx.measuring_mode)?;
         Ok(LaserScan {
             stamp,
             mount: ctx.mount,
-            angle_min_rad: v.angle_min_rad() + offset_rad,
-            angle_increment_rad: increment_rad,
+            angle_min_rad,
+            angle_increment_rad,
             max_range_m: d.max_range_m,
             ranges_m: d.ranges_m,
             status: d.status,
@@ -817,23 +1204,9 @@ impl LmsConfig {
         LmsConfig { raw }
     }
 
+    /// The block, byte for byte.
     pub fn raw(&self) -> &[u8] {
         &self.raw
-    }
-
-    /// Bytes 0–1: largest object diameter ignored, in cm.
-    pub fn blanking_cm(&self) -> u16 {
-        u16::from_le_bytes([self.raw[0], self.raw[1]])
-    }
-
-    /// Byte 3: sensitivity on the LMS 291 (0 standard, 1 medium, 2 low, 3 high).
-    pub fn raw_sensitivity(&self) -> u8 {
-        self.raw[3]
-    }
-
-    /// Byte 4: availability flags.
-    pub fn raw_availability(&self) -> u8 {
-        self.raw[4]
     }
 
     /// Availability bit 1: B0 telegrams carry real-time indices.
@@ -851,10 +1224,7 @@ impl LmsConfig {
         Unit::from_raw(self.raw[6])
     }
 
-    pub fn set_raw_availability(&mut self, raw: u8) {
-        self.raw[4] = raw;
-    }
-
+    /// Sets availability bit 1 (real-time indices in every scan).
     pub fn set_real_time_indices(&mut self, on: bool) {
         if on {
             self.raw[4] |= 0b10;
@@ -863,10 +1233,12 @@ impl LmsConfig {
         }
     }
 
+    /// Sets byte 5.
     pub fn set_measuring_mode(&mut self, mode: MeasuringMode) {
         self.raw[5] = mode.raw();
     }
 
+    /// Sets byte 6.
     pub fn set_unit(&mut self, unit: Unit) {
         self.raw[6] = unit.raw();
     }
@@ -912,24 +1284,24 @@ pub struct StatusSummary {
 }
 
 impl StatusSummary {
+    /// The rate the baud word names.
     pub fn baud(&self) -> Option<BaudRate> {
         BaudRate::from_raw_status_code(self.raw_baud_code)
     }
 
+    /// The variant at offsets 106–109, if it is a valid one.
     pub fn variant(&self) -> Option<ScanVariant> {
         ScanVariant::from_raw(self.raw_angle_deg, self.raw_resolution_cdeg)
     }
 
+    /// The unit at offset 121.
     pub fn unit(&self) -> Option<Unit> {
         Unit::from_raw(self.raw_unit)
     }
 
+    /// The measuring mode at offset 101.
     pub fn measuring_mode(&self) -> MeasuringMode {
         MeasuringMode::from_raw(self.raw_measuring_mode)
-    }
-
-    pub fn device_ok(&self) -> bool {
-        self.raw_device_status == 0
     }
 }
 
@@ -962,10 +1334,12 @@ impl StatusBlock {
         StatusBlock { raw }
     }
 
+    /// The data bytes as received.
     pub fn raw(&self) -> &[u8] {
         &self.raw
     }
 
+    /// The fields a driver acts on.
     pub fn summary(&self) -> StatusSummary {
         let r = &self.raw;
         let u16_at = |i: usize| u16::from_le_bytes([r[i], r[i + 1]]);
@@ -992,15 +1366,22 @@ impl StatusBlock {
 /// Severity in status-byte bits 0–2 and error-type bits 0–2.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Hash, PartialOrd, Ord)]
 pub enum Severity {
+    /// 0: all well.
     Ok,
+    /// 1: information.
     Info,
+    /// 2: warning.
     Warning,
+    /// 3: error.
     Error,
+    /// 4: fatal error.
     Fatal,
+    /// 5–7: undefined.
     Reserved(u8),
 }
 
 impl Severity {
+    /// From bits 0–2 of `raw`.
     pub fn from_raw(raw: u8) -> Severity {
         match raw & 0x07 {
             0 => Severity::Ok,
@@ -1012,6 +1393,7 @@ impl Severity {
         }
     }
 
+    /// A word for logs.
     pub fn as_str(self) -> &'static str {
         match self {
             Severity::Ok => "ok",
@@ -1035,10 +1417,12 @@ impl DeviceStatus {
     /// What a healthy unit sends.
     pub const OK: DeviceStatus = DeviceStatus(0x10);
 
+    /// The byte as sent.
     pub fn raw(self) -> u8 {
         self.0
     }
 
+    /// Its severity (bits 0–2).
     pub fn severity(self) -> Severity {
         Severity::from_raw(self.0)
     }
@@ -1137,7 +1521,9 @@ pub fn error_code_meaning(raw_code: u8) -> &'static str {
 /// One (type, code) pair from the `B2` error log.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]
 pub struct ErrorEntry {
+    /// Type: severity in bits 0–2, bit 7 set when the error is past.
     pub raw_type: u8,
+    /// The error code (see [`error_code_meaning`]).
     pub raw_code: u8,
 }
 
@@ -1147,10 +1533,12 @@ impl ErrorEntry {
         self.raw_type & 0x80 == 0
     }
 
+    /// The severity in the type byte.
     pub fn severity(self) -> Severity {
         Severity::from_raw(self.raw_type)
     }
 
+    /// What the code means, for logs.
     pub fn meaning(self) -> &'static str {
         error_code_meaning(self.raw_code)
     }
@@ -1173,15 +1561,18 @@ impl fmt::Display for ErrorEntry {
 /// and `F7` use 01 for success.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]
 pub enum ModeResult {
+    /// 00: mode changed.
     Ok,
     /// 01 (GB): wrong installation password.
     BadPassword,
     /// 02 (GB): the LMS is faulty.
     Fault,
+    /// Any other result byte.
     Other(u8),
 }
 
 impl ModeResult {
+    /// From the result byte.
     pub fn from_raw(raw: u8) -> ModeResult {
         match raw {
             0 => ModeResult::Ok,
@@ -1191,6 +1582,7 @@ impl ModeResult {
         }
     }
 
+    /// The result byte.
     pub fn raw(self) -> u8 {
         match self {
             ModeResult::Ok => 0,
@@ -1200,6 +1592,7 @@ impl ModeResult {
         }
     }
 
+    /// What the result means, for logs.
     pub fn meaning(self) -> &'static str {
         match self {
             ModeResult::Ok => "mode changed",
@@ -1233,7 +1626,9 @@ pub enum Request {
     /// `3B angle res`, answered by `BB`. Raw so a mock can see what a host
     /// asked for even when it is not a valid variant.
     SetVariant {
+        /// Field of view asked for, degrees.
         raw_angle_deg: u16,
+        /// Resolution asked for, hundredths of a degree.
         raw_resolution_cdeg: u16,
     },
     /// `74`, answered by `F4`.
@@ -1241,17 +1636,34 @@ pub enum Request {
     /// `77 config`, answered by `F7` (needs installation mode).
     WriteConfig(LmsConfig),
     /// Any other command code with its data.
-    Other { code: u8, raw_data: Vec<u8> },
+    Other {
+        /// The command code.
+        code: u8,
+        /// The data after it, as sent.
+        raw_data: Vec<u8>,
+    },
 }
 
-fn expect_len(what: &'static str, data: &[u8], expected: usize) -> Result<(), MessageError> {
+/// Payload bytes besides the data: the command code of a request.
+const REQUEST_EXTRA: usize = 1;
+/// Payload bytes besides the data: the code and status byte of a reply.
+const REPLY_EXTRA: usize = 2;
+
+/// `data` must be `expected` bytes; the error counts whole payloads
+/// (`extra` more bytes).
+fn expect_len(
+    what: &'static str,
+    data: &[u8],
+    expected: usize,
+    extra: usize,
+) -> Result<(), MessageError> {
     if data.len() == expected {
         Ok(())
     } else {
         Err(MessageError::WrongLength {
             what,
-            expected: expected + 1,
-            got: data.len() + 1,
+            expected: expected + extra,
+            got: data.len() + extra,
         })
     }
 }
@@ -1301,10 +1713,7 @@ impl Request {
             Request::SetVariant {
                 raw_angle_deg,
                 raw_resolution_cdeg,
-            } => {
-                out.extend_from_slice(&raw_angle_deg.to_le_bytes());
-                out.extend_from_slice(&raw_resolution_cdeg.to_le_bytes());
-            }
+            } => push_le(&mut out, &[*raw_angle_deg, *raw_resolution_cdeg]),
             Request::WriteConfig(c) => out.extend_from_slice(c.raw()),
             Request::Other { raw_data, .. } => out.extend_from_slice(raw_data),
             Request::Reset
@@ -1340,43 +1749,30 @@ impl Request {
     /// Decodes the bytes LEN counts.
     pub fn decode_payload(payload: &[u8]) -> Result<Request, MessageError> {
         let (&cmd, data) = payload.split_first().ok_or(MessageError::Empty)?;
+        // A command without parameters must come without data.
+        let bare = |what, r| expect_len(what, data, 0, REQUEST_EXTRA).map(|()| r);
         let r = match cmd {
-            code::RESET => {
-                expect_len("reset 10", data, 0)?;
-                Request::Reset
-            }
+            code::RESET => bare("reset 10", Request::Reset)?,
             code::SET_MODE => Request::SetMode(OperatingMode::decode_data(data)?),
             code::REQUEST_SCAN if data == [0x01] => Request::RequestScan,
-            code::REQUEST_STATUS => {
-                expect_len("request status 31", data, 0)?;
-                Request::RequestStatus
-            }
-            code::REQUEST_ERRORS => {
-                expect_len("request errors 32", data, 0)?;
-                Request::RequestErrors
-            }
+            code::REQUEST_STATUS => bare("request status 31", Request::RequestStatus)?,
+            code::REQUEST_ERRORS => bare("request errors 32", Request::RequestErrors)?,
             code::REQUEST_OPERATING_DATA => {
                 // Quirk: GearBox sends two zero bytes; accept the bare form too.
                 if !data.is_empty() {
-                    expect_len("request operating data 35", data, 2)?;
+                    expect_len("request operating data 35", data, 2, REQUEST_EXTRA)?;
                 }
                 Request::RequestOperatingData
             }
-            code::REQUEST_TYPE => {
-                expect_len("request type 3A", data, 0)?;
-                Request::RequestType
-            }
+            code::REQUEST_TYPE => bare("request type 3A", Request::RequestType)?,
             code::SET_VARIANT => {
-                expect_len("set variant 3B", data, 4)?;
+                expect_len("set variant 3B", data, 4, REQUEST_EXTRA)?;
                 Request::SetVariant {
                     raw_angle_deg: u16::from_le_bytes([data[0], data[1]]),
                     raw_resolution_cdeg: u16::from_le_bytes([data[2], data[3]]),
                 }
             }
-            code::REQUEST_CONFIG => {
-                expect_len("request configuration 74", data, 0)?;
-                Request::RequestConfig
-            }
+            code::REQUEST_CONFIG => bare("request configuration 74", Request::RequestConfig)?,
             code::WRITE_CONFIG => Request::WriteConfig(LmsConfig::from_raw(data)?),
             _ => Request::Other {
                 code: cmd,
@@ -1394,15 +1790,29 @@ impl Request {
 #[derive(Clone, Debug, PartialEq, Eq)]
 pub enum ReplyBody {
     /// `90`: sent unprompted after power-up or reset; text of unknown layout.
-    PowerOn { raw_text: Vec<u8> },
+    PowerOn {
+        /// The text, as sent.
+        raw_text: Vec<u8>,
+    },
     /// `91`: reset accepted.
     ResetAck,
     /// `92`: command refused (a telegram, unlike the NAK byte).
-    IncorrectCommand { raw_data: Vec<u8> },
+    IncorrectCommand {
+        /// Whatever data followed the code.
+        raw_data: Vec<u8>,
+    },
     /// `A0`: answer to any `20` request.
     ModeChanged(ModeResult),
     /// `B0`.
     MeasuredValues(MeasuredValues),
+    /// `B6`, `B7`, `BF` (modes 26, 27, 28): the reduction's parameters,
+    /// then values laid out as in `B0`.
+    Reduced {
+        /// What was reduced, and how (it fixes the reply code).
+        reduction: Reduction,
+        /// The values (means, or the range's beams).
+        values: MeasuredValues,
+    },
     /// `B1`.
     Status(StatusBlock),
     /// `B2`: the error log.
@@ -1410,33 +1820,81 @@ pub enum ReplyBody {
     /// `B5`. Quirk: GearBox doubles the first word to get hours; why is
     /// unknown, so it stays raw.
     OperatingData {
+        /// Operating time counter, raw.
         raw_operating_time: u16,
+        /// Power-on counter.
         raw_switch_ons: u16,
     },
     /// `BA`: type string such as `LMS291;S05…`.
-    DeviceType { raw_text: Vec<u8> },
+    DeviceType {
+        /// The ASCII text, as sent.
+        raw_text: Vec<u8>,
+    },
     /// `BB`: variant accepted (01) or refused (00), with the echo.
     Variant {
+        /// The ok byte was 01.
         accepted: bool,
+        /// Field of view echoed, degrees.
         raw_angle_deg: u16,
+        /// Resolution echoed, hundredths of a degree.
         raw_resolution_cdeg: u16,
     },
     /// `F4`.
     Config(LmsConfig),
     /// `F7`: configuration written (01) or refused, with the echo.
-    ConfigWritten { accepted: bool, config: LmsConfig },
+    ConfigWritten {
+        /// The ok byte was 01.
+        accepted: bool,
+        /// The block echoed.
+        config: LmsConfig,
+    },
     /// Any other reply code with its data.
-    Other { code: u8, raw_data: Vec<u8> },
+    Other {
+        /// The reply code.
+        code: u8,
+        /// The data after it, as sent.
+        raw_data: Vec<u8>,
+    },
 }
 
 /// A telegram from the LMS: body plus trailing status byte.
 #[derive(Clone, Debug, PartialEq, Eq)]
 pub struct Reply {
+    /// What the telegram says.
     pub body: ReplyBody,
+    /// The status byte it ends with.
     pub status: DeviceStatus,
 }
 
 impl ReplyBody {
+    /// True for the telegrams that carry range values (`B0`, `B6`, `B7`,
+    /// `BF`).
+    pub fn is_scan(&self) -> bool {
+        matches!(
+            self,
+            ReplyBody::MeasuredValues(_) | ReplyBody::Reduced { .. }
+        )
+    }
+
+    /// The scan a measurement telegram carries, placed in angle: a complete
+    /// or partial scan for `B0`, a complete one for `B6`, the subrange's
+    /// beams for `B7` and `BF`. `None` for any other telegram.
+    pub fn to_laser_scan(
+        &self,
+        ctx: &ScanContext,
+        stamp: Stamp,
+    ) -> Option<Result<LaserScan, MessageError>> {
+        Some(match self {
+            ReplyBody::MeasuredValues(m) => m.to_laser_scan(ctx, stamp),
+            ReplyBody::Reduced { reduction, values } => match reduction.range() {
+                None => values.to_laser_scan(ctx, stamp),
+                Some((first, last)) => values.to_subrange_scan(ctx, first, last, stamp),
+            },
+            _ => return None,
+        })
+    }
+
+    /// The reply code.
     pub fn code(&self) -> u8 {
         match self {
             ReplyBody::PowerOn { .. } => code::POWER_ON,
@@ -1444,6 +1902,7 @@ impl ReplyBody {
             ReplyBody::IncorrectCommand { .. } => code::INCORRECT_COMMAND,
             ReplyBody::ModeChanged(_) => code::MODE_CHANGED,
             ReplyBody::MeasuredValues(_) => code::MEASURED_VALUES,
+            ReplyBody::Reduced { reduction, .. } => reduction.reply_code(),
             ReplyBody::Status(_) => code::STATUS,
             ReplyBody::Errors(_) => code::ERRORS,
             ReplyBody::OperatingData { .. } => code::OPERATING_DATA,
@@ -1466,6 +1925,10 @@ impl ReplyBody {
             }
             ReplyBody::ModeChanged(r) => out.push(r.raw()),
             ReplyBody::MeasuredValues(m) => m.encode_data(out),
+            ReplyBody::Reduced { reduction, values } => {
+                reduction.encode(out);
+                values.encode_data(out);
+            }
             ReplyBody::Status(s) => out.extend_from_slice(s.raw()),
             ReplyBody::Errors(list) => {
                 for e in list {
@@ -1476,18 +1939,14 @@ impl ReplyBody {
             ReplyBody::OperatingData {
                 raw_operating_time,
                 raw_switch_ons,
-            } => {
-                out.extend_from_slice(&raw_operating_time.to_le_bytes());
-                out.extend_from_slice(&raw_switch_ons.to_le_bytes());
-            }
+            } => push_le(out, &[*raw_operating_time, *raw_switch_ons]),
             ReplyBody::Variant {
                 accepted,
                 raw_angle_deg,
                 raw_resolution_cdeg,
             } => {
                 out.push(u8::from(*accepted));
-                out.extend_from_slice(&raw_angle_deg.to_le_bytes());
-                out.extend_from_slice(&raw_resolution_cdeg.to_le_bytes());
+                push_le(out, &[*raw_angle_deg, *raw_resolution_cdeg]);
             }
             ReplyBody::Config(c) => out.extend_from_slice(c.raw()),
             ReplyBody::ConfigWritten { accepted, config } => {
@@ -1503,17 +1962,30 @@ impl ReplyBody {
                 raw_text: data.to_vec(),
             },
             code::RESET_ACK => {
-                expect_reply_len("reset reply 91", data, 0)?;
+                expect_len("reset reply 91", data, 0, REPLY_EXTRA)?;
                 ReplyBody::ResetAck
             }
             code::INCORRECT_COMMAND => ReplyBody::IncorrectCommand {
                 raw_data: data.to_vec(),
             },
             code::MODE_CHANGED => {
-                expect_reply_len("mode reply A0", data, 1)?;
+                expect_len("mode reply A0", data, 1, REPLY_EXTRA)?;
                 ReplyBody::ModeChanged(ModeResult::from_raw(data[0]))
             }
             code::MEASURED_VALUES => ReplyBody::MeasuredValues(MeasuredValues::decode_data(data)?),
+            code::MEAN_VALUES | code::SUBRANGE | code::MEAN_SUBRANGE => {
+                let mode = Reduction::mode_code_of_reply(code).unwrap_or(0x26);
+                let head = Reduction::params_len_of(mode);
+                let reduction = Reduction::decode(mode, data).ok_or(MessageError::TooShort {
+                    what: "mean or subrange values B6/B7/BF",
+                    needed: head + 4,
+                    got: data.len() + 2,
+                })?;
+                ReplyBody::Reduced {
+                    reduction,
+                    values: MeasuredValues::decode_data(&data[head..])?,
+                }
+            }
             code::STATUS => ReplyBody::Status(StatusBlock::from_raw(data)?),
             code::ERRORS => {
                 if data.len() % 2 != 0 {
@@ -1533,7 +2005,7 @@ impl ReplyBody {
                 )
             }
             code::OPERATING_DATA => {
-                expect_reply_len("operating data B5", data, 4)?;
+                expect_len("operating data B5", data, 4, REPLY_EXTRA)?;
                 ReplyBody::OperatingData {
                     raw_operating_time: u16::from_le_bytes([data[0], data[1]]),
                     raw_switch_ons: u16::from_le_bytes([data[2], data[3]]),
@@ -1543,7 +2015,7 @@ impl ReplyBody {
                 raw_text: data.to_vec(),
             },
             code::VARIANT => {
-                expect_reply_len("variant reply BB", data, 5)?;
+                expect_len("variant reply BB", data, 5, REPLY_EXTRA)?;
                 ReplyBody::Variant {
                     accepted: data[0] == 1,
                     raw_angle_deg: u16::from_le_bytes([data[1], data[2]]),
@@ -1571,18 +2043,6 @@ impl ReplyBody {
     }
 }
 
-fn expect_reply_len(what: &'static str, data: &[u8], expected: usize) -> Result<(), MessageError> {
-    if data.len() == expected {
-        Ok(())
-    } else {
-        Err(MessageError::WrongLength {
-            what,
-            expected: expected + 2,
-            got: data.len() + 2,
-        })
-    }
-}
-
 impl Reply {
     /// A reply with the healthy status byte 0x10.
     pub fn ok(body: ReplyBody) -> Reply {
@@ -1592,6 +2052,7 @@ impl Reply {
         }
     }
 
+    /// The reply code.
     pub fn code(&self) -> u8 {
         self.body.code()
     }
@@ -1654,11 +2115,22 @@ mod tests {
             Just(OperatingMode::MonitorOnRequest),
             Just(OperatingMode::ContinuousPartial),
             proptest::sample::select(BaudRate::ALL.to_vec()).prop_map(OperatingMode::SetBaud),
+            reduction_strategy().prop_map(OperatingMode::Reduced),
             (
                 any::<u8>().prop_filter("named mode", |m| {
                     !matches!(
                         m,
-                        0x00 | 0x10 | 0x24 | 0x25 | 0x2A | 0x40 | 0x41 | 0x42 | 0x48
+                        0x00 | 0x10
+                            | 0x24
+                            | 0x25
+                            | 0x26
+                            | 0x27
+                            | 0x28
+                            | 0x2A
+                            | 0x40
+                            | 0x41
+                            | 0x42
+                            | 0x48
                     )
                 }),
                 proptest::collection::vec(any::<u8>(), 0..10)
@@ -1667,6 +2139,20 @@ mod tests {
                     raw_mode,
                     raw_params
                 }),
+        ]
+    }
+
+    fn reduction_strategy() -> impl Strategy<Value = Reduction> {
+        prop_oneof![
+            any::<u8>().prop_map(|samples| Reduction::Mean { samples }),
+            any::<(u16, u16)>().prop_map(|(first, last)| Reduction::Subrange { first, last }),
+            any::<(u8, u16, u16)>().prop_map(|(samples, first, last)| {
+                Reduction::MeanSubrange {
+                    samples,
+                    first,
+                    last,
+                }
+            }),
         ]
     }
 
@@ -1706,12 +2192,14 @@ mod tests {
         ]
     }
 
-    fn measured_strategy() -> impl Strategy<Value = MeasuredValues> {
+    /// Up to `max_values` values: 403 fill a `B0`, 400 leave room for the
+    /// headers of `B6`, `B7` and `BF`.
+    fn measured_strategy_max(max_values: usize) -> impl Strategy<Value = MeasuredValues> {
         (
             any::<bool>(),
             0u8..4,
             0u8..4,
-            proptest::collection::vec(any::<u16>(), 0..=403),
+            proptest::collection::vec(any::<u16>(), 0..=max_values),
             proptest::option::of(any::<(u8, u8)>()),
         )
             .prop_map(|(partial, partial_index, raw_unit_bits, raw_values, ix)| {
@@ -1725,6 +2213,10 @@ mod tests {
             })
     }
 
+    fn measured_strategy() -> impl Strategy<Value = MeasuredValues> {
+        measured_strategy_max(403)
+    }
+
     fn body_strategy() -> impl Strategy<Value = ReplyBody> {
         let text = || proptest::collection::vec(any::<u8>(), 0..30);
         prop_oneof![
@@ -1733,6 +2225,8 @@ mod tests {
             text().prop_map(|raw_data| ReplyBody::IncorrectCommand { raw_data }),
             any::<u8>().prop_map(|r| ReplyBody::ModeChanged(ModeResult::from_raw(r))),
             measured_strategy().prop_map(ReplyBody::MeasuredValues),
+            (reduction_strategy(), measured_strategy_max(400))
+                .prop_map(|(reduction, values)| ReplyBody::Reduced { reduction, values }),
             proptest::collection::vec(any::<u8>(), STATUS_MIN_LEN..=STATUS_LEN)
                 .prop_map(|raw| ReplyBody::Status(StatusBlock { raw })),
             proptest::collection::vec(any::<(u8, u8)>(), 0..20).prop_map(|v| ReplyBody::Errors(

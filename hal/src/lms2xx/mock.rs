@@ -7,29 +7,34 @@
 //! variant, the 34-byte configuration, installation mode), switches its own
 //! line rate only after the `A0` of a baud change has gone out at the old
 //! rate, and in continuous mode streams `B0` scans at the pace a real unit
-//! would: complete scans at 75 Hz mirror turns (one, two or four turns per
-//! scan by resolution) and never faster than the line rate allows. Output is
-//! paced byte-for-byte at the emulated rate because neither a pty nor the
-//! in-memory link paces anything. Ranges come from a [`RangeWorld`] seen
+//! would: scans complete on a 75 Hz mirror (one, two or four turns per
+//! scan by resolution), and whenever the line is free the newest complete
+//! scan goes out, so one telegram arrives every max(scan period, line
+//! time) (`firmware-notes/lms291.md` §6). Output is paced at the emulated
+//! rate on an absolute schedule (a late wake-up sends more bytes at once,
+//! it never delays what follows), because neither a pty nor the in-memory
+//! link paces anything. Host telegrams heard during a scan are answered
+//! when it ends, before the next one. Ranges come from a [`RangeWorld`] seen
 //! from `PoseSource::true_pose() ⊕ mount`, with Gaussian noise. The state
 //! lives in [`MockLmsHandle`], so a test can read the truth, inject faults,
 //! and plug the same unit into a new link (it stays powered, like a scanner
 //! whose USB adapter vanished). It must never panic on host bytes and never
 //! reuse the host's codec state. Implements `firmware-notes/lms291.md` §10
-//! (the mock), after the reference's §8 notes for a mock device.
+//! (the mock).
 
-use std::sync::{Arc, Mutex, MutexGuard};
+use std::sync::Arc;
 use std::time::Duration;
 
-use tokio::io::{AsyncReadExt, AsyncWriteExt};
+use tokio::io::AsyncWriteExt;
 use tokio::time::Instant;
 
-use super::frame::{Event, FrameDecoder, ACK, NAK};
+use super::frame::{Frame, FrameDecoder, ACK, NAK};
 use super::message::{
     code, transmission_time, BaudRate, DeviceStatus, ErrorEntry, LmsConfig, MeasuredValues,
-    ModeResult, OperatingMode, RealTimeIndices, Reply, ReplyBody, Request, ScanVariant,
-    StatusBlock, StatusSummary, DEFAULT_PASSWORD, MIRROR_HZ,
+    ModeResult, OperatingMode, RealTimeIndices, Reduction, Reply, ReplyBody, Request, ScanVariant,
+    StatusBlock, StatusSummary, StreamMode, DEFAULT_PASSWORD, MIRROR_HZ,
 };
+use crate::mock::{read_chunk, Handle, State};
 use crate::rng::Rng;
 use crate::sample::Pose2;
 use crate::transport::Link;
@@ -37,16 +42,36 @@ use crate::world::{PoseSource, RangeWorld};
 
 /// Operating-mode bytes the mock keeps in its state (the `20` codes).
 pub mod mode {
+    /// `00`: installation mode (configuration writes allowed).
     pub const INSTALLATION: u8 = 0x00;
+    /// `10`: diagnostic mode.
     pub const DIAGNOSTIC: u8 = 0x10;
+    /// `24`: streaming every value of each complete scan.
     pub const CONTINUOUS_ALL: u8 = 0x24;
+    /// `25`: values only on request (the power-on mode).
     pub const ON_REQUEST: u8 = 0x25;
+    /// `2A`: streaming interlaced partial scans.
     pub const CONTINUOUS_PARTIAL: u8 = 0x2A;
+    /// `26`: streaming means.
+    pub const MEAN: u8 = 0x26;
+    /// `27`: streaming a range of beams.
+    pub const SUBRANGE: u8 = 0x27;
+    /// `28`: streaming means of a range of beams.
+    pub const MEAN_SUBRANGE: u8 = 0x28;
+
+    /// True for the modes in which the unit streams on its own.
+    pub fn is_streaming(raw_mode: u8) -> bool {
+        matches!(
+            raw_mode,
+            CONTINUOUS_ALL | CONTINUOUS_PARTIAL | MEAN | SUBRANGE | MEAN_SUBRANGE
+        )
+    }
 }
 
 /// How the mock scanner is built and how it behaves.
 #[derive(Clone, Debug, PartialEq)]
 pub struct MockLmsConfig {
+    /// Seed of the range noise; the same seed gives the same run.
     pub seed: u64,
     /// The rate the unit talks at when the mock starts. Anything but 9600
     /// also becomes its permanent rate (the unit keeps it over resets).
@@ -63,6 +88,7 @@ pub struct MockLmsConfig {
     pub mount: Pose2,
     /// Device address; replies come from 0x80 | address.
     pub unit_address: u8,
+    /// The installation-mode password it accepts.
     pub password: [u8; 8],
     /// The `BA` type text.
     pub type_text: Vec<u8>,
@@ -104,7 +130,11 @@ pub struct MockLmsState {
     pub permanent_baud: BaudRate,
     /// The current `20` mode byte (see [`mode`]).
     pub raw_mode: u8,
+    /// What the unit streams in modes 24, 26, 27 and 28.
+    pub stream: StreamMode,
+    /// Field of view and resolution now.
     pub variant: ScanVariant,
+    /// The configuration block in EEPROM.
     pub config: LmsConfig,
     /// The status byte that ends every telegram (0x10 when healthy).
     pub status_byte: DeviceStatus,
@@ -114,57 +144,46 @@ pub struct MockLmsState {
     pub requests: Vec<Request>,
     /// Noise-free ranges of the last scan sent (`None`: no return).
     pub last_scan_truth_m: Vec<Option<f64>>,
-    /// Fault injection: bytes to write before the next telegram.
-    pub garbage: Vec<u8>,
-    /// Fault injection: send the next n telegrams with a wrong CRC.
-    pub corrupt_next: u32,
-    /// Fault injection: silently drop the next n telegrams.
-    pub drop_next: u32,
     /// Fault injection: answer the next n host telegrams with NAK only.
     pub nak_next: u32,
-    /// Fault injection: hear and say nothing while true (a hung unit).
-    pub silent: bool,
-    /// Set to end the mock's run; its link is dropped.
-    pub unplugged: bool,
+    /// Fault injection: (command code, times) answered with `92` instead.
+    pub refuse: Vec<(u8, u32)>,
     /// Ask for a power cycle (handled at the mock's next tick).
     pub power_cycle: bool,
+    /// Measurement telegrams sent.
     pub scans_sent: u64,
+    /// Telegrams of any kind sent.
     pub telegrams_sent: u64,
+    /// ACK bytes sent.
     pub acks_sent: u64,
+    /// NAK bytes sent.
     pub naks_sent: u64,
+    /// Times the line rate changed.
     pub baud_changes: u64,
     /// Mirror-complete scans, sent or not (the real-time scan index).
     pub scans_completed: u64,
 }
 
 /// A handle on a mock scanner: truth and fault injection.
-#[derive(Clone, Debug)]
-pub struct MockLmsHandle {
-    state: Arc<Mutex<MockLmsState>>,
-}
+pub type MockLmsHandle = Handle<MockLmsState>;
 
-impl MockLmsHandle {
-    /// Locks the state for reading or changing.
-    pub fn state(&self) -> MutexGuard<'_, MockLmsState> {
-        // A poisoned lock only means a test thread panicked.
-        self.state.lock().unwrap_or_else(|e| e.into_inner())
-    }
-
+impl Handle<MockLmsState> {
+    /// The rate the unit talks at now.
     pub fn baud(&self) -> BaudRate {
         self.state().baud
     }
 
+    /// The current `20` mode byte (see [`mode`]).
     pub fn raw_mode(&self) -> u8 {
         self.state().raw_mode
     }
 
+    /// True in any streaming mode (24, 26, 27, 28, 2A).
     pub fn is_streaming(&self) -> bool {
-        matches!(
-            self.state().raw_mode,
-            mode::CONTINUOUS_ALL | mode::CONTINUOUS_PARTIAL
-        )
+        mode::is_streaming(self.state().raw_mode)
     }
 
+    /// Every request decoded so far (the newest 10 000 at most).
     pub fn requests(&self) -> Vec<Request> {
         self.state().requests.clone()
     }
@@ -179,33 +198,27 @@ impl MockLmsHandle {
 
     /// Leaves the unit streaming (mode 24) or not, as a previous run would.
     pub fn set_streaming(&self, on: bool) {
-        self.state().raw_mode = if on {
+        let mut st = self.state();
+        st.stream = StreamMode::All;
+        st.raw_mode = if on {
             mode::CONTINUOUS_ALL
         } else {
             mode::ON_REQUEST
         };
     }
 
-    pub fn inject_garbage(&self, bytes: &[u8]) {
-        self.state().garbage.extend_from_slice(bytes);
-    }
-
-    pub fn corrupt_next(&self, n: u32) {
-        self.state().corrupt_next += n;
-    }
-
-    pub fn drop_next(&self, n: u32) {
-        self.state().drop_next += n;
-    }
-
+    /// Answers the next `n` host telegrams with a NAK byte only.
     pub fn nak_next(&self, n: u32) {
         self.state().nak_next += n;
     }
 
-    pub fn set_silent(&self, silent: bool) {
-        self.state().silent = silent;
+    /// Answers the next `times` requests with command `code` with `92`
+    /// (incorrect command), as a unit that does not implement it would.
+    pub fn refuse(&self, code: u8, times: u32) {
+        self.state().refuse.push((code, times));
     }
 
+    /// The status byte every telegram ends with from now on.
     pub fn set_status_byte(&self, status: DeviceStatus) {
         self.state().status_byte = status;
     }
@@ -214,12 +227,6 @@ impl MockLmsHandle {
     /// power-on variant, then a `90` telegram.
     pub fn power_cycle(&self) {
         self.state().power_cycle = true;
-    }
-
-    /// Ends the current run; the link is dropped like an unplugged cable.
-    /// The unit keeps its state for the next [`MockLms::run`].
-    pub fn unplug(&self) {
-        self.state().unplugged = true;
     }
 }
 
@@ -243,12 +250,15 @@ enum Out {
     /// Injected garbage, sent as is.
     Raw(Vec<u8>),
     Telegram(Reply),
+    /// A streamed telegram and when its scan was complete: it goes out at
+    /// that moment or as soon as the line is free, on the line's schedule.
+    Scan(Reply, Instant),
     Pause(Duration),
     /// Change the line rate once everything before has gone out.
     Switch(BaudRate),
 }
 
-/// Output is paced in slices of this much line time.
+/// Output is written in slices of at least this much line time.
 const PACE_SLICE: Duration = Duration::from_millis(2);
 /// Longest gap between the bytes of one host telegram (notes §1).
 const IDLE_GAP: Duration = Duration::from_millis(15);
@@ -256,6 +266,7 @@ const IDLE_GAP: Duration = Duration::from_millis(15);
 const HOUSEKEEPING: Duration = Duration::from_millis(10);
 
 impl MockLms {
+    /// A unit measuring `world` from where `pose` says the robot is, powered up as `cfg` says; run it with [`run`](Self::run) or [`run_pty`](Self::run_pty).
     pub fn new(
         cfg: MockLmsConfig,
         world: Arc<dyn RangeWorld>,
@@ -270,18 +281,15 @@ impl MockLms {
             } else {
                 mode::ON_REQUEST
             },
+            stream: StreamMode::All,
             variant: cfg.start_variant,
             config: cfg.config.clone(),
             status_byte: DeviceStatus::OK,
             error_log: Vec::new(),
             requests: Vec::new(),
             last_scan_truth_m: Vec::new(),
-            garbage: Vec::new(),
-            corrupt_next: 0,
-            drop_next: 0,
             nak_next: 0,
-            silent: false,
-            unplugged: false,
+            refuse: Vec::new(),
             power_cycle: false,
             scans_sent: 0,
             telegrams_sent: 0,
@@ -294,12 +302,11 @@ impl MockLms {
             cfg,
             world,
             pose,
-            handle: MockLmsHandle {
-                state: Arc::new(Mutex::new(state)),
-            },
+            handle: Handle::new(state),
         }
     }
 
+    /// A handle on the unit's state, for truth and fault injection.
     pub fn handle(&self) -> MockLmsHandle {
         self.handle.clone()
     }
@@ -333,14 +340,16 @@ impl MockLms {
             free_at: Instant::now(),
             noise: 0x2545_F491,
         };
-        let mut decoder = FrameDecoder::for_requests();
+        let mut ear = Ear {
+            decoder: FrameDecoder::for_requests(),
+            last_rx: None,
+        };
         let mut buf = [0u8; 512];
         let mut next_scan: Option<Instant> = None;
         let mut power_on_at: Option<Instant> = None;
-        let mut last_rx: Option<Instant> = None;
         let start_baud = {
             let mut st = self.handle.state();
-            st.unplugged = false;
+            st.faults.unplugged = false;
             st.baud
         };
         if line.host_rate.is_none() {
@@ -348,11 +357,30 @@ impl MockLms {
         }
         loop {
             let mut out: Vec<Out> = Vec::new();
-            let mut scanned = false;
+            let mut scanned: Option<Instant> = None;
+            // Wait for the host or for what is due next. What the host said
+            // is answered before anything else goes out, so a stream (which
+            // leaves no gap of its own) cannot starve it.
+            let mut wake = Instant::now() + HOUSEKEEPING;
+            for t in [next_scan, power_on_at, ear.last_rx.map(|t| t + IDLE_GAP)]
+                .into_iter()
+                .flatten()
+            {
+                wake = wake.min(t);
+            }
+            tokio::select! {
+                // Polled in order, not at random: simulated runs repeat exactly.
+                biased;
+                r = read_chunk(&mut link, &mut buf) => match r? {
+                    None => return Ok(()),
+                    Some(n) => self.hear(&mut ear, &buf[..n], &line, &mut dev, power_on_at.is_some(), &mut out),
+                },
+                _ = tokio::time::sleep_until(wake) => {}
+            }
             let now = Instant::now();
             {
                 let mut st = self.handle.state();
-                if st.unplugged {
+                if st.faults.unplugged {
                     return Ok(());
                 }
                 if st.power_cycle {
@@ -367,70 +395,66 @@ impl MockLms {
                     out.push(Out::Switch(rate));
                     out.push(Out::Telegram(dev.power_on_telegram(&st)));
                 }
-                let streaming =
-                    matches!(st.raw_mode, mode::CONTINUOUS_ALL | mode::CONTINUOUS_PARTIAL);
+                let streaming = mode::is_streaming(st.raw_mode);
                 if !streaming || power_on_at.is_some() {
                     next_scan = None;
                 } else if next_scan.is_none() {
                     next_scan = Some(dev.next_boundary(now, &st));
                 }
                 if let Some(t) = next_scan {
-                    if now >= t && !st.silent {
-                        out.push(Out::Telegram(dev.scan(&mut st, now)));
-                        scanned = true;
+                    if now >= t && !st.faults.silent {
+                        out.push(Out::Scan(dev.scan(&mut st, t), t));
+                        scanned = Some(t);
                     }
                 }
-                if !st.garbage.is_empty() && !st.silent {
-                    out.push(Out::Raw(std::mem::take(&mut st.garbage)));
+                if !st.faults.garbage.is_empty() && !st.faults.silent {
+                    out.push(Out::Raw(std::mem::take(&mut st.faults.garbage)));
                 }
             }
-            if last_rx.is_some_and(|t| now >= t + IDLE_GAP) {
-                last_rx = None;
-                decoder.mark_idle();
-                self.take_requests(&mut dev, &mut decoder, power_on_at.is_some(), &mut out);
-            }
-            if out.is_empty() {
-                let mut wake = now + HOUSEKEEPING;
-                for t in [next_scan, power_on_at, last_rx.map(|t| t + IDLE_GAP)]
-                    .into_iter()
-                    .flatten()
-                {
-                    wake = wake.min(t);
-                }
-                tokio::select! {
-                    // Polled in order, not at random: simulated runs repeat exactly.
-                    biased;
-                    r = link.read(&mut buf) => {
-                        let n = r?;
-                        if n == 0 {
-                            return Ok(());
-                        }
-                        let heard = {
-                            let st = self.handle.state();
-                            !st.silent && line.understands(st.baud)
-                        };
-                        if heard {
-                            last_rx = Some(Instant::now());
-                            let mut rest = &buf[..n];
-                            while !rest.is_empty() {
-                                let k = decoder.push(rest);
-                                rest = &rest[k..];
-                                self.take_requests(&mut dev, &mut decoder, power_on_at.is_some(), &mut out);
-                            }
-                        }
-                    }
-                    _ = tokio::time::sleep_until(wake) => {}
-                }
+            if ear.last_rx.is_some_and(|t| now >= t + IDLE_GAP) {
+                ear.last_rx = None;
+                ear.decoder.mark_idle();
+                self.take_requests(&mut dev, &mut ear.decoder, power_on_at.is_some(), &mut out);
             }
             self.emit(&mut link, &mut line, &mut dev, out).await?;
-            if scanned || (next_scan.is_some() && self.handle.state().silent) {
-                // The next scan to go out is the first one the mirror
-                // completes after the line is free again (a silent unit
-                // keeps turning its mirror).
-                let st = self.handle.state();
-                let free = line.free_at.max(Instant::now());
-                next_scan = Some(dev.next_boundary(free + Duration::from_nanos(1), &st));
+            let st = self.handle.state();
+            if let Some(sent) = scanned {
+                // The next scan to go out is the newest one the mirror has
+                // completed when the line is free again, or the next one to
+                // complete: all on the mirror's and the line's own clocks,
+                // never on when this loop happened to wake up.
+                next_scan = Some(dev.next_scan(sent, line.free_at, &st));
+            } else if next_scan.is_some() && st.faults.silent {
+                // A silent unit keeps turning its mirror.
+                next_scan = Some(dev.next_boundary(Instant::now(), &st));
             }
+        }
+    }
+
+    /// Bytes from the host: decoded and answered, unless the unit is silent
+    /// or the host talks at another rate.
+    fn hear(
+        &self,
+        ear: &mut Ear,
+        bytes: &[u8],
+        line: &Line,
+        dev: &mut Device<'_>,
+        resetting: bool,
+        out: &mut Vec<Out>,
+    ) {
+        let heard = {
+            let st = self.handle.state();
+            !st.faults.silent && line.understands(st.baud)
+        };
+        if !heard {
+            return;
+        }
+        ear.last_rx = Some(Instant::now());
+        let mut rest = bytes;
+        while !rest.is_empty() {
+            let k = ear.decoder.push(rest);
+            rest = &rest[k..];
+            self.take_requests(dev, &mut ear.decoder, resetting, out);
         }
     }
 
@@ -444,9 +468,9 @@ impl MockLms {
     ) {
         loop {
             let before = rejected(decoder);
-            let ev = decoder.next_event();
-            if rejected(decoder) > before && !self.handle.state().silent {
-                // §8: a bad CRC or impossible length gets the NAK byte and
+            let ev = decoder.next_frame();
+            if rejected(decoder) > before && !self.handle.state().faults.silent {
+                // Notes §3: a bad CRC or impossible length gets the NAK byte and
                 // nothing else.
                 out.push(Out::Byte(NAK));
                 self.handle.state().naks_sent += 1;
@@ -454,11 +478,11 @@ impl MockLms {
             let Some(ev) = ev else {
                 return;
             };
-            let Event::Telegram(t) = ev else {
+            let Frame::Telegram(t) = ev else {
                 continue;
             };
             let mut st = self.handle.state();
-            if st.silent || resetting {
+            if st.faults.silent || resetting {
                 // Quirk (assumed): a unit busy resetting hears nothing.
                 continue;
             }
@@ -474,7 +498,7 @@ impl MockLms {
         out: Vec<Out>,
     ) -> std::io::Result<()> {
         for item in out {
-            if self.handle.state().silent {
+            if self.handle.state().faults.silent {
                 continue;
             }
             let bytes = match item {
@@ -485,8 +509,16 @@ impl MockLms {
                     tokio::time::sleep_until(line.free_at).await;
                     continue;
                 }
+                Out::Scan(reply, due) => {
+                    let (bytes, baud) = {
+                        let mut st = self.handle.state();
+                        (dev.frame(reply, &mut st), st.baud)
+                    };
+                    line.send(link, &bytes, baud, due).await?;
+                    continue;
+                }
                 Out::Switch(rate) => {
-                    // Quirk (§1.3): the unit answers a baud change at the
+                    // Quirk (notes §4.2): the unit answers a baud change at the
                     // old rate and switches once that is out.
                     tokio::time::sleep_until(line.free_at).await;
                     {
@@ -510,10 +542,16 @@ impl MockLms {
                 continue;
             }
             let baud = self.handle.state().baud;
-            line.send(link, &bytes, baud).await?;
+            line.send(link, &bytes, baud, Instant::now()).await?;
         }
         Ok(())
     }
+}
+
+/// The mock's receiving side: its decoder and when it last heard a byte.
+struct Ear {
+    decoder: FrameDecoder,
+    last_rx: Option<Instant>,
 }
 
 /// Candidates the decoder threw out for a bad CRC or length.
@@ -539,38 +577,97 @@ impl Line {
         }
     }
 
-    /// Writes `bytes` paced at `baud`: each slice goes out when its last
-    /// byte would have left a real UART, so the reader sees the telegram's
-    /// end at the right moment.
+    /// Writes `bytes` paced at `baud`, starting when the line is free but
+    /// not before `not_before`. The schedule is absolute: byte i is due when
+    /// its last bit would leave a real UART, counted from the start, and
+    /// each wake-up writes every byte due by then. A late wake-up therefore
+    /// sends more at once instead of pushing the rest of the telegram (and
+    /// every later one) back, so the reader sees each telegram end when a
+    /// real unit's would.
     async fn send<L: Link>(
         &mut self,
         link: &mut L,
         bytes: &[u8],
         baud: BaudRate,
+        not_before: Instant,
     ) -> std::io::Result<()> {
-        let per_slice = ((u128::from(baud.bps()) * PACE_SLICE.as_micros()) / 10_000_000).max(1);
+        let bps = baud.bps();
+        let start = self.free_at.max(not_before);
+        let per_slice = ((u128::from(bps) * PACE_SLICE.as_micros()) / 10_000_000).max(1);
         let per_slice = usize::try_from(per_slice).unwrap_or(usize::MAX);
-        for chunk in bytes.chunks(per_slice) {
-            self.free_at =
-                self.free_at.max(Instant::now()) + transmission_time(chunk.len(), baud.bps());
-            tokio::time::sleep_until(self.free_at).await;
-            if self.understands(baud) {
-                link.write_all(chunk).await?;
-            } else {
-                let scrambled: Vec<u8> = chunk
-                    .iter()
-                    .map(|b| {
-                        self.noise = self
-                            .noise
-                            .wrapping_mul(1_664_525)
-                            .wrapping_add(1_013_904_223);
-                        b ^ (self.noise >> 24) as u8 ^ 0x5A
-                    })
-                    .collect();
-                link.write_all(&scrambled).await?;
-            }
+        let mut sent = 0;
+        while sent < bytes.len() {
+            let target = (sent + per_slice).min(bytes.len());
+            tokio::time::sleep_until(start + transmission_time(target, bps)).await;
+            let elapsed = Instant::now().saturating_duration_since(start);
+            let due = usize::try_from(elapsed.as_nanos() * u128::from(bps) / 10_000_000_000)
+                .unwrap_or(usize::MAX)
+                .clamp(target, bytes.len());
+            self.write(link, &bytes[sent..due], baud).await?;
+            sent = due;
         }
+        self.free_at = start + transmission_time(bytes.len(), bps);
         Ok(())
+    }
+
+    /// Writes as is, or scrambled when the host listens at another rate.
+    async fn write<L: Link>(
+        &mut self,
+        link: &mut L,
+        chunk: &[u8],
+        baud: BaudRate,
+    ) -> std::io::Result<()> {
+        if self.understands(baud) {
+            link.write_all(chunk).await
+        } else {
+            let scrambled: Vec<u8> = chunk
+                .iter()
+                .map(|b| {
+                    self.noise = self
+                        .noise
+                        .wrapping_mul(1_664_525)
+                        .wrapping_add(1_013_904_223);
+                    b ^ (self.noise >> 24) as u8 ^ 0x5A
+                })
+                .collect();
+            link.write_all(&scrambled).await
+        }
+    }
+}
+
+/// Which beams one telegram carries, and how much noise they get.
+#[derive(Clone, Copy, Debug)]
+struct Beams {
+    n: usize,
+    /// Angle of the first beam in the scanner frame.
+    first_rad: f64,
+    inc_rad: f64,
+    /// The partial-scan number p of mode 2A.
+    partial: Option<u8>,
+    /// Noise relative to one measurement (a mean of n has 1/√n of it).
+    noise_scale: f64,
+}
+
+impl Beams {
+    /// Every beam of a complete scan.
+    fn all(v: ScanVariant) -> Beams {
+        Beams {
+            n: v.beam_count(),
+            first_rad: v.angle_min_rad(),
+            inc_rad: v.resolution_rad(),
+            partial: None,
+            noise_scale: 1.0,
+        }
+    }
+}
+
+/// The sample counts a unit averages over (TK accepts 2..=250).
+fn samples_ok(r: Reduction) -> bool {
+    match r {
+        Reduction::Mean { samples } | Reduction::MeanSubrange { samples, .. } => {
+            (2..=250).contains(&samples)
+        }
+        Reduction::Subrange { .. } => true,
     }
 }
 
@@ -590,6 +687,7 @@ impl Device<'_> {
     fn power_on(&self, st: &mut MockLmsState) {
         st.baud = st.permanent_baud;
         st.raw_mode = mode::ON_REQUEST;
+        st.stream = StreamMode::All;
         st.variant = ScanVariant::POWER_ON;
     }
 
@@ -604,28 +702,55 @@ impl Device<'_> {
         }
     }
 
-    /// The end of the first complete scan at or after `t`.
-    fn next_boundary(&self, t: Instant, st: &MockLmsState) -> Instant {
-        let period = st.variant.scan_period();
+    /// Time between two streamed telegrams' scans: one mirror turn for the
+    /// partial scans of mode 2A, else a complete scan (one, two or four
+    /// turns), times the scans a mean of mode 26 or 28 takes.
+    fn stream_period(&self, st: &MockLmsState) -> Duration {
+        if st.raw_mode == mode::CONTINUOUS_PARTIAL {
+            Duration::from_secs_f64(1.0 / MIRROR_HZ)
+        } else {
+            st.variant.scan_period() * st.stream.samples()
+        }
+    }
+
+    /// The end of the `k`-th streamed scan from the mirror's origin, for
+    /// the `k` that `round` picks from the (fractional) count at `t`.
+    fn boundary(&self, t: Instant, st: &MockLmsState, round: fn(u128, u128) -> u128) -> Instant {
+        let p = self.stream_period(st).as_nanos().max(1);
         let since = t.saturating_duration_since(self.origin).as_nanos();
-        let p = period.as_nanos().max(1);
-        let k = since.div_ceil(p);
-        let nanos = u64::try_from(k * p).unwrap_or(u64::MAX);
+        let nanos = u64::try_from(round(since, p) * p).unwrap_or(u64::MAX);
         self.origin + Duration::from_nanos(nanos)
     }
 
+    /// The end of the first scan at or after `t`.
+    fn next_boundary(&self, t: Instant, st: &MockLmsState) -> Instant {
+        self.boundary(t, st, u128::div_ceil)
+    }
+
+    /// After the scan completed at `sent` went out, with the line free at
+    /// `free`: the newest scan complete by then if it is a new one (it goes
+    /// out at once), else the next one to complete. So a line-limited stream
+    /// sends one telegram per line time, a mirror-limited one per scan.
+    fn next_scan(&self, sent: Instant, free: Instant, st: &MockLmsState) -> Instant {
+        let newest = self.boundary(free, st, |a, b| a / b);
+        if newest > sent {
+            newest
+        } else {
+            self.next_boundary(sent + Duration::from_nanos(1), st)
+        }
+    }
+
     /// Frames a reply, applying the telegram-level fault injection.
-    fn frame(&mut self, reply: Reply, st: &mut MockLmsState) -> Vec<u8> {
-        let mut bytes = std::mem::take(&mut st.garbage);
-        if st.drop_next > 0 {
-            st.drop_next -= 1;
+    fn frame(&mut self, reply: Reply, st: &mut State<MockLmsState>) -> Vec<u8> {
+        let next = st.faults.next_frame();
+        let mut bytes = next.garbage;
+        if !next.send {
             return bytes;
         }
         let Ok(mut framed) = reply.to_bytes(self.cfg.unit_address) else {
             return bytes;
         };
-        if st.corrupt_next > 0 {
-            st.corrupt_next -= 1;
+        if next.corrupt {
             if let Some(last) = framed.last_mut() {
                 *last ^= 0x5A;
             }
@@ -691,7 +816,21 @@ impl Device<'_> {
             st.requests.drain(..5_000);
         }
         st.requests.push(request.clone());
-        let streaming = matches!(st.raw_mode, mode::CONTINUOUS_ALL | mode::CONTINUOUS_PARTIAL);
+        if let Some(slot) = st
+            .refuse
+            .iter_mut()
+            .find(|(c, n)| *c == request.code() && *n > 0)
+        {
+            slot.1 -= 1;
+            out.push(Out::Telegram(self.reply(
+                st,
+                ReplyBody::IncorrectCommand {
+                    raw_data: Vec::new(),
+                },
+            )));
+            return;
+        }
+        let streaming = mode::is_streaming(st.raw_mode);
         let body = match request {
             Request::Reset => {
                 out.push(Out::Telegram(self.reply(st, ReplyBody::ResetAck)));
@@ -699,40 +838,39 @@ impl Device<'_> {
                 return;
             }
             Request::SetMode(m) => {
+                // Quirk (assumed, after N3's simulator): modes the mock does
+                // not emulate (minima, fields, reflectivity) are refused
+                // with result 01 rather than silently ignored, and so are
+                // means and ranges TK would not send (2..=250 samples, a
+                // range inside the scan). A wrong password is 01 too.
+                let accepted = match &m {
+                    OperatingMode::Installation { password } => *password == self.cfg.password,
+                    OperatingMode::Reduced(r) => {
+                        StreamMode::Reduced(*r).beams(st.variant).is_some() && samples_ok(*r)
+                    }
+                    OperatingMode::Other { .. } => false,
+                    _ => true,
+                };
                 let mut switch = None;
-                let result = match m {
-                    OperatingMode::Installation { password } => {
-                        if password == self.cfg.password {
-                            st.raw_mode = mode::INSTALLATION;
-                            ModeResult::Ok
-                        } else {
-                            ModeResult::BadPassword
+                if accepted {
+                    match m {
+                        // The rate changes once the answer is out.
+                        OperatingMode::SetBaud(b) => switch = Some(b),
+                        OperatingMode::ContinuousAll => {
+                            st.raw_mode = m.raw_mode();
+                            st.stream = StreamMode::All;
                         }
+                        OperatingMode::Reduced(r) => {
+                            st.raw_mode = m.raw_mode();
+                            st.stream = StreamMode::Reduced(r);
+                        }
+                        _ => st.raw_mode = m.raw_mode(),
                     }
-                    OperatingMode::Diagnostic => {
-                        st.raw_mode = mode::DIAGNOSTIC;
-                        ModeResult::Ok
-                    }
-                    OperatingMode::ContinuousAll => {
-                        st.raw_mode = mode::CONTINUOUS_ALL;
-                        ModeResult::Ok
-                    }
-                    OperatingMode::MonitorOnRequest => {
-                        st.raw_mode = mode::ON_REQUEST;
-                        ModeResult::Ok
-                    }
-                    OperatingMode::ContinuousPartial => {
-                        st.raw_mode = mode::CONTINUOUS_PARTIAL;
-                        ModeResult::Ok
-                    }
-                    OperatingMode::SetBaud(b) => {
-                        switch = Some(b);
-                        ModeResult::Ok
-                    }
-                    // Quirk (assumed, after N3's simulator): modes the mock
-                    // does not emulate (means, subranges, reflectivity) are
-                    // refused with result 01 rather than silently ignored.
-                    OperatingMode::Other { .. } => ModeResult::BadPassword,
+                }
+                let result = if accepted {
+                    ModeResult::Ok
+                } else {
+                    ModeResult::BadPassword
                 };
                 out.push(Out::Telegram(
                     self.reply(st, ReplyBody::ModeChanged(result)),
@@ -743,8 +881,8 @@ impl Device<'_> {
                 return;
             }
             Request::RequestScan => {
-                let scan = self.scan_body(st, false, 0);
-                ReplyBody::MeasuredValues(scan)
+                let all = Beams::all(st.variant);
+                ReplyBody::MeasuredValues(self.scan_body(st, all))
             }
             Request::RequestStatus => ReplyBody::Status(self.status_block(st)),
             Request::RequestErrors => ReplyBody::Errors(st.error_log.clone()),
@@ -812,39 +950,61 @@ impl Device<'_> {
 
     /// The next streamed telegram: a complete scan in mode 24, the next
     /// interlaced partial scan in mode 2A.
-    fn scan(&mut self, st: &mut MockLmsState, now: Instant) -> Reply {
+    fn scan(&mut self, st: &mut MockLmsState, done: Instant) -> Reply {
         let turns = st.variant.resolution().turns_per_scan();
-        let since = now.saturating_duration_since(self.origin);
-        let turn = (since.as_secs_f64() * MIRROR_HZ) as u64;
+        let since = done.saturating_duration_since(self.origin);
+        // `done` ends a turn; rounding keeps nanosecond steps from landing
+        // it in the turn before.
+        let turn = (since.as_secs_f64() * MIRROR_HZ).round() as u64;
         st.scans_completed = turn / u64::from(turns.max(1));
+        let v = st.variant;
         let body = if st.raw_mode == mode::CONTINUOUS_PARTIAL {
             // Partial scan p starts p × 0.25° in; a 0.5° variant uses
             // offsets 0 and 2, a 0.25° variant all four.
             let step = 4 / turns.max(1);
             let p = ((turn % u64::from(turns.max(1))) as u32 * step) as u8;
-            self.scan_body(st, true, p)
+            let beams = Beams {
+                n: usize::from(v.fov().degrees()) + 1,
+                first_rad: v.angle_min_rad() + f64::from(p) * 0.25f64.to_radians(),
+                inc_rad: 1f64.to_radians(),
+                partial: Some(p),
+                noise_scale: 1.0,
+            };
+            ReplyBody::MeasuredValues(self.scan_body(st, beams))
         } else {
-            self.scan_body(st, false, 0)
+            // The means of modes 26 and 28 average the noise of `samples`
+            // scans of a robot standing still (the truth is cast once).
+            let out = st.stream;
+            let mut beams = Beams::all(v);
+            beams.noise_scale = 1.0 / f64::from(out.samples()).sqrt();
+            if let StreamMode::Reduced(r) = out {
+                if let Some((first, _)) = r.range() {
+                    beams.n = out.beams(v).unwrap_or(0);
+                    beams.first_rad += f64::from(first.saturating_sub(1)) * beams.inc_rad;
+                }
+            }
+            let values = self.scan_body(st, beams);
+            match out {
+                StreamMode::All => ReplyBody::MeasuredValues(values),
+                StreamMode::Reduced(reduction) => ReplyBody::Reduced { reduction, values },
+            }
         };
         st.scans_sent += 1;
         Reply {
-            body: ReplyBody::MeasuredValues(body),
+            body,
             status: st.status_byte,
         }
     }
 
-    /// Ray-casts one scan from the scanner's world pose.
-    fn scan_body(&mut self, st: &mut MockLmsState, partial: bool, p: u8) -> MeasuredValues {
-        let v = st.variant;
-        let (n, inc, offset) = if partial {
-            (
-                usize::from(v.fov().degrees()) + 1,
-                1f64.to_radians(),
-                f64::from(p) * 0.25f64.to_radians(),
-            )
-        } else {
-            (v.beam_count(), v.resolution_rad(), 0.0)
-        };
+    /// Ray-casts the beams of one telegram from the scanner's world pose.
+    fn scan_body(&mut self, st: &mut MockLmsState, beams: Beams) -> MeasuredValues {
+        let Beams {
+            n,
+            first_rad,
+            inc_rad: inc,
+            partial,
+            noise_scale,
+        } = beams;
         let mm = st.config.measuring_mode();
         let raw_unit = st.config.raw()[6];
         let scale = if raw_unit == 1 { 0.001 } else { 0.01 };
@@ -856,12 +1016,12 @@ impl Device<'_> {
         let mut truth = Vec::with_capacity(n);
         let mut raw_values = Vec::with_capacity(n);
         for i in 0..n {
-            let a = pose.theta_rad + v.angle_min_rad() + offset + i as f64 * inc;
+            let a = pose.theta_rad + first_rad + i as f64 * inc;
             let hit = self.world.laser_range_m((pose.x_m, pose.y_m), a, max_m);
             truth.push(hit);
             let raw = match hit {
                 Some(r) => {
-                    let noisy = r + self.cfg.range_noise_m * self.rng.gaussian();
+                    let noisy = r + noise_scale * self.cfg.range_noise_m * self.rng.gaussian();
                     let units = (noisy / scale).round().clamp(0.0, f64::from(max_raw));
                     units as u16
                 }
@@ -878,8 +1038,8 @@ impl Device<'_> {
             }
         });
         MeasuredValues {
-            partial,
-            partial_index: p,
+            partial: partial.is_some(),
+            partial_index: partial.unwrap_or(0),
             raw_unit_bits: raw_unit & 0b11,
             raw_values,
             indices,
