@@ -7,11 +7,14 @@
 //! noise, moving people, collisions). The HAL's mock base and mock laser ask
 //! it for ranges through `fusemap_hal::world::RangeWorld`; it never talks to
 //! them, never does I/O beyond [`World::load`] reading a world file, and never
-//! advances a clock (it reads the one it is given).
+//! advances a clock (it reads the one it is given). [`library`] holds the
+//! built-in worlds (`src/sim/worlds/`) and finds one by name.
 
+pub mod library;
 pub mod physics;
 pub mod world;
 
+pub use library::LIBRARY;
 pub use physics::{Side, SimConfig, SimConfigError, SimWorld, SIDE_WALL_MAX_M};
 pub use world::{Material, Person, Solid, Surface, World, WorldError, DEFAULT_WORLD_TOML};
 
