@@ -3,6 +3,7 @@
 //! The library behind the `fusemapd` binary. Policy (CLI, logging set-up) is in
 //! `main.rs`; everything a test needs to drive the daemon in-process is here.
 
+pub mod bench;
 pub mod config;
 pub mod control;
 pub mod io;

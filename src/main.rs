@@ -61,9 +61,13 @@ enum Cmd {
     },
     /// Run the daemon against the simulated robot (in simulated time).
     Sim {
-        /// World file (TOML); default: the embedded corridor, lab and glass door.
+        /// A library world's name (see --list-worlds) or a world file
+        /// (TOML); default: the embedded corridor, lab and glass door.
+        #[arg(long, value_name = "NAME|FILE")]
+        world: Option<String>,
+        /// List the library's worlds and exit.
         #[arg(long)]
-        world: Option<PathBuf>,
+        list_worlds: bool,
         /// Simulated seconds to run (default: once around the default world).
         #[arg(long, default_value_t = 600.0)]
         duration: f64,
@@ -83,6 +87,11 @@ enum Cmd {
         /// `run`, against the mocks) instead of in simulated time.
         #[arg(long)]
         real_time: bool,
+    },
+    /// Benchmarks: many runs, one table.
+    Bench {
+        #[command(subcommand)]
+        what: BenchCmd,
     },
     /// Check a configuration file (values, devices, output directory) and
     /// exit.
@@ -131,6 +140,35 @@ enum Cmd {
         /// `[mapping.grid] max_extent_m` default).
         #[arg(long, value_name = "M")]
         max_extent: Option<f64>,
+    },
+}
+
+#[derive(Subcommand, Debug)]
+enum BenchCmd {
+    /// Every world x seed through the simulator (as `sim`), in parallel; a
+    /// table on stdout and DIR/bench.json.
+    Sim {
+        /// `all` (the library) or names and world files, comma-separated.
+        #[arg(long, default_value = "all", value_name = "all|NAME,…")]
+        worlds: String,
+        /// Seeds: `1-5`, `1,3,7`, or a mix.
+        #[arg(long, default_value = "1-5")]
+        seeds: String,
+        /// Simulated seconds per run.
+        #[arg(long, default_value_t = 300.0)]
+        duration: f64,
+        /// Robot configuration; default: the embedded config/sim.toml.
+        #[arg(long)]
+        config: Option<PathBuf>,
+        /// Output directory: one directory per run, and bench.json.
+        #[arg(long, default_value = "bench-out")]
+        out: PathBuf,
+        /// Runs at once; default: the number of cores.
+        #[arg(long)]
+        jobs: Option<usize>,
+        /// Odometry noise of the simulated base (relative, per 5 ms step).
+        #[arg(long, default_value_t = 0.02)]
+        odometry_noise: f64,
     },
 }
 
@@ -235,17 +273,18 @@ where
     }
 }
 
-/// Sets up logging on stderr for `sink`; returns it for our own messages.
-fn init_logging(sink: LogSink) -> LogSink {
+/// Sets up logging on stderr for `sink` at `default` (a level) unless
+/// `RUST_LOG` says otherwise; returns the sink for our own messages.
+fn init_logging(sink: LogSink, default: &str) -> LogSink {
     use tracing_subscriber::EnvFilter;
     let (filter, bad) = match std::env::var("RUST_LOG") {
         Ok(v) if !v.trim().is_empty() => match EnvFilter::try_new(&v) {
             Ok(f) => (f, None),
-            Err(e) => (EnvFilter::new("info"), Some(format!("{v:?}: {e}"))),
+            Err(e) => (EnvFilter::new(default), Some(format!("{v:?}: {e}"))),
         },
-        Ok(_) | Err(std::env::VarError::NotPresent) => (EnvFilter::new("info"), None),
+        Ok(_) | Err(std::env::VarError::NotPresent) => (EnvFilter::new(default), None),
         Err(std::env::VarError::NotUnicode(v)) => (
-            EnvFilter::new("info"),
+            EnvFilter::new(default),
             Some(format!("{v:?}: not valid UTF-8")),
         ),
     };
@@ -266,7 +305,7 @@ fn init_logging(sink: LogSink) -> LogSink {
         LogSink::Plain => builder.with_ansi(false).init(),
     }
     if let Some(bad) = bad {
-        tracing::warn!("RUST_LOG {bad}; logging at info instead");
+        tracing::warn!("RUST_LOG {bad}; logging at {default} instead");
     }
     sink
 }
@@ -395,8 +434,49 @@ fn run_duration(d: f64) -> anyhow::Result<std::time::Duration> {
     std::time::Duration::try_from_secs_f64(d).map_err(|e| anyhow::anyhow!("--duration {d}: {e}"))
 }
 
+/// `--odometry-noise` and `--duration` of `sim` and `bench sim`.
+fn check_sim_args(duration: f64, odometry_noise: f64) -> anyhow::Result<()> {
+    if !(0.0..=0.5).contains(&odometry_noise) {
+        anyhow::bail!("--odometry-noise: expected a fraction in [0, 0.5], got {odometry_noise}");
+    }
+    if !(duration.is_finite() && duration > 0.0 && duration <= 86_400.0) {
+        anyhow::bail!("--duration: expected seconds in (0, 86400], got {duration}");
+    }
+    Ok(())
+}
+
+/// `--config FILE`, or the embedded config/sim.toml; with where it came from.
+fn sim_config(
+    config: Option<&std::path::Path>,
+) -> anyhow::Result<(fusemap::config::Config, String)> {
+    Ok(match config {
+        Some(p) => (fusemap::config::Config::load(p)?, p.display().to_string()),
+        None => {
+            let source = "<embedded config/sim.toml>";
+            (
+                fusemap::config::Config::from_toml_str(
+                    fusemap::runtime::simrun::SIM_CONFIG_TOML,
+                    source,
+                )?,
+                source.to_string(),
+            )
+        }
+    })
+}
+
+fn list_worlds() -> anyhow::Result<()> {
+    let lib = fusemap::sim::World::library()?;
+    let w = lib.iter().map(|(n, _)| n.len()).max().unwrap_or(0);
+    for (name, world) in &lib {
+        println!("{name:<w$}  {}", world.name());
+    }
+    Ok(())
+}
+
+#[allow(clippy::too_many_arguments)]
 fn sim(
-    world: Option<PathBuf>,
+    world: Option<String>,
+    list: bool,
     duration: f64,
     out: PathBuf,
     config: Option<PathBuf>,
@@ -405,21 +485,13 @@ fn sim(
     real_time: bool,
 ) -> anyhow::Result<()> {
     use std::io::IsTerminal;
-    if !(0.0..=0.5).contains(&odometry_noise) {
-        anyhow::bail!("--odometry-noise: expected a fraction in [0, 0.5], got {odometry_noise}");
+    if list {
+        return list_worlds();
     }
-    if !(duration.is_finite() && duration > 0.0 && duration <= 86_400.0) {
-        anyhow::bail!("--duration: expected seconds in (0, 86400], got {duration}");
-    }
-    let cfg = match &config {
-        Some(p) => fusemap::config::Config::load(p)?,
-        None => fusemap::config::Config::from_toml_str(
-            fusemap::runtime::simrun::SIM_CONFIG_TOML,
-            "<embedded config/sim.toml>",
-        )?,
-    };
+    check_sim_args(duration, odometry_noise)?;
+    let (cfg, _) = sim_config(config.as_deref())?;
     let world = match &world {
-        Some(p) => fusemap::sim::World::load(p)?,
+        Some(s) => fusemap::sim::World::by_name_or_path(s)?,
         None => fusemap::sim::World::default_world()?,
     };
     let opts = fusemap::runtime::simrun::SimOptions {
@@ -461,9 +533,69 @@ fn sim(
     Ok(())
 }
 
+#[allow(clippy::too_many_arguments)]
+fn bench_sim(
+    worlds: &str,
+    seeds: &str,
+    duration: f64,
+    config: Option<PathBuf>,
+    out: PathBuf,
+    jobs: Option<usize>,
+    odometry_noise: f64,
+) -> anyhow::Result<()> {
+    check_sim_args(duration, odometry_noise)?;
+    let (cfg, config_source) = sim_config(config.as_deref())?;
+    let worlds = fusemap::bench::parse_worlds(worlds)?;
+    let seeds = fusemap::bench::parse_seeds(seeds)?;
+    let jobs = match jobs {
+        Some(0) => anyhow::bail!("--jobs: expected at least 1"),
+        Some(n) => n,
+        None => std::thread::available_parallelism().map_or(1, |n| n.get()),
+    };
+    let opts = fusemap::bench::BenchOptions {
+        worlds,
+        seeds,
+        duration: std::time::Duration::from_secs_f64(duration),
+        out_dir: out.clone(),
+        jobs,
+        odometry_noise_frac: odometry_noise,
+        config_source,
+        command: std::env::args().collect::<Vec<_>>().join(" "),
+        progress: true,
+        stop: Some(fusemap::runtime::signals::stop_on_signals(
+            "finishing the running simulations, starting no more",
+        )?),
+    };
+    let report = fusemap::bench::run_bench(&cfg, &opts)?;
+    print!("{}", report.table());
+    println!(
+        "{} runs in {:.0} s ({} at once){}; wrote {}",
+        report.runs.len(),
+        report.wall_time_s,
+        report.jobs,
+        if report.interrupted {
+            ", interrupted"
+        } else {
+            ""
+        },
+        out.join("bench.json").display()
+    );
+    let failed = report.runs.iter().filter(|r| r.error.is_some()).count();
+    if failed > 0 {
+        anyhow::bail!("{failed} of {} runs failed", report.runs.len());
+    }
+    Ok(())
+}
+
 fn main() -> ExitCode {
     let cli = Cli::parse();
-    let sink = init_logging(LogSink::detect());
+    // Many runs at once would interleave their device messages: a bench
+    // logs warnings and errors only, unless RUST_LOG says otherwise.
+    let level = match cli.command {
+        Cmd::Bench { .. } => "warn",
+        _ => "info",
+    };
+    let sink = init_logging(LogSink::detect(), level);
     let result = match cli.command {
         Cmd::Mock {
             device,
@@ -483,6 +615,7 @@ fn main() -> ExitCode {
         } => run(&config, out, duration, resume),
         Cmd::Sim {
             world,
+            list_worlds,
             duration,
             out,
             config,
@@ -491,6 +624,7 @@ fn main() -> ExitCode {
             real_time,
         } => sim(
             world,
+            list_worlds,
             duration,
             out,
             config,
@@ -498,6 +632,18 @@ fn main() -> ExitCode {
             odometry_noise,
             real_time,
         ),
+        Cmd::Bench {
+            what:
+                BenchCmd::Sim {
+                    worlds,
+                    seeds,
+                    duration,
+                    config,
+                    out,
+                    jobs,
+                    odometry_noise,
+                },
+        } => bench_sim(&worlds, &seeds, duration, config, out, jobs, odometry_noise),
         Cmd::Eval {
             trajectory,
             relations,
