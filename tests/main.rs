@@ -8,3 +8,4 @@ mod mapping;
 mod mock_cli;
 mod replay;
 mod sim;
+mod worlds;
