@@ -136,56 +136,33 @@ pub struct Column {
     pub value: fn(&BenchRow) -> f64,
 }
 
+/// A column: header, JSON key, decimals shown, how to read it off a row.
+const fn col(
+    header: &'static str,
+    key: &'static str,
+    decimals: usize,
+    value: fn(&BenchRow) -> f64,
+) -> Column {
+    Column {
+        header,
+        key,
+        decimals,
+        value,
+    }
+}
+
 /// The table's figures, left to right (world and seed come first).
 pub const COLUMNS: &[Column] = &[
-    Column {
-        header: "sim s",
-        key: "sim_time_s",
-        decimals: 0,
-        value: |r| r.sim_time_s,
-    },
-    Column {
-        header: "dist m",
-        key: "distance_m",
-        decimals: 1,
-        value: |r| r.distance_m,
-    },
-    Column {
-        header: "rms m",
-        key: "trajectory_rms_m",
-        decimals: 3,
-        value: |r| r.trajectory_rms_m,
-    },
-    Column {
-        header: "max m",
-        key: "trajectory_max_m",
-        decimals: 3,
-        value: |r| r.trajectory_max_m,
-    },
-    Column {
-        header: "rms %dist",
-        key: "trajectory_rms_pct_of_distance",
-        decimals: 2,
-        value: |r| r.trajectory_rms_pct_of_distance,
-    },
-    Column {
-        header: "hdg rms deg",
-        key: "heading_rms_deg",
-        decimals: 2,
-        value: |r| r.heading_rms_deg,
-    },
-    Column {
-        header: "collisions",
-        key: "collisions",
-        decimals: 0,
-        value: |r| r.collisions as f64,
-    },
-    Column {
-        header: "poor matches",
-        key: "poor_matches",
-        decimals: 0,
-        value: |r| r.poor_matches as f64,
-    },
+    col("sim s", "sim_time_s", 0, |r| r.sim_time_s),
+    col("dist m", "distance_m", 1, |r| r.distance_m),
+    col("rms m", "trajectory_rms_m", 3, |r| r.trajectory_rms_m),
+    col("max m", "trajectory_max_m", 3, |r| r.trajectory_max_m),
+    col("rms %dist", "trajectory_rms_pct_of_distance", 2, |r| {
+        r.trajectory_rms_pct_of_distance
+    }),
+    col("hdg rms deg", "heading_rms_deg", 2, |r| r.heading_rms_deg),
+    col("collisions", "collisions", 0, |r| r.collisions as f64),
+    col("poor matches", "poor_matches", 0, |r| r.poor_matches as f64),
 ];
 
 /// One world over its seeds: the mean and the maximum of every column, over

@@ -1276,8 +1276,9 @@ mod tests {
     }
 
     #[test]
-    fn bad_configs_name_the_file_and_key() {
-        // (text, expected key or fragment in the message)
+    fn bad_values_are_refused_naming_the_file_the_key_and_its_line() {
+        // (text, the key it must name): each section's keys, including those
+        // the first validation never looked at.
         let cases: &[(&str, &str)] = &[
             ("[base]\ntrans_accel_mps2 = -1.0\n", "base.trans_accel_mps2"),
             ("[base]\ndist_units_per_m = 0\n", "base.dist_units_per_m"),
@@ -1316,87 +1317,6 @@ mod tests {
                 "[mapping.grid]\ncell_size_m = 0.0\n",
                 "mapping.grid.cell_size_m",
             ),
-        ];
-        for (text, key) in cases {
-            let e = err_of(text);
-            let shown = e.to_string();
-            assert!(shown.starts_with("robot.toml: "), "{shown}");
-            assert!(
-                shown.contains(key),
-                "{text:?} gave {shown:?}, expected it to name {key}"
-            );
-        }
-    }
-
-    #[test]
-    fn unknown_keys_and_wrong_types_are_refused_with_the_line() {
-        let e = err_of("[base]\ntrans_accel = 1.0\n");
-        let s = e.to_string();
-        assert_eq!(e.key.as_deref(), Some("base.trans_accel"), "{s}");
-        assert!(s.contains("line 2") && s.contains("unknown field"), "{s}");
-        let e = err_of("[robot]\nname = \"m\"\n\n[laser]\nbaud = \"fast\"\n");
-        let s = e.to_string();
-        assert_eq!(e.key.as_deref(), Some("laser.baud"), "{s}");
-        assert!(s.contains("line 5") && s.contains("invalid type"), "{s}");
-        let e = err_of("[colour]\nred = 1\n");
-        assert!(e.to_string().contains("colour"), "{e}");
-    }
-
-    #[test]
-    fn a_comment_after_a_table_header_never_leaks_into_the_key() {
-        let e = err_of("[laser]   # SICK LMS 291\nbaud = \"fast\"\n");
-        assert_eq!(e.key.as_deref(), Some("laser.baud"), "{e}");
-        assert_eq!(e.line, Some(2), "{e}");
-        let e = err_of("[mapping.grid]  # cells\ncell = 0.05\n");
-        assert_eq!(e.key.as_deref(), Some("mapping.grid.cell"), "{e}");
-        let e = err_of(
-            "[sonar] # ring\nbanks = [1]\n[[sonar.transducer]]  # one\nx_m = 0.0\nyaw = 1\n",
-        );
-        assert_eq!(e.key.as_deref(), Some("sonar.transducer[0].yaw"), "{e}");
-        assert_eq!(e.line, Some(5), "{e}");
-        // A syntax error (no tree to look in) still gets a clean key.
-        let e = err_of("[laser]   # SICK LMS 291\nbaud = [38400\n");
-        assert_eq!(e.key.as_deref(), Some("laser.baud"), "{e}");
-        assert_eq!(e.line, Some(2), "{e}");
-    }
-
-    #[test]
-    fn value_errors_name_their_line_as_syntax_errors_do() {
-        let text = "[robot]\nname = \"m\"\n\n[base]   # RFLEX\n# accel\ntrans_accel_mps2 = -1.0\n";
-        let e = err_of(text);
-        assert_eq!(e.line, Some(6), "{e}");
-        assert!(
-            e.to_string()
-                .starts_with("robot.toml: line 6: key `base.trans_accel_mps2`: "),
-            "{e}"
-        );
-        let e = err_of(
-            "[sonar]\nbanks = [1]\n[[sonar.transducer]]\nx_m = 9.0\ny_m = 0.0\nyaw_deg = 0.0\n",
-        );
-        assert_eq!(e.line, Some(4), "{e}");
-        let e = err_of("[matcher]\n\n\ncell_size_m = 0.0\n");
-        assert_eq!(
-            (e.line, e.key.as_deref()),
-            (Some(4), Some("matcher.cell_size_m")),
-            "{e}"
-        );
-        let e = err_of("[control]\nmax_speed_mps = 0.0\n");
-        assert_eq!(
-            (e.line, e.key.as_deref()),
-            (Some(2), Some("control.max_speed_mps")),
-            "{e}"
-        );
-        // A key left at its default has no line to name.
-        let e = err_of("[base]\ncommand_period_ms = 900\n");
-        assert_eq!(e.key.as_deref(), Some("base.command_timeout_ms"), "{e}");
-        assert_eq!(e.line, None, "{e}");
-    }
-
-    #[test]
-    fn every_section_refuses_values_out_of_range() {
-        // (text, the key it must name): one or more keys per section that
-        // the first validation never looked at.
-        let cases: &[(&str, &str)] = &[
             (
                 "[base]\ndist_units_per_m = 1e300\n",
                 "base.dist_units_per_m",
@@ -1492,9 +1412,85 @@ mod tests {
         ];
         for (text, key) in cases {
             let e = err_of(text);
+            let shown = e.to_string();
+            assert!(shown.starts_with("robot.toml: "), "{shown}");
+            assert!(
+                shown.contains(key),
+                "{text:?} gave {shown:?}, expected it to name {key}"
+            );
             assert_eq!(e.key.as_deref(), Some(*key), "{text:?} gave {e}");
-            assert_eq!(e.line, Some(2), "{text:?} gave {e}");
+            // The line of the named key.
+            let name = key.rsplit('.').next().unwrap_or(key);
+            let line = text
+                .lines()
+                .position(|l| l.split('=').next().map(str::trim) == Some(name))
+                .map(|i| i + 1);
+            assert_eq!(e.line, line, "{text:?} gave {e}");
         }
+    }
+
+    #[test]
+    fn unknown_keys_and_wrong_types_are_refused_with_the_line() {
+        let e = err_of("[base]\ntrans_accel = 1.0\n");
+        let s = e.to_string();
+        assert_eq!(e.key.as_deref(), Some("base.trans_accel"), "{s}");
+        assert!(s.contains("line 2") && s.contains("unknown field"), "{s}");
+        let e = err_of("[robot]\nname = \"m\"\n\n[laser]\nbaud = \"fast\"\n");
+        let s = e.to_string();
+        assert_eq!(e.key.as_deref(), Some("laser.baud"), "{s}");
+        assert!(s.contains("line 5") && s.contains("invalid type"), "{s}");
+        let e = err_of("[colour]\nred = 1\n");
+        assert!(e.to_string().contains("colour"), "{e}");
+    }
+
+    #[test]
+    fn a_comment_after_a_table_header_never_leaks_into_the_key() {
+        let e = err_of("[laser]   # SICK LMS 291\nbaud = \"fast\"\n");
+        assert_eq!(e.key.as_deref(), Some("laser.baud"), "{e}");
+        assert_eq!(e.line, Some(2), "{e}");
+        let e = err_of("[mapping.grid]  # cells\ncell = 0.05\n");
+        assert_eq!(e.key.as_deref(), Some("mapping.grid.cell"), "{e}");
+        let e = err_of(
+            "[sonar] # ring\nbanks = [1]\n[[sonar.transducer]]  # one\nx_m = 0.0\nyaw = 1\n",
+        );
+        assert_eq!(e.key.as_deref(), Some("sonar.transducer[0].yaw"), "{e}");
+        assert_eq!(e.line, Some(5), "{e}");
+        // A syntax error (no tree to look in) still gets a clean key.
+        let e = err_of("[laser]   # SICK LMS 291\nbaud = [38400\n");
+        assert_eq!(e.key.as_deref(), Some("laser.baud"), "{e}");
+        assert_eq!(e.line, Some(2), "{e}");
+    }
+
+    #[test]
+    fn value_errors_name_their_line_as_syntax_errors_do() {
+        let text = "[robot]\nname = \"m\"\n\n[base]   # RFLEX\n# accel\ntrans_accel_mps2 = -1.0\n";
+        let e = err_of(text);
+        assert_eq!(e.line, Some(6), "{e}");
+        assert!(
+            e.to_string()
+                .starts_with("robot.toml: line 6: key `base.trans_accel_mps2`: "),
+            "{e}"
+        );
+        let e = err_of(
+            "[sonar]\nbanks = [1]\n[[sonar.transducer]]\nx_m = 9.0\ny_m = 0.0\nyaw_deg = 0.0\n",
+        );
+        assert_eq!(e.line, Some(4), "{e}");
+        let e = err_of("[matcher]\n\n\ncell_size_m = 0.0\n");
+        assert_eq!(
+            (e.line, e.key.as_deref()),
+            (Some(4), Some("matcher.cell_size_m")),
+            "{e}"
+        );
+        let e = err_of("[control]\nmax_speed_mps = 0.0\n");
+        assert_eq!(
+            (e.line, e.key.as_deref()),
+            (Some(2), Some("control.max_speed_mps")),
+            "{e}"
+        );
+        // A key left at its default has no line to name.
+        let e = err_of("[base]\ncommand_period_ms = 900\n");
+        assert_eq!(e.key.as_deref(), Some("base.command_timeout_ms"), "{e}");
+        assert_eq!(e.line, None, "{e}");
     }
 
     #[test]

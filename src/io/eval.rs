@@ -19,6 +19,7 @@ use fusemap_hal::sample::wrap_angle;
 use fusemap_hal::{Pose2, Stamp};
 
 use crate::io::carmen::{parse_stamp, CarmenOptions, CarmenReader, Record};
+use crate::io::lines::records;
 use crate::io::tum;
 
 /// One reference relation.
@@ -108,19 +109,8 @@ impl fmt::Display for EvalReport {
 /// Parses a `.relations` file's text. Blank and `#` lines are skipped.
 pub fn parse_relations(text: &str) -> anyhow::Result<Vec<Relation>> {
     let mut out = Vec::new();
-    for (i, line) in text.lines().enumerate() {
-        let n = i + 1;
-        let line = line.trim();
-        if line.is_empty() || line.starts_with('#') {
-            continue;
-        }
-        let tok: Vec<&str> = line.split_ascii_whitespace().collect();
-        if tok.len() != 8 {
-            bail!(
-                "line {n}: expected 8 fields (t1 t2 x y z roll pitch yaw), found {}",
-                tok.len()
-            );
-        }
+    for rec in records(text, 8, "t1 t2 x y z roll pitch yaw") {
+        let (n, tok) = rec?;
         let stamp = |k: usize| {
             parse_stamp(tok[k]).with_context(|| format!("line {n}: bad timestamp {:?}", tok[k]))
         };

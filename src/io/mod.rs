@@ -7,5 +7,6 @@ pub mod atomic;
 pub mod carmen;
 pub mod checkpoint;
 pub mod eval;
+pub mod lines;
 pub mod mapfile;
 pub mod tum;

@@ -12,11 +12,12 @@ use std::fs;
 use std::io::{self, Write};
 use std::path::Path;
 
-use anyhow::{bail, Context};
+use anyhow::Context;
 use fusemap_hal::{Pose2, Stamp};
 
 use crate::io::atomic::write_atomic_with;
 use crate::io::carmen::parse_stamp;
+use crate::io::lines::records;
 
 /// Formats a stamp as seconds with exactly six decimals, rounded to the
 /// nearest microsecond (halves away from zero).
@@ -58,16 +59,8 @@ pub fn write(path: &Path, poses: &[(Stamp, Pose2)]) -> io::Result<()> {
 /// must have eight numbers, or the error names its line number.
 pub fn parse(text: &str) -> anyhow::Result<Vec<(Stamp, Pose2)>> {
     let mut out = Vec::new();
-    for (i, line) in text.lines().enumerate() {
-        let n = i + 1;
-        let line = line.trim();
-        if line.is_empty() || line.starts_with('#') {
-            continue;
-        }
-        let tok: Vec<&str> = line.split_ascii_whitespace().collect();
-        if tok.len() != 8 {
-            bail!("line {n}: expected 8 fields, found {}", tok.len());
-        }
+    for rec in records(text, 8, "timestamp x y z qx qy qz qw") {
+        let (n, tok) = rec?;
         let t =
             parse_stamp(tok[0]).with_context(|| format!("line {n}: bad timestamp {:?}", tok[0]))?;
         let mut v = [0.0f64; 7];
