@@ -129,6 +129,18 @@ impl Pose2 {
         }
     }
 
+    /// The pose a fraction `f` of the way from `self` to `other`: linear in
+    /// x and y, along the shorter arc in θ (`f` = 0 gives `self`, 1 gives
+    /// `other`; outside 0..1 it extrapolates the same way).
+    pub fn lerp(&self, other: &Pose2, f: f64) -> Pose2 {
+        let dth = wrap_angle(other.theta_rad - self.theta_rad);
+        Pose2 {
+            x_m: self.x_m + f * (other.x_m - self.x_m),
+            y_m: self.y_m + f * (other.y_m - self.y_m),
+            theta_rad: wrap_angle(self.theta_rad + f * dth),
+        }
+    }
+
     /// `self⁻¹ ⊕ other`: where `other` lies as seen from `self`.
     pub fn between(&self, other: &Pose2) -> Pose2 {
         self.inverse().compose(other)
@@ -284,6 +296,20 @@ impl VelocityCommand {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn lerp_runs_straight_in_position_and_along_the_shorter_arc_in_heading() {
+        let a = Pose2::new(1.0, 2.0, 3.0);
+        let b = Pose2::new(3.0, -2.0, -3.0);
+        assert_eq!(a.lerp(&b, 0.0), a);
+        let end = a.lerp(&b, 1.0);
+        assert!((end.x_m - 3.0).abs() < 1e-12 && (end.y_m + 2.0).abs() < 1e-12);
+        assert!((wrap_angle(end.theta_rad - b.theta_rad)).abs() < 1e-12);
+        let mid = a.lerp(&b, 0.5);
+        assert!((mid.x_m - 2.0).abs() < 1e-12 && mid.y_m.abs() < 1e-12);
+        // From 3 rad to -3 rad the shorter way passes through π.
+        assert!((mid.theta_rad.abs() - PI).abs() < 1e-9, "{}", mid.theta_rad);
+    }
 
     #[test]
     fn wrap_angle_maps_into_half_open_interval() {

@@ -68,13 +68,10 @@ impl OdomBuffer {
         }
         let i = self.samples.partition_point(|s| s.stamp <= t);
         let (a, b) = (&self.samples[i - 1], &self.samples[i]);
-        let f = t.secs_since(a.stamp) / b.stamp.secs_since(a.stamp);
-        let dth = wrap_angle(b.pose.theta_rad - a.pose.theta_rad);
-        Some(Pose2::new(
-            a.pose.x_m + f * (b.pose.x_m - a.pose.x_m),
-            a.pose.y_m + f * (b.pose.y_m - a.pose.y_m),
-            wrap_angle(a.pose.theta_rad + f * dth),
-        ))
+        Some(
+            a.pose
+                .lerp(&b.pose, t.secs_since(a.stamp) / b.stamp.secs_since(a.stamp)),
+        )
     }
 }
 

@@ -343,13 +343,7 @@ fn truth_at(truth: &[(Stamp, Pose2)], t: Stamp) -> Option<Pose2> {
         return None;
     }
     let ((ta, a), (tb, b)) = (truth[i - 1], truth[i]);
-    let f = t.secs_since(ta) / tb.secs_since(ta).max(1e-9);
-    let dth = wrap_angle(b.theta_rad - a.theta_rad);
-    Some(Pose2::new(
-        a.x_m + f * (b.x_m - a.x_m),
-        a.y_m + f * (b.y_m - a.y_m),
-        wrap_angle(a.theta_rad + f * dth),
-    ))
+    Some(a.lerp(&b, t.secs_since(ta) / tb.secs_since(ta).max(1e-9)))
 }
 
 /// Which bumper bits a contact presses: the Magellan Pro's bumpers ring the
