@@ -1,6 +1,6 @@
 //! CARMEN log reading, TUM trajectories and the relation metric, against
 //! hand-written lines (values worked by hand) and the published Intel figures
-//! (Kümmerle et al. 2009; `../shared/data/intel/SOURCE.md`).
+//! (Kümmerle et al. 2009; `tests/data/SOURCE.md`).
 
 use std::f64::consts::{FRAC_PI_2, FRAC_PI_4, PI};
 use std::io::{Read, Write};
@@ -12,17 +12,14 @@ use fusemap::io::carmen::{
 };
 use fusemap::io::{eval, tum};
 
-/// A file under `../shared/data`; fails loudly when the data folder is absent
-/// (CI has it), rather than letting a figure test pass by not running.
-fn shared_data(rel: &str) -> PathBuf {
+/// A file under `tests/data/` (origins and citations in `tests/data/SOURCE.md`).
+/// The data is part of the repository, so a missing file is a broken checkout
+/// and fails the test rather than letting a figure test pass by not running.
+fn test_data(rel: &str) -> PathBuf {
     let p = Path::new(env!("CARGO_MANIFEST_DIR"))
-        .join("../shared/data")
+        .join("tests/data")
         .join(rel);
-    assert!(
-        p.is_file(),
-        "test data missing: {} (the shared data folder must sit beside the repository)",
-        p.display()
-    );
+    assert!(p.is_file(), "test data missing: {}", p.display());
     p
 }
 
@@ -441,14 +438,14 @@ fn gmapping_corrected_intel_subset_scores_the_published_figure() {
     let d = scratch("intel-corrected");
     let tum_path = d.join("corrected.tum");
     let n = intel_json_to_tum(
-        &shared_data("intel/intel_subset910_corrected.json.gz"),
+        &test_data("intel/intel_subset910_corrected.json.gz"),
         &tum_path,
     );
     assert_eq!(n, 910);
-    let relations = shared_data("intel/intel.relations");
-    // Published (SOURCE.md): 0.036 ± 0.027 m and 0.42 ± 0.46° on the 90
-    // relations whose timestamps are exactly those of subset scans. A window
-    // of zero is that exact match.
+    let relations = test_data("intel/intel.relations");
+    // The figure stated with the data (`tests/data/SOURCE.md`): 0.036 ±
+    // 0.027 m and 0.42 ± 0.46° on the 90 relations whose timestamps are
+    // exactly those of subset scans. A window of zero is that exact match.
     let exact = eval::run_eval(&tum_path, &relations, 0.0, 0.0).expect("eval");
     println!("corrected, exact:\n{exact}");
     assert_eq!((exact.used, exact.skipped), (90, 2984 - 90), "{exact}");
@@ -469,7 +466,7 @@ fn gmapping_corrected_intel_subset_scores_the_published_figure() {
 
 #[test]
 fn raw_odometry_intel_subset_through_the_carmen_reader_scores_3_3_m() {
-    let clf = shared_data("intel/intel-subset910-raw.clf.gz");
+    let clf = test_data("intel/intel-subset910-raw.clf.gz");
     let mut reader = CarmenReader::open(&clf, &CarmenOptions::default()).expect("open clf");
     let scans: Vec<_> = reader
         .by_ref()
@@ -497,14 +494,14 @@ fn raw_odometry_intel_subset_through_the_carmen_reader_scores_3_3_m() {
         .sum();
     assert_eq!(no_return, 4172);
 
-    let relations = shared_data("intel/intel.relations");
+    let relations = test_data("intel/intel.relations");
     let exact = eval::run_eval(&clf, &relations, 0.0, 0.0).expect("eval");
     println!("raw odometry, exact:\n{exact}");
     let ms = eval::run_eval(&clf, &relations, 0.001, 0.0).expect("eval");
     println!("raw odometry, 1 ms window:\n{ms}");
-    // The issue quotes 3.3 m. Measured: 3.3077 ± 7.4210 m, 17.154 ± 34.857°
-    // on the 90 exact relations; 3.2642 ± 7.2037 m on 98 with the 1 ms window.
-    // Raw odometry is a fixed input, so these are regression bounds.
+    // Raw odometry scores about 3.3 m. Measured: 3.3077 ± 7.4210 m,
+    // 17.154 ± 34.857° on the 90 exact relations; 3.2642 ± 7.2037 m on 98
+    // with the 1 ms window. Raw odometry is a fixed input, so these are regression bounds.
     assert_eq!(exact.used, 90, "{exact}");
     assert!(close(exact.trans_m.mean, 3.308, 0.0005), "{exact}");
     assert!(close(exact.trans_m.std, 7.421, 0.0005), "{exact}");
@@ -516,7 +513,7 @@ fn raw_odometry_intel_subset_through_the_carmen_reader_scores_3_3_m() {
 #[test]
 fn classic_logs_parse_without_malformed_lines() {
     // GMapping-corrected Intel log: NEFF lines are unknown and counted.
-    let path = shared_data("intel/intel-corrected.log.gz");
+    let path = test_data("intel/intel-corrected.log.gz");
     let mut r = CarmenReader::open(&path, &CarmenOptions::default()).expect("open");
     let mut odom = 0usize;
     for rec in r.by_ref() {
@@ -534,7 +531,7 @@ fn classic_logs_parse_without_malformed_lines() {
     assert_eq!(c.unknown, 910);
 
     // MIT CSAIL raw log: 361 beams at 0.5°, 81.91 m for no return.
-    let path = shared_data("mit-csail/mit-csail.clf");
+    let path = test_data("mit-csail/mit-csail.clf.gz");
     let mut r = CarmenReader::open(&path, &CarmenOptions::default()).expect("open");
     let first = r
         .by_ref()

@@ -403,9 +403,12 @@ fn stop_request_still_writes_outputs() {
     assert!(out.join("summary.json").is_file() && out.join("trajectory.tum").is_file());
 }
 
-fn shared_data(rel: &str) -> PathBuf {
+/// A file under `tests/data/` (origins and citations in `tests/data/SOURCE.md`).
+/// The data is part of the repository, so a missing file is a broken checkout
+/// and fails the test rather than letting a figure test pass by not running.
+fn test_data(rel: &str) -> PathBuf {
     let p = Path::new(env!("CARGO_MANIFEST_DIR"))
-        .join("../shared/data")
+        .join("tests/data")
         .join(rel);
     assert!(p.is_file(), "test data missing: {}", p.display());
     p
@@ -420,11 +423,11 @@ fn shared_data(rel: &str) -> PathBuf {
 fn intel_subset_replay_stays_under_its_regression_bound() {
     let dir = scratch("intel");
     let out = dir.join("out");
-    let log = shared_data("intel/intel-subset910-raw.clf.gz");
+    let log = test_data("intel/intel-subset910-raw.clf.gz");
     let s = replay::run(&ReplayOptions::new(&log, &out), &AtomicBool::new(false)).expect("replay");
     assert_eq!(s.scans, 910);
     let est = tum::read(&out.join("trajectory.tum")).expect("trajectory");
-    let rels = eval::read_relations(&shared_data("intel/intel.relations")).expect("relations");
+    let rels = eval::read_relations(&test_data("intel/intel.relations")).expect("relations");
     let r = eval::evaluate(&est, &rels, 0.0, 0.0);
     assert_eq!(r.used, 90);
     assert!(
