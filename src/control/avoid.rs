@@ -1,4 +1,4 @@
-//! Obstacle avoidance all around the robot (model.md, "Fuzzy wall follower":
+//! Obstacle avoidance all around the robot (`docs/model.md`, "Fuzzy wall follower":
 //! avoidance checks all around with laser and sonar, sonar first).
 //!
 //! Owns two decisions from the newest [`RangeView`]: how much the follower

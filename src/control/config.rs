@@ -3,7 +3,7 @@
 //! Owns the raw keys as written (every key carries its unit), their defaults
 //! for the Magellan Pro, and [`ControlConfig::validate`], which names the bad
 //! key. It must never read files or the environment: the daemon's config
-//! loader hands it a parsed table. Implements the tunable parts of model.md's
+//! loader hands it a parsed table. Implements the tunable parts of `docs/model.md`'s
 //! "Fuzzy wall follower" (target distance, side, membership breakpoints).
 
 use serde::Deserialize;

@@ -1,4 +1,4 @@
-//! The fuzzy wall follower of the paper (section III.C; model.md, "Fuzzy wall
+//! The fuzzy wall follower of the paper (section III.C; `docs/model.md`, "Fuzzy wall
 //! follower"), for a wall on the right; the caller mirrors for the left.
 //!
 //! Owns the input sets of d_R (side) and d_F (front), the output singletons of

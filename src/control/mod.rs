@@ -1,7 +1,6 @@
 //! Control: the fuzzy wall follower, obstacle avoidance and safety, as one
 //! pure step function the daemon's control thread calls at a fixed rate
-//! (model.md, "Fuzzy wall follower"; the paper's section III.C; issue 6,
-//! "Control").
+//! (`docs/model.md`, "Fuzzy wall follower"; the paper's section III.C).
 //!
 //! Owns the decision, each step, of what velocity to command from the newest
 //! laser scan, sonar readings, bumpers, measured velocity and fault flag. It

@@ -2,7 +2,7 @@
 //! sonar readings as bearings and distances from the robot's centre.
 //!
 //! Owns the geometry from sensor frames to the robot frame and the two ways a
-//! sonar echo is used (model.md, "Fuzzy wall follower": d_R and d_F are the
+//! sonar echo is used (`docs/model.md`, "Fuzzy wall follower": d_R and d_F are the
 //! minimum range of laser and sonar in a sector; avoidance trusts sonar first
 //! because its cone covers more). It must never do I/O, keep history, or read
 //! a clock: the caller passes `now`.
@@ -12,7 +12,7 @@ use std::time::Duration;
 
 use fusemap_hal::sample::{BeamStatus, LaserScan, SonarReading, Stamp};
 
-/// Half the opening of a Magellan Pro sonar's beam (30° cone, model.md).
+/// Half the opening of a Magellan Pro sonar's beam (30° cone, `docs/model.md`).
 pub const SONAR_HALF_CONE_RAD: f64 = 15.0 * PI / 180.0;
 
 /// How many directions one sonar echo is spread over across its cone for

@@ -1,8 +1,9 @@
 //! Safety: when the robot must not move, the bumper reflex, and the limits on
-//! every command that leaves the controller (issue 6, "Control": stale data
-//! or a fault stops the robot within one control period; velocity and
-//! acceleration limits come from the config; model.md: a bumper hit stops
-//! the robot and backs off).
+//! every command that leaves the controller: stale data or a fault stops the
+//! robot within one control period, velocity and acceleration limits come
+//! from the config, and a bumper hit stops the robot, which then backs off
+//! and turns away. None of this is in the paper; `docs/model.md` ("Fuzzy wall
+//! follower") names it as ours.
 //!
 //! Owns the stop conditions (checked first, every step; the stop they cause
 //! is immediate, never rate-limited), the bumper state machine (stop, reverse

@@ -5,7 +5,7 @@
 //! which map to write or when. Every file goes through
 //! [`crate::io::atomic`], so a crash leaves the old map or the new one,
 //! never half of either. The classes written are the grid's own
-//! (model.md "Bayesian update": log-odds turned into probability only for
+//! (`docs/model.md` "Bayesian update": log-odds turned into probability only for
 //! output).
 //!
 //! The PGM is trinary as map_saver writes it: occupied 0, free 254, unknown

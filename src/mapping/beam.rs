@@ -195,7 +195,7 @@ fn is_free(d: f64, free_end: f64) -> bool {
 /// occupied: m_f above `fused_occ` while m_l, before this beam, is at or
 /// below zero (the laser never had them occupied on balance). The laser
 /// cannot see glass or a table top, so its free reading there is no
-/// evidence against the sonar's (model.md, Eq. 8). Cells the laser itself
+/// evidence against the sonar's (`docs/model.md`, Eq. 8). Cells the laser itself
 /// marked occupied (m_l > 0) are cleared by it in both maps alike.
 #[derive(Clone, Copy, Debug)]
 pub(crate) struct Protect {

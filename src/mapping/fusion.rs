@@ -1,5 +1,5 @@
 //! The two maps and the selective method: m_l from the laser alone, m_f fused
-//! with the sonar by model.md Eq. 8.
+//! with the sonar by `docs/model.md` Eq. 8.
 //!
 //! Owns the decision, per sonar reading, of whether the sonar's model or the
 //! laser's holds for the cells of its cone, and the bookkeeping that makes the

@@ -3,7 +3,7 @@
 //! Owns cell storage, the world-to-cell convention, clamping of log-odds and
 //! the free / occupied / unknown classification. It must never know about
 //! sensors or fusion: callers hand it log-odds increments and it adds them
-//! (the Bayes update of model.md Eq. 6 written as a log-odds sum with the
+//! (the Bayes update of `docs/model.md` Eq. 6 written as a log-odds sum with the
 //! prior P(m) = 0.5, i.e. l_0 = 0). No I/O.
 //!
 //! Cell (ix, iy) covers the world square [ix·s, (ix+1)·s) × [iy·s, (iy+1)·s)
@@ -31,7 +31,8 @@ const TILE_CELLS: usize = TILE_SIDE * TILE_SIDE;
 /// Marks an index slot with no tile behind it.
 const NO_TILE: u32 = u32::MAX;
 
-/// Grid settings. Keys carry units; defaults follow the issue and the ROS
+/// Grid settings. Keys carry units; the defaults are 5 cm cells, log-odds
+/// clamped to ±4 nats (`docs/model.md`, "Bayesian update") and the ROS
 /// map_server thresholds (so the classes here and in a loaded PGM agree).
 #[derive(Clone, Debug, PartialEq, Deserialize)]
 #[serde(deny_unknown_fields, default)]

@@ -1,5 +1,5 @@
 //! Mapping core: occupancy grids, the inverse sensor models, and the
-//! selective fusion of laser and sonar (model.md: "Sensor model", "Bayesian
+//! selective fusion of laser and sonar (`docs/model.md`: "Sensor model", "Bayesian
 //! update", "Two maps and selective fusion"; the paper's sections II.A, II.B
 //! and III.B).
 //!

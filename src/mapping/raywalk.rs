@@ -8,7 +8,7 @@
 //! order, with the exact interval of ray parameter spent inside it. The cone
 //! sweep scans the cone's bounding box and keeps each cell whose centre lies
 //! inside the sector, so each cell is visited exactly once per reading.
-//! Together they give the "cells in the sensor cone" of model.md Eq. 2.
+//! Together they give the "cells in the sensor cone" of `docs/model.md` Eq. 2.
 
 use super::grid::CellIndex;
 use crate::hal::sample::wrap_angle;

@@ -1,4 +1,4 @@
-//! The approximate inverse sensor model of model.md Eq. 2, one parameter set
+//! The approximate inverse sensor model of `docs/model.md` Eq. 2, one parameter set
 //! per sensor.
 //!
 //! Owns the numbers: N(θ), the range error σ_r(z), the four Δd bands, the
@@ -7,8 +7,8 @@
 //! or touch a grid (that is `raywalk` and `update`), so the same function
 //! feeds the maps, the property tests and the plot in `docs/`.
 //!
-//! Normalisation, per sensor, as model.md asks to state it: both sensors use
-//! Eq. 2 as written, N(θ) = α / (√(2π) σ_θ) · exp(−θ² / 2σ_θ²) with σ_θ in
+//! Normalisation, per sensor (`docs/model.md`, Eq. 2): both sensors use Eq. 2
+//! as written, N(θ) = α / (√(2π) σ_θ) · exp(−θ² / 2σ_θ²) with σ_θ in
 //! radians and α = 0.2, then P is clamped to the sensor's [p_min, p_max].
 //! For the sonar (σ_θ = 15°) N(0) ≈ 0.31, so P spans 0.19 … 0.81 and the clamp
 //! [0.1, 0.9] never binds: the sonar keeps the paper's soft Gaussian model.

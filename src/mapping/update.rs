@@ -1,5 +1,5 @@
 //! One reading to cell increments: the laser beam walk and the sonar cone
-//! sweep, each evaluated with the inverse model of model.md Eq. 2.
+//! sweep, each evaluated with the inverse model of `docs/model.md` Eq. 2.
 //!
 //! Owns the pairing of geometry (`raywalk`) with values (`sensor_model`):
 //! for each cell a reading reaches it yields the log-odds increment that

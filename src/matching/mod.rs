@@ -1,4 +1,4 @@
-//! Incremental maximum-likelihood scan matching: model.md Eq. 7, the paper's
+//! Incremental maximum-likelihood scan matching: `docs/model.md` Eq. 7, the paper's
 //! section II.C.
 //!
 //! Owns the pose estimate between scans: the motion prediction (odometry
@@ -11,7 +11,7 @@
 //! them with the pose chosen here), never revises a past pose (the paper's
 //! stated weakness, kept), never reads a clock and never does I/O.
 //!
-//! One step, as model.md lists it: (i) the last pose and local map;
+//! One step, as `docs/model.md` lists it: (i) the last pose and local map;
 //! (ii) the new odometry and scan, giving the prediction; (iii) the search
 //! inside a window sized by the motion model (widened once on a poor match);
 //! (iv) the scan joins the local map at the chosen pose (when the robot has

@@ -12,7 +12,7 @@
 //! 2. a Levenberg-Marquardt refinement (nalgebra, 3 × 3) on the bilinear
 //!    field, for sub-cell and sub-step accuracy.
 //!
-//! Robustness (model.md, the paper's failure with people near the robot):
+//! Robustness (`docs/model.md`, the paper's failure with people near the robot):
 //! the per-point term is ln(ε + f) with f in [0, 1], so a point far from
 //! anything in the map costs at most ln(1/ε) and has zero gradient: it stops
 //! pulling instead of dragging the pose towards something wrong. This module

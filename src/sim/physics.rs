@@ -2,7 +2,7 @@
 //! mock sonars measure, and whether the robot touches anything.
 //!
 //! Owns [`SimWorld`], the daemon's implementation of the HAL's
-//! [`RangeWorld`] seam (model.md "Sensor model"; the paper's sections III.A
+//! [`RangeWorld`] seam (`docs/model.md` "Sensor model"; the paper's sections III.A
 //! and IV). The laser's beam stops at walls and people only: glass and low
 //! obstacles are invisible to it. A sonar listens across a cone for the
 //! nearest echo from walls, glass, low obstacles and people, with specular
@@ -45,7 +45,7 @@ pub struct SimConfig {
     /// A sonar ray meeting a surface further than this from the surface's
     /// normal reflects away and gives no echo.
     pub sonar_critical_angle_deg: f64,
-    /// Sonar range noise σ_r = base + per_m · r (model.md: 0.01 + 0.015·r).
+    /// Sonar range noise σ_r = base + per_m · r (`docs/model.md`: 0.01 + 0.015·r).
     pub sonar_sigma_base_m: f64,
     pub sonar_sigma_per_m: f64,
     /// The sonar hears nothing beyond this (also capped by the caller's).
