@@ -2,7 +2,7 @@
 //! both maps updated. The same code serves the log replay, the simulator and
 //! the robot daemon's mapping thread.
 //!
-//! Owns the order of one step of model.md's "Incremental maximum-likelihood
+//! Owns the order of one step of docs/model.md's "Incremental maximum-likelihood
 //! scan matching" (match the scan by Eq. 7, then update m_l and m_f with it
 //! at that pose) and the poses of sonar readings between scans (the latest
 //! scan-matching correction applied to the odometry at each reading's own
