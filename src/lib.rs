@@ -9,12 +9,11 @@ pub mod control;
 pub mod io;
 pub mod mapping;
 pub mod matching;
+pub mod mockpty;
 pub mod pipeline;
 pub mod replay;
 pub mod runtime;
 pub mod sim;
 pub mod stats;
-pub mod tools;
-pub mod tools_lms;
 
 pub use fusemap_hal as hal;

@@ -602,8 +602,8 @@ fn main() -> ExitCode {
             seed,
             baud,
         } => match device {
-            MockDevice::Rflex => fusemap::tools::serve_mock_rflex(&link, seed),
-            MockDevice::Lms => fusemap::tools_lms::serve_mock_lms(&link, seed, baud),
+            MockDevice::Rflex => fusemap::mockpty::serve_mock_rflex(&link, seed),
+            MockDevice::Lms => fusemap::mockpty::lms::serve_mock_lms(&link, seed, baud),
         },
         Cmd::CheckConfig { file, no_devices } => check_config(&file, no_devices),
         Cmd::Run {

@@ -8,7 +8,7 @@
 //! close and reopen the port and because the mock reads the client's line
 //! rate from it (a pty shares one termios between its ends' users, and does
 //! not garble bytes sent at the wrong rate, so the mock emulates that). It
-//! never touches the rflex mock; it reuses `tools`' symlink and signal
+//! never touches the rflex mock; it reuses [`super`]'s symlink and signal
 //! helpers. Behaviour: `firmware-notes/lms291.md` §10.
 
 use std::path::Path;
@@ -22,7 +22,7 @@ use fusemap_hal::world::{FixedPose, WallWorld};
 use tokio_serial::SerialPort;
 use tracing::info;
 
-use crate::tools::{replace_symlink, wait_for_signal};
+use super::{replace_symlink, wait_for_signal};
 
 /// `fusemapd mock lms --link PATH [--baud B]`: a mock LMS 291 on a pty,
 /// talking at `start_baud` (9600, 19200, 38400 or 500000) until told

@@ -1,4 +1,5 @@
-//! Stand-alone tools behind the CLI: the mock devices on pseudo-terminals.
+//! The mock devices on pseudo-terminals, for testing other software:
+//! `fusemapd mock rflex|lms --link PATH`.
 //!
 //! Owns `fusemapd mock …`: it makes a pty pair, points a symlink at the
 //! slave end so other software can open it like a serial port, serves the
@@ -14,6 +15,8 @@ use fusemap_hal::rflex::{MockBase, MockBaseConfig};
 use fusemap_hal::world::WallWorld;
 use tokio_serial::SerialPort;
 use tracing::info;
+
+pub mod lms;
 
 /// Makes `link` a symlink to `target`, replacing an old symlink atomically.
 /// Refuses to replace anything that is not a symlink.
