@@ -415,8 +415,8 @@ fn test_data(rel: &str) -> PathBuf {
 }
 
 /// Regression bound on the Intel 910-scan subset with raw odometry: measured
-/// 0.0232 ± 0.0204 m and 0.336 ± 0.357° (the replay is deterministic), bound
-/// 0.030 m and 0.5°. Scored with window 0: the 90 relations whose timestamps are
+/// 0.0205 ± 0.0174 m and 0.341 ± 0.526° (the replay is deterministic; the
+/// figure and its command are in BENCHMARKS.md), bound 0.030 m and 0.5°. Scored with window 0: the 90 relations whose timestamps are
 /// exactly scans of the subset, the set on which GMapping scores 0.036 m (a
 /// 0.001 s window would add 8 relations of scans outside the subset).
 #[test]
@@ -431,12 +431,12 @@ fn intel_subset_replay_stays_under_its_regression_bound() {
     let r = eval::evaluate(&est, &rels, 0.0, 0.0);
     assert_eq!(r.used, 90);
     assert!(
-        r.trans_m.mean < 0.045,
+        r.trans_m.mean < 0.030,
         "translational error {} m",
         r.trans_m.mean
     );
     assert!(
-        r.rot_deg.mean < 0.8,
+        r.rot_deg.mean < 0.5,
         "rotational error {} deg",
         r.rot_deg.mean
     );

@@ -182,7 +182,7 @@ impl AsyncRead for MemLink {
                 // bits. Keep roughly one byte in (ratio) and scramble it.
                 s.noise = s.noise.wrapping_mul(1_664_525).wrapping_add(1_013_904_223);
                 let keep = if baud > my_baud {
-                    (s.noise >> 8) % (baud / my_baud.max(1)).max(1) == 0
+                    (s.noise >> 8).is_multiple_of((baud / my_baud.max(1)).max(1))
                 } else {
                     true
                 };

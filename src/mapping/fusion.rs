@@ -858,7 +858,7 @@ mod tests {
         for i in 0..n {
             let a = s.theta_rad + a0 + inc * i as f64;
             let t = cast(world, (s.x_m, s.y_m), (a.cos(), a.sin()), false);
-            if (i * 7 + k) % 53 == 0 {
+            if (i * 7 + k).is_multiple_of(53) {
                 ranges_m.push(f32::NAN);
                 status.push(BeamStatus::Dazzled);
             } else if t < f64::from(max_m) {

@@ -1988,7 +1988,7 @@ impl ReplyBody {
             }
             code::STATUS => ReplyBody::Status(StatusBlock::from_raw(data)?),
             code::ERRORS => {
-                if data.len() % 2 != 0 {
+                if !data.len().is_multiple_of(2) {
                     return Err(MessageError::WrongLength {
                         what: "error log B2 (pairs)",
                         expected: data.len() + 1 + 2,
