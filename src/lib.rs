@@ -10,6 +10,7 @@ pub mod io;
 pub mod mapping;
 pub mod matching;
 pub mod pipeline;
+pub mod record;
 pub mod replay;
 pub mod runtime;
 pub mod sim;

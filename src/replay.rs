@@ -13,6 +13,13 @@
 //! writes what it has. It never changes the pipeline's results: the maps and
 //! trajectory are exactly those of a live run over the same samples.
 //!
+//! A log that fusemapd recorded (`run --record`; it says so with a
+//! `PARAM fusemap_log_version` line, see [`crate::io::carmen_write`]) is
+//! replayed with each scan's and each sonar reading's odometry as the
+//! record gives it, which is what the run's pipeline was handed, so the
+//! replay gives the run's trajectory again. A directory is read as such a
+//! run's parts, in order.
+//!
 //! Bad logs, as policy: an output directory that cannot be written is
 //! refused before the log is opened; a log without a single laser scan
 //! (an empty file, `/etc/passwd`) is an error that says what the file held;
@@ -24,8 +31,8 @@
 //! poses kept). Warnings of one kind stop after the first few; the summary
 //! counts them all.
 
-use std::collections::BTreeMap;
-use std::io::{IsTerminal, Write};
+use std::collections::{BTreeMap, HashSet};
+use std::io::{IsTerminal, Read as _, Write};
 use std::path::{Path, PathBuf};
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::{Duration, Instant};
@@ -37,7 +44,7 @@ use crate::hal::sample::{Pose2, Stamp};
 use crate::io::carmen::{
     CarmenCounts, CarmenOptions, CarmenReader, OdometryTrack, Record, DEFAULT_SONAR_MAX_RANGE_M,
 };
-use crate::io::checkpoint;
+use crate::io::{carmen_write, checkpoint};
 use crate::mapping::OccupancyGrid;
 use crate::pipeline::{Pipeline, PipelineConfig};
 
@@ -140,8 +147,7 @@ pub fn run(opts: &ReplayOptions, stop: &AtomicBool) -> anyhow::Result<ReplaySumm
         sonar_max_range_m: opts.sonar_max_range_m,
         strict: opts.strict,
     };
-    let reader =
-        CarmenReader::open(&opts.log, &carmen).with_context(|| format!("opening {log}"))?;
+    let reader = open_log(&opts.log, &carmen).with_context(|| format!("opening {log}"))?;
     let mut summary = ReplaySummary {
         log: log.clone(),
         ..ReplaySummary::default()
@@ -151,6 +157,11 @@ pub fn run(opts: &ReplayOptions, stop: &AtomicBool) -> anyhow::Result<ReplaySumm
     let mut records = Vec::new();
     let mut reader = reader;
     let mut order = StampOrder::default();
+    // A log fusemapd recorded: each record carries the odometry the
+    // pipeline used (see crate::io::carmen_write).
+    let mut recorded = false;
+    let mut no_odometry_next = false;
+    let mut no_odometry_lines = HashSet::new();
     for item in reader.by_ref() {
         if stop.load(Ordering::Relaxed) {
             summary.interrupted = true;
@@ -158,8 +169,19 @@ pub fn run(opts: &ReplayOptions, stop: &AtomicBool) -> anyhow::Result<ReplaySumm
         }
         match item {
             Ok(r @ (Record::Laser(_) | Record::Odom(_) | Record::Sonar(_))) => {
+                if let Record::Laser(l) = &r {
+                    if std::mem::take(&mut no_odometry_next) {
+                        no_odometry_lines.insert(l.line);
+                    }
+                }
                 order.check(&log, &r);
                 records.push(r);
+            }
+            Ok(Record::Param { name, .. }) if name == carmen_write::LOG_VERSION_PARAM => {
+                recorded = true;
+            }
+            Ok(Record::Comment { text, .. }) if text == carmen_write::NO_ODOMETRY_COMMENT => {
+                no_odometry_next = true;
             }
             Ok(_) => {}
             Err(e) => {
@@ -209,7 +231,9 @@ pub fn run(opts: &ReplayOptions, stop: &AtomicBool) -> anyhow::Result<ReplaySumm
     } else {
         OdometryTrack::default()
     };
-    summary.odometry = if track.is_empty() {
+    summary.odometry = if recorded {
+        "records"
+    } else if track.is_empty() {
         "none"
     } else if counts.odom > 0 {
         "odom_lines"
@@ -232,7 +256,13 @@ pub fn run(opts: &ReplayOptions, stop: &AtomicBool) -> anyhow::Result<ReplaySumm
         }
         match r {
             Record::Laser(l) => {
-                let odom = track.at(l.scan.stamp);
+                let odom = if !recorded {
+                    track.at(l.scan.stamp)
+                } else if no_odometry_lines.contains(&l.line) {
+                    None
+                } else {
+                    l.odom_pose
+                };
                 summary.scans_without_odometry += u64::from(use_odom && odom.is_none());
                 let out = pipeline.on_scan(&l.scan, odom);
                 if !within(&out.pose, extent_m) {
@@ -252,6 +282,14 @@ pub fn run(opts: &ReplayOptions, stop: &AtomicBool) -> anyhow::Result<ReplaySumm
                 first = Some(first.map_or(t, |f: Stamp| f.min(t)));
                 last = Some(last.map_or(t, |f: Stamp| f.max(t)));
                 bar.tick(started.elapsed());
+            }
+            Record::Sonar(s) if recorded && !s.odometry.is_empty() => {
+                // Each reading at the pose the run placed it at.
+                let own = |t: Stamp| {
+                    let i = s.sweep.readings.iter().position(|r| r.stamp == t)?;
+                    s.odometry.get(i).copied().flatten()
+                };
+                pipeline.on_sonar(&s.sweep, &own)
             }
             Record::Sonar(s) => pipeline.on_sonar(&s.sweep, &odom_at),
             _ => {}
@@ -298,6 +336,24 @@ pub fn run(opts: &ReplayOptions, stop: &AtomicBool) -> anyhow::Result<ReplaySumm
     checkpoint::write(&opts.out_dir, &pipeline.outputs(with_fused, &extras))
         .with_context(|| format!("writing the outputs to {}", opts.out_dir.display()))?;
     Ok(summary)
+}
+
+/// A reader over `path`: one log file, or a directory of a recorded run's
+/// parts (`part-*.clf`, read one after the other in name order).
+fn open_log(path: &Path, carmen: &CarmenOptions) -> anyhow::Result<CarmenReader> {
+    if !path.is_dir() {
+        return Ok(CarmenReader::open(path, carmen)?);
+    }
+    let parts = carmen_write::parts_of(path)?;
+    if parts.is_empty() {
+        bail!("the directory holds no part-*.clf files");
+    }
+    let mut chained: Box<dyn std::io::Read + Send> = Box::new(std::io::empty());
+    for p in parts {
+        let f = std::fs::File::open(&p).with_context(|| format!("opening {}", p.display()))?;
+        chained = Box::new(chained.chain(f));
+    }
+    Ok(CarmenReader::from_reader(chained, carmen)?)
 }
 
 /// What a log without laser scans held, for the error.

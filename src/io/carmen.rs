@@ -156,6 +156,9 @@ pub struct SonarRecord {
     pub sweep: SonarSweep,
     /// Opening angle of each transducer's cone, radians.
     pub cone_angle_rad: f64,
+    /// `FUSEMAP_SONAR` only: the odometry pose each reading was mapped at
+    /// (same order as the readings); empty for `SONAR`.
+    pub odometry: Vec<Option<Pose2>>,
     pub logger_stamp: Stamp,
     pub host: String,
 }
@@ -684,6 +687,67 @@ fn parse_sonar(f: &mut Fields<'_>, opts: &CarmenOptions) -> Result<SonarRecord, 
         line: f.line,
         sweep: SonarSweep { stamp, readings },
         cone_angle_rad: cone,
+        odometry: Vec::new(),
+        logger_stamp,
+        host,
+    })
+}
+
+/// `FUSEMAP_SONAR cone n [index range echo x y theta stamp ox oy otheta]×n`
+/// then the trailer: a sweep as fusemapd records it
+/// ([`crate::io::carmen_write`]), each reading with its own stamp, its
+/// status as written (no max range applies) and the odometry pose it was
+/// mapped at (`-` three times for none).
+fn parse_stamped_sonar(f: &mut Fields<'_>) -> Result<SonarRecord, LineError> {
+    let cone = f.f64("cone_angle")?;
+    let n = f.count("num_sonars", 10, 3)?;
+    if n > usize::from(u8::MAX) + 1 {
+        return Err(f.err(LineErrorKind::TooManyReadings {
+            message: f.message,
+            declared: n,
+            limit: usize::from(u8::MAX) + 1,
+        }));
+    }
+    let mut readings = Vec::with_capacity(n);
+    let mut odometry = Vec::with_capacity(n);
+    for _ in 0..n {
+        let t = f.next_token("sonar_index")?;
+        let index: u8 = t.parse().map_err(|_| f.bad("sonar_index", t))?;
+        let range_m = f.f32("sonar_reading")?;
+        let t = f.next_token("sonar_echo")?;
+        let status = match t {
+            "1" => SonarStatus::Echo,
+            "0" => SonarStatus::NoEcho,
+            _ => return Err(f.bad("sonar_echo", t)),
+        };
+        let mount = f.pose("sonar_offset_x", "sonar_offset_y", "sonar_offset_theta")?;
+        let stamp = f.stamp("sonar_stamp")?;
+        let at = if f.tokens.get(f.pos) == Some(&"-") {
+            for _ in 0..3 {
+                let t = f.next_token("sonar_odom")?;
+                if t != "-" {
+                    return Err(f.bad("sonar_odom", t));
+                }
+            }
+            None
+        } else {
+            Some(f.pose("sonar_odom_x", "sonar_odom_y", "sonar_odom_theta")?)
+        };
+        readings.push(SonarReading {
+            stamp,
+            index,
+            mount,
+            range_m,
+            status,
+        });
+        odometry.push(at);
+    }
+    let (stamp, host, logger_stamp) = f.trailer()?;
+    Ok(SonarRecord {
+        line: f.line,
+        sweep: SonarSweep { stamp, readings },
+        cone_angle_rad: cone,
+        odometry,
         logger_stamp,
         host,
     })
@@ -733,6 +797,7 @@ fn parse_line_inner(
         "RAWLASER1" => "RAWLASER1",
         "ODOM" => "ODOM",
         "SONAR" => "SONAR",
+        "FUSEMAP_SONAR" => "FUSEMAP_SONAR",
         "PARAM" => "PARAM",
         _ => {
             let c = &mut state.counts;
@@ -774,6 +839,11 @@ fn parse_line_inner(
         }
         "SONAR" => {
             let r = parse_sonar(&mut f, opts)?;
+            state.counts.sonar += 1;
+            Record::Sonar(r)
+        }
+        "FUSEMAP_SONAR" => {
+            let r = parse_stamped_sonar(&mut f)?;
             state.counts.sonar += 1;
             Record::Sonar(r)
         }
