@@ -84,6 +84,10 @@ struct RawConfig {
     runtime: RawRuntime,
     #[serde(default)]
     output: RawOutput,
+    #[serde(default)]
+    record: RawRecord,
+    #[serde(default)]
+    live: RawLive,
 }
 
 #[derive(Debug, Clone, Deserialize)]
@@ -260,6 +264,52 @@ impl Default for RawOutput {
     }
 }
 
+#[derive(Debug, Clone, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+struct RawRecord {
+    /// Root of the raw sensor logs (CARMEN); empty: not recorded.
+    dir: String,
+    max_file_mib: u64,
+    /// The MCAP file; empty: none.
+    mcap: String,
+    mcap_compression: String,
+    maps_period_s: f64,
+    max_map_cells: u64,
+}
+
+impl Default for RawRecord {
+    fn default() -> Self {
+        RawRecord {
+            dir: String::new(),
+            max_file_mib: 64,
+            mcap: String::new(),
+            mcap_compression: "zstd".into(),
+            maps_period_s: 1.0,
+            max_map_cells: 4_000_000,
+        }
+    }
+}
+
+#[derive(Debug, Clone, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+struct RawLive {
+    enabled: bool,
+    listen: String,
+    max_clients: u64,
+    client_buffer_kib: u64,
+}
+
+impl Default for RawLive {
+    fn default() -> Self {
+        RawLive {
+            enabled: false,
+            listen: "127.0.0.1:8765".into(),
+            max_clients: 4,
+            client_buffer_kib: 8192,
+        }
+    }
+}
+
 /// The laser's settings, typed.
 #[derive(Debug, Clone, PartialEq)]
 pub struct LaserSettings {
@@ -291,6 +341,8 @@ pub struct Config {
     pub control_period: Duration,
     pub output_dir: PathBuf,
     pub checkpoint_interval: Duration,
+    /// `[record]` and `[live]`: the recordings and the live view.
+    pub record: crate::record::RecordOptions,
 }
 
 struct Checker<'a> {
@@ -820,6 +872,8 @@ impl Config {
             86_400.0,
         )?;
 
+        let record = validate_record(&c, &raw.record, &raw.live)?;
+
         Ok(Config {
             source: source.to_string(),
             robot_name: raw.robot.name.clone(),
@@ -834,6 +888,7 @@ impl Config {
             control_period: Duration::from_secs_f64(1.0 / control_hz),
             output_dir: c.path("output.dir", &raw.output.dir)?,
             checkpoint_interval: Duration::from_secs_f64(checkpoint),
+            record,
         })
     }
 
@@ -967,6 +1022,76 @@ pub fn check_writable_dir(dir: &Path) -> Result<(), String> {
 }
 
 /// `[mapping]`: the grid, both sensor models and the fusion settings.
+/// `[record]` and `[live]`.
+fn validate_record(
+    c: &Checker<'_>,
+    r: &RawRecord,
+    l: &RawLive,
+) -> Result<crate::record::RecordOptions, ConfigError> {
+    use crate::record::mcap_file::Compression;
+    let path = |v: &str| (!v.trim().is_empty()).then(|| PathBuf::from(v));
+    let max_file_mib = c.int("record.max_file_mib", r.max_file_mib, 1, 4096)?;
+    let mcap_compression = match r.mcap_compression.as_str() {
+        "none" => Compression::None,
+        "zstd" if Compression::Zstd.available() => Compression::Zstd,
+        // Asked for by default: a build without it writes plain chunks
+        // (said in the log when a file is made), one that is asked by name
+        // in the file is refused.
+        "zstd" if c.keys.line_of("record.mcap_compression").is_none() => Compression::None,
+        "zstd" => {
+            return Err(c.err(
+                "record.mcap_compression",
+                r#""zstd" needs fusemapd built with the mcap-zstd feature; use "none""#,
+            ))
+        }
+        other => {
+            return Err(c.err(
+                "record.mcap_compression",
+                format!(r#"expected "zstd" or "none", got {other:?}"#),
+            ))
+        }
+    };
+    let maps_period_s = c.within("record.maps_period_s", r.maps_period_s, 0.1, 3600.0)?;
+    let max_map_cells = c.int("record.max_map_cells", r.max_map_cells, 1_000, 64_000_000)?;
+    let live = if l.enabled {
+        let listen = l
+            .listen
+            .trim()
+            .parse::<std::net::SocketAddr>()
+            .map_err(|e| {
+                c.err(
+                    "live.listen",
+                    format!(
+                        "expected an address and port such as 127.0.0.1:8765, got {:?}: {e}",
+                        l.listen
+                    ),
+                )
+            })?;
+        Some(crate::runtime::live::LiveOptions {
+            listen,
+            max_clients: c.int("live.max_clients", l.max_clients, 1, 64)? as usize,
+            client_buffer_bytes: c.int(
+                "live.client_buffer_kib",
+                l.client_buffer_kib,
+                64,
+                1 << 20,
+            )? as usize
+                * 1024,
+        })
+    } else {
+        None
+    };
+    Ok(crate::record::RecordOptions {
+        carmen_dir: path(&r.dir),
+        max_file_bytes: max_file_mib * 1024 * 1024,
+        mcap: path(&r.mcap),
+        mcap_compression,
+        live,
+        maps_period: Duration::from_secs_f64(maps_period_s),
+        max_map_cells: max_map_cells as usize,
+    })
+}
+
 fn validate_mapping(c: &Checker<'_>, m: &MapperConfig) -> Result<(), ConfigError> {
     let g = &m.grid;
     let cell = c.within("mapping.grid.cell_size_m", g.cell_size_m, 0.01, 1.0)?;

@@ -58,6 +58,8 @@ enum Cmd {
         /// map when there is none.
         #[arg(long)]
         resume: bool,
+        #[command(flatten)]
+        record: RecordArgs,
     },
     /// Run the daemon against the simulated robot (in simulated time).
     Sim {
@@ -87,6 +89,8 @@ enum Cmd {
         /// `run`, against the mocks) instead of in simulated time.
         #[arg(long)]
         real_time: bool,
+        #[command(flatten)]
+        record: RecordArgs,
     },
     /// Benchmarks: many runs, one table.
     Bench {
@@ -140,7 +144,57 @@ enum Cmd {
         /// `[mapping.grid] max_extent_m` default).
         #[arg(long, value_name = "M")]
         max_extent: Option<f64>,
+        /// The robot's TOML file whose mapping and matcher settings to
+        /// replay with (a recorded run replays exactly with its own).
+        #[arg(long)]
+        config: Option<PathBuf>,
+        /// Write the scans, sonar, odometry, poses, transforms and maps as
+        /// an MCAP file that Foxglove opens.
+        #[arg(long, value_name = "FILE")]
+        mcap: Option<PathBuf>,
     },
+}
+
+/// Recording and live view flags of `run` and `sim` (over the config's
+/// `[record]` and `[live]`).
+#[derive(clap::Args, Debug, Clone, Default)]
+struct RecordArgs {
+    /// Record the raw sensor stream as a CARMEN log in DIR/run-NNNN/
+    /// (`fusemapd replay DIR/run-NNNN` gives the run's trajectory again).
+    #[arg(long, value_name = "DIR")]
+    record: Option<PathBuf>,
+    /// Write the run as an MCAP file that Foxglove opens.
+    #[arg(long, value_name = "FILE")]
+    mcap: Option<PathBuf>,
+    /// Serve the live view (Foxglove WebSocket) on ADDR (default: the
+    /// config's `live.listen`, 127.0.0.1:8765).
+    #[arg(long, value_name = "ADDR", num_args = 0..=1, default_missing_value = "")]
+    live: Option<String>,
+}
+
+impl RecordArgs {
+    /// The config's recording settings with these flags over them.
+    fn apply(
+        &self,
+        mut r: fusemap::record::RecordOptions,
+    ) -> anyhow::Result<fusemap::record::RecordOptions> {
+        if let Some(d) = &self.record {
+            r.carmen_dir = Some(d.clone());
+        }
+        if let Some(f) = &self.mcap {
+            r.mcap = Some(f.clone());
+        }
+        if let Some(a) = &self.live {
+            let mut live = r.live.unwrap_or_default();
+            if !a.trim().is_empty() {
+                live.listen = a.trim().parse().map_err(|e| {
+                    anyhow::anyhow!("--live {a}: expected ADDRESS:PORT such as 127.0.0.1:8765: {e}")
+                })?;
+            }
+            r.live = Some(live);
+        }
+        Ok(r)
+    }
 }
 
 #[derive(Subcommand, Debug)]
@@ -337,9 +391,15 @@ fn replay(
     sonar_max_range: f32,
     strict: bool,
     max_extent: Option<f64>,
+    config: Option<PathBuf>,
+    mcap: Option<PathBuf>,
 ) -> anyhow::Result<()> {
     use std::io::IsTerminal;
     let mut opts = fusemap::replay::ReplayOptions::new(&log, &out);
+    if let Some(c) = &config {
+        opts.pipeline = fusemap::config::Config::load(c)?.pipeline_config();
+    }
+    opts.mcap = mcap;
     opts.pipeline.use_odometry = !no_odometry;
     if let Some(m) = max_extent {
         let limit = fusemap::mapping::grid::MAX_EXTENT_LIMIT_M;
@@ -386,10 +446,12 @@ fn run(
     out: Option<PathBuf>,
     duration: Option<f64>,
     resume: bool,
+    record: &RecordArgs,
 ) -> anyhow::Result<()> {
     // Everything is checked before anything moves.
     let duration = duration.map(run_duration).transpose()?;
     let cfg = fusemap::config::Config::load(config)?;
+    let record = record.apply(cfg.record.clone())?;
     cfg.check_devices()?;
     let out_dir = out.unwrap_or_else(|| cfg.output_dir.clone());
     fusemap::config::check_writable_dir(&out_dir)
@@ -401,6 +463,7 @@ fn run(
         duration,
         notify: true,
         resume,
+        record,
     };
     let stop = fusemap::runtime::StopFlag::from_shared(fusemap::runtime::signals::stop_on_signals(
         "stopping the robot, then writing the maps",
@@ -483,6 +546,7 @@ fn sim(
     seed: u64,
     odometry_noise: f64,
     real_time: bool,
+    record: &RecordArgs,
 ) -> anyhow::Result<()> {
     use std::io::IsTerminal;
     if list {
@@ -490,6 +554,7 @@ fn sim(
     }
     check_sim_args(duration, odometry_noise)?;
     let (cfg, _) = sim_config(config.as_deref())?;
+    let record = record.apply(cfg.record.clone())?;
     let world = match &world {
         Some(s) => fusemap::sim::World::by_name_or_path(s)?,
         None => fusemap::sim::World::default_world()?,
@@ -506,6 +571,7 @@ fn sim(
             "writing what the simulation has so far",
         )?),
         real_time,
+        record,
         ..fusemap::runtime::simrun::SimOptions::new(
             world,
             std::time::Duration::from_secs_f64(duration),
@@ -611,7 +677,8 @@ fn main() -> ExitCode {
             out,
             duration,
             resume,
-        } => run(&config, out, duration, resume),
+            record,
+        } => run(&config, out, duration, resume, &record),
         Cmd::Sim {
             world,
             list_worlds,
@@ -621,6 +688,7 @@ fn main() -> ExitCode {
             seed,
             odometry_noise,
             real_time,
+            record,
         } => sim(
             world,
             list_worlds,
@@ -630,6 +698,7 @@ fn main() -> ExitCode {
             seed,
             odometry_noise,
             real_time,
+            &record,
         ),
         Cmd::Bench {
             what:
@@ -659,6 +728,8 @@ fn main() -> ExitCode {
             sonar_max_range,
             strict,
             max_extent,
+            config,
+            mcap,
         } => replay(
             log,
             no_odometry,
@@ -667,6 +738,8 @@ fn main() -> ExitCode {
             sonar_max_range,
             strict,
             max_extent,
+            config,
+            mcap,
         ),
     };
     match result {

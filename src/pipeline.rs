@@ -94,6 +94,16 @@ pub struct Changes {
     pub poses: Vec<(Stamp, Pose2)>,
 }
 
+impl Changes {
+    /// Adds the changes taken after these: the sum brings a mirror as far
+    /// as both in order.
+    pub fn absorb(&mut self, later: Changes) {
+        self.laser.absorb(later.laser);
+        self.fused.absorb(later.fused);
+        self.poses.extend(later.poses);
+    }
+}
+
 /// The pipeline's state.
 pub struct Pipeline {
     config: PipelineConfig,

@@ -35,18 +35,20 @@ use std::collections::{BTreeMap, HashSet};
 use std::io::{IsTerminal, Read as _, Write};
 use std::path::{Path, PathBuf};
 use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::Arc;
 use std::time::{Duration, Instant};
 
 use anyhow::{bail, Context};
 use serde::Serialize;
 
-use crate::hal::sample::{Pose2, Stamp};
+use crate::hal::sample::{Pose2, SonarSweep, Stamp};
 use crate::io::carmen::{
     CarmenCounts, CarmenOptions, CarmenReader, OdometryTrack, Record, DEFAULT_SONAR_MAX_RANGE_M,
 };
 use crate::io::{carmen_write, checkpoint};
 use crate::mapping::OccupancyGrid;
 use crate::pipeline::{Pipeline, PipelineConfig};
+use crate::record::{Event, RecordOptions, RecordReport, Recorder, RobotParams, Tap};
 
 /// Malformed lines whose messages are kept for the summary.
 const MAX_REPORTED_ERRORS: usize = 20;
@@ -70,6 +72,8 @@ pub struct ReplayOptions {
     /// Draw a progress bar on stderr (the CLI sets it when stderr is a
     /// terminal).
     pub progress: bool,
+    /// Write the replay as an MCAP file too.
+    pub mcap: Option<PathBuf>,
 }
 
 impl ReplayOptions {
@@ -83,6 +87,7 @@ impl ReplayOptions {
             sonar_max_range_m: DEFAULT_SONAR_MAX_RANGE_M,
             strict: false,
             progress: false,
+            mcap: None,
         }
     }
 }
@@ -128,6 +133,9 @@ pub struct ReplaySummary {
     pub interrupted: bool,
     /// Files written (summary.json last, not listed).
     pub files: Vec<String>,
+    /// The MCAP file, when one was asked for.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub record: Option<RecordReport>,
 }
 
 /// Replays `opts.log`; `stop` ends it early (outputs are still written).
@@ -140,6 +148,18 @@ pub fn run(opts: &ReplayOptions, stop: &AtomicBool) -> anyhow::Result<ReplaySumm
     for p in checkpoint::remove_stale(&opts.out_dir) {
         tracing::info!(file = %p.display(), "removed a temp file left by an earlier run");
     }
+    // The MCAP file is made before the log is read: a bad path stops here.
+    let (recorder, mut tap) = Recorder::start(
+        &RecordOptions {
+            mcap: opts.mcap.clone(),
+            ..RecordOptions::default()
+        },
+        &RobotParams::default(),
+        &opts.pipeline.mapper.grid,
+        0,
+    )?;
+    // Nothing waits on a replay: the recording takes every message.
+    tap.set_lossless(true);
     let started = Instant::now();
     tracing::info!(log = %log, out = %opts.out_dir.display(), "replaying");
     let carmen = CarmenOptions {
@@ -265,6 +285,22 @@ pub fn run(opts: &ReplayOptions, stop: &AtomicBool) -> anyhow::Result<ReplaySumm
                 };
                 summary.scans_without_odometry += u64::from(use_odom && odom.is_none());
                 let out = pipeline.on_scan(&l.scan, odom);
+                if tap.is_on() {
+                    tap.send(Event::Scan {
+                        scan: Arc::new(l.scan.clone()),
+                        odom,
+                        velocity: (l.tv_mps.unwrap_or(0.0), l.rv_radps.unwrap_or(0.0)),
+                        estimate: out.pose,
+                    });
+                    if tap.maps_due(l.scan.stamp) {
+                        let c = pipeline.take_changes();
+                        tap.send(Event::Maps {
+                            stamp: l.scan.stamp,
+                            laser: c.laser,
+                            fused: c.fused,
+                        });
+                    }
+                }
                 if !within(&out.pose, extent_m) {
                     summary.scans_beyond_extent += 1;
                     if summary.scans_beyond_extent <= MAX_WARNINGS {
@@ -289,13 +325,25 @@ pub fn run(opts: &ReplayOptions, stop: &AtomicBool) -> anyhow::Result<ReplaySumm
                     let i = s.sweep.readings.iter().position(|r| r.stamp == t)?;
                     s.odometry.get(i).copied().flatten()
                 };
-                pipeline.on_sonar(&s.sweep, &own)
+                pipeline.on_sonar(&s.sweep, &own);
+                publish_sonar(&tap, &s.sweep, &own);
             }
-            Record::Sonar(s) => pipeline.on_sonar(&s.sweep, &odom_at),
+            Record::Sonar(s) => {
+                pipeline.on_sonar(&s.sweep, &odom_at);
+                publish_sonar(&tap, &s.sweep, &odom_at);
+            }
+            Record::Odom(o) => tap.send(Event::Odometry(o.odometry)),
             _ => {}
         }
     }
     bar.finish();
+    tap.close();
+    if let Some(r) = recorder.map(Recorder::join) {
+        if let Some(m) = &r.mcap {
+            tracing::info!(file = %m, messages = r.mcap_messages, bytes = r.mcap_bytes, "MCAP file written");
+        }
+        summary.record = Some(r);
+    }
     let wall = started.elapsed();
     let stats = pipeline.stats();
     let ms = |d: Duration| d.as_secs_f64() * 1e3;
@@ -336,6 +384,16 @@ pub fn run(opts: &ReplayOptions, stop: &AtomicBool) -> anyhow::Result<ReplaySumm
     checkpoint::write(&opts.out_dir, &pipeline.outputs(with_fused, &extras))
         .with_context(|| format!("writing the outputs to {}", opts.out_dir.display()))?;
     Ok(summary)
+}
+
+/// A sweep for the MCAP file, each reading at its odometry pose.
+fn publish_sonar(tap: &Tap, sweep: &SonarSweep, odom_at: &dyn Fn(Stamp) -> Option<Pose2>) {
+    if tap.is_on() {
+        tap.send(Event::Sonar {
+            sweep: Arc::new(sweep.clone()),
+            odom: sweep.readings.iter().map(|r| odom_at(r.stamp)).collect(),
+        });
+    }
 }
 
 /// A reader over `path`: one log file, or a directory of a recorded run's

@@ -20,13 +20,19 @@ use anyhow::Context;
 use super::foxglove::{Channel, CHANNELS};
 
 /// Chunk compression.
-#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub enum Compression {
     /// Plain chunks.
     None,
-    /// zstd chunks (the `mcap-zstd` feature); the default when built in.
-    #[default]
+    /// zstd chunks (the `mcap-zstd` feature).
     Zstd,
+}
+
+impl Default for Compression {
+    /// zstd when built in.
+    fn default() -> Self {
+        Compression::best_available()
+    }
 }
 
 impl Compression {

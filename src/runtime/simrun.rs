@@ -32,6 +32,7 @@ use crate::hal::sample::{wrap_angle, Pose2, Stamp, VelocityCommand};
 use crate::hal::transport::{MemLink, MemLinkHandle};
 use crate::io::tum;
 use crate::pipeline::Pipeline;
+use crate::record::RecordOptions;
 use crate::sim::{Side, SimConfig, SimWorld, World};
 
 /// The simulated robot's configuration, `config/sim.toml`, built in.
@@ -61,6 +62,8 @@ pub struct SimOptions {
     pub battery_v: f64,
     /// How the files are written (tests inject slow or failing writers).
     pub write: Arc<WriteFn>,
+    /// The recording and the live view (off by default).
+    pub record: RecordOptions,
 }
 
 impl SimOptions {
@@ -81,6 +84,7 @@ impl SimOptions {
             real_time: false,
             battery_v: MockBaseConfig::default().battery_v,
             write: disk_writer(),
+            record: RecordOptions::default(),
         }
     }
 }
@@ -198,6 +202,7 @@ fn prepare(
         io_tasks,
         write: opts.write.clone(),
         progress: opts.progress,
+        record: opts.record.clone(),
     };
     let observer = WorldObserver {
         world,

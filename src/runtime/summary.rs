@@ -85,6 +85,9 @@ pub struct RunSummary {
     pub checkpoints: CheckpointReport,
     #[serde(skip_serializing_if = "Option::is_none")]
     pub sim: Option<SimReport>,
+    /// The recording and the live view, when there was one.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub record: Option<crate::record::RecordReport>,
 }
 
 impl RunSummary {
@@ -130,6 +133,7 @@ impl RunSummary {
                 merged: writer.checkpoints_merged.load(Ordering::Relaxed),
             },
             sim,
+            record: None,
         }
     }
 }
