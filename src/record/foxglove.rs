@@ -41,9 +41,14 @@ pub enum Channel {
     Sonar = 1,
     Odometry = 2,
     Pose = 3,
+    /// `map` → `odom` and `base_link` → `laser`, at each scan.
     Transforms = 4,
     LaserMap = 5,
     FusedMap = 6,
+    /// `odom` → `base_link`, at each odometry report (its own channel, so
+    /// each channel's times only go forward: scans are mapped once the
+    /// odometry after them has arrived).
+    OdomTransform = 7,
 }
 
 impl Channel {
@@ -93,7 +98,7 @@ macro_rules! transform {
 }
 
 /// Every channel, in [`Channel`] order.
-pub const CHANNELS: [ChannelInfo; 7] = [
+pub const CHANNELS: [ChannelInfo; 8] = [
     ChannelInfo {
         topic: "/scan",
         schema_name: "foxglove.LaserScan",
@@ -145,11 +150,7 @@ pub const CHANNELS: [ChannelInfo; 7] = [
     ChannelInfo {
         topic: "/tf",
         schema_name: "foxglove.FrameTransforms",
-        schema: concat!(
-            r#"{"title":"foxglove.FrameTransforms","type":"object","properties":{"transforms":{"type":"array","items":"#,
-            transform!(),
-            "}}}"
-        ),
+        schema: TRANSFORMS_SCHEMA,
     },
     ChannelInfo {
         topic: "/map/laser",
@@ -161,7 +162,18 @@ pub const CHANNELS: [ChannelInfo; 7] = [
         schema_name: "foxglove.Grid",
         schema: GRID_SCHEMA,
     },
+    ChannelInfo {
+        topic: "/tf/odom",
+        schema_name: "foxglove.FrameTransforms",
+        schema: TRANSFORMS_SCHEMA,
+    },
 ];
+
+const TRANSFORMS_SCHEMA: &str = concat!(
+    r#"{"title":"foxglove.FrameTransforms","type":"object","properties":{"transforms":{"type":"array","items":"#,
+    transform!(),
+    "}}}"
+);
 
 const GRID_SCHEMA: &str = concat!(
     r#"{"title":"foxglove.Grid","type":"object","properties":{"timestamp":"#,

@@ -134,3 +134,41 @@ impl McapFile {
         Ok(bytes)
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn a_killed_writer_leaves_every_flushed_chunk_readable() {
+        let dir = std::env::temp_dir().join(format!("fusemap-mcap-kill-{}", std::process::id()));
+        let _ = std::fs::remove_dir_all(&dir);
+        let path = dir.join("run.mcap");
+        let mut f = McapFile::create(&path, Compression::best_available()).expect("create");
+        for i in 0..50u64 {
+            f.write(Channel::Pose, i * 1_000_000, br#"{"a":1}"#)
+                .expect("write");
+        }
+        f.flush().expect("flush");
+        for i in 50..60u64 {
+            f.write(Channel::Pose, i * 1_000_000, br#"{"a":2}"#)
+                .expect("write");
+        }
+        // Killed: no summary, no footer, the open chunk never written.
+        std::mem::forget(f);
+        let bytes = std::fs::read(&path).expect("read");
+        let mut ok = 0;
+        for m in mcap::MessageStream::new(&bytes).expect("starts as MCAP") {
+            match m {
+                Ok(m) => {
+                    assert_eq!(m.channel.topic, "/pose");
+                    assert_eq!(m.log_time, ok * 1_000_000);
+                    ok += 1;
+                }
+                Err(_) => break,
+            }
+        }
+        assert_eq!(ok, 50);
+        let _ = std::fs::remove_dir_all(&dir);
+    }
+}

@@ -436,7 +436,11 @@ impl Sinks {
                         ns,
                         foxglove::pose_in_frame(t, foxglove::ODOM_FRAME, &o.pose),
                     );
-                    self.publish(Channel::Transforms, ns, foxglove::odometry_transform(t, &o));
+                    self.publish(
+                        Channel::OdomTransform,
+                        ns,
+                        foxglove::odometry_transform(t, &o),
+                    );
                 }
             }
             Event::Scan {
