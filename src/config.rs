@@ -1454,6 +1454,57 @@ mod tests {
     }
 
     #[test]
+    fn record_and_live_keys_are_checked_and_errors_name_the_line() {
+        let cases: &[(&str, &str, usize)] = &[
+            ("[record]\nmax_file_mib = 0\n", "record.max_file_mib", 2),
+            ("[record]\nmaps_period_s = 0.0\n", "record.maps_period_s", 2),
+            (
+                "[record]\nmcap_compression = \"lz5\"\n",
+                "record.mcap_compression",
+                2,
+            ),
+            ("[record]\nmax_map_cells = 10\n", "record.max_map_cells", 2),
+            (
+                "[live]\nenabled = true\nlisten = \"robot\"\n",
+                "live.listen",
+                3,
+            ),
+            (
+                "[live]\nenabled = true\nmax_clients = 0\n",
+                "live.max_clients",
+                3,
+            ),
+            (
+                "[live]\nenabled = true\nclient_buffer_kib = 1\n",
+                "live.client_buffer_kib",
+                3,
+            ),
+            ("[live]\nport = 8765\n", "live.port", 2),
+        ];
+        for (text, key, line) in cases {
+            let e = err_of(text);
+            assert_eq!(e.key.as_deref(), Some(*key), "{text:?}: {e}");
+            assert_eq!(e.line, Some(*line), "{text:?}: {e}");
+        }
+    }
+
+    #[test]
+    fn recording_and_the_live_view_are_off_unless_asked_and_local_by_default() {
+        let c = Config::from_toml_str("", "robot.toml").expect("defaults");
+        assert!(!c.record.any(), "{:?}", c.record);
+        let c = Config::from_toml_str(
+            "[record]\ndir = \"/tmp/logs\"\nmcap = \"/tmp/r.mcap\"\n[live]\nenabled = true\n",
+            "robot.toml",
+        )
+        .expect("on");
+        assert_eq!(c.record.carmen_dir, Some(PathBuf::from("/tmp/logs")));
+        assert_eq!(c.record.mcap, Some(PathBuf::from("/tmp/r.mcap")));
+        let live = c.record.live.expect("live");
+        assert!(live.listen.ip().is_loopback(), "{}", live.listen);
+        assert_eq!(live.listen.port(), 8765);
+    }
+
+    #[test]
     fn unknown_keys_and_wrong_types_are_refused_with_the_line() {
         let e = err_of("[base]\ntrans_accel = 1.0\n");
         let s = e.to_string();
