@@ -392,3 +392,44 @@ fn a_websocket_client_subscribes_to_a_running_sims_map_and_scans() {
     let rec = done.summary.record.expect("report");
     assert!(rec.live_clients >= 1, "{rec:?}");
 }
+
+#[test]
+fn a_client_that_stops_reading_is_skipped_then_dropped_and_publishing_never_waits() {
+    use fusemap::record::foxglove::Channel;
+    use fusemap::runtime::live::LiveServer;
+    let opts = LiveOptions {
+        listen: "127.0.0.1:0".parse().expect("addr"),
+        max_clients: 2,
+        client_buffer_bytes: 64 * 1024,
+    };
+    let server = LiveServer::start(&opts, &CHANNELS).expect("listen");
+    let mut ws = connect(server.local_addr(), Some("foxglove.websocket.v1")).expect("connect");
+    for _ in 0..2 {
+        ws.read().expect("serverInfo and advertise");
+    }
+    let sub = serde_json::json!({"op": "subscribe", "subscriptions": [{"id": 1, "channelId": 1}]});
+    ws.send(tungstenite::Message::text(sub.to_string()))
+        .expect("subscribe");
+    // The client never reads again. 256 KiB messages for 7 s, far more than
+    // the socket buffers and the client's 64 KiB hold.
+    let payload: Arc<[u8]> = vec![b' '; 256 * 1024].into();
+    let started = Instant::now();
+    let mut slowest = Duration::ZERO;
+    let mut n = 0u64;
+    while started.elapsed() < Duration::from_secs(7) {
+        let t = Instant::now();
+        server.publish(Channel::Scan, n, payload.clone());
+        slowest = slowest.max(t.elapsed());
+        n += 1;
+        std::thread::sleep(Duration::from_millis(2));
+    }
+    let stats = server.stop();
+    assert!(
+        slowest < Duration::from_millis(50),
+        "publish took {slowest:?}"
+    );
+    assert_eq!(stats.clients, 1);
+    assert!(stats.skipped > 0, "{stats:?}");
+    assert_eq!(stats.stuck, 1, "{stats:?} after {n} messages");
+    drop(ws);
+}

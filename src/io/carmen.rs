@@ -1,7 +1,8 @@
 //! CARMEN log reading: one message per line, plain text or gzip, streamed.
 //!
 //! Owns the CARMEN logger's line formats (`FLASER`, `ROBOTLASER1`,
-//! `RAWLASER1`, `ODOM`, `SONAR`, `PARAM`, `#` comments) and their conversion
+//! `RAWLASER1`, `ODOM`, `SONAR`, `PARAM`, `#` comments, and fusemapd's
+//! `FUSEMAP_SONAR`) and their conversion
 //! into the shared sample types of `fusemap_hal::sample` (SI units, [`Stamp`]
 //! nanoseconds), plus odometry interpolation over a track read from a log.
 //! The parser ([`parse_line`]) is pure: it never touches a file or a clock, so
@@ -22,6 +23,9 @@
 //! - `ODOM x y theta tv rv accel`.
 //! - `SONAR cone_angle n r_1..r_n` then `n` offsets `x y theta`.
 //! - `PARAM name value` (the trailer varies between logs and is ignored).
+//! - `FUSEMAP_SONAR`, fusemapd's own sweep line with a stamp and an
+//!   odometry pose per reading (written by [`crate::io::carmen_write`]; other
+//!   CARMEN readers skip it as an unknown message).
 //!
 //! The time of a record is the ipc timestamp (when the sensor's driver
 //! published it), not the logger's (when it reached the disk). Timestamps are

@@ -243,10 +243,14 @@ impl Server {
             .set_write_timeout(Some(HANDSHAKE_TIMEOUT))
             .map_err(io)?;
         let _ = stream.set_nodelay(true);
+        // Quirk: tungstenite panics unless the write buffer (what it
+        // collects before writing to the socket) is below the maximum.
+        let max = self.opts.client_buffer_bytes.max(2);
         let config = WebSocketConfig::default()
             .max_message_size(Some(64 * 1024))
             .max_frame_size(Some(64 * 1024))
-            .max_write_buffer_size(self.opts.client_buffer_bytes);
+            .write_buffer_size((max / 2).min(128 * 1024))
+            .max_write_buffer_size(max);
         let pick = |req: &Request, mut resp: Response| -> Result<Response, ErrorResponse> {
             let offered = req
                 .headers()
