@@ -11,6 +11,7 @@ pub mod mapping;
 pub mod matching;
 pub mod mockpty;
 pub mod pipeline;
+pub mod record;
 pub mod replay;
 pub mod runtime;
 pub mod sim;
