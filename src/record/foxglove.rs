@@ -128,24 +128,12 @@ pub const CHANNELS: [ChannelInfo; 8] = [
     ChannelInfo {
         topic: "/odom",
         schema_name: "foxglove.PoseInFrame",
-        schema: concat!(
-            r#"{"title":"foxglove.PoseInFrame","type":"object","properties":{"timestamp":"#,
-            time!(),
-            r#","frame_id":{"type":"string"},"pose":"#,
-            pose!(),
-            "}}"
-        ),
+        schema: POSE_IN_FRAME_SCHEMA,
     },
     ChannelInfo {
         topic: "/pose",
         schema_name: "foxglove.PoseInFrame",
-        schema: concat!(
-            r#"{"title":"foxglove.PoseInFrame","type":"object","properties":{"timestamp":"#,
-            time!(),
-            r#","frame_id":{"type":"string"},"pose":"#,
-            pose!(),
-            "}}"
-        ),
+        schema: POSE_IN_FRAME_SCHEMA,
     },
     ChannelInfo {
         topic: "/tf",
@@ -168,6 +156,14 @@ pub const CHANNELS: [ChannelInfo; 8] = [
         schema: TRANSFORMS_SCHEMA,
     },
 ];
+
+const POSE_IN_FRAME_SCHEMA: &str = concat!(
+    r#"{"title":"foxglove.PoseInFrame","type":"object","properties":{"timestamp":"#,
+    time!(),
+    r#","frame_id":{"type":"string"},"pose":"#,
+    pose!(),
+    "}}"
+);
 
 const TRANSFORMS_SCHEMA: &str = concat!(
     r#"{"title":"foxglove.FrameTransforms","type":"object","properties":{"transforms":{"type":"array","items":"#,
