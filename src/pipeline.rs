@@ -352,7 +352,7 @@ impl Pipeline {
         self.trajectory = ckpt.trajectory.clone();
         let anchor = last.map_or(Pose2::IDENTITY, |(_, p)| p);
         self.pending = Some(Box::new(Relocaliser::new(
-            &ckpt.laser.occupied_centres(),
+            &ckpt.laser.surface_centres(),
             anchor,
             reloc.clone(),
             &self.config.matcher,

@@ -641,6 +641,7 @@ fn sigkill_mid_run_leaves_a_valid_checkpoint_and_resume_keeps_the_map_and_finds_
         })
         .count();
     let n = occupied1.len() as f64;
+    eprintln!("old walls: {same} of {n} cells still occupied, {wall} within a cell of one");
     assert!(
         same as f64 >= 0.8 * n && wall as f64 >= 0.99 * n,
         "old walls kept: {same} of {n} cells still occupied, {wall} within a cell of one"
