@@ -15,6 +15,7 @@ pub mod record;
 pub mod replay;
 pub mod runtime;
 pub mod sim;
+pub mod soak;
 pub mod stats;
 
 pub use fusemap_hal as hal;

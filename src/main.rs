@@ -224,6 +224,26 @@ enum BenchCmd {
         #[arg(long, default_value_t = 0.02)]
         odometry_noise: f64,
     },
+    /// One long simulated run that samples the resident memory; the slope
+    /// after the warm-up on stdout and DIR/soak.json.
+    Soak {
+        /// Simulated hours.
+        #[arg(long, default_value_t = 24.0)]
+        hours: f64,
+        /// A library world's name or a world file; default: the embedded one.
+        #[arg(long)]
+        world: Option<String>,
+        /// Simulated minutes between memory samples.
+        #[arg(long, default_value_t = 10.0)]
+        every_min: f64,
+        #[arg(long, default_value_t = 1)]
+        seed: u64,
+        /// Robot configuration; default: the embedded config/sim.toml.
+        #[arg(long)]
+        config: Option<PathBuf>,
+        #[arg(long, default_value = "soak-out")]
+        out: PathBuf,
+    },
 }
 
 #[derive(Clone, Copy, Debug, ValueEnum)]
@@ -572,6 +592,7 @@ fn sim(
         )?),
         real_time,
         record,
+        keep_commands: false,
         ..fusemap::runtime::simrun::SimOptions::new(
             world,
             std::time::Duration::from_secs_f64(duration),
@@ -652,6 +673,46 @@ fn bench_sim(
     Ok(())
 }
 
+fn bench_soak(
+    hours: f64,
+    world: Option<String>,
+    every_min: f64,
+    seed: u64,
+    config: Option<PathBuf>,
+    out: PathBuf,
+) -> anyhow::Result<()> {
+    use std::io::IsTerminal;
+    if !(hours.is_finite() && hours > 0.0 && hours <= 24.0 * 365.0) {
+        anyhow::bail!("--hours: expected more than 0 and at most a year, got {hours}");
+    }
+    if !(every_min.is_finite() && every_min >= 0.1 && every_min <= hours * 60.0) {
+        anyhow::bail!("--every-min: expected 0.1 to the run's length in minutes, got {every_min}");
+    }
+    check_sim_args(hours * 3600.0, 0.02)?;
+    let (cfg, _) = sim_config(config.as_deref())?;
+    let (world_name, world) = match &world {
+        Some(s) => (s.clone(), fusemap::sim::World::by_name_or_path(s)?),
+        None => ("default".to_string(), fusemap::sim::World::default_world()?),
+    };
+    let opts = fusemap::soak::SoakOptions {
+        world_name,
+        world,
+        duration: std::time::Duration::from_secs_f64(hours * 3600.0),
+        every: std::time::Duration::from_secs_f64(every_min * 60.0),
+        seed,
+        out_dir: out.clone(),
+        progress: std::io::stderr().is_terminal(),
+        stop: Some(fusemap::runtime::signals::stop_on_signals(
+            "ending the soak, reporting what it measured",
+        )?),
+        command: std::env::args().collect::<Vec<_>>().join(" "),
+    };
+    let report = fusemap::soak::run_soak(&cfg, &opts)?;
+    print!("{}", report.table());
+    println!("wrote {}", out.join("soak.json").display());
+    Ok(())
+}
+
 fn main() -> ExitCode {
     let cli = Cli::parse();
     // Many runs at once would interleave their device messages: a bench
@@ -712,6 +773,17 @@ fn main() -> ExitCode {
                     odometry_noise,
                 },
         } => bench_sim(&worlds, &seeds, duration, config, out, jobs, odometry_noise),
+        Cmd::Bench {
+            what:
+                BenchCmd::Soak {
+                    hours,
+                    world,
+                    every_min,
+                    seed,
+                    config,
+                    out,
+                },
+        } => bench_soak(hours, world, every_min, seed, config, out),
         Cmd::Eval {
             trajectory,
             relations,

@@ -9,4 +9,5 @@ mod mapping;
 mod mock_cli;
 mod replay;
 mod sim;
+mod soak;
 mod worlds;
