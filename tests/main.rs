@@ -6,5 +6,6 @@ mod hardening_input;
 mod io;
 mod mapping;
 mod mock_cli;
+mod poses;
 mod replay;
 mod sim;
