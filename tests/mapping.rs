@@ -674,11 +674,17 @@ proptest! {
     fn one_laser_beam_touches_only_cells_its_segment_crosses(
         pose in pose_strategy(),
         range in 0.1f32..9.0,
+        no_return_free in prop_oneof![Just(0.0f64), 0.5f64..7.0],
     ) {
-        let config = MapperConfig::default();
+        // A return clears up to itself and marks the bands behind it; a
+        // beam with no return (range at the device maximum here) clears
+        // only `no_return_free_m`, and by default nothing at all.
+        let mut config = MapperConfig::default();
+        config.laser.no_return_free_m = no_return_free;
+        let no_return = range >= LASER_MAX_M;
         let reach = {
             let b = config.laser.bands(f64::from(range), config.grid.cell_size_m);
-            if range >= LASER_MAX_M { f64::from(LASER_MAX_M) } else { f64::from(range) + b.d3_m + b.d4_m }
+            if no_return { no_return_free } else { f64::from(range) + b.d3_m + b.d4_m }
         };
         let mut m = Mapper::new(config);
         let mut scan = small_scan(&[range], Stamp::ZERO);
@@ -690,11 +696,18 @@ proptest! {
         let p1 = (p0.0 + reach * a.cos(), p0.1 + reach * a.sin());
         let g = m.laser_map();
         let cells = cells_of(g);
-        prop_assert!(!cells.is_empty());
-        for (c, _) in &cells {
-            prop_assert!(segment_meets_cell(g, *c, p0, p1), "cell {:?} off the beam", c);
+        if no_return && no_return_free == 0.0 {
+            prop_assert!(cells.is_empty(), "a beam with no return changed {} cells", cells.len());
+        } else {
+            prop_assert!(!cells.is_empty());
         }
-        if range < LASER_MAX_M {
+        for (c, u) in &cells {
+            prop_assert!(segment_meets_cell(g, *c, p0, p1), "cell {:?} off the beam", c);
+            if no_return {
+                prop_assert!(*u < 0, "cell {:?} of a no-return beam is not free", c);
+            }
+        }
+        if !no_return {
             let hit = g.cell_of(p0.0 + f64::from(range) * a.cos(), p0.1 + f64::from(range) * a.sin());
             prop_assert_eq!(g.occupancy(hit), Occupancy::Occupied);
         }
