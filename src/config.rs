@@ -1143,6 +1143,18 @@ fn validate_matcher(c: &Checker<'_>, m: &MatcherConfig) -> Result<(), ConfigErro
         0.0,
         180.0,
     )?;
+    c.within(
+        "matcher.cv_sigma_xy_m_per_s",
+        m.cv_sigma_xy_m_per_s,
+        0.0,
+        10.0,
+    )?;
+    c.within(
+        "matcher.cv_sigma_theta_deg_per_s",
+        m.cv_sigma_theta_deg_per_s,
+        0.0,
+        180.0,
+    )?;
     c.above("matcher.window_sigmas", m.window_sigmas, 0.0, 20.0)?;
     let wmax_xy = c.above("matcher.window_max_xy_m", m.window_max_xy_m, 0.0, 20.0)?;
     c.above("matcher.window_min_xy_m", m.window_min_xy_m, 0.0, wmax_xy)
@@ -1212,6 +1224,19 @@ fn validate_matcher(c: &Checker<'_>, m: &MatcherConfig) -> Result<(), ConfigErro
     )?;
     c.within("matcher.min_quality", m.min_quality, 0.0, 1.0)?;
     c.int("matcher.min_points", m.min_points as u64, 1, 100_000)?;
+    c.within(
+        "matcher.min_quality_of_recent",
+        m.min_quality_of_recent,
+        0.0,
+        1.0,
+    )?;
+    c.above("matcher.normal_radius_m", m.normal_radius_m, 0.0, 5.0)?;
+    c.within(
+        "matcher.disagreement_margin",
+        m.disagreement_margin,
+        0.0,
+        1.0,
+    )?;
     Ok(())
 }
 

@@ -105,6 +105,18 @@ pub struct ReplaySummary {
     pub scan_latency_p50_ms: f64,
     pub scan_latency_p99_ms: f64,
     pub poor_matches: u64,
+    /// Matched scans whose weakest direction the motion model carried
+    /// more than the scan did (a corridor whose walls are all it sees).
+    pub weakly_constrained_scans: u64,
+    /// Median and 90th percentile over matched scans of the scan's own σ
+    /// along its weakest direction (1/√ of its information matrix's smallest
+    /// eigenvalue, heading counted at a 1 m lever arm), metres.
+    pub weakest_sigma_p50_m: f64,
+    pub weakest_sigma_p90_m: f64,
+    /// Scans that put the robot outside the window the odometry allowed
+    /// (a slipping wheel, a frozen or jumping encoder): the scan was
+    /// trusted, and each is a warning in the log.
+    pub odometry_disagreements: u64,
     pub unknown_lines: u64,
     pub unknown_by_name: BTreeMap<String, u64>,
     pub malformed_lines: u64,
@@ -311,6 +323,10 @@ pub fn run(opts: &ReplayOptions, stop: &AtomicBool) -> anyhow::Result<ReplaySumm
     summary.scan_latency_p50_ms = ms(stats.scan_p50);
     summary.scan_latency_p99_ms = ms(stats.scan_p99);
     summary.poor_matches = stats.poor_matches;
+    summary.weakly_constrained_scans = stats.weakly_constrained;
+    summary.weakest_sigma_p50_m = stats.weakest_sigma_p50_m;
+    summary.weakest_sigma_p90_m = stats.weakest_sigma_p90_m;
+    summary.odometry_disagreements = stats.odometry_disagreements;
     let with_fused = stats.sweeps > 0;
     summary.files = pipeline
         .outputs(with_fused, &[])
@@ -392,7 +408,8 @@ fn laser_max_range(opts: &ReplayOptions, state: &ParseState, records: &mut [Reco
                 value_m: Some(rounded(v)),
                 source: "detected",
                 note: format!(
-                    "{} of {} FLASER readings ({:.2} %) are exactly {} m, the largest value, and                      {near_below} lie in the tenth below it",
+                    "{} of {} FLASER readings ({:.2} %) are exactly {} m, the largest value, and \
+                     {near_below} lie in the tenth below it",
                     ev.top_count,
                     ev.readings,
                     100.0 * ev.share(),
@@ -404,7 +421,8 @@ fn laser_max_range(opts: &ReplayOptions, state: &ParseState, records: &mut [Reco
             value_m: Some(f64::from(DEFAULT_FLASER_MAX_RANGE_M)),
             source: "default",
             note: format!(
-                "no PARAM {PARAM_FRONT_LASER_MAX} and no no-return value in the readings (the                  largest, {} m, occurs {} times): the FLASER default",
+                "no PARAM {PARAM_FRONT_LASER_MAX} and no no-return value in the readings (the \
+                 largest, {} m, occurs {} times): the FLASER default",
                 rounded(top),
                 ev.top_count
             ),
