@@ -26,8 +26,8 @@ use serde::Deserialize;
 
 use crate::control::ControlConfig;
 use crate::hal::lms2xx::message::{AngularResolution, BaudRate, FieldOfView, ScanVariant, Unit};
-use crate::hal::rflex::driver::DriverConfig as BaseDriverConfig;
 use crate::hal::rflex::message::Conversions;
+use crate::hal::rflex::DriverConfig as BaseDriverConfig;
 use crate::hal::rflex::{SessionConfig as BaseSessionConfig, SonarLayout, SonarTiming};
 use crate::hal::sample::{wrap_angle, Pose2};
 use crate::mapping::fusion::MapperConfig;
@@ -84,6 +84,10 @@ struct RawConfig {
     runtime: RawRuntime,
     #[serde(default)]
     output: RawOutput,
+    #[serde(default)]
+    record: RawRecord,
+    #[serde(default)]
+    live: RawLive,
 }
 
 #[derive(Debug, Clone, Deserialize)]
@@ -260,6 +264,52 @@ impl Default for RawOutput {
     }
 }
 
+#[derive(Debug, Clone, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+struct RawRecord {
+    /// Root of the raw sensor logs (CARMEN); empty: not recorded.
+    dir: String,
+    max_file_mib: u64,
+    /// The MCAP file; empty: none.
+    mcap: String,
+    mcap_compression: String,
+    maps_period_s: f64,
+    max_map_cells: u64,
+}
+
+impl Default for RawRecord {
+    fn default() -> Self {
+        RawRecord {
+            dir: String::new(),
+            max_file_mib: 64,
+            mcap: String::new(),
+            mcap_compression: "zstd".into(),
+            maps_period_s: 1.0,
+            max_map_cells: 4_000_000,
+        }
+    }
+}
+
+#[derive(Debug, Clone, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+struct RawLive {
+    enabled: bool,
+    listen: String,
+    max_clients: u64,
+    client_buffer_kib: u64,
+}
+
+impl Default for RawLive {
+    fn default() -> Self {
+        RawLive {
+            enabled: false,
+            listen: "127.0.0.1:8765".into(),
+            max_clients: 4,
+            client_buffer_kib: 8192,
+        }
+    }
+}
+
 /// The laser's settings, typed.
 #[derive(Debug, Clone, PartialEq)]
 pub struct LaserSettings {
@@ -291,6 +341,8 @@ pub struct Config {
     pub control_period: Duration,
     pub output_dir: PathBuf,
     pub checkpoint_interval: Duration,
+    /// `[record]` and `[live]`: the recordings and the live view.
+    pub record: crate::record::RecordOptions,
 }
 
 struct Checker<'a> {
@@ -820,6 +872,8 @@ impl Config {
             86_400.0,
         )?;
 
+        let record = validate_record(&c, &raw.record, &raw.live)?;
+
         Ok(Config {
             source: source.to_string(),
             robot_name: raw.robot.name.clone(),
@@ -834,6 +888,7 @@ impl Config {
             control_period: Duration::from_secs_f64(1.0 / control_hz),
             output_dir: c.path("output.dir", &raw.output.dir)?,
             checkpoint_interval: Duration::from_secs_f64(checkpoint),
+            record,
         })
     }
 
@@ -967,6 +1022,76 @@ pub fn check_writable_dir(dir: &Path) -> Result<(), String> {
 }
 
 /// `[mapping]`: the grid, both sensor models and the fusion settings.
+/// `[record]` and `[live]`.
+fn validate_record(
+    c: &Checker<'_>,
+    r: &RawRecord,
+    l: &RawLive,
+) -> Result<crate::record::RecordOptions, ConfigError> {
+    use crate::record::mcap_file::Compression;
+    let path = |v: &str| (!v.trim().is_empty()).then(|| PathBuf::from(v));
+    let max_file_mib = c.int("record.max_file_mib", r.max_file_mib, 1, 4096)?;
+    let mcap_compression = match r.mcap_compression.as_str() {
+        "none" => Compression::None,
+        "zstd" if Compression::Zstd.available() => Compression::Zstd,
+        // Asked for by default: a build without it writes plain chunks
+        // (said in the log when a file is made), one that is asked by name
+        // in the file is refused.
+        "zstd" if c.keys.line_of("record.mcap_compression").is_none() => Compression::None,
+        "zstd" => {
+            return Err(c.err(
+                "record.mcap_compression",
+                r#""zstd" needs fusemapd built with the mcap-zstd feature; use "none""#,
+            ))
+        }
+        other => {
+            return Err(c.err(
+                "record.mcap_compression",
+                format!(r#"expected "zstd" or "none", got {other:?}"#),
+            ))
+        }
+    };
+    let maps_period_s = c.within("record.maps_period_s", r.maps_period_s, 0.1, 3600.0)?;
+    let max_map_cells = c.int("record.max_map_cells", r.max_map_cells, 1_000, 64_000_000)?;
+    let live = if l.enabled {
+        let listen = l
+            .listen
+            .trim()
+            .parse::<std::net::SocketAddr>()
+            .map_err(|e| {
+                c.err(
+                    "live.listen",
+                    format!(
+                        "expected an address and port such as 127.0.0.1:8765, got {:?}: {e}",
+                        l.listen
+                    ),
+                )
+            })?;
+        Some(crate::runtime::live::LiveOptions {
+            listen,
+            max_clients: c.int("live.max_clients", l.max_clients, 1, 64)? as usize,
+            client_buffer_bytes: c.int(
+                "live.client_buffer_kib",
+                l.client_buffer_kib,
+                64,
+                1 << 20,
+            )? as usize
+                * 1024,
+        })
+    } else {
+        None
+    };
+    Ok(crate::record::RecordOptions {
+        carmen_dir: path(&r.dir),
+        max_file_bytes: max_file_mib * 1024 * 1024,
+        mcap: path(&r.mcap),
+        mcap_compression,
+        live,
+        maps_period: Duration::from_secs_f64(maps_period_s),
+        max_map_cells: max_map_cells as usize,
+    })
+}
+
 fn validate_mapping(c: &Checker<'_>, m: &MapperConfig) -> Result<(), ConfigError> {
     let g = &m.grid;
     let cell = c.within("mapping.grid.cell_size_m", g.cell_size_m, 0.01, 1.0)?;
@@ -1302,8 +1427,9 @@ mod tests {
     }
 
     #[test]
-    fn bad_configs_name_the_file_and_key() {
-        // (text, expected key or fragment in the message)
+    fn bad_values_are_refused_naming_the_file_the_key_and_its_line() {
+        // (text, the key it must name): each section's keys, including those
+        // the first validation never looked at.
         let cases: &[(&str, &str)] = &[
             ("[base]\ntrans_accel_mps2 = -1.0\n", "base.trans_accel_mps2"),
             ("[base]\ndist_units_per_m = 0\n", "base.dist_units_per_m"),
@@ -1342,87 +1468,6 @@ mod tests {
                 "[mapping.grid]\ncell_size_m = 0.0\n",
                 "mapping.grid.cell_size_m",
             ),
-        ];
-        for (text, key) in cases {
-            let e = err_of(text);
-            let shown = e.to_string();
-            assert!(shown.starts_with("robot.toml: "), "{shown}");
-            assert!(
-                shown.contains(key),
-                "{text:?} gave {shown:?}, expected it to name {key}"
-            );
-        }
-    }
-
-    #[test]
-    fn unknown_keys_and_wrong_types_are_refused_with_the_line() {
-        let e = err_of("[base]\ntrans_accel = 1.0\n");
-        let s = e.to_string();
-        assert_eq!(e.key.as_deref(), Some("base.trans_accel"), "{s}");
-        assert!(s.contains("line 2") && s.contains("unknown field"), "{s}");
-        let e = err_of("[robot]\nname = \"m\"\n\n[laser]\nbaud = \"fast\"\n");
-        let s = e.to_string();
-        assert_eq!(e.key.as_deref(), Some("laser.baud"), "{s}");
-        assert!(s.contains("line 5") && s.contains("invalid type"), "{s}");
-        let e = err_of("[colour]\nred = 1\n");
-        assert!(e.to_string().contains("colour"), "{e}");
-    }
-
-    #[test]
-    fn a_comment_after_a_table_header_never_leaks_into_the_key() {
-        let e = err_of("[laser]   # SICK LMS 291\nbaud = \"fast\"\n");
-        assert_eq!(e.key.as_deref(), Some("laser.baud"), "{e}");
-        assert_eq!(e.line, Some(2), "{e}");
-        let e = err_of("[mapping.grid]  # cells\ncell = 0.05\n");
-        assert_eq!(e.key.as_deref(), Some("mapping.grid.cell"), "{e}");
-        let e = err_of(
-            "[sonar] # ring\nbanks = [1]\n[[sonar.transducer]]  # one\nx_m = 0.0\nyaw = 1\n",
-        );
-        assert_eq!(e.key.as_deref(), Some("sonar.transducer[0].yaw"), "{e}");
-        assert_eq!(e.line, Some(5), "{e}");
-        // A syntax error (no tree to look in) still gets a clean key.
-        let e = err_of("[laser]   # SICK LMS 291\nbaud = [38400\n");
-        assert_eq!(e.key.as_deref(), Some("laser.baud"), "{e}");
-        assert_eq!(e.line, Some(2), "{e}");
-    }
-
-    #[test]
-    fn value_errors_name_their_line_as_syntax_errors_do() {
-        let text = "[robot]\nname = \"m\"\n\n[base]   # RFLEX\n# accel\ntrans_accel_mps2 = -1.0\n";
-        let e = err_of(text);
-        assert_eq!(e.line, Some(6), "{e}");
-        assert!(
-            e.to_string()
-                .starts_with("robot.toml: line 6: key `base.trans_accel_mps2`: "),
-            "{e}"
-        );
-        let e = err_of(
-            "[sonar]\nbanks = [1]\n[[sonar.transducer]]\nx_m = 9.0\ny_m = 0.0\nyaw_deg = 0.0\n",
-        );
-        assert_eq!(e.line, Some(4), "{e}");
-        let e = err_of("[matcher]\n\n\ncell_size_m = 0.0\n");
-        assert_eq!(
-            (e.line, e.key.as_deref()),
-            (Some(4), Some("matcher.cell_size_m")),
-            "{e}"
-        );
-        let e = err_of("[control]\nmax_speed_mps = 0.0\n");
-        assert_eq!(
-            (e.line, e.key.as_deref()),
-            (Some(2), Some("control.max_speed_mps")),
-            "{e}"
-        );
-        // A key left at its default has no line to name.
-        let e = err_of("[base]\ncommand_period_ms = 900\n");
-        assert_eq!(e.key.as_deref(), Some("base.command_timeout_ms"), "{e}");
-        assert_eq!(e.line, None, "{e}");
-    }
-
-    #[test]
-    fn every_section_refuses_values_out_of_range() {
-        // (text, the key it must name): one or more keys per section that
-        // the first validation never looked at.
-        let cases: &[(&str, &str)] = &[
             (
                 "[base]\ndist_units_per_m = 1e300\n",
                 "base.dist_units_per_m",
@@ -1518,9 +1563,85 @@ mod tests {
         ];
         for (text, key) in cases {
             let e = err_of(text);
+            let shown = e.to_string();
+            assert!(shown.starts_with("robot.toml: "), "{shown}");
+            assert!(
+                shown.contains(key),
+                "{text:?} gave {shown:?}, expected it to name {key}"
+            );
             assert_eq!(e.key.as_deref(), Some(*key), "{text:?} gave {e}");
-            assert_eq!(e.line, Some(2), "{text:?} gave {e}");
+            // The line of the named key.
+            let name = key.rsplit('.').next().unwrap_or(key);
+            let line = text
+                .lines()
+                .position(|l| l.split('=').next().map(str::trim) == Some(name))
+                .map(|i| i + 1);
+            assert_eq!(e.line, line, "{text:?} gave {e}");
         }
+    }
+
+    #[test]
+    fn unknown_keys_and_wrong_types_are_refused_with_the_line() {
+        let e = err_of("[base]\ntrans_accel = 1.0\n");
+        let s = e.to_string();
+        assert_eq!(e.key.as_deref(), Some("base.trans_accel"), "{s}");
+        assert!(s.contains("line 2") && s.contains("unknown field"), "{s}");
+        let e = err_of("[robot]\nname = \"m\"\n\n[laser]\nbaud = \"fast\"\n");
+        let s = e.to_string();
+        assert_eq!(e.key.as_deref(), Some("laser.baud"), "{s}");
+        assert!(s.contains("line 5") && s.contains("invalid type"), "{s}");
+        let e = err_of("[colour]\nred = 1\n");
+        assert!(e.to_string().contains("colour"), "{e}");
+    }
+
+    #[test]
+    fn a_comment_after_a_table_header_never_leaks_into_the_key() {
+        let e = err_of("[laser]   # SICK LMS 291\nbaud = \"fast\"\n");
+        assert_eq!(e.key.as_deref(), Some("laser.baud"), "{e}");
+        assert_eq!(e.line, Some(2), "{e}");
+        let e = err_of("[mapping.grid]  # cells\ncell = 0.05\n");
+        assert_eq!(e.key.as_deref(), Some("mapping.grid.cell"), "{e}");
+        let e = err_of(
+            "[sonar] # ring\nbanks = [1]\n[[sonar.transducer]]  # one\nx_m = 0.0\nyaw = 1\n",
+        );
+        assert_eq!(e.key.as_deref(), Some("sonar.transducer[0].yaw"), "{e}");
+        assert_eq!(e.line, Some(5), "{e}");
+        // A syntax error (no tree to look in) still gets a clean key.
+        let e = err_of("[laser]   # SICK LMS 291\nbaud = [38400\n");
+        assert_eq!(e.key.as_deref(), Some("laser.baud"), "{e}");
+        assert_eq!(e.line, Some(2), "{e}");
+    }
+
+    #[test]
+    fn value_errors_name_their_line_as_syntax_errors_do() {
+        let text = "[robot]\nname = \"m\"\n\n[base]   # RFLEX\n# accel\ntrans_accel_mps2 = -1.0\n";
+        let e = err_of(text);
+        assert_eq!(e.line, Some(6), "{e}");
+        assert!(
+            e.to_string()
+                .starts_with("robot.toml: line 6: key `base.trans_accel_mps2`: "),
+            "{e}"
+        );
+        let e = err_of(
+            "[sonar]\nbanks = [1]\n[[sonar.transducer]]\nx_m = 9.0\ny_m = 0.0\nyaw_deg = 0.0\n",
+        );
+        assert_eq!(e.line, Some(4), "{e}");
+        let e = err_of("[matcher]\n\n\ncell_size_m = 0.0\n");
+        assert_eq!(
+            (e.line, e.key.as_deref()),
+            (Some(4), Some("matcher.cell_size_m")),
+            "{e}"
+        );
+        let e = err_of("[control]\nmax_speed_mps = 0.0\n");
+        assert_eq!(
+            (e.line, e.key.as_deref()),
+            (Some(2), Some("control.max_speed_mps")),
+            "{e}"
+        );
+        // A key left at its default has no line to name.
+        let e = err_of("[base]\ncommand_period_ms = 900\n");
+        assert_eq!(e.key.as_deref(), Some("base.command_timeout_ms"), "{e}");
+        assert_eq!(e.line, None, "{e}");
     }
 
     #[test]
@@ -1620,5 +1741,56 @@ mod tests {
         let e = c.check_devices().expect_err("missing");
         assert_eq!(e.key.as_deref(), Some("base.device"));
         assert!(e.to_string().contains("/dev/does-not-exist-fusemap"));
+    }
+
+    #[test]
+    fn record_and_live_keys_are_checked_and_errors_name_the_line() {
+        let cases: &[(&str, &str, usize)] = &[
+            ("[record]\nmax_file_mib = 0\n", "record.max_file_mib", 2),
+            ("[record]\nmaps_period_s = 0.0\n", "record.maps_period_s", 2),
+            (
+                "[record]\nmcap_compression = \"lz5\"\n",
+                "record.mcap_compression",
+                2,
+            ),
+            ("[record]\nmax_map_cells = 10\n", "record.max_map_cells", 2),
+            (
+                "[live]\nenabled = true\nlisten = \"robot\"\n",
+                "live.listen",
+                3,
+            ),
+            (
+                "[live]\nenabled = true\nmax_clients = 0\n",
+                "live.max_clients",
+                3,
+            ),
+            (
+                "[live]\nenabled = true\nclient_buffer_kib = 1\n",
+                "live.client_buffer_kib",
+                3,
+            ),
+            ("[live]\nport = 8765\n", "live.port", 2),
+        ];
+        for (text, key, line) in cases {
+            let e = err_of(text);
+            assert_eq!(e.key.as_deref(), Some(*key), "{text:?}: {e}");
+            assert_eq!(e.line, Some(*line), "{text:?}: {e}");
+        }
+    }
+
+    #[test]
+    fn recording_and_the_live_view_are_off_unless_asked_and_local_by_default() {
+        let c = Config::from_toml_str("", "robot.toml").expect("defaults");
+        assert!(!c.record.any(), "{:?}", c.record);
+        let c = Config::from_toml_str(
+            "[record]\ndir = \"/tmp/logs\"\nmcap = \"/tmp/r.mcap\"\n[live]\nenabled = true\n",
+            "robot.toml",
+        )
+        .expect("on");
+        assert_eq!(c.record.carmen_dir, Some(PathBuf::from("/tmp/logs")));
+        assert_eq!(c.record.mcap, Some(PathBuf::from("/tmp/r.mcap")));
+        let live = c.record.live.expect("live");
+        assert!(live.listen.ip().is_loopback(), "{}", live.listen);
+        assert_eq!(live.listen.port(), 8765);
     }
 }

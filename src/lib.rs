@@ -3,17 +3,18 @@
 //! The library behind the `fusemapd` binary. Policy (CLI, logging set-up) is in
 //! `main.rs`; everything a test needs to drive the daemon in-process is here.
 
+pub mod bench;
 pub mod config;
 pub mod control;
 pub mod io;
 pub mod mapping;
 pub mod matching;
+pub mod mockpty;
 pub mod pipeline;
+pub mod record;
 pub mod replay;
 pub mod runtime;
 pub mod sim;
 pub mod stats;
-pub mod tools;
-pub mod tools_lms;
 
 pub use fusemap_hal as hal;

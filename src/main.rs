@@ -58,12 +58,18 @@ enum Cmd {
         /// map when there is none.
         #[arg(long)]
         resume: bool,
+        #[command(flatten)]
+        record: RecordArgs,
     },
     /// Run the daemon against the simulated robot (in simulated time).
     Sim {
-        /// World file (TOML); default: the embedded corridor, lab and glass door.
+        /// A library world's name (see --list-worlds) or a world file
+        /// (TOML); default: the embedded corridor, lab and glass door.
+        #[arg(long, value_name = "NAME|FILE")]
+        world: Option<String>,
+        /// List the library's worlds and exit.
         #[arg(long)]
-        world: Option<PathBuf>,
+        list_worlds: bool,
         /// Simulated seconds to run (default: once around the default world).
         #[arg(long, default_value_t = 600.0)]
         duration: f64,
@@ -83,6 +89,13 @@ enum Cmd {
         /// `run`, against the mocks) instead of in simulated time.
         #[arg(long)]
         real_time: bool,
+        #[command(flatten)]
+        record: RecordArgs,
+    },
+    /// Benchmarks: many runs, one table.
+    Bench {
+        #[command(subcommand)]
+        what: BenchCmd,
     },
     /// Check a configuration file (values, devices, output directory) and
     /// exit.
@@ -131,6 +144,85 @@ enum Cmd {
         /// `[mapping.grid] max_extent_m` default).
         #[arg(long, value_name = "M")]
         max_extent: Option<f64>,
+        /// The robot's TOML file whose mapping and matcher settings to
+        /// replay with (a recorded run replays exactly with its own).
+        #[arg(long)]
+        config: Option<PathBuf>,
+        /// Write the scans, sonar, odometry, poses, transforms and maps as
+        /// an MCAP file that Foxglove opens.
+        #[arg(long, value_name = "FILE")]
+        mcap: Option<PathBuf>,
+    },
+}
+
+/// Recording and live view flags of `run` and `sim` (over the config's
+/// `[record]` and `[live]`).
+#[derive(clap::Args, Debug, Clone, Default)]
+struct RecordArgs {
+    /// Record the raw sensor stream as a CARMEN log in DIR/run-NNNN/
+    /// (`fusemapd replay DIR/run-NNNN` gives the run's trajectory again).
+    #[arg(long, value_name = "DIR")]
+    record: Option<PathBuf>,
+    /// Write the run as an MCAP file that Foxglove opens.
+    #[arg(long, value_name = "FILE")]
+    mcap: Option<PathBuf>,
+    /// Serve the live view (Foxglove WebSocket) on ADDR (default: the
+    /// config's `live.listen`, 127.0.0.1:8765).
+    #[arg(long, value_name = "ADDR", num_args = 0..=1, default_missing_value = "")]
+    live: Option<String>,
+}
+
+impl RecordArgs {
+    /// The config's recording settings with these flags over them.
+    fn apply(
+        &self,
+        mut r: fusemap::record::RecordOptions,
+    ) -> anyhow::Result<fusemap::record::RecordOptions> {
+        if let Some(d) = &self.record {
+            r.carmen_dir = Some(d.clone());
+        }
+        if let Some(f) = &self.mcap {
+            r.mcap = Some(f.clone());
+        }
+        if let Some(a) = &self.live {
+            let mut live = r.live.unwrap_or_default();
+            if !a.trim().is_empty() {
+                live.listen = a.trim().parse().map_err(|e| {
+                    anyhow::anyhow!("--live {a}: expected ADDRESS:PORT such as 127.0.0.1:8765: {e}")
+                })?;
+            }
+            r.live = Some(live);
+        }
+        Ok(r)
+    }
+}
+
+#[derive(Subcommand, Debug)]
+enum BenchCmd {
+    /// Every world x seed through the simulator (as `sim`), in parallel; a
+    /// table on stdout and DIR/bench.json.
+    Sim {
+        /// `all` (the library) or names and world files, comma-separated.
+        #[arg(long, default_value = "all", value_name = "all|NAME,…")]
+        worlds: String,
+        /// Seeds: `1-5`, `1,3,7`, or a mix.
+        #[arg(long, default_value = "1-5")]
+        seeds: String,
+        /// Simulated seconds per run.
+        #[arg(long, default_value_t = 300.0)]
+        duration: f64,
+        /// Robot configuration; default: the embedded config/sim.toml.
+        #[arg(long)]
+        config: Option<PathBuf>,
+        /// Output directory: one directory per run, and bench.json.
+        #[arg(long, default_value = "bench-out")]
+        out: PathBuf,
+        /// Runs at once; default: the number of cores.
+        #[arg(long)]
+        jobs: Option<usize>,
+        /// Odometry noise of the simulated base (relative, per 5 ms step).
+        #[arg(long, default_value_t = 0.02)]
+        odometry_noise: f64,
     },
 }
 
@@ -235,17 +327,18 @@ where
     }
 }
 
-/// Sets up logging on stderr for `sink`; returns it for our own messages.
-fn init_logging(sink: LogSink) -> LogSink {
+/// Sets up logging on stderr for `sink` at `default` (a level) unless
+/// `RUST_LOG` says otherwise; returns the sink for our own messages.
+fn init_logging(sink: LogSink, default: &str) -> LogSink {
     use tracing_subscriber::EnvFilter;
     let (filter, bad) = match std::env::var("RUST_LOG") {
         Ok(v) if !v.trim().is_empty() => match EnvFilter::try_new(&v) {
             Ok(f) => (f, None),
-            Err(e) => (EnvFilter::new("info"), Some(format!("{v:?}: {e}"))),
+            Err(e) => (EnvFilter::new(default), Some(format!("{v:?}: {e}"))),
         },
-        Ok(_) | Err(std::env::VarError::NotPresent) => (EnvFilter::new("info"), None),
+        Ok(_) | Err(std::env::VarError::NotPresent) => (EnvFilter::new(default), None),
         Err(std::env::VarError::NotUnicode(v)) => (
-            EnvFilter::new("info"),
+            EnvFilter::new(default),
             Some(format!("{v:?}: not valid UTF-8")),
         ),
     };
@@ -266,7 +359,7 @@ fn init_logging(sink: LogSink) -> LogSink {
         LogSink::Plain => builder.with_ansi(false).init(),
     }
     if let Some(bad) = bad {
-        tracing::warn!("RUST_LOG {bad}; logging at info instead");
+        tracing::warn!("RUST_LOG {bad}; logging at {default} instead");
     }
     sink
 }
@@ -298,9 +391,15 @@ fn replay(
     sonar_max_range: f32,
     strict: bool,
     max_extent: Option<f64>,
+    config: Option<PathBuf>,
+    mcap: Option<PathBuf>,
 ) -> anyhow::Result<()> {
     use std::io::IsTerminal;
     let mut opts = fusemap::replay::ReplayOptions::new(&log, &out);
+    if let Some(c) = &config {
+        opts.pipeline = fusemap::config::Config::load(c)?.pipeline_config();
+    }
+    opts.mcap = mcap;
     opts.pipeline.use_odometry = !no_odometry;
     if let Some(m) = max_extent {
         let limit = fusemap::mapping::grid::MAX_EXTENT_LIMIT_M;
@@ -347,10 +446,12 @@ fn run(
     out: Option<PathBuf>,
     duration: Option<f64>,
     resume: bool,
+    record: &RecordArgs,
 ) -> anyhow::Result<()> {
     // Everything is checked before anything moves.
     let duration = duration.map(run_duration).transpose()?;
     let cfg = fusemap::config::Config::load(config)?;
+    let record = record.apply(cfg.record.clone())?;
     cfg.check_devices()?;
     let out_dir = out.unwrap_or_else(|| cfg.output_dir.clone());
     fusemap::config::check_writable_dir(&out_dir)
@@ -362,6 +463,7 @@ fn run(
         duration,
         notify: true,
         resume,
+        record,
     };
     let stop = fusemap::runtime::StopFlag::from_shared(fusemap::runtime::signals::stop_on_signals(
         "stopping the robot, then writing the maps",
@@ -395,31 +497,66 @@ fn run_duration(d: f64) -> anyhow::Result<std::time::Duration> {
     std::time::Duration::try_from_secs_f64(d).map_err(|e| anyhow::anyhow!("--duration {d}: {e}"))
 }
 
-fn sim(
-    world: Option<PathBuf>,
-    duration: f64,
-    out: PathBuf,
-    config: Option<PathBuf>,
-    seed: u64,
-    odometry_noise: f64,
-    real_time: bool,
-) -> anyhow::Result<()> {
-    use std::io::IsTerminal;
+/// `--odometry-noise` and `--duration` of `sim` and `bench sim`.
+fn check_sim_args(duration: f64, odometry_noise: f64) -> anyhow::Result<()> {
     if !(0.0..=0.5).contains(&odometry_noise) {
         anyhow::bail!("--odometry-noise: expected a fraction in [0, 0.5], got {odometry_noise}");
     }
     if !(duration.is_finite() && duration > 0.0 && duration <= 86_400.0) {
         anyhow::bail!("--duration: expected seconds in (0, 86400], got {duration}");
     }
-    let cfg = match &config {
-        Some(p) => fusemap::config::Config::load(p)?,
-        None => fusemap::config::Config::from_toml_str(
-            fusemap::runtime::simrun::SIM_CONFIG_TOML,
-            "<embedded config/sim.toml>",
-        )?,
-    };
+    Ok(())
+}
+
+/// `--config FILE`, or the embedded config/sim.toml; with where it came from.
+fn sim_config(
+    config: Option<&std::path::Path>,
+) -> anyhow::Result<(fusemap::config::Config, String)> {
+    Ok(match config {
+        Some(p) => (fusemap::config::Config::load(p)?, p.display().to_string()),
+        None => {
+            let source = "<embedded config/sim.toml>";
+            (
+                fusemap::config::Config::from_toml_str(
+                    fusemap::runtime::simrun::SIM_CONFIG_TOML,
+                    source,
+                )?,
+                source.to_string(),
+            )
+        }
+    })
+}
+
+fn list_worlds() -> anyhow::Result<()> {
+    let lib = fusemap::sim::World::library()?;
+    let w = lib.iter().map(|(n, _)| n.len()).max().unwrap_or(0);
+    for (name, world) in &lib {
+        println!("{name:<w$}  {}", world.name());
+    }
+    Ok(())
+}
+
+#[allow(clippy::too_many_arguments)]
+fn sim(
+    world: Option<String>,
+    list: bool,
+    duration: f64,
+    out: PathBuf,
+    config: Option<PathBuf>,
+    seed: u64,
+    odometry_noise: f64,
+    real_time: bool,
+    record: &RecordArgs,
+) -> anyhow::Result<()> {
+    use std::io::IsTerminal;
+    if list {
+        return list_worlds();
+    }
+    check_sim_args(duration, odometry_noise)?;
+    let (cfg, _) = sim_config(config.as_deref())?;
+    let record = record.apply(cfg.record.clone())?;
     let world = match &world {
-        Some(p) => fusemap::sim::World::load(p)?,
+        Some(s) => fusemap::sim::World::by_name_or_path(s)?,
         None => fusemap::sim::World::default_world()?,
     };
     let opts = fusemap::runtime::simrun::SimOptions {
@@ -434,6 +571,7 @@ fn sim(
             "writing what the simulation has so far",
         )?),
         real_time,
+        record,
         ..fusemap::runtime::simrun::SimOptions::new(
             world,
             std::time::Duration::from_secs_f64(duration),
@@ -460,9 +598,69 @@ fn sim(
     Ok(())
 }
 
+#[allow(clippy::too_many_arguments)]
+fn bench_sim(
+    worlds: &str,
+    seeds: &str,
+    duration: f64,
+    config: Option<PathBuf>,
+    out: PathBuf,
+    jobs: Option<usize>,
+    odometry_noise: f64,
+) -> anyhow::Result<()> {
+    check_sim_args(duration, odometry_noise)?;
+    let (cfg, config_source) = sim_config(config.as_deref())?;
+    let worlds = fusemap::bench::parse_worlds(worlds)?;
+    let seeds = fusemap::bench::parse_seeds(seeds)?;
+    let jobs = match jobs {
+        Some(0) => anyhow::bail!("--jobs: expected at least 1"),
+        Some(n) => n,
+        None => std::thread::available_parallelism().map_or(1, |n| n.get()),
+    };
+    let opts = fusemap::bench::BenchOptions {
+        worlds,
+        seeds,
+        duration: std::time::Duration::from_secs_f64(duration),
+        out_dir: out.clone(),
+        jobs,
+        odometry_noise_frac: odometry_noise,
+        config_source,
+        command: std::env::args().collect::<Vec<_>>().join(" "),
+        progress: true,
+        stop: Some(fusemap::runtime::signals::stop_on_signals(
+            "finishing the running simulations, starting no more",
+        )?),
+    };
+    let report = fusemap::bench::run_bench(&cfg, &opts)?;
+    print!("{}", report.table());
+    println!(
+        "{} runs in {:.0} s ({} at once){}; wrote {}",
+        report.runs.len(),
+        report.wall_time_s,
+        report.jobs,
+        if report.interrupted {
+            ", interrupted"
+        } else {
+            ""
+        },
+        out.join("bench.json").display()
+    );
+    let failed = report.runs.iter().filter(|r| r.error.is_some()).count();
+    if failed > 0 {
+        anyhow::bail!("{failed} of {} runs failed", report.runs.len());
+    }
+    Ok(())
+}
+
 fn main() -> ExitCode {
     let cli = Cli::parse();
-    let sink = init_logging(LogSink::detect());
+    // Many runs at once would interleave their device messages: a bench
+    // logs warnings and errors only, unless RUST_LOG says otherwise.
+    let level = match cli.command {
+        Cmd::Bench { .. } => "warn",
+        _ => "info",
+    };
+    let sink = init_logging(LogSink::detect(), level);
     let result = match cli.command {
         Cmd::Mock {
             device,
@@ -470,8 +668,8 @@ fn main() -> ExitCode {
             seed,
             baud,
         } => match device {
-            MockDevice::Rflex => fusemap::tools::serve_mock_rflex(&link, seed),
-            MockDevice::Lms => fusemap::tools_lms::serve_mock_lms(&link, seed, baud),
+            MockDevice::Rflex => fusemap::mockpty::serve_mock_rflex(&link, seed),
+            MockDevice::Lms => fusemap::mockpty::lms::serve_mock_lms(&link, seed, baud),
         },
         Cmd::CheckConfig { file, no_devices } => check_config(&file, no_devices),
         Cmd::Run {
@@ -479,24 +677,41 @@ fn main() -> ExitCode {
             out,
             duration,
             resume,
-        } => run(&config, out, duration, resume),
+            record,
+        } => run(&config, out, duration, resume, &record),
         Cmd::Sim {
             world,
+            list_worlds,
             duration,
             out,
             config,
             seed,
             odometry_noise,
             real_time,
+            record,
         } => sim(
             world,
+            list_worlds,
             duration,
             out,
             config,
             seed,
             odometry_noise,
             real_time,
+            &record,
         ),
+        Cmd::Bench {
+            what:
+                BenchCmd::Sim {
+                    worlds,
+                    seeds,
+                    duration,
+                    config,
+                    out,
+                    jobs,
+                    odometry_noise,
+                },
+        } => bench_sim(&worlds, &seeds, duration, config, out, jobs, odometry_noise),
         Cmd::Eval {
             trajectory,
             relations,
@@ -513,6 +728,8 @@ fn main() -> ExitCode {
             sonar_max_range,
             strict,
             max_extent,
+            config,
+            mcap,
         } => replay(
             log,
             no_odometry,
@@ -521,6 +738,8 @@ fn main() -> ExitCode {
             sonar_max_range,
             strict,
             max_extent,
+            config,
+            mcap,
         ),
     };
     match result {

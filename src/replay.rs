@@ -13,6 +13,13 @@
 //! writes what it has. It never changes the pipeline's results: the maps and
 //! trajectory are exactly those of a live run over the same samples.
 //!
+//! A log that fusemapd recorded (`run --record`; it says so with a
+//! `PARAM fusemap_log_version` line, see [`crate::io::carmen_write`]) is
+//! replayed with each scan's and each sonar reading's odometry as the
+//! record gives it, which is what the run's pipeline was handed, so the
+//! replay gives the run's trajectory again. A directory is read as such a
+//! run's parts, in order.
+//!
 //! Bad logs, as policy: an output directory that cannot be written is
 //! refused before the log is opened; a log without a single laser scan
 //! (an empty file, `/etc/passwd`) is an error that says what the file held;
@@ -24,24 +31,26 @@
 //! poses kept). Warnings of one kind stop after the first few; the summary
 //! counts them all.
 
-use std::collections::BTreeMap;
-use std::io::{IsTerminal, Write};
+use std::collections::{BTreeMap, HashSet};
+use std::io::{IsTerminal, Read as _, Write};
 use std::path::{Path, PathBuf};
 use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::Arc;
 use std::time::{Duration, Instant};
 
 use anyhow::{bail, Context};
 use serde::Serialize;
 
-use crate::hal::sample::{BeamStatus, Pose2, Stamp};
+use crate::hal::sample::{BeamStatus, Pose2, SonarSweep, Stamp};
 use crate::io::carmen::{
     apply_max_range, CarmenCounts, CarmenOptions, CarmenReader, LaserKind, OdometryTrack,
     ParseState, Record, DEFAULT_FLASER_MAX_RANGE_M, DEFAULT_SONAR_MAX_RANGE_M,
     PARAM_FRONT_LASER_MAX,
 };
-use crate::io::checkpoint;
+use crate::io::{carmen_write, checkpoint};
 use crate::mapping::OccupancyGrid;
 use crate::pipeline::{Pipeline, PipelineConfig};
+use crate::record::{Event, RecordOptions, RecordReport, Recorder, RobotParams, Tap};
 
 /// Malformed lines whose messages are kept for the summary.
 const MAX_REPORTED_ERRORS: usize = 20;
@@ -65,6 +74,8 @@ pub struct ReplayOptions {
     /// Draw a progress bar on stderr (the CLI sets it when stderr is a
     /// terminal).
     pub progress: bool,
+    /// Write the replay as an MCAP file too.
+    pub mcap: Option<PathBuf>,
 }
 
 impl ReplayOptions {
@@ -78,6 +89,7 @@ impl ReplayOptions {
             sonar_max_range_m: DEFAULT_SONAR_MAX_RANGE_M,
             strict: false,
             progress: false,
+            mcap: None,
         }
     }
 }
@@ -147,6 +159,9 @@ pub struct ReplaySummary {
     pub interrupted: bool,
     /// Files written (summary.json last, not listed).
     pub files: Vec<String>,
+    /// The MCAP file, when one was asked for.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub record: Option<RecordReport>,
 }
 
 /// Replays `opts.log`; `stop` ends it early (outputs are still written).
@@ -159,6 +174,18 @@ pub fn run(opts: &ReplayOptions, stop: &AtomicBool) -> anyhow::Result<ReplaySumm
     for p in checkpoint::remove_stale(&opts.out_dir) {
         tracing::info!(file = %p.display(), "removed a temp file left by an earlier run");
     }
+    // The MCAP file is made before the log is read: a bad path stops here.
+    let (recorder, mut tap) = Recorder::start(
+        &RecordOptions {
+            mcap: opts.mcap.clone(),
+            ..RecordOptions::default()
+        },
+        &RobotParams::default(),
+        &opts.pipeline.mapper.grid,
+        0,
+    )?;
+    // Nothing waits on a replay: the recording takes every message.
+    tap.set_lossless(true);
     let started = Instant::now();
     tracing::info!(log = %log, out = %opts.out_dir.display(), "replaying");
     let carmen = CarmenOptions {
@@ -166,8 +193,7 @@ pub fn run(opts: &ReplayOptions, stop: &AtomicBool) -> anyhow::Result<ReplaySumm
         sonar_max_range_m: opts.sonar_max_range_m,
         strict: opts.strict,
     };
-    let reader =
-        CarmenReader::open(&opts.log, &carmen).with_context(|| format!("opening {log}"))?;
+    let reader = open_log(&opts.log, &carmen).with_context(|| format!("opening {log}"))?;
     let mut summary = ReplaySummary {
         log: log.clone(),
         ..ReplaySummary::default()
@@ -177,6 +203,11 @@ pub fn run(opts: &ReplayOptions, stop: &AtomicBool) -> anyhow::Result<ReplaySumm
     let mut records = Vec::new();
     let mut reader = reader;
     let mut order = StampOrder::default();
+    // A log fusemapd recorded: each record carries the odometry the
+    // pipeline used (see crate::io::carmen_write).
+    let mut recorded = false;
+    let mut no_odometry_next = false;
+    let mut no_odometry_lines = HashSet::new();
     for item in reader.by_ref() {
         if stop.load(Ordering::Relaxed) {
             summary.interrupted = true;
@@ -184,8 +215,19 @@ pub fn run(opts: &ReplayOptions, stop: &AtomicBool) -> anyhow::Result<ReplaySumm
         }
         match item {
             Ok(r @ (Record::Laser(_) | Record::Odom(_) | Record::Sonar(_))) => {
+                if let Record::Laser(l) = &r {
+                    if std::mem::take(&mut no_odometry_next) {
+                        no_odometry_lines.insert(l.line);
+                    }
+                }
                 order.check(&log, &r);
                 records.push(r);
+            }
+            Ok(Record::Param { name, .. }) if name == carmen_write::LOG_VERSION_PARAM => {
+                recorded = true;
+            }
+            Ok(Record::Comment { text, .. }) if text == carmen_write::NO_ODOMETRY_COMMENT => {
+                no_odometry_next = true;
             }
             Ok(_) => {}
             Err(e) => {
@@ -247,7 +289,9 @@ pub fn run(opts: &ReplayOptions, stop: &AtomicBool) -> anyhow::Result<ReplaySumm
     } else {
         OdometryTrack::default()
     };
-    summary.odometry = if track.is_empty() {
+    summary.odometry = if recorded {
+        "records"
+    } else if track.is_empty() {
         "none"
     } else if counts.odom > 0 {
         "odom_lines"
@@ -270,9 +314,31 @@ pub fn run(opts: &ReplayOptions, stop: &AtomicBool) -> anyhow::Result<ReplaySumm
         }
         match r {
             Record::Laser(l) => {
-                let odom = track.at(l.scan.stamp);
+                let odom = if !recorded {
+                    track.at(l.scan.stamp)
+                } else if no_odometry_lines.contains(&l.line) {
+                    None
+                } else {
+                    l.odom_pose
+                };
                 summary.scans_without_odometry += u64::from(use_odom && odom.is_none());
                 let out = pipeline.on_scan(&l.scan, odom);
+                if tap.is_on() {
+                    tap.send(Event::Scan {
+                        scan: Arc::new(l.scan.clone()),
+                        odom,
+                        velocity: (l.tv_mps.unwrap_or(0.0), l.rv_radps.unwrap_or(0.0)),
+                        estimate: out.pose,
+                    });
+                    if tap.maps_due(l.scan.stamp) {
+                        let c = pipeline.take_changes();
+                        tap.send(Event::Maps {
+                            stamp: l.scan.stamp,
+                            laser: c.laser,
+                            fused: c.fused,
+                        });
+                    }
+                }
                 if !within(&out.pose, extent_m) {
                     summary.scans_beyond_extent += 1;
                     if summary.scans_beyond_extent <= MAX_WARNINGS {
@@ -291,11 +357,31 @@ pub fn run(opts: &ReplayOptions, stop: &AtomicBool) -> anyhow::Result<ReplaySumm
                 last = Some(last.map_or(t, |f: Stamp| f.max(t)));
                 bar.tick(started.elapsed());
             }
-            Record::Sonar(s) => pipeline.on_sonar(&s.sweep, &odom_at),
+            Record::Sonar(s) if recorded && !s.odometry.is_empty() => {
+                // Each reading at the pose the run placed it at.
+                let own = |t: Stamp| {
+                    let i = s.sweep.readings.iter().position(|r| r.stamp == t)?;
+                    s.odometry.get(i).copied().flatten()
+                };
+                pipeline.on_sonar(&s.sweep, &own);
+                publish_sonar(&tap, &s.sweep, &own);
+            }
+            Record::Sonar(s) => {
+                pipeline.on_sonar(&s.sweep, &odom_at);
+                publish_sonar(&tap, &s.sweep, &odom_at);
+            }
+            Record::Odom(o) => tap.send(Event::Odometry(o.odometry)),
             _ => {}
         }
     }
     bar.finish();
+    tap.close();
+    if let Some(r) = recorder.map(Recorder::join) {
+        if let Some(m) = &r.mcap {
+            tracing::info!(file = %m, messages = r.mcap_messages, bytes = r.mcap_bytes, "MCAP file written");
+        }
+        summary.record = Some(r);
+    }
     let wall = started.elapsed();
     let stats = pipeline.stats();
     let ms = |d: Duration| d.as_secs_f64() * 1e3;
@@ -428,6 +514,34 @@ fn laser_max_range(opts: &ReplayOptions, state: &ParseState, records: &mut [Reco
             ),
         },
     }
+}
+
+/// A sweep for the MCAP file, each reading at its odometry pose.
+fn publish_sonar(tap: &Tap, sweep: &SonarSweep, odom_at: &dyn Fn(Stamp) -> Option<Pose2>) {
+    if tap.is_on() {
+        tap.send(Event::Sonar {
+            sweep: Arc::new(sweep.clone()),
+            odom: sweep.readings.iter().map(|r| odom_at(r.stamp)).collect(),
+        });
+    }
+}
+
+/// A reader over `path`: one log file, or a directory of a recorded run's
+/// parts (`part-*.clf`, read one after the other in name order).
+fn open_log(path: &Path, carmen: &CarmenOptions) -> anyhow::Result<CarmenReader> {
+    if !path.is_dir() {
+        return Ok(CarmenReader::open(path, carmen)?);
+    }
+    let parts = carmen_write::parts_of(path)?;
+    if parts.is_empty() {
+        bail!("the directory holds no part-*.clf files");
+    }
+    let mut chained: Box<dyn std::io::Read + Send> = Box::new(std::io::empty());
+    for p in parts {
+        let f = std::fs::File::open(&p).with_context(|| format!("opening {}", p.display()))?;
+        chained = Box::new(chained.chain(f));
+    }
+    Ok(CarmenReader::from_reader(chained, carmen)?)
 }
 
 /// What a log without laser scans held, for the error.

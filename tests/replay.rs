@@ -403,37 +403,40 @@ fn stop_request_still_writes_outputs() {
     assert!(out.join("summary.json").is_file() && out.join("trajectory.tum").is_file());
 }
 
-fn shared_data(rel: &str) -> PathBuf {
+/// A file under `tests/data/` (origins and citations in `tests/data/SOURCE.md`).
+/// The data is part of the repository, so a missing file is a broken checkout
+/// and fails the test rather than letting a figure test pass by not running.
+fn test_data(rel: &str) -> PathBuf {
     let p = Path::new(env!("CARGO_MANIFEST_DIR"))
-        .join("../shared/data")
+        .join("tests/data")
         .join(rel);
     assert!(p.is_file(), "test data missing: {}", p.display());
     p
 }
 
 /// Regression bound on the Intel 910-scan subset with raw odometry: measured
-/// 0.0232 ± 0.0204 m and 0.336 ± 0.357° (the replay is deterministic), bound
-/// 0.030 m and 0.5°. Scored with window 0: the 90 relations whose timestamps are
+/// 0.0205 ± 0.0174 m and 0.341 ± 0.526° (the replay is deterministic; the
+/// figure and its command are in BENCHMARKS.md), bound 0.030 m and 0.5°. Scored with window 0: the 90 relations whose timestamps are
 /// exactly scans of the subset, the set on which GMapping scores 0.036 m (a
 /// 0.001 s window would add 8 relations of scans outside the subset).
 #[test]
 fn intel_subset_replay_stays_under_its_regression_bound() {
     let dir = scratch("intel");
     let out = dir.join("out");
-    let log = shared_data("intel/intel-subset910-raw.clf.gz");
+    let log = test_data("intel/intel-subset910-raw.clf.gz");
     let s = replay::run(&ReplayOptions::new(&log, &out), &AtomicBool::new(false)).expect("replay");
     assert_eq!(s.scans, 910);
     let est = tum::read(&out.join("trajectory.tum")).expect("trajectory");
-    let rels = eval::read_relations(&shared_data("intel/intel.relations")).expect("relations");
+    let rels = eval::read_relations(&test_data("intel/intel.relations")).expect("relations");
     let r = eval::evaluate(&est, &rels, 0.0, 0.0);
     assert_eq!(r.used, 90);
     assert!(
-        r.trans_m.mean < 0.045,
+        r.trans_m.mean < 0.030,
         "translational error {} m",
         r.trans_m.mean
     );
     assert!(
-        r.rot_deg.mean < 0.8,
+        r.rot_deg.mean < 0.5,
         "rotational error {} deg",
         r.rot_deg.mean
     );

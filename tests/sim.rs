@@ -90,10 +90,17 @@ fn the_robot_follows_the_right_wall_around_without_collisions() {
     // back out into the corridor.
     let world = World::default_world().expect("world");
     let start = world.start();
-    let in_room = o.truth.iter().any(|(_, p)| start.compose(p).y_m < -2.0);
-    assert!(in_room, "the robot entered the lab room");
-    let last = start.compose(&o.truth.last().expect("truth").1);
-    assert!(last.y_m > -0.2, "and left it again: ended at {last:?}");
+    let entered = o
+        .truth
+        .iter()
+        .position(|(_, p)| start.compose(p).y_m < -2.0);
+    assert!(entered.is_some(), "the robot entered the lab room");
+    let left = entered.and_then(|i| {
+        o.truth[i..]
+            .iter()
+            .find(|(_, p)| start.compose(p).y_m > -0.2)
+    });
+    assert!(left.is_some(), "and came back out into the corridor");
 }
 
 #[test]

@@ -2,20 +2,16 @@
 //!
 //! Owns the [`Clock`] seam. Drivers stamp frames on arrival with it; the
 //! daemon uses the monotonic clock on the robot and a simulated clock in
-//! tests. [`TokioClock`] follows tokio's clock, so tests with paused tokio
+//! tests. `TokioClock` (feature `tokio`) follows tokio's clock, so tests with paused tokio
 //! time get deterministic stamps. Nothing here sleeps.
-
-use std::sync::Arc;
 
 use crate::sample::Stamp;
 
 /// A source of the current time.
 pub trait Clock: Send + Sync {
+    /// The current time on this clock.
     fn now(&self) -> Stamp;
 }
-
-/// Shared clock handle.
-pub type SharedClock = Arc<dyn Clock>;
 
 /// `std::time::Instant` since the clock was made.
 #[derive(Clone, Copy, Debug)]
@@ -30,6 +26,7 @@ impl Default for MonotonicClock {
 }
 
 impl MonotonicClock {
+    /// A clock whose zero is now.
     pub fn new() -> MonotonicClock {
         MonotonicClock {
             origin: std::time::Instant::now(),
@@ -44,11 +41,13 @@ impl Clock for MonotonicClock {
 }
 
 /// tokio's clock (pausable in tests) since the clock was made.
+#[cfg(feature = "tokio")]
 #[derive(Clone, Copy, Debug)]
 pub struct TokioClock {
     origin: tokio::time::Instant,
 }
 
+#[cfg(feature = "tokio")]
 impl TokioClock {
     /// Must be called inside a tokio runtime when time is paused.
     pub fn new() -> TokioClock {
@@ -63,12 +62,14 @@ impl TokioClock {
     }
 }
 
+#[cfg(feature = "tokio")]
 impl Default for TokioClock {
     fn default() -> Self {
         Self::new()
     }
 }
 
+#[cfg(feature = "tokio")]
 impl Clock for TokioClock {
     fn now(&self) -> Stamp {
         Stamp(i64::try_from(self.origin.elapsed().as_nanos()).unwrap_or(i64::MAX))

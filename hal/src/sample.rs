@@ -84,8 +84,11 @@ pub fn wrap_angle(a: f64) -> f64 {
 /// A planar pose: position in metres, heading in radians (counter-clockwise).
 #[derive(Clone, Copy, Debug, Default, PartialEq)]
 pub struct Pose2 {
+    /// Forward (x), metres.
     pub x_m: f64,
+    /// Left (y), metres.
     pub y_m: f64,
+    /// Heading, radians counter-clockwise from x.
     pub theta_rad: f64,
 }
 
@@ -97,6 +100,7 @@ impl Pose2 {
         theta_rad: 0.0,
     };
 
+    /// A pose from its parts.
     pub fn new(x_m: f64, y_m: f64, theta_rad: f64) -> Pose2 {
         Pose2 {
             x_m,
@@ -122,6 +126,18 @@ impl Pose2 {
             x_m: -(c * self.x_m + s * self.y_m),
             y_m: s * self.x_m - c * self.y_m,
             theta_rad: wrap_angle(-self.theta_rad),
+        }
+    }
+
+    /// The pose a fraction `f` of the way from `self` to `other`: linear in
+    /// x and y, along the shorter arc in θ (`f` = 0 gives `self`, 1 gives
+    /// `other`; outside 0..1 it extrapolates the same way).
+    pub fn lerp(&self, other: &Pose2, f: f64) -> Pose2 {
+        let dth = wrap_angle(other.theta_rad - self.theta_rad);
+        Pose2 {
+            x_m: self.x_m + f * (other.x_m - self.x_m),
+            y_m: self.y_m + f * (other.y_m - self.y_m),
+            theta_rad: wrap_angle(self.theta_rad + f * dth),
         }
     }
 
@@ -207,6 +223,7 @@ pub struct SonarReading {
     pub mount: Pose2,
     /// Range in metres; for `NoEcho` it is the echo window's maximum range.
     pub range_m: f32,
+    /// Whether an echo came back.
     pub status: SonarStatus,
 }
 
@@ -215,12 +232,14 @@ pub struct SonarReading {
 pub struct SonarSweep {
     /// When the newest reading arrived.
     pub stamp: Stamp,
+    /// The readings, at most one per transducer.
     pub readings: Vec<SonarReading>,
 }
 
 /// Integrated wheel odometry.
 #[derive(Clone, Copy, Debug, Default, PartialEq)]
 pub struct Odometry {
+    /// When the odometry report arrived.
     pub stamp: Stamp,
     /// Pose in the odometry frame (starts at the identity when the driver starts).
     pub pose: Pose2,
@@ -233,7 +252,9 @@ pub struct Odometry {
 /// Bumper contacts: bit `i` set means bumper `i` is pressed.
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
 pub struct Bumpers {
+    /// When the bumper report arrived.
     pub stamp: Stamp,
+    /// Bit `i` set: bumper `i` is pressed.
     pub pressed: u16,
 }
 
@@ -247,8 +268,11 @@ impl Bumpers {
 /// Battery voltage and brake state from the base's system status.
 #[derive(Clone, Copy, Debug, Default, PartialEq)]
 pub struct BatteryState {
+    /// When the status report arrived.
     pub stamp: Stamp,
+    /// Battery voltage, volts.
     pub volts: f32,
+    /// True while the motors are braked (unpowered).
     pub brake_engaged: bool,
 }
 
@@ -272,6 +296,20 @@ impl VelocityCommand {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn lerp_runs_straight_in_position_and_along_the_shorter_arc_in_heading() {
+        let a = Pose2::new(1.0, 2.0, 3.0);
+        let b = Pose2::new(3.0, -2.0, -3.0);
+        assert_eq!(a.lerp(&b, 0.0), a);
+        let end = a.lerp(&b, 1.0);
+        assert!((end.x_m - 3.0).abs() < 1e-12 && (end.y_m + 2.0).abs() < 1e-12);
+        assert!((wrap_angle(end.theta_rad - b.theta_rad)).abs() < 1e-12);
+        let mid = a.lerp(&b, 0.5);
+        assert!((mid.x_m - 2.0).abs() < 1e-12 && mid.y_m.abs() < 1e-12);
+        // From 3 rad to -3 rad the shorter way passes through π.
+        assert!((mid.theta_rad.abs() - PI).abs() < 1e-9, "{}", mid.theta_rad);
+    }
 
     #[test]
     fn wrap_angle_maps_into_half_open_interval() {

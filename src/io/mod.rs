@@ -5,7 +5,9 @@
 
 pub mod atomic;
 pub mod carmen;
+pub mod carmen_write;
 pub mod checkpoint;
 pub mod eval;
+pub mod lines;
 pub mod mapfile;
 pub mod tum;

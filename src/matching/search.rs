@@ -21,7 +21,7 @@
 //!    likelihood times the motion model, now with the likelihood's own
 //!    shape rather than a point-to-point bowl that is round everywhere).
 //!
-//! Robustness (model.md, the paper's failure with people near the robot):
+//! Robustness (`docs/model.md`, the paper's failure with people near the robot):
 //! the per-point term is ln(ε + f) with f in [0, 1], so a point far from
 //! anything in the map costs at most ln(1/ε) and has zero gradient: it stops
 //! pulling instead of dragging the pose towards something wrong. This module

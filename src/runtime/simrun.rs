@@ -32,6 +32,7 @@ use crate::hal::sample::{wrap_angle, Pose2, Stamp, VelocityCommand};
 use crate::hal::transport::{MemLink, MemLinkHandle};
 use crate::io::tum;
 use crate::pipeline::Pipeline;
+use crate::record::RecordOptions;
 use crate::sim::{Side, SimConfig, SimWorld, World};
 
 /// The simulated robot's configuration, `config/sim.toml`, built in.
@@ -61,6 +62,8 @@ pub struct SimOptions {
     pub battery_v: f64,
     /// How the files are written (tests inject slow or failing writers).
     pub write: Arc<WriteFn>,
+    /// The recording and the live view (off by default).
+    pub record: RecordOptions,
 }
 
 impl SimOptions {
@@ -81,6 +84,7 @@ impl SimOptions {
             real_time: false,
             battery_v: MockBaseConfig::default().battery_v,
             write: disk_writer(),
+            record: RecordOptions::default(),
         }
     }
 }
@@ -149,7 +153,7 @@ fn prepare(
         SimWorld::new(opts.world.clone(), opts.sim.clone(), clock.clone())
             .map_err(|e| anyhow::anyhow!("simulation settings: {e:?}"))?,
     );
-    let (base_host, base_dev, _base_link) = MemLink::pair(crate::hal::rflex::driver::RFLEX_BAUD);
+    let (base_host, base_dev, _base_link) = MemLink::pair(crate::hal::rflex::BAUD);
     let mock_base = MockBase::new(
         MockBaseConfig {
             conversions: cfg.base.session.conversions,
@@ -198,6 +202,7 @@ fn prepare(
         io_tasks,
         write: opts.write.clone(),
         progress: opts.progress,
+        record: opts.record.clone(),
     };
     let observer = WorldObserver {
         world,
@@ -343,13 +348,7 @@ fn truth_at(truth: &[(Stamp, Pose2)], t: Stamp) -> Option<Pose2> {
         return None;
     }
     let ((ta, a), (tb, b)) = (truth[i - 1], truth[i]);
-    let f = t.secs_since(ta) / tb.secs_since(ta).max(1e-9);
-    let dth = wrap_angle(b.theta_rad - a.theta_rad);
-    Some(Pose2::new(
-        a.x_m + f * (b.x_m - a.x_m),
-        a.y_m + f * (b.y_m - a.y_m),
-        wrap_angle(a.theta_rad + f * dth),
-    ))
+    Some(a.lerp(&b, t.secs_since(ta) / tb.secs_since(ta).max(1e-9)))
 }
 
 /// Which bumper bits a contact presses: the Magellan Pro's bumpers ring the
