@@ -1356,6 +1356,18 @@ fn validate_matcher(c: &Checker<'_>, m: &MatcherConfig) -> Result<(), ConfigErro
         1.0,
     )?;
     c.above("matcher.normal_radius_m", m.normal_radius_m, 0.0, 5.0)?;
+    c.above(
+        "matcher.odom_max_speed_mps",
+        m.odom_max_speed_mps,
+        0.0,
+        100.0,
+    )?;
+    c.above(
+        "matcher.odom_max_turn_deg_per_s",
+        m.odom_max_turn_deg_per_s,
+        0.0,
+        10_000.0,
+    )?;
     c.within(
         "matcher.disagreement_margin",
         m.disagreement_margin,

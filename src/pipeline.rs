@@ -269,7 +269,9 @@ impl Pipeline {
         if m.disagreement {
             self.disagreements += 1;
             let d = m.predicted.between(&m.pose);
-            if self.disagreements <= MAX_DISAGREEMENT_WARNINGS || self.disagreements % 100 == 0 {
+            if self.disagreements <= MAX_DISAGREEMENT_WARNINGS
+                || self.disagreements.is_multiple_of(100)
+            {
                 warn!(
                     stamp_s = scan.stamp.0 as f64 * 1e-9,
                     off_m = d.x_m.hypot(d.y_m),

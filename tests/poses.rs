@@ -201,3 +201,42 @@ fn a_far_wall_seen_by_many_beams_is_not_taken_for_a_code() {
     };
     assert_eq!(rare.detect(0), None);
 }
+
+/// The MIT CSAIL log's odometry freezes for five scans and then jumps 85.5°
+/// and 0.47 m in one 0.21 s step (the scan at 1134864967.894). The scans
+/// there fit well turned about 15° from the scan before (laser-only replays
+/// and GMapping agree); followed, the jump would fold the rest of the map.
+/// The scan must win, and the disagreement be counted.
+#[test]
+fn the_csail_odometry_jump_is_outvoted_by_the_scan_and_reported() {
+    let log = Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/data/mit-csail/mit-csail.clf.gz");
+    assert!(log.is_file(), "test data missing: {}", log.display());
+    let dir = scratch("csail-jump");
+    let out = dir.join("out");
+    let s = replay_log(&log, &out, None);
+    assert!(s.odometry_disagreements >= 1, "{s:?}");
+    let est = fusemap::io::tum::read(&out.join("trajectory.tum")).expect("trajectory");
+    let at = |t: f64| {
+        est.iter()
+            .min_by(|a, b| {
+                (a.0.as_secs_f64() - t)
+                    .abs()
+                    .total_cmp(&(b.0.as_secs_f64() - t).abs())
+            })
+            .map(|p| p.1)
+            .expect("poses")
+    };
+    let (before, after) = (at(1_134_864_967.684), at(1_134_864_967.894));
+    let turn = before.between(&after).theta_rad.to_degrees();
+    assert!(
+        turn.abs() < 40.0,
+        "turned {turn:.1}° at the jump (the odometry says 85.5°)"
+    );
+    // And nothing later undoes it: the heading a little after follows the
+    // scans, not the jump (the odometry's heading differs by about 70°).
+    let later = at(1_134_864_975.0);
+    assert!(
+        before.between(&later).theta_rad.to_degrees().abs() < 60.0,
+        "{before:?} -> {later:?}"
+    );
+}

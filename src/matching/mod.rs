@@ -136,6 +136,11 @@ pub struct MatcherConfig {
     /// (0..1): the odometry is outvoted by a scan that clearly disagrees
     /// with it, never by noise.
     pub disagreement_margin: f64,
+    /// An odometry increment faster than this (metres per second, degrees
+    /// per second) is implausible for an indoor robot: a jumping encoder.
+    /// Only then is the constant-velocity prediction searched as well.
+    pub odom_max_speed_mps: f64,
+    pub odom_max_turn_deg_per_s: f64,
 }
 
 impl Default for MatcherConfig {
@@ -178,6 +183,8 @@ impl Default for MatcherConfig {
             min_quality_of_recent: 0.7,
             normal_radius_m: 0.2,
             disagreement_margin: 0.05,
+            odom_max_speed_mps: 2.0,
+            odom_max_turn_deg_per_s: 180.0,
         }
     }
 }
@@ -542,6 +549,7 @@ impl ScanMatcher {
         let cv = (pred.source == PredictionSource::Odometry)
             .then(|| self.predict(scan.stamp, None))
             .filter(|_| self.before.is_some());
+        let jumped = self.odometry_jumped(scan.stamp, odom);
         self.last_odom = odom;
         let mut points = std::mem::take(&mut self.points);
         let mut normals = std::mem::take(&mut self.normals);
@@ -573,14 +581,26 @@ impl ScanMatcher {
                 .map(|h| (h, pred));
             // The odometry may be wrong (a wheel slipping, a frozen or
             // jumping encoder): when even the widened search around it
-            // found no good match inside its window, or found the optimum
-            // on the window's edge, search around the constant-velocity
-            // prediction too and let the scan decide.
-            let poor = self.config.min_quality;
+            // found no good match, or found the optimum on the window's
+            // edge, and the constant-velocity prediction lies outside the
+            // window the odometry allowed (so that search did not already
+            // cover it), search around the constant-velocity prediction too
+            // and let the scan decide. Where the two predictions agree a
+            // poor match is the scan's fault (people, a new room), and a
+            // second search would only add a chance of a look-alike place.
+            // Poor: below the floor, or well below the recent matches.
+            let poor = self.config.min_quality.max(
+                self.recent_quality
+                    .map_or(0.0, |q| q * self.config.min_quality_of_recent),
+            );
             let doubtful = best
                 .as_ref()
                 .is_none_or(|(h, _)| h.0.quality < poor || h.0.at_edge);
-            if let Some(cv) = cv.filter(|_| doubtful) {
+            let apart = |cv: &Prediction| {
+                let d = pred.pose.between(&cv.pose);
+                d.x_m.abs().max(d.y_m.abs()) > window.xy_m || d.theta_rad.abs() > window.theta_rad
+            };
+            if let Some(cv) = cv.filter(|cv| doubtful && jumped && apart(cv)) {
                 if let Some(alt) =
                     self.search_around(&cv, self.window_of(&cv), &points, &normals, &mut buf)
                 {
@@ -600,10 +620,7 @@ impl ScanMatcher {
                     outcome.window_theta_rad = searched.theta_rad;
                     outcome.quality = found.quality;
                     outcome.chosen = chosen.source;
-                    let recent = self
-                        .recent_quality
-                        .map_or(0.0, |q| q * self.config.min_quality_of_recent);
-                    if found.quality < poor.max(recent) {
+                    if found.quality < poor {
                         outcome.status = MatchStatus::Poor;
                     } else {
                         let q = self.recent_quality.get_or_insert(found.quality);
@@ -655,6 +672,19 @@ impl ScanMatcher {
         self.normals = normals;
         (self.covered, self.covered_normals) = buf;
         outcome
+    }
+
+    /// Whether the odometry's increment since the last scan is faster than
+    /// any the robot can drive (`odom_max_speed_mps`,
+    /// `odom_max_turn_deg_per_s`).
+    fn odometry_jumped(&self, stamp: Stamp, odom: Option<Pose2>) -> bool {
+        let (Some((t1, _)), Some(o0), Some(o1)) = (self.last, self.last_odom, odom) else {
+            return false;
+        };
+        let dt = stamp.secs_since(t1).max(1e-3);
+        let inc = o0.between(&o1);
+        inc.x_m.hypot(inc.y_m) / dt > self.config.odom_max_speed_mps
+            || inc.theta_rad.abs().to_degrees() / dt > self.config.odom_max_turn_deg_per_s
     }
 
     /// The prediction and its motion model: the odometry increment when
