@@ -70,6 +70,14 @@ pub struct BenchRow {
     pub trajectory_rms_pct_of_distance: f64,
     pub heading_rms_deg: f64,
     pub collisions: u64,
+    /// Share of the reachable floor the fused map knows as free at the
+    /// end, percent.
+    pub coverage_pct: f64,
+    /// Simulated seconds until that share first reached 95 %; `None`
+    /// (the table's `-`, JSON `null`): never.
+    pub t95_s: Option<f64>,
+    /// Where the robot really ended, from where it started.
+    pub end_from_start_m: f64,
     pub poor_matches: u64,
     pub scans: u64,
     pub wall_time_s: f64,
@@ -108,6 +116,9 @@ impl BenchRow {
             trajectory_rms_pct_of_distance: 0.0,
             heading_rms_deg: sim.heading_rms_deg,
             collisions: sim.collisions,
+            coverage_pct: sim.coverage.final_pct,
+            t95_s: sim.coverage.t95_s,
+            end_from_start_m: sim.end_distance_from_start_m,
             poor_matches: s.mapping.poor_matches,
             scans: s.mapping.scans,
             wall_time_s: s.wall_time_s,
@@ -181,6 +192,24 @@ pub const COLUMNS: &[Column] = &[
         value: |r| r.collisions as f64,
     },
     Column {
+        header: "cover %",
+        key: "coverage_pct",
+        decimals: 1,
+        value: |r| r.coverage_pct,
+    },
+    Column {
+        header: "t95 s",
+        key: "t95_s",
+        decimals: 0,
+        value: |r| r.t95_s.unwrap_or(f64::NAN),
+    },
+    Column {
+        header: "end m",
+        key: "end_from_start_m",
+        decimals: 2,
+        value: |r| r.end_from_start_m,
+    },
+    Column {
         header: "poor matches",
         key: "poor_matches",
         decimals: 0,
@@ -208,8 +237,13 @@ impl WorldSummary {
         if !ok.is_empty() {
             for c in COLUMNS {
                 let vs: Vec<f64> = ok.iter().map(|r| (c.value)(r)).collect();
-                mean.insert(c.key, vs.iter().sum::<f64>() / vs.len() as f64);
-                max.insert(c.key, vs.iter().copied().fold(f64::NEG_INFINITY, f64::max));
+                // A figure some run never reached (NaN) has no mean or
+                // maximum: the table shows `-`, the JSON null.
+                let never = vs.iter().any(|v| v.is_nan());
+                let m = vs.iter().sum::<f64>() / vs.len() as f64;
+                let top = vs.iter().copied().fold(f64::NEG_INFINITY, f64::max);
+                mean.insert(c.key, if never { f64::NAN } else { m });
+                max.insert(c.key, if never { f64::NAN } else { top });
             }
         }
         WorldSummary {
@@ -266,7 +300,7 @@ impl BenchReport {
                 }
                 None => {
                     for (c, w) in COLUMNS.iter().zip(&widths) {
-                        let _ = write!(out, "  {:>w$.d$}", (c.value)(r), d = c.decimals);
+                        let _ = write!(out, "  {:>w$}", cell((c.value)(r), c.decimals));
                     }
                 }
             }
@@ -288,7 +322,7 @@ impl BenchReport {
                         } else {
                             c.decimals
                         };
-                        let _ = write!(out, "  {v:>w$.d$}");
+                        let _ = write!(out, "  {:>w$}", cell(*v, d));
                     }
                 }
                 if s.failed > 0 {
@@ -304,6 +338,15 @@ impl BenchReport {
         let mut v = serde_json::to_vec_pretty(self)?;
         v.push(b'\n');
         Ok(v)
+    }
+}
+
+/// One figure as the table prints it: `-` for one that was never reached.
+fn cell(v: f64, decimals: usize) -> String {
+    if v.is_nan() {
+        "-".to_string()
+    } else {
+        format!("{v:.decimals$}")
     }
 }
 
@@ -402,7 +445,7 @@ fn progress_line(r: &BenchRow) -> String {
     match &r.error {
         Some(e) => format!("{} seed {}: failed: {e}", r.world, r.seed),
         None => format!(
-            "{} seed {}: {:.0} s simulated in {:.1} s, {:.1} m driven, rms {:.3} m, max {:.3} m, {} collisions",
+            "{} seed {}: {:.0} s simulated in {:.1} s, {:.1} m driven, rms {:.3} m, max {:.3} m, {} collisions, coverage {:.1} %",
             r.world,
             r.seed,
             r.sim_time_s,
@@ -410,7 +453,8 @@ fn progress_line(r: &BenchRow) -> String {
             r.distance_m,
             r.trajectory_rms_m,
             r.trajectory_max_m,
-            r.collisions
+            r.collisions,
+            r.coverage_pct
         ),
     }
 }

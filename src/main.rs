@@ -516,7 +516,7 @@ fn sim(
     let s = &o.summary;
     let sim = s.sim.clone().unwrap_or_default();
     println!(
-        "simulated {:.0} s in {:.1} s: {} scans, trajectory error rms {:.3} m max {:.3} m, wall distance {:.2} ± {:.2} m, {} collisions, {} loop overruns, {} dropped",
+        "simulated {:.0} s in {:.1} s: {} scans, trajectory error rms {:.3} m max {:.3} m, wall distance {:.2} ± {:.2} m, {} collisions, coverage {:.1} % (95 % at {}), {} loop overruns, {} dropped",
         sim.sim_time_s,
         s.wall_time_s,
         s.mapping.scans,
@@ -525,6 +525,10 @@ fn sim(
         sim.true_wall_distance.mean_m,
         sim.true_wall_distance.std_m,
         sim.collisions,
+        sim.coverage.final_pct,
+        sim.coverage
+            .t95_s
+            .map_or_else(|| "-".to_string(), |t| format!("{t:.0} s")),
         s.mapping.timing.overruns + s.control.timing.overruns,
         s.dropped.mapping_queue + s.dropped.control_sonar
     );

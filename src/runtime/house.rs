@@ -44,7 +44,7 @@ use crate::config::Config;
 use crate::control::{ControlOutput, Controller};
 use crate::hal::clock::Clock;
 use crate::hal::latest::{latest, LatestSender};
-use crate::hal::sample::{Pose2, Stamp, VelocityCommand};
+use crate::hal::sample::{Stamp, VelocityCommand};
 use crate::io::checkpoint::{self, Presence, Written};
 use crate::matching::relocalise::RelocaliseConfig;
 use crate::pipeline::Pipeline;
@@ -99,8 +99,12 @@ pub trait Observer: Send {
     fn sample(&mut self, now: Stamp, last: Option<&ControlOutput>);
     /// After every control tick.
     fn after_control(&mut self, _now: Stamp, _out: &ControlOutput) {}
-    /// The figures for the summary, given the estimated trajectory.
-    fn report(&self, _trajectory: &[(Stamp, Pose2)]) -> Option<SimReport> {
+    /// After every mapping tick, with the maps as they now are (in
+    /// simulated time only: on the robot's threads the maps live on the
+    /// mapping thread, and [`report`](Self::report) sees them at the end).
+    fn after_mapping(&mut self, _now: Stamp, _pipeline: &Pipeline) {}
+    /// The figures for the summary, given the final maps and trajectory.
+    fn report(&self, _pipeline: &Pipeline) -> Option<SimReport> {
         None
     }
     /// More files for the last generation (by name).
@@ -508,6 +512,7 @@ impl House {
             if now.0 >= s_map.next_ns() {
                 mapping.stats.skipped(s_map.advance(now.0));
                 mapping.tick(now);
+                observer.after_mapping(now, &mapping.pipeline);
             }
             if spec.progress && last_progress.elapsed() >= Duration::from_secs(1) {
                 last_progress = Instant::now();
@@ -602,7 +607,7 @@ fn prepare_last<O: Observer>(
     flags: &DeviceFlags,
     started: Instant,
 ) -> anyhow::Result<(Last<O>, LastGeneration)> {
-    let sim = observer.report(mapping.pipeline.trajectory());
+    let sim = observer.report(&mapping.pipeline);
     let summary = RunSummary::collect(
         started.elapsed(),
         &mapping,

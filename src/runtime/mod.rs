@@ -10,6 +10,7 @@
 //! monotonic clock and on one tokio runtime with paused, simulated time
 //! (deterministic tests, `fusemapd sim`).
 
+pub mod coverage;
 pub mod daemon;
 pub mod devices;
 pub mod health;

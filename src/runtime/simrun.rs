@@ -18,6 +18,7 @@ use std::time::Duration;
 use anyhow::Context;
 use tracing::info;
 
+use super::coverage::{CoverageTrack, ReachableSpace};
 use super::devices::{IoTask, Links};
 use super::house::{House, Observer, Spec, StopFlag};
 use super::summary::{RunSummary, SimReport};
@@ -199,7 +200,16 @@ fn prepare(
         write: opts.write.clone(),
         progress: opts.progress,
     };
+    let space = ReachableSpace::of(
+        &world,
+        start,
+        cfg.robot_radius_m,
+        cfg.mapping.grid.cell_size_m,
+    );
     let observer = WorldObserver {
+        coverage: CoverageTrack::new(space),
+        next_coverage: None,
+        start,
         world,
         base: base_handle,
         laser_link,
@@ -223,8 +233,16 @@ fn prepare(
     Ok((spec, observer))
 }
 
+/// How often the coverage of the fused map is measured.
+const COVERAGE_PERIOD: Duration = Duration::from_secs(1);
+
 /// The world's side of a simulated run.
 struct WorldObserver {
+    /// The reachable floor and how much of it m_f knows as free.
+    coverage: CoverageTrack,
+    next_coverage: Option<Stamp>,
+    /// The start pose in the world frame.
+    start: Pose2,
     world: Arc<SimWorld>,
     base: MockBaseHandle,
     laser_link: MemLinkHandle,
@@ -302,7 +320,25 @@ impl Observer for WorldObserver {
         self.commands.push((now, out.cmd));
     }
 
-    fn report(&self, trajectory: &[(Stamp, Pose2)]) -> Option<SimReport> {
+    fn after_mapping(&mut self, now: Stamp, pipeline: &Pipeline) {
+        let due = *self.next_coverage.get_or_insert(now);
+        if now >= due {
+            self.next_coverage = Some(due.plus(COVERAGE_PERIOD).max(now));
+            let t = self.t0.map_or(0.0, |t0| now.secs_since(t0));
+            self.coverage.sample(t, pipeline.mapper().fused_map());
+        }
+    }
+
+    fn report(&self, pipeline: &Pipeline) -> Option<SimReport> {
+        let trajectory = pipeline.trajectory();
+        // The last look at the map: the run's final coverage.
+        let mut coverage = self.coverage.clone();
+        coverage.sample(
+            self.t0.map_or(0.0, |t0| self.last.secs_since(t0)),
+            pipeline.mapper().fused_map(),
+        );
+        let end = self.base.true_pose();
+        let speed = self.base.state().device.true_velocity;
         // Trajectory error against the truth, at every estimated pose.
         let (mut sq, mut sq_th, mut max, mut n) = (0.0, 0.0, 0.0f64, 0u64);
         for (t, est) in trajectory {
@@ -324,6 +360,10 @@ impl Observer for WorldObserver {
             poses_compared: n,
             collisions: self.collisions,
             true_wall_distance: self.true_wall.report(),
+            coverage: coverage.report(),
+            end_distance_from_start_m: (end.x_m - self.start.x_m).hypot(end.y_m - self.start.y_m),
+            end_speed_mps: speed.v_mps.abs(),
+            end_turn_radps: speed.omega_radps.abs(),
         })
     }
 

@@ -11,6 +11,7 @@ use std::time::Duration;
 
 use serde::Serialize;
 
+pub use super::coverage::CoverageReport;
 use super::hub::{DeviceFlags, RouterCounters};
 use super::stats::LoopReport;
 use super::workers::{ControlWorker, MappingWorker, WallStats};
@@ -28,6 +29,13 @@ pub struct SimReport {
     /// The true distance to the followed wall while following a straight
     /// stretch of it (corners and doorways left out).
     pub true_wall_distance: WallStats,
+    /// How much of the reachable floor the fused map knows as free.
+    pub coverage: CoverageReport,
+    /// Where the robot really ended, from where it really started.
+    pub end_distance_from_start_m: f64,
+    /// How fast it was really moving at the end.
+    pub end_speed_mps: f64,
+    pub end_turn_radps: f64,
 }
 
 #[derive(Clone, Debug, Default, Serialize, PartialEq)]

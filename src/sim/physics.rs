@@ -336,6 +336,20 @@ impl SimWorld {
         walls.chain(people).fold(f64::INFINITY, f64::min)
     }
 
+    /// Distance from the point to the nearest surface (any material), zero
+    /// inside a solid box; people are left out. What the building leaves
+    /// free whoever walks in it: the coverage measure's reachable space.
+    pub fn static_clearance_m(&self, x_m: f64, y_m: f64) -> f64 {
+        if self.world.solids().iter().any(|s| s.contains(x_m, y_m)) {
+            return 0.0;
+        }
+        self.world
+            .surfaces()
+            .iter()
+            .map(|s| point_segment_distance_m((x_m, y_m), s.a_m, s.b_m))
+            .fold(f64::INFINITY, f64::min)
+    }
+
     /// The perpendicular distance from the pose to the nearest static surface
     /// (wall, glass or low obstacle; not people) on that side: the nearest
     /// point of any surface whose bearing from the heading is within 45° of
