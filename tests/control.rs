@@ -12,7 +12,8 @@
 use std::f64::consts::PI;
 
 use fusemap::control::{
-    ControlConfig, ControlInputs, ControlMode, ControlOutput, Controller, StopReason, WallSide,
+    ControlConfig, ControlInputs, ControlMode, ControlOutput, Controller, Guidance, StopReason,
+    WallSide,
 };
 use fusemap::hal::rflex::SonarLayout;
 use fusemap::hal::rng::Rng;
@@ -175,6 +176,7 @@ impl Sim {
             },
             velocity: self.vel,
             fault: fault.as_deref(),
+            guidance: Guidance::default(),
         };
         let out = ctl.step(&inp);
         let trace = Trace {
@@ -615,6 +617,7 @@ fn stale_sonar_stops_the_robot_and_single_old_readings_do_not() {
         bumpers: Bumpers::default(),
         velocity: sim.vel,
         fault: None,
+        guidance: Guidance::default(),
     };
     let out = ctl.step(&inp);
     assert_eq!(out.mode, ControlMode::Follow);

@@ -30,11 +30,52 @@ impl WallSide {
     }
 }
 
+/// What the robot does with its time (`control.mode`).
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum DriveMode {
+    /// Explore the building to completion: drive to the fused map's
+    /// frontiers on planned paths, then back to the start, and stand
+    /// (docs/control.md, "Exploration").
+    #[default]
+    Explore,
+    /// The paper's robot: follow the wall on `side` for ever, with obstacle
+    /// avoidance; no map is used to steer.
+    WallFollow,
+}
+
+impl DriveMode {
+    /// The spelling in config files.
+    pub fn name(self) -> &'static str {
+        match self {
+            DriveMode::Explore => "explore",
+            DriveMode::WallFollow => "wall_follow",
+        }
+    }
+}
+
 /// Everything the controller is configured with. All distances are from the
 /// robot's centre (the paper's 0.8 m is centre to wall).
 #[derive(Clone, Debug, PartialEq, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct ControlConfig {
+    /// Exploration to completion (the default) or pure wall following.
+    pub mode: DriveMode,
+    /// How often the exploration planner plans.
+    pub plan_period_ms: u64,
+    /// Frontiers shorter than this are not worth a trip.
+    pub frontier_min_m: f64,
+    /// A goal whose path has not shortened by 0.3 m in this long is given up.
+    pub goal_timeout_s: f64,
+    /// The robot counts as stuck when, meaning to travel, it has stayed
+    /// within `stuck_radius_m` for `stuck_window_s`.
+    pub stuck_window_s: f64,
+    pub stuck_radius_m: f64,
+    /// Back at the start means within this of it.
+    pub home_tolerance_m: f64,
+    /// A plan older than this is not followed (the planner has stopped):
+    /// the robot follows the wall instead.
+    pub stale_plan_ms: u64,
     /// Target distance from the robot's centre to the followed wall.
     pub wall_distance_m: f64,
     /// Which wall to follow.
@@ -86,6 +127,14 @@ pub struct ControlConfig {
 impl Default for ControlConfig {
     fn default() -> Self {
         ControlConfig {
+            mode: DriveMode::Explore,
+            plan_period_ms: 1000,
+            frontier_min_m: 0.3,
+            goal_timeout_s: 20.0,
+            stuck_window_s: 10.0,
+            stuck_radius_m: 0.3,
+            home_tolerance_m: 0.3,
+            stale_plan_ms: 5000,
             wall_distance_m: 0.8,
             side: WallSide::Right,
             max_speed_mps: 0.4,
@@ -160,6 +209,34 @@ impl ControlConfig {
                 self.low_battery_stop_v
             ));
         }
+        if !(50..=60_000).contains(&self.plan_period_ms) {
+            return Err(format!(
+                "control.plan_period_ms must be within 50..=60000, got {}",
+                self.plan_period_ms
+            ));
+        }
+        if self.stale_plan_ms < 2 * self.plan_period_ms {
+            return Err(format!(
+                "control.stale_plan_ms ({}) must be at least twice control.plan_period_ms ({})",
+                self.stale_plan_ms, self.plan_period_ms
+            ));
+        }
+        positive("frontier_min_m", self.frontier_min_m)?;
+        positive("goal_timeout_s", self.goal_timeout_s)?;
+        positive("stuck_window_s", self.stuck_window_s)?;
+        positive("stuck_radius_m", self.stuck_radius_m)?;
+        positive("home_tolerance_m", self.home_tolerance_m)?;
+        for (key, v, hi) in [
+            ("frontier_min_m", self.frontier_min_m, 10.0),
+            ("goal_timeout_s", self.goal_timeout_s, 3600.0),
+            ("stuck_window_s", self.stuck_window_s, 600.0),
+            ("stuck_radius_m", self.stuck_radius_m, 5.0),
+            ("home_tolerance_m", self.home_tolerance_m, 5.0),
+        ] {
+            if v > hi {
+                return Err(format!("control.{key} must be at most {hi}, got {v}"));
+            }
+        }
         if self.stale_laser_ms == 0 {
             return Err("control.stale_laser_ms must be > 0".into());
         }
@@ -212,6 +289,36 @@ mod tests {
         assert_eq!(c.wall_distance_m, 0.8);
         assert_eq!(c.robot_radius_m, 0.203);
         assert_eq!(c.side, WallSide::Right);
+        assert_eq!(
+            c.mode,
+            DriveMode::Explore,
+            "the mode that finishes the building"
+        );
+    }
+
+    #[test]
+    fn mode_is_explore_or_wall_follow_and_nothing_else() {
+        let c: ControlConfig = toml::from_str("mode = \"wall_follow\"\n").expect("parses");
+        assert_eq!(c.mode, DriveMode::WallFollow);
+        let c: ControlConfig = toml::from_str("mode = \"explore\"\n").expect("parses");
+        assert_eq!(c.mode, DriveMode::Explore);
+        assert!(toml::from_str::<ControlConfig>("mode = \"wander\"\n").is_err());
+        let c = ControlConfig {
+            stale_plan_ms: 1500,
+            ..ControlConfig::default()
+        };
+        assert!(c
+            .validate()
+            .expect_err("stale before two plans")
+            .contains("control.stale_plan_ms"));
+        let c = ControlConfig {
+            stuck_radius_m: 0.0,
+            ..ControlConfig::default()
+        };
+        assert!(c
+            .validate()
+            .expect_err("zero")
+            .contains("control.stuck_radius_m"));
     }
 
     #[test]

@@ -15,22 +15,47 @@
 //! - [`avoid`]: takes over when anything is nearer than the safety distance,
 //!   and slows the follower for what is ahead.
 //! - [`fuzzy`]: the follower itself, d_R and d_F to (v, ω).
+//! - [`local`]: in exploration (`control.mode = "explore"`), instead of the
+//!   last two: following the planner's [`plan::Plan`] round what the map
+//!   does not show; [`progress`] notices when that gets nowhere.
 //! - [`safety::RateLimiter`]: speed and acceleration limits on what leaves.
+//!
+//! The plans come from the exploration planner ([`explore`], on the
+//! navigation grid [`navgrid`] with the paths of [`planner`]), which the
+//! runtime runs off the control thread; it is pure too.
 
 pub mod avoid;
 pub mod config;
+pub mod explore;
 pub mod fuzzy;
+pub mod local;
+pub mod navgrid;
+pub mod plan;
+pub mod planner;
+pub mod progress;
 pub mod ranges;
 pub mod safety;
 
-use fusemap_hal::sample::{Bumpers, LaserScan, SonarReading, Stamp, VelocityCommand};
+use std::time::Duration;
 
-pub use config::{ControlConfig, WallSide};
+use fusemap_hal::sample::{Bumpers, LaserScan, Pose2, SonarReading, Stamp, VelocityCommand};
+
+pub use config::{ControlConfig, DriveMode, WallSide};
 pub use fuzzy::FuzzyFollower;
+pub use plan::{ExploreState, Plan};
 
 use avoid::{AvoidParams, Avoidance};
-use ranges::RangeView;
+use local::{LocalParams, Tracker};
+use progress::ProgressMonitor;
+use ranges::{Polar, RangeView};
 use safety::{BumperReflex, RateLimiter, Reflex};
+
+/// How fast the robot turns on the spot for a sweep.
+pub const SWEEP_RADPS: f64 = 0.8;
+
+/// A sonar echo nearer than every laser return in its cone by this much is
+/// an obstacle the laser cannot see (glass, a low table).
+pub const SONAR_UNEXPLAINED_M: f64 = 0.15;
 
 /// The side sector of d_R, degrees from ahead (right wall; mirrored for left).
 pub const SIDE_SECTOR_DEG: (f64, f64) = (-90.0, -70.0);
@@ -52,6 +77,20 @@ pub struct ControlInputs<'a> {
     pub velocity: VelocityCommand,
     /// A fault elsewhere (mapping thread, a driver) that must stop motion.
     pub fault: Option<&'a str>,
+    /// Where the robot is and where to go, for exploration.
+    pub guidance: Guidance<'a>,
+}
+
+/// What exploration adds to a step's inputs; all of it may be missing.
+#[derive(Clone, Copy, Debug, Default)]
+pub struct Guidance<'a> {
+    /// The pose in the odometry frame (for the progress monitor).
+    pub odom_pose: Option<Pose2>,
+    /// The pose in the map frame: the mapping loop's estimate carried
+    /// forward by odometry (for following a plan).
+    pub map_pose: Option<Pose2>,
+    /// The newest plan.
+    pub plan: Option<&'a Plan>,
 }
 
 /// Why the robot stands still.
@@ -80,6 +119,14 @@ pub enum ControlMode {
     BackOff,
     /// Zero velocity, immediately.
     Stop(StopReason),
+    /// Exploring: following the planner's path.
+    Navigate,
+    /// Exploring: turning on the spot through a full circle.
+    Sweep,
+    /// Exploring: standing until the planner says where to go.
+    Wait,
+    /// Exploration is done: standing at the start.
+    Explored,
 }
 
 /// One step's result.
@@ -109,6 +156,15 @@ pub struct Controller {
     bumper: BumperReflex,
     avoiding: bool,
     prev_now: Option<Stamp>,
+    local: LocalParams,
+    tracker: Tracker,
+    progress: ProgressMonitor,
+    /// The sweep being turned (its id and how far it has turned), and the
+    /// last one finished.
+    sweeping: Option<(u64, f64)>,
+    swept: Option<u64>,
+    obstacles: Vec<Polar>,
+    points: Vec<local::Point>,
 }
 
 impl Controller {
@@ -127,6 +183,11 @@ impl Controller {
             max_turn_radps: cfg.max_turn_radps,
             side_mirror: cfg.side.mirror(),
         };
+        let local = LocalParams::new(cfg.robot_radius_m, cfg.max_speed_mps, cfg.max_turn_radps);
+        let progress = ProgressMonitor::new(
+            Duration::from_secs_f64(cfg.stuck_window_s),
+            cfg.stuck_radius_m,
+        );
         Controller {
             follower: FuzzyFollower::new(side, front),
             avoid,
@@ -136,7 +197,20 @@ impl Controller {
             bumper: BumperReflex::default(),
             avoiding: false,
             prev_now: None,
+            local,
+            tracker: Tracker::default(),
+            progress,
+            sweeping: None,
+            swept: None,
+            obstacles: Vec::new(),
+            points: Vec::new(),
         }
+    }
+
+    /// Times the progress monitor found the robot getting nowhere while it
+    /// meant to travel.
+    pub fn stuck_events(&self) -> u64 {
+        self.progress.events()
     }
 
     /// The configuration in use.
@@ -186,25 +260,18 @@ impl Controller {
                 (ControlMode::BackOff, cmd)
             }
             Reflex::Inactive => {
-                let a: Avoidance = avoid::assess(&self.view, &self.avoid, self.avoiding);
-                self.avoiding = a.takeover.is_some();
-                match a.takeover {
-                    Some(cmd) => (ControlMode::Avoid, cmd),
+                let explored = match self.cfg.mode {
+                    DriveMode::WallFollow => None,
+                    DriveMode::Explore => self.explore(inp, dt_s),
+                };
+                match explored {
+                    Some(x) => {
+                        self.avoiding = false;
+                        x
+                    }
                     None => {
-                        // Narrow passage: the fuzzy core reasons at the
-                        // nominal target; scaling both distances moves the
-                        // target to the passage's middle (d_F's heading
-                        // geometry, d / sin(20° − ψ), is scale-free).
-                        let k =
-                            self.cfg.wall_distance_m / passage_target_m(d_side, d_other, &self.cfg);
-                        let c = self
-                            .follower
-                            .command(d_side.map(|d| d * k), d_front.map(|d| d * k));
-                        let cmd = VelocityCommand {
-                            v_mps: c.v_mps * a.speed_scale,
-                            omega_radps: m * c.omega_radps,
-                        };
-                        (ControlMode::Follow, cmd)
+                        self.progress.reset();
+                        self.follow(d_side, d_front, d_other)
                     }
                 }
             }
@@ -216,6 +283,105 @@ impl Controller {
             d_right_m: d_side,
             d_front_m: d_front,
         }
+    }
+
+    /// The paper's behaviour: avoidance when something is near, the fuzzy
+    /// follower otherwise.
+    fn follow(
+        &mut self,
+        d_side: Option<f64>,
+        d_front: Option<f64>,
+        d_other: Option<f64>,
+    ) -> (ControlMode, VelocityCommand) {
+        let m = self.cfg.side.mirror();
+        let a: Avoidance = avoid::assess(&self.view, &self.avoid, self.avoiding);
+        self.avoiding = a.takeover.is_some();
+        match a.takeover {
+            Some(cmd) => (ControlMode::Avoid, cmd),
+            None => {
+                // Narrow passage: the fuzzy core reasons at the nominal
+                // target; scaling both distances moves the target to the
+                // passage's middle (d_F's heading geometry, d / sin(20° − ψ),
+                // is scale-free).
+                let k = self.cfg.wall_distance_m / passage_target_m(d_side, d_other, &self.cfg);
+                let c = self
+                    .follower
+                    .command(d_side.map(|d| d * k), d_front.map(|d| d * k));
+                let cmd = VelocityCommand {
+                    v_mps: c.v_mps * a.speed_scale,
+                    omega_radps: m * c.omega_radps,
+                };
+                (ControlMode::Follow, cmd)
+            }
+        }
+    }
+
+    /// Exploration's part of a step; `None` hands the step to the wall
+    /// follower (no plan yet after a while, or the planner has gone quiet).
+    fn explore(
+        &mut self,
+        inp: &ControlInputs,
+        dt_s: f64,
+    ) -> Option<(ControlMode, VelocityCommand)> {
+        let now = inp.now;
+        let stale = Duration::from_millis(self.cfg.stale_plan_ms);
+        let plan = inp.guidance.plan.filter(|p| now.since(p.stamp) <= stale);
+        let stand = (ControlMode::Wait, VelocityCommand::STOP);
+        // No plan yet (the first comes within a planning period of the
+        // first scan), or a planner gone quiet: the follower, which needs
+        // no map, drives meanwhile.
+        let plan = plan?;
+        if plan.state == ExploreState::Explored {
+            self.progress.reset();
+            return Some((ControlMode::Explored, VelocityCommand::STOP));
+        }
+        // A sweep asked for and not yet turned.
+        if let Some(id) = plan.sweep.filter(|id| self.swept != Some(*id)) {
+            let turned = match self.sweeping {
+                Some((sid, t)) if sid == id => t + inp.velocity.omega_radps.abs() * dt_s,
+                _ => 0.0,
+            };
+            self.progress.reset();
+            if turned >= 2.0 * std::f64::consts::PI {
+                self.sweeping = None;
+                self.swept = Some(id);
+            } else {
+                self.sweeping = Some((id, turned));
+                let w = SWEEP_RADPS.min(self.cfg.max_turn_radps);
+                return Some((
+                    ControlMode::Sweep,
+                    VelocityCommand {
+                        v_mps: 0.0,
+                        omega_radps: w,
+                    },
+                ));
+            }
+        }
+        let Some(pose) = inp.guidance.map_pose.filter(|_| !plan.path.is_empty()) else {
+            self.progress.reset();
+            return Some(stand);
+        };
+        self.obstacles.clear();
+        self.view
+            .obstacles(SONAR_UNEXPLAINED_M, &mut self.obstacles);
+        local::points_of(&self.obstacles, &mut self.points);
+        let latency = inp.laser.map_or(0.0, |s| now.secs_since(s.stamp).max(0.0));
+        let s = self.tracker.steer(
+            plan,
+            &pose,
+            &self.points,
+            latency,
+            inp.velocity.v_mps,
+            &self.local,
+        );
+        if s.at_goal {
+            self.progress.reset();
+            return Some(stand);
+        }
+        if let Some(odom) = inp.guidance.odom_pose {
+            self.progress.update(now, &odom);
+        }
+        Some((ControlMode::Navigate, s.cmd))
     }
 
     fn stop(
@@ -312,6 +478,7 @@ mod tests {
             bumpers: Bumpers::default(),
             velocity: VelocityCommand::STOP,
             fault: None,
+            guidance: Guidance::default(),
         }
     }
 
@@ -445,6 +612,7 @@ mod tests {
                     bumpers: Bumpers { stamp: now, pressed: u16::from(bump) },
                     velocity: VelocityCommand { v_mps: v * 0.4, omega_radps: v },
                     fault: None,
+                    guidance: Guidance::default(),
                 };
                 let out = c.step(&inp);
                 // The first step ramps from the measured velocity.

@@ -113,6 +113,50 @@ impl RangeView {
             .min_by(f64::total_cmp)
     }
 
+    /// The points a local planner must keep clear of: every laser return,
+    /// and the cone of each sonar echo the laser does not explain (nearer
+    /// by `unexplained_m` than every laser return within the cone's
+    /// bearings: glass, a table below the laser's plane). An echo the laser
+    /// explains adds nothing: the laser already placed that obstacle to
+    /// half a degree, where the cone would smear it over 30° and close
+    /// every door the robot fits through (the selective rule of model.md,
+    /// Eq. 8, applied to avoidance). Appends to `out`.
+    pub fn obstacles(&self, unexplained_m: f64, out: &mut Vec<Polar>) {
+        out.extend_from_slice(&self.laser);
+        for (k, axis) in self.sonar_axis.iter().enumerate() {
+            let Some(cone) = self
+                .sonar_cone
+                .get(k * SONAR_CONE_SAMPLES..(k + 1) * SONAR_CONE_SAMPLES)
+            else {
+                continue;
+            };
+            let (lo, hi) = cone
+                .iter()
+                .fold((f64::INFINITY, f64::NEG_INFINITY), |(lo, hi), p| {
+                    (lo.min(p.bearing_rad), hi.max(p.bearing_rad))
+                });
+            // A cone across the back (bearings wrapping at ±π) is tested
+            // on both sides of the wrap.
+            let wraps = hi - lo > PI;
+            let inside = |b: f64| {
+                if wraps {
+                    b >= hi || b <= lo
+                } else {
+                    b >= lo && b <= hi
+                }
+            };
+            let laser_min = self
+                .laser
+                .iter()
+                .filter(|p| inside(p.bearing_rad))
+                .map(|p| p.range_m)
+                .fold(f64::INFINITY, f64::min);
+            if axis.range_m + unexplained_m < laser_min {
+                out.extend_from_slice(cone);
+            }
+        }
+    }
+
     /// The nearest thing all around (laser, and sonar across its cone).
     pub fn nearest(&self) -> Option<Polar> {
         self.laser

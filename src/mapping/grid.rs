@@ -345,6 +345,19 @@ impl GridDelta {
     pub fn is_empty(&self) -> bool {
         self.tiles.is_empty()
     }
+
+    /// Folds a later delta of the same grid into this one: a tile in both
+    /// keeps the later copy, so applying the result equals applying both
+    /// in order, and the size stays bounded by the grid's tiles however
+    /// many deltas are folded in.
+    pub fn absorb(&mut self, later: GridDelta) {
+        for (tx, ty, cells) in later.tiles {
+            match self.tiles.iter_mut().find(|t| t.0 == tx && t.1 == ty) {
+                Some(t) => t.2 = cells,
+                None => self.tiles.push((tx, ty, cells)),
+            }
+        }
+    }
 }
 
 impl OccupancyGrid {
@@ -912,6 +925,29 @@ mod tests {
             mirror.take_changes().is_empty(),
             "a mirror keeps no change list"
         );
+    }
+
+    #[test]
+    fn deltas_folded_together_apply_as_both_in_order_and_keep_one_copy_a_tile() {
+        let mut g = OccupancyGrid::new(&GridParams::default());
+        let mut mirror = OccupancyGrid::new(g.params());
+        let known = |g: &OccupancyGrid| {
+            let mut v = Vec::new();
+            g.for_each_known(|c, u| v.push((c, u)));
+            v.sort();
+            v
+        };
+        g.add_units(CellIndex::new(0, 0), 100);
+        g.add_units(CellIndex::new(500, 0), 100);
+        let mut held = g.take_changes();
+        // The same tile again, and a new one.
+        g.add_units(CellIndex::new(1, 0), -70);
+        g.add_units(CellIndex::new(0, 0), -300);
+        g.add_units(CellIndex::new(-500, 0), 9);
+        held.absorb(g.take_changes());
+        assert_eq!(held.len(), 3, "one copy of each tile");
+        mirror.apply(&held);
+        assert_eq!(known(&mirror), known(&g));
     }
 
     #[test]

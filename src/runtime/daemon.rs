@@ -48,6 +48,7 @@ pub fn run(cfg: &Config, opts: &RunOptions, stop: StopFlag) -> anyhow::Result<Ru
         io_tasks: Vec::new(),
         write: disk_writer(),
         progress: false,
+        end_when_explored: false,
     };
     let done = House::build(cfg, spec, clock)?.run_threads(Unobserved)?;
     tracing::info!(

@@ -26,6 +26,9 @@ pub struct Health {
     control: AtomicI64,
     /// Set by the mapping loop when it cannot go on (e.g. a panic caught).
     pub mapping_failed: AtomicBool,
+    /// Set by the control loop once exploration is done and the robot
+    /// stands at its end: the mapping loop writes a checkpoint at once.
+    pub explored: AtomicBool,
 }
 
 impl Health {
@@ -36,6 +39,7 @@ impl Health {
             mapping: AtomicI64::new(now.0),
             control: AtomicI64::new(now.0),
             mapping_failed: AtomicBool::new(false),
+            explored: AtomicBool::new(false),
         }
     }
 

@@ -32,16 +32,17 @@ use crossbeam_channel::select;
 use tracing::{error, info, warn};
 
 use super::devices::{DriverEvents, Drivers, IoTask, Links};
+use super::explore::{explore_params, ControlFeedback, ExploreWorker};
 use super::health::{Beat, Health};
 use super::hub::{DeviceFlags, Router, RouterCounters};
 use super::notify::Notifier;
 use super::stats::Schedule;
 use super::status::StatusWorker;
 use super::summary::{RunSummary, SimReport};
-use super::workers::{ControlWorker, MappingWorker, PoseEstimate};
+use super::workers::{ControlWorker, MappingWorker, NavDelta, NavFeed, PoseEstimate};
 use super::writer::{LastGeneration, WriteFn, Writer};
 use crate::config::Config;
-use crate::control::{ControlOutput, Controller};
+use crate::control::{ControlOutput, Controller, DriveMode, Plan};
 use crate::hal::clock::Clock;
 use crate::hal::latest::{latest, LatestSender};
 use crate::hal::sample::{Stamp, VelocityCommand};
@@ -143,6 +144,9 @@ pub struct Spec {
     pub write: Arc<WriteFn>,
     /// Print progress on stderr once a second (simulation).
     pub progress: bool,
+    /// End the run once exploration is done and the robot stands at the
+    /// start (simulation); the robot's daemon stands and keeps running.
+    pub end_when_explored: bool,
 }
 
 /// What a run leaves behind.
@@ -166,6 +170,8 @@ pub struct House {
     drivers: Drivers,
     mapping: MappingWorker,
     control: ControlWorker,
+    /// The exploration planner (`control.mode = "explore"`).
+    explore: Option<ExploreWorker>,
     status: StatusWorker,
     notifier: Arc<Notifier>,
     writer: Writer,
@@ -201,6 +207,7 @@ impl House {
         let router_counters = router.counters.clone();
         let (cmd_tx, cmd_rx) = latest::<VelocityCommand>();
         let (pose_tx, pose_rx) = latest::<PoseEstimate>();
+        let mut pose_txs = vec![pose_tx];
         let (shutdown_tx, shutdown_rx) = tokio::sync::watch::channel(false);
         let links = std::mem::replace(
             &mut spec.links,
@@ -219,16 +226,7 @@ impl House {
             spec.write.clone(),
             relay.clone(),
         )?;
-        let mapping = MappingWorker::new(
-            pipeline,
-            outputs.map,
-            pose_tx,
-            health.clone(),
-            writer.handle(),
-            cfg.mapping_period,
-            cfg.checkpoint_interval,
-        );
-        let control = ControlWorker::new(
+        let mut control = ControlWorker::new(
             Controller::new(cfg.control.clone()),
             outputs.control,
             flags.clone(),
@@ -236,6 +234,45 @@ impl House {
             cmd_tx.clone(),
             cfg.control_period,
         );
+        // Exploration: the planner gets m_f's changes and the pose, the
+        // control loop the pose and the plans, the planner the stuck count.
+        let mut nav_feed = None;
+        let explore = match cfg.control.mode {
+            DriveMode::WallFollow => None,
+            DriveMode::Explore => {
+                let period = Duration::from_millis(cfg.control.plan_period_ms);
+                let (delta_tx, delta_rx) = crossbeam_channel::bounded::<NavDelta>(8);
+                nav_feed = Some(NavFeed::new(delta_tx, period));
+                let (ctl_pose_tx, ctl_pose_rx) = latest::<PoseEstimate>();
+                let (plan_pose_tx, plan_pose_rx) = latest::<PoseEstimate>();
+                pose_txs.push(ctl_pose_tx);
+                pose_txs.push(plan_pose_tx);
+                let (plan_tx, plan_rx) = latest::<Arc<Plan>>();
+                let (fb_tx, fb_rx) = latest::<ControlFeedback>();
+                control = control.with_explore(ctl_pose_rx, plan_rx, fb_tx);
+                Some(ExploreWorker::new(
+                    explore_params(&cfg.control),
+                    &cfg.mapping.grid,
+                    delta_rx,
+                    plan_pose_rx,
+                    fb_rx,
+                    plan_tx,
+                    period,
+                ))
+            }
+        };
+        let mut mapping = MappingWorker::new(
+            pipeline,
+            outputs.map,
+            pose_txs,
+            health.clone(),
+            writer.handle(),
+            cfg.mapping_period,
+            cfg.checkpoint_interval,
+        );
+        if let Some(feed) = nav_feed {
+            mapping = mapping.with_nav(feed);
+        }
         let status = StatusWorker::new(
             notifier.clone(),
             flags.clone(),
@@ -254,6 +291,7 @@ impl House {
             drivers,
             mapping,
             control,
+            explore,
             status,
             notifier,
             writer,
@@ -282,6 +320,7 @@ impl House {
             drivers,
             mut mapping,
             mut control,
+            explore,
             mut status,
             notifier,
             writer,
@@ -364,6 +403,33 @@ impl House {
             })
             .context("starting the mapping thread")?;
 
+        // Planning thread (exploration): heavy work the control loop must
+        // not wait for; the control loop reads its newest plan.
+        let explore_thread = match explore {
+            None => None,
+            Some(mut worker) => {
+                let (exp_clock, exp_stop) = (clock.clone(), stop.clone());
+                Some(
+                    thread::Builder::new()
+                        .name("fusemap-explore".into())
+                        .spawn(move || {
+                            let mut sch = Schedule::new(worker.period, exp_clock.now().0);
+                            while !exp_stop.requested() {
+                                sleep_until(exp_clock.as_ref(), sch.next_ns(), &exp_stop);
+                                if exp_stop.requested() {
+                                    break;
+                                }
+                                let now = exp_clock.now();
+                                worker.stats.skipped(sch.advance(now.0));
+                                worker.tick(now);
+                            }
+                            worker
+                        })
+                        .context("starting the planning thread")?,
+                )
+            }
+        };
+
         // Control thread, with the status step and the observer.
         let (ctl_clock, ctl_stop) = (clock.clone(), stop.clone());
         let mut observer = observer;
@@ -387,7 +453,12 @@ impl House {
                     if now.0 >= sch.next_ns() {
                         control.stats.skipped(sch.advance(now.0));
                         let out = control.tick(now);
-                        status.tick(now, &out.mode, control.battery.as_ref());
+                        status.tick(
+                            now,
+                            &out.mode,
+                            control.battery.as_ref(),
+                            control.explore_state(),
+                        );
                         observer.after_control(now, &out);
                     }
                 }
@@ -395,10 +466,12 @@ impl House {
             })
             .context("starting the control thread")?;
 
-        // Wait for a signal or the duration.
+        // Wait for a signal, the duration, or (simulation) the end of
+        // exploration.
         while !stop.requested() {
             relay.set(clock.now());
-            if end.is_some_and(|e| clock.now() >= e) {
+            let explored = spec.end_when_explored && health.explored.load(Ordering::Acquire);
+            if explored || end.is_some_and(|e| clock.now() >= e) {
                 stop.request();
                 break;
             }
@@ -418,6 +491,13 @@ impl House {
             .join()
             .map_err(|_| anyhow::anyhow!("I/O thread panicked"))??;
         let _ = router_thread.join();
+        let explore = match explore_thread {
+            Some(t) => Some(
+                t.join()
+                    .map_err(|_| anyhow::anyhow!("planning thread panicked"))?,
+            ),
+            None => None,
+        };
         // 3. The maps.
         let mut mapping = mapping_thread
             .join()
@@ -427,6 +507,7 @@ impl House {
         let (last, job) = prepare_last(
             mapping,
             &control,
+            explore.as_ref(),
             observer,
             &writer,
             &router_counters,
@@ -468,6 +549,7 @@ impl House {
             drivers,
             mut mapping,
             mut control,
+            mut explore,
             mut status,
             notifier,
             writer,
@@ -489,9 +571,14 @@ impl House {
         let mut s_map = Schedule::new(cfg.mapping_period, t0.0);
         let mut s_ctl = Schedule::new(cfg.control_period, t0.0);
         let mut s_obs = Schedule::new(observer.period(), t0.0);
+        let mut s_exp = explore.as_ref().map(|e| Schedule::new(e.period, t0.0));
         let mut last_progress = Instant::now();
         loop {
-            let next = s_map.next_ns().min(s_ctl.next_ns()).min(s_obs.next_ns());
+            let next = s_map
+                .next_ns()
+                .min(s_ctl.next_ns())
+                .min(s_obs.next_ns())
+                .min(s_exp.map_or(i64::MAX, |s| s.next_ns()));
             sleep_until_sim(clock.as_ref(), next).await;
             let now = clock.now();
             relay.set(now);
@@ -506,13 +593,24 @@ impl House {
             if now.0 >= s_ctl.next_ns() {
                 control.stats.skipped(s_ctl.advance(now.0));
                 let out = control.tick(now);
-                status.tick(now, &out.mode, control.battery.as_ref());
+                status.tick(
+                    now,
+                    &out.mode,
+                    control.battery.as_ref(),
+                    control.explore_state(),
+                );
                 observer.after_control(now, &out);
             }
             if now.0 >= s_map.next_ns() {
                 mapping.stats.skipped(s_map.advance(now.0));
                 mapping.tick(now);
                 observer.after_mapping(now, &mapping.pipeline);
+            }
+            if let (Some(sch), Some(worker)) = (s_exp.as_mut(), explore.as_mut()) {
+                if now.0 >= sch.next_ns() {
+                    worker.stats.skipped(sch.advance(now.0));
+                    worker.tick(now);
+                }
             }
             if spec.progress && last_progress.elapsed() >= Duration::from_secs(1) {
                 last_progress = Instant::now();
@@ -524,7 +622,8 @@ impl House {
                     mapping.pipeline.stats().scans
                 );
             }
-            if end.is_some_and(|e| now >= e) || spec.stop.requested() {
+            let explored = spec.end_when_explored && health.explored.load(Ordering::Acquire);
+            if explored || end.is_some_and(|e| now >= e) || spec.stop.requested() {
                 break;
             }
         }
@@ -546,6 +645,7 @@ impl House {
         let (last, job) = prepare_last(
             mapping,
             &control,
+            explore.as_ref(),
             observer,
             &writer,
             &router_counters,
@@ -598,9 +698,11 @@ impl<O> Last<O> {
 /// The last steps of every run once the loops and drivers have stopped:
 /// the summary, and the last generation for the writer (the last changes,
 /// the summary, the observer's files).
+#[allow(clippy::too_many_arguments)]
 fn prepare_last<O: Observer>(
     mut mapping: MappingWorker,
     control: &ControlWorker,
+    explore: Option<&ExploreWorker>,
     observer: O,
     writer: &Writer,
     router: &RouterCounters,
@@ -612,6 +714,7 @@ fn prepare_last<O: Observer>(
         started.elapsed(),
         &mapping,
         control,
+        explore,
         router,
         flags,
         &writer.handle().counters,

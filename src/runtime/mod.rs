@@ -13,6 +13,7 @@
 pub mod coverage;
 pub mod daemon;
 pub mod devices;
+pub mod explore;
 pub mod health;
 pub mod house;
 pub mod hub;

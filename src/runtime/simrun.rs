@@ -62,6 +62,9 @@ pub struct SimOptions {
     pub battery_v: f64,
     /// How the files are written (tests inject slow or failing writers).
     pub write: Arc<WriteFn>,
+    /// End the run when exploration is done and the robot stands at the
+    /// start (on by default; `duration` is then the most it may take).
+    pub end_when_explored: bool,
 }
 
 impl SimOptions {
@@ -82,6 +85,7 @@ impl SimOptions {
             real_time: false,
             battery_v: MockBaseConfig::default().battery_v,
             write: disk_writer(),
+            end_when_explored: true,
         }
     }
 }
@@ -199,6 +203,7 @@ fn prepare(
         io_tasks,
         write: opts.write.clone(),
         progress: opts.progress,
+        end_when_explored: opts.end_when_explored,
     };
     let space = ReachableSpace::of(
         &world,

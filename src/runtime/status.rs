@@ -17,7 +17,7 @@ use super::health::Health;
 use super::hub::{Device, DeviceFlags};
 use super::notify::Notifier;
 use super::workers::PoseEstimate;
-use crate::control::ControlMode;
+use crate::control::{ControlMode, ExploreState};
 use crate::hal::latest::LatestReceiver;
 use crate::hal::sample::{BatteryState, Stamp};
 
@@ -74,8 +74,15 @@ impl StatusWorker {
     }
 
     /// One step, after the control tick that chose `mode`, with the newest
-    /// battery report the control loop has.
-    pub fn tick(&mut self, now: Stamp, mode: &ControlMode, battery: Option<&BatteryState>) {
+    /// battery report the control loop has and exploration's phase (when
+    /// the robot explores: "explored" once it is done).
+    pub fn tick(
+        &mut self,
+        now: Stamp,
+        mode: &ControlMode,
+        battery: Option<&BatteryState>,
+        explore: Option<ExploreState>,
+    ) {
         if let Some(p) = self.pose.take() {
             self.last_pose = Some(p);
         }
@@ -92,7 +99,11 @@ impl StatusWorker {
             self.notifier.watchdog();
         }
         let up = |u: bool| if u { "up" } else { "DOWN" };
-        let key = format!("base {}, laser {}, mode {mode:?}", up(base), up(laser));
+        let mut key = format!("base {}, laser {}, mode {mode:?}", up(base), up(laser));
+        if let Some(e) = explore {
+            key.push_str(", ");
+            key.push_str(e.word());
+        }
         let due = self.last_sent.is_none_or(|t| now.since(t) >= REFRESH);
         if key != self.last_key || due {
             let mut text = key.clone();
@@ -151,11 +162,11 @@ mod tests {
             Duration::from_millis(500),
         );
         let stop = ControlMode::Stop(StopReason::NoData);
-        st.tick(ms(0), &stop, None);
+        st.tick(ms(0), &stop, None, None);
         let first = received(&sock);
         assert_eq!(first.len(), 1, "{first:?}");
         assert!(first[0].contains("base DOWN, laser DOWN"), "{first:?}");
-        st.tick(ms(50), &stop, None);
+        st.tick(ms(50), &stop, None, None);
         assert!(received(&sock).is_empty(), "nothing changed");
         flags
             .base_up
@@ -163,7 +174,7 @@ mod tests {
         flags
             .laser_up
             .store(true, std::sync::atomic::Ordering::Release);
-        st.tick(ms(100), &ControlMode::Follow, None);
+        st.tick(ms(100), &ControlMode::Follow, None, None);
         let up = received(&sock);
         assert!(up.iter().any(|m| m == "READY=1"), "{up:?}");
         assert!(
@@ -171,10 +182,10 @@ mod tests {
                 .any(|m| m.contains("base up, laser up, mode Follow")),
             "{up:?}"
         );
-        st.tick(ms(150), &ControlMode::Avoid, None);
+        st.tick(ms(150), &ControlMode::Avoid, None, None);
         let avoid = received(&sock);
         assert!(avoid.iter().any(|m| m.contains("mode Avoid")), "{avoid:?}");
-        st.tick(ms(200), &ControlMode::Avoid, None);
+        st.tick(ms(200), &ControlMode::Avoid, None, None);
         assert!(
             received(&sock).iter().all(|m| !m.starts_with("STATUS=")),
             "no STATUS without a change"
@@ -184,11 +195,36 @@ mod tests {
             volts: 12.3,
             brake_engaged: false,
         };
-        st.tick(ms(2200), &ControlMode::Avoid, Some(&battery));
+        st.tick(ms(2200), &ControlMode::Avoid, Some(&battery), None);
         let refresh = received(&sock);
         assert!(
             refresh.iter().any(|m| m.contains("battery 12.3 V")),
             "refreshed after 2 s: {refresh:?}"
+        );
+        // Exploring, then done: the change goes out at once, saying so.
+        st.tick(
+            ms(2250),
+            &ControlMode::Navigate,
+            Some(&battery),
+            Some(ExploreState::Exploring),
+        );
+        let exploring = received(&sock);
+        assert!(
+            exploring
+                .iter()
+                .any(|m| m.contains("mode Navigate, exploring")),
+            "{exploring:?}"
+        );
+        st.tick(
+            ms(2300),
+            &ControlMode::Explored,
+            Some(&battery),
+            Some(ExploreState::Explored),
+        );
+        let done = received(&sock);
+        assert!(
+            done.iter().any(|m| m.contains("mode Explored, explored")),
+            "{done:?}"
         );
         let _ = std::fs::remove_file(&path);
     }

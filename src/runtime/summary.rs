@@ -12,10 +12,12 @@ use std::time::Duration;
 use serde::Serialize;
 
 pub use super::coverage::CoverageReport;
+use super::explore::ExploreWorker;
 use super::hub::{DeviceFlags, RouterCounters};
 use super::stats::LoopReport;
 use super::workers::{ControlWorker, MappingWorker, WallStats};
 use super::writer::WriterCounters;
+use crate::control::explore::ExploreStats;
 
 /// Simulation-only figures.
 #[derive(Clone, Debug, Default, Serialize, PartialEq)]
@@ -59,6 +61,24 @@ pub struct ControlReport {
     /// Of those, ticks stopped because the mapping loop had stalled.
     pub mapping_stall_stop_ticks: u64,
     pub bumper_hits: u64,
+    /// `control.mode`: "explore" or "wall_follow".
+    pub mode: String,
+    /// Times the progress monitor found the robot getting nowhere.
+    pub stuck_events: u64,
+}
+
+/// What exploration did (`control.mode = "explore"`).
+#[derive(Clone, Debug, Default, Serialize, PartialEq)]
+pub struct ExploreReport {
+    /// Where it ended: "exploring", "returning", or "explored".
+    pub state: String,
+    /// Seconds from the first plan to standing at the start; `None`: not
+    /// done.
+    pub explored_after_s: Option<f64>,
+    /// The planning loop's timing (a tick is one plan).
+    pub timing: LoopReport,
+    #[serde(flatten)]
+    pub stats: ExploreStats,
 }
 
 #[derive(Clone, Debug, Default, Serialize, PartialEq)]
@@ -92,14 +112,18 @@ pub struct RunSummary {
     pub devices: DeviceReport,
     pub checkpoints: CheckpointReport,
     #[serde(skip_serializing_if = "Option::is_none")]
+    pub explore: Option<ExploreReport>,
+    #[serde(skip_serializing_if = "Option::is_none")]
     pub sim: Option<SimReport>,
 }
 
 impl RunSummary {
+    #[allow(clippy::too_many_arguments)]
     pub fn collect(
         wall: Duration,
         mapping: &MappingWorker,
         control: &ControlWorker,
+        explore: Option<&ExploreWorker>,
         router: &RouterCounters,
         flags: &DeviceFlags,
         writer: &WriterCounters,
@@ -123,7 +147,18 @@ impl RunSummary {
                 safety_stop_ticks: control.safety_stops,
                 mapping_stall_stop_ticks: control.mapping_stall_stops,
                 bumper_hits: control.bumper_hits,
+                mode: control.controller.config().mode.name().to_string(),
+                stuck_events: control.controller.stuck_events(),
             },
+            explore: explore.map(|e| {
+                let stats = e.explore_stats().clone();
+                ExploreReport {
+                    state: e.state().word().to_string(),
+                    explored_after_s: stats.explored_after_s,
+                    timing: e.stats.report(),
+                    stats,
+                }
+            }),
             dropped: DroppedReport {
                 mapping_queue: router.map_dropped.load(Ordering::Relaxed),
                 control_sonar: router.control_sonar_dropped.load(Ordering::Relaxed),

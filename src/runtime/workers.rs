@@ -14,20 +14,24 @@ use std::sync::atomic::Ordering;
 use std::sync::Arc;
 use std::time::{Duration, Instant};
 
-use crossbeam_channel::Receiver;
+use crossbeam_channel::{Receiver, Sender, TrySendError};
 use serde::Serialize;
 
+use super::explore::ControlFeedback;
 use super::health::{Beat, Health};
 use super::hub::{ControlFeed, Device, DeviceFlags, MapInput};
 use super::odom_buffer::OdomBuffer;
 use super::stats::LoopStats;
 use super::writer::WriterHandle;
-use crate::control::{ControlInputs, ControlMode, ControlOutput, Controller};
-use crate::hal::latest::LatestSender;
+use crate::control::{
+    ControlInputs, ControlMode, ControlOutput, Controller, ExploreState, Guidance, Plan,
+};
+use crate::hal::latest::{LatestReceiver, LatestSender};
 use crate::hal::sample::{
     BatteryState, Bumpers, LaserScan, Odometry, Pose2, SonarReading, SonarSweep, Stamp,
     VelocityCommand,
 };
+use crate::mapping::grid::GridDelta;
 use crate::pipeline::{Changes, Pipeline, ScanOutcome};
 
 /// The pose estimate the mapping loop publishes.
@@ -36,6 +40,45 @@ pub struct PoseEstimate {
     pub stamp: Stamp,
     pub pose: Pose2,
     pub poor_match: bool,
+    /// The odometry pose at the same stamp, when odometry covered it: a
+    /// reader with newer odometry carries the estimate forward by the
+    /// odometry's motion since.
+    pub odom: Option<Pose2>,
+}
+
+impl PoseEstimate {
+    /// The estimate carried forward to the odometry pose `odom_now`.
+    pub fn at_odometry(&self, odom_now: Option<Pose2>) -> Pose2 {
+        match (self.odom, odom_now) {
+            (Some(then), Some(now)) => self.pose.compose(&then.inverse().compose(&now)),
+            _ => self.pose,
+        }
+    }
+}
+
+/// What the planner gets from the mapping loop: the fused map's tiles
+/// written since the last hand-over (copies, in proportion to what changed).
+pub type NavDelta = GridDelta;
+
+/// The mapping loop's feed of m_f to the planning worker.
+pub struct NavFeed {
+    tx: Sender<NavDelta>,
+    /// Deltas the planner's inbox had no room for, folded together.
+    pending: Option<NavDelta>,
+    period: Duration,
+    next: Option<Stamp>,
+}
+
+impl NavFeed {
+    /// A feed handing over every `period` into `tx`.
+    pub fn new(tx: Sender<NavDelta>, period: Duration) -> NavFeed {
+        NavFeed {
+            tx,
+            pending: None,
+            period,
+            next: None,
+        }
+    }
 }
 
 /// How long a scan may wait for the odometry that covers its stamp.
@@ -56,23 +99,30 @@ pub struct MappingWorker {
     odom: OdomBuffer,
     scans: VecDeque<Arc<LaserScan>>,
     sonar: VecDeque<Arc<SonarSweep>>,
-    pose_tx: LatestSender<PoseEstimate>,
+    pose_tx: Vec<LatestSender<PoseEstimate>>,
     health: Arc<Health>,
     writer: WriterHandle,
     checkpoint: CheckpointClock,
+    /// m_f's changes to the planner, when one runs.
+    nav: Option<NavFeed>,
+    /// Changes taken from the maps for the planner and not yet handed to
+    /// the writer (folded: bounded by the maps' tiles).
+    held: Option<Changes>,
+    /// Exploration's end was seen (and its checkpoint asked for).
+    explored_seen: bool,
     pub stats: LoopStats,
     pub period: Duration,
     pub last: Option<ScanOutcome>,
 }
 
 impl MappingWorker {
-    /// A loop ticking every `period`, handing a checkpoint to `writer`
-    /// every `checkpoint_interval` (the first one interval after the first
-    /// tick).
+    /// A loop ticking every `period`, publishing each pose to every
+    /// `pose_tx`, handing a checkpoint to `writer` every
+    /// `checkpoint_interval` (the first one interval after the first tick).
     pub fn new(
         pipeline: Pipeline,
         inbox: Receiver<MapInput>,
-        pose_tx: LatestSender<PoseEstimate>,
+        pose_tx: Vec<LatestSender<PoseEstimate>>,
         health: Arc<Health>,
         writer: WriterHandle,
         period: Duration,
@@ -96,6 +146,48 @@ impl MappingWorker {
             stats: LoopStats::default(),
             period,
             last: None,
+            nav: None,
+            held: None,
+            explored_seen: false,
+        }
+    }
+
+    /// Feeds m_f's changes to a planner through `feed`.
+    pub fn with_nav(mut self, feed: NavFeed) -> MappingWorker {
+        self.nav = Some(feed);
+        self
+    }
+
+    /// Asks for a checkpoint at the next tick (exploration is done: the
+    /// maps should be on disk now, not a minute later).
+    pub fn checkpoint_now(&mut self) {
+        self.checkpoint.due = true;
+    }
+
+    /// Hands the planner what changed in m_f since the last time, when due.
+    /// The changes are taken from the maps once, for both readers: the
+    /// writer's share waits in `held` for the next checkpoint.
+    fn feed_nav(&mut self, now: Stamp) {
+        let Some(nav) = &mut self.nav else { return };
+        let next = *nav.next.get_or_insert(now);
+        if now < next {
+            return;
+        }
+        nav.next = Some(next.plus(nav.period).max(now));
+        let changes = self.pipeline.take_changes();
+        let mut delta = nav.pending.take().unwrap_or_default();
+        delta.absorb(changes.fused.clone());
+        if !delta.is_empty() {
+            match nav.tx.try_send(delta) {
+                Ok(()) => {}
+                Err(TrySendError::Full(back)) => nav.pending = Some(back),
+                // No planner any more: nothing to keep for it.
+                Err(TrySendError::Disconnected(_)) => {}
+            }
+        }
+        match &mut self.held {
+            Some(h) => absorb_changes(h, changes),
+            None => self.held = Some(changes),
         }
     }
 
@@ -111,6 +203,12 @@ impl MappingWorker {
             }
         }
         self.process(now, false);
+        self.feed_nav(now);
+        if !self.explored_seen && self.health.explored.load(Ordering::Acquire) {
+            // Done exploring: the maps go to disk now.
+            self.explored_seen = true;
+            self.checkpoint_now();
+        }
         self.offer_checkpoint(now);
         self.health.beat(Beat::Mapping, now);
         self.stats.record(started.elapsed(), self.period);
@@ -134,8 +232,11 @@ impl MappingWorker {
             ck.next = Some(now.plus(ck.interval));
         }
         if ck.due {
-            let pipeline = &mut self.pipeline;
-            if self.writer.offer_checkpoint(|| pipeline.take_changes()) {
+            let (pipeline, held) = (&mut self.pipeline, &mut self.held);
+            if self
+                .writer
+                .offer_checkpoint(|| take_all(held.take(), pipeline.take_changes()))
+            {
                 ck.due = false;
             }
         }
@@ -143,7 +244,7 @@ impl MappingWorker {
 
     /// Everything the writer has not had yet (for the final generation).
     pub fn take_changes(&mut self) -> Changes {
-        self.pipeline.take_changes()
+        take_all(self.held.take(), self.pipeline.take_changes())
     }
 
     /// Processes everything still queued (at shutdown).
@@ -183,11 +284,15 @@ impl MappingWorker {
                 self.scans.pop_front();
                 let odom = self.odom.pose_at(scan.stamp);
                 let out = self.pipeline.on_scan(&scan, odom);
-                self.pose_tx.send(PoseEstimate {
+                let estimate = PoseEstimate {
                     stamp: out.stamp,
                     pose: out.pose,
                     poor_match: out.poor_match,
-                });
+                    odom,
+                };
+                for tx in &self.pose_tx {
+                    tx.send(estimate);
+                }
                 self.last = Some(out);
             } else {
                 let Some(sweep) = self.sonar.front().cloned() else {
@@ -201,6 +306,25 @@ impl MappingWorker {
                 self.pipeline.on_sonar(&sweep, &|t| odom.pose_at(t));
             }
         }
+    }
+}
+
+/// Folds `later` into `earlier`: the maps' tiles (later copies win) and the
+/// poses in order.
+fn absorb_changes(earlier: &mut Changes, later: Changes) {
+    earlier.laser.absorb(later.laser);
+    earlier.fused.absorb(later.fused);
+    earlier.poses.extend(later.poses);
+}
+
+/// What was held back, then what came after it.
+fn take_all(held: Option<Changes>, fresh: Changes) -> Changes {
+    match held {
+        Some(mut h) => {
+            absorb_changes(&mut h, fresh);
+            h
+        }
+        None => fresh,
     }
 }
 
@@ -280,6 +404,19 @@ pub struct ControlWorker {
     pub mapping_stall_stops: u64,
     pub bumper_hits: u64,
     last_bumped: bool,
+    /// Exploration's links, when a planner runs.
+    nav: Option<ControlNav>,
+}
+
+/// The control loop's links to the planner: the pose from mapping, the
+/// plans, and the stuck count back.
+struct ControlNav {
+    pose: LatestReceiver<PoseEstimate>,
+    estimate: Option<PoseEstimate>,
+    plans: LatestReceiver<Arc<Plan>>,
+    plan: Option<Arc<Plan>>,
+    feedback: LatestSender<ControlFeedback>,
+    stuck_sent: u64,
 }
 
 impl ControlWorker {
@@ -312,7 +449,49 @@ impl ControlWorker {
             mapping_stall_stops: 0,
             bumper_hits: 0,
             last_bumped: false,
+            nav: None,
         }
+    }
+
+    /// Follows the planner's plans: poses from mapping, plans in, the
+    /// stuck count out.
+    pub fn with_explore(
+        mut self,
+        pose: LatestReceiver<PoseEstimate>,
+        plans: LatestReceiver<Arc<Plan>>,
+        feedback: LatestSender<ControlFeedback>,
+    ) -> ControlWorker {
+        self.nav = Some(ControlNav {
+            pose,
+            estimate: None,
+            plans,
+            plan: None,
+            feedback,
+            stuck_sent: 0,
+        });
+        self
+    }
+
+    /// Exploration's phase as the newest plan says, when a planner runs.
+    pub fn explore_state(&self) -> Option<ExploreState> {
+        let nav = self.nav.as_ref()?;
+        Some(
+            nav.plan
+                .as_ref()
+                .map_or(ExploreState::Starting, |p| p.state),
+        )
+    }
+
+    /// Exploration is done and the robot stands still at its end.
+    pub fn explored(&self) -> bool {
+        let standing = self
+            .odometry
+            .is_some_and(|o| o.v_mps.abs() < 0.01 && o.omega_radps.abs() < 0.05);
+        standing
+            && matches!(
+                self.last.as_ref().map(|o| &o.mode),
+                Some(ControlMode::Explored)
+            )
     }
 
     /// What stops motion right now, if anything.
@@ -386,6 +565,26 @@ impl ControlWorker {
                 omega_radps: o.omega_radps,
             })
             .unwrap_or(VelocityCommand::STOP);
+        let odom_pose = self.odometry.map(|o| o.pose);
+        if let Some(nav) = &mut self.nav {
+            if let Some(e) = nav.pose.take() {
+                nav.estimate = Some(e);
+            }
+            if let Some(p) = nav.plans.take() {
+                nav.plan = Some(p);
+            }
+        }
+        let guidance = match &self.nav {
+            Some(nav) => Guidance {
+                odom_pose,
+                map_pose: nav.estimate.map(|e| e.at_odometry(odom_pose)),
+                plan: nav.plan.as_deref(),
+            },
+            None => Guidance {
+                odom_pose,
+                ..Guidance::default()
+            },
+        };
         let out = self.controller.step(&ControlInputs {
             now,
             laser: self.scan.as_deref(),
@@ -393,8 +592,18 @@ impl ControlWorker {
             bumpers: self.bumpers,
             velocity,
             fault: fault.as_deref(),
+            guidance,
         });
         self.cmd_tx.send(out.cmd);
+        if let Some(nav) = &mut self.nav {
+            let stuck = self.controller.stuck_events();
+            if stuck > nav.stuck_sent {
+                nav.stuck_sent = stuck;
+                nav.feedback.send(ControlFeedback {
+                    stuck_events: stuck,
+                });
+            }
+        }
         match &out.mode {
             ControlMode::Follow => {
                 if let Some(d) = out.d_right_m {
@@ -410,6 +619,10 @@ impl ControlWorker {
         self.last_bumped = self.bumpers.any();
         self.health.beat(Beat::Control, now);
         self.last = Some(out.clone());
+        if self.nav.is_some() && !self.health.explored.load(Ordering::Relaxed) && self.explored() {
+            self.health.explored.store(true, Ordering::Release);
+            tracing::info!("exploration done: standing at the start");
+        }
         self.stats.record(started.elapsed(), self.period);
         out
     }

@@ -1,0 +1,602 @@
+//! Frontier-based exploration to completion: which frontier next, when to
+//! give one up, when the building is done, and the way home.
+//!
+//! Owns the exploration's state machine, one step per planning period
+//! (about 1 Hz), after Yamauchi (1997) and the `explore_lite` package as
+//! restated in `docs/control.md` ("Exploration"):
+//!
+//! 1. One search from the robot's cell over the traversable cells of the
+//!    navigation grid ([`super::planner::search`]).
+//! 2. Frontier cells: reached cells with an unknown 4-neighbour (the free
+//!    side of the border, so every target is reachable by construction),
+//!    minus those near a given-up target; grouped 8-connected, groups
+//!    shorter than `frontier_min_m` dropped.
+//! 3. Each group's target is its cheapest cell; the score is the path cost
+//!    less a bonus for the group's length plus a cost for turning towards
+//!    it; the current goal is kept unless another scores better by
+//!    `hysteresis_m` (no flapping between two doors).
+//! 4. A goal is given up (its place listed, so no frontier near it is
+//!    chosen again) when the path to it has not shortened by
+//!    `goal_progress_m` in `goal_timeout`, when the controller reports the
+//!    robot stuck, or when the robot stands at it, has swept round, and
+//!    the frontier is still there (unknown cells it cannot see).
+//! 5. No frontier left: drive back to the start (the map frame's origin),
+//!    and once there, stand: explored. A home that cannot be reached ends
+//!    exploration where the robot is, said so in the figures.
+//!
+//! It never steers (the controller follows the plan's path), never reads a
+//! clock (time is the step's `now`) and never touches a map: it reads the
+//! [`NavGrid`] the planning worker built.
+
+use std::time::Duration;
+
+use fusemap_hal::sample::{wrap_angle, Pose2, Stamp};
+use serde::Serialize;
+
+use super::navgrid::{NavGrid, UNKNOWN};
+use super::plan::{ExploreState, Plan};
+use super::planner::{self, CostParams, Reach};
+
+/// How exploration decides (see the module doc for what each does).
+#[derive(Clone, Debug, PartialEq)]
+pub struct ExploreParams {
+    /// The robot's radius: cells nearer an obstacle are not traversable.
+    pub radius_m: f64,
+    /// Step costs near obstacles (see [`CostParams`]).
+    pub soft_weight: f64,
+    pub soft_band_m: f64,
+    /// Frontier groups shorter than this are ignored.
+    pub frontier_min_m: f64,
+    /// Score bonus per metre of frontier, up to [`MAX_GAIN_M`] metres.
+    pub gain_per_m: f64,
+    /// Score cost per radian between the heading and the target.
+    pub turn_cost_m_per_rad: f64,
+    /// Another frontier must score this much better to replace the goal.
+    pub hysteresis_m: f64,
+    /// The path to the goal must shorten by `goal_progress_m` within this.
+    pub goal_timeout: Duration,
+    pub goal_progress_m: f64,
+    /// Frontier cells this near a given-up target are not chosen again.
+    pub blacklist_radius_m: f64,
+    /// Standing this near its target, the robot has arrived.
+    pub arrive_m: f64,
+    /// After arriving (and sweeping), a frontier still there this long is
+    /// given up.
+    pub linger: Duration,
+    /// Home is reached this near the start.
+    pub home_tolerance_m: f64,
+    /// Path points are every this many cells.
+    pub path_every: usize,
+}
+
+/// Longest frontier the gain counts.
+pub const MAX_GAIN_M: f64 = 2.0;
+
+/// How often exploration may go back from returning to exploring (a
+/// frontier found on the way home); after that it goes home regardless.
+pub const MAX_RETURNS: u64 = 3;
+
+/// A returning robot that makes no progress home for this long stops
+/// where it is (home unreachable).
+pub const HOME_TIMEOUT: Duration = Duration::from_secs(60);
+
+impl Default for ExploreParams {
+    fn default() -> Self {
+        ExploreParams {
+            radius_m: 0.203,
+            soft_weight: 2.0,
+            soft_band_m: 0.2,
+            frontier_min_m: 0.3,
+            gain_per_m: 1.0,
+            turn_cost_m_per_rad: 0.3,
+            hysteresis_m: 1.0,
+            goal_timeout: Duration::from_secs(20),
+            goal_progress_m: 0.3,
+            blacklist_radius_m: 0.6,
+            arrive_m: 0.35,
+            linger: Duration::from_secs(10),
+            home_tolerance_m: 0.3,
+            path_every: 2,
+        }
+    }
+}
+
+/// One frontier: a connected group of frontier cells.
+#[derive(Clone, Debug, PartialEq)]
+pub struct Frontier {
+    /// Cells in the group.
+    pub cells: usize,
+    /// Its length (cells × cell size).
+    pub length_m: f64,
+    /// Its cheapest cell (window index) and that cell's path cost.
+    pub target: usize,
+    pub cost_m: f64,
+    /// Mean of its cells' centres.
+    pub centroid: (f64, f64),
+}
+
+/// The frontiers reachable in `reach`, groups of at least `min_cells`,
+/// leaving out cells for which `excluded` holds. In window order of their
+/// first cell (deterministic).
+pub fn frontiers(
+    grid: &NavGrid,
+    reach: &Reach,
+    min_cells: usize,
+    excluded: impl Fn((f64, f64)) -> bool,
+) -> Vec<Frontier> {
+    let n = grid.len();
+    let mut is_frontier = vec![false; n];
+    for (i, f) in is_frontier.iter_mut().enumerate() {
+        *f = reach.reached(i)
+            && grid.neighbours4(i).any(|j| grid.class(j) == UNKNOWN)
+            && !excluded(grid.centre(i));
+    }
+    let mut seen = vec![false; n];
+    let mut out = Vec::new();
+    let mut stack = Vec::new();
+    for s in 0..n {
+        if !is_frontier[s] || seen[s] {
+            continue;
+        }
+        seen[s] = true;
+        stack.push(s);
+        let (mut cells, mut sx, mut sy) = (0usize, 0.0, 0.0);
+        let mut best: Option<(f64, usize)> = None;
+        while let Some(i) = stack.pop() {
+            cells += 1;
+            let (x, y) = grid.centre(i);
+            sx += x;
+            sy += y;
+            if let Some(c) = reach.cost(i) {
+                if best.is_none_or(|(b, bi)| c < b || (c == b && i < bi)) {
+                    best = Some((c, i));
+                }
+            }
+            for (j, _) in grid.neighbours8(i) {
+                if is_frontier[j] && !seen[j] {
+                    seen[j] = true;
+                    stack.push(j);
+                }
+            }
+        }
+        if let (true, Some((cost_m, target))) = (cells >= min_cells.max(1), best) {
+            out.push(Frontier {
+                cells,
+                length_m: cells as f64 * grid.cell_m(),
+                target,
+                cost_m,
+                centroid: (sx / cells as f64, sy / cells as f64),
+            });
+        }
+    }
+    out
+}
+
+/// What exploration has done, for the summary.
+#[derive(Clone, Debug, Default, PartialEq, Serialize)]
+pub struct ExploreStats {
+    /// Plans made.
+    pub plans: u64,
+    /// Goals chosen (a goal is a frontier target, or home).
+    pub goals: u64,
+    /// Targets given up: no progress, stuck, or still unknown on arrival.
+    pub given_up: u64,
+    pub given_up_no_progress: u64,
+    pub given_up_stuck: u64,
+    pub given_up_unseen: u64,
+    /// Frontiers in the last plan.
+    pub frontiers: usize,
+    /// Times a frontier turned up on the way home.
+    pub returns_to_exploring: u64,
+    /// Seconds from the first plan to standing at home; `None`: not done.
+    pub explored_after_s: Option<f64>,
+    /// Whether exploration ended at the start (false: home unreachable).
+    pub home_reached: bool,
+}
+
+/// The goal being driven to.
+#[derive(Clone, Copy, Debug, PartialEq)]
+struct Goal {
+    at: (f64, f64),
+    id: u64,
+    best_cost: f64,
+    since: Stamp,
+    arrived: Option<Stamp>,
+}
+
+/// One step's inputs.
+#[derive(Clone, Copy, Debug)]
+pub struct ExploreInput<'a> {
+    pub now: Stamp,
+    /// The robot's pose in the map frame, if mapping has one.
+    pub pose: Option<Pose2>,
+    pub grid: Option<&'a NavGrid>,
+    /// How many times the controller has found the robot stuck, all run.
+    pub stuck_events: u64,
+}
+
+/// The exploration state machine.
+#[derive(Clone, Debug)]
+pub struct Explorer {
+    p: ExploreParams,
+    state: ExploreState,
+    seq: u64,
+    goal: Option<Goal>,
+    goal_ids: u64,
+    blacklist: Vec<(f64, f64)>,
+    stuck_seen: u64,
+    t0: Option<Stamp>,
+    stats: ExploreStats,
+}
+
+impl Explorer {
+    pub fn new(p: ExploreParams) -> Explorer {
+        Explorer {
+            p,
+            state: ExploreState::Starting,
+            seq: 0,
+            goal: None,
+            goal_ids: 0,
+            blacklist: Vec::new(),
+            stuck_seen: 0,
+            t0: None,
+            stats: ExploreStats::default(),
+        }
+    }
+
+    pub fn state(&self) -> ExploreState {
+        self.state
+    }
+
+    pub fn stats(&self) -> &ExploreStats {
+        &self.stats
+    }
+
+    /// Places given up so far.
+    pub fn given_up(&self) -> &[(f64, f64)] {
+        &self.blacklist
+    }
+
+    fn cost_params(&self) -> CostParams {
+        CostParams {
+            radius_m: self.p.radius_m,
+            soft_weight: self.p.soft_weight,
+            soft_band_m: self.p.soft_band_m,
+        }
+    }
+
+    fn plan(&mut self, now: Stamp, path: Vec<(f64, f64)>, sweep: Option<u64>) -> Plan {
+        self.seq += 1;
+        self.stats.plans += 1;
+        Plan {
+            seq: self.seq,
+            stamp: now,
+            state: self.state,
+            path,
+            sweep,
+        }
+    }
+
+    fn idle(&mut self, now: Stamp) -> Plan {
+        self.plan(now, Vec::new(), None)
+    }
+
+    fn give_up(&mut self, at: (f64, f64)) {
+        self.blacklist.push(at);
+        self.stats.given_up += 1;
+        self.goal = None;
+    }
+
+    fn listed(&self, p: (f64, f64)) -> bool {
+        let r = self.p.blacklist_radius_m;
+        self.blacklist
+            .iter()
+            .any(|b| (b.0 - p.0).hypot(b.1 - p.1) < r)
+    }
+
+    /// Tracks the goal at `at` with path cost `cost`: a target that moved
+    /// is a new goal (its clock starts again), one that came nearer by
+    /// `goal_progress_m` resets the clock.
+    fn track(&mut self, now: Stamp, at: (f64, f64), cost: f64) -> Goal {
+        match self.goal {
+            Some(mut g) if (g.at.0 - at.0).hypot(g.at.1 - at.1) < 0.5 => {
+                g.at = at;
+                if cost < g.best_cost - self.p.goal_progress_m {
+                    g.best_cost = cost;
+                    g.since = now;
+                }
+                self.goal = Some(g);
+                g
+            }
+            _ => {
+                self.goal_ids += 1;
+                self.stats.goals += 1;
+                let g = Goal {
+                    at,
+                    id: self.goal_ids,
+                    best_cost: cost,
+                    since: now,
+                    arrived: None,
+                };
+                self.goal = Some(g);
+                g
+            }
+        }
+    }
+
+    /// One planning step.
+    pub fn step(&mut self, inp: &ExploreInput) -> Plan {
+        let now = inp.now;
+        if self.state == ExploreState::Explored {
+            return self.idle(now);
+        }
+        let (Some(pose), Some(grid)) = (inp.pose, inp.grid) else {
+            return self.idle(now);
+        };
+        let t0 = *self.t0.get_or_insert(now);
+        let r = self.p.radius_m;
+        let Some(start) = grid.nearest_traversable(pose.x_m, pose.y_m, r, 0.6) else {
+            // Off the known floor (the map is young, or the pose jumped):
+            // stand, the controller sweeps.
+            return self.idle(now);
+        };
+        let reach = planner::search(grid, start, &self.cost_params());
+        if inp.stuck_events > self.stuck_seen {
+            self.stuck_seen = inp.stuck_events;
+            if let (Some(g), ExploreState::Exploring) = (self.goal, self.state) {
+                self.stats.given_up_stuck += 1;
+                self.give_up(g.at);
+            }
+        }
+        let min_cells = (self.p.frontier_min_m / grid.cell_m()).ceil() as usize;
+        if matches!(self.state, ExploreState::Starting | ExploreState::Exploring) {
+            self.state = ExploreState::Exploring;
+            for _ in 0..4 {
+                let found = frontiers(grid, &reach, min_cells, |c| self.listed(c));
+                self.stats.frontiers = found.len();
+                let Some(best) = self.choose(grid, &found, &pose) else {
+                    self.state = ExploreState::Returning;
+                    self.goal = None;
+                    break;
+                };
+                let at = grid.centre(best.target);
+                let mut g = self.track(now, at, best.cost_m);
+                let near = (pose.x_m - at.0).hypot(pose.y_m - at.1) < self.p.arrive_m;
+                if near && g.arrived.is_none() {
+                    g.arrived = Some(now);
+                    self.goal = Some(g);
+                }
+                if let Some(a) = g.arrived {
+                    if now.since(a) > self.p.linger {
+                        self.stats.given_up_unseen += 1;
+                        self.give_up(at);
+                        continue;
+                    }
+                } else if now.since(g.since) > self.p.goal_timeout {
+                    self.stats.given_up_no_progress += 1;
+                    self.give_up(at);
+                    continue;
+                }
+                let Some(cells) = reach.path_to(best.target) else {
+                    self.give_up(at);
+                    continue;
+                };
+                let path = planner::points(grid, &cells, self.p.path_every);
+                let sweep = g.arrived.map(|_| g.id);
+                return self.plan(now, path, sweep);
+            }
+            if self.state == ExploreState::Exploring {
+                // Every candidate given up within this step: try again at
+                // the next, standing.
+                return self.idle(now);
+            }
+        }
+        // Returning.
+        let found = frontiers(grid, &reach, 2 * min_cells, |c| self.listed(c));
+        if !found.is_empty() && self.stats.returns_to_exploring < MAX_RETURNS {
+            self.stats.returns_to_exploring += 1;
+            self.state = ExploreState::Exploring;
+            self.goal = None;
+            return self.idle(now);
+        }
+        self.stats.frontiers = 0;
+        let home_dist = pose.x_m.hypot(pose.y_m);
+        if home_dist < self.p.home_tolerance_m {
+            self.finish(now, t0, true);
+            return self.idle(now);
+        }
+        let home = grid
+            .nearest_traversable(0.0, 0.0, r, 1.0)
+            .filter(|&h| reach.reached(h));
+        let g = match home.and_then(|h| reach.cost(h)) {
+            Some(c) => self.track(now, (0.0, 0.0), c),
+            None => self.track(now, (0.0, 0.0), f64::INFINITY),
+        };
+        if now.since(g.since) > HOME_TIMEOUT {
+            self.finish(now, t0, false);
+            return self.idle(now);
+        }
+        match home.and_then(|h| reach.path_to(h)) {
+            Some(cells) => {
+                let mut path = planner::points(grid, &cells, self.p.path_every);
+                // The last step onto the start itself.
+                path.push((0.0, 0.0));
+                self.plan(now, path, None)
+            }
+            None => self.idle(now),
+        }
+    }
+
+    fn finish(&mut self, now: Stamp, t0: Stamp, home: bool) {
+        self.state = ExploreState::Explored;
+        self.goal = None;
+        self.stats.explored_after_s = Some(now.secs_since(t0));
+        self.stats.home_reached = home;
+    }
+
+    /// The best frontier to go to, keeping the current goal unless another
+    /// is better by the hysteresis.
+    fn choose<'f>(
+        &self,
+        grid: &NavGrid,
+        found: &'f [Frontier],
+        pose: &Pose2,
+    ) -> Option<&'f Frontier> {
+        let score = |f: &Frontier| {
+            let (tx, ty) = grid.centre(f.target);
+            let bearing = (ty - pose.y_m).atan2(tx - pose.x_m);
+            let turn = if (tx - pose.x_m).hypot(ty - pose.y_m) > 0.3 {
+                wrap_angle(bearing - pose.theta_rad).abs()
+            } else {
+                0.0
+            };
+            f.cost_m - self.p.gain_per_m * f.length_m.min(MAX_GAIN_M)
+                + self.p.turn_cost_m_per_rad * turn
+        };
+        let best = found.iter().min_by(|a, b| score(a).total_cmp(&score(b)))?;
+        if let Some(g) = self.goal {
+            let current = found.iter().find(|f| {
+                let c = grid.centre(f.target);
+                (c.0 - g.at.0).hypot(c.1 - g.at.1) < 1.0
+            });
+            if let Some(cur) = current {
+                if score(best) > score(cur) - self.p.hysteresis_m {
+                    return Some(cur);
+                }
+            }
+        }
+        Some(best)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn at(s: f64) -> Stamp {
+        Stamp::from_secs_f64(s)
+    }
+
+    /// A corridor 2 m wide (0.05 m cells) running east, known for its first
+    /// 3 m, unknown beyond; walls north and south.
+    fn corridor(known_m: f64) -> NavGrid {
+        let len = 120;
+        let known = (known_m / 0.05) as usize;
+        let mut rows = Vec::new();
+        rows.push("#".repeat(known) + &"?".repeat(len - known));
+        for _ in 0..40 {
+            rows.push(".".repeat(known) + &"?".repeat(len - known));
+        }
+        rows.push("#".repeat(known) + &"?".repeat(len - known));
+        let rows: Vec<&str> = rows.iter().map(String::as_str).collect();
+        NavGrid::from_rows(&rows, 0.05)
+    }
+
+    fn input<'a>(now: f64, pose: Pose2, grid: &'a NavGrid) -> ExploreInput<'a> {
+        ExploreInput {
+            now: at(now),
+            pose: Some(pose),
+            grid: Some(grid),
+            stuck_events: 0,
+        }
+    }
+
+    #[test]
+    fn the_frontier_is_the_free_side_of_the_border_and_the_plan_leads_there() {
+        let g = corridor(3.0);
+        let mut e = Explorer::new(ExploreParams::default());
+        let pose = Pose2::new(0.5, 1.05, 0.0);
+        let plan = e.step(&input(0.0, pose, &g));
+        assert_eq!(plan.state, ExploreState::Exploring);
+        let goal = plan.goal().expect("a goal");
+        // The last known column is x 2.95 .. 3.0.
+        assert!((goal.0 - 2.975).abs() < 1e-9, "{goal:?}");
+        let first = plan.path.first().expect("path");
+        assert!((first.0 - 0.5).abs() < 0.1 && (first.1 - 1.05).abs() < 0.1);
+        assert_eq!(e.stats().frontiers, 1);
+    }
+
+    #[test]
+    fn a_goal_without_progress_is_given_up_and_with_none_left_the_robot_goes_home() {
+        let g = corridor(3.0);
+        let mut e = Explorer::new(ExploreParams::default());
+        let pose = Pose2::new(1.5, 1.05, 0.0);
+        let first = e.step(&input(0.0, pose, &g));
+        assert_eq!(first.state, ExploreState::Exploring);
+        // The robot never moves: after the timeout the frontier is given up;
+        // it was the only one, so the plan leads home.
+        let later = e.step(&input(21.0, pose, &g));
+        assert_eq!(e.stats().given_up_no_progress, 1);
+        assert_eq!(later.state, ExploreState::Returning);
+        let home = later.goal().expect("home");
+        assert_eq!(home, (0.0, 0.0));
+        // At home: explored, and it stays so.
+        let done = e.step(&input(30.0, Pose2::new(0.1, 0.1, 0.0), &g));
+        assert_eq!(done.state, ExploreState::Explored);
+        assert!(done.path.is_empty());
+        assert!(e.stats().home_reached);
+        let after = e.stats().explored_after_s.expect("done");
+        assert!((after - 30.0).abs() < 1e-9, "{after}");
+        let after = e.step(&input(31.0, Pose2::new(3.0, 1.0, 0.0), &g));
+        assert_eq!(after.state, ExploreState::Explored);
+    }
+
+    #[test]
+    fn a_stuck_report_gives_the_goal_up_at_once() {
+        let g = corridor(3.0);
+        let mut e = Explorer::new(ExploreParams::default());
+        let pose = Pose2::new(1.5, 1.05, 0.0);
+        e.step(&input(0.0, pose, &g));
+        let mut inp = input(1.0, pose, &g);
+        inp.stuck_events = 1;
+        let p = e.step(&inp);
+        assert_eq!(e.stats().given_up_stuck, 1);
+        assert_eq!(p.state, ExploreState::Returning);
+    }
+
+    #[test]
+    fn arriving_at_a_frontier_that_stays_asks_for_a_sweep_then_gives_it_up() {
+        let g = corridor(3.0);
+        let mut e = Explorer::new(ExploreParams::default());
+        let pose = Pose2::new(2.9, 1.0, 0.0);
+        let p = e.step(&input(0.0, pose, &g));
+        assert!(p.sweep.is_some(), "{p:?}");
+        let p2 = e.step(&input(5.0, pose, &g));
+        assert_eq!(p2.sweep, p.sweep, "the same sweep, not a new one");
+        let p3 = e.step(&input(11.0, pose, &g));
+        assert_eq!(e.stats().given_up_unseen, 1);
+        // What is left of that frontier is at least the listing's radius
+        // away (or there is none and the robot goes home).
+        let gone = e.given_up()[0];
+        let next = p3.goal().expect("a goal or home");
+        assert!(
+            (next.0 - gone.0).hypot(next.1 - gone.1) >= 0.6 - 1e-9,
+            "{p3:?} {gone:?}"
+        );
+        assert_ne!(p3.sweep, p.sweep);
+    }
+
+    #[test]
+    fn the_nearer_of_two_frontiers_wins_and_is_kept_against_a_slightly_better_one() {
+        // Known 2 m of a corridor both ways from x = 3: frontiers at x = 1
+        // (west) and x = 5 (east).
+        let len = 120;
+        let mut rows = Vec::new();
+        let line = |c: char| "?".repeat(20) + &c.to_string().repeat(80) + &"?".repeat(len - 100);
+        rows.push(line('#'));
+        for _ in 0..40 {
+            rows.push(line('.'));
+        }
+        rows.push(line('#'));
+        let rows: Vec<&str> = rows.iter().map(String::as_str).collect();
+        let g = NavGrid::from_rows(&rows, 0.05);
+        let mut e = Explorer::new(ExploreParams::default());
+        // Facing east, a little east of the middle.
+        let p = e.step(&input(0.0, Pose2::new(3.2, 1.05, 0.0), &g));
+        assert!(p.goal().expect("goal").0 > 4.0, "{:?}", p.goal());
+        // A little west of the middle, still facing east: the east goal is
+        // kept (hysteresis) although the west one is now slightly nearer.
+        let p = e.step(&input(1.0, Pose2::new(2.8, 1.05, 0.0), &g));
+        assert!(p.goal().expect("goal").0 > 4.0, "{:?}", p.goal());
+    }
+}

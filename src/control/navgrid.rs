@@ -1,0 +1,430 @@
+//! The navigation grid: the fused map m_f as the planner sees it.
+//!
+//! Owns one dense window over the known part of m_f, cell for cell (the
+//! map's own 0.05 m cells: an 0.8 m door leaves the 0.41 m robot only
+//! 0.39 m of room, eight cells, and coarser cells would close it), with
+//! each cell's class (free, occupied, unknown under the map's thresholds)
+//! and its clearance: the Euclidean distance from its centre to the nearest
+//! occupied cell's centre (an exact distance transform). A cell is
+//! traversable when it is free and its clearance is at least the robot's
+//! radius: the configuration space of a round robot. It must never change
+//! the map, read a clock or do I/O; it is rebuilt by the planning worker
+//! from its own mirror of m_f (never on the mapping or control thread).
+
+use crate::mapping::grid::{CellIndex, Occupancy, OccupancyGrid};
+
+/// Cell classes, one byte each.
+pub const UNKNOWN: u8 = 0;
+pub const FREE: u8 = 1;
+pub const OCCUPIED: u8 = 2;
+
+/// The most cells a navigation grid may have (a 400 m × 400 m floor at
+/// 0.05 m): a larger map is planned on its part around the robot.
+pub const MAX_CELLS: usize = 64_000_000;
+
+/// Unknown cells added round the known part, so every known cell has all
+/// its neighbours inside the window.
+const BORDER: i32 = 2;
+
+/// A dense window over m_f.
+#[derive(Clone, Debug)]
+pub struct NavGrid {
+    cell_m: f64,
+    /// Map cell index of the window's first cell.
+    ix0: i32,
+    iy0: i32,
+    w: usize,
+    h: usize,
+    class: Vec<u8>,
+    /// Metres from the cell's centre to the nearest occupied cell's centre
+    /// (`f32::INFINITY` when nothing is occupied).
+    clear: Vec<f32>,
+}
+
+impl NavGrid {
+    /// The window over everything `map` knows, or `None` when it knows
+    /// nothing yet. When the known part is larger than [`MAX_CELLS`], the
+    /// window is cut to a square of that many cells centred on `around`
+    /// (the robot's position, metres).
+    pub fn from_map(map: &OccupancyGrid, around: (f64, f64)) -> Option<NavGrid> {
+        let b = map.bounds()?;
+        let cell_m = map.cell_size_m();
+        let (mut x0, mut y0) = (b.min.ix - BORDER, b.min.iy - BORDER);
+        let (mut x1, mut y1) = (b.max.ix + BORDER, b.max.iy + BORDER);
+        let side = (MAX_CELLS as f64).sqrt() as i64;
+        let c = map.cell_of(around.0, around.1);
+        let cut = |lo: &mut i32, hi: &mut i32, at: i32| {
+            if i64::from(*hi) - i64::from(*lo) + 1 > side {
+                let half = (side / 2) as i32;
+                *lo = (*lo).max(at.saturating_sub(half));
+                *hi = (*hi).min(at.saturating_add(half));
+            }
+        };
+        cut(&mut x0, &mut x1, c.ix);
+        cut(&mut y0, &mut y1, c.iy);
+        if x1 < x0 || y1 < y0 {
+            return None;
+        }
+        let w = (i64::from(x1) - i64::from(x0) + 1) as usize;
+        let h = (i64::from(y1) - i64::from(y0) + 1) as usize;
+        let mut class = vec![UNKNOWN; w * h];
+        map.for_each_known(|cell, units| {
+            let (dx, dy) = (
+                i64::from(cell.ix) - i64::from(x0),
+                i64::from(cell.iy) - i64::from(y0),
+            );
+            if dx < 0 || dy < 0 || dx as usize >= w || dy as usize >= h {
+                return;
+            }
+            class[dy as usize * w + dx as usize] = match map.classify_units(units) {
+                Occupancy::Free => FREE,
+                Occupancy::Occupied => OCCUPIED,
+                Occupancy::Unknown => UNKNOWN,
+            };
+        });
+        let clear = distance_transform(&class, w, h, cell_m);
+        Some(NavGrid {
+            cell_m,
+            ix0: x0,
+            iy0: y0,
+            w,
+            h,
+            class,
+            clear,
+        })
+    }
+
+    /// A grid from classes given row by row (`rows[0]` is the lowest y),
+    /// `.` free, `#` occupied, anything else unknown, with cell (0, 0) of
+    /// the map at the first character of the first row. For tests.
+    pub fn from_rows(rows: &[&str], cell_m: f64) -> NavGrid {
+        let h = rows.len();
+        let w = rows.iter().map(|r| r.len()).max().unwrap_or(0);
+        let mut class = vec![UNKNOWN; w * h];
+        for (y, r) in rows.iter().enumerate() {
+            for (x, ch) in r.bytes().enumerate() {
+                class[y * w + x] = match ch {
+                    b'.' => FREE,
+                    b'#' => OCCUPIED,
+                    _ => UNKNOWN,
+                };
+            }
+        }
+        let clear = distance_transform(&class, w, h, cell_m);
+        NavGrid {
+            cell_m,
+            ix0: 0,
+            iy0: 0,
+            w,
+            h,
+            class,
+            clear,
+        }
+    }
+
+    pub fn cell_m(&self) -> f64 {
+        self.cell_m
+    }
+
+    pub fn width(&self) -> usize {
+        self.w
+    }
+
+    pub fn height(&self) -> usize {
+        self.h
+    }
+
+    /// Cells in the window.
+    pub fn len(&self) -> usize {
+        self.class.len()
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.class.is_empty()
+    }
+
+    /// The window index of the cell holding map point (x, y), if inside.
+    pub fn index_of(&self, x_m: f64, y_m: f64) -> Option<usize> {
+        if !(x_m.is_finite() && y_m.is_finite()) {
+            return None;
+        }
+        let ix = (x_m / self.cell_m).floor() - f64::from(self.ix0);
+        let iy = (y_m / self.cell_m).floor() - f64::from(self.iy0);
+        if ix < 0.0 || iy < 0.0 || ix >= self.w as f64 || iy >= self.h as f64 {
+            return None;
+        }
+        Some(iy as usize * self.w + ix as usize)
+    }
+
+    /// The map point at the centre of window cell `i`.
+    pub fn centre(&self, i: usize) -> (f64, f64) {
+        let (x, y) = (i % self.w, i / self.w);
+        (
+            (f64::from(self.ix0) + x as f64 + 0.5) * self.cell_m,
+            (f64::from(self.iy0) + y as f64 + 0.5) * self.cell_m,
+        )
+    }
+
+    /// The map cell of window cell `i`.
+    pub fn map_cell(&self, i: usize) -> CellIndex {
+        CellIndex::new(
+            self.ix0 + (i % self.w) as i32,
+            self.iy0 + (i / self.w) as i32,
+        )
+    }
+
+    /// Column and row of window cell `i`.
+    pub fn xy(&self, i: usize) -> (usize, usize) {
+        (i % self.w, i / self.w)
+    }
+
+    pub fn class(&self, i: usize) -> u8 {
+        self.class.get(i).copied().unwrap_or(UNKNOWN)
+    }
+
+    /// Metres from cell `i`'s centre to the nearest occupied cell's centre.
+    pub fn clearance_m(&self, i: usize) -> f64 {
+        f64::from(self.clear.get(i).copied().unwrap_or(0.0))
+    }
+
+    /// Free, and at least `radius_m` from everything occupied.
+    pub fn traversable(&self, i: usize, radius_m: f64) -> bool {
+        self.class(i) == FREE && self.clearance_m(i) >= radius_m
+    }
+
+    /// The 4-neighbours of cell `i` inside the window.
+    pub fn neighbours4(&self, i: usize) -> impl Iterator<Item = usize> {
+        let (x, y) = self.xy(i);
+        let (w, h) = (self.w, self.h);
+        [
+            (x + 1 < w).then(|| i + 1),
+            (x > 0).then(|| i - 1),
+            (y + 1 < h).then(|| i + w),
+            (y > 0).then(|| i - w),
+        ]
+        .into_iter()
+        .flatten()
+    }
+
+    /// The 8-neighbours of cell `i` inside the window, with their step
+    /// lengths in cells (1 or √2).
+    pub fn neighbours8(&self, i: usize) -> impl Iterator<Item = (usize, f64)> {
+        let (x, y) = self.xy(i);
+        let (w, h) = (self.w as i64, self.h as i64);
+        let (x, y) = (x as i64, y as i64);
+        const D: [(i64, i64, f64); 8] = [
+            (1, 0, 1.0),
+            (-1, 0, 1.0),
+            (0, 1, 1.0),
+            (0, -1, 1.0),
+            (1, 1, std::f64::consts::SQRT_2),
+            (1, -1, std::f64::consts::SQRT_2),
+            (-1, 1, std::f64::consts::SQRT_2),
+            (-1, -1, std::f64::consts::SQRT_2),
+        ];
+        D.into_iter().filter_map(move |(dx, dy, l)| {
+            let (nx, ny) = (x + dx, y + dy);
+            (nx >= 0 && ny >= 0 && nx < w && ny < h).then_some(((ny * w + nx) as usize, l))
+        })
+    }
+
+    /// The traversable cell nearest to map point (x, y) within `reach_m`
+    /// (the point's own cell first), searching outwards ring by ring.
+    pub fn nearest_traversable(
+        &self,
+        x_m: f64,
+        y_m: f64,
+        radius_m: f64,
+        reach_m: f64,
+    ) -> Option<usize> {
+        let (cx, cy) = (
+            (x_m / self.cell_m).floor() as i64 - i64::from(self.ix0),
+            (y_m / self.cell_m).floor() as i64 - i64::from(self.iy0),
+        );
+        let rings = (reach_m / self.cell_m).ceil().max(0.0) as i64;
+        let mut best: Option<(f64, usize)> = None;
+        for k in 0..=rings {
+            for dy in -k..=k {
+                for dx in -k..=k {
+                    if dx.abs() != k && dy.abs() != k {
+                        continue;
+                    }
+                    let (x, y) = (cx + dx, cy + dy);
+                    if x < 0 || y < 0 || x >= self.w as i64 || y >= self.h as i64 {
+                        continue;
+                    }
+                    let i = y as usize * self.w + x as usize;
+                    if !self.traversable(i, radius_m) {
+                        continue;
+                    }
+                    let (px, py) = self.centre(i);
+                    let d = (px - x_m).hypot(py - y_m);
+                    if d <= reach_m && best.is_none_or(|(b, _)| d < b) {
+                        best = Some((d, i));
+                    }
+                }
+            }
+            // A ring further out cannot hold anything nearer than what an
+            // inner ring found, once past one cell diagonal.
+            if best.is_some_and(|(b, _)| b < (k as f64 - 1.0) * self.cell_m) {
+                break;
+            }
+        }
+        best.map(|(_, i)| i)
+    }
+}
+
+/// Clearance of every cell: the exact Euclidean distance transform of the
+/// occupied cells (Felzenszwalb and Huttenlocher's lower envelope of
+/// parabolas, by columns then by rows), in metres.
+fn distance_transform(class: &[u8], w: usize, h: usize, cell_m: f64) -> Vec<f32> {
+    const INF: f64 = 1e20;
+    let mut g = vec![INF; w * h];
+    for (gi, &c) in g.iter_mut().zip(class) {
+        if c == OCCUPIED {
+            *gi = 0.0;
+        }
+    }
+    let n = w.max(h);
+    let mut f = vec![0.0f64; n];
+    let mut d = vec![0.0f64; n];
+    let mut v = vec![0usize; n];
+    let mut z = vec![0.0f64; n + 1];
+    // Columns.
+    for x in 0..w {
+        for y in 0..h {
+            f[y] = g[y * w + x];
+        }
+        dt_1d(&f[..h], &mut d[..h], &mut v, &mut z);
+        for y in 0..h {
+            g[y * w + x] = d[y];
+        }
+    }
+    // Rows.
+    for y in 0..h {
+        f[..w].copy_from_slice(&g[y * w..y * w + w]);
+        dt_1d(&f[..w], &mut d[..w], &mut v, &mut z);
+        g[y * w..y * w + w].copy_from_slice(&d[..w]);
+    }
+    g.iter()
+        .map(|&sq| {
+            if sq >= INF * 0.5 {
+                f32::INFINITY
+            } else {
+                (sq.sqrt() * cell_m) as f32
+            }
+        })
+        .collect()
+}
+
+/// One dimension of the squared distance transform: `d[q]` is the minimum
+/// over p of (q − p)² + f[p].
+fn dt_1d(f: &[f64], d: &mut [f64], v: &mut [usize], z: &mut [f64]) {
+    let n = f.len();
+    if n == 0 {
+        return;
+    }
+    const INF: f64 = 1e20;
+    // Cells with no occupied cell in reach stay "infinitely" far; the
+    // envelope is built only from finite parabolas.
+    let mut k: isize = -1;
+    for q in 0..n {
+        if f[q] >= INF * 0.5 {
+            continue;
+        }
+        loop {
+            if k < 0 {
+                k = 0;
+                v[0] = q;
+                z[0] = -INF;
+                z[1] = INF;
+                break;
+            }
+            let p = v[k as usize];
+            let s =
+                ((f[q] + (q * q) as f64) - (f[p] + (p * p) as f64)) / (2.0 * (q as f64 - p as f64));
+            if s <= z[k as usize] {
+                k -= 1;
+                continue;
+            }
+            k += 1;
+            v[k as usize] = q;
+            z[k as usize] = s;
+            z[k as usize + 1] = INF;
+            break;
+        }
+    }
+    if k < 0 {
+        d.iter_mut().for_each(|x| *x = INF);
+        return;
+    }
+    let mut j = 0usize;
+    for (q, dq) in d.iter_mut().enumerate() {
+        while z[j + 1] < q as f64 {
+            j += 1;
+        }
+        let p = v[j];
+        let dx = q as f64 - p as f64;
+        *dq = dx * dx + f[p];
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::mapping::grid::GridParams;
+
+    #[test]
+    fn clearance_is_the_euclidean_distance_to_the_nearest_occupied_cell() {
+        let g = NavGrid::from_rows(&["#.....", "......", "......", ".....#"], 0.1);
+        // Cell (3, 1): to (0, 0) is √10, to (5, 3) is √8 cells.
+        let i = g.index_of(0.35, 0.15).expect("inside");
+        assert!((g.clearance_m(i) - 8f64.sqrt() * 0.1).abs() < 1e-6);
+        let o = g.index_of(0.05, 0.05).expect("inside");
+        assert_eq!(g.clearance_m(o), 0.0);
+        // Brute force over every cell.
+        for i in 0..g.len() {
+            let (x, y) = g.xy(i);
+            let want = [(0usize, 0usize), (5, 3)]
+                .iter()
+                .map(|&(ox, oy)| ((x as f64 - ox as f64).hypot(y as f64 - oy as f64)) * 0.1)
+                .fold(f64::INFINITY, f64::min);
+            assert!((g.clearance_m(i) - want).abs() < 1e-6, "cell {x},{y}");
+        }
+    }
+
+    #[test]
+    fn nothing_occupied_is_infinitely_clear() {
+        let g = NavGrid::from_rows(&["....", "...."], 0.05);
+        assert!(g.clearance_m(3).is_infinite());
+        assert!(g.traversable(3, 0.2));
+    }
+
+    #[test]
+    fn an_0_8_m_door_is_traversable_for_the_robot_down_its_middle() {
+        // A wall along y = 1 m with a 0.8 m door, 0.05 m cells.
+        let mut map = OccupancyGrid::new(&GridParams::default());
+        for ix in -40..40 {
+            for iy in -20..20 {
+                map.add_log_odds(CellIndex::new(ix, iy), -3.0);
+            }
+        }
+        for ix in -40..40 {
+            if !(-8..8).contains(&ix) {
+                map.add_log_odds(CellIndex::new(ix, 0), 6.0);
+            }
+        }
+        let g = NavGrid::from_map(&map, (0.0, 0.0)).expect("known");
+        let door = g.index_of(0.0, 0.025).expect("door");
+        assert!(g.traversable(door, 0.203), "{}", g.clearance_m(door));
+        let jamb = g.index_of(-0.3, 0.025).expect("near the jamb");
+        assert!(!g.traversable(jamb, 0.203));
+        // Outside the known part: unknown, never traversable.
+        assert!(g.index_of(0.0, 5.0).is_none_or(|i| !g.traversable(i, 0.2)));
+        let near = g
+            .nearest_traversable(-0.35, 0.025, 0.203, 0.5)
+            .expect("the door's middle is near");
+        let (x, _) = g.centre(near);
+        assert!(x > -0.3 && x < 0.0, "between the jamb and the middle: {x}");
+    }
+}
