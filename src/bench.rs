@@ -76,6 +76,9 @@ pub struct BenchRow {
     /// Simulated seconds until that share first reached 95 %; `None`
     /// (the table's `-`, JSON `null`): never.
     pub t95_s: Option<f64>,
+    /// The same once the map is placed on the world as well as it fits:
+    /// how much was explored, a pose error apart.
+    pub aligned_coverage_pct: f64,
     /// Where the robot really ended, from where it started.
     pub end_from_start_m: f64,
     pub poor_matches: u64,
@@ -118,6 +121,7 @@ impl BenchRow {
             collisions: sim.collisions,
             coverage_pct: sim.coverage.final_pct,
             t95_s: sim.coverage.t95_s,
+            aligned_coverage_pct: sim.coverage.aligned_pct,
             end_from_start_m: sim.end_distance_from_start_m,
             poor_matches: s.mapping.poor_matches,
             scans: s.mapping.scans,
@@ -196,6 +200,12 @@ pub const COLUMNS: &[Column] = &[
         key: "coverage_pct",
         decimals: 1,
         value: |r| r.coverage_pct,
+    },
+    Column {
+        header: "aligned %",
+        key: "aligned_coverage_pct",
+        decimals: 1,
+        value: |r| r.aligned_coverage_pct,
     },
     Column {
         header: "t95 s",

@@ -16,6 +16,15 @@ pub trait RangeWorld: Send + Sync {
     /// What a laser beam from `origin` at world angle `angle_rad` hits;
     /// `None` if nothing within `max_range_m`.
     fn laser_range_m(&self, origin: (f64, f64), angle_rad: f64, max_range_m: f64) -> Option<f64>;
+
+    /// Whether a round robot of `radius_m` may move its centre from `from`
+    /// to `to`: false when that would push it into something (a base
+    /// against a wall stops, it does not pass through). Moving out of a
+    /// contact is always allowed. The default, for worlds without solid
+    /// things: always.
+    fn can_move(&self, _from: (f64, f64), _to: (f64, f64), _radius_m: f64) -> bool {
+        true
+    }
 }
 
 /// Where a simulated robot really is: the base mock knows, the laser mock

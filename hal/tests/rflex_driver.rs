@@ -16,7 +16,7 @@ use fusemap_hal::rflex::{
 };
 use fusemap_hal::sample::{Odometry, Pose2, SonarStatus, VelocityCommand};
 use fusemap_hal::transport::{open_serial, MemLink};
-use fusemap_hal::world::WallWorld;
+use fusemap_hal::world::{RangeWorld, WallWorld};
 use tokio::sync::watch;
 use tokio::task::JoinHandle;
 
@@ -35,8 +35,12 @@ struct Rig {
 }
 
 fn plug_in(slot: &Slot, cfg: MockBaseConfig) -> MockBaseHandle {
+    plug_into(slot, cfg, Arc::new(WallWorld::default_room()))
+}
+
+fn plug_into(slot: &Slot, cfg: MockBaseConfig, world: Arc<dyn RangeWorld>) -> MockBaseHandle {
     let (host, device, _h) = MemLink::pair(115_200);
-    let mock = MockBase::new(cfg, Arc::new(WallWorld::default_room()));
+    let mock = MockBase::new(cfg, world);
     let handle = mock.handle();
     tokio::spawn(mock.run(device));
     *slot.lock().expect("slot") = Some(host);
@@ -44,8 +48,12 @@ fn plug_in(slot: &Slot, cfg: MockBaseConfig) -> MockBaseHandle {
 }
 
 fn start(mock_cfg: MockBaseConfig, cfg: DriverConfig) -> Rig {
+    start_in(mock_cfg, cfg, Arc::new(WallWorld::default_room()))
+}
+
+fn start_in(mock_cfg: MockBaseConfig, cfg: DriverConfig, world: Arc<dyn RangeWorld>) -> Rig {
     let slot: Slot = Arc::new(Mutex::new(None));
-    let mock = plug_in(&slot, mock_cfg);
+    let mock = plug_into(&slot, mock_cfg, world);
     let (ev_tx, events) = bounded(4096);
     let (cmd, cmd_rx) = latest();
     let (shutdown, sd_rx) = watch::channel(false);
@@ -209,6 +217,55 @@ async fn driver_initialises_releases_brake_and_odometry_follows_a_square() {
     let (summary, _) = rig.stop().await;
     assert!(summary.session.stats().odometry_published > 100);
     assert_eq!(summary.session.decoder_stats().frames_dropped(), 0);
+}
+
+/// The default room with a solid wall across x = 1.5 m for contacts.
+struct WallAhead(WallWorld);
+
+impl RangeWorld for WallAhead {
+    fn sonar_range_m(&self, sensor: &Pose2, half_angle_rad: f64, max_range_m: f64) -> Option<f64> {
+        self.0.sonar_range_m(sensor, half_angle_rad, max_range_m)
+    }
+
+    fn laser_range_m(&self, origin: (f64, f64), angle_rad: f64, max_range_m: f64) -> Option<f64> {
+        self.0.laser_range_m(origin, angle_rad, max_range_m)
+    }
+
+    fn can_move(&self, from: (f64, f64), to: (f64, f64), radius_m: f64) -> bool {
+        to.0 + radius_m < 1.5 || to.0 <= from.0
+    }
+}
+
+#[tokio::test(start_paused = true)]
+async fn with_contacts_on_the_base_stops_against_a_wall_and_its_odometry_too() {
+    let mock = MockBaseConfig {
+        contact_radius_m: Some(0.2),
+        ..MockBaseConfig::default()
+    };
+    let world = Arc::new(WallAhead(WallWorld::default_room()));
+    let mut rig = start_in(mock, DriverConfig::default(), world);
+    rig.wait_for("ready", Duration::from_secs(2), is_up).await;
+    // 0.3 m/s for 8 s would be 2.4 m: the wall stops it at 1.3 m.
+    let ahead = VelocityCommand {
+        v_mps: 0.3,
+        omega_radps: 0.0,
+    };
+    rig.run_for(Duration::from_secs(8), Some(ahead)).await;
+    let truth = rig.mock.true_pose();
+    assert!(
+        truth.x_m < 1.3 + 1e-9 && truth.x_m > 1.25,
+        "stopped at the wall: {truth:?}"
+    );
+    let odo = rig.last_odometry().pose;
+    assert!(odo.x_m < 1.35, "the wheels stood too: {odo:?}");
+    // Turning on the spot and backing away still work.
+    let back = VelocityCommand {
+        v_mps: -0.3,
+        omega_radps: 0.0,
+    };
+    rig.run_for(Duration::from_secs(2), Some(back)).await;
+    assert!(rig.mock.true_pose().x_m < 0.9, "{:?}", rig.mock.true_pose());
+    let _ = rig.stop().await;
 }
 
 #[tokio::test(start_paused = true)]

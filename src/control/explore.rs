@@ -188,6 +188,8 @@ pub struct ExploreStats {
     pub frontiers: usize,
     /// Times a frontier turned up on the way home.
     pub returns_to_exploring: u64,
+    /// Sweeps asked for because there was nowhere to go.
+    pub refresh_sweeps: u64,
     /// Seconds from the first plan to standing at home; `None`: not done.
     pub explored_after_s: Option<f64>,
     /// Whether exploration ended at the start (false: home unreachable).
@@ -198,11 +200,16 @@ pub struct ExploreStats {
 #[derive(Clone, Copy, Debug, PartialEq)]
 struct Goal {
     at: (f64, f64),
-    id: u64,
     best_cost: f64,
     since: Stamp,
-    arrived: Option<Stamp>,
+    /// When the robot stood at it, and the sweep asked for then.
+    arrived: Option<(Stamp, u64)>,
 }
+
+/// A robot with nowhere to go sweeps round at most this often (the sweep
+/// refreshes the map round it: a person's trace across a corridor, seen
+/// free again, no longer closes the way).
+pub const REFRESH_SWEEP_EVERY: Duration = Duration::from_secs(20);
 
 /// One step's inputs.
 #[derive(Clone, Copy, Debug)]
@@ -222,7 +229,9 @@ pub struct Explorer {
     state: ExploreState,
     seq: u64,
     goal: Option<Goal>,
-    goal_ids: u64,
+    sweep_ids: u64,
+    /// The last sweep asked for because there was nowhere to go.
+    refresh: Option<(Stamp, u64)>,
     blacklist: Vec<(f64, f64)>,
     stuck_seen: u64,
     t0: Option<Stamp>,
@@ -236,7 +245,8 @@ impl Explorer {
             state: ExploreState::Starting,
             seq: 0,
             goal: None,
-            goal_ids: 0,
+            sweep_ids: 0,
+            refresh: None,
             blacklist: Vec::new(),
             stuck_seen: 0,
             t0: None,
@@ -281,6 +291,25 @@ impl Explorer {
         self.plan(now, Vec::new(), None)
     }
 
+    fn new_sweep(&mut self) -> u64 {
+        self.sweep_ids += 1;
+        self.sweep_ids
+    }
+
+    /// Nowhere to go this step: stand, and sweep round now and then.
+    fn stuck_here(&mut self, now: Stamp) -> Plan {
+        let id = match self.refresh {
+            Some((t, id)) if now.since(t) < REFRESH_SWEEP_EVERY => id,
+            _ => {
+                let id = self.new_sweep();
+                self.refresh = Some((now, id));
+                self.stats.refresh_sweeps += 1;
+                id
+            }
+        };
+        self.plan(now, Vec::new(), Some(id))
+    }
+
     fn give_up(&mut self, at: (f64, f64)) {
         self.blacklist.push(at);
         self.stats.given_up += 1;
@@ -309,11 +338,9 @@ impl Explorer {
                 g
             }
             _ => {
-                self.goal_ids += 1;
                 self.stats.goals += 1;
                 let g = Goal {
                     at,
-                    id: self.goal_ids,
                     best_cost: cost,
                     since: now,
                     arrived: None,
@@ -336,9 +363,9 @@ impl Explorer {
         let t0 = *self.t0.get_or_insert(now);
         let r = self.p.radius_m;
         let Some(start) = grid.nearest_traversable(pose.x_m, pose.y_m, r, 0.6) else {
-            // Off the known floor (the map is young, or the pose jumped):
-            // stand, the controller sweeps.
-            return self.idle(now);
+            // Off the known floor (the map is young, something stands
+            // round the robot, or the pose jumped): look round.
+            return self.stuck_here(now);
         };
         let reach = planner::search(grid, start, &self.cost_params());
         if inp.stuck_events > self.stuck_seen {
@@ -363,10 +390,10 @@ impl Explorer {
                 let mut g = self.track(now, at, best.cost_m);
                 let near = (pose.x_m - at.0).hypot(pose.y_m - at.1) < self.p.arrive_m;
                 if near && g.arrived.is_none() {
-                    g.arrived = Some(now);
+                    g.arrived = Some((now, self.new_sweep()));
                     self.goal = Some(g);
                 }
-                if let Some(a) = g.arrived {
+                if let Some((a, _)) = g.arrived {
                     if now.since(a) > self.p.linger {
                         self.stats.given_up_unseen += 1;
                         self.give_up(at);
@@ -382,13 +409,13 @@ impl Explorer {
                     continue;
                 };
                 let path = planner::points(grid, &cells, self.p.path_every);
-                let sweep = g.arrived.map(|_| g.id);
+                let sweep = g.arrived.map(|(_, id)| id);
                 return self.plan(now, path, sweep);
             }
             if self.state == ExploreState::Exploring {
                 // Every candidate given up within this step: try again at
-                // the next, standing.
-                return self.idle(now);
+                // the next, looking round meanwhile.
+                return self.stuck_here(now);
             }
         }
         // Returning.
@@ -423,7 +450,9 @@ impl Explorer {
                 path.push((0.0, 0.0));
                 self.plan(now, path, None)
             }
-            None => self.idle(now),
+            // No way home in the map as it is: look round (what closed the
+            // way may have been a person), and try again.
+            None => self.stuck_here(now),
         }
     }
 

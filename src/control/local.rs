@@ -193,7 +193,17 @@ pub struct Tracker {
     index: usize,
     /// The side (+1 left, −1 right) last chosen round an obstacle.
     side: f64,
+    /// Steps in a row with no open direction towards the path.
+    blocked_steps: u32,
+    /// Steps left of taking any open direction.
+    escape_steps: u32,
 }
+
+/// Blocked this many steps in a row (2 s at 20 Hz), the robot takes any
+/// open direction, even away from the path, for [`ESCAPE_STEPS`]: a person
+/// waiting for it to clear their way would otherwise wait for ever.
+const BLOCKED_STEPS_BEFORE_ANY_WAY: u32 = 40;
+const ESCAPE_STEPS: u32 = 30;
 
 /// What the local planner decided.
 #[derive(Clone, Copy, Debug, PartialEq)]
@@ -291,8 +301,19 @@ impl Tracker {
         } else {
             let runs = FreeRuns::of(obstacles, r);
             // The open sector nearest the wanted bearing, the side chosen
-            // last time winning ties (no dithering left and right).
-            let limit = 100f64.to_radians();
+            // last time winning ties (no dithering left and right); after
+            // a while blocked, any open sector, with a shorter run.
+            if self.blocked_steps >= BLOCKED_STEPS_BEFORE_ANY_WAY {
+                self.blocked_steps = 0;
+                self.escape_steps = ESCAPE_STEPS;
+            }
+            let any_way = self.escape_steps > 0;
+            self.escape_steps = self.escape_steps.saturating_sub(1);
+            let (limit, need) = if any_way {
+                (PI, need.min(0.4))
+            } else {
+                (100f64.to_radians(), need)
+            };
             let mut best: Option<(f64, f64)> = None;
             for k in 0..SECTORS {
                 let a = sector_angle(k);
@@ -318,6 +339,11 @@ impl Tracker {
                     want
                 }
             }
+        };
+        self.blocked_steps = if blocked {
+            self.blocked_steps.saturating_add(1)
+        } else {
+            0
         };
         let turn_limit = p.turn_in_place_deg.to_radians();
         let w = (1.5 * heading).clamp(-p.max_turn_radps, p.max_turn_radps);

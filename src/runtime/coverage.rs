@@ -148,6 +148,104 @@ impl ReachableSpace {
     }
 }
 
+/// How far [`ReachableSpace::best_aligned`] searches: shifts within this
+/// many metres and turns within this many degrees.
+pub const ALIGN_SHIFT_M: f64 = 2.0;
+pub const ALIGN_TURN_DEG: f64 = 6.0;
+
+/// A rigid correction of the map: turn by `turn_rad` about the truth's
+/// centroid, then shift.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Serialize)]
+pub struct Alignment {
+    pub dx_m: f64,
+    pub dy_m: f64,
+    pub turn_deg: f64,
+}
+
+impl ReachableSpace {
+    /// The truth's centroid in the map frame.
+    fn centroid(&self) -> (f64, f64) {
+        let n = self.cells.len().max(1) as f64;
+        let (sx, sy) = self.cells.iter().fold((0.0, 0.0), |(sx, sy), c| {
+            (sx + f64::from(c.ix), sy + f64::from(c.iy))
+        });
+        ((sx / n + 0.5) * self.cell_m, (sy / n + 0.5) * self.cell_m)
+    }
+
+    /// The share of the truth cells in `cells` that `fused` knows as free
+    /// once the map is moved by `a` (the truth moved the other way).
+    fn share_moved(&self, cells: &[CellIndex], fused: &OccupancyGrid, a: &Alignment) -> f64 {
+        if cells.is_empty() {
+            return 0.0;
+        }
+        let (cx, cy) = self.centroid();
+        let (s, c) = (-a.turn_deg.to_radians()).sin_cos();
+        let n = cells
+            .iter()
+            .filter(|cell| {
+                let (x, y) = (
+                    (f64::from(cell.ix) + 0.5) * self.cell_m - cx - a.dx_m,
+                    (f64::from(cell.iy) + 0.5) * self.cell_m - cy - a.dy_m,
+                );
+                let (mx, my) = (c * x - s * y + cx, s * x + c * y + cy);
+                fused.occupancy(fused.cell_of(mx, my)) == Occupancy::Free
+            })
+            .count();
+        n as f64 / cells.len() as f64
+    }
+
+    /// The best share over rigid corrections of the map within
+    /// [`ALIGN_SHIFT_M`] and [`ALIGN_TURN_DEG`] (coarse to fine, on a
+    /// sample of the truth first): how much of the building is mapped,
+    /// whatever a pose error early in the run did to the map's placement.
+    /// A map split by a pose jump counts only its better-placed part.
+    pub fn best_aligned(&self, fused: &OccupancyGrid) -> (f64, Alignment) {
+        if self.cells.is_empty() || (fused.cell_size_m() - self.cell_m).abs() > 1e-9 {
+            return (0.0, Alignment::default());
+        }
+        let every = (self.cells.len() / 3000).max(1);
+        let sample: Vec<CellIndex> = self.cells.iter().step_by(every).copied().collect();
+        let mut best = (
+            self.share_moved(&sample, fused, &Alignment::default()),
+            Alignment::default(),
+        );
+        let search = |around: Alignment,
+                      step_m: f64,
+                      shifts: i32,
+                      step_deg: f64,
+                      turns: i32,
+                      best: &mut (f64, Alignment)| {
+            for i in -shifts..=shifts {
+                for j in -shifts..=shifts {
+                    for k in -turns..=turns {
+                        let a = Alignment {
+                            dx_m: around.dx_m + f64::from(i) * step_m,
+                            dy_m: around.dy_m + f64::from(j) * step_m,
+                            turn_deg: around.turn_deg + f64::from(k) * step_deg,
+                        };
+                        let share = self.share_moved(&sample, fused, &a);
+                        if share > best.0 {
+                            *best = (share, a);
+                        }
+                    }
+                }
+            }
+        };
+        let coarse = (ALIGN_SHIFT_M / 0.2).round() as i32;
+        search(
+            Alignment::default(),
+            0.2,
+            coarse,
+            1.5,
+            (ALIGN_TURN_DEG / 1.5).round() as i32,
+            &mut best,
+        );
+        search(best.1, 0.05, 3, 0.5, 2, &mut best);
+        let a = best.1;
+        (self.share_moved(&self.cells, fused, &a), a)
+    }
+}
+
 /// Coverage over a run, for the summary.
 #[derive(Clone, Debug, Default, Serialize, PartialEq)]
 pub struct CoverageReport {
@@ -166,6 +264,12 @@ pub struct CoverageReport {
     pub t95_s: Option<f64>,
     /// (seconds, percent) every [`SERIES_PERIOD_S`] and at the end.
     pub series: Vec<(f64, f64)>,
+    /// Share of the truth known free at the end once the map is placed on
+    /// the world as well as it fits (rigidly, within 2 m and 6°): how much
+    /// of the building was explored, a pose error apart. Percent.
+    pub aligned_pct: f64,
+    /// The correction that gave it.
+    pub alignment: Alignment,
 }
 
 /// How often the over-time series keeps a point.
@@ -225,6 +329,15 @@ impl CoverageTrack {
         if let Some(last) = self.last {
             r.series.push(last);
         }
+        r
+    }
+
+    /// The report with the aligned share of the final map.
+    pub fn final_report(&self, fused: &OccupancyGrid) -> CoverageReport {
+        let mut r = self.report();
+        let (share, a) = self.space.best_aligned(fused);
+        r.aligned_pct = 100.0 * share;
+        r.alignment = a;
         r
     }
 
@@ -301,5 +414,26 @@ mod tests {
         assert!((r.final_pct - 100.0).abs() < 1e-9);
         assert_eq!(r.series.first(), Some(&(0.0, 0.0)));
         assert_eq!(r.series.last().map(|p| p.0), Some(2.5));
+    }
+
+    #[test]
+    fn a_map_placed_half_a_metre_off_is_found_by_the_alignment() {
+        let sim = boxed();
+        let s = ReachableSpace::of(&sim, sim.world().start(), 0.2, 0.05);
+        let mut g = OccupancyGrid::new(&GridParams::default());
+        // The truth drawn 0.5 m east, 0.25 m north of where it is.
+        for c in &s.cells {
+            g.add_log_odds(CellIndex::new(c.ix + 10, c.iy + 5), -3.0);
+        }
+        let placed = s.known_free_share(&g);
+        assert!(placed < 0.8, "{placed}");
+        let (share, a) = s.best_aligned(&g);
+        assert!((share - 1.0).abs() < 1e-9, "{share} with {a:?}");
+        // The map is moved back by what it was drawn off (a turn of half a
+        // degree about the middle of so small a box moves no cell).
+        assert!(
+            (a.dx_m + 0.5).abs() < 1e-9 && (a.dy_m + 0.25).abs() < 1e-9 && a.turn_deg.abs() <= 0.5,
+            "{a:?}"
+        );
     }
 }

@@ -59,6 +59,7 @@ pub struct ExploreWorker {
     pub period: Duration,
     /// Time to build the navigation grid and plan, per tick.
     plan_time: Histogram,
+    given_up_seen: usize,
 }
 
 impl ExploreWorker {
@@ -84,6 +85,7 @@ impl ExploreWorker {
             stats: LoopStats::default(),
             period,
             plan_time: Histogram::new(),
+            given_up_seen: 0,
         }
     }
 
@@ -113,6 +115,28 @@ impl ExploreWorker {
             grid: grid.as_ref(),
             stuck_events: self.stuck_events,
         });
+        let before = self.last_plan.as_ref().map(|p| p.state);
+        if before != Some(plan.state) {
+            tracing::info!(
+                state = plan.state.word(),
+                t_s = now.as_secs_f64(),
+                "exploration"
+            );
+        }
+        let given_up = self.explorer.given_up().len();
+        if given_up > self.given_up_seen {
+            self.given_up_seen = given_up;
+            if let Some(&(x, y)) = self.explorer.given_up().last() {
+                tracing::info!(x_m = x, y_m = y, t_s = now.as_secs_f64(), "goal given up");
+            }
+        }
+        if plan.path.is_empty() && plan.state != ExploreState::Explored {
+            tracing::debug!(
+                t_s = now.as_secs_f64(),
+                state = plan.state.word(),
+                "no path"
+            );
+        }
         let plan = Arc::new(plan);
         self.plan_tx.send(plan.clone());
         self.last_plan = Some(plan);

@@ -164,6 +164,7 @@ fn prepare(
             trans_noise_frac: opts.odometry_noise_frac,
             rot_noise_frac: opts.odometry_noise_frac,
             battery_v: opts.battery_v,
+            contact_radius_m: Some(cfg.robot_radius_m),
             ..MockBaseConfig::default()
         },
         world.clone(),
@@ -276,6 +277,9 @@ impl Observer for WorldObserver {
         let t0 = *self.t0.get_or_insert(now);
         self.last = now;
         let pose = self.base.true_pose();
+        // People move on, and wait for the robot when it is in their way.
+        self.world
+            .update_people(self.world.now_s(), (pose.x_m, pose.y_m), self.radius_m);
         self.truth.push((now, self.start_inv.compose(&pose)));
         let contact = self.world.collides(&pose, self.radius_m);
         if contact && !self.in_contact {
@@ -365,7 +369,7 @@ impl Observer for WorldObserver {
             poses_compared: n,
             collisions: self.collisions,
             true_wall_distance: self.true_wall.report(),
-            coverage: coverage.report(),
+            coverage: coverage.final_report(pipeline.mapper().fused_map()),
             end_distance_from_start_m: (end.x_m - self.start.x_m).hypot(end.y_m - self.start.y_m),
             end_speed_mps: speed.v_mps.abs(),
             end_turn_radps: speed.omega_radps.abs(),

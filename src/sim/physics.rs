@@ -165,12 +165,29 @@ struct Hit {
     incidence_rad: Option<f64>,
 }
 
+/// A person walking towards the robot stops when the gap between them
+/// (edge to edge, along the walk) is this, and waits until the robot is
+/// out of the way: people step aside or wait for a slow robot; walking
+/// into one is not what they do.
+pub const PERSON_KEEPS_M: f64 = 0.5;
+
+/// How a person's walk has gone so far.
+#[derive(Clone, Copy, Debug, PartialEq)]
+struct Walk {
+    /// Distance along the out-and-back walk at `at_s`.
+    walked_m: f64,
+    at_s: f64,
+    /// Waiting for the robot ahead.
+    paused: bool,
+}
+
 /// A [`World`] with sensor physics, a clock for its people, and noise.
 pub struct SimWorld {
     world: World,
     cfg: SimConfig,
     clock: Arc<dyn Clock>,
     rng: Mutex<Rng>,
+    walks: Mutex<Vec<Walk>>,
 }
 
 impl std::fmt::Debug for SimWorld {
@@ -191,11 +208,23 @@ impl SimWorld {
     ) -> Result<SimWorld, SimConfigError> {
         cfg.validate()?;
         let rng = Mutex::new(Rng::new(cfg.seed));
+        let walks = Mutex::new(
+            world
+                .people()
+                .iter()
+                .map(|p| Walk {
+                    walked_m: p.start_offset_m,
+                    at_s: 0.0,
+                    paused: false,
+                })
+                .collect(),
+        );
         Ok(SimWorld {
             world,
             cfg,
             clock,
             rng,
+            walks,
         })
     }
 
@@ -213,15 +242,56 @@ impl SimWorld {
     }
 
     /// Each person's centre and radius at time `t_s`: `(x_m, y_m, radius_m)`.
+    /// People walk on from where [`update_people`](Self::update_people)
+    /// last left them (paused ones stand); without updates they walk their
+    /// paths without a pause.
     pub fn people_at(&self, t_s: f64) -> Vec<(f64, f64, f64)> {
+        let walks = self.walks.lock().unwrap_or_else(|e| e.into_inner());
         self.world
             .people()
             .iter()
-            .map(|p| {
-                let (x, y) = p.position_at(t_s);
+            .zip(walks.iter())
+            .map(|(p, w)| {
+                // A time before the last update (or NaN) sees the person
+                // where the update left them.
+                let walked = if !w.paused && t_s > w.at_s {
+                    w.walked_m + p.speed_mps * (t_s - w.at_s)
+                } else {
+                    w.walked_m
+                };
+                let ((x, y), _) = p.walked_to(walked);
                 (x, y, p.radius_m)
             })
             .collect()
+    }
+
+    /// Moves the people on to `t_s` and decides who waits: a person with
+    /// the robot (a disc of `robot_radius_m` at `robot`) ahead in their
+    /// lane, nearer than [`PERSON_KEEPS_M`] edge to edge, stops until it is
+    /// not. The simulator's observer calls this every sample with the true
+    /// pose; the sensors then see the people where this left them.
+    pub fn update_people(&self, t_s: f64, robot: (f64, f64), robot_radius_m: f64) {
+        let mut walks = self.walks.lock().unwrap_or_else(|e| e.into_inner());
+        for (p, w) in self.world.people().iter().zip(walks.iter_mut()) {
+            if t_s > w.at_s {
+                if !w.paused {
+                    w.walked_m += p.speed_mps * (t_s - w.at_s);
+                }
+                w.at_s = t_s;
+            }
+            let ((x, y), (dx, dy)) = p.walked_to(w.walked_m);
+            let (rx, ry) = (robot.0 - x, robot.1 - y);
+            let along = rx * dx + ry * dy;
+            let across = (rx * dy - ry * dx).abs();
+            let reach = p.radius_m + robot_radius_m;
+            w.paused = along > 0.0 && along < reach + PERSON_KEEPS_M && across < reach + 0.1;
+        }
+    }
+
+    /// How many people are waiting for the robot now.
+    pub fn people_waiting(&self) -> usize {
+        let walks = self.walks.lock().unwrap_or_else(|e| e.into_inner());
+        walks.iter().filter(|w| w.paused).count()
     }
 
     fn gaussian(&self) -> f64 {
@@ -395,6 +465,13 @@ impl RangeWorld for SimWorld {
         let r = self.laser_true_range_m(origin, angle_rad, max)?;
         let noisy = (r + self.cfg.laser_sigma_m * self.gaussian()).max(0.0);
         (noisy <= max).then_some(noisy)
+    }
+
+    /// A move that ends in contact (walls, glass, low obstacles, people)
+    /// and nearer to it than the robot started is refused.
+    fn can_move(&self, from: (f64, f64), to: (f64, f64), radius_m: f64) -> bool {
+        let after = self.clearance_m(to.0, to.1);
+        after >= radius_m || after >= self.clearance_m(from.0, from.1)
     }
 }
 
@@ -631,6 +708,35 @@ path = [[3, 0], [7, 0]]
         assert!(w.collides(&Pose2::new(5.3, 0.0, 0.0), 0.2));
         clock.set_s(0.0);
         assert!(!w.collides(&Pose2::new(5.3, 0.0, 0.0), 0.2));
+    }
+
+    #[test]
+    fn a_person_with_the_robot_ahead_waits_and_walks_on_once_it_is_out_of_the_way() {
+        let (w, clock) = sim(WALKER, quiet());
+        // The walker starts at (3, 0) heading +x at 1 m/s; the robot stands
+        // at (4.5, 0): 1.5 m ahead, gap 1.05 m.
+        w.update_people(0.0, (4.5, 0.0), 0.2);
+        assert_eq!(w.people_waiting(), 0);
+        // Half a second on, the gap is 0.55 m: still walking; at 0.6 s it
+        // is 0.45 m: waiting.
+        w.update_people(0.5, (4.5, 0.0), 0.2);
+        assert_eq!(w.people_waiting(), 0);
+        w.update_people(0.6, (4.5, 0.0), 0.2);
+        assert_eq!(w.people_waiting(), 1);
+        clock.set_s(5.0);
+        w.update_people(5.0, (4.5, 0.0), 0.2);
+        let (x, _, _) = w.people_at(5.0)[0];
+        assert!((x - 3.6).abs() < 1e-9, "stands where it stopped: {x}");
+        assert!(!w.collides(&Pose2::new(4.5, 0.0, 0.0), 0.2));
+        // The robot moves aside by a metre: the walk goes on.
+        w.update_people(5.05, (4.5, 1.0), 0.2);
+        assert_eq!(w.people_waiting(), 0);
+        let (x, _, _) = w.people_at(6.05)[0];
+        assert!((x - 4.6).abs() < 1e-6, "{x}");
+        // A robot behind the walker does not stop it.
+        let (w, _) = sim(WALKER, quiet());
+        w.update_people(0.0, (2.6, 0.0), 0.2);
+        assert_eq!(w.people_waiting(), 0);
     }
 
     #[test]

@@ -139,29 +139,48 @@ impl Person {
     }
 
     /// Where the person's centre is `t_s` seconds after time zero: out along
-    /// the path to its end, back to its start, and again.
+    /// the path to its end, back to its start, and again (walking on
+    /// without a pause; [`super::SimWorld`] adds the pauses).
     pub fn position_at(&self, t_s: f64) -> (f64, f64) {
+        if !t_s.is_finite() {
+            return self.path_m.first().copied().unwrap_or((0.0, 0.0));
+        }
+        self.walked_to(self.start_offset_m + self.speed_mps * t_s).0
+    }
+
+    /// Where the person is, and the unit direction they walk in, after
+    /// walking `walked_m` along the out-and-back walk from the path's start.
+    pub fn walked_to(&self, walked_m: f64) -> ((f64, f64), (f64, f64)) {
         let first = self.path_m.first().copied().unwrap_or((0.0, 0.0));
         let len = self.path_length_m();
-        if len <= 0.0 || !t_s.is_finite() {
-            return first;
+        if len <= 0.0 || !walked_m.is_finite() {
+            return (first, (1.0, 0.0));
         }
-        let mut s = (self.start_offset_m + self.speed_mps * t_s).rem_euclid(2.0 * len);
-        if s > len {
+        let mut s = walked_m.rem_euclid(2.0 * len);
+        let back = s > len;
+        if back {
             s = 2.0 * len - s;
         }
+        let sign = if back { -1.0 } else { 1.0 };
         for w in self.path_m.windows(2) {
             let leg = (w[1].0 - w[0].0).hypot(w[1].1 - w[0].1);
             if s <= leg {
                 let f = s / leg;
+                let dir = (
+                    sign * (w[1].0 - w[0].0) / leg,
+                    sign * (w[1].1 - w[0].1) / leg,
+                );
                 return (
-                    w[0].0 + f * (w[1].0 - w[0].0),
-                    w[0].1 + f * (w[1].1 - w[0].1),
+                    (
+                        w[0].0 + f * (w[1].0 - w[0].0),
+                        w[0].1 + f * (w[1].1 - w[0].1),
+                    ),
+                    dir,
                 );
             }
             s -= leg;
         }
-        self.path_m.last().copied().unwrap_or(first)
+        (self.path_m.last().copied().unwrap_or(first), (1.0, 0.0))
     }
 }
 

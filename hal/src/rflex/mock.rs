@@ -66,6 +66,11 @@ pub struct MockBaseConfig {
     pub baud: u32,
     /// IR report period when IR is on.
     pub ir_period: Duration,
+    /// The robot's radius for contacts: with `Some`, a move the world says
+    /// would push the robot into something does not happen (the drive
+    /// stalls, the wheels and their counters stand); `None`: the base moves
+    /// wherever it is told.
+    pub contact_radius_m: Option<f64>,
 }
 
 impl Default for MockBaseConfig {
@@ -88,6 +93,7 @@ impl Default for MockBaseConfig {
             step: Duration::from_millis(5),
             baud: 115_200,
             ir_period: Duration::from_millis(100),
+            contact_radius_m: None,
         }
     }
 }
@@ -487,12 +493,22 @@ impl Sim {
         }
         self.trans.step(dt);
         self.rot.step(dt);
-        let (v, w) = (self.trans.speed, self.rot.speed);
+        let (mut v, w) = (self.trans.speed, self.rot.speed);
         // True pose: exact arc integration over the step.
         let p = &mut st.true_pose;
         let th = p.theta_rad + 0.5 * w * dt;
-        p.x_m += v * dt * th.cos();
-        p.y_m += v * dt * th.sin();
+        let to = (p.x_m + v * dt * th.cos(), p.y_m + v * dt * th.sin());
+        let blocked = cfg
+            .contact_radius_m
+            .is_some_and(|r| v != 0.0 && !world.can_move((p.x_m, p.y_m), to, r));
+        if blocked {
+            // Against something: the drive stalls; turning on the spot
+            // still works (the base is round).
+            self.trans.speed = 0.0;
+            v = 0.0;
+        } else {
+            (p.x_m, p.y_m) = to;
+        }
         p.theta_rad = wrap_angle(p.theta_rad + w * dt);
         st.true_velocity = VelocityCommand {
             v_mps: v,
