@@ -115,9 +115,46 @@ pub struct Frontier {
     pub centroid: (f64, f64),
 }
 
-/// The frontiers reachable in `reach`, groups of at least `min_cells`,
-/// leaving out cells for which `excluded` holds. In window order of their
-/// first cell (deterministic).
+/// Unknown space behind a frontier must be at least this large (square
+/// metres) for the frontier to count: a smaller pocket of unknown cells
+/// closed in by known ones is a hole in what was seen (the shadow of a
+/// person who walked past, the trace of one fading from the map, the
+/// floor behind a table leg), not a way into unexplored floor. A doorway
+/// counts: the room behind it is unknown as a whole.
+pub const MIN_UNKNOWN_M2: f64 = 1.0;
+
+/// Whether the unknown cells next to `cells` (4-connected through unknown
+/// cells) hold more than `limit` cells or reach the window's edge (beyond
+/// which everything is unknown). Visits at most `limit` + 1 cells.
+fn opens_onto_unknown(grid: &NavGrid, cells: &[usize], limit: usize) -> bool {
+    let mut seen = std::collections::HashSet::new();
+    let mut stack: Vec<usize> = Vec::new();
+    for &i in cells {
+        for j in grid.neighbours4(i) {
+            if grid.class(j) == UNKNOWN && seen.insert(j) {
+                stack.push(j);
+            }
+        }
+    }
+    let (w, h) = (grid.width(), grid.height());
+    while let Some(i) = stack.pop() {
+        let (x, y) = grid.xy(i);
+        if seen.len() > limit || x == 0 || y == 0 || x + 1 == w || y + 1 == h {
+            return true;
+        }
+        for j in grid.neighbours4(i) {
+            if grid.class(j) == UNKNOWN && seen.insert(j) {
+                stack.push(j);
+            }
+        }
+    }
+    seen.len() > limit
+}
+
+/// The frontiers reachable in `reach`, groups of at least `min_cells`
+/// opening onto at least [`MIN_UNKNOWN_M2`] of unknown space, leaving out
+/// cells for which `excluded` holds. In window order of their first cell
+/// (deterministic).
 pub fn frontiers(
     grid: &NavGrid,
     reach: &Reach,
@@ -134,6 +171,8 @@ pub fn frontiers(
     let mut seen = vec![false; n];
     let mut out = Vec::new();
     let mut stack = Vec::new();
+    let mut members = Vec::new();
+    let hole_cells = (MIN_UNKNOWN_M2 / (grid.cell_m() * grid.cell_m())).ceil() as usize;
     for s in 0..n {
         if !is_frontier[s] || seen[s] {
             continue;
@@ -142,8 +181,10 @@ pub fn frontiers(
         stack.push(s);
         let (mut cells, mut sx, mut sy) = (0usize, 0.0, 0.0);
         let mut best: Option<(f64, usize)> = None;
+        members.clear();
         while let Some(i) = stack.pop() {
             cells += 1;
+            members.push(i);
             let (x, y) = grid.centre(i);
             sx += x;
             sy += y;
@@ -159,7 +200,10 @@ pub fn frontiers(
                 }
             }
         }
-        if let (true, Some((cost_m, target))) = (cells >= min_cells.max(1), best) {
+        if cells < min_cells.max(1) || !opens_onto_unknown(grid, &members, hole_cells) {
+            continue;
+        }
+        if let Some((cost_m, target)) = best {
             out.push(Frontier {
                 cells,
                 length_m: cells as f64 * grid.cell_m(),
@@ -427,14 +471,19 @@ impl Explorer {
             return self.idle(now);
         }
         self.stats.frontiers = 0;
-        let home_dist = pose.x_m.hypot(pose.y_m);
-        if home_dist < self.p.home_tolerance_m {
+        // The reached cell nearest the start: when the pose has drifted,
+        // the map may hold the start's walls twice, and the traversable
+        // cell nearest the start can be in a pocket between the copies.
+        let home = grid.nearest_where(0.0, 0.0, 1.0, |i| {
+            grid.traversable(i, r) && reach.reached(i)
+        });
+        let tol = self.p.home_tolerance_m;
+        let near = |(x, y): (f64, f64)| (pose.x_m - x).hypot(pose.y_m - y) < tol;
+        // Home: at the start, or at the nearest the map lets it come to it.
+        if near((0.0, 0.0)) || home.is_some_and(|h| near(grid.centre(h))) {
             self.finish(now, t0, true);
             return self.idle(now);
         }
-        let home = grid
-            .nearest_traversable(0.0, 0.0, r, 1.0)
-            .filter(|&h| reach.reached(h));
         let g = match home.and_then(|h| reach.cost(h)) {
             Some(c) => self.track(now, (0.0, 0.0), c),
             None => self.track(now, (0.0, 0.0), f64::INFINITY),
@@ -501,6 +550,7 @@ impl Explorer {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use std::f64::consts::PI;
 
     fn at(s: f64) -> Stamp {
         Stamp::from_secs_f64(s)
@@ -627,5 +677,93 @@ mod tests {
         // kept (hysteresis) although the west one is now slightly nearer.
         let p = e.step(&input(1.0, Pose2::new(2.8, 1.05, 0.0), &g));
         assert!(p.goal().expect("goal").0 > 4.0, "{:?}", p.goal());
+    }
+
+    /// A corridor 2 m wide and 6 m long, all known, with a pocket of
+    /// `hole` × `hole` unknown cells in its middle, and a doorway in its
+    /// north wall at x 1 .. 2 m into a room of `room_m` unknown metres.
+    fn corridor_with_hole_and_door(hole: usize, room_m: f64) -> NavGrid {
+        let len = 120;
+        let room = (room_m / 0.05) as usize;
+        let mut rows = Vec::new();
+        rows.push("#".repeat(len));
+        for y in 0..40 {
+            let mut r: Vec<u8> = ".".repeat(len).into_bytes();
+            if (20 - hole / 2..20 - hole / 2 + hole).contains(&y) {
+                for c in r.iter_mut().skip(80).take(hole) {
+                    *c = b'?';
+                }
+            }
+            rows.push(String::from_utf8(r).expect("ascii"));
+        }
+        // North wall with the doorway, then the room (walled, unknown).
+        rows.push("#".repeat(20) + &".".repeat(20) + &"#".repeat(len - 40));
+        for _ in 0..room {
+            rows.push("#".to_string() + &"?".repeat(58) + "#");
+        }
+        rows.push("#".repeat(60));
+        let rows: Vec<&str> = rows.iter().map(String::as_str).collect();
+        NavGrid::from_rows(&rows, 0.05)
+    }
+
+    #[test]
+    fn a_small_pocket_of_unknown_inside_known_floor_is_no_frontier_a_room_is() {
+        let reach_of = |g: &NavGrid| {
+            let start = g
+                .nearest_traversable(0.5, 1.0, 0.203, 0.5)
+                .expect("the robot's cell");
+            planner::search(
+                g,
+                start,
+                &CostParams {
+                    radius_m: 0.203,
+                    soft_weight: 2.0,
+                    soft_band_m: 0.2,
+                },
+            )
+        };
+        // A pocket of 10 × 10 cells (0.25 m²) at x 4 .. 4.5: a person's
+        // shadow. The room behind the doorway (3 m deep, closed) is the
+        // only frontier.
+        let g = corridor_with_hole_and_door(10, 3.0);
+        let found = frontiers(&g, &reach_of(&g), 6, |_| false);
+        assert_eq!(found.len(), 1, "{found:?}");
+        let (x, y) = found[0].centroid;
+        assert!((1.0..2.0).contains(&x) && y > 1.9, "{found:?}");
+        // A pocket of 30 × 30 cells (2.25 m²) is unexplored floor.
+        let g = corridor_with_hole_and_door(30, 3.0);
+        let found = frontiers(&g, &reach_of(&g), 6, |_| false);
+        assert_eq!(found.len(), 2, "{found:?}");
+        assert!(found.iter().any(|f| (3.9..5.6).contains(&f.centroid.0)));
+        // A recess 2.9 m × 0.2 m (0.58 m²) behind the doorway is a pocket
+        // too.
+        let g = corridor_with_hole_and_door(10, 0.2);
+        let found = frontiers(&g, &reach_of(&g), 6, |_| false);
+        assert!(found.is_empty(), "{found:?}");
+    }
+
+    #[test]
+    fn a_start_cut_off_by_a_copy_of_its_wall_is_reached_as_near_as_the_map_lets() {
+        // Everything known; a wall 0.05 m thick at x 0.5 .. 0.55 closes the
+        // start (0, 0) into a pocket, as a pose that drifted draws the start's
+        // end wall a second time. The robot is east of it.
+        let rows: Vec<String> = (0..40)
+            .map(|_| ".".repeat(10) + "#" + &".".repeat(50))
+            .collect();
+        let rows: Vec<&str> = rows.iter().map(String::as_str).collect();
+        let g = NavGrid::from_rows(&rows, 0.05);
+        let mut e = Explorer::new(ExploreParams::default());
+        let first = e.step(&input(0.0, Pose2::new(2.0, 1.0, 0.0), &g));
+        assert_eq!(first.state, ExploreState::Returning);
+        // The plan leads to the reached cell nearest the start (0.75 m east
+        // of it: the wall plus the robot's radius), then on to the start.
+        let p = e.step(&input(1.0, Pose2::new(2.0, 1.0, 0.0), &g));
+        assert_eq!(p.goal(), Some((0.0, 0.0)), "{p:?}");
+        let end = p.path[p.path.len() - 2];
+        assert!((end.0 - 0.775).abs() < 1e-9 && end.1 < 0.1, "{p:?}");
+        // Standing there is home.
+        let done = e.step(&input(20.0, Pose2::new(0.8, 0.05, PI), &g));
+        assert_eq!(done.state, ExploreState::Explored);
+        assert!(e.stats().home_reached);
     }
 }

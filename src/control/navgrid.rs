@@ -237,6 +237,18 @@ impl NavGrid {
         radius_m: f64,
         reach_m: f64,
     ) -> Option<usize> {
+        self.nearest_where(x_m, y_m, reach_m, |i| self.traversable(i, radius_m))
+    }
+
+    /// The cell nearest to map point (x, y) within `reach_m` for which
+    /// `keep` holds, searching outwards ring by ring.
+    pub fn nearest_where(
+        &self,
+        x_m: f64,
+        y_m: f64,
+        reach_m: f64,
+        keep: impl Fn(usize) -> bool,
+    ) -> Option<usize> {
         let (cx, cy) = (
             (x_m / self.cell_m).floor() as i64 - i64::from(self.ix0),
             (y_m / self.cell_m).floor() as i64 - i64::from(self.iy0),
@@ -254,7 +266,7 @@ impl NavGrid {
                         continue;
                     }
                     let i = y as usize * self.w + x as usize;
-                    if !self.traversable(i, radius_m) {
+                    if !keep(i) {
                         continue;
                     }
                     let (px, py) = self.centre(i);

@@ -130,6 +130,15 @@ impl ExploreWorker {
                 tracing::info!(x_m = x, y_m = y, t_s = now.as_secs_f64(), "goal given up");
             }
         }
+        if let Some(&(x, y)) = plan.path.last() {
+            tracing::debug!(
+                t_s = now.as_secs_f64(),
+                goal_x_m = x,
+                goal_y_m = y,
+                frontiers = self.explorer.stats().frontiers,
+                "plan"
+            );
+        }
         if plan.path.is_empty() && plan.state != ExploreState::Explored {
             tracing::debug!(
                 t_s = now.as_secs_f64(),
