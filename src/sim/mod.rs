@@ -149,20 +149,25 @@ mod tests {
     }
 
     #[test]
-    fn default_world_is_closed_and_its_doorway_passes_a_1_m_disc() {
+    fn default_world_is_closed_and_its_doorway_is_a_0_9_m_door() {
         let sim = default_sim();
         let s = sim.world().start();
         // The robot itself cannot leave: no gap in the outline.
-        let robot = reachable(&sim, (s.x_m, s.y_m), ROBOT_RADIUS_M, 0.1);
+        let robot = reachable(&sim, (s.x_m, s.y_m), ROBOT_RADIUS_M, 0.05);
         assert!(!robot.escaped, "the robot can leave the world");
-        // A 1 m disc still reaches the lab room (every doorway ≥ 1 m) and the
-        // glass door, but not the vestibule behind the glass.
-        let wide = reachable(&sim, (s.x_m, s.y_m), 0.5, 0.1);
-        assert!(!wide.escaped);
-        assert!(wide.has(10.5, -2.0), "lab room");
-        assert!(wide.has(24.0, 1.1), "before the glass door");
-        assert!(!wide.has(26.5, 1.1), "behind the glass door");
+        // The robot reaches the lab room through the doorway and the glass
+        // door, not the vestibule behind the glass.
+        assert!(robot.has(10.5, -2.0), "lab room");
+        assert!(robot.has(24.0, 1.1), "before the glass door");
         assert!(!robot.has(26.5, 1.1), "behind the glass door");
+        // A disc of 0.86 m passes the doorway, one of 0.94 m does not: the
+        // door is 0.9 m wide (a real door, not one widened for a follower).
+        let fits = reachable(&sim, (s.x_m, s.y_m), 0.43, 0.02);
+        assert!(fits.has(10.2, -0.6), "just inside the doorway");
+        let wide = reachable(&sim, (s.x_m, s.y_m), 0.47, 0.02);
+        assert!(!wide.escaped);
+        assert!(!wide.has(10.2, -0.6) && !wide.has(10.5, -2.0), "lab room");
+        assert!(wide.has(24.0, 1.1), "the corridor is wider");
     }
 
     #[test]
