@@ -178,7 +178,9 @@ pub const COLUMNS: &[Column] = &[
     col("hdg rms deg", "heading_rms_deg", 2, |r| r.heading_rms_deg),
     col("collisions", "collisions", 0, |r| r.collisions as f64),
     col("cover %", "coverage_pct", 1, |r| r.coverage_pct),
-    col("aligned %", "aligned_coverage_pct", 1, |r| r.aligned_coverage_pct),
+    col("aligned %", "aligned_coverage_pct", 1, |r| {
+        r.aligned_coverage_pct
+    }),
     col("t95 s", "t95_s", 0, |r| r.t95_s.unwrap_or(f64::NAN)),
     col("end m", "end_from_start_m", 2, |r| r.end_from_start_m),
     col("poor matches", "poor_matches", 0, |r| r.poor_matches as f64),

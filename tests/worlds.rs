@@ -11,6 +11,7 @@ use std::sync::Arc;
 use std::time::Duration;
 
 use fusemap::config::Config;
+use fusemap::control::DriveMode;
 use fusemap::hal::clock::Clock;
 use fusemap::hal::sample::{Pose2, Stamp};
 use fusemap::runtime::simrun::{run_sim, SimOptions, SIM_CONFIG_TOML};
@@ -397,6 +398,142 @@ short_runs! {
 fn every_library_world_has_a_short_run() {
     let have: Vec<&str> = World::library_names().collect();
     assert_eq!(SHORT_RUN_WORLDS, have.as_slice());
+}
+
+/// What each world's exploration may take, simulated seconds: about 1.5 ×
+/// the time a person driving the robot (0.4 m/s at most, its 8 m laser)
+/// would need to see all of it and come back, worked by hand from the
+/// plans in the world files (route length / 0.4 m/s, plus about 10 s per
+/// turn round or room entered). `docs/control.md` ("Exploration") lists
+/// the routes.
+const BUDGETS_S: &[(&str, f64)] = &[
+    ("default", 230.0),
+    ("long-corridor-open", 350.0),
+    ("featureless-corridor", 175.0),
+    ("hall-pillars", 240.0),
+    ("offices", 360.0),
+    ("ring", 390.0),
+    ("dead-end-glass", 140.0),
+    ("dead-end-wall", 125.0),
+    ("opening-right", 180.0),
+    ("narrow", 150.0),
+    ("t-junction", 225.0),
+    ("people", 225.0),
+];
+
+/// Seeds every world is explored on here (`fusemapd bench sim` runs more).
+const EXPLORE_SEEDS: &[u64] = &[1, 2];
+
+fn budget_s(name: &str) -> f64 {
+    BUDGETS_S
+        .iter()
+        .find(|(n, _)| *n == name)
+        .map(|(_, b)| *b)
+        .unwrap_or_else(|| panic!("{name}: no budget in this test"))
+}
+
+/// Explores the library world `name` on `seed` with the shipped simulator
+/// config (`control.mode` at its default, the robot's own laser) for at
+/// most the world's budget, and checks that the building was finished:
+/// exploration says explored, at least 95 % of the reachable floor is
+/// known free in the fused map, nothing was touched, the robot stands
+/// still; and, with `home`, that it stands where it really started.
+fn explore(name: &str, seed: u64, home: bool) {
+    let cfg = Config::from_toml_str(SIM_CONFIG_TOML, "config/sim.toml").expect("shipped config");
+    assert_eq!(cfg.control.mode, DriveMode::Explore, "the default mode");
+    let budget = budget_s(name);
+    let dir = out_dir(&format!("explore-{name}-{seed}"));
+    let opts = SimOptions {
+        seed,
+        sim: SimConfig {
+            seed,
+            ..SimConfig::default()
+        },
+        ..SimOptions::new(world(name), Duration::from_secs_f64(budget), dir.clone())
+    };
+    let o = run_sim(&cfg, &opts).unwrap_or_else(|e| panic!("{name} seed {seed}: {e:#}"));
+    let s = o.summary.sim.as_ref().expect("sim report");
+    let e = o.summary.explore.as_ref().expect("explore report");
+    let what = format!("{name} seed {seed}");
+    assert_eq!(s.collisions, 0, "{what}: {s:?}");
+    assert_eq!(
+        e.state, "explored",
+        "{what}: not done within {budget} s: {e:?}"
+    );
+    assert!(s.sim_time_s <= budget + 1e-6, "{what}: {} s", s.sim_time_s);
+    assert!(
+        s.coverage.final_pct >= 95.0,
+        "{what}: {:.1} % of the reachable floor known free",
+        s.coverage.final_pct
+    );
+    assert!(
+        s.end_speed_mps < 0.01 && s.end_turn_radps < 0.01,
+        "{what}: still moving at the end: {} m/s, {} rad/s",
+        s.end_speed_mps,
+        s.end_turn_radps
+    );
+    if home {
+        assert!(e.stats.home_reached, "{what}: home not reached: {e:?}");
+        assert!(
+            s.end_distance_from_start_m < 0.5,
+            "{what}: stopped {:.2} m from the true start",
+            s.end_distance_from_start_m
+        );
+    }
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
+/// One test per library world, every seed of [`EXPLORE_SEEDS`] (so one
+/// can be ignored with its reason), and the list of worlds they cover.
+macro_rules! explorations {
+    ($($(#[$attr:meta])* $test:ident => $name:literal, home: $home:literal;)*) => {
+        $(
+            #[test]
+            $(#[$attr])*
+            fn $test() {
+                for &seed in EXPLORE_SEEDS {
+                    explore($name, seed, $home);
+                }
+            }
+        )*
+        const EXPLORED_WORLDS: &[&str] = &[$($name),*];
+    };
+}
+
+explorations! {
+    explore_default => "default", home: true;
+    explore_long_corridor_open => "long-corridor-open", home: false;
+    explore_featureless_corridor => "featureless-corridor", home: true;
+    explore_hall_pillars => "hall-pillars", home: true;
+    explore_offices => "offices", home: true;
+    explore_ring => "ring", home: true;
+    explore_dead_end_glass => "dead-end-glass", home: true;
+    explore_dead_end_wall => "dead-end-wall", home: true;
+    explore_opening_right => "opening-right", home: true;
+    explore_narrow => "narrow", home: true;
+    explore_t_junction => "t-junction", home: true;
+    explore_people => "people", home: true;
+}
+
+/// In the 45 m corridor whose far end the laser cannot see, the pose
+/// drifts along the corridor (0.5-1.0 m rms on seeds 1-3): the robot comes
+/// back to where its map says it started, which is up to 1.2 m from where
+/// it really did, and on some seeds the doubled walls of its map close the
+/// way home. What the robot can do about it is the pose tracking's.
+#[test]
+#[ignore = "the pose drifts along the featureless 45 m corridor: the robot returns to its map's start, up to 1.2 m from the true one"]
+fn explore_long_corridor_open_and_return_to_the_true_start() {
+    for &seed in EXPLORE_SEEDS {
+        explore("long-corridor-open", seed, true);
+    }
+}
+
+#[test]
+fn every_library_world_is_explored_within_its_budget() {
+    let have: Vec<&str> = World::library_names().collect();
+    assert_eq!(EXPLORED_WORLDS, have.as_slice());
+    let budgeted: Vec<&str> = BUDGETS_S.iter().map(|(n, _)| *n).collect();
+    assert_eq!(budgeted, have);
 }
 
 fn fusemapd(args: &[&str]) -> std::process::Output {
