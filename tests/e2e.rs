@@ -98,10 +98,13 @@ fn run_over_ptys_notifies_systemd_maps_and_stops_the_robot_on_sigterm() {
     let dev = start_devices(&dir);
     let out = dir.join("maps");
     let cfg = dir.join("robot.toml");
+    // The devices and their supervision are under test: the paper's
+    // follower drives from the first scan (exploration, the default, first
+    // stands and looks round while its map is seconds old).
     std::fs::write(
         &cfg,
         format!(
-            "[base]\ndevice = \"{}\"\n[laser]\ndevice = \"{}\"\nbaud = 38400\n[output]\ndir = \"{}\"\ncheckpoint_interval_s = 2.0\n",
+            "[base]\ndevice = \"{}\"\n[laser]\ndevice = \"{}\"\nbaud = 38400\n[control]\nmode = \"wall_follow\"\n[output]\ndir = \"{}\"\ncheckpoint_interval_s = 2.0\n",
             dev.base_link.display(),
             dev.laser_link.display(),
             out.display()
@@ -360,10 +363,11 @@ impl Rig {
 
     fn config(&self, checkpoint_s: f64) -> PathBuf {
         let cfg = self.dir.join("robot.toml");
+        // The paper's follower, driving from the first scan (see above).
         std::fs::write(
             &cfg,
             format!(
-                "[base]\ndevice = \"{}\"\n[laser]\ndevice = \"{}\"\nbaud = 38400\n[output]\ndir = \"{}\"\ncheckpoint_interval_s = {checkpoint_s}\n",
+                "[base]\ndevice = \"{}\"\n[laser]\ndevice = \"{}\"\nbaud = 38400\n[control]\nmode = \"wall_follow\"\n[output]\ndir = \"{}\"\ncheckpoint_interval_s = {checkpoint_s}\n",
                 self.base_link.display(),
                 self.laser_link.display(),
                 self.out().display()
