@@ -70,6 +70,17 @@ pub struct BenchRow {
     pub trajectory_rms_pct_of_distance: f64,
     pub heading_rms_deg: f64,
     pub collisions: u64,
+    /// Share of the reachable floor the fused map knows as free at the
+    /// end, percent.
+    pub coverage_pct: f64,
+    /// Simulated seconds until that share first reached 95 %; `None`
+    /// (the table's `-`, JSON `null`): never.
+    pub t95_s: Option<f64>,
+    /// The same once the map is placed on the world as well as it fits:
+    /// how much was explored, a pose error apart.
+    pub aligned_coverage_pct: f64,
+    /// Where the robot really ended, from where it started.
+    pub end_from_start_m: f64,
     pub poor_matches: u64,
     pub scans: u64,
     pub wall_time_s: f64,
@@ -108,6 +119,10 @@ impl BenchRow {
             trajectory_rms_pct_of_distance: 0.0,
             heading_rms_deg: sim.heading_rms_deg,
             collisions: sim.collisions,
+            coverage_pct: sim.coverage.final_pct,
+            t95_s: sim.coverage.t95_s,
+            aligned_coverage_pct: sim.coverage.aligned_pct,
+            end_from_start_m: sim.end_distance_from_start_m,
             poor_matches: s.mapping.poor_matches,
             scans: s.mapping.scans,
             wall_time_s: s.wall_time_s,
@@ -162,6 +177,12 @@ pub const COLUMNS: &[Column] = &[
     }),
     col("hdg rms deg", "heading_rms_deg", 2, |r| r.heading_rms_deg),
     col("collisions", "collisions", 0, |r| r.collisions as f64),
+    col("cover %", "coverage_pct", 1, |r| r.coverage_pct),
+    col("aligned %", "aligned_coverage_pct", 1, |r| {
+        r.aligned_coverage_pct
+    }),
+    col("t95 s", "t95_s", 0, |r| r.t95_s.unwrap_or(f64::NAN)),
+    col("end m", "end_from_start_m", 2, |r| r.end_from_start_m),
     col("poor matches", "poor_matches", 0, |r| r.poor_matches as f64),
 ];
 
@@ -185,8 +206,13 @@ impl WorldSummary {
         if !ok.is_empty() {
             for c in COLUMNS {
                 let vs: Vec<f64> = ok.iter().map(|r| (c.value)(r)).collect();
-                mean.insert(c.key, vs.iter().sum::<f64>() / vs.len() as f64);
-                max.insert(c.key, vs.iter().copied().fold(f64::NEG_INFINITY, f64::max));
+                // A figure some run never reached (NaN) has no mean or
+                // maximum: the table shows `-`, the JSON null.
+                let never = vs.iter().any(|v| v.is_nan());
+                let m = vs.iter().sum::<f64>() / vs.len() as f64;
+                let top = vs.iter().copied().fold(f64::NEG_INFINITY, f64::max);
+                mean.insert(c.key, if never { f64::NAN } else { m });
+                max.insert(c.key, if never { f64::NAN } else { top });
             }
         }
         WorldSummary {
@@ -243,7 +269,7 @@ impl BenchReport {
                 }
                 None => {
                     for (c, w) in COLUMNS.iter().zip(&widths) {
-                        let _ = write!(out, "  {:>w$.d$}", (c.value)(r), d = c.decimals);
+                        let _ = write!(out, "  {:>w$}", cell((c.value)(r), c.decimals));
                     }
                 }
             }
@@ -265,7 +291,7 @@ impl BenchReport {
                         } else {
                             c.decimals
                         };
-                        let _ = write!(out, "  {v:>w$.d$}");
+                        let _ = write!(out, "  {:>w$}", cell(*v, d));
                     }
                 }
                 if s.failed > 0 {
@@ -281,6 +307,15 @@ impl BenchReport {
         let mut v = serde_json::to_vec_pretty(self)?;
         v.push(b'\n');
         Ok(v)
+    }
+}
+
+/// One figure as the table prints it: `-` for one that was never reached.
+fn cell(v: f64, decimals: usize) -> String {
+    if v.is_nan() {
+        "-".to_string()
+    } else {
+        format!("{v:.decimals$}")
     }
 }
 
@@ -380,7 +415,7 @@ fn progress_line(r: &BenchRow) -> String {
     match &r.error {
         Some(e) => format!("{} seed {}: failed: {e}", r.world, r.seed),
         None => format!(
-            "{} seed {}: {:.0} s simulated in {:.1} s, {:.1} m driven, rms {:.3} m, max {:.3} m, {} collisions",
+            "{} seed {}: {:.0} s simulated in {:.1} s, {:.1} m driven, rms {:.3} m, max {:.3} m, {} collisions, coverage {:.1} %",
             r.world,
             r.seed,
             r.sim_time_s,
@@ -388,7 +423,8 @@ fn progress_line(r: &BenchRow) -> String {
             r.distance_m,
             r.trajectory_rms_m,
             r.trajectory_max_m,
-            r.collisions
+            r.collisions,
+            r.coverage_pct
         ),
     }
 }

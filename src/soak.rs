@@ -21,6 +21,7 @@ use anyhow::Context;
 use serde::Serialize;
 
 use crate::config::Config;
+use crate::control::DriveMode;
 use crate::io::atomic::write_atomic;
 use crate::runtime::simrun::{run_sim, MemorySample, SimOptions};
 use crate::sim::{SimConfig, World};
@@ -69,8 +70,13 @@ pub struct SoakReport {
 
 const MIB: f64 = 1024.0 * 1024.0;
 
-/// Runs the soak and writes `DIR/soak.json`.
+/// Runs the soak and writes `DIR/soak.json`. The robot follows the wall
+/// for the whole run (exploring would finish the building and stand), so
+/// the loops work at their full rate all along.
 pub fn run_soak(cfg: &Config, opts: &SoakOptions) -> anyhow::Result<SoakReport> {
+    let mut cfg = cfg.clone();
+    cfg.control.mode = DriveMode::WallFollow;
+    let cfg = &cfg;
     let sim = SimOptions {
         seed: opts.seed,
         sim: SimConfig {
@@ -81,6 +87,7 @@ pub fn run_soak(cfg: &Config, opts: &SoakOptions) -> anyhow::Result<SoakReport> 
         stop: opts.stop.clone(),
         keep_commands: false,
         memory_every: Some(opts.every),
+        end_when_explored: false,
         ..SimOptions::new(opts.world.clone(), opts.duration, opts.out_dir.clone())
     };
     let o = run_sim(cfg, &sim)?;

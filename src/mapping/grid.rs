@@ -936,6 +936,29 @@ mod tests {
     }
 
     #[test]
+    fn deltas_folded_together_apply_as_both_in_order_and_keep_one_copy_a_tile() {
+        let mut g = OccupancyGrid::new(&GridParams::default());
+        let mut mirror = OccupancyGrid::new(g.params());
+        let known = |g: &OccupancyGrid| {
+            let mut v = Vec::new();
+            g.for_each_known(|c, u| v.push((c, u)));
+            v.sort();
+            v
+        };
+        g.add_units(CellIndex::new(0, 0), 100);
+        g.add_units(CellIndex::new(500, 0), 100);
+        let mut held = g.take_changes();
+        // The same tile again, and a new one.
+        g.add_units(CellIndex::new(1, 0), -70);
+        g.add_units(CellIndex::new(0, 0), -300);
+        g.add_units(CellIndex::new(-500, 0), 9);
+        held.absorb(g.take_changes());
+        assert_eq!(held.len(), 3, "one copy of each tile");
+        mirror.apply(&held);
+        assert_eq!(known(&mirror), known(&g));
+    }
+
+    #[test]
     fn nats_to_units_rounds_and_saturates_as_round_then_clamp() {
         let reference = |nats: f64| {
             let u = (nats * UNITS_PER_NAT).round();

@@ -51,6 +51,7 @@ pub fn run(cfg: &Config, opts: &RunOptions, stop: StopFlag) -> anyhow::Result<Ru
         write: disk_writer(),
         progress: false,
         record: opts.record.clone(),
+        end_when_explored: false,
     };
     let done = House::build(cfg, spec, clock)?.run_threads(Unobserved)?;
     tracing::info!(

@@ -10,8 +10,10 @@
 //! monotonic clock and on one tokio runtime with paused, simulated time
 //! (deterministic tests, `fusemapd sim`).
 
+pub mod coverage;
 pub mod daemon;
 pub mod devices;
+pub mod explore;
 pub mod health;
 pub mod house;
 pub mod hub;
