@@ -162,6 +162,10 @@ pub struct Controller {
     /// last one finished.
     sweeping: Option<(u64, f64)>,
     swept: Option<u64>,
+    /// A plan said the building is done: the robot stands from then on,
+    /// whatever becomes of the plans (a planner that goes quiet once it is
+    /// done must not hand the robot back to the follower).
+    explored: bool,
     obstacles: Vec<Polar>,
     points: Vec<local::Point>,
 }
@@ -201,6 +205,7 @@ impl Controller {
             progress,
             sweeping: None,
             swept: None,
+            explored: false,
             obstacles: Vec::new(),
             points: Vec::new(),
         }
@@ -329,9 +334,13 @@ impl Controller {
         // No plan yet (the first comes within a planning period of the
         // first scan), or a planner gone quiet: the follower, which needs
         // no map, drives meanwhile.
+        if self.explored {
+            return Some((ControlMode::Explored, VelocityCommand::STOP));
+        }
         let plan = plan?;
         if plan.state == ExploreState::Explored {
             self.progress.reset();
+            self.explored = true;
             return Some((ControlMode::Explored, VelocityCommand::STOP));
         }
         // A sweep asked for and not yet turned.

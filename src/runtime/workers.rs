@@ -116,6 +116,8 @@ pub struct MappingWorker {
     /// Changes taken for the tap's maps or the planner and not yet handed
     /// to the writer (folded: bounded by the maps' tiles).
     held: Changes,
+    /// Both maps' changes not yet published on the tap (when it is on).
+    tap_maps: Option<(GridDelta, GridDelta)>,
 }
 
 impl MappingWorker {
@@ -151,6 +153,7 @@ impl MappingWorker {
             last: None,
             tap: Tap::off(),
             held: Changes::default(),
+            tap_maps: None,
             nav: None,
             explored_seen: false,
         }
@@ -178,10 +181,9 @@ impl MappingWorker {
             return;
         }
         nav.next = Some(next.plus(nav.period).max(now));
-        let changes = self.pipeline.take_changes();
-        let mut delta = nav.pending.take().unwrap_or_default();
-        delta.absorb(changes.fused.clone());
-        if !delta.is_empty() {
+        self.collect();
+        let Some(nav) = &mut self.nav else { return };
+        if let Some(delta) = nav.pending.take().filter(|d| !d.is_empty()) {
             match nav.tx.try_send(delta) {
                 Ok(()) => {}
                 Err(TrySendError::Full(back)) => nav.pending = Some(back),
@@ -189,7 +191,25 @@ impl MappingWorker {
                 Err(TrySendError::Disconnected(_)) => {}
             }
         }
-        self.held.absorb(changes);
+    }
+
+    /// Takes the maps' changes once for every reader: the planner's share
+    /// (m_f) and the tap's (both maps) wait for their next hand-over, the
+    /// writer's in `held` for the next checkpoint. Each reader gets every
+    /// change whoever took it from the maps.
+    fn collect(&mut self) {
+        let c = self.pipeline.take_changes();
+        if let Some(nav) = &mut self.nav {
+            nav.pending
+                .get_or_insert_with(Default::default)
+                .absorb(c.fused.clone());
+        }
+        if self.tap.is_on() {
+            let (laser, fused) = self.tap_maps.get_or_insert_with(Default::default);
+            laser.absorb(c.laser.clone());
+            fused.absorb(c.fused.clone());
+        }
+        self.held.absorb(c);
     }
 
     /// One tick: take what arrived, match and map what is ready, offer a
@@ -265,21 +285,20 @@ impl MappingWorker {
         if !self.tap.maps_due(now) {
             return;
         }
-        let c = self.pipeline.take_changes();
+        self.collect();
+        let (laser, fused) = self.tap_maps.take().unwrap_or_default();
         self.tap.send(Event::Maps {
             stamp: now,
-            laser: c.laser.clone(),
-            fused: c.fused.clone(),
+            laser,
+            fused,
         });
-        self.held.absorb(c);
     }
 
     /// Everything not yet handed to the writer: what the tap's maps took
     /// and what changed since.
     fn changes_for_writer(&mut self) -> Changes {
-        let mut c = std::mem::take(&mut self.held);
-        c.absorb(self.pipeline.take_changes());
-        c
+        self.collect();
+        std::mem::take(&mut self.held)
     }
 
     fn ready(&self, stamp: Stamp, now: Stamp, all: bool) -> bool {
