@@ -44,7 +44,7 @@ use crate::config::Config;
 use crate::control::{ControlOutput, Controller};
 use crate::hal::clock::Clock;
 use crate::hal::latest::{latest, LatestSender};
-use crate::hal::sample::{Pose2, Stamp, VelocityCommand};
+use crate::hal::sample::{Stamp, VelocityCommand};
 use crate::io::checkpoint::{self, Presence, Written};
 use crate::matching::relocalise::RelocaliseConfig;
 use crate::pipeline::Pipeline;
@@ -99,8 +99,9 @@ pub trait Observer: Send {
     fn sample(&mut self, now: Stamp, last: Option<&ControlOutput>);
     /// After every control tick.
     fn after_control(&mut self, _now: Stamp, _out: &ControlOutput) {}
-    /// The figures for the summary, given the estimated trajectory.
-    fn report(&self, _trajectory: &[(Stamp, Pose2)]) -> Option<SimReport> {
+    /// The figures for the summary, given the pipeline (its estimated
+    /// trajectory and its maps).
+    fn report(&self, _pipeline: &Pipeline) -> Option<SimReport> {
         None
     }
     /// More files for the last generation (by name).
@@ -602,7 +603,7 @@ fn prepare_last<O: Observer>(
     flags: &DeviceFlags,
     started: Instant,
 ) -> anyhow::Result<(Last<O>, LastGeneration)> {
-    let sim = observer.report(mapping.pipeline.trajectory());
+    let sim = observer.report(&mapping.pipeline);
     let summary = RunSummary::collect(
         started.elapsed(),
         &mapping,

@@ -15,6 +15,7 @@ use super::hub::{DeviceFlags, RouterCounters};
 use super::stats::LoopReport;
 use super::workers::{ControlWorker, MappingWorker, WallStats};
 use super::writer::WriterCounters;
+use crate::sim::score::MapScores;
 
 /// Simulation-only figures.
 #[derive(Clone, Debug, Default, Serialize, PartialEq)]
@@ -28,6 +29,9 @@ pub struct SimReport {
     /// The true distance to the followed wall while following a straight
     /// stretch of it (corners and doorways left out).
     pub true_wall_distance: WallStats,
+    /// m_l and m_f against the true world: precision and recall at 0.15 m
+    /// (`src/sim/score.rs`).
+    pub maps: MapScores,
 }
 
 #[derive(Clone, Debug, Default, Serialize, PartialEq)]
