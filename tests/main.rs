@@ -2,7 +2,6 @@
 
 mod control;
 mod e2e;
-mod fused;
 mod hardening_input;
 mod io;
 mod live;

@@ -10,5 +10,4 @@ pub mod checkpoint;
 pub mod eval;
 pub mod lines;
 pub mod mapfile;
-pub mod mapimage;
 pub mod tum;
