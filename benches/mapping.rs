@@ -27,21 +27,12 @@ struct Seg {
 }
 
 fn cast(world: &[Seg], o: (f64, f64), d: (f64, f64), sonar: bool) -> f64 {
-    let mut best = f64::INFINITY;
-    for s in world.iter().filter(|s| sonar || s.laser) {
-        let e = (s.b.0 - s.a.0, s.b.1 - s.a.1);
-        let den = d.0 * e.1 - d.1 * e.0;
-        if den.abs() < 1e-12 {
-            continue;
-        }
-        let w = (s.a.0 - o.0, s.a.1 - o.1);
-        let t = (w.0 * e.1 - w.1 * e.0) / den;
-        let u = (w.0 * d.1 - w.1 * d.0) / den;
-        if t > 1e-9 && (0.0..=1.0).contains(&u) && t < best {
-            best = t;
-        }
-    }
-    best
+    world
+        .iter()
+        .filter(|s| sonar || s.laser)
+        .filter_map(|s| fusemap::hal::world::ray_hit(o, d, s.a, s.b))
+        .filter(|&t| t > 1e-9)
+        .fold(f64::INFINITY, f64::min)
 }
 
 fn rect(x0: f64, y0: f64, x1: f64, y1: f64, laser: bool) -> Vec<Seg> {

@@ -48,21 +48,14 @@ fn sonar_only(a: (f64, f64), b: (f64, f64)) -> Seg {
 
 /// Distance along the unit ray to the nearest segment accepted by `keep`.
 fn cast(world: &[Seg], o: (f64, f64), d: (f64, f64), keep: impl Fn(&Seg) -> bool) -> Option<f64> {
-    let mut best: Option<f64> = None;
-    for s in world.iter().filter(|s| keep(s)) {
-        let e = (s.b.0 - s.a.0, s.b.1 - s.a.1);
-        let den = d.0 * e.1 - d.1 * e.0;
-        if den.abs() < 1e-12 {
-            continue;
-        }
-        let w = (s.a.0 - o.0, s.a.1 - o.1);
-        let t = (w.0 * e.1 - w.1 * e.0) / den;
-        let u = (w.0 * d.1 - w.1 * d.0) / den;
-        if t > 1e-9 && (0.0..=1.0).contains(&u) && best.is_none_or(|b| t < b) {
-            best = Some(t);
-        }
-    }
-    best
+    world
+        .iter()
+        .filter(|s| keep(s))
+        .filter_map(|s| fusemap::hal::world::ray_hit(o, d, s.a, s.b))
+        .filter(|&t| t > 1e-9)
+        .fold(None, |best: Option<f64>, t| {
+            Some(best.map_or(t, |b| b.min(t)))
+        })
 }
 
 const LASER_MAX_M: f32 = 8.0;

@@ -49,21 +49,11 @@ fn room() -> Vec<Seg> {
 
 fn cast(world: &[Seg], o: (f64, f64), a: f64) -> f64 {
     let d = (a.cos(), a.sin());
-    let mut best = f64::INFINITY;
-    for &(p, q) in world {
-        let e = (q.0 - p.0, q.1 - p.1);
-        let den = d.0 * e.1 - d.1 * e.0;
-        if den.abs() < 1e-12 {
-            continue;
-        }
-        let w = (p.0 - o.0, p.1 - o.1);
-        let t = (w.0 * e.1 - w.1 * e.0) / den;
-        let u = (w.0 * d.1 - w.1 * d.0) / den;
-        if t > 1e-9 && (0.0..=1.0).contains(&u) && t < best {
-            best = t;
-        }
-    }
-    best
+    world
+        .iter()
+        .filter_map(|&(p, q)| fusemap::hal::world::ray_hit(o, d, p, q))
+        .filter(|&t| t > 1e-9)
+        .fold(f64::INFINITY, f64::min)
 }
 
 /// Deterministic noise in [−1, 1].

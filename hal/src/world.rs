@@ -71,13 +71,21 @@ impl Segment {
 
 /// Distance along the ray `origin + t·(cos, sin)` to the segment, if hit.
 pub fn ray_segment(origin: (f64, f64), angle_rad: f64, s: &Segment) -> Option<f64> {
-    let (dx, dy) = (angle_rad.cos(), angle_rad.sin());
-    let (ex, ey) = (s.b.0 - s.a.0, s.b.1 - s.a.1);
+    ray_hit(origin, (angle_rad.cos(), angle_rad.sin()), s.a, s.b)
+}
+
+/// Distance `t ≥ 0` along the ray `origin + t·dir` (`dir` a unit vector)
+/// to the segment from `a` to `b`, ends included; `None` when the ray runs
+/// parallel to it or misses. The one ray–segment test of the project: the
+/// mock devices' world, the simulator's sensors and the tests' worlds use it.
+pub fn ray_hit(origin: (f64, f64), dir: (f64, f64), a: (f64, f64), b: (f64, f64)) -> Option<f64> {
+    let (dx, dy) = dir;
+    let (ex, ey) = (b.0 - a.0, b.1 - a.1);
     let denom = dx * ey - dy * ex;
     if denom.abs() < 1e-12 {
         return None;
     }
-    let (wx, wy) = (s.a.0 - origin.0, s.a.1 - origin.1);
+    let (wx, wy) = (a.0 - origin.0, a.1 - origin.1);
     let t = (wx * ey - wy * ex) / denom;
     let u = (wx * dy - wy * dx) / denom;
     (t >= 0.0 && (0.0..=1.0).contains(&u)).then_some(t)
