@@ -5,7 +5,6 @@
 //! makes the robot fail is not changed here (the test is ignored, with the
 //! reason, until the robot is fixed).
 
-use std::collections::{HashSet, VecDeque};
 use std::path::PathBuf;
 use std::sync::Arc;
 use std::time::Duration;
@@ -15,7 +14,7 @@ use fusemap::control::DriveMode;
 use fusemap::hal::clock::Clock;
 use fusemap::hal::sample::{Pose2, Stamp};
 use fusemap::runtime::simrun::{run_sim, SimOptions, SIM_CONFIG_TOML};
-use fusemap::sim::{SimConfig, SimWorld, World, LIBRARY};
+use fusemap::sim::{FloodReach, SimConfig, SimWorld, World, LIBRARY};
 
 /// The Magellan Pro's radius (0.41 m across).
 const ROBOT_RADIUS_M: f64 = 0.203;
@@ -115,73 +114,14 @@ fn every_world_is_closed_a_ray_from_the_start_hits_something_within_100_m() {
     }
 }
 
-/// The cells of `step_m` a disc of `radius_m` reaches from `from`, and
-/// whether it reached the border of the world's box grown by 2 m.
-struct Reach {
-    seen: HashSet<(i64, i64)>,
-    escaped: bool,
-    x0: f64,
-    y0: f64,
-    step_m: f64,
-}
-
-impl Reach {
-    fn of(sim: &SimWorld, from: (f64, f64), radius_m: f64, step_m: f64) -> Reach {
-        let ((x0, y0), (x1, y1)) = sim.world().bounds_m();
-        let (x0, y0, x1, y1) = (x0 - 2.0, y0 - 2.0, x1 + 2.0, y1 + 2.0);
-        let (nx, ny) = (((x1 - x0) / step_m) as i64, ((y1 - y0) / step_m) as i64);
-        let mut r = Reach {
-            seen: HashSet::new(),
-            escaped: false,
-            x0,
-            y0,
-            step_m,
-        };
-        let start = r.cell(from.0, from.1);
-        let mut queue = VecDeque::from([start]);
-        r.seen.insert(start);
-        while let Some(c) = queue.pop_front() {
-            for d in [(1, 0), (-1, 0), (0, 1), (0, -1)] {
-                let n = (c.0 + d.0, c.1 + d.1);
-                if n.0 < 0 || n.1 < 0 || n.0 >= nx || n.1 >= ny {
-                    r.escaped = true;
-                    continue;
-                }
-                if r.seen.contains(&n) {
-                    continue;
-                }
-                let x = x0 + (n.0 as f64 + 0.5) * step_m;
-                let y = y0 + (n.1 as f64 + 0.5) * step_m;
-                if sim.clearance_m(x, y) < radius_m {
-                    continue;
-                }
-                r.seen.insert(n);
-                queue.push_back(n);
-            }
-        }
-        r
-    }
-
-    fn cell(&self, x: f64, y: f64) -> (i64, i64) {
-        (
-            ((x - self.x0) / self.step_m).floor() as i64,
-            ((y - self.y0) / self.step_m).floor() as i64,
-        )
-    }
-
-    fn has(&self, x: f64, y: f64) -> bool {
-        self.seen.contains(&self.cell(x, y))
-    }
-}
-
 #[test]
 fn the_robot_cannot_leave_any_world() {
     for (name, w) in World::library().expect("parses") {
         let s = w.start();
         let sim = frozen(w, SimConfig::default());
-        let reach = Reach::of(&sim, (s.x_m, s.y_m), ROBOT_RADIUS_M, 0.1);
+        let reach = FloodReach::of(&sim, (s.x_m, s.y_m), ROBOT_RADIUS_M, 0.1);
         assert!(!reach.escaped, "{name}: the robot can leave the world");
-        assert!(reach.seen.len() > 100, "{name}: hardly any room to move");
+        assert!(reach.cells() > 100, "{name}: hardly any room to move");
     }
 }
 
@@ -248,7 +188,7 @@ fn every_door_is_at_least_0_8_m_wide_and_leads_where_the_plan_says() {
         let list = doors(name).unwrap_or_else(|| panic!("{name}: no door list in this test"));
         let s = w.start();
         let sim = frozen(w, SimConfig::default());
-        let reach = Reach::of(&sim, (s.x_m, s.y_m), ROBOT_RADIUS_M, 0.05);
+        let reach = FloodReach::of(&sim, (s.x_m, s.y_m), ROBOT_RADIUS_M, 0.05);
         for d in &list {
             let width = (d.b.0 - d.a.0).hypot(d.b.1 - d.a.1);
             assert!(width >= 0.8 - 1e-9, "{name}: door {:?} is {width} m", d.a);

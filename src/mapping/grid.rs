@@ -905,16 +905,18 @@ mod tests {
         assert!(mib > 7.0, "{mib:.1} MiB is less than the cells need");
     }
 
+    /// Every known cell with its units, in order.
+    fn known(g: &OccupancyGrid) -> Vec<(CellIndex, i16)> {
+        let mut v = Vec::new();
+        g.for_each_known(|c, u| v.push((c, u)));
+        v.sort();
+        v
+    }
+
     #[test]
     fn a_mirror_fed_the_deltas_equals_the_grid() {
         let mut g = OccupancyGrid::new(&GridParams::default());
         let mut mirror = OccupancyGrid::new(g.params());
-        let known = |g: &OccupancyGrid| {
-            let mut v = Vec::new();
-            g.for_each_known(|c, u| v.push((c, u)));
-            v.sort();
-            v
-        };
         for round in 0..4i32 {
             for k in 0..300i32 {
                 let c = CellIndex::new((k * 37 + round * 11) % 400 - 200, (k * 53) % 300 - 150);
@@ -939,12 +941,6 @@ mod tests {
     fn deltas_folded_together_apply_as_both_in_order_and_keep_one_copy_a_tile() {
         let mut g = OccupancyGrid::new(&GridParams::default());
         let mut mirror = OccupancyGrid::new(g.params());
-        let known = |g: &OccupancyGrid| {
-            let mut v = Vec::new();
-            g.for_each_known(|c, u| v.push((c, u)));
-            v.sort();
-            v
-        };
         g.add_units(CellIndex::new(0, 0), 100);
         g.add_units(CellIndex::new(500, 0), 100);
         let mut held = g.take_changes();

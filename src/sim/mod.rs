@@ -12,15 +12,16 @@
 
 pub mod library;
 pub mod physics;
+pub mod reach;
 pub mod world;
 
 pub use library::LIBRARY;
 pub use physics::{Side, SimConfig, SimConfigError, SimWorld, SIDE_WALL_MAX_M};
+pub use reach::FloodReach;
 pub use world::{Material, Person, Solid, Surface, World, WorldError, DEFAULT_WORLD_TOML};
 
 #[cfg(test)]
 mod tests {
-    use std::collections::{HashSet, VecDeque};
     use std::sync::Arc;
 
     use super::*;
@@ -42,73 +43,8 @@ mod tests {
         SimWorld::new(w, SimConfig::default(), Arc::new(Frozen)).expect("default config")
     }
 
-    /// Cells of `step_m` a disc of `radius_m` reaches from `from` without
-    /// touching anything, flood-filled, bounded to the world's box plus 2 m.
-    fn reachable(sim: &SimWorld, from: (f64, f64), radius_m: f64, step_m: f64) -> Reach {
-        let ((x0, y0), (x1, y1)) = sim.world().bounds_m();
-        let (x0, y0, x1, y1) = (x0 - 2.0, y0 - 2.0, x1 + 2.0, y1 + 2.0);
-        let cell = |x: f64, y: f64| {
-            (
-                ((x - x0) / step_m).floor() as i64,
-                ((y - y0) / step_m).floor() as i64,
-            )
-        };
-        let centre = |c: (i64, i64)| {
-            (
-                x0 + (c.0 as f64 + 0.5) * step_m,
-                y0 + (c.1 as f64 + 0.5) * step_m,
-            )
-        };
-        let (nx, ny) = (((x1 - x0) / step_m) as i64, ((y1 - y0) / step_m) as i64);
-        let mut seen = HashSet::new();
-        let mut queue = VecDeque::new();
-        let start = cell(from.0, from.1);
-        seen.insert(start);
-        queue.push_back(start);
-        let mut escaped = false;
-        while let Some(c) = queue.pop_front() {
-            for d in [(1, 0), (-1, 0), (0, 1), (0, -1)] {
-                let n = (c.0 + d.0, c.1 + d.1);
-                if n.0 < 0 || n.1 < 0 || n.0 >= nx || n.1 >= ny {
-                    escaped = true;
-                    continue;
-                }
-                if seen.contains(&n) {
-                    continue;
-                }
-                let (x, y) = centre(n);
-                if sim.collides(&Pose2::new(x, y, 0.0), radius_m) {
-                    continue;
-                }
-                seen.insert(n);
-                queue.push_back(n);
-            }
-        }
-        Reach {
-            seen,
-            escaped,
-            x0,
-            y0,
-            step_m,
-        }
-    }
-
-    struct Reach {
-        seen: HashSet<(i64, i64)>,
-        escaped: bool,
-        x0: f64,
-        y0: f64,
-        step_m: f64,
-    }
-
-    impl Reach {
-        fn has(&self, x: f64, y: f64) -> bool {
-            let c = (
-                ((x - self.x0) / self.step_m).floor() as i64,
-                ((y - self.y0) / self.step_m).floor() as i64,
-            );
-            self.seen.contains(&c)
-        }
+    fn reachable(sim: &SimWorld, from: (f64, f64), radius_m: f64, step_m: f64) -> FloodReach {
+        FloodReach::of(sim, from, radius_m, step_m)
     }
 
     #[test]
