@@ -1168,6 +1168,7 @@ fn validate_sensor_model(
     c.open(&k("p_min"), p.p_min, 0.0, 0.5)?;
     c.open(&k("p_max"), p.p_max, 0.5, 1.0)?;
     c.above(&k("max_usable_range_m"), p.max_usable_range_m, 0.0, 100.0)?;
+    c.within(&k("no_return_free_m"), p.no_return_free_m, 0.0, 100.0)?;
     Ok(())
 }
 
@@ -1267,6 +1268,18 @@ fn validate_matcher(c: &Checker<'_>, m: &MatcherConfig) -> Result<(), ConfigErro
         0.0,
         180.0,
     )?;
+    c.within(
+        "matcher.cv_sigma_xy_m_per_s",
+        m.cv_sigma_xy_m_per_s,
+        0.0,
+        10.0,
+    )?;
+    c.within(
+        "matcher.cv_sigma_theta_deg_per_s",
+        m.cv_sigma_theta_deg_per_s,
+        0.0,
+        180.0,
+    )?;
     c.above("matcher.window_sigmas", m.window_sigmas, 0.0, 20.0)?;
     let wmax_xy = c.above("matcher.window_max_xy_m", m.window_max_xy_m, 0.0, 20.0)?;
     c.above("matcher.window_min_xy_m", m.window_min_xy_m, 0.0, wmax_xy)
@@ -1336,6 +1349,31 @@ fn validate_matcher(c: &Checker<'_>, m: &MatcherConfig) -> Result<(), ConfigErro
     )?;
     c.within("matcher.min_quality", m.min_quality, 0.0, 1.0)?;
     c.int("matcher.min_points", m.min_points as u64, 1, 100_000)?;
+    c.within(
+        "matcher.min_quality_of_recent",
+        m.min_quality_of_recent,
+        0.0,
+        1.0,
+    )?;
+    c.above("matcher.normal_radius_m", m.normal_radius_m, 0.0, 5.0)?;
+    c.above(
+        "matcher.odom_max_speed_mps",
+        m.odom_max_speed_mps,
+        0.0,
+        100.0,
+    )?;
+    c.above(
+        "matcher.odom_max_turn_deg_per_s",
+        m.odom_max_turn_deg_per_s,
+        0.0,
+        10_000.0,
+    )?;
+    c.within(
+        "matcher.disagreement_margin",
+        m.disagreement_margin,
+        0.0,
+        1.0,
+    )?;
     Ok(())
 }
 

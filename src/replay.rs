@@ -41,9 +41,11 @@ use std::time::{Duration, Instant};
 use anyhow::{bail, Context};
 use serde::Serialize;
 
-use crate::hal::sample::{Pose2, SonarSweep, Stamp};
+use crate::hal::sample::{BeamStatus, Pose2, SonarSweep, Stamp};
 use crate::io::carmen::{
-    CarmenCounts, CarmenOptions, CarmenReader, OdometryTrack, Record, DEFAULT_SONAR_MAX_RANGE_M,
+    apply_max_range, CarmenCounts, CarmenOptions, CarmenReader, LaserKind, OdometryTrack,
+    ParseState, Record, DEFAULT_FLASER_MAX_RANGE_M, DEFAULT_SONAR_MAX_RANGE_M,
+    PARAM_FRONT_LASER_MAX,
 };
 use crate::io::{carmen_write, checkpoint};
 use crate::mapping::OccupancyGrid;
@@ -115,6 +117,18 @@ pub struct ReplaySummary {
     pub scan_latency_p50_ms: f64,
     pub scan_latency_p99_ms: f64,
     pub poor_matches: u64,
+    /// Matched scans whose weakest direction the motion model carried
+    /// more than the scan did (a corridor whose walls are all it sees).
+    pub weakly_constrained_scans: u64,
+    /// Median and 90th percentile over matched scans of the scan's own σ
+    /// along its weakest direction (1/√ of its information matrix's smallest
+    /// eigenvalue, heading counted at a 1 m lever arm), metres.
+    pub weakest_sigma_p50_m: f64,
+    pub weakest_sigma_p90_m: f64,
+    /// Scans that put the robot outside the window the odometry allowed
+    /// (a slipping wheel, a frozen or jumping encoder): the scan was
+    /// trusted, and each is a warning in the log.
+    pub odometry_disagreements: u64,
     pub unknown_lines: u64,
     pub unknown_by_name: BTreeMap<String, u64>,
     pub malformed_lines: u64,
@@ -126,6 +140,18 @@ pub struct ReplaySummary {
     /// Odometry poses left out: beyond the map's extent, or a jump longer
     /// than it from the pose before.
     pub refused_poses: u64,
+    /// The laser's no-return value: readings at or beyond it are "no
+    /// return" (never mapped as hits). `None` when the lines give their own
+    /// and they differ.
+    pub laser_max_range_m: Option<f64>,
+    /// Where that value came from: "option" (`--laser-max-range`), "param"
+    /// (`PARAM robot_front_laser_max`), "per_line" (the `maximum_range` of
+    /// `RAWLASER1`/`ROBOTLASER1` lines), "detected" (a large share of
+    /// identical maximal `FLASER` readings), or "default" (80 m, the SICK
+    /// LMS's reach, for `FLASER` lines when nothing else says).
+    pub laser_max_range_source: String,
+    /// The same in words, with the figures behind a detection.
+    pub laser_max_range_note: String,
     /// Scans whose estimated pose still lay beyond the map's extent (their
     /// cells there were refused by the grid).
     pub scans_beyond_extent: u64,
@@ -219,6 +245,18 @@ pub fn run(opts: &ReplayOptions, stop: &AtomicBool) -> anyhow::Result<ReplaySumm
         }
     }
     let counts = reader.counts().clone();
+    let max_range = laser_max_range(opts, reader.state(), &mut records);
+    tracing::info!(
+        source = %max_range.source,
+        "{log}: laser readings at or beyond {} are no return: {}",
+        max_range
+            .value_m
+            .map_or("each line's maximum_range".to_string(), |v| format!("{v} m")),
+        max_range.note
+    );
+    summary.laser_max_range_m = max_range.value_m;
+    summary.laser_max_range_source = max_range.source.to_string();
+    summary.laser_max_range_note = max_range.note;
     tracing::debug!(
         lines = counts.lines,
         lasers = counts.lasers(),
@@ -371,6 +409,10 @@ pub fn run(opts: &ReplayOptions, stop: &AtomicBool) -> anyhow::Result<ReplaySumm
     summary.scan_latency_p50_ms = ms(stats.scan_p50);
     summary.scan_latency_p99_ms = ms(stats.scan_p99);
     summary.poor_matches = stats.poor_matches;
+    summary.weakly_constrained_scans = stats.weakly_constrained;
+    summary.weakest_sigma_p50_m = stats.weakest_sigma_p50_m;
+    summary.weakest_sigma_p90_m = stats.weakest_sigma_p90_m;
+    summary.odometry_disagreements = stats.odometry_disagreements;
     let with_fused = stats.sweeps > 0;
     summary.files = pipeline
         .outputs(with_fused, &[])
@@ -384,6 +426,94 @@ pub fn run(opts: &ReplayOptions, stop: &AtomicBool) -> anyhow::Result<ReplaySumm
     checkpoint::write(&opts.out_dir, &pipeline.outputs(with_fused, &extras))
         .with_context(|| format!("writing the outputs to {}", opts.out_dir.display()))?;
     Ok(summary)
+}
+
+/// The laser's no-return value and how it was found.
+struct MaxRange {
+    value_m: Option<f64>,
+    source: &'static str,
+    note: String,
+}
+
+/// Decides the laser's no-return value (the option, a `PARAM` line, the
+/// lines' own, the readings, or the default, in that order) and applies a
+/// detected one to the `FLASER` scans, which the parser read with the
+/// default.
+fn laser_max_range(opts: &ReplayOptions, state: &ParseState, records: &mut [Record]) -> MaxRange {
+    let rounded = |v: f32| (f64::from(v) * 1e4).round() / 1e4;
+    if let Some(v) = opts.laser_max_range_m {
+        return MaxRange {
+            value_m: Some(rounded(v)),
+            source: "option",
+            note: "given by --laser-max-range".to_string(),
+        };
+    }
+    let c = &state.counts;
+    if c.flaser == 0 {
+        let mut maxima = records.iter().filter_map(|r| match r {
+            Record::Laser(l) => Some(l.scan.max_range_m),
+            _ => None,
+        });
+        let first = maxima.next();
+        let same = first.is_some_and(|f| maxima.all(|m| m == f));
+        return MaxRange {
+            value_m: first.filter(|_| same).map(rounded),
+            source: "per_line",
+            note: "the maximum_range of each RAWLASER1/ROBOTLASER1 line".to_string(),
+        };
+    }
+    if let Some(v) = state.front_laser_max_m {
+        return MaxRange {
+            value_m: Some(rounded(v)),
+            source: "param",
+            note: format!("PARAM {PARAM_FRONT_LASER_MAX}"),
+        };
+    }
+    let ev = state.no_return;
+    let top = ev.top_m;
+    let flasers = || {
+        records.iter().filter_map(|r| match r {
+            Record::Laser(l) if l.kind == LaserKind::Flaser => Some(&l.scan),
+            _ => None,
+        })
+    };
+    let near_below = flasers()
+        .flat_map(|s| s.ranges_m.iter().zip(&s.status))
+        .filter(|(&r, &st)| st == BeamStatus::Valid && r >= 0.9 * top && r < top)
+        .count() as u64;
+    match ev.detect(near_below) {
+        Some(v) => {
+            for r in records.iter_mut() {
+                if let Record::Laser(l) = r {
+                    if l.kind == LaserKind::Flaser {
+                        apply_max_range(&mut l.scan, v);
+                    }
+                }
+            }
+            MaxRange {
+                value_m: Some(rounded(v)),
+                source: "detected",
+                note: format!(
+                    "{} of {} FLASER readings ({:.2} %) are exactly {} m, the largest value, and \
+                     {near_below} lie in the tenth below it",
+                    ev.top_count,
+                    ev.readings,
+                    100.0 * ev.share(),
+                    rounded(v)
+                ),
+            }
+        }
+        None => MaxRange {
+            value_m: Some(f64::from(DEFAULT_FLASER_MAX_RANGE_M)),
+            source: "default",
+            note: format!(
+                "no PARAM {PARAM_FRONT_LASER_MAX} and no no-return value in the readings (the \
+                 largest, {} m, occurs {} times): the FLASER default",
+                rounded(top),
+                ev.top_count
+            ),
+        },
+    }
 }
 
 /// A sweep for the MCAP file, each reading at its odometry pose.

@@ -7,6 +7,7 @@ mod io;
 mod live;
 mod mapping;
 mod mock_cli;
+mod poses;
 mod replay;
 mod sim;
 mod soak;

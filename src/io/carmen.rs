@@ -45,11 +45,18 @@ use fusemap_hal::{
     BeamStatus, LaserScan, Odometry, Pose2, SonarReading, SonarStatus, SonarSweep, Stamp,
 };
 
-/// Laser max range used for `FLASER` lines when none is configured.
+/// Laser max range used for `FLASER` lines when neither the options nor a
+/// `PARAM robot_front_laser_max` line give one.
 ///
 /// The SICK LMS 2xx measures up to 80 m; the classic logs write 81.83 or
-/// 81.91 m for "no return", so anything at or past 80 m is no return.
+/// 81.91 m for "no return", so anything at or past 80 m is no return. A log
+/// whose no-return value is smaller (8.19 m from an LMS in mm mode, 50 m
+/// from a log cut at 50 m) is recognised by [`NoReturnEvidence::detect`].
 pub const DEFAULT_FLASER_MAX_RANGE_M: f32 = 80.0;
+
+/// The `PARAM` that states the front laser's maximum range (the one
+/// `FLASER` lines come from), metres.
+pub const PARAM_FRONT_LASER_MAX: &str = "robot_front_laser_max";
 
 /// Sonar max range when none is configured: the Magellan Pro's 30 ms echo
 /// window.
@@ -299,12 +306,69 @@ impl CarmenCounts {
     }
 }
 
+/// What the `FLASER` readings say about the log's no-return value: the
+/// largest reading and how often exactly that value occurs. A laser that
+/// writes one value for "nothing came back" leaves a spike there (3.3 % of
+/// the MIT CSAIL log's readings are 81.91 m); a real largest distance occurs
+/// once or a few times. O(1) state, whatever the log's length.
+#[derive(Clone, Copy, Debug, Default, PartialEq)]
+pub struct NoReturnEvidence {
+    /// `FLASER` readings seen (all beams of all lines).
+    pub readings: u64,
+    /// The largest reading, metres.
+    pub top_m: f32,
+    /// Readings exactly equal to `top_m`.
+    pub top_count: u64,
+}
+
+impl NoReturnEvidence {
+    /// Fewest readings at the top value for it to count as a code.
+    pub const MIN_COUNT: u64 = 20;
+    /// Smallest share of all readings at the top value.
+    pub const MIN_SHARE: f64 = 0.001;
+
+    fn add(&mut self, r: f32) {
+        self.readings += 1;
+        if r > self.top_m {
+            self.top_m = r;
+            self.top_count = 1;
+        } else if r == self.top_m {
+            self.top_count += 1;
+        }
+    }
+
+    /// Share of the readings at the top value.
+    pub fn share(&self) -> f64 {
+        if self.readings == 0 {
+            0.0
+        } else {
+            self.top_count as f64 / self.readings as f64
+        }
+    }
+
+    /// The no-return value, if the readings show one: at least
+    /// [`Self::MIN_COUNT`] and [`Self::MIN_SHARE`] of them sit exactly at
+    /// the top value, and more than twice as many as in the tenth of the
+    /// range just below it (`near_below`, counted by the caller: readings in
+    /// `[0.9 · top, top)`), so a wall at the far end of a hall that many
+    /// beams see at nearly the same distance is not taken for a code.
+    pub fn detect(&self, near_below: u64) -> Option<f32> {
+        let enough = self.top_count >= Self::MIN_COUNT && self.share() >= Self::MIN_SHARE;
+        (enough && self.top_count > 2 * near_below && self.top_m > 0.0).then_some(self.top_m)
+    }
+}
+
 /// State carried from line to line: the counts and what `PARAM` lines said.
 #[derive(Clone, Debug, Default)]
 pub struct ParseState {
     pub counts: CarmenCounts,
     /// `PARAM robot_frontlaser_offset`, metres forward of the robot centre.
     pub front_laser_offset_m: f64,
+    /// `PARAM robot_front_laser_max`, metres: the `FLASER` lines' maximum
+    /// when the options give none.
+    pub front_laser_max_m: Option<f32>,
+    /// The `FLASER` readings' largest value and its count.
+    pub no_return: NoReturnEvidence,
 }
 
 /// Parses an exact decimal timestamp (`976052890.244111`) into nanoseconds.
@@ -491,6 +555,24 @@ fn beam(r: f32, max_range_m: f32) -> (f32, BeamStatus) {
     }
 }
 
+/// Re-reads `scan` with `max_range_m` as its no-return value: valid
+/// readings at or beyond it become `NoReturn` (at that range), and so do
+/// the ones already there. For a value found after the lines were parsed
+/// ([`NoReturnEvidence::detect`]); readings in error stay so.
+pub fn apply_max_range(scan: &mut LaserScan, max_range_m: f32) {
+    for (r, st) in scan.ranges_m.iter_mut().zip(scan.status.iter_mut()) {
+        match *st {
+            BeamStatus::Valid if *r >= max_range_m => {
+                *st = BeamStatus::NoReturn;
+                *r = max_range_m;
+            }
+            BeamStatus::NoReturn => *r = max_range_m,
+            _ => {}
+        }
+    }
+    scan.max_range_m = max_range_m;
+}
+
 fn make_scan(
     stamp: Stamp,
     mount: Pose2,
@@ -514,7 +596,7 @@ fn make_scan(
 fn parse_flaser(
     f: &mut Fields<'_>,
     opts: &CarmenOptions,
-    state: &ParseState,
+    state: &mut ParseState,
 ) -> Result<LaserRecord, LineError> {
     let n = f.count("num_readings", 1, 9)?;
     let raw = (0..n)
@@ -523,8 +605,15 @@ fn parse_flaser(
     let laser_pose = f.pose("x", "y", "theta")?;
     let odom_pose = f.pose("odom_x", "odom_y", "odom_theta")?;
     let (stamp, host, logger_stamp) = f.trailer()?;
+    // Only whole, well-formed lines count as evidence.
+    for &r in &raw {
+        state.no_return.add(r);
+    }
     let (a0, inc) = flaser_geometry(n);
-    let max = opts.laser_max_range_m.unwrap_or(DEFAULT_FLASER_MAX_RANGE_M);
+    let max = opts
+        .laser_max_range_m
+        .or(state.front_laser_max_m)
+        .unwrap_or(DEFAULT_FLASER_MAX_RANGE_M);
     let mount = Pose2::new(state.front_laser_offset_m, 0.0, 0.0);
     Ok(LaserRecord {
         kind: LaserKind::Flaser,
@@ -859,6 +948,14 @@ fn parse_line_inner(
                     .parse::<f64>()
                     .map_err(|_| f.bad("param_value", &value))?;
             }
+            if name == PARAM_FRONT_LASER_MAX {
+                let m = value
+                    .parse::<f32>()
+                    .ok()
+                    .filter(|m| m.is_finite() && *m > 0.0)
+                    .ok_or_else(|| f.bad("param_value", &value))?;
+                state.front_laser_max_m = Some(m);
+            }
             state.counts.param += 1;
             Record::Param { line, name, value }
         }
@@ -916,6 +1013,12 @@ impl CarmenReader {
     /// Counts of what has been read so far.
     pub fn counts(&self) -> &CarmenCounts {
         &self.state.counts
+    }
+
+    /// What the lines so far said: counts, `PARAM` values, the `FLASER`
+    /// readings' no-return evidence.
+    pub fn state(&self) -> &ParseState {
+        &self.state
     }
 
     /// Number of the last line read (1-based; 0 before the first).
