@@ -79,6 +79,10 @@ enum Cmd {
         /// Robot configuration; default: the embedded config/sim.toml.
         #[arg(long)]
         config: Option<PathBuf>,
+        /// The laser's range unit over the config's `laser.units`: mm (the
+        /// robot's, 8.18 m range) or cm (81.8 m).
+        #[arg(long, value_enum, value_name = "mm|cm")]
+        laser_units: Option<LaserUnits>,
         /// Seed for every noise source.
         #[arg(long, default_value_t = 1)]
         seed: u64,
@@ -214,6 +218,10 @@ enum BenchCmd {
         /// Robot configuration; default: the embedded config/sim.toml.
         #[arg(long)]
         config: Option<PathBuf>,
+        /// The laser's range unit over the config's `laser.units`: mm (the
+        /// robot's, 8.18 m range) or cm (81.8 m).
+        #[arg(long, value_enum, value_name = "mm|cm")]
+        laser_units: Option<LaserUnits>,
         /// Output directory: one directory per run, and bench.json.
         #[arg(long, default_value = "bench-out")]
         out: PathBuf,
@@ -528,8 +536,34 @@ fn check_sim_args(duration: f64, odometry_noise: f64) -> anyhow::Result<()> {
     Ok(())
 }
 
-/// `--config FILE`, or the embedded config/sim.toml; with where it came from.
+/// `--laser-units` of `sim` and `bench sim`.
+#[derive(clap::ValueEnum, Clone, Copy, Debug, PartialEq, Eq)]
+enum LaserUnits {
+    Mm,
+    Cm,
+}
+
+/// `--config FILE`, or the embedded config/sim.toml, with `--laser-units`
+/// over it; with where it came from.
 fn sim_config(
+    config: Option<&std::path::Path>,
+    units: Option<LaserUnits>,
+) -> anyhow::Result<(fusemap::config::Config, String)> {
+    let (mut cfg, mut source) = sim_config_file(config)?;
+    if let Some(u) = units {
+        cfg.laser.unit = match u {
+            LaserUnits::Mm => fusemap::hal::lms2xx::message::Unit::Mm,
+            LaserUnits::Cm => fusemap::hal::lms2xx::message::Unit::Cm,
+        };
+        source.push_str(match u {
+            LaserUnits::Mm => " with --laser-units mm",
+            LaserUnits::Cm => " with --laser-units cm",
+        });
+    }
+    Ok((cfg, source))
+}
+
+fn sim_config_file(
     config: Option<&std::path::Path>,
 ) -> anyhow::Result<(fusemap::config::Config, String)> {
     Ok(match config {
@@ -563,6 +597,7 @@ fn sim(
     duration: f64,
     out: PathBuf,
     config: Option<PathBuf>,
+    laser_units: Option<LaserUnits>,
     seed: u64,
     odometry_noise: f64,
     real_time: bool,
@@ -573,7 +608,7 @@ fn sim(
         return list_worlds();
     }
     check_sim_args(duration, odometry_noise)?;
-    let (cfg, _) = sim_config(config.as_deref())?;
+    let (cfg, _) = sim_config(config.as_deref(), laser_units)?;
     let record = record.apply(cfg.record.clone())?;
     let world = match &world {
         Some(s) => fusemap::sim::World::by_name_or_path(s)?,
@@ -625,12 +660,13 @@ fn bench_sim(
     seeds: &str,
     duration: f64,
     config: Option<PathBuf>,
+    laser_units: Option<LaserUnits>,
     out: PathBuf,
     jobs: Option<usize>,
     odometry_noise: f64,
 ) -> anyhow::Result<()> {
     check_sim_args(duration, odometry_noise)?;
-    let (cfg, config_source) = sim_config(config.as_deref())?;
+    let (cfg, config_source) = sim_config(config.as_deref(), laser_units)?;
     let worlds = fusemap::bench::parse_worlds(worlds)?;
     let seeds = fusemap::bench::parse_seeds(seeds)?;
     let jobs = match jobs {
@@ -689,7 +725,7 @@ fn bench_soak(
         anyhow::bail!("--every-min: expected 0.1 to the run's length in minutes, got {every_min}");
     }
     check_sim_args(hours * 3600.0, 0.02)?;
-    let (cfg, _) = sim_config(config.as_deref())?;
+    let (cfg, _) = sim_config(config.as_deref(), None)?;
     let (world_name, world) = match &world {
         Some(s) => (s.clone(), fusemap::sim::World::by_name_or_path(s)?),
         None => ("default".to_string(), fusemap::sim::World::default_world()?),
@@ -746,6 +782,7 @@ fn main() -> ExitCode {
             duration,
             out,
             config,
+            laser_units,
             seed,
             odometry_noise,
             real_time,
@@ -756,6 +793,7 @@ fn main() -> ExitCode {
             duration,
             out,
             config,
+            laser_units,
             seed,
             odometry_noise,
             real_time,
@@ -768,11 +806,21 @@ fn main() -> ExitCode {
                     seeds,
                     duration,
                     config,
+                    laser_units,
                     out,
                     jobs,
                     odometry_noise,
                 },
-        } => bench_sim(&worlds, &seeds, duration, config, out, jobs, odometry_noise),
+        } => bench_sim(
+            &worlds,
+            &seeds,
+            duration,
+            config,
+            laser_units,
+            out,
+            jobs,
+            odometry_noise,
+        ),
         Cmd::Bench {
             what:
                 BenchCmd::Soak {

@@ -35,6 +35,18 @@ pub struct MappingReport {
     pub timing: LoopReport,
     pub scans: u64,
     pub poor_matches: u64,
+    /// Matched scans whose weakest direction the motion model carried
+    /// more than the scan did (a corridor whose walls are all it sees).
+    pub weakly_constrained_scans: u64,
+    /// Median and 90th percentile over matched scans of the scan's own σ
+    /// along its weakest direction (1/√ of its information matrix's
+    /// smallest eigenvalue, heading counted at a 1 m lever arm), metres.
+    pub weakest_sigma_p50_m: f64,
+    pub weakest_sigma_p90_m: f64,
+    /// Scans that put the robot outside the window the odometry allowed
+    /// (a slipping wheel, a frozen or jumping encoder): the scan was
+    /// trusted, and each is a warning in the log.
+    pub odometry_disagreements: u64,
     pub match_p50_ms: f64,
     pub match_p99_ms: f64,
     /// Matching plus both map updates, per scan.
@@ -107,6 +119,10 @@ impl RunSummary {
                 timing: mapping.stats.report(),
                 scans: ps.scans,
                 poor_matches: ps.poor_matches,
+                weakly_constrained_scans: ps.weakly_constrained,
+                weakest_sigma_p50_m: ps.weakest_sigma_p50_m,
+                weakest_sigma_p90_m: ps.weakest_sigma_p90_m,
+                odometry_disagreements: ps.odometry_disagreements,
                 match_p50_ms: ps.match_p50.as_secs_f64() * 1e3,
                 match_p99_ms: ps.match_p99.as_secs_f64() * 1e3,
                 scan_p50_ms: ps.scan_p50.as_secs_f64() * 1e3,
