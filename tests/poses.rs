@@ -1,17 +1,23 @@
 //! Poses that hold where the scan alone cannot: the laser's no-return value
-//! of a CARMEN log (stated, detected, or the default), and the replays of
+//! of a CARMEN log (stated, detected, or the default), the replays of
 //! the shared benchmark logs that show the matcher's behaviour (skipped with
-//! a message when `../shared/data` is absent).
+//! a message when `../shared/data` is absent), and simulated runs in the
+//! library's worlds with the robot's own laser (mm mode, 8.18 m: the
+//! shipped config/sim.toml) on several seeds.
 
 use std::f64::consts::PI;
 use std::fmt::Write as _;
 use std::path::{Path, PathBuf};
 use std::sync::atomic::AtomicBool;
+use std::time::Duration;
 
 use fusemap::hal::sample::Pose2;
 use fusemap::io::carmen::NoReturnEvidence;
 use fusemap::mapping::Occupancy;
 use fusemap::replay::{self, ReplayOptions, ReplaySummary};
+use fusemap::runtime::simrun::{run_sim, SimOptions, SIM_CONFIG_TOML};
+use fusemap::runtime::summary::RunSummary;
+use fusemap::sim::{SimConfig, World};
 
 fn scratch(name: &str) -> PathBuf {
     let d = std::env::temp_dir().join(format!("fusemap-poses-{}-{}", name, std::process::id()));
@@ -239,4 +245,124 @@ fn the_csail_odometry_jump_is_outvoted_by_the_scan_and_reported() {
         before.between(&later).theta_rad.to_degrees().abs() < 60.0,
         "{before:?} -> {later:?}"
     );
+}
+
+/// Simulated seconds of each world run below (as `fusemapd bench sim`).
+const WORLD_RUN_S: f64 = 300.0;
+
+/// The seeds each world is run on.
+const WORLD_SEEDS: [u64; 3] = [1, 2, 3];
+
+/// One run of the library world `name` with the shipped simulator config
+/// (the robot's laser in mm mode) on `seed`: its summary and the length of
+/// the true path, metres.
+fn world_run(name: &str, seed: u64) -> (RunSummary, f64) {
+    let cfg = fusemap::config::Config::from_toml_str(SIM_CONFIG_TOML, "config/sim.toml")
+        .expect("shipped config");
+    assert_eq!(
+        cfg.laser.unit,
+        fusemap::hal::lms2xx::message::Unit::Mm,
+        "the simulator runs the robot's laser"
+    );
+    let world = World::from_library(name)
+        .unwrap_or_else(|| panic!("{name} is in the library"))
+        .unwrap_or_else(|e| panic!("{e}"));
+    let dir = scratch(&format!("world-{name}-{seed}"));
+    let opts = SimOptions {
+        seed,
+        sim: SimConfig {
+            seed,
+            ..SimConfig::default()
+        },
+        ..SimOptions::new(world, Duration::from_secs_f64(WORLD_RUN_S), dir.clone())
+    };
+    let o = run_sim(&cfg, &opts).unwrap_or_else(|e| panic!("{name} seed {seed}: {e:#}"));
+    let distance: f64 = o
+        .truth
+        .windows(2)
+        .map(|w| {
+            let d = w[0].1.between(&w[1].1);
+            d.x_m.hypot(d.y_m)
+        })
+        .sum();
+    let _ = std::fs::remove_dir_all(&dir);
+    let s = o.summary.sim.as_ref().expect("sim report");
+    assert!(
+        s.sim_time_s >= WORLD_RUN_S - 1.0,
+        "{name} seed {seed}: {s:?}"
+    );
+    assert_eq!(s.collisions, 0, "{name} seed {seed}: {s:?}");
+    assert_eq!(
+        o.summary.mapping.poor_matches, 0,
+        "{name} seed {seed}: {:?}",
+        o.summary.mapping
+    );
+    (o.summary, distance)
+}
+
+/// The default world (corridor, lab, glass door) with the robot's laser:
+/// the corridor's far end is out of its reach, so along the corridor the
+/// odometry carries the estimate. The target, RMS < 0.03 m and max
+/// < 0.10 m on every seed; measured 0.006-0.009 m and 0.014-0.021 m on seeds
+/// 1-4 (`fusemapd bench sim --worlds default --seeds 1-4`). With the
+/// matcher's default motion model, which gave a barely constraining scan
+/// as much say as the odometry, 0.015-0.059 m and up to 0.124 m.
+#[test]
+fn the_default_world_with_the_robots_laser_holds_within_centimetres() {
+    for seed in WORLD_SEEDS {
+        let (summary, _) = world_run("default", seed);
+        let s = summary.sim.as_ref().expect("sim report");
+        assert!(
+            s.trajectory_rms_m < 0.03 && s.trajectory_max_m < 0.10,
+            "seed {seed}: rms {:.3} m, max {:.3} m",
+            s.trajectory_rms_m,
+            s.trajectory_max_m
+        );
+    }
+}
+
+/// A featureless 30 m corridor with a wall at its end, laser in mm mode:
+/// until the end wall comes within 8.18 m nothing along the corridor is seen,
+/// and the summary says so (weakly constrained scans). The target for
+/// long corridors, RMS < 0.2 % of the distance driven; measured 0.05-0.08 %
+/// (0.028-0.042 m over 54 m) on seeds 1-4, 0.10-0.11 % with the default
+/// motion model.
+#[test]
+fn the_featureless_corridor_with_the_robots_laser_follows_the_odometry_along_it() {
+    for seed in WORLD_SEEDS {
+        let (summary, distance) = world_run("featureless-corridor", seed);
+        let s = summary.sim.as_ref().expect("sim report");
+        assert!(distance > 40.0, "seed {seed}: drove {distance:.1} m");
+        let pct = 100.0 * s.trajectory_rms_m / distance;
+        assert!(
+            pct < 0.2,
+            "seed {seed}: rms {:.3} m = {pct:.3} % of {distance:.1} m",
+            s.trajectory_rms_m
+        );
+        let m = &summary.mapping;
+        assert!(m.weakly_constrained_scans > 0, "seed {seed}: {m:?}");
+        assert!(m.weakest_sigma_p90_m > 0.05, "seed {seed}: {m:?}");
+    }
+}
+
+/// A corridor of 40 m and more whose end returns nothing to the laser (the
+/// issue's first failure: the estimate stayed at the start while the robot
+/// drove 8 m). The target, RMS < 0.2 % of the distance driven on every seed;
+/// measured 0.15-0.18 % (0.093-0.113 m over 64 m) on seeds 1-4, 0.68-0.81 %
+/// with the default motion model.
+#[test]
+fn the_open_ended_corridor_with_the_robots_laser_stays_within_its_target() {
+    for seed in WORLD_SEEDS {
+        let (summary, distance) = world_run("long-corridor-open", seed);
+        let s = summary.sim.as_ref().expect("sim report");
+        assert!(distance > 40.0, "seed {seed}: drove {distance:.1} m");
+        let pct = 100.0 * s.trajectory_rms_m / distance;
+        assert!(
+            pct < 0.2,
+            "seed {seed}: rms {:.3} m = {pct:.3} % of {distance:.1} m",
+            s.trajectory_rms_m
+        );
+        let m = &summary.mapping;
+        assert!(m.weakly_constrained_scans > 0, "seed {seed}: {m:?}");
+    }
 }
