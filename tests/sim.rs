@@ -405,3 +405,51 @@ fn a_battery_below_the_configured_stop_keeps_the_robot_standing() {
     .expect("simulation runs");
     assert!(o.commands.iter().any(|(_, c)| c.v_mps > 0.05), "it drives");
 }
+
+/// Occupied cells of the run's laser map more than `beyond_m` east of the
+/// start (map frame x), where only a laser that reaches that far puts any.
+fn laser_cells_beyond(out: &std::path::Path, beyond_m: f64) -> usize {
+    let map = fusemap::io::mapfile::read_ros_map(&out.join("laser.yaml")).expect("laser map");
+    let res = map.meta.resolution_m;
+    (0..map.width * map.height)
+        .filter(|i| {
+            let (row, col) = (i / map.width, i % map.width);
+            let x = map.meta.origin[0] + (col as f64 + 0.5) * res;
+            let y = map.meta.origin[1] + ((map.height - 1 - row) as f64 + 0.5) * res;
+            x > beyond_m && map.class_at(x, y) == Some(Occupancy::Occupied)
+        })
+        .count()
+}
+
+/// `fusemapd sim` runs the robot's laser (mm mode, 8.18 m) unless told
+/// `--laser-units cm`: in the first 15 s the robot drives about 3 m down the
+/// default world's corridor, whose east wall (26 m from the start, behind
+/// the glass door the laser sees through) only the cm mode's 81.8 m reaches.
+#[test]
+fn the_simulator_runs_the_robots_mm_laser_and_cm_on_request() {
+    let run = |name: &str, extra: &[&str]| {
+        let dir = out_dir(name);
+        let d = dir.display().to_string();
+        let mut args = vec!["sim", "--duration", "15", "--out", &d];
+        args.extend_from_slice(extra);
+        let o = std::process::Command::new(env!("CARGO_BIN_EXE_fusemapd"))
+            .args(&args)
+            .env_remove("RUST_LOG")
+            .output()
+            .expect("fusemapd runs");
+        assert!(o.status.success(), "{o:?}");
+        let n = laser_cells_beyond(&dir, 15.0);
+        let _ = std::fs::remove_dir_all(&dir);
+        n
+    };
+    assert_eq!(run("units-default", &[]), 0, "mm mode sees 8.18 m at most");
+    assert!(
+        run("units-cm", &["--laser-units", "cm"]) > 10,
+        "cm mode sees the east wall"
+    );
+    let o = std::process::Command::new(env!("CARGO_BIN_EXE_fusemapd"))
+        .args(["sim", "--laser-units", "inch", "--duration", "1"])
+        .output()
+        .expect("fusemapd runs");
+    assert!(!o.status.success(), "{o:?}");
+}
