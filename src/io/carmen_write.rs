@@ -138,6 +138,12 @@ impl Line {
             let st = scan.status.get(i).copied().unwrap_or(BeamStatus::Error);
             match st {
                 BeamStatus::Valid if r.is_finite() && *r > 0.0 => {
+                    // Quirk: the LMS's largest distance (0x1FF6: 8.182 m in
+                    // mm mode) is a valid reading equal to `max_range_m`, and
+                    // a CARMEN reader takes readings at the line's maximum
+                    // range as no return. One f32 step below it keeps it a
+                    // hit (a millionth of a millimetre off).
+                    let r = r.min(scan.max_range_m.next_down());
                     let _ = write!(s, " {r}");
                 }
                 BeamStatus::NoReturn => {
@@ -349,6 +355,27 @@ mod tests {
             last = parse_line(l, i as u64 + 1, &CarmenOptions::default(), &mut st).expect("parses");
         }
         last.expect("a record")
+    }
+
+    #[test]
+    fn a_valid_reading_at_the_maximum_range_reads_back_as_a_hit() {
+        // 0x1FF6 in mm mode: the largest distance the LMS measures.
+        let scan = LaserScan {
+            stamp: Stamp(1_000),
+            mount: Pose2::IDENTITY,
+            angle_min_rad: -0.01,
+            angle_increment_rad: 0.01,
+            max_range_m: 8.182,
+            ranges_m: vec![8.182, 8.182, 4.0],
+            status: vec![BeamStatus::Valid, BeamStatus::NoReturn, BeamStatus::Valid],
+        };
+        let text = Line::new("r").robot_laser(&scan, None, 0.0, 0.0);
+        let Record::Laser(l) = parse(&text) else {
+            panic!("not a laser line: {text}")
+        };
+        assert_eq!(l.scan.status, scan.status, "{text}");
+        assert!((l.scan.ranges_m[0] - 8.182).abs() < 1e-5, "{text}");
+        assert_eq!(l.scan.max_range_m, 8.182);
     }
 
     #[test]
