@@ -80,9 +80,10 @@ pub struct ScanOutcome {
 pub struct PipelineStats {
     pub scans: u64,
     pub poor_matches: u64,
-    /// Matched scans that left some direction to the motion model (less
-    /// than half of the pose along the scan's weakest direction came from
-    /// the scan: a corridor whose walls are all it sees).
+    /// Matched scans that left some direction to the motion model: σ of
+    /// the scan alone along its weakest direction above the likelihood
+    /// field's σ (`field_sigma_m`, the width of what one point can tell): a
+    /// corridor whose walls are all the scan sees.
     pub weakly_constrained: u64,
     /// The median and the 90th percentile over matched scans of
     /// [`crate::matching::Constraint::weakest_sigma_m`] (σ of the scan alone
@@ -260,7 +261,12 @@ impl Pipeline {
             "scan matched"
         );
         if m.status == MatchStatus::Matched {
-            self.weak += u64::from(m.constraint.scan_share < 0.5);
+            // Judged on the scan alone, not on its share against the
+            // motion model: with good odometry (the simulator's) the motion
+            // model carries most of every scan's weakest direction, and the
+            // count would say nothing about the building.
+            self.weak +=
+                u64::from(m.constraint.weakest_sigma_m > self.config.matcher.field_sigma_m);
             // Recorded as a duration of that many microseconds: the
             // histogram's unit, reused for millimetres.
             let mm = (m.constraint.weakest_sigma_m * 1e3).min(1e9);

@@ -117,8 +117,9 @@ pub struct ReplaySummary {
     pub scan_latency_p50_ms: f64,
     pub scan_latency_p99_ms: f64,
     pub poor_matches: u64,
-    /// Matched scans whose weakest direction the motion model carried
-    /// more than the scan did (a corridor whose walls are all it sees).
+    /// Matched scans that left some direction to the motion model: the
+    /// scan alone pinned its weakest direction less well than the
+    /// likelihood field's σ (a corridor whose walls are all it sees).
     pub weakly_constrained_scans: u64,
     /// Median and 90th percentile over matched scans of the scan's own σ
     /// along its weakest direction (1/√ of its information matrix's smallest

@@ -297,7 +297,19 @@ fn world_run(name: &str, seed: u64) -> (RunSummary, f64) {
         "{name} seed {seed}: {:?}",
         o.summary.mapping
     );
+    // The simulated odometry never slips or jumps: a disagreement would be
+    // a false alarm.
+    assert_eq!(
+        o.summary.mapping.odometry_disagreements, 0,
+        "{name} seed {seed}: {:?}",
+        o.summary.mapping
+    );
     (o.summary, distance)
+}
+
+/// The share of the scans the summary counts as weakly constrained.
+fn weak_share(s: &RunSummary) -> f64 {
+    s.mapping.weakly_constrained_scans as f64 / s.mapping.scans.max(1) as f64
 }
 
 /// The default world (corridor, lab, glass door) with the robot's laser:
@@ -318,12 +330,17 @@ fn the_default_world_with_the_robots_laser_holds_within_centimetres() {
             s.trajectory_rms_m,
             s.trajectory_max_m
         );
+        // Walls in every direction nearly everywhere: about 2 % of the
+        // scans are weakly constrained (the doorway, the corridor's ends).
+        let w = weak_share(&summary);
+        assert!(w < 0.10, "seed {seed}: {w:.3} weakly constrained");
     }
 }
 
 /// A featureless 30 m corridor with a wall at its end, laser in mm mode:
 /// until the end wall comes within 8.18 m nothing along the corridor is seen,
-/// and the summary says so (weakly constrained scans). The target for
+/// and the summary says so (weakly constrained scans, and σ of the scan alone
+/// along its weakest direction of 0.9 m at the 90th percentile). The target for
 /// long corridors, RMS < 0.2 % of the distance driven; measured 0.05-0.08 %
 /// (0.028-0.042 m over 54 m) on seeds 1-4, 0.10-0.11 % with the default
 /// motion model.
@@ -339,9 +356,10 @@ fn the_featureless_corridor_with_the_robots_laser_follows_the_odometry_along_it(
             "seed {seed}: rms {:.3} m = {pct:.3} % of {distance:.1} m",
             s.trajectory_rms_m
         );
+        // About half of the scans see nothing along it (measured 0.50).
         let m = &summary.mapping;
-        assert!(m.weakly_constrained_scans > 0, "seed {seed}: {m:?}");
-        assert!(m.weakest_sigma_p90_m > 0.05, "seed {seed}: {m:?}");
+        assert!(weak_share(&summary) > 0.3, "seed {seed}: {m:?}");
+        assert!(m.weakest_sigma_p90_m > 0.5, "seed {seed}: {m:?}");
     }
 }
 
@@ -362,7 +380,9 @@ fn the_open_ended_corridor_with_the_robots_laser_stays_within_its_target() {
             "seed {seed}: rms {:.3} m = {pct:.3} % of {distance:.1} m",
             s.trajectory_rms_m
         );
+        // About a fifth of the scans (measured 0.20): driving away from the
+        // glass, the near end wall is in view.
         let m = &summary.mapping;
-        assert!(m.weakly_constrained_scans > 0, "seed {seed}: {m:?}");
+        assert!(weak_share(&summary) > 0.1, "seed {seed}: {m:?}");
     }
 }
