@@ -254,8 +254,8 @@ const WORLD_RUN_S: f64 = 300.0;
 const WORLD_SEEDS: [u64; 3] = [1, 2, 3];
 
 /// One run of the library world `name` with the shipped simulator config
-/// (the robot's laser in mm mode) on `seed`: its summary and the length of
-/// the true path, metres.
+/// (the robot's laser in mm mode, exploring) on `seed`, for at most
+/// [`WORLD_RUN_S`]: its summary and the length of the true path, metres.
 fn world_run(name: &str, seed: u64) -> (RunSummary, f64) {
     let cfg = fusemap::config::Config::from_toml_str(SIM_CONFIG_TOML, "config/sim.toml")
         .expect("shipped config");
@@ -287,9 +287,16 @@ fn world_run(name: &str, seed: u64) -> (RunSummary, f64) {
         .sum();
     let _ = std::fs::remove_dir_all(&dir);
     let s = o.summary.sim.as_ref().expect("sim report");
+    // The run is the robot's own (the shipped config explores): it lasts
+    // the full time, or ends earlier with the building explored.
+    let explored = o
+        .summary
+        .explore
+        .as_ref()
+        .is_some_and(|e| e.state == "explored");
     assert!(
-        s.sim_time_s >= WORLD_RUN_S - 1.0,
-        "{name} seed {seed}: {s:?}"
+        s.sim_time_s >= WORLD_RUN_S - 1.0 || explored,
+        "{name} seed {seed}: neither explored nor the full {WORLD_RUN_S} s: {s:?}"
     );
     assert_eq!(s.collisions, 0, "{name} seed {seed}: {s:?}");
     assert_eq!(
@@ -380,9 +387,11 @@ fn the_open_ended_corridor_with_the_robots_laser_stays_within_its_target() {
             "seed {seed}: rms {:.3} m = {pct:.3} % of {distance:.1} m",
             s.trajectory_rms_m
         );
-        // About a fifth of the scans (measured 0.20): driving away from the
-        // glass, the near end wall is in view.
+        // Some scans are reported weakly constrained: about 1 % exploring
+        // down the corridor's middle, where the door recesses of both walls
+        // are in reach (a fifth following the right wall at 0.8 m, which
+        // sees the far wall's recesses only at a grazing angle).
         let m = &summary.mapping;
-        assert!(weak_share(&summary) > 0.1, "seed {seed}: {m:?}");
+        assert!(m.weakly_constrained_scans > 0, "seed {seed}: {m:?}");
     }
 }

@@ -180,7 +180,6 @@ pub fn frontiers(
         seen[s] = true;
         stack.push(s);
         let (mut cells, mut sx, mut sy) = (0usize, 0.0, 0.0);
-        let mut best: Option<(f64, usize)> = None;
         members.clear();
         while let Some(i) = stack.pop() {
             cells += 1;
@@ -188,11 +187,6 @@ pub fn frontiers(
             let (x, y) = grid.centre(i);
             sx += x;
             sy += y;
-            if let Some(c) = reach.cost(i) {
-                if best.is_none_or(|(b, bi)| c < b || (c == b && i < bi)) {
-                    best = Some((c, i));
-                }
-            }
             for (j, _) in grid.neighbours8(i) {
                 if is_frontier[j] && !seen[j] {
                     seen[j] = true;
@@ -203,13 +197,27 @@ pub fn frontiers(
         if cells < min_cells.max(1) || !opens_onto_unknown(grid, &members, hole_cells) {
             continue;
         }
-        if let Some((cost_m, target)) = best {
+        let centroid = (sx / cells as f64, sy / cells as f64);
+        // The target is the reached member nearest the group's centroid
+        // (ties: the cheaper, then the first in window order).
+        let mut best: Option<(f64, f64, usize)> = None;
+        for &i in &members {
+            let Some(c) = reach.cost(i) else { continue };
+            let (x, y) = grid.centre(i);
+            let d = (x - centroid.0).hypot(y - centroid.1);
+            if best
+                .is_none_or(|(bd, bc, bi)| d < bd || (d == bd && (c < bc || (c == bc && i < bi))))
+            {
+                best = Some((d, c, i));
+            }
+        }
+        if let Some((_, cost_m, target)) = best {
             out.push(Frontier {
                 cells,
                 length_m: cells as f64 * grid.cell_m(),
                 target,
                 cost_m,
-                centroid: (sx / cells as f64, sy / cells as f64),
+                centroid,
             });
         }
     }
