@@ -11,9 +11,10 @@
 //!    side of the border, so every target is reachable by construction),
 //!    minus those near a given-up target; grouped 8-connected, groups
 //!    shorter than `frontier_min_m` dropped.
-//! 3. Each group's target is its cheapest cell; the score is the path cost
-//!    less a bonus for the group's length plus a cost for turning towards
-//!    it; the current goal is kept unless another scores better by
+//! 3. Each group's target is its reached cell nearest the group's
+//!    centroid (not its cheapest: see `docs/control.md`); the score is the
+//!    path cost less a bonus for the group's length plus a cost for turning
+//!    towards it; the current goal is kept unless another scores better by
 //!    `hysteresis_m` (no flapping between two doors).
 //! 4. A goal is given up (its place listed, so no frontier near it is
 //!    chosen again) when the path to it has not shortened by
@@ -108,7 +109,8 @@ pub struct Frontier {
     pub cells: usize,
     /// Its length (cells × cell size).
     pub length_m: f64,
-    /// Its cheapest cell (window index) and that cell's path cost.
+    /// Its target, the reached cell nearest its centroid (window index),
+    /// and that cell's path cost.
     pub target: usize,
     pub cost_m: f64,
     /// Mean of its cells' centres.
@@ -600,6 +602,46 @@ mod tests {
         assert!((goal.0 - 2.975).abs() < 1e-9, "{goal:?}");
         let first = plan.path.first().expect("path");
         assert!((first.0 - 0.5).abs() < 0.1 && (first.1 - 1.05).abs() < 0.1);
+        assert_eq!(e.stats().frontiers, 1);
+    }
+
+    /// The corridor as the robot's 8 m laser leaves it, the robot at its
+    /// west end facing east: the beams near the axis return nothing, so an
+    /// unknown wedge starts just ahead of the robot (half-width d / 8 at
+    /// d metres) and fills the corridor from 8 m on.
+    fn corridor_with_wedge() -> NavGrid {
+        let (len, half) = (240usize, 20usize);
+        let mut rows = vec!["#".repeat(len)];
+        for r in 0..2 * half {
+            let off = (r as f64 + 0.5 - half as f64).abs() * 0.05;
+            let row: String = (0..len)
+                .map(|c| {
+                    let d = (c as f64 + 0.5) * 0.05 - 0.5;
+                    if d > 0.3 && off < d / 8.0 {
+                        '?'
+                    } else {
+                        '.'
+                    }
+                })
+                .collect();
+            rows.push(row);
+        }
+        rows.push("#".repeat(len));
+        let rows: Vec<&str> = rows.iter().map(String::as_str).collect();
+        NavGrid::from_rows(&rows, 0.05)
+    }
+
+    #[test]
+    fn a_wedge_of_unknown_starting_at_the_robot_sends_it_metres_ahead_not_to_its_nose() {
+        let g = corridor_with_wedge();
+        let mut e = Explorer::new(ExploreParams::default());
+        let pose = Pose2::new(0.5, 1.05, 0.0);
+        let plan = e.step(&input(0.0, pose, &g));
+        let goal = plan.goal().expect("a goal");
+        // The wedge's border is a frontier from 0.3 m ahead of the robot
+        // on; arriving within 0.35 m of a target there would show nothing
+        // new. The target lies well down the corridor.
+        assert!(goal.0 - pose.x_m > 2.0, "{goal:?}");
         assert_eq!(e.stats().frontiers, 1);
     }
 
