@@ -322,8 +322,9 @@ fn weak_share(s: &RunSummary) -> f64 {
 /// The default world (corridor, lab, glass door) with the robot's laser:
 /// the corridor's far end is out of its reach, so along the corridor the
 /// odometry carries the estimate. The target, RMS < 0.03 m and max
-/// < 0.10 m on every seed; measured 0.006-0.009 m and 0.014-0.021 m on seeds
-/// 1-4 (`fusemapd bench sim --worlds default --seeds 1-4`). With the
+/// < 0.10 m on every seed; measured exploring 0.007-0.010 m and 0.013-0.018 m
+/// on seeds 1-3 (`fusemapd bench sim --worlds default --seeds 1-3 --duration
+/// 600`), following the wall for 300 s 0.006-0.009 m and 0.014-0.021 m. With the
 /// matcher's default motion model, which gave a barely constraining scan
 /// as much say as the odometry, 0.015-0.059 m and up to 0.124 m.
 #[test]
@@ -348,9 +349,9 @@ fn the_default_world_with_the_robots_laser_holds_within_centimetres() {
 /// until the end wall comes within 8.18 m nothing along the corridor is seen,
 /// and the summary says so (weakly constrained scans, and σ of the scan alone
 /// along its weakest direction of 0.9 m at the 90th percentile). The target for
-/// long corridors, RMS < 0.2 % of the distance driven; measured 0.05-0.08 %
-/// (0.028-0.042 m over 54 m) on seeds 1-4, 0.10-0.11 % with the default
-/// motion model.
+/// long corridors, RMS < 0.2 % of the distance driven; measured exploring
+/// 0.01-0.02 % (0.005-0.008 m over 43 m) on seeds 1-3, following the wall
+/// 0.05-0.08 % (0.10-0.11 % with the default motion model).
 #[test]
 fn the_featureless_corridor_with_the_robots_laser_follows_the_odometry_along_it() {
     for seed in WORLD_SEEDS {
@@ -373,8 +374,9 @@ fn the_featureless_corridor_with_the_robots_laser_follows_the_odometry_along_it(
 /// A corridor of 40 m and more whose end returns nothing to the laser (the
 /// issue's first failure: the estimate stayed at the start while the robot
 /// drove 8 m). The target, RMS < 0.2 % of the distance driven on every seed;
-/// measured 0.15-0.18 % (0.093-0.113 m over 64 m) on seeds 1-4, 0.68-0.81 %
-/// with the default motion model.
+/// measured exploring 0.03-0.08 % (0.022-0.066 m over 83-86 m) on seeds
+/// 1-3, following the wall 0.15-0.18 % (0.68-0.81 % with the default motion
+/// model).
 #[test]
 fn the_open_ended_corridor_with_the_robots_laser_stays_within_its_target() {
     for seed in WORLD_SEEDS {
