@@ -11,9 +11,10 @@
 //!    side of the border, so every target is reachable by construction),
 //!    minus those near a given-up target; grouped 8-connected, groups
 //!    shorter than `frontier_min_m` dropped.
-//! 3. Each group's target is its cheapest cell; the score is the path cost
-//!    less a bonus for the group's length plus a cost for turning towards
-//!    it; the current goal is kept unless another scores better by
+//! 3. Each group's target is its reached cell nearest the group's
+//!    centroid (not its cheapest: see `docs/control.md`); the score is the
+//!    path cost less a bonus for the group's length plus a cost for turning
+//!    towards it; the current goal is kept unless another scores better by
 //!    `hysteresis_m` (no flapping between two doors).
 //! 4. A goal is given up (its place listed, so no frontier near it is
 //!    chosen again) when the path to it has not shortened by
@@ -108,7 +109,8 @@ pub struct Frontier {
     pub cells: usize,
     /// Its length (cells × cell size).
     pub length_m: f64,
-    /// Its cheapest cell (window index) and that cell's path cost.
+    /// Its target, the reached cell nearest its centroid (window index),
+    /// and that cell's path cost.
     pub target: usize,
     pub cost_m: f64,
     /// Mean of its cells' centres.
@@ -180,7 +182,6 @@ pub fn frontiers(
         seen[s] = true;
         stack.push(s);
         let (mut cells, mut sx, mut sy) = (0usize, 0.0, 0.0);
-        let mut best: Option<(f64, usize)> = None;
         members.clear();
         while let Some(i) = stack.pop() {
             cells += 1;
@@ -188,11 +189,6 @@ pub fn frontiers(
             let (x, y) = grid.centre(i);
             sx += x;
             sy += y;
-            if let Some(c) = reach.cost(i) {
-                if best.is_none_or(|(b, bi)| c < b || (c == b && i < bi)) {
-                    best = Some((c, i));
-                }
-            }
             for (j, _) in grid.neighbours8(i) {
                 if is_frontier[j] && !seen[j] {
                     seen[j] = true;
@@ -203,13 +199,27 @@ pub fn frontiers(
         if cells < min_cells.max(1) || !opens_onto_unknown(grid, &members, hole_cells) {
             continue;
         }
-        if let Some((cost_m, target)) = best {
+        let centroid = (sx / cells as f64, sy / cells as f64);
+        // The target is the reached member nearest the group's centroid
+        // (ties: the cheaper, then the first in window order).
+        let mut best: Option<(f64, f64, usize)> = None;
+        for &i in &members {
+            let Some(c) = reach.cost(i) else { continue };
+            let (x, y) = grid.centre(i);
+            let d = (x - centroid.0).hypot(y - centroid.1);
+            if best
+                .is_none_or(|(bd, bc, bi)| d < bd || (d == bd && (c < bc || (c == bc && i < bi))))
+            {
+                best = Some((d, c, i));
+            }
+        }
+        if let Some((_, cost_m, target)) = best {
             out.push(Frontier {
                 cells,
                 length_m: cells as f64 * grid.cell_m(),
                 target,
                 cost_m,
-                centroid: (sx / cells as f64, sy / cells as f64),
+                centroid,
             });
         }
     }
@@ -592,6 +602,46 @@ mod tests {
         assert!((goal.0 - 2.975).abs() < 1e-9, "{goal:?}");
         let first = plan.path.first().expect("path");
         assert!((first.0 - 0.5).abs() < 0.1 && (first.1 - 1.05).abs() < 0.1);
+        assert_eq!(e.stats().frontiers, 1);
+    }
+
+    /// The corridor as the robot's 8 m laser leaves it, the robot at its
+    /// west end facing east: the beams near the axis return nothing, so an
+    /// unknown wedge starts just ahead of the robot (half-width d / 8 at
+    /// d metres) and fills the corridor from 8 m on.
+    fn corridor_with_wedge() -> NavGrid {
+        let (len, half) = (240usize, 20usize);
+        let mut rows = vec!["#".repeat(len)];
+        for r in 0..2 * half {
+            let off = (r as f64 + 0.5 - half as f64).abs() * 0.05;
+            let row: String = (0..len)
+                .map(|c| {
+                    let d = (c as f64 + 0.5) * 0.05 - 0.5;
+                    if d > 0.3 && off < d / 8.0 {
+                        '?'
+                    } else {
+                        '.'
+                    }
+                })
+                .collect();
+            rows.push(row);
+        }
+        rows.push("#".repeat(len));
+        let rows: Vec<&str> = rows.iter().map(String::as_str).collect();
+        NavGrid::from_rows(&rows, 0.05)
+    }
+
+    #[test]
+    fn a_wedge_of_unknown_starting_at_the_robot_sends_it_metres_ahead_not_to_its_nose() {
+        let g = corridor_with_wedge();
+        let mut e = Explorer::new(ExploreParams::default());
+        let pose = Pose2::new(0.5, 1.05, 0.0);
+        let plan = e.step(&input(0.0, pose, &g));
+        let goal = plan.goal().expect("a goal");
+        // The wedge's border is a frontier from 0.3 m ahead of the robot
+        // on; arriving within 0.35 m of a target there would show nothing
+        // new. The target lies well down the corridor.
+        assert!(goal.0 - pose.x_m > 2.0, "{goal:?}");
         assert_eq!(e.stats().frontiers, 1);
     }
 
