@@ -443,17 +443,16 @@ explorations! {
     explore_default => "default";
     explore_long_corridor_open => "long-corridor-open";
     explore_featureless_corridor => "featureless-corridor";
-    #[ignore = "with the robot's 8 m laser the hall's middle is seen only past a pillar: explored in 320-345 s, over the 240 s budget"]
+    #[ignore = "with the robot's 8 m laser the hall's middle is seen only past a pillar: explored in 329-340 s, over the 240 s budget"]
     explore_hall_pillars => "hall-pillars";
     explore_offices => "offices";
-    #[ignore = "with the robot's 8 m laser the greedy frontier order drives the ring's east leg twice: explored after 320-330 s, home not reached within the 390 s budget"]
+    #[ignore = "with the robot's 8 m laser the robot goes round the ring before it enters the rooms it passed: home after 410-429 s, over the 390 s budget"]
     explore_ring => "ring";
     explore_dead_end_glass => "dead-end-glass";
     explore_dead_end_wall => "dead-end-wall";
     explore_opening_right => "opening-right";
     explore_narrow => "narrow";
     explore_t_junction => "t-junction";
-    #[ignore = "with the robot's 8 m laser a person crossing the stem as the robot looks leaves a wall there no later beam clears (the stem's end is 12 m away): seed 2 ends explored at 84.6 %"]
     explore_people => "people";
 }
 

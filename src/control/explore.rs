@@ -432,10 +432,13 @@ impl Explorer {
         let min_cells = (self.p.frontier_min_m / grid.cell_m()).ceil() as usize;
         if matches!(self.state, ExploreState::Starting | ExploreState::Exploring) {
             self.state = ExploreState::Exploring;
+            let home = grid.nearest_where(0.0, 0.0, 1.0, |i| {
+                grid.traversable(i, r) && reach.reached(i)
+            });
             for _ in 0..4 {
                 let found = frontiers(grid, &reach, min_cells, |c| self.listed(c));
                 self.stats.frontiers = found.len();
-                let Some(best) = self.choose(grid, &found, &pose) else {
+                let Some(best) = self.choose(grid, &found, &pose, home) else {
                     self.state = ExploreState::Returning;
                     self.goal = None;
                     break;
@@ -522,13 +525,22 @@ impl Explorer {
         self.stats.home_reached = home;
     }
 
-    /// The best frontier to go to, keeping the current goal unless another
-    /// is better by the hysteresis.
+    /// The frontier to go to next: the first of the shortest tour that
+    /// visits the candidates and ends at home, keeping the current goal
+    /// unless another first step is better by the hysteresis.
+    ///
+    /// Each candidate's first leg costs its path cost, less the gain for its
+    /// length, plus the turn towards it (the greedy score); the rest of the
+    /// tour is path costs between targets and from the last to `home`
+    /// (after Kulich, Faigl and Přeučil 2011: ordering frontiers by such a
+    /// tour explores faster than going to the nearest). A frontier the
+    /// robot would otherwise have to come back for is taken on the way.
     fn choose<'f>(
         &self,
         grid: &NavGrid,
         found: &'f [Frontier],
         pose: &Pose2,
+        home: Option<usize>,
     ) -> Option<&'f Frontier> {
         let score = |f: &Frontier| {
             let (tx, ty) = grid.centre(f.target);
@@ -541,20 +553,96 @@ impl Explorer {
             f.cost_m - self.p.gain_per_m * f.length_m.min(MAX_GAIN_M)
                 + self.p.turn_cost_m_per_rad * turn
         };
-        let best = found.iter().min_by(|a, b| score(a).total_cmp(&score(b)))?;
+        let mut order: Vec<usize> = (0..found.len()).collect();
+        order.sort_by(|&a, &b| {
+            score(&found[a])
+                .total_cmp(&score(&found[b]))
+                .then(a.cmp(&b))
+        });
+        order.truncate(MAX_TOUR);
+        let first: Vec<f64> = order.iter().map(|&i| score(&found[i])).collect();
+        let targets: Vec<usize> = order.iter().map(|&i| found[i].target).collect();
+        let total = tour_costs(grid, &self.cost_params(), &first, &targets, home);
+        let best = (0..order.len()).min_by(|&a, &b| total[a].total_cmp(&total[b]))?;
         if let Some(g) = self.goal {
-            let current = found.iter().find(|f| {
-                let c = grid.centre(f.target);
+            let current = (0..order.len()).find(|&k| {
+                let c = grid.centre(found[order[k]].target);
                 (c.0 - g.at.0).hypot(c.1 - g.at.1) < 1.0
             });
             if let Some(cur) = current {
-                if score(best) > score(cur) - self.p.hysteresis_m {
-                    return Some(cur);
+                if total[best] > total[cur] - self.p.hysteresis_m {
+                    return Some(&found[order[cur]]);
                 }
             }
         }
-        Some(best)
+        Some(&found[order[best]])
     }
+}
+
+/// Candidates the tour orders at most (the best by the greedy score); the
+/// rest wait for a later plan. Each costs one coarse search a plan.
+pub const MAX_TOUR: usize = 7;
+
+/// Stands for a path cost between two targets the search did not reach.
+const UNREACHED_M: f64 = 1.0e4;
+
+/// For each candidate k, the cost of the cheapest tour that starts with it
+/// (`first[k]`), visits every other candidate and ends at `home` (nowhere in
+/// particular when `None`). Exact (dynamic programming over subsets); the
+/// path costs between targets come from one early-stopping search per
+/// target on a coarse copy of the grid ([`planner::Coarse`]).
+fn tour_costs(
+    grid: &NavGrid,
+    p: &CostParams,
+    first: &[f64],
+    targets: &[usize],
+    home: Option<usize>,
+) -> Vec<f64> {
+    let k = targets.len();
+    if k <= 1 {
+        return first.to_vec();
+    }
+    // Blocks of the robot's radius at most: see `planner::Coarse`.
+    let factor = ((p.radius_m / grid.cell_m()).floor() as usize).clamp(1, 4);
+    let coarse = planner::Coarse::new(grid, p.radius_m, factor);
+    let mut to: Vec<usize> = targets.iter().map(|&t| coarse.block_of(grid, t)).collect();
+    to.extend(home.map(|h| coarse.block_of(grid, h)));
+    // d[a][b] between targets, d[a][k] from a to home.
+    let d: Vec<Vec<f64>> = (0..k)
+        .map(|a| {
+            let mut row: Vec<f64> = coarse
+                .costs_between(to[a], &to)
+                .into_iter()
+                .map(|c| c.unwrap_or(UNREACHED_M))
+                .collect();
+            if home.is_none() {
+                row.push(0.0);
+            }
+            row
+        })
+        .collect();
+    // rest[mask][a]: the cheapest way from target a through every target not
+    // in `mask` (a is in it) and home.
+    let full = (1usize << k) - 1;
+    let mut rest = vec![vec![f64::INFINITY; k]; 1 << k];
+    for a in 0..k {
+        rest[full][a] = d[a][k];
+    }
+    for mask in (1..full).rev() {
+        for a in 0..k {
+            if mask & (1 << a) == 0 {
+                continue;
+            }
+            let mut best = f64::INFINITY;
+            for b in 0..k {
+                if mask & (1 << b) == 0 {
+                    best = best.min(d[a][b] + rest[mask | (1 << b)][b]);
+                }
+            }
+            rest[mask][a] = best;
+        }
+    }
+    (0..k).map(|a| first[a] + rest[1 << a][a]).collect()
 }
 
 #[cfg(test)]
@@ -643,6 +731,51 @@ mod tests {
         // new. The target lies well down the corridor.
         assert!(goal.0 - pose.x_m > 2.0, "{goal:?}");
         assert_eq!(e.stats().frontiers, 1);
+    }
+
+    #[test]
+    fn the_tour_starts_with_the_frontier_that_saves_the_trip_back() {
+        // A corridor 10 m long, known throughout; targets at x = 2 m and
+        // 6 m on its middle line. The robot's first legs to them cost 2 and
+        // 6 (it stands at the west end).
+        let rows: Vec<String> = (0..42)
+            .map(|r| {
+                let c = if r == 0 || r == 41 { '#' } else { '.' };
+                std::iter::repeat_n(c, 200).collect()
+            })
+            .collect();
+        let rows: Vec<&str> = rows.iter().map(String::as_str).collect();
+        let g = NavGrid::from_rows(&rows, 0.05);
+        let p = ExploreParams::default();
+        let cp = CostParams {
+            radius_m: p.radius_m,
+            soft_weight: p.soft_weight,
+            soft_band_m: p.soft_band_m,
+        };
+        let at = |x: f64| g.index_of(x, 1.025).expect("in the corridor");
+        let targets = [at(2.0), at(6.0)];
+        // Home at the east end: the near target first, then the far one,
+        // then home (2 + 4 + 3 = 9); the far one first must come back for
+        // the near one and go all the way again (6 + 4 + 7 = 17).
+        let t = tour_costs(&g, &cp, &[2.0, 6.0], &targets, Some(at(9.0)));
+        assert!(
+            (t[0] - 9.0).abs() < 0.3 && (t[1] - 17.0).abs() < 0.3,
+            "{t:?}"
+        );
+        // Home at the west end, behind the robot: going on to the far one
+        // and taking the near one on the way home costs no more than the
+        // other way round (6 + 4 + 2 = 12 against 2 + 4 + 6 = 12).
+        let t = tour_costs(&g, &cp, &[2.0, 6.0], &targets, Some(at(0.3)));
+        assert!(
+            (t[0] - t[1]).abs() < 0.3 && (t[0] - 12.0).abs() < 0.4,
+            "{t:?}"
+        );
+        // No home: an open path.
+        let t = tour_costs(&g, &cp, &[2.0, 6.0], &targets, None);
+        assert!(
+            (t[0] - 6.0).abs() < 0.3 && (t[1] - 10.0).abs() < 0.3,
+            "{t:?}"
+        );
     }
 
     #[test]

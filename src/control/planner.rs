@@ -71,30 +71,40 @@ impl Reach {
     }
 }
 
-/// Dijkstra from `start` over the traversable cells of `grid`. A start that
-/// is not traversable itself is still expanded (the caller picked it as the
-/// nearest sensible cell), but only into traversable cells.
-pub fn search(grid: &NavGrid, start: usize, p: &CostParams) -> Reach {
-    let n = grid.len();
-    let mut cost = vec![f32::INFINITY; n];
-    let mut pred = vec![NONE; n];
-    if start >= n {
-        return Reach { start, cost, pred };
-    }
-    let cell = grid.cell_m();
-    let ok = |i: usize| grid.traversable(i, p.radius_m);
-    // Each traversable cell's price per metre, once.
+/// Each cell's price per metre of step: (1 + `soft_weight` · e^(−beyond /
+/// `soft_band_m`)) for a traversable cell `beyond` metres past the robot's
+/// radius from the nearest obstacle, 1 elsewhere. Computed once a plan and
+/// shared by every search on the same grid.
+pub fn prices(grid: &NavGrid, p: &CostParams) -> Vec<f32> {
     let band = p.soft_band_m.max(1e-3);
-    let soft: Vec<f32> = (0..n)
+    (0..grid.len())
         .map(|i| {
-            if ok(i) {
+            if grid.traversable(i, p.radius_m) {
                 let beyond = (grid.clearance_m(i) - p.radius_m).max(0.0);
                 (1.0 + p.soft_weight * (-beyond / band).exp()) as f32
             } else {
                 1.0
             }
         })
-        .collect();
+        .collect()
+}
+
+/// Dijkstra from `start` over the traversable cells of `grid`. A start that
+/// is not traversable itself is still expanded (the caller picked it as the
+/// nearest sensible cell), but only into traversable cells.
+pub fn search(grid: &NavGrid, start: usize, p: &CostParams) -> Reach {
+    dijkstra(grid, start, p, &prices(grid, p))
+}
+
+fn dijkstra(grid: &NavGrid, start: usize, p: &CostParams, soft: &[f32]) -> Reach {
+    let n = grid.len();
+    let mut cost = vec![f32::INFINITY; n];
+    let mut pred = vec![NONE; n];
+    if start >= n || soft.len() != n {
+        return Reach { start, cost, pred };
+    }
+    let cell = grid.cell_m();
+    let ok = |i: usize| grid.traversable(i, p.radius_m);
     let mut heap = BinaryHeap::new();
     cost[start] = 0.0;
     heap.push(Reverse((0u32, start as u32)));
@@ -130,6 +140,115 @@ pub fn search(grid: &NavGrid, start: usize, p: &CostParams) -> Reach {
     Reach { start, cost, pred }
 }
 
+/// A coarse copy of the traversable cells, for comparing tours through
+/// several targets (never for driving): blocks of `factor` × `factor`
+/// cells, open when any of their cells is traversable, steps priced by
+/// the distance between block centres (no soft band). Costs are good to
+/// about a block. With blocks no wider than the robot's radius, open
+/// blocks on the two sides of a wall are never neighbours (traversable
+/// cells keep the radius from it), so the coarse grid opens no way the
+/// fine one does not have.
+pub struct Coarse {
+    factor: usize,
+    w: usize,
+    h: usize,
+    open: Vec<bool>,
+    block_m: f64,
+}
+
+impl Coarse {
+    pub fn new(grid: &NavGrid, radius_m: f64, factor: usize) -> Coarse {
+        let factor = factor.max(1);
+        let (w, h) = (
+            grid.width().div_ceil(factor),
+            grid.height().div_ceil(factor),
+        );
+        let mut open = vec![false; w * h];
+        for i in 0..grid.len() {
+            if grid.traversable(i, radius_m) {
+                let (x, y) = grid.xy(i);
+                open[(y / factor) * w + x / factor] = true;
+            }
+        }
+        Coarse {
+            factor,
+            w,
+            h,
+            open,
+            block_m: grid.cell_m() * factor as f64,
+        }
+    }
+
+    /// The block holding fine cell `i` of `grid`.
+    pub fn block_of(&self, grid: &NavGrid, i: usize) -> usize {
+        let (x, y) = grid.xy(i);
+        (y / self.factor) * self.w + x / self.factor
+    }
+
+    /// Path costs (metres) from block `from` to each of `to` over open
+    /// blocks (`from` and `to` count as open), stopping once all are
+    /// settled.
+    pub fn costs_between(&self, from: usize, to: &[usize]) -> Vec<Option<f64>> {
+        let n = self.w * self.h;
+        let mut cost = vec![f64::INFINITY; n];
+        if from >= n {
+            return vec![None; to.len()];
+        }
+        let mut waiting: Vec<usize> = to.iter().copied().filter(|&t| t < n).collect();
+        waiting.sort_unstable();
+        waiting.dedup();
+        let ok = |i: usize| self.open[i] || to.contains(&i);
+        let mut heap = BinaryHeap::new();
+        cost[from] = 0.0;
+        heap.push(Reverse((0u64, from)));
+        while let Some(Reverse((bits, i))) = heap.pop() {
+            let c = f64::from_bits(bits);
+            if c > cost[i] {
+                continue;
+            }
+            if let Ok(k) = waiting.binary_search(&i) {
+                waiting.remove(k);
+                if waiting.is_empty() {
+                    break;
+                }
+            }
+            let (x, y) = ((i % self.w) as i64, (i / self.w) as i64);
+            for (dx, dy) in [
+                (-1, 0),
+                (1, 0),
+                (0, -1),
+                (0, 1),
+                (-1, -1),
+                (1, -1),
+                (-1, 1),
+                (1, 1),
+            ] {
+                let (nx, ny) = (x + dx, y + dy);
+                if nx < 0 || ny < 0 || nx >= self.w as i64 || ny >= self.h as i64 {
+                    continue;
+                }
+                let j = ny as usize * self.w + nx as usize;
+                if !ok(j) {
+                    continue;
+                }
+                let l = if dx != 0 && dy != 0 {
+                    std::f64::consts::SQRT_2
+                } else {
+                    1.0
+                };
+                let nc = c + l * self.block_m;
+                if nc < cost[j] {
+                    cost[j] = nc;
+                    heap.push(Reverse((nc.to_bits(), j)));
+                }
+            }
+        }
+        to.iter()
+            .map(|&t| cost.get(t).copied().filter(|c| c.is_finite()))
+            .collect()
+    }
+}
+
 /// The path's cell centres as map points, keeping every `every`-th cell
 /// and the last.
 pub fn points(grid: &NavGrid, cells: &[usize], every: usize) -> Vec<(f64, f64)> {
@@ -160,6 +279,32 @@ mod tests {
             soft_weight: 0.0,
             soft_band_m: 0.2,
         }
+    }
+
+    #[test]
+    fn the_coarse_costs_go_round_a_wall_through_its_gap_as_the_fine_path_does() {
+        // 0.05 m cells, 4 m square; a wall across at y = 2 m from the west
+        // side to x = 3 m, the gap east of it.
+        let rows: Vec<String> = (0..80)
+            .map(|r| {
+                (0..80)
+                    .map(|c| if r == 40 && c < 60 { '#' } else { '.' })
+                    .collect()
+            })
+            .collect();
+        let rows: Vec<&str> = rows.iter().map(String::as_str).collect();
+        let g = NavGrid::from_rows(&rows, 0.05);
+        let p = params();
+        let coarse = Coarse::new(&g, p.radius_m, 4);
+        let a = g.index_of(0.5, 1.0).expect("a");
+        let b = g.index_of(0.5, 3.0).expect("b");
+        let fine = search(&g, a, &p).cost(b).expect("reached");
+        let got = coarse.costs_between(coarse.block_of(&g, a), &[coarse.block_of(&g, b)]);
+        let c = got[0].expect("reached on the coarse grid too");
+        // Round the wall's end, not 2 m straight through it; within about
+        // a block per turn of the fine path.
+        assert!(c > 4.5, "{c}");
+        assert!((c - fine).abs() < 0.6, "coarse {c}, fine {fine}");
     }
 
     #[test]
