@@ -635,17 +635,43 @@ fn sim(
         )
     };
     let o = fusemap::runtime::simrun::run_sim(&cfg, &opts)?;
-    let s = &o.summary;
+    println!("{}", sim_line(&o.summary));
+    println!("wrote {} files to {}", o.files.len(), out.display());
+    Ok(())
+}
+
+/// The one line `sim` prints at the end: what the run did and how well.
+/// The exploration's end when exploring, the followed wall's distance when
+/// following (only one of the two means anything in a run).
+fn sim_line(s: &fusemap::runtime::summary::RunSummary) -> String {
     let sim = s.sim.clone().unwrap_or_default();
-    println!(
-        "simulated {:.0} s in {:.1} s: {} scans, trajectory error rms {:.3} m max {:.3} m, wall distance {:.2} ± {:.2} m, {} collisions, coverage {:.1} % (95 % at {}), {} loop overruns, {} dropped",
-        sim.sim_time_s,
-        s.wall_time_s,
-        s.mapping.scans,
-        sim.trajectory_rms_m,
-        sim.trajectory_max_m,
-        sim.true_wall_distance.mean_m,
-        sim.true_wall_distance.std_m,
+    let mut line = format!(
+        "simulated {:.0} s in {:.1} s: {} scans, trajectory error rms {:.3} m max {:.3} m",
+        sim.sim_time_s, s.wall_time_s, s.mapping.scans, sim.trajectory_rms_m, sim.trajectory_max_m,
+    );
+    if s.mapping.scans > 0 && s.mapping.weakly_constrained_scans > 0 {
+        line += &format!(
+            " ({:.0} % of the scans weakly constrained)",
+            100.0 * s.mapping.weakly_constrained_scans as f64 / s.mapping.scans as f64
+        );
+    }
+    if let Some(e) = &s.explore {
+        line += &match (e.state.as_str(), e.explored_after_s) {
+            ("explored", Some(t)) if e.stats.home_reached => {
+                format!(", explored and back at the start after {t:.0} s")
+            }
+            ("explored", Some(t)) => format!(", explored after {t:.0} s (the start not reached)"),
+            (state, _) => format!(", exploration not finished ({state})"),
+        };
+    }
+    if sim.true_wall_distance.samples > 0 {
+        line += &format!(
+            ", wall distance {:.2} ± {:.2} m",
+            sim.true_wall_distance.mean_m, sim.true_wall_distance.std_m
+        );
+    }
+    line += &format!(
+        ", {} collisions, coverage {:.1} % (95 % at {}), {} loop overruns, {} dropped",
         sim.collisions,
         sim.coverage.final_pct,
         sim.coverage
@@ -654,8 +680,7 @@ fn sim(
         s.mapping.timing.overruns + s.control.timing.overruns,
         s.dropped.mapping_queue + s.dropped.control_sonar
     );
-    println!("wrote {} files to {}", o.files.len(), out.display());
-    Ok(())
+    line
 }
 
 #[allow(clippy::too_many_arguments)]
@@ -872,5 +897,52 @@ fn main() -> ExitCode {
             eprintln!("{}fusemapd: error: {e:#}", sink.error_prefix());
             ExitCode::FAILURE
         }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::sim_line;
+    use fusemap::runtime::summary::{ExploreReport, RunSummary};
+
+    #[test]
+    fn the_sim_line_says_how_exploring_ended_and_leaves_out_the_wall_distance_it_did_not_measure() {
+        let mut s = RunSummary::default();
+        s.mapping.scans = 100;
+        s.mapping.weakly_constrained_scans = 4;
+        let mut e = ExploreReport {
+            state: "explored".into(),
+            explored_after_s: Some(124.2),
+            ..ExploreReport::default()
+        };
+        e.stats.home_reached = true;
+        s.explore = Some(e.clone());
+        let line = sim_line(&s);
+        assert!(
+            line.contains("explored and back at the start after 124 s"),
+            "{line}"
+        );
+        assert!(
+            line.contains("4 % of the scans weakly constrained"),
+            "{line}"
+        );
+        assert!(!line.contains("wall distance"), "{line}");
+        e.stats.home_reached = false;
+        s.explore = Some(e);
+        assert!(sim_line(&s).contains("the start not reached"));
+        s.explore = Some(ExploreReport {
+            state: "returning".into(),
+            ..ExploreReport::default()
+        });
+        assert!(sim_line(&s).contains("exploration not finished (returning)"));
+        // Following the wall: no exploration, the wall distance measured.
+        s.explore = None;
+        let mut sim = fusemap::runtime::summary::SimReport::default();
+        sim.true_wall_distance.samples = 10;
+        sim.true_wall_distance.mean_m = 0.81;
+        s.sim = Some(sim);
+        let line = sim_line(&s);
+        assert!(line.contains("wall distance 0.81"), "{line}");
+        assert!(!line.contains("explored"), "{line}");
     }
 }
