@@ -110,6 +110,14 @@ impl NavGrid {
                 };
             }
         }
+        NavGrid::from_classes(class, w, h, cell_m)
+    }
+
+    /// A grid of `w` × `h` cells from their classes (row by row, the
+    /// lowest y first), with cell (0, 0) of the map at its first cell.
+    pub fn from_classes(class: Vec<u8>, w: usize, h: usize, cell_m: f64) -> NavGrid {
+        let mut class = class;
+        class.resize(w * h, UNKNOWN);
         let clear = distance_transform(&class, w, h, cell_m);
         NavGrid {
             cell_m,

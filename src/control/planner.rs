@@ -12,7 +12,7 @@
 use std::cmp::Reverse;
 use std::collections::BinaryHeap;
 
-use super::navgrid::NavGrid;
+use super::navgrid::{NavGrid, FREE, OCCUPIED};
 
 /// How steps are priced.
 #[derive(Clone, Copy, Debug, PartialEq)]
@@ -93,10 +93,16 @@ pub fn prices(grid: &NavGrid, p: &CostParams) -> Vec<f32> {
 /// is not traversable itself is still expanded (the caller picked it as the
 /// nearest sensible cell), but only into traversable cells.
 pub fn search(grid: &NavGrid, start: usize, p: &CostParams) -> Reach {
-    dijkstra(grid, start, p, &prices(grid, p))
+    dijkstra(grid, start, p, &prices(grid, p), &[])
 }
 
-fn dijkstra(grid: &NavGrid, start: usize, p: &CostParams, soft: &[f32]) -> Reach {
+/// [`search`], stopped once every cell of `until` is settled: their costs
+/// are final, those of cells not yet settled are not.
+pub fn search_until(grid: &NavGrid, start: usize, p: &CostParams, until: &[usize]) -> Reach {
+    dijkstra(grid, start, p, &prices(grid, p), until)
+}
+
+fn dijkstra(grid: &NavGrid, start: usize, p: &CostParams, soft: &[f32], until: &[usize]) -> Reach {
     let n = grid.len();
     let mut cost = vec![f32::INFINITY; n];
     let mut pred = vec![NONE; n];
@@ -105,6 +111,10 @@ fn dijkstra(grid: &NavGrid, start: usize, p: &CostParams, soft: &[f32]) -> Reach
     }
     let cell = grid.cell_m();
     let ok = |i: usize| grid.traversable(i, p.radius_m);
+    let mut waiting: Vec<usize> = until.iter().copied().filter(|&t| t < n).collect();
+    waiting.sort_unstable();
+    waiting.dedup();
+    let stop_early = !waiting.is_empty();
     let mut heap = BinaryHeap::new();
     cost[start] = 0.0;
     heap.push(Reverse((0u32, start as u32)));
@@ -113,6 +123,14 @@ fn dijkstra(grid: &NavGrid, start: usize, p: &CostParams, soft: &[f32]) -> Reach
         let c = f32::from_bits(bits);
         if c > cost[i] {
             continue;
+        }
+        if stop_early {
+            if let Ok(k) = waiting.binary_search(&i) {
+                waiting.remove(k);
+                if waiting.is_empty() {
+                    break;
+                }
+            }
         }
         let (x, y) = grid.xy(i);
         for (j, l) in grid.neighbours8(i) {
@@ -142,110 +160,50 @@ fn dijkstra(grid: &NavGrid, start: usize, p: &CostParams, soft: &[f32]) -> Reach
 
 /// A coarse copy of the traversable cells, for comparing tours through
 /// several targets (never for driving): blocks of `factor` × `factor`
-/// cells, open when any of their cells is traversable, steps priced by
-/// the distance between block centres (no soft band). Costs are good to
-/// about a block. With blocks no wider than the robot's radius, open
-/// blocks on the two sides of a wall are never neighbours (traversable
-/// cells keep the radius from it), so the coarse grid opens no way the
-/// fine one does not have.
+/// cells, free when any of their cells is traversable, searched with no
+/// radius and no soft band, so a cost is the length of a block path.
+/// Costs are good to about a block. With blocks no wider than the robot's
+/// radius, free blocks on the two sides of a wall are never neighbours
+/// (traversable cells keep the radius from it), so the coarse grid opens
+/// no way the fine one does not have.
 pub struct Coarse {
     factor: usize,
-    w: usize,
-    h: usize,
-    open: Vec<bool>,
-    block_m: f64,
+    grid: NavGrid,
 }
 
 impl Coarse {
-    pub fn new(grid: &NavGrid, radius_m: f64, factor: usize) -> Coarse {
+    pub fn new(fine: &NavGrid, radius_m: f64, factor: usize) -> Coarse {
         let factor = factor.max(1);
-        let (w, h) = (
-            grid.width().div_ceil(factor),
-            grid.height().div_ceil(factor),
-        );
-        let mut open = vec![false; w * h];
-        for i in 0..grid.len() {
-            if grid.traversable(i, radius_m) {
-                let (x, y) = grid.xy(i);
-                open[(y / factor) * w + x / factor] = true;
+        let w = fine.width().div_ceil(factor);
+        let h = fine.height().div_ceil(factor);
+        let mut class = vec![OCCUPIED; w * h];
+        for i in 0..fine.len() {
+            if fine.traversable(i, radius_m) {
+                let (x, y) = fine.xy(i);
+                class[(y / factor) * w + x / factor] = FREE;
             }
         }
         Coarse {
             factor,
-            w,
-            h,
-            open,
-            block_m: grid.cell_m() * factor as f64,
+            grid: NavGrid::from_classes(class, w, h, fine.cell_m() * factor as f64),
         }
     }
 
-    /// The block holding fine cell `i` of `grid`.
-    pub fn block_of(&self, grid: &NavGrid, i: usize) -> usize {
-        let (x, y) = grid.xy(i);
-        (y / self.factor) * self.w + x / self.factor
+    /// The block holding fine cell `i` of `fine`.
+    pub fn block_of(&self, fine: &NavGrid, i: usize) -> usize {
+        let (x, y) = fine.xy(i);
+        (y / self.factor) * self.grid.width() + x / self.factor
     }
 
-    /// Path costs (metres) from block `from` to each of `to` over open
-    /// blocks (`from` and `to` count as open), stopping once all are
-    /// settled.
+    /// Path costs (metres) from block `from` to each of `to`.
     pub fn costs_between(&self, from: usize, to: &[usize]) -> Vec<Option<f64>> {
-        let n = self.w * self.h;
-        let mut cost = vec![f64::INFINITY; n];
-        if from >= n {
-            return vec![None; to.len()];
-        }
-        let mut waiting: Vec<usize> = to.iter().copied().filter(|&t| t < n).collect();
-        waiting.sort_unstable();
-        waiting.dedup();
-        let ok = |i: usize| self.open[i] || to.contains(&i);
-        let mut heap = BinaryHeap::new();
-        cost[from] = 0.0;
-        heap.push(Reverse((0u64, from)));
-        while let Some(Reverse((bits, i))) = heap.pop() {
-            let c = f64::from_bits(bits);
-            if c > cost[i] {
-                continue;
-            }
-            if let Ok(k) = waiting.binary_search(&i) {
-                waiting.remove(k);
-                if waiting.is_empty() {
-                    break;
-                }
-            }
-            let (x, y) = ((i % self.w) as i64, (i / self.w) as i64);
-            for (dx, dy) in [
-                (-1, 0),
-                (1, 0),
-                (0, -1),
-                (0, 1),
-                (-1, -1),
-                (1, -1),
-                (-1, 1),
-                (1, 1),
-            ] {
-                let (nx, ny) = (x + dx, y + dy);
-                if nx < 0 || ny < 0 || nx >= self.w as i64 || ny >= self.h as i64 {
-                    continue;
-                }
-                let j = ny as usize * self.w + nx as usize;
-                if !ok(j) {
-                    continue;
-                }
-                let l = if dx != 0 && dy != 0 {
-                    std::f64::consts::SQRT_2
-                } else {
-                    1.0
-                };
-                let nc = c + l * self.block_m;
-                if nc < cost[j] {
-                    cost[j] = nc;
-                    heap.push(Reverse((nc.to_bits(), j)));
-                }
-            }
-        }
-        to.iter()
-            .map(|&t| cost.get(t).copied().filter(|c| c.is_finite()))
-            .collect()
+        let plain = CostParams {
+            radius_m: 0.0,
+            soft_weight: 0.0,
+            soft_band_m: 1.0,
+        };
+        let reach = search_until(&self.grid, from, &plain, to);
+        to.iter().map(|&t| reach.cost(t)).collect()
     }
 }
 
