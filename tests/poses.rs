@@ -345,6 +345,21 @@ fn the_default_world_with_the_robots_laser_holds_within_centimetres() {
     }
 }
 
+/// A run of a long corridor world on `seed`, held to the target for
+/// long corridors: more than 40 m driven, trajectory RMS under 0.2 % of it.
+fn corridor_run(name: &str, seed: u64) -> RunSummary {
+    let (summary, distance) = world_run(name, seed);
+    let s = summary.sim.as_ref().expect("sim report");
+    assert!(distance > 40.0, "{name} seed {seed}: drove {distance:.1} m");
+    let pct = 100.0 * s.trajectory_rms_m / distance;
+    assert!(
+        pct < 0.2,
+        "{name} seed {seed}: rms {:.3} m = {pct:.3} % of {distance:.1} m",
+        s.trajectory_rms_m
+    );
+    summary
+}
+
 /// A featureless 30 m corridor with a wall at its end, laser in mm mode:
 /// until the end wall comes within 8.18 m nothing along the corridor is seen,
 /// and the summary says so (weakly constrained scans, and σ of the scan alone
@@ -355,15 +370,7 @@ fn the_default_world_with_the_robots_laser_holds_within_centimetres() {
 #[test]
 fn the_featureless_corridor_with_the_robots_laser_follows_the_odometry_along_it() {
     for seed in WORLD_SEEDS {
-        let (summary, distance) = world_run("featureless-corridor", seed);
-        let s = summary.sim.as_ref().expect("sim report");
-        assert!(distance > 40.0, "seed {seed}: drove {distance:.1} m");
-        let pct = 100.0 * s.trajectory_rms_m / distance;
-        assert!(
-            pct < 0.2,
-            "seed {seed}: rms {:.3} m = {pct:.3} % of {distance:.1} m",
-            s.trajectory_rms_m
-        );
+        let summary = corridor_run("featureless-corridor", seed);
         // About half of the scans see nothing along it (measured 0.50).
         let m = &summary.mapping;
         assert!(weak_share(&summary) > 0.3, "seed {seed}: {m:?}");
@@ -380,15 +387,7 @@ fn the_featureless_corridor_with_the_robots_laser_follows_the_odometry_along_it(
 #[test]
 fn the_open_ended_corridor_with_the_robots_laser_stays_within_its_target() {
     for seed in WORLD_SEEDS {
-        let (summary, distance) = world_run("long-corridor-open", seed);
-        let s = summary.sim.as_ref().expect("sim report");
-        assert!(distance > 40.0, "seed {seed}: drove {distance:.1} m");
-        let pct = 100.0 * s.trajectory_rms_m / distance;
-        assert!(
-            pct < 0.2,
-            "seed {seed}: rms {:.3} m = {pct:.3} % of {distance:.1} m",
-            s.trajectory_rms_m
-        );
+        let summary = corridor_run("long-corridor-open", seed);
         // Some scans are reported weakly constrained: about 1 % exploring
         // down the corridor's middle, where the door recesses of both walls
         // are in reach (a fifth following the right wall at 0.8 m, which
