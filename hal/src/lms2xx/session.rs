@@ -266,6 +266,11 @@ pub struct Session {
     wanted_config: Option<LmsConfig>,
     context: Option<ScanContext>,
     last_scan: Stamp,
+    /// The stamp of the last scan published (stamps strictly increase).
+    last_scan_stamp: Option<Stamp>,
+    /// When the last byte of the frame being handled arrived, if earlier
+    /// than the call's time (several frames in one read).
+    frame_end: Option<Stamp>,
     last_status: DeviceStatus,
     decoder: FrameDecoder,
     last_rx: Option<Stamp>,
@@ -291,6 +296,8 @@ impl From<SessionConfig> for Session {
             wanted_config: None,
             context: None,
             last_scan: Stamp::ZERO,
+            last_scan_stamp: None,
+            frame_end: None,
             last_status: DeviceStatus::OK,
             last_rx: None,
             rate_changes: 0,
@@ -319,7 +326,7 @@ impl device::Session for Session {
         while !rest.is_empty() {
             let k = self.decoder.push(rest);
             rest = &rest[k..];
-            if self.drain_decoder(at) {
+            if self.drain_decoder(at, rest.len()) {
                 // The rate changed: what follows was sent at the other rate.
                 return;
             }
@@ -336,7 +343,7 @@ impl device::Session for Session {
             if now >= t.plus(self.cfg.idle_gap) {
                 self.last_rx = None;
                 self.decoder.mark_idle();
-                self.drain_decoder(now);
+                self.drain_decoder(now, 0);
             }
         }
         self.tick(now);
@@ -477,10 +484,19 @@ impl Session {
 
     /// Hands every complete frame in the decoder to the session; true when
     /// one of them changed the line rate (the decoder was reset).
-    fn drain_decoder(&mut self, at: Stamp) -> bool {
+    /// Handles the frames the decoder holds, `unpushed` bytes of the read
+    /// at `at` not yet given to it. A frame's last byte arrived before every
+    /// byte behind it (those still buffered and those not pushed), so a
+    /// read that brings two scans stamps the first one earlier by the
+    /// second's transmission time, not both the same.
+    fn drain_decoder(&mut self, at: Stamp, unpushed: usize) -> bool {
         while let Some(frame) = self.decoder.next_frame() {
             let epoch = self.rate_changes;
+            let behind = self.decoder.buffered() + unpushed;
+            self.frame_end =
+                (behind > 0).then(|| at.minus(transmission_time(behind, self.baud.bps())));
             self.on_frame(&frame, at);
+            self.frame_end = None;
             if self.rate_changes != epoch {
                 return true;
             }
@@ -761,8 +777,16 @@ impl Session {
             self.stats.scans_rejected += 1;
             return;
         };
-        // The scan was complete when its telegram started to arrive.
-        let stamp = now.minus(transmission_time(wire_len, self.baud.bps()));
+        // The scan was complete when its telegram started to arrive; and
+        // after the one before (a clock that steps back must not reorder).
+        let end = self.frame_end.unwrap_or(now);
+        let mut stamp = end.minus(transmission_time(wire_len, self.baud.bps()));
+        if let Some(prev) = self.last_scan_stamp {
+            if stamp <= prev {
+                stamp = prev.plus(Duration::from_nanos(1));
+            }
+        }
+        self.last_scan_stamp = Some(stamp);
         match body.to_laser_scan(&ctx, stamp) {
             Some(Ok(scan)) => {
                 self.stats.scans_published += 1;
@@ -1376,6 +1400,43 @@ mod tests {
         // 732 bytes at 38400 baud take 190.6 ms.
         assert_eq!(s.stamp, Stamp(at.0 - 190_625_000));
         assert!((s.ranges_m[0] - 1.234).abs() < 1e-6);
+    }
+
+    #[test]
+    fn two_scans_in_one_read_are_stamped_a_transmission_apart() {
+        let mut rig = Rig::new(SessionConfig::default(), FakeLms::new(BaudRate::B38400));
+        rig.start();
+        rig.run_until(secs(30), |r| r.session.is_streaming());
+        let Frame::Telegram(t) = rig.lms.scan() else {
+            panic!("a telegram");
+        };
+        let mut bytes = t.to_bytes();
+        bytes.extend(t.to_bytes());
+        // Both 732-byte telegrams arrive in one read (a process that was
+        // not scheduled for 0.4 s): the second began 190.6 ms before the
+        // read, the first 190.6 ms before that.
+        let at = rig.now.plus(ms(400));
+        device::Session::receive(&mut rig.session, &bytes, at);
+        let (_, events) = rig.take();
+        let stamps: Vec<Stamp> = events
+            .iter()
+            .filter_map(|e| match e {
+                Event::Data(s) => Some(s.stamp),
+                _ => None,
+            })
+            .collect();
+        assert_eq!(
+            stamps,
+            [Stamp(at.0 - 2 * 190_625_000), Stamp(at.0 - 190_625_000)]
+        );
+        // The same scan again, stamped (by a clock that stepped back)
+        // before the last: after it all the same.
+        rig.session.on_frame(&rig.lms.scan(), at.minus(ms(100)));
+        let (_, events) = rig.take();
+        let Some(Event::Data(s)) = events.first() else {
+            panic!("no scan: {events:?}");
+        };
+        assert!(s.stamp > stamps[1], "{:?} after {:?}", s.stamp, stamps[1]);
     }
 
     #[test]
