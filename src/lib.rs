@@ -6,6 +6,7 @@
 pub mod bench;
 pub mod config;
 pub mod control;
+pub mod graph;
 pub mod io;
 pub mod mapping;
 pub mod matching;
