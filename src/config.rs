@@ -79,6 +79,8 @@ struct RawConfig {
     #[serde(default)]
     matcher: MatcherConfig,
     #[serde(default)]
+    loops: crate::loops::LoopsConfig,
+    #[serde(default)]
     control: ControlConfig,
     #[serde(default)]
     runtime: RawRuntime,
@@ -286,6 +288,8 @@ pub struct Config {
     pub laser: LaserSettings,
     pub mapping: MapperConfig,
     pub matcher: MatcherConfig,
+    /// `[loops]`: loop closure.
+    pub loops: crate::loops::LoopsConfig,
     pub control: ControlConfig,
     pub mapping_period: Duration,
     pub control_period: Duration,
@@ -753,6 +757,7 @@ impl Config {
 
         validate_mapping(&c, &raw.mapping)?;
         validate_matcher(&c, &raw.matcher)?;
+        validate_loops(&c, &raw.loops)?;
 
         // The control limits may not exceed what the base accepts.
         let ctl = &raw.control;
@@ -829,6 +834,7 @@ impl Config {
             laser,
             mapping: raw.mapping.clone(),
             matcher: raw.matcher.clone(),
+            loops: raw.loops.clone(),
             control: raw.control.clone(),
             mapping_period: Duration::from_secs_f64(1.0 / mapping_hz),
             control_period: Duration::from_secs_f64(1.0 / control_hz),
@@ -843,6 +849,7 @@ impl Config {
             mapper: self.mapping.clone(),
             matcher: self.matcher.clone(),
             use_odometry: true,
+            loops: self.loops.clone(),
         }
     }
 
@@ -1043,6 +1050,114 @@ fn validate_sensor_model(
     c.open(&k("p_min"), p.p_min, 0.0, 0.5)?;
     c.open(&k("p_max"), p.p_max, 0.5, 1.0)?;
     c.above(&k("max_usable_range_m"), p.max_usable_range_m, 0.0, 100.0)?;
+    Ok(())
+}
+
+/// `[loops]`: every key; windows ordered, the search's grid bounded.
+fn validate_loops(c: &Checker<'_>, l: &crate::loops::LoopsConfig) -> Result<(), ConfigError> {
+    c.within("loops.node_min_travel_m", l.node_min_travel_m, 0.01, 10.0)?;
+    c.within("loops.node_min_turn_deg", l.node_min_turn_deg, 0.1, 180.0)?;
+    c.int("loops.submap_nodes", l.submap_nodes as u64, 2, 1000)?;
+    c.within("loops.min_path_gap_m", l.min_path_gap_m, 0.0, 1000.0)?;
+    c.within("loops.max_distance_m", l.max_distance_m, 0.5, 100.0)?;
+    c.int(
+        "loops.max_submaps_per_node",
+        l.max_submaps_per_node as u64,
+        1,
+        100,
+    )?;
+    c.int(
+        "loops.search_every_nodes",
+        l.search_every_nodes as u64,
+        1,
+        1000,
+    )?;
+    c.int(
+        "loops.submap_rest_nodes",
+        l.submap_rest_nodes as u64,
+        0,
+        100_000,
+    )?;
+    c.within("loops.point_spacing_m", l.point_spacing_m, 0.01, 1.0)?;
+    let cell = c.within("loops.cell_size_m", l.cell_size_m, 0.01, 0.5)?;
+    c.within(
+        "loops.grid_sigma_m",
+        l.grid_sigma_m,
+        0.2 * cell,
+        10.0 * cell,
+    )?;
+    c.int("loops.search_depth", l.search_depth as u64, 1, 10)?;
+    c.within("loops.drift_xy_per_m", l.drift_xy_per_m, 0.0, 1.0)?;
+    c.within("loops.drift_xy_m", l.drift_xy_m, 0.0, 10.0)?;
+    c.within(
+        "loops.drift_theta_deg_per_m",
+        l.drift_theta_deg_per_m,
+        0.0,
+        10.0,
+    )?;
+    c.within("loops.drift_theta_deg", l.drift_theta_deg, 0.0, 90.0)?;
+    let wmin = c.within("loops.window_min_xy_m", l.window_min_xy_m, 0.05, 20.0)?;
+    c.within("loops.window_max_xy_m", l.window_max_xy_m, wmin, 20.0)?;
+    let tmin = c.within(
+        "loops.window_min_theta_deg",
+        l.window_min_theta_deg,
+        0.5,
+        180.0,
+    )?;
+    c.within(
+        "loops.window_max_theta_deg",
+        l.window_max_theta_deg,
+        tmin,
+        180.0,
+    )?;
+    c.within("loops.min_score", l.min_score, 0.05, 1.0)?;
+    c.within(
+        "loops.ambiguity_distance_m",
+        l.ambiguity_distance_m,
+        0.05,
+        20.0,
+    )?;
+    c.within("loops.ambiguity_margin", l.ambiguity_margin, 0.0, 1.0)?;
+    c.within("loops.confirm_above_m", l.confirm_above_m, 0.0, 100.0)?;
+    c.within("loops.agree_xy_m", l.agree_xy_m, 0.001, 10.0)?;
+    c.within("loops.agree_theta_deg", l.agree_theta_deg, 0.01, 90.0)?;
+    c.int(
+        "loops.confirm_within_nodes",
+        l.confirm_within_nodes as u64,
+        1,
+        10_000,
+    )?;
+    c.within("loops.loop_sigma_xy_m", l.loop_sigma_xy_m, 1e-4, 10.0)?;
+    c.within(
+        "loops.loop_sigma_theta_deg",
+        l.loop_sigma_theta_deg,
+        1e-3,
+        90.0,
+    )?;
+    c.within("loops.seq_sigma_xy_m", l.seq_sigma_xy_m, 1e-4, 10.0)?;
+    c.within("loops.seq_sigma_xy_per_m", l.seq_sigma_xy_per_m, 0.0, 10.0)?;
+    c.within(
+        "loops.seq_sigma_theta_deg",
+        l.seq_sigma_theta_deg,
+        1e-3,
+        90.0,
+    )?;
+    c.within(
+        "loops.seq_sigma_theta_per_rad",
+        l.seq_sigma_theta_per_rad,
+        0.0,
+        10.0,
+    )?;
+    c.within("loops.huber_delta", l.huber_delta, 0.1, 1000.0)?;
+    c.within("loops.reject_mahalanobis", l.reject_mahalanobis, 1.0, 1e6)?;
+    c.int("loops.max_iterations", l.max_iterations as u64, 1, 1000)?;
+    c.within("loops.redraw_min_move_m", l.redraw_min_move_m, 0.0, 10.0)?;
+    c.within(
+        "loops.redraw_min_turn_deg",
+        l.redraw_min_turn_deg,
+        0.0,
+        90.0,
+    )?;
     Ok(())
 }
 

@@ -8,6 +8,7 @@ pub mod config;
 pub mod control;
 pub mod graph;
 pub mod io;
+pub mod loops;
 pub mod mapping;
 pub mod matching;
 pub mod pipeline;

@@ -123,6 +123,10 @@ enum Cmd {
         /// Ignore odometry: constant-velocity prediction (laser only).
         #[arg(long)]
         no_odometry: bool,
+        /// No loop closure: the paper's incremental matcher alone (no pose
+        /// is revised; trajectory.tum holds the online estimates).
+        #[arg(long)]
+        no_loop_closure: bool,
         /// Output directory.
         #[arg(long, default_value = "replay-out")]
         out: PathBuf,
@@ -332,6 +336,7 @@ fn check_config(file: &std::path::Path, no_devices: bool) -> anyhow::Result<()> 
 fn replay(
     log: PathBuf,
     no_odometry: bool,
+    no_loop_closure: bool,
     out: PathBuf,
     laser_max_range: Option<f32>,
     sonar_max_range: f32,
@@ -341,6 +346,7 @@ fn replay(
     use std::io::IsTerminal;
     let mut opts = fusemap::replay::ReplayOptions::new(&log, &out);
     opts.pipeline.use_odometry = !no_odometry;
+    opts.pipeline.loops.enabled = !no_loop_closure;
     if let Some(m) = max_extent {
         let limit = fusemap::mapping::grid::MAX_EXTENT_LIMIT_M;
         if !(m.is_finite() && m > 0.0 && m <= limit) {
@@ -364,6 +370,16 @@ fn replay(
     }
     if s.scans_beyond_extent > 0 {
         doubts += &format!(", {} scans beyond the map", s.scans_beyond_extent);
+    }
+    if let Some(l) = &s.loops {
+        doubts += &format!(
+            ", loops: {} tried, {} accepted, {} rejected, {} optimisations ({:.1} ms max)",
+            l.loops_tried,
+            l.loops_accepted,
+            l.loops_rejected,
+            l.optimisations,
+            l.optimisation_ms_max
+        );
     }
     println!(
         "{} scans in {:.2} s ({:.0}x real time), match p50 {:.2} ms p99 {:.2} ms, {} poor matches, {} malformed and {} unknown lines{doubts}{}; wrote {} and summary.json",
@@ -654,6 +670,7 @@ fn main() -> ExitCode {
         Cmd::Replay {
             log,
             no_odometry,
+            no_loop_closure,
             out,
             laser_max_range,
             sonar_max_range,
@@ -662,6 +679,7 @@ fn main() -> ExitCode {
         } => replay(
             log,
             no_odometry,
+            no_loop_closure,
             out,
             laser_max_range,
             sonar_max_range,

@@ -27,6 +27,8 @@ use tracing::{info, warn};
 
 use crate::hal::sample::{LaserScan, Pose2, SonarSweep, Stamp};
 use crate::io::checkpoint::{self, Checkpoint, Outputs};
+use crate::loops::front::{Link, LoopFront};
+use crate::loops::{Backend, LoopsConfig};
 use crate::mapping::grid::GridDelta;
 use crate::mapping::{Mapper, MapperConfig};
 use crate::matching::relocalise::{Relocalisation, RelocaliseConfig, Relocaliser};
@@ -41,6 +43,9 @@ pub struct PipelineConfig {
     /// Use odometry for the prediction; false: constant velocity (laser-only
     /// mode) even where odometry is given.
     pub use_odometry: bool,
+    /// Loop closure (`crate::loops`); `enabled = false` is the paper's
+    /// matcher alone.
+    pub loops: LoopsConfig,
 }
 
 impl Default for PipelineConfig {
@@ -49,6 +54,7 @@ impl Default for PipelineConfig {
             mapper: MapperConfig::default(),
             matcher: MatcherConfig::default(),
             use_odometry: true,
+            loops: LoopsConfig::default(),
         }
     }
 }
@@ -119,11 +125,28 @@ pub struct Pipeline {
     /// Waiting to find the robot in the loaded map.
     pending: Option<Box<Relocaliser>>,
     relocalisation: Option<Relocalisation>,
+    /// Loop closure's frontend side, when enabled.
+    loops: Option<LoopFront>,
+    /// After [`Pipeline::finish_loops`]: the optimised trajectory and the
+    /// maps redrawn at it, which the outputs then hold.
+    closed: Option<Closed>,
+}
+
+/// The outputs once loops were closed at the end of a run.
+struct Closed {
+    trajectory: Vec<(Stamp, Pose2)>,
+    mapper: Mapper,
 }
 
 impl Pipeline {
     pub fn new(config: PipelineConfig) -> Pipeline {
+        let loops = config.loops.enabled.then(|| {
+            let backend = Backend::new(config.loops.clone(), config.matcher.clone());
+            LoopFront::new(config.loops.clone(), Link::Inline(Box::new(backend)))
+        });
         Pipeline {
+            loops,
+            closed: None,
             matcher: ScanMatcher::new(config.matcher.clone()),
             mapper: Mapper::new(config.mapper.clone()),
             config,
@@ -207,6 +230,9 @@ impl Pipeline {
         }
         let stamp = Stamp(scan.stamp.0.saturating_add(self.stamp_offset_ns));
         self.trajectory.push((stamp, m.pose));
+        if let Some(l) = &mut self.loops {
+            l.on_scan(m.pose, scan);
+        }
         let poor = m.status == MatchStatus::Poor || flag_poor;
         self.poor += u64::from(poor);
         self.match_time.record(match_time);
@@ -255,6 +281,60 @@ impl Pipeline {
         }
         let scan = self.latest_scan.as_ref().map(|s| &s.0);
         self.mapper.integrate_sonar(&local, &reference, scan);
+        if let Some(l) = &mut self.loops {
+            l.on_sweep(&local, &reference);
+        }
+    }
+
+    /// Loop closure's frontend side, when enabled.
+    pub fn loops(&self) -> Option<&LoopFront> {
+        self.loops.as_ref()
+    }
+
+    pub fn loops_mut(&mut self) -> Option<&mut LoopFront> {
+        self.loops.as_mut()
+    }
+
+    /// Every scan's stamp and pose as the latest loop-closure solution has
+    /// it (the online trajectory without loop closure).
+    pub fn optimised_trajectory(&self) -> Vec<(Stamp, Pose2)> {
+        let Some(l) = &self.loops else {
+            return self.trajectory.clone();
+        };
+        let loaded = self.loaded_poses.min(self.trajectory.len());
+        let mut out = self.trajectory[..loaded].to_vec();
+        out.extend(
+            self.trajectory[loaded..]
+                .iter()
+                .enumerate()
+                .map(|(i, (t, p))| (*t, l.corrected(i, p))),
+        );
+        out
+    }
+
+    /// Ends a run with loop closure inline: the final solve, then both
+    /// maps redrawn from the kept scans and sweeps at the optimised poses;
+    /// [`outputs`](Self::outputs) holds those from then on. Without loop
+    /// closure (or with the back end on another thread) nothing changes.
+    pub fn finish_loops(&mut self) {
+        let mapper_cfg = self.config.mapper.clone();
+        let Some(l) = &mut self.loops else { return };
+        let Some(_) = l.backend() else { return };
+        l.finish_inline();
+        let mapper = l.backend_mut().and_then(|b| {
+            b.redraw(&mapper_cfg);
+            b.take_redrawn()
+        });
+        if let Some(mapper) = mapper {
+            self.set_closed(mapper);
+        }
+    }
+
+    /// Makes `mapper` (maps redrawn at the optimised poses) and the
+    /// optimised trajectory the outputs.
+    pub fn set_closed(&mut self, mapper: Mapper) {
+        let trajectory = self.optimised_trajectory();
+        self.closed = Some(Closed { trajectory, mapper });
     }
 
     pub fn mapper(&self) -> &Mapper {
@@ -290,11 +370,19 @@ impl Pipeline {
         with_fused: bool,
         extras: &'a [(&'a str, Vec<u8>)],
     ) -> Outputs<'a> {
-        Outputs {
-            laser: self.mapper.laser_map(),
-            fused: with_fused.then(|| self.mapper.fused_map()),
-            trajectory: &self.trajectory,
-            extras,
+        match &self.closed {
+            Some(c) => Outputs {
+                laser: c.mapper.laser_map(),
+                fused: with_fused.then(|| c.mapper.fused_map()),
+                trajectory: &c.trajectory,
+                extras,
+            },
+            None => Outputs {
+                laser: self.mapper.laser_map(),
+                fused: with_fused.then(|| self.mapper.fused_map()),
+                trajectory: &self.trajectory,
+                extras,
+            },
         }
     }
 

@@ -119,6 +119,11 @@ pub struct ReplaySummary {
     pub scans_beyond_extent: u64,
     /// A stop was requested: the outputs cover the log up to that point.
     pub interrupted: bool,
+    /// Loop closure's counts and times (`None` with `--no-loop-closure`).
+    pub loops: Option<crate::loops::LoopStats>,
+    /// Wall time of the final solve and the redraw, seconds (in
+    /// `wall_time_s`).
+    pub loop_finish_s: f64,
     /// Files written (summary.json last, not listed).
     pub files: Vec<String>,
 }
@@ -258,6 +263,10 @@ pub fn run(opts: &ReplayOptions, stop: &AtomicBool) -> anyhow::Result<ReplaySumm
         }
     }
     bar.finish();
+    let t_finish = Instant::now();
+    pipeline.finish_loops();
+    summary.loop_finish_s = t_finish.elapsed().as_secs_f64();
+    summary.loops = pipeline.loops().map(|l| l.stats());
     let wall = started.elapsed();
     let stats = pipeline.stats();
     let ms = |d: Duration| d.as_secs_f64() * 1e3;
@@ -286,15 +295,25 @@ pub fn run(opts: &ReplayOptions, stop: &AtomicBool) -> anyhow::Result<ReplaySumm
     summary.scan_latency_p99_ms = ms(stats.scan_p99);
     summary.poor_matches = stats.poor_matches;
     let with_fused = stats.sweeps > 0;
+    // With loop closure, trajectory.tum is the optimised trajectory and
+    // the frontend's own estimates go beside it.
+    let mut extras: Vec<(&str, Vec<u8>)> = Vec::new();
+    if pipeline.loops().is_some() {
+        let mut online = Vec::new();
+        for (t, p) in pipeline.trajectory() {
+            crate::io::tum::write_line(&mut online, *t, p).context("encoding the trajectory")?;
+        }
+        extras.push(("trajectory-online.tum", online));
+    }
     summary.files = pipeline
-        .outputs(with_fused, &[])
+        .outputs(with_fused, &extras)
         .file_names()
         .into_iter()
         .chain(["summary.json"])
         .map(|n| opts.out_dir.join(n).display().to_string())
         .collect();
     let json = serde_json::to_vec_pretty(&summary).context("encoding summary.json")?;
-    let extras = [("summary.json", json)];
+    extras.push(("summary.json", json));
     checkpoint::write(&opts.out_dir, &pipeline.outputs(with_fused, &extras))
         .with_context(|| format!("writing the outputs to {}", opts.out_dir.display()))?;
     Ok(summary)

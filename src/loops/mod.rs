@@ -1,0 +1,816 @@
+//! Loop closure: what the paper's incremental matcher cannot do, revise
+//! past poses once the robot recognises a place it has mapped before.
+//!
+//! Owns the back end of the mapping (`docs/loops.md`): the key scans (a
+//! scan becomes a node of the pose graph when the robot has moved
+//! `node_min_travel_m` or turned `node_min_turn_deg` since the last node)
+//! with the sonar sweeps taken after each, grouped into submaps of
+//! `submap_nodes` consecutive nodes; the search for loops (each new node
+//! against the finished submaps near its estimate but far back along the
+//! trajectory, by [`correlative`] branch and bound in a window sized by the
+//! drift the graph allows); their verification; the pose graph
+//! ([`crate::graph`]) and when it is optimised; and the redraw of m_l and
+//! m_f from the optimised poses. [`front`] is the mapping thread's side.
+//!
+//! A candidate becomes a loop only when (1) its score reaches `min_score`;
+//! (2) no pose at least `ambiguity_distance_m` away scores within
+//! `ambiguity_margin` of it (a corridor, or a row of identical rooms, has
+//! such a second peak); (3) the correction it implies lies inside the
+//! window, i.e. within three standard deviations of the drift accrued
+//! along the graph's shortest path between the two places; (4) a
+//! correction larger than `confirm_above_m` is confirmed by a second
+//! candidate from another node implying the same correction; (5) after
+//! the optimisation the loop is not the edge the solution contradicts most
+//! beyond `reject_mahalanobis`. Every refusal is counted by reason.
+//!
+//! Never touches the disk, never reads a clock but for the reports'
+//! durations, and is deterministic: the same scans in the same order give
+//! the same graph, loops and poses.
+
+pub mod correlative;
+pub mod front;
+
+use std::cmp::Reverse;
+use std::collections::{BinaryHeap, VecDeque};
+use std::sync::Arc;
+use std::time::Instant;
+
+use nalgebra::{Matrix3, Vector3};
+use serde::{Deserialize, Serialize};
+
+use crate::graph::{self, Edge, EdgeKind, SolveOptions};
+use crate::hal::sample::{wrap_angle, LaserScan, Pose2, SonarSweep, Stamp};
+use crate::mapping::{Mapper, MapperConfig};
+use crate::matching::{scan_points, MatcherConfig};
+use correlative::{MatchGrid, SearchWindow};
+
+/// `[loops]`: loop closure's settings.
+#[derive(Clone, Debug, PartialEq, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct LoopsConfig {
+    /// Off: the paper's behaviour (no pose is ever revised).
+    pub enabled: bool,
+    /// A scan becomes a node after this much travel ...
+    pub node_min_travel_m: f64,
+    /// ... or this much turn since the last node.
+    pub node_min_turn_deg: f64,
+    /// Consecutive nodes per submap.
+    pub submap_nodes: usize,
+    /// A submap is searched only once the trajectory has gone this far
+    /// past its last node (closer, the sequential edges hold it already).
+    pub min_path_gap_m: f64,
+    /// ... and only when the node's estimate is within this distance of the
+    /// submap's centre.
+    pub max_distance_m: f64,
+    /// Of those, the nearest this many are searched.
+    pub max_submaps_per_node: usize,
+    /// Only every this many nodes is searched ...
+    pub search_every_nodes: usize,
+    /// ... and a submap not again for this many nodes after a loop to it
+    /// was accepted.
+    pub submap_rest_nodes: usize,
+    /// Points the scans give the search, thinned to this spacing.
+    pub point_spacing_m: f64,
+    /// The match grid's cell and the width of its Gaussian.
+    pub cell_size_m: f64,
+    pub grid_sigma_m: f64,
+    /// Levels of the precomputed grids (box widths up to 2^(depth−1)).
+    pub search_depth: usize,
+    /// Drift the graph allows per metre of its shortest path between two
+    /// places (σ), plus a floor; the window is 3σ, within the bounds.
+    pub drift_xy_per_m: f64,
+    pub drift_xy_m: f64,
+    pub drift_theta_deg_per_m: f64,
+    pub drift_theta_deg: f64,
+    pub window_min_xy_m: f64,
+    pub window_max_xy_m: f64,
+    pub window_min_theta_deg: f64,
+    pub window_max_theta_deg: f64,
+    /// Mean grid value of the scan's points the best pose must reach, 0..1.
+    pub min_score: f64,
+    /// A second peak this far away ...
+    pub ambiguity_distance_m: f64,
+    /// ... scoring within this of the best makes the match ambiguous.
+    pub ambiguity_margin: f64,
+    /// Corrections larger than this need a second, agreeing candidate.
+    pub confirm_above_m: f64,
+    /// Two candidates agree when their corrections differ by less than this.
+    pub agree_xy_m: f64,
+    pub agree_theta_deg: f64,
+    /// Pending candidates expire after this many nodes.
+    pub confirm_within_nodes: usize,
+    /// Loop edges' σ (the information is their inverse square).
+    pub loop_sigma_xy_m: f64,
+    pub loop_sigma_theta_deg: f64,
+    /// Sequential edges' σ: a floor plus a part of the step.
+    pub seq_sigma_xy_m: f64,
+    pub seq_sigma_xy_per_m: f64,
+    pub seq_sigma_theta_deg: f64,
+    pub seq_sigma_theta_per_rad: f64,
+    /// Huber's threshold (Mahalanobis distance) on loop edges.
+    pub huber_delta: f64,
+    /// After a solve, the most contradicted loop beyond this is dropped.
+    pub reject_mahalanobis: f64,
+    /// Levenberg-Marquardt iterations per solve.
+    pub max_iterations: usize,
+    /// Redraw the maps from scratch once a node has moved this far (or
+    /// turned `redraw_min_turn_deg`) since it was drawn.
+    pub redraw_min_move_m: f64,
+    pub redraw_min_turn_deg: f64,
+}
+
+impl Default for LoopsConfig {
+    fn default() -> Self {
+        LoopsConfig {
+            enabled: true,
+            node_min_travel_m: 0.2,
+            node_min_turn_deg: 10.0,
+            submap_nodes: 15,
+            min_path_gap_m: 8.0,
+            max_distance_m: 10.0,
+            max_submaps_per_node: 3,
+            search_every_nodes: 2,
+            submap_rest_nodes: 10,
+            point_spacing_m: 0.1,
+            cell_size_m: 0.05,
+            grid_sigma_m: 0.05,
+            search_depth: 6,
+            drift_xy_per_m: 0.02,
+            drift_xy_m: 0.1,
+            drift_theta_deg_per_m: 0.2,
+            drift_theta_deg: 2.0,
+            window_min_xy_m: 0.5,
+            window_max_xy_m: 4.0,
+            window_min_theta_deg: 5.0,
+            window_max_theta_deg: 30.0,
+            min_score: 0.55,
+            ambiguity_distance_m: 0.5,
+            ambiguity_margin: 0.05,
+            confirm_above_m: 0.5,
+            agree_xy_m: 0.2,
+            agree_theta_deg: 2.0,
+            confirm_within_nodes: 30,
+            loop_sigma_xy_m: 0.05,
+            loop_sigma_theta_deg: 1.0,
+            seq_sigma_xy_m: 0.01,
+            seq_sigma_xy_per_m: 0.02,
+            seq_sigma_theta_deg: 0.3,
+            seq_sigma_theta_per_rad: 0.02,
+            huber_delta: 2.0,
+            reject_mahalanobis: 5.0,
+            max_iterations: 20,
+            redraw_min_move_m: 0.025,
+            redraw_min_turn_deg: 0.2,
+        }
+    }
+}
+
+/// Counts and times for the summary.
+#[derive(Clone, Debug, Default, PartialEq, Serialize)]
+pub struct LoopStats {
+    pub nodes: u64,
+    pub submaps: u64,
+    /// Node × submap pairs searched.
+    pub loops_tried: u64,
+    pub loops_accepted: u64,
+    /// Refused, all reasons together ...
+    pub loops_rejected: u64,
+    /// ... no pose scored `min_score` ...
+    pub rejected_score: u64,
+    /// ... a second peak almost as good ...
+    pub rejected_ambiguous: u64,
+    /// ... a large correction never confirmed ...
+    pub rejected_unconfirmed: u64,
+    /// ... dropped after a solve as the edge most contradicted.
+    pub rejected_after_solve: u64,
+    pub optimisations: u64,
+    pub optimisation_ms_total: f64,
+    pub optimisation_ms_max: f64,
+    pub optimisation_ms_last: f64,
+    pub search_ms_total: f64,
+    /// Full redraws of both maps and their total time.
+    pub redraws: u64,
+    pub redraw_ms_total: f64,
+    /// How far the last optimisation moved the newest node, metres.
+    pub last_correction_m: f64,
+}
+
+/// A key scan: a node of the graph.
+#[derive(Clone, Debug)]
+struct Node {
+    stamp: Stamp,
+    /// The frontend's estimate when the node was made.
+    online: Pose2,
+    scan: Arc<LaserScan>,
+    /// The matchable points, robot frame.
+    points: Vec<(f64, f64)>,
+    /// Path length along the online trajectory up to here.
+    path_m: f64,
+}
+
+/// Consecutive nodes `first..end`, matched in the frame of `first`.
+#[derive(Clone, Copy, Debug)]
+struct Submap {
+    first: usize,
+    end: usize,
+}
+
+/// A verified candidate waiting for a second, agreeing one.
+#[derive(Clone, Copy, Debug)]
+struct Pending {
+    node: usize,
+    edge: Edge,
+    /// Correction it implies: where node `node` must move, as
+    /// (new ∘ old⁻¹).
+    correction: Pose2,
+}
+
+/// The optimised poses of the first `poses.len()` nodes, handed to the
+/// mapping thread.
+#[derive(Clone, Debug, Default, PartialEq)]
+pub struct Solution {
+    /// Increases with every optimisation.
+    pub generation: u64,
+    pub poses: Vec<Pose2>,
+}
+
+/// A sweep kept for the redraw, its mounts relative to its node's pose.
+#[derive(Clone, Debug)]
+struct KeptSweep {
+    node: usize,
+    sweep: SonarSweep,
+}
+
+/// What was recorded, in order (scans and sweeps interleave).
+#[derive(Clone, Copy, Debug)]
+enum Record {
+    Node(usize),
+    Sweep(usize),
+}
+
+/// The back end: nodes, submaps, graph, loop search, redraw.
+pub struct Backend {
+    cfg: LoopsConfig,
+    matcher: MatcherConfig,
+    nodes: Vec<Node>,
+    /// Current estimates, one per node.
+    estimates: Vec<Pose2>,
+    edges: Vec<Edge>,
+    submaps: Vec<Submap>,
+    /// Per submap, the newest node a loop to it was accepted from.
+    last_loop: Vec<Option<usize>>,
+    /// Grids of recently searched submaps (index, grid), newest last.
+    grids: VecDeque<(usize, Arc<MatchGrid>)>,
+    sweeps: Vec<KeptSweep>,
+    records: Vec<Record>,
+    /// Nodes whose loop search is still to do.
+    queue: VecDeque<usize>,
+    pending: Vec<Pending>,
+    /// A loop was accepted since the last optimisation.
+    dirty: bool,
+    generation: u64,
+    stats: LoopStats,
+    /// Poses each node was drawn at in the redrawn maps.
+    drawn: Vec<Pose2>,
+    redrawn: Option<Mapper>,
+    /// Records already drawn into `redrawn`.
+    drawn_records: usize,
+}
+
+/// Grids kept for reuse.
+const GRID_CACHE: usize = 8;
+/// Largest match grid, cells (a 60 m × 60 m submap at 5 cm).
+const MAX_GRID_CELLS: usize = 1_440_000;
+
+impl Backend {
+    pub fn new(cfg: LoopsConfig, matcher: MatcherConfig) -> Backend {
+        Backend {
+            cfg,
+            matcher,
+            nodes: Vec::new(),
+            estimates: Vec::new(),
+            edges: Vec::new(),
+            submaps: Vec::new(),
+            last_loop: Vec::new(),
+            grids: VecDeque::new(),
+            sweeps: Vec::new(),
+            records: Vec::new(),
+            queue: VecDeque::new(),
+            pending: Vec::new(),
+            dirty: false,
+            generation: 0,
+            stats: LoopStats::default(),
+            drawn: Vec::new(),
+            redrawn: None,
+            drawn_records: 0,
+        }
+    }
+
+    pub fn config(&self) -> &LoopsConfig {
+        &self.cfg
+    }
+
+    pub fn stats(&self) -> &LoopStats {
+        &self.stats
+    }
+
+    pub fn node_count(&self) -> usize {
+        self.nodes.len()
+    }
+
+    /// Current estimate of every node.
+    pub fn estimates(&self) -> &[Pose2] {
+        &self.estimates
+    }
+
+    /// Every edge (sequential and accepted loops).
+    pub fn edges(&self) -> &[Edge] {
+        &self.edges
+    }
+
+    /// Adds a key scan at the frontend's `online` pose; its loop search is
+    /// queued for [`step`](Self::step).
+    pub fn add_node(&mut self, stamp: Stamp, online: Pose2, scan: Arc<LaserScan>) -> usize {
+        let mut pts = Vec::new();
+        let mcfg = MatcherConfig {
+            point_spacing_m: self.cfg.point_spacing_m,
+            ..self.matcher.clone()
+        };
+        scan_points(&scan, &mcfg, &mut pts);
+        let k = self.nodes.len();
+        let (estimate, path_m) = match self.nodes.last() {
+            Some(prev) => {
+                let z = prev.online.between(&online);
+                self.edges.push(Edge {
+                    from: k - 1,
+                    to: k,
+                    z,
+                    information: sequential_information(&self.cfg, &z),
+                    kind: EdgeKind::Sequential,
+                    robust: false,
+                });
+                (
+                    self.estimates[k - 1].compose(&z),
+                    prev.path_m + z.x_m.hypot(z.y_m),
+                )
+            }
+            None => (online, 0.0),
+        };
+        self.nodes.push(Node {
+            stamp,
+            online,
+            scan,
+            points: pts,
+            path_m,
+        });
+        self.estimates.push(estimate);
+        self.records.push(Record::Node(k));
+        self.stats.nodes += 1;
+        match self.submaps.last_mut() {
+            Some(s) if s.end - s.first < self.cfg.submap_nodes.max(1) => s.end = k + 1,
+            _ => {
+                self.submaps.push(Submap {
+                    first: k,
+                    end: k + 1,
+                });
+                self.last_loop.push(None);
+                self.stats.submaps += 1;
+            }
+        }
+        self.queue.push_back(k);
+        k
+    }
+
+    /// Keeps a sonar sweep for the redraw; its readings' mounts are given
+    /// relative to `reference`, a pose on the frontend's trajectory.
+    pub fn add_sweep(&mut self, sweep: &SonarSweep, reference: &Pose2) {
+        let Some(node) = self.nodes.len().checked_sub(1) else {
+            return;
+        };
+        let rel = self.nodes[node].online.between(reference);
+        let mut s = sweep.clone();
+        for r in &mut s.readings {
+            r.mount = rel.compose(&r.mount);
+        }
+        self.records.push(Record::Sweep(self.sweeps.len()));
+        self.sweeps.push(KeptSweep { node, sweep: s });
+    }
+
+    /// True when searches or an optimisation are waiting.
+    pub fn busy(&self) -> bool {
+        !self.queue.is_empty() || self.dirty
+    }
+
+    /// Does the waiting work: every queued node's loop search, then one
+    /// optimisation if a loop was accepted. Returns the new solution, if
+    /// the poses changed.
+    pub fn step(&mut self) -> Option<Solution> {
+        while let Some(k) = self.queue.pop_front() {
+            let t0 = Instant::now();
+            self.search_node(k);
+            self.stats.search_ms_total += t0.elapsed().as_secs_f64() * 1e3;
+        }
+        if self.dirty {
+            self.dirty = false;
+            return Some(self.optimise());
+        }
+        None
+    }
+
+    /// The final solve (more iterations) and solution.
+    pub fn finish(&mut self) -> Solution {
+        self.step();
+        if self.stats.loops_accepted > 0 {
+            let iters = self.cfg.max_iterations;
+            self.cfg.max_iterations = iters.max(50);
+            let s = self.optimise();
+            self.cfg.max_iterations = iters;
+            return s;
+        }
+        self.solution()
+    }
+
+    /// The current estimates as a solution.
+    pub fn solution(&self) -> Solution {
+        Solution {
+            generation: self.generation,
+            poses: self.estimates.clone(),
+        }
+    }
+
+    fn optimise(&mut self) -> Solution {
+        let opts = SolveOptions {
+            max_iterations: self.cfg.max_iterations,
+            huber_delta: self.cfg.huber_delta,
+            min_relative_decrease: 1e-6,
+        };
+        let before = self.estimates.last().copied();
+        let mut poses = self.estimates.clone();
+        let (report, dropped) = graph::optimise_rejecting(
+            &mut poses,
+            &self.edges,
+            &opts,
+            self.cfg.reject_mahalanobis,
+            3,
+        );
+        if !report.failed {
+            self.estimates = poses;
+            if !dropped.is_empty() {
+                let mut i = 0;
+                self.edges.retain(|_| {
+                    let keep = !dropped.contains(&i);
+                    i += 1;
+                    keep
+                });
+                self.stats.rejected_after_solve += dropped.len() as u64;
+                self.stats.loops_rejected += dropped.len() as u64;
+                self.stats.loops_accepted -= (dropped.len() as u64).min(self.stats.loops_accepted);
+            }
+        }
+        let ms = report.total_time.as_secs_f64() * 1e3;
+        self.stats.optimisations += 1;
+        self.stats.optimisation_ms_total += ms;
+        self.stats.optimisation_ms_max = self.stats.optimisation_ms_max.max(ms);
+        self.stats.optimisation_ms_last = ms;
+        if let (Some(b), Some(a)) = (before, self.estimates.last()) {
+            self.stats.last_correction_m = (a.x_m - b.x_m).hypot(a.y_m - b.y_m);
+        }
+        // Submap grids are drawn from the estimates: they moved.
+        self.grids.clear();
+        self.generation += 1;
+        self.solution()
+    }
+
+    /// Searches node `k` against every eligible finished submap.
+    fn search_node(&mut self, k: usize) {
+        self.expire_pending(k);
+        if k % self.cfg.search_every_nodes.max(1) != 0 {
+            return;
+        }
+        let here = self.estimates[k];
+        let path_k = self.nodes[k].path_m;
+        let mut near: Vec<(f64, usize)> = (0..self.submaps.len())
+            .filter_map(|s| {
+                let sm = self.submaps[s];
+                let finished = sm.end - sm.first >= self.cfg.submap_nodes.max(1) && sm.end <= k;
+                if !finished || path_k - self.nodes[sm.end - 1].path_m < self.cfg.min_path_gap_m {
+                    return None;
+                }
+                let c = self.submap_centre(s);
+                let d = (c.0 - here.x_m).hypot(c.1 - here.y_m);
+                (d <= self.cfg.max_distance_m).then_some((d, s))
+            })
+            .collect();
+        near.retain(|&(_, s)| {
+            self.last_loop[s].is_none_or(|n| k - n >= self.cfg.submap_rest_nodes)
+        });
+        near.sort_by(|a, b| a.0.total_cmp(&b.0).then(a.1.cmp(&b.1)));
+        let candidates: Vec<usize> = near
+            .iter()
+            .take(self.cfg.max_submaps_per_node.max(1))
+            .map(|&(_, s)| s)
+            .collect();
+        if candidates.is_empty() {
+            return;
+        }
+        let graph_dist = self.graph_distances(k);
+        for s in candidates {
+            self.try_loop(k, s, graph_dist[self.submaps[s].first]);
+        }
+    }
+
+    /// Centre of a submap's nodes (current estimates).
+    fn submap_centre(&self, s: usize) -> (f64, f64) {
+        let sm = self.submaps[s];
+        let n = (sm.end - sm.first) as f64;
+        let (sx, sy) = self.estimates[sm.first..sm.end]
+            .iter()
+            .fold((0.0, 0.0), |a, p| (a.0 + p.x_m, a.1 + p.y_m));
+        (sx / n, sy / n)
+    }
+
+    /// Shortest path length through the graph from node `k` to every node
+    /// (sequential edges weigh their step's length, loop edges nothing): how
+    /// far drift can have built up between two places since they were last
+    /// tied together.
+    fn graph_distances(&self, k: usize) -> Vec<f64> {
+        let n = self.nodes.len();
+        let mut adj: Vec<Vec<(usize, f64)>> = vec![Vec::new(); n];
+        for e in &self.edges {
+            let w = match e.kind {
+                EdgeKind::Sequential => e.z.x_m.hypot(e.z.y_m),
+                EdgeKind::Loop => 0.0,
+            };
+            adj[e.from].push((e.to, w));
+            adj[e.to].push((e.from, w));
+        }
+        let mut dist = vec![f64::INFINITY; n];
+        let mut heap = BinaryHeap::new();
+        dist[k] = 0.0;
+        heap.push(Reverse((OrdF64(0.0), k)));
+        while let Some(Reverse((OrdF64(d), v))) = heap.pop() {
+            if d > dist[v] {
+                continue;
+            }
+            for &(u, w) in &adj[v] {
+                let nd = d + w;
+                if nd < dist[u] {
+                    dist[u] = nd;
+                    heap.push(Reverse((OrdF64(nd), u)));
+                }
+            }
+        }
+        dist
+    }
+
+    /// The match grid of submap `s`, built from its nodes' points at their
+    /// current estimates, in the frame of its first node.
+    fn grid(&mut self, s: usize) -> Option<Arc<MatchGrid>> {
+        if let Some(pos) = self.grids.iter().position(|(i, _)| *i == s) {
+            let g = self.grids[pos].1.clone();
+            return Some(g);
+        }
+        let sm = self.submaps[s];
+        let anchor_inv = self.estimates[sm.first].inverse();
+        let mut pts = Vec::new();
+        for j in sm.first..sm.end {
+            let rel = anchor_inv.compose(&self.estimates[j]);
+            pts.extend(
+                self.nodes[j]
+                    .points
+                    .iter()
+                    .map(|&(x, y)| rel.transform_point(x, y)),
+            );
+        }
+        let g = Arc::new(MatchGrid::build(
+            &pts,
+            self.cfg.cell_size_m,
+            self.cfg.grid_sigma_m,
+            self.cfg.search_depth,
+            MAX_GRID_CELLS,
+        )?);
+        if self.grids.len() >= GRID_CACHE {
+            self.grids.pop_front();
+        }
+        self.grids.push_back((s, g.clone()));
+        Some(g)
+    }
+
+    /// Searches node `k` in submap `s`, `dist_m` apart along the graph;
+    /// verifies and records what it finds.
+    fn try_loop(&mut self, k: usize, s: usize, dist_m: f64) {
+        let c = &self.cfg;
+        let anchor = self.submaps[s].first;
+        let sxy = c.drift_xy_m + c.drift_xy_per_m * dist_m;
+        let sth = (c.drift_theta_deg + c.drift_theta_deg_per_m * dist_m).to_radians();
+        let window = SearchWindow {
+            xy_m: (3.0 * sxy).clamp(c.window_min_xy_m, c.window_max_xy_m),
+            theta_rad: (3.0 * sth).clamp(
+                c.window_min_theta_deg.to_radians(),
+                c.window_max_theta_deg.to_radians(),
+            ),
+        };
+        let predicted = self.estimates[anchor].between(&self.estimates[k]);
+        let (min_score, excl, margin) = (c.min_score, c.ambiguity_distance_m, c.ambiguity_margin);
+        let Some(grid) = self.grid(s) else {
+            return;
+        };
+        self.stats.loops_tried += 1;
+        let points = &self.nodes[k].points;
+        let Some(m) = correlative::search(&grid, points, &predicted, &window, min_score, excl)
+        else {
+            self.stats.rejected_score += 1;
+            self.stats.loops_rejected += 1;
+            return;
+        };
+        if m.second_score > m.score - margin {
+            self.stats.rejected_ambiguous += 1;
+            self.stats.loops_rejected += 1;
+            return;
+        }
+        let edge = Edge {
+            from: anchor,
+            to: k,
+            z: m.pose,
+            information: loop_information(&self.cfg),
+            kind: EdgeKind::Loop,
+            robust: true,
+        };
+        // Where node k must go for this loop to hold.
+        let target = self.estimates[anchor].compose(&m.pose);
+        let correction = target.compose(&self.estimates[k].inverse());
+        let size = (target.x_m - self.estimates[k].x_m).hypot(target.y_m - self.estimates[k].y_m);
+        if size <= self.cfg.confirm_above_m {
+            self.accept(edge);
+            return;
+        }
+        // A large correction: accept only with an agreeing candidate from
+        // another node.
+        let (axy, ath) = (self.cfg.agree_xy_m, self.cfg.agree_theta_deg.to_radians());
+        let agreeing = self.pending.iter().position(|p| {
+            p.node != k && {
+                let d = p.correction.between(&correction);
+                // Compare where both corrections send node k.
+                let a = p.correction.compose(&self.estimates[k]);
+                let b = correction.compose(&self.estimates[k]);
+                (a.x_m - b.x_m).hypot(a.y_m - b.y_m) <= axy && d.theta_rad.abs() <= ath
+            }
+        });
+        match agreeing {
+            Some(i) => {
+                let p = self.pending.remove(i);
+                self.accept(p.edge);
+                self.accept(edge);
+            }
+            None => {
+                if !self.pending.iter().any(|p| p.node == k) {
+                    self.pending.push(Pending {
+                        node: k,
+                        edge,
+                        correction,
+                    });
+                }
+            }
+        }
+    }
+
+    fn accept(&mut self, edge: Edge) {
+        if let Some(s) = self.submaps.iter().position(|s| s.first == edge.from) {
+            self.last_loop[s] = Some(edge.to);
+        }
+        self.edges.push(edge);
+        self.stats.loops_accepted += 1;
+        self.dirty = true;
+    }
+
+    /// Pending candidates older than `confirm_within_nodes` are refused.
+    fn expire_pending(&mut self, k: usize) {
+        let within = self.cfg.confirm_within_nodes;
+        let before = self.pending.len();
+        self.pending.retain(|p| k - p.node <= within);
+        let gone = (before - self.pending.len()) as u64;
+        self.stats.rejected_unconfirmed += gone;
+        self.stats.loops_rejected += gone;
+    }
+
+    /// Both maps drawn from every kept scan and sweep at the current
+    /// estimates: incrementally while no drawn node has moved by more than
+    /// the redraw thresholds, from scratch otherwise.
+    pub fn redraw(&mut self, mapper: &MapperConfig) -> &Mapper {
+        let (mv, turn) = (
+            self.cfg.redraw_min_move_m,
+            self.cfg.redraw_min_turn_deg.to_radians(),
+        );
+        let moved = self.drawn.iter().zip(&self.estimates).any(|(d, e)| {
+            (d.x_m - e.x_m).hypot(d.y_m - e.y_m) > mv
+                || wrap_angle(d.theta_rad - e.theta_rad).abs() > turn
+        });
+        if moved || self.redrawn.is_none() {
+            let t0 = Instant::now();
+            self.redrawn = Some(Mapper::new(mapper.clone()));
+            self.drawn.clear();
+            self.drawn_records = 0;
+            self.draw_from(0);
+            self.stats.redraws += 1;
+            self.stats.redraw_ms_total += t0.elapsed().as_secs_f64() * 1e3;
+        } else {
+            self.draw_from(self.drawn_records);
+        }
+        self.redrawn
+            .get_or_insert_with(|| Mapper::new(mapper.clone()))
+    }
+
+    /// The maps as last redrawn.
+    pub fn redrawn(&self) -> Option<&Mapper> {
+        self.redrawn.as_ref()
+    }
+
+    /// Takes the redrawn maps out (the next redraw starts from scratch).
+    pub fn take_redrawn(&mut self) -> Option<Mapper> {
+        self.drawn.clear();
+        self.drawn_records = 0;
+        self.redrawn.take()
+    }
+
+    fn draw_from(&mut self, first: usize) {
+        let Some(mapper) = self.redrawn.as_mut() else {
+            return;
+        };
+        for r in &self.records[first..] {
+            match *r {
+                Record::Node(k) => {
+                    mapper.integrate_laser(&self.nodes[k].scan, &self.estimates[k]);
+                    if self.drawn.len() == k {
+                        self.drawn.push(self.estimates[k]);
+                    }
+                }
+                Record::Sweep(i) => {
+                    let s = &self.sweeps[i];
+                    let n = s.node;
+                    mapper.integrate_sonar(&s.sweep, &self.estimates[n], Some(&self.nodes[n].scan));
+                }
+            }
+        }
+        self.drawn_records = self.records.len();
+    }
+
+    /// The stamp of node `k`.
+    pub fn stamp(&self, k: usize) -> Option<Stamp> {
+        self.nodes.get(k).map(|n| n.stamp)
+    }
+
+    /// Bytes held for the redraw and the search (scans, points, sweeps,
+    /// cached grids), roughly.
+    pub fn memory_bytes(&self) -> usize {
+        let scans: usize = self
+            .nodes
+            .iter()
+            .map(|n| n.scan.ranges_m.len() * 5 + n.points.len() * 16 + 160)
+            .sum();
+        let sweeps: usize = self
+            .sweeps
+            .iter()
+            .map(|s| s.sweep.readings.len() * 48 + 40)
+            .sum();
+        let grids: usize = self.grids.iter().map(|(_, g)| g.memory_bytes()).sum();
+        scans + sweeps + grids + self.edges.len() * 120
+    }
+}
+
+/// Total order for the Dijkstra heap (distances are never NaN).
+#[derive(Clone, Copy, Debug, PartialEq)]
+struct OrdF64(f64);
+impl Eq for OrdF64 {}
+impl PartialOrd for OrdF64 {
+    fn partial_cmp(&self, other: &Self) -> Option<std::cmp::Ordering> {
+        Some(self.cmp(other))
+    }
+}
+impl Ord for OrdF64 {
+    fn cmp(&self, other: &Self) -> std::cmp::Ordering {
+        self.0.total_cmp(&other.0)
+    }
+}
+
+/// The information of a sequential edge of step `z`: σ grows with the
+/// step. One function, so the matcher's own per-scan information can
+/// replace this default where it is given.
+pub fn sequential_information(cfg: &LoopsConfig, z: &Pose2) -> Matrix3<f64> {
+    let sxy = cfg.seq_sigma_xy_m + cfg.seq_sigma_xy_per_m * z.x_m.hypot(z.y_m);
+    let sth =
+        cfg.seq_sigma_theta_deg.to_radians() + cfg.seq_sigma_theta_per_rad * z.theta_rad.abs();
+    diag_information(sxy, sth)
+}
+
+/// The information of a loop edge.
+pub fn loop_information(cfg: &LoopsConfig) -> Matrix3<f64> {
+    diag_information(cfg.loop_sigma_xy_m, cfg.loop_sigma_theta_deg.to_radians())
+}
+
+fn diag_information(sxy: f64, sth: f64) -> Matrix3<f64> {
+    Matrix3::from_diagonal(&Vector3::new(
+        1.0 / (sxy * sxy),
+        1.0 / (sxy * sxy),
+        1.0 / (sth * sth),
+    ))
+}
