@@ -1119,6 +1119,19 @@ fn validate_loops(c: &Checker<'_>, l: &crate::loops::LoopsConfig) -> Result<(), 
     )?;
     c.within("loops.ambiguity_margin", l.ambiguity_margin, 0.0, 1.0)?;
     c.within("loops.confirm_above_m", l.confirm_above_m, 0.0, 100.0)?;
+    c.within("loops.crossing_margin_m", l.crossing_margin_m, 0.05, 5.0)?;
+    c.within(
+        "loops.max_crossing_fraction",
+        l.max_crossing_fraction,
+        0.0,
+        1.0,
+    )?;
+    c.within(
+        "loops.confirm_min_separation_m",
+        l.confirm_min_separation_m,
+        0.0,
+        100.0,
+    )?;
     c.within("loops.agree_xy_m", l.agree_xy_m, 0.001, 10.0)?;
     c.within("loops.agree_theta_deg", l.agree_theta_deg, 0.01, 90.0)?;
     c.int(

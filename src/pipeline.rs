@@ -132,6 +132,15 @@ pub struct Pipeline {
     closed: Option<Closed>,
 }
 
+/// Both maps redrawn at the optimised poses and that trajectory, owned:
+/// for the writer's last generation.
+#[derive(Clone, Debug)]
+pub struct ClosedOutputs {
+    pub laser: crate::mapping::OccupancyGrid,
+    pub fused: crate::mapping::OccupancyGrid,
+    pub trajectory: Vec<(Stamp, Pose2)>,
+}
+
 /// The outputs once loops were closed at the end of a run.
 struct Closed {
     trajectory: Vec<(Stamp, Pose2)>,
@@ -328,6 +337,16 @@ impl Pipeline {
         if let Some(mapper) = mapper {
             self.set_closed(mapper);
         }
+    }
+
+    /// Copies of the outputs made by [`finish_loops`](Self::finish_loops):
+    /// (m_l, m_f, optimised trajectory).
+    pub fn closed_outputs(&self) -> Option<ClosedOutputs> {
+        self.closed.as_ref().map(|c| ClosedOutputs {
+            laser: c.mapper.laser_map().clone(),
+            fused: c.mapper.fused_map().clone(),
+            trajectory: c.trajectory.clone(),
+        })
     }
 
     /// Makes `mapper` (maps redrawn at the optimised poses) and the

@@ -13,7 +13,7 @@
 
 use std::collections::VecDeque;
 
-use crate::hal::sample::{wrap_angle, Pose2};
+use crate::hal::sample::{wrap_angle, BeamStatus, LaserScan, Pose2};
 
 /// A submap's grid for matching: values 0..=255, cell (0, 0) at
 /// `origin_m`, in the submap's own frame.
@@ -152,6 +152,65 @@ impl MatchGrid {
             .map(|&(x, y)| self.bilinear(pose.x_m + c * x - s * y, pose.y_m + s * x + c * y))
             .sum();
         sum / points_m.len() as f64 / 255.0
+    }
+
+    /// Level-0 value (0..1) of the cell holding (x, y), submap frame.
+    fn value_at(&self, x: f64, y: f64) -> f64 {
+        let ix = ((x - self.origin_m.0) / self.cell_m).floor() as i32;
+        let iy = ((y - self.origin_m.1) / self.cell_m).floor() as i32;
+        f64::from(self.levels[0].at(ix, iy)) / 255.0
+    }
+
+    /// Free-space check of a match: how many of `scan`'s beams, cast from
+    /// the robot at `pose` (submap frame), pass *through* something the
+    /// submap saw (enter a cell of value ≥ `wall`, then leave it for one
+    /// below `wall / 2`) more than `margin_m` before their own end; and how
+    /// many beams were cast. A right match has almost none: what the submap
+    /// saw as a wall stops the beam there. A look-alike place shifted along
+    /// a corridor or into the room next door sends beams through the
+    /// walls the submap saw beyond (its ends, the far side of a door),
+    /// which the score, counting only the scan's own hits, cannot see.
+    /// A beam that runs along a wall into its end never leaves the wall,
+    /// so grazing beams are not counted. Beams with no return are cast to
+    /// `max_free_m`; invalid ones not at all.
+    pub fn crossings(
+        &self,
+        scan: &LaserScan,
+        pose: &Pose2,
+        margin_m: f64,
+        wall: f64,
+        max_free_m: f64,
+    ) -> (usize, usize) {
+        let origin = pose.compose(&scan.mount);
+        let step = self.cell_m;
+        let (mut crossed, mut cast) = (0, 0);
+        for (i, (&r, st)) in scan.ranges_m.iter().zip(&scan.status).enumerate() {
+            let r = match st {
+                BeamStatus::Valid if r.is_finite() && r > 0.0 => f64::from(r),
+                BeamStatus::NoReturn => max_free_m.min(f64::from(scan.max_range_m)),
+                _ => continue,
+            };
+            let end = r - margin_m;
+            if end <= step {
+                continue;
+            }
+            cast += 1;
+            let a = origin.theta_rad + scan.beam_angle_rad(i);
+            let (dy, dx) = a.sin_cos();
+            let mut inside = false;
+            let mut d = step;
+            while d < end {
+                let v = self.value_at(origin.x_m + dx * d, origin.y_m + dy * d);
+                if v >= wall {
+                    inside = true;
+                } else if inside && v < wall / 2.0 {
+                    crossed += 1;
+                    break;
+                }
+                d += step;
+            }
+        }
+        (crossed, cast)
     }
 
     fn bilinear(&self, x: f64, y: f64) -> f64 {

@@ -55,6 +55,9 @@ pub struct LoopFront {
     /// Per scan given to `on_scan`, the node at or before it.
     scan_node: Vec<u32>,
     solution: Solution,
+    /// Inline: search and solve right after each node (a replay); false
+    /// when the caller steps the back end itself ([`step_inline`](Self::step_inline)).
+    step_on_scan: bool,
     /// Nodes lost because the back end's thread had gone.
     pub lost_nodes: u64,
 }
@@ -67,7 +70,51 @@ impl LoopFront {
             node_online: Vec::new(),
             scan_node: Vec::new(),
             solution: Solution::default(),
+            step_on_scan: true,
             lost_nodes: 0,
+        }
+    }
+
+    /// An inline back end is no longer stepped inside [`on_scan`](Self::on_scan):
+    /// the caller runs [`step_inline`](Self::step_inline) outside the
+    /// mapping tick (the simulated executor, which stays deterministic).
+    pub fn defer_steps(&mut self) {
+        self.step_on_scan = false;
+    }
+
+    /// Inline: the waiting searches and solve, the solution applied. True
+    /// when the poses changed.
+    pub fn step_inline(&mut self) -> bool {
+        let Link::Inline(b) = &mut self.link else {
+            return false;
+        };
+        match b.step() {
+            Some(s) => {
+                self.solution = s;
+                true
+            }
+            None => false,
+        }
+    }
+
+    /// Puts `link` in place of the current one; the back end it held, if it
+    /// ran inline.
+    pub fn replace_link(&mut self, link: Link) -> Option<Backend> {
+        match std::mem::replace(&mut self.link, link) {
+            Link::Inline(b) => Some(*b),
+            Link::Remote { .. } => None,
+        }
+    }
+
+    /// Swaps a remote link's sender for `other` (dropping ours closes the
+    /// back end's channel); false when inline.
+    pub fn close_sender(&mut self, other: Sender<ToBackend>) -> bool {
+        match &mut self.link {
+            Link::Remote { tx, .. } => {
+                *tx = other;
+                true
+            }
+            Link::Inline(_) => false,
         }
     }
 
@@ -101,8 +148,10 @@ impl LoopFront {
             match &mut self.link {
                 Link::Inline(b) => {
                     b.add_node(scan.stamp, online, scan);
-                    if let Some(s) = b.step() {
-                        self.solution = s;
+                    if self.step_on_scan {
+                        if let Some(s) = b.step() {
+                            self.solution = s;
+                        }
                     }
                 }
                 Link::Remote { tx, .. } => {

@@ -92,8 +92,16 @@ pub struct LoopsConfig {
     pub ambiguity_distance_m: f64,
     /// ... scoring within this of the best makes the match ambiguous.
     pub ambiguity_margin: f64,
-    /// Corrections larger than this need a second, agreeing candidate.
+    /// At the best pose, a beam of the scan may not pass through what the
+    /// submap saw more than this before its own end ...
+    pub crossing_margin_m: f64,
+    /// ... for more than this part of the beams cast.
+    pub max_crossing_fraction: f64,
+    /// Corrections larger than this need a second, agreeing candidate ...
     pub confirm_above_m: f64,
+    /// ... from a node at least this far along the trajectory from the
+    /// first (its neighbour sees the same thing and confirms nothing).
+    pub confirm_min_separation_m: f64,
     /// Two candidates agree when their corrections differ by less than this.
     pub agree_xy_m: f64,
     pub agree_theta_deg: f64,
@@ -146,7 +154,10 @@ impl Default for LoopsConfig {
             min_score: 0.55,
             ambiguity_distance_m: 0.5,
             ambiguity_margin: 0.05,
+            crossing_margin_m: 0.3,
+            max_crossing_fraction: 0.015,
             confirm_above_m: 0.5,
+            confirm_min_separation_m: 1.0,
             agree_xy_m: 0.2,
             agree_theta_deg: 2.0,
             confirm_within_nodes: 30,
@@ -179,6 +190,8 @@ pub struct LoopStats {
     pub rejected_score: u64,
     /// ... a second peak almost as good ...
     pub rejected_ambiguous: u64,
+    /// ... beams of the scan through the submap's walls ...
+    pub rejected_crossing: u64,
     /// ... a large correction never confirmed ...
     pub rejected_unconfirmed: u64,
     /// ... dropped after a solve as the edge most contradicted.
@@ -484,7 +497,7 @@ impl Backend {
     /// Searches node `k` against every eligible finished submap.
     fn search_node(&mut self, k: usize) {
         self.expire_pending(k);
-        if k % self.cfg.search_every_nodes.max(1) != 0 {
+        if !k.is_multiple_of(self.cfg.search_every_nodes.max(1)) {
             return;
         }
         let here = self.estimates[k];
@@ -628,6 +641,25 @@ impl Backend {
             self.stats.loops_rejected += 1;
             return;
         }
+        let (crossed, cast) = grid.crossings(
+            &self.nodes[k].scan,
+            &m.pose,
+            self.cfg.crossing_margin_m,
+            0.5,
+            20.0,
+        );
+        if crossed as f64 > self.cfg.max_crossing_fraction * cast as f64 {
+            tracing::debug!(
+                node = k,
+                submap = s,
+                crossed,
+                cast,
+                "loop refused: beams through walls"
+            );
+            self.stats.rejected_crossing += 1;
+            self.stats.loops_rejected += 1;
+            return;
+        }
         let edge = Edge {
             from: anchor,
             to: k,
@@ -648,13 +680,15 @@ impl Backend {
         // another node.
         let (axy, ath) = (self.cfg.agree_xy_m, self.cfg.agree_theta_deg.to_radians());
         let agreeing = self.pending.iter().position(|p| {
-            p.node != k && {
-                let d = p.correction.between(&correction);
-                // Compare where both corrections send node k.
-                let a = p.correction.compose(&self.estimates[k]);
-                let b = correction.compose(&self.estimates[k]);
-                (a.x_m - b.x_m).hypot(a.y_m - b.y_m) <= axy && d.theta_rad.abs() <= ath
-            }
+            (self.nodes[k].path_m - self.nodes[p.node].path_m).abs()
+                >= self.cfg.confirm_min_separation_m
+                && {
+                    let d = p.correction.between(&correction);
+                    // Compare where both corrections send node k.
+                    let a = p.correction.compose(&self.estimates[k]);
+                    let b = correction.compose(&self.estimates[k]);
+                    (a.x_m - b.x_m).hypot(a.y_m - b.y_m) <= axy && d.theta_rad.abs() <= ath
+                }
         });
         match agreeing {
             Some(i) => {
@@ -675,6 +709,17 @@ impl Backend {
     }
 
     fn accept(&mut self, edge: Edge) {
+        let at = self.estimates[edge.from].compose(&edge.z);
+        let now = self.estimates[edge.to];
+        tracing::debug!(
+            from = edge.from,
+            to = edge.to,
+            move_m = (at.x_m - now.x_m).hypot(at.y_m - now.y_m),
+            turn_deg = wrap_angle(at.theta_rad - now.theta_rad).to_degrees(),
+            x_m = now.x_m,
+            y_m = now.y_m,
+            "loop accepted"
+        );
         if let Some(s) = self.submaps.iter().position(|s| s.first == edge.from) {
             self.last_loop[s] = Some(edge.to);
         }

@@ -335,6 +335,9 @@ impl House {
             .spawn(move || route_forever(router, events, router_stop))
             .context("starting the router thread")?;
 
+        // Loop closure's back end, off the real-time threads.
+        let loops_thread = super::loops::spawn(&mut mapping.pipeline)?;
+
         // Mapping thread. A panic in a tick stops the robot at once (the
         // control loop reads `mapping_failed`) and ends the loop; the
         // watchdog then lets systemd restart the daemon.
@@ -419,6 +422,7 @@ impl House {
             .join()
             .map_err(|_| anyhow::anyhow!("mapping thread panicked"))?;
         mapping.flush(clock.now());
+        super::loops::rejoin(&mut mapping.pipeline, loops_thread);
         let _ = (cfg, health, status);
         let (last, job) = prepare_last(
             mapping,
@@ -474,6 +478,8 @@ impl House {
             started,
         } = self;
         let mut observer = observer;
+        // Loop closure inline but outside the mapping tick (deterministic).
+        super::loops::defer(&mut mapping.pipeline);
         let extra: Vec<_> = std::mem::take(&mut spec.io_tasks)
             .into_iter()
             .map(tokio::spawn)
@@ -508,6 +514,7 @@ impl House {
             if now.0 >= s_map.next_ns() {
                 mapping.stats.skipped(s_map.advance(now.0));
                 mapping.tick(now);
+                super::loops::step_simulated(&mut mapping.pipeline);
             }
             if spec.progress && last_progress.elapsed() >= Duration::from_secs(1) {
                 last_progress = Instant::now();
@@ -602,7 +609,9 @@ fn prepare_last<O: Observer>(
     flags: &DeviceFlags,
     started: Instant,
 ) -> anyhow::Result<(Last<O>, LastGeneration)> {
-    let sim = observer.report(mapping.pipeline.trajectory());
+    // The final solve and the maps redrawn at it (with loop closure).
+    mapping.pipeline.finish_loops();
+    let sim = observer.report(&mapping.pipeline.optimised_trajectory());
     let summary = RunSummary::collect(
         started.elapsed(),
         &mapping,
@@ -613,9 +622,18 @@ fn prepare_last<O: Observer>(
         sim,
     );
     let mut extras = observer.files();
+    if mapping.pipeline.loops().is_some() {
+        let mut online = Vec::new();
+        for (t, p) in mapping.pipeline.trajectory() {
+            // Writing into a Vec cannot fail.
+            let _ = crate::io::tum::write_line(&mut online, *t, p);
+        }
+        extras.push(("trajectory-online.tum", online));
+    }
     extras.push(("summary.json", summary.to_json()?));
     let job = LastGeneration {
         changes: mapping.take_changes(),
+        closed: mapping.pipeline.closed_outputs().map(Box::new),
         extras,
     };
     Ok((

@@ -88,8 +88,11 @@ impl SimOptions {
 /// What a simulated run leaves behind, for tests.
 pub struct SimOutcome {
     pub summary: RunSummary,
-    /// The estimated trajectory (map frame = the start pose's frame).
+    /// The estimated trajectory (map frame = the start pose's frame),
+    /// optimised when loops were closed.
     pub trajectory: Vec<(Stamp, Pose2)>,
+    /// The frontend's own estimates (the same without loop closure).
+    pub trajectory_online: Vec<(Stamp, Pose2)>,
     /// The true trajectory in the same frame, sampled every 20 ms.
     pub truth: Vec<(Stamp, Pose2)>,
     /// Commands the control loop sent, with their times.
@@ -130,7 +133,8 @@ pub fn run_sim(cfg: &Config, opts: &SimOptions) -> anyhow::Result<SimOutcome> {
 fn outcome(done: super::house::Finished<WorldObserver>) -> SimOutcome {
     SimOutcome {
         summary: done.summary,
-        trajectory: done.pipeline.trajectory().to_vec(),
+        trajectory: done.pipeline.optimised_trajectory(),
+        trajectory_online: done.pipeline.trajectory().to_vec(),
         truth: done.observer.truth,
         commands: done.observer.commands,
         files: done.written.files,

@@ -83,6 +83,9 @@ pub struct RunSummary {
     pub dropped: DroppedReport,
     pub devices: DeviceReport,
     pub checkpoints: CheckpointReport,
+    /// Loop closure's counts and times (absent when it is off).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub loops: Option<crate::loops::LoopStats>,
     #[serde(skip_serializing_if = "Option::is_none")]
     pub sim: Option<SimReport>,
 }
@@ -129,6 +132,7 @@ impl RunSummary {
                 failed: writer.checkpoints_failed.load(Ordering::Relaxed),
                 merged: writer.checkpoints_merged.load(Ordering::Relaxed),
             },
+            loops: mapping.pipeline.loops().map(|l| l.stats()),
             sim,
         }
     }

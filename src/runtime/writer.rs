@@ -23,7 +23,7 @@ use crate::hal::clock::Clock;
 use crate::hal::sample::{Pose2, Stamp};
 use crate::io::checkpoint::{self, Outputs, Written};
 use crate::mapping::{GridParams, OccupancyGrid};
-use crate::pipeline::Changes;
+use crate::pipeline::{Changes, ClosedOutputs};
 
 /// Writes one generation of files; [`checkpoint::write`] on the robot,
 /// something slower or failing in tests. The clock is the run's (in
@@ -93,6 +93,9 @@ impl WriterHandle {
 /// summary, the true trajectory in simulation).
 pub struct LastGeneration {
     pub changes: Changes,
+    /// With loop closure: both maps redrawn at the optimised poses and the
+    /// optimised trajectory, written instead of the mirror.
+    pub closed: Option<Box<ClosedOutputs>>,
     pub extras: Vec<(&'static str, Vec<u8>)>,
 }
 
@@ -208,11 +211,19 @@ fn serve(
             }
             Job::Final(last) => {
                 m.apply(&last.changes);
-                let o = Outputs {
-                    laser: &m.laser,
-                    fused: with_fused.then_some(&m.fused),
-                    trajectory: &m.trajectory,
-                    extras: &last.extras,
+                let o = match &last.closed {
+                    Some(c) => Outputs {
+                        laser: &c.laser,
+                        fused: with_fused.then_some(&c.fused),
+                        trajectory: &c.trajectory,
+                        extras: &last.extras,
+                    },
+                    None => Outputs {
+                        laser: &m.laser,
+                        fused: with_fused.then_some(&m.fused),
+                        trajectory: &m.trajectory,
+                        extras: &last.extras,
+                    },
                 };
                 let w = write(out_dir, &o)
                     .with_context(|| format!("writing the maps to {}", out_dir.display()));
