@@ -1060,6 +1060,13 @@ fn validate_loops(c: &Checker<'_>, l: &crate::loops::LoopsConfig) -> Result<(), 
     c.int("loops.submap_nodes", l.submap_nodes as u64, 2, 1000)?;
     c.within("loops.min_path_gap_m", l.min_path_gap_m, 0.0, 1000.0)?;
     c.within("loops.max_distance_m", l.max_distance_m, 0.5, 100.0)?;
+    c.within("loops.max_view_turn_deg", l.max_view_turn_deg, 1.0, 180.0)?;
+    c.within(
+        "loops.max_view_distance_m",
+        l.max_view_distance_m,
+        0.1,
+        100.0,
+    )?;
     c.int(
         "loops.max_submaps_per_node",
         l.max_submaps_per_node as u64,

@@ -4,6 +4,7 @@ mod control;
 mod e2e;
 mod hardening_input;
 mod io;
+mod loops;
 mod mapping;
 mod mock_cli;
 mod replay;

@@ -62,6 +62,12 @@ pub struct LoopsConfig {
     /// ... and only when the node's estimate is within this distance of the
     /// submap's centre.
     pub max_distance_m: f64,
+    /// ... and only when one of its nodes, no farther than
+    /// `max_view_distance_m` from the node's estimate, faced within
+    /// `max_view_turn_deg` of its heading (the laser sees 180°: what is
+    /// seen from elsewhere, or facing away, shares too little to match).
+    pub max_view_turn_deg: f64,
+    pub max_view_distance_m: f64,
     /// Of those, the nearest this many are searched.
     pub max_submaps_per_node: usize,
     /// Only every this many nodes is searched ...
@@ -136,6 +142,8 @@ impl Default for LoopsConfig {
             submap_nodes: 15,
             min_path_gap_m: 8.0,
             max_distance_m: 10.0,
+            max_view_turn_deg: 60.0,
+            max_view_distance_m: 3.0,
             max_submaps_per_node: 3,
             search_every_nodes: 2,
             submap_rest_nodes: 10,
@@ -152,9 +160,9 @@ impl Default for LoopsConfig {
             window_min_theta_deg: 5.0,
             window_max_theta_deg: 30.0,
             min_score: 0.55,
-            ambiguity_distance_m: 0.5,
+            ambiguity_distance_m: 0.25,
             ambiguity_margin: 0.05,
-            crossing_margin_m: 0.3,
+            crossing_margin_m: 0.15,
             max_crossing_fraction: 0.015,
             confirm_above_m: 0.5,
             confirm_min_separation_m: 1.0,
@@ -502,6 +510,7 @@ impl Backend {
         }
         let here = self.estimates[k];
         let path_k = self.nodes[k].path_m;
+        let max_turn = self.cfg.max_view_turn_deg.to_radians();
         let mut near: Vec<(f64, usize)> = (0..self.submaps.len())
             .filter_map(|s| {
                 let sm = self.submaps[s];
@@ -511,7 +520,15 @@ impl Backend {
                 }
                 let c = self.submap_centre(s);
                 let d = (c.0 - here.x_m).hypot(c.1 - here.y_m);
-                (d <= self.cfg.max_distance_m).then_some((d, s))
+                // A 180° scanner facing the other way sees the other half
+                // of the place: nothing to match but the side walls, which
+                // slide. Only a submap with a node looking the same way.
+                let facing = self.estimates[sm.first..sm.end].iter().any(|p| {
+                    wrap_angle(p.theta_rad - here.theta_rad).abs() <= max_turn
+                        && (p.x_m - here.x_m).hypot(p.y_m - here.y_m)
+                            <= self.cfg.max_view_distance_m
+                });
+                (d <= self.cfg.max_distance_m && facing).then_some((d, s))
             })
             .collect();
         near.retain(|&(_, s)| {
@@ -660,6 +677,11 @@ impl Backend {
             self.stats.loops_rejected += 1;
             return;
         }
+        if !self.reverse_free(k, s, &m.pose) {
+            self.stats.rejected_crossing += 1;
+            self.stats.loops_rejected += 1;
+            return;
+        }
         let edge = Edge {
             from: anchor,
             to: k,
@@ -708,12 +730,66 @@ impl Backend {
         }
     }
 
+    /// The free-space check the other way round: node `k`'s points, placed
+    /// at `pose` in submap `s`'s frame, may not stand in the way of the
+    /// beams the submap's nodes cast (a look-alike place whose walls the
+    /// scan sees nearer than the submap did: the shift the first check,
+    /// from the node's beams, cannot see).
+    fn reverse_free(&self, k: usize, s: usize, pose: &Pose2) -> bool {
+        let sm = self.submaps[s];
+        let pts: Vec<(f64, f64)> = self.nodes[k]
+            .points
+            .iter()
+            .map(|&(x, y)| pose.transform_point(x, y))
+            .collect();
+        let Some(g) = MatchGrid::build(
+            &pts,
+            self.cfg.cell_size_m,
+            self.cfg.grid_sigma_m,
+            1,
+            MAX_GRID_CELLS,
+        ) else {
+            return false;
+        };
+        let anchor_inv = self.estimates[sm.first].inverse();
+        let (mut crossed, mut cast) = (0, 0);
+        // Every third node: neighbours see nearly the same.
+        for j in (sm.first..sm.end).step_by(3) {
+            let at = anchor_inv.compose(&self.estimates[j]);
+            let (c, n) = g.crossings(
+                &self.nodes[j].scan,
+                &at,
+                self.cfg.crossing_margin_m,
+                0.5,
+                20.0,
+            );
+            crossed += c;
+            cast += n;
+        }
+        let ok = crossed as f64 <= self.cfg.max_crossing_fraction * cast as f64;
+        if !ok {
+            tracing::debug!(
+                node = k,
+                submap = s,
+                crossed,
+                cast,
+                "loop refused: the scan's walls in the submap's beams"
+            );
+        }
+        ok
+    }
+
     fn accept(&mut self, edge: Edge) {
         let at = self.estimates[edge.from].compose(&edge.z);
         let now = self.estimates[edge.to];
         tracing::debug!(
             from = edge.from,
             to = edge.to,
+            t_from = self.nodes[edge.from].stamp.0,
+            t_to = self.nodes[edge.to].stamp.0,
+            zx = edge.z.x_m,
+            zy = edge.z.y_m,
+            zt = edge.z.theta_rad,
             move_m = (at.x_m - now.x_m).hypot(at.y_m - now.y_m),
             turn_deg = wrap_angle(at.theta_rad - now.theta_rad).to_degrees(),
             x_m = now.x_m,
@@ -797,6 +873,17 @@ impl Backend {
             }
         }
         self.drawn_records = self.records.len();
+    }
+
+    /// Every accepted loop as (stamp of the submap's first node, stamp of
+    /// the matched node, the matched node's pose in the first's frame):
+    /// what tests compare with the truth.
+    pub fn loop_constraints(&self) -> Vec<(Stamp, Stamp, Pose2)> {
+        self.edges
+            .iter()
+            .filter(|e| e.kind == EdgeKind::Loop)
+            .map(|e| (self.nodes[e.from].stamp, self.nodes[e.to].stamp, e.z))
+            .collect()
     }
 
     /// The stamp of node `k`.

@@ -93,6 +93,9 @@ pub struct SimOutcome {
     pub trajectory: Vec<(Stamp, Pose2)>,
     /// The frontend's own estimates (the same without loop closure).
     pub trajectory_online: Vec<(Stamp, Pose2)>,
+    /// Accepted loops (empty without loop closure): the stamps of the two
+    /// key scans and the second's pose in the first's frame.
+    pub loops: Vec<(Stamp, Stamp, Pose2)>,
     /// The true trajectory in the same frame, sampled every 20 ms.
     pub truth: Vec<(Stamp, Pose2)>,
     /// Commands the control loop sent, with their times.
@@ -135,6 +138,12 @@ fn outcome(done: super::house::Finished<WorldObserver>) -> SimOutcome {
         summary: done.summary,
         trajectory: done.pipeline.optimised_trajectory(),
         trajectory_online: done.pipeline.trajectory().to_vec(),
+        loops: done
+            .pipeline
+            .loops()
+            .and_then(|l| l.backend())
+            .map(|b| b.loop_constraints())
+            .unwrap_or_default(),
         truth: done.observer.truth,
         commands: done.observer.commands,
         files: done.written.files,

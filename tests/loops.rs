@@ -1,0 +1,160 @@
+//! Loop closure on the world library (`src/sim/worlds/`), in simulated
+//! time: the ring is driven round until the robot is back where it
+//! started, and the loops closed there are checked one by one against the
+//! simulator's truth; in the featureless and the long corridor, and along
+//! the offices' corridor of look-alike doors, no loop may be accepted that
+//! the truth contradicts. Several seeds (different noise, different
+//! scans). Loop closure switched off gives the paper's behaviour: no loop,
+//! the online trajectory unchanged.
+
+use std::path::PathBuf;
+use std::time::Duration;
+
+use fusemap::config::Config;
+use fusemap::hal::sample::{wrap_angle, Pose2, Stamp};
+use fusemap::runtime::simrun::{run_sim, SimOptions, SimOutcome, SIM_CONFIG_TOML};
+use fusemap::sim::World;
+
+/// A loop whose relative pose is off the truth's by more than this is
+/// false: a right match is good to a few centimetres (the match grid's
+/// cell is 5 cm), a look-alike place is off by a door's or a room's
+/// width.
+const FALSE_XY_M: f64 = 0.25;
+const FALSE_THETA_DEG: f64 = 2.5;
+
+/// Simulated seconds: the ring's outer lap (about 60 m at the follower's
+/// speed) is done after about 260 s.
+const RUN_S: f64 = 300.0;
+
+fn out_dir(name: &str, seed: u64) -> PathBuf {
+    let d = std::env::temp_dir().join(format!(
+        "fusemap-loops-{name}-{seed}-{}",
+        std::process::id()
+    ));
+    let _ = std::fs::remove_dir_all(&d);
+    d
+}
+
+fn config(loops: bool) -> Config {
+    let text = if loops {
+        SIM_CONFIG_TOML.to_string()
+    } else {
+        format!("{SIM_CONFIG_TOML}\n[loops]\nenabled = false\n")
+    };
+    Config::from_toml_str(&text, "config/sim.toml").expect("shipped config")
+}
+
+fn run(world: &str, seed: u64, loops: bool) -> SimOutcome {
+    let w = World::from_library(world)
+        .unwrap_or_else(|| panic!("{world} is in the library"))
+        .unwrap_or_else(|e| panic!("{e}"));
+    let dir = out_dir(world, seed);
+    let mut opts = SimOptions::new(w, Duration::from_secs_f64(RUN_S), dir.clone());
+    opts.seed = seed;
+    opts.sim.seed = seed;
+    let o = run_sim(&config(loops), &opts).unwrap_or_else(|e| panic!("{world}: {e:#}"));
+    let _ = std::fs::remove_dir_all(&dir);
+    o
+}
+
+/// The true pose nearest to `t` (sampled every 20 ms).
+fn truth_at(truth: &[(Stamp, Pose2)], t: Stamp) -> Pose2 {
+    let i = truth.partition_point(|(s, _)| *s < t);
+    let pick = match (i.checked_sub(1), truth.get(i)) {
+        (Some(a), Some(b)) if t.0 - truth[a].0 .0 < b.0 .0 - t.0 => a,
+        (_, Some(_)) => i,
+        (Some(a), None) => a,
+        (None, None) => panic!("no truth"),
+    };
+    truth[pick].1
+}
+
+/// Each accepted loop against the truth: (translation, rotation) errors.
+fn loop_errors(o: &SimOutcome) -> Vec<(f64, f64)> {
+    o.loops
+        .iter()
+        .map(|&(ta, tb, z)| {
+            let rel = truth_at(&o.truth, ta).between(&truth_at(&o.truth, tb));
+            (
+                (z.x_m - rel.x_m).hypot(z.y_m - rel.y_m),
+                wrap_angle(z.theta_rad - rel.theta_rad).abs().to_degrees(),
+            )
+        })
+        .collect()
+}
+
+fn false_loops(o: &SimOutcome) -> Vec<(f64, f64)> {
+    loop_errors(o)
+        .into_iter()
+        .filter(|&(m, d)| m > FALSE_XY_M || d > FALSE_THETA_DEG)
+        .collect()
+}
+
+/// Root-mean-square position error against the truth.
+fn rms(traj: &[(Stamp, Pose2)], truth: &[(Stamp, Pose2)]) -> f64 {
+    let sum: f64 = traj
+        .iter()
+        .map(|(t, p)| {
+            let q = truth_at(truth, *t);
+            (p.x_m - q.x_m).powi(2) + (p.y_m - q.y_m).powi(2)
+        })
+        .sum();
+    (sum / traj.len().max(1) as f64).sqrt()
+}
+
+#[test]
+fn the_ring_closes_true_loops_and_no_false_one_on_three_seeds() {
+    for seed in 1..=3 {
+        let o = run("ring", seed, true);
+        let stats = o.summary.loops.clone().expect("loop closure is on");
+        let bad = false_loops(&o);
+        assert!(
+            bad.is_empty(),
+            "seed {seed}: false loops (m, deg) {bad:?} of {}",
+            o.loops.len()
+        );
+        assert!(
+            o.loops.len() >= 3,
+            "seed {seed}: back at the start the ring closes loops: {stats:?}"
+        );
+        assert_eq!(o.loops.len() as u64, stats.loops_accepted);
+        // The optimised trajectory is no worse than the online one.
+        let (online, optimised) = (
+            rms(&o.trajectory_online, &o.truth),
+            rms(&o.trajectory, &o.truth),
+        );
+        assert!(
+            optimised <= online + 0.01,
+            "seed {seed}: optimised {optimised:.3} m rms, online {online:.3} m; loops (m, deg) {:?}",
+            loop_errors(&o)
+        );
+    }
+}
+
+#[test]
+fn corridors_and_offices_close_no_false_loop() {
+    let mut tried = 0;
+    for world in ["featureless-corridor", "long-corridor-open", "offices"] {
+        for seed in 1..=2 {
+            let o = run(world, seed, true);
+            let stats = o.summary.loops.clone().expect("loop closure is on");
+            tried += stats.loops_tried;
+            let bad = false_loops(&o);
+            assert!(
+                bad.is_empty(),
+                "{world} seed {seed}: false loops (m, deg) {bad:?} of {}; {stats:?}",
+                o.loops.len()
+            );
+        }
+    }
+    // The searches ran: the robot comes back along each corridor.
+    assert!(tried > 200, "{tried} searches");
+}
+
+#[test]
+fn switched_off_it_is_the_papers_behaviour() {
+    let o = run("featureless-corridor", 1, false);
+    assert!(o.summary.loops.is_none());
+    assert!(o.loops.is_empty());
+    assert_eq!(o.trajectory, o.trajectory_online);
+}
