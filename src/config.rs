@@ -1127,6 +1127,12 @@ fn validate_loops(c: &Checker<'_>, l: &crate::loops::LoopsConfig) -> Result<(), 
     c.within("loops.ambiguity_margin", l.ambiguity_margin, 0.0, 1.0)?;
     c.within("loops.confirm_above_m", l.confirm_above_m, 0.0, 100.0)?;
     c.within("loops.crossing_margin_m", l.crossing_margin_m, 0.05, 5.0)?;
+    c.int(
+        "loops.max_sweeps_per_node",
+        l.max_sweeps_per_node as u64,
+        0,
+        10_000,
+    )?;
     c.within(
         "loops.max_crossing_fraction",
         l.max_crossing_fraction,

@@ -324,12 +324,20 @@ impl Pipeline {
     /// Ends a run with loop closure inline: the final solve, then both
     /// maps redrawn from the kept scans and sweeps at the optimised poses;
     /// [`outputs`](Self::outputs) holds those from then on. Without loop
-    /// closure (or with the back end on another thread) nothing changes.
+    /// closure (or with the back end on another thread, or after a resume,
+    /// whose loaded maps have no scans to redraw) nothing changes.
     pub fn finish_loops(&mut self) {
         let mapper_cfg = self.config.mapper.clone();
+        let resumed = self.loaded_poses > 0;
         let Some(l) = &mut self.loops else { return };
         let Some(_) = l.backend() else { return };
         l.finish_inline();
+        if resumed {
+            // The loaded maps are pictures, not the scans that made them:
+            // a redraw from this run's scans alone would lose them.
+            warn!("resumed run: the maps are not redrawn at the optimised poses");
+            return;
+        }
         let mapper = l.backend_mut().and_then(|b| {
             b.redraw(&mapper_cfg);
             b.take_redrawn()

@@ -546,6 +546,71 @@ mod tests {
         pts
     }
 
+    /// A corridor 2 m wide from x = 0 to a closed end at x = 10, as
+    /// points every 5 cm, and a scan (181 beams over 180°, ranges cast by
+    /// hand against those three walls) from (x, 0) facing the end.
+    fn dead_end() -> Vec<(f64, f64)> {
+        let mut pts = Vec::new();
+        for k in 0..=200 {
+            pts.push((0.05 * k as f64, 1.0));
+            pts.push((0.05 * k as f64, -1.0));
+        }
+        for k in 1..40 {
+            pts.push((10.0, -1.0 + 0.05 * k as f64));
+        }
+        pts
+    }
+
+    fn scan_from(x: f64) -> LaserScan {
+        let n = 181;
+        let (mut ranges, mut status) = (Vec::new(), Vec::new());
+        for i in 0..n {
+            let a = -std::f64::consts::FRAC_PI_2 + std::f64::consts::PI * i as f64 / 180.0;
+            let (s, c) = a.sin_cos();
+            // The side walls at |y| = 1, the end at x = 10.
+            let side = if s.abs() > 1e-9 {
+                1.0 / s.abs()
+            } else {
+                f64::INFINITY
+            };
+            let end = if c > 1e-9 {
+                (10.0 - x) / c
+            } else {
+                f64::INFINITY
+            };
+            ranges.push(side.min(end) as f32);
+            status.push(BeamStatus::Valid);
+        }
+        LaserScan {
+            stamp: crate::hal::sample::Stamp::ZERO,
+            mount: Pose2::IDENTITY,
+            angle_min_rad: -std::f64::consts::FRAC_PI_2,
+            angle_increment_rad: std::f64::consts::PI / 180.0,
+            max_range_m: 80.0,
+            ranges_m: ranges,
+            status,
+        }
+    }
+
+    #[test]
+    fn beams_of_a_scan_shifted_along_a_corridor_cross_its_end_wall() {
+        let g = MatchGrid::build(&dead_end(), 0.05, 0.05, 1, 1 << 22).expect("grid");
+        let scan = scan_from(3.0);
+        // Where it was taken: no beam passes through a wall, not even the
+        // ones grazing the side walls.
+        let (crossed, cast) = g.crossings(&scan, &Pose2::new(3.0, 0.0, 0.0), 0.15, 0.5, 20.0);
+        assert_eq!(cast, 181);
+        assert_eq!(crossed, 0);
+        // Shifted 1 m down the corridor (what the side walls alone allow):
+        // the beams towards the end now run through it.
+        let (crossed, _) = g.crossings(&scan, &Pose2::new(4.0, 0.0, 0.0), 0.15, 0.5, 20.0);
+        assert!(crossed >= 10, "{crossed} of {cast}");
+        // Shifted back instead, the scan's end lies short of the wall: no
+        // beam of the scan crosses anything (the reverse check's case).
+        let (crossed, _) = g.crossings(&scan, &Pose2::new(2.0, 0.0, 0.0), 0.15, 0.5, 20.0);
+        assert_eq!(crossed, 0);
+    }
+
     #[test]
     fn box_levels_bound_every_window_below_them() {
         let g = MatchGrid::build(&room(), 0.05, 0.05, 4, 1 << 22).expect("grid");

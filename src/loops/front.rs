@@ -42,7 +42,7 @@ pub enum Link {
         tx: Sender<ToBackend>,
         solutions: LatestReceiver<Solution>,
         stats: Receiver<LoopStats>,
-        last_stats: LoopStats,
+        last_stats: Box<LoopStats>,
     },
 }
 
@@ -205,7 +205,7 @@ impl LoopFront {
                 }
             }
             if let Some(s) = stats.try_iter().last() {
-                *last_stats = s;
+                **last_stats = s;
             }
         }
     }
@@ -248,8 +248,8 @@ impl LoopFront {
     /// The back end's counts (inline: now; remote: as last reported).
     pub fn stats(&self) -> LoopStats {
         match &self.link {
-            Link::Inline(b) => b.stats().clone(),
-            Link::Remote { last_stats, .. } => last_stats.clone(),
+            Link::Inline(b) => b.stats(),
+            Link::Remote { last_stats, .. } => (**last_stats).clone(),
         }
     }
 

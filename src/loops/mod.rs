@@ -127,6 +127,9 @@ pub struct LoopsConfig {
     pub reject_mahalanobis: f64,
     /// Levenberg-Marquardt iterations per solve.
     pub max_iterations: usize,
+    /// Sonar sweeps kept for the redraw per node (later ones at the same
+    /// node are left out).
+    pub max_sweeps_per_node: usize,
     /// Redraw the maps from scratch once a node has moved this far (or
     /// turned `redraw_min_turn_deg`) since it was drawn.
     pub redraw_min_move_m: f64,
@@ -159,15 +162,15 @@ impl Default for LoopsConfig {
             window_max_xy_m: 4.0,
             window_min_theta_deg: 5.0,
             window_max_theta_deg: 30.0,
-            min_score: 0.55,
+            min_score: 0.65,
             ambiguity_distance_m: 0.25,
             ambiguity_margin: 0.05,
             crossing_margin_m: 0.15,
             max_crossing_fraction: 0.015,
-            confirm_above_m: 0.5,
+            confirm_above_m: 0.05,
             confirm_min_separation_m: 1.0,
-            agree_xy_m: 0.2,
-            agree_theta_deg: 2.0,
+            agree_xy_m: 0.1,
+            agree_theta_deg: 1.0,
             confirm_within_nodes: 30,
             loop_sigma_xy_m: 0.05,
             loop_sigma_theta_deg: 1.0,
@@ -178,6 +181,7 @@ impl Default for LoopsConfig {
             huber_delta: 2.0,
             reject_mahalanobis: 5.0,
             max_iterations: 20,
+            max_sweeps_per_node: 8,
             redraw_min_move_m: 0.025,
             redraw_min_turn_deg: 0.2,
         }
@@ -214,6 +218,11 @@ pub struct LoopStats {
     pub redraw_ms_total: f64,
     /// How far the last optimisation moved the newest node, metres.
     pub last_correction_m: f64,
+    /// Sweeps past `max_sweeps_per_node`, not kept.
+    pub sweeps_not_kept: u64,
+    /// What the back end holds (key scans, their points, kept sweeps,
+    /// cached match grids, edges), bytes, as of the last report.
+    pub memory_bytes: u64,
 }
 
 /// A key scan: a node of the graph.
@@ -331,8 +340,12 @@ impl Backend {
         &self.cfg
     }
 
-    pub fn stats(&self) -> &LoopStats {
-        &self.stats
+    /// The counts, with the memory held now.
+    pub fn stats(&self) -> LoopStats {
+        LoopStats {
+            memory_bytes: self.memory_bytes() as u64,
+            ..self.stats.clone()
+        }
     }
 
     pub fn node_count(&self) -> usize {
@@ -408,6 +421,19 @@ impl Backend {
         let Some(node) = self.nodes.len().checked_sub(1) else {
             return;
         };
+        // A robot standing still sends sweeps for ever: at one place, the
+        // first few say what the rest would (memory grows with the path
+        // travelled, not with the time the run lasts).
+        let at_node = self
+            .sweeps
+            .iter()
+            .rev()
+            .take_while(|s| s.node == node)
+            .count();
+        if at_node >= self.cfg.max_sweeps_per_node {
+            self.stats.sweeps_not_kept += 1;
+            return;
+        }
         let rel = self.nodes[node].online.between(reference);
         let mut s = sweep.clone();
         for r in &mut s.readings {

@@ -42,7 +42,7 @@ pub fn spawn(pipeline: &mut Pipeline) -> anyhow::Result<Option<LoopThread>> {
         tx,
         solutions: sol_rx,
         stats: stats_rx,
-        last_stats: LoopStats::default(),
+        last_stats: Box::default(),
     };
     let Some(backend) = front.replace_link(remote) else {
         return Ok(None);
@@ -112,7 +112,7 @@ fn serve(
         if let Some(s) = backend.step() {
             solutions.send(s);
         }
-        let _ = stats.try_send(backend.stats().clone());
+        let _ = stats.try_send(backend.stats());
     }
     for m in rx.try_iter() {
         take(&mut backend, m);
