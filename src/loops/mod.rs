@@ -12,16 +12,21 @@
 //! ([`crate::graph`]) and when it is optimised; and the redraw of m_l and
 //! m_f from the optimised poses. [`front`] is the mapping thread's side.
 //!
-//! A candidate becomes a loop only when (1) its score reaches `min_score`;
+//! A submap is searched only when one of its nodes, near the node's
+//! estimate, faced the same way (`max_view_*`: the laser sees 180°). A
+//! candidate becomes a loop only when (1) its score reaches `min_score`;
 //! (2) no pose at least `ambiguity_distance_m` away scores within
 //! `ambiguity_margin` of it (a corridor, or a row of identical rooms, has
 //! such a second peak); (3) the correction it implies lies inside the
 //! window, i.e. within three standard deviations of the drift accrued
-//! along the graph's shortest path between the two places; (4) a
+//! along the graph's shortest path between the two places; (4) neither
+//! the scan's beams pass through the submap's walls nor the submap's
+//! beams through the scan's ([`MatchGrid::crossings`], both ways); (5) a
 //! correction larger than `confirm_above_m` is confirmed by a second
-//! candidate from another node implying the same correction; (5) after
-//! the optimisation the loop is not the edge the solution contradicts most
-//! beyond `reject_mahalanobis`. Every refusal is counted by reason.
+//! candidate from a node `confirm_min_separation_m` away implying the
+//! same correction; (6) after the optimisation the loop is not the edge
+//! the solution contradicts most beyond `reject_mahalanobis`. Every
+//! refusal is counted by reason.
 //!
 //! Never touches the disk, never reads a clock but for the reports'
 //! durations, and is deterministic: the same scans in the same order give
