@@ -367,6 +367,7 @@ fn run_one(cfg: &Config, opts: &BenchOptions, name: &str, world: &World, seed: u
         },
         odometry_noise_frac: opts.odometry_noise_frac,
         stop: opts.stop.clone(),
+        keep_commands: false,
         ..SimOptions::new(world.clone(), opts.duration, dir)
     };
     match run_sim(cfg, &sim) {

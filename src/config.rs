@@ -86,6 +86,10 @@ struct RawConfig {
     runtime: RawRuntime,
     #[serde(default)]
     output: RawOutput,
+    #[serde(default)]
+    record: RawRecord,
+    #[serde(default)]
+    live: RawLive,
 }
 
 #[derive(Debug, Clone, Deserialize)]
@@ -262,6 +266,52 @@ impl Default for RawOutput {
     }
 }
 
+#[derive(Debug, Clone, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+struct RawRecord {
+    /// Root of the raw sensor logs (CARMEN); empty: not recorded.
+    dir: String,
+    max_file_mib: u64,
+    /// The MCAP file; empty: none.
+    mcap: String,
+    mcap_compression: String,
+    maps_period_s: f64,
+    max_map_cells: u64,
+}
+
+impl Default for RawRecord {
+    fn default() -> Self {
+        RawRecord {
+            dir: String::new(),
+            max_file_mib: 64,
+            mcap: String::new(),
+            mcap_compression: "zstd".into(),
+            maps_period_s: 1.0,
+            max_map_cells: 4_000_000,
+        }
+    }
+}
+
+#[derive(Debug, Clone, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+struct RawLive {
+    enabled: bool,
+    listen: String,
+    max_clients: u64,
+    client_buffer_kib: u64,
+}
+
+impl Default for RawLive {
+    fn default() -> Self {
+        RawLive {
+            enabled: false,
+            listen: "127.0.0.1:8765".into(),
+            max_clients: 4,
+            client_buffer_kib: 8192,
+        }
+    }
+}
+
 /// The laser's settings, typed.
 #[derive(Debug, Clone, PartialEq)]
 pub struct LaserSettings {
@@ -295,6 +345,8 @@ pub struct Config {
     pub control_period: Duration,
     pub output_dir: PathBuf,
     pub checkpoint_interval: Duration,
+    /// `[record]` and `[live]`: the recordings and the live view.
+    pub record: crate::record::RecordOptions,
 }
 
 struct Checker<'a> {
@@ -825,6 +877,8 @@ impl Config {
             86_400.0,
         )?;
 
+        let record = validate_record(&c, &raw.record, &raw.live)?;
+
         Ok(Config {
             source: source.to_string(),
             robot_name: raw.robot.name.clone(),
@@ -840,6 +894,7 @@ impl Config {
             control_period: Duration::from_secs_f64(1.0 / control_hz),
             output_dir: c.path("output.dir", &raw.output.dir)?,
             checkpoint_interval: Duration::from_secs_f64(checkpoint),
+            record,
         })
     }
 
@@ -974,6 +1029,76 @@ pub fn check_writable_dir(dir: &Path) -> Result<(), String> {
 }
 
 /// `[mapping]`: the grid, both sensor models and the fusion settings.
+/// `[record]` and `[live]`.
+fn validate_record(
+    c: &Checker<'_>,
+    r: &RawRecord,
+    l: &RawLive,
+) -> Result<crate::record::RecordOptions, ConfigError> {
+    use crate::record::mcap_file::Compression;
+    let path = |v: &str| (!v.trim().is_empty()).then(|| PathBuf::from(v));
+    let max_file_mib = c.int("record.max_file_mib", r.max_file_mib, 1, 4096)?;
+    let mcap_compression = match r.mcap_compression.as_str() {
+        "none" => Compression::None,
+        "zstd" if Compression::Zstd.available() => Compression::Zstd,
+        // Asked for by default: a build without it writes plain chunks
+        // (said in the log when a file is made), one that is asked by name
+        // in the file is refused.
+        "zstd" if c.keys.line_of("record.mcap_compression").is_none() => Compression::None,
+        "zstd" => {
+            return Err(c.err(
+                "record.mcap_compression",
+                r#""zstd" needs fusemapd built with the mcap-zstd feature; use "none""#,
+            ))
+        }
+        other => {
+            return Err(c.err(
+                "record.mcap_compression",
+                format!(r#"expected "zstd" or "none", got {other:?}"#),
+            ))
+        }
+    };
+    let maps_period_s = c.within("record.maps_period_s", r.maps_period_s, 0.1, 3600.0)?;
+    let max_map_cells = c.int("record.max_map_cells", r.max_map_cells, 1_000, 64_000_000)?;
+    let live = if l.enabled {
+        let listen = l
+            .listen
+            .trim()
+            .parse::<std::net::SocketAddr>()
+            .map_err(|e| {
+                c.err(
+                    "live.listen",
+                    format!(
+                        "expected an address and port such as 127.0.0.1:8765, got {:?}: {e}",
+                        l.listen
+                    ),
+                )
+            })?;
+        Some(crate::runtime::live::LiveOptions {
+            listen,
+            max_clients: c.int("live.max_clients", l.max_clients, 1, 64)? as usize,
+            client_buffer_bytes: c.int(
+                "live.client_buffer_kib",
+                l.client_buffer_kib,
+                64,
+                1 << 20,
+            )? as usize
+                * 1024,
+        })
+    } else {
+        None
+    };
+    Ok(crate::record::RecordOptions {
+        carmen_dir: path(&r.dir),
+        max_file_bytes: max_file_mib * 1024 * 1024,
+        mcap: path(&r.mcap),
+        mcap_compression,
+        live,
+        maps_period: Duration::from_secs_f64(maps_period_s),
+        max_map_cells: max_map_cells as usize,
+    })
+}
+
 fn validate_mapping(c: &Checker<'_>, m: &MapperConfig) -> Result<(), ConfigError> {
     let g = &m.grid;
     let cell = c.within("mapping.grid.cell_size_m", g.cell_size_m, 0.01, 1.0)?;
@@ -1050,6 +1175,7 @@ fn validate_sensor_model(
     c.open(&k("p_min"), p.p_min, 0.0, 0.5)?;
     c.open(&k("p_max"), p.p_max, 0.5, 1.0)?;
     c.above(&k("max_usable_range_m"), p.max_usable_range_m, 0.0, 100.0)?;
+    c.within(&k("no_return_free_m"), p.no_return_free_m, 0.0, 100.0)?;
     Ok(())
 }
 
@@ -1283,6 +1409,18 @@ fn validate_matcher(c: &Checker<'_>, m: &MatcherConfig) -> Result<(), ConfigErro
         0.0,
         180.0,
     )?;
+    c.within(
+        "matcher.cv_sigma_xy_m_per_s",
+        m.cv_sigma_xy_m_per_s,
+        0.0,
+        10.0,
+    )?;
+    c.within(
+        "matcher.cv_sigma_theta_deg_per_s",
+        m.cv_sigma_theta_deg_per_s,
+        0.0,
+        180.0,
+    )?;
     c.above("matcher.window_sigmas", m.window_sigmas, 0.0, 20.0)?;
     let wmax_xy = c.above("matcher.window_max_xy_m", m.window_max_xy_m, 0.0, 20.0)?;
     c.above("matcher.window_min_xy_m", m.window_min_xy_m, 0.0, wmax_xy)
@@ -1352,6 +1490,31 @@ fn validate_matcher(c: &Checker<'_>, m: &MatcherConfig) -> Result<(), ConfigErro
     )?;
     c.within("matcher.min_quality", m.min_quality, 0.0, 1.0)?;
     c.int("matcher.min_points", m.min_points as u64, 1, 100_000)?;
+    c.within(
+        "matcher.min_quality_of_recent",
+        m.min_quality_of_recent,
+        0.0,
+        1.0,
+    )?;
+    c.above("matcher.normal_radius_m", m.normal_radius_m, 0.0, 5.0)?;
+    c.above(
+        "matcher.odom_max_speed_mps",
+        m.odom_max_speed_mps,
+        0.0,
+        100.0,
+    )?;
+    c.above(
+        "matcher.odom_max_turn_deg_per_s",
+        m.odom_max_turn_deg_per_s,
+        0.0,
+        10_000.0,
+    )?;
+    c.within(
+        "matcher.disagreement_margin",
+        m.disagreement_margin,
+        0.0,
+        1.0,
+    )?;
     Ok(())
 }
 
@@ -1731,5 +1894,56 @@ mod tests {
         let e = c.check_devices().expect_err("missing");
         assert_eq!(e.key.as_deref(), Some("base.device"));
         assert!(e.to_string().contains("/dev/does-not-exist-fusemap"));
+    }
+
+    #[test]
+    fn record_and_live_keys_are_checked_and_errors_name_the_line() {
+        let cases: &[(&str, &str, usize)] = &[
+            ("[record]\nmax_file_mib = 0\n", "record.max_file_mib", 2),
+            ("[record]\nmaps_period_s = 0.0\n", "record.maps_period_s", 2),
+            (
+                "[record]\nmcap_compression = \"lz5\"\n",
+                "record.mcap_compression",
+                2,
+            ),
+            ("[record]\nmax_map_cells = 10\n", "record.max_map_cells", 2),
+            (
+                "[live]\nenabled = true\nlisten = \"robot\"\n",
+                "live.listen",
+                3,
+            ),
+            (
+                "[live]\nenabled = true\nmax_clients = 0\n",
+                "live.max_clients",
+                3,
+            ),
+            (
+                "[live]\nenabled = true\nclient_buffer_kib = 1\n",
+                "live.client_buffer_kib",
+                3,
+            ),
+            ("[live]\nport = 8765\n", "live.port", 2),
+        ];
+        for (text, key, line) in cases {
+            let e = err_of(text);
+            assert_eq!(e.key.as_deref(), Some(*key), "{text:?}: {e}");
+            assert_eq!(e.line, Some(*line), "{text:?}: {e}");
+        }
+    }
+
+    #[test]
+    fn recording_and_the_live_view_are_off_unless_asked_and_local_by_default() {
+        let c = Config::from_toml_str("", "robot.toml").expect("defaults");
+        assert!(!c.record.any(), "{:?}", c.record);
+        let c = Config::from_toml_str(
+            "[record]\ndir = \"/tmp/logs\"\nmcap = \"/tmp/r.mcap\"\n[live]\nenabled = true\n",
+            "robot.toml",
+        )
+        .expect("on");
+        assert_eq!(c.record.carmen_dir, Some(PathBuf::from("/tmp/logs")));
+        assert_eq!(c.record.mcap, Some(PathBuf::from("/tmp/r.mcap")));
+        let live = c.record.live.expect("live");
+        assert!(live.listen.ip().is_loopback(), "{}", live.listen);
+        assert_eq!(live.listen.port(), 8765);
     }
 }

@@ -13,9 +13,11 @@ pub mod mapping;
 pub mod matching;
 pub mod mockpty;
 pub mod pipeline;
+pub mod record;
 pub mod replay;
 pub mod runtime;
 pub mod sim;
+pub mod soak;
 pub mod stats;
 
 pub use fusemap_hal as hal;

@@ -58,6 +58,8 @@ enum Cmd {
         /// map when there is none.
         #[arg(long)]
         resume: bool,
+        #[command(flatten)]
+        record: RecordArgs,
     },
     /// Run the daemon against the simulated robot (in simulated time).
     Sim {
@@ -87,6 +89,8 @@ enum Cmd {
         /// `run`, against the mocks) instead of in simulated time.
         #[arg(long)]
         real_time: bool,
+        #[command(flatten)]
+        record: RecordArgs,
     },
     /// Benchmarks: many runs, one table.
     Bench {
@@ -144,7 +148,57 @@ enum Cmd {
         /// `[mapping.grid] max_extent_m` default).
         #[arg(long, value_name = "M")]
         max_extent: Option<f64>,
+        /// The robot's TOML file whose mapping and matcher settings to
+        /// replay with (a recorded run replays exactly with its own).
+        #[arg(long)]
+        config: Option<PathBuf>,
+        /// Write the scans, sonar, odometry, poses, transforms and maps as
+        /// an MCAP file that Foxglove opens.
+        #[arg(long, value_name = "FILE")]
+        mcap: Option<PathBuf>,
     },
+}
+
+/// Recording and live view flags of `run` and `sim` (over the config's
+/// `[record]` and `[live]`).
+#[derive(clap::Args, Debug, Clone, Default)]
+struct RecordArgs {
+    /// Record the raw sensor stream as a CARMEN log in DIR/run-NNNN/
+    /// (`fusemapd replay DIR/run-NNNN` gives the run's trajectory again).
+    #[arg(long, value_name = "DIR")]
+    record: Option<PathBuf>,
+    /// Write the run as an MCAP file that Foxglove opens.
+    #[arg(long, value_name = "FILE")]
+    mcap: Option<PathBuf>,
+    /// Serve the live view (Foxglove WebSocket) on ADDR (default: the
+    /// config's `live.listen`, 127.0.0.1:8765).
+    #[arg(long, value_name = "ADDR", num_args = 0..=1, default_missing_value = "")]
+    live: Option<String>,
+}
+
+impl RecordArgs {
+    /// The config's recording settings with these flags over them.
+    fn apply(
+        &self,
+        mut r: fusemap::record::RecordOptions,
+    ) -> anyhow::Result<fusemap::record::RecordOptions> {
+        if let Some(d) = &self.record {
+            r.carmen_dir = Some(d.clone());
+        }
+        if let Some(f) = &self.mcap {
+            r.mcap = Some(f.clone());
+        }
+        if let Some(a) = &self.live {
+            let mut live = r.live.unwrap_or_default();
+            if !a.trim().is_empty() {
+                live.listen = a.trim().parse().map_err(|e| {
+                    anyhow::anyhow!("--live {a}: expected ADDRESS:PORT such as 127.0.0.1:8765: {e}")
+                })?;
+            }
+            r.live = Some(live);
+        }
+        Ok(r)
+    }
 }
 
 #[derive(Subcommand, Debug)]
@@ -173,6 +227,26 @@ enum BenchCmd {
         /// Odometry noise of the simulated base (relative, per 5 ms step).
         #[arg(long, default_value_t = 0.02)]
         odometry_noise: f64,
+    },
+    /// One long simulated run that samples the resident memory; the slope
+    /// after the warm-up on stdout and DIR/soak.json.
+    Soak {
+        /// Simulated hours.
+        #[arg(long, default_value_t = 24.0)]
+        hours: f64,
+        /// A library world's name or a world file; default: the embedded one.
+        #[arg(long)]
+        world: Option<String>,
+        /// Simulated minutes between memory samples.
+        #[arg(long, default_value_t = 10.0)]
+        every_min: f64,
+        #[arg(long, default_value_t = 1)]
+        seed: u64,
+        /// Robot configuration; default: the embedded config/sim.toml.
+        #[arg(long)]
+        config: Option<PathBuf>,
+        #[arg(long, default_value = "soak-out")]
+        out: PathBuf,
     },
 }
 
@@ -342,9 +416,15 @@ fn replay(
     sonar_max_range: f32,
     strict: bool,
     max_extent: Option<f64>,
+    config: Option<PathBuf>,
+    mcap: Option<PathBuf>,
 ) -> anyhow::Result<()> {
     use std::io::IsTerminal;
     let mut opts = fusemap::replay::ReplayOptions::new(&log, &out);
+    if let Some(c) = &config {
+        opts.pipeline = fusemap::config::Config::load(c)?.pipeline_config();
+    }
+    opts.mcap = mcap;
     opts.pipeline.use_odometry = !no_odometry;
     opts.pipeline.loops.enabled = !no_loop_closure;
     if let Some(m) = max_extent {
@@ -402,10 +482,12 @@ fn run(
     out: Option<PathBuf>,
     duration: Option<f64>,
     resume: bool,
+    record: &RecordArgs,
 ) -> anyhow::Result<()> {
     // Everything is checked before anything moves.
     let duration = duration.map(run_duration).transpose()?;
     let cfg = fusemap::config::Config::load(config)?;
+    let record = record.apply(cfg.record.clone())?;
     cfg.check_devices()?;
     let out_dir = out.unwrap_or_else(|| cfg.output_dir.clone());
     fusemap::config::check_writable_dir(&out_dir)
@@ -417,6 +499,7 @@ fn run(
         duration,
         notify: true,
         resume,
+        record,
     };
     let stop = fusemap::runtime::StopFlag::from_shared(fusemap::runtime::signals::stop_on_signals(
         "stopping the robot, then writing the maps",
@@ -499,6 +582,7 @@ fn sim(
     seed: u64,
     odometry_noise: f64,
     real_time: bool,
+    record: &RecordArgs,
 ) -> anyhow::Result<()> {
     use std::io::IsTerminal;
     if list {
@@ -506,6 +590,7 @@ fn sim(
     }
     check_sim_args(duration, odometry_noise)?;
     let (cfg, _) = sim_config(config.as_deref())?;
+    let record = record.apply(cfg.record.clone())?;
     let world = match &world {
         Some(s) => fusemap::sim::World::by_name_or_path(s)?,
         None => fusemap::sim::World::default_world()?,
@@ -522,6 +607,8 @@ fn sim(
             "writing what the simulation has so far",
         )?),
         real_time,
+        record,
+        keep_commands: false,
         ..fusemap::runtime::simrun::SimOptions::new(
             world,
             std::time::Duration::from_secs_f64(duration),
@@ -602,6 +689,46 @@ fn bench_sim(
     Ok(())
 }
 
+fn bench_soak(
+    hours: f64,
+    world: Option<String>,
+    every_min: f64,
+    seed: u64,
+    config: Option<PathBuf>,
+    out: PathBuf,
+) -> anyhow::Result<()> {
+    use std::io::IsTerminal;
+    if !(hours.is_finite() && hours > 0.0 && hours <= 24.0 * 365.0) {
+        anyhow::bail!("--hours: expected more than 0 and at most a year, got {hours}");
+    }
+    if !(every_min.is_finite() && every_min >= 0.1 && every_min <= hours * 60.0) {
+        anyhow::bail!("--every-min: expected 0.1 to the run's length in minutes, got {every_min}");
+    }
+    check_sim_args(hours * 3600.0, 0.02)?;
+    let (cfg, _) = sim_config(config.as_deref())?;
+    let (world_name, world) = match &world {
+        Some(s) => (s.clone(), fusemap::sim::World::by_name_or_path(s)?),
+        None => ("default".to_string(), fusemap::sim::World::default_world()?),
+    };
+    let opts = fusemap::soak::SoakOptions {
+        world_name,
+        world,
+        duration: std::time::Duration::from_secs_f64(hours * 3600.0),
+        every: std::time::Duration::from_secs_f64(every_min * 60.0),
+        seed,
+        out_dir: out.clone(),
+        progress: std::io::stderr().is_terminal(),
+        stop: Some(fusemap::runtime::signals::stop_on_signals(
+            "ending the soak, reporting what it measured",
+        )?),
+        command: std::env::args().collect::<Vec<_>>().join(" "),
+    };
+    let report = fusemap::soak::run_soak(&cfg, &opts)?;
+    print!("{}", report.table());
+    println!("wrote {}", out.join("soak.json").display());
+    Ok(())
+}
+
 fn main() -> ExitCode {
     let cli = Cli::parse();
     // Many runs at once would interleave their device messages: a bench
@@ -627,7 +754,8 @@ fn main() -> ExitCode {
             out,
             duration,
             resume,
-        } => run(&config, out, duration, resume),
+            record,
+        } => run(&config, out, duration, resume, &record),
         Cmd::Sim {
             world,
             list_worlds,
@@ -637,6 +765,7 @@ fn main() -> ExitCode {
             seed,
             odometry_noise,
             real_time,
+            record,
         } => sim(
             world,
             list_worlds,
@@ -646,6 +775,7 @@ fn main() -> ExitCode {
             seed,
             odometry_noise,
             real_time,
+            &record,
         ),
         Cmd::Bench {
             what:
@@ -659,6 +789,17 @@ fn main() -> ExitCode {
                     odometry_noise,
                 },
         } => bench_sim(&worlds, &seeds, duration, config, out, jobs, odometry_noise),
+        Cmd::Bench {
+            what:
+                BenchCmd::Soak {
+                    hours,
+                    world,
+                    every_min,
+                    seed,
+                    config,
+                    out,
+                },
+        } => bench_soak(hours, world, every_min, seed, config, out),
         Cmd::Eval {
             trajectory,
             relations,
@@ -676,6 +817,8 @@ fn main() -> ExitCode {
             sonar_max_range,
             strict,
             max_extent,
+            config,
+            mcap,
         } => replay(
             log,
             no_odometry,
@@ -685,6 +828,8 @@ fn main() -> ExitCode {
             sonar_max_range,
             strict,
             max_extent,
+            config,
+            mcap,
         ),
     };
     match result {

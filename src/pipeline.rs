@@ -23,7 +23,7 @@
 use std::time::{Duration, Instant};
 
 use anyhow::ensure;
-use tracing::{info, warn};
+use tracing::{debug, info, warn};
 
 use crate::hal::sample::{LaserScan, Pose2, SonarSweep, Stamp};
 use crate::io::checkpoint::{self, Checkpoint, Outputs};
@@ -32,8 +32,14 @@ use crate::loops::{Backend, LoopsConfig};
 use crate::mapping::grid::GridDelta;
 use crate::mapping::{Mapper, MapperConfig};
 use crate::matching::relocalise::{Relocalisation, RelocaliseConfig, Relocaliser};
-use crate::matching::{MatchOutcome, MatchStatus, MatcherConfig, PredictionSource, ScanMatcher};
+use crate::matching::{
+    Constraint, MatchOutcome, MatchStatus, MatcherConfig, PredictionSource, ScanMatcher,
+};
 use crate::stats::Histogram;
+
+/// Disagreements with the odometry warned about one by one; after these,
+/// every hundredth.
+const MAX_DISAGREEMENT_WARNINGS: u64 = 10;
 
 /// What the pipeline is built from.
 #[derive(Clone, Debug, PartialEq)]
@@ -80,6 +86,19 @@ pub struct ScanOutcome {
 pub struct PipelineStats {
     pub scans: u64,
     pub poor_matches: u64,
+    /// Matched scans that left some direction to the motion model (less
+    /// than half of the pose along the scan's weakest direction came from
+    /// the scan: a corridor whose walls are all it sees).
+    pub weakly_constrained: u64,
+    /// The median and the 90th percentile over matched scans of
+    /// [`crate::matching::Constraint::weakest_sigma_m`] (σ of the scan alone
+    /// along its weakest direction), metres: the larger, the less the scans
+    /// pinned the pose.
+    pub weakest_sigma_p50_m: f64,
+    pub weakest_sigma_p90_m: f64,
+    /// Scans whose match disagreed with the odometry (the scan put the
+    /// robot outside the window the odometry allowed) and was trusted.
+    pub odometry_disagreements: u64,
     pub sweeps: u64,
     /// Per-scan matching latency percentiles.
     pub match_p50: Duration,
@@ -100,6 +119,16 @@ pub struct Changes {
     pub poses: Vec<(Stamp, Pose2)>,
 }
 
+impl Changes {
+    /// Adds the changes taken after these: the sum brings a mirror as far
+    /// as both in order.
+    pub fn absorb(&mut self, later: Changes) {
+        self.laser.absorb(later.laser);
+        self.fused.absorb(later.fused);
+        self.poses.extend(later.poses);
+    }
+}
+
 /// The pipeline's state.
 pub struct Pipeline {
     config: PipelineConfig,
@@ -116,6 +145,11 @@ pub struct Pipeline {
     scan_time: Histogram,
     poor: u64,
     sweeps: u64,
+    weak: u64,
+    disagreements: u64,
+    /// σ along the weakest direction of each matched scan, millimetres,
+    /// bounded histogram (the figure is for the summary, not exact).
+    weakest_mm: Histogram,
     /// Poses loaded from a checkpoint (the head of `trajectory`).
     loaded_poses: usize,
     /// Added to new scans' stamps in the trajectory, so a resumed run's
@@ -167,6 +201,9 @@ impl Pipeline {
             scan_time: Histogram::new(),
             poor: 0,
             sweeps: 0,
+            weak: 0,
+            disagreements: 0,
+            weakest_mm: Histogram::new(),
             loaded_poses: 0,
             stamp_offset_ns: 0,
             pending: None,
@@ -244,6 +281,43 @@ impl Pipeline {
         }
         let poor = m.status == MatchStatus::Poor || flag_poor;
         self.poor += u64::from(poor);
+        debug!(
+            stamp_s = scan.stamp.0 as f64 * 1e-9,
+            x_m = m.pose.x_m,
+            y_m = m.pose.y_m,
+            theta_deg = m.pose.theta_rad.to_degrees(),
+            status = ?m.status,
+            quality = m.quality,
+            points = m.points,
+            weakest_sigma_m = m.constraint.weakest_sigma_m,
+            scan_share = m.constraint.scan_share,
+            disagreement = m.disagreement,
+            "scan matched"
+        );
+        if m.status == MatchStatus::Matched {
+            self.weak += u64::from(m.constraint.scan_share < 0.5);
+            // Recorded as a duration of that many microseconds: the
+            // histogram's unit, reused for millimetres.
+            let mm = (m.constraint.weakest_sigma_m * 1e3).min(1e9);
+            self.weakest_mm.record(Duration::from_micros(mm as u64));
+        }
+        if m.disagreement {
+            self.disagreements += 1;
+            let d = m.predicted.between(&m.pose);
+            if self.disagreements <= MAX_DISAGREEMENT_WARNINGS
+                || self.disagreements.is_multiple_of(100)
+            {
+                warn!(
+                    stamp_s = scan.stamp.0 as f64 * 1e-9,
+                    off_m = d.x_m.hypot(d.y_m),
+                    off_deg = d.theta_rad.to_degrees(),
+                    quality = m.quality,
+                    from_constant_velocity = m.chosen != m.source,
+                    total = self.disagreements,
+                    "the scan disagrees with the odometry: trusted the scan"
+                );
+            }
+        }
         self.match_time.record(match_time);
         self.scan_time.record(t0.elapsed());
         ScanOutcome {
@@ -381,6 +455,10 @@ impl Pipeline {
         PipelineStats {
             scans: (self.trajectory.len() - self.loaded_poses) as u64,
             poor_matches: self.poor,
+            weakly_constrained: self.weak,
+            weakest_sigma_p50_m: self.weakest_mm.percentile(50.0).as_micros() as f64 * 1e-3,
+            weakest_sigma_p90_m: self.weakest_mm.percentile(90.0).as_micros() as f64 * 1e-3,
+            odometry_disagreements: self.disagreements,
             sweeps: self.sweeps,
             match_p50: self.match_time.percentile(50.0),
             match_p99: self.match_time.percentile(99.0),
@@ -457,7 +535,7 @@ impl Pipeline {
         self.trajectory = ckpt.trajectory.clone();
         let anchor = last.map_or(Pose2::IDENTITY, |(_, p)| p);
         self.pending = Some(Box::new(Relocaliser::new(
-            &ckpt.laser.occupied_centres(),
+            &ckpt.laser.surface_centres(),
             anchor,
             reloc.clone(),
             &self.config.matcher,
@@ -506,6 +584,10 @@ impl Pipeline {
                 points: 0,
                 window_xy_m: 0.0,
                 window_theta_rad: 0.0,
+                information: nalgebra::Matrix3::zeros(),
+                constraint: Constraint::NONE,
+                disagreement: false,
+                chosen: PredictionSource::Odometry,
                 inserted: false,
             },
         }

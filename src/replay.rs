@@ -13,6 +13,13 @@
 //! writes what it has. It never changes the pipeline's results: the maps and
 //! trajectory are exactly those of a live run over the same samples.
 //!
+//! A log that fusemapd recorded (`run --record`; it says so with a
+//! `PARAM fusemap_log_version` line, see [`crate::io::carmen_write`]) is
+//! replayed with each scan's and each sonar reading's odometry as the
+//! record gives it, which is what the run's pipeline was handed, so the
+//! replay gives the run's trajectory again. A directory is read as such a
+//! run's parts, in order.
+//!
 //! Bad logs, as policy: an output directory that cannot be written is
 //! refused before the log is opened; a log without a single laser scan
 //! (an empty file, `/etc/passwd`) is an error that says what the file held;
@@ -24,22 +31,26 @@
 //! poses kept). Warnings of one kind stop after the first few; the summary
 //! counts them all.
 
-use std::collections::BTreeMap;
-use std::io::{IsTerminal, Write};
+use std::collections::{BTreeMap, HashSet};
+use std::io::{IsTerminal, Read as _, Write};
 use std::path::{Path, PathBuf};
 use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::Arc;
 use std::time::{Duration, Instant};
 
 use anyhow::{bail, Context};
 use serde::Serialize;
 
-use crate::hal::sample::{Pose2, Stamp};
+use crate::hal::sample::{BeamStatus, Pose2, SonarSweep, Stamp};
 use crate::io::carmen::{
-    CarmenCounts, CarmenOptions, CarmenReader, OdometryTrack, Record, DEFAULT_SONAR_MAX_RANGE_M,
+    apply_max_range, CarmenCounts, CarmenOptions, CarmenReader, LaserKind, OdometryTrack,
+    ParseState, Record, DEFAULT_FLASER_MAX_RANGE_M, DEFAULT_SONAR_MAX_RANGE_M,
+    PARAM_FRONT_LASER_MAX,
 };
-use crate::io::checkpoint;
+use crate::io::{carmen_write, checkpoint};
 use crate::mapping::OccupancyGrid;
 use crate::pipeline::{Pipeline, PipelineConfig};
+use crate::record::{Event, RecordOptions, RecordReport, Recorder, RobotParams, Tap};
 
 /// Malformed lines whose messages are kept for the summary.
 const MAX_REPORTED_ERRORS: usize = 20;
@@ -63,6 +74,8 @@ pub struct ReplayOptions {
     /// Draw a progress bar on stderr (the CLI sets it when stderr is a
     /// terminal).
     pub progress: bool,
+    /// Write the replay as an MCAP file too.
+    pub mcap: Option<PathBuf>,
 }
 
 impl ReplayOptions {
@@ -76,6 +89,7 @@ impl ReplayOptions {
             sonar_max_range_m: DEFAULT_SONAR_MAX_RANGE_M,
             strict: false,
             progress: false,
+            mcap: None,
         }
     }
 }
@@ -103,6 +117,18 @@ pub struct ReplaySummary {
     pub scan_latency_p50_ms: f64,
     pub scan_latency_p99_ms: f64,
     pub poor_matches: u64,
+    /// Matched scans whose weakest direction the motion model carried
+    /// more than the scan did (a corridor whose walls are all it sees).
+    pub weakly_constrained_scans: u64,
+    /// Median and 90th percentile over matched scans of the scan's own σ
+    /// along its weakest direction (1/√ of its information matrix's smallest
+    /// eigenvalue, heading counted at a 1 m lever arm), metres.
+    pub weakest_sigma_p50_m: f64,
+    pub weakest_sigma_p90_m: f64,
+    /// Scans that put the robot outside the window the odometry allowed
+    /// (a slipping wheel, a frozen or jumping encoder): the scan was
+    /// trusted, and each is a warning in the log.
+    pub odometry_disagreements: u64,
     pub unknown_lines: u64,
     pub unknown_by_name: BTreeMap<String, u64>,
     pub malformed_lines: u64,
@@ -114,6 +140,18 @@ pub struct ReplaySummary {
     /// Odometry poses left out: beyond the map's extent, or a jump longer
     /// than it from the pose before.
     pub refused_poses: u64,
+    /// The laser's no-return value: readings at or beyond it are "no
+    /// return" (never mapped as hits). `None` when the lines give their own
+    /// and they differ.
+    pub laser_max_range_m: Option<f64>,
+    /// Where that value came from: "option" (`--laser-max-range`), "param"
+    /// (`PARAM robot_front_laser_max`), "per_line" (the `maximum_range` of
+    /// `RAWLASER1`/`ROBOTLASER1` lines), "detected" (a large share of
+    /// identical maximal `FLASER` readings), or "default" (80 m, the SICK
+    /// LMS's reach, for `FLASER` lines when nothing else says).
+    pub laser_max_range_source: String,
+    /// The same in words, with the figures behind a detection.
+    pub laser_max_range_note: String,
     /// Scans whose estimated pose still lay beyond the map's extent (their
     /// cells there were refused by the grid).
     pub scans_beyond_extent: u64,
@@ -126,6 +164,9 @@ pub struct ReplaySummary {
     pub loop_finish_s: f64,
     /// Files written (summary.json last, not listed).
     pub files: Vec<String>,
+    /// The MCAP file, when one was asked for.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub record: Option<RecordReport>,
 }
 
 /// Replays `opts.log`; `stop` ends it early (outputs are still written).
@@ -138,6 +179,18 @@ pub fn run(opts: &ReplayOptions, stop: &AtomicBool) -> anyhow::Result<ReplaySumm
     for p in checkpoint::remove_stale(&opts.out_dir) {
         tracing::info!(file = %p.display(), "removed a temp file left by an earlier run");
     }
+    // The MCAP file is made before the log is read: a bad path stops here.
+    let (recorder, mut tap) = Recorder::start(
+        &RecordOptions {
+            mcap: opts.mcap.clone(),
+            ..RecordOptions::default()
+        },
+        &RobotParams::default(),
+        &opts.pipeline.mapper.grid,
+        0,
+    )?;
+    // Nothing waits on a replay: the recording takes every message.
+    tap.set_lossless(true);
     let started = Instant::now();
     tracing::info!(log = %log, out = %opts.out_dir.display(), "replaying");
     let carmen = CarmenOptions {
@@ -145,8 +198,7 @@ pub fn run(opts: &ReplayOptions, stop: &AtomicBool) -> anyhow::Result<ReplaySumm
         sonar_max_range_m: opts.sonar_max_range_m,
         strict: opts.strict,
     };
-    let reader =
-        CarmenReader::open(&opts.log, &carmen).with_context(|| format!("opening {log}"))?;
+    let reader = open_log(&opts.log, &carmen).with_context(|| format!("opening {log}"))?;
     let mut summary = ReplaySummary {
         log: log.clone(),
         ..ReplaySummary::default()
@@ -156,6 +208,11 @@ pub fn run(opts: &ReplayOptions, stop: &AtomicBool) -> anyhow::Result<ReplaySumm
     let mut records = Vec::new();
     let mut reader = reader;
     let mut order = StampOrder::default();
+    // A log fusemapd recorded: each record carries the odometry the
+    // pipeline used (see crate::io::carmen_write).
+    let mut recorded = false;
+    let mut no_odometry_next = false;
+    let mut no_odometry_lines = HashSet::new();
     for item in reader.by_ref() {
         if stop.load(Ordering::Relaxed) {
             summary.interrupted = true;
@@ -163,8 +220,19 @@ pub fn run(opts: &ReplayOptions, stop: &AtomicBool) -> anyhow::Result<ReplaySumm
         }
         match item {
             Ok(r @ (Record::Laser(_) | Record::Odom(_) | Record::Sonar(_))) => {
+                if let Record::Laser(l) = &r {
+                    if std::mem::take(&mut no_odometry_next) {
+                        no_odometry_lines.insert(l.line);
+                    }
+                }
                 order.check(&log, &r);
                 records.push(r);
+            }
+            Ok(Record::Param { name, .. }) if name == carmen_write::LOG_VERSION_PARAM => {
+                recorded = true;
+            }
+            Ok(Record::Comment { text, .. }) if text == carmen_write::NO_ODOMETRY_COMMENT => {
+                no_odometry_next = true;
             }
             Ok(_) => {}
             Err(e) => {
@@ -182,6 +250,18 @@ pub fn run(opts: &ReplayOptions, stop: &AtomicBool) -> anyhow::Result<ReplaySumm
         }
     }
     let counts = reader.counts().clone();
+    let max_range = laser_max_range(opts, reader.state(), &mut records);
+    tracing::info!(
+        source = %max_range.source,
+        "{log}: laser readings at or beyond {} are no return: {}",
+        max_range
+            .value_m
+            .map_or("each line's maximum_range".to_string(), |v| format!("{v} m")),
+        max_range.note
+    );
+    summary.laser_max_range_m = max_range.value_m;
+    summary.laser_max_range_source = max_range.source.to_string();
+    summary.laser_max_range_note = max_range.note;
     tracing::debug!(
         lines = counts.lines,
         lasers = counts.lasers(),
@@ -214,7 +294,9 @@ pub fn run(opts: &ReplayOptions, stop: &AtomicBool) -> anyhow::Result<ReplaySumm
     } else {
         OdometryTrack::default()
     };
-    summary.odometry = if track.is_empty() {
+    summary.odometry = if recorded {
+        "records"
+    } else if track.is_empty() {
         "none"
     } else if counts.odom > 0 {
         "odom_lines"
@@ -237,9 +319,31 @@ pub fn run(opts: &ReplayOptions, stop: &AtomicBool) -> anyhow::Result<ReplaySumm
         }
         match r {
             Record::Laser(l) => {
-                let odom = track.at(l.scan.stamp);
+                let odom = if !recorded {
+                    track.at(l.scan.stamp)
+                } else if no_odometry_lines.contains(&l.line) {
+                    None
+                } else {
+                    l.odom_pose
+                };
                 summary.scans_without_odometry += u64::from(use_odom && odom.is_none());
                 let out = pipeline.on_scan(&l.scan, odom);
+                if tap.is_on() {
+                    tap.send(Event::Scan {
+                        scan: Arc::new(l.scan.clone()),
+                        odom,
+                        velocity: (l.tv_mps.unwrap_or(0.0), l.rv_radps.unwrap_or(0.0)),
+                        estimate: out.pose,
+                    });
+                    if tap.maps_due(l.scan.stamp) {
+                        let c = pipeline.take_changes();
+                        tap.send(Event::Maps {
+                            stamp: l.scan.stamp,
+                            laser: c.laser,
+                            fused: c.fused,
+                        });
+                    }
+                }
                 if !within(&out.pose, extent_m) {
                     summary.scans_beyond_extent += 1;
                     if summary.scans_beyond_extent <= MAX_WARNINGS {
@@ -258,7 +362,20 @@ pub fn run(opts: &ReplayOptions, stop: &AtomicBool) -> anyhow::Result<ReplaySumm
                 last = Some(last.map_or(t, |f: Stamp| f.max(t)));
                 bar.tick(started.elapsed());
             }
-            Record::Sonar(s) => pipeline.on_sonar(&s.sweep, &odom_at),
+            Record::Sonar(s) if recorded && !s.odometry.is_empty() => {
+                // Each reading at the pose the run placed it at.
+                let own = |t: Stamp| {
+                    let i = s.sweep.readings.iter().position(|r| r.stamp == t)?;
+                    s.odometry.get(i).copied().flatten()
+                };
+                pipeline.on_sonar(&s.sweep, &own);
+                publish_sonar(&tap, &s.sweep, &own);
+            }
+            Record::Sonar(s) => {
+                pipeline.on_sonar(&s.sweep, &odom_at);
+                publish_sonar(&tap, &s.sweep, &odom_at);
+            }
+            Record::Odom(o) => tap.send(Event::Odometry(o.odometry)),
             _ => {}
         }
     }
@@ -267,6 +384,13 @@ pub fn run(opts: &ReplayOptions, stop: &AtomicBool) -> anyhow::Result<ReplaySumm
     pipeline.finish_loops();
     summary.loop_finish_s = t_finish.elapsed().as_secs_f64();
     summary.loops = pipeline.loops().map(|l| l.stats());
+    tap.close();
+    if let Some(r) = recorder.map(Recorder::join) {
+        if let Some(m) = &r.mcap {
+            tracing::info!(file = %m, messages = r.mcap_messages, bytes = r.mcap_bytes, "MCAP file written");
+        }
+        summary.record = Some(r);
+    }
     let wall = started.elapsed();
     let stats = pipeline.stats();
     let ms = |d: Duration| d.as_secs_f64() * 1e3;
@@ -294,6 +418,10 @@ pub fn run(opts: &ReplayOptions, stop: &AtomicBool) -> anyhow::Result<ReplaySumm
     summary.scan_latency_p50_ms = ms(stats.scan_p50);
     summary.scan_latency_p99_ms = ms(stats.scan_p99);
     summary.poor_matches = stats.poor_matches;
+    summary.weakly_constrained_scans = stats.weakly_constrained;
+    summary.weakest_sigma_p50_m = stats.weakest_sigma_p50_m;
+    summary.weakest_sigma_p90_m = stats.weakest_sigma_p90_m;
+    summary.odometry_disagreements = stats.odometry_disagreements;
     let with_fused = stats.sweeps > 0;
     // With loop closure, trajectory.tum is the optimised trajectory and
     // the frontend's own estimates go beside it.
@@ -317,6 +445,122 @@ pub fn run(opts: &ReplayOptions, stop: &AtomicBool) -> anyhow::Result<ReplaySumm
     checkpoint::write(&opts.out_dir, &pipeline.outputs(with_fused, &extras))
         .with_context(|| format!("writing the outputs to {}", opts.out_dir.display()))?;
     Ok(summary)
+}
+
+/// The laser's no-return value and how it was found.
+struct MaxRange {
+    value_m: Option<f64>,
+    source: &'static str,
+    note: String,
+}
+
+/// Decides the laser's no-return value (the option, a `PARAM` line, the
+/// lines' own, the readings, or the default, in that order) and applies a
+/// detected one to the `FLASER` scans, which the parser read with the
+/// default.
+fn laser_max_range(opts: &ReplayOptions, state: &ParseState, records: &mut [Record]) -> MaxRange {
+    let rounded = |v: f32| (f64::from(v) * 1e4).round() / 1e4;
+    if let Some(v) = opts.laser_max_range_m {
+        return MaxRange {
+            value_m: Some(rounded(v)),
+            source: "option",
+            note: "given by --laser-max-range".to_string(),
+        };
+    }
+    let c = &state.counts;
+    if c.flaser == 0 {
+        let mut maxima = records.iter().filter_map(|r| match r {
+            Record::Laser(l) => Some(l.scan.max_range_m),
+            _ => None,
+        });
+        let first = maxima.next();
+        let same = first.is_some_and(|f| maxima.all(|m| m == f));
+        return MaxRange {
+            value_m: first.filter(|_| same).map(rounded),
+            source: "per_line",
+            note: "the maximum_range of each RAWLASER1/ROBOTLASER1 line".to_string(),
+        };
+    }
+    if let Some(v) = state.front_laser_max_m {
+        return MaxRange {
+            value_m: Some(rounded(v)),
+            source: "param",
+            note: format!("PARAM {PARAM_FRONT_LASER_MAX}"),
+        };
+    }
+    let ev = state.no_return;
+    let top = ev.top_m;
+    let flasers = || {
+        records.iter().filter_map(|r| match r {
+            Record::Laser(l) if l.kind == LaserKind::Flaser => Some(&l.scan),
+            _ => None,
+        })
+    };
+    let near_below = flasers()
+        .flat_map(|s| s.ranges_m.iter().zip(&s.status))
+        .filter(|(&r, &st)| st == BeamStatus::Valid && r >= 0.9 * top && r < top)
+        .count() as u64;
+    match ev.detect(near_below) {
+        Some(v) => {
+            for r in records.iter_mut() {
+                if let Record::Laser(l) = r {
+                    if l.kind == LaserKind::Flaser {
+                        apply_max_range(&mut l.scan, v);
+                    }
+                }
+            }
+            MaxRange {
+                value_m: Some(rounded(v)),
+                source: "detected",
+                note: format!(
+                    "{} of {} FLASER readings ({:.2} %) are exactly {} m, the largest value, and \
+                     {near_below} lie in the tenth below it",
+                    ev.top_count,
+                    ev.readings,
+                    100.0 * ev.share(),
+                    rounded(v)
+                ),
+            }
+        }
+        None => MaxRange {
+            value_m: Some(f64::from(DEFAULT_FLASER_MAX_RANGE_M)),
+            source: "default",
+            note: format!(
+                "no PARAM {PARAM_FRONT_LASER_MAX} and no no-return value in the readings (the \
+                 largest, {} m, occurs {} times): the FLASER default",
+                rounded(top),
+                ev.top_count
+            ),
+        },
+    }
+}
+
+/// A sweep for the MCAP file, each reading at its odometry pose.
+fn publish_sonar(tap: &Tap, sweep: &SonarSweep, odom_at: &dyn Fn(Stamp) -> Option<Pose2>) {
+    if tap.is_on() {
+        tap.send(Event::Sonar {
+            sweep: Arc::new(sweep.clone()),
+            odom: sweep.readings.iter().map(|r| odom_at(r.stamp)).collect(),
+        });
+    }
+}
+
+/// A reader over `path`: one log file, or a directory of a recorded run's
+/// parts (`part-*.clf`, read one after the other in name order).
+fn open_log(path: &Path, carmen: &CarmenOptions) -> anyhow::Result<CarmenReader> {
+    if !path.is_dir() {
+        return Ok(CarmenReader::open(path, carmen)?);
+    }
+    let parts = carmen_write::parts_of(path)?;
+    if parts.is_empty() {
+        bail!("the directory holds no part-*.clf files");
+    }
+    let mut chained: Box<dyn std::io::Read + Send> = Box::new(std::io::empty());
+    for p in parts {
+        let f = std::fs::File::open(&p).with_context(|| format!("opening {}", p.display()))?;
+        chained = Box::new(chained.chain(f));
+    }
+    Ok(CarmenReader::from_reader(chained, carmen)?)
 }
 
 /// What a log without laser scans held, for the error.

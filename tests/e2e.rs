@@ -149,8 +149,18 @@ fn run_over_ptys_notifies_systemd_maps_and_stops_the_robot_on_sigterm() {
         wait_for(&nrx, "WATCHDOG=1", Duration::from_secs(5), &mut seen),
         "WATCHDOG=1 while the loops keep time; got {seen:?}"
     );
-    // Let it drive and map a little, past one checkpoint.
+    // Let it drive and map a little, past one checkpoint (on a loaded
+    // machine the laser streams later: wait for the poses, not the clock).
     std::thread::sleep(Duration::from_secs(3));
+    let traj_path = out.join("trajectory.tum");
+    let t0 = Instant::now();
+    while fusemap::io::tum::read(&traj_path).map_or(0, |t| t.len()) <= 5 {
+        assert!(
+            t0.elapsed() < Duration::from_secs(20),
+            "a checkpoint with more than 5 poses within 23 s of READY"
+        );
+        std::thread::sleep(Duration::from_millis(100));
+    }
     assert!(
         dev.base.state().true_velocity.v_mps.abs() > 0.01 || dev.base.true_pose().x_m.abs() > 0.05,
         "the robot moved under the daemon's control"
@@ -641,6 +651,7 @@ fn sigkill_mid_run_leaves_a_valid_checkpoint_and_resume_keeps_the_map_and_finds_
         })
         .count();
     let n = occupied1.len() as f64;
+    eprintln!("old walls: {same} of {n} cells still occupied, {wall} within a cell of one");
     assert!(
         same as f64 >= 0.8 * n && wall as f64 >= 0.99 * n,
         "old walls kept: {same} of {n} cells still occupied, {wall} within a cell of one"

@@ -301,6 +301,79 @@ fn laser_map_of_a_synthetic_room_matches_its_walls_and_its_floor_is_free() {
     assert_eq!(differing, 0);
 }
 
+/// A scan decoded from an LMS `B0` telegram: beams 0–180 (the right half)
+/// hit a wall 2 m away, beams 181–360 (the left half) carry the special
+/// codes 0x1FF7–0x1FFF in turn.
+fn coded_scan(mm: bool) -> LaserScan {
+    use fusemap::hal::lms2xx::{MeasuredValues, MeasuringMode, ScanContext, ScanVariant};
+    let two_m: u16 = if mm { 2000 } else { 200 };
+    let raw_values = (0..361u16)
+        .map(|i| if i <= 180 { two_m } else { 0x1FF7 + (i % 9) })
+        .collect();
+    let b0 = MeasuredValues {
+        partial: false,
+        partial_index: 0,
+        raw_unit_bits: if mm { 0b01 } else { 0b00 },
+        raw_values,
+        indices: None,
+    };
+    let ctx = ScanContext {
+        variant: ScanVariant::POWER_ON,
+        measuring_mode: MeasuringMode::R13FieldsAbDazzle,
+        mount: Pose2::IDENTITY,
+    };
+    b0.to_laser_scan(&ctx, stamp_s(0.0)).expect("a valid B0")
+}
+
+#[test]
+fn lms_error_codes_never_clear_space_in_mm_or_cm_mode() {
+    for mm in [true, false] {
+        let scan = coded_scan(mm);
+        let mut mapper = Mapper::new(MapperConfig::default());
+        mapper.integrate_laser(&scan, &Pose2::IDENTITY);
+        let g = mapper.laser_map();
+        let mut known = 0;
+        g.for_each_known(|c, _| {
+            known += 1;
+            let (x, y) = g.cell_center(c);
+            // The right half's beams reach 2 m (plus the wall's band); the
+            // coded left half leaves every cell unknown.
+            assert!(
+                y < 0.06 && x.hypot(y) < 2.2,
+                "mm {mm}: cell at ({x:.2}, {y:.2}) changed by a beam with no return"
+            );
+        });
+        assert!(
+            known > 500,
+            "mm {mm}: the valid half mapped only {known} cells"
+        );
+        assert!(mapper.stats().beams_free_only == 0, "{:?}", mapper.stats());
+    }
+}
+
+#[test]
+fn no_return_rays_clear_only_the_configured_distance() {
+    let mut config = MapperConfig::default();
+    config.laser.no_return_free_m = 1.5;
+    let scan = coded_scan(true);
+    let mut mapper = Mapper::new(config);
+    mapper.integrate_laser(&scan, &Pose2::IDENTITY);
+    let g = mapper.laser_map();
+    let mut left_free = 0;
+    g.for_each_known(|c, u| {
+        let (x, y) = g.cell_center(c);
+        if y > 0.1 {
+            assert!(u < 0, "({x:.2}, {y:.2}) is not free: {u}");
+            assert!(
+                x.hypot(y) < 1.5 + 0.05,
+                "({x:.2}, {y:.2}) is free beyond the 1.5 m ray"
+            );
+            left_free += usize::from(g.occupancy(c) == Occupancy::Free);
+        }
+    });
+    assert!(left_free > 100, "the rays cleared only {left_free} cells");
+}
+
 // ---------------------------------------------------------------- fusion
 
 /// A 2 m wide corridor ending at x = 6 m, with a closed glass door across it
@@ -601,11 +674,17 @@ proptest! {
     fn one_laser_beam_touches_only_cells_its_segment_crosses(
         pose in pose_strategy(),
         range in 0.1f32..9.0,
+        no_return_free in prop_oneof![Just(0.0f64), 0.5f64..7.0],
     ) {
-        let config = MapperConfig::default();
+        // A return clears up to itself and marks the bands behind it; a
+        // beam with no return (range at the device maximum here) clears
+        // only `no_return_free_m`, and by default nothing at all.
+        let mut config = MapperConfig::default();
+        config.laser.no_return_free_m = no_return_free;
+        let no_return = range >= LASER_MAX_M;
         let reach = {
             let b = config.laser.bands(f64::from(range), config.grid.cell_size_m);
-            if range >= LASER_MAX_M { f64::from(LASER_MAX_M) } else { f64::from(range) + b.d3_m + b.d4_m }
+            if no_return { no_return_free } else { f64::from(range) + b.d3_m + b.d4_m }
         };
         let mut m = Mapper::new(config);
         let mut scan = small_scan(&[range], Stamp::ZERO);
@@ -617,11 +696,18 @@ proptest! {
         let p1 = (p0.0 + reach * a.cos(), p0.1 + reach * a.sin());
         let g = m.laser_map();
         let cells = cells_of(g);
-        prop_assert!(!cells.is_empty());
-        for (c, _) in &cells {
-            prop_assert!(segment_meets_cell(g, *c, p0, p1), "cell {:?} off the beam", c);
+        if no_return && no_return_free == 0.0 {
+            prop_assert!(cells.is_empty(), "a beam with no return changed {} cells", cells.len());
+        } else {
+            prop_assert!(!cells.is_empty());
         }
-        if range < LASER_MAX_M {
+        for (c, u) in &cells {
+            prop_assert!(segment_meets_cell(g, *c, p0, p1), "cell {:?} off the beam", c);
+            if no_return {
+                prop_assert!(*u < 0, "cell {:?} of a no-return beam is not free", c);
+            }
+        }
+        if !no_return {
             let hit = g.cell_of(p0.0 + f64::from(range) * a.cos(), p0.1 + f64::from(range) * a.sin());
             prop_assert_eq!(g.occupancy(hit), Occupancy::Occupied);
         }

@@ -358,9 +358,12 @@ fn on_the_robots_threads_in_real_time_a_slow_disk_never_stops_the_robot() {
         "it mapped: {} poses",
         o.trajectory.len()
     );
+    // Watched all along: true poses kept every TRUTH_PERIOD over most of
+    // the 10 s.
+    let kept = 10.0 / fusemap::runtime::simrun::TRUTH_PERIOD.as_secs_f64();
     assert!(
-        o.truth.len() > 100,
-        "the world was watched from the control thread: {} samples",
+        o.truth.len() as f64 > 0.8 * kept,
+        "the world was watched from the control thread: {} true poses kept",
         o.truth.len()
     );
 }

@@ -1,7 +1,8 @@
 //! CARMEN log reading: one message per line, plain text or gzip, streamed.
 //!
 //! Owns the CARMEN logger's line formats (`FLASER`, `ROBOTLASER1`,
-//! `RAWLASER1`, `ODOM`, `SONAR`, `PARAM`, `#` comments) and their conversion
+//! `RAWLASER1`, `ODOM`, `SONAR`, `PARAM`, `#` comments, and fusemapd's
+//! `FUSEMAP_SONAR`) and their conversion
 //! into the shared sample types of `fusemap_hal::sample` (SI units, [`Stamp`]
 //! nanoseconds), plus odometry interpolation over a track read from a log.
 //! The parser ([`parse_line`]) is pure: it never touches a file or a clock, so
@@ -22,6 +23,9 @@
 //! - `ODOM x y theta tv rv accel`.
 //! - `SONAR cone_angle n r_1..r_n` then `n` offsets `x y theta`.
 //! - `PARAM name value` (the trailer varies between logs and is ignored).
+//! - `FUSEMAP_SONAR`, fusemapd's own sweep line with a stamp and an
+//!   odometry pose per reading (written by [`crate::io::carmen_write`]; other
+//!   CARMEN readers skip it as an unknown message).
 //!
 //! The time of a record is the ipc timestamp (when the sensor's driver
 //! published it), not the logger's (when it reached the disk). Timestamps are
@@ -41,11 +45,18 @@ use fusemap_hal::{
     BeamStatus, LaserScan, Odometry, Pose2, SonarReading, SonarStatus, SonarSweep, Stamp,
 };
 
-/// Laser max range used for `FLASER` lines when none is configured.
+/// Laser max range used for `FLASER` lines when neither the options nor a
+/// `PARAM robot_front_laser_max` line give one.
 ///
 /// The SICK LMS 2xx measures up to 80 m; the classic logs write 81.83 or
-/// 81.91 m for "no return", so anything at or past 80 m is no return.
+/// 81.91 m for "no return", so anything at or past 80 m is no return. A log
+/// whose no-return value is smaller (8.19 m from an LMS in mm mode, 50 m
+/// from a log cut at 50 m) is recognised by [`NoReturnEvidence::detect`].
 pub const DEFAULT_FLASER_MAX_RANGE_M: f32 = 80.0;
+
+/// The `PARAM` that states the front laser's maximum range (the one
+/// `FLASER` lines come from), metres.
+pub const PARAM_FRONT_LASER_MAX: &str = "robot_front_laser_max";
 
 /// Sonar max range when none is configured: the Magellan Pro's 30 ms echo
 /// window.
@@ -156,6 +167,9 @@ pub struct SonarRecord {
     pub sweep: SonarSweep,
     /// Opening angle of each transducer's cone, radians.
     pub cone_angle_rad: f64,
+    /// `FUSEMAP_SONAR` only: the odometry pose each reading was mapped at
+    /// (same order as the readings); empty for `SONAR`.
+    pub odometry: Vec<Option<Pose2>>,
     pub logger_stamp: Stamp,
     pub host: String,
 }
@@ -292,12 +306,69 @@ impl CarmenCounts {
     }
 }
 
+/// What the `FLASER` readings say about the log's no-return value: the
+/// largest reading and how often exactly that value occurs. A laser that
+/// writes one value for "nothing came back" leaves a spike there (3.3 % of
+/// the MIT CSAIL log's readings are 81.91 m); a real largest distance occurs
+/// once or a few times. O(1) state, whatever the log's length.
+#[derive(Clone, Copy, Debug, Default, PartialEq)]
+pub struct NoReturnEvidence {
+    /// `FLASER` readings seen (all beams of all lines).
+    pub readings: u64,
+    /// The largest reading, metres.
+    pub top_m: f32,
+    /// Readings exactly equal to `top_m`.
+    pub top_count: u64,
+}
+
+impl NoReturnEvidence {
+    /// Fewest readings at the top value for it to count as a code.
+    pub const MIN_COUNT: u64 = 20;
+    /// Smallest share of all readings at the top value.
+    pub const MIN_SHARE: f64 = 0.001;
+
+    fn add(&mut self, r: f32) {
+        self.readings += 1;
+        if r > self.top_m {
+            self.top_m = r;
+            self.top_count = 1;
+        } else if r == self.top_m {
+            self.top_count += 1;
+        }
+    }
+
+    /// Share of the readings at the top value.
+    pub fn share(&self) -> f64 {
+        if self.readings == 0 {
+            0.0
+        } else {
+            self.top_count as f64 / self.readings as f64
+        }
+    }
+
+    /// The no-return value, if the readings show one: at least
+    /// [`Self::MIN_COUNT`] and [`Self::MIN_SHARE`] of them sit exactly at
+    /// the top value, and more than twice as many as in the tenth of the
+    /// range just below it (`near_below`, counted by the caller: readings in
+    /// `[0.9 · top, top)`), so a wall at the far end of a hall that many
+    /// beams see at nearly the same distance is not taken for a code.
+    pub fn detect(&self, near_below: u64) -> Option<f32> {
+        let enough = self.top_count >= Self::MIN_COUNT && self.share() >= Self::MIN_SHARE;
+        (enough && self.top_count > 2 * near_below && self.top_m > 0.0).then_some(self.top_m)
+    }
+}
+
 /// State carried from line to line: the counts and what `PARAM` lines said.
 #[derive(Clone, Debug, Default)]
 pub struct ParseState {
     pub counts: CarmenCounts,
     /// `PARAM robot_frontlaser_offset`, metres forward of the robot centre.
     pub front_laser_offset_m: f64,
+    /// `PARAM robot_front_laser_max`, metres: the `FLASER` lines' maximum
+    /// when the options give none.
+    pub front_laser_max_m: Option<f32>,
+    /// The `FLASER` readings' largest value and its count.
+    pub no_return: NoReturnEvidence,
 }
 
 /// Parses an exact decimal timestamp (`976052890.244111`) into nanoseconds.
@@ -484,6 +555,24 @@ fn beam(r: f32, max_range_m: f32) -> (f32, BeamStatus) {
     }
 }
 
+/// Re-reads `scan` with `max_range_m` as its no-return value: valid
+/// readings at or beyond it become `NoReturn` (at that range), and so do
+/// the ones already there. For a value found after the lines were parsed
+/// ([`NoReturnEvidence::detect`]); readings in error stay so.
+pub fn apply_max_range(scan: &mut LaserScan, max_range_m: f32) {
+    for (r, st) in scan.ranges_m.iter_mut().zip(scan.status.iter_mut()) {
+        match *st {
+            BeamStatus::Valid if *r >= max_range_m => {
+                *st = BeamStatus::NoReturn;
+                *r = max_range_m;
+            }
+            BeamStatus::NoReturn => *r = max_range_m,
+            _ => {}
+        }
+    }
+    scan.max_range_m = max_range_m;
+}
+
 fn make_scan(
     stamp: Stamp,
     mount: Pose2,
@@ -507,7 +596,7 @@ fn make_scan(
 fn parse_flaser(
     f: &mut Fields<'_>,
     opts: &CarmenOptions,
-    state: &ParseState,
+    state: &mut ParseState,
 ) -> Result<LaserRecord, LineError> {
     let n = f.count("num_readings", 1, 9)?;
     let raw = (0..n)
@@ -516,8 +605,15 @@ fn parse_flaser(
     let laser_pose = f.pose("x", "y", "theta")?;
     let odom_pose = f.pose("odom_x", "odom_y", "odom_theta")?;
     let (stamp, host, logger_stamp) = f.trailer()?;
+    // Only whole, well-formed lines count as evidence.
+    for &r in &raw {
+        state.no_return.add(r);
+    }
     let (a0, inc) = flaser_geometry(n);
-    let max = opts.laser_max_range_m.unwrap_or(DEFAULT_FLASER_MAX_RANGE_M);
+    let max = opts
+        .laser_max_range_m
+        .or(state.front_laser_max_m)
+        .unwrap_or(DEFAULT_FLASER_MAX_RANGE_M);
     let mount = Pose2::new(state.front_laser_offset_m, 0.0, 0.0);
     Ok(LaserRecord {
         kind: LaserKind::Flaser,
@@ -684,6 +780,67 @@ fn parse_sonar(f: &mut Fields<'_>, opts: &CarmenOptions) -> Result<SonarRecord, 
         line: f.line,
         sweep: SonarSweep { stamp, readings },
         cone_angle_rad: cone,
+        odometry: Vec::new(),
+        logger_stamp,
+        host,
+    })
+}
+
+/// `FUSEMAP_SONAR cone n [index range echo x y theta stamp ox oy otheta]×n`
+/// then the trailer: a sweep as fusemapd records it
+/// ([`crate::io::carmen_write`]), each reading with its own stamp, its
+/// status as written (no max range applies) and the odometry pose it was
+/// mapped at (`-` three times for none).
+fn parse_stamped_sonar(f: &mut Fields<'_>) -> Result<SonarRecord, LineError> {
+    let cone = f.f64("cone_angle")?;
+    let n = f.count("num_sonars", 10, 3)?;
+    if n > usize::from(u8::MAX) + 1 {
+        return Err(f.err(LineErrorKind::TooManyReadings {
+            message: f.message,
+            declared: n,
+            limit: usize::from(u8::MAX) + 1,
+        }));
+    }
+    let mut readings = Vec::with_capacity(n);
+    let mut odometry = Vec::with_capacity(n);
+    for _ in 0..n {
+        let t = f.next_token("sonar_index")?;
+        let index: u8 = t.parse().map_err(|_| f.bad("sonar_index", t))?;
+        let range_m = f.f32("sonar_reading")?;
+        let t = f.next_token("sonar_echo")?;
+        let status = match t {
+            "1" => SonarStatus::Echo,
+            "0" => SonarStatus::NoEcho,
+            _ => return Err(f.bad("sonar_echo", t)),
+        };
+        let mount = f.pose("sonar_offset_x", "sonar_offset_y", "sonar_offset_theta")?;
+        let stamp = f.stamp("sonar_stamp")?;
+        let at = if f.tokens.get(f.pos) == Some(&"-") {
+            for _ in 0..3 {
+                let t = f.next_token("sonar_odom")?;
+                if t != "-" {
+                    return Err(f.bad("sonar_odom", t));
+                }
+            }
+            None
+        } else {
+            Some(f.pose("sonar_odom_x", "sonar_odom_y", "sonar_odom_theta")?)
+        };
+        readings.push(SonarReading {
+            stamp,
+            index,
+            mount,
+            range_m,
+            status,
+        });
+        odometry.push(at);
+    }
+    let (stamp, host, logger_stamp) = f.trailer()?;
+    Ok(SonarRecord {
+        line: f.line,
+        sweep: SonarSweep { stamp, readings },
+        cone_angle_rad: cone,
+        odometry,
         logger_stamp,
         host,
     })
@@ -733,6 +890,7 @@ fn parse_line_inner(
         "RAWLASER1" => "RAWLASER1",
         "ODOM" => "ODOM",
         "SONAR" => "SONAR",
+        "FUSEMAP_SONAR" => "FUSEMAP_SONAR",
         "PARAM" => "PARAM",
         _ => {
             let c = &mut state.counts;
@@ -777,6 +935,11 @@ fn parse_line_inner(
             state.counts.sonar += 1;
             Record::Sonar(r)
         }
+        "FUSEMAP_SONAR" => {
+            let r = parse_stamped_sonar(&mut f)?;
+            state.counts.sonar += 1;
+            Record::Sonar(r)
+        }
         _ => {
             let name = f.next_token("param_name")?.to_string();
             let value = f.next_token("param_value")?.to_string();
@@ -784,6 +947,14 @@ fn parse_line_inner(
                 state.front_laser_offset_m = value
                     .parse::<f64>()
                     .map_err(|_| f.bad("param_value", &value))?;
+            }
+            if name == PARAM_FRONT_LASER_MAX {
+                let m = value
+                    .parse::<f32>()
+                    .ok()
+                    .filter(|m| m.is_finite() && *m > 0.0)
+                    .ok_or_else(|| f.bad("param_value", &value))?;
+                state.front_laser_max_m = Some(m);
             }
             state.counts.param += 1;
             Record::Param { line, name, value }
@@ -842,6 +1013,12 @@ impl CarmenReader {
     /// Counts of what has been read so far.
     pub fn counts(&self) -> &CarmenCounts {
         &self.state.counts
+    }
+
+    /// What the lines so far said: counts, `PARAM` values, the `FLASER`
+    /// readings' no-return evidence.
+    pub fn state(&self) -> &ParseState {
+        &self.state
     }
 
     /// Number of the last line read (1-based; 0 before the first).

@@ -376,6 +376,26 @@ mod tests {
     }
 
     #[test]
+    fn a_map_written_read_and_filled_into_a_grid_is_the_same_map_cell_for_cell() {
+        let d = scratch("fill");
+        let mut g = grid(&[(-83, -82), (-83, 40), (12, -82), (12, 40), (0, 1)]);
+        g.add_units(CellIndex::new(-7, 3), -4000);
+        crate::io::mapfile::write_ros_map(&d, "m", &g).expect("write");
+        let loaded = crate::io::mapfile::read_ros_map(&d.join("m.yaml")).expect("read");
+        let mut back = OccupancyGrid::new(&GridParams::default());
+        assert_eq!(fill_grid(&mut back, &loaded), (5, 2));
+        assert_eq!(back.bounds(), g.bounds());
+        let rect = g.bounds().expect("cells");
+        for iy in rect.min.iy..=rect.max.iy {
+            for ix in rect.min.ix..=rect.max.ix {
+                let c = CellIndex::new(ix, iy);
+                assert_eq!(back.occupancy(c), g.occupancy(c), "{c:?}");
+            }
+        }
+        let _ = fs::remove_dir_all(&d);
+    }
+
+    #[test]
     fn generations_replace_each_other_and_two_are_kept() {
         let d = scratch("gens");
         let traj = [(Stamp(1_000), Pose2::new(0.1, 0.2, 0.3))];

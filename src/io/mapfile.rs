@@ -90,12 +90,33 @@ impl LoadedMap {
 
     /// World coordinates of the centre of every occupied pixel.
     pub fn occupied_centres(&self) -> Vec<(f64, f64)> {
+        self.centres_where(|i| self.classes[i] == Occupancy::Occupied)
+    }
+
+    /// The centres of the occupied pixels that face free space (one of
+    /// their four neighbours free): the cells the laser's returns fell in.
+    /// A wall drawn two or three cells thick (range noise, or the same wall
+    /// seen from poses a little apart) has its surface in that first layer;
+    /// the layers behind it lie up to a cell or two behind the surface, and
+    /// matching a new scan to them would pull the pose that far.
+    pub fn surface_centres(&self) -> Vec<(f64, f64)> {
+        let (w, h) = (self.width, self.height);
+        let free = |row: usize, col: usize| self.classes[row * w + col] == Occupancy::Free;
+        self.centres_where(|i| {
+            let (row, col) = (i / w, i % w);
+            self.classes[i] == Occupancy::Occupied
+                && ((row > 0 && free(row - 1, col))
+                    || (row + 1 < h && free(row + 1, col))
+                    || (col > 0 && free(row, col - 1))
+                    || (col + 1 < w && free(row, col + 1)))
+        })
+    }
+
+    fn centres_where(&self, keep: impl Fn(usize) -> bool) -> Vec<(f64, f64)> {
         let res = self.meta.resolution_m;
-        self.classes
-            .iter()
-            .enumerate()
-            .filter(|(_, c)| **c == Occupancy::Occupied)
-            .map(|(i, _)| {
+        (0..self.classes.len())
+            .filter(|&i| keep(i))
+            .map(|i| {
                 let (row, col) = (i / self.width, i % self.width);
                 let rb = self.height - 1 - row;
                 (
@@ -432,6 +453,43 @@ fn line_cells(a: CellIndex, b: CellIndex, put: &mut impl FnMut(CellIndex)) {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn surface_centres_are_the_occupied_layer_facing_free_space() {
+        // Three rows of free cells above a wall three cells thick, unknown
+        // below it; a pillar of one occupied cell in the free rows.
+        use Occupancy::{Free as F, Occupied as O, Unknown as U};
+        let rows = [
+            [F, F, F, F],
+            [F, O, F, F],
+            [F, F, F, F],
+            [O, O, O, O],
+            [O, O, O, O],
+            [O, O, O, U],
+        ];
+        let map = LoadedMap {
+            meta: RosMapMeta {
+                image: "m.pgm".into(),
+                resolution_m: 0.5,
+                origin: [10.0, 20.0, 0.0],
+                occupied_thresh: YAML_OCCUPIED_THRESH,
+                free_thresh: YAML_FREE_THRESH,
+                negate: false,
+                mode: "trinary".into(),
+            },
+            width: 4,
+            height: rows.len(),
+            classes: rows.iter().flatten().copied().collect(),
+        };
+        assert_eq!(map.occupied_centres().len(), 12);
+        let mut s = map.surface_centres();
+        s.sort_by(|a, b| a.partial_cmp(b).expect("finite"));
+        // The wall's top row is 2 rows above the bottom: y = 20 + 2.5 * 0.5.
+        let mut want = vec![(10.75, 22.25)];
+        want.extend((0..4).map(|c| (10.25 + 0.5 * f64::from(c), 21.25)));
+        want.sort_by(|a, b| a.partial_cmp(b).expect("finite"));
+        assert_eq!(s, want);
+    }
 
     #[test]
     fn pgm_parser_skips_comments_and_refuses_short_or_huge_images() {

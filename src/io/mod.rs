@@ -5,6 +5,7 @@
 
 pub mod atomic;
 pub mod carmen;
+pub mod carmen_write;
 pub mod checkpoint;
 pub mod eval;
 pub mod lines;

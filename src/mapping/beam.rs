@@ -2,7 +2,7 @@
 //!
 //! Owns speed only. Every cell gets exactly the increment that
 //! `update::laser_beam` gives it, in the same walk (the arithmetic of
-//! `raywalk::walk_ray`, step for step), added exactly as
+//! `raywalk::walk_ray`, whose `Walk` it steps), added exactly as
 //! `OccupancyGrid::add_units` adds it; `fusion`'s tests hold these paths
 //! against that reference cell for cell. What is faster: the stretch of
 //! free cells before the reading (most of every beam) is walked in a tight
@@ -13,122 +13,12 @@
 //! logarithms memoised per scan (`docs/mapping.md`, "Speed").
 
 use super::grid::{tile_local, CellIndex, GridWriter, OccupancyGrid, TILE_SHIFT_CELLS};
+use super::raywalk::{fmin, Walk};
 use super::sensor_model::ReadingModel;
 use super::update::UnitsMemo;
 
 /// Cells in a tile.
 const CELLS: i32 = 1 << (2 * TILE_SHIFT_CELLS);
-
-/// `f64::min` for the walk's operands, which are never NaN (finite or +∞,
-/// and positive): one `minsd` instead of `min`'s NaN handling.
-#[inline(always)]
-fn fmin(a: f64, b: f64) -> f64 {
-    if a < b {
-        a
-    } else {
-        b
-    }
-}
-
-/// Amanatides & Woo's walk as a state machine (`walk_ray`'s variables).
-#[derive(Clone, Copy, Debug)]
-struct Walk {
-    ix: i32,
-    iy: i32,
-    step_x: i32,
-    step_y: i32,
-    t_max_x: f64,
-    t_max_y: f64,
-    t_delta_x: f64,
-    t_delta_y: f64,
-    t_enter: f64,
-    length_m: f64,
-}
-
-impl Walk {
-    /// `walk_ray`'s set-up; `None` where it would visit nothing.
-    #[inline]
-    fn new(cell_size_m: f64, origin: (f64, f64), dir: (f64, f64), length_m: f64) -> Option<Walk> {
-        let (x0, y0) = origin;
-        let (dx, dy) = dir;
-        let usable = |v: f64| v > 0.0 && v.is_finite();
-        let finite = x0.is_finite() && y0.is_finite() && dx.is_finite() && dy.is_finite();
-        if !finite || !usable(length_m) || !usable(cell_size_m) || (dx == 0.0 && dy == 0.0) {
-            return None;
-        }
-        let inv = 1.0 / cell_size_m;
-        let (gx, gy) = (x0 * inv, y0 * inv);
-        let ix = gx.floor() as i32;
-        let iy = gy.floor() as i32;
-        let (step_x, t_max_x, t_delta_x) = if dx > 0.0 {
-            (
-                1,
-                (f64::from(ix) + 1.0 - gx) * cell_size_m / dx,
-                cell_size_m / dx,
-            )
-        } else if dx < 0.0 {
-            (
-                -1,
-                (gx - f64::from(ix)) * cell_size_m / -dx,
-                cell_size_m / -dx,
-            )
-        } else {
-            (0, f64::INFINITY, f64::INFINITY)
-        };
-        let (step_y, t_max_y, t_delta_y) = if dy > 0.0 {
-            (
-                1,
-                (f64::from(iy) + 1.0 - gy) * cell_size_m / dy,
-                cell_size_m / dy,
-            )
-        } else if dy < 0.0 {
-            (
-                -1,
-                (gy - f64::from(iy)) * cell_size_m / -dy,
-                cell_size_m / -dy,
-            )
-        } else {
-            (0, f64::INFINITY, f64::INFINITY)
-        };
-        Some(Walk {
-            ix,
-            iy,
-            step_x,
-            step_y,
-            t_max_x,
-            t_max_y,
-            t_delta_x,
-            t_delta_y,
-            t_enter: 0.0,
-            length_m,
-        })
-    }
-
-    /// Where the segment leaves the current cell.
-    #[inline(always)]
-    fn t_exit(&self) -> f64 {
-        fmin(fmin(self.t_max_x, self.t_max_y), self.length_m)
-    }
-
-    /// On to the next cell (`walk_ray`'s step).
-    #[inline(always)]
-    fn step(&mut self) {
-        if self.t_max_x < self.t_max_y {
-            self.ix += self.step_x;
-            self.t_enter = self.t_max_x;
-            self.t_max_x += self.t_delta_x;
-        } else {
-            self.iy += self.step_y;
-            self.t_enter = self.t_max_y;
-            self.t_max_y += self.t_delta_y;
-        }
-    }
-
-    #[inline(always)]
-    fn cell(&self) -> CellIndex {
-        CellIndex::new(self.ix, self.iy)
-    }
-}
 
 /// One beam's reading, prepared by the caller once per beam.
 pub(crate) struct Beam<'a> {

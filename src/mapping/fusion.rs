@@ -27,7 +27,9 @@ use super::beam::{integrate_beam, Beam, ClaimRange, Protect};
 use super::grid::{CellIndex, GridParams, GridReader, GridWriter, Occupancy, OccupancyGrid};
 use super::raywalk::ConeTest;
 use super::sensor_model::{deserialize_laser, deserialize_sonar, SensorModelParams};
-use super::update::{reading_model, sonar_cone, sonar_reading, ReadingUse, UnitsMemo};
+use super::update::{
+    no_return_model, reading_model, sonar_cone, sonar_reading, ReadingUse, UnitsMemo,
+};
 use crate::hal::sample::{
     wrap_angle, BeamStatus, LaserScan, Pose2, SonarReading, SonarStatus, SonarSweep, Stamp,
 };
@@ -238,8 +240,9 @@ impl Mapper {
 
     /// Adds one laser scan taken at `robot_pose` to m_l and m_f.
     ///
-    /// Beams flagged dazzled or in error are skipped; beams with no return, or
-    /// at or past the usable maximum, follow the laser's `max_range` policy.
+    /// Beams flagged dazzled or in error are skipped; returns at or past the
+    /// usable maximum follow the laser's `max_range` policy, beams with no
+    /// return its `no_return_free_m` (by default they change nothing).
     pub fn integrate_laser(&mut self, scan: &LaserScan, robot_pose: &Pose2) {
         self.stats.scans += 1;
         let hold_s = self.config.fusion.sonar_hold_ms as f64 * 1e-3;
@@ -275,15 +278,14 @@ impl Mapper {
             fused_occ: fused_map.occupied_above_units(),
         });
         for (i, (&range, &status)) in scan.ranges_m.iter().zip(scan.status.iter()).enumerate() {
-            let range = match status {
-                BeamStatus::Valid => f64::from(range),
-                BeamStatus::NoReturn => device_max,
+            let (usage, model) = match status {
+                BeamStatus::Valid => reading_model(params, cell, f64::from(range), device_max),
+                BeamStatus::NoReturn => no_return_model(params, cell, device_max),
                 BeamStatus::Dazzled | BeamStatus::Error => {
                     stats.beams_skipped += 1;
                     continue;
                 }
             };
-            let (usage, model) = reading_model(params, cell, range, device_max);
             let Some(model) = model else {
                 stats.beams_skipped += 1;
                 continue;
@@ -638,15 +640,14 @@ mod tests {
         } = m;
         let params = &config.laser;
         for (i, (&range, &status)) in scan.ranges_m.iter().zip(scan.status.iter()).enumerate() {
-            let range = match status {
-                BeamStatus::Valid => f64::from(range),
-                BeamStatus::NoReturn => device_max,
+            let (usage, model) = match status {
+                BeamStatus::Valid => reading_model(params, cell, f64::from(range), device_max),
+                BeamStatus::NoReturn => no_return_model(params, cell, device_max),
                 BeamStatus::Dazzled | BeamStatus::Error => {
                     stats.beams_skipped += 1;
                     continue;
                 }
             };
-            let (usage, model) = reading_model(params, cell, range, device_max);
             let Some(model) = model else {
                 stats.beams_skipped += 1;
                 continue;
@@ -975,6 +976,7 @@ mod tests {
         c.fusion.rule = FusionRule::All;
         c.laser.p_min = 0.4;
         c.laser.sigma_theta_deg = 30.0;
-        check_config(c, "all sonar, soft laser", 6);
+        c.laser.no_return_free_m = 3.0;
+        check_config(c, "all sonar, soft laser, no-return rays", 6);
     }
 }

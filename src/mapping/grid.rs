@@ -346,6 +346,26 @@ impl GridDelta {
     pub fn is_empty(&self) -> bool {
         self.tiles.is_empty()
     }
+
+    /// Adds a delta taken after this one: its copy of a tile replaces this
+    /// one's, so applying the sum equals applying both in order.
+    pub fn absorb(&mut self, later: GridDelta) {
+        let mut at: std::collections::HashMap<(i32, i32), usize> = self
+            .tiles
+            .iter()
+            .enumerate()
+            .map(|(i, (x, y, _))| ((*x, *y), i))
+            .collect();
+        for t in later.tiles {
+            match at.get(&(t.0, t.1)) {
+                Some(&i) => self.tiles[i] = t,
+                None => {
+                    at.insert((t.0, t.1), self.tiles.len());
+                    self.tiles.push(t);
+                }
+            }
+        }
+    }
 }
 
 impl OccupancyGrid {

@@ -28,65 +28,124 @@ pub fn walk_ray<F>(
 ) where
     F: FnMut(CellIndex, f64, f64) -> bool,
 {
-    let (x0, y0) = origin;
-    let (dx, dy) = dir;
-    // Positive and finite, written so that NaN fails too.
-    let usable = |v: f64| v > 0.0 && v.is_finite();
-    let finite = x0.is_finite() && y0.is_finite() && dx.is_finite() && dy.is_finite();
-    if !finite || !usable(length_m) || !usable(cell_size_m) || (dx == 0.0 && dy == 0.0) {
+    let Some(mut w) = Walk::new(cell_size_m, origin, dir, length_m) else {
         return;
-    }
-    let inv = 1.0 / cell_size_m;
-    let (gx, gy) = (x0 * inv, y0 * inv);
-    let mut ix = gx.floor() as i32;
-    let mut iy = gy.floor() as i32;
-    // Distance along the ray to the next vertical / horizontal cell boundary,
-    // and the distance between consecutive ones.
-    let (step_x, mut t_max_x, t_delta_x) = if dx > 0.0 {
-        (
-            1,
-            (f64::from(ix) + 1.0 - gx) * cell_size_m / dx,
-            cell_size_m / dx,
-        )
-    } else if dx < 0.0 {
-        (
-            -1,
-            (gx - f64::from(ix)) * cell_size_m / -dx,
-            cell_size_m / -dx,
-        )
-    } else {
-        (0, f64::INFINITY, f64::INFINITY)
     };
-    let (step_y, mut t_max_y, t_delta_y) = if dy > 0.0 {
-        (
-            1,
-            (f64::from(iy) + 1.0 - gy) * cell_size_m / dy,
-            cell_size_m / dy,
-        )
-    } else if dy < 0.0 {
-        (
-            -1,
-            (gy - f64::from(iy)) * cell_size_m / -dy,
-            cell_size_m / -dy,
-        )
-    } else {
-        (0, f64::INFINITY, f64::INFINITY)
-    };
-    let mut t_enter = 0.0;
     loop {
-        let t_exit = t_max_x.min(t_max_y).min(length_m);
-        if !visit(CellIndex::new(ix, iy), t_enter, t_exit) || t_exit >= length_m {
+        let t_exit = w.t_exit();
+        if !visit(w.cell(), w.t_enter, t_exit) || t_exit >= length_m {
             return;
         }
-        if t_max_x < t_max_y {
-            ix += step_x;
-            t_enter = t_max_x;
-            t_max_x += t_delta_x;
-        } else {
-            iy += step_y;
-            t_enter = t_max_y;
-            t_max_y += t_delta_y;
+        w.step();
+    }
+}
+
+/// `f64::min` for the walk's operands, which are never NaN (finite or +∞,
+/// and positive): one `minsd` instead of `min`'s NaN handling.
+#[inline(always)]
+pub(crate) fn fmin(a: f64, b: f64) -> f64 {
+    if a < b {
+        a
+    } else {
+        b
+    }
+}
+
+/// Amanatides & Woo's walk as a state machine: [`walk_ray`] runs it to
+/// the end through a closure, the laser's hot path (`beam.rs`) steps it by
+/// hand.
+#[derive(Clone, Copy, Debug)]
+pub(crate) struct Walk {
+    pub(crate) ix: i32,
+    pub(crate) iy: i32,
+    pub(crate) step_x: i32,
+    pub(crate) step_y: i32,
+    pub(crate) t_max_x: f64,
+    pub(crate) t_max_y: f64,
+    pub(crate) t_delta_x: f64,
+    pub(crate) t_delta_y: f64,
+    pub(crate) t_enter: f64,
+    pub(crate) length_m: f64,
+}
+
+impl Walk {
+    /// The set-up; `None` where the walk would visit nothing (NaN,
+    /// non-positive length or cell, zero direction).
+    #[inline]
+    pub(crate) fn new(
+        cell_size_m: f64,
+        origin: (f64, f64),
+        dir: (f64, f64),
+        length_m: f64,
+    ) -> Option<Walk> {
+        let (x0, y0) = origin;
+        let (dx, dy) = dir;
+        let usable = |v: f64| v > 0.0 && v.is_finite();
+        let finite = x0.is_finite() && y0.is_finite() && dx.is_finite() && dy.is_finite();
+        if !finite || !usable(length_m) || !usable(cell_size_m) || (dx == 0.0 && dy == 0.0) {
+            return None;
         }
+        let inv = 1.0 / cell_size_m;
+        let (gx, gy) = (x0 * inv, y0 * inv);
+        let ix = gx.floor() as i32;
+        let iy = gy.floor() as i32;
+        let (step_x, t_max_x, t_delta_x) = axis(gx, ix, dx, cell_size_m);
+        let (step_y, t_max_y, t_delta_y) = axis(gy, iy, dy, cell_size_m);
+        Some(Walk {
+            ix,
+            iy,
+            step_x,
+            step_y,
+            t_max_x,
+            t_max_y,
+            t_delta_x,
+            t_delta_y,
+            t_enter: 0.0,
+            length_m,
+        })
+    }
+
+    /// Where the segment leaves the current cell.
+    #[inline(always)]
+    pub(crate) fn t_exit(&self) -> f64 {
+        fmin(fmin(self.t_max_x, self.t_max_y), self.length_m)
+    }
+
+    /// On to the next cell.
+    #[inline(always)]
+    pub(crate) fn step(&mut self) {
+        if self.t_max_x < self.t_max_y {
+            self.ix += self.step_x;
+            self.t_enter = self.t_max_x;
+            self.t_max_x += self.t_delta_x;
+        } else {
+            self.iy += self.step_y;
+            self.t_enter = self.t_max_y;
+            self.t_max_y += self.t_delta_y;
+        }
+    }
+
+    #[inline(always)]
+    pub(crate) fn cell(&self) -> CellIndex {
+        CellIndex::new(self.ix, self.iy)
+    }
+}
+
+/// One axis of the walk's set-up: the step direction, the ray parameter
+/// at the first cell boundary, and between boundaries; `g` is the origin in
+/// cells, `i` its cell, `d` the direction's component.
+#[inline]
+fn axis(g: f64, i: i32, d: f64, cell_size_m: f64) -> (i32, f64, f64) {
+    if d > 0.0 {
+        (
+            1,
+            (f64::from(i) + 1.0 - g) * cell_size_m / d,
+            cell_size_m / d,
+        )
+    } else if d < 0.0 {
+        (-1, (g - f64::from(i)) * cell_size_m / -d, cell_size_m / -d)
+    } else {
+        (0, f64::INFINITY, f64::INFINITY)
     }
 }
 
@@ -136,20 +195,8 @@ impl ConeTest {
     /// signed angle off the axis (counter-clockwise positive).
     #[inline]
     pub fn locate(&self, x_m: f64, y_m: f64) -> Option<(f64, f64)> {
-        let (vx, vy) = (x_m - self.apex.0, y_m - self.apex.1);
-        let along = vx * self.axis.0 + vy * self.axis.1;
-        if along <= 0.0 {
-            return None;
-        }
-        let across = vy * self.axis.0 - vx * self.axis.1;
-        if across.abs() > self.tan_half * along {
-            return None;
-        }
-        let d_sq = vx * vx + vy * vy;
-        if d_sq > self.radius_sq {
-            return None;
-        }
-        Some((d_sq.sqrt(), across.atan2(along)))
+        self.inside(x_m, y_m)
+            .map(|(along, across, d_sq)| (d_sq.sqrt(), across.atan2(along)))
     }
 
     /// The stretch [t_a, t_b] of the segment from `origin` along the unit
@@ -199,19 +246,20 @@ impl ConeTest {
     /// without the square root and the arctangent.
     #[inline]
     pub fn contains(&self, x_m: f64, y_m: f64) -> bool {
-        self.inside_sq(x_m, y_m).is_some()
+        self.inside(x_m, y_m).is_some()
     }
 
     /// For a point inside the sector, its distance from the apex (as
     /// `locate` gives it, without the angle).
     #[inline]
     pub fn distance(&self, x_m: f64, y_m: f64) -> Option<f64> {
-        self.inside_sq(x_m, y_m).map(f64::sqrt)
+        self.inside(x_m, y_m).map(|(_, _, d_sq)| d_sq.sqrt())
     }
 
-    /// `locate`'s tests; the squared distance of a point inside.
+    /// `locate`'s tests; for a point inside, its distance along the axis,
+    /// across it, and its squared distance from the apex.
     #[inline(always)]
-    fn inside_sq(&self, x_m: f64, y_m: f64) -> Option<f64> {
+    fn inside(&self, x_m: f64, y_m: f64) -> Option<(f64, f64, f64)> {
         let (vx, vy) = (x_m - self.apex.0, y_m - self.apex.1);
         let along = vx * self.axis.0 + vy * self.axis.1;
         if along <= 0.0 {
@@ -225,7 +273,7 @@ impl ConeTest {
         if d_sq > self.radius_sq {
             return None;
         }
-        Some(d_sq)
+        Some((along, across, d_sq))
     }
 }
 

@@ -20,8 +20,10 @@ use serde::{Deserialize, Deserializer};
 
 use super::grid::{logit, nats_to_units};
 
-/// What to do with a reading at or beyond the sensor's usable maximum range
-/// (a laser beam with no return, a sonar with no echo).
+/// What to do with a real return at or beyond the sensor's usable maximum
+/// range (a laser return past `max_usable_range_m`, a sonar with no echo
+/// inside its window). A laser beam that came back with nothing at all
+/// (`BeamStatus::NoReturn`) follows `no_return_free_m` instead.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Deserialize)]
 #[serde(rename_all = "snake_case")]
 pub enum MaxRangePolicy {
@@ -62,11 +64,18 @@ pub struct SensorModelParams {
     pub max_usable_range_m: f64,
     /// What a maximum-range reading does.
     pub max_range: MaxRangePolicy,
+    /// A laser beam with no return (the LMS codes 0x1FF7 "above maximum"
+    /// and 0x1FFF "no valid measurement", or a log's no-return value) clears
+    /// free space out to this distance, metres; 0: it changes no cell.
+    /// Nothing came back, so nothing says how far the beam went: a dark or
+    /// shiny surface a metre away gives the same code as an open hall (see
+    /// `docs/mapping.md`, "Beams with no return"). Only the laser uses it.
+    pub no_return_free_m: f64,
 }
 
 impl SensorModelParams {
-    /// SICK LMS 291: σ_θ 0.5°, σ_r about 5 cm; free space out to the maximum
-    /// range for beams with no return.
+    /// SICK LMS 291: σ_θ 0.5°, σ_r about 5 cm; returns past 30 m clear free
+    /// space out to 30 m, beams with no return clear nothing.
     pub fn laser() -> SensorModelParams {
         SensorModelParams {
             alpha: 0.2,
@@ -84,6 +93,7 @@ impl SensorModelParams {
             p_max: 0.95,
             max_usable_range_m: 30.0,
             max_range: MaxRangePolicy::FreeSpace,
+            no_return_free_m: 0.0,
         }
     }
 
@@ -103,6 +113,7 @@ impl SensorModelParams {
             p_max: 0.9,
             max_usable_range_m: 5.0,
             max_range: MaxRangePolicy::Drop,
+            no_return_free_m: 0.0,
         }
     }
 
@@ -299,6 +310,7 @@ struct SensorModelPatch {
     p_max: Option<f64>,
     max_usable_range_m: Option<f64>,
     max_range: Option<MaxRangePolicy>,
+    no_return_free_m: Option<f64>,
 }
 
 impl SensorModelPatch {
@@ -317,7 +329,8 @@ impl SensorModelPatch {
             p_min,
             p_max,
             max_usable_range_m,
-            max_range
+            max_range,
+            no_return_free_m
         );
         p
     }

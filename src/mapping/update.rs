@@ -55,6 +55,28 @@ pub fn reading_model(
     )
 }
 
+/// The model for a laser beam that came back with nothing: free space out to
+/// `no_return_free_m` (never past the usable or the device's maximum), or
+/// `None` when that is 0 (the default: such a beam changes no cell).
+pub fn no_return_model(
+    params: &SensorModelParams,
+    cell_size_m: f64,
+    device_max_m: f64,
+) -> (ReadingUse, Option<ReadingModel>) {
+    let z = params
+        .no_return_free_m
+        .min(params.max_usable_range_m)
+        .min(device_max_m);
+    if z > 0.0 {
+        (
+            ReadingUse::FreeOnly,
+            Some(ReadingModel::free_only(params, z, cell_size_m)),
+        )
+    } else {
+        (ReadingUse::Dropped, None)
+    }
+}
+
 /// The increments of one laser beam from `origin` along `heading_rad`:
 /// `emit(cell, units)` once per cell the beam reaches, in order from the
 /// sensor, zero increments skipped.

@@ -445,26 +445,10 @@ impl LocalMap {
     /// The vector from the nearest mean hit known to the 2 × 2 cells around
     /// a world point to the point, metres; `None` beyond 3σ.
     pub fn nearest_hit(&self, x_m: f64, y_m: f64) -> Option<(f64, f64)> {
-        let c = self.cell_m;
-        let u = x_m / c - f64::from(self.origin.0) - 0.5;
-        let v = y_m / c - f64::from(self.origin.1) - 0.5;
-        let (i0, j0) = (u.floor() as i32, v.floor() as i32);
-        let mut best: Option<(f64, f64, f64)> = None;
-        for (i, j) in [(i0, j0), (i0 + 1, j0), (i0, j0 + 1), (i0 + 1, j0 + 1)] {
-            let Some(k) = self.index(i, j) else { continue };
-            let (ox, oy) = self.near[k];
-            if ox.is_nan() {
-                continue;
-            }
-            let ex = (u - f64::from(i)) * c - f64::from(ox);
-            let ey = (v - f64::from(j)) * c - f64::from(oy);
-            let d2 = ex * ex + ey * ey;
-            if best.is_none_or(|b| d2 < b.0) {
-                best = Some((d2, ex, ey));
-            }
-        }
         let s2 = self.sigma_m * self.sigma_m;
-        best.filter(|b| b.0 <= 9.0 * s2).map(|b| (b.1, b.2))
+        self.nearest(x_m, y_m)
+            .filter(|b| b.0 <= 9.0 * s2)
+            .map(|b| (b.1, b.2))
     }
 
     /// σ of the field, metres.
@@ -476,11 +460,25 @@ impl LocalMap {
     /// mean hit known to the 2 × 2 cells around it, with its gradient (per
     /// metre); values in 0..=1, 0 beyond 3σ.
     pub fn field_smooth(&self, x_m: f64, y_m: f64) -> (f64, f64, f64) {
+        let s2 = self.sigma_m * self.sigma_m;
+        match self.nearest(x_m, y_m) {
+            Some((d2, ex, ey)) if d2 <= 9.0 * s2 => {
+                let f = (-0.5 * d2 / s2).exp();
+                (f, -f * ex / s2, -f * ey / s2)
+            }
+            _ => (0.0, 0.0, 0.0),
+        }
+    }
+
+    /// The nearest mean hit known to the 2 × 2 cells around a world point:
+    /// the squared distance and the vector from the hit to the point,
+    /// metres (the first of equals, in the cells' order).
+    fn nearest(&self, x_m: f64, y_m: f64) -> Option<(f64, f64, f64)> {
         let c = self.cell_m;
         let u = x_m / c - f64::from(self.origin.0) - 0.5;
         let v = y_m / c - f64::from(self.origin.1) - 0.5;
         let (i0, j0) = (u.floor() as i32, v.floor() as i32);
-        let mut best = (f64::INFINITY, 0.0, 0.0);
+        let mut best: Option<(f64, f64, f64)> = None;
         for (i, j) in [(i0, j0), (i0 + 1, j0), (i0, j0 + 1), (i0 + 1, j0 + 1)] {
             let Some(k) = self.index(i, j) else { continue };
             let (ox, oy) = self.near[k];
@@ -491,16 +489,11 @@ impl LocalMap {
             let ex = (u - f64::from(i)) * c - f64::from(ox);
             let ey = (v - f64::from(j)) * c - f64::from(oy);
             let d2 = ex * ex + ey * ey;
-            if d2 < best.0 {
-                best = (d2, ex, ey);
+            if best.is_none_or(|b| d2 < b.0) {
+                best = Some((d2, ex, ey));
             }
         }
-        let s2 = self.sigma_m * self.sigma_m;
-        if best.0 > 9.0 * s2 {
-            return (0.0, 0.0, 0.0);
-        }
-        let f = (-0.5 * best.0 / s2).exp();
-        (f, -f * best.1 / s2, -f * best.2 / s2)
+        best
     }
 
     fn mark_block(&mut self, ix: i32, iy: i32) {

@@ -34,7 +34,8 @@ use serde::Deserialize;
 use crate::hal::sample::{wrap_angle, BeamStatus, LaserScan, Pose2, Stamp};
 use coverage::Coverage;
 use local_map::LocalMap;
-use search::{Prior, SearchParams, Window};
+use nalgebra::Matrix3;
+use search::{Found, Prior, SearchParams, Window};
 
 /// Scan matcher settings. Keys carry units.
 #[derive(Clone, Debug, PartialEq, Deserialize)]
@@ -86,10 +87,17 @@ pub struct MatcherConfig {
     pub odom_sigma_theta_per_turn: f64,
     /// ...and this many degrees per metre travelled.
     pub odom_sigma_theta_deg_per_m: f64,
-    /// Constant-velocity motion model (no odometry): σ of position, metres.
+
+    /// Constant-velocity motion model (no odometry): σ of position, metres,
+    /// plus...
     pub cv_sigma_xy_m: f64,
-    /// Constant-velocity motion model: σ of heading, degrees.
+    /// ...this many metres per second since the last scan (the longer the
+    /// gap, the less the last motion says about this one).
+    pub cv_sigma_xy_m_per_s: f64,
+    /// Constant-velocity motion model: σ of heading, degrees, plus...
     pub cv_sigma_theta_deg: f64,
+    /// ...this many degrees per second since the last scan.
+    pub cv_sigma_theta_deg_per_s: f64,
     /// Search half-width in σ of the motion model.
     pub window_sigmas: f64,
     /// Bounds of the position half-width, metres.
@@ -112,6 +120,27 @@ pub struct MatcherConfig {
     pub min_quality: f64,
     /// Fewer matchable points than this: poor.
     pub min_points: usize,
+    /// A match whose quality is below this fraction of the running mean
+    /// quality of the recent matches is poor too (0 disables): a scan that
+    /// suddenly fits much worse than its predecessors was most likely put
+    /// in a look-alike place, and the prediction is the better guess. (It
+    /// only judges the match; it never widens the search.)
+    pub min_quality_of_recent: f64,
+    /// A scan point's surface normal is fitted to the scan's end points
+    /// within this distance of it, metres (at least three, nearly on a
+    /// line; else the point has none and is matched point to point).
+    pub normal_radius_m: f64,
+    /// When the odometry's prediction and the constant-velocity one (from
+    /// the last estimates) are both searched, the constant-velocity pose is
+    /// taken only if its match quality beats the odometry's by this much
+    /// (0..1): the odometry is outvoted by a scan that clearly disagrees
+    /// with it, never by noise.
+    pub disagreement_margin: f64,
+    /// An odometry increment faster than this (metres per second, degrees
+    /// per second) is implausible for an indoor robot: a jumping encoder.
+    /// Only then is the constant-velocity prediction searched as well.
+    pub odom_max_speed_mps: f64,
+    pub odom_max_turn_deg_per_s: f64,
 }
 
 impl Default for MatcherConfig {
@@ -135,19 +164,27 @@ impl Default for MatcherConfig {
             odom_sigma_theta_deg: 2.0,
             odom_sigma_theta_per_turn: 0.2,
             odom_sigma_theta_deg_per_m: 5.0,
+
             cv_sigma_xy_m: 0.3,
+            cv_sigma_xy_m_per_s: 0.15,
             cv_sigma_theta_deg: 10.0,
+            cv_sigma_theta_deg_per_s: 8.0,
             window_sigmas: 3.0,
             window_min_xy_m: 0.3,
             window_max_xy_m: 2.0,
             window_min_theta_deg: 10.0,
-            window_max_theta_deg: 45.0,
+            window_max_theta_deg: 180.0,
             retry_window_scale: 2.0,
             angle_step_min_deg: 0.1,
             angle_step_max_deg: 1.0,
             refine_iterations: 10,
             min_quality: 0.25,
             min_points: 20,
+            min_quality_of_recent: 0.7,
+            normal_radius_m: 0.2,
+            disagreement_margin: 0.05,
+            odom_max_speed_mps: 2.0,
+            odom_max_turn_deg_per_s: 180.0,
         }
     }
 }
@@ -184,6 +221,60 @@ pub enum PredictionSource {
     ConstantVelocity,
 }
 
+/// How well the scan pinned the pose: the weakest direction of its
+/// information matrix (θ counted as metres at a 1 m lever arm).
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct Constraint {
+    /// σ of the scan alone along its weakest direction, metres: 1/√λ_min of
+    /// the information matrix. Millimetres in a room; metres or more along
+    /// a corridor whose walls are all the scan sees.
+    pub weakest_sigma_m: f64,
+    /// That direction (x, y, θ·1 m), unit length, map frame.
+    pub weakest_axis: [f64; 3],
+    /// How much of the pose along that direction came from the scan rather
+    /// than the motion model, 0..1: λ / (λ + the motion model's information
+    /// along it). Below one half the motion model carried the estimate.
+    pub scan_share: f64,
+}
+
+impl Constraint {
+    /// No information at all (no match): the motion model carries it all.
+    pub const NONE: Constraint = Constraint {
+        weakest_sigma_m: f64::INFINITY,
+        weakest_axis: [0.0; 3],
+        scan_share: 0.0,
+    };
+
+    /// From the scan's information matrix and the motion model's σ.
+    pub fn of(information: &Matrix3<f64>, sigma_xy_m: f64, sigma_theta_rad: f64) -> Constraint {
+        let eig = information.symmetric_eigen();
+        let (k, &lambda) = eig
+            .eigenvalues
+            .iter()
+            .enumerate()
+            .min_by(|a, b| a.1.total_cmp(b.1))
+            .unwrap_or((0, &0.0));
+        let v = eig.eigenvectors.column(k);
+        let lambda = lambda.max(0.0);
+        let prior = (v[0] * v[0] + v[1] * v[1]) / (sigma_xy_m * sigma_xy_m)
+            + v[2] * v[2] / (sigma_theta_rad * sigma_theta_rad);
+        let share = if lambda + prior > 0.0 {
+            lambda / (lambda + prior)
+        } else {
+            0.0
+        };
+        Constraint {
+            weakest_sigma_m: if lambda > 0.0 {
+                1.0 / lambda.sqrt()
+            } else {
+                f64::INFINITY
+            },
+            weakest_axis: [v[0], v[1], v[2]],
+            scan_share: share,
+        }
+    }
+}
+
 /// The result of one step.
 #[derive(Clone, Copy, Debug, PartialEq)]
 pub struct MatchOutcome {
@@ -198,11 +289,36 @@ pub struct MatchOutcome {
     pub quality: f64,
     /// Points matched, after thinning: those the local map covers.
     pub points: usize,
-    /// The search's half-widths, metres and radians.
+    /// The search's half-widths, metres and radians (the last one searched).
     pub window_xy_m: f64,
     pub window_theta_rad: f64,
+    /// The scan's information about the pose (x, y, θ), without the motion
+    /// model; zero when there was no match.
+    pub information: Matrix3<f64>,
+    /// How well the scan pinned the pose.
+    pub constraint: Constraint,
+    /// The scan disagreed with the odometry: its pose lies outside the
+    /// window the odometry's motion model allowed (found by a wider search,
+    /// or around the constant-velocity prediction when that explained the
+    /// scan clearly better). The scan was trusted.
+    pub disagreement: bool,
+    /// The prediction the chosen pose was searched around (differs from
+    /// `source` when the constant-velocity one outvoted the odometry).
+    pub chosen: PredictionSource,
     /// Whether the scan joined the local map.
     pub inserted: bool,
+}
+
+/// The points a search matched and their normals (reused buffers).
+type CoveredBuf = (Vec<(f64, f64)>, Vec<Option<(f64, f64)>>);
+
+/// A prediction and its motion model.
+#[derive(Clone, Copy, Debug, PartialEq)]
+struct Prediction {
+    pose: Pose2,
+    source: PredictionSource,
+    sigma_xy_m: f64,
+    sigma_theta_rad: f64,
 }
 
 /// The incremental matcher: state carried from scan to scan.
@@ -218,12 +334,21 @@ pub struct ScanMatcher {
     before: Option<(Stamp, Pose2)>,
     /// Odometry at the last scan.
     last_odom: Option<Pose2>,
-    /// Pose at which the last scan joined the local map.
+    /// Pose at which the last scan joined the local map, and the odometry
+    /// then.
     last_inserted: Option<Pose2>,
+    last_inserted_odom: Option<Pose2>,
     points: Vec<(f64, f64)>,
-    /// The points matched: those the local map covers.
+    normals: Vec<Option<(f64, f64)>>,
+    /// The points matched: those the local map covers, and their normals.
     covered: Vec<(f64, f64)>,
+    covered_normals: Vec<Option<(f64, f64)>>,
+    /// Running mean quality of the accepted matches.
+    recent_quality: Option<f64>,
 }
+
+/// Weight of one match in [`ScanMatcher`]'s running mean quality.
+const RECENT_QUALITY_WEIGHT: f64 = 0.1;
 
 impl ScanMatcher {
     pub fn new(config: MatcherConfig) -> ScanMatcher {
@@ -241,8 +366,12 @@ impl ScanMatcher {
             before: None,
             last_odom: None,
             last_inserted: None,
+            last_inserted_odom: None,
             points: Vec::new(),
+            normals: Vec::new(),
             covered: Vec::new(),
+            covered_normals: Vec::new(),
+            recent_quality: None,
         }
     }
 
@@ -276,111 +405,300 @@ impl ScanMatcher {
         self.map.push_scan(points_m);
         self.coverage.push_disc(centre.x_m, centre.y_m, radius_m);
         self.last_inserted = None;
+        self.last_inserted_odom = None;
+    }
+
+    /// The search window a motion model allows (its σ times
+    /// `window_sigmas`, within the configured bounds).
+    fn window_of(&self, pred: &Prediction) -> Window {
+        let cfg = &self.config;
+        Window {
+            xy_m: (cfg.window_sigmas * pred.sigma_xy_m)
+                .clamp(cfg.window_min_xy_m, cfg.window_max_xy_m),
+            theta_rad: (cfg.window_sigmas * pred.sigma_theta_rad).clamp(
+                cfg.window_min_theta_deg.to_radians(),
+                cfg.window_max_theta_deg.to_radians(),
+            ),
+            centre: None,
+        }
+    }
+
+    /// The points of `points` (and their normals) that some view of the
+    /// local map covers when the scan is placed at `at`, `margin_m` inside
+    /// the edges of what the views saw.
+    fn cover(
+        &self,
+        at: &Pose2,
+        margin_m: f64,
+        points: &[(f64, f64)],
+        normals: &[Option<(f64, f64)>],
+        out: &mut Vec<(f64, f64)>,
+        out_normals: &mut Vec<Option<(f64, f64)>>,
+    ) {
+        out.clear();
+        out_normals.clear();
+        for (&(x, y), &n) in points.iter().zip(normals) {
+            let (wx, wy) = at.transform_point(x, y);
+            if self.coverage.covers(wx, wy, margin_m) {
+                out.push((x, y));
+                out_normals.push(n);
+            }
+        }
+    }
+
+    /// One search around `pred` inside `window`. A narrow window (the
+    /// prediction is good) matches the points covered at the prediction,
+    /// the window inside the views' edges. A wide one cannot: which points
+    /// a view covers depends on where the scan is, and at a prediction a
+    /// metre off the test drops points that would fit at the true pose
+    /// (and keeps some that would not), which can make a look-alike place
+    /// win. There the basin is found with every point, then the pose with
+    /// the points covered there, in a small window around it.
+    fn search_once(
+        &self,
+        pred: &Prediction,
+        window: &Window,
+        points: &[(f64, f64)],
+        normals: &[Option<(f64, f64)>],
+        buf: &mut CoveredBuf,
+    ) -> Option<Found> {
+        let cfg = &self.config;
+        let prior = Prior {
+            mean: pred.pose,
+            sigma_xy_m: pred.sigma_xy_m,
+            sigma_theta_rad: pred.sigma_theta_rad,
+        };
+        let params = cfg.search_params();
+        let narrow = Window {
+            xy_m: cfg.window_min_xy_m,
+            theta_rad: cfg.window_min_theta_deg.to_radians(),
+            centre: None,
+        };
+        let wide = window.xy_m > 2.0 * narrow.xy_m || window.theta_rad > 2.0 * narrow.theta_rad;
+        let (pts, nrm) = buf;
+        if !wide {
+            self.cover(&pred.pose, window.xy_m, points, normals, pts, nrm);
+            return (pts.len() >= cfg.min_points)
+                .then(|| search::search(&self.map, pts, nrm, &prior, window, &params));
+        }
+        if points.len() < cfg.min_points {
+            return None;
+        }
+        let basin = search::search(&self.map, points, normals, &prior, window, &params);
+        self.cover(&basin.pose, narrow.xy_m, points, normals, pts, nrm);
+        if pts.len() < cfg.min_points {
+            return None;
+        }
+        let around = Window {
+            centre: Some(basin.pose),
+            ..narrow
+        };
+        let mut found = search::search(&self.map, pts, nrm, &prior, &around, &params);
+        found.at_edge = basin.at_edge;
+        Some(found)
+    }
+
+    /// Searches around `pred` inside `window`, once more with the window
+    /// widened (`retry_window_scale`) when the match is poor or its optimum
+    /// lies on the window's edge (the true pose may be just outside). The
+    /// better of the two by match quality, with the window searched last
+    /// and the number of points matched; `None` when too few points could
+    /// be matched.
+    fn search_around(
+        &self,
+        pred: &Prediction,
+        window: Window,
+        points: &[(f64, f64)],
+        normals: &[Option<(f64, f64)>],
+        buf: &mut CoveredBuf,
+    ) -> Option<(Found, Window, usize)> {
+        let cfg = &self.config;
+        let found = self.search_once(pred, &window, points, normals, buf);
+        let first = found.map(|f| (f, window, buf.0.len()));
+        let poor = self.config.min_quality;
+        let retry = first.is_none_or(|(f, _, _)| f.quality < poor || f.at_edge);
+        if !retry || cfg.retry_window_scale <= 1.0 {
+            return first;
+        }
+        let wider = Window {
+            xy_m: (window.xy_m * cfg.retry_window_scale).min(cfg.window_max_xy_m),
+            theta_rad: (window.theta_rad * cfg.retry_window_scale)
+                .min(cfg.window_max_theta_deg.to_radians()),
+            centre: None,
+        };
+        if wider == window {
+            return first;
+        }
+        let Some(second) = self.search_once(pred, &wider, points, normals, buf) else {
+            return first;
+        };
+        let second = (second, wider, buf.0.len());
+        Some(match first {
+            // Widened because the optimum sat on the edge: the wider
+            // search's optimum stands unless it explains the scan worse.
+            Some(f) if f.0.at_edge && second.0.quality + 1e-9 < f.0.quality => f,
+            Some(f) if !f.0.at_edge && second.0.quality <= f.0.quality => f,
+            _ => second,
+        })
     }
 
     /// One step of Eq. 7 for `scan`; `odom` is the odometry pose at the
     /// scan's stamp, if there is one.
     pub fn step(&mut self, scan: &LaserScan, odom: Option<Pose2>) -> MatchOutcome {
-        let cfg = &self.config;
-        let (predicted, source, sigma_xy, sigma_theta) = self.predict(scan.stamp, odom);
+        let pred = self.predict(scan.stamp, odom);
+        let cv = (pred.source == PredictionSource::Odometry)
+            .then(|| self.predict(scan.stamp, None))
+            .filter(|_| self.before.is_some());
+        let jumped = self.odometry_jumped(scan.stamp, odom);
         self.last_odom = odom;
         let mut points = std::mem::take(&mut self.points);
-        scan_points(scan, cfg, &mut points);
-        let window = Window {
-            xy_m: (cfg.window_sigmas * sigma_xy).clamp(cfg.window_min_xy_m, cfg.window_max_xy_m),
-            theta_rad: (cfg.window_sigmas * sigma_theta).clamp(
-                cfg.window_min_theta_deg.to_radians(),
-                cfg.window_max_theta_deg.to_radians(),
-            ),
-        };
-        let mut covered = std::mem::take(&mut self.covered);
-        covered.clear();
-        covered.extend(points.iter().copied().filter(|&(x, y)| {
-            let (wx, wy) = predicted.transform_point(x, y);
-            self.coverage.covers(wx, wy, window.xy_m)
-        }));
-        let prior = Prior {
-            mean: predicted,
-            sigma_xy_m: sigma_xy,
-            sigma_theta_rad: sigma_theta,
-        };
-        let params = cfg.search_params();
+        let mut normals = std::mem::take(&mut self.normals);
+        scan_points_with_normals(scan, &self.config, &mut points, &mut normals);
+        let window = self.window_of(&pred);
+        let mut buf = (
+            std::mem::take(&mut self.covered),
+            std::mem::take(&mut self.covered_normals),
+        );
         let mut outcome = MatchOutcome {
-            pose: predicted,
-            predicted,
-            source,
+            pose: pred.pose,
+            predicted: pred.pose,
+            source: pred.source,
             status: MatchStatus::NoMap,
             quality: 0.0,
-            points: covered.len(),
+            points: 0,
             window_xy_m: window.xy_m,
             window_theta_rad: window.theta_rad,
+            information: Matrix3::zeros(),
+            constraint: Constraint::NONE,
+            disagreement: false,
+            chosen: pred.source,
             inserted: false,
         };
         if !self.map.is_empty() {
-            self.map.recentre(predicted.x_m, predicted.y_m);
-            let enough = covered.len() >= cfg.min_points;
-            let mut found =
-                enough.then(|| search::search(&self.map, &covered, &prior, &window, &params));
-            let poor = |q: f64| !enough || q < cfg.min_quality;
-            if found.is_some_and(|f| poor(f.quality)) && cfg.retry_window_scale > 1.0 {
-                let wide = Window {
-                    xy_m: (window.xy_m * cfg.retry_window_scale).min(cfg.window_max_xy_m),
-                    theta_rad: (window.theta_rad * cfg.retry_window_scale)
-                        .min(cfg.window_max_theta_deg.to_radians()),
-                };
-                if wide != window {
-                    let retry = search::search(&self.map, &covered, &prior, &wide, &params);
-                    outcome.window_xy_m = wide.xy_m;
-                    outcome.window_theta_rad = wide.theta_rad;
-                    if found.is_none_or(|f| retry.quality > f.quality) {
-                        found = Some(retry);
+            self.map.recentre(pred.pose.x_m, pred.pose.y_m);
+            let mut best = self
+                .search_around(&pred, window, &points, &normals, &mut buf)
+                .map(|h| (h, pred));
+            // The odometry may be wrong (a wheel slipping, a frozen or
+            // jumping encoder): when even the widened search around it
+            // found no good match, or found the optimum on the window's
+            // edge, and the constant-velocity prediction lies outside the
+            // window the odometry allowed (so that search did not already
+            // cover it), search around the constant-velocity prediction too
+            // and let the scan decide. Where the two predictions agree a
+            // poor match is the scan's fault (people, a new room), and a
+            // second search would only add a chance of a look-alike place.
+            // Poor: below the floor, or well below the recent matches.
+            let poor = self.config.min_quality.max(
+                self.recent_quality
+                    .map_or(0.0, |q| q * self.config.min_quality_of_recent),
+            );
+            let doubtful = best
+                .as_ref()
+                .is_none_or(|(h, _)| h.0.quality < poor || h.0.at_edge);
+            let apart = |cv: &Prediction| {
+                let d = pred.pose.between(&cv.pose);
+                d.x_m.abs().max(d.y_m.abs()) > window.xy_m || d.theta_rad.abs() > window.theta_rad
+            };
+            if let Some(cv) = cv.filter(|cv| doubtful && jumped && apart(cv)) {
+                if let Some(alt) =
+                    self.search_around(&cv, self.window_of(&cv), &points, &normals, &mut buf)
+                {
+                    let beats = best.as_ref().is_none_or(|(h, _)| {
+                        alt.0.quality > h.0.quality + self.config.disagreement_margin
+                    });
+                    if alt.0.quality >= poor && beats {
+                        best = Some((alt, cv));
                     }
                 }
             }
-            match found {
-                Some(f) if !poor(f.quality) => {
-                    outcome.pose = f.pose;
-                    outcome.quality = f.quality;
-                    outcome.status = MatchStatus::Matched;
-                }
-                Some(f) => {
-                    outcome.quality = f.quality;
-                    outcome.status = MatchStatus::Poor;
-                }
+            match best {
                 None => outcome.status = MatchStatus::Poor,
+                Some(((found, searched, n), chosen)) => {
+                    outcome.points = n;
+                    outcome.window_xy_m = searched.xy_m;
+                    outcome.window_theta_rad = searched.theta_rad;
+                    outcome.quality = found.quality;
+                    outcome.chosen = chosen.source;
+                    if found.quality < poor {
+                        outcome.status = MatchStatus::Poor;
+                    } else {
+                        let q = self.recent_quality.get_or_insert(found.quality);
+                        *q += RECENT_QUALITY_WEIGHT * (found.quality - *q);
+                        outcome.pose = found.pose;
+                        outcome.status = MatchStatus::Matched;
+                        outcome.information = found.information;
+                        outcome.constraint = Constraint::of(
+                            &found.information,
+                            chosen.sigma_xy_m,
+                            chosen.sigma_theta_rad,
+                        );
+                        // Outside what the odometry allowed: the scan
+                        // outvoted it.
+                        if pred.source == PredictionSource::Odometry {
+                            let d = pred.pose.between(&found.pose);
+                            outcome.disagreement = d.x_m.abs().max(d.y_m.abs()) > window.xy_m
+                                || d.theta_rad.abs() > window.theta_rad;
+                        }
+                    }
+                }
             }
         }
+        let cfg = &self.config;
         let pose = outcome.pose;
-        let moved = self.last_inserted.is_none_or(|p| {
-            let d = p.between(&pose);
+        // Whether the robot moved enough for the scan to join the local
+        // map: by the estimate, or by the odometry. The odometry's own
+        // count matters where the estimate is wrong in a way that holds it
+        // still: were the map to wait for the estimate, it would keep the
+        // old view and the estimate would stay pinned to it.
+        let far = |d: Pose2| {
             d.x_m.hypot(d.y_m) >= cfg.insert_min_travel_m
                 || d.theta_rad.abs() >= cfg.insert_min_turn_deg.to_radians()
-        });
+        };
+        let moved = self.last_inserted.is_none_or(|p| far(p.between(&pose)))
+            || matches!((self.last_inserted_odom, odom), (Some(a), Some(b)) if far(a.between(&b)));
         if moved && !points.is_empty() {
             let world = surface_points(scan, cfg, &pose);
             self.map.recentre(pose.x_m, pose.y_m);
             self.map.push_scan(world);
             self.coverage.push(scan, &pose, cfg);
             self.last_inserted = Some(pose);
+            self.last_inserted_odom = odom;
             outcome.inserted = true;
         }
         self.before = self.last;
         self.last = Some((scan.stamp, pose));
         self.points = points;
-        self.covered = covered;
+        self.normals = normals;
+        (self.covered, self.covered_normals) = buf;
         outcome
     }
 
-    /// The prediction and the motion model's σ (position, heading).
-    fn predict(&self, stamp: Stamp, odom: Option<Pose2>) -> (Pose2, PredictionSource, f64, f64) {
+    /// Whether the odometry's increment since the last scan is faster than
+    /// any the robot can drive (`odom_max_speed_mps`,
+    /// `odom_max_turn_deg_per_s`).
+    fn odometry_jumped(&self, stamp: Stamp, odom: Option<Pose2>) -> bool {
+        let (Some((t1, _)), Some(o0), Some(o1)) = (self.last, self.last_odom, odom) else {
+            return false;
+        };
+        let dt = stamp.secs_since(t1).max(1e-3);
+        let inc = o0.between(&o1);
+        inc.x_m.hypot(inc.y_m) / dt > self.config.odom_max_speed_mps
+            || inc.theta_rad.abs().to_degrees() / dt > self.config.odom_max_turn_deg_per_s
+    }
+
+    /// The prediction and its motion model: the odometry increment when
+    /// there is one, else constant velocity (the last estimated motion,
+    /// scaled to this interval, with a σ that grows with the interval).
+    fn predict(&self, stamp: Stamp, odom: Option<Pose2>) -> Prediction {
         let cfg = &self.config;
         let Some((t1, p1)) = self.last else {
-            return (
-                odom.unwrap_or(Pose2::IDENTITY),
-                PredictionSource::Odometry,
-                cfg.cv_sigma_xy_m,
-                cfg.cv_sigma_theta_deg.to_radians(),
-            );
+            return Prediction {
+                pose: odom.unwrap_or(Pose2::IDENTITY),
+                source: PredictionSource::Odometry,
+                sigma_xy_m: cfg.cv_sigma_xy_m,
+                sigma_theta_rad: cfg.cv_sigma_theta_deg.to_radians(),
+            };
         };
         if let (Some(o0), Some(o1)) = (self.last_odom, odom) {
             let inc = o0.between(&o1);
@@ -389,23 +707,31 @@ impl ScanMatcher {
             let sth = cfg.odom_sigma_theta_deg.to_radians()
                 + cfg.odom_sigma_theta_per_turn * inc.theta_rad.abs()
                 + cfg.odom_sigma_theta_deg_per_m.to_radians() * d;
-            return (p1.compose(&inc), PredictionSource::Odometry, sxy, sth);
+            return Prediction {
+                pose: p1.compose(&inc),
+                source: PredictionSource::Odometry,
+                sigma_xy_m: sxy,
+                sigma_theta_rad: sth,
+            };
         }
         // Constant velocity: the last increment, scaled to this interval.
+        let dt = stamp.secs_since(t1).max(0.0);
         let inc = match self.before {
             Some((t0, p0)) if t1 > t0 => {
-                let r = (stamp.secs_since(t1) / t1.secs_since(t0)).clamp(0.0, 3.0);
+                let r = (dt / t1.secs_since(t0)).clamp(0.0, 1.0);
                 let d = p0.between(&p1);
                 Pose2::new(d.x_m * r, d.y_m * r, wrap_angle(d.theta_rad * r))
             }
             _ => Pose2::IDENTITY,
         };
-        (
-            p1.compose(&inc),
-            PredictionSource::ConstantVelocity,
-            cfg.cv_sigma_xy_m,
-            cfg.cv_sigma_theta_deg.to_radians(),
-        )
+        let sxy = cfg.cv_sigma_xy_m + cfg.cv_sigma_xy_m_per_s * dt;
+        let sth = (cfg.cv_sigma_theta_deg + cfg.cv_sigma_theta_deg_per_s * dt).to_radians();
+        Prediction {
+            pose: p1.compose(&inc),
+            source: PredictionSource::ConstantVelocity,
+            sigma_xy_m: sxy,
+            sigma_theta_rad: sth,
+        }
     }
 }
 
@@ -448,6 +774,142 @@ fn surface_points(scan: &LaserScan, cfg: &MatcherConfig, pose: &Pose2) -> Vec<(f
         last = Some(p);
     }
     out
+}
+
+/// Largest flatness (smaller over larger eigenvalue of the neighbourhood's
+/// scatter) for which a neighbourhood counts as a line...
+const MAX_FLATNESS: f64 = 0.05;
+
+/// ...and largest spread across that line (root of the smaller eigenvalue),
+/// metres: the LMS's own range noise is about 1 cm; a corner's points,
+/// fitted as one line, lie several centimetres off it. Such a normal,
+/// tilted between the two walls, would claim a constraint neither wall
+/// gives.
+const MAX_SPREAD_M: f64 = 0.015;
+
+/// Most beams looked at on each side of a point for its normal.
+const NORMAL_MAX_BEAMS: usize = 30;
+
+/// [`scan_points`] with each point's surface normal (robot frame), fitted
+/// to the end points of the neighbouring beams on the same surface within
+/// `normal_radius_m` (or two and a half beam spacings at that range, if
+/// more): `None` where fewer than three lie there or they are not nearly on
+/// a line (an isolated post, a corner), so the point is matched point to
+/// point.
+pub(crate) fn scan_points_with_normals(
+    scan: &LaserScan,
+    cfg: &MatcherConfig,
+    out: &mut Vec<(f64, f64)>,
+    normals: &mut Vec<Option<(f64, f64)>>,
+) {
+    let ends: Vec<Option<(f64, f64)>> = scan
+        .ranges_m
+        .iter()
+        .zip(&scan.status)
+        .enumerate()
+        .map(|(i, (&r, &st))| {
+            let r = f64::from(r);
+            (st == BeamStatus::Valid
+                && r.is_finite()
+                && r >= cfg.min_range_m
+                && r <= cfg.max_range_m)
+                .then(|| {
+                    let (s, c) = scan.beam_angle_rad(i).sin_cos();
+                    scan.mount.transform_point(r * c, r * s)
+                })
+        })
+        .collect();
+    let mut kept = Vec::new();
+    thin(&ends, cfg, &mut kept);
+    out.clear();
+    normals.clear();
+    for &i in &kept {
+        let Some(p) = ends[i] else { continue };
+        let range = f64::from(scan.ranges_m[i]);
+        let gap = cfg.surface_max_gap_m.max(cfg.surface_gap_per_m * range);
+        // The neighbours on the same surface: chained beam by beam while
+        // consecutive end points stay within the surface gap. A wall seen at
+        // a slant has its end points far apart, so the radius grows with the
+        // spacing to the nearest of them (at least two more fit in).
+        let chain = |dir: i64| {
+            let mut prev = p;
+            let mut found = Vec::new();
+            for k in 1..=NORMAL_MAX_BEAMS as i64 {
+                let j = i as i64 + dir * k;
+                let Some(Some(q)) = usize::try_from(j).ok().and_then(|j| ends.get(j)) else {
+                    break;
+                };
+                if (q.0 - prev.0).hypot(q.1 - prev.1) > gap {
+                    break;
+                }
+                found.push(*q);
+                prev = *q;
+            }
+            found
+        };
+        let (left, right) = (chain(-1), chain(1));
+        let nearest = left
+            .first()
+            .into_iter()
+            .chain(right.first())
+            .map(|q| (q.0 - p.0).hypot(q.1 - p.1))
+            .fold(f64::INFINITY, f64::min);
+        let radius = cfg.normal_radius_m.max(2.2 * nearest.min(gap));
+        let (mut n, mut sx, mut sy, mut sxx, mut sxy, mut syy) = (1.0, p.0, p.1, 0.0, 0.0, 0.0);
+        sxx += p.0 * p.0;
+        sxy += p.0 * p.1;
+        syy += p.1 * p.1;
+        for side in [&left, &right] {
+            for q in side
+                .iter()
+                .take_while(|q| (q.0 - p.0).hypot(q.1 - p.1) <= radius)
+            {
+                n += 1.0;
+                sx += q.0;
+                sy += q.1;
+                sxx += q.0 * q.0;
+                sxy += q.0 * q.1;
+                syy += q.1 * q.1;
+            }
+        }
+        out.push(p);
+        normals.push(
+            (n >= 3.0)
+                .then(|| {
+                    let (mx, my) = (sx / n, sy / n);
+                    let a = sxx / n - mx * mx;
+                    let b = sxy / n - mx * my;
+                    let c = syy / n - my * my;
+                    let half = 0.5 * (a + c);
+                    let r = (0.25 * (a - c) * (a - c) + b * b).sqrt();
+                    let (big, small) = (half + r, (half - r).max(0.0));
+                    (big > 0.0
+                        && small <= MAX_FLATNESS * big
+                        && small <= MAX_SPREAD_M * MAX_SPREAD_M)
+                        .then(|| {
+                            let phi = 0.5 * (2.0 * b).atan2(a - c);
+                            (-phi.sin(), phi.cos())
+                        })
+                })
+                .flatten(),
+        );
+    }
+}
+
+/// Indices of the end points kept by thinning to `point_spacing_m`.
+fn thin(ends: &[Option<(f64, f64)>], cfg: &MatcherConfig, kept: &mut Vec<usize>) {
+    let min_gap2 = cfg.point_spacing_m * cfg.point_spacing_m;
+    let mut last: Option<(f64, f64)> = None;
+    for (i, e) in ends.iter().enumerate() {
+        let Some(p) = *e else { continue };
+        if let Some(q) = last {
+            if (p.0 - q.0).powi(2) + (p.1 - q.1).powi(2) < min_gap2 {
+                continue;
+            }
+        }
+        last = Some(p);
+        kept.push(i);
+    }
 }
 
 /// The scan's matchable end points in the robot frame, thinned along the

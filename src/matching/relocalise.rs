@@ -126,6 +126,7 @@ impl Relocaliser {
             let window = Window {
                 xy_m: self.config.window_xy_m,
                 theta_rad: self.config.window_theta_deg.to_radians(),
+                centre: None,
             };
             // Nearly flat: the map decides. The faint pull towards the last
             // pose only breaks ties in symmetric rooms.
@@ -137,6 +138,7 @@ impl Relocaliser {
             let found = search::search(
                 &self.map,
                 &self.points,
+                &[],
                 &prior,
                 &window,
                 &self.matcher.search_params(),

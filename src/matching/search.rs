@@ -9,8 +9,17 @@
 //!    block is opened (its 16 translations scored exactly on the fine field)
 //!    only while its bound beats the best exact score so far. The result is
 //!    the grid optimum, not a hill-climb that can stall in a local peak;
-//! 2. a Levenberg-Marquardt refinement (nalgebra, 3 × 3) on the bilinear
-//!    field, for sub-cell and sub-step accuracy.
+//! 2. a Levenberg-Marquardt refinement (nalgebra, 3 × 3), for sub-cell and
+//!    sub-step accuracy. A point on a surface is measured across it only
+//!    (point to line, along the surface normal the scan itself gives): a
+//!    point on a long wall says nothing about where along the wall the robot
+//!    is, and must not pretend to. Its Gauss-Newton Hessian is the scan's
+//!    information matrix ([`Found::information`]): large across walls, near
+//!    zero along a featureless corridor. With the motion model's Gaussian in
+//!    the same objective, a direction the scan pins follows the scan and a
+//!    direction it leaves free follows the prediction (model.md Eq. 7: the
+//!    likelihood times the motion model, now with the likelihood's own
+//!    shape rather than a point-to-point bowl that is round everywhere).
 //!
 //! Robustness (`docs/model.md`, the paper's failure with people near the robot):
 //! the per-point term is ln(ε + f) with f in [0, 1], so a point far from
@@ -34,7 +43,39 @@ pub struct Prior {
     pub sigma_theta_rad: f64,
 }
 
+/// Beyond this many σ the refinement's motion model grows linearly rather
+/// than quadratically (Huber): odometry that is usually good but now and
+/// then slips must not drag a well-matched scan back by its usual weight.
+pub const PRIOR_HUBER_SIGMAS: f64 = 2.0;
+
 impl Prior {
+    /// The refinement's robust prior at `p`: energy (−ln density, Huber in
+    /// the position's and the heading's Mahalanobis distance), its descent
+    /// direction and its Gauss-Newton Hessian (IRLS weights).
+    fn robust_terms(&self, p: &Pose2) -> (f64, Vector3<f64>, Matrix3<f64>) {
+        let k = PRIOR_HUBER_SIGMAS;
+        let d = Vector3::new(
+            p.x_m - self.mean.x_m,
+            p.y_m - self.mean.y_m,
+            wrap_angle(p.theta_rad - self.mean.theta_rad),
+        );
+        let huber = |r: f64| {
+            if r <= k {
+                (0.5 * r * r, 1.0)
+            } else {
+                (k * r - 0.5 * k * k, k / r)
+            }
+        };
+        let rxy = d[0].hypot(d[1]) / self.sigma_xy_m;
+        let rth = d[2].abs() / self.sigma_theta_rad;
+        let (exy, wxy) = huber(rxy);
+        let (eth, wth) = huber(rth);
+        let ixy = wxy / (self.sigma_xy_m * self.sigma_xy_m);
+        let ith = wth / (self.sigma_theta_rad * self.sigma_theta_rad);
+        let h = Matrix3::from_diagonal(&Vector3::new(ixy, ixy, ith));
+        (exy + eth, -(h * d), h)
+    }
+
     /// ln of the (unnormalised) Gaussian at `p`.
     pub fn log_density(&self, p: &Pose2) -> f64 {
         let dx = (p.x_m - self.mean.x_m) / self.sigma_xy_m;
@@ -44,11 +85,14 @@ impl Prior {
     }
 }
 
-/// How far the search looks around the prediction (half-widths).
+/// How far the search looks (half-widths), around the prediction or
+/// around `centre` when one is given.
 #[derive(Clone, Copy, Debug, PartialEq)]
 pub struct Window {
     pub xy_m: f64,
     pub theta_rad: f64,
+    /// Where the window is centred; `None`: the prior's mean.
+    pub centre: Option<Pose2>,
 }
 
 /// Search settings taken from the matcher's config.
@@ -72,6 +116,13 @@ pub struct Found {
     /// Mean field value of the points at `pose`, 0..1: how much of the scan
     /// the local map explains.
     pub quality: f64,
+    /// The scan's information about the pose at `pose`: the Gauss-Newton
+    /// Hessian of its term of the objective (x, y in metres, θ in radians;
+    /// the motion model's part is not included).
+    pub information: Matrix3<f64>,
+    /// The pose lies on the edge of the window (within a cell or an angle
+    /// step): the optimum may be outside it.
+    pub at_edge: bool,
     /// Blocks whose 16 translations were scored exactly.
     pub blocks_opened: usize,
     pub blocks_total: usize,
@@ -94,10 +145,14 @@ fn block_of(i: i32) -> i32 {
     i.div_euclid(BLOCK)
 }
 
-/// The grid optimum by branch and bound, then refined.
+/// The grid optimum by branch and bound, then refined. `normals_m` holds
+/// each point's surface normal in the robot frame, or `None` (an isolated
+/// point, a corner: measured to its nearest hit in both directions); an
+/// empty slice means none has one.
 pub fn search(
     map: &LocalMap,
     points_m: &[(f64, f64)],
+    normals_m: &[Option<(f64, f64)>],
     prior: &Prior,
     window: &Window,
     p: &SearchParams,
@@ -120,21 +175,29 @@ pub fn search(
     let mut angles = Vec::with_capacity(2 * n_theta as usize + 1);
     // (bound, angle index, a0, b0)
     let mut cands: Vec<(f32, u32, i32, i32)> = Vec::new();
+    let c0 = window.centre.unwrap_or(prior.mean);
+    // The prior's mean relative to the window's centre, in cells and steps.
+    let (ma, mb) = (
+        (prior.mean.x_m - c0.x_m) / cell,
+        (prior.mean.y_m - c0.y_m) / cell,
+    );
+    let mk = wrap_angle(prior.mean.theta_rad - c0.theta_rad) / dtheta;
     let prior_at = |k: i32, a: i32, b: i32| -> f64 {
-        let dx = f64::from(a) * cell / prior.sigma_xy_m;
-        let dy = f64::from(b) * cell / prior.sigma_xy_m;
-        let dt = f64::from(k) * dtheta / prior.sigma_theta_rad;
+        let dx = (f64::from(a) - ma) * cell / prior.sigma_xy_m;
+        let dy = (f64::from(b) - mb) * cell / prior.sigma_xy_m;
+        let dt = (f64::from(k) - mk) * dtheta / prior.sigma_theta_rad;
         -0.5 * (dx * dx + dy * dy + dt * dt)
     };
+    let nearest = |x: f64, lo: i32| (x.round() as i32).clamp(lo, lo + BLOCK - 1);
     for k in -n_theta..=n_theta {
-        let theta = prior.mean.theta_rad + f64::from(k) * dtheta;
+        let theta = c0.theta_rad + f64::from(k) * dtheta;
         let (s, c) = theta.sin_cos();
         let ai = angles.len() as u32;
         angles.push((k, theta));
         let first = bases.len();
         for &(x, y) in points_m {
-            let wx = prior.mean.x_m + c * x - s * y;
-            let wy = prior.mean.y_m + s * x + c * y;
+            let wx = c0.x_m + c * x - s * y;
+            let wy = c0.y_m + s * x + c * y;
             bases.push(map.cell_of(wx, wy));
         }
         let b = &bases[first..];
@@ -146,8 +209,8 @@ pub fn search(
                 }
                 // The prior's best over the block: its translation nearest
                 // the prediction.
-                let na = 0.clamp(a0, a0 + BLOCK - 1);
-                let nb = 0.clamp(b0, b0 + BLOCK - 1);
+                let na = nearest(ma, a0);
+                let nb = nearest(mb, b0);
                 cands.push((sum + prior_at(k, na, nb) as f32, ai, a0, b0));
             }
         }
@@ -184,23 +247,28 @@ pub fn search(
         }
     }
     let grid_pose = Pose2::new(
-        prior.mean.x_m + f64::from(best.2) * cell,
-        prior.mean.y_m + f64::from(best.3) * cell,
-        wrap_angle(
-            angles
-                .get(best.1 as usize)
-                .map_or(prior.mean.theta_rad, |a| a.1),
-        ),
+        c0.x_m + f64::from(best.2) * cell,
+        c0.y_m + f64::from(best.3) * cell,
+        wrap_angle(angles.get(best.1 as usize).map_or(c0.theta_rad, |a| a.1)),
     );
     // The grid scored each point by the centre of the cell it falls in;
     // points fall at all fractions of a cell, so that rounding has no bias
     // and the refinement can start from the grid optimum as it is.
     let start = grid_pose;
-    let pose = refine(map, points_m, prior, p, start, cell, dtheta);
+    let normal = |i: usize| normals_m.get(i).copied().flatten();
+    let pose = refine(map, points_m, &normal, prior, p, start, window);
+    let (_, information) = linearise(map, points_m, &normal, p, &pose);
+    let dx = pose.x_m - c0.x_m;
+    let dy = pose.y_m - c0.y_m;
+    let dt = wrap_angle(pose.theta_rad - c0.theta_rad);
+    let at_edge = dx.abs().max(dy.abs()) >= window.xy_m - cell
+        || (window.theta_rad < PI && dt.abs() >= window.theta_rad - dtheta);
     Found {
         pose,
         score: objective(map, points_m, prior, p, &pose),
         quality: quality(map, points_m, &pose),
+        information,
+        at_edge,
         blocks_opened: opened,
         blocks_total: cands.len(),
     }
@@ -239,66 +307,104 @@ pub fn quality(map: &LocalMap, points_m: &[(f64, f64)], pose: &Pose2) -> f64 {
     sum / points_m.len() as f64
 }
 
-/// Levenberg-Marquardt refinement of E = w Σ (1 − f_i) + ½ Mahalanobis²
-/// of the prior, f_i = exp(−d_i²/2σ²) and d_i the distance from point i to
-/// its nearest mean hit: maximising the summed field is the Welsch robust
-/// loss, solved as iteratively reweighted point-to-hit least squares with
-/// weights f_i. Near points (f ≈ 1) carry the fit; a point far from the map
-/// has a tiny weight, and none beyond 3σ, so it neither pulls nor pushes.
-/// (Gauss-Newton on the field's own gradient is the wrong way round: that
-/// gradient vanishes at the crest, so the points that fit best would count
-/// least.) Steps that leave a two-cell, two-angle-step box around the grid
-/// optimum are refused: the grid already chose the basin.
+/// One point's residual at a pose: across its surface when it has a normal
+/// (point to line), else to its nearest mean hit in both directions (point
+/// to point). `None` when no hit is within 3σ (the point neither pulls nor
+/// pushes). Returns the residual rows (one or two) with their Jacobians
+/// with respect to (x, y, θ).
+fn residual(
+    map: &LocalMap,
+    p: (f64, f64),
+    normal: Option<(f64, f64)>,
+    pose: &Pose2,
+    (s, c): (f64, f64),
+) -> Option<[(f64, Vector3<f64>); 2]> {
+    let (qx, qy) = (c * p.0 - s * p.1, s * p.0 + c * p.1);
+    let (ex, ey) = map.nearest_hit(pose.x_m + qx, pose.y_m + qy)?;
+    // Rows of ∂(point)/∂(x, y, θ).
+    let jx = Vector3::new(1.0, 0.0, -qy);
+    let jy = Vector3::new(0.0, 1.0, qx);
+    Some(match normal {
+        Some((nx, ny)) => {
+            // The normal turns with the scan; its own derivative times the
+            // residual is second order and left out.
+            let (wx, wy) = (c * nx - s * ny, s * nx + c * ny);
+            [
+                (wx * ex + wy * ey, jx * wx + jy * wy),
+                (0.0, Vector3::zeros()),
+            ]
+        }
+        None => [(ex, jx), (ey, jy)],
+    })
+}
+
+/// The scan term's robust energy E_s = w Σ (1 − exp(−r²/2σ²)) over the
+/// residual rows (w per row for a point with no hit near), its descent
+/// direction and its Gauss-Newton Hessian (IRLS weights exp(−r²/2σ²)), at
+/// `pose`. The Hessian is the scan's information about the pose.
+fn linearise(
+    map: &LocalMap,
+    points_m: &[(f64, f64)],
+    normal: &dyn Fn(usize) -> Option<(f64, f64)>,
+    p: &SearchParams,
+    pose: &Pose2,
+) -> ((f64, Vector3<f64>), Matrix3<f64>) {
+    let s2 = map.sigma_m() * map.sigma_m();
+    let w = p.likelihood_weight;
+    let sc = pose.theta_rad.sin_cos();
+    let mut e = 0.0;
+    let mut g = Vector3::zeros();
+    let mut h = Matrix3::zeros();
+    for (i, &pt) in points_m.iter().enumerate() {
+        let n = normal(i);
+        let rows = if n.is_some() { 1 } else { 2 };
+        let Some(res) = residual(map, pt, n, pose, sc) else {
+            e += w * rows as f64;
+            continue;
+        };
+        for &(r, ref j) in &res[..rows] {
+            let f = (-0.5 * r * r / s2).exp();
+            e += w * (1.0 - f);
+            let k = w * f / s2;
+            g -= j * (k * r);
+            h += (j * j.transpose()) * k;
+        }
+    }
+    ((e, g), h)
+}
+
+/// Levenberg-Marquardt refinement of E = E_s + the prior's robust energy
+/// ([`linearise`] for E_s, [`Prior::robust_terms`]): maximising the summed likelihood is the Welsch
+/// robust loss, solved as iteratively reweighted least squares. Near points
+/// carry the fit; a point far from the map has a tiny weight, and none
+/// beyond 3σ, so it neither pulls nor pushes. (Gauss-Newton on the field's
+/// own gradient is the wrong way round: that gradient vanishes at the crest,
+/// so the points that fit best would count least.) Along a direction the
+/// scan does not constrain the prior alone moves the pose, so the result
+/// follows the prediction there. Steps that leave the search window are
+/// refused: the window is what the motion model allows.
 fn refine(
     map: &LocalMap,
     points_m: &[(f64, f64)],
+    normal: &dyn Fn(usize) -> Option<(f64, f64)>,
     prior: &Prior,
     p: &SearchParams,
     start: Pose2,
-    cell: f64,
-    dtheta: f64,
+    window: &Window,
 ) -> Pose2 {
-    let s2 = map.sigma_m() * map.sigma_m();
-    let w = p.likelihood_weight / s2;
+    let c0 = window.centre.unwrap_or(prior.mean);
     let energy = |pose: &Pose2| -> f64 {
-        let (s, c) = pose.theta_rad.sin_cos();
-        let mut e = 0.0;
-        for &(x, y) in points_m {
-            let (v, _, _) = map.field_smooth(pose.x_m + c * x - s * y, pose.y_m + s * x + c * y);
-            e += 1.0 - v;
-        }
-        p.likelihood_weight * e - prior.log_density(pose)
+        let ((e, _), _) = linearise(map, points_m, normal, p, pose);
+        e + prior.robust_terms(pose).0
     };
     let mut pose = start;
     let mut e = energy(&pose);
     let mut lambda = 1e-4;
-    let (isx, ist) = (
-        1.0 / (prior.sigma_xy_m * prior.sigma_xy_m),
-        1.0 / (prior.sigma_theta_rad * prior.sigma_theta_rad),
-    );
     for _ in 0..p.refine_iterations {
-        let (s, c) = pose.theta_rad.sin_cos();
-        // Descent direction −∂E and the Gauss-Newton Hessian.
-        let mut g = Vector3::zeros();
-        let mut h = Matrix3::zeros();
-        for &(x, y) in points_m {
-            let (qx, qy) = (c * x - s * y, s * x + c * y);
-            let Some((ex, ey)) = map.nearest_hit(pose.x_m + qx, pose.y_m + qy) else {
-                continue;
-            };
-            let f = (-0.5 * (ex * ex + ey * ey) / s2).exp();
-            // Rows of ∂(point)/∂(x, y, θ).
-            let jx = Vector3::new(1.0, 0.0, -qy);
-            let jy = Vector3::new(0.0, 1.0, qx);
-            g -= (w * f) * (jx * ex + jy * ey);
-            h += (w * f) * (jx * jx.transpose() + jy * jy.transpose());
-        }
-        g -= Vector3::new(
-            (pose.x_m - prior.mean.x_m) * isx,
-            (pose.y_m - prior.mean.y_m) * isx,
-            wrap_angle(pose.theta_rad - prior.mean.theta_rad) * ist,
-        );
-        h += Matrix3::from_diagonal(&Vector3::new(isx, isx, ist));
+        let ((_, mut g), mut h) = linearise(map, points_m, normal, p, &pose);
+        let (_, pg, ph) = prior.robust_terms(&pose);
+        g += pg;
+        h += ph;
         let mut improved = false;
         for _ in 0..6 {
             let mut damped = h;
@@ -314,9 +420,9 @@ fn refine(
                 pose.y_m + step[1],
                 wrap_angle(pose.theta_rad + step[2]),
             );
-            let inside = (cand.x_m - start.x_m).abs() <= 2.0 * cell
-                && (cand.y_m - start.y_m).abs() <= 2.0 * cell
-                && wrap_angle(cand.theta_rad - start.theta_rad).abs() <= 2.0 * dtheta;
+            let inside = (cand.x_m - c0.x_m).abs() <= window.xy_m
+                && (cand.y_m - c0.y_m).abs() <= window.xy_m
+                && wrap_angle(cand.theta_rad - c0.theta_rad).abs() <= window.theta_rad.min(PI);
             let ce = if inside { energy(&cand) } else { f64::INFINITY };
             if ce <= e {
                 let moved = step[0].hypot(step[1]) + step[2].abs();
@@ -382,8 +488,9 @@ mod tests {
         let window = Window {
             xy_m: 0.5,
             theta_rad: 0.2,
+            centre: None,
         };
-        let f = search(&map, &scan, &prior, &window, &params());
+        let f = search(&map, &scan, &[], &prior, &window, &params());
         assert!((f.pose.x_m - truth.x_m).abs() < 0.01, "{:?}", f.pose);
         assert!((f.pose.y_m - truth.y_m).abs() < 0.01, "{:?}", f.pose);
         assert!(
@@ -413,8 +520,9 @@ mod tests {
         let window = Window {
             xy_m: 0.4,
             theta_rad: 0.1,
+            centre: None,
         };
-        let f = search(&map, &scan, &prior, &window, &params());
+        let f = search(&map, &scan, &[], &prior, &window, &params());
         assert!(
             f.pose.x_m.abs() < 0.01 && f.pose.y_m.abs() < 0.01,
             "{:?}",

@@ -30,6 +30,8 @@ pub struct RunOptions {
     /// Continue the checkpoint in `out_dir`, if there is one: keep its maps
     /// and trajectory and find the robot in the laser map again.
     pub resume: bool,
+    /// The recording and the live view (off by default).
+    pub record: crate::record::RecordOptions,
 }
 
 /// Runs the daemon until `stop` is set (or the duration passes).
@@ -48,6 +50,7 @@ pub fn run(cfg: &Config, opts: &RunOptions, stop: StopFlag) -> anyhow::Result<Ru
         io_tasks: Vec::new(),
         write: disk_writer(),
         progress: false,
+        record: opts.record.clone(),
     };
     let done = House::build(cfg, spec, clock)?.run_threads(Unobserved)?;
     tracing::info!(

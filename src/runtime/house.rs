@@ -48,6 +48,7 @@ use crate::hal::sample::{Pose2, Stamp, VelocityCommand};
 use crate::io::checkpoint::{self, Presence, Written};
 use crate::matching::relocalise::RelocaliseConfig;
 use crate::pipeline::Pipeline;
+use crate::record::{RecordOptions, RecordReport, Recorder, RobotParams};
 
 /// A shared "please stop" flag, set by signals or by the caller.
 #[derive(Clone, Debug, Default)]
@@ -139,6 +140,8 @@ pub struct Spec {
     pub write: Arc<WriteFn>,
     /// Print progress on stderr once a second (simulation).
     pub progress: bool,
+    /// The recording and the live view (off by default).
+    pub record: RecordOptions,
 }
 
 /// What a run leaves behind.
@@ -165,6 +168,7 @@ pub struct House {
     status: StatusWorker,
     notifier: Arc<Notifier>,
     writer: Writer,
+    recorder: Option<Recorder>,
     relay: Arc<RelayClock>,
     cmd_tx: LatestSender<VelocityCommand>,
     shutdown_tx: tokio::sync::watch::Sender<bool>,
@@ -215,7 +219,7 @@ impl House {
             spec.write.clone(),
             relay.clone(),
         )?;
-        let mapping = MappingWorker::new(
+        let mut mapping = MappingWorker::new(
             pipeline,
             outputs.map,
             pose_tx,
@@ -224,6 +228,16 @@ impl House {
             cfg.mapping_period,
             cfg.checkpoint_interval,
         );
+        let epoch_ns = std::time::SystemTime::now()
+            .duration_since(std::time::UNIX_EPOCH)
+            .map_or(0, |d| u64::try_from(d.as_nanos()).unwrap_or(u64::MAX));
+        let (recorder, tap) = Recorder::start(
+            &spec.record,
+            &robot_params(cfg),
+            &cfg.mapping.grid,
+            epoch_ns,
+        )?;
+        mapping.tap = tap;
         let control = ControlWorker::new(
             Controller::new(cfg.control.clone()),
             outputs.control,
@@ -253,12 +267,18 @@ impl House {
             status,
             notifier,
             writer,
+            recorder,
             relay,
             cmd_tx,
             shutdown_tx,
             spec,
             started,
         })
+    }
+
+    /// Where the live view listens, when there is one.
+    pub fn live_addr(&self) -> Option<std::net::SocketAddr> {
+        self.recorder.as_ref().and_then(Recorder::live_addr)
     }
 
     fn end(&self) -> Option<Stamp> {
@@ -281,6 +301,7 @@ impl House {
             mut status,
             notifier,
             writer,
+            recorder,
             relay,
             cmd_tx,
             shutdown_tx,
@@ -423,6 +444,7 @@ impl House {
             .map_err(|_| anyhow::anyhow!("mapping thread panicked"))?;
         mapping.flush(clock.now());
         super::loops::rejoin(&mut mapping.pipeline, loops_thread);
+        let record = finish_recording(&mut mapping, recorder);
         let _ = (cfg, health, status);
         let (last, job) = prepare_last(
             mapping,
@@ -432,6 +454,7 @@ impl House {
             &router_counters,
             &flags,
             started,
+            record,
         )?;
         // The writer's clock is the relay: keep it going while the writer
         // takes the last generation and writes it.
@@ -471,6 +494,7 @@ impl House {
             mut status,
             notifier,
             writer,
+            recorder,
             relay,
             cmd_tx,
             shutdown_tx,
@@ -480,6 +504,9 @@ impl House {
         let mut observer = observer;
         // Loop closure inline but outside the mapping tick (deterministic).
         super::loops::defer(&mut mapping.pipeline);
+        // Simulated time waits for the recorder rather than drop: the
+        // recording is whole and the run the same.
+        mapping.tap.set_lossless(true);
         let extra: Vec<_> = std::mem::take(&mut spec.io_tasks)
             .into_iter()
             .map(tokio::spawn)
@@ -541,6 +568,7 @@ impl House {
             router.route(ev);
         }
         mapping.flush(clock.now());
+        let record = finish_recording(&mut mapping, recorder);
         for t in extra {
             t.abort();
         }
@@ -553,6 +581,7 @@ impl House {
             &router_counters,
             &flags,
             started,
+            record,
         )?;
         // The writer works in the daemon's clock's time (a test's slow
         // writer waits on it): let simulated time pass while it takes the
@@ -600,6 +629,7 @@ impl<O> Last<O> {
 /// The last steps of every run once the loops and drivers have stopped:
 /// the summary, and the last generation for the writer (the last changes,
 /// the summary, the observer's files).
+#[allow(clippy::too_many_arguments)]
 fn prepare_last<O: Observer>(
     mut mapping: MappingWorker,
     control: &ControlWorker,
@@ -608,11 +638,12 @@ fn prepare_last<O: Observer>(
     router: &RouterCounters,
     flags: &DeviceFlags,
     started: Instant,
+    record: Option<RecordReport>,
 ) -> anyhow::Result<(Last<O>, LastGeneration)> {
     // The final solve and the maps redrawn at it (with loop closure).
     mapping.pipeline.finish_loops();
     let sim = observer.report(&mapping.pipeline.optimised_trajectory());
-    let summary = RunSummary::collect(
+    let mut summary = RunSummary::collect(
         started.elapsed(),
         &mapping,
         control,
@@ -621,6 +652,7 @@ fn prepare_last<O: Observer>(
         &writer.handle().counters,
         sim,
     );
+    summary.record = record;
     let mut extras = observer.files();
     if mapping.pipeline.loops().is_some() {
         let mut online = Vec::new();
@@ -644,6 +676,63 @@ fn prepare_last<O: Observer>(
         },
         job,
     ))
+}
+
+/// Closes the mapping loop's tap and waits for the recorder to write what
+/// it was handed (the loops have stopped: nothing waits on this).
+fn finish_recording(
+    mapping: &mut MappingWorker,
+    recorder: Option<Recorder>,
+) -> Option<RecordReport> {
+    mapping.tap.close();
+    let r = recorder?.join();
+    info!(
+        events = r.events,
+        dropped = r.dropped,
+        carmen_bytes = r.carmen_bytes,
+        mcap_bytes = r.mcap_bytes,
+        live_clients = r.live_clients,
+        live_skipped = r.live_skipped,
+        "recording finished"
+    );
+    Some(r)
+}
+
+/// The robot's settings as the CARMEN log's `PARAM` lines.
+fn robot_params(cfg: &Config) -> RobotParams {
+    let m = cfg.laser.mount;
+    let s = &cfg.mapping.sonar;
+    RobotParams {
+        name: cfg.robot_name.clone(),
+        params: vec![
+            ("robot_name".into(), cfg.robot_name.clone()),
+            ("robot_radius".into(), cfg.robot_radius_m.to_string()),
+            ("robot_frontlaser_offset".into(), m.x_m.to_string()),
+            ("robot_frontlaser_side_offset".into(), m.y_m.to_string()),
+            (
+                "robot_frontlaser_angular_offset".into(),
+                m.theta_rad.to_string(),
+            ),
+            (
+                "laser_front_laser_resolution".into(),
+                (f64::from(cfg.laser.variant.resolution().centidegrees()) * 0.01).to_string(),
+            ),
+            (
+                "laser_front_laser_fov".into(),
+                cfg.laser.variant.fov().degrees().to_string(),
+            ),
+            (
+                "sonar_cone_half_angle_deg".into(),
+                s.cone_half_angle_deg.to_string(),
+            ),
+            (
+                "mapping_cell_size".into(),
+                cfg.mapping.grid.cell_size_m.to_string(),
+            ),
+            ("fusemap_config".into(), cfg.source.clone()),
+        ],
+        sonar_cone_rad: 2.0 * s.cone_half_angle_deg.to_radians(),
+    }
 }
 
 /// Sleeps on `clock` until `t_ns` or a stop (real time, short naps).

@@ -15,6 +15,7 @@ pub mod devices;
 pub mod health;
 pub mod house;
 pub mod hub;
+pub mod live;
 pub mod loops;
 pub mod notify;
 pub mod odom_buffer;

@@ -32,6 +32,7 @@ use crate::hal::sample::{wrap_angle, Pose2, Stamp, VelocityCommand};
 use crate::hal::transport::{MemLink, MemLinkHandle};
 use crate::io::tum;
 use crate::pipeline::Pipeline;
+use crate::record::RecordOptions;
 use crate::sim::{Side, SimConfig, SimWorld, World};
 
 /// The simulated robot's configuration, `config/sim.toml`, built in.
@@ -61,6 +62,14 @@ pub struct SimOptions {
     pub battery_v: f64,
     /// How the files are written (tests inject slow or failing writers).
     pub write: Arc<WriteFn>,
+    /// The recording and the live view (off by default).
+    pub record: RecordOptions,
+    /// Keep every velocity command in [`SimOutcome::commands`] (tests
+    /// look at them; 0.5 MiB an hour at 20 Hz, so long runs do not).
+    pub keep_commands: bool,
+    /// Sample the process's resident memory this often (simulated time)
+    /// into [`SimOutcome::memory`]: the soak benchmark.
+    pub memory_every: Option<Duration>,
 }
 
 impl SimOptions {
@@ -81,6 +90,9 @@ impl SimOptions {
             real_time: false,
             battery_v: MockBaseConfig::default().battery_v,
             write: disk_writer(),
+            record: RecordOptions::default(),
+            keep_commands: true,
+            memory_every: None,
         }
     }
 }
@@ -96,10 +108,13 @@ pub struct SimOutcome {
     /// Accepted loops (empty without loop closure): the stamps of the two
     /// key scans and the second's pose in the first's frame.
     pub loops: Vec<(Stamp, Stamp, Pose2)>,
-    /// The true trajectory in the same frame, sampled every 20 ms.
+    /// The true trajectory in the same frame, every [`TRUTH_PERIOD`].
     pub truth: Vec<(Stamp, Pose2)>,
-    /// Commands the control loop sent, with their times.
+    /// Commands the control loop sent, with their times (empty unless
+    /// [`SimOptions::keep_commands`]).
     pub commands: Vec<(Stamp, VelocityCommand)>,
+    /// Resident memory over the run, if [`SimOptions::memory_every`].
+    pub memory: Vec<MemorySample>,
     pub files: Vec<PathBuf>,
     pub pipeline: Pipeline,
 }
@@ -146,6 +161,7 @@ fn outcome(done: super::house::Finished<WorldObserver>) -> SimOutcome {
             .unwrap_or_default(),
         truth: done.observer.truth,
         commands: done.observer.commands,
+        memory: done.observer.memory,
         files: done.written.files,
         pipeline: done.pipeline,
     }
@@ -211,6 +227,7 @@ fn prepare(
         io_tasks,
         write: opts.write.clone(),
         progress: opts.progress,
+        record: opts.record.clone(),
     };
     let observer = WorldObserver {
         world,
@@ -225,7 +242,12 @@ fn prepare(
         t0: None,
         last: Stamp::ZERO,
         truth: Vec::new(),
+        samples: 0,
         commands: Vec::new(),
+        keep_commands: opts.keep_commands,
+        memory: Vec::new(),
+        memory_every: opts.memory_every,
+        memory_next: Stamp::ZERO,
         collisions: 0,
         in_contact: false,
         true_wall: WallStatsBuilder::default(),
@@ -248,7 +270,13 @@ struct WorldObserver {
     t0: Option<Stamp>,
     last: Stamp,
     truth: Vec<(Stamp, Pose2)>,
+    /// Samples taken; every [`TRUTH_EVERY`]-th goes into `truth`.
+    samples: u64,
     commands: Vec<(Stamp, VelocityCommand)>,
+    keep_commands: bool,
+    memory: Vec<MemorySample>,
+    memory_every: Option<Duration>,
+    memory_next: Stamp,
     collisions: u64,
     in_contact: bool,
     true_wall: WallStatsBuilder,
@@ -266,7 +294,21 @@ impl Observer for WorldObserver {
         let t0 = *self.t0.get_or_insert(now);
         self.last = now;
         let pose = self.base.true_pose();
-        self.truth.push((now, self.start_inv.compose(&pose)));
+        if self.samples.is_multiple_of(TRUTH_EVERY) {
+            self.truth.push((now, self.start_inv.compose(&pose)));
+        }
+        self.samples += 1;
+        if let Some(every) = self.memory_every {
+            if now >= self.memory_next {
+                self.memory_next = now.plus(every);
+                if let Some(rss_bytes) = resident_bytes() {
+                    self.memory.push(MemorySample {
+                        sim_s: now.secs_since(t0),
+                        rss_bytes,
+                    });
+                }
+            }
+        }
         let contact = self.world.collides(&pose, self.radius_m);
         if contact && !self.in_contact {
             self.collisions += 1;
@@ -312,7 +354,9 @@ impl Observer for WorldObserver {
     }
 
     fn after_control(&mut self, now: Stamp, out: &ControlOutput) {
-        self.commands.push((now, out.cmd));
+        if self.keep_commands {
+            self.commands.push((now, out.cmd));
+        }
     }
 
     fn report(&self, trajectory: &[(Stamp, Pose2)]) -> Option<SimReport> {
@@ -348,6 +392,31 @@ impl Observer for WorldObserver {
         }
         vec![("truth.tum", v)]
     }
+}
+
+/// The true pose is looked at every 20 ms (contacts, bumpers) and kept
+/// every fifth time: between samples 100 ms apart the straight line from
+/// one to the next is within a millimetre of the arc the robot drove (at
+/// 0.5 rad/s on a 0.6 m radius the chord's sagitta is 0.2 mm), and a day's
+/// run keeps 30 MiB of it instead of 150.
+pub const TRUTH_EVERY: u64 = 5;
+/// How far apart the kept true poses are.
+pub const TRUTH_PERIOD: Duration = Duration::from_millis(100);
+
+/// The process's resident memory at a moment of simulated time.
+#[derive(Debug, Clone, Copy, PartialEq, serde::Serialize)]
+pub struct MemorySample {
+    pub sim_s: f64,
+    pub rss_bytes: u64,
+}
+
+/// Resident set size from `/proc/self/status` (`VmRSS`), on Linux; `None`
+/// where there is no such file.
+pub fn resident_bytes() -> Option<u64> {
+    let status = std::fs::read_to_string("/proc/self/status").ok()?;
+    let line = status.lines().find(|l| l.starts_with("VmRSS:"))?;
+    let kib: u64 = line.split_whitespace().nth(1)?.parse().ok()?;
+    Some(kib * 1024)
 }
 
 fn truth_at(truth: &[(Stamp, Pose2)], t: Stamp) -> Option<Pose2> {

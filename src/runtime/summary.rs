@@ -88,6 +88,9 @@ pub struct RunSummary {
     pub loops: Option<crate::loops::LoopStats>,
     #[serde(skip_serializing_if = "Option::is_none")]
     pub sim: Option<SimReport>,
+    /// The recording and the live view, when there was one.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub record: Option<crate::record::RecordReport>,
 }
 
 impl RunSummary {
@@ -134,6 +137,7 @@ impl RunSummary {
             },
             loops: mapping.pipeline.loops().map(|l| l.stats()),
             sim,
+            record: None,
         }
     }
 }

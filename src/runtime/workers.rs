@@ -29,6 +29,7 @@ use crate::hal::sample::{
     VelocityCommand,
 };
 use crate::pipeline::{Changes, Pipeline, ScanOutcome};
+use crate::record::{Event, Tap};
 
 /// The pose estimate the mapping loop publishes.
 #[derive(Clone, Copy, Debug, PartialEq)]
@@ -63,6 +64,10 @@ pub struct MappingWorker {
     pub stats: LoopStats,
     pub period: Duration,
     pub last: Option<ScanOutcome>,
+    /// What the loop publishes for the recording and the live view.
+    pub tap: Tap,
+    /// Changes taken for the tap's maps and not yet handed to the writer.
+    held: Changes,
 }
 
 impl MappingWorker {
@@ -96,6 +101,8 @@ impl MappingWorker {
             stats: LoopStats::default(),
             period,
             last: None,
+            tap: Tap::off(),
+            held: Changes::default(),
         }
     }
 
@@ -103,14 +110,9 @@ impl MappingWorker {
     /// checkpoint to the writer when one is due. Never touches the disk.
     pub fn tick(&mut self, now: Stamp) {
         let started = Instant::now();
-        for m in self.inbox.try_iter() {
-            match m {
-                MapInput::Odometry(o) => self.odom.push(o),
-                MapInput::Scan(s) => self.scans.push_back(s),
-                MapInput::Sonar(s) => self.sonar.push_back(s),
-            }
-        }
+        self.take_inbox();
         self.process(now, false);
+        self.publish_maps(now);
         self.offer_checkpoint(now);
         self.health.beat(Beat::Mapping, now);
         self.stats.record(started.elapsed(), self.period);
@@ -134,28 +136,58 @@ impl MappingWorker {
             ck.next = Some(now.plus(ck.interval));
         }
         if ck.due {
-            let pipeline = &mut self.pipeline;
-            if self.writer.offer_checkpoint(|| pipeline.take_changes()) {
-                ck.due = false;
+            let writer = self.writer.clone();
+            if writer.offer_checkpoint(|| self.changes_for_writer()) {
+                self.checkpoint.due = false;
             }
         }
     }
 
     /// Everything the writer has not had yet (for the final generation).
     pub fn take_changes(&mut self) -> Changes {
-        self.pipeline.take_changes()
+        self.changes_for_writer()
     }
 
     /// Processes everything still queued (at shutdown).
     pub fn flush(&mut self, now: Stamp) {
+        self.take_inbox();
+        self.process(now, true);
+    }
+
+    fn take_inbox(&mut self) {
         for m in self.inbox.try_iter() {
             match m {
-                MapInput::Odometry(o) => self.odom.push(o),
+                MapInput::Odometry(o) => {
+                    self.tap.send(Event::Odometry(o));
+                    self.odom.push(o);
+                }
                 MapInput::Scan(s) => self.scans.push_back(s),
                 MapInput::Sonar(s) => self.sonar.push_back(s),
             }
         }
-        self.process(now, true);
+    }
+
+    /// The maps' changes for the tap once per its period; they are kept
+    /// for the writer's next checkpoint as well.
+    fn publish_maps(&mut self, now: Stamp) {
+        if !self.tap.maps_due(now) {
+            return;
+        }
+        let c = self.pipeline.take_changes();
+        self.tap.send(Event::Maps {
+            stamp: now,
+            laser: c.laser.clone(),
+            fused: c.fused.clone(),
+        });
+        self.held.absorb(c);
+    }
+
+    /// Everything not yet handed to the writer: what the tap's maps took
+    /// and what changed since.
+    fn changes_for_writer(&mut self) -> Changes {
+        let mut c = std::mem::take(&mut self.held);
+        c.absorb(self.pipeline.take_changes());
+        c
     }
 
     fn ready(&self, stamp: Stamp, now: Stamp, all: bool) -> bool {
@@ -183,6 +215,18 @@ impl MappingWorker {
                 self.scans.pop_front();
                 let odom = self.odom.pose_at(scan.stamp);
                 let out = self.pipeline.on_scan(&scan, odom);
+                if self.tap.is_on() {
+                    let velocity = self
+                        .odom
+                        .newest()
+                        .map_or((0.0, 0.0), |o| (o.v_mps, o.omega_radps));
+                    self.tap.send(Event::Scan {
+                        scan: scan.clone(),
+                        odom,
+                        velocity,
+                        estimate: out.pose,
+                    });
+                }
                 self.pose_tx.send(PoseEstimate {
                     stamp: out.stamp,
                     pose: out.pose,
@@ -199,6 +243,14 @@ impl MappingWorker {
                 self.sonar.pop_front();
                 let odom = &self.odom;
                 self.pipeline.on_sonar(&sweep, &|t| odom.pose_at(t));
+                if self.tap.is_on() {
+                    let at = sweep
+                        .readings
+                        .iter()
+                        .map(|r| odom.pose_at(r.stamp))
+                        .collect();
+                    self.tap.send(Event::Sonar { sweep, odom: at });
+                }
             }
         }
     }

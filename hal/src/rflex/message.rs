@@ -471,7 +471,11 @@ impl Report {
                         readings: vec![],
                     });
                 }
-                expect_len(f, d.len() >= 8 && (d.len() - 8).is_multiple_of(3), "0 or 8 + 3k")?;
+                expect_len(
+                    f,
+                    d.len() >= 8 && (d.len() - 8).is_multiple_of(3),
+                    "0 or 8 + 3k",
+                )?;
                 Report::Sonar {
                     raw_retval: be32(d, 0),
                     raw_timestamp: be32(d, 4),

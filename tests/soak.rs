@@ -1,0 +1,100 @@
+//! The soak benchmark's instruments, on a short run: memory sampled in
+//! simulated time, the series a long run must not keep, and the report.
+
+use std::path::PathBuf;
+use std::time::Duration;
+
+use fusemap::config::Config;
+use fusemap::runtime::simrun::{run_sim, SimOptions, SIM_CONFIG_TOML, TRUTH_PERIOD};
+use fusemap::sim::World;
+use fusemap::soak::{run_soak, SoakOptions};
+
+fn out_dir(name: &str) -> PathBuf {
+    let d = std::env::temp_dir().join(format!("fusemap-soak-{name}-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&d);
+    d
+}
+
+fn sim_config() -> Config {
+    Config::from_toml_str(SIM_CONFIG_TOML, "sim.toml").expect("sim config")
+}
+
+#[test]
+fn memory_is_sampled_in_simulated_time_and_commands_are_kept_only_when_asked() {
+    let world = World::default_world().expect("world");
+    let opts = SimOptions {
+        keep_commands: false,
+        memory_every: Some(Duration::from_secs(5)),
+        ..SimOptions::new(world, Duration::from_secs(30), out_dir("sampled"))
+    };
+    let o = run_sim(&sim_config(), &opts).expect("sim");
+    assert!(o.commands.is_empty(), "{} commands kept", o.commands.len());
+    // 0, 5, ... 25 s (and 30 s if the last sample lands on the end).
+    assert!(
+        (6..=7).contains(&o.memory.len()),
+        "{} samples: {:?}",
+        o.memory.len(),
+        o.memory
+    );
+    for w in o.memory.windows(2) {
+        let dt = w[1].sim_s - w[0].sim_s;
+        assert!((dt - 5.0).abs() < 0.05, "samples {dt} s apart");
+    }
+    assert!(o.memory.iter().all(|m| m.rss_bytes > 1 << 20));
+    // The true trajectory is kept every 100 ms, and still scores the run.
+    let span = o.truth.last().expect("truth").0.since(o.truth[0].0);
+    let expected = span.as_secs_f64() / TRUTH_PERIOD.as_secs_f64() + 1.0;
+    assert!(
+        (o.truth.len() as f64 - expected).abs() <= 1.0,
+        "{} true poses over {span:?}",
+        o.truth.len()
+    );
+    let sim = o.summary.sim.expect("sim report");
+    assert!(
+        sim.poses_compared as usize + 3 >= o.trajectory.len(),
+        "{} of {} poses scored",
+        sim.poses_compared,
+        o.trajectory.len()
+    );
+    let _ = std::fs::remove_dir_all(&opts.out_dir);
+}
+
+#[test]
+fn a_short_soak_reports_its_samples_and_a_slope_and_writes_soak_json() {
+    let dir = out_dir("report");
+    let opts = SoakOptions {
+        world_name: "default".into(),
+        world: World::default_world().expect("world"),
+        duration: Duration::from_secs(60),
+        every: Duration::from_secs(10),
+        seed: 2,
+        out_dir: dir.clone(),
+        progress: false,
+        stop: None,
+        command: "test".into(),
+    };
+    let r = run_soak(&sim_config(), &opts).expect("soak");
+    assert!(r.samples.len() >= 6, "{} samples", r.samples.len());
+    assert!(
+        (r.sim_hours * 3600.0 - 60.0).abs() < 1.0,
+        "{} h",
+        r.sim_hours
+    );
+    assert!(
+        (r.warm_up_h * 3600.0 - 15.0).abs() < 1.0,
+        "{} h",
+        r.warm_up_h
+    );
+    assert!(r.rss_peak_mib >= r.rss_first_mib && r.rss_peak_mib >= r.rss_last_mib);
+    assert!(r.slope_mib_per_h.is_finite());
+    assert!(r.trajectory_mib_per_h > 0.0 && r.maps_mib > 0.0, "{r:?}");
+    let json: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(dir.join("soak.json")).expect("soak.json"))
+            .expect("json");
+    assert_eq!(
+        json["samples"].as_array().map(Vec::len),
+        Some(r.samples.len())
+    );
+    assert!(r.table().contains("MiB/h"), "{}", r.table());
+    let _ = std::fs::remove_dir_all(&dir);
+}
