@@ -18,6 +18,7 @@ use std::time::Duration;
 use anyhow::Context;
 use tracing::info;
 
+use super::coverage::{CoverageTrack, ReachableSpace};
 use super::devices::{IoTask, Links};
 use super::house::{House, Observer, Spec, StopFlag};
 use super::summary::{RunSummary, SimReport};
@@ -70,6 +71,9 @@ pub struct SimOptions {
     /// Sample the process's resident memory this often (simulated time)
     /// into [`SimOutcome::memory`]: the soak benchmark.
     pub memory_every: Option<Duration>,
+    /// End the run when exploration is done and the robot stands at the
+    /// start (on by default; `duration` is then the most it may take).
+    pub end_when_explored: bool,
 }
 
 impl SimOptions {
@@ -93,6 +97,7 @@ impl SimOptions {
             record: RecordOptions::default(),
             keep_commands: true,
             memory_every: None,
+            end_when_explored: true,
         }
     }
 }
@@ -188,6 +193,7 @@ fn prepare(
             trans_noise_frac: opts.odometry_noise_frac,
             rot_noise_frac: opts.odometry_noise_frac,
             battery_v: opts.battery_v,
+            contact_radius_m: Some(cfg.robot_radius_m),
             ..MockBaseConfig::default()
         },
         world.clone(),
@@ -228,8 +234,18 @@ fn prepare(
         write: opts.write.clone(),
         progress: opts.progress,
         record: opts.record.clone(),
+        end_when_explored: opts.end_when_explored,
     };
+    let space = ReachableSpace::of(
+        &world,
+        start,
+        cfg.robot_radius_m,
+        cfg.mapping.grid.cell_size_m,
+    );
     let observer = WorldObserver {
+        coverage: CoverageTrack::new(space),
+        next_coverage: None,
+        start,
         world,
         base: base_handle,
         laser_link,
@@ -258,8 +274,16 @@ fn prepare(
     Ok((spec, observer))
 }
 
+/// How often the coverage of the fused map is measured.
+const COVERAGE_PERIOD: Duration = Duration::from_secs(1);
+
 /// The world's side of a simulated run.
 struct WorldObserver {
+    /// The reachable floor and how much of it m_f knows as free.
+    coverage: CoverageTrack,
+    next_coverage: Option<Stamp>,
+    /// The start pose in the world frame.
+    start: Pose2,
     world: Arc<SimWorld>,
     base: MockBaseHandle,
     laser_link: MemLinkHandle,
@@ -294,6 +318,9 @@ impl Observer for WorldObserver {
         let t0 = *self.t0.get_or_insert(now);
         self.last = now;
         let pose = self.base.true_pose();
+        // People move on, and wait for the robot when it is in their way.
+        self.world
+            .update_people(self.world.now_s(), (pose.x_m, pose.y_m), self.radius_m);
         if self.samples.is_multiple_of(TRUTH_EVERY) {
             self.truth.push((now, self.start_inv.compose(&pose)));
         }
@@ -359,10 +386,29 @@ impl Observer for WorldObserver {
         }
     }
 
-    fn report(&self, trajectory: &[(Stamp, Pose2)]) -> Option<SimReport> {
+    fn after_mapping(&mut self, now: Stamp, pipeline: &Pipeline) {
+        let due = *self.next_coverage.get_or_insert(now);
+        if now >= due {
+            self.next_coverage = Some(due.plus(COVERAGE_PERIOD).max(now));
+            let t = self.t0.map_or(0.0, |t0| now.secs_since(t0));
+            self.coverage.sample(t, pipeline.mapper().fused_map());
+        }
+    }
+
+    fn report(&self, pipeline: &Pipeline) -> Option<SimReport> {
+        // Scored on the optimised poses when loops were closed.
+        let trajectory = pipeline.optimised_trajectory();
+        // The last look at the map: the run's final coverage.
+        let mut coverage = self.coverage.clone();
+        coverage.sample(
+            self.t0.map_or(0.0, |t0| self.last.secs_since(t0)),
+            pipeline.mapper().fused_map(),
+        );
+        let end = self.base.true_pose();
+        let speed = self.base.state().device.true_velocity;
         // Trajectory error against the truth, at every estimated pose.
         let (mut sq, mut sq_th, mut max, mut n) = (0.0, 0.0, 0.0f64, 0u64);
-        for (t, est) in trajectory {
+        for (t, est) in &trajectory {
             if let Some(tr) = truth_at(&self.truth, *t) {
                 let e = (est.x_m - tr.x_m).hypot(est.y_m - tr.y_m);
                 let eth = wrap_angle(est.theta_rad - tr.theta_rad);
@@ -381,6 +427,10 @@ impl Observer for WorldObserver {
             poses_compared: n,
             collisions: self.collisions,
             true_wall_distance: self.true_wall.report(),
+            coverage: coverage.final_report(pipeline.mapper().fused_map()),
+            end_distance_from_start_m: (end.x_m - self.start.x_m).hypot(end.y_m - self.start.y_m),
+            end_speed_mps: speed.v_mps.abs(),
+            end_turn_radps: speed.omega_radps.abs(),
         })
     }
 
