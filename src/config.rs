@@ -1300,6 +1300,44 @@ fn validate_loops(c: &Checker<'_>, l: &crate::loops::LoopsConfig) -> Result<(), 
         0.0,
         10.0,
     )?;
+    c.within(
+        "loops.search_max_turn_rate_deg_s",
+        l.search_max_turn_rate_deg_s,
+        0.1,
+        10_000.0,
+    )?;
+    c.within(
+        "loops.scan_information_scale",
+        l.scan_information_scale,
+        0.0,
+        10.0,
+    )?;
+    c.within(
+        "loops.frontend_memory_m",
+        l.frontend_memory_m,
+        0.0,
+        10_000.0,
+    )?;
+    c.int(
+        "loops.memory_max_span_nodes",
+        l.memory_max_span_nodes as u64,
+        0,
+        100_000,
+    )?;
+    c.within("loops.refine_window_xy_m", l.refine_window_xy_m, 0.01, 5.0)?;
+    c.within(
+        "loops.refine_window_theta_deg",
+        l.refine_window_theta_deg,
+        0.1,
+        45.0,
+    )?;
+    c.within("loops.refine_max_shift_m", l.refine_max_shift_m, 0.0, 10.0)?;
+    c.within(
+        "loops.refine_max_turn_deg",
+        l.refine_max_turn_deg,
+        0.0,
+        90.0,
+    )?;
     c.within("loops.huber_delta", l.huber_delta, 0.1, 1000.0)?;
     c.within("loops.reject_mahalanobis", l.reject_mahalanobis, 1.0, 1e6)?;
     c.int("loops.max_iterations", l.max_iterations as u64, 1, 1000)?;

@@ -277,7 +277,7 @@ impl Pipeline {
         let stamp = Stamp(scan.stamp.0.saturating_add(self.stamp_offset_ns));
         self.trajectory.push((stamp, m.pose));
         if let Some(l) = &mut self.loops {
-            l.on_scan(m.pose, scan);
+            l.on_scan(m.pose, &m.information, scan);
         }
         let poor = m.status == MatchStatus::Poor || flag_poor;
         self.poor += u64::from(poor);

@@ -11,6 +11,7 @@ use std::path::PathBuf;
 use std::time::Duration;
 
 use fusemap::config::Config;
+use fusemap::control::DriveMode;
 use fusemap::hal::sample::{wrap_angle, Pose2, Stamp};
 use fusemap::runtime::simrun::{run_sim, SimOptions, SimOutcome, SIM_CONFIG_TOML};
 use fusemap::sim::World;
@@ -41,7 +42,12 @@ fn config(loops: bool) -> Config {
     } else {
         format!("{SIM_CONFIG_TOML}\n[loops]\nenabled = false\n")
     };
-    Config::from_toml_str(&text, "config/sim.toml").expect("shipped config")
+    let mut cfg = Config::from_toml_str(&text, "config/sim.toml").expect("shipped config");
+    // The wall follower drives the ring round and back along each
+    // corridor for the whole run; exploring would stop once the building
+    // is known.
+    cfg.control.mode = DriveMode::WallFollow;
+    cfg
 }
 
 fn run(world: &str, seed: u64, loops: bool) -> SimOutcome {

@@ -59,18 +59,7 @@ impl Edge {
             ht.1 - self.z.y_m,
             wrap_angle(xj.theta_rad - xi.theta_rad - self.z.theta_rad),
         );
-        #[rustfmt::skip]
-        let ji = Matrix3::new(
-            -c, -s, -s * dx + c * dy,
-             s, -c, -c * dx - s * dy,
-            0.0, 0.0, -1.0,
-        );
-        #[rustfmt::skip]
-        let jj = Matrix3::new(
-             c,  s, 0.0,
-            -s,  c, 0.0,
-            0.0, 0.0, 1.0,
-        );
+        let (ji, jj) = between_jacobians(xi, xj);
         (e, ji, jj)
     }
 
@@ -84,6 +73,26 @@ impl Edge {
         let e = self.error(xi, xj);
         (e.transpose() * self.information * e)[0].max(0.0).sqrt()
     }
+}
+
+/// The Jacobians of xi⁻¹ ∘ xj (x, y in the frame of xi, and θ) with respect
+/// to xi and to xj (map frame x, y, θ).
+pub fn between_jacobians(xi: &Pose2, xj: &Pose2) -> (Matrix3<f64>, Matrix3<f64>) {
+    let (s, c) = xi.theta_rad.sin_cos();
+    let (dx, dy) = (xj.x_m - xi.x_m, xj.y_m - xi.y_m);
+    #[rustfmt::skip]
+        let ji = Matrix3::new(
+            -c, -s, -s * dx + c * dy,
+             s, -c, -c * dx - s * dy,
+            0.0, 0.0, -1.0,
+        );
+    #[rustfmt::skip]
+        let jj = Matrix3::new(
+             c,  s, 0.0,
+            -s,  c, 0.0,
+            0.0, 0.0, 1.0,
+        );
+    (ji, jj)
 }
 
 /// How hard the optimiser tries.

@@ -14,6 +14,7 @@
 use std::sync::Arc;
 
 use crossbeam_channel::{Receiver, Sender};
+use nalgebra::Matrix3;
 
 use super::{Backend, LoopStats, LoopsConfig, Solution};
 use crate::hal::latest::LatestReceiver;
@@ -26,6 +27,9 @@ pub enum ToBackend {
         stamp: Stamp,
         online: Pose2,
         scan: Arc<LaserScan>,
+        /// The matcher's information about `online` (map frame; zero
+        /// when the scan was not matched).
+        information: Matrix3<f64>,
     },
     /// A sweep whose readings' mounts are relative to `reference`.
     Sweep { sweep: SonarSweep, reference: Pose2 },
@@ -133,9 +137,10 @@ impl LoopFront {
         }
     }
 
-    /// One scan at the frontend's pose `online`: a node when the robot has
-    /// moved enough since the last.
-    pub fn on_scan(&mut self, online: Pose2, scan: &LaserScan) {
+    /// One scan at the frontend's pose `online`, with the matcher's
+    /// information about it: a node when the robot has moved enough since
+    /// the last.
+    pub fn on_scan(&mut self, online: Pose2, information: &Matrix3<f64>, scan: &LaserScan) {
         let is_node = self.node_online.last().is_none_or(|last| {
             let d = last.between(&online);
             d.x_m.hypot(d.y_m) >= self.cfg.node_min_travel_m
@@ -147,7 +152,7 @@ impl LoopFront {
             let scan = Arc::new(scan.clone());
             match &mut self.link {
                 Link::Inline(b) => {
-                    b.add_node(scan.stamp, online, scan);
+                    b.add_node(scan.stamp, online, *information, scan);
                     if self.step_on_scan {
                         if let Some(s) = b.step() {
                             self.solution = s;
@@ -159,6 +164,7 @@ impl LoopFront {
                         stamp: scan.stamp,
                         online,
                         scan,
+                        information: *information,
                     };
                     if tx.send(msg).is_err() {
                         self.lost_nodes += 1;

@@ -21,7 +21,10 @@
 //! window, i.e. within three standard deviations of the drift accrued
 //! along the graph's shortest path between the two places; (4) neither
 //! the scan's beams pass through the submap's walls nor the submap's
-//! beams through the scan's ([`MatchGrid::crossings`], both ways); (5) a
+//! beams through the scan's ([`MatchGrid::crossings`], both ways); (4b) the
+//! frontend's matcher, run against a local map of the submap's scans,
+//! finds the same pose within `refine_max_*` (it also refines it and gives
+//! the edge its information); (5) a
 //! correction larger than `confirm_above_m` is confirmed by a second
 //! candidate from a node `confirm_min_separation_m` away implying the
 //! same correction; (6) after the optimisation the loop is not the edge
@@ -46,7 +49,9 @@ use serde::{Deserialize, Serialize};
 use crate::graph::{self, Edge, EdgeKind, SolveOptions};
 use crate::hal::sample::{wrap_angle, LaserScan, Pose2, SonarSweep, Stamp};
 use crate::mapping::{Mapper, MapperConfig};
-use crate::matching::{scan_points, MatcherConfig};
+use crate::matching::local_map::LocalMap;
+use crate::matching::search::{self, Prior, Window};
+use crate::matching::{scan_points, scan_points_with_normals, surface_points, MatcherConfig};
 use correlative::{MatchGrid, SearchWindow};
 
 /// `[loops]`: loop closure's settings.
@@ -75,6 +80,11 @@ pub struct LoopsConfig {
     pub max_view_distance_m: f64,
     /// Of those, the nearest this many are searched.
     pub max_submaps_per_node: usize,
+    /// A node made while the robot turned faster than this is not
+    /// searched: the scan's stamp is good to a few tens of milliseconds,
+    /// which at a fast turn is a degree or more of heading, and a loop
+    /// from it would bend the graph by that much.
+    pub search_max_turn_rate_deg_s: f64,
     /// Only every this many nodes is searched ...
     pub search_every_nodes: usize,
     /// ... and a submap not again for this many nodes after a loop to it
@@ -126,6 +136,28 @@ pub struct LoopsConfig {
     pub seq_sigma_xy_per_m: f64,
     pub seq_sigma_theta_deg: f64,
     pub seq_sigma_theta_per_rad: f64,
+    /// The matcher's information (its Gauss-Newton Hessian) counted at
+    /// this fraction, for sequential and loop edges alike: neighbouring
+    /// points' errors are not independent, so the Hessian claims more
+    /// than the scan knows.
+    pub scan_information_scale: f64,
+    /// The frontend matches each scan against a local map of the scans
+    /// of the last `frontend_memory_m` of travel or so: within that reach
+    /// two poses are tied by the same map, not by a chain of steps. Each
+    /// node gets edges to the nodes 2, 4, 8, ... `memory_max_span_nodes`
+    /// back while they lie within that reach (information from the two
+    /// matches, as for the step; node k only to k − 2ⁱ where 2ⁱ divides
+    /// k), so the graph is as stiff as the frontend was. 0 m: steps only.
+    pub frontend_memory_m: f64,
+    pub memory_max_span_nodes: usize,
+    /// A loop found by the correlative search is refined by the
+    /// frontend's matcher against the submap within this window ...
+    pub refine_window_xy_m: f64,
+    pub refine_window_theta_deg: f64,
+    /// ... and refused when the refinement moves it farther than this
+    /// (the two matchers disagree: the match is not pinned).
+    pub refine_max_shift_m: f64,
+    pub refine_max_turn_deg: f64,
     /// Huber's threshold (Mahalanobis distance) on loop edges.
     pub huber_delta: f64,
     /// After a solve, the most contradicted loop beyond this is dropped.
@@ -153,6 +185,7 @@ impl Default for LoopsConfig {
             max_view_turn_deg: 60.0,
             max_view_distance_m: 3.0,
             max_submaps_per_node: 3,
+            search_max_turn_rate_deg_s: 10.0,
             search_every_nodes: 2,
             submap_rest_nodes: 10,
             point_spacing_m: 0.1,
@@ -183,6 +216,13 @@ impl Default for LoopsConfig {
             seq_sigma_xy_per_m: 0.02,
             seq_sigma_theta_deg: 0.3,
             seq_sigma_theta_per_rad: 0.02,
+            scan_information_scale: 1.0,
+            frontend_memory_m: 100.0,
+            memory_max_span_nodes: 512,
+            refine_window_xy_m: 0.15,
+            refine_window_theta_deg: 3.0,
+            refine_max_shift_m: 0.1,
+            refine_max_turn_deg: 3.0,
             huber_delta: 2.0,
             reject_mahalanobis: 5.0,
             max_iterations: 20,
@@ -198,6 +238,8 @@ impl Default for LoopsConfig {
 pub struct LoopStats {
     pub nodes: u64,
     pub submaps: u64,
+    /// Nodes not searched because the robot turned fast there.
+    pub searches_skipped_turning: u64,
     /// Node × submap pairs searched.
     pub loops_tried: u64,
     pub loops_accepted: u64,
@@ -211,6 +253,8 @@ pub struct LoopStats {
     pub rejected_crossing: u64,
     /// ... a large correction never confirmed ...
     pub rejected_unconfirmed: u64,
+    /// ... the refinement moved it too far or found no match ...
+    pub rejected_refine: u64,
     /// ... dropped after a solve as the edge most contradicted.
     pub rejected_after_solve: u64,
     pub optimisations: u64,
@@ -236,11 +280,15 @@ struct Node {
     stamp: Stamp,
     /// The frontend's estimate when the node was made.
     online: Pose2,
+    /// The matcher's information about `online` (map frame).
+    information: Matrix3<f64>,
     scan: Arc<LaserScan>,
     /// The matchable points, robot frame.
     points: Vec<(f64, f64)>,
     /// Path length along the online trajectory up to here.
     path_m: f64,
+    /// How fast the robot turned since the previous node, rad/s.
+    turn_rate_radps: f64,
 }
 
 /// Consecutive nodes `first..end`, matched in the frame of `first`.
@@ -312,6 +360,10 @@ pub struct Backend {
     drawn_records: usize,
 }
 
+/// Reach of the local map a loop is refined in, metres (beams beyond it
+/// are left out of the map, not the scan).
+const LOOP_MAP_REACH_M: f64 = 15.0;
+
 /// Grids kept for reuse.
 const GRID_CACHE: usize = 8;
 /// Largest match grid, cells (a 60 m × 60 m submap at 5 cm).
@@ -367,9 +419,16 @@ impl Backend {
         &self.edges
     }
 
-    /// Adds a key scan at the frontend's `online` pose; its loop search is
-    /// queued for [`step`](Self::step).
-    pub fn add_node(&mut self, stamp: Stamp, online: Pose2, scan: Arc<LaserScan>) -> usize {
+    /// Adds a key scan at the frontend's `online` pose, with the matcher's
+    /// `information` about that pose (map frame, zero when unmatched); its
+    /// loop search is queued for [`step`](Self::step).
+    pub fn add_node(
+        &mut self,
+        stamp: Stamp,
+        online: Pose2,
+        information: Matrix3<f64>,
+        scan: Arc<LaserScan>,
+    ) -> usize {
         let mut pts = Vec::new();
         let mcfg = MatcherConfig {
             point_spacing_m: self.cfg.point_spacing_m,
@@ -377,14 +436,30 @@ impl Backend {
         };
         scan_points(&scan, &mcfg, &mut pts);
         let k = self.nodes.len();
+        let turn_rate_radps = self.nodes.last().map_or(0.0, |prev| {
+            let dt = stamp.0.saturating_sub(prev.stamp.0) as f64 * 1e-9;
+            let turn = wrap_angle(online.theta_rad - prev.online.theta_rad).abs();
+            if dt > 0.0 {
+                turn / dt
+            } else {
+                f64::INFINITY
+            }
+        });
         let (estimate, path_m) = match self.nodes.last() {
             Some(prev) => {
                 let z = prev.online.between(&online);
+                let scans = relative_information(
+                    &prev.online,
+                    &prev.information,
+                    &online,
+                    &information,
+                    self.cfg.scan_information_scale,
+                );
                 self.edges.push(Edge {
                     from: k - 1,
                     to: k,
                     z,
-                    information: sequential_information(&self.cfg, &z),
+                    information: sequential_information(&self.cfg, &z) + scans,
                     kind: EdgeKind::Sequential,
                     robust: false,
                 });
@@ -395,12 +470,44 @@ impl Backend {
             }
             None => (online, 0.0),
         };
+        // Edges across the frontend's memory.
+        let mut span = 2;
+        // Node k reaches back `span` nodes only when k is a multiple of it
+        // (a skip list): any two nodes are a few edges apart, each node has
+        // two such edges on average, and the factor stays sparse.
+        while span <= self.cfg.memory_max_span_nodes && span <= k && k.is_multiple_of(span) {
+            let j = k - span;
+            let prev = &self.nodes[j];
+            if path_m - prev.path_m > self.cfg.frontend_memory_m {
+                break;
+            }
+            let info = relative_information(
+                &prev.online,
+                &prev.information,
+                &online,
+                &information,
+                self.cfg.scan_information_scale,
+            );
+            if info.iter().any(|v| *v != 0.0) {
+                self.edges.push(Edge {
+                    from: j,
+                    to: k,
+                    z: prev.online.between(&online),
+                    information: info,
+                    kind: EdgeKind::Sequential,
+                    robust: false,
+                });
+            }
+            span *= 2;
+        }
         self.nodes.push(Node {
             stamp,
             online,
+            information,
             scan,
             points: pts,
             path_m,
+            turn_rate_radps,
         });
         self.estimates.push(estimate);
         self.records.push(Record::Node(k));
@@ -537,6 +644,10 @@ impl Backend {
     fn search_node(&mut self, k: usize) {
         self.expire_pending(k);
         if !k.is_multiple_of(self.cfg.search_every_nodes.max(1)) {
+            return;
+        }
+        if self.nodes[k].turn_rate_radps > self.cfg.search_max_turn_rate_deg_s.to_radians() {
+            self.stats.searches_skipped_turning += 1;
             return;
         }
         let here = self.estimates[k];
@@ -713,14 +824,23 @@ impl Backend {
             self.stats.loops_rejected += 1;
             return;
         }
+        // The heading and position checked and refined by the frontend's
+        // own matcher (sub-cell, sub-step), which also says how well the
+        // match pins each direction: the edge's information.
+        let Some((z, information)) = self.refine_loop(k, s, &m.pose) else {
+            self.stats.rejected_refine += 1;
+            self.stats.loops_rejected += 1;
+            return;
+        };
         let edge = Edge {
             from: anchor,
             to: k,
-            z: m.pose,
-            information: loop_information(&self.cfg),
+            z,
+            information,
             kind: EdgeKind::Loop,
             robust: true,
         };
+        let m = correlative::Match { pose: z, ..m };
         // Where node k must go for this loop to hold.
         let target = self.estimates[anchor].compose(&m.pose);
         let correction = target.compose(&self.estimates[k].inverse());
@@ -759,6 +879,75 @@ impl Backend {
                 }
             }
         }
+    }
+
+    /// Node `k`'s scan matched by the frontend's matcher against submap
+    /// `s`'s scans (a local map of them in the submap's frame), starting
+    /// from `guess`: the refined pose and the scan's information about it
+    /// (scaled, with the fallback σ where it says nothing), or `None` when
+    /// the match is poor or lands farther from `guess` than the
+    /// `refine_max_*` allow.
+    fn refine_loop(&self, k: usize, s: usize, guess: &Pose2) -> Option<(Pose2, Matrix3<f64>)> {
+        let sm = self.submaps[s];
+        let mc = &self.matcher;
+        let anchor_inv = self.estimates[sm.first].inverse();
+        let clouds: Vec<Vec<(f64, f64)>> = (sm.first..sm.end)
+            .map(|j| {
+                let rel = anchor_inv.compose(&self.estimates[j]);
+                surface_points(&self.nodes[j].scan, mc, &rel)
+            })
+            .collect();
+        // The window: the scan's own points around the guess (what is
+        // outside cannot be matched).
+        let reach = mc.max_range_m.min(LOOP_MAP_REACH_M);
+        let mut map = LocalMap::new(
+            mc.cell_size_m,
+            2.0 * reach + 2.0 * mc.field_sigma_m * 3.0,
+            mc.field_sigma_m,
+            clouds.len().max(1),
+        );
+        map.recentre(guess.x_m, guess.y_m);
+        for c in clouds {
+            map.push_scan(c);
+        }
+        let (mut pts, mut nrm) = (Vec::new(), Vec::new());
+        scan_points_with_normals(&self.nodes[k].scan, mc, &mut pts, &mut nrm);
+        if pts.len() < mc.min_points {
+            return None;
+        }
+        let c = &self.cfg;
+        let prior = Prior {
+            mean: *guess,
+            // Wide: the scan decides inside the window.
+            sigma_xy_m: 1.0,
+            sigma_theta_rad: 0.5,
+        };
+        let window = Window {
+            xy_m: c.refine_window_xy_m,
+            theta_rad: c.refine_window_theta_deg.to_radians(),
+            centre: None,
+        };
+        let found = search::search(&map, &pts, &nrm, &prior, &window, &mc.search_params());
+        let d = guess.between(&found.pose);
+        let far = d.x_m.hypot(d.y_m) > c.refine_max_shift_m
+            || d.theta_rad.abs() > c.refine_max_turn_deg.to_radians();
+        if found.at_edge || far || found.quality < c.min_score {
+            tracing::debug!(
+                node = k,
+                submap = s,
+                shift_m = d.x_m.hypot(d.y_m),
+                turn_deg = d.theta_rad.to_degrees(),
+                quality = found.quality,
+                at_edge = found.at_edge,
+                "loop refused: the refinement disagrees"
+            );
+            return None;
+        }
+        // The Hessian is about the pose in the submap's frame, which is
+        // the edge's frame (the anchor's).
+        let info = found.information * c.scan_information_scale + loop_information(c);
+        let info = 0.5 * (info + info.transpose());
+        Some((found.pose, info))
     }
 
     /// The free-space check the other way round: node `k`'s points, placed
@@ -965,7 +1154,34 @@ pub fn sequential_information(cfg: &LoopsConfig, z: &Pose2) -> Matrix3<f64> {
     diag_information(sxy, sth)
 }
 
-/// The information of a loop edge.
+/// What two matched scans say about the step between them: each pose's
+/// covariance (the inverse of the matcher's information times `scale`,
+/// with a floor of 1 m and 1 rad where the scan says nothing) carried
+/// through the step's Jacobians. Zero when `scale` is zero.
+pub fn relative_information(
+    a: &Pose2,
+    info_a: &Matrix3<f64>,
+    b: &Pose2,
+    info_b: &Matrix3<f64>,
+    scale: f64,
+) -> Matrix3<f64> {
+    if scale <= 0.0 {
+        return Matrix3::zeros();
+    }
+    let cov = |i: &Matrix3<f64>| (i * scale + Matrix3::identity()).try_inverse();
+    let (Some(ca), Some(cb)) = (cov(info_a), cov(info_b)) else {
+        return Matrix3::zeros();
+    };
+    let (ja, jb) = graph::between_jacobians(a, b);
+    let s = ja * ca * ja.transpose() + jb * cb * jb.transpose();
+    match s.try_inverse() {
+        Some(i) if i.iter().all(|v| v.is_finite()) => 0.5 * (i + i.transpose()),
+        _ => Matrix3::zeros(),
+    }
+}
+
+/// The least information of a loop edge (the fallback where the
+/// refinement's Hessian says nothing).
 pub fn loop_information(cfg: &LoopsConfig) -> Matrix3<f64> {
     diag_information(cfg.loop_sigma_xy_m, cfg.loop_sigma_theta_deg.to_radians())
 }

@@ -741,7 +741,11 @@ impl ScanMatcher {
 /// distance to the surface rather than to the beams' end points: with
 /// points alone it dips between them, and a new scan's points, which fall
 /// elsewhere along the wall, pull the pose along it.
-fn surface_points(scan: &LaserScan, cfg: &MatcherConfig, pose: &Pose2) -> Vec<(f64, f64)> {
+pub(crate) fn surface_points(
+    scan: &LaserScan,
+    cfg: &MatcherConfig,
+    pose: &Pose2,
+) -> Vec<(f64, f64)> {
     let robot = pose;
     let mut out = Vec::new();
     let mut last: Option<(f64, f64)> = None;

@@ -126,8 +126,9 @@ fn take(backend: &mut Backend, m: ToBackend) {
             stamp,
             online,
             scan,
+            information,
         } => {
-            backend.add_node(stamp, online, scan);
+            backend.add_node(stamp, online, information, scan);
         }
         ToBackend::Sweep { sweep, reference } => backend.add_sweep(&sweep, &reference),
     }
