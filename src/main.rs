@@ -131,6 +131,9 @@ enum Cmd {
         /// is revised; trajectory.tum holds the online estimates).
         #[arg(long)]
         no_loop_closure: bool,
+        /// Loop closure on (off by default, see docs/loops.md).
+        #[arg(long, conflicts_with = "no_loop_closure")]
+        loop_closure: bool,
         /// Output directory.
         #[arg(long, default_value = "replay-out")]
         out: PathBuf,
@@ -410,7 +413,7 @@ fn check_config(file: &std::path::Path, no_devices: bool) -> anyhow::Result<()> 
 fn replay(
     log: PathBuf,
     no_odometry: bool,
-    no_loop_closure: bool,
+    (no_loop_closure, loop_closure): (bool, bool),
     out: PathBuf,
     laser_max_range: Option<f32>,
     sonar_max_range: f32,
@@ -426,7 +429,11 @@ fn replay(
     }
     opts.mcap = mcap;
     opts.pipeline.use_odometry = !no_odometry;
-    opts.pipeline.loops.enabled = !no_loop_closure;
+    if no_loop_closure {
+        opts.pipeline.loops.enabled = false;
+    } else if loop_closure {
+        opts.pipeline.loops.enabled = true;
+    }
     if let Some(m) = max_extent {
         let limit = fusemap::mapping::grid::MAX_EXTENT_LIMIT_M;
         if !(m.is_finite() && m > 0.0 && m <= limit) {
@@ -816,6 +823,7 @@ fn main() -> ExitCode {
             log,
             no_odometry,
             no_loop_closure,
+            loop_closure,
             out,
             laser_max_range,
             sonar_max_range,
@@ -826,7 +834,7 @@ fn main() -> ExitCode {
         } => replay(
             log,
             no_odometry,
-            no_loop_closure,
+            (no_loop_closure, loop_closure),
             out,
             laser_max_range,
             sonar_max_range,

@@ -37,12 +37,10 @@ fn out_dir(name: &str, seed: u64) -> PathBuf {
 }
 
 fn config(loops: bool) -> Config {
-    let text = if loops {
-        SIM_CONFIG_TOML.to_string()
-    } else {
-        format!("{SIM_CONFIG_TOML}\n[loops]\nenabled = false\n")
-    };
-    let mut cfg = Config::from_toml_str(&text, "config/sim.toml").expect("shipped config");
+    let mut cfg =
+        Config::from_toml_str(SIM_CONFIG_TOML, "config/sim.toml").expect("shipped config");
+    // Off by default (`docs/loops.md`): switched on here explicitly.
+    cfg.loops.enabled = loops;
     // The wall follower drives the ring round and back along each
     // corridor for the whole run; exploring would stop once the building
     // is known.

@@ -58,7 +58,10 @@ use correlative::{MatchGrid, SearchWindow};
 #[derive(Clone, Debug, PartialEq, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct LoopsConfig {
-    /// Off: the paper's behaviour (no pose is ever revised).
+    /// Off: the paper's behaviour (no pose is ever revised). Off by
+    /// default: with the frontend's 1000-scan local map, measured loop
+    /// closure does not yet beat the frontend alone (`docs/loops.md`,
+    /// "Why off by default").
     pub enabled: bool,
     /// A scan becomes a node after this much travel ...
     pub node_min_travel_m: f64,
@@ -176,7 +179,7 @@ pub struct LoopsConfig {
 impl Default for LoopsConfig {
     fn default() -> Self {
         LoopsConfig {
-            enabled: true,
+            enabled: false,
             node_min_travel_m: 0.2,
             node_min_turn_deg: 10.0,
             submap_nodes: 15,
