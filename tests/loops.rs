@@ -61,16 +61,20 @@ fn run(world: &str, seed: u64, loops: bool) -> SimOutcome {
     o
 }
 
-/// The true pose nearest to `t` (sampled every 20 ms).
+/// The true pose at `t`, interpolated between the simulator's samples
+/// (every `TRUTH_PERIOD`, 100 ms: the nearest one alone is up to 50 ms
+/// off, 1.5 cm at the follower's speed); the first or last sample outside
+/// them.
 fn truth_at(truth: &[(Stamp, Pose2)], t: Stamp) -> Pose2 {
-    let i = truth.partition_point(|(s, _)| *s < t);
-    let pick = match (i.checked_sub(1), truth.get(i)) {
-        (Some(a), Some(b)) if t.0 - truth[a].0 .0 < b.0 .0 - t.0 => a,
-        (_, Some(_)) => i,
-        (Some(a), None) => a,
+    let i = truth.partition_point(|(s, _)| *s <= t);
+    match (i.checked_sub(1).map(|a| truth[a]), truth.get(i)) {
+        (Some((ta, a)), Some(&(tb, b))) => {
+            a.lerp(&b, t.secs_since(ta) / tb.secs_since(ta).max(1e-9))
+        }
+        (Some((_, a)), None) => a,
+        (None, Some(&(_, b))) => b,
         (None, None) => panic!("no truth"),
-    };
-    truth[pick].1
+    }
 }
 
 /// Each accepted loop against the truth: (translation, rotation) errors.
@@ -126,31 +130,35 @@ fn the_ring_closes_true_loops_and_no_false_one_on_three_seeds() {
 }
 
 /// Known failure, kept visible (`cargo test --test daemon loops:: --
-/// --ignored`): since the simulator runs the robot's laser (mm mode, 8.18
-/// m) with the motion model of its odometry (`config/sim.toml`), the
-/// optimised trajectory is worse than the online one on some seeds
+/// --include-ignored`): since the simulator runs the robot's laser (mm
+/// mode, 8.18 m) with the motion model of its odometry (`config/sim.toml`),
+/// the optimised trajectory is worse than the online one on some seeds
 /// although every loop is right to a few centimetres. Measured (debug,
-/// RMS online -> optimised): mm 0.042 -> 0.053, 0.069 -> 0.026,
-/// 0.093 -> 0.055 m on seeds 1-3; cm 0.038 -> 0.032, 0.049 -> 0.035,
-/// 0.039 -> 0.067 m, so pinning cm does not mend it; cm with the matcher's
-/// default motion model (this test's setting before) passes: 0.028 ->
-/// 0.032, 0.036 -> 0.045, 0.039 -> 0.034 m. The bound is the one loop
-/// closure met before and stays.
+/// RMS online -> optimised, seeds 1-3): mm 0.041 -> 0.052, 0.068 -> 0.024,
+/// 0.093 -> 0.054 m; cm 0.037 -> 0.031, 0.048 -> 0.034, 0.038 -> 0.067 m,
+/// so pinning cm does not mend it; cm with the matcher's default motion
+/// model (this test's setting before) passes on all three. The bound is
+/// the one loop closure met before and stays.
 #[test]
-#[ignore = "fails since the robot's mm laser and odometry model in config/sim.toml: ring seed 1 optimised 0.053 m rms against 0.042 m online (see the comment)"]
+#[ignore = "fails since the robot's mm laser and odometry model in config/sim.toml: ring seed 1 optimised 0.052 m rms against 0.041 m online (see the comment)"]
 fn the_ring_optimised_trajectory_is_no_worse_than_the_online_one_on_three_seeds() {
-    for seed in 1..=3 {
-        let o = run("ring", seed, true);
-        let (online, optimised) = (
-            rms(&o.trajectory_online, &o.truth),
-            rms(&o.trajectory, &o.truth),
-        );
-        assert!(
-            optimised <= online + 0.01,
-            "seed {seed}: optimised {optimised:.3} m rms, online {online:.3} m; loops (m, deg) {:?}",
-            loop_errors(&o)
-        );
-    }
+    // Every seed is run before judging, so a failure shows all three.
+    let figures: Vec<(u64, f64, f64)> = (1..=3)
+        .map(|seed| {
+            let o = run("ring", seed, true);
+            (
+                seed,
+                rms(&o.trajectory_online, &o.truth),
+                rms(&o.trajectory, &o.truth),
+            )
+        })
+        .collect();
+    assert!(
+        figures
+            .iter()
+            .all(|&(_, online, optimised)| optimised <= online + 0.01),
+        "(seed, online, optimised) m rms: {figures:.3?}"
+    );
 }
 
 #[test]
