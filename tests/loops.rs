@@ -8,6 +8,7 @@
 //! the online trajectory unchanged.
 
 use std::path::PathBuf;
+use std::sync::atomic::{AtomicUsize, Ordering};
 use std::time::Duration;
 
 use fusemap::config::Config;
@@ -27,9 +28,14 @@ const FALSE_THETA_DEG: f64 = 2.5;
 /// speed) is done after about 260 s.
 const RUN_S: f64 = 300.0;
 
+/// A directory of its own for every run: the tests run in parallel and
+/// two of them run the same world and seed (with loops on and off), which
+/// shared one directory and raced on its files.
 fn out_dir(name: &str, seed: u64) -> PathBuf {
+    static RUNS: AtomicUsize = AtomicUsize::new(0);
+    let n = RUNS.fetch_add(1, Ordering::Relaxed);
     let d = std::env::temp_dir().join(format!(
-        "fusemap-loops-{name}-{seed}-{}",
+        "fusemap-loops-{name}-{seed}-{}-{n}",
         std::process::id()
     ));
     let _ = std::fs::remove_dir_all(&d);
