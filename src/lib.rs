@@ -6,7 +6,9 @@
 pub mod bench;
 pub mod config;
 pub mod control;
+pub mod graph;
 pub mod io;
+pub mod loops;
 pub mod mapping;
 pub mod matching;
 pub mod mockpty;

@@ -5,6 +5,7 @@ mod e2e;
 mod hardening_input;
 mod io;
 mod live;
+mod loops;
 mod mapping;
 mod mock_cli;
 mod poses;

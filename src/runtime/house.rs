@@ -399,6 +399,9 @@ impl House {
             .spawn(move || route_forever(router, events, router_stop))
             .context("starting the router thread")?;
 
+        // Loop closure's back end, off the real-time threads.
+        let loops_thread = super::loops::spawn(&mut mapping.pipeline)?;
+
         // Mapping thread. A panic in a tick stops the robot at once (the
         // control loop reads `mapping_failed`) and ends the loop; the
         // watchdog then lets systemd restart the daemon.
@@ -524,6 +527,7 @@ impl House {
             .join()
             .map_err(|_| anyhow::anyhow!("mapping thread panicked"))?;
         mapping.flush(clock.now());
+        super::loops::rejoin(&mut mapping.pipeline, loops_thread);
         let record = finish_recording(&mut mapping, recorder);
         let _ = (cfg, health, status);
         let (last, job) = prepare_last(
@@ -584,6 +588,8 @@ impl House {
             started,
         } = self;
         let mut observer = observer;
+        // Loop closure inline but outside the mapping tick (deterministic).
+        super::loops::defer(&mut mapping.pipeline);
         // Simulated time waits for the recorder rather than drop: the
         // recording is whole and the run the same.
         mapping.tap.set_lossless(true);
@@ -631,6 +637,7 @@ impl House {
             if now.0 >= s_map.next_ns() {
                 mapping.stats.skipped(s_map.advance(now.0));
                 mapping.tick(now);
+                super::loops::step_simulated(&mut mapping.pipeline);
                 observer.after_mapping(now, &mapping.pipeline);
             }
             if let (Some(sch), Some(worker)) = (s_exp.as_mut(), explore.as_mut()) {
@@ -739,6 +746,8 @@ fn prepare_last<O: Observer>(
     started: Instant,
     record: Option<RecordReport>,
 ) -> anyhow::Result<(Last<O>, LastGeneration)> {
+    // The final solve and the maps redrawn at it (with loop closure).
+    mapping.pipeline.finish_loops();
     let sim = observer.report(&mapping.pipeline);
     let mut summary = RunSummary::collect(
         started.elapsed(),
@@ -752,9 +761,18 @@ fn prepare_last<O: Observer>(
     );
     summary.record = record;
     let mut extras = observer.files();
+    if mapping.pipeline.loops().is_some() {
+        let mut online = Vec::new();
+        for (t, p) in mapping.pipeline.trajectory() {
+            // Writing into a Vec cannot fail.
+            let _ = crate::io::tum::write_line(&mut online, *t, p);
+        }
+        extras.push(("trajectory-online.tum", online));
+    }
     extras.push(("summary.json", summary.to_json()?));
     let job = LastGeneration {
         changes: mapping.take_changes(),
+        closed: mapping.pipeline.closed_outputs().map(Box::new),
         extras,
     };
     Ok((

@@ -18,6 +18,7 @@ pub mod health;
 pub mod house;
 pub mod hub;
 pub mod live;
+pub mod loops;
 pub mod notify;
 pub mod odom_buffer;
 pub mod signals;

@@ -105,8 +105,14 @@ impl SimOptions {
 /// What a simulated run leaves behind, for tests.
 pub struct SimOutcome {
     pub summary: RunSummary,
-    /// The estimated trajectory (map frame = the start pose's frame).
+    /// The estimated trajectory (map frame = the start pose's frame),
+    /// optimised when loops were closed.
     pub trajectory: Vec<(Stamp, Pose2)>,
+    /// The frontend's own estimates (the same without loop closure).
+    pub trajectory_online: Vec<(Stamp, Pose2)>,
+    /// Accepted loops (empty without loop closure): the stamps of the two
+    /// key scans and the second's pose in the first's frame.
+    pub loops: Vec<(Stamp, Stamp, Pose2)>,
     /// The true trajectory in the same frame, every [`TRUTH_PERIOD`].
     pub truth: Vec<(Stamp, Pose2)>,
     /// Commands the control loop sent, with their times (empty unless
@@ -150,7 +156,14 @@ pub fn run_sim(cfg: &Config, opts: &SimOptions) -> anyhow::Result<SimOutcome> {
 fn outcome(done: super::house::Finished<WorldObserver>) -> SimOutcome {
     SimOutcome {
         summary: done.summary,
-        trajectory: done.pipeline.trajectory().to_vec(),
+        trajectory: done.pipeline.optimised_trajectory(),
+        trajectory_online: done.pipeline.trajectory().to_vec(),
+        loops: done
+            .pipeline
+            .loops()
+            .and_then(|l| l.backend())
+            .map(|b| b.loop_constraints())
+            .unwrap_or_default(),
         truth: done.observer.truth,
         commands: done.observer.commands,
         memory: done.observer.memory,
@@ -383,7 +396,8 @@ impl Observer for WorldObserver {
     }
 
     fn report(&self, pipeline: &Pipeline) -> Option<SimReport> {
-        let trajectory = pipeline.trajectory();
+        // Scored on the optimised poses when loops were closed.
+        let trajectory = pipeline.optimised_trajectory();
         // The last look at the map: the run's final coverage.
         let mut coverage = self.coverage.clone();
         coverage.sample(
@@ -394,7 +408,7 @@ impl Observer for WorldObserver {
         let speed = self.base.state().device.true_velocity;
         // Trajectory error against the truth, at every estimated pose.
         let (mut sq, mut sq_th, mut max, mut n) = (0.0, 0.0, 0.0f64, 0u64);
-        for (t, est) in trajectory {
+        for (t, est) in &trajectory {
             if let Some(tr) = truth_at(&self.truth, *t) {
                 let e = (est.x_m - tr.x_m).hypot(est.y_m - tr.y_m);
                 let eth = wrap_angle(est.theta_rad - tr.theta_rad);
