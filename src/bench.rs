@@ -83,6 +83,14 @@ pub struct BenchRow {
     pub end_from_start_m: f64,
     pub poor_matches: u64,
     pub scans: u64,
+    /// m_l and m_f against the true world at 0.15 m (`src/sim/score.rs`);
+    /// NaN where the world has no glass or no low obstacle in view.
+    pub ml_precision: f64,
+    pub ml_recall: f64,
+    pub mf_precision: f64,
+    pub mf_recall: f64,
+    pub mf_recall_glass: f64,
+    pub mf_recall_low: f64,
     pub wall_time_s: f64,
     /// Why the run did not finish; its figures are then zero.
     #[serde(skip_serializing_if = "Option::is_none")]
@@ -125,6 +133,12 @@ impl BenchRow {
             end_from_start_m: sim.end_distance_from_start_m,
             poor_matches: s.mapping.poor_matches,
             scans: s.mapping.scans,
+            ml_precision: sim.maps.laser.precision,
+            ml_recall: sim.maps.laser.recall,
+            mf_precision: sim.maps.fused.precision,
+            mf_recall: sim.maps.fused.recall,
+            mf_recall_glass: sim.maps.fused.recall_glass.unwrap_or(f64::NAN),
+            mf_recall_low: sim.maps.fused.recall_low.unwrap_or(f64::NAN),
             wall_time_s: s.wall_time_s,
             error: None,
         }
@@ -184,6 +198,12 @@ pub const COLUMNS: &[Column] = &[
     col("t95 s", "t95_s", 0, |r| r.t95_s.unwrap_or(f64::NAN)),
     col("end m", "end_from_start_m", 2, |r| r.end_from_start_m),
     col("poor matches", "poor_matches", 0, |r| r.poor_matches as f64),
+    col("m_l prec", "ml_precision", 3, |r| r.ml_precision),
+    col("m_l rec", "ml_recall", 3, |r| r.ml_recall),
+    col("m_f prec", "mf_precision", 3, |r| r.mf_precision),
+    col("m_f rec", "mf_recall", 3, |r| r.mf_recall),
+    col("m_f glass", "mf_recall_glass", 3, |r| r.mf_recall_glass),
+    col("m_f low", "mf_recall_low", 3, |r| r.mf_recall_low),
 ];
 
 /// One world over its seeds: the mean and the maximum of every column, over

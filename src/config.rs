@@ -1135,6 +1135,30 @@ fn validate_mapping(c: &Checker<'_>, m: &MapperConfig) -> Result<(), ConfigError
         10.0,
     )?;
     c.int("mapping.fusion.sonar_hold_ms", f.sonar_hold_ms, 0, 60_000)?;
+    c.int(
+        "mapping.fusion.sonar_views",
+        u64::from(f.sonar_views),
+        1,
+        u64::from(crate::mapping::fusion::MAX_SONAR_VIEWS),
+    )?;
+    c.within(
+        "mapping.fusion.sonar_view_spacing_m",
+        f.sonar_view_spacing_m,
+        0.0,
+        5.0,
+    )?;
+    c.within(
+        "mapping.fusion.sonar_carve_weight",
+        f.sonar_carve_weight,
+        0.0,
+        1.0,
+    )?;
+    c.within(
+        "mapping.fusion.sonar_occupied_weight",
+        f.sonar_occupied_weight,
+        0.0,
+        1.0,
+    )?;
     Ok(())
 }
 

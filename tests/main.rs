@@ -2,6 +2,7 @@
 
 mod control;
 mod e2e;
+mod fused;
 mod hardening_input;
 mod io;
 mod live;

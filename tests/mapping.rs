@@ -817,8 +817,9 @@ fn pgm_and_yaml_read_back_give_the_same_occupancy_classes() {
 }
 
 #[test]
-fn png_shows_sonar_only_obstacles_in_purple_and_the_trajectory() {
+fn png_shows_sonar_only_obstacles_in_purple_and_the_trajectory_upscaled() {
     use fusemap::io::mapfile::{write_png, PNG_OCCUPIED, PNG_SONAR_ONLY, PNG_TRAJECTORY};
+    use fusemap::io::mapimage::{PngLayout, STRIP_PX};
     let world = glass_corridor();
     let poses = corridor_poses();
     let mut mapper = Mapper::new(MapperConfig::default());
@@ -831,31 +832,58 @@ fn png_shows_sonar_only_obstacles_in_purple_and_the_trajectory() {
     let mut buf = vec![0; reader.output_buffer_size().expect("size")];
     let info = reader.next_frame(&mut buf).expect("frame");
     let g = mapper.fused_map();
-    // The image covers the known cells and the trajectory (which starts
-    // behind the first scan's reach).
-    let mut b = g.bounds().expect("bounds");
+    // The image covers the known cells, the origin and the trajectory
+    // (which starts behind the first scan's reach), each cell several
+    // pixels wide, with the strip for the scale bar below.
+    let origin = fusemap::mapping::CellIndex::new(0, 0);
+    let mut b = g
+        .bounds()
+        .expect("bounds")
+        .union(&fusemap::mapping::CellRect {
+            min: origin,
+            max: origin,
+        });
     for p in &poses {
         let c = g.cell_of(p.x_m, p.y_m);
         b = b.union(&fusemap::mapping::CellRect { min: c, max: c });
     }
     assert!(b.min.ix < g.bounds().expect("bounds").min.ix);
+    let layout = PngLayout::of(g, &poses);
+    assert_eq!(layout.rect, b);
+    assert!(
+        layout.scale >= 4,
+        "a 5 cm cell is visible: {}",
+        layout.scale
+    );
     assert_eq!(
         (info.width as usize, info.height as usize),
-        (b.width(), b.height())
+        (
+            (b.width() * layout.scale).max(200),
+            b.height() * layout.scale + STRIP_PX
+        )
     );
-    let pixel = |x: f64, y: f64| {
-        let c = g.cell_of(x, y);
-        let (col, row) = ((c.ix - b.min.ix) as usize, (b.max.iy - c.iy) as usize);
-        let i = (row * b.width() + col) * 3;
+    let w = info.width as usize;
+    let pixel = |col: usize, row: usize| {
+        let i = (row * w + col) * 3;
         [buf[i], buf[i + 1], buf[i + 2]]
     };
-    assert_eq!(pixel(3.02, 0.011), PNG_SONAR_ONLY, "glass door");
+    // The middle of a cell's square.
+    let cell = |x: f64, y: f64| {
+        let (col, row) = layout.cell_pixel(g.cell_of(x, y));
+        pixel(col + layout.scale / 2, row + layout.scale / 2)
+    };
+    assert_eq!(cell(3.02, 0.011), PNG_SONAR_ONLY, "glass door");
     assert_eq!(
-        pixel(6.02, 0.011),
+        cell(6.02, 0.011),
         PNG_OCCUPIED,
         "end wall, seen by the laser"
     );
-    assert_eq!(pixel(0.6, 0.011), PNG_TRAJECTORY);
+    let (px, py) = layout.point_pixel(0.6, 0.011);
+    assert_eq!(pixel(px as usize, py as usize), PNG_TRAJECTORY);
+    // The scale bar: a black bar in the strip, starting at the left.
+    let strip_row = b.height() * layout.scale + 23;
+    assert_eq!(pixel(10, strip_row), PNG_OCCUPIED, "scale bar");
+    assert_eq!(pixel(20, strip_row), PNG_OCCUPIED, "scale bar");
     std::fs::remove_dir_all(&dir).ok();
 }
 

@@ -1,5 +1,6 @@
 //! Map files: the ROS map_server pair `NAME.pgm` + `NAME.yaml` (for m_l or
-//! m_f), a reader for that pair, and a colour PNG for people.
+//! m_f) and a reader for that pair; the colour PNG for people is
+//! [`crate::io::mapimage`]'s.
 //!
 //! Owns the file formats only; it never changes a map and never decides
 //! which map to write or when. Every file goes through
@@ -21,7 +22,6 @@ use std::path::{Path, PathBuf};
 
 use anyhow::{bail, ensure, Context};
 
-use crate::hal::sample::Pose2;
 use crate::io::atomic::write_atomic_with;
 use crate::mapping::{CellIndex, CellRect, Occupancy, OccupancyGrid};
 
@@ -34,13 +34,10 @@ pub const PGM_UNKNOWN: u8 = 205;
 pub const YAML_OCCUPIED_THRESH: f64 = 0.65;
 pub const YAML_FREE_THRESH: f64 = 0.196;
 
-/// PNG colours (RGB).
-pub const PNG_FREE: [u8; 3] = [250, 250, 250];
-pub const PNG_UNKNOWN: [u8; 3] = [190, 190, 190];
-pub const PNG_OCCUPIED: [u8; 3] = [20, 20, 20];
-/// Cells only sonar marked occupied: purple, as in the paper's figures.
-pub const PNG_SONAR_ONLY: [u8; 3] = [150, 40, 200];
-pub const PNG_TRAJECTORY: [u8; 3] = [230, 60, 30];
+/// The PNG for people is drawn in [`crate::io::mapimage`].
+pub use crate::io::mapimage::{
+    write_png, PNG_FREE, PNG_OCCUPIED, PNG_SONAR_ONLY, PNG_TRAJECTORY, PNG_UNKNOWN,
+};
 
 /// A refusal to read an image bigger than this many pixels (a hostile or
 /// corrupt header must not make us allocate gigabytes).
@@ -361,95 +358,6 @@ pub fn read_ros_map(yaml_path: &Path) -> anyhow::Result<LoadedMap> {
     })
 }
 
-/// Writes a PNG of `map` for people: free, unknown and occupied in greys;
-/// where `laser_only` is given, cells occupied in `map` but not in it (only
-/// sonar made them so) in purple; the trajectory as a polyline on top.
-pub fn write_png(
-    path: &Path,
-    map: &OccupancyGrid,
-    laser_only: Option<&OccupancyGrid>,
-    trajectory: &[Pose2],
-) -> anyhow::Result<()> {
-    let mut rect = extent(map);
-    let traj: Vec<CellIndex> = trajectory
-        .iter()
-        .map(|p| map.cell_of(p.x_m, p.y_m))
-        .collect();
-    for c in &traj {
-        rect = rect.union(&CellRect { min: *c, max: *c });
-    }
-    let (w, h) = (rect.width(), rect.height());
-    ensure!(
-        w * h <= MAX_PIXELS,
-        "a PNG of {w} × {h} pixels is too large"
-    );
-    let mut rgb = Vec::with_capacity(w * h * 3);
-    for_each_pixel(&rect, |c| {
-        let colour = match map.occupancy(c) {
-            Occupancy::Occupied => match laser_only {
-                Some(l) if l.occupancy(c) != Occupancy::Occupied => PNG_SONAR_ONLY,
-                _ => PNG_OCCUPIED,
-            },
-            Occupancy::Free => PNG_FREE,
-            Occupancy::Unknown => PNG_UNKNOWN,
-        };
-        rgb.extend_from_slice(&colour);
-    });
-    let mut put = |c: CellIndex| {
-        if rect.contains(c) {
-            let col = (c.ix - rect.min.ix) as usize;
-            let row = (rect.max.iy - c.iy) as usize;
-            let i = (row * w + col) * 3;
-            rgb[i..i + 3].copy_from_slice(&PNG_TRAJECTORY);
-        }
-    };
-    if traj.len() == 1 {
-        put(traj[0]);
-    }
-    for seg in traj.windows(2) {
-        line_cells(seg[0], seg[1], &mut put);
-    }
-    let (w32, h32) = (
-        u32::try_from(w).context("PNG width")?,
-        u32::try_from(h).context("PNG height")?,
-    );
-    write_atomic_with(path, |out| {
-        let mut enc = png::Encoder::new(out, w32, h32);
-        enc.set_color(png::ColorType::Rgb);
-        enc.set_depth(png::BitDepth::Eight);
-        let mut writer = enc.write_header().map_err(std::io::Error::other)?;
-        writer
-            .write_image_data(&rgb)
-            .map_err(std::io::Error::other)?;
-        writer.finish().map_err(std::io::Error::other)
-    })
-    .with_context(|| format!("writing {}", path.display()))
-}
-
-/// Bresenham's line between two cells, both ends included.
-fn line_cells(a: CellIndex, b: CellIndex, put: &mut impl FnMut(CellIndex)) {
-    let (mut x, mut y) = (i64::from(a.ix), i64::from(a.iy));
-    let (x1, y1) = (i64::from(b.ix), i64::from(b.iy));
-    let (dx, dy) = ((x1 - x).abs(), -(y1 - y).abs());
-    let (sx, sy) = (if x < x1 { 1 } else { -1 }, if y < y1 { 1 } else { -1 });
-    let mut err = dx + dy;
-    loop {
-        put(CellIndex::new(x as i32, y as i32));
-        if x == x1 && y == y1 {
-            return;
-        }
-        let e2 = 2 * err;
-        if e2 >= dy {
-            err += dy;
-            x += sx;
-        }
-        if e2 <= dx {
-            err += dx;
-            y += sy;
-        }
-    }
-}
-
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -518,18 +426,5 @@ mod tests {
         assert!(!m.negate);
         let e = parse_ros_yaml("image: a.pgm\nresolution: 0.05\n").expect_err("missing");
         assert!(format!("{e:#}").contains("origin"), "{e:#}");
-    }
-
-    #[test]
-    fn bresenham_line_is_connected_and_hits_both_ends() {
-        let mut cells = Vec::new();
-        line_cells(CellIndex::new(0, 0), CellIndex::new(-7, 3), &mut |c| {
-            cells.push(c)
-        });
-        assert_eq!(cells.first(), Some(&CellIndex::new(0, 0)));
-        assert_eq!(cells.last(), Some(&CellIndex::new(-7, 3)));
-        for w in cells.windows(2) {
-            assert!((w[1].ix - w[0].ix).abs() <= 1 && (w[1].iy - w[0].iy).abs() <= 1);
-        }
     }
 }

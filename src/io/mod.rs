@@ -10,4 +10,5 @@ pub mod checkpoint;
 pub mod eval;
 pub mod lines;
 pub mod mapfile;
+pub mod mapimage;
 pub mod tum;

@@ -78,7 +78,32 @@ pub struct FusionParams {
     /// the robot, shorter than the laser in that cone) stays in m_f until
     /// the sonar itself clears it. m_l, used for matching, is unaffected.
     pub protect_sonar_obstacles: bool,
+    /// Sonar evidence for an obstacle enters m_f at a cell only once
+    /// readings from this many distinct viewpoints put the cell in their
+    /// occupied band (the arcs' intersection; 1: every reading at once, as
+    /// Eq. 2 alone). At most [`MAX_SONAR_VIEWS`].
+    pub sonar_views: u8,
+    /// Two viewpoints (transducer positions) closer than this count as one,
+    /// metres.
+    pub sonar_view_spacing_m: f64,
+    /// A front sonar whose reading agrees with the laser (Eq. 8 lets the
+    /// laser stand) still says that nothing nearer echoed in its cone: its
+    /// free part, times this weight, lowers cells of m_f that hold sonar
+    /// evidence (above zero) and that m_l does not hold occupied. It never
+    /// makes a cell free that the sonar did not mark before, and never
+    /// touches m_l. 0 turns it off.
+    pub sonar_carve_weight: f64,
+    /// The occupied part of a sonar reading's update in m_f is scaled by
+    /// this, its free part is not: a reading says that the nearest echo is
+    /// somewhere on its arc (one cell of it, not all), but that every cell
+    /// before the arc is free. So an arc cell turns occupied only when
+    /// several readings agree, and one reading that sees through it clears
+    /// what several put there. 1: Eq. 2 as it is.
+    pub sonar_occupied_weight: f64,
 }
+
+/// The most viewpoints [`FusionParams::sonar_views`] may ask for.
+pub const MAX_SONAR_VIEWS: u8 = 4;
 
 impl Default for FusionParams {
     fn default() -> Self {
@@ -89,6 +114,10 @@ impl Default for FusionParams {
             sonar_hold_ms: 1000,
             protect_laser_walls: true,
             protect_sonar_obstacles: true,
+            sonar_views: 1,
+            sonar_view_spacing_m: 0.3,
+            sonar_carve_weight: 1.0,
+            sonar_occupied_weight: 1.0,
         }
     }
 }
@@ -167,12 +196,48 @@ struct SonarClaim {
     cone: ConeTest,
 }
 
+/// The distinct viewpoints whose sonar readings put one cell in their
+/// occupied band, up to [`MAX_SONAR_VIEWS`] of them.
+#[derive(Clone, Copy, Debug, Default)]
+struct Support {
+    views: u8,
+    at: [(f32, f32); MAX_SONAR_VIEWS as usize],
+}
+
+impl Support {
+    /// Counts viewpoint `p` unless one already counted lies within
+    /// `spacing_m`; returns the number of distinct viewpoints.
+    fn add(&mut self, p: (f64, f64), spacing_m: f64) -> u8 {
+        let n = usize::from(self.views);
+        if n >= self.at.len() {
+            return self.views;
+        }
+        let (x, y) = (p.0 as f32, p.1 as f32);
+        let s2 = (spacing_m * spacing_m) as f32;
+        let near = self.at[..n].iter().any(|&(ax, ay)| {
+            let (dx, dy) = (ax - x, ay - y);
+            dx * dx + dy * dy < s2
+        });
+        if !near {
+            self.at[n] = (x, y);
+            self.views += 1;
+        }
+        self.views
+    }
+}
+
+/// Per cell, the viewpoints that saw an obstacle there by sonar (only cells
+/// some accepted reading put in its occupied band have an entry).
+type SupportMap = std::collections::HashMap<CellIndex, Support>;
+
 /// Builds m_l and m_f from laser scans and sonar sweeps at given poses.
 #[derive(Clone, Debug)]
 pub struct Mapper {
     config: MapperConfig,
     laser_map: OccupancyGrid,
     fused_map: OccupancyGrid,
+    /// Sonar support per cell, for [`FusionParams::sonar_views`].
+    support: SupportMap,
     claims: Vec<SonarClaim>,
     claims_stamp: Stamp,
     /// Scratch: the latest scan's beam end points in the robot frame.
@@ -190,6 +255,7 @@ impl Mapper {
             laser_map: OccupancyGrid::new(&config.grid),
             fused_map: OccupancyGrid::new(&config.grid),
             config,
+            support: SupportMap::new(),
             claims: Vec::new(),
             claims_stamp: Stamp::ZERO,
             endpoints: Vec::new(),
@@ -448,6 +514,7 @@ impl Mapper {
             Full,
             Protected,
             ObstaclesOnly,
+            Carve,
         }
         let fusion = &self.config.fusion;
         let mode = match (fusion.rule, decision) {
@@ -460,7 +527,13 @@ impl Mapper {
                     Mode::Full
                 }
             }
-            (FusionRule::Selective, SonarDecision::LaserStands { .. }) => return,
+            (FusionRule::Selective, SonarDecision::LaserStands { .. }) => {
+                if fusion.sonar_carve_weight > 0.0 {
+                    Mode::Carve
+                } else {
+                    return;
+                }
+            }
             (FusionRule::Selective, SonarDecision::OutsideView) => match fusion.outside_view {
                 OutsideViewSonar::Ignore => return,
                 OutsideViewSonar::ObstaclesOnly => Mode::ObstaclesOnly,
@@ -472,6 +545,7 @@ impl Mapper {
         if mode == Mode::ObstaclesOnly && usage != ReadingUse::Hit {
             return;
         }
+        let carve = self.config.fusion.sonar_carve_weight.clamp(0.0, 1.0);
         let sensor = robot_pose.compose(&reading.mount);
         let cone = sonar_cone(
             &self.config.sonar,
@@ -489,25 +563,162 @@ impl Mapper {
             laser_map,
             fused_map,
             config,
+            support,
             ..
         } = self;
+        if mode == Mode::Carve {
+            carve_cone(
+                &config.sonar,
+                cell,
+                &cone,
+                &model,
+                carve,
+                fused_map,
+                laser_map,
+            );
+            return;
+        }
+        let gate = Gate::new(&config.fusion, (sensor.x_m, sensor.y_m));
         // The cone comes row by row: one tile lookup per stretch of a row
         // inside one tile.
         let mut mf = GridWriter::new(fused_map);
         let mut ml = GridReader::new(laser_map);
-        sonar_reading(&config.sonar, cell, &cone, &model, |c, u| match mode {
-            Mode::Full => mf.add(c, u),
-            Mode::Protected => {
-                if u > 0 || ml.occupancy(c) != Occupancy::Occupied {
-                    mf.add(c, u);
-                }
+        let occ_w = config.fusion.sonar_occupied_weight.clamp(0.0, 1.0);
+        sonar_reading(&config.sonar, cell, &cone, &model, |c, u| {
+            let u = if u > 0 && occ_w < 1.0 {
+                (f64::from(u) * occ_w).round() as i16
+            } else {
+                u
+            };
+            if u == 0 {
+                return;
             }
-            Mode::ObstaclesOnly => {
-                if u > 0 {
-                    mf.add(c, u);
+            if u > 0 && mode != Mode::Carve && !gate.passes(support, c) {
+                return;
+            }
+            match mode {
+                Mode::Full => mf.add(c, u),
+                Mode::Protected => {
+                    if u > 0 || ml.occupancy(c) != Occupancy::Occupied {
+                        mf.add(c, u);
+                    }
                 }
+                Mode::ObstaclesOnly => {
+                    if u > 0 {
+                        mf.add(c, u);
+                    }
+                }
+                // Done by `carve_cone` above.
+                Mode::Carve => {}
             }
         });
+    }
+}
+
+/// The free part of an agreeing sonar's cone, times `weight`, into the
+/// cells of m_f that hold sonar evidence (above zero) and that m_l does not
+/// hold occupied. The same cells and values as Eq. 2 over the whole cone
+/// filtered so, but Eq. 2 (an `atan2`, an `exp`, a `ln`) is evaluated only
+/// at cells that pass the two cheap tests, which most cells of a cone fail.
+fn carve_cone(
+    params: &SensorModelParams,
+    cell: f64,
+    cone: &super::raywalk::Cone,
+    model: &super::sensor_model::ReadingModel,
+    weight: f64,
+    fused_map: &mut OccupancyGrid,
+    laser_map: &OccupancyGrid,
+) {
+    let usable = |v: f64| v > 0.0 && v.is_finite();
+    let finite =
+        cone.apex_x_m.is_finite() && cone.apex_y_m.is_finite() && cone.axis_rad.is_finite();
+    if !finite || !usable(cell) || !usable(cone.radius_m) || weight <= 0.0 {
+        return;
+    }
+    let test = ConeTest::new(cone);
+    // A box around the apex and the arc (the arc's ends and every axis
+    // direction inside the opening), a cell of margin each side.
+    let half = cone.half_angle_rad.clamp(0.0, 89.0_f64.to_radians());
+    let (ax, ay, r) = (cone.apex_x_m, cone.apex_y_m, cone.radius_m);
+    let (mut x_lo, mut x_hi, mut y_lo, mut y_hi) = (ax, ax, ay, ay);
+    let mut include = |a: f64| {
+        let (s, c) = a.sin_cos();
+        x_lo = x_lo.min(ax + r * c);
+        x_hi = x_hi.max(ax + r * c);
+        y_lo = y_lo.min(ay + r * s);
+        y_hi = y_hi.max(ay + r * s);
+    };
+    include(cone.axis_rad - half);
+    include(cone.axis_rad + half);
+    for k in -4..=4 {
+        let a = f64::from(k) * std::f64::consts::FRAC_PI_2;
+        if wrap_angle(a - cone.axis_rad).abs() <= half {
+            include(a);
+        }
+    }
+    let inv = 1.0 / cell;
+    let (ix0, ix1) = (
+        (x_lo * inv).floor() as i32 - 1,
+        (x_hi * inv).floor() as i32 + 1,
+    );
+    let (iy0, iy1) = (
+        (y_lo * inv).floor() as i32 - 1,
+        (y_hi * inv).floor() as i32 + 1,
+    );
+    let n = params.gaussian();
+    let mut mf = GridWriter::new(fused_map);
+    let mut ml = GridReader::new(laser_map);
+    for iy in iy0..=iy1 {
+        let cy = (f64::from(iy) + 0.5) * cell;
+        for ix in ix0..=ix1 {
+            let c = CellIndex::new(ix, iy);
+            if mf.get(c) <= 0 {
+                continue;
+            }
+            let cx = (f64::from(ix) + 0.5) * cell;
+            let Some((d, theta)) = test.locate(cx, cy) else {
+                continue;
+            };
+            let u = model.units(d, n.at(theta));
+            if u < 0 && ml.occupancy(c) != Occupancy::Occupied {
+                let v = (f64::from(u) * weight).round() as i16;
+                if v != 0 {
+                    mf.add(c, v);
+                }
+            }
+        }
+    }
+}
+
+/// The arc-intersection gate of one reading: positive sonar evidence at a
+/// cell passes once enough distinct viewpoints, this reading's included,
+/// have seen an obstacle there.
+struct Gate {
+    views: u8,
+    spacing_m: f64,
+    viewpoint: (f64, f64),
+}
+
+impl Gate {
+    fn new(fusion: &FusionParams, viewpoint: (f64, f64)) -> Gate {
+        Gate {
+            views: fusion.sonar_views.clamp(1, MAX_SONAR_VIEWS),
+            spacing_m: fusion.sonar_view_spacing_m.max(0.0),
+            viewpoint,
+        }
+    }
+
+    /// Counts this reading's viewpoint at `c`; true when the cell has the
+    /// support it needs.
+    fn passes(&self, support: &mut SupportMap, c: CellIndex) -> bool {
+        if self.views <= 1 {
+            return true;
+        }
+        support
+            .entry(c)
+            .or_default()
+            .add(self.viewpoint, self.spacing_m)
+            >= self.views
     }
 }
 
@@ -749,6 +960,7 @@ mod tests {
             Full,
             Protected,
             ObstaclesOnly,
+            Carve,
         }
         let fusion = &m.config.fusion;
         let mode = match (fusion.rule, decision) {
@@ -761,12 +973,19 @@ mod tests {
                     Mode::Full
                 }
             }
-            (FusionRule::Selective, SonarDecision::LaserStands { .. }) => return,
+            (FusionRule::Selective, SonarDecision::LaserStands { .. }) => {
+                if fusion.sonar_carve_weight > 0.0 {
+                    Mode::Carve
+                } else {
+                    return;
+                }
+            }
             (FusionRule::Selective, SonarDecision::OutsideView) => match fusion.outside_view {
                 OutsideViewSonar::Ignore => return,
                 OutsideViewSonar::ObstaclesOnly => Mode::ObstaclesOnly,
             },
         };
+        let carve = fusion.sonar_carve_weight.clamp(0.0, 1.0);
         let cell = m.fused_map.cell_size_m();
         let (usage, model) = sonar_model(&m.config.sonar, cell, reading);
         let Some(model) = model else { return };
@@ -790,14 +1009,32 @@ mod tests {
             laser_map,
             fused_map,
             config,
+            support,
             ..
         } = m;
+        let gate = Gate::new(&config.fusion, (sensor.x_m, sensor.y_m));
+        let occ_w = config.fusion.sonar_occupied_weight;
         crate::mapping::update::sonar_reading(
             &config.sonar,
             cell,
             &cone,
             &model,
             |c, u| match mode {
+                _ if u > 0 && occ_w < 1.0 && (f64::from(u) * occ_w).round() as i16 == 0 => {}
+                _ if u > 0 && occ_w < 1.0 && mode != Mode::Carve && gate.passes(support, c) => {
+                    fused_map.add_units(c, (f64::from(u) * occ_w).round() as i16)
+                }
+                _ if u > 0 && occ_w < 1.0 => {}
+                Mode::Carve => {
+                    if u < 0
+                        && fused_map.units(c) > 0
+                        && laser_map.occupancy(c) != Occupancy::Occupied
+                    {
+                        let v = (f64::from(u) * carve).round() as i16;
+                        fused_map.add_units(c, v);
+                    }
+                }
+                _ if u > 0 && !gate.passes(support, c) => {}
                 Mode::Full => fused_map.add_units(c, u),
                 Mode::Protected => {
                     if u > 0 || laser_map.occupancy(c) != Occupancy::Occupied {
@@ -969,5 +1206,14 @@ mod tests {
         c.laser.sigma_theta_deg = 30.0;
         c.laser.no_return_free_m = 3.0;
         check_config(c, "all sonar, soft laser, no-return rays", 6);
+        let mut c = MapperConfig::default();
+        c.fusion.sonar_views = 3;
+        c.fusion.sonar_view_spacing_m = 0.2;
+        c.fusion.sonar_carve_weight = 0.5;
+        check_config(c, "three views, carving", 16);
+        let mut c = MapperConfig::default();
+        c.fusion.sonar_occupied_weight = 0.4;
+        c.fusion.sonar_carve_weight = 1.0;
+        check_config(c, "weak occupied part, carving", 16);
     }
 }

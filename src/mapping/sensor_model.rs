@@ -107,7 +107,11 @@ impl SensorModelParams {
             cone_half_angle_deg: 15.0,
             sigma_r_m: 0.01,
             sigma_r_per_m: 0.015,
-            band_sigmas: [2.0, 1.0, 2.0, 2.0],
+            // Δd3 = Δd2 = σ_r, not Fig. 1's 2 · Δd2 with a 2σ_r fade: what
+            // lies behind a sonar's surface stays unknown, so the occupied
+            // band is not carved from behind and its thickness is what m_f
+            // shows (`docs/mapping.md`, "Sonar in m_f").
+            band_sigmas: [2.0, 1.0, 1.0, 1.0],
             band_min_cells: [1.0, 0.5, 1.0, 1.0],
             p_min: 0.1,
             p_max: 0.9,
@@ -367,6 +371,8 @@ mod tests {
     fn profile_follows_the_five_pieces_of_eq_2() {
         let mut s = SensorModelParams::sonar();
         s.band_min_cells = [0.0; 4];
+        // Fig. 1's shape, Δd3 = 2 · Δd2.
+        s.band_sigmas = [2.0, 1.0, 2.0, 2.0];
         // σ_r(3) = 0.055: Δd1 = 0.11, Δd2 = 0.055, Δd3 = 0.11, Δd4 = 0.11.
         let m = ReadingModel::hit(&s, 3.0, 0.05);
         let cases = [

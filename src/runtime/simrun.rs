@@ -34,6 +34,7 @@ use crate::hal::transport::{MemLink, MemLinkHandle};
 use crate::io::tum;
 use crate::pipeline::Pipeline;
 use crate::record::RecordOptions;
+use crate::sim::score::{front_sonars, score_maps, ScoreParams};
 use crate::sim::{Side, SimConfig, SimWorld, World};
 
 /// The simulated robot's configuration, `config/sim.toml`, built in.
@@ -257,6 +258,7 @@ fn prepare(
         cut_laser_at: opts.cut_laser_at,
         laser_cut: false,
         bump_at: opts.bump_at,
+        score: score_params(cfg, &opts.sim),
     };
     Ok((spec, observer))
 }
@@ -294,6 +296,8 @@ struct WorldObserver {
     cut_laser_at: Option<Duration>,
     laser_cut: bool,
     bump_at: Option<Duration>,
+    /// How the maps are scored: the robot's own sensor ranges.
+    score: ScoreParams,
 }
 
 impl Observer for WorldObserver {
@@ -417,6 +421,13 @@ impl Observer for WorldObserver {
             end_distance_from_start_m: (end.x_m - self.start.x_m).hypot(end.y_m - self.start.y_m),
             end_speed_mps: speed.v_mps.abs(),
             end_turn_radps: speed.omega_radps.abs(),
+            maps: score_maps(
+                self.world.world(),
+                &self.truth,
+                pipeline.mapper().laser_map(),
+                pipeline.mapper().fused_map(),
+                self.score.clone(),
+            ),
         })
     }
 
@@ -453,6 +464,39 @@ pub fn resident_bytes() -> Option<u64> {
     let line = status.lines().find(|l| l.starts_with("VmRSS:"))?;
     let kib: u64 = line.split_whitespace().nth(1)?.parse().ok()?;
     Some(kib * 1024)
+}
+
+/// The score's view of the robot's sensors: the laser's range in its
+/// configured unit (the LMS's largest 13-bit distance), its beam step, the
+/// sonars' range and the simulator's critical angle.
+fn score_params(cfg: &Config, sim: &SimConfig) -> ScoreParams {
+    use crate::hal::lms2xx::message::MeasuringMode;
+    let max_raw = MeasuringMode::R13FieldsAbDazzle
+        .max_raw_distance()
+        .unwrap_or(8183);
+    let half_deg = sim
+        .sonar_half_angle_deg
+        .unwrap_or(cfg.mapping.sonar.cone_half_angle_deg);
+    ScoreParams {
+        laser_range_m: (f64::from(max_raw) * cfg.laser.unit.metres_per_unit())
+            .min(sim.laser_max_range_m),
+        laser_step_rad: cfg.laser.variant.resolution_rad(),
+        sonar_range_m: cfg
+            .base
+            .session
+            .sonar_layout
+            .max_range_m
+            .min(sim.sonar_max_range_m),
+        sonar_mounts: front_sonars(
+            &cfg.base.session.sonar_layout.poses,
+            half_deg,
+            f64::from(cfg.laser.variant.fov().degrees()) / 2.0,
+        ),
+        sonar_half_angle_deg: half_deg,
+        sonar_rays: ((2.0 * half_deg * sim.sonar_rays_per_deg).ceil() as usize).max(1),
+        sonar_critical_deg: sim.sonar_critical_angle_deg,
+        ..ScoreParams::default()
+    }
 }
 
 fn truth_at(truth: &[(Stamp, Pose2)], t: Stamp) -> Option<Pose2> {

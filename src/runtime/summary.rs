@@ -18,6 +18,7 @@ use super::stats::LoopReport;
 use super::workers::{ControlWorker, MappingWorker, WallStats};
 use super::writer::WriterCounters;
 use crate::control::explore::ExploreStats;
+use crate::sim::score::MapScores;
 
 /// Simulation-only figures.
 #[derive(Clone, Debug, Default, Serialize, PartialEq)]
@@ -38,6 +39,9 @@ pub struct SimReport {
     /// How fast it was really moving at the end.
     pub end_speed_mps: f64,
     pub end_turn_radps: f64,
+    /// m_l and m_f against the true world: precision and recall at 0.15 m
+    /// (`src/sim/score.rs`).
+    pub maps: MapScores,
 }
 
 #[derive(Clone, Debug, Default, Serialize, PartialEq)]

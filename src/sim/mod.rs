@@ -8,11 +8,13 @@
 //! it for ranges through `fusemap_hal::world::RangeWorld`; it never talks to
 //! them, never does I/O beyond [`World::load`] reading a world file, and never
 //! advances a clock (it reads the one it is given). [`library`] holds the
-//! built-in worlds (`src/sim/worlds/`) and finds one by name.
+//! built-in worlds (`src/sim/worlds/`) and finds one by name; [`score`]
+//! measures a map's precision and recall against the world.
 
 pub mod library;
 pub mod physics;
 pub mod reach;
+pub mod score;
 pub mod world;
 
 pub use library::LIBRARY;

@@ -1,0 +1,378 @@
+//! `map.png`: a map for a person to read at a glance.
+//!
+//! Owns the picture only: each cell a square of [`PngLayout::scale`] pixels
+//! (so a 5 cm cell is visible), free white, unknown grey, what the laser
+//! holds occupied black, what only the sonar holds occupied purple (as the
+//! paper's figures draw it, `docs/model.md` "Two maps and selective
+//! fusion"), the trajectory as a red line, the map origin as two short axes
+//! (x red, y green) and, in a white strip below the map, a scale bar with
+//! its length in metres and a legend. It never changes a map; the file goes
+//! through [`crate::io::atomic`]. Text is drawn with a 3 × 5 pixel font of
+//! the few characters the labels need.
+
+use std::path::Path;
+
+use anyhow::{ensure, Context};
+
+use crate::hal::sample::Pose2;
+use crate::io::atomic::write_atomic_with;
+use crate::mapping::{CellIndex, CellRect, Occupancy, OccupancyGrid};
+
+/// PNG colours (RGB).
+pub const PNG_FREE: [u8; 3] = [255, 255, 255];
+pub const PNG_UNKNOWN: [u8; 3] = [200, 200, 200];
+pub const PNG_OCCUPIED: [u8; 3] = [0, 0, 0];
+/// Cells only sonar marked occupied: purple, as in the paper's figures.
+pub const PNG_SONAR_ONLY: [u8; 3] = [150, 40, 200];
+pub const PNG_TRAJECTORY: [u8; 3] = [230, 40, 20];
+const AXIS_X: [u8; 3] = [220, 0, 0];
+const AXIS_Y: [u8; 3] = [0, 160, 0];
+const INK: [u8; 3] = [0, 0, 0];
+
+/// The long side of the map part of the image is scaled up to about this
+/// many pixels (each cell at least one pixel, at most [`MAX_SCALE`]).
+pub const TARGET_LONG_SIDE_PX: usize = 2400;
+/// The largest number of pixels per cell.
+pub const MAX_SCALE: usize = 8;
+/// Height of the strip below the map with the scale bar and legend.
+pub const STRIP_PX: usize = 40;
+/// Most pixels an image may have.
+const MAX_IMAGE_PIXELS: usize = 1 << 27;
+
+/// Where things go in the image.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct PngLayout {
+    /// The cells shown.
+    pub rect: CellRect,
+    /// Pixels per cell.
+    pub scale: usize,
+    pub width: usize,
+    pub height: usize,
+    cell_size_m: f64,
+}
+
+impl PngLayout {
+    /// The layout for `map` and `trajectory` (the image covers both).
+    pub fn of(map: &OccupancyGrid, trajectory: &[Pose2]) -> PngLayout {
+        let mut rect = map.bounds().unwrap_or(CellRect {
+            min: CellIndex::new(0, 0),
+            max: CellIndex::new(0, 0),
+        });
+        // The origin and the trajectory are always in the picture.
+        let origin = CellIndex::new(0, 0);
+        rect = rect.union(&CellRect {
+            min: origin,
+            max: origin,
+        });
+        for p in trajectory {
+            let c = map.cell_of(p.x_m, p.y_m);
+            rect = rect.union(&CellRect { min: c, max: c });
+        }
+        let long = rect.width().max(rect.height()).max(1);
+        let scale = (TARGET_LONG_SIDE_PX / long).clamp(1, MAX_SCALE);
+        let width = (rect.width() * scale).max(200);
+        PngLayout {
+            rect,
+            scale,
+            width,
+            height: rect.height() * scale + STRIP_PX,
+            cell_size_m: map.cell_size_m(),
+        }
+    }
+
+    /// The pixel (column, row) of the top-left corner of cell `c`'s square.
+    pub fn cell_pixel(&self, c: CellIndex) -> (usize, usize) {
+        (
+            (c.ix - self.rect.min.ix) as usize * self.scale,
+            (self.rect.max.iy - c.iy) as usize * self.scale,
+        )
+    }
+
+    /// The pixel (column, row), possibly outside the image, of a point in
+    /// the map frame.
+    pub fn point_pixel(&self, x_m: f64, y_m: f64) -> (i64, i64) {
+        let s = self.scale as f64;
+        let fx = x_m / self.cell_size_m - f64::from(self.rect.min.ix);
+        let fy = f64::from(self.rect.max.iy) + 1.0 - y_m / self.cell_size_m;
+        ((fx * s).floor() as i64, (fy * s).floor() as i64)
+    }
+
+    /// Height of the map part (the strip is below it).
+    fn map_height(&self) -> usize {
+        self.rect.height() * self.scale
+    }
+}
+
+/// An RGB image being drawn on; drawing outside it is ignored.
+struct Canvas {
+    w: usize,
+    h: usize,
+    rgb: Vec<u8>,
+}
+
+impl Canvas {
+    fn new(w: usize, h: usize, fill: [u8; 3]) -> Canvas {
+        let mut rgb = Vec::with_capacity(w * h * 3);
+        for _ in 0..w * h {
+            rgb.extend_from_slice(&fill);
+        }
+        Canvas { w, h, rgb }
+    }
+
+    fn put(&mut self, x: i64, y: i64, c: [u8; 3]) {
+        if x >= 0 && y >= 0 && (x as usize) < self.w && (y as usize) < self.h {
+            let i = (y as usize * self.w + x as usize) * 3;
+            self.rgb[i..i + 3].copy_from_slice(&c);
+        }
+    }
+
+    fn rect(&mut self, x: i64, y: i64, w: i64, h: i64, c: [u8; 3]) {
+        for yy in y..y + h {
+            for xx in x..x + w {
+                self.put(xx, yy, c);
+            }
+        }
+    }
+
+    /// A line `thick` pixels wide (a square pen), both ends included.
+    fn line(&mut self, a: (i64, i64), b: (i64, i64), thick: i64, c: [u8; 3]) {
+        let (mut x, mut y) = a;
+        let (dx, dy) = ((b.0 - x).abs(), -(b.1 - y).abs());
+        let (sx, sy) = (if x < b.0 { 1 } else { -1 }, if y < b.1 { 1 } else { -1 });
+        let mut err = dx + dy;
+        let off = thick / 2;
+        // A line longer than the image is far longer than any map; the bound
+        // keeps a wild point from looping for long.
+        for _ in 0..=(dx - dy).min(1 << 20) {
+            self.rect(x - off, y - off, thick, thick, c);
+            if (x, y) == b {
+                return;
+            }
+            let e2 = 2 * err;
+            if e2 >= dy {
+                err += dy;
+                x += sx;
+            }
+            if e2 <= dx {
+                err += dx;
+                y += sy;
+            }
+        }
+    }
+
+    /// Text in the 3 × 5 font, each font pixel `px` pixels; returns the
+    /// width drawn.
+    fn text(&mut self, x: i64, y: i64, s: &str, px: i64, c: [u8; 3]) -> i64 {
+        let mut cx = x;
+        for ch in s.chars() {
+            let rows = glyph(ch);
+            for (r, bits) in rows.iter().enumerate() {
+                for k in 0..3 {
+                    if bits & (4 >> k) != 0 {
+                        self.rect(cx + k * px, y + r as i64 * px, px, px, c);
+                    }
+                }
+            }
+            cx += 4 * px;
+        }
+        cx - x
+    }
+}
+
+/// The 3 × 5 glyph of a character (rows top first, bit 2 the left pixel);
+/// characters without one are blank.
+fn glyph(c: char) -> [u8; 5] {
+    match c.to_ascii_uppercase() {
+        '0' => [7, 5, 5, 5, 7],
+        '1' => [2, 6, 2, 2, 7],
+        '2' => [7, 1, 7, 4, 7],
+        '3' => [7, 1, 3, 1, 7],
+        '4' => [5, 5, 7, 1, 1],
+        '5' => [7, 4, 7, 1, 7],
+        '6' => [7, 4, 7, 5, 7],
+        '7' => [7, 1, 1, 2, 2],
+        '8' => [7, 5, 7, 5, 7],
+        '9' => [7, 5, 7, 1, 7],
+        '.' => [0, 0, 0, 0, 2],
+        'M' => [5, 7, 7, 5, 5],
+        'A' => [2, 5, 7, 5, 5],
+        'E' => [7, 4, 6, 4, 7],
+        'G' => [7, 4, 5, 5, 7],
+        'H' => [5, 5, 7, 5, 5],
+        'I' => [7, 2, 2, 2, 7],
+        'L' => [4, 4, 4, 4, 7],
+        'N' => [6, 5, 5, 5, 5],
+        'O' => [7, 5, 5, 5, 7],
+        'P' => [6, 5, 6, 4, 4],
+        'R' => [6, 5, 6, 5, 5],
+        'S' => [7, 4, 7, 1, 7],
+        'T' => [7, 2, 2, 2, 2],
+        'W' => [5, 5, 7, 7, 5],
+        'Y' => [5, 5, 2, 2, 2],
+        'X' => [5, 5, 2, 5, 5],
+        _ => [0; 5],
+    }
+}
+
+/// The scale bar's length: the longest of 1-2-5 × 10ⁿ metres that fits in
+/// a quarter of the image's width.
+fn bar_length_m(layout: &PngLayout) -> f64 {
+    let px_per_m = layout.scale as f64 / layout.cell_size_m;
+    let max_m = (layout.width as f64 / 4.0) / px_per_m;
+    let mut best = 0.1;
+    for e in -1..=4 {
+        for m in [1.0, 2.0, 5.0] {
+            let v = m * 10f64.powi(e);
+            if v <= max_m {
+                best = v;
+            }
+        }
+    }
+    best
+}
+
+/// Writes a PNG of `map` for people (see the module's doc); where
+/// `laser_only` is given, cells occupied in `map` but not in it are drawn
+/// as sonar-only.
+pub fn write_png(
+    path: &Path,
+    map: &OccupancyGrid,
+    laser_only: Option<&OccupancyGrid>,
+    trajectory: &[Pose2],
+) -> anyhow::Result<()> {
+    let layout = PngLayout::of(map, trajectory);
+    let (w, h) = (layout.width, layout.height);
+    ensure!(
+        w.checked_mul(h).is_some_and(|n| n <= MAX_IMAGE_PIXELS),
+        "a PNG of {w} × {h} pixels is too large"
+    );
+    let mut cv = Canvas::new(w, h, PNG_FREE);
+    let s = layout.scale as i64;
+    let rect = layout.rect;
+    for iy in rect.min.iy..=rect.max.iy {
+        for ix in rect.min.ix..=rect.max.ix {
+            let c = CellIndex::new(ix, iy);
+            let colour = match map.occupancy(c) {
+                Occupancy::Occupied => match laser_only {
+                    Some(l) if l.occupancy(c) != Occupancy::Occupied => PNG_SONAR_ONLY,
+                    _ => PNG_OCCUPIED,
+                },
+                Occupancy::Free => continue,
+                Occupancy::Unknown => PNG_UNKNOWN,
+            };
+            let (x, y) = layout.cell_pixel(c);
+            cv.rect(x as i64, y as i64, s, s, colour);
+        }
+    }
+    // The trajectory, about a third of a cell wide (at least a pixel).
+    let thick = (s / 3).max(1);
+    let pts: Vec<(i64, i64)> = trajectory
+        .iter()
+        .map(|p| layout.point_pixel(p.x_m, p.y_m))
+        .collect();
+    if let [only] = pts.as_slice() {
+        cv.line(*only, *only, thick, PNG_TRAJECTORY);
+    }
+    for seg in pts.windows(2) {
+        cv.line(seg[0], seg[1], thick, PNG_TRAJECTORY);
+    }
+    // The origin: x and y axes half a metre long.
+    let o = layout.point_pixel(0.0, 0.0);
+    let half = layout.point_pixel(0.5, 0.5);
+    let axis = (half.0 - o.0).max(6);
+    let t = (s / 2).max(2);
+    cv.line(o, (o.0 + axis, o.1), t, AXIS_X);
+    cv.line(o, (o.0, o.1 - axis), t, AXIS_Y);
+    cv.rect(o.0 - t, o.1 - t, 2 * t + 1, 2 * t + 1, INK);
+    // The strip: the scale bar with ticks at its ends and its length, then
+    // the legend.
+    let top = layout.map_height() as i64;
+    cv.rect(0, top, w as i64, 1, INK);
+    let bar_m = bar_length_m(&layout);
+    let bar_px = (bar_m / layout.cell_size_m * layout.scale as f64).round() as i64;
+    let (bx, by) = (10, top + 22);
+    cv.rect(bx, by, bar_px, 4, INK);
+    cv.rect(bx, by - 8, 2, 12, INK);
+    cv.rect(bx + bar_px - 2, by - 8, 2, 12, INK);
+    let label = if bar_m >= 1.0 {
+        format!("{bar_m:.0} M")
+    } else {
+        format!("{bar_m:.1} M")
+    };
+    let mut x = bx + bar_px + 12;
+    x += cv.text(x, by - 6, &label, 2, INK) + 24;
+    for (swatch, name) in [
+        (PNG_OCCUPIED, "LASER"),
+        (PNG_SONAR_ONLY, "SONAR"),
+        (PNG_TRAJECTORY, "PATH"),
+        (AXIS_X, "X"),
+        (AXIS_Y, "Y"),
+    ] {
+        cv.rect(x, by - 6, 10, 10, swatch);
+        x += 16;
+        x += cv.text(x, by - 6, name, 2, INK) + 16;
+    }
+    let (w32, h32) = (
+        u32::try_from(w).context("PNG width")?,
+        u32::try_from(h).context("PNG height")?,
+    );
+    let rgb = cv.rgb;
+    write_atomic_with(path, |out| {
+        let mut enc = png::Encoder::new(out, w32, h32);
+        enc.set_color(png::ColorType::Rgb);
+        enc.set_depth(png::BitDepth::Eight);
+        let mut writer = enc.write_header().map_err(std::io::Error::other)?;
+        writer
+            .write_image_data(&rgb)
+            .map_err(std::io::Error::other)?;
+        writer.finish().map_err(std::io::Error::other)
+    })
+    .with_context(|| format!("writing {}", path.display()))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::mapping::GridParams;
+
+    #[test]
+    fn scale_bar_is_a_round_length_within_a_quarter_of_the_width() {
+        let mut g = OccupancyGrid::new(&GridParams::default());
+        // 20 m × 5 m of cells.
+        g.add_units(g.cell_of(0.0, 0.0), 100);
+        g.add_units(g.cell_of(19.99, 4.99), 100);
+        let l = PngLayout::of(&g, &[]);
+        assert_eq!((l.rect.width(), l.rect.height()), (400, 100));
+        assert_eq!(l.scale, 6);
+        assert_eq!(l.width, 2400);
+        assert_eq!(l.height, 600 + STRIP_PX);
+        // 2400 px = 20 m, a quarter is 5 m.
+        assert_eq!(bar_length_m(&l), 5.0);
+    }
+
+    #[test]
+    fn a_thick_line_covers_both_ends_and_stays_connected() {
+        let mut cv = Canvas::new(40, 30, PNG_FREE);
+        cv.line((3, 4), (30, 20), 3, INK);
+        let at = |cv: &Canvas, x: usize, y: usize| cv.rgb[(y * 40 + x) * 3];
+        for (x, y) in [(2, 3), (3, 4), (4, 5), (30, 20), (31, 21)] {
+            assert_eq!(at(&cv, x, y), 0, "({x}, {y})");
+        }
+        // Every column between the ends has ink.
+        for x in 3..=30 {
+            assert!((0..30).any(|y| at(&cv, x, y) == 0), "column {x}");
+        }
+        assert_eq!(at(&cv, 20, 28), 255);
+        assert_eq!(at(&cv, 5, 5), 0);
+        // Far outside the image: drawn where it crosses, no panic.
+        cv.line((-1000, -1000), (1000, 1000), 1, INK);
+        assert_eq!(at(&cv, 20, 20), 0);
+    }
+
+    #[test]
+    fn every_label_character_has_a_glyph() {
+        for c in "0123456789.M LASER SONAR PATH X Y".chars() {
+            assert!(c == ' ' || glyph(c) != [0; 5], "{c}");
+        }
+    }
+}

@@ -1,0 +1,263 @@
+//! The fused map m_f against the true world: every library world, the
+//! robot's own laser settings (the LMS 291 in mm mode, 8.18 m), scored by
+//! `src/sim/score.rs` (precision and recall at 0.15 m, recall per
+//! material). The targets are the ones `BENCHMARKS.md` states.
+
+use std::path::PathBuf;
+use std::sync::{Mutex, OnceLock};
+use std::time::Duration;
+
+use fusemap::config::Config;
+use fusemap::hal::lms2xx::Unit;
+use fusemap::runtime::simrun::{run_sim, SimOptions, SIM_CONFIG_TOML};
+use fusemap::sim::score::MapScores;
+use fusemap::sim::{SimConfig, World};
+
+/// The simulated robot's config with the laser in mm mode, as on the robot
+/// (plus, for measurements only, `FUSED_EXTRA`'s TOML).
+fn config_mm() -> Config {
+    let mut text = SIM_CONFIG_TOML.replace("units = \"cm\"", "units = \"mm\"");
+    if let Ok(extra) = std::env::var("FUSED_EXTRA") {
+        text = format!("{text}\n{}\n", extra.replace(';', "\n"));
+    }
+    let cfg = Config::from_toml_str(&text, "config/sim.toml (mm)").expect("sim config in mm");
+    assert_eq!(cfg.laser.unit, Unit::Mm, "the laser runs in mm mode");
+    cfg
+}
+
+/// Simulated seconds of each scored run.
+const RUN_S: f64 = 240.0;
+
+fn out_dir(name: &str, seed: u64) -> PathBuf {
+    let d = std::env::temp_dir().join(format!(
+        "fusemap-fused-{name}-{seed}-{}",
+        std::process::id()
+    ));
+    let _ = std::fs::remove_dir_all(&d);
+    d
+}
+
+/// The scores of one run of library world `name` on `seed`, computed once,
+/// with the run's trajectory RMS error.
+fn scores(name: &str, seed: u64) -> (MapScores, f64) {
+    type Cache = Mutex<Vec<((String, u64), (MapScores, f64))>>;
+    static CACHE: OnceLock<Cache> = OnceLock::new();
+    let cache = CACHE.get_or_init(|| Mutex::new(Vec::new()));
+    if let Some((_, s)) = cache
+        .lock()
+        .unwrap_or_else(|e| e.into_inner())
+        .iter()
+        .find(|(k, _)| k.0 == name && k.1 == seed)
+    {
+        return s.clone();
+    }
+    let world = World::from_library(name)
+        .expect("a library world")
+        .expect("it parses");
+    let dir = out_dir(name, seed);
+    let opts = SimOptions {
+        seed,
+        sim: SimConfig {
+            seed,
+            ..SimConfig::default()
+        },
+        ..SimOptions::new(world, Duration::from_secs_f64(RUN_S), dir.clone())
+    };
+    let o = run_sim(&config_mm(), &opts).unwrap_or_else(|e| panic!("{name}: {e:#}"));
+    if std::env::var("FUSED_KEEP").is_err() {
+        let _ = std::fs::remove_dir_all(&dir);
+    } else {
+        println!("kept {}", dir.display());
+    }
+    let sim = o.summary.sim.expect("sim report");
+    let s = (sim.maps, sim.trajectory_rms_m);
+    cache
+        .lock()
+        .unwrap_or_else(|e| e.into_inner())
+        .push(((name.to_string(), seed), s.clone()));
+    s
+}
+
+/// Prints the scores of every library world on seeds 1-3 (a measurement,
+/// not a test: `cargo test --test daemon fused::measure -- --ignored
+/// --nocapture`).
+#[test]
+#[ignore]
+fn measure() {
+    let seeds: Vec<u64> = std::env::var("FUSED_SEEDS")
+        .ok()
+        .map(|s| s.split(',').filter_map(|x| x.parse().ok()).collect())
+        .unwrap_or_else(|| vec![1, 2, 3]);
+    let names: Vec<String> = std::env::var("FUSED_WORLDS")
+        .ok()
+        .map(|s| s.split(',').map(str::to_string).collect())
+        .unwrap_or_else(|| World::library_names().map(str::to_string).collect());
+    println!(
+        "{:22} {:>4} {:>7} {:>7} {:>7} {:>7} {:>7} {:>7} {:>7} {:>7} {:>7} {:>7}",
+        "world",
+        "seed",
+        "l prec",
+        "l rec",
+        "f prec",
+        "f rec",
+        "f wall",
+        "f glass",
+        "f low",
+        "l glow",
+        "son/str",
+        "rms m"
+    );
+    let opt = |v: Option<f64>| v.map_or("-".to_string(), |x| format!("{x:.3}"));
+    for name in &names {
+        for &seed in &seeds {
+            let (s, rms) = scores(name, seed);
+            let lg = match (s.laser.recall_glass, s.laser.recall_low) {
+                (None, None) => None,
+                (a, b) => Some(a.unwrap_or(0.0).max(b.unwrap_or(0.0))),
+            };
+            println!(
+                "{:22} {:>4} {:>7.3} {:>7.3} {:>7.3} {:>7.3} {:>7} {:>7} {:>7} {:>7} {:>7} {:>7.3}",
+                name,
+                seed,
+                s.laser.precision,
+                s.laser.recall,
+                s.fused.precision,
+                s.fused.recall,
+                opt(s.fused.recall_wall),
+                opt(s.fused.recall_glass),
+                opt(s.fused.recall_low),
+                opt(lg),
+                format!("{}/{}", s.sonar_only_cells, s.sonar_only_stray),
+                rms,
+            );
+        }
+    }
+}
+
+/// What every world's run must show, seed 1. `material_floor` is the
+/// least recall of glass and of low obstacles in m_f where the world has
+/// them in view (`None`: not asserted, with the reason at the call);
+/// `precision_cost` the most that sonar may lower m_f's precision below
+/// m_l's.
+fn check(name: &str, material_floor: Option<f64>, precision_cost: f64) {
+    let (s, _) = scores(name, 1);
+    let (l, f) = (&s.laser, &s.fused);
+    // m_l never holds what the laser cannot see.
+    for r in [l.recall_glass, l.recall_low].into_iter().flatten() {
+        assert!(r <= 0.05, "{name}: m_l holds glass or low obstacles: {l:?}");
+    }
+    // m_f keeps every wall m_l has, and adds.
+    assert!(f.recall >= l.recall, "{name}: m_f {f:?} m_l {l:?}");
+    if let (Some(a), Some(b)) = (f.recall_wall, l.recall_wall) {
+        assert!(a >= b - 0.005, "{name}: walls lost in m_f: {a} < {b}");
+    }
+    assert!(
+        f.precision >= l.precision - precision_cost,
+        "{name}: sonar costs m_f more than {precision_cost} of precision: {} vs {}",
+        f.precision,
+        l.precision
+    );
+    if let Some(floor) = material_floor {
+        for r in [f.recall_glass, f.recall_low].into_iter().flatten() {
+            assert!(
+                r >= floor,
+                "{name}: glass or low recall in m_f {r} < {floor}: {f:?}"
+            );
+        }
+    }
+    // Sonar-only cells: most of them on a true surface (where the sonar's
+    // surfaces are asserted at all).
+    if material_floor.is_some() && s.sonar_only_cells >= 50 {
+        let share = s.sonar_only_stray as f64 / s.sonar_only_cells as f64;
+        assert!(
+            share <= 0.45,
+            "{name}: {share:.3} of sonar-only cells stray: {s:?}"
+        );
+    }
+}
+
+#[test]
+fn fused_default() {
+    check("default", Some(0.9), 0.07);
+}
+
+#[test]
+fn fused_long_corridor_open() {
+    // The glass at the far end is 45 m from the start: in mm mode the pose
+    // drifts along the corridor, so the glass lands off its true place in
+    // both maps (a matching limit, not a sonar one): neither its recall nor
+    // the share of stray sonar-only cells is asserted.
+    check("long-corridor-open", None, 0.05);
+}
+
+#[test]
+fn fused_featureless_corridor() {
+    check("featureless-corridor", Some(0.9), 0.02);
+}
+
+#[test]
+fn fused_hall_pillars() {
+    check("hall-pillars", Some(0.9), 0.02);
+}
+
+#[test]
+fn fused_offices() {
+    check("offices", Some(0.9), 0.02);
+}
+
+#[test]
+fn fused_ring() {
+    check("ring", Some(0.9), 0.02);
+}
+
+#[test]
+fn fused_dead_end_glass() {
+    check("dead-end-glass", Some(0.9), 0.02);
+}
+
+#[test]
+fn fused_dead_end_wall() {
+    check("dead-end-wall", Some(0.9), 0.02);
+}
+
+#[test]
+fn fused_opening_right() {
+    check("opening-right", Some(0.9), 0.02);
+}
+
+#[test]
+fn fused_narrow() {
+    check("narrow", Some(0.9), 0.02);
+}
+
+#[test]
+fn fused_t_junction() {
+    check("t-junction", Some(0.9), 0.02);
+}
+
+#[test]
+fn fused_people() {
+    check("people", Some(0.9), 0.02);
+}
+
+#[test]
+fn every_library_world_is_scored() {
+    let src = include_str!("fused.rs");
+    for name in World::library_names() {
+        assert!(
+            src.contains(&format!("check(\"{name}\"")),
+            "no fused-map test for {name}"
+        );
+    }
+}
+
+#[test]
+fn the_summary_carries_both_maps_scores() {
+    let (s, _) = scores("dead-end-glass", 1);
+    assert!(s.laser.occupied_cells > 500 && s.fused.occupied_cells > s.laser.occupied_cells);
+    assert!(s.fused.samples_in_view > 500, "{s:?}");
+    assert_eq!(s.fused.samples_in_view, s.laser.samples_in_view);
+    // The glass door: heard, and in m_f only.
+    assert!(s.fused.recall_glass.is_some_and(|r| r >= 0.95), "{s:?}");
+    assert!(s.laser.recall_glass.is_some_and(|r| r <= 0.05), "{s:?}");
+}
