@@ -1159,6 +1159,18 @@ fn validate_mapping(c: &Checker<'_>, m: &MapperConfig) -> Result<(), ConfigError
         0.0,
         1.0,
     )?;
+    c.within(
+        "mapping.fusion.sonar_replace_by_sigmas",
+        f.sonar_replace_by_sigmas,
+        0.0,
+        100.0,
+    )?;
+    c.within(
+        "mapping.fusion.sonar_glancing_deg",
+        f.sonar_glancing_deg,
+        0.0,
+        90.0,
+    )?;
     Ok(())
 }
 

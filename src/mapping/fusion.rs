@@ -100,7 +100,37 @@ pub struct FusionParams {
     /// several readings agree, and one reading that sees through it clears
     /// what several put there. 1: Eq. 2 as it is.
     pub sonar_occupied_weight: f64,
+    /// Eq. 8's Θ leaves out laser end points on a surface the sonar's ray
+    /// meets more than this far from the surface's normal, degrees: sound
+    /// that meets a smooth surface that obliquely glances off it and never
+    /// comes back, so such a point cannot be what the sonar heard (the side
+    /// walls of a corridor inside the cone of a sonar looking down it, in
+    /// front of a glass door the sonar did hear). The surface's direction
+    /// at a point is the line through its neighbouring beams' end points
+    /// (within [`GLANCING_NEIGHBOUR_M`]); a point without such neighbours
+    /// always counts. 90: every point counts (the paper's Eq. 8).
+    pub sonar_glancing_deg: f64,
+    /// Eq. 8's "instead of" for what the laser wrote before: where an
+    /// accepted (shorter) reading puts obstacle evidence, m_f first drops
+    /// the free evidence the laser gave the cell (m_l's value there, when
+    /// below zero), so that the cell starts from what the sonar alone said
+    /// (at most unknown). The laser passes through glass and over tables a
+    /// hundred times before a sonar comes near enough to hear them, and
+    /// without this one or two readings from a robot that only looks from
+    /// afar cannot outweigh that. Off: the sonar's evidence is added to the
+    /// laser's.
+    pub sonar_replaces_laser_free: bool,
+    /// [`FusionParams::sonar_replaces_laser_free`] acts only on readings
+    /// this many σ_r(z) shorter than Θ's nearest laser point (Eq. 8 itself
+    /// accepts at `shorter_by_sigmas`): a reading short by its own noise
+    /// adds to the laser's evidence, one that clearly contradicts the laser
+    /// replaces it.
+    pub sonar_replace_by_sigmas: f64,
 }
+
+/// Two end points of neighbouring beams farther apart than this do not
+/// belong to one surface (for [`FusionParams::sonar_glancing_deg`]), metres.
+pub const GLANCING_NEIGHBOUR_M: f64 = 0.3;
 
 /// The most viewpoints [`FusionParams::sonar_views`] may ask for.
 pub const MAX_SONAR_VIEWS: u8 = 4;
@@ -118,6 +148,9 @@ impl Default for FusionParams {
             sonar_view_spacing_m: 0.3,
             sonar_carve_weight: 1.0,
             sonar_occupied_weight: 1.0,
+            sonar_glancing_deg: 70.0,
+            sonar_replaces_laser_free: true,
+            sonar_replace_by_sigmas: 5.0,
         }
     }
 }
@@ -584,6 +617,7 @@ impl Mapper {
         let mut mf = GridWriter::new(fused_map);
         let mut ml = GridReader::new(laser_map);
         let occ_w = config.fusion.sonar_occupied_weight.clamp(0.0, 1.0);
+        let replace = replaces_laser(config, reading, decision);
         sonar_reading(&config.sonar, cell, &cone, &model, |c, u| {
             let u = if u > 0 && occ_w < 1.0 {
                 (f64::from(u) * occ_w).round() as i16
@@ -595,6 +629,12 @@ impl Mapper {
             }
             if u > 0 && mode != Mode::Carve && !gate.passes(support, c) {
                 return;
+            }
+            if u > 0 && replace && mode != Mode::ObstaclesOnly {
+                let lift = laser_free_lift(mf.get(c), ml.units(c));
+                if lift > 0 {
+                    mf.add(c, lift);
+                }
             }
             match mode {
                 Mode::Full => mf.add(c, u),
@@ -613,6 +653,31 @@ impl Mapper {
             }
         });
     }
+}
+
+/// True when `decision` accepts `reading` by a margin wide enough for
+/// [`FusionParams::sonar_replaces_laser_free`].
+fn replaces_laser(config: &MapperConfig, reading: &SonarReading, decision: SonarDecision) -> bool {
+    let f = &config.fusion;
+    let SonarDecision::Shorter { laser_min_m } = decision else {
+        return false;
+    };
+    let z = f64::from(reading.range_m);
+    f.sonar_replaces_laser_free
+        && f.rule == FusionRule::Selective
+        && z < laser_min_m - f.sonar_replace_by_sigmas * config.sonar.sigma_r_at(z)
+}
+
+/// How much to raise an m_f cell at `fused` (units) so that it no longer
+/// holds the laser's free evidence, `laser` being m_l's value there: up to
+/// `fused − laser` (what the sonar alone left), never above unknown (0),
+/// never lowered; 0 where m_l holds no free evidence.
+fn laser_free_lift(fused: i32, laser: i16) -> i16 {
+    if laser >= 0 || fused >= 0 {
+        return 0;
+    }
+    let target = (fused - i32::from(laser)).min(0);
+    (target - fused).clamp(0, i32::from(i16::MAX)) as i16
 }
 
 /// The free part of an agreeing sonar's cone, times `weight`, into the
@@ -763,6 +828,36 @@ fn collect_endpoints_with(scan: &LaserScan, dirs: &[(f64, f64)], out: &mut Vec<(
     }
 }
 
+/// True when sonar sound from `apex` meets the surface at `endpoints[k]`
+/// farther from its normal than the glancing angle (`sin_glancing` its
+/// sine): the surface's direction there is the line through the
+/// neighbouring end points within [`GLANCING_NEIGHBOUR_M`] (both, or the
+/// one there is); a point alone never glances.
+fn glances(endpoints: &[(f64, f64)], k: usize, apex: (f64, f64), sin_glancing: f64) -> bool {
+    let Some(&p) = endpoints.get(k) else {
+        return false;
+    };
+    let near = |j: Option<usize>| {
+        j.and_then(|j| endpoints.get(j))
+            .copied()
+            .filter(|q| (q.0 - p.0).hypot(q.1 - p.1) <= GLANCING_NEIGHBOUR_M)
+    };
+    let (a, b) = match (near(k.checked_sub(1)), near(k.checked_add(1))) {
+        (Some(a), Some(b)) => (a, b),
+        (Some(a), None) => (a, p),
+        (None, Some(b)) => (p, b),
+        (None, None) => return false,
+    };
+    let t = (b.0 - a.0, b.1 - a.1);
+    let r = (p.0 - apex.0, p.1 - apex.1);
+    let (lt, lr) = (t.0.hypot(t.1), r.0.hypot(r.1));
+    if lt < 1e-9 || lr < 1e-9 {
+        return false;
+    }
+    // |cos| of the angle between ray and surface = sin of the incidence.
+    ((t.0 * r.0 + t.1 * r.1) / (lt * lr)).abs() > sin_glancing
+}
+
 /// Eq. 8's test for one reading; `endpoints` are `scan`'s, robot frame.
 fn judge(
     config: &MapperConfig,
@@ -799,9 +894,19 @@ fn judge(
         half_angle_rad: half,
         radius_m: f64::MAX.sqrt(),
     });
+    // sin of the glancing angle: a point whose surface runs within
+    // 90° − that angle of the sonar's ray is left out.
+    let glancing = config.fusion.sonar_glancing_deg.clamp(0.0, 90.0);
+    let sin_glancing = glancing.to_radians().sin();
+    let apex = (reading.mount.x_m, reading.mount.y_m);
     let laser_min = endpoints
         .iter()
-        .filter_map(|&(x, y)| cone.distance(x, y))
+        .enumerate()
+        .filter_map(|(k, &(x, y))| {
+            let d = cone.distance(x, y)?;
+            let counts = glancing >= 90.0 || !glances(endpoints, k, apex, sin_glancing);
+            counts.then_some(d)
+        })
         .fold(f64::INFINITY, f64::min);
     if !laser_min.is_finite() {
         return SonarDecision::OutsideView;
@@ -1014,6 +1119,19 @@ mod tests {
         } = m;
         let gate = Gate::new(&config.fusion, (sensor.x_m, sensor.y_m));
         let occ_w = config.fusion.sonar_occupied_weight;
+        let replace = replaces_laser(config, reading, decision)
+            && matches!(mode, Mode::Full | Mode::Protected);
+        // Obstacle evidence of an accepted reading: the laser's free
+        // evidence dropped first.
+        let add_obstacle = |g: &mut OccupancyGrid, l: &OccupancyGrid, c: CellIndex, v: i16| {
+            if replace {
+                let lift = laser_free_lift(i32::from(g.units(c)), l.units(c));
+                if lift > 0 {
+                    g.add_units(c, lift);
+                }
+            }
+            g.add_units(c, v);
+        };
         crate::mapping::update::sonar_reading(
             &config.sonar,
             cell,
@@ -1022,7 +1140,12 @@ mod tests {
             |c, u| match mode {
                 _ if u > 0 && occ_w < 1.0 && (f64::from(u) * occ_w).round() as i16 == 0 => {}
                 _ if u > 0 && occ_w < 1.0 && mode != Mode::Carve && gate.passes(support, c) => {
-                    fused_map.add_units(c, (f64::from(u) * occ_w).round() as i16)
+                    add_obstacle(
+                        fused_map,
+                        laser_map,
+                        c,
+                        (f64::from(u) * occ_w).round() as i16,
+                    )
                 }
                 _ if u > 0 && occ_w < 1.0 => {}
                 Mode::Carve => {
@@ -1035,9 +1158,10 @@ mod tests {
                     }
                 }
                 _ if u > 0 && !gate.passes(support, c) => {}
+                Mode::Full | Mode::Protected if u > 0 => add_obstacle(fused_map, laser_map, c, u),
                 Mode::Full => fused_map.add_units(c, u),
                 Mode::Protected => {
-                    if u > 0 || laser_map.occupancy(c) != Occupancy::Occupied {
+                    if laser_map.occupancy(c) != Occupancy::Occupied {
                         fused_map.add_units(c, u);
                     }
                 }
@@ -1215,5 +1339,162 @@ mod tests {
         c.fusion.sonar_occupied_weight = 0.4;
         c.fusion.sonar_carve_weight = 1.0;
         check_config(c, "weak occupied part, carving", 16);
+    }
+
+    /// Cells of the glass pane at x = 5 m (|y| ≤ 0.6 m, every 5 cm) with an
+    /// occupied cell within two cells along x.
+    fn on_glass_now(g: &OccupancyGrid) -> usize {
+        (-12..=12)
+            .filter(|&i| {
+                let y = 0.05 * f64::from(i);
+                (-2..=2).any(|dx| {
+                    let c = g.cell_of(5.0 + 0.05 * f64::from(dx), y);
+                    g.occupancy(c) == Occupancy::Occupied
+                })
+            })
+            .count()
+    }
+
+    /// As [`sweep`], but a ray that meets its first surface more than 60°
+    /// from the surface's normal glances off (no echo from it).
+    fn glancing_sweep(world: &[Seg], robot: &Pose2, max_m: f32, stamp: Stamp) -> SonarSweep {
+        let readings = (0..16u8)
+            .map(|i| {
+                let a = f64::from(i) * PI / 8.0;
+                let mount = Pose2::new(0.2 * a.cos(), 0.2 * a.sin(), a);
+                let s = robot.compose(&mount);
+                let best = (0..31)
+                    .filter_map(|k| {
+                        let b = s.theta_rad + f64::from(k - 15).to_radians();
+                        let d = (b.cos(), b.sin());
+                        let (t, seg) = world
+                            .iter()
+                            .filter_map(|w| {
+                                crate::hal::world::ray_hit((s.x_m, s.y_m), d, w.a, w.b)
+                                    .filter(|&t| t > 1e-9)
+                                    .map(|t| (t, w))
+                            })
+                            .min_by(|x, y| x.0.total_cmp(&y.0))?;
+                        let e = (seg.b.0 - seg.a.0, seg.b.1 - seg.a.1);
+                        let sin_inc = ((d.0 * e.0 + d.1 * e.1) / e.0.hypot(e.1)).abs();
+                        (sin_inc <= 60f64.to_radians().sin()).then_some(t)
+                    })
+                    .fold(f64::INFINITY, f64::min);
+                let (range_m, status) = if best < f64::from(max_m) {
+                    (best as f32, SonarStatus::Echo)
+                } else {
+                    (max_m, SonarStatus::NoEcho)
+                };
+                SonarReading {
+                    stamp,
+                    index: i,
+                    mount,
+                    range_m,
+                    status,
+                }
+            })
+            .collect();
+        SonarSweep { stamp, readings }
+    }
+
+    /// A 2 m corridor down +x ending in glass 5 m ahead of the robot, a
+    /// wall 2.5 m behind the glass. The robot stands at the origin facing
+    /// the glass; its front sonar hears the glass at 4.8 m (the side walls
+    /// inside its cone meet its sound at 75° and more from their normal, so
+    /// they give no echo), the laser sees through to the far wall. Returns
+    /// the cells of the glass (x = 5 m, |y| ≤ 0.6 m) occupied in m_f and in
+    /// m_l, and m_f's occupied cells beyond the side walls (|y| ≥ 1.15 m).
+    fn glass_down_a_corridor(config: MapperConfig) -> (usize, usize, usize) {
+        let world = vec![
+            Seg {
+                a: (-2.0, -1.0),
+                b: (7.5, -1.0),
+                laser: true,
+            },
+            Seg {
+                a: (-2.0, 1.0),
+                b: (7.5, 1.0),
+                laser: true,
+            },
+            Seg {
+                a: (7.5, -1.0),
+                b: (7.5, 1.0),
+                laser: true,
+            },
+            Seg {
+                a: (5.0, -1.0),
+                b: (5.0, 1.0),
+                laser: false,
+            },
+        ];
+        let robot = Pose2::new(0.0, 0.0, 0.0);
+        let mut m = Mapper::new(config);
+        // Coming down the corridor the laser passed through the glass many
+        // times before the sonar was near enough to hear it.
+        for k in 0..40u64 {
+            let far = Pose2::new(-0.05 * k as f64, 0.0, 0.0);
+            let t = Stamp::from_secs_f64(-20.0 + 0.2 * k as f64);
+            m.integrate_laser(&scan(&world, &far, 8.18, t, k as usize), &far);
+        }
+        for k in 0..2u64 {
+            let t = Stamp::from_secs_f64(0.25 * k as f64);
+            m.integrate_laser(&scan(&world, &robot, 8.18, t, k as usize), &robot);
+            let t = Stamp::from_secs_f64(0.25 * k as f64 + 0.1);
+            let sweep = SonarSweep {
+                stamp: t,
+                readings: vec![SonarReading {
+                    stamp: t,
+                    index: 0,
+                    mount: Pose2::new(0.2, 0.0, 0.0),
+                    range_m: 4.8 + 0.01 * (k % 3) as f32,
+                    status: SonarStatus::Echo,
+                }],
+            };
+            let last = scan(&world, &robot, 8.18, t, k as usize);
+            m.integrate_sonar(&sweep, &robot, Some(&last));
+        }
+        // The robot turns round in 4 s: scans every 0.2 s, sweeps of all
+        // sixteen sonars (with glancing) every 0.25 s.
+        for k in 0..20u64 {
+            let t = 3.0 + 0.2 * k as f64;
+            let pose = Pose2::new(0.0, 0.0, PI * f64::from(k as u32 + 1) / 20.0);
+            let st = Stamp::from_secs_f64(t);
+            let sc = scan(&world, &pose, 8.18, st, k as usize);
+            m.integrate_laser(&sc, &pose);
+            if k % 5 != 4 {
+                let sw = glancing_sweep(&world, &pose, 5.0, Stamp::from_secs_f64(t + 0.1));
+                m.integrate_sonar(&sw, &pose, Some(&sc));
+            }
+        }
+        let mut beyond = 0;
+        m.fused_map().for_each_known(|c, u| {
+            let (_, y) = m.fused_map().cell_center(c);
+            if y.abs() >= 1.15 && m.fused_map().classify_units(u) == Occupancy::Occupied {
+                beyond += 1;
+            }
+        });
+        (
+            on_glass_now(m.fused_map()),
+            on_glass_now(m.laser_map()),
+            beyond,
+        )
+    }
+
+    #[test]
+    fn glass_heard_down_a_corridor_enters_m_f_and_not_m_l() {
+        let (f, l, _) = glass_down_a_corridor(MapperConfig::default());
+        assert!(f >= 20, "glass in m_f at {f} of 25 points");
+        assert_eq!(l, 0, "m_l never holds glass");
+        // Eq. 8 as the paper has it: the side walls inside the cone are
+        // nearer than the glass, so every reading is the laser's.
+        let mut c = MapperConfig::default();
+        c.fusion.sonar_glancing_deg = 90.0;
+        let (f, _, beyond) = glass_down_a_corridor(c);
+        assert_eq!((f, beyond), (0, 0), "paper's Θ");
+        // Two readings added to what a long look through the glass left.
+        let mut c = MapperConfig::default();
+        c.fusion.sonar_replaces_laser_free = false;
+        let (f, _, _) = glass_down_a_corridor(c);
+        assert_eq!(f, 0, "added to the laser's free evidence");
     }
 }

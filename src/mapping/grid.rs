@@ -275,6 +275,13 @@ impl<'a> GridReader<'a> {
 
     #[inline]
     pub(crate) fn occupancy(&mut self, c: CellIndex) -> Occupancy {
+        let u = self.units(c);
+        self.grid.classify_units(u)
+    }
+
+    /// The cell's log-odds in units (0 where nothing was written).
+    #[inline]
+    pub(crate) fn units(&mut self, c: CellIndex) -> i16 {
         let (tx, ty) = (c.ix >> TILE_SHIFT, c.iy >> TILE_SHIFT);
         if tx != self.tx || ty != self.ty {
             self.tile = self
@@ -286,11 +293,10 @@ impl<'a> GridReader<'a> {
             self.tx = tx;
             self.ty = ty;
         }
-        let u = match self.tile.and_then(|t| self.grid.cells.get(t)) {
+        match self.tile.and_then(|t| self.grid.cells.get(t)) {
             Some(tile) => tile[OccupancyGrid::local(c)],
             None => 0,
-        };
-        self.grid.classify_units(u)
+        }
     }
 }
 
