@@ -1,32 +1,38 @@
-//! The fused map m_f against the true world: every library world, the
-//! robot's own laser settings (the LMS 291 in mm mode, 8.18 m), scored by
-//! `src/sim/score.rs` (precision and recall at 0.15 m, recall per
-//! material). The targets are the ones `BENCHMARKS.md` states.
+//! The fused map m_f against the true world: every library world as a user
+//! runs it (`fusemapd sim`, the shipped config/sim.toml: exploration, the
+//! robot's LMS 291 in mm mode, 8.18 m), scored by `src/sim/score.rs`
+//! (precision and recall at 0.15 m, recall per material). The limits come
+//! from `fusemapd bench sim --seeds 1-3 --duration 600` (release; the
+//! figures in `BENCHMARKS.md`, "The fused map"), with a margin.
 
 use std::path::PathBuf;
 use std::sync::{Mutex, OnceLock};
 use std::time::Duration;
 
 use fusemap::config::Config;
+use fusemap::control::DriveMode;
 use fusemap::hal::lms2xx::Unit;
 use fusemap::runtime::simrun::{run_sim, SimOptions, SIM_CONFIG_TOML};
 use fusemap::sim::score::MapScores;
 use fusemap::sim::{SimConfig, World};
 
-/// The simulated robot's config with the laser in mm mode, as on the robot
-/// (plus, for measurements only, `FUSED_EXTRA`'s TOML).
-fn config_mm() -> Config {
-    let mut text = SIM_CONFIG_TOML.replace("units = \"cm\"", "units = \"mm\"");
+/// The shipped sim config (plus, for measurements only, `FUSED_EXTRA`'s
+/// TOML, `;` for new lines).
+fn shipped_config() -> Config {
+    let mut text = SIM_CONFIG_TOML.to_string();
     if let Ok(extra) = std::env::var("FUSED_EXTRA") {
         text = format!("{text}\n{}\n", extra.replace(';', "\n"));
     }
-    let cfg = Config::from_toml_str(&text, "config/sim.toml (mm)").expect("sim config in mm");
+    let cfg = Config::from_toml_str(&text, "config/sim.toml").expect("shipped sim config");
     assert_eq!(cfg.laser.unit, Unit::Mm, "the laser runs in mm mode");
+    assert_eq!(cfg.control.mode, DriveMode::Explore, "the robot explores");
     cfg
 }
 
-/// Simulated seconds of each scored run.
-const RUN_S: f64 = 240.0;
+/// Simulated seconds at most of each scored run: exploration ends the run
+/// when the building is explored and the robot is home (every library world
+/// within 431 s on seeds 1-3).
+const RUN_S: f64 = 600.0;
 
 fn out_dir(name: &str, seed: u64) -> PathBuf {
     let d = std::env::temp_dir().join(format!(
@@ -63,7 +69,7 @@ fn scores(name: &str, seed: u64) -> (MapScores, f64) {
         },
         ..SimOptions::new(world, Duration::from_secs_f64(RUN_S), dir.clone())
     };
-    let o = run_sim(&config_mm(), &opts).unwrap_or_else(|e| panic!("{name}: {e:#}"));
+    let o = run_sim(&shipped_config(), &opts).unwrap_or_else(|e| panic!("{name}: {e:#}"));
     if std::env::var("FUSED_KEEP").is_err() {
         let _ = std::fs::remove_dir_all(&dir);
     } else {
@@ -138,8 +144,15 @@ fn measure() {
 /// least recall of glass and of low obstacles in m_f where the world has
 /// them in view (`None`: not asserted, with the reason at the call);
 /// `precision_cost` the most that sonar may lower m_f's precision below
-/// m_l's.
-fn check(name: &str, material_floor: Option<f64>, precision_cost: f64) {
+/// m_l's; `stray_share` the most of the sonar-only cells (occupied in m_f,
+/// not in m_l) that may lie off every true surface, where there are 50 of
+/// them or more.
+///
+/// The figures in the comments at the calls are seeds 1-3 of `fusemapd
+/// bench sim --seeds 1-3 --duration 600` (or `cargo test --test daemon
+/// fused::measure -- --ignored --nocapture`, the same runs): m_f precision
+/// against m_l's, and sonar-only cells stray / all.
+fn check(name: &str, material_floor: Option<f64>, precision_cost: f64, stray_share: f64) {
     let (s, _) = scores(name, 1);
     let (l, f) = (&s.laser, &s.fused);
     // m_l never holds what the laser cannot see.
@@ -165,79 +178,97 @@ fn check(name: &str, material_floor: Option<f64>, precision_cost: f64) {
             );
         }
     }
-    // Sonar-only cells: most of them on a true surface (where the sonar's
-    // surfaces are asserted at all).
-    if material_floor.is_some() && s.sonar_only_cells >= 50 {
+    if s.sonar_only_cells >= 50 {
         let share = s.sonar_only_stray as f64 / s.sonar_only_cells as f64;
         assert!(
-            share <= 0.45,
+            share <= stray_share,
             "{name}: {share:.3} of sonar-only cells stray: {s:?}"
         );
     }
 }
 
+// The worlds with glass or low obstacles pay for them in precision: a
+// sonar heard from one or two places draws its whole arc, and the robot
+// that explores with an 8 m laser passes them at 3-5 m (`docs/mapping.md`,
+// "Sonar in m_f").
+
 #[test]
 fn fused_default() {
-    check("default", Some(0.9), 0.07);
+    // Glass 1.0, low 1.0 on seeds 1-3; precision 0.865-0.877 (m_l 1.0),
+    // stray 646/1268-719/1334 (0.51-0.54).
+    check("default", Some(0.9), 0.16, 0.6);
 }
 
 #[test]
 fn fused_long_corridor_open() {
-    // The glass at the far end is 45 m from the start: in mm mode the pose
-    // drifts along the corridor, so the glass lands off its true place in
-    // both maps (a matching limit, not a sonar one): neither its recall nor
-    // the share of stray sonar-only cells is asserted.
-    check("long-corridor-open", None, 0.05);
+    // The glass at the far end is 45 m from the start: the pose drifts
+    // along the corridor (rms 0.03-0.06 m), so walls and glass land off
+    // their true place in both maps (a matching limit, not a sonar one):
+    // the glass is not asserted. Precision 0.920-0.967 against m_l's
+    // 0.937-0.987 (at most 0.02 lower); stray 48/277-111/349 (0.17-0.32).
+    check("long-corridor-open", None, 0.04, 0.4);
 }
 
 #[test]
 fn fused_featureless_corridor() {
-    check("featureless-corridor", Some(0.9), 0.02);
+    // Precision 0.996-1.0 (m_l 1.0); 0-15 sonar-only cells.
+    check("featureless-corridor", Some(0.9), 0.02, 0.45);
 }
 
 #[test]
 fn fused_hall_pillars() {
-    check("hall-pillars", Some(0.9), 0.02);
+    // Low 1.0; precision 0.849-0.884 (m_l 1.0): arcs of the pillars'
+    // corners and of the low box; stray 663/865-895/1072 (0.77-0.83).
+    check("hall-pillars", Some(0.9), 0.18, 0.9);
 }
 
 #[test]
 fn fused_offices() {
-    check("offices", Some(0.9), 0.02);
+    // Glass 1.0, low 0.93-1.0; precision 0.900-0.915 (m_l 1.0); stray
+    // 701/1036-811/1113 (0.68-0.73).
+    check("offices", Some(0.9), 0.12, 0.8);
 }
 
 #[test]
 fn fused_ring() {
-    check("ring", Some(0.9), 0.02);
+    // No sonar-only surfaces; m_f = m_l's precision (0.874-1.0, seed 2's
+    // pose error), 11-14 sonar-only cells.
+    check("ring", Some(0.9), 0.02, 0.45);
 }
 
 #[test]
 fn fused_dead_end_glass() {
-    check("dead-end-glass", Some(0.9), 0.02);
+    // Glass 1.0; precision 0.957-0.989 (m_l 1.0); stray 33/173-134/352
+    // (0.19-0.38).
+    check("dead-end-glass", Some(0.9), 0.06, 0.45);
 }
 
 #[test]
 fn fused_dead_end_wall() {
-    check("dead-end-wall", Some(0.9), 0.02);
+    check("dead-end-wall", Some(0.9), 0.02, 0.45);
 }
 
 #[test]
 fn fused_opening_right() {
-    check("opening-right", Some(0.9), 0.02);
+    check("opening-right", Some(0.9), 0.02, 0.45);
 }
 
 #[test]
 fn fused_narrow() {
-    check("narrow", Some(0.9), 0.02);
+    check("narrow", Some(0.9), 0.02, 0.45);
 }
 
 #[test]
 fn fused_t_junction() {
-    check("t-junction", Some(0.9), 0.02);
+    check("t-junction", Some(0.9), 0.02, 0.45);
 }
 
 #[test]
 fn fused_people() {
-    check("people", Some(0.9), 0.02);
+    // Precision 0.878-0.917 against m_l's 0.884-0.929 (people walking
+    // through both maps); 5-72 sonar-only cells, most of them people who
+    // walked on (31/35, 69/72): not asserted (1.0).
+    check("people", Some(0.9), 0.03, 1.0);
 }
 
 #[test]

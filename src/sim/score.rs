@@ -23,9 +23,11 @@
 //! that echoes (met within the critical angle of its normal, beyond which
 //! the sound glances off; `src/sim/physics.rs`), so a table edge that is
 //! never the nearest echo was never measured by any sonar. The cone is
-//! searched ray by ray as the simulator does. So m_l, which never holds
+//! searched ray by ray as the simulator does. Glass and low samples within
+//! [`ScoreParams::wall_margin_m`] of a wall (the ends of a glass door in its
+//! jambs) are not counted: the wall's cells would find them. So m_l, which never holds
 //! glass or low obstacles, scores a recall below one wherever the world has
-//! them.
+//! them, and zero for them alone.
 //!
 //! Everything is in the map frame (the start pose's frame): the caller
 //! hands in the world and the true trajectory, and the world's surfaces are
@@ -67,6 +69,10 @@ pub struct ScoreParams {
     pub pose_step_m: f64,
     /// …or this much turn, radians.
     pub pose_turn_rad: f64,
+    /// Glass and low samples nearer than this to a wall are not counted
+    /// (the wall's cells, up to a cell or two off its line, lie within the
+    /// tolerance of them), metres.
+    pub wall_margin_m: f64,
 }
 
 impl Default for ScoreParams {
@@ -88,6 +94,7 @@ impl Default for ScoreParams {
             sonar_critical_deg: 60.0,
             pose_step_m: 0.2,
             pose_turn_rad: 10f64.to_radians(),
+            wall_margin_m: 0.25,
         }
     }
 }
@@ -202,7 +209,10 @@ impl Truth {
                     continue;
                 }
                 for sample in samples[k].iter_mut() {
-                    if (sample.0 .0 - q.0).hypot(sample.0 .1 - q.1) <= tol {
+                    if !sample.1
+                        && (sample.0 .0 - q.0).hypot(sample.0 .1 - q.1) <= tol
+                        && !near_laser_surface(&segs, sample.0, params.wall_margin_m)
+                    {
                         sample.1 = true;
                     }
                 }
@@ -438,6 +448,14 @@ fn ray_hit(o: (f64, f64), d: (f64, f64), a: (f64, f64), b: (f64, f64)) -> Option
     (t > 1e-9 && (0.0..=1.0).contains(&u)).then_some(t)
 }
 
+/// True when `p` lies within `tol` of a surface the laser sees: a glass or
+/// low sample there is not counted, since the wall's own cells would
+/// find it (the ends of a glass door in its jambs).
+fn near_laser_surface(segs: &[Seg], p: (f64, f64), tol: f64) -> bool {
+    segs.iter()
+        .any(|s| s.material.laser_visible() && point_segment_distance_m(p, s.a, s.b) <= tol)
+}
+
 /// True when segment o–p crosses segment a–b strictly inside both (a
 /// micrometre spared at p's end, where p's own surface meets its
 /// neighbours).
@@ -550,6 +568,46 @@ mod tests {
         assert!(laser.recall_low.is_some_and(|r| r < 0.2), "{laser:?}");
         assert_eq!(laser.recall_wall, Some(1.0), "{laser:?}");
         assert!(laser.recall < 0.95, "{laser:?}");
+    }
+
+    #[test]
+    fn glass_in_a_doorway_is_not_found_by_its_jambs() {
+        // A 0.9 m glass door across a doorway between 0.15 m jambs.
+        let w = World::from_toml_str(
+            r#"
+            [start]
+            x_m = 0.0
+            y_m = 0.0
+            heading_deg = 0.0
+            [[polyline]]
+            points = [[-1, -2], [2.0, -2], [2.0, -0.45], [2.15, -0.45], [2.15, -2],
+                      [4, -2], [4, 2], [2.15, 2], [2.15, 0.45], [2.0, 0.45], [2.0, 2],
+                      [-1, 2]]
+            closed = true
+            [[wall]]
+            from = [2.075, -0.45]
+            to = [2.075, 0.45]
+            material = "glass"
+            "#,
+            "<doorway>",
+        )
+        .expect("test world");
+        // Close enough that the glass, not the jambs' faces, is the front
+        // sonars' nearest echo; turning, so every part of it is.
+        let t: Vec<(Stamp, Pose2)> = (-6..=6)
+            .map(|k| {
+                let a = f64::from(k).to_radians() * 5.0;
+                (
+                    Stamp::from_secs_f64(f64::from(k + 6)),
+                    Pose2::new(1.2, 0.0, a),
+                )
+            })
+            .collect();
+        let truth = Truth::new(&w, &t, ScoreParams::default());
+        let walls = truth.score(&draw(&w, Material::laser_visible));
+        assert_eq!(walls.recall_glass, Some(0.0), "{walls:?}");
+        let all = truth.score(&draw(&w, |_| true));
+        assert_eq!(all.recall_glass, Some(1.0), "{all:?}");
     }
 
     #[test]
