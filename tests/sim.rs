@@ -61,6 +61,14 @@ fn tour() -> &'static SimOutcome {
     })
 }
 
+/// One run as a user gets it (`fusemapd sim`: the shipped config explores
+/// the default world, through the lab's door, to the glass door and home;
+/// 300 s is more than it needs), shared by the tests that read it.
+fn explore_run() -> &'static SimOutcome {
+    static RUN: OnceLock<SimOutcome> = OnceLock::new();
+    RUN.get_or_init(|| run_sim(&config(), &options("explore", 300.0)).expect("simulation runs"))
+}
+
 /// The world frame's point in the map frame (the start pose's frame).
 fn to_map(world: &World, x: f64, y: f64) -> (f64, f64) {
     world.start().inverse().transform_point(x, y)
@@ -133,13 +141,13 @@ fn the_wall_follower_goes_round_the_lab_room_through_its_0_9_m_door() {
 
 #[test]
 fn exploring_goes_through_the_0_9_m_door_round_the_lab_room_and_back_to_the_start() {
-    let o = run_sim(&config(), &options("explore", 300.0)).expect("simulation runs");
+    let o = explore_run();
     let s = o.summary.sim.as_ref().expect("sim report");
     assert_eq!(s.collisions, 0, "{s:?}");
     // Through the door, the whole robot in the room (the doorway's jambs
     // end at y = -0.2 m; the robot's radius is 0.2 m): from there its
     // laser sees the room.
-    let (entered, left) = entered_the_lab_room_and_came_back_out(&o, -0.5);
+    let (entered, left) = entered_the_lab_room_and_came_back_out(o, -0.5);
     assert!(entered, "the robot entered the lab room");
     assert!(left, "and came back out into the corridor");
     let e = o.summary.explore.as_ref().expect("explore report");
@@ -167,9 +175,13 @@ fn the_trajectory_error_stays_within_centimetres() {
     );
 }
 
+/// On the exploring run: the robot comes no nearer the glass door than
+/// about 5 m (its laser sees the vestibule behind it, so there is nothing
+/// left to explore there), which the sonar hears from there. Measured (this
+/// run, seed 7): 8 of the 8 points in m_f, none in m_l.
 #[test]
 fn the_fused_map_shows_the_glass_door_the_laser_map_does_not() {
-    let o = tour();
+    let o = explore_run();
     let world = World::default_world().expect("world");
     let m = o.pipeline.mapper();
     // The glass door spans the corridor at x = 25 m, y 0 .. 2.2 m.
@@ -185,16 +197,20 @@ fn the_fused_map_shows_the_glass_door_the_laser_map_does_not() {
         .filter(|(x, y)| occupied_near(m.laser_map(), *x, *y, 0.1))
         .count();
     assert!(
-        seen_f >= door.len() / 2,
+        seen_f >= 6,
         "glass door in m_f at {seen_f} of {} points",
         door.len()
     );
     assert_eq!(seen_l, 0, "the laser never sees glass");
 }
 
+/// On the exploring run: the paper's follower does not go into the lab
+/// (its 0.9 m door), the exploring robot looks round it from just inside
+/// the door, about 3 m from the tables. Measured (this run, seed 7): 6 of
+/// the 6 points in m_f, none in m_l.
 #[test]
 fn the_fused_map_shows_the_tables_the_laser_map_does_not() {
-    let o = tour();
+    let o = explore_run();
     let world = World::default_world().expect("world");
     let m = o.pipeline.mapper();
     // The tables' edges facing the room: y = -3.2 m, x 8.0-9.6 and 11.4-13.0.
@@ -211,7 +227,7 @@ fn the_fused_map_shows_the_tables_the_laser_map_does_not() {
         .filter(|(x, y)| occupied_near(m.laser_map(), *x, *y, 0.15))
         .count();
     assert!(
-        t_f >= 2,
+        t_f >= 4,
         "tables in m_f at {t_f} of {} points",
         tables.len()
     );
