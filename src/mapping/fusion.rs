@@ -1398,12 +1398,15 @@ mod tests {
     }
 
     /// A 2 m corridor down +x ending in glass 5 m ahead of the robot, a
-    /// wall 2.5 m behind the glass. The robot stands at the origin facing
-    /// the glass; its front sonar hears the glass at 4.8 m (the side walls
-    /// inside its cone meet its sound at 75° and more from their normal, so
-    /// they give no echo), the laser sees through to the far wall. Returns
-    /// the cells of the glass (x = 5 m, |y| ≤ 0.6 m) occupied in m_f and in
-    /// m_l, and m_f's occupied cells beyond the side walls (|y| ≥ 1.15 m).
+    /// wall 2.5 m behind the glass: the exploring robot's view of the
+    /// default world's glass door. Its laser looks through the glass for
+    /// 8 s on the way; then it stands at the origin facing the glass and
+    /// its front sonar hears it twice at 4.8 m (the side walls inside its
+    /// cone meet its sound at 75° and more from their normal, so they give
+    /// no echo) while the laser sees through to the far wall; then it turns
+    /// round, all sonars pinging. Returns the points of the glass with an
+    /// occupied cell (of 25, [`on_glass_now`]) in m_f and in m_l, and m_f's
+    /// occupied cells beyond the side walls (|y| ≥ 1.15 m).
     fn glass_down_a_corridor(config: MapperConfig) -> (usize, usize, usize) {
         let world = vec![
             Seg {
