@@ -194,8 +194,8 @@ fn check(name: &str, material_floor: Option<f64>, precision_cost: f64, stray_sha
 
 #[test]
 fn fused_default() {
-    // Glass 1.0, low 1.0 on seeds 1-3; precision 0.865-0.877 (m_l 1.0),
-    // stray 646/1268-719/1334 (0.51-0.54).
+    // Glass 1.0, low 1.0 on seeds 1-3; precision 0.869-0.878 (m_l 1.0),
+    // stray 638/1247-695/1302 (0.51-0.53).
     check("default", Some(0.9), 0.16, 0.6);
 }
 
@@ -204,14 +204,14 @@ fn fused_long_corridor_open() {
     // The glass at the far end is 45 m from the start: the pose drifts
     // along the corridor (rms 0.03-0.06 m), so walls and glass land off
     // their true place in both maps (a matching limit, not a sonar one):
-    // the glass is not asserted. Precision 0.920-0.967 against m_l's
-    // 0.937-0.987 (at most 0.02 lower); stray 48/277-111/349 (0.17-0.32).
-    check("long-corridor-open", None, 0.04, 0.4);
+    // the glass is not asserted. Precision 0.927-0.979 against m_l's
+    // 0.937-0.987 (at most 0.010 lower); stray 6/211-69/296 (0.03-0.23).
+    check("long-corridor-open", None, 0.03, 0.35);
 }
 
 #[test]
 fn fused_featureless_corridor() {
-    // Precision 0.996-1.0 (m_l 1.0); 0-15 sonar-only cells.
+    // Precision 1.0 (m_l 1.0); 0-2 sonar-only cells.
     check("featureless-corridor", Some(0.9), 0.02, 0.45);
 }
 
@@ -225,22 +225,22 @@ fn fused_hall_pillars() {
 #[test]
 fn fused_offices() {
     // Glass 1.0, low 0.93-1.0; precision 0.900-0.915 (m_l 1.0); stray
-    // 701/1036-811/1113 (0.68-0.73).
+    // 701/1027-811/1093 (0.68-0.74).
     check("offices", Some(0.9), 0.12, 0.8);
 }
 
 #[test]
 fn fused_ring() {
     // No sonar-only surfaces; m_f = m_l's precision (0.874-1.0, seed 2's
-    // pose error), 11-14 sonar-only cells.
+    // pose error), 7-11 sonar-only cells.
     check("ring", Some(0.9), 0.02, 0.45);
 }
 
 #[test]
 fn fused_dead_end_glass() {
-    // Glass 1.0; precision 0.957-0.989 (m_l 1.0); stray 33/173-134/352
-    // (0.19-0.38).
-    check("dead-end-glass", Some(0.9), 0.06, 0.45);
+    // Glass 1.0; precision 0.979-0.992 (m_l 1.0); stray 22/156-64/262
+    // (0.14-0.24).
+    check("dead-end-glass", Some(0.9), 0.04, 0.35);
 }
 
 #[test]

@@ -126,7 +126,16 @@ pub struct FusionParams {
     /// adds to the laser's evidence, one that clearly contradicts the laser
     /// replaces it.
     pub sonar_replace_by_sigmas: f64,
+    /// An accepted reading's obstacle evidence stays off cells that lie,
+    /// seen from the sonar, more than [`BEHIND_LASER_MARGIN_M`] behind the
+    /// farthest laser end point in their direction (within a degree): the
+    /// sonar cannot hear through a wall the laser sees. Its arc at a glass
+    /// door heard down a corridor otherwise reaches through the side walls.
+    pub sonar_not_behind_laser: bool,
 }
+
+/// See [`FusionParams::sonar_not_behind_laser`], metres.
+pub const BEHIND_LASER_MARGIN_M: f64 = 0.15;
 
 /// Two end points of neighbouring beams farther apart than this do not
 /// belong to one surface (for [`FusionParams::sonar_glancing_deg`]), metres.
@@ -151,6 +160,7 @@ impl Default for FusionParams {
             sonar_glancing_deg: 70.0,
             sonar_replaces_laser_free: true,
             sonar_replace_by_sigmas: 5.0,
+            sonar_not_behind_laser: true,
         }
     }
 }
@@ -521,7 +531,7 @@ impl Mapper {
                 SonarDecision::OutsideView => self.stats.sonar_outside_view += 1,
                 SonarDecision::Dropped => self.stats.sonar_dropped += 1,
             }
-            self.apply_sonar(reading, robot_pose, d);
+            self.apply_sonar(reading, robot_pose, d, &endpoints);
             decisions.push(d);
         }
         self.endpoints = endpoints;
@@ -541,7 +551,13 @@ impl Mapper {
         judge(&self.config, reading, latest_scan, &endpoints)
     }
 
-    fn apply_sonar(&mut self, reading: &SonarReading, robot_pose: &Pose2, decision: SonarDecision) {
+    fn apply_sonar(
+        &mut self,
+        reading: &SonarReading,
+        robot_pose: &Pose2,
+        decision: SonarDecision,
+        endpoints: &[(f64, f64)],
+    ) {
         #[derive(PartialEq)]
         enum Mode {
             Full,
@@ -618,7 +634,11 @@ impl Mapper {
         let mut ml = GridReader::new(laser_map);
         let occ_w = config.fusion.sonar_occupied_weight.clamp(0.0, 1.0);
         let replace = replaces_laser(config, reading, decision);
+        let profile = LaserProfile::for_reading(config, reading, decision, endpoints);
         sonar_reading(&config.sonar, cell, &cone, &model, |c, u| {
+            if u > 0 && profile.as_ref().is_some_and(|p| p.hides(&sensor, c, cell)) {
+                return;
+            }
             let u = if u > 0 && occ_w < 1.0 {
                 (f64::from(u) * occ_w).round() as i16
             } else {
@@ -652,6 +672,73 @@ impl Mapper {
                 Mode::Carve => {}
             }
         });
+    }
+}
+
+/// The farthest laser end point per degree of an accepted reading's cone,
+/// seen from the sonar, for [`FusionParams::sonar_not_behind_laser`].
+struct LaserProfile {
+    half_rad: f64,
+    /// Farthest end point per bin from −half to +half, metres (0: none).
+    far_m: Vec<f64>,
+}
+
+impl LaserProfile {
+    const BIN_RAD: f64 = std::f64::consts::PI / 180.0;
+
+    fn for_reading(
+        config: &MapperConfig,
+        reading: &SonarReading,
+        decision: SonarDecision,
+        endpoints: &[(f64, f64)],
+    ) -> Option<LaserProfile> {
+        let f = &config.fusion;
+        if !f.sonar_not_behind_laser
+            || f.rule != FusionRule::Selective
+            || !matches!(decision, SonarDecision::Shorter { .. })
+        {
+            return None;
+        }
+        let half_rad = config
+            .sonar
+            .cone_half_angle_deg
+            .to_radians()
+            .clamp(0.0, 1.5);
+        let bins = (2.0 * half_rad / Self::BIN_RAD).ceil() as usize + 1;
+        let mut far_m = vec![0.0; bins];
+        let inv = reading.mount.inverse();
+        for &(x, y) in endpoints {
+            let (sx, sy) = inv.transform_point(x, y);
+            let a = sy.atan2(sx);
+            if !a.is_finite() || a.abs() > half_rad {
+                continue;
+            }
+            let k = ((a + half_rad) / Self::BIN_RAD) as usize;
+            if let Some(v) = far_m.get_mut(k) {
+                *v = f64::max(*v, sx.hypot(sy));
+            }
+        }
+        Some(LaserProfile { half_rad, far_m })
+    }
+
+    /// True when cell `c` (size `cell` m) lies behind the laser's farthest
+    /// end point in its direction from `sensor` (the sonar's pose in the
+    /// map), by more than the margin.
+    fn hides(&self, sensor: &Pose2, c: CellIndex, cell: f64) -> bool {
+        let (cx, cy) = (
+            (f64::from(c.ix) + 0.5) * cell,
+            (f64::from(c.iy) + 0.5) * cell,
+        );
+        let (dx, dy) = (cx - sensor.x_m, cy - sensor.y_m);
+        let a = wrap_angle(dy.atan2(dx) - sensor.theta_rad);
+        if !a.is_finite() || a.abs() > self.half_rad {
+            return false;
+        }
+        let k = ((a + self.half_rad) / Self::BIN_RAD) as usize;
+        match self.far_m.get(k) {
+            Some(&far) if far > 0.0 => dx.hypot(dy) > far + BEHIND_LASER_MARGIN_M,
+            _ => false,
+        }
     }
 }
 
@@ -1048,7 +1135,7 @@ mod tests {
                 SonarDecision::OutsideView => m.stats.sonar_outside_view += 1,
                 SonarDecision::Dropped => m.stats.sonar_dropped += 1,
             }
-            reference_apply_sonar(m, reading, robot_pose, d);
+            reference_apply_sonar(m, reading, robot_pose, d, &endpoints);
             decisions.push(d);
         }
         decisions
@@ -1059,6 +1146,7 @@ mod tests {
         reading: &SonarReading,
         robot_pose: &Pose2,
         decision: SonarDecision,
+        endpoints: &[(f64, f64)],
     ) {
         #[derive(PartialEq)]
         enum Mode {
@@ -1121,6 +1209,7 @@ mod tests {
         let occ_w = config.fusion.sonar_occupied_weight;
         let replace = replaces_laser(config, reading, decision)
             && matches!(mode, Mode::Full | Mode::Protected);
+        let profile = LaserProfile::for_reading(config, reading, decision, endpoints);
         // Obstacle evidence of an accepted reading: the laser's free
         // evidence dropped first.
         let add_obstacle = |g: &mut OccupancyGrid, l: &OccupancyGrid, c: CellIndex, v: i16| {
@@ -1138,6 +1227,7 @@ mod tests {
             &cone,
             &model,
             |c, u| match mode {
+                _ if u > 0 && profile.as_ref().is_some_and(|p| p.hides(&sensor, c, cell)) => {}
                 _ if u > 0 && occ_w < 1.0 && (f64::from(u) * occ_w).round() as i16 == 0 => {}
                 _ if u > 0 && occ_w < 1.0 && mode != Mode::Carve && gate.passes(support, c) => {
                     add_obstacle(
@@ -1485,9 +1575,15 @@ mod tests {
 
     #[test]
     fn glass_heard_down_a_corridor_enters_m_f_and_not_m_l() {
-        let (f, l, _) = glass_down_a_corridor(MapperConfig::default());
+        let (f, l, beyond) = glass_down_a_corridor(MapperConfig::default());
         assert!(f >= 20, "glass in m_f at {f} of 25 points");
         assert_eq!(l, 0, "m_l never holds glass");
+        assert_eq!(beyond, 0, "the arc stops at the side walls");
+        // Without that stop its arc reaches through them.
+        let mut c = MapperConfig::default();
+        c.fusion.sonar_not_behind_laser = false;
+        let (f, _, beyond) = glass_down_a_corridor(c);
+        assert!(f >= 20 && beyond > 10, "{f} {beyond}");
         // Eq. 8 as the paper has it: the side walls inside the cone are
         // nearer than the glass, so every reading is the laser's.
         let mut c = MapperConfig::default();
