@@ -78,7 +78,71 @@ pub struct FusionParams {
     /// the robot, shorter than the laser in that cone) stays in m_f until
     /// the sonar itself clears it. m_l, used for matching, is unaffected.
     pub protect_sonar_obstacles: bool,
+    /// Sonar evidence for an obstacle enters m_f at a cell only once
+    /// readings from this many distinct viewpoints put the cell in their
+    /// occupied band (the arcs' intersection; 1: every reading at once, as
+    /// Eq. 2 alone). At most [`MAX_SONAR_VIEWS`].
+    pub sonar_views: u8,
+    /// Two viewpoints (transducer positions) closer than this count as one,
+    /// metres.
+    pub sonar_view_spacing_m: f64,
+    /// A front sonar whose reading agrees with the laser (Eq. 8 lets the
+    /// laser stand) still says that nothing nearer echoed in its cone: its
+    /// free part, times this weight, lowers cells of m_f that hold sonar
+    /// evidence (above zero) and that m_l does not hold occupied. It never
+    /// makes a cell free that the sonar did not mark before, and never
+    /// touches m_l. 0 turns it off.
+    pub sonar_carve_weight: f64,
+    /// The occupied part of a sonar reading's update in m_f is scaled by
+    /// this, its free part is not: a reading says that the nearest echo is
+    /// somewhere on its arc (one cell of it, not all), but that every cell
+    /// before the arc is free. So an arc cell turns occupied only when
+    /// several readings agree, and one reading that sees through it clears
+    /// what several put there. 1: Eq. 2 as it is.
+    pub sonar_occupied_weight: f64,
+    /// Eq. 8's Θ leaves out laser end points on a surface the sonar's ray
+    /// meets more than this far from the surface's normal, degrees: sound
+    /// that meets a smooth surface that obliquely glances off it and never
+    /// comes back, so such a point cannot be what the sonar heard (the side
+    /// walls of a corridor inside the cone of a sonar looking down it, in
+    /// front of a glass door the sonar did hear). The surface's direction
+    /// at a point is the line through its neighbouring beams' end points
+    /// (within [`GLANCING_NEIGHBOUR_M`]); a point without such neighbours
+    /// always counts. 90: every point counts (the paper's Eq. 8).
+    pub sonar_glancing_deg: f64,
+    /// Eq. 8's "instead of" for what the laser wrote before: where an
+    /// accepted (shorter) reading puts obstacle evidence, m_f first drops
+    /// the free evidence the laser gave the cell (m_l's value there, when
+    /// below zero), so that the cell starts from what the sonar alone said
+    /// (at most unknown). The laser passes through glass and over tables a
+    /// hundred times before a sonar comes near enough to hear them, and
+    /// without this one or two readings from a robot that only looks from
+    /// afar cannot outweigh that. Off: the sonar's evidence is added to the
+    /// laser's.
+    pub sonar_replaces_laser_free: bool,
+    /// [`FusionParams::sonar_replaces_laser_free`] acts only on readings
+    /// this many σ_r(z) shorter than Θ's nearest laser point (Eq. 8 itself
+    /// accepts at `shorter_by_sigmas`): a reading short by its own noise
+    /// adds to the laser's evidence, one that clearly contradicts the laser
+    /// replaces it.
+    pub sonar_replace_by_sigmas: f64,
+    /// An accepted reading's obstacle evidence stays off cells that lie,
+    /// seen from the sonar, more than [`BEHIND_LASER_MARGIN_M`] behind the
+    /// farthest laser end point in their direction (within a degree): the
+    /// sonar cannot hear through a wall the laser sees. Its arc at a glass
+    /// door heard down a corridor otherwise reaches through the side walls.
+    pub sonar_not_behind_laser: bool,
 }
+
+/// See [`FusionParams::sonar_not_behind_laser`], metres.
+pub const BEHIND_LASER_MARGIN_M: f64 = 0.15;
+
+/// Two end points of neighbouring beams farther apart than this do not
+/// belong to one surface (for [`FusionParams::sonar_glancing_deg`]), metres.
+pub const GLANCING_NEIGHBOUR_M: f64 = 0.3;
+
+/// The most viewpoints [`FusionParams::sonar_views`] may ask for.
+pub const MAX_SONAR_VIEWS: u8 = 4;
 
 impl Default for FusionParams {
     fn default() -> Self {
@@ -89,6 +153,14 @@ impl Default for FusionParams {
             sonar_hold_ms: 1000,
             protect_laser_walls: true,
             protect_sonar_obstacles: true,
+            sonar_views: 1,
+            sonar_view_spacing_m: 0.3,
+            sonar_carve_weight: 1.0,
+            sonar_occupied_weight: 1.0,
+            sonar_glancing_deg: 70.0,
+            sonar_replaces_laser_free: true,
+            sonar_replace_by_sigmas: 5.0,
+            sonar_not_behind_laser: true,
         }
     }
 }
@@ -167,12 +239,48 @@ struct SonarClaim {
     cone: ConeTest,
 }
 
+/// The distinct viewpoints whose sonar readings put one cell in their
+/// occupied band, up to [`MAX_SONAR_VIEWS`] of them.
+#[derive(Clone, Copy, Debug, Default)]
+struct Support {
+    views: u8,
+    at: [(f32, f32); MAX_SONAR_VIEWS as usize],
+}
+
+impl Support {
+    /// Counts viewpoint `p` unless one already counted lies within
+    /// `spacing_m`; returns the number of distinct viewpoints.
+    fn add(&mut self, p: (f64, f64), spacing_m: f64) -> u8 {
+        let n = usize::from(self.views);
+        if n >= self.at.len() {
+            return self.views;
+        }
+        let (x, y) = (p.0 as f32, p.1 as f32);
+        let s2 = (spacing_m * spacing_m) as f32;
+        let near = self.at[..n].iter().any(|&(ax, ay)| {
+            let (dx, dy) = (ax - x, ay - y);
+            dx * dx + dy * dy < s2
+        });
+        if !near {
+            self.at[n] = (x, y);
+            self.views += 1;
+        }
+        self.views
+    }
+}
+
+/// Per cell, the viewpoints that saw an obstacle there by sonar (only cells
+/// some accepted reading put in its occupied band have an entry).
+type SupportMap = std::collections::HashMap<CellIndex, Support>;
+
 /// Builds m_l and m_f from laser scans and sonar sweeps at given poses.
 #[derive(Clone, Debug)]
 pub struct Mapper {
     config: MapperConfig,
     laser_map: OccupancyGrid,
     fused_map: OccupancyGrid,
+    /// Sonar support per cell, for [`FusionParams::sonar_views`].
+    support: SupportMap,
     claims: Vec<SonarClaim>,
     claims_stamp: Stamp,
     /// Scratch: the latest scan's beam end points in the robot frame.
@@ -190,6 +298,7 @@ impl Mapper {
             laser_map: OccupancyGrid::new(&config.grid),
             fused_map: OccupancyGrid::new(&config.grid),
             config,
+            support: SupportMap::new(),
             claims: Vec::new(),
             claims_stamp: Stamp::ZERO,
             endpoints: Vec::new(),
@@ -422,7 +531,7 @@ impl Mapper {
                 SonarDecision::OutsideView => self.stats.sonar_outside_view += 1,
                 SonarDecision::Dropped => self.stats.sonar_dropped += 1,
             }
-            self.apply_sonar(reading, robot_pose, d);
+            self.apply_sonar(reading, robot_pose, d, &endpoints);
             decisions.push(d);
         }
         self.endpoints = endpoints;
@@ -442,12 +551,19 @@ impl Mapper {
         judge(&self.config, reading, latest_scan, &endpoints)
     }
 
-    fn apply_sonar(&mut self, reading: &SonarReading, robot_pose: &Pose2, decision: SonarDecision) {
+    fn apply_sonar(
+        &mut self,
+        reading: &SonarReading,
+        robot_pose: &Pose2,
+        decision: SonarDecision,
+        endpoints: &[(f64, f64)],
+    ) {
         #[derive(PartialEq)]
         enum Mode {
             Full,
             Protected,
             ObstaclesOnly,
+            Carve,
         }
         let fusion = &self.config.fusion;
         let mode = match (fusion.rule, decision) {
@@ -460,7 +576,13 @@ impl Mapper {
                     Mode::Full
                 }
             }
-            (FusionRule::Selective, SonarDecision::LaserStands { .. }) => return,
+            (FusionRule::Selective, SonarDecision::LaserStands { .. }) => {
+                if fusion.sonar_carve_weight > 0.0 {
+                    Mode::Carve
+                } else {
+                    return;
+                }
+            }
             (FusionRule::Selective, SonarDecision::OutsideView) => match fusion.outside_view {
                 OutsideViewSonar::Ignore => return,
                 OutsideViewSonar::ObstaclesOnly => Mode::ObstaclesOnly,
@@ -472,6 +594,7 @@ impl Mapper {
         if mode == Mode::ObstaclesOnly && usage != ReadingUse::Hit {
             return;
         }
+        let carve = self.config.fusion.sonar_carve_weight.clamp(0.0, 1.0);
         let sensor = robot_pose.compose(&reading.mount);
         let cone = sonar_cone(
             &self.config.sonar,
@@ -489,25 +612,265 @@ impl Mapper {
             laser_map,
             fused_map,
             config,
+            support,
             ..
         } = self;
+        if mode == Mode::Carve {
+            carve_cone(
+                &config.sonar,
+                cell,
+                &cone,
+                &model,
+                carve,
+                fused_map,
+                laser_map,
+            );
+            return;
+        }
+        let gate = Gate::new(&config.fusion, (sensor.x_m, sensor.y_m));
         // The cone comes row by row: one tile lookup per stretch of a row
         // inside one tile.
         let mut mf = GridWriter::new(fused_map);
         let mut ml = GridReader::new(laser_map);
-        sonar_reading(&config.sonar, cell, &cone, &model, |c, u| match mode {
-            Mode::Full => mf.add(c, u),
-            Mode::Protected => {
-                if u > 0 || ml.occupancy(c) != Occupancy::Occupied {
-                    mf.add(c, u);
+        let occ_w = config.fusion.sonar_occupied_weight.clamp(0.0, 1.0);
+        let replace = replaces_laser(config, reading, decision);
+        let profile = LaserProfile::for_reading(config, reading, decision, endpoints);
+        sonar_reading(&config.sonar, cell, &cone, &model, |c, u| {
+            if u > 0 && profile.as_ref().is_some_and(|p| p.hides(&sensor, c, cell)) {
+                return;
+            }
+            let u = if u > 0 && occ_w < 1.0 {
+                (f64::from(u) * occ_w).round() as i16
+            } else {
+                u
+            };
+            if u == 0 {
+                return;
+            }
+            if u > 0 && mode != Mode::Carve && !gate.passes(support, c) {
+                return;
+            }
+            if u > 0 && replace && mode != Mode::ObstaclesOnly {
+                let lift = laser_free_lift(mf.get(c), ml.units(c));
+                if lift > 0 {
+                    mf.add(c, lift);
                 }
             }
-            Mode::ObstaclesOnly => {
-                if u > 0 {
-                    mf.add(c, u);
+            match mode {
+                Mode::Full => mf.add(c, u),
+                Mode::Protected => {
+                    if u > 0 || ml.occupancy(c) != Occupancy::Occupied {
+                        mf.add(c, u);
+                    }
                 }
+                Mode::ObstaclesOnly => {
+                    if u > 0 {
+                        mf.add(c, u);
+                    }
+                }
+                // Done by `carve_cone` above.
+                Mode::Carve => {}
             }
         });
+    }
+}
+
+/// The farthest laser end point per degree of an accepted reading's cone,
+/// seen from the sonar, for [`FusionParams::sonar_not_behind_laser`].
+struct LaserProfile {
+    half_rad: f64,
+    /// Farthest end point per bin from −half to +half, metres (0: none).
+    far_m: Vec<f64>,
+}
+
+impl LaserProfile {
+    const BIN_RAD: f64 = std::f64::consts::PI / 180.0;
+
+    fn for_reading(
+        config: &MapperConfig,
+        reading: &SonarReading,
+        decision: SonarDecision,
+        endpoints: &[(f64, f64)],
+    ) -> Option<LaserProfile> {
+        let f = &config.fusion;
+        if !f.sonar_not_behind_laser
+            || f.rule != FusionRule::Selective
+            || !matches!(decision, SonarDecision::Shorter { .. })
+        {
+            return None;
+        }
+        let half_rad = config
+            .sonar
+            .cone_half_angle_deg
+            .to_radians()
+            .clamp(0.0, 1.5);
+        let bins = (2.0 * half_rad / Self::BIN_RAD).ceil() as usize + 1;
+        let mut far_m = vec![0.0; bins];
+        let inv = reading.mount.inverse();
+        for &(x, y) in endpoints {
+            let (sx, sy) = inv.transform_point(x, y);
+            let a = sy.atan2(sx);
+            if !a.is_finite() || a.abs() > half_rad {
+                continue;
+            }
+            let k = ((a + half_rad) / Self::BIN_RAD) as usize;
+            if let Some(v) = far_m.get_mut(k) {
+                *v = f64::max(*v, sx.hypot(sy));
+            }
+        }
+        Some(LaserProfile { half_rad, far_m })
+    }
+
+    /// True when cell `c` (size `cell` m) lies behind the laser's farthest
+    /// end point in its direction from `sensor` (the sonar's pose in the
+    /// map), by more than the margin.
+    fn hides(&self, sensor: &Pose2, c: CellIndex, cell: f64) -> bool {
+        let (cx, cy) = (
+            (f64::from(c.ix) + 0.5) * cell,
+            (f64::from(c.iy) + 0.5) * cell,
+        );
+        let (dx, dy) = (cx - sensor.x_m, cy - sensor.y_m);
+        let a = wrap_angle(dy.atan2(dx) - sensor.theta_rad);
+        if !a.is_finite() || a.abs() > self.half_rad {
+            return false;
+        }
+        let k = ((a + self.half_rad) / Self::BIN_RAD) as usize;
+        match self.far_m.get(k) {
+            Some(&far) if far > 0.0 => dx.hypot(dy) > far + BEHIND_LASER_MARGIN_M,
+            _ => false,
+        }
+    }
+}
+
+/// True when `decision` accepts `reading` by a margin wide enough for
+/// [`FusionParams::sonar_replaces_laser_free`].
+fn replaces_laser(config: &MapperConfig, reading: &SonarReading, decision: SonarDecision) -> bool {
+    let f = &config.fusion;
+    let SonarDecision::Shorter { laser_min_m } = decision else {
+        return false;
+    };
+    let z = f64::from(reading.range_m);
+    f.sonar_replaces_laser_free
+        && f.rule == FusionRule::Selective
+        && z < laser_min_m - f.sonar_replace_by_sigmas * config.sonar.sigma_r_at(z)
+}
+
+/// How much to raise an m_f cell at `fused` (units) so that it no longer
+/// holds the laser's free evidence, `laser` being m_l's value there: up to
+/// `fused − laser` (what the sonar alone left), never above unknown (0),
+/// never lowered; 0 where m_l holds no free evidence.
+fn laser_free_lift(fused: i32, laser: i16) -> i16 {
+    if laser >= 0 || fused >= 0 {
+        return 0;
+    }
+    let target = (fused - i32::from(laser)).min(0);
+    (target - fused).clamp(0, i32::from(i16::MAX)) as i16
+}
+
+/// The free part of an agreeing sonar's cone, times `weight`, into the
+/// cells of m_f that hold sonar evidence (above zero) and that m_l does not
+/// hold occupied. The same cells and values as Eq. 2 over the whole cone
+/// filtered so, but Eq. 2 (an `atan2`, an `exp`, a `ln`) is evaluated only
+/// at cells that pass the two cheap tests, which most cells of a cone fail.
+fn carve_cone(
+    params: &SensorModelParams,
+    cell: f64,
+    cone: &super::raywalk::Cone,
+    model: &super::sensor_model::ReadingModel,
+    weight: f64,
+    fused_map: &mut OccupancyGrid,
+    laser_map: &OccupancyGrid,
+) {
+    let usable = |v: f64| v > 0.0 && v.is_finite();
+    let finite =
+        cone.apex_x_m.is_finite() && cone.apex_y_m.is_finite() && cone.axis_rad.is_finite();
+    if !finite || !usable(cell) || !usable(cone.radius_m) || weight <= 0.0 {
+        return;
+    }
+    let test = ConeTest::new(cone);
+    // A box around the apex and the arc (the arc's ends and every axis
+    // direction inside the opening), a cell of margin each side.
+    let half = cone.half_angle_rad.clamp(0.0, 89.0_f64.to_radians());
+    let (ax, ay, r) = (cone.apex_x_m, cone.apex_y_m, cone.radius_m);
+    let (mut x_lo, mut x_hi, mut y_lo, mut y_hi) = (ax, ax, ay, ay);
+    let mut include = |a: f64| {
+        let (s, c) = a.sin_cos();
+        x_lo = x_lo.min(ax + r * c);
+        x_hi = x_hi.max(ax + r * c);
+        y_lo = y_lo.min(ay + r * s);
+        y_hi = y_hi.max(ay + r * s);
+    };
+    include(cone.axis_rad - half);
+    include(cone.axis_rad + half);
+    for k in -4..=4 {
+        let a = f64::from(k) * std::f64::consts::FRAC_PI_2;
+        if wrap_angle(a - cone.axis_rad).abs() <= half {
+            include(a);
+        }
+    }
+    let inv = 1.0 / cell;
+    let (ix0, ix1) = (
+        (x_lo * inv).floor() as i32 - 1,
+        (x_hi * inv).floor() as i32 + 1,
+    );
+    let (iy0, iy1) = (
+        (y_lo * inv).floor() as i32 - 1,
+        (y_hi * inv).floor() as i32 + 1,
+    );
+    let n = params.gaussian();
+    let mut mf = GridWriter::new(fused_map);
+    let mut ml = GridReader::new(laser_map);
+    for iy in iy0..=iy1 {
+        let cy = (f64::from(iy) + 0.5) * cell;
+        for ix in ix0..=ix1 {
+            let c = CellIndex::new(ix, iy);
+            if mf.get(c) <= 0 {
+                continue;
+            }
+            let cx = (f64::from(ix) + 0.5) * cell;
+            let Some((d, theta)) = test.locate(cx, cy) else {
+                continue;
+            };
+            let u = model.units(d, n.at(theta));
+            if u < 0 && ml.occupancy(c) != Occupancy::Occupied {
+                let v = (f64::from(u) * weight).round() as i16;
+                if v != 0 {
+                    mf.add(c, v);
+                }
+            }
+        }
+    }
+}
+
+/// The arc-intersection gate of one reading: positive sonar evidence at a
+/// cell passes once enough distinct viewpoints, this reading's included,
+/// have seen an obstacle there.
+struct Gate {
+    views: u8,
+    spacing_m: f64,
+    viewpoint: (f64, f64),
+}
+
+impl Gate {
+    fn new(fusion: &FusionParams, viewpoint: (f64, f64)) -> Gate {
+        Gate {
+            views: fusion.sonar_views.clamp(1, MAX_SONAR_VIEWS),
+            spacing_m: fusion.sonar_view_spacing_m.max(0.0),
+            viewpoint,
+        }
+    }
+
+    /// Counts this reading's viewpoint at `c`; true when the cell has the
+    /// support it needs.
+    fn passes(&self, support: &mut SupportMap, c: CellIndex) -> bool {
+        if self.views <= 1 {
+            return true;
+        }
+        support
+            .entry(c)
+            .or_default()
+            .add(self.viewpoint, self.spacing_m)
+            >= self.views
     }
 }
 
@@ -552,6 +915,36 @@ fn collect_endpoints_with(scan: &LaserScan, dirs: &[(f64, f64)], out: &mut Vec<(
     }
 }
 
+/// True when sonar sound from `apex` meets the surface at `endpoints[k]`
+/// farther from its normal than the glancing angle (`sin_glancing` its
+/// sine): the surface's direction there is the line through the
+/// neighbouring end points within [`GLANCING_NEIGHBOUR_M`] (both, or the
+/// one there is); a point alone never glances.
+fn glances(endpoints: &[(f64, f64)], k: usize, apex: (f64, f64), sin_glancing: f64) -> bool {
+    let Some(&p) = endpoints.get(k) else {
+        return false;
+    };
+    let near = |j: Option<usize>| {
+        j.and_then(|j| endpoints.get(j))
+            .copied()
+            .filter(|q| (q.0 - p.0).hypot(q.1 - p.1) <= GLANCING_NEIGHBOUR_M)
+    };
+    let (a, b) = match (near(k.checked_sub(1)), near(k.checked_add(1))) {
+        (Some(a), Some(b)) => (a, b),
+        (Some(a), None) => (a, p),
+        (None, Some(b)) => (p, b),
+        (None, None) => return false,
+    };
+    let t = (b.0 - a.0, b.1 - a.1);
+    let r = (p.0 - apex.0, p.1 - apex.1);
+    let (lt, lr) = (t.0.hypot(t.1), r.0.hypot(r.1));
+    if lt < 1e-9 || lr < 1e-9 {
+        return false;
+    }
+    // |cos| of the angle between ray and surface = sin of the incidence.
+    ((t.0 * r.0 + t.1 * r.1) / (lt * lr)).abs() > sin_glancing
+}
+
 /// Eq. 8's test for one reading; `endpoints` are `scan`'s, robot frame.
 fn judge(
     config: &MapperConfig,
@@ -588,9 +981,19 @@ fn judge(
         half_angle_rad: half,
         radius_m: f64::MAX.sqrt(),
     });
+    // sin of the glancing angle: a point whose surface runs within
+    // 90° − that angle of the sonar's ray is left out.
+    let glancing = config.fusion.sonar_glancing_deg.clamp(0.0, 90.0);
+    let sin_glancing = glancing.to_radians().sin();
+    let apex = (reading.mount.x_m, reading.mount.y_m);
     let laser_min = endpoints
         .iter()
-        .filter_map(|&(x, y)| cone.distance(x, y))
+        .enumerate()
+        .filter_map(|(k, &(x, y))| {
+            let d = cone.distance(x, y)?;
+            let counts = glancing >= 90.0 || !glances(endpoints, k, apex, sin_glancing);
+            counts.then_some(d)
+        })
         .fold(f64::INFINITY, f64::min);
     if !laser_min.is_finite() {
         return SonarDecision::OutsideView;
@@ -732,7 +1135,7 @@ mod tests {
                 SonarDecision::OutsideView => m.stats.sonar_outside_view += 1,
                 SonarDecision::Dropped => m.stats.sonar_dropped += 1,
             }
-            reference_apply_sonar(m, reading, robot_pose, d);
+            reference_apply_sonar(m, reading, robot_pose, d, &endpoints);
             decisions.push(d);
         }
         decisions
@@ -743,12 +1146,14 @@ mod tests {
         reading: &SonarReading,
         robot_pose: &Pose2,
         decision: SonarDecision,
+        endpoints: &[(f64, f64)],
     ) {
         #[derive(PartialEq)]
         enum Mode {
             Full,
             Protected,
             ObstaclesOnly,
+            Carve,
         }
         let fusion = &m.config.fusion;
         let mode = match (fusion.rule, decision) {
@@ -761,12 +1166,19 @@ mod tests {
                     Mode::Full
                 }
             }
-            (FusionRule::Selective, SonarDecision::LaserStands { .. }) => return,
+            (FusionRule::Selective, SonarDecision::LaserStands { .. }) => {
+                if fusion.sonar_carve_weight > 0.0 {
+                    Mode::Carve
+                } else {
+                    return;
+                }
+            }
             (FusionRule::Selective, SonarDecision::OutsideView) => match fusion.outside_view {
                 OutsideViewSonar::Ignore => return,
                 OutsideViewSonar::ObstaclesOnly => Mode::ObstaclesOnly,
             },
         };
+        let carve = fusion.sonar_carve_weight.clamp(0.0, 1.0);
         let cell = m.fused_map.cell_size_m();
         let (usage, model) = sonar_model(&m.config.sonar, cell, reading);
         let Some(model) = model else { return };
@@ -790,17 +1202,56 @@ mod tests {
             laser_map,
             fused_map,
             config,
+            support,
             ..
         } = m;
+        let gate = Gate::new(&config.fusion, (sensor.x_m, sensor.y_m));
+        let occ_w = config.fusion.sonar_occupied_weight;
+        let replace = replaces_laser(config, reading, decision)
+            && matches!(mode, Mode::Full | Mode::Protected);
+        let profile = LaserProfile::for_reading(config, reading, decision, endpoints);
+        // Obstacle evidence of an accepted reading: the laser's free
+        // evidence dropped first.
+        let add_obstacle = |g: &mut OccupancyGrid, l: &OccupancyGrid, c: CellIndex, v: i16| {
+            if replace {
+                let lift = laser_free_lift(i32::from(g.units(c)), l.units(c));
+                if lift > 0 {
+                    g.add_units(c, lift);
+                }
+            }
+            g.add_units(c, v);
+        };
         crate::mapping::update::sonar_reading(
             &config.sonar,
             cell,
             &cone,
             &model,
             |c, u| match mode {
+                _ if u > 0 && profile.as_ref().is_some_and(|p| p.hides(&sensor, c, cell)) => {}
+                _ if u > 0 && occ_w < 1.0 && (f64::from(u) * occ_w).round() as i16 == 0 => {}
+                _ if u > 0 && occ_w < 1.0 && mode != Mode::Carve && gate.passes(support, c) => {
+                    add_obstacle(
+                        fused_map,
+                        laser_map,
+                        c,
+                        (f64::from(u) * occ_w).round() as i16,
+                    )
+                }
+                _ if u > 0 && occ_w < 1.0 => {}
+                Mode::Carve => {
+                    if u < 0
+                        && fused_map.units(c) > 0
+                        && laser_map.occupancy(c) != Occupancy::Occupied
+                    {
+                        let v = (f64::from(u) * carve).round() as i16;
+                        fused_map.add_units(c, v);
+                    }
+                }
+                _ if u > 0 && !gate.passes(support, c) => {}
+                Mode::Full | Mode::Protected if u > 0 => add_obstacle(fused_map, laser_map, c, u),
                 Mode::Full => fused_map.add_units(c, u),
                 Mode::Protected => {
-                    if u > 0 || laser_map.occupancy(c) != Occupancy::Occupied {
+                    if laser_map.occupancy(c) != Occupancy::Occupied {
                         fused_map.add_units(c, u);
                     }
                 }
@@ -969,5 +1420,180 @@ mod tests {
         c.laser.sigma_theta_deg = 30.0;
         c.laser.no_return_free_m = 3.0;
         check_config(c, "all sonar, soft laser, no-return rays", 6);
+        let mut c = MapperConfig::default();
+        c.fusion.sonar_views = 3;
+        c.fusion.sonar_view_spacing_m = 0.2;
+        c.fusion.sonar_carve_weight = 0.5;
+        check_config(c, "three views, carving", 16);
+        let mut c = MapperConfig::default();
+        c.fusion.sonar_occupied_weight = 0.4;
+        c.fusion.sonar_carve_weight = 1.0;
+        check_config(c, "weak occupied part, carving", 16);
+    }
+
+    /// Cells of the glass pane at x = 5 m (|y| ≤ 0.6 m, every 5 cm) with an
+    /// occupied cell within two cells along x.
+    fn on_glass_now(g: &OccupancyGrid) -> usize {
+        (-12..=12)
+            .filter(|&i| {
+                let y = 0.05 * f64::from(i);
+                (-2..=2).any(|dx| {
+                    let c = g.cell_of(5.0 + 0.05 * f64::from(dx), y);
+                    g.occupancy(c) == Occupancy::Occupied
+                })
+            })
+            .count()
+    }
+
+    /// As [`sweep`], but a ray that meets its first surface more than 60°
+    /// from the surface's normal glances off (no echo from it).
+    fn glancing_sweep(world: &[Seg], robot: &Pose2, max_m: f32, stamp: Stamp) -> SonarSweep {
+        let readings = (0..16u8)
+            .map(|i| {
+                let a = f64::from(i) * PI / 8.0;
+                let mount = Pose2::new(0.2 * a.cos(), 0.2 * a.sin(), a);
+                let s = robot.compose(&mount);
+                let best = (0..31)
+                    .filter_map(|k| {
+                        let b = s.theta_rad + f64::from(k - 15).to_radians();
+                        let d = (b.cos(), b.sin());
+                        let (t, seg) = world
+                            .iter()
+                            .filter_map(|w| {
+                                crate::hal::world::ray_hit((s.x_m, s.y_m), d, w.a, w.b)
+                                    .filter(|&t| t > 1e-9)
+                                    .map(|t| (t, w))
+                            })
+                            .min_by(|x, y| x.0.total_cmp(&y.0))?;
+                        let e = (seg.b.0 - seg.a.0, seg.b.1 - seg.a.1);
+                        let sin_inc = ((d.0 * e.0 + d.1 * e.1) / e.0.hypot(e.1)).abs();
+                        (sin_inc <= 60f64.to_radians().sin()).then_some(t)
+                    })
+                    .fold(f64::INFINITY, f64::min);
+                let (range_m, status) = if best < f64::from(max_m) {
+                    (best as f32, SonarStatus::Echo)
+                } else {
+                    (max_m, SonarStatus::NoEcho)
+                };
+                SonarReading {
+                    stamp,
+                    index: i,
+                    mount,
+                    range_m,
+                    status,
+                }
+            })
+            .collect();
+        SonarSweep { stamp, readings }
+    }
+
+    /// A 2 m corridor down +x ending in glass 5 m ahead of the robot, a
+    /// wall 2.5 m behind the glass: the exploring robot's view of the
+    /// default world's glass door. Its laser looks through the glass for
+    /// 8 s on the way; then it stands at the origin facing the glass and
+    /// its front sonar hears it twice at 4.8 m (the side walls inside its
+    /// cone meet its sound at 75° and more from their normal, so they give
+    /// no echo) while the laser sees through to the far wall; then it turns
+    /// round, all sonars pinging. Returns the points of the glass with an
+    /// occupied cell (of 25, [`on_glass_now`]) in m_f and in m_l, and m_f's
+    /// occupied cells beyond the side walls (|y| ≥ 1.15 m).
+    fn glass_down_a_corridor(config: MapperConfig) -> (usize, usize, usize) {
+        let world = vec![
+            Seg {
+                a: (-2.0, -1.0),
+                b: (7.5, -1.0),
+                laser: true,
+            },
+            Seg {
+                a: (-2.0, 1.0),
+                b: (7.5, 1.0),
+                laser: true,
+            },
+            Seg {
+                a: (7.5, -1.0),
+                b: (7.5, 1.0),
+                laser: true,
+            },
+            Seg {
+                a: (5.0, -1.0),
+                b: (5.0, 1.0),
+                laser: false,
+            },
+        ];
+        let robot = Pose2::new(0.0, 0.0, 0.0);
+        let mut m = Mapper::new(config);
+        // Coming down the corridor the laser passed through the glass many
+        // times before the sonar was near enough to hear it.
+        for k in 0..40u64 {
+            let far = Pose2::new(-0.05 * k as f64, 0.0, 0.0);
+            let t = Stamp::from_secs_f64(-20.0 + 0.2 * k as f64);
+            m.integrate_laser(&scan(&world, &far, 8.18, t, k as usize), &far);
+        }
+        for k in 0..2u64 {
+            let t = Stamp::from_secs_f64(0.25 * k as f64);
+            m.integrate_laser(&scan(&world, &robot, 8.18, t, k as usize), &robot);
+            let t = Stamp::from_secs_f64(0.25 * k as f64 + 0.1);
+            let sweep = SonarSweep {
+                stamp: t,
+                readings: vec![SonarReading {
+                    stamp: t,
+                    index: 0,
+                    mount: Pose2::new(0.2, 0.0, 0.0),
+                    range_m: 4.8 + 0.01 * (k % 3) as f32,
+                    status: SonarStatus::Echo,
+                }],
+            };
+            let last = scan(&world, &robot, 8.18, t, k as usize);
+            m.integrate_sonar(&sweep, &robot, Some(&last));
+        }
+        // The robot turns round in 4 s: scans every 0.2 s, sweeps of all
+        // sixteen sonars (with glancing) every 0.25 s.
+        for k in 0..20u64 {
+            let t = 3.0 + 0.2 * k as f64;
+            let pose = Pose2::new(0.0, 0.0, PI * f64::from(k as u32 + 1) / 20.0);
+            let st = Stamp::from_secs_f64(t);
+            let sc = scan(&world, &pose, 8.18, st, k as usize);
+            m.integrate_laser(&sc, &pose);
+            if k % 5 != 4 {
+                let sw = glancing_sweep(&world, &pose, 5.0, Stamp::from_secs_f64(t + 0.1));
+                m.integrate_sonar(&sw, &pose, Some(&sc));
+            }
+        }
+        let mut beyond = 0;
+        m.fused_map().for_each_known(|c, u| {
+            let (_, y) = m.fused_map().cell_center(c);
+            if y.abs() >= 1.15 && m.fused_map().classify_units(u) == Occupancy::Occupied {
+                beyond += 1;
+            }
+        });
+        (
+            on_glass_now(m.fused_map()),
+            on_glass_now(m.laser_map()),
+            beyond,
+        )
+    }
+
+    #[test]
+    fn glass_heard_down_a_corridor_enters_m_f_and_not_m_l() {
+        let (f, l, beyond) = glass_down_a_corridor(MapperConfig::default());
+        assert!(f >= 20, "glass in m_f at {f} of 25 points");
+        assert_eq!(l, 0, "m_l never holds glass");
+        assert_eq!(beyond, 0, "the arc stops at the side walls");
+        // Without that stop its arc reaches through them.
+        let mut c = MapperConfig::default();
+        c.fusion.sonar_not_behind_laser = false;
+        let (f, _, beyond) = glass_down_a_corridor(c);
+        assert!(f >= 20 && beyond > 10, "{f} {beyond}");
+        // Eq. 8 as the paper has it: the side walls inside the cone are
+        // nearer than the glass, so every reading is the laser's.
+        let mut c = MapperConfig::default();
+        c.fusion.sonar_glancing_deg = 90.0;
+        let (f, _, beyond) = glass_down_a_corridor(c);
+        assert_eq!((f, beyond), (0, 0), "paper's Θ");
+        // Two readings added to what a long look through the glass left.
+        let mut c = MapperConfig::default();
+        c.fusion.sonar_replaces_laser_free = false;
+        let (f, _, _) = glass_down_a_corridor(c);
+        assert_eq!(f, 0, "added to the laser's free evidence");
     }
 }
