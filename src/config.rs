@@ -1173,6 +1173,12 @@ fn validate_mapping(c: &Checker<'_>, m: &MapperConfig) -> Result<(), ConfigError
         100.0,
     )?;
     c.within(
+        "mapping.fusion.sonar_replace_within_ms",
+        f.sonar_replace_within_ms,
+        0.0,
+        10_000.0,
+    )?;
+    c.within(
         "mapping.fusion.sonar_glancing_deg",
         f.sonar_glancing_deg,
         0.0,

@@ -126,6 +126,17 @@ pub struct FusionParams {
     /// adds to the laser's evidence, one that clearly contradicts the laser
     /// replaces it.
     pub sonar_replace_by_sigmas: f64,
+    /// [`FusionParams::sonar_replaces_laser_free`] acts only on readings
+    /// taken within this many milliseconds of the laser scan they are
+    /// judged against: something that moved between the two (a person
+    /// walking towards the robot at 1.2 m/s while it drives at 0.4 m/s is
+    /// 0.3 m nearer to its sonar after one 0.19 s scan, more than the
+    /// margin at 3 m) is no contradiction, and its echo adds to the laser's
+    /// evidence instead of replacing it. Glass and tables stand still, and
+    /// are heard again and again. In `people` seed 1, without it, a person
+    /// left an obstacle that closed the robot's way home; 40 ms lost the
+    /// glass door in two of six runs, 100 ms none.
+    pub sonar_replace_within_ms: f64,
     /// An accepted reading's obstacle evidence stays off cells that lie,
     /// seen from the sonar, more than [`BEHIND_LASER_MARGIN_M`] behind the
     /// farthest laser end point in their direction (within a degree): the
@@ -160,6 +171,7 @@ impl Default for FusionParams {
             sonar_glancing_deg: 70.0,
             sonar_replaces_laser_free: true,
             sonar_replace_by_sigmas: 5.0,
+            sonar_replace_within_ms: 100.0,
             sonar_not_behind_laser: true,
         }
     }
@@ -531,7 +543,8 @@ impl Mapper {
                 SonarDecision::OutsideView => self.stats.sonar_outside_view += 1,
                 SonarDecision::Dropped => self.stats.sonar_dropped += 1,
             }
-            self.apply_sonar(reading, robot_pose, d, &endpoints);
+            let fresh = fresh_for_replacing(&self.config, reading, latest_scan);
+            self.apply_sonar(reading, robot_pose, d, &endpoints, fresh);
             decisions.push(d);
         }
         self.endpoints = endpoints;
@@ -557,6 +570,7 @@ impl Mapper {
         robot_pose: &Pose2,
         decision: SonarDecision,
         endpoints: &[(f64, f64)],
+        fresh: bool,
     ) {
         #[derive(PartialEq)]
         enum Mode {
@@ -633,7 +647,7 @@ impl Mapper {
         let mut mf = GridWriter::new(fused_map);
         let mut ml = GridReader::new(laser_map);
         let occ_w = config.fusion.sonar_occupied_weight.clamp(0.0, 1.0);
-        let replace = replaces_laser(config, reading, decision);
+        let replace = fresh && replaces_laser(config, reading, decision);
         let profile = LaserProfile::for_reading(config, reading, decision, endpoints);
         sonar_reading(&config.sonar, cell, &cone, &model, |c, u| {
             if u > 0 && profile.as_ref().is_some_and(|p| p.hides(&sensor, c, cell)) {
@@ -740,6 +754,18 @@ impl LaserProfile {
             _ => false,
         }
     }
+}
+
+/// Whether `reading` was taken near enough in time to `scan` for
+/// [`FusionParams::sonar_replaces_laser_free`]
+/// ([`FusionParams::sonar_replace_within_ms`]).
+fn fresh_for_replacing(
+    config: &MapperConfig,
+    reading: &SonarReading,
+    scan: Option<&LaserScan>,
+) -> bool {
+    let within_ns = config.fusion.sonar_replace_within_ms.max(0.0) * 1e6;
+    scan.is_some_and(|s| (reading.stamp.0.abs_diff(s.stamp.0) as f64) <= within_ns)
 }
 
 /// True when `decision` accepts `reading` by a margin wide enough for
@@ -1135,7 +1161,8 @@ mod tests {
                 SonarDecision::OutsideView => m.stats.sonar_outside_view += 1,
                 SonarDecision::Dropped => m.stats.sonar_dropped += 1,
             }
-            reference_apply_sonar(m, reading, robot_pose, d, &endpoints);
+            let fresh = fresh_for_replacing(&m.config, reading, latest_scan);
+            reference_apply_sonar(m, reading, robot_pose, d, &endpoints, fresh);
             decisions.push(d);
         }
         decisions
@@ -1147,6 +1174,7 @@ mod tests {
         robot_pose: &Pose2,
         decision: SonarDecision,
         endpoints: &[(f64, f64)],
+        fresh: bool,
     ) {
         #[derive(PartialEq)]
         enum Mode {
@@ -1207,7 +1235,8 @@ mod tests {
         } = m;
         let gate = Gate::new(&config.fusion, (sensor.x_m, sensor.y_m));
         let occ_w = config.fusion.sonar_occupied_weight;
-        let replace = replaces_laser(config, reading, decision)
+        let replace = fresh
+            && replaces_laser(config, reading, decision)
             && matches!(mode, Mode::Full | Mode::Protected);
         let profile = LaserProfile::for_reading(config, reading, decision, endpoints);
         // Obstacle evidence of an accepted reading: the laser's free
