@@ -1527,6 +1527,12 @@ mod tests {
     /// occupied cell (of 25, [`on_glass_now`]) in m_f and in m_l, and m_f's
     /// occupied cells beyond the side walls (|y| ≥ 1.15 m).
     fn glass_down_a_corridor(config: MapperConfig) -> (usize, usize, usize) {
+        glass_down_a_corridor_lagged(config, 0.0)
+    }
+
+    /// [`glass_down_a_corridor`] with the two readings that hear the glass
+    /// taken `lag_s` after the scan they are judged against.
+    fn glass_down_a_corridor_lagged(config: MapperConfig, lag_s: f64) -> (usize, usize, usize) {
         let world = vec![
             Seg {
                 a: (-2.0, -1.0),
@@ -1572,7 +1578,13 @@ mod tests {
                     status: SonarStatus::Echo,
                 }],
             };
-            let last = scan(&world, &robot, 8.18, t, k as usize);
+            let last = scan(
+                &world,
+                &robot,
+                8.18,
+                Stamp::from_secs_f64(0.25 * k as f64 + 0.1 - lag_s),
+                k as usize,
+            );
             m.integrate_sonar(&sweep, &robot, Some(&last));
         }
         // The robot turns round in 4 s: scans every 0.2 s, sweeps of all
@@ -1624,5 +1636,11 @@ mod tests {
         c.fusion.sonar_replaces_laser_free = false;
         let (f, _, _) = glass_down_a_corridor(c);
         assert_eq!(f, 0, "added to the laser's free evidence");
+        // Readings well after the scan they contradict do not replace
+        // (something may have moved); a little after, they do.
+        let (f, _, _) = glass_down_a_corridor_lagged(MapperConfig::default(), 0.15);
+        assert_eq!(f, 0, "150 ms after the scan: added, not replacing");
+        let (f, _, _) = glass_down_a_corridor_lagged(MapperConfig::default(), 0.05);
+        assert!(f >= 20, "50 ms after: glass in m_f at {f} of 25 points");
     }
 }
