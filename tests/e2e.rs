@@ -481,23 +481,6 @@ fn log_of(path: &Path) -> String {
     std::fs::read_to_string(path).unwrap_or_default()
 }
 
-/// World centres of a loaded map's occupied cells.
-fn occupied_points(m: &LoadedMap) -> Vec<(f64, f64)> {
-    let res = m.meta.resolution_m;
-    m.classes
-        .iter()
-        .enumerate()
-        .filter(|(_, c)| **c == Occupancy::Occupied)
-        .map(|(i, _)| {
-            let (row, col) = (i / m.width, i % m.width);
-            (
-                m.meta.origin[0] + (col as f64 + 0.5) * res,
-                m.meta.origin[1] + ((m.height - 1 - row) as f64 + 0.5) * res,
-            )
-        })
-        .collect()
-}
-
 /// A free cell within `r` metres of (x, y).
 fn free_near(m: &LoadedMap, x: f64, y: f64, r: f64) -> bool {
     let res = m.meta.resolution_m;
@@ -570,7 +553,7 @@ fn sigkill_mid_run_leaves_a_valid_checkpoint_and_resume_keeps_the_map_and_finds_
     ] {
         std::fs::copy(out.join(f), killed.join(f)).expect("copy");
     }
-    let occupied1 = occupied_points(&laser1);
+    let occupied1 = laser1.occupied_centres();
     assert!(occupied1.len() > 100, "{} occupied cells", occupied1.len());
     // A temp file as a crash mid-write leaves it (another pid), and one
     // that is not ours by name.

@@ -98,14 +98,9 @@ fn replay_log(log: &Path, out: &Path, max_range_m: Option<f32>) -> ReplaySummary
 /// saw nothing.
 fn known_beyond_the_opening(out: &Path) -> usize {
     let map = fusemap::io::mapfile::read_ros_map(&out.join("laser.yaml")).expect("laser map");
-    let res = map.meta.resolution_m;
-    (0..map.width * map.height)
-        .filter(|i| {
-            let (row, col) = (i / map.width, i % map.width);
-            let x = map.meta.origin[0] + (col as f64 + 0.5) * res;
-            let y = map.meta.origin[1] + ((map.height - 1 - row) as f64 + 0.5) * res;
-            x > 10.2 && map.class_at(x, y) != Some(Occupancy::Unknown)
-        })
+    map.centres_of(|c| c != Occupancy::Unknown)
+        .iter()
+        .filter(|p| p.0 > 10.2)
         .count()
 }
 

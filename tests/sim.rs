@@ -476,14 +476,9 @@ fn a_battery_below_the_configured_stop_keeps_the_robot_standing() {
 /// start (map frame x), where only a laser that reaches that far puts any.
 fn laser_cells_beyond(out: &std::path::Path, beyond_m: f64) -> usize {
     let map = fusemap::io::mapfile::read_ros_map(&out.join("laser.yaml")).expect("laser map");
-    let res = map.meta.resolution_m;
-    (0..map.width * map.height)
-        .filter(|i| {
-            let (row, col) = (i / map.width, i % map.width);
-            let x = map.meta.origin[0] + (col as f64 + 0.5) * res;
-            let y = map.meta.origin[1] + ((map.height - 1 - row) as f64 + 0.5) * res;
-            x > beyond_m && map.class_at(x, y) == Some(Occupancy::Occupied)
-        })
+    map.occupied_centres()
+        .iter()
+        .filter(|p| p.0 > beyond_m)
         .count()
 }
 

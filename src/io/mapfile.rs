@@ -87,7 +87,13 @@ impl LoadedMap {
 
     /// World coordinates of the centre of every occupied pixel.
     pub fn occupied_centres(&self) -> Vec<(f64, f64)> {
-        self.centres_where(|i| self.classes[i] == Occupancy::Occupied)
+        self.centres_of(|c| c == Occupancy::Occupied)
+    }
+
+    /// World coordinates of the centre of every pixel whose class `keep`
+    /// holds.
+    pub fn centres_of(&self, keep: impl Fn(Occupancy) -> bool) -> Vec<(f64, f64)> {
+        self.centres_where(|i| keep(self.classes[i]))
     }
 
     /// The centres of the occupied pixels that face free space (one of
