@@ -82,6 +82,10 @@ pub struct BenchRow {
     /// Where the robot really ended, from where it started.
     pub end_from_start_m: f64,
     pub poor_matches: u64,
+    /// Exploring: the simulated time at which the robot stood at its start
+    /// with the building explored; `None` (the table's `-`, JSON `null`):
+    /// it did not (following the wall, or not done in time).
+    pub home_at_s: Option<f64>,
     pub scans: u64,
     /// m_l and m_f against the true world at 0.15 m (`src/sim/score.rs`);
     /// NaN where the world has no glass or no low obstacle in view.
@@ -132,6 +136,11 @@ impl BenchRow {
             aligned_coverage_pct: sim.coverage.aligned_pct,
             end_from_start_m: sim.end_distance_from_start_m,
             poor_matches: s.mapping.poor_matches,
+            home_at_s: s
+                .explore
+                .as_ref()
+                .filter(|e| e.state == "explored" && e.stats.home_reached)
+                .map(|_| sim.sim_time_s),
             scans: s.mapping.scans,
             ml_precision: sim.maps.laser.precision,
             ml_recall: sim.maps.laser.recall,
@@ -197,6 +206,9 @@ pub const COLUMNS: &[Column] = &[
     }),
     col("t95 s", "t95_s", 0, |r| r.t95_s.unwrap_or(f64::NAN)),
     col("end m", "end_from_start_m", 2, |r| r.end_from_start_m),
+    col("home at s", "home_at_s", 0, |r| {
+        r.home_at_s.unwrap_or(f64::NAN)
+    }),
     col("poor matches", "poor_matches", 0, |r| r.poor_matches as f64),
     col("m_l prec", "ml_precision", 3, |r| r.ml_precision),
     col("m_l rec", "ml_recall", 3, |r| r.ml_recall),
@@ -554,6 +566,37 @@ mod tests {
             collisions,
             ..BenchRow::default()
         }
+    }
+
+    #[test]
+    fn home_at_is_the_run_s_end_only_when_explored_and_standing_at_the_start() {
+        use crate::runtime::summary::{ExploreReport, RunSummary, SimReport};
+        let mut s = RunSummary {
+            sim: Some(SimReport {
+                sim_time_s: 131.5,
+                ..SimReport::default()
+            }),
+            ..RunSummary::default()
+        };
+        assert_eq!(
+            BenchRow::from_summary("w", 1, &s).home_at_s,
+            None,
+            "following"
+        );
+        let mut e = ExploreReport {
+            state: "explored".into(),
+            explored_after_s: Some(126.5),
+            ..ExploreReport::default()
+        };
+        s.explore = Some(e.clone());
+        assert_eq!(
+            BenchRow::from_summary("w", 1, &s).home_at_s,
+            None,
+            "not home"
+        );
+        e.stats.home_reached = true;
+        s.explore = Some(e);
+        assert_eq!(BenchRow::from_summary("w", 1, &s).home_at_s, Some(131.5));
     }
 
     #[test]

@@ -551,6 +551,10 @@ fn bench_runs_each_world_and_seed_and_writes_the_table_as_json() {
         assert!(r["sim_time_s"].as_f64().expect("sim s") > 7.0, "{r}");
         assert!(r["trajectory_rms_m"].as_f64().expect("rms") > 0.0, "{r}");
         assert!(r.get("error").is_none(), "{r}");
+        assert!(
+            r["home_at_s"].is_null(),
+            "8 s do not explore a building: {r}"
+        );
         // Each run's own outputs, as `sim` writes them.
         let run_dir = dir
             .join(r["world"].as_str().expect("world"))
