@@ -807,65 +807,27 @@ fn carve_cone(
     fused_map: &mut OccupancyGrid,
     laser_map: &OccupancyGrid,
 ) {
-    let usable = |v: f64| v > 0.0 && v.is_finite();
-    let finite =
-        cone.apex_x_m.is_finite() && cone.apex_y_m.is_finite() && cone.axis_rad.is_finite();
-    if !finite || !usable(cell) || !usable(cone.radius_m) || weight <= 0.0 {
+    if weight <= 0.0 {
         return;
     }
-    let test = ConeTest::new(cone);
-    // A box around the apex and the arc (the arc's ends and every axis
-    // direction inside the opening), a cell of margin each side.
-    let half = cone.half_angle_rad.clamp(0.0, 89.0_f64.to_radians());
-    let (ax, ay, r) = (cone.apex_x_m, cone.apex_y_m, cone.radius_m);
-    let (mut x_lo, mut x_hi, mut y_lo, mut y_hi) = (ax, ax, ay, ay);
-    let mut include = |a: f64| {
-        let (s, c) = a.sin_cos();
-        x_lo = x_lo.min(ax + r * c);
-        x_hi = x_hi.max(ax + r * c);
-        y_lo = y_lo.min(ay + r * s);
-        y_hi = y_hi.max(ay + r * s);
-    };
-    include(cone.axis_rad - half);
-    include(cone.axis_rad + half);
-    for k in -4..=4 {
-        let a = f64::from(k) * std::f64::consts::FRAC_PI_2;
-        if wrap_angle(a - cone.axis_rad).abs() <= half {
-            include(a);
-        }
-    }
-    let inv = 1.0 / cell;
-    let (ix0, ix1) = (
-        (x_lo * inv).floor() as i32 - 1,
-        (x_hi * inv).floor() as i32 + 1,
-    );
-    let (iy0, iy1) = (
-        (y_lo * inv).floor() as i32 - 1,
-        (y_hi * inv).floor() as i32 + 1,
-    );
     let n = params.gaussian();
     let mut mf = GridWriter::new(fused_map);
     let mut ml = GridReader::new(laser_map);
-    for iy in iy0..=iy1 {
-        let cy = (f64::from(iy) + 0.5) * cell;
-        for ix in ix0..=ix1 {
-            let c = CellIndex::new(ix, iy);
-            if mf.get(c) <= 0 {
-                continue;
-            }
-            let cx = (f64::from(ix) + 0.5) * cell;
-            let Some((d, theta)) = test.locate(cx, cy) else {
-                continue;
-            };
-            let u = model.units(d, n.at(theta));
-            if u < 0 && ml.occupancy(c) != Occupancy::Occupied {
-                let v = (f64::from(u) * weight).round() as i16;
-                if v != 0 {
-                    mf.add(c, v);
-                }
+    super::raywalk::sweep_cone_box(cell, cone, |c, at| {
+        if mf.get(c) <= 0 {
+            return;
+        }
+        let Some((d, theta)) = at() else {
+            return;
+        };
+        let u = model.units(d, n.at(theta));
+        if u < 0 && ml.occupancy(c) != Occupancy::Occupied {
+            let v = (f64::from(u) * weight).round() as i16;
+            if v != 0 {
+                mf.add(c, v);
             }
         }
-    }
+    });
 }
 
 /// The arc-intersection gate of one reading: positive sonar evidence at a

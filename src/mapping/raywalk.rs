@@ -283,6 +283,21 @@ pub fn sweep_cone<F>(cell_size_m: f64, cone: &Cone, mut visit: F)
 where
     F: FnMut(CellIndex, f64, f64),
 {
+    sweep_cone_box(cell_size_m, cone, |c, at| {
+        if let Some((d, theta)) = at() {
+            visit(c, d, theta);
+        }
+    });
+}
+
+/// Offers every cell of the cone's bounding box, row by row:
+/// `visit(cell, at)`, where `at()` locates the cell's centre in the cone
+/// (`None`: outside it). A caller with a cheaper test of its own makes it
+/// first and calls `at` only for the cells that pass.
+pub fn sweep_cone_box<F>(cell_size_m: f64, cone: &Cone, mut visit: F)
+where
+    F: FnMut(CellIndex, &dyn Fn() -> Option<(f64, f64)>),
+{
     let usable = |v: f64| v > 0.0 && v.is_finite();
     let finite =
         cone.apex_x_m.is_finite() && cone.apex_y_m.is_finite() && cone.axis_rad.is_finite();
@@ -318,9 +333,7 @@ where
         let cy = (f64::from(iy) + 0.5) * cell_size_m;
         for ix in ix0..=ix1 {
             let cx = (f64::from(ix) + 0.5) * cell_size_m;
-            if let Some((d, theta)) = test.locate(cx, cy) {
-                visit(CellIndex::new(ix, iy), d, theta);
-            }
+            visit(CellIndex::new(ix, iy), &|| test.locate(cx, cy));
         }
     }
 }
