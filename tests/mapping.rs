@@ -975,15 +975,5 @@ fn write_sensor_model_plot() {
     let (w, h, rgb) = sensor_model_plot();
     let path = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("docs/sensor-model.png");
     std::fs::create_dir_all(path.parent().expect("docs dir")).expect("mkdir docs");
-    fusemap::io::atomic::write_atomic_with(&path, |out| {
-        let mut enc = png::Encoder::new(out, w, h);
-        enc.set_color(png::ColorType::Rgb);
-        enc.set_depth(png::BitDepth::Eight);
-        let mut writer = enc.write_header().map_err(std::io::Error::other)?;
-        writer
-            .write_image_data(&rgb)
-            .map_err(std::io::Error::other)?;
-        writer.finish().map_err(std::io::Error::other)
-    })
-    .expect("write docs/sensor-model.png");
+    fusemap::io::mapimage::write_rgb_png(&path, w, h, &rgb).expect("write docs/sensor-model.png");
 }

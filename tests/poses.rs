@@ -1,7 +1,7 @@
 //! Poses that hold where the scan alone cannot: the laser's no-return value
-//! of a CARMEN log (stated, detected, or the default), the replays of
-//! the shared benchmark logs that show the matcher's behaviour (skipped with
-//! a message when `../shared/data` is absent), and simulated runs in the
+//! of a CARMEN log (stated, detected, or the default), the replay of the
+//! MIT CSAIL log kept in `tests/data/` that shows the matcher's behaviour
+//! at its odometry glitch, and simulated runs in the
 //! library's worlds with the robot's own laser (mm mode, 8.18 m: the
 //! shipped config/sim.toml) on several seeds.
 
@@ -42,22 +42,10 @@ fn open_room() -> Vec<Seg> {
 }
 
 fn cast(world: &[Seg], o: (f64, f64), a: f64) -> f64 {
-    let d = (a.cos(), a.sin());
-    let mut best = f64::INFINITY;
-    for &(p, q) in world {
-        let e = (q.0 - p.0, q.1 - p.1);
-        let den = d.0 * e.1 - d.1 * e.0;
-        if den.abs() < 1e-12 {
-            continue;
-        }
-        let w = (p.0 - o.0, p.1 - o.1);
-        let t = (w.0 * e.1 - w.1 * e.0) / den;
-        let u = (w.0 * d.1 - w.1 * d.0) / den;
-        if t > 1e-9 && (0.0..=1.0).contains(&u) && t < best {
-            best = t;
-        }
-    }
-    best
+    world
+        .iter()
+        .filter_map(|&(p, q)| fusemap::hal::world::ray_hit(o, (a.cos(), a.sin()), p, q))
+        .fold(f64::INFINITY, f64::min)
 }
 
 /// A log of `scans` FLASER lines (181 beams) from poses along the room's

@@ -430,11 +430,15 @@ impl Explorer {
             }
         }
         let min_cells = (self.p.frontier_min_m / grid.cell_m()).ceil() as usize;
+        // The reached cell nearest the start: when the pose has drifted,
+        // the map may hold the start's walls twice, and the traversable
+        // cell nearest the start can be in a pocket between the copies.
+        // The tour ends there, and so does the way home.
+        let home = grid.nearest_where(0.0, 0.0, 1.0, |i| {
+            grid.traversable(i, r) && reach.reached(i)
+        });
         if matches!(self.state, ExploreState::Starting | ExploreState::Exploring) {
             self.state = ExploreState::Exploring;
-            let home = grid.nearest_where(0.0, 0.0, 1.0, |i| {
-                grid.traversable(i, r) && reach.reached(i)
-            });
             for _ in 0..4 {
                 let found = frontiers(grid, &reach, min_cells, |c| self.listed(c));
                 self.stats.frontiers = found.len();
@@ -484,12 +488,6 @@ impl Explorer {
             return self.idle(now);
         }
         self.stats.frontiers = 0;
-        // The reached cell nearest the start: when the pose has drifted,
-        // the map may hold the start's walls twice, and the traversable
-        // cell nearest the start can be in a pocket between the copies.
-        let home = grid.nearest_where(0.0, 0.0, 1.0, |i| {
-            grid.traversable(i, r) && reach.reached(i)
-        });
         let tol = self.p.home_tolerance_m;
         let near = |(x, y): (f64, f64)| (pose.x_m - x).hypot(pose.y_m - y) < tol;
         // Home: at the start, or at the nearest the map lets it come to it.

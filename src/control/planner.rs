@@ -73,9 +73,8 @@ impl Reach {
 
 /// Each cell's price per metre of step: (1 + `soft_weight` · e^(−beyond /
 /// `soft_band_m`)) for a traversable cell `beyond` metres past the robot's
-/// radius from the nearest obstacle, 1 elsewhere. Computed once a plan and
-/// shared by every search on the same grid.
-pub fn prices(grid: &NavGrid, p: &CostParams) -> Vec<f32> {
+/// radius from the nearest obstacle, 1 elsewhere; once a search.
+fn prices(grid: &NavGrid, p: &CostParams) -> Vec<f32> {
     let band = p.soft_band_m.max(1e-3);
     (0..grid.len())
         .map(|i| {

@@ -316,14 +316,19 @@ pub fn write_png(
         u32::try_from(w).context("PNG width")?,
         u32::try_from(h).context("PNG height")?,
     );
-    let rgb = cv.rgb;
+    write_rgb_png(path, w32, h32, &cv.rgb)
+}
+
+/// Writes `rgb` (8-bit RGB, row by row from the top) as a `w` × `h` PNG
+/// at `path`, atomically.
+pub fn write_rgb_png(path: &Path, w: u32, h: u32, rgb: &[u8]) -> anyhow::Result<()> {
     write_atomic_with(path, |out| {
-        let mut enc = png::Encoder::new(out, w32, h32);
+        let mut enc = png::Encoder::new(out, w, h);
         enc.set_color(png::ColorType::Rgb);
         enc.set_depth(png::BitDepth::Eight);
         let mut writer = enc.write_header().map_err(std::io::Error::other)?;
         writer
-            .write_image_data(&rgb)
+            .write_image_data(rgb)
             .map_err(std::io::Error::other)?;
         writer.finish().map_err(std::io::Error::other)
     })
