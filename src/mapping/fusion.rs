@@ -26,7 +26,7 @@ use serde::Deserialize;
 use super::beam::{integrate_beam, Beam, ClaimRange, Protect};
 use super::grid::{CellIndex, GridParams, GridReader, GridWriter, Occupancy, OccupancyGrid};
 use super::raywalk::ConeTest;
-use super::sensor_model::{deserialize_laser, deserialize_sonar, SensorModelParams};
+use super::sensor_model::{deserialize_laser, deserialize_sonar, ReadingModel, SensorModelParams};
 use super::update::{
     no_return_model, reading_model, sonar_cone, sonar_reading, ReadingUse, UnitsMemo,
 };
@@ -359,17 +359,30 @@ impl Mapper {
             && self.laser_map.occupancy(c) != Occupancy::Occupied
     }
 
+    /// Counts a scan and lets the claims expire that are older than
+    /// `sonar_hold_ms` by its stamp.
+    fn begin_scan(&mut self, scan: &LaserScan) {
+        self.stats.scans += 1;
+        let hold_s = self.config.fusion.sonar_hold_ms as f64 * 1e-3;
+        if !self.claims.is_empty() && scan.stamp.secs_since(self.claims_stamp).abs() > hold_s {
+            self.claims.clear();
+        }
+    }
+
+    /// Counts a sweep: a new sweep replaces the claims of the last one.
+    fn begin_sweep(&mut self, sweep: &SonarSweep) {
+        self.stats.sweeps += 1;
+        self.claims.clear();
+        self.claims_stamp = sweep.stamp;
+    }
+
     /// Adds one laser scan taken at `robot_pose` to m_l and m_f.
     ///
     /// Beams flagged dazzled or in error are skipped; returns at or past the
     /// usable maximum follow the laser's `max_range` policy, beams with no
     /// return its `no_return_free_m` (by default they change nothing).
     pub fn integrate_laser(&mut self, scan: &LaserScan, robot_pose: &Pose2) {
-        self.stats.scans += 1;
-        let hold_s = self.config.fusion.sonar_hold_ms as f64 * 1e-3;
-        if !self.claims.is_empty() && scan.stamp.secs_since(self.claims_stamp).abs() > hold_s {
-            self.claims.clear();
-        }
+        self.begin_scan(scan);
         let sensor = robot_pose.compose(&scan.mount);
         let origin = (sensor.x_m, sensor.y_m);
         let cell = self.laser_map.cell_size_m();
@@ -399,23 +412,9 @@ impl Mapper {
             fused_occ: fused_map.occupied_above_units(),
         });
         for (i, (&range, &status)) in scan.ranges_m.iter().zip(scan.status.iter()).enumerate() {
-            let (usage, model) = match status {
-                BeamStatus::Valid => reading_model(params, cell, f64::from(range), device_max),
-                BeamStatus::NoReturn => no_return_model(params, cell, device_max),
-                BeamStatus::Dazzled | BeamStatus::Error => {
-                    stats.beams_skipped += 1;
-                    continue;
-                }
-            };
-            let Some(model) = model else {
-                stats.beams_skipped += 1;
+            let Some(model) = beam_model(params, cell, device_max, range, status, stats) else {
                 continue;
             };
-            match usage {
-                ReadingUse::Hit => stats.beams_hit += 1,
-                ReadingUse::FreeOnly => stats.beams_free_only += 1,
-                ReadingUse::Dropped => {}
-            }
             let heading = sensor.theta_rad + scan.beam_angle_rad(i);
             let (s, c) = heading.sin_cos();
             let free_units = memo.units(&model, 0.0, n0);
@@ -424,12 +423,7 @@ impl Mapper {
             // test: cells whose centres project onto the beam within
             // [a − margin, b + margin] (the projection never decreases along
             // the walk, so this is one contiguous stretch of the beam).
-            let mut stretch: Option<(f64, f64)> = None;
-            for k in claims.iter() {
-                if let Some((a, b)) = k.cone.ray_interval(origin, (c, s), model.reach_m(), margin) {
-                    stretch = Some(stretch.map_or((a, b), |(x, y)| (x.min(a), y.max(b))));
-                }
-            }
+            let stretch = claimed_stretch(claims, origin, (c, s), model.reach_m(), margin);
             let beam = Beam {
                 cell_size_m: cell,
                 origin,
@@ -502,10 +496,7 @@ impl Mapper {
         robot_pose: &Pose2,
         latest_scan: Option<&LaserScan>,
     ) -> Vec<SonarDecision> {
-        self.stats.sweeps += 1;
-        // A new sweep replaces the claims of the last one.
-        self.claims.clear();
-        self.claims_stamp = sweep.stamp;
+        self.begin_sweep(sweep);
         let reach = sweep
             .readings
             .iter()
@@ -536,19 +527,34 @@ impl Mapper {
         }
         let mut decisions = Vec::with_capacity(sweep.readings.len());
         for reading in &sweep.readings {
-            let d = judge(&self.config, reading, latest_scan, &endpoints);
-            match d {
-                SonarDecision::Shorter { .. } => self.stats.sonar_shorter += 1,
-                SonarDecision::LaserStands { .. } => self.stats.sonar_laser_stands += 1,
-                SonarDecision::OutsideView => self.stats.sonar_outside_view += 1,
-                SonarDecision::Dropped => self.stats.sonar_dropped += 1,
+            let (d, fresh) = self.judge_counted(reading, latest_scan, &endpoints);
+            if let Some(u) = self.sonar_update(reading, robot_pose, d, &endpoints, fresh) {
+                self.apply_sonar(u);
             }
-            let fresh = fresh_for_replacing(&self.config, reading, latest_scan);
-            self.apply_sonar(reading, robot_pose, d, &endpoints, fresh);
             decisions.push(d);
         }
         self.endpoints = endpoints;
         decisions
+    }
+
+    /// Eq. 8 for one reading of a sweep being integrated, counted in the
+    /// stats; with whether the reading is fresh enough to replace the
+    /// laser's free evidence ([`fresh_for_replacing`]).
+    fn judge_counted(
+        &mut self,
+        reading: &SonarReading,
+        latest_scan: Option<&LaserScan>,
+        endpoints: &[(f64, f64)],
+    ) -> (SonarDecision, bool) {
+        let d = judge(&self.config, reading, latest_scan, endpoints);
+        let count = match d {
+            SonarDecision::Shorter { .. } => &mut self.stats.sonar_shorter,
+            SonarDecision::LaserStands { .. } => &mut self.stats.sonar_laser_stands,
+            SonarDecision::OutsideView => &mut self.stats.sonar_outside_view,
+            SonarDecision::Dropped => &mut self.stats.sonar_dropped,
+        };
+        *count += 1;
+        (d, fresh_for_replacing(&self.config, reading, latest_scan))
     }
 
     /// Eq. 8 for one reading against a scan, without changing any map.
@@ -564,51 +570,26 @@ impl Mapper {
         judge(&self.config, reading, latest_scan, &endpoints)
     }
 
-    fn apply_sonar(
+    /// What `decision` lets `reading` do to m_f ([`sonar_mode`]), and when
+    /// it does anything, all its cone update needs; an accepted reading's
+    /// cone becomes a claim. `fresh`: taken near enough in time to the scan
+    /// it was judged against ([`fresh_for_replacing`]).
+    fn sonar_update(
         &mut self,
         reading: &SonarReading,
         robot_pose: &Pose2,
         decision: SonarDecision,
         endpoints: &[(f64, f64)],
         fresh: bool,
-    ) {
-        #[derive(PartialEq)]
-        enum Mode {
-            Full,
-            Protected,
-            ObstaclesOnly,
-            Carve,
-        }
+    ) -> Option<SonarUpdate> {
         let fusion = &self.config.fusion;
-        let mode = match (fusion.rule, decision) {
-            (_, SonarDecision::Dropped) => return,
-            (FusionRule::All, _) => Mode::Full,
-            (FusionRule::Selective, SonarDecision::Shorter { .. }) => {
-                if fusion.protect_laser_walls {
-                    Mode::Protected
-                } else {
-                    Mode::Full
-                }
-            }
-            (FusionRule::Selective, SonarDecision::LaserStands { .. }) => {
-                if fusion.sonar_carve_weight > 0.0 {
-                    Mode::Carve
-                } else {
-                    return;
-                }
-            }
-            (FusionRule::Selective, SonarDecision::OutsideView) => match fusion.outside_view {
-                OutsideViewSonar::Ignore => return,
-                OutsideViewSonar::ObstaclesOnly => Mode::ObstaclesOnly,
-            },
-        };
+        let mode = sonar_mode(fusion, decision)?;
         let cell = self.fused_map.cell_size_m();
         let (usage, model) = sonar_model(&self.config.sonar, cell, reading);
-        let Some(model) = model else { return };
-        if mode == Mode::ObstaclesOnly && usage != ReadingUse::Hit {
-            return;
+        let model = model?;
+        if mode == SonarMode::ObstaclesOnly && usage != ReadingUse::Hit {
+            return None;
         }
-        let carve = self.config.fusion.sonar_carve_weight.clamp(0.0, 1.0);
         let sensor = robot_pose.compose(&reading.mount);
         let cone = sonar_cone(
             &self.config.sonar,
@@ -622,6 +603,30 @@ impl Mapper {
                 cone: ConeTest::new(&cone),
             });
         }
+        Some(SonarUpdate {
+            mode,
+            sensor,
+            cone,
+            model,
+            cell,
+            carve: fusion.sonar_carve_weight.clamp(0.0, 1.0),
+            replace: fresh && replaces_laser(&self.config, reading, decision),
+            profile: LaserProfile::for_reading(&self.config, reading, decision, endpoints),
+        })
+    }
+
+    /// The cone update of one reading into m_f.
+    fn apply_sonar(&mut self, update: SonarUpdate) {
+        let SonarUpdate {
+            mode,
+            sensor,
+            cone,
+            model,
+            cell,
+            carve,
+            replace,
+            profile,
+        } = update;
         let Mapper {
             laser_map,
             fused_map,
@@ -629,7 +634,7 @@ impl Mapper {
             support,
             ..
         } = self;
-        if mode == Mode::Carve {
+        if mode == SonarMode::Carve {
             carve_cone(
                 &config.sonar,
                 cell,
@@ -647,8 +652,6 @@ impl Mapper {
         let mut mf = GridWriter::new(fused_map);
         let mut ml = GridReader::new(laser_map);
         let occ_w = config.fusion.sonar_occupied_weight.clamp(0.0, 1.0);
-        let replace = fresh && replaces_laser(config, reading, decision);
-        let profile = LaserProfile::for_reading(config, reading, decision, endpoints);
         sonar_reading(&config.sonar, cell, &cone, &model, |c, u| {
             if u > 0 && profile.as_ref().is_some_and(|p| p.hides(&sensor, c, cell)) {
                 return;
@@ -661,29 +664,29 @@ impl Mapper {
             if u == 0 {
                 return;
             }
-            if u > 0 && mode != Mode::Carve && !gate.passes(support, c) {
+            if u > 0 && mode != SonarMode::Carve && !gate.passes(support, c) {
                 return;
             }
-            if u > 0 && replace && mode != Mode::ObstaclesOnly {
+            if u > 0 && replace && mode != SonarMode::ObstaclesOnly {
                 let lift = laser_free_lift(mf.get(c), ml.units(c));
                 if lift > 0 {
                     mf.add(c, lift);
                 }
             }
             match mode {
-                Mode::Full => mf.add(c, u),
-                Mode::Protected => {
+                SonarMode::Full => mf.add(c, u),
+                SonarMode::Protected => {
                     if u > 0 || ml.occupancy(c) != Occupancy::Occupied {
                         mf.add(c, u);
                     }
                 }
-                Mode::ObstaclesOnly => {
+                SonarMode::ObstaclesOnly => {
                     if u > 0 {
                         mf.add(c, u);
                     }
                 }
                 // Done by `carve_cone` above.
-                Mode::Carve => {}
+                SonarMode::Carve => {}
             }
         });
     }
@@ -802,7 +805,7 @@ fn carve_cone(
     params: &SensorModelParams,
     cell: f64,
     cone: &super::raywalk::Cone,
-    model: &super::sensor_model::ReadingModel,
+    model: &ReadingModel,
     weight: f64,
     fused_map: &mut OccupancyGrid,
     laser_map: &OccupancyGrid,
@@ -862,12 +865,117 @@ impl Gate {
     }
 }
 
+/// One sonar reading made ready for its cone update
+/// ([`Mapper::sonar_update`]).
+struct SonarUpdate {
+    mode: SonarMode,
+    /// The sonar's pose in the map.
+    sensor: Pose2,
+    cone: super::raywalk::Cone,
+    model: ReadingModel,
+    /// m_f's cell size, metres.
+    cell: f64,
+    /// [`FusionParams::sonar_carve_weight`], clamped to [0, 1].
+    carve: f64,
+    /// Fresh, and accepted by a margin that replaces the laser's free
+    /// evidence where the reading puts obstacle evidence.
+    replace: bool,
+    /// Where the laser saw farther ([`FusionParams::sonar_not_behind_laser`]).
+    profile: Option<LaserProfile>,
+}
+
+/// How one sonar reading changes m_f, by its decision and the settings.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+enum SonarMode {
+    /// Eq. 2 over the whole cone.
+    Full,
+    /// Eq. 2, but its free part never lowers a cell m_l holds occupied.
+    Protected,
+    /// Only the occupied part of Eq. 2.
+    ObstaclesOnly,
+    /// The free part lowers sonar evidence only ([`carve_cone`]).
+    Carve,
+}
+
+/// What `decision` lets a reading do to m_f under `fusion`; `None`: nothing.
+fn sonar_mode(fusion: &FusionParams, decision: SonarDecision) -> Option<SonarMode> {
+    Some(match (fusion.rule, decision) {
+        (_, SonarDecision::Dropped) => return None,
+        (FusionRule::All, _) => SonarMode::Full,
+        (FusionRule::Selective, SonarDecision::Shorter { .. }) => {
+            if fusion.protect_laser_walls {
+                SonarMode::Protected
+            } else {
+                SonarMode::Full
+            }
+        }
+        (FusionRule::Selective, SonarDecision::LaserStands { .. }) => {
+            if fusion.sonar_carve_weight > 0.0 {
+                SonarMode::Carve
+            } else {
+                return None;
+            }
+        }
+        (FusionRule::Selective, SonarDecision::OutsideView) => match fusion.outside_view {
+            OutsideViewSonar::Ignore => return None,
+            OutsideViewSonar::ObstaclesOnly => SonarMode::ObstaclesOnly,
+        },
+    })
+}
+
+/// The laser model of one beam (`range`, `status`) of a scan whose device
+/// maximum is `device_max`, counted in `stats`; `None` for a beam that
+/// changes nothing (dazzled, in error, or dropped by the model).
+fn beam_model(
+    params: &SensorModelParams,
+    cell: f64,
+    device_max: f64,
+    range: f32,
+    status: BeamStatus,
+    stats: &mut MapperStats,
+) -> Option<ReadingModel> {
+    let (usage, model) = match status {
+        BeamStatus::Valid => reading_model(params, cell, f64::from(range), device_max),
+        BeamStatus::NoReturn => no_return_model(params, cell, device_max),
+        BeamStatus::Dazzled | BeamStatus::Error => (ReadingUse::Dropped, None),
+    };
+    let Some(model) = model else {
+        stats.beams_skipped += 1;
+        return None;
+    };
+    match usage {
+        ReadingUse::Hit => stats.beams_hit += 1,
+        ReadingUse::FreeOnly => stats.beams_free_only += 1,
+        ReadingUse::Dropped => {}
+    }
+    Some(model)
+}
+
+/// The stretch `[a, b]` (metres along the ray) of the ray from `origin`
+/// along `dir`, out to `reach_m`, that comes within `margin` of a claimed
+/// cone; the union of the claims' stretches.
+fn claimed_stretch(
+    claims: &[SonarClaim],
+    origin: (f64, f64),
+    dir: (f64, f64),
+    reach_m: f64,
+    margin: f64,
+) -> Option<(f64, f64)> {
+    let mut stretch: Option<(f64, f64)> = None;
+    for k in claims {
+        if let Some((a, b)) = k.cone.ray_interval(origin, dir, reach_m, margin) {
+            stretch = Some(stretch.map_or((a, b), |(x, y)| (x.min(a), y.max(b))));
+        }
+    }
+    stretch
+}
+
 /// The sonar model for a reading (no echo counts as maximum range).
 fn sonar_model(
     params: &SensorModelParams,
     cell: f64,
     reading: &SonarReading,
-) -> (ReadingUse, Option<super::sensor_model::ReadingModel>) {
+) -> (ReadingUse, Option<ReadingModel>) {
     let range = f64::from(reading.range_m);
     let device_max = match reading.status {
         SonarStatus::Echo => f64::INFINITY,
@@ -1011,43 +1119,18 @@ mod tests {
     /// The original `integrate_laser`: each beam's increments collected by
     /// `laser_beam`, added to m_l as a run, then to m_f around the claims.
     fn reference_integrate_laser(m: &mut Mapper, scan: &LaserScan, robot_pose: &Pose2) {
-        m.stats.scans += 1;
-        let hold_s = m.config.fusion.sonar_hold_ms as f64 * 1e-3;
-        if !m.claims.is_empty() && scan.stamp.secs_since(m.claims_stamp).abs() > hold_s {
-            m.claims.clear();
-        }
+        m.begin_scan(scan);
         let sensor = robot_pose.compose(&scan.mount);
         let origin = (sensor.x_m, sensor.y_m);
         let cell = m.laser_map.cell_size_m();
         let device_max = f64::from(scan.max_range_m);
         let mut run: Vec<(CellIndex, i16)> = Vec::new();
-        let Mapper {
-            config,
-            laser_map,
-            fused_map,
-            claims,
-            stats,
-            ..
-        } = m;
-        let params = &config.laser;
+        let params = &m.config.laser;
         for (i, (&range, &status)) in scan.ranges_m.iter().zip(scan.status.iter()).enumerate() {
-            let (usage, model) = match status {
-                BeamStatus::Valid => reading_model(params, cell, f64::from(range), device_max),
-                BeamStatus::NoReturn => no_return_model(params, cell, device_max),
-                BeamStatus::Dazzled | BeamStatus::Error => {
-                    stats.beams_skipped += 1;
-                    continue;
-                }
-            };
-            let Some(model) = model else {
-                stats.beams_skipped += 1;
+            let Some(model) = beam_model(params, cell, device_max, range, status, &mut m.stats)
+            else {
                 continue;
             };
-            match usage {
-                ReadingUse::Hit => stats.beams_hit += 1,
-                ReadingUse::FreeOnly => stats.beams_free_only += 1,
-                ReadingUse::Dropped => {}
-            }
             let heading = sensor.theta_rad + scan.beam_angle_rad(i);
             run.clear();
             laser_beam(params, cell, origin, heading, &model, |c, u| {
@@ -1059,13 +1142,13 @@ mod tests {
             let kept: Vec<bool> = run
                 .iter()
                 .map(|&(cc, u)| {
-                    config.fusion.protect_sonar_obstacles
+                    m.config.fusion.protect_sonar_obstacles
                         && u < 0
-                        && i32::from(fused_map.units(cc)) > fused_map.occupied_above_units()
-                        && laser_map.units(cc) <= 0
+                        && i32::from(m.fused_map.units(cc)) > m.fused_map.occupied_above_units()
+                        && m.laser_map.units(cc) <= 0
                 })
                 .collect();
-            laser_map.add_units_run(&run);
+            m.laser_map.add_units_run(&run);
             let mut k = 0;
             run.retain(|_| {
                 k += 1;
@@ -1073,29 +1156,25 @@ mod tests {
             });
             let (s, c) = heading.sin_cos();
             let margin = cell * std::f64::consts::FRAC_1_SQRT_2;
-            let mut stretch: Option<(f64, f64)> = None;
-            for k in claims.iter() {
-                if let Some((a, b)) = k.cone.ray_interval(origin, (c, s), model.reach_m(), margin) {
-                    stretch = Some(stretch.map_or((a, b), |(x, y)| (x.min(a), y.max(b))));
-                }
-            }
-            if let Some((a, b)) = stretch {
+            if let Some((a, b)) =
+                claimed_stretch(&m.claims, origin, (c, s), model.reach_m(), margin)
+            {
                 let t_of = |cc: &CellIndex| {
-                    let (x, y) = laser_map.cell_center(*cc);
+                    let (x, y) = m.laser_map.cell_center(*cc);
                     (x - origin.0) * c + (y - origin.1) * s
                 };
                 let i0 = run.partition_point(|e| t_of(&e.0) < a - margin);
                 let i1 = run.partition_point(|e| t_of(&e.0) <= b + margin).max(i0);
-                fused_map.add_units_run(&run[..i0]);
-                fused_map.add_units_run(&run[i1..]);
+                m.fused_map.add_units_run(&run[..i0]);
+                m.fused_map.add_units_run(&run[i1..]);
                 for &(cc, u) in &run[i0..i1] {
-                    let (x, y) = laser_map.cell_center(cc);
-                    if !claims.iter().any(|k| k.cone.contains(x, y)) {
-                        fused_map.add_units(cc, u);
+                    let (x, y) = m.laser_map.cell_center(cc);
+                    if !m.claims.iter().any(|k| k.cone.contains(x, y)) {
+                        m.fused_map.add_units(cc, u);
                     }
                 }
             } else {
-                fused_map.add_units_run(&run);
+                m.fused_map.add_units_run(&run);
             }
         }
     }
@@ -1107,100 +1186,27 @@ mod tests {
         robot_pose: &Pose2,
         latest_scan: Option<&LaserScan>,
     ) -> Vec<SonarDecision> {
-        m.stats.sweeps += 1;
-        m.claims.clear();
-        m.claims_stamp = sweep.stamp;
+        m.begin_sweep(sweep);
         let mut endpoints = Vec::new();
         if let Some(scan) = latest_scan {
             collect_endpoints(scan, &mut endpoints);
         }
         let mut decisions = Vec::new();
         for reading in &sweep.readings {
-            let d = judge(&m.config, reading, latest_scan, &endpoints);
-            match d {
-                SonarDecision::Shorter { .. } => m.stats.sonar_shorter += 1,
-                SonarDecision::LaserStands { .. } => m.stats.sonar_laser_stands += 1,
-                SonarDecision::OutsideView => m.stats.sonar_outside_view += 1,
-                SonarDecision::Dropped => m.stats.sonar_dropped += 1,
+            let (d, fresh) = m.judge_counted(reading, latest_scan, &endpoints);
+            if let Some(u) = m.sonar_update(reading, robot_pose, d, &endpoints, fresh) {
+                reference_apply_sonar(m, u);
             }
-            let fresh = fresh_for_replacing(&m.config, reading, latest_scan);
-            reference_apply_sonar(m, reading, robot_pose, d, &endpoints, fresh);
             decisions.push(d);
         }
         decisions
     }
 
-    fn reference_apply_sonar(
-        m: &mut Mapper,
-        reading: &SonarReading,
-        robot_pose: &Pose2,
-        decision: SonarDecision,
-        endpoints: &[(f64, f64)],
-        fresh: bool,
-    ) {
-        #[derive(PartialEq)]
-        enum Mode {
-            Full,
-            Protected,
-            ObstaclesOnly,
-            Carve,
-        }
-        let fusion = &m.config.fusion;
-        let mode = match (fusion.rule, decision) {
-            (_, SonarDecision::Dropped) => return,
-            (FusionRule::All, _) => Mode::Full,
-            (FusionRule::Selective, SonarDecision::Shorter { .. }) => {
-                if fusion.protect_laser_walls {
-                    Mode::Protected
-                } else {
-                    Mode::Full
-                }
-            }
-            (FusionRule::Selective, SonarDecision::LaserStands { .. }) => {
-                if fusion.sonar_carve_weight > 0.0 {
-                    Mode::Carve
-                } else {
-                    return;
-                }
-            }
-            (FusionRule::Selective, SonarDecision::OutsideView) => match fusion.outside_view {
-                OutsideViewSonar::Ignore => return,
-                OutsideViewSonar::ObstaclesOnly => Mode::ObstaclesOnly,
-            },
-        };
-        let carve = fusion.sonar_carve_weight.clamp(0.0, 1.0);
-        let cell = m.fused_map.cell_size_m();
-        let (usage, model) = sonar_model(&m.config.sonar, cell, reading);
-        let Some(model) = model else { return };
-        if mode == Mode::ObstaclesOnly && usage != ReadingUse::Hit {
-            return;
-        }
-        let sensor = robot_pose.compose(&reading.mount);
-        let cone = sonar_cone(
-            &m.config.sonar,
-            (sensor.x_m, sensor.y_m),
-            sensor.theta_rad,
-            &model,
-        );
-        if fusion.rule == FusionRule::Selective && matches!(decision, SonarDecision::Shorter { .. })
-        {
-            m.claims.push(SonarClaim {
-                cone: ConeTest::new(&cone),
-            });
-        }
-        let Mapper {
-            laser_map,
-            fused_map,
-            config,
-            support,
-            ..
-        } = m;
-        let gate = Gate::new(&config.fusion, (sensor.x_m, sensor.y_m));
-        let occ_w = config.fusion.sonar_occupied_weight;
-        let replace = fresh
-            && replaces_laser(config, reading, decision)
-            && matches!(mode, Mode::Full | Mode::Protected);
-        let profile = LaserProfile::for_reading(config, reading, decision, endpoints);
+    fn reference_apply_sonar(m: &mut Mapper, up: SonarUpdate) {
+        let (mode, cell, sensor) = (up.mode, up.cell, up.sensor);
+        let gate = Gate::new(&m.config.fusion, (sensor.x_m, sensor.y_m));
+        let occ_w = m.config.fusion.sonar_occupied_weight;
+        let replace = up.replace && matches!(mode, SonarMode::Full | SonarMode::Protected);
         // Obstacle evidence of an accepted reading: the laser's free
         // evidence dropped first.
         let add_obstacle = |g: &mut OccupancyGrid, l: &OccupancyGrid, c: CellIndex, v: i16| {
@@ -1213,42 +1219,52 @@ mod tests {
             g.add_units(c, v);
         };
         crate::mapping::update::sonar_reading(
-            &config.sonar,
+            &m.config.sonar,
             cell,
-            &cone,
-            &model,
+            &up.cone,
+            &up.model,
             |c, u| match mode {
-                _ if u > 0 && profile.as_ref().is_some_and(|p| p.hides(&sensor, c, cell)) => {}
+                _ if u > 0
+                    && up
+                        .profile
+                        .as_ref()
+                        .is_some_and(|p| p.hides(&sensor, c, cell)) => {}
                 _ if u > 0 && occ_w < 1.0 && (f64::from(u) * occ_w).round() as i16 == 0 => {}
-                _ if u > 0 && occ_w < 1.0 && mode != Mode::Carve && gate.passes(support, c) => {
+                _ if u > 0
+                    && occ_w < 1.0
+                    && mode != SonarMode::Carve
+                    && gate.passes(&mut m.support, c) =>
+                {
                     add_obstacle(
-                        fused_map,
-                        laser_map,
+                        &mut m.fused_map,
+                        &m.laser_map,
                         c,
                         (f64::from(u) * occ_w).round() as i16,
                     )
                 }
                 _ if u > 0 && occ_w < 1.0 => {}
-                Mode::Carve => {
+                SonarMode::Carve => {
                     if u < 0
-                        && fused_map.units(c) > 0
-                        && laser_map.occupancy(c) != Occupancy::Occupied
+                        && m.fused_map.units(c) > 0
+                        && m.laser_map.occupancy(c) != Occupancy::Occupied
                     {
-                        let v = (f64::from(u) * carve).round() as i16;
-                        fused_map.add_units(c, v);
+                        let v = (f64::from(u) * up.carve).round() as i16;
+                        m.fused_map.add_units(c, v);
                     }
                 }
-                _ if u > 0 && !gate.passes(support, c) => {}
-                Mode::Full | Mode::Protected if u > 0 => add_obstacle(fused_map, laser_map, c, u),
-                Mode::Full => fused_map.add_units(c, u),
-                Mode::Protected => {
-                    if laser_map.occupancy(c) != Occupancy::Occupied {
-                        fused_map.add_units(c, u);
+                _ if u > 0 && !gate.passes(&mut m.support, c) => {}
+                SonarMode::Full | SonarMode::Protected if u > 0 => {
+                    add_obstacle(&mut m.fused_map, &m.laser_map, c, u)
+                }
+                SonarMode::Full => m.fused_map.add_units(c, u),
+                SonarMode::Protected => {
+                    if m.laser_map.occupancy(c) != Occupancy::Occupied {
+                        m.fused_map.add_units(c, u);
                     }
                 }
-                Mode::ObstaclesOnly => {
+                SonarMode::ObstaclesOnly => {
                     if u > 0 {
-                        fused_map.add_units(c, u);
+                        m.fused_map.add_units(c, u);
                     }
                 }
             },
@@ -1316,16 +1332,24 @@ mod tests {
         }
     }
 
-    fn sweep(world: &[Seg], robot: &Pose2, max_m: f32, stamp: Stamp) -> SonarSweep {
+    /// The ring of 16 sonars at `robot`: each reading the nearest of 31
+    /// rays a degree apart across its cone, `echo(origin, direction)` the
+    /// distance a ray's sound comes back from (if it does).
+    fn ring_sweep(
+        robot: &Pose2,
+        max_m: f32,
+        stamp: Stamp,
+        echo: impl Fn((f64, f64), (f64, f64)) -> Option<f64>,
+    ) -> SonarSweep {
         let readings = (0..16u8)
             .map(|i| {
                 let a = f64::from(i) * PI / 8.0;
                 let mount = Pose2::new(0.2 * a.cos(), 0.2 * a.sin(), a);
                 let s = robot.compose(&mount);
                 let best = (0..31)
-                    .map(|k| {
+                    .filter_map(|k| {
                         let b = s.theta_rad + f64::from(k - 15).to_radians();
-                        cast(world, (s.x_m, s.y_m), (b.cos(), b.sin()), true)
+                        echo((s.x_m, s.y_m), (b.cos(), b.sin()))
                     })
                     .fold(f64::INFINITY, f64::min);
                 let (range_m, status) = if best < f64::from(max_m) {
@@ -1343,6 +1367,10 @@ mod tests {
             })
             .collect();
         SonarSweep { stamp, readings }
+    }
+
+    fn sweep(world: &[Seg], robot: &Pose2, max_m: f32, stamp: Stamp) -> SonarSweep {
+        ring_sweep(robot, max_m, stamp, |o, d| Some(cast(world, o, d, true)))
     }
 
     fn cells(g: &OccupancyGrid) -> Vec<(CellIndex, i16)> {
@@ -1439,43 +1467,19 @@ mod tests {
     /// As [`sweep`], but a ray that meets its first surface more than 60°
     /// from the surface's normal glances off (no echo from it).
     fn glancing_sweep(world: &[Seg], robot: &Pose2, max_m: f32, stamp: Stamp) -> SonarSweep {
-        let readings = (0..16u8)
-            .map(|i| {
-                let a = f64::from(i) * PI / 8.0;
-                let mount = Pose2::new(0.2 * a.cos(), 0.2 * a.sin(), a);
-                let s = robot.compose(&mount);
-                let best = (0..31)
-                    .filter_map(|k| {
-                        let b = s.theta_rad + f64::from(k - 15).to_radians();
-                        let d = (b.cos(), b.sin());
-                        let (t, seg) = world
-                            .iter()
-                            .filter_map(|w| {
-                                crate::hal::world::ray_hit((s.x_m, s.y_m), d, w.a, w.b)
-                                    .filter(|&t| t > 1e-9)
-                                    .map(|t| (t, w))
-                            })
-                            .min_by(|x, y| x.0.total_cmp(&y.0))?;
-                        let e = (seg.b.0 - seg.a.0, seg.b.1 - seg.a.1);
-                        let sin_inc = ((d.0 * e.0 + d.1 * e.1) / e.0.hypot(e.1)).abs();
-                        (sin_inc <= 60f64.to_radians().sin()).then_some(t)
-                    })
-                    .fold(f64::INFINITY, f64::min);
-                let (range_m, status) = if best < f64::from(max_m) {
-                    (best as f32, SonarStatus::Echo)
-                } else {
-                    (max_m, SonarStatus::NoEcho)
-                };
-                SonarReading {
-                    stamp,
-                    index: i,
-                    mount,
-                    range_m,
-                    status,
-                }
-            })
-            .collect();
-        SonarSweep { stamp, readings }
+        ring_sweep(robot, max_m, stamp, |o, d| {
+            let (t, seg) = world
+                .iter()
+                .filter_map(|w| {
+                    crate::hal::world::ray_hit(o, d, w.a, w.b)
+                        .filter(|&t| t > 1e-9)
+                        .map(|t| (t, w))
+                })
+                .min_by(|x, y| x.0.total_cmp(&y.0))?;
+            let e = (seg.b.0 - seg.a.0, seg.b.1 - seg.a.1);
+            let sin_inc = ((d.0 * e.0 + d.1 * e.1) / e.0.hypot(e.1)).abs();
+            (sin_inc <= 60f64.to_radians().sin()).then_some(t)
+        })
     }
 
     /// A 2 m corridor down +x ending in glass 5 m ahead of the robot, a
