@@ -166,8 +166,6 @@ pub struct House {
     cfg: Config,
     clock: Arc<dyn Clock>,
     health: Arc<Health>,
-    flags: Arc<DeviceFlags>,
-    router_counters: Arc<RouterCounters>,
     router: Router,
     events: DriverEvents,
     drivers: Drivers,
@@ -177,12 +175,19 @@ pub struct House {
     explore: Option<ExploreWorker>,
     status: StatusWorker,
     notifier: Arc<Notifier>,
-    writer: Writer,
-    recorder: Option<Recorder>,
     relay: Arc<RelayClock>,
     cmd_tx: LatestSender<VelocityCommand>,
     shutdown_tx: tokio::sync::watch::Sender<bool>,
     spec: Spec,
+    closing: Closing,
+}
+
+/// What the end of every run needs, whichever executor ran it.
+struct Closing {
+    writer: Writer,
+    recorder: Option<Recorder>,
+    router_counters: Arc<RouterCounters>,
+    flags: Arc<DeviceFlags>,
     started: Instant,
 }
 
@@ -298,8 +303,6 @@ impl House {
             cfg: cfg.clone(),
             clock,
             health,
-            flags,
-            router_counters,
             router,
             events,
             drivers,
@@ -308,19 +311,23 @@ impl House {
             explore,
             status,
             notifier,
-            writer,
-            recorder,
             relay,
             cmd_tx,
             shutdown_tx,
             spec,
-            started,
+            closing: Closing {
+                writer,
+                recorder,
+                router_counters,
+                flags,
+                started,
+            },
         })
     }
 
     /// Where the live view listens, when there is one.
     pub fn live_addr(&self) -> Option<std::net::SocketAddr> {
-        self.recorder.as_ref().and_then(Recorder::live_addr)
+        self.closing.recorder.as_ref().and_then(Recorder::live_addr)
     }
 
     fn end(&self) -> Option<Stamp> {
@@ -328,34 +335,19 @@ impl House {
     }
 
     /// Runs on real threads until the stop flag or the duration.
-    pub fn run_threads<O: Observer + 'static>(self, observer: O) -> anyhow::Result<Finished<O>> {
-        let House {
-            cfg,
-            clock,
-            health,
-            flags,
-            router_counters,
-            router,
-            events,
-            drivers,
-            mut mapping,
-            mut control,
-            explore,
-            mut status,
-            notifier,
-            writer,
-            recorder,
-            relay,
-            cmd_tx,
-            shutdown_tx,
-            mut spec,
-            started,
-        } = self;
-        let stop = spec.stop.clone();
-        let end = spec.duration.map(|d| clock.now().plus(d));
+    pub fn run_threads<O: Observer + 'static>(
+        mut self,
+        observer: O,
+    ) -> anyhow::Result<Finished<O>> {
+        let (clock, health) = (self.clock.clone(), self.health.clone());
+        let (drivers, router, events) = (self.drivers, self.router, self.events);
+        let (mut mapping, mut control) = (self.mapping, self.control);
+        let (explore, mut status) = (self.explore, self.status);
+        let stop = self.spec.stop.clone();
+        let end = self.spec.duration.map(|d| clock.now().plus(d));
 
         // I/O thread: both drivers (and any mock devices) on one runtime.
-        let io_tasks = std::mem::take(&mut spec.io_tasks);
+        let io_tasks = std::mem::take(&mut self.spec.io_tasks);
         let (io_health, io_clock, io_stop) = (health.clone(), clock.clone(), stop.clone());
         let io_thread = thread::Builder::new()
             .name("fusemap-io".into())
@@ -470,21 +462,11 @@ impl House {
                         break;
                     }
                     let now = ctl_clock.now();
-                    if now.0 >= obs.next_ns() {
-                        obs.advance(now.0);
-                        observer.sample(now, control.last.as_ref());
-                    }
-                    if now.0 >= sch.next_ns() {
-                        control.stats.skipped(sch.advance(now.0));
-                        let out = control.tick(now);
-                        status.tick(
-                            now,
-                            &out.mode,
-                            control.battery.as_ref(),
-                            control.explore_state(),
-                        );
-                        observer.after_control(now, &out);
-                    }
+                    let due = ControlDue {
+                        control: &mut sch,
+                        observer: &mut obs,
+                    };
+                    due.step(now, &mut control, &mut status, &mut observer);
                 }
                 (control, status, observer)
             })
@@ -492,9 +474,10 @@ impl House {
 
         // Wait for a signal, the duration, or (simulation) the end of
         // exploration.
+        let relay = self.relay;
         while !stop.requested() {
             relay.set(clock.now());
-            let explored = spec.end_when_explored && health.explored.load(Ordering::Acquire);
+            let explored = self.spec.end_when_explored && health.explored.load(Ordering::Acquire);
             if explored || end.is_some_and(|e| clock.now() >= e) {
                 stop.request();
                 break;
@@ -502,15 +485,15 @@ impl House {
             thread::sleep(Duration::from_millis(20));
         }
         info!("stopping: robot first, then devices, then maps");
-        notifier.stopping();
+        self.notifier.stopping();
         // 1. The robot: the control loop has stopped; command zero at once.
-        cmd_tx.send(VelocityCommand::STOP);
-        let (control, status, observer) = control_thread
+        self.cmd_tx.send(VelocityCommand::STOP);
+        let (control, _status, observer) = control_thread
             .join()
             .map_err(|_| anyhow::anyhow!("control thread panicked"))?;
-        cmd_tx.send(VelocityCommand::STOP);
+        self.cmd_tx.send(VelocityCommand::STOP);
         // 2. The drivers' stop sequences (stop + brake; laser output off).
-        let _ = shutdown_tx.send(true);
+        let _ = self.shutdown_tx.send(true);
         io_thread
             .join()
             .map_err(|_| anyhow::anyhow!("I/O thread panicked"))??;
@@ -528,84 +511,44 @@ impl House {
             .map_err(|_| anyhow::anyhow!("mapping thread panicked"))?;
         mapping.flush(clock.now());
         super::loops::rejoin(&mut mapping.pipeline, loops_thread);
-        let record = finish_recording(&mut mapping, recorder);
-        let _ = (cfg, health, status);
-        let (last, job) = prepare_last(
-            mapping,
-            &control,
-            explore.as_ref(),
-            observer,
-            &writer,
-            &router_counters,
-            &flags,
-            started,
-            record,
-        )?;
+        let (last, mut hand_over) =
+            self.closing
+                .last(mapping, &control, explore.as_ref(), observer)?;
         // The writer's clock is the relay: keep it going while the writer
         // takes the last generation and writes it.
-        let handle = writer.handle();
-        let mut job = Some(job);
-        while let Some(j) = job.take() {
-            if let Err(back) = handle.try_finish(j) {
-                job = Some(back);
-                thread::sleep(Duration::from_millis(5));
-                relay.set(clock.now());
-            }
-        }
-        drop(handle);
-        while !writer.is_finished() {
+        while !hand_over.done() {
+            thread::sleep(HAND_OVER_POLL);
             relay.set(clock.now());
-            thread::sleep(Duration::from_millis(5));
         }
-        last.written_by(writer)
+        hand_over.finish(last)
     }
 
     /// Runs in simulated time on the current tokio runtime, whose clock
     /// must be paused and be the house's clock (a
     /// [`crate::hal::clock::TokioClock`] made on it).
-    pub async fn run_simulated<O: Observer>(self, observer: O) -> anyhow::Result<Finished<O>> {
+    pub async fn run_simulated<O: Observer>(mut self, observer: O) -> anyhow::Result<Finished<O>> {
         let end = self.end();
-        let House {
-            cfg,
-            clock,
-            health,
-            flags,
-            router_counters,
-            router,
-            events,
-            drivers,
-            mut mapping,
-            mut control,
-            mut explore,
-            mut status,
-            notifier,
-            writer,
-            recorder,
-            relay,
-            cmd_tx,
-            shutdown_tx,
-            mut spec,
-            started,
-        } = self;
+        let clock = self.clock.clone();
         let mut observer = observer;
         // Loop closure inline but outside the mapping tick (deterministic).
-        super::loops::defer(&mut mapping.pipeline);
+        super::loops::defer(&mut self.mapping.pipeline);
         // Simulated time waits for the recorder rather than drop: the
         // recording is whole and the run the same.
-        mapping.tap.set_lossless(true);
-        let extra: Vec<_> = std::mem::take(&mut spec.io_tasks)
+        self.mapping.tap.set_lossless(true);
+        let extra: Vec<_> = std::mem::take(&mut self.spec.io_tasks)
             .into_iter()
             .map(tokio::spawn)
             .collect();
-        let base_driver = tokio::spawn(drivers.base);
-        let laser_driver = tokio::spawn(drivers.laser);
+        let base_driver = tokio::spawn(self.drivers.base);
+        let laser_driver = tokio::spawn(self.drivers.laser);
         let t0 = clock.now();
         let end = end.map(|e| t0.plus(Duration::from_nanos(e.0.max(0) as u64)));
-        let mut s_map = Schedule::new(cfg.mapping_period, t0.0);
-        let mut s_ctl = Schedule::new(cfg.control_period, t0.0);
+        let mut s_map = Schedule::new(self.cfg.mapping_period, t0.0);
+        let mut s_ctl = Schedule::new(self.cfg.control_period, t0.0);
         let mut s_obs = Schedule::new(observer.period(), t0.0);
-        let mut s_exp = explore.as_ref().map(|e| Schedule::new(e.period, t0.0));
+        let mut s_exp = self.explore.as_ref().map(|e| Schedule::new(e.period, t0.0));
         let mut last_progress = Instant::now();
+        let mapping = &mut self.mapping;
         loop {
             let next = s_map
                 .next_ns()
@@ -614,38 +557,29 @@ impl House {
                 .min(s_exp.map_or(i64::MAX, |s| s.next_ns()));
             sleep_until_sim(clock.as_ref(), next).await;
             let now = clock.now();
-            relay.set(now);
-            for ev in events.drain() {
-                router.route(ev);
+            self.relay.set(now);
+            for ev in self.events.drain() {
+                self.router.route(ev);
             }
-            health.beat(Beat::Io, now);
-            if now.0 >= s_obs.next_ns() {
-                s_obs.advance(now.0);
-                observer.sample(now, control.last.as_ref());
-            }
-            if now.0 >= s_ctl.next_ns() {
-                control.stats.skipped(s_ctl.advance(now.0));
-                let out = control.tick(now);
-                status.tick(
-                    now,
-                    &out.mode,
-                    control.battery.as_ref(),
-                    control.explore_state(),
-                );
-                observer.after_control(now, &out);
-            }
+            self.health.beat(Beat::Io, now);
+            let due = ControlDue {
+                control: &mut s_ctl,
+                observer: &mut s_obs,
+            };
+            due.step(now, &mut self.control, &mut self.status, &mut observer);
             if now.0 >= s_map.next_ns() {
                 mapping.stats.skipped(s_map.advance(now.0));
                 mapping.tick(now);
                 super::loops::step_simulated(&mut mapping.pipeline);
                 observer.after_mapping(now, &mapping.pipeline);
             }
-            if let (Some(sch), Some(worker)) = (s_exp.as_mut(), explore.as_mut()) {
+            if let (Some(sch), Some(worker)) = (s_exp.as_mut(), self.explore.as_mut()) {
                 if now.0 >= sch.next_ns() {
                     worker.stats.skipped(sch.advance(now.0));
                     worker.tick(now);
                 }
             }
+            let spec = &self.spec;
             if spec.progress && last_progress.elapsed() >= Duration::from_secs(1) {
                 last_progress = Instant::now();
                 eprintln!(
@@ -656,56 +590,112 @@ impl House {
                     mapping.pipeline.stats().scans
                 );
             }
-            let explored = spec.end_when_explored && health.explored.load(Ordering::Acquire);
+            let explored = spec.end_when_explored && self.health.explored.load(Ordering::Acquire);
             if explored || end.is_some_and(|e| now >= e) || spec.stop.requested() {
                 break;
             }
         }
-        notifier.stopping();
+        self.notifier.stopping();
         // Stop: robot first, then the drivers' stop sequences, then the maps.
-        cmd_tx.send(VelocityCommand::STOP);
-        let _ = shutdown_tx.send(true);
+        self.cmd_tx.send(VelocityCommand::STOP);
+        let _ = self.shutdown_tx.send(true);
         let stop_deadline = Duration::from_secs(5);
         let _ = tokio::time::timeout(stop_deadline, base_driver).await;
         let _ = tokio::time::timeout(stop_deadline, laser_driver).await;
-        for ev in events.drain() {
-            router.route(ev);
+        for ev in self.events.drain() {
+            self.router.route(ev);
         }
-        mapping.flush(clock.now());
-        let record = finish_recording(&mut mapping, recorder);
+        self.mapping.flush(clock.now());
+        let (last, mut hand_over) =
+            self.closing
+                .last(self.mapping, &self.control, self.explore.as_ref(), observer)?;
         for t in extra {
             t.abort();
         }
-        let _ = (cfg, health, status);
-        let (last, job) = prepare_last(
-            mapping,
-            &control,
-            explore.as_ref(),
-            observer,
-            &writer,
-            &router_counters,
-            &flags,
-            started,
-            record,
-        )?;
         // The writer works in the daemon's clock's time (a test's slow
         // writer waits on it): let simulated time pass while it takes the
         // last generation and while it writes it.
-        let handle = writer.handle();
-        let mut job = Some(job);
-        while let Some(j) = job.take() {
-            if let Err(back) = handle.try_finish(j) {
-                job = Some(back);
-                tokio::time::sleep(Duration::from_millis(5)).await;
-                relay.set(clock.now());
+        while !hand_over.done() {
+            tokio::time::sleep(HAND_OVER_POLL).await;
+            self.relay.set(clock.now());
+        }
+        hand_over.finish(last)
+    }
+}
+
+/// The schedules of the control loop and of the observer, for one step of
+/// the control thread (or of the simulated loop).
+struct ControlDue<'a> {
+    control: &'a mut Schedule,
+    observer: &'a mut Schedule,
+}
+
+impl ControlDue<'_> {
+    /// At `now`: the observer's look when due, then the control tick when
+    /// due, with the status step and the observer told after it.
+    fn step<O: Observer>(
+        self,
+        now: Stamp,
+        control: &mut ControlWorker,
+        status: &mut StatusWorker,
+        observer: &mut O,
+    ) {
+        if now.0 >= self.observer.next_ns() {
+            self.observer.advance(now.0);
+            observer.sample(now, control.last.as_ref());
+        }
+        if now.0 >= self.control.next_ns() {
+            control.stats.skipped(self.control.advance(now.0));
+            let out = control.tick(now);
+            status.tick(
+                now,
+                &out.mode,
+                control.battery.as_ref(),
+                control.explore_state(),
+            );
+            observer.after_control(now, &out);
+        }
+    }
+}
+
+/// How often an executor looks whether the writer has taken and written
+/// the last generation.
+const HAND_OVER_POLL: Duration = Duration::from_millis(5);
+
+/// The last generation on its way to the writer.
+struct HandOver {
+    writer: Writer,
+    handle: Option<super::writer::WriterHandle>,
+    job: Option<LastGeneration>,
+}
+
+impl HandOver {
+    /// One look, never blocking: hands the last generation over if the
+    /// writer takes it now; true once it has and has finished writing.
+    fn done(&mut self) -> bool {
+        if let Some(job) = self.job.take() {
+            let taken = self.handle.as_ref().map(|h| h.try_finish(job));
+            if let Some(Err(back)) = taken {
+                self.job = Some(back);
+                return false;
             }
+            self.handle = None;
         }
-        drop(handle);
-        while !writer.is_finished() {
-            tokio::time::sleep(Duration::from_millis(5)).await;
-            relay.set(clock.now());
-        }
-        last.written_by(writer)
+        self.writer.is_finished()
+    }
+
+    /// Waits for the writer's last generation.
+    fn finish<O>(self, last: Last<O>) -> anyhow::Result<Finished<O>> {
+        let written = self
+            .writer
+            .join()?
+            .ok_or_else(|| anyhow::anyhow!("the writer ended without writing the maps"))?;
+        Ok(Finished {
+            summary: last.summary,
+            written,
+            pipeline: last.pipeline,
+            observer: last.observer,
+        })
     }
 }
 
@@ -716,73 +706,63 @@ struct Last<O> {
     observer: O,
 }
 
-impl<O> Last<O> {
-    /// Waits for the writer's last generation.
-    fn written_by(self, writer: Writer) -> anyhow::Result<Finished<O>> {
-        let written = writer
-            .join()?
-            .ok_or_else(|| anyhow::anyhow!("the writer ended without writing the maps"))?;
-        Ok(Finished {
-            summary: self.summary,
-            written,
-            pipeline: self.pipeline,
-            observer: self.observer,
-        })
-    }
-}
-
-/// The last steps of every run once the loops and drivers have stopped:
-/// the summary, and the last generation for the writer (the last changes,
-/// the summary, the observer's files).
-#[allow(clippy::too_many_arguments)]
-fn prepare_last<O: Observer>(
-    mut mapping: MappingWorker,
-    control: &ControlWorker,
-    explore: Option<&ExploreWorker>,
-    observer: O,
-    writer: &Writer,
-    router: &RouterCounters,
-    flags: &DeviceFlags,
-    started: Instant,
-    record: Option<RecordReport>,
-) -> anyhow::Result<(Last<O>, LastGeneration)> {
-    // The final solve and the maps redrawn at it (with loop closure).
-    mapping.pipeline.finish_loops();
-    let sim = observer.report(&mapping.pipeline);
-    let mut summary = RunSummary::collect(
-        started.elapsed(),
-        &mapping,
-        control,
-        explore,
-        router,
-        flags,
-        &writer.handle().counters,
-        sim,
-    );
-    summary.record = record;
-    let mut extras = observer.files();
-    if mapping.pipeline.loops().is_some() {
-        let mut online = Vec::new();
-        for (t, p) in mapping.pipeline.trajectory() {
-            // Writing into a Vec cannot fail.
-            let _ = crate::io::tum::write_line(&mut online, *t, p);
+impl Closing {
+    /// The last steps of every run once the loops and drivers have
+    /// stopped: the recording closed, the summary, and the last generation
+    /// (the last changes, the summary, the observer's files) on its way to
+    /// the writer.
+    fn last<O: Observer>(
+        self,
+        mut mapping: MappingWorker,
+        control: &ControlWorker,
+        explore: Option<&ExploreWorker>,
+        observer: O,
+    ) -> anyhow::Result<(Last<O>, HandOver)> {
+        let record = finish_recording(&mut mapping, self.recorder);
+        let writer = self.writer;
+        // The final solve and the maps redrawn at it (with loop closure).
+        mapping.pipeline.finish_loops();
+        let sim = observer.report(&mapping.pipeline);
+        let mut summary = RunSummary::collect(
+            self.started.elapsed(),
+            &mapping,
+            control,
+            explore,
+            &self.router_counters,
+            &self.flags,
+            &writer.handle().counters,
+            sim,
+        );
+        summary.record = record;
+        let mut extras = observer.files();
+        if mapping.pipeline.loops().is_some() {
+            let mut online = Vec::new();
+            for (t, p) in mapping.pipeline.trajectory() {
+                // Writing into a Vec cannot fail.
+                let _ = crate::io::tum::write_line(&mut online, *t, p);
+            }
+            extras.push(("trajectory-online.tum", online));
         }
-        extras.push(("trajectory-online.tum", online));
+        extras.push(("summary.json", summary.to_json()?));
+        let job = LastGeneration {
+            changes: mapping.take_changes(),
+            closed: mapping.pipeline.closed_outputs().map(Box::new),
+            extras,
+        };
+        let handle = Some(writer.handle());
+        Ok((
+            Last {
+                summary,
+                pipeline: mapping.pipeline,
+                observer,
+            },
+            HandOver {
+                writer,
+                handle,
+                job: Some(job),
+            },
+        ))
     }
-    extras.push(("summary.json", summary.to_json()?));
-    let job = LastGeneration {
-        changes: mapping.take_changes(),
-        closed: mapping.pipeline.closed_outputs().map(Box::new),
-        extras,
-    };
-    Ok((
-        Last {
-            summary,
-            pipeline: mapping.pipeline,
-            observer,
-        },
-        job,
-    ))
 }
 
 /// Closes the mapping loop's tap and waits for the recorder to write what
