@@ -349,6 +349,52 @@ pub struct Config {
     pub record: crate::record::RecordOptions,
 }
 
+/// For a key whose upper bound is another key's value: its error says
+/// which key that is.
+fn at_most(other: &str) -> impl FnOnce(ConfigError) -> ConfigError + '_ {
+    move |e| ConfigError {
+        message: format!("{} (at most {other})", e.message),
+        ..e
+    }
+}
+
+/// One key's value and its range, for [`Checker::all`].
+#[derive(Clone, Debug)]
+enum Limit {
+    /// In [lo, hi] ([`Checker::within`]).
+    Within(String, f64, f64, f64),
+    /// In (lo, hi] ([`Checker::above`]).
+    Above(String, f64, f64, f64),
+    /// In (lo, hi) ([`Checker::open`]).
+    Open(String, f64, f64, f64),
+    /// An integer in [lo, hi] ([`Checker::int`]).
+    Int(String, u64, u64, u64),
+}
+
+/// An integer key's value for [`Limit::Int`] (any unsigned width).
+fn int_value(v: impl TryInto<u64>) -> u64 {
+    v.try_into().unwrap_or(u64::MAX)
+}
+
+/// The plain range checks of one section of `raw` as a table, checked in
+/// order by [`Checker::all`]: a row `field: Kind(lo, hi)` checks
+/// `raw.field` under the key `section.field` by [`Limit`]`::Kind`, so a
+/// key and its field are spelled once.
+macro_rules! limits {
+    ($c:expr, $section:expr, $raw:expr, {
+        $($field:ident: $kind:ident($lo:expr, $hi:expr)),+ $(,)?
+    }) => {{
+        let key = |field: &str| format!("{}.{field}", $section);
+        $c.all(&[$(limits!(@row $kind, key(stringify!($field)), $raw.$field, $lo, $hi)),+])
+    }};
+    (@row Int, $key:expr, $v:expr, $lo:expr, $hi:expr) => {
+        Limit::Int($key, int_value($v), $lo, $hi)
+    };
+    (@row $kind:ident, $key:expr, $v:expr, $lo:expr, $hi:expr) => {
+        Limit::$kind($key, $v, $lo, $hi)
+    };
+}
+
 struct Checker<'a> {
     source: &'a str,
     keys: &'a KeyIndex<'a>,
@@ -398,6 +444,20 @@ impl Checker<'_> {
         } else {
             Err(self.err(key, format!("expected a number in [{lo}, {hi}], got {v}")))
         }
+    }
+
+    /// Every limit in order, by its own check; the first out of range is
+    /// the error.
+    fn all(&self, limits: &[Limit]) -> Result<(), ConfigError> {
+        for limit in limits {
+            match limit {
+                Limit::Within(key, v, lo, hi) => self.within(key, *v, *lo, *hi).map(drop),
+                Limit::Above(key, v, lo, hi) => self.above(key, *v, *lo, *hi).map(drop),
+                Limit::Open(key, v, lo, hi) => self.open(key, *v, *lo, *hi).map(drop),
+                Limit::Int(key, v, lo, hi) => self.int(key, *v, *lo, *hi).map(drop),
+            }?;
+        }
+        Ok(())
     }
 
     fn ms(&self, key: &str, v: u64, lo: u64, hi: u64) -> Result<Duration, ConfigError> {
@@ -684,10 +744,11 @@ impl Config {
             }
             let mut v = vec![];
             for (i, t) in s.transducer.iter().enumerate() {
-                let k = |f: &str| format!("sonar.transducer[{i}].{f}");
-                c.within(&k("x_m"), t.x_m, -2.0, 2.0)?;
-                c.within(&k("y_m"), t.y_m, -2.0, 2.0)?;
-                c.within(&k("yaw_deg"), t.yaw_deg, -360.0, 360.0)?;
+                limits!(c, format!("sonar.transducer[{i}]"), t, {
+                    x_m: Within(-2.0, 2.0),
+                    y_m: Within(-2.0, 2.0),
+                    yaw_deg: Within(-360.0, 360.0),
+                })?;
                 v.push(Pose2::new(t.x_m, t.y_m, wrap_angle(t.yaw_deg.to_radians())));
             }
             v
@@ -701,9 +762,11 @@ impl Config {
         }
         // A second or more per ping would leave the ring silent for the
         // control loop's whole stale_sonar_ms many times over.
-        c.int("sonar.echo_delay_us", s.echo_delay_us.into(), 0, 1_000_000)?;
-        c.int("sonar.ping_delay_us", s.ping_delay_us.into(), 0, 1_000_000)?;
-        c.int("sonar.set_delay_us", s.set_delay_us.into(), 0, 1_000_000)?;
+        limits!(c, "sonar", s, {
+            echo_delay_us: Int(0, 1_000_000),
+            ping_delay_us: Int(0, 1_000_000),
+            set_delay_us: Int(0, 1_000_000),
+        })?;
 
         let session = BaseSessionConfig {
             conversions,
@@ -823,23 +886,20 @@ impl Config {
             });
         }
         validate_control_ranges(&c, ctl)?;
-        if ctl.max_speed_mps > raw.base.max_speed_mps {
-            return Err(c.err(
-                "control.max_speed_mps",
-                format!(
-                    "expected at most base.max_speed_mps ({}), got {}",
-                    raw.base.max_speed_mps, ctl.max_speed_mps
-                ),
-            ));
-        }
-        if ctl.max_turn_radps > raw.base.max_turn_radps {
-            return Err(c.err(
-                "control.max_turn_radps",
-                format!(
-                    "expected at most base.max_turn_radps ({}), got {}",
-                    raw.base.max_turn_radps, ctl.max_turn_radps
-                ),
-            ));
+        for (field, limit, base) in [
+            ("max_speed_mps", ctl.max_speed_mps, raw.base.max_speed_mps),
+            (
+                "max_turn_radps",
+                ctl.max_turn_radps,
+                raw.base.max_turn_radps,
+            ),
+        ] {
+            if limit > base {
+                return Err(c.err(
+                    &format!("control.{field}"),
+                    format!("expected at most base.{field} ({base}), got {limit}"),
+                ));
+            }
         }
 
         // A scan is one line time old on arrival and the next comes a
@@ -1103,15 +1163,12 @@ fn validate_mapping(c: &Checker<'_>, m: &MapperConfig) -> Result<(), ConfigError
     let g = &m.grid;
     let cell = c.within("mapping.grid.cell_size_m", g.cell_size_m, 0.01, 1.0)?;
     // i16 units at 1024 per nat hold ±32 nats.
-    c.within("mapping.grid.log_odds_min", g.log_odds_min, -31.0, -0.01)?;
-    c.within("mapping.grid.log_odds_max", g.log_odds_max, 0.01, 31.0)?;
-    c.open(
-        "mapping.grid.occupied_threshold",
-        g.occupied_threshold,
-        0.5,
-        1.0,
-    )?;
-    c.open("mapping.grid.free_threshold", g.free_threshold, 0.0, 0.5)?;
+    limits!(c, "mapping.grid", g, {
+        log_odds_min: Within(-31.0, -0.01),
+        log_odds_max: Within(0.01, 31.0),
+        occupied_threshold: Open(0.5, 1.0),
+        free_threshold: Open(0.0, 0.5),
+    })?;
     let extent = c.within(
         "mapping.grid.max_extent_m",
         g.max_extent_m,
@@ -1135,55 +1192,17 @@ fn validate_mapping(c: &Checker<'_>, m: &MapperConfig) -> Result<(), ConfigError
         validate_sensor_model(c, &format!("mapping.{name}"), p)?;
     }
     let f = &m.fusion;
-    c.within(
-        "mapping.fusion.shorter_by_sigmas",
-        f.shorter_by_sigmas,
-        0.0,
-        10.0,
-    )?;
-    c.int("mapping.fusion.sonar_hold_ms", f.sonar_hold_ms, 0, 60_000)?;
-    c.int(
-        "mapping.fusion.sonar_views",
-        u64::from(f.sonar_views),
-        1,
-        u64::from(crate::mapping::fusion::MAX_SONAR_VIEWS),
-    )?;
-    c.within(
-        "mapping.fusion.sonar_view_spacing_m",
-        f.sonar_view_spacing_m,
-        0.0,
-        5.0,
-    )?;
-    c.within(
-        "mapping.fusion.sonar_carve_weight",
-        f.sonar_carve_weight,
-        0.0,
-        1.0,
-    )?;
-    c.within(
-        "mapping.fusion.sonar_occupied_weight",
-        f.sonar_occupied_weight,
-        0.0,
-        1.0,
-    )?;
-    c.within(
-        "mapping.fusion.sonar_replace_by_sigmas",
-        f.sonar_replace_by_sigmas,
-        0.0,
-        100.0,
-    )?;
-    c.within(
-        "mapping.fusion.sonar_replace_within_ms",
-        f.sonar_replace_within_ms,
-        0.0,
-        10_000.0,
-    )?;
-    c.within(
-        "mapping.fusion.sonar_glancing_deg",
-        f.sonar_glancing_deg,
-        0.0,
-        90.0,
-    )?;
+    limits!(c, "mapping.fusion", f, {
+        shorter_by_sigmas: Within(0.0, 10.0),
+        sonar_hold_ms: Int(0, 60_000),
+        sonar_views: Int(1, u64::from(crate::mapping::fusion::MAX_SONAR_VIEWS)),
+        sonar_view_spacing_m: Within(0.0, 5.0),
+        sonar_carve_weight: Within(0.0, 1.0),
+        sonar_occupied_weight: Within(0.0, 1.0),
+        sonar_replace_by_sigmas: Within(0.0, 100.0),
+        sonar_replace_within_ms: Within(0.0, 10_000.0),
+        sonar_glancing_deg: Within(0.0, 90.0),
+    })?;
     Ok(())
 }
 
@@ -1194,11 +1213,13 @@ fn validate_sensor_model(
     p: &SensorModelParams,
 ) -> Result<(), ConfigError> {
     let k = |f: &str| format!("{table}.{f}");
-    c.above(&k("alpha"), p.alpha, 0.0, 1.0)?;
-    c.above(&k("sigma_theta_deg"), p.sigma_theta_deg, 0.0, 90.0)?;
-    c.within(&k("cone_half_angle_deg"), p.cone_half_angle_deg, 0.0, 90.0)?;
-    c.within(&k("sigma_r_m"), p.sigma_r_m, 0.0, 1.0)?;
-    c.within(&k("sigma_r_per_m"), p.sigma_r_per_m, 0.0, 0.5)?;
+    limits!(c, table, p, {
+        alpha: Above(0.0, 1.0),
+        sigma_theta_deg: Above(0.0, 90.0),
+        cone_half_angle_deg: Within(0.0, 90.0),
+        sigma_r_m: Within(0.0, 1.0),
+        sigma_r_per_m: Within(0.0, 0.5),
+    })?;
     for (field, bands) in [
         ("band_sigmas", &p.band_sigmas),
         ("band_min_cells", &p.band_min_cells),
@@ -1214,63 +1235,39 @@ fn validate_sensor_model(
             ));
         }
     }
-    c.open(&k("p_min"), p.p_min, 0.0, 0.5)?;
-    c.open(&k("p_max"), p.p_max, 0.5, 1.0)?;
-    c.above(&k("max_usable_range_m"), p.max_usable_range_m, 0.0, 100.0)?;
-    c.within(&k("no_return_free_m"), p.no_return_free_m, 0.0, 100.0)?;
+    limits!(c, table, p, {
+        p_min: Open(0.0, 0.5),
+        p_max: Open(0.5, 1.0),
+        max_usable_range_m: Above(0.0, 100.0),
+        no_return_free_m: Within(0.0, 100.0),
+    })?;
     Ok(())
 }
 
 /// `[loops]`: every key; windows ordered, the search's grid bounded.
 fn validate_loops(c: &Checker<'_>, l: &crate::loops::LoopsConfig) -> Result<(), ConfigError> {
-    c.within("loops.node_min_travel_m", l.node_min_travel_m, 0.01, 10.0)?;
-    c.within("loops.node_min_turn_deg", l.node_min_turn_deg, 0.1, 180.0)?;
-    c.int("loops.submap_nodes", l.submap_nodes as u64, 2, 1000)?;
-    c.within("loops.min_path_gap_m", l.min_path_gap_m, 0.0, 1000.0)?;
-    c.within("loops.max_distance_m", l.max_distance_m, 0.5, 100.0)?;
-    c.within("loops.max_view_turn_deg", l.max_view_turn_deg, 1.0, 180.0)?;
-    c.within(
-        "loops.max_view_distance_m",
-        l.max_view_distance_m,
-        0.1,
-        100.0,
-    )?;
-    c.int(
-        "loops.max_submaps_per_node",
-        l.max_submaps_per_node as u64,
-        1,
-        100,
-    )?;
-    c.int(
-        "loops.search_every_nodes",
-        l.search_every_nodes as u64,
-        1,
-        1000,
-    )?;
-    c.int(
-        "loops.submap_rest_nodes",
-        l.submap_rest_nodes as u64,
-        0,
-        100_000,
-    )?;
-    c.within("loops.point_spacing_m", l.point_spacing_m, 0.01, 1.0)?;
+    limits!(c, "loops", l, {
+        node_min_travel_m: Within(0.01, 10.0),
+        node_min_turn_deg: Within(0.1, 180.0),
+        submap_nodes: Int(2, 1000),
+        min_path_gap_m: Within(0.0, 1000.0),
+        max_distance_m: Within(0.5, 100.0),
+        max_view_turn_deg: Within(1.0, 180.0),
+        max_view_distance_m: Within(0.1, 100.0),
+        max_submaps_per_node: Int(1, 100),
+        search_every_nodes: Int(1, 1000),
+        submap_rest_nodes: Int(0, 100_000),
+        point_spacing_m: Within(0.01, 1.0),
+    })?;
     let cell = c.within("loops.cell_size_m", l.cell_size_m, 0.01, 0.5)?;
-    c.within(
-        "loops.grid_sigma_m",
-        l.grid_sigma_m,
-        0.2 * cell,
-        10.0 * cell,
-    )?;
-    c.int("loops.search_depth", l.search_depth as u64, 1, 10)?;
-    c.within("loops.drift_xy_per_m", l.drift_xy_per_m, 0.0, 1.0)?;
-    c.within("loops.drift_xy_m", l.drift_xy_m, 0.0, 10.0)?;
-    c.within(
-        "loops.drift_theta_deg_per_m",
-        l.drift_theta_deg_per_m,
-        0.0,
-        10.0,
-    )?;
-    c.within("loops.drift_theta_deg", l.drift_theta_deg, 0.0, 90.0)?;
+    limits!(c, "loops", l, {
+        grid_sigma_m: Within(0.2 * cell, 10.0 * cell),
+        search_depth: Int(1, 10),
+        drift_xy_per_m: Within(0.0, 1.0),
+        drift_xy_m: Within(0.0, 10.0),
+        drift_theta_deg_per_m: Within(0.0, 10.0),
+        drift_theta_deg: Within(0.0, 90.0),
+    })?;
     let wmin = c.within("loops.window_min_xy_m", l.window_min_xy_m, 0.05, 20.0)?;
     c.within("loops.window_max_xy_m", l.window_max_xy_m, wmin, 20.0)?;
     let tmin = c.within(
@@ -1279,117 +1276,39 @@ fn validate_loops(c: &Checker<'_>, l: &crate::loops::LoopsConfig) -> Result<(), 
         0.5,
         180.0,
     )?;
-    c.within(
-        "loops.window_max_theta_deg",
-        l.window_max_theta_deg,
-        tmin,
-        180.0,
-    )?;
-    c.within("loops.min_score", l.min_score, 0.05, 1.0)?;
-    c.within(
-        "loops.ambiguity_distance_m",
-        l.ambiguity_distance_m,
-        0.05,
-        20.0,
-    )?;
-    c.within("loops.ambiguity_margin", l.ambiguity_margin, 0.0, 1.0)?;
-    c.within("loops.confirm_above_m", l.confirm_above_m, 0.0, 100.0)?;
-    c.within("loops.crossing_margin_m", l.crossing_margin_m, 0.05, 5.0)?;
-    c.int(
-        "loops.max_sweeps_per_node",
-        l.max_sweeps_per_node as u64,
-        0,
-        10_000,
-    )?;
-    c.within(
-        "loops.max_crossing_fraction",
-        l.max_crossing_fraction,
-        0.0,
-        1.0,
-    )?;
-    c.within(
-        "loops.confirm_min_separation_m",
-        l.confirm_min_separation_m,
-        0.0,
-        100.0,
-    )?;
-    c.within("loops.agree_xy_m", l.agree_xy_m, 0.001, 10.0)?;
-    c.within("loops.agree_theta_deg", l.agree_theta_deg, 0.01, 90.0)?;
-    c.int(
-        "loops.confirm_within_nodes",
-        l.confirm_within_nodes as u64,
-        1,
-        10_000,
-    )?;
-    c.within("loops.loop_sigma_xy_m", l.loop_sigma_xy_m, 1e-4, 10.0)?;
-    c.within(
-        "loops.loop_sigma_theta_deg",
-        l.loop_sigma_theta_deg,
-        1e-3,
-        90.0,
-    )?;
-    c.within("loops.seq_sigma_xy_m", l.seq_sigma_xy_m, 1e-4, 10.0)?;
-    c.within("loops.seq_sigma_xy_per_m", l.seq_sigma_xy_per_m, 0.0, 10.0)?;
-    c.within(
-        "loops.seq_sigma_theta_deg",
-        l.seq_sigma_theta_deg,
-        1e-3,
-        90.0,
-    )?;
-    c.within(
-        "loops.seq_sigma_theta_per_rad",
-        l.seq_sigma_theta_per_rad,
-        0.0,
-        10.0,
-    )?;
-    c.within(
-        "loops.search_max_turn_rate_deg_s",
-        l.search_max_turn_rate_deg_s,
-        0.1,
-        10_000.0,
-    )?;
-    c.within(
-        "loops.scan_information_scale",
-        l.scan_information_scale,
-        0.0,
-        10.0,
-    )?;
-    c.within(
-        "loops.frontend_memory_m",
-        l.frontend_memory_m,
-        0.0,
-        10_000.0,
-    )?;
-    c.int(
-        "loops.memory_max_span_nodes",
-        l.memory_max_span_nodes as u64,
-        0,
-        100_000,
-    )?;
-    c.within("loops.refine_window_xy_m", l.refine_window_xy_m, 0.01, 5.0)?;
-    c.within(
-        "loops.refine_window_theta_deg",
-        l.refine_window_theta_deg,
-        0.1,
-        45.0,
-    )?;
-    c.within("loops.refine_max_shift_m", l.refine_max_shift_m, 0.0, 10.0)?;
-    c.within(
-        "loops.refine_max_turn_deg",
-        l.refine_max_turn_deg,
-        0.0,
-        90.0,
-    )?;
-    c.within("loops.huber_delta", l.huber_delta, 0.1, 1000.0)?;
-    c.within("loops.reject_mahalanobis", l.reject_mahalanobis, 1.0, 1e6)?;
-    c.int("loops.max_iterations", l.max_iterations as u64, 1, 1000)?;
-    c.within("loops.redraw_min_move_m", l.redraw_min_move_m, 0.0, 10.0)?;
-    c.within(
-        "loops.redraw_min_turn_deg",
-        l.redraw_min_turn_deg,
-        0.0,
-        90.0,
-    )?;
+    limits!(c, "loops", l, {
+        window_max_theta_deg: Within(tmin, 180.0),
+        min_score: Within(0.05, 1.0),
+        ambiguity_distance_m: Within(0.05, 20.0),
+        ambiguity_margin: Within(0.0, 1.0),
+        confirm_above_m: Within(0.0, 100.0),
+        crossing_margin_m: Within(0.05, 5.0),
+        max_sweeps_per_node: Int(0, 10_000),
+        max_crossing_fraction: Within(0.0, 1.0),
+        confirm_min_separation_m: Within(0.0, 100.0),
+        agree_xy_m: Within(0.001, 10.0),
+        agree_theta_deg: Within(0.01, 90.0),
+        confirm_within_nodes: Int(1, 10_000),
+        loop_sigma_xy_m: Within(1e-4, 10.0),
+        loop_sigma_theta_deg: Within(1e-3, 90.0),
+        seq_sigma_xy_m: Within(1e-4, 10.0),
+        seq_sigma_xy_per_m: Within(0.0, 10.0),
+        seq_sigma_theta_deg: Within(1e-3, 90.0),
+        seq_sigma_theta_per_rad: Within(0.0, 10.0),
+        search_max_turn_rate_deg_s: Within(0.1, 10_000.0),
+        scan_information_scale: Within(0.0, 10.0),
+        frontend_memory_m: Within(0.0, 10_000.0),
+        memory_max_span_nodes: Int(0, 100_000),
+        refine_window_xy_m: Within(0.01, 5.0),
+        refine_window_theta_deg: Within(0.1, 45.0),
+        refine_max_shift_m: Within(0.0, 10.0),
+        refine_max_turn_deg: Within(0.0, 90.0),
+        huber_delta: Within(0.1, 1000.0),
+        reject_mahalanobis: Within(1.0, 1e6),
+        max_iterations: Int(1, 1000),
+        redraw_min_move_m: Within(0.0, 10.0),
+        redraw_min_turn_deg: Within(0.0, 90.0),
+    })?;
     Ok(())
 }
 
@@ -1440,74 +1359,28 @@ fn validate_matcher(c: &Checker<'_>, m: &MatcherConfig) -> Result<(), ConfigErro
             format!("expected more than matcher.min_range_m ({min_range}), got {max_range}"),
         ));
     }
-    c.within("matcher.point_spacing_m", m.point_spacing_m, 0.0, 5.0)?;
-    c.within("matcher.surface_max_gap_m", m.surface_max_gap_m, 0.0, 5.0)?;
-    c.within("matcher.surface_gap_per_m", m.surface_gap_per_m, 0.0, 1.0)?;
-    c.open("matcher.likelihood_floor", m.likelihood_floor, 0.0, 1.0)?;
-    c.above("matcher.likelihood_weight", m.likelihood_weight, 0.0, 100.0)?;
-    c.within(
-        "matcher.insert_min_travel_m",
-        m.insert_min_travel_m,
-        0.0,
-        100.0,
-    )?;
-    c.within(
-        "matcher.insert_min_turn_deg",
-        m.insert_min_turn_deg,
-        0.0,
-        360.0,
-    )?;
-    c.above("matcher.odom_sigma_xy_m", m.odom_sigma_xy_m, 0.0, 10.0)?;
-    c.within(
-        "matcher.odom_sigma_xy_per_m",
-        m.odom_sigma_xy_per_m,
-        0.0,
-        10.0,
-    )?;
-    c.above(
-        "matcher.odom_sigma_theta_deg",
-        m.odom_sigma_theta_deg,
-        0.0,
-        180.0,
-    )?;
-    c.within(
-        "matcher.odom_sigma_theta_per_turn",
-        m.odom_sigma_theta_per_turn,
-        0.0,
-        10.0,
-    )?;
-    c.within(
-        "matcher.odom_sigma_theta_deg_per_m",
-        m.odom_sigma_theta_deg_per_m,
-        0.0,
-        180.0,
-    )?;
-    c.above("matcher.cv_sigma_xy_m", m.cv_sigma_xy_m, 0.0, 10.0)?;
-    c.above(
-        "matcher.cv_sigma_theta_deg",
-        m.cv_sigma_theta_deg,
-        0.0,
-        180.0,
-    )?;
-    c.within(
-        "matcher.cv_sigma_xy_m_per_s",
-        m.cv_sigma_xy_m_per_s,
-        0.0,
-        10.0,
-    )?;
-    c.within(
-        "matcher.cv_sigma_theta_deg_per_s",
-        m.cv_sigma_theta_deg_per_s,
-        0.0,
-        180.0,
-    )?;
-    c.above("matcher.window_sigmas", m.window_sigmas, 0.0, 20.0)?;
+    limits!(c, "matcher", m, {
+        point_spacing_m: Within(0.0, 5.0),
+        surface_max_gap_m: Within(0.0, 5.0),
+        surface_gap_per_m: Within(0.0, 1.0),
+        likelihood_floor: Open(0.0, 1.0),
+        likelihood_weight: Above(0.0, 100.0),
+        insert_min_travel_m: Within(0.0, 100.0),
+        insert_min_turn_deg: Within(0.0, 360.0),
+        odom_sigma_xy_m: Above(0.0, 10.0),
+        odom_sigma_xy_per_m: Within(0.0, 10.0),
+        odom_sigma_theta_deg: Above(0.0, 180.0),
+        odom_sigma_theta_per_turn: Within(0.0, 10.0),
+        odom_sigma_theta_deg_per_m: Within(0.0, 180.0),
+        cv_sigma_xy_m: Above(0.0, 10.0),
+        cv_sigma_theta_deg: Above(0.0, 180.0),
+        cv_sigma_xy_m_per_s: Within(0.0, 10.0),
+        cv_sigma_theta_deg_per_s: Within(0.0, 180.0),
+        window_sigmas: Above(0.0, 20.0),
+    })?;
     let wmax_xy = c.above("matcher.window_max_xy_m", m.window_max_xy_m, 0.0, 20.0)?;
     c.above("matcher.window_min_xy_m", m.window_min_xy_m, 0.0, wmax_xy)
-        .map_err(|e| ConfigError {
-            message: format!("{} (at most matcher.window_max_xy_m)", e.message),
-            ..e
-        })?;
+        .map_err(at_most("matcher.window_max_xy_m"))?;
     let wmax_th = c.above(
         "matcher.window_max_theta_deg",
         m.window_max_theta_deg,
@@ -1520,10 +1393,7 @@ fn validate_matcher(c: &Checker<'_>, m: &MatcherConfig) -> Result<(), ConfigErro
         0.0,
         wmax_th,
     )
-    .map_err(|e| ConfigError {
-        message: format!("{} (at most matcher.window_max_theta_deg)", e.message),
-        ..e
-    })?;
+    .map_err(at_most("matcher.window_max_theta_deg"))?;
     c.within(
         "matcher.retry_window_scale",
         m.retry_window_scale,
@@ -1543,10 +1413,7 @@ fn validate_matcher(c: &Checker<'_>, m: &MatcherConfig) -> Result<(), ConfigErro
             0.01,
             step_max,
         )
-        .map_err(|e| ConfigError {
-            message: format!("{} (at most matcher.angle_step_max_deg)", e.message),
-            ..e
-        })?;
+        .map_err(at_most("matcher.angle_step_max_deg"))?;
     // The coarse search's candidates: every 4 × 4 block of the widest
     // position window, at every angle step of the widest heading window.
     let blocks = (2.0 * (wmax_xy / cell).ceil() / 4.0).floor() + 1.0;
@@ -1562,69 +1429,40 @@ fn validate_matcher(c: &Checker<'_>, m: &MatcherConfig) -> Result<(), ConfigErro
             ),
         ));
     }
-    c.int(
-        "matcher.refine_iterations",
-        m.refine_iterations as u64,
-        0,
-        1000,
-    )?;
-    c.within("matcher.min_quality", m.min_quality, 0.0, 1.0)?;
-    c.int("matcher.min_points", m.min_points as u64, 1, 100_000)?;
-    c.within(
-        "matcher.min_quality_of_recent",
-        m.min_quality_of_recent,
-        0.0,
-        1.0,
-    )?;
-    c.above("matcher.normal_radius_m", m.normal_radius_m, 0.0, 5.0)?;
-    c.above(
-        "matcher.odom_max_speed_mps",
-        m.odom_max_speed_mps,
-        0.0,
-        100.0,
-    )?;
-    c.above(
-        "matcher.odom_max_turn_deg_per_s",
-        m.odom_max_turn_deg_per_s,
-        0.0,
-        10_000.0,
-    )?;
-    c.within(
-        "matcher.disagreement_margin",
-        m.disagreement_margin,
-        0.0,
-        1.0,
-    )?;
+    limits!(c, "matcher", m, {
+        refine_iterations: Int(0, 1000),
+        min_quality: Within(0.0, 1.0),
+        min_points: Int(1, 100_000),
+        min_quality_of_recent: Within(0.0, 1.0),
+        normal_radius_m: Above(0.0, 5.0),
+        odom_max_speed_mps: Above(0.0, 100.0),
+        odom_max_turn_deg_per_s: Above(0.0, 10_000.0),
+        disagreement_margin: Within(0.0, 1.0),
+    })?;
     Ok(())
 }
 
 /// `[control]`: the upper ends that `ControlConfig::validate` (which checks
 /// signs and orderings) leaves open.
 fn validate_control_ranges(c: &Checker<'_>, k: &ControlConfig) -> Result<(), ConfigError> {
-    c.within("control.wall_distance_m", k.wall_distance_m, 0.0, 5.0)?;
-    c.within("control.max_accel_mps2", k.max_accel_mps2, 0.0, 10.0)?;
-    c.within(
-        "control.max_turn_accel_radps2",
-        k.max_turn_accel_radps2,
-        0.0,
-        50.0,
-    )?;
-    c.int("control.stale_laser_ms", k.stale_laser_ms, 1, 10_000)?;
-    c.int("control.stale_sonar_ms", k.stale_sonar_ms, 1, 10_000)?;
-    c.within("control.robot_radius_m", k.robot_radius_m, 0.0, 2.0)?;
-    c.within("control.safety_distance_m", k.safety_distance_m, 0.0, 5.0)?;
-    c.within("control.slow_distance_m", k.slow_distance_m, 0.0, 10.0)?;
-    c.within("control.backoff_distance_m", k.backoff_distance_m, 0.0, 2.0)?;
+    limits!(c, "control", k, {
+        wall_distance_m: Within(0.0, 5.0),
+        max_accel_mps2: Within(0.0, 10.0),
+        max_turn_accel_radps2: Within(0.0, 50.0),
+        stale_laser_ms: Int(1, 10_000),
+        stale_sonar_ms: Int(1, 10_000),
+        robot_radius_m: Within(0.0, 2.0),
+        safety_distance_m: Within(0.0, 5.0),
+        slow_distance_m: Within(0.0, 10.0),
+        backoff_distance_m: Within(0.0, 2.0),
+    })?;
     c.within(
         "control.backoff_turn_radps",
         k.backoff_turn_radps,
         0.0,
         k.max_turn_radps,
     )
-    .map_err(|e| ConfigError {
-        message: format!("{} (at most control.max_turn_radps)", e.message),
-        ..e
-    })?;
+    .map_err(at_most("control.max_turn_radps"))?;
     for (key, peaks) in [
         ("control.fuzzy_side_peaks_m", &k.fuzzy_side_peaks_m),
         ("control.fuzzy_front_peaks_m", &k.fuzzy_front_peaks_m),
