@@ -43,59 +43,9 @@ enum Cmd {
         baud: u32,
     },
     /// Run the daemon on the robot: real serial ports, one config file.
-    Run {
-        /// The robot's TOML file (e.g. config/magellan-pro.toml).
-        #[arg(long)]
-        config: PathBuf,
-        /// Output directory; default: the config's output.dir.
-        #[arg(long)]
-        out: Option<PathBuf>,
-        /// Stop after this many seconds (default: run until SIGTERM/SIGINT).
-        #[arg(long)]
-        duration: Option<f64>,
-        /// Continue the checkpoint in the output directory (maps and
-        /// trajectory kept, the robot found again in the laser map); a new
-        /// map when there is none.
-        #[arg(long)]
-        resume: bool,
-        #[command(flatten)]
-        record: RecordArgs,
-    },
+    Run(RunArgs),
     /// Run the daemon against the simulated robot (in simulated time).
-    Sim {
-        /// A library world's name (see --list-worlds) or a world file
-        /// (TOML); default: the embedded corridor, lab and glass door.
-        #[arg(long, value_name = "NAME|FILE")]
-        world: Option<String>,
-        /// List the library's worlds and exit.
-        #[arg(long)]
-        list_worlds: bool,
-        /// Simulated seconds to run (default: once around the default world).
-        #[arg(long, default_value_t = 600.0)]
-        duration: f64,
-        /// Output directory.
-        #[arg(long, default_value = "sim-out")]
-        out: PathBuf,
-        /// Robot configuration; default: the embedded config/sim.toml.
-        #[arg(long)]
-        config: Option<PathBuf>,
-        /// The laser's range unit over the config's `laser.units`: mm (the
-        /// robot's, 8.18 m range) or cm (81.8 m).
-        #[arg(long, value_enum, value_name = "mm|cm")]
-        laser_units: Option<LaserUnits>,
-        /// Seed for every noise source.
-        #[arg(long, default_value_t = 1)]
-        seed: u64,
-        /// Odometry noise of the simulated base (relative, per 5 ms step).
-        #[arg(long, default_value_t = 0.02)]
-        odometry_noise: f64,
-        /// Run on the robot's threads in real time (the same wiring as
-        /// `run`, against the mocks) instead of in simulated time.
-        #[arg(long)]
-        real_time: bool,
-        #[command(flatten)]
-        record: RecordArgs,
-    },
+    Sim(SimArgs),
     /// Benchmarks: many runs, one table.
     Bench {
         #[command(subcommand)]
@@ -125,45 +75,158 @@ enum Cmd {
         offset: f64,
     },
     /// Replay a CARMEN log (plain or .gz) through the mapping pipeline.
-    Replay {
-        /// The log.
-        log: PathBuf,
-        /// Ignore odometry: constant-velocity prediction (laser only).
-        #[arg(long)]
-        no_odometry: bool,
-        /// No loop closure: the paper's incremental matcher alone (no pose
-        /// is revised; trajectory.tum holds the online estimates).
-        #[arg(long)]
-        no_loop_closure: bool,
-        /// Loop closure on (off by default, see docs/loops.md).
-        #[arg(long, conflicts_with = "no_loop_closure")]
-        loop_closure: bool,
-        /// Output directory.
-        #[arg(long, default_value = "replay-out")]
-        out: PathBuf,
-        /// Laser readings at or beyond this are "no return", metres.
-        #[arg(long, value_name = "M")]
-        laser_max_range: Option<f32>,
-        /// Sonar readings at or beyond this are "no echo", metres.
-        #[arg(long, value_name = "M", default_value_t = 5.0)]
-        sonar_max_range: f32,
-        /// Stop at the first malformed line (otherwise skip and count it).
-        #[arg(long)]
-        strict: bool,
-        /// The map's extent: odometry poses farther than this from the
-        /// origin on either axis are left out, metres (default: the
-        /// `[mapping.grid] max_extent_m` default).
-        #[arg(long, value_name = "M")]
-        max_extent: Option<f64>,
-        /// The robot's TOML file whose mapping and matcher settings to
-        /// replay with (a recorded run replays exactly with its own).
-        #[arg(long)]
-        config: Option<PathBuf>,
-        /// Write the scans, sonar, odometry, poses, transforms and maps as
-        /// an MCAP file that Foxglove opens.
-        #[arg(long, value_name = "FILE")]
-        mcap: Option<PathBuf>,
-    },
+    Replay(ReplayArgs),
+}
+
+/// The arguments of `run`.
+#[derive(clap::Args, Debug)]
+struct RunArgs {
+    /// The robot's TOML file (e.g. config/magellan-pro.toml).
+    #[arg(long)]
+    config: PathBuf,
+    /// Output directory; default: the config's output.dir.
+    #[arg(long)]
+    out: Option<PathBuf>,
+    /// Stop after this many seconds (default: run until SIGTERM/SIGINT).
+    #[arg(long)]
+    duration: Option<f64>,
+    /// Continue the checkpoint in the output directory (maps and
+    /// trajectory kept, the robot found again in the laser map); a new
+    /// map when there is none.
+    #[arg(long)]
+    resume: bool,
+    #[command(flatten)]
+    record: RecordArgs,
+}
+
+/// The arguments of `sim`.
+#[derive(clap::Args, Debug)]
+struct SimArgs {
+    /// A library world's name (see --list-worlds) or a world file
+    /// (TOML); default: the embedded corridor, lab and glass door.
+    #[arg(long, value_name = "NAME|FILE")]
+    world: Option<String>,
+    /// List the library's worlds and exit.
+    #[arg(long)]
+    list_worlds: bool,
+    /// Simulated seconds to run (default: once around the default world).
+    #[arg(long, default_value_t = 600.0)]
+    duration: f64,
+    /// Output directory.
+    #[arg(long, default_value = "sim-out")]
+    out: PathBuf,
+    /// Robot configuration; default: the embedded config/sim.toml.
+    #[arg(long)]
+    config: Option<PathBuf>,
+    /// The laser's range unit over the config's `laser.units`: mm (the
+    /// robot's, 8.18 m range) or cm (81.8 m).
+    #[arg(long, value_enum, value_name = "mm|cm")]
+    laser_units: Option<LaserUnits>,
+    /// Seed for every noise source.
+    #[arg(long, default_value_t = 1)]
+    seed: u64,
+    /// Odometry noise of the simulated base (relative, per 5 ms step).
+    #[arg(long, default_value_t = 0.02)]
+    odometry_noise: f64,
+    /// Run on the robot's threads in real time (the same wiring as
+    /// `run`, against the mocks) instead of in simulated time.
+    #[arg(long)]
+    real_time: bool,
+    #[command(flatten)]
+    record: RecordArgs,
+}
+
+/// The arguments of `replay`.
+#[derive(clap::Args, Debug)]
+struct ReplayArgs {
+    /// The log.
+    log: PathBuf,
+    /// Ignore odometry: constant-velocity prediction (laser only).
+    #[arg(long)]
+    no_odometry: bool,
+    /// No loop closure: the paper's incremental matcher alone (no pose
+    /// is revised; trajectory.tum holds the online estimates).
+    #[arg(long)]
+    no_loop_closure: bool,
+    /// Loop closure on (off by default, see docs/loops.md).
+    #[arg(long, conflicts_with = "no_loop_closure")]
+    loop_closure: bool,
+    /// Output directory.
+    #[arg(long, default_value = "replay-out")]
+    out: PathBuf,
+    /// Laser readings at or beyond this are "no return", metres.
+    #[arg(long, value_name = "M")]
+    laser_max_range: Option<f32>,
+    /// Sonar readings at or beyond this are "no echo", metres.
+    #[arg(long, value_name = "M", default_value_t = 5.0)]
+    sonar_max_range: f32,
+    /// Stop at the first malformed line (otherwise skip and count it).
+    #[arg(long)]
+    strict: bool,
+    /// The map's extent: odometry poses farther than this from the
+    /// origin on either axis are left out, metres (default: the
+    /// `[mapping.grid] max_extent_m` default).
+    #[arg(long, value_name = "M")]
+    max_extent: Option<f64>,
+    /// The robot's TOML file whose mapping and matcher settings to
+    /// replay with (a recorded run replays exactly with its own).
+    #[arg(long)]
+    config: Option<PathBuf>,
+    /// Write the scans, sonar, odometry, poses, transforms and maps as
+    /// an MCAP file that Foxglove opens.
+    #[arg(long, value_name = "FILE")]
+    mcap: Option<PathBuf>,
+}
+
+/// The arguments of `bench sim`.
+#[derive(clap::Args, Debug)]
+struct BenchSimArgs {
+    /// `all` (the library) or names and world files, comma-separated.
+    #[arg(long, default_value = "all", value_name = "all|NAME,…")]
+    worlds: String,
+    /// Seeds: `1-5`, `1,3,7`, or a mix.
+    #[arg(long, default_value = "1-5")]
+    seeds: String,
+    /// Simulated seconds per run.
+    #[arg(long, default_value_t = 300.0)]
+    duration: f64,
+    /// Robot configuration; default: the embedded config/sim.toml.
+    #[arg(long)]
+    config: Option<PathBuf>,
+    /// The laser's range unit over the config's `laser.units`: mm (the
+    /// robot's, 8.18 m range) or cm (81.8 m).
+    #[arg(long, value_enum, value_name = "mm|cm")]
+    laser_units: Option<LaserUnits>,
+    /// Output directory: one directory per run, and bench.json.
+    #[arg(long, default_value = "bench-out")]
+    out: PathBuf,
+    /// Runs at once; default: the number of cores.
+    #[arg(long)]
+    jobs: Option<usize>,
+    /// Odometry noise of the simulated base (relative, per 5 ms step).
+    #[arg(long, default_value_t = 0.02)]
+    odometry_noise: f64,
+}
+
+/// The arguments of `bench soak`.
+#[derive(clap::Args, Debug)]
+struct SoakArgs {
+    /// Simulated hours.
+    #[arg(long, default_value_t = 24.0)]
+    hours: f64,
+    /// A library world's name or a world file; default: the embedded one.
+    #[arg(long)]
+    world: Option<String>,
+    /// Simulated minutes between memory samples.
+    #[arg(long, default_value_t = 10.0)]
+    every_min: f64,
+    #[arg(long, default_value_t = 1)]
+    seed: u64,
+    /// Robot configuration; default: the embedded config/sim.toml.
+    #[arg(long)]
+    config: Option<PathBuf>,
+    #[arg(long, default_value = "soak-out")]
+    out: PathBuf,
 }
 
 /// Recording and live view flags of `run` and `sim` (over the config's
@@ -212,53 +275,10 @@ impl RecordArgs {
 enum BenchCmd {
     /// Every world x seed through the simulator (as `sim`), in parallel; a
     /// table on stdout and DIR/bench.json.
-    Sim {
-        /// `all` (the library) or names and world files, comma-separated.
-        #[arg(long, default_value = "all", value_name = "all|NAME,…")]
-        worlds: String,
-        /// Seeds: `1-5`, `1,3,7`, or a mix.
-        #[arg(long, default_value = "1-5")]
-        seeds: String,
-        /// Simulated seconds per run.
-        #[arg(long, default_value_t = 300.0)]
-        duration: f64,
-        /// Robot configuration; default: the embedded config/sim.toml.
-        #[arg(long)]
-        config: Option<PathBuf>,
-        /// The laser's range unit over the config's `laser.units`: mm (the
-        /// robot's, 8.18 m range) or cm (81.8 m).
-        #[arg(long, value_enum, value_name = "mm|cm")]
-        laser_units: Option<LaserUnits>,
-        /// Output directory: one directory per run, and bench.json.
-        #[arg(long, default_value = "bench-out")]
-        out: PathBuf,
-        /// Runs at once; default: the number of cores.
-        #[arg(long)]
-        jobs: Option<usize>,
-        /// Odometry noise of the simulated base (relative, per 5 ms step).
-        #[arg(long, default_value_t = 0.02)]
-        odometry_noise: f64,
-    },
+    Sim(BenchSimArgs),
     /// One long simulated run that samples the resident memory; the slope
     /// after the warm-up on stdout and DIR/soak.json.
-    Soak {
-        /// Simulated hours.
-        #[arg(long, default_value_t = 24.0)]
-        hours: f64,
-        /// A library world's name or a world file; default: the embedded one.
-        #[arg(long)]
-        world: Option<String>,
-        /// Simulated minutes between memory samples.
-        #[arg(long, default_value_t = 10.0)]
-        every_min: f64,
-        #[arg(long, default_value_t = 1)]
-        seed: u64,
-        /// Robot configuration; default: the embedded config/sim.toml.
-        #[arg(long)]
-        config: Option<PathBuf>,
-        #[arg(long, default_value = "soak-out")]
-        out: PathBuf,
-    },
+    Soak(SoakArgs),
 }
 
 #[derive(Clone, Copy, Debug, ValueEnum)]
@@ -417,45 +437,33 @@ fn check_config(file: &std::path::Path, no_devices: bool) -> anyhow::Result<()> 
     Ok(())
 }
 
-#[allow(clippy::too_many_arguments)]
-fn replay(
-    log: PathBuf,
-    no_odometry: bool,
-    (no_loop_closure, loop_closure): (bool, bool),
-    out: PathBuf,
-    laser_max_range: Option<f32>,
-    sonar_max_range: f32,
-    strict: bool,
-    max_extent: Option<f64>,
-    config: Option<PathBuf>,
-    mcap: Option<PathBuf>,
-) -> anyhow::Result<()> {
+fn replay(args: ReplayArgs) -> anyhow::Result<()> {
     use std::io::IsTerminal;
-    let mut opts = fusemap::replay::ReplayOptions::new(&log, &out);
-    if let Some(c) = &config {
+    let mut opts = fusemap::replay::ReplayOptions::new(&args.log, &args.out);
+    if let Some(c) = &args.config {
         opts.pipeline = fusemap::config::Config::load(c)?.pipeline_config();
     }
-    opts.mcap = mcap;
-    opts.pipeline.use_odometry = !no_odometry;
-    if no_loop_closure {
+    opts.mcap = args.mcap;
+    opts.pipeline.use_odometry = !args.no_odometry;
+    if args.no_loop_closure {
         opts.pipeline.loops.enabled = false;
-    } else if loop_closure {
+    } else if args.loop_closure {
         opts.pipeline.loops.enabled = true;
     }
-    if let Some(m) = max_extent {
+    if let Some(m) = args.max_extent {
         let limit = fusemap::mapping::grid::MAX_EXTENT_LIMIT_M;
         if !(m.is_finite() && m > 0.0 && m <= limit) {
             anyhow::bail!("--max-extent: expected metres in (0, {limit}], got {m}");
         }
         opts.pipeline.mapper.grid.max_extent_m = m;
     }
-    opts.laser_max_range_m = laser_max_range;
-    opts.sonar_max_range_m = sonar_max_range;
-    opts.strict = strict;
+    opts.laser_max_range_m = args.laser_max_range;
+    opts.sonar_max_range_m = args.sonar_max_range;
+    opts.strict = args.strict;
     opts.progress = std::io::stderr().is_terminal();
     let stop = fusemap::runtime::signals::stop_on_signals("writing what the replay has so far")?;
     let s = fusemap::replay::run(&opts, &stop)
-        .with_context(|| format!("replaying {}", log.display()))?;
+        .with_context(|| format!("replaying {}", args.log.display()))?;
     let mut doubts = String::new();
     if s.stamps_backwards > 0 {
         doubts += &format!(", {} stamps going backwards", s.stamps_backwards);
@@ -492,19 +500,13 @@ fn replay(
     Ok(())
 }
 
-fn run(
-    config: &std::path::Path,
-    out: Option<PathBuf>,
-    duration: Option<f64>,
-    resume: bool,
-    record: &RecordArgs,
-) -> anyhow::Result<()> {
+fn run(args: RunArgs) -> anyhow::Result<()> {
     // Everything is checked before anything moves.
-    let duration = duration.map(run_duration).transpose()?;
-    let cfg = fusemap::config::Config::load(config)?;
-    let record = record.apply(cfg.record.clone())?;
+    let duration = args.duration.map(run_duration).transpose()?;
+    let cfg = fusemap::config::Config::load(&args.config)?;
+    let record = args.record.apply(cfg.record.clone())?;
     cfg.check_devices()?;
-    let out_dir = out.unwrap_or_else(|| cfg.output_dir.clone());
+    let out_dir = args.out.unwrap_or_else(|| cfg.output_dir.clone());
     fusemap::config::check_writable_dir(&out_dir)
         .map_err(|e| anyhow::anyhow!("output directory {}: {e}", out_dir.display()))?;
     let opts = fusemap::runtime::daemon::RunOptions {
@@ -513,7 +515,7 @@ fn run(
         out_dir,
         duration,
         notify: true,
-        resume,
+        resume: args.resume,
         record,
     };
     let stop = fusemap::runtime::StopFlag::from_shared(fusemap::runtime::signals::stop_on_signals(
@@ -613,53 +615,42 @@ fn list_worlds() -> anyhow::Result<()> {
     Ok(())
 }
 
-#[allow(clippy::too_many_arguments)]
-fn sim(
-    world: Option<String>,
-    list: bool,
-    duration: f64,
-    out: PathBuf,
-    config: Option<PathBuf>,
-    laser_units: Option<LaserUnits>,
-    seed: u64,
-    odometry_noise: f64,
-    real_time: bool,
-    record: &RecordArgs,
-) -> anyhow::Result<()> {
+fn sim(args: SimArgs) -> anyhow::Result<()> {
     use std::io::IsTerminal;
-    if list {
+    if args.list_worlds {
         return list_worlds();
     }
-    check_sim_args(duration, odometry_noise)?;
-    let (cfg, _) = sim_config(config.as_deref(), laser_units)?;
-    let record = record.apply(cfg.record.clone())?;
-    let world = match &world {
+    check_sim_args(args.duration, args.odometry_noise)?;
+    let (cfg, _) = sim_config(args.config.as_deref(), args.laser_units)?;
+    let record = args.record.apply(cfg.record.clone())?;
+    let world = match &args.world {
         Some(s) => fusemap::sim::World::by_name_or_path(s)?,
         None => fusemap::sim::World::default_world()?,
     };
+    let seed = args.seed;
     let opts = fusemap::runtime::simrun::SimOptions {
         seed,
         sim: fusemap::sim::SimConfig {
             seed,
             ..fusemap::sim::SimConfig::default()
         },
-        odometry_noise_frac: odometry_noise,
+        odometry_noise_frac: args.odometry_noise,
         progress: std::io::stderr().is_terminal(),
         stop: Some(fusemap::runtime::signals::stop_on_signals(
             "writing what the simulation has so far",
         )?),
-        real_time,
+        real_time: args.real_time,
         record,
         keep_commands: false,
         ..fusemap::runtime::simrun::SimOptions::new(
             world,
-            std::time::Duration::from_secs_f64(duration),
-            out.clone(),
+            std::time::Duration::from_secs_f64(args.duration),
+            args.out.clone(),
         )
     };
     let o = fusemap::runtime::simrun::run_sim(&cfg, &opts)?;
     println!("{}", sim_line(&o.summary));
-    println!("wrote {} files to {}", o.files.len(), out.display());
+    println!("wrote {} files to {}", o.files.len(), args.out.display());
     Ok(())
 }
 
@@ -706,33 +697,24 @@ fn sim_line(s: &fusemap::runtime::summary::RunSummary) -> String {
     line
 }
 
-#[allow(clippy::too_many_arguments)]
-fn bench_sim(
-    worlds: &str,
-    seeds: &str,
-    duration: f64,
-    config: Option<PathBuf>,
-    laser_units: Option<LaserUnits>,
-    out: PathBuf,
-    jobs: Option<usize>,
-    odometry_noise: f64,
-) -> anyhow::Result<()> {
-    check_sim_args(duration, odometry_noise)?;
-    let (cfg, config_source) = sim_config(config.as_deref(), laser_units)?;
-    let worlds = fusemap::bench::parse_worlds(worlds)?;
-    let seeds = fusemap::bench::parse_seeds(seeds)?;
-    let jobs = match jobs {
+fn bench_sim(args: BenchSimArgs) -> anyhow::Result<()> {
+    check_sim_args(args.duration, args.odometry_noise)?;
+    let (cfg, config_source) = sim_config(args.config.as_deref(), args.laser_units)?;
+    let worlds = fusemap::bench::parse_worlds(&args.worlds)?;
+    let seeds = fusemap::bench::parse_seeds(&args.seeds)?;
+    let jobs = match args.jobs {
         Some(0) => anyhow::bail!("--jobs: expected at least 1"),
         Some(n) => n,
         None => std::thread::available_parallelism().map_or(1, |n| n.get()),
     };
+    let out = args.out;
     let opts = fusemap::bench::BenchOptions {
         worlds,
         seeds,
-        duration: std::time::Duration::from_secs_f64(duration),
+        duration: std::time::Duration::from_secs_f64(args.duration),
         out_dir: out.clone(),
         jobs,
-        odometry_noise_frac: odometry_noise,
+        odometry_noise_frac: args.odometry_noise,
         config_source,
         command: std::env::args().collect::<Vec<_>>().join(" "),
         progress: true,
@@ -761,15 +743,9 @@ fn bench_sim(
     Ok(())
 }
 
-fn bench_soak(
-    hours: f64,
-    world: Option<String>,
-    every_min: f64,
-    seed: u64,
-    config: Option<PathBuf>,
-    out: PathBuf,
-) -> anyhow::Result<()> {
+fn bench_soak(args: SoakArgs) -> anyhow::Result<()> {
     use std::io::IsTerminal;
+    let (hours, every_min) = (args.hours, args.every_min);
     if !(hours.is_finite() && hours > 0.0 && hours <= 24.0 * 365.0) {
         anyhow::bail!("--hours: expected more than 0 and at most a year, got {hours}");
     }
@@ -777,17 +753,18 @@ fn bench_soak(
         anyhow::bail!("--every-min: expected 0.1 to the run's length in minutes, got {every_min}");
     }
     check_sim_args(hours * 3600.0, 0.02)?;
-    let (cfg, _) = sim_config(config.as_deref(), None)?;
-    let (world_name, world) = match &world {
+    let (cfg, _) = sim_config(args.config.as_deref(), None)?;
+    let (world_name, world) = match &args.world {
         Some(s) => (s.clone(), fusemap::sim::World::by_name_or_path(s)?),
         None => ("default".to_string(), fusemap::sim::World::default_world()?),
     };
+    let out = args.out;
     let opts = fusemap::soak::SoakOptions {
         world_name,
         world,
         duration: std::time::Duration::from_secs_f64(hours * 3600.0),
         every: std::time::Duration::from_secs_f64(every_min * 60.0),
-        seed,
+        seed: args.seed,
         out_dir: out.clone(),
         progress: std::io::stderr().is_terminal(),
         stop: Some(fusemap::runtime::signals::stop_on_signals(
@@ -821,69 +798,14 @@ fn main() -> ExitCode {
             MockDevice::Lms => fusemap::mockpty::lms::serve_mock_lms(&link, seed, baud),
         },
         Cmd::CheckConfig { file, no_devices } => check_config(&file, no_devices),
-        Cmd::Run {
-            config,
-            out,
-            duration,
-            resume,
-            record,
-        } => run(&config, out, duration, resume, &record),
-        Cmd::Sim {
-            world,
-            list_worlds,
-            duration,
-            out,
-            config,
-            laser_units,
-            seed,
-            odometry_noise,
-            real_time,
-            record,
-        } => sim(
-            world,
-            list_worlds,
-            duration,
-            out,
-            config,
-            laser_units,
-            seed,
-            odometry_noise,
-            real_time,
-            &record,
-        ),
+        Cmd::Run(args) => run(args),
+        Cmd::Sim(args) => sim(args),
         Cmd::Bench {
-            what:
-                BenchCmd::Sim {
-                    worlds,
-                    seeds,
-                    duration,
-                    config,
-                    laser_units,
-                    out,
-                    jobs,
-                    odometry_noise,
-                },
-        } => bench_sim(
-            &worlds,
-            &seeds,
-            duration,
-            config,
-            laser_units,
-            out,
-            jobs,
-            odometry_noise,
-        ),
+            what: BenchCmd::Sim(args),
+        } => bench_sim(args),
         Cmd::Bench {
-            what:
-                BenchCmd::Soak {
-                    hours,
-                    world,
-                    every_min,
-                    seed,
-                    config,
-                    out,
-                },
-        } => bench_soak(hours, world, every_min, seed, config, out),
+            what: BenchCmd::Soak(args),
+        } => bench_soak(args),
         Cmd::Eval {
             trajectory,
             relations,
@@ -892,30 +814,7 @@ fn main() -> ExitCode {
         } => fusemap::io::eval::run_eval(&trajectory, &relations, window, offset)
             .with_context(|| format!("evaluating {}", trajectory.display()))
             .map(|report| println!("{report}")),
-        Cmd::Replay {
-            log,
-            no_odometry,
-            no_loop_closure,
-            loop_closure,
-            out,
-            laser_max_range,
-            sonar_max_range,
-            strict,
-            max_extent,
-            config,
-            mcap,
-        } => replay(
-            log,
-            no_odometry,
-            (no_loop_closure, loop_closure),
-            out,
-            laser_max_range,
-            sonar_max_range,
-            strict,
-            max_extent,
-            config,
-            mcap,
-        ),
+        Cmd::Replay(args) => replay(args),
     };
     match result {
         Ok(()) => ExitCode::SUCCESS,
