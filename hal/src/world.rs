@@ -79,6 +79,19 @@ pub fn ray_segment(origin: (f64, f64), angle_rad: f64, s: &Segment) -> Option<f6
 /// parallel to it or misses. The one ray–segment test of the project: the
 /// mock devices' world, the simulator's sensors and the tests' worlds use it.
 pub fn ray_hit(origin: (f64, f64), dir: (f64, f64), a: (f64, f64), b: (f64, f64)) -> Option<f64> {
+    let (t, u) = line_crossing(origin, dir, a, b)?;
+    (t >= 0.0 && (0.0..=1.0).contains(&u)).then_some(t)
+}
+
+/// Where the line `origin + t·dir` meets the line `a + u·(b − a)`, as
+/// `(t, u)`; `None` when the two run parallel. The arithmetic under
+/// [`ray_hit`], for callers with other bounds on `t` and `u`.
+pub fn line_crossing(
+    origin: (f64, f64),
+    dir: (f64, f64),
+    a: (f64, f64),
+    b: (f64, f64),
+) -> Option<(f64, f64)> {
     let (dx, dy) = dir;
     let (ex, ey) = (b.0 - a.0, b.1 - a.1);
     let denom = dx * ey - dy * ex;
@@ -88,7 +101,7 @@ pub fn ray_hit(origin: (f64, f64), dir: (f64, f64), a: (f64, f64), b: (f64, f64)
     let (wx, wy) = (a.0 - origin.0, a.1 - origin.1);
     let t = (wx * ey - wy * ex) / denom;
     let u = (wx * dy - wy * dx) / denom;
-    (t >= 0.0 && (0.0..=1.0).contains(&u)).then_some(t)
+    Some((t, u))
 }
 
 /// A world of segments, no sonar physics beyond the nearest echo in the cone.

@@ -437,15 +437,7 @@ fn nearest_echo(params: &ScoreParams, segs: &[Seg], sensor: &Pose2) -> Option<(u
 
 /// Where along ray o + t·d (t > 0) segment a–b is met, if it is.
 fn ray_hit(o: (f64, f64), d: (f64, f64), a: (f64, f64), b: (f64, f64)) -> Option<f64> {
-    let e = (b.0 - a.0, b.1 - a.1);
-    let den = d.0 * e.1 - d.1 * e.0;
-    if den.abs() < 1e-12 {
-        return None;
-    }
-    let w = (a.0 - o.0, a.1 - o.1);
-    let t = (w.0 * e.1 - w.1 * e.0) / den;
-    let u = (w.0 * d.1 - w.1 * d.0) / den;
-    (t > 1e-9 && (0.0..=1.0).contains(&u)).then_some(t)
+    crate::hal::world::ray_hit(o, d, a, b).filter(|&t| t > 1e-9)
 }
 
 /// True when `p` lies within `tol` of a surface the laser sees: a glass or
@@ -461,16 +453,9 @@ fn near_laser_surface(segs: &[Seg], p: (f64, f64), tol: f64) -> bool {
 /// neighbours).
 fn crosses(o: (f64, f64), p: (f64, f64), a: (f64, f64), b: (f64, f64)) -> bool {
     let d = (p.0 - o.0, p.1 - o.1);
-    let e = (b.0 - a.0, b.1 - a.1);
-    let den = d.0 * e.1 - d.1 * e.0;
-    if den.abs() < 1e-12 {
-        return false;
-    }
-    let w = (a.0 - o.0, a.1 - o.1);
-    let t = (w.0 * e.1 - w.1 * e.0) / den;
-    let u = (w.0 * d.1 - w.1 * d.0) / den;
     let len = d.0.hypot(d.1);
-    t > 0.0 && t < 1.0 - 1e-6 / len.max(1e-6) && (0.0..=1.0).contains(&u)
+    crate::hal::world::line_crossing(o, d, a, b)
+        .is_some_and(|(t, u)| t > 0.0 && t < 1.0 - 1e-6 / len.max(1e-6) && (0.0..=1.0).contains(&u))
 }
 
 /// True when some occupied cell's centre lies within `r` of `p`.
@@ -494,15 +479,18 @@ mod tests {
     use super::*;
     use crate::mapping::grid::GridParams;
 
+    /// The world of `body` (TOML without its `[start]`), the robot starting
+    /// at the origin facing +x.
+    fn world_from_origin(body: &str, name: &str) -> World {
+        let toml = format!("[start]\nx_m = 0.0\ny_m = 0.0\nheading_deg = 0.0\n{body}");
+        World::from_toml_str(&toml, name).expect("test world")
+    }
+
     /// A 6 m × 4 m room with a glass pane and a low box, the robot at its
     /// centre facing +x (world frame = map frame: start at the origin).
     fn room() -> World {
-        World::from_toml_str(
+        world_from_origin(
             r#"
-            [start]
-            x_m = 0.0
-            y_m = 0.0
-            heading_deg = 0.0
             [[polyline]]
             points = [[-3, -2], [3, -2], [3, 2], [-3, 2]]
             closed = true
@@ -517,7 +505,6 @@ mod tests {
             "#,
             "<test room>",
         )
-        .expect("test world")
     }
 
     fn trajectory() -> Vec<(Stamp, Pose2)> {
@@ -573,12 +560,8 @@ mod tests {
     #[test]
     fn glass_in_a_doorway_is_not_found_by_its_jambs() {
         // A 0.9 m glass door across a doorway between 0.15 m jambs.
-        let w = World::from_toml_str(
+        let w = world_from_origin(
             r#"
-            [start]
-            x_m = 0.0
-            y_m = 0.0
-            heading_deg = 0.0
             [[polyline]]
             points = [[-1, -2], [2.0, -2], [2.0, -0.45], [2.15, -0.45], [2.15, -2],
                       [4, -2], [4, 2], [2.15, 2], [2.15, 0.45], [2.0, 0.45], [2.0, 2],
@@ -590,8 +573,7 @@ mod tests {
             material = "glass"
             "#,
             "<doorway>",
-        )
-        .expect("test world");
+        );
         // Close enough that the glass, not the jambs' faces, is the front
         // sonars' nearest echo; turning, so every part of it is.
         let t: Vec<(Stamp, Pose2)> = (-6..=6)
