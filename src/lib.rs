@@ -19,5 +19,7 @@ pub mod runtime;
 pub mod sim;
 pub mod soak;
 pub mod stats;
+#[cfg(test)]
+mod testkit;
 
 pub use fusemap_hal as hal;

@@ -636,13 +636,8 @@ mod tests {
     fn search_finds_an_offset_scan_far_from_the_prediction() {
         let g = MatchGrid::build(&room(), 0.05, 0.05, 6, 1 << 22).expect("grid");
         let truth = Pose2::new(1.12, -0.63, 0.21);
-        let inv = truth.inverse();
         // Every other point: all three walls and the post.
-        let scan: Vec<(f64, f64)> = room()
-            .iter()
-            .step_by(2)
-            .map(|&(x, y)| inv.transform_point(x, y))
-            .collect();
+        let scan = crate::testkit::seen_from(&room(), &truth, 2);
         let w = SearchWindow {
             xy_m: 2.0,
             theta_rad: 0.35,

@@ -474,12 +474,7 @@ mod tests {
         map.push_scan(room());
         let truth = Pose2::new(0.23, -0.17, 0.06);
         // The scan as seen from `truth`: world points in its frame.
-        let inv = truth.inverse();
-        let scan: Vec<(f64, f64)> = room()
-            .iter()
-            .step_by(2)
-            .map(|&(x, y)| inv.transform_point(x, y))
-            .collect();
+        let scan = crate::testkit::seen_from(&room(), &truth, 2);
         let prior = Prior {
             mean: Pose2::IDENTITY,
             sigma_xy_m: 1.0,
