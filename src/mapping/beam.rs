@@ -210,26 +210,22 @@ where
     let (flo, _) = fused.clamp_units();
     // Without protection no cell is kept: a threshold no value exceeds.
     let focc = protect.map_or(i32::MAX, |p| p.fused_occ);
-    let Walk {
-        mut ix,
-        mut iy,
-        step_x,
-        step_y,
-        mut t_max_x,
-        mut t_max_y,
-        t_delta_x,
-        t_delta_y,
-        mut t_enter,
-        length_m,
-    } = *w;
-    let side = 1i32 << TILE_SHIFT_CELLS;
-    let mask = side - 1;
-    let dk_y = step_y << TILE_SHIFT_CELLS;
+    let mut t_enter = w.t_enter;
+    let length_m = w.length_m;
+    let mut x = TileAxis::new(w.ix, w.step_x, w.t_max_x, w.t_delta_x, w.step_x);
+    let mut y = TileAxis::new(
+        w.iy,
+        w.step_y,
+        w.t_max_y,
+        w.t_delta_y,
+        w.step_y << TILE_SHIFT_CELLS,
+    );
     let done = 'tiles: loop {
-        let mut t_exit = fmin(fmin(t_max_x, t_max_y), length_m);
+        let mut t_exit = fmin(fmin(x.t_max, y.t_max), length_m);
         if !(is_free(0.5 * (t_enter + t_exit), free_end) && t_exit <= z) {
             break 'tiles false;
         }
+        let (ix, iy) = (x.i, y.i);
         let (tx, ty) = (ix >> TILE_SHIFT_CELLS, iy >> TILE_SHIFT_CELLS);
         if CHECK && !fused.has_tile(tx, ty) {
             // m_f may skip every cell here: leave its allocation to the
@@ -239,18 +235,8 @@ where
         let (il, tl) = laser.tile_mut(tx, ty);
         let (if_, tf) = fused.tile_mut(tx, ty);
         *last = Some(((tx, ty, il), (tx, ty, if_)));
-        // Steps left along each axis before the walk leaves this tile (a
-        // zero step never leaves: i32::MAX).
-        let mut left_x = match step_x {
-            1 => side - (ix & mask),
-            -1 => (ix & mask) + 1,
-            _ => i32::MAX,
-        };
-        let mut left_y = match step_y {
-            1 => side - (iy & mask),
-            -1 => (iy & mask) + 1,
-            _ => i32::MAX,
-        };
+        x.enter_tile();
+        y.enter_tile();
         let mut k = tile_local(ix, iy) as i32;
         loop {
             let kk = (k & (CELLS - 1)) as usize;
@@ -263,7 +249,7 @@ where
             let asked = CHECK && t_exit >= range.from && t_enter <= range.to;
             if asked {
                 let test_range = !(t_enter >= range.sure_from && t_exit <= range.sure_to);
-                if !kept && !claimed(CellIndex::new(ix, iy), test_range) {
+                if !kept && !claimed(CellIndex::new(x.i, y.i), test_range) {
                     tf[kk] = f_new as i16;
                 }
             } else {
@@ -274,29 +260,17 @@ where
             if !is_free(t_exit, free_end) && t_exit >= length_m {
                 break 'tiles true;
             }
-            if t_max_x < t_max_y {
-                ix += step_x;
-                t_enter = t_max_x;
-                t_max_x += t_delta_x;
-                k += step_x;
-                left_x -= 1;
-                if left_x == 0 {
+            if x.t_max < y.t_max {
+                if x.step(&mut t_enter, &mut k) {
                     continue 'tiles;
                 }
-            } else {
-                iy += step_y;
-                t_enter = t_max_y;
-                t_max_y += t_delta_y;
-                k += dk_y;
-                left_y -= 1;
-                if left_y == 0 {
-                    continue 'tiles;
-                }
+            } else if y.step(&mut t_enter, &mut k) {
+                continue 'tiles;
             }
             // A cell that ends before free_end is free (its chord's middle
             // is before it, and it ends before z and the segment's end):
             // one compare. Otherwise the exact test.
-            t_exit = fmin(t_max_x, t_max_y);
+            t_exit = fmin(x.t_max, y.t_max);
             if !is_free(t_exit, free_end) {
                 t_exit = fmin(t_exit, length_m);
                 if !(is_free(0.5 * (t_enter + t_exit), free_end) && t_exit <= z) {
@@ -305,10 +279,64 @@ where
             }
         }
     };
-    w.ix = ix;
-    w.iy = iy;
-    w.t_max_x = t_max_x;
-    w.t_max_y = t_max_y;
+    w.ix = x.i;
+    w.iy = y.i;
+    w.t_max_x = x.t_max;
+    w.t_max_y = y.t_max;
     w.t_enter = t_enter;
     done
+}
+
+/// One axis of the walk inside [`free_part`]: the cell index along it and
+/// its step, where the ray crosses the axis's next cell boundary and how far
+/// apart the boundaries are, what a step adds to the cell's index in its
+/// tile, and the steps left before the walk leaves the tile along it.
+#[derive(Clone, Copy)]
+struct TileAxis {
+    i: i32,
+    step: i32,
+    t_max: f64,
+    t_delta: f64,
+    dk: i32,
+    left: i32,
+}
+
+impl TileAxis {
+    #[inline(always)]
+    fn new(i: i32, step: i32, t_max: f64, t_delta: f64, dk: i32) -> TileAxis {
+        TileAxis {
+            i,
+            step,
+            t_max,
+            t_delta,
+            dk,
+            left: 0,
+        }
+    }
+
+    /// Counts the steps left before the walk leaves the tile it is in now
+    /// (a zero step never leaves: `i32::MAX`).
+    #[inline(always)]
+    fn enter_tile(&mut self) {
+        let side = 1i32 << TILE_SHIFT_CELLS;
+        let mask = side - 1;
+        self.left = match self.step {
+            1 => side - (self.i & mask),
+            -1 => (self.i & mask) + 1,
+            _ => i32::MAX,
+        };
+    }
+
+    /// One step along this axis: into the next cell, entered at the
+    /// boundary crossed (`t_enter`), `k` its index in the tile; true when
+    /// the step leaves the tile.
+    #[inline(always)]
+    fn step(&mut self, t_enter: &mut f64, k: &mut i32) -> bool {
+        self.i += self.step;
+        *t_enter = self.t_max;
+        self.t_max += self.t_delta;
+        *k += self.dk;
+        self.left -= 1;
+        self.left == 0
+    }
 }
