@@ -114,6 +114,25 @@ fn start(mock_cfg: MockLmsConfig, cfg: DriverConfig) -> Rig {
     }
 }
 
+/// A driver asking for `session` (the driver's other settings its
+/// defaults) against a default mock.
+fn start_session(session: SessionConfig) -> Rig {
+    let cfg = DriverConfig {
+        session,
+        ..DriverConfig::default()
+    };
+    start(MockLmsConfig::default(), cfg)
+}
+
+/// [`start_session`] at `baud` with the tests' session settings, once the
+/// driver has said it is up (within 20 s).
+async fn streaming_at(baud: BaudRate) -> Rig {
+    let mut rig = start_session(session_cfg(baud));
+    rig.wait_for("ready", Duration::from_secs(20), is_ready)
+        .await;
+    rig
+}
+
 impl Rig {
     async fn run_for(&mut self, d: Duration) {
         let deadline = tokio::time::Instant::now() + d;
@@ -295,13 +314,7 @@ async fn scan_rate_is_limited_by_the_line_at_38400_and_by_the_mirror_at_500k() {
         (BaudRate::B38400, 4.0, 5.3),
         (BaudRate::B500000, 34.0, 38.0),
     ] {
-        let cfg = DriverConfig {
-            session: session_cfg(baud),
-            ..DriverConfig::default()
-        };
-        let mut rig = start(MockLmsConfig::default(), cfg);
-        rig.wait_for("ready", Duration::from_secs(20), is_ready)
-            .await;
+        let mut rig = streaming_at(baud).await;
         rig.run_for(Duration::from_secs(1)).await;
         let before = rig.scans().len();
         rig.run_for(Duration::from_secs(4)).await;
@@ -318,14 +331,8 @@ async fn scan_rate_is_limited_by_the_line_at_38400_and_by_the_mirror_at_500k() {
 
 #[tokio::test(start_paused = true)]
 async fn scan_stamp_is_arrival_minus_line_time() {
-    let cfg = DriverConfig {
-        session: session_cfg(BaudRate::B38400),
-        ..DriverConfig::default()
-    };
     let clock = TokioClock::new();
-    let mut rig = start(MockLmsConfig::default(), cfg);
-    rig.wait_for("ready", Duration::from_secs(20), is_ready)
-        .await;
+    let rig = streaming_at(BaudRate::B38400).await;
     // Take one scan as it arrives.
     let scan = loop {
         tokio::time::sleep(Duration::from_millis(1)).await;
@@ -344,15 +351,11 @@ async fn scan_stamp_is_arrival_minus_line_time() {
 async fn variant_180_by_1_deg_in_cm_gives_181_beams_on_the_walls() {
     let variant =
         ScanVariant::new(FieldOfView::Deg180, AngularResolution::Deg1).expect("valid variant");
-    let cfg = DriverConfig {
-        session: SessionConfig {
-            variant,
-            unit: Unit::Cm,
-            ..session_cfg(BaudRate::B38400)
-        },
-        ..DriverConfig::default()
-    };
-    let mut rig = start(MockLmsConfig::default(), cfg);
+    let mut rig = start_session(SessionConfig {
+        variant,
+        unit: Unit::Cm,
+        ..session_cfg(BaudRate::B38400)
+    });
     rig.wait_for("ready", Duration::from_secs(40), is_ready)
         .await;
     assert_eq!(rig.ready(), Some("38400 baud, 180°/1°"));
@@ -378,15 +381,7 @@ async fn variant_180_by_1_deg_in_cm_gives_181_beams_on_the_walls() {
 
 #[tokio::test(start_paused = true)]
 async fn variant_180_by_half_deg_in_mm_leaves_the_eeprom_alone() {
-    let mut rig = start(
-        MockLmsConfig::default(),
-        DriverConfig {
-            session: session_cfg(BaudRate::B38400),
-            ..DriverConfig::default()
-        },
-    );
-    rig.wait_for("ready", Duration::from_secs(20), is_ready)
-        .await;
+    let mut rig = streaming_at(BaudRate::B38400).await;
     rig.run_for(Duration::from_secs(1)).await;
     let scan = *rig.scans().last().expect("scans");
     assert_eq!(scan.len(), 361);
@@ -403,13 +398,7 @@ async fn variant_180_by_half_deg_in_mm_leaves_the_eeprom_alone() {
 
 #[tokio::test(start_paused = true)]
 async fn stalled_stream_is_reported_then_recovers_after_reprobing() {
-    let cfg = DriverConfig {
-        session: session_cfg(BaudRate::B38400),
-        ..DriverConfig::default()
-    };
-    let mut rig = start(MockLmsConfig::default(), cfg);
-    rig.wait_for("ready", Duration::from_secs(20), is_ready)
-        .await;
+    let mut rig = streaming_at(BaudRate::B38400).await;
     rig.handle.set_silent(true);
     rig.wait_for("stall", Duration::from_secs(3), |e| {
         matches!(e, Event::Down(Fault::Stalled { .. }))
@@ -429,12 +418,8 @@ async fn stalled_stream_is_reported_then_recovers_after_reprobing() {
 
 #[tokio::test(start_paused = true)]
 async fn naks_are_resent_and_too_many_reprobe() {
-    let cfg = DriverConfig {
-        session: session_cfg(BaudRate::B38400),
-        ..DriverConfig::default()
-    };
     // Two NAKs: the session resends after each and carries on.
-    let mut rig = start(MockLmsConfig::default(), cfg.clone());
+    let mut rig = start_session(session_cfg(BaudRate::B38400));
     rig.handle.nak_next(2);
     rig.wait_for("ready", Duration::from_secs(20), is_ready)
         .await;
@@ -444,7 +429,7 @@ async fn naks_are_resent_and_too_many_reprobe() {
     assert_eq!(summary.session.stats().naks, 2);
 
     // Three in a row: reported with the command, then start-up again.
-    let mut rig = start(MockLmsConfig::default(), cfg);
+    let mut rig = start_session(session_cfg(BaudRate::B38400));
     rig.handle.nak_next(3);
     rig.wait_for("ready", Duration::from_secs(30), is_ready)
         .await;
@@ -465,13 +450,7 @@ async fn naks_are_resent_and_too_many_reprobe() {
 
 #[tokio::test(start_paused = true)]
 async fn corrupt_telegrams_and_garbage_are_skipped_while_streaming() {
-    let cfg = DriverConfig {
-        session: session_cfg(BaudRate::B500000),
-        ..DriverConfig::default()
-    };
-    let mut rig = start(MockLmsConfig::default(), cfg);
-    rig.wait_for("ready", Duration::from_secs(20), is_ready)
-        .await;
+    let mut rig = streaming_at(BaudRate::B500000).await;
     rig.run_for(Duration::from_millis(500)).await;
     let before = rig.scans().len();
     // Spread out: five lost in a row would be a stall at 37.5 scans/s.
@@ -496,13 +475,7 @@ async fn corrupt_telegrams_and_garbage_are_skipped_while_streaming() {
 #[tokio::test(start_paused = true)]
 async fn error_status_byte_is_reported_once() {
     use fusemap_hal::lms2xx::DeviceStatus;
-    let cfg = DriverConfig {
-        session: session_cfg(BaudRate::B500000),
-        ..DriverConfig::default()
-    };
-    let mut rig = start(MockLmsConfig::default(), cfg);
-    rig.wait_for("ready", Duration::from_secs(20), is_ready)
-        .await;
+    let mut rig = streaming_at(BaudRate::B500000).await;
     rig.handle.set_status_byte(DeviceStatus(0x93));
     rig.run_for(Duration::from_secs(1)).await;
     let status_faults: Vec<_> = rig
@@ -520,11 +493,7 @@ async fn error_status_byte_is_reported_once() {
 
 #[tokio::test(start_paused = true)]
 async fn a_unit_that_refuses_the_type_request_still_streams() {
-    let cfg = DriverConfig {
-        session: session_cfg(BaudRate::B38400),
-        ..DriverConfig::default()
-    };
-    let mut rig = start(MockLmsConfig::default(), cfg);
+    let mut rig = start_session(session_cfg(BaudRate::B38400));
     rig.handle.refuse(0x3A, u32::MAX);
     rig.wait_for("ready", Duration::from_secs(20), is_ready)
         .await;
@@ -542,14 +511,10 @@ async fn a_failed_start_up_is_retried_with_backoff_until_it_succeeds() {
     // 180°/1° needs a `3B`; the unit refuses the first two.
     let variant =
         ScanVariant::new(FieldOfView::Deg180, AngularResolution::Deg1).expect("valid variant");
-    let cfg = DriverConfig {
-        session: SessionConfig {
-            variant,
-            ..session_cfg(BaudRate::B38400)
-        },
-        ..DriverConfig::default()
-    };
-    let mut rig = start(MockLmsConfig::default(), cfg);
+    let mut rig = start_session(SessionConfig {
+        variant,
+        ..session_cfg(BaudRate::B38400)
+    });
     rig.handle.refuse(0x3B, 2);
     let refused = |e: &Event| matches!(e, Event::Down(Fault::Refused { command: 0x3B }));
     rig.wait_for("first refusal", Duration::from_secs(20), refused)
@@ -577,13 +542,7 @@ async fn a_failed_start_up_is_retried_with_backoff_until_it_succeeds() {
 
 #[tokio::test(start_paused = true)]
 async fn unplugged_port_is_reported_reopened_and_reprobed() {
-    let cfg = DriverConfig {
-        session: session_cfg(BaudRate::B38400),
-        ..DriverConfig::default()
-    };
-    let mut rig = start(MockLmsConfig::default(), cfg);
-    rig.wait_for("ready", Duration::from_secs(20), is_ready)
-        .await;
+    let mut rig = streaming_at(BaudRate::B38400).await;
     rig.handle.unplug();
     rig.wait_for("disconnect", Duration::from_secs(2), |e| {
         matches!(e, Event::Down(Fault::Disconnected { .. }))
@@ -614,14 +573,10 @@ async fn shutdown_while_failed_still_stops_the_unit_and_restores_9600() {
     // the driver waits to try again when the daemon stops.
     let variant =
         ScanVariant::new(FieldOfView::Deg180, AngularResolution::Deg1).expect("valid variant");
-    let cfg = DriverConfig {
-        session: SessionConfig {
-            variant,
-            ..session_cfg(BaudRate::B38400)
-        },
-        ..DriverConfig::default()
-    };
-    let mut rig = start(MockLmsConfig::default(), cfg);
+    let mut rig = start_session(SessionConfig {
+        variant,
+        ..session_cfg(BaudRate::B38400)
+    });
     rig.handle.refuse(0x3B, u32::MAX);
     rig.wait_for("refusal", Duration::from_secs(20), |e| {
         matches!(e, Event::Down(Fault::Refused { command: 0x3B }))
@@ -636,14 +591,10 @@ async fn shutdown_while_failed_still_stops_the_unit_and_restores_9600() {
 
 #[tokio::test(start_paused = true)]
 async fn shutdown_without_restore_keeps_the_rate_but_stops_output() {
-    let cfg = DriverConfig {
-        session: SessionConfig {
-            restore_9600_on_shutdown: false,
-            ..session_cfg(BaudRate::B38400)
-        },
-        ..DriverConfig::default()
-    };
-    let mut rig = start(MockLmsConfig::default(), cfg);
+    let mut rig = start_session(SessionConfig {
+        restore_9600_on_shutdown: false,
+        ..session_cfg(BaudRate::B38400)
+    });
     rig.wait_for("ready", Duration::from_secs(20), is_ready)
         .await;
     let (summary, handle) = rig.stop().await;
@@ -782,12 +733,18 @@ impl Host {
 }
 
 impl Host {
-    /// When each of the next `n` complete `B0` telegrams finished arriving.
-    async fn b0_arrivals(&mut self, n: usize, timeout: Duration) -> Vec<tokio::time::Instant> {
+    /// What `pick` takes of the next telegrams, with when each finished
+    /// arriving, until it has taken `n` or `timeout` has passed.
+    async fn telegrams<T>(
+        &mut self,
+        n: usize,
+        timeout: Duration,
+        mut pick: impl FnMut(&fusemap_hal::lms2xx::frame::Telegram) -> Option<T>,
+    ) -> Vec<(tokio::time::Instant, T)> {
         let deadline = tokio::time::Instant::now() + timeout;
-        let mut at = Vec::new();
+        let mut got = Vec::new();
         let mut buf = [0u8; 1024];
-        while at.len() < n {
+        while got.len() < n {
             let left = deadline.saturating_duration_since(tokio::time::Instant::now());
             let Ok(r) = tokio::time::timeout(left, self.link.read(&mut buf)).await else {
                 break;
@@ -795,14 +752,22 @@ impl Host {
             let k = r.expect("read");
             let now = tokio::time::Instant::now();
             self.decoder.feed(&buf[..k], |f| {
-                if let Frame::Telegram(t) = f {
-                    if t.code() == 0xB0 {
-                        at.push(now);
-                    }
+                if let Some(v) = match f {
+                    Frame::Telegram(t) => pick(&t),
+                    _ => None,
+                } {
+                    got.push((now, v));
                 }
             });
         }
-        at
+        got
+    }
+
+    /// When each of the next `n` complete `B0` telegrams finished arriving.
+    async fn b0_arrivals(&mut self, n: usize, timeout: Duration) -> Vec<tokio::time::Instant> {
+        let b0 = |t: &fusemap_hal::lms2xx::frame::Telegram| (t.code() == 0xB0).then_some(());
+        let got = self.telegrams(n, timeout, b0).await;
+        got.into_iter().map(|(at, ())| at).collect()
     }
 }
 
@@ -1154,29 +1119,14 @@ impl Host {
         n: usize,
         timeout: Duration,
     ) -> Vec<(tokio::time::Instant, MeasuredValues)> {
-        let deadline = tokio::time::Instant::now() + timeout;
-        let mut got = Vec::new();
-        let mut buf = [0u8; 1024];
-        while got.len() < n {
-            let left = deadline.saturating_duration_since(tokio::time::Instant::now());
-            let Ok(r) = tokio::time::timeout(left, self.link.read(&mut buf)).await else {
-                break;
-            };
-            let k = r.expect("read");
-            let now = tokio::time::Instant::now();
-            self.decoder.feed(&buf[..k], |f| {
-                if let Frame::Telegram(t) = f {
-                    if let Ok(Reply {
-                        body: ReplyBody::MeasuredValues(m),
-                        ..
-                    }) = Reply::decode(&t)
-                    {
-                        got.push((now, m));
-                    }
-                }
-            });
-        }
-        got
+        self.telegrams(n, timeout, |t| match Reply::decode(t) {
+            Ok(Reply {
+                body: ReplyBody::MeasuredValues(m),
+                ..
+            }) => Some(m),
+            _ => None,
+        })
+        .await
     }
 }
 
@@ -1257,27 +1207,13 @@ impl Host {
         n: usize,
         timeout: Duration,
     ) -> Vec<(tokio::time::Instant, ReplyBody)> {
-        let deadline = tokio::time::Instant::now() + timeout;
-        let mut got = Vec::new();
-        let mut buf = [0u8; 1024];
-        while got.len() < n {
-            let left = deadline.saturating_duration_since(tokio::time::Instant::now());
-            let Ok(r) = tokio::time::timeout(left, self.link.read(&mut buf)).await else {
-                break;
-            };
-            let k = r.expect("read");
-            let now = tokio::time::Instant::now();
-            self.decoder.feed(&buf[..k], |f| {
-                if let Frame::Telegram(t) = f {
-                    if let Ok(r) = Reply::decode(&t) {
-                        if r.body.is_scan() {
-                            got.push((now, r.body));
-                        }
-                    }
-                }
-            });
-        }
-        got
+        self.telegrams(n, timeout, |t| {
+            Reply::decode(t)
+                .ok()
+                .filter(|r| r.body.is_scan())
+                .map(|r| r.body)
+        })
+        .await
     }
 }
 
@@ -1361,14 +1297,10 @@ async fn driver_streams_a_subrange_and_means_when_configured() {
         first: 91,
         last: 271,
     });
-    let cfg = DriverConfig {
-        session: SessionConfig {
-            stream: sub,
-            ..session_cfg(BaudRate::B38400)
-        },
-        ..DriverConfig::default()
-    };
-    let mut rig = start(MockLmsConfig::default(), cfg);
+    let mut rig = start_session(SessionConfig {
+        stream: sub,
+        ..session_cfg(BaudRate::B38400)
+    });
     rig.wait_for("ready", Duration::from_secs(20), is_ready)
         .await;
     assert_eq!(rig.ready(), Some("38400 baud, 180°/0.5°, beams 91..=271"));
@@ -1380,14 +1312,10 @@ async fn driver_streams_a_subrange_and_means_when_configured() {
     rig.stop().await;
 
     // Means of 4 scans at 500k: one telegram every 4 × 26.7 ms.
-    let cfg = DriverConfig {
-        session: SessionConfig {
-            stream: StreamMode::Reduced(Reduction::Mean { samples: 4 }),
-            ..session_cfg(BaudRate::B500000)
-        },
-        ..DriverConfig::default()
-    };
-    let mut rig = start(MockLmsConfig::default(), cfg);
+    let mut rig = start_session(SessionConfig {
+        stream: StreamMode::Reduced(Reduction::Mean { samples: 4 }),
+        ..session_cfg(BaudRate::B500000)
+    });
     rig.wait_for("ready", Duration::from_secs(20), is_ready)
         .await;
     rig.run_for(Duration::from_secs(1)).await;
