@@ -13,94 +13,23 @@ use std::f64::consts::PI;
 use std::hint::black_box;
 use std::time::{Duration, Instant};
 
-use fusemap::hal::sample::{
-    BeamStatus, LaserScan, Pose2, SonarReading, SonarStatus, SonarSweep, Stamp,
-};
+use fusemap::hal::sample::{BeamStatus, LaserScan, Pose2, SonarSweep, Stamp};
 use fusemap::mapping::update::{laser_beam, reading_model};
 use fusemap::mapping::{Mapper, MapperConfig, SonarDecision};
 
-/// A segment; `laser` false means only the sonar sees it (a low obstacle).
-struct Seg {
-    a: (f64, f64),
-    b: (f64, f64),
-    laser: bool,
-}
-
-fn cast(world: &[Seg], o: (f64, f64), d: (f64, f64), sonar: bool) -> f64 {
-    world
-        .iter()
-        .filter(|s| sonar || s.laser)
-        .filter_map(|s| fusemap::hal::world::ray_hit(o, d, s.a, s.b))
-        .filter(|&t| t > 1e-9)
-        .fold(f64::INFINITY, f64::min)
-}
-
-fn rect(x0: f64, y0: f64, x1: f64, y1: f64, laser: bool) -> Vec<Seg> {
-    let c = [(x0, y0), (x1, y0), (x1, y1), (x0, y1)];
-    (0..4)
-        .map(|i| Seg {
-            a: c[i],
-            b: c[(i + 1) % 4],
-            laser,
-        })
-        .collect()
-}
+#[path = "../src/mapping/segworld.rs"]
+mod segworld;
+use segworld::{rect, scan_with, sweep, Seg};
 
 fn scan(world: &[Seg], robot: &Pose2, max_m: f32, stamp: Stamp) -> LaserScan {
     let mount = Pose2::new(0.1, 0.0, 0.0);
-    let s = robot.compose(&mount);
-    let (n, a0, inc) = (361, -PI / 2.0, PI / 360.0);
-    let mut ranges_m = Vec::with_capacity(n);
-    let mut status = Vec::with_capacity(n);
-    for i in 0..n {
-        let a = s.theta_rad + a0 + inc * i as f64;
-        let t = cast(world, (s.x_m, s.y_m), (a.cos(), a.sin()), false);
+    scan_with(world, robot, mount, max_m, stamp, |_, t| {
         if t < f64::from(max_m) {
-            ranges_m.push(t as f32);
-            status.push(BeamStatus::Valid);
+            (t as f32, BeamStatus::Valid)
         } else {
-            ranges_m.push(max_m);
-            status.push(BeamStatus::NoReturn);
+            (max_m, BeamStatus::NoReturn)
         }
-    }
-    LaserScan {
-        stamp,
-        mount,
-        angle_min_rad: a0,
-        angle_increment_rad: inc,
-        max_range_m: max_m,
-        ranges_m,
-        status,
-    }
-}
-
-fn sweep(world: &[Seg], robot: &Pose2, max_m: f32, stamp: Stamp) -> SonarSweep {
-    let readings = (0..16u8)
-        .map(|i| {
-            let a = f64::from(i) * PI / 8.0;
-            let mount = Pose2::new(0.2 * a.cos(), 0.2 * a.sin(), a);
-            let s = robot.compose(&mount);
-            let best = (0..31)
-                .map(|k| {
-                    let b = s.theta_rad + f64::from(k - 15).to_radians();
-                    cast(world, (s.x_m, s.y_m), (b.cos(), b.sin()), true)
-                })
-                .fold(f64::INFINITY, f64::min);
-            let (range_m, status) = if best < f64::from(max_m) {
-                (best as f32, SonarStatus::Echo)
-            } else {
-                (max_m, SonarStatus::NoEcho)
-            };
-            SonarReading {
-                stamp,
-                index: i,
-                mount,
-                range_m,
-                status,
-            }
-        })
-        .collect();
-    SonarSweep { stamp, readings }
+    })
 }
 
 struct Case {

@@ -1113,6 +1113,7 @@ mod tests {
     //! cell, tile for tile, after every update.
 
     use super::*;
+    use crate::mapping::segworld::{rect, ring_sweep, scan_with, sweep, Seg};
     use crate::mapping::update::laser_beam;
     use std::f64::consts::PI;
 
@@ -1271,106 +1272,20 @@ mod tests {
         );
     }
 
-    /// Segments; `laser` false: seen by sonar only (glass, a low box).
-    struct Seg {
-        a: (f64, f64),
-        b: (f64, f64),
-        laser: bool,
-    }
-
-    fn cast(world: &[Seg], o: (f64, f64), d: (f64, f64), sonar: bool) -> f64 {
-        world
-            .iter()
-            .filter(|s| sonar || s.laser)
-            .filter_map(|s| crate::hal::world::ray_hit(o, d, s.a, s.b))
-            .filter(|&t| t > 1e-9)
-            .fold(f64::INFINITY, f64::min)
-    }
-
-    fn rect(x0: f64, y0: f64, x1: f64, y1: f64, laser: bool) -> Vec<Seg> {
-        let c = [(x0, y0), (x1, y0), (x1, y1), (x0, y1)];
-        (0..4)
-            .map(|i| Seg {
-                a: c[i],
-                b: c[(i + 1) % 4],
-                laser,
-            })
-            .collect()
-    }
-
     /// A scan with a few dazzled beams and no-return beams past `max_m`.
     fn scan(world: &[Seg], robot: &Pose2, max_m: f32, stamp: Stamp, k: usize) -> LaserScan {
         let mount = Pose2::new(0.1, 0.02, 0.01);
-        let s = robot.compose(&mount);
-        let (n, a0, inc) = (361, -PI / 2.0, PI / 360.0);
-        let mut ranges_m = Vec::with_capacity(n);
-        let mut status = Vec::with_capacity(n);
-        for i in 0..n {
-            let a = s.theta_rad + a0 + inc * i as f64;
-            let t = cast(world, (s.x_m, s.y_m), (a.cos(), a.sin()), false);
+        scan_with(world, robot, mount, max_m, stamp, |i, t| {
             if (i * 7 + k).is_multiple_of(53) {
-                ranges_m.push(f32::NAN);
-                status.push(BeamStatus::Dazzled);
+                (f32::NAN, BeamStatus::Dazzled)
             } else if t < f64::from(max_m) {
                 // A little deterministic noise, so hits land anywhere in cells.
                 let noise = (((i * 31 + k * 17) % 11) as f64 - 5.0) * 0.004;
-                ranges_m.push((t + noise) as f32);
-                status.push(BeamStatus::Valid);
+                ((t + noise) as f32, BeamStatus::Valid)
             } else {
-                ranges_m.push(max_m);
-                status.push(BeamStatus::NoReturn);
+                (max_m, BeamStatus::NoReturn)
             }
-        }
-        LaserScan {
-            stamp,
-            mount,
-            angle_min_rad: a0,
-            angle_increment_rad: inc,
-            max_range_m: max_m,
-            ranges_m,
-            status,
-        }
-    }
-
-    /// The ring of 16 sonars at `robot`: each reading the nearest of 31
-    /// rays a degree apart across its cone, `echo(origin, direction)` the
-    /// distance a ray's sound comes back from (if it does).
-    fn ring_sweep(
-        robot: &Pose2,
-        max_m: f32,
-        stamp: Stamp,
-        echo: impl Fn((f64, f64), (f64, f64)) -> Option<f64>,
-    ) -> SonarSweep {
-        let readings = (0..16u8)
-            .map(|i| {
-                let a = f64::from(i) * PI / 8.0;
-                let mount = Pose2::new(0.2 * a.cos(), 0.2 * a.sin(), a);
-                let s = robot.compose(&mount);
-                let best = (0..31)
-                    .filter_map(|k| {
-                        let b = s.theta_rad + f64::from(k - 15).to_radians();
-                        echo((s.x_m, s.y_m), (b.cos(), b.sin()))
-                    })
-                    .fold(f64::INFINITY, f64::min);
-                let (range_m, status) = if best < f64::from(max_m) {
-                    (best as f32, SonarStatus::Echo)
-                } else {
-                    (max_m, SonarStatus::NoEcho)
-                };
-                SonarReading {
-                    stamp,
-                    index: i,
-                    mount,
-                    range_m,
-                    status,
-                }
-            })
-            .collect();
-        SonarSweep { stamp, readings }
-    }
-
-    fn sweep(world: &[Seg], robot: &Pose2, max_m: f32, stamp: Stamp) -> SonarSweep {
-        ring_sweep(robot, max_m, stamp, |o, d| Some(cast(world, o, d, true)))
+        })
     }
 
     fn cells(g: &OccupancyGrid) -> Vec<(CellIndex, i16)> {

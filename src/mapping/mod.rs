@@ -19,6 +19,8 @@ mod beam;
 pub mod fusion;
 pub mod grid;
 pub mod raywalk;
+#[cfg(test)]
+pub(crate) mod segworld;
 pub mod sensor_model;
 pub mod update;
 
