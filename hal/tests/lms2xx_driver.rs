@@ -2,11 +2,10 @@
 //! (deterministic, fast), the start-up sequences of other drivers replayed
 //! as raw bytes against the mock, and once over a real pseudo-terminal.
 
-use std::io;
 use std::sync::{Arc, Mutex};
 use std::time::Duration;
 
-use crossbeam_channel::{bounded, Receiver};
+use crossbeam_channel::bounded;
 use fusemap_hal::clock::{Clock, MonotonicClock, TokioClock};
 use fusemap_hal::driver::{self, DriverCounters};
 use fusemap_hal::lms2xx::frame::{Frame, FrameDecoder};
@@ -24,9 +23,11 @@ use fusemap_hal::transport::{LineControl, MemLink};
 use fusemap_hal::world::{FixedPose, RangeWorld, WallWorld};
 use tokio::io::{AsyncReadExt, AsyncWriteExt};
 use tokio::sync::watch;
-use tokio::task::JoinHandle;
 
-type Slot = Arc<Mutex<Option<MemLink>>>;
+mod common;
+
+use common::{DriverRig, Slot};
+
 type DriverSummary = driver::DriverSummary<fusemap_hal::lms2xx::Session>;
 
 /// Where the robot stands in the default room (off-centre, turned), so
@@ -61,15 +62,24 @@ fn plug_in(slot: &Slot, mock: &MockLms) {
     *slot.lock().expect("slot") = Some(host);
 }
 
+/// The driver and the mock scanner it talks to.
 struct Rig {
+    driver: DriverRig<fusemap_hal::lms2xx::Session>,
     mock: MockLms,
     handle: MockLmsHandle,
-    events: Receiver<Event>,
-    shutdown: watch::Sender<bool>,
-    driver: JoinHandle<io::Result<DriverSummary>>,
-    counters: Arc<DriverCounters>,
-    slot: Slot,
-    seen: Vec<Event>,
+}
+
+impl std::ops::Deref for Rig {
+    type Target = DriverRig<fusemap_hal::lms2xx::Session>;
+    fn deref(&self) -> &Self::Target {
+        &self.driver
+    }
+}
+
+impl std::ops::DerefMut for Rig {
+    fn deref_mut(&mut self) -> &mut Self::Target {
+        &mut self.driver
+    }
 }
 
 fn session_cfg(baud: BaudRate) -> SessionConfig {
@@ -86,31 +96,11 @@ fn start(mock_cfg: MockLmsConfig, cfg: DriverConfig) -> Rig {
     let mock = new_mock(mock_cfg);
     let handle = mock.handle();
     plug_in(&slot, &mock);
-    let (ev_tx, events) = bounded(4096);
-    let (shutdown, sd_rx) = watch::channel(false);
-    let counters = Arc::new(DriverCounters::default());
-    let io = DriverIo {
-        events: ev_tx,
-        commands: None,
-        shutdown: sd_rx,
-        clock: Arc::new(TokioClock::new()),
-        counters: counters.clone(),
-    };
-    let s = slot.clone();
-    let open = move || {
-        let link = s.lock().expect("slot").take();
-        async move { link.ok_or_else(|| io::Error::new(io::ErrorKind::NotFound, "no device")) }
-    };
-    let driver = tokio::spawn(driver::run(open, cfg, io));
+    let driver = DriverRig::start(slot, cfg, None, |run| tokio::spawn(run.run()));
     Rig {
+        driver,
         mock,
         handle,
-        events,
-        shutdown,
-        driver,
-        counters,
-        slot,
-        seen: vec![],
     }
 }
 
@@ -138,28 +128,7 @@ impl Rig {
         let deadline = tokio::time::Instant::now() + d;
         while tokio::time::Instant::now() < deadline {
             tokio::time::sleep(Duration::from_millis(50)).await;
-            self.seen.extend(self.events.try_iter());
-        }
-    }
-
-    /// Waits (simulated time) for an event after the ones seen so far.
-    async fn wait_for(&mut self, what: &str, timeout: Duration, f: impl Fn(&Event) -> bool) {
-        let start = self.seen.len();
-        let deadline = tokio::time::Instant::now() + timeout;
-        loop {
-            if self.seen[start..].iter().any(&f) {
-                return;
-            }
-            assert!(
-                tokio::time::Instant::now() < deadline,
-                "timed out waiting for {what}; events: {:?}",
-                self.seen[start..]
-                    .iter()
-                    .filter(|e| !matches!(e, Event::Data(_)))
-                    .collect::<Vec<_>>()
-            );
-            tokio::time::sleep(Duration::from_millis(10)).await;
-            self.seen.extend(self.events.try_iter());
+            self.take_events();
         }
     }
 
@@ -168,16 +137,6 @@ impl Rig {
             .iter()
             .filter_map(|e| match e {
                 Event::Data(s) => Some(s),
-                _ => None,
-            })
-            .collect()
-    }
-
-    fn faults(&self) -> Vec<&Fault> {
-        self.seen
-            .iter()
-            .filter_map(|e| match e {
-                Event::Down(f) | Event::Warning(f) => Some(f),
                 _ => None,
             })
             .collect()
@@ -192,14 +151,10 @@ impl Rig {
     }
 
     async fn stop(self) -> (DriverSummary, MockLmsHandle) {
-        self.shutdown.send(true).expect("driver alive");
-        let s = tokio::time::timeout(Duration::from_secs(10), self.driver)
-            .await
-            .expect("driver stops in time")
-            .expect("no panic")
-            .expect("clean stop");
-        // Let the mock act on what was sent last.
-        tokio::time::sleep(Duration::from_millis(100)).await;
+        // Then let the mock act on what was sent last.
+        let s = (self.driver)
+            .stop(Duration::from_secs(10), Duration::from_millis(100))
+            .await;
         (s, self.handle)
     }
 }
@@ -810,6 +765,21 @@ fn mode_ok(r: Option<Reply>) -> bool {
     matches!(r, Some(Reply { body: ReplyBody::ModeChanged(m), .. }) if m.raw() == 0)
 }
 
+/// The unit took the 180°/1° variant and echoed it.
+fn variant_180_by_1_ok(r: &Option<Reply>) -> bool {
+    matches!(
+        r,
+        Some(Reply {
+            body: ReplyBody::Variant {
+                accepted: true,
+                raw_angle_deg: 180,
+                raw_resolution_cdeg: 100
+            },
+            ..
+        })
+    )
+}
+
 /// sicktoolbox `Initialize(38400)`, then `GetSickScan`, then `Uninitialize`.
 #[tokio::test(start_paused = true)]
 async fn sicktoolbox_start_up_succeeds_from_every_start_state() {
@@ -866,20 +836,7 @@ async fn sicktoolbox_start_up_succeeds_from_every_start_state() {
         assert!(h.ask(&hex(CONFIG), &[0xF4], SEC).await.is_some(), "{ctx}");
         // 8. Variant change on request, after `20 25`.
         let v = h.ask(&hex(VARIANT_180_1), &[0xBB], SEC).await;
-        assert!(
-            matches!(
-                v,
-                Some(Reply {
-                    body: ReplyBody::Variant {
-                        accepted: true,
-                        raw_angle_deg: 180,
-                        raw_resolution_cdeg: 100
-                    },
-                    ..
-                })
-            ),
-            "{ctx}: {v:?}"
-        );
+        assert!(variant_180_by_1_ok(&v), "{ctx}: {v:?}");
         // 7. `20 24`, then B0s with a 1 s timeout.
         assert!(
             mode_ok(h.ask(&hex(START_OUTPUT), &[A0], 3 * SEC).await),
@@ -1053,20 +1010,7 @@ async fn gearbox_start_up_succeeds_from_every_start_state() {
         }
         // 10. `3B 180 1°`, checking the echo; 11. `20 24`.
         let v = h.ask(&hex(VARIANT_180_1), &[0xBB], SEC).await;
-        assert!(
-            matches!(
-                v,
-                Some(Reply {
-                    body: ReplyBody::Variant {
-                        accepted: true,
-                        raw_angle_deg: 180,
-                        raw_resolution_cdeg: 100
-                    },
-                    ..
-                })
-            ),
-            "{ctx}: {v:?}"
-        );
+        assert!(variant_180_by_1_ok(&v), "{ctx}: {v:?}");
         assert!(
             mode_ok(h.ask(&hex(START_OUTPUT), &[A0], 3 * SEC).await),
             "{ctx}"

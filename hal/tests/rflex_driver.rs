@@ -2,12 +2,11 @@
 //! (deterministic, fast), and once over a real pseudo-terminal.
 
 use std::f64::consts::PI;
-use std::io;
 use std::sync::{Arc, Mutex};
 use std::time::Duration;
 
-use crossbeam_channel::{bounded, Receiver};
-use fusemap_hal::clock::{MonotonicClock, TokioClock};
+use crossbeam_channel::bounded;
+use fusemap_hal::clock::MonotonicClock;
 use fusemap_hal::driver::{self, DriverCounters};
 use fusemap_hal::latest::{latest, LatestSender};
 use fusemap_hal::rflex::message::{Axis, Command};
@@ -18,20 +17,31 @@ use fusemap_hal::sample::{Odometry, Pose2, SonarStatus, VelocityCommand};
 use fusemap_hal::transport::{open_serial, MemLink};
 use fusemap_hal::world::{RangeWorld, WallWorld};
 use tokio::sync::watch;
-use tokio::task::JoinHandle;
 
-type Slot = Arc<Mutex<Option<MemLink>>>;
+mod common;
+
+use common::{DriverRig, Slot};
+
 type DriverSummary = driver::DriverSummary<fusemap_hal::rflex::Session>;
 
+/// The driver and the mock base it talks to.
 struct Rig {
+    driver: DriverRig<fusemap_hal::rflex::Session>,
     mock: MockBaseHandle,
-    events: Receiver<Event>,
     cmd: LatestSender<VelocityCommand>,
-    shutdown: watch::Sender<bool>,
-    driver: JoinHandle<io::Result<DriverSummary>>,
-    counters: Arc<DriverCounters>,
-    slot: Slot,
-    seen: Vec<Event>,
+}
+
+impl std::ops::Deref for Rig {
+    type Target = DriverRig<fusemap_hal::rflex::Session>;
+    fn deref(&self) -> &Self::Target {
+        &self.driver
+    }
+}
+
+impl std::ops::DerefMut for Rig {
+    fn deref_mut(&mut self) -> &mut Self::Target {
+        &mut self.driver
+    }
 }
 
 fn plug_in(slot: &Slot, cfg: MockBaseConfig) -> MockBaseHandle {
@@ -54,33 +64,9 @@ fn start(mock_cfg: MockBaseConfig, cfg: DriverConfig) -> Rig {
 fn start_in(mock_cfg: MockBaseConfig, cfg: DriverConfig, world: Arc<dyn RangeWorld>) -> Rig {
     let slot: Slot = Arc::new(Mutex::new(None));
     let mock = plug_into(&slot, mock_cfg, world);
-    let (ev_tx, events) = bounded(4096);
     let (cmd, cmd_rx) = latest();
-    let (shutdown, sd_rx) = watch::channel(false);
-    let counters = Arc::new(DriverCounters::default());
-    let io = DriverIo {
-        events: ev_tx,
-        commands: Some(cmd_rx),
-        shutdown: sd_rx,
-        clock: Arc::new(TokioClock::new()),
-        counters: counters.clone(),
-    };
-    let s = slot.clone();
-    let open = move || {
-        let link = s.lock().expect("slot").take();
-        async move { link.ok_or_else(|| io::Error::new(io::ErrorKind::NotFound, "no device")) }
-    };
-    let driver = tokio::spawn(driver::run(open, cfg, io));
-    Rig {
-        mock,
-        events,
-        cmd,
-        shutdown,
-        driver,
-        counters,
-        slot,
-        seen: vec![],
-    }
+    let driver = DriverRig::start(slot, cfg, Some(cmd_rx), |run| tokio::spawn(run.run()));
+    Rig { driver, mock, cmd }
 }
 
 impl Rig {
@@ -92,23 +78,7 @@ impl Rig {
                 self.cmd.send(c);
             }
             tokio::time::sleep(Duration::from_millis(50)).await;
-            self.seen.extend(self.events.try_iter());
-        }
-    }
-
-    async fn wait_for(&mut self, what: &str, timeout: Duration, f: impl Fn(&Event) -> bool) {
-        let start = self.seen.len();
-        let deadline = tokio::time::Instant::now() + timeout;
-        loop {
-            if self.seen[start..].iter().any(&f) {
-                return;
-            }
-            assert!(
-                tokio::time::Instant::now() < deadline,
-                "timed out waiting for {what}"
-            );
-            tokio::time::sleep(Duration::from_millis(10)).await;
-            self.seen.extend(self.events.try_iter());
+            self.take_events();
         }
     }
 
@@ -124,25 +94,11 @@ impl Rig {
             .expect("some odometry")
     }
 
-    fn faults(&self) -> Vec<Fault> {
-        self.seen
-            .iter()
-            .filter_map(|e| match e {
-                Event::Down(f) | Event::Warning(f) => Some(f.clone()),
-                _ => None,
-            })
-            .collect()
-    }
-
     async fn stop(self) -> (DriverSummary, MockBaseHandle) {
-        self.shutdown.send(true).expect("driver alive");
-        let s = tokio::time::timeout(Duration::from_secs(5), self.driver)
-            .await
-            .expect("driver stops in time")
-            .expect("no panic")
-            .expect("clean stop");
-        // Let the mock process what was sent last.
-        tokio::time::sleep(Duration::from_millis(50)).await;
+        // Then let the mock process what was sent last.
+        let s = (self.driver)
+            .stop(Duration::from_secs(5), Duration::from_millis(50))
+            .await;
         (s, self.mock)
     }
 }
