@@ -7,27 +7,32 @@
 //! at that pose) and the poses of sonar readings between scans (the latest
 //! scan-matching correction applied to the odometry at each reading's own
 //! time, so Eq. 8 fusion does not smear sonar by the robot's motion since
-//! the last scan). It keeps the trajectory, per-scan latency (in bounded
-//! histograms) and counts, and hands what changed since the last time to
-//! whoever writes the files ([`Pipeline::take_changes`]); it never touches
+//! the last scan). It keeps per-scan latency (in bounded histograms) and
+//! counts, and of the trajectory only its count, its last
+//! [`RECENT_POSES`] poses and those not yet handed out: the trajectory goes
+//! to disk through whoever takes the changes ([`Pipeline::take_changes`],
+//! the writer thread's journal, docs/outputs.md), so what the pipeline
+//! holds does not grow with the run's length. It never touches
 //! the disk itself (files are `crate::io`'s, written by the runtime's
 //! writer thread or at the end of a replay). It never reads the system
 //! clock for anything but latency measurement, never blocks, and never
 //! decides what a malformed input means: that is the caller's policy.
 //!
 //! Resuming ([`Pipeline::resume`]) takes a checkpoint read by
-//! [`crate::io::checkpoint`]: both maps and the trajectory; the first scans
+//! [`crate::io::checkpoint`]: both maps and the trajectory's count and last
+//! pose (the poses stay in the checkpoint's journal); the first scans
 //! are then relocalised in the loaded m_l ([`crate::matching::relocalise`])
 //! before mapping goes on from the pose found.
 
+use std::collections::VecDeque;
 use std::time::{Duration, Instant};
 
 use anyhow::ensure;
 use tracing::{debug, info, warn};
 
 use crate::hal::sample::{LaserScan, Pose2, SonarSweep, Stamp};
-use crate::io::checkpoint::{self, Checkpoint, Outputs};
-use crate::loops::front::{Link, LoopFront};
+use crate::io::checkpoint::{self, Checkpoint};
+use crate::loops::front::{Corrections, Link, LoopFront};
 use crate::loops::{Backend, LoopsConfig};
 use crate::mapping::grid::GridDelta;
 use crate::mapping::{Mapper, MapperConfig};
@@ -36,6 +41,10 @@ use crate::matching::{
     Constraint, MatchOutcome, MatchStatus, MatcherConfig, PredictionSource, ScanMatcher,
 };
 use crate::stats::Histogram;
+
+/// Poses of the trajectory the pipeline keeps for its own readers (the
+/// latest pose, tests); the rest is on disk.
+pub const RECENT_POSES: usize = 256;
 
 /// Disagreements with the odometry warned about one by one; after these,
 /// every hundredth.
@@ -135,9 +144,12 @@ pub struct Pipeline {
     config: PipelineConfig,
     matcher: ScanMatcher,
     mapper: Mapper,
-    trajectory: Vec<(Stamp, Pose2)>,
-    /// Poses of `trajectory` already handed out by `take_changes`.
-    poses_taken: usize,
+    /// The trajectory's last [`RECENT_POSES`] poses.
+    recent: VecDeque<(Stamp, Pose2)>,
+    /// Poses in the trajectory (with a checkpoint's).
+    poses: u64,
+    /// Poses not yet handed out by `take_changes`, in order.
+    untaken: Vec<(Stamp, Pose2)>,
     /// The latest scan, for Eq. 8, with the estimated pose it was taken at.
     latest_scan: Option<(LaserScan, Pose2)>,
     /// map ⊕ odom⁻¹ at the latest scan: odometry poses to map poses.
@@ -151,8 +163,8 @@ pub struct Pipeline {
     /// σ along the weakest direction of each matched scan, millimetres,
     /// bounded histogram (the figure is for the summary, not exact).
     weakest_mm: Histogram,
-    /// Poses loaded from a checkpoint (the head of `trajectory`).
-    loaded_poses: usize,
+    /// Poses loaded from a checkpoint (the head of the trajectory).
+    loaded_poses: u64,
     /// Added to new scans' stamps in the trajectory, so a resumed run's
     /// stamps continue after the checkpoint's (the daemon's clock restarts
     /// at zero with the process).
@@ -167,18 +179,19 @@ pub struct Pipeline {
     closed: Option<Closed>,
 }
 
-/// Both maps redrawn at the optimised poses and that trajectory, owned:
-/// for the writer's last generation.
+/// Both maps redrawn at the optimised poses and the corrections that make
+/// the optimised trajectory from the journal's, owned: for the writer's
+/// last generation.
 #[derive(Clone, Debug)]
 pub struct ClosedOutputs {
     pub laser: crate::mapping::OccupancyGrid,
     pub fused: crate::mapping::OccupancyGrid,
-    pub trajectory: Vec<(Stamp, Pose2)>,
+    pub corrections: Corrections,
 }
 
 /// The outputs once loops were closed at the end of a run.
 struct Closed {
-    trajectory: Vec<(Stamp, Pose2)>,
+    corrections: Corrections,
     mapper: Mapper,
 }
 
@@ -194,8 +207,9 @@ impl Pipeline {
             matcher: ScanMatcher::new(config.matcher.clone()),
             mapper: Mapper::new(config.mapper.clone()),
             config,
-            trajectory: Vec::new(),
-            poses_taken: 0,
+            recent: VecDeque::with_capacity(RECENT_POSES),
+            poses: 0,
+            untaken: Vec::new(),
             latest_scan: None,
             correction: None,
             match_time: Histogram::new(),
@@ -276,7 +290,7 @@ impl Pipeline {
             None => self.latest_scan = Some((scan.clone(), m.pose)),
         }
         let stamp = Stamp(scan.stamp.0.saturating_add(self.stamp_offset_ns));
-        self.trajectory.push((stamp, m.pose));
+        self.push_pose((stamp, m.pose));
         if let Some(l) = &mut self.loops {
             l.on_scan(m.pose, &m.information, scan);
         }
@@ -346,7 +360,7 @@ impl Pipeline {
         if self.pending.is_some() {
             return;
         }
-        let latest = self.trajectory.last().map(|s| s.1);
+        let latest = self.last_pose().map(|s| s.1);
         let Some(reference) = self.latest_scan.as_ref().map(|s| s.1).or(latest) else {
             // Nothing to place the sonar against yet (no scan, no pose).
             return;
@@ -384,21 +398,13 @@ impl Pipeline {
         self.loops.as_mut()
     }
 
-    /// Every scan's stamp and pose as the latest loop-closure solution has
-    /// it (the online trajectory without loop closure).
-    pub fn optimised_trajectory(&self) -> Vec<(Stamp, Pose2)> {
-        let Some(l) = &self.loops else {
-            return self.trajectory.clone();
-        };
-        let loaded = self.loaded_poses.min(self.trajectory.len());
-        let mut out = self.trajectory[..loaded].to_vec();
-        out.extend(
-            self.trajectory[loaded..]
-                .iter()
-                .enumerate()
-                .map(|(i, (t, p))| (*t, l.corrected(i, p))),
-        );
-        out
+    /// The latest loop-closure solution's corrections of the trajectory's
+    /// poses (by their index in it, a checkpoint's first); `None` without
+    /// loop closure.
+    pub fn corrections(&self) -> Option<Corrections> {
+        self.loops
+            .as_ref()
+            .map(|l| l.corrections(self.loaded_poses))
     }
 
     /// Ends a run with loop closure inline: the final solve, then both
@@ -433,15 +439,24 @@ impl Pipeline {
         self.closed.as_ref().map(|c| ClosedOutputs {
             laser: c.mapper.laser_map().clone(),
             fused: c.mapper.fused_map().clone(),
-            trajectory: c.trajectory.clone(),
+            corrections: c.corrections.clone(),
         })
     }
 
     /// Makes `mapper` (maps redrawn at the optimised poses) and the
     /// optimised trajectory the outputs.
     pub fn set_closed(&mut self, mapper: Mapper) {
-        let trajectory = self.optimised_trajectory();
-        self.closed = Some(Closed { trajectory, mapper });
+        let corrections = self.corrections().unwrap_or_default();
+        self.closed = Some(Closed {
+            corrections,
+            mapper,
+        });
+    }
+
+    /// The closed maps (after [`finish_loops`](Self::finish_loops)
+    /// redrew them), else the online ones.
+    pub fn output_mapper(&self) -> &Mapper {
+        self.closed.as_ref().map_or(&self.mapper, |c| &c.mapper)
     }
 
     pub fn mapper(&self) -> &Mapper {
@@ -452,14 +467,45 @@ impl Pipeline {
         &self.matcher
     }
 
-    /// Every scan's stamp and estimated pose, in order.
-    pub fn trajectory(&self) -> &[(Stamp, Pose2)] {
-        &self.trajectory
+    /// The trajectory's last poses (at most [`RECENT_POSES`]), in order:
+    /// the whole trajectory is on disk (docs/outputs.md).
+    pub fn recent_trajectory(&self) -> impl ExactSizeIterator<Item = &(Stamp, Pose2)> + '_ {
+        self.recent.iter()
+    }
+
+    /// The trajectory's last pose.
+    pub fn last_pose(&self) -> Option<(Stamp, Pose2)> {
+        self.recent.back().copied()
+    }
+
+    /// Poses in the trajectory, a checkpoint's included.
+    pub fn pose_count(&self) -> u64 {
+        self.poses
+    }
+
+    /// Poses held in memory (the recent window and those not yet taken):
+    /// bounded as long as someone takes the changes.
+    pub fn poses_held(&self) -> usize {
+        self.recent.len() + self.untaken.len()
+    }
+
+    /// The poses added since the last call (or `take_changes`), in order.
+    pub fn take_poses(&mut self) -> Vec<(Stamp, Pose2)> {
+        std::mem::take(&mut self.untaken)
+    }
+
+    fn push_pose(&mut self, pose: (Stamp, Pose2)) {
+        if self.recent.len() == RECENT_POSES {
+            self.recent.pop_front();
+        }
+        self.recent.push_back(pose);
+        self.untaken.push(pose);
+        self.poses += 1;
     }
 
     pub fn stats(&self) -> PipelineStats {
         PipelineStats {
-            scans: (self.trajectory.len() - self.loaded_poses) as u64,
+            scans: self.poses - self.loaded_poses,
             poor_matches: self.poor,
             weakly_constrained: self.weak,
             weakest_sigma_p50_m: self.weakest_mm.percentile(50.0).as_micros() as f64 * 1e-3,
@@ -474,41 +520,16 @@ impl Pipeline {
         }
     }
 
-    /// Both maps and the trajectory as one generation of output files
-    /// ([`checkpoint::write`]); m_f only when `with_fused`.
-    pub fn outputs<'a>(
-        &'a self,
-        with_fused: bool,
-        extras: &'a [(&'a str, Vec<u8>)],
-    ) -> Outputs<'a> {
-        match &self.closed {
-            Some(c) => Outputs {
-                laser: c.mapper.laser_map(),
-                fused: with_fused.then(|| c.mapper.fused_map()),
-                trajectory: &c.trajectory,
-                extras,
-            },
-            None => Outputs {
-                laser: self.mapper.laser_map(),
-                fused: with_fused.then(|| self.mapper.fused_map()),
-                trajectory: &self.trajectory,
-                extras,
-            },
-        }
-    }
-
     /// The tiles of both maps written, and the poses added, since the last
     /// call (everything, the first time): cheap on the mapping tick, the
     /// copy is proportional to what changed.
     pub fn take_changes(&mut self) -> Changes {
         let (laser, fused) = self.mapper.maps_mut();
-        let changes = Changes {
+        Changes {
             laser: laser.take_changes(),
             fused: fused.take_changes(),
-            poses: self.trajectory[self.poses_taken.min(self.trajectory.len())..].to_vec(),
-        };
-        self.poses_taken = self.trajectory.len();
-        changes
+            poses: std::mem::take(&mut self.untaken),
+        }
     }
 
     /// Continues the checkpoint `ckpt` in this fresh pipeline: both maps
@@ -522,7 +543,7 @@ impl Pipeline {
         reloc: &RelocaliseConfig,
     ) -> anyhow::Result<ResumeInfo> {
         ensure!(
-            self.trajectory.is_empty() && self.mapper.laser_map().bounds().is_none(),
+            self.poses == 0 && self.mapper.laser_map().bounds().is_none(),
             "resuming needs a fresh pipeline"
         );
         let cell = self.mapper.laser_map().cell_size_m();
@@ -535,10 +556,14 @@ impl Pipeline {
         let (grid_l, grid_f) = self.mapper.maps_mut();
         let laser_cells = checkpoint::fill_grid(grid_l, &ckpt.laser);
         let fused_cells = checkpoint::fill_grid(grid_f, &ckpt.fused);
-        let last = ckpt.trajectory.last().copied();
-        self.loaded_poses = ckpt.trajectory.len();
+        let last = ckpt.trajectory.last;
+        self.loaded_poses = ckpt.trajectory.poses;
+        self.poses = ckpt.trajectory.poses;
         self.stamp_offset_ns = last.map_or(0, |(t, _)| t.0.max(0));
-        self.trajectory = ckpt.trajectory.clone();
+        // The loaded poses stay in the checkpoint's journal, which the
+        // writer continues; only the last is kept here.
+        self.recent.clear();
+        self.recent.extend(last);
         let anchor = last.map_or(Pose2::IDENTITY, |(_, p)| p);
         self.pending = Some(Box::new(Relocaliser::new(
             &ckpt.laser.surface_centres(),
@@ -567,7 +592,7 @@ impl Pipeline {
     }
 
     /// Poses in the trajectory that came from a checkpoint.
-    pub fn loaded_poses(&self) -> usize {
+    pub fn loaded_poses(&self) -> u64 {
         self.loaded_poses
     }
 
@@ -604,7 +629,7 @@ impl Pipeline {
 #[derive(Clone, Debug, PartialEq)]
 pub struct ResumeInfo {
     /// Poses of the loaded trajectory.
-    pub poses: usize,
+    pub poses: u64,
     /// Its last pose (where relocalisation searches around), if any.
     pub last: Option<(Stamp, Pose2)>,
     /// Cells loaded into m_l and m_f as (occupied, free).

@@ -47,6 +47,9 @@ use crate::io::carmen::{
     ParseState, Record, DEFAULT_FLASER_MAX_RANGE_M, DEFAULT_SONAR_MAX_RANGE_M,
     PARAM_FRONT_LASER_MAX,
 };
+use crate::io::checkpoint::{JournalOutputs, Outputs, Trajectory};
+use crate::io::journal::JournalWriter;
+use crate::io::mapimage::PathTrace;
 use crate::io::{carmen_write, checkpoint};
 use crate::mapping::OccupancyGrid;
 use crate::pipeline::{Pipeline, PipelineConfig};
@@ -310,6 +313,14 @@ pub fn run(opts: &ReplayOptions, stop: &AtomicBool) -> anyhow::Result<ReplaySumm
         .filter(|r| matches!(r, Record::Laser(_)))
         .count();
     let mut pipeline = Pipeline::new(opts.pipeline.clone());
+    // The trajectory goes to the journal as it comes (docs/outputs.md),
+    // and the path's trace for map.png beside it.
+    std::fs::create_dir_all(&opts.out_dir)
+        .with_context(|| format!("creating {}", opts.out_dir.display()))?;
+    let journal_path = checkpoint::new_journal_path(&opts.out_dir);
+    let mut journal = JournalWriter::create(&journal_path)
+        .with_context(|| format!("creating {}", journal_path.display()))?;
+    let mut trace = PathTrace::new(opts.pipeline.mapper.grid.cell_size_m);
     let mut bar = Progress::new(opts.progress, total_scans);
     let (mut first, mut last): (Option<Stamp>, Option<Stamp>) = (None, None);
     let odom_at = |t: Stamp| track.at(t);
@@ -329,6 +340,16 @@ pub fn run(opts: &ReplayOptions, stop: &AtomicBool) -> anyhow::Result<ReplaySumm
                 };
                 summary.scans_without_odometry += u64::from(use_odom && odom.is_none());
                 let out = pipeline.on_scan(&l.scan, odom);
+                let poses = pipeline.take_poses();
+                for (_, p) in &poses {
+                    trace.add(p);
+                }
+                journal.append(&poses);
+                if journal.buffered_bytes() >= 64 * 1024 {
+                    journal
+                        .flush()
+                        .with_context(|| format!("writing {}", journal_path.display()))?;
+                }
                 if tap.is_on() {
                     tap.send(Event::Scan {
                         scan: Arc::new(l.scan.clone()),
@@ -383,6 +404,9 @@ pub fn run(opts: &ReplayOptions, stop: &AtomicBool) -> anyhow::Result<ReplaySumm
     bar.finish();
     let t_finish = Instant::now();
     pipeline.finish_loops();
+    let mark = journal
+        .sync()
+        .with_context(|| format!("writing {}", journal_path.display()))?;
     summary.loop_finish_s = t_finish.elapsed().as_secs_f64();
     summary.loops = pipeline.loops().map(|l| l.stats());
     tap.close();
@@ -426,24 +450,35 @@ pub fn run(opts: &ReplayOptions, stop: &AtomicBool) -> anyhow::Result<ReplaySumm
     let with_fused = stats.sweeps > 0;
     // With loop closure, trajectory.tum is the optimised trajectory and
     // the frontend's own estimates go beside it.
-    let mut extras: Vec<(&str, Vec<u8>)> = Vec::new();
-    if pipeline.loops().is_some() {
-        let mut online = Vec::new();
-        for (t, p) in pipeline.trajectory() {
-            crate::io::tum::write_line(&mut online, *t, p).context("encoding the trajectory")?;
-        }
-        extras.push(("trajectory-online.tum", online));
-    }
-    summary.files = pipeline
-        .outputs(with_fused, &extras)
+    let corrections = pipeline.corrections();
+    let apply = corrections
+        .as_ref()
+        .map(|c| move |j: u64, p: &Pose2| c.apply(j, p));
+    let mapper = pipeline.output_mapper();
+    let trajectory = Trajectory::Journal(JournalOutputs {
+        path: &journal_path,
+        mark,
+        trace: &trace,
+        whole: true,
+        corrections: apply.as_ref().map(|f| f as checkpoint::Correct<'_>),
+    });
+    let mut o = Outputs {
+        laser: mapper.laser_map(),
+        fused: with_fused.then(|| mapper.fused_map()),
+        trajectory,
+        extras: &[],
+        copies: &[],
+    };
+    summary.files = o
         .file_names()
         .into_iter()
         .chain(["summary.json"])
         .map(|n| opts.out_dir.join(n).display().to_string())
         .collect();
     let json = serde_json::to_vec_pretty(&summary).context("encoding summary.json")?;
-    extras.push(("summary.json", json));
-    checkpoint::write(&opts.out_dir, &pipeline.outputs(with_fused, &extras))
+    let extras = [("summary.json", json)];
+    o.extras = &extras;
+    checkpoint::write(&opts.out_dir, &o)
         .with_context(|| format!("writing the outputs to {}", opts.out_dir.display()))?;
     Ok(summary)
 }

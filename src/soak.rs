@@ -3,14 +3,15 @@
 //!
 //! The daemon is meant to run for weeks. What it holds must not grow with
 //! running time except the products it is there to build: the maps (which
-//! stop growing once the building is mapped) and the trajectory (32 bytes a
-//! pose in the pipeline, as many again in the writer's mirror). The soak
+//! stop growing once the building is mapped); the trajectory and the
+//! simulator's true one go to journals on disk as they come
+//! (docs/outputs.md), so the process keeps only their recent poses. The soak
 //! runs one world in simulated time for hours, samples the resident set
 //! size every few simulated minutes, and fits a line through the samples
 //! after a warm-up (the first hour, or the first quarter of a shorter run,
 //! while the robot is still discovering the building and the allocator is
 //! finding its sizes). The slope, in MiB per hour, is the figure
-//! `BENCHMARKS.md` records, beside what the trajectory alone accounts for.
+//! `BENCHMARKS.md` records, beside how fast the journal grows on disk.
 
 use std::path::PathBuf;
 use std::sync::atomic::AtomicBool;
@@ -25,10 +26,6 @@ use crate::control::DriveMode;
 use crate::io::atomic::write_atomic;
 use crate::runtime::simrun::{run_sim, MemorySample, SimOptions};
 use crate::sim::{SimConfig, World};
-
-/// Bytes a trajectory pose costs in memory: a stamp and three `f64`s, held
-/// once by the pipeline and once by the writer's mirror.
-pub const TRAJECTORY_BYTES_PER_POSE: f64 = 2.0 * 32.0;
 
 /// What to soak.
 pub struct SoakOptions {
@@ -57,9 +54,12 @@ pub struct SoakReport {
     pub warm_up_h: f64,
     /// Least-squares slope of the resident memory after the warm-up.
     pub slope_mib_per_h: f64,
-    /// What the trajectory's growth alone accounts for, at the run's scan
-    /// rate.
-    pub trajectory_mib_per_h: f64,
+    /// How fast the trajectory journal grew on disk (it is not held in
+    /// memory).
+    pub journal_mib_per_h: f64,
+    /// Poses of the trajectory the pipeline held at the end (its recent
+    /// window and those not yet handed to the writer).
+    pub poses_held: usize,
     pub rss_first_mib: f64,
     pub rss_peak_mib: f64,
     pub rss_last_mib: f64,
@@ -88,6 +88,7 @@ pub fn run_soak(cfg: &Config, opts: &SoakOptions) -> anyhow::Result<SoakReport> 
         keep_commands: false,
         memory_every: Some(opts.every),
         end_when_explored: false,
+        load_trajectories: false,
         ..SimOptions::new(opts.world.clone(), opts.duration, opts.out_dir.clone())
     };
     let o = run_sim(cfg, &sim)?;
@@ -105,10 +106,18 @@ pub fn run_soak(cfg: &Config, opts: &SoakOptions) -> anyhow::Result<SoakReport> 
         .map(|m| (m.sim_s / 3600.0, m.rss_bytes as f64 / MIB))
         .collect();
     let mib = |m: Option<&MemorySample>| m.map_or(0.0, |m| m.rss_bytes as f64 / MIB);
-    let scans_per_h = if sim_s > 0.0 {
-        scans as f64 / (sim_s / 3600.0)
-    } else {
-        0.0
+    let journal_bytes = o
+        .files
+        .iter()
+        .find(|f| f.file_name().is_some_and(|n| n == "trajectory.tum"))
+        .and_then(|f| std::fs::metadata(f).ok())
+        .map_or(0, |m| m.len());
+    let per_h = |bytes: f64| {
+        if sim_s > 0.0 {
+            bytes / MIB / (sim_s / 3600.0)
+        } else {
+            0.0
+        }
     };
     let mapper = o.pipeline.mapper();
     let report = SoakReport {
@@ -120,7 +129,8 @@ pub fn run_soak(cfg: &Config, opts: &SoakOptions) -> anyhow::Result<SoakReport> 
         scans,
         warm_up_h: warm_up_s / 3600.0,
         slope_mib_per_h: slope(&fitted).unwrap_or(0.0),
-        trajectory_mib_per_h: scans_per_h * TRAJECTORY_BYTES_PER_POSE / MIB,
+        journal_mib_per_h: per_h(journal_bytes as f64),
+        poses_held: o.pipeline.poses_held(),
         rss_first_mib: mib(o.memory.first()),
         rss_peak_mib: o
             .memory
@@ -157,8 +167,8 @@ impl SoakReport {
         }
         s += &format!(
             "{:.2} h simulated in {:.0} s, {} scans; RSS {:.1} MiB first, {:.1} peak, {:.1} last; \
-             maps {:.1} MiB; slope after {:.2} h: {:+.3} MiB/h (the trajectory accounts for \
-             {:.3} MiB/h)\n",
+             maps {:.1} MiB; slope after {:.2} h: {:+.3} MiB/h (the trajectory: {} poses held, \
+             its journal {:.3} MiB/h on disk)\n",
             self.sim_hours,
             self.wall_time_s,
             self.scans,
@@ -168,7 +178,8 @@ impl SoakReport {
             self.maps_mib,
             self.warm_up_h,
             self.slope_mib_per_h,
-            self.trajectory_mib_per_h
+            self.poses_held,
+            self.journal_mib_per_h
         );
         s
     }

@@ -155,9 +155,8 @@ fn run_over_ptys_notifies_systemd_maps_and_stops_the_robot_on_sigterm() {
     // Let it drive and map a little, past one checkpoint (on a loaded
     // machine the laser streams later: wait for the poses, not the clock).
     std::thread::sleep(Duration::from_secs(3));
-    let traj_path = out.join("trajectory.tum");
     let t0 = Instant::now();
-    while fusemap::io::tum::read(&traj_path).map_or(0, |t| t.len()) <= 5 {
+    while fusemap::io::checkpoint::read_poses(&out).map_or(0, |t| t.len()) <= 5 {
         assert!(
             t0.elapsed() < Duration::from_secs(20),
             "a checkpoint with more than 5 poses within 23 s of READY"
@@ -509,7 +508,7 @@ fn sigkill_mid_run_leaves_a_valid_checkpoint_and_resume_keeps_the_map_and_finds_
     // nothing to them (the pid's low digits shift it by up to 0.5 s).
     let traj_path = out.join("trajectory.tum");
     let t0 = Instant::now();
-    while fusemap::io::tum::read(&traj_path).map_or(0, |t| t.len()) < 20 {
+    while fusemap::io::checkpoint::read_poses(&out).map_or(0, |t| t.len()) < 20 {
         assert!(
             t0.elapsed() < Duration::from_secs(15),
             "checkpoints with 20 poses within 15 s; log:\n{}",
@@ -527,7 +526,7 @@ fn sigkill_mid_run_leaves_a_valid_checkpoint_and_resume_keeps_the_map_and_finds_
     // What the crash left: every file parses, and they agree.
     let laser1 = read_ros_map(&out.join("laser.yaml")).expect("laser map parses");
     let fused1 = read_ros_map(&out.join("fused.yaml")).expect("fused map parses");
-    let traj1 = fusemap::io::tum::read(&traj_path).expect("trajectory parses");
+    let traj1 = fusemap::io::checkpoint::read_poses(&out).expect("trajectory parses");
     assert_eq!(laser1.meta.resolution_m, fused1.meta.resolution_m);
     assert!(traj1.len() >= 20, "{} poses", traj1.len());
     assert!(strictly_increasing(&traj1), "stamps increase");
@@ -549,7 +548,7 @@ fn sigkill_mid_run_leaves_a_valid_checkpoint_and_resume_keeps_the_map_and_finds_
         "laser.yaml",
         "fused.pgm",
         "fused.yaml",
-        "trajectory.tum",
+        "journal.json",
     ] {
         std::fs::copy(out.join(f), killed.join(f)).expect("copy");
     }
@@ -569,7 +568,7 @@ fn sigkill_mid_run_leaves_a_valid_checkpoint_and_resume_keeps_the_map_and_finds_
     let mut child = start_daemon(&cfg, &notify, &log2, &["--resume"]);
     notify.wait("READY=1", Duration::from_secs(30), |m| m == "READY=1");
     let t0 = Instant::now();
-    while fusemap::io::tum::read(&traj_path).map_or(0, |t| t.len()) <= traj1.len() + 5 {
+    while fusemap::io::checkpoint::read_poses(&out).map_or(0, |t| t.len()) <= traj1.len() + 5 {
         assert!(
             t0.elapsed() < Duration::from_secs(20),
             "the resumed run maps; log:\n{}",
@@ -664,7 +663,7 @@ fn unplugged_base_stops_the_robot_and_a_new_one_is_initialised_and_driven_then_t
     // Mapping has begun (checkpoints every second show it on disk).
     let traj_path = out.join("trajectory.tum");
     let t0 = Instant::now();
-    while fusemap::io::tum::read(&traj_path).map_or(0, |t| t.len()) < 3 {
+    while fusemap::io::checkpoint::read_poses(&out).map_or(0, |t| t.len()) < 3 {
         assert!(t0.elapsed() < Duration::from_secs(20), "mapping begins");
         std::thread::sleep(Duration::from_millis(100));
     }
@@ -681,7 +680,7 @@ fn unplugged_base_stops_the_robot_and_a_new_one_is_initialised_and_driven_then_t
         status_says(m, "base DOWN")
     });
     assert!(m.contains("mode Stop("), "the robot is stopped: {m}");
-    let before = fusemap::io::tum::read(&traj_path)
+    let before = fusemap::io::checkpoint::read_poses(&out)
         .expect("trajectory")
         .len();
 
@@ -731,7 +730,7 @@ fn unplugged_base_stops_the_robot_and_a_new_one_is_initialised_and_driven_then_t
     // STATUS changes are sent at once: give mapping the time to go on
     // (checkpoints every second show it on disk).
     let t0 = Instant::now();
-    while fusemap::io::tum::read(&traj_path).map_or(0, |t| t.len()) <= before + 10 {
+    while fusemap::io::checkpoint::read_poses(&out).map_or(0, |t| t.len()) <= before + 10 {
         assert!(
             t0.elapsed() < Duration::from_secs(20),
             "mapping goes on after the return; log:\n{}",

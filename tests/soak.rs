@@ -87,7 +87,7 @@ fn a_short_soak_reports_its_samples_and_a_slope_and_writes_soak_json() {
     );
     assert!(r.rss_peak_mib >= r.rss_first_mib && r.rss_peak_mib >= r.rss_last_mib);
     assert!(r.slope_mib_per_h.is_finite());
-    assert!(r.trajectory_mib_per_h > 0.0 && r.maps_mib > 0.0, "{r:?}");
+    assert!(r.journal_mib_per_h > 0.0 && r.maps_mib > 0.0, "{r:?}");
     let json: serde_json::Value =
         serde_json::from_slice(&std::fs::read(dir.join("soak.json")).expect("soak.json"))
             .expect("json");

@@ -28,23 +28,24 @@ use std::path::{Path, PathBuf};
 use anyhow::{ensure, Context};
 
 use crate::hal::sample::{Pose2, Stamp};
-use crate::io::atomic::{temp_file_pid, temp_path};
+use crate::io::atomic::{temp_file_pid, temp_path, write_atomic, write_atomic_with};
+use crate::io::journal::{self, Mark};
 use crate::io::mapfile::{self, LoadedMap};
+use crate::io::mapimage::{write_png_traced, PathTrace};
 use crate::io::tum;
 use crate::mapping::{CellIndex, Occupancy, OccupancyGrid};
 
-/// The files a checkpoint needs to be resumed from.
-pub const CHECKPOINT_FILES: [&str; 5] = [
-    "laser.yaml",
-    "laser.pgm",
-    "fused.yaml",
-    "fused.pgm",
-    "trajectory.tum",
-];
+/// The map files a checkpoint needs to be resumed from; besides them, its
+/// trajectory: `journal.json` (the journal's prefix, [`JOURNAL_MANIFEST`])
+/// or, in a directory from before journals, `trajectory.tum`.
+pub const CHECKPOINT_FILES: [&str; 4] = ["laser.yaml", "laser.pgm", "fused.yaml", "fused.pgm"];
+
+/// A generation's record of its part of the trajectory journal.
+pub const JOURNAL_MANIFEST: &str = "journal.json";
 
 /// Every name a generation may hold, for the top-level links: the map
 /// files and the trajectory first, then what a caller may add.
-const KNOWN_FILES: [&str; 9] = [
+const KNOWN_FILES: [&str; 10] = [
     "laser.yaml",
     "laser.pgm",
     "fused.yaml",
@@ -54,6 +55,7 @@ const KNOWN_FILES: [&str; 9] = [
     "trajectory-online.tum",
     "truth.tum",
     "summary.json",
+    "journal.json",
 ];
 
 /// Generations live here, under the output directory.
@@ -67,9 +69,51 @@ pub struct Outputs<'a> {
     /// m_f; `None` writes no fused pair (a log without sonar), and the
     /// PNG shows m_l.
     pub fused: Option<&'a OccupancyGrid>,
-    pub trajectory: &'a [(Stamp, Pose2)],
+    pub trajectory: Trajectory<'a>,
     /// More files, by name (one of the known names, e.g. `summary.json`).
     pub extras: &'a [(&'a str, Vec<u8>)],
+    /// More files streamed from these (whole lines of a journal, e.g. the
+    /// simulator's `truth.tum`).
+    pub copies: &'a [(&'a str, PathBuf)],
+}
+
+/// The trajectory of a generation.
+#[derive(Clone, Copy)]
+pub enum Trajectory<'a> {
+    /// Held whole: written as `trajectory.tum` (tests, tools).
+    Poses(&'a [(Stamp, Pose2)]),
+    /// The first poses of a journal in the output directory.
+    Journal(JournalOutputs<'a>),
+}
+
+/// A generation's part of the trajectory journal (docs/outputs.md).
+#[derive(Clone, Copy)]
+pub struct JournalOutputs<'a> {
+    /// The journal, a file directly in the output directory.
+    pub path: &'a Path,
+    /// The prefix that belongs to this generation (synced).
+    pub mark: Mark,
+    /// The path drawn on `map.png`.
+    pub trace: &'a PathTrace,
+    /// The last generation: `trajectory.tum` streamed from the journal
+    /// (checkpoints record only the mark, in `journal.json`).
+    pub whole: bool,
+    /// With loop closure, for the last generation: `trajectory.tum` is the
+    /// journal's poses through these (the optimised trajectory) and
+    /// `trajectory-online.tum` the journal's own.
+    pub corrections: Option<Correct<'a>>,
+}
+
+/// The optimised pose of a trajectory's `j`-th pose.
+pub type Correct<'a> = &'a (dyn Fn(u64, &Pose2) -> Pose2 + Sync);
+
+/// `journal.json`: which journal, and how much of it.
+#[derive(Clone, Debug, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
+pub struct JournalManifest {
+    /// The journal's file name, in the output directory.
+    pub journal: String,
+    pub poses: u64,
+    pub bytes: u64,
 }
 
 impl Outputs<'_> {
@@ -80,8 +124,21 @@ impl Outputs<'_> {
         if self.fused.is_some() {
             v.extend(["fused.pgm", "fused.yaml"]);
         }
-        v.extend(["map.png", "trajectory.tum"]);
+        v.push("map.png");
+        match &self.trajectory {
+            Trajectory::Poses(_) => v.push("trajectory.tum"),
+            Trajectory::Journal(j) => {
+                if j.whole {
+                    v.push("trajectory.tum");
+                    if j.corrections.is_some() {
+                        v.push("trajectory-online.tum");
+                    }
+                }
+                v.push(JOURNAL_MANIFEST);
+            }
+        }
         v.extend(self.extras.iter().map(|(n, _)| *n));
+        v.extend(self.copies.iter().map(|(n, _)| *n));
         v
     }
 }
@@ -134,12 +191,17 @@ pub fn write(out_dir: &Path, o: &Outputs<'_>) -> anyhow::Result<Written> {
         }
     }
     sync_dir(out_dir)?;
-    // Keep the current generation and the one before it.
+    // Keep the current generation and the one before it, and the
+    // journals they refer to.
+    let mut kept = Vec::new();
     for (g, path) in generations(&gens) {
         if g + 1 < n {
             let _ = fs::remove_dir_all(path);
+        } else {
+            kept.push(path);
         }
     }
+    remove_unused_journals(out_dir, &kept);
     Ok(Written {
         generation: n,
         dir: gens.join(&name),
@@ -149,9 +211,16 @@ pub fn write(out_dir: &Path, o: &Outputs<'_>) -> anyhow::Result<Written> {
 
 /// Writes every file of `o` into `dir`; returns their names.
 fn fill(dir: &Path, o: &Outputs<'_>) -> anyhow::Result<Vec<String>> {
-    for (name, _) in o.extras {
+    for (name, _) in o
+        .extras
+        .iter()
+        .map(|(n, _)| (n, ()))
+        .chain(o.copies.iter().map(|(n, _)| (n, ())))
+    {
         ensure!(
-            KNOWN_FILES.contains(name) && !KNOWN_FILES[..6].contains(name),
+            KNOWN_FILES.contains(name)
+                && !KNOWN_FILES[..6].contains(name)
+                && *name != JOURNAL_MANIFEST,
             "{name}: not an extra file the output directory knows"
         );
     }
@@ -159,20 +228,134 @@ fn fill(dir: &Path, o: &Outputs<'_>) -> anyhow::Result<Vec<String>> {
     if let Some(f) = o.fused {
         mapfile::write_ros_map(dir, "fused", f)?;
     }
-    let poses: Vec<Pose2> = o.trajectory.iter().map(|s| s.1).collect();
     let png = dir.join("map.png");
-    match o.fused {
-        Some(f) => mapfile::write_png(&png, f, Some(o.laser), &poses),
-        None => mapfile::write_png(&png, o.laser, None, &poses),
-    }?;
+    let (map, laser_only) = match o.fused {
+        Some(f) => (f, Some(o.laser)),
+        None => (o.laser, None),
+    };
     let traj = dir.join("trajectory.tum");
-    tum::write(&traj, o.trajectory).with_context(|| format!("writing {}", traj.display()))?;
+    match &o.trajectory {
+        Trajectory::Poses(t) => {
+            let poses: Vec<Pose2> = t.iter().map(|s| s.1).collect();
+            mapfile::write_png(&png, map, laser_only, &poses)?;
+            tum::write(&traj, t).with_context(|| format!("writing {}", traj.display()))?;
+        }
+        Trajectory::Journal(j) => {
+            write_png_traced(&png, map, laser_only, &[], Some(j.trace))?;
+            if j.whole {
+                let limit = Some(j.mark.bytes);
+                match j.corrections {
+                    Some(c) => {
+                        let mut i = 0u64;
+                        write_atomic_with(&traj, |w| {
+                            journal::for_each_line(j.path, limit, |t, p, _| {
+                                tum::write_line(w, t, &c(i, &p))?;
+                                i += 1;
+                                Ok(())
+                            })
+                            .map_err(io::Error::other)
+                            .map(|_| ())
+                        })
+                        .with_context(|| format!("writing {}", traj.display()))?;
+                        copy_journal(j.path, limit, &dir.join("trajectory-online.tum"))?;
+                    }
+                    None => copy_journal(j.path, limit, &traj)?,
+                }
+            }
+            let name = j
+                .path
+                .file_name()
+                .and_then(|n| n.to_str())
+                .with_context(|| format!("{}: not a journal's name", j.path.display()))?;
+            let manifest = JournalManifest {
+                journal: name.to_string(),
+                poses: j.mark.poses,
+                bytes: j.mark.bytes,
+            };
+            let json = serde_json::to_vec_pretty(&manifest).context("encoding journal.json")?;
+            write_atomic(&dir.join(JOURNAL_MANIFEST), &json)
+                .with_context(|| format!("writing {}", dir.join(JOURNAL_MANIFEST).display()))?;
+        }
+    }
     for (name, bytes) in o.extras {
         let p = dir.join(name);
-        crate::io::atomic::write_atomic(&p, bytes)
-            .with_context(|| format!("writing {}", p.display()))?;
+        write_atomic(&p, bytes).with_context(|| format!("writing {}", p.display()))?;
+    }
+    for (name, from) in o.copies {
+        copy_journal(from, None, &dir.join(name))?;
     }
     Ok(o.file_names().into_iter().map(String::from).collect())
+}
+
+/// Streams the whole lines of the journal `from` (up to `limit` bytes)
+/// into the file `to`, atomically.
+fn copy_journal(from: &Path, limit: Option<u64>, to: &Path) -> anyhow::Result<()> {
+    write_atomic_with(to, |w| {
+        journal::copy_lines(from, limit, w)
+            .map_err(io::Error::other)
+            .map(|_| ())
+    })
+    .with_context(|| format!("writing {} from {}", to.display(), from.display()))
+}
+
+/// Removes the journals in `out_dir` that none of the kept generations
+/// `kept` refers to (a fresh run's journal replaces the last run's once
+/// no generation of it is left).
+fn remove_unused_journals(out_dir: &Path, kept: &[PathBuf]) {
+    let used: Vec<String> = kept
+        .iter()
+        .filter_map(|g| read_manifest(g).ok().flatten())
+        .map(|m| m.journal)
+        .collect();
+    let Ok(entries) = fs::read_dir(out_dir) else {
+        return;
+    };
+    for e in entries.flatten() {
+        let name = e.file_name();
+        let Some(name) = name.to_str() else { continue };
+        if is_journal_name(name) && !used.iter().any(|u| u == name) {
+            let _ = fs::remove_file(e.path());
+        }
+    }
+}
+
+/// `trajectory.NNNNNNNN.journal`: the name a run's journal gets, NNNNNNNN
+/// the first generation the run writes.
+pub fn journal_name(first_generation: u64) -> String {
+    format!("trajectory.{first_generation:08}.journal")
+}
+
+fn is_journal_name(name: &str) -> bool {
+    name.strip_prefix("trajectory.")
+        .and_then(|r| r.strip_suffix(".journal"))
+        .is_some_and(|d| !d.is_empty() && d.bytes().all(|b| b.is_ascii_digit()))
+}
+
+/// The path of a new run's journal in `out_dir`: named for the next
+/// generation, which no generation there refers to yet.
+pub fn new_journal_path(out_dir: &Path) -> PathBuf {
+    let n = generations(&out_dir.join(GEN_DIR))
+        .last()
+        .map_or(1, |&(g, _)| g + 1);
+    out_dir.join(journal_name(n))
+}
+
+/// A generation's `journal.json`, if it has one.
+fn read_manifest(dir: &Path) -> anyhow::Result<Option<JournalManifest>> {
+    let p = dir.join(JOURNAL_MANIFEST);
+    if !p.is_file() {
+        return Ok(None);
+    }
+    let text = fs::read(&p).with_context(|| format!("reading {}", p.display()))?;
+    let m: JournalManifest =
+        serde_json::from_slice(&text).with_context(|| format!("in {}", p.display()))?;
+    ensure!(
+        is_journal_name(&m.journal),
+        "{}: {:?} is not a journal's name",
+        p.display(),
+        m.journal
+    );
+    Ok(Some(m))
 }
 
 /// The finished generations under `gens`, oldest first.
@@ -237,14 +420,17 @@ pub enum Presence {
 /// Looks for a checkpoint's files in `out_dir`.
 pub fn presence(out_dir: &Path) -> Presence {
     let dir = checkpoint_dir(out_dir);
-    let missing: Vec<&'static str> = CHECKPOINT_FILES
+    let mut missing: Vec<&'static str> = CHECKPOINT_FILES
         .iter()
         .copied()
         .filter(|f| !dir.join(f).is_file())
         .collect();
+    if !dir.join(JOURNAL_MANIFEST).is_file() && !dir.join("trajectory.tum").is_file() {
+        missing.push("trajectory.tum");
+    }
     match missing.len() {
         0 => Presence::Complete,
-        n if n == CHECKPOINT_FILES.len() => Presence::Absent,
+        n if n == CHECKPOINT_FILES.len() + 1 => Presence::Absent,
         _ => Presence::Partial(missing),
     }
 }
@@ -256,7 +442,90 @@ pub struct Checkpoint {
     pub dir: PathBuf,
     pub laser: LoadedMap,
     pub fused: LoadedMap,
-    pub trajectory: Vec<(Stamp, Pose2)>,
+    pub trajectory: CheckpointTrajectory,
+}
+
+/// A checkpoint's trajectory, read through once (never held whole).
+#[derive(Clone, Debug, PartialEq)]
+pub struct CheckpointTrajectory {
+    pub poses: u64,
+    pub last: Option<(Stamp, Pose2)>,
+    pub source: TrajectorySource,
+}
+
+/// Where a checkpoint's trajectory lies.
+#[derive(Clone, Debug, PartialEq)]
+pub enum TrajectorySource {
+    /// The first `mark` of this journal.
+    Journal { path: PathBuf, mark: Mark },
+    /// A whole TUM file (a last generation, or a directory from before
+    /// journals) of which these whole lines are read.
+    Tum { path: PathBuf, mark: Mark },
+}
+
+impl TrajectorySource {
+    /// The file and how much of it is the trajectory.
+    pub fn file(&self) -> (&Path, Mark) {
+        match self {
+            TrajectorySource::Journal { path, mark } | TrajectorySource::Tum { path, mark } => {
+                (path, *mark)
+            }
+        }
+    }
+}
+
+/// The trajectory of the current generation in `out_dir` (what a reader
+/// sees: exactly that generation's poses), streamed into `each`.
+pub fn for_each_pose(out_dir: &Path, each: impl FnMut(Stamp, Pose2)) -> anyhow::Result<u64> {
+    let t = read_trajectory(&checkpoint_dir(out_dir), out_dir)?;
+    let (path, mark) = t.source.file();
+    Ok(journal::for_each(path, Some(mark.bytes), each)?.mark.poses)
+}
+
+/// The trajectory of the current generation in `out_dir`, whole: for
+/// tests and tools.
+pub fn read_poses(out_dir: &Path) -> anyhow::Result<Vec<(Stamp, Pose2)>> {
+    let mut v = Vec::new();
+    for_each_pose(out_dir, |t, p| v.push((t, p)))?;
+    Ok(v)
+}
+
+/// The trajectory of the generation in `dir`: its journal's prefix where
+/// it records one, else its `trajectory.tum`.
+fn read_trajectory(dir: &Path, out_dir: &Path) -> anyhow::Result<CheckpointTrajectory> {
+    let mut last = None;
+    let source = match read_manifest(dir)? {
+        Some(m) => {
+            let path = out_dir.join(&m.journal);
+            let r = journal::for_each(&path, Some(m.bytes), |t, p| last = Some((t, p)))?;
+            let mark = Mark {
+                poses: m.poses,
+                bytes: m.bytes,
+            };
+            ensure!(
+                r.mark == mark,
+                "{}: {} poses in {} bytes where {} records {} in {}",
+                path.display(),
+                r.mark.poses,
+                r.mark.bytes,
+                dir.join(JOURNAL_MANIFEST).display(),
+                m.poses,
+                m.bytes
+            );
+            TrajectorySource::Journal { path, mark }
+        }
+        None => {
+            let path = dir.join("trajectory.tum");
+            let r = journal::for_each(&path, None, |t, p| last = Some((t, p)))?;
+            TrajectorySource::Tum { path, mark: r.mark }
+        }
+    };
+    let (_, mark) = source.file();
+    Ok(CheckpointTrajectory {
+        poses: mark.poses,
+        last,
+        source,
+    })
 }
 
 /// Reads the checkpoint in `out_dir`; errors name the file.
@@ -264,7 +533,7 @@ pub fn read(out_dir: &Path) -> anyhow::Result<Checkpoint> {
     let dir = checkpoint_dir(out_dir);
     let laser = mapfile::read_ros_map(&dir.join("laser.yaml"))?;
     let fused = mapfile::read_ros_map(&dir.join("fused.yaml"))?;
-    let trajectory = tum::read(&dir.join("trajectory.tum"))?;
+    let trajectory = read_trajectory(&dir, out_dir)?;
     ensure!(
         (laser.meta.resolution_m - fused.meta.resolution_m).abs() <= 1e-9 * laser.meta.resolution_m,
         "{}: the laser and fused maps have different resolutions ({} m, {} m)",
@@ -406,7 +675,8 @@ mod tests {
                 &Outputs {
                     laser: &l,
                     fused: Some(&l),
-                    trajectory: &traj,
+                    trajectory: Trajectory::Poses(&traj),
+                    copies: &[],
                     extras: &[],
                 },
             )
@@ -415,7 +685,7 @@ mod tests {
         }
         assert_eq!(presence(&d), Presence::Complete);
         let c = read(&d).expect("read");
-        assert_eq!(c.trajectory.len(), 1);
+        assert_eq!(c.trajectory.poses, 1);
         // The latest generation's map: occupied at (4, 0).
         assert_eq!(
             c.laser.class_at(4.0 * 0.05 + 0.01, 0.01),
@@ -438,7 +708,8 @@ mod tests {
         let ok = Outputs {
             laser: &l,
             fused: Some(&l),
-            trajectory: &traj,
+            trajectory: Trajectory::Poses(&traj),
+            copies: &[],
             extras: &[],
         };
         write(&d, &ok).expect("first");
@@ -450,7 +721,8 @@ mod tests {
         let bad = Outputs {
             laser: &l2,
             fused: Some(&l2),
-            trajectory: &traj2,
+            trajectory: Trajectory::Poses(&traj2),
+            copies: &[],
             extras: &[("../escape", b"x".to_vec())],
         };
         assert!(write(&d, &bad).is_err());
@@ -474,14 +746,15 @@ mod tests {
         mapfile::write_ros_map(&d, "fused", &l).expect("fused");
         tum::write(&d.join("trajectory.tum"), &[(Stamp(9), Pose2::IDENTITY)]).expect("tum");
         assert_eq!(presence(&d), Presence::Complete);
-        assert_eq!(read(&d).expect("old layout").trajectory.len(), 1);
+        assert_eq!(read(&d).expect("old layout").trajectory.poses, 1);
         let traj = [(Stamp(10), Pose2::IDENTITY), (Stamp(11), Pose2::IDENTITY)];
         write(
             &d,
             &Outputs {
                 laser: &l,
                 fused: Some(&l),
-                trajectory: &traj,
+                trajectory: Trajectory::Poses(&traj),
+                copies: &[],
                 extras: &[("summary.json", b"{}".to_vec())],
             },
         )
@@ -490,7 +763,7 @@ mod tests {
             .expect("meta")
             .file_type()
             .is_symlink());
-        assert_eq!(read(&d).expect("new layout").trajectory.len(), 2);
+        assert_eq!(read(&d).expect("new layout").trajectory.poses, 2);
         assert_eq!(fs::read(d.join("summary.json")).expect("summary"), b"{}");
         fs::remove_dir_all(&d).ok();
     }
@@ -505,7 +778,8 @@ mod tests {
             &Outputs {
                 laser: &l,
                 fused: None,
-                trajectory: &traj,
+                trajectory: Trajectory::Poses(&traj),
+                copies: &[],
                 extras: &[],
             },
         )

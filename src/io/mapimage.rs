@@ -10,6 +10,7 @@
 //! through [`crate::io::atomic`]. Text is drawn with a 3 × 5 pixel font of
 //! the few characters the labels need.
 
+use std::collections::HashSet;
 use std::path::Path;
 
 use anyhow::{ensure, Context};
@@ -54,6 +55,15 @@ pub struct PngLayout {
 impl PngLayout {
     /// The layout for `map` and `trajectory` (the image covers both).
     pub fn of(map: &OccupancyGrid, trajectory: &[Pose2]) -> PngLayout {
+        PngLayout::traced(map, trajectory, None)
+    }
+
+    /// The layout for `map`, `trajectory` and the older path `trace`.
+    pub fn traced(
+        map: &OccupancyGrid,
+        trajectory: &[Pose2],
+        trace: Option<&PathTrace>,
+    ) -> PngLayout {
         let mut rect = map.bounds().unwrap_or(CellRect {
             min: CellIndex::new(0, 0),
             max: CellIndex::new(0, 0),
@@ -67,6 +77,9 @@ impl PngLayout {
         for p in trajectory {
             let c = map.cell_of(p.x_m, p.y_m);
             rect = rect.union(&CellRect { min: c, max: c });
+        }
+        if let Some(b) = trace.and_then(|t| t.bounds) {
+            rect = rect.union(&b);
         }
         let long = rect.width().max(rect.height()).max(1);
         let scale = (TARGET_LONG_SIDE_PX / long).clamp(1, MAX_SCALE);
@@ -100,6 +113,68 @@ impl PngLayout {
     /// Height of the map part (the strip is below it).
     fn map_height(&self) -> usize {
         self.rect.height() * self.scale
+    }
+}
+
+/// The path drawn on the PNG where the trajectory is not held whole: the
+/// cells (of the map's size) that the path between consecutive poses
+/// crossed. It grows with the area driven over, never with the run's
+/// length (a robot going round the same rooms for a week adds nothing).
+#[derive(Clone, Debug)]
+pub struct PathTrace {
+    cell_m: f64,
+    cells: HashSet<(i32, i32)>,
+    bounds: Option<CellRect>,
+    last: Option<(f64, f64)>,
+}
+
+/// The most cells one step between two poses adds (a jump across a wild
+/// pose is not drawn past this).
+const MAX_TRACE_STEP_CELLS: usize = 4096;
+
+impl PathTrace {
+    pub fn new(cell_m: f64) -> PathTrace {
+        PathTrace {
+            cell_m: cell_m.max(1e-6),
+            cells: HashSet::new(),
+            bounds: None,
+            last: None,
+        }
+    }
+
+    /// Adds the next pose: the cells on the line from the previous one.
+    pub fn add(&mut self, p: &Pose2) {
+        let to = (p.x_m, p.y_m);
+        if !(to.0.is_finite() && to.1.is_finite()) {
+            return;
+        }
+        let from = self.last.unwrap_or(to);
+        self.last = Some(to);
+        let d = (to.0 - from.0).hypot(to.1 - from.1);
+        let n = ((2.0 * d / self.cell_m).ceil() as usize).min(MAX_TRACE_STEP_CELLS);
+        for k in 0..=n {
+            let f = if n == 0 { 1.0 } else { k as f64 / n as f64 };
+            let x = from.0 + f * (to.0 - from.0);
+            let y = from.1 + f * (to.1 - from.1);
+            let c = (
+                (x / self.cell_m).floor().clamp(-1e9, 1e9) as i32,
+                (y / self.cell_m).floor().clamp(-1e9, 1e9) as i32,
+            );
+            if self.cells.insert(c) {
+                let ci = CellIndex::new(c.0, c.1);
+                let r = CellRect { min: ci, max: ci };
+                self.bounds = Some(self.bounds.map_or(r, |b| b.union(&r)));
+            }
+        }
+    }
+
+    /// Cells in the trace.
+    pub fn len(&self) -> usize {
+        self.cells.len()
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.cells.is_empty()
     }
 }
 
@@ -240,7 +315,19 @@ pub fn write_png(
     laser_only: Option<&OccupancyGrid>,
     trajectory: &[Pose2],
 ) -> anyhow::Result<()> {
-    let layout = PngLayout::of(map, trajectory);
+    write_png_traced(path, map, laser_only, trajectory, None)
+}
+
+/// [`write_png`] with the path also drawn from `trace` (the cells a
+/// trajectory crossed, where the trajectory itself is not held).
+pub fn write_png_traced(
+    path: &Path,
+    map: &OccupancyGrid,
+    laser_only: Option<&OccupancyGrid>,
+    trajectory: &[Pose2],
+    trace: Option<&PathTrace>,
+) -> anyhow::Result<()> {
+    let layout = PngLayout::traced(map, trajectory, trace);
     let (w, h) = (layout.width, layout.height);
     ensure!(
         w.checked_mul(h).is_some_and(|n| n <= MAX_IMAGE_PIXELS),
@@ -266,6 +353,26 @@ pub fn write_png(
     }
     // The trajectory, about a third of a cell wide (at least a pixel).
     let thick = (s / 3).max(1);
+    if let Some(trace) = trace {
+        let centre = |c: (i32, i32)| {
+            layout.point_pixel(
+                (f64::from(c.0) + 0.5) * trace.cell_m,
+                (f64::from(c.1) + 0.5) * trace.cell_m,
+            )
+        };
+        for &c in &trace.cells {
+            let a = centre(c);
+            cv.line(a, a, thick, PNG_TRAJECTORY);
+            // Joined to the neighbours it touches, so the path reads as a
+            // line: each pair once.
+            for d in [(1, 0), (0, 1), (1, 1), (1, -1)] {
+                let n = (c.0 + d.0, c.1 + d.1);
+                if trace.cells.contains(&n) {
+                    cv.line(a, centre(n), thick, PNG_TRAJECTORY);
+                }
+            }
+        }
+    }
     let pts: Vec<(i64, i64)> = trajectory
         .iter()
         .map(|p| layout.point_pixel(p.x_m, p.y_m))

@@ -8,6 +8,7 @@ pub mod carmen;
 pub mod carmen_write;
 pub mod checkpoint;
 pub mod eval;
+pub mod journal;
 pub mod lines;
 pub mod mapfile;
 pub mod mapimage;

@@ -55,27 +55,46 @@ pub fn write(path: &Path, poses: &[(Stamp, Pose2)]) -> io::Result<()> {
     })
 }
 
+/// Parses one TUM line (numbered `n` in the error): `None` for a blank line
+/// or a `#` comment; otherwise eight numbers, or the error names the line.
+pub fn parse_line(n: usize, line: &str) -> anyhow::Result<Option<(Stamp, Pose2)>> {
+    let line = line.trim();
+    if line.is_empty() || line.starts_with('#') {
+        return Ok(None);
+    }
+    let tok: Vec<&str> = line.split_ascii_whitespace().collect();
+    anyhow::ensure!(
+        tok.len() == 8,
+        "line {n}: expected 8 fields (timestamp x y z qx qy qz qw), found {}",
+        tok.len()
+    );
+    pose_of(n, &tok).map(Some)
+}
+
+fn pose_of(n: usize, tok: &[&str]) -> anyhow::Result<(Stamp, Pose2)> {
+    let t = parse_stamp(tok[0]).with_context(|| format!("line {n}: bad timestamp {:?}", tok[0]))?;
+    let mut v = [0.0f64; 7];
+    for (k, s) in tok[1..].iter().enumerate() {
+        v[k] = s
+            .parse::<f64>()
+            .ok()
+            .filter(|x| x.is_finite())
+            .with_context(|| format!("line {n}: field {}: bad number {s:?}", k + 2))?;
+    }
+    let [x, y, _z, qx, qy, qz, qw] = v;
+    // Yaw of a general quaternion (z-y-x convention); for a planar one
+    // this is 2·atan2(qz, qw).
+    let yaw = (2.0 * (qw * qz + qx * qy)).atan2(1.0 - 2.0 * (qy * qy + qz * qz));
+    Ok((t, Pose2::new(x, y, yaw)))
+}
+
 /// Parses TUM text. Blank lines and `#` comments are skipped; any other line
 /// must have eight numbers, or the error names its line number.
 pub fn parse(text: &str) -> anyhow::Result<Vec<(Stamp, Pose2)>> {
     let mut out = Vec::new();
     for rec in records(text, 8, "timestamp x y z qx qy qz qw") {
         let (n, tok) = rec?;
-        let t =
-            parse_stamp(tok[0]).with_context(|| format!("line {n}: bad timestamp {:?}", tok[0]))?;
-        let mut v = [0.0f64; 7];
-        for (k, s) in tok[1..].iter().enumerate() {
-            v[k] = s
-                .parse::<f64>()
-                .ok()
-                .filter(|x| x.is_finite())
-                .with_context(|| format!("line {n}: field {}: bad number {s:?}", k + 2))?;
-        }
-        let [x, y, _z, qx, qy, qz, qw] = v;
-        // Yaw of a general quaternion (z-y-x convention); for a planar one
-        // this is 2·atan2(qz, qw).
-        let yaw = (2.0 * (qw * qz + qx * qy)).atan2(1.0 - 2.0 * (qy * qy + qz * qz));
-        out.push((t, Pose2::new(x, y, yaw)));
+        out.push(pose_of(n, &tok)?);
     }
     Ok(out)
 }

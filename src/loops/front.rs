@@ -246,6 +246,20 @@ impl LoopFront {
         self.correction_at(k).compose(online)
     }
 
+    /// The latest solution's corrections, owned, for whoever has only the
+    /// online poses (the writer streaming the journal): the `j`-th pose of
+    /// a trajectory whose first `first` poses came before this frontend
+    /// (a checkpoint's) is corrected as [`corrected`](Self::corrected)
+    /// corrects the `(j - first)`-th scan.
+    pub fn corrections(&self, first: u64) -> Corrections {
+        let solved = self.solution.poses.len().min(self.node_online.len());
+        Corrections {
+            first,
+            per_node: (0..solved).map(|k| self.correction_at(k)).collect(),
+            scan_node: self.scan_node.clone(),
+        }
+    }
+
     /// Scans seen.
     pub fn scans(&self) -> usize {
         self.scan_node.len()
@@ -269,5 +283,30 @@ impl LoopFront {
             let s = b.finish();
             self.solution = s;
         }
+    }
+}
+
+/// A solution's corrections by scan: see [`LoopFront::corrections`].
+#[derive(Clone, Debug, Default)]
+pub struct Corrections {
+    first: u64,
+    per_node: Vec<Pose2>,
+    scan_node: Vec<u32>,
+}
+
+impl Corrections {
+    /// The optimised pose of the trajectory's `j`-th pose `online`.
+    pub fn apply(&self, j: u64, online: &Pose2) -> Pose2 {
+        let Some(i) = j.checked_sub(self.first) else {
+            return *online;
+        };
+        let Some(last) = self.per_node.len().checked_sub(1) else {
+            return *online;
+        };
+        let k = usize::try_from(i)
+            .ok()
+            .and_then(|i| self.scan_node.get(i))
+            .map_or(last, |&k| (k as usize).min(last));
+        self.per_node[k].compose(online)
     }
 }

@@ -21,7 +21,7 @@
 //! Only the clock and the links are handed in; an [`Observer`] (the
 //! simulator's world: truth, bumpers, collisions) may watch either.
 
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::Arc;
 use std::thread;
@@ -40,7 +40,7 @@ use super::stats::Schedule;
 use super::status::StatusWorker;
 use super::summary::{RunSummary, SimReport};
 use super::workers::{ControlWorker, MappingWorker, NavDelta, NavFeed, PoseEstimate};
-use super::writer::{LastGeneration, WriteFn, Writer};
+use super::writer::{JournalStart, LastGeneration, WriteFn, Writer};
 use crate::config::Config;
 use crate::control::{ControlOutput, Controller, DriveMode, Plan};
 use crate::hal::clock::Clock;
@@ -105,12 +105,18 @@ pub trait Observer: Send {
     /// simulated time only: on the robot's threads the maps live on the
     /// mapping thread, and [`report`](Self::report) sees them at the end).
     fn after_mapping(&mut self, _now: Stamp, _pipeline: &Pipeline) {}
-    /// The figures for the summary, given the final maps and trajectory.
-    fn report(&self, _pipeline: &Pipeline) -> Option<SimReport> {
+    /// The figures for the summary, given the final maps and the
+    /// trajectory (in the `journal`, synced, read back streaming).
+    fn report(&mut self, _pipeline: &Pipeline, _journal: &Path) -> Option<SimReport> {
         None
     }
     /// More files for the last generation (by name).
     fn files(&self) -> Vec<(&'static str, Vec<u8>)> {
+        Vec::new()
+    }
+    /// More files for the last generation streamed from these journals
+    /// (by name).
+    fn copies(&self) -> Vec<(&'static str, PathBuf)> {
         Vec::new()
     }
 }
@@ -204,7 +210,7 @@ impl House {
         for p in checkpoint::remove_stale(&out) {
             info!(file = %p.display(), "removed a temp file left by an earlier run");
         }
-        let pipeline = resume_or_new(cfg, &spec, &notifier)?;
+        let (pipeline, journal) = resume_or_new(cfg, &spec, &notifier)?;
         let health = Arc::new(Health::new(clock.now()));
         let (router, outputs) = Router::new(256);
         let flags = router.flags.clone();
@@ -229,6 +235,7 @@ impl House {
             true,
             spec.write.clone(),
             relay.clone(),
+            journal,
         )?;
         let mut control = ControlWorker::new(
             Controller::new(cfg.control.clone()),
@@ -530,6 +537,21 @@ impl House {
         super::loops::rejoin(&mut mapping.pipeline, loops_thread);
         let record = finish_recording(&mut mapping, recorder);
         let _ = (cfg, health, status);
+        // The last poses into the journal, synced, before it is read back.
+        let handle = writer.handle();
+        let mut changes = Some(mapping.take_changes());
+        while let Some(c) = changes.take() {
+            if let Err(back) = handle.try_flush(c) {
+                changes = Some(back);
+                thread::sleep(Duration::from_millis(5));
+                relay.set(clock.now());
+            }
+        }
+        while handle.counters.flushes.load(Ordering::Acquire) == 0 && !writer.is_finished() {
+            thread::sleep(Duration::from_millis(5));
+            relay.set(clock.now());
+        }
+        drop(handle);
         let (last, job) = prepare_last(
             mapping,
             &control,
@@ -547,7 +569,7 @@ impl House {
         let mut job = Some(job);
         while let Some(j) = job.take() {
             if let Err(back) = handle.try_finish(j) {
-                job = Some(back);
+                job = Some(*back);
                 thread::sleep(Duration::from_millis(5));
                 relay.set(clock.now());
             }
@@ -677,6 +699,21 @@ impl House {
             t.abort();
         }
         let _ = (cfg, health, status);
+        // The last poses into the journal, synced, before it is read back.
+        let handle = writer.handle();
+        let mut changes = Some(mapping.take_changes());
+        while let Some(c) = changes.take() {
+            if let Err(back) = handle.try_flush(c) {
+                changes = Some(back);
+                tokio::time::sleep(Duration::from_millis(5)).await;
+                relay.set(clock.now());
+            }
+        }
+        while handle.counters.flushes.load(Ordering::Acquire) == 0 && !writer.is_finished() {
+            tokio::time::sleep(Duration::from_millis(5)).await;
+            relay.set(clock.now());
+        }
+        drop(handle);
         let (last, job) = prepare_last(
             mapping,
             &control,
@@ -695,7 +732,7 @@ impl House {
         let mut job = Some(job);
         while let Some(j) = job.take() {
             if let Err(back) = handle.try_finish(j) {
-                job = Some(back);
+                job = Some(*back);
                 tokio::time::sleep(Duration::from_millis(5)).await;
                 relay.set(clock.now());
             }
@@ -739,7 +776,7 @@ fn prepare_last<O: Observer>(
     mut mapping: MappingWorker,
     control: &ControlWorker,
     explore: Option<&ExploreWorker>,
-    observer: O,
+    mut observer: O,
     writer: &Writer,
     router: &RouterCounters,
     flags: &DeviceFlags,
@@ -748,7 +785,7 @@ fn prepare_last<O: Observer>(
 ) -> anyhow::Result<(Last<O>, LastGeneration)> {
     // The final solve and the maps redrawn at it (with loop closure).
     mapping.pipeline.finish_loops();
-    let sim = observer.report(&mapping.pipeline);
+    let sim = observer.report(&mapping.pipeline, writer.handle().journal_path());
     let mut summary = RunSummary::collect(
         started.elapsed(),
         &mapping,
@@ -761,19 +798,15 @@ fn prepare_last<O: Observer>(
     );
     summary.record = record;
     let mut extras = observer.files();
-    if mapping.pipeline.loops().is_some() {
-        let mut online = Vec::new();
-        for (t, p) in mapping.pipeline.trajectory() {
-            // Writing into a Vec cannot fail.
-            let _ = crate::io::tum::write_line(&mut online, *t, p);
-        }
-        extras.push(("trajectory-online.tum", online));
-    }
     extras.push(("summary.json", summary.to_json()?));
+    // With loop closure, trajectory.tum is the journal through the
+    // solution's corrections and trajectory-online.tum the journal's own.
     let job = LastGeneration {
         changes: mapping.take_changes(),
         closed: mapping.pipeline.closed_outputs().map(Box::new),
+        corrections: mapping.pipeline.corrections().map(Box::new),
         extras,
+        copies: observer.copies(),
     };
     Ok((
         Last {
@@ -891,8 +924,13 @@ fn route_forever(router: Router, events: DriverEvents, stop: StopFlag) {
 
 /// The pipeline the run maps with: the checkpoint's when resuming and one
 /// is there, else a new one.
-fn resume_or_new(cfg: &Config, spec: &Spec, notifier: &Notifier) -> anyhow::Result<Pipeline> {
+fn resume_or_new(
+    cfg: &Config,
+    spec: &Spec,
+    notifier: &Notifier,
+) -> anyhow::Result<(Pipeline, JournalStart)> {
     let mut pipeline = Pipeline::new(cfg.pipeline_config());
+    let mut journal = JournalStart::New;
     let dir = &spec.out_dir;
     match (spec.resume, checkpoint::presence(dir)) {
         (true, Presence::Complete) => {
@@ -908,6 +946,7 @@ fn resume_or_new(cfg: &Config, spec: &Spec, notifier: &Notifier) -> anyhow::Resu
             let r = pipeline
                 .resume(&ckpt, &RelocaliseConfig::default())
                 .with_context(again)?;
+            journal = JournalStart::Continue(ckpt.trajectory.source.clone());
             info!(
                 poses = r.poses,
                 laser_occupied = r.laser_cells.0,
@@ -938,5 +977,5 @@ fn resume_or_new(cfg: &Config, spec: &Spec, notifier: &Notifier) -> anyhow::Resu
             "the output directory holds a checkpoint; this run replaces it (--resume continues it)"
         ),
     }
-    Ok(pipeline)
+    Ok((pipeline, journal))
 }

@@ -4,13 +4,14 @@
 //! HAL's mock Magellan base and mock LMS 291 measuring it on in-memory links
 //! (the real drivers on the other ends), and the world's part the mocks
 //! cannot play, as an [`Observer`] of the run: it presses the bumpers on
-//! contact, counts collisions, records the true trajectory and scores the
-//! estimate against it. Everything else is the shared [`House`]: in
+//! contact, counts collisions, records the true trajectory (streamed to
+//! `truth.journal` in the output directory, never held whole) and scores
+//! the estimate against it at the end, reading both back from disk. Everything else is the shared [`House`]: in
 //! simulated time by default (one tokio runtime with a paused clock, so a
 //! run is deterministic and as fast as the CPU allows), or on the robot's
 //! threads in real time.
 
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
 use std::sync::atomic::AtomicBool;
 use std::sync::Arc;
 use std::time::Duration;
@@ -31,7 +32,7 @@ use crate::hal::lms2xx::mock::{MockLms, MockLmsConfig};
 use crate::hal::rflex::{MockBase, MockBaseConfig, MockBaseHandle};
 use crate::hal::sample::{wrap_angle, Pose2, Stamp, VelocityCommand};
 use crate::hal::transport::{MemLink, MemLinkHandle};
-use crate::io::tum;
+use crate::io::journal::{self, JournalReader, JournalWriter};
 use crate::pipeline::Pipeline;
 use crate::record::RecordOptions;
 use crate::sim::score::{front_sonars, score_maps, ScoreParams};
@@ -75,6 +76,9 @@ pub struct SimOptions {
     /// End the run when exploration is done and the robot stands at the
     /// start (on by default; `duration` is then the most it may take).
     pub end_when_explored: bool,
+    /// Read the written trajectories back into [`SimOutcome`] (tests; on
+    /// by default). A soak leaves them on disk.
+    pub load_trajectories: bool,
 }
 
 impl SimOptions {
@@ -99,22 +103,27 @@ impl SimOptions {
             keep_commands: true,
             memory_every: None,
             end_when_explored: true,
+            load_trajectories: true,
         }
     }
 }
 
-/// What a simulated run leaves behind, for tests.
+/// What a simulated run leaves behind, for tests. The trajectories are
+/// read back from the files written (empty unless
+/// [`SimOptions::load_trajectories`]).
 pub struct SimOutcome {
     pub summary: RunSummary,
     /// The estimated trajectory (map frame = the start pose's frame),
-    /// optimised when loops were closed.
+    /// optimised when loops were closed: `trajectory.tum`.
     pub trajectory: Vec<(Stamp, Pose2)>,
-    /// The frontend's own estimates (the same without loop closure).
+    /// The frontend's own estimates (the same without loop closure):
+    /// `trajectory-online.tum`, or `trajectory.tum` without one.
     pub trajectory_online: Vec<(Stamp, Pose2)>,
     /// Accepted loops (empty without loop closure): the stamps of the two
     /// key scans and the second's pose in the first's frame.
     pub loops: Vec<(Stamp, Stamp, Pose2)>,
-    /// The true trajectory in the same frame, every [`TRUTH_PERIOD`].
+    /// The true trajectory in the same frame, every [`TRUTH_PERIOD`]:
+    /// `truth.tum`.
     pub truth: Vec<(Stamp, Pose2)>,
     /// Commands the control loop sent, with their times (empty unless
     /// [`SimOptions::keep_commands`]).
@@ -132,7 +141,7 @@ pub fn run_sim(cfg: &Config, opts: &SimOptions) -> anyhow::Result<SimOutcome> {
         let clock: Arc<dyn Clock> = Arc::new(MonotonicClock::new());
         let (spec, observer) = prepare(cfg, opts, clock.clone())?;
         let done = House::build(cfg, spec, clock)?.run_threads(observer)?;
-        return Ok(outcome(done));
+        return outcome(done, opts.load_trajectories);
     }
     let rt = tokio::runtime::Builder::new_current_thread()
         .enable_all()
@@ -150,27 +159,41 @@ pub fn run_sim(cfg: &Config, opts: &SimOptions) -> anyhow::Result<SimOutcome> {
             wall_s = done.summary.wall_time_s,
             "simulation finished"
         );
-        Ok(outcome(done))
+        outcome(done, opts.load_trajectories)
     })
 }
 
-fn outcome(done: super::house::Finished<WorldObserver>) -> SimOutcome {
-    SimOutcome {
+fn outcome(done: super::house::Finished<WorldObserver>, load: bool) -> anyhow::Result<SimOutcome> {
+    let dir = &done.written.dir;
+    let read = |name: &str| -> anyhow::Result<Vec<(Stamp, Pose2)>> {
+        let p = dir.join(name);
+        if !load || !p.is_file() {
+            return Ok(Vec::new());
+        }
+        journal::read_all(&p, None)
+    };
+    let trajectory = read("trajectory.tum")?;
+    let online = read("trajectory-online.tum")?;
+    Ok(SimOutcome {
         summary: done.summary,
-        trajectory: done.pipeline.optimised_trajectory(),
-        trajectory_online: done.pipeline.trajectory().to_vec(),
+        trajectory_online: if online.is_empty() {
+            trajectory.clone()
+        } else {
+            online
+        },
+        trajectory,
         loops: done
             .pipeline
             .loops()
             .and_then(|l| l.backend())
             .map(|b| b.loop_constraints())
             .unwrap_or_default(),
-        truth: done.observer.truth,
+        truth: read("truth.tum")?,
         commands: done.observer.commands,
         memory: done.observer.memory,
         files: done.written.files,
         pipeline: done.pipeline,
-    }
+    })
 }
 
 /// The world, the mock devices on in-memory links, and the observer.
@@ -243,6 +266,11 @@ fn prepare(
         cfg.robot_radius_m,
         cfg.mapping.grid.cell_size_m,
     );
+    std::fs::create_dir_all(&opts.out_dir)
+        .with_context(|| format!("creating {}", opts.out_dir.display()))?;
+    let truth_path = opts.out_dir.join(TRUTH_JOURNAL);
+    let truth = JournalWriter::create(&truth_path)
+        .with_context(|| format!("creating {}", truth_path.display()))?;
     let observer = WorldObserver {
         coverage: CoverageTrack::new(space),
         next_coverage: None,
@@ -258,7 +286,8 @@ fn prepare(
         radius_m: cfg.robot_radius_m,
         t0: None,
         last: Stamp::ZERO,
-        truth: Vec::new(),
+        truth,
+        truth_failed: false,
         samples: 0,
         commands: Vec::new(),
         keep_commands: opts.keep_commands,
@@ -295,7 +324,10 @@ struct WorldObserver {
     /// The first and the latest sample.
     t0: Option<Stamp>,
     last: Stamp,
-    truth: Vec<(Stamp, Pose2)>,
+    /// The true trajectory's journal, `truth.journal`.
+    truth: JournalWriter,
+    /// A write of it failed (warned once).
+    truth_failed: bool,
     /// Samples taken; every [`TRUTH_EVERY`]-th goes into `truth`.
     samples: u64,
     commands: Vec<(Stamp, VelocityCommand)>,
@@ -326,7 +358,11 @@ impl Observer for WorldObserver {
         self.world
             .update_people(self.world.now_s(), (pose.x_m, pose.y_m), self.radius_m);
         if self.samples.is_multiple_of(TRUTH_EVERY) {
-            self.truth.push((now, self.start_inv.compose(&pose)));
+            self.truth.append(&[(now, self.start_inv.compose(&pose))]);
+            // Out of memory every 64 KiB (about 15 simulated minutes).
+            if self.truth.buffered_bytes() >= 64 * 1024 {
+                self.write_truth();
+            }
         }
         self.samples += 1;
         if let Some(every) = self.memory_every {
@@ -399,9 +435,8 @@ impl Observer for WorldObserver {
         }
     }
 
-    fn report(&self, pipeline: &Pipeline) -> Option<SimReport> {
-        // Scored on the optimised poses when loops were closed.
-        let trajectory = pipeline.optimised_trajectory();
+    fn report(&mut self, pipeline: &Pipeline, estimate: &Path) -> Option<SimReport> {
+        self.write_truth();
         // The last look at the map: the run's final coverage.
         let mut coverage = self.coverage.clone();
         coverage.sample(
@@ -410,25 +445,26 @@ impl Observer for WorldObserver {
         );
         let end = self.base.true_pose();
         let speed = self.base.state().device.true_velocity;
-        // Trajectory error against the truth, at every estimated pose.
-        let (mut sq, mut sq_th, mut max, mut n) = (0.0, 0.0, 0.0f64, 0u64);
-        for (t, est) in &trajectory {
-            if let Some(tr) = truth_at(&self.truth, *t) {
-                let e = (est.x_m - tr.x_m).hypot(est.y_m - tr.y_m);
-                let eth = wrap_angle(est.theta_rad - tr.theta_rad);
-                sq += e * e;
-                sq_th += eth * eth;
-                max = max.max(e);
-                n += 1;
-            }
-        }
-        let nf = (n.max(1)) as f64;
+        // Scored on the optimised poses when loops were closed.
+        let corrections = pipeline.corrections();
+        let err = trajectory_error(estimate, self.truth.path(), |j, p| {
+            corrections.as_ref().map_or(*p, |c| c.apply(j, p))
+        })
+        .map_err(
+            |e| tracing::warn!(error = %format!("{e:#}"), "the trajectory could not be scored"),
+        )
+        .unwrap_or_default();
+        // The truth, read back thinned as the score thins it.
+        let truth = thinned(self.truth.path(), &self.score)
+            .map_err(|e| tracing::warn!(error = %format!("{e:#}"), "the true trajectory could not be read"))
+            .unwrap_or_default();
+        let nf = (err.n.max(1)) as f64;
         Some(SimReport {
             sim_time_s: self.t0.map_or(0.0, |t0| self.last.secs_since(t0)),
-            trajectory_rms_m: (sq / nf).sqrt(),
-            trajectory_max_m: max,
-            heading_rms_deg: (sq_th / nf).sqrt().to_degrees(),
-            poses_compared: n,
+            trajectory_rms_m: (err.sq / nf).sqrt(),
+            trajectory_max_m: err.max,
+            heading_rms_deg: (err.sq_th / nf).sqrt().to_degrees(),
+            poses_compared: err.n,
             collisions: self.collisions,
             true_wall_distance: self.true_wall.report(),
             coverage: coverage.final_report(pipeline.mapper().fused_map()),
@@ -437,7 +473,7 @@ impl Observer for WorldObserver {
             end_turn_radps: speed.omega_radps.abs(),
             maps: score_maps(
                 self.world.world(),
-                &self.truth,
+                &truth,
                 pipeline.mapper().laser_map(),
                 pipeline.mapper().fused_map(),
                 self.score.clone(),
@@ -445,14 +481,91 @@ impl Observer for WorldObserver {
         })
     }
 
-    fn files(&self) -> Vec<(&'static str, Vec<u8>)> {
-        let mut v = Vec::new();
-        for (t, p) in &self.truth {
-            // Writing into a Vec cannot fail.
-            let _ = tum::write_line(&mut v, *t, p);
-        }
-        vec![("truth.tum", v)]
+    fn copies(&self) -> Vec<(&'static str, PathBuf)> {
+        vec![("truth.tum", self.truth.path().to_path_buf())]
     }
+}
+
+impl WorldObserver {
+    /// Writes the buffered true poses into `truth.journal`.
+    fn write_truth(&mut self) {
+        if let Err(e) = self.truth.flush() {
+            if !self.truth_failed {
+                tracing::warn!(error = %e, file = %self.truth.path().display(), "the true trajectory could not be written");
+            }
+            self.truth_failed = true;
+        }
+    }
+}
+
+/// The name of the true trajectory's journal in the output directory.
+pub const TRUTH_JOURNAL: &str = "truth.journal";
+
+/// Sums of the trajectory's error against the truth.
+#[derive(Clone, Copy, Debug, Default)]
+struct TrajectoryError {
+    sq: f64,
+    sq_th: f64,
+    max: f64,
+    n: u64,
+}
+
+/// The error of every estimated pose in the journal `estimate` (the `j`-th
+/// through `correct`) against the truth in `truth`, interpolated at its
+/// stamp: both streamed, side by side in time.
+fn trajectory_error(
+    estimate: &Path,
+    truth: &Path,
+    correct: impl Fn(u64, &Pose2) -> Pose2,
+) -> anyhow::Result<TrajectoryError> {
+    let mut e = TrajectoryError::default();
+    let mut tr = JournalReader::open(truth, None)?;
+    // The truth at or before the pose's stamp, and the first after it.
+    let mut before: Option<(Stamp, Pose2)> = None;
+    let mut after = tr.next_pose()?.map(|(t, p, _)| (t, p));
+    let mut j = 0u64;
+    journal::for_each(estimate, None, |t, online| {
+        let est = correct(j, &online);
+        j += 1;
+        while let Some(a) = after.filter(|a| a.0 <= t) {
+            before = Some(a);
+            after = match tr.next_pose() {
+                Ok(next) => next.map(|(t, p, _)| (t, p)),
+                Err(err) => {
+                    tracing::warn!(error = %format!("{err:#}"), "the true trajectory ends early");
+                    None
+                }
+            };
+        }
+        let (Some((ta, a)), Some((tb, b))) = (before, after) else {
+            return;
+        };
+        let at = a.lerp(&b, t.secs_since(ta) / tb.secs_since(ta).max(1e-9));
+        let d = (est.x_m - at.x_m).hypot(est.y_m - at.y_m);
+        let dth = wrap_angle(est.theta_rad - at.theta_rad);
+        e.sq += d * d;
+        e.sq_th += dth * dth;
+        e.max = e.max.max(d);
+        e.n += 1;
+    })?;
+    Ok(e)
+}
+
+/// The true trajectory in `path`, a pose every `pose_step_m` of travel or
+/// `pose_turn_rad` of turn, as the map score thins it (so the score sees
+/// the same poses, and the run's length is not held).
+fn thinned(path: &Path, score: &ScoreParams) -> anyhow::Result<Vec<(Stamp, Pose2)>> {
+    let mut out: Vec<(Stamp, Pose2)> = Vec::new();
+    journal::for_each(path, None, |t, p| {
+        let keep = out.last().is_none_or(|(_, q)| {
+            (p.x_m - q.x_m).hypot(p.y_m - q.y_m) >= score.pose_step_m
+                || wrap_angle(p.theta_rad - q.theta_rad).abs() >= score.pose_turn_rad
+        });
+        if keep {
+            out.push((t, p));
+        }
+    })?;
+    Ok(out)
 }
 
 /// The true pose is looked at every 20 ms (contacts, bumpers) and kept
@@ -511,15 +624,6 @@ fn score_params(cfg: &Config, sim: &SimConfig) -> ScoreParams {
         sonar_critical_deg: sim.sonar_critical_angle_deg,
         ..ScoreParams::default()
     }
-}
-
-fn truth_at(truth: &[(Stamp, Pose2)], t: Stamp) -> Option<Pose2> {
-    let i = truth.partition_point(|(s, _)| *s <= t);
-    if i == 0 || i >= truth.len() {
-        return None;
-    }
-    let ((ta, a), (tb, b)) = (truth[i - 1], truth[i]);
-    Some(a.lerp(&b, t.secs_since(ta) / tb.secs_since(ta).max(1e-9)))
 }
 
 /// Which bumper bits a contact presses: the Magellan Pro's bumpers ring the
