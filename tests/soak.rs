@@ -98,3 +98,56 @@ fn a_short_soak_reports_its_samples_and_a_slope_and_writes_soak_json() {
     assert!(r.table().contains("MiB/h"), "{}", r.table());
     let _ = std::fs::remove_dir_all(&dir);
 }
+
+#[test]
+fn a_long_run_holds_only_a_recent_window_of_the_trajectory_and_writes_every_pose() {
+    use fusemap::pipeline::RECENT_POSES;
+    let world = World::default_world().expect("world");
+    let opts = SimOptions {
+        keep_commands: false,
+        end_when_explored: false,
+        load_trajectories: false,
+        ..SimOptions::new(world, Duration::from_secs(240), out_dir("bounded"))
+    };
+    let o = run_sim(&sim_config(), &opts).expect("sim");
+    let scans = o.summary.mapping.scans;
+    assert!(
+        scans > 3 * RECENT_POSES as u64,
+        "{scans} scans: long enough to outgrow the window"
+    );
+    // In memory: the window, nothing waiting for the writer.
+    assert!(
+        o.pipeline.poses_held() <= RECENT_POSES,
+        "{} poses held after {scans} scans",
+        o.pipeline.poses_held()
+    );
+    assert_eq!(o.pipeline.pose_count(), scans);
+    assert!(
+        o.trajectory.is_empty() && o.truth.is_empty(),
+        "left on disk"
+    );
+    // On disk: every pose, in order, the last the pipeline's last.
+    let written =
+        fusemap::io::tum::read(&opts.out_dir.join("trajectory.tum")).expect("trajectory.tum");
+    assert_eq!(written.len() as u64, scans);
+    assert!(written.windows(2).all(|w| w[0].0 < w[1].0));
+    let (t, p) = o.pipeline.last_pose().expect("a pose");
+    let (wt, wp) = *written.last().expect("poses");
+    assert!((wt.0 - t.0).abs() <= 500, "{wt:?} {t:?}");
+    assert!((wp.x_m - p.x_m).abs() < 1e-5 && (wp.y_m - p.y_m).abs() < 1e-5);
+    // The truth likewise, every 100 ms of the run.
+    let truth = fusemap::io::tum::read(&opts.out_dir.join("truth.tum")).expect("truth.tum");
+    let expected = 240.0 / TRUTH_PERIOD.as_secs_f64();
+    assert!(
+        (truth.len() as f64 - expected).abs() <= 2.0,
+        "{} true poses",
+        truth.len()
+    );
+    let sim = o.summary.sim.expect("sim report");
+    assert!(
+        sim.poses_compared + 3 >= scans,
+        "{} of {scans} scored",
+        sim.poses_compared
+    );
+    let _ = std::fs::remove_dir_all(&opts.out_dir);
+}

@@ -1,10 +1,14 @@
 //! The daemon's output directory: the maps written as whole generations,
 //! and a checkpoint read back to resume from.
 //!
-//! Owns the directory's layout and the order of its writes. Each write is a
-//! generation, `gen/NNNNNNNN/`, holding every file of that moment (both map
-//! pairs, `map.png`, `trajectory.tum`, and at the end of a run the summary
-//! and whatever else the caller adds). A generation is written into a temp
+//! Owns the directory's layout and the order of its writes (docs/outputs.md).
+//! Each write is a generation, `gen/NNNNNNNN/`, holding every file of that
+//! moment (both map pairs, `map.png`, the trajectory, and at the end of a
+//! run the summary and whatever else the caller adds). The trajectory of a
+//! running daemon is not copied into each generation: it lies in the run's
+//! append-only journal beside them ([`crate::io::journal`]), and each
+//! generation's `journal.json` records the prefix that belongs to it; the
+//! last generation also streams that prefix into `trajectory.tum`. A generation is written into a temp
 //! directory, each file fsync'd, and renamed into place whole; then the
 //! symlink `current` is swapped to it in one rename. The names people and
 //! nav2 open (`laser.yaml`, `fused.pgm`, ...) are symlinks at the top of the
@@ -801,6 +805,135 @@ mod tests {
             presence(&d),
             Presence::Partial(vec!["fused.yaml", "fused.pgm"])
         );
+        fs::remove_dir_all(&d).ok();
+    }
+
+    fn journal_poses(n: usize, from: usize) -> Vec<(Stamp, Pose2)> {
+        (from..from + n)
+            .map(|i| {
+                (
+                    Stamp(i as i64 * 1_000_000),
+                    Pose2::new(0.01 * i as f64, 0.0, 0.0),
+                )
+            })
+            .collect()
+    }
+
+    fn journal_outputs<'a>(
+        l: &'a OccupancyGrid,
+        j: &'a journal::JournalWriter,
+        trace: &'a PathTrace,
+        whole: bool,
+    ) -> Outputs<'a> {
+        Outputs {
+            laser: l,
+            fused: Some(l),
+            trajectory: Trajectory::Journal(JournalOutputs {
+                path: j.path(),
+                mark: j.synced(),
+                trace,
+                whole,
+                corrections: None,
+            }),
+            extras: &[],
+            copies: &[],
+        }
+    }
+
+    #[test]
+    fn a_generation_shows_exactly_its_own_poses_however_far_the_journal_grew() {
+        let d = scratch("journal-gens");
+        let l = grid(&[(1, 1)]);
+        let trace = PathTrace::new(0.05);
+        let mut j = journal::JournalWriter::create(&new_journal_path(&d)).expect("journal");
+        j.append(&journal_poses(5, 0));
+        j.sync().expect("sync");
+        write(&d, &journal_outputs(&l, &j, &trace, false)).expect("gen 1");
+        // The checkpoint has no trajectory.tum of its own, only its mark.
+        assert!(!d.join("current/trajectory.tum").exists());
+        assert_eq!(presence(&d), Presence::Complete);
+        // More poses land in the journal (synced, even), no new generation.
+        j.append(&journal_poses(7, 5));
+        j.sync().expect("sync");
+        let seen = read_poses(&d).expect("read");
+        assert_eq!(seen.len(), 5, "generation 1's poses only");
+        assert_eq!(seen[4].0, Stamp(4_000_000));
+        let c = read(&d).expect("checkpoint");
+        assert_eq!(c.trajectory.poses, 5);
+        assert_eq!(c.trajectory.last.map(|l| l.0), Some(Stamp(4_000_000)));
+        // The next generation: all twelve. The last one writes them out.
+        write(&d, &journal_outputs(&l, &j, &trace, false)).expect("gen 2");
+        assert_eq!(read_poses(&d).expect("read").len(), 12);
+        j.append(&journal_poses(3, 12));
+        write(&d, &journal_outputs(&l, &j, &trace, true)).expect("gen 3");
+        let tum = tum::read(&d.join("trajectory.tum")).expect("trajectory.tum");
+        assert_eq!(tum.len(), 12, "the synced poses, not the 3 buffered");
+        assert_eq!(tum, read_poses(&d).expect("read"));
+        fs::remove_dir_all(&d).ok();
+    }
+
+    #[test]
+    fn a_torn_journal_line_after_a_kill_is_skipped_and_resume_cuts_it_off() {
+        use std::io::Write as _;
+        let d = scratch("journal-torn");
+        let l = grid(&[(1, 1)]);
+        let trace = PathTrace::new(0.05);
+        let path = new_journal_path(&d);
+        let mut j = journal::JournalWriter::create(&path).expect("journal");
+        j.append(&journal_poses(4, 0));
+        j.sync().expect("sync");
+        write(&d, &journal_outputs(&l, &j, &trace, false)).expect("gen 1");
+        j.append(&journal_poses(2, 4));
+        j.sync().expect("sync");
+        drop(j);
+        // Killed in the middle of an append.
+        let mut f = fs::OpenOptions::new()
+            .append(true)
+            .open(&path)
+            .expect("open");
+        f.write_all(b"0.000006 0.06").expect("torn");
+        drop(f);
+        let whole = journal::for_each(&path, None, |_, _| {}).expect("read");
+        assert!(whole.torn);
+        assert_eq!(whole.mark.poses, 6, "the torn line is skipped");
+        let c = read(&d).expect("checkpoint");
+        assert_eq!(c.trajectory.poses, 4);
+        let TrajectorySource::Journal { path: p, mark } = &c.trajectory.source else {
+            panic!("a journal: {:?}", c.trajectory.source);
+        };
+        let mut j = journal::JournalWriter::resume(p, *mark).expect("resume");
+        j.append(&journal_poses(1, 100));
+        j.sync().expect("sync");
+        let all = journal::read_all(p, None).expect("read");
+        assert_eq!(all.len(), 5);
+        assert_eq!(all[4].0, Stamp(100_000_000));
+        fs::remove_dir_all(&d).ok();
+    }
+
+    #[test]
+    fn journals_no_kept_generation_refers_to_are_removed() {
+        let d = scratch("journal-prune");
+        let l = grid(&[(1, 1)]);
+        let trace = PathTrace::new(0.05);
+        let first = new_journal_path(&d);
+        let mut j = journal::JournalWriter::create(&first).expect("journal");
+        j.append(&journal_poses(2, 0));
+        j.sync().expect("sync");
+        write(&d, &journal_outputs(&l, &j, &trace, true)).expect("run 1");
+        // A new run: a new journal, named for its first generation.
+        let second = new_journal_path(&d);
+        assert_ne!(first, second);
+        let mut k = journal::JournalWriter::create(&second).expect("journal");
+        k.append(&journal_poses(3, 0));
+        k.sync().expect("sync");
+        write(&d, &journal_outputs(&l, &k, &trace, false)).expect("run 2, gen 1");
+        assert!(
+            first.exists(),
+            "the kept previous generation still refers to it"
+        );
+        write(&d, &journal_outputs(&l, &k, &trace, false)).expect("run 2, gen 2");
+        assert!(!first.exists(), "no kept generation refers to it");
+        assert_eq!(read_poses(&d).expect("read").len(), 3);
         fs::remove_dir_all(&d).ok();
     }
 }

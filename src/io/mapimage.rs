@@ -445,6 +445,25 @@ pub fn write_rgb_png(path: &Path, w: u32, h: u32, rgb: &[u8]) -> anyhow::Result<
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn a_path_trace_grows_with_the_area_driven_not_with_the_laps() {
+        let lap = |t: &mut PathTrace| {
+            for i in 0..400 {
+                let a = f64::from(i) / 400.0 * std::f64::consts::TAU;
+                t.add(&Pose2::new(2.0 * a.cos(), 2.0 * a.sin(), a));
+            }
+        };
+        let mut t = PathTrace::new(0.05);
+        lap(&mut t);
+        let one = t.len();
+        // A 2 m circle at 5 cm cells: about 2π·2/0.05 cells, 8-connected.
+        assert!((250..=600).contains(&one), "{one} cells");
+        for _ in 0..50 {
+            lap(&mut t);
+        }
+        assert_eq!(t.len(), one, "fifty more laps add no cell");
+    }
     use crate::mapping::GridParams;
 
     #[test]
