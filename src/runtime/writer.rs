@@ -23,6 +23,7 @@ use crossbeam_channel::{bounded, Receiver, Sender, TrySendError};
 use tracing::{info, warn};
 
 use crate::hal::clock::Clock;
+use crate::hal::sample::Pose2;
 use crate::io::checkpoint::{
     self, Correct, JournalOutputs, Outputs, Trajectory, TrajectorySource, Written,
 };
@@ -65,8 +66,6 @@ pub struct WriterCounters {
     pub busy: AtomicBool,
     /// Flush jobs done (whether or not the journal could be synced).
     pub flushes: AtomicU64,
-    /// Poses in the journal, fsynced.
-    pub poses_synced: AtomicU64,
 }
 
 /// The mapping loop's end of the writer.
@@ -167,9 +166,6 @@ impl Writer {
         let (tx, rx) = bounded::<Job>(1);
         let counters = Arc::new(WriterCounters::default());
         let journal = open_journal(&out_dir, &start)?;
-        counters
-            .poses_synced
-            .store(journal.synced().poses, Ordering::Relaxed);
         let journal_path = Arc::new(journal.path().to_path_buf());
         let c = counters.clone();
         let grid = grid.clone();
@@ -257,15 +253,14 @@ struct Mirror {
 impl Mirror {
     /// Applies the maps' changes and appends the poses to the journal
     /// (buffered); then syncs the journal.
-    fn apply(&mut self, c: &Changes, counters: &WriterCounters) -> std::io::Result<()> {
+    fn apply(&mut self, c: &Changes) -> std::io::Result<()> {
         self.laser.apply(&c.laser);
         self.fused.apply(&c.fused);
         self.journal.append(&c.poses);
         for (_, p) in &c.poses {
             self.trace.add(p);
         }
-        let m = self.journal.sync()?;
-        counters.poses_synced.store(m.poses, Ordering::Relaxed);
+        self.journal.sync()?;
         Ok(())
     }
 
@@ -319,7 +314,7 @@ fn serve(
             Job::Checkpoint(c) => {
                 // A journal that cannot be synced keeps its poses buffered
                 // for the next checkpoint; this one records what is durable.
-                if let Err(e) = m.apply(&c, counters) {
+                if let Err(e) = m.apply(&c) {
                     warn!(error = %e, journal = %m.journal.path().display(), "the trajectory journal could not be written; retried at the next checkpoint");
                 }
                 let o = m.outputs(None, with_fused, false, None, &[], &[]);
@@ -339,22 +334,21 @@ fn serve(
                 }
             }
             Job::Flush(c) => {
-                if let Err(e) = m.apply(&c, counters) {
+                if let Err(e) = m.apply(&c) {
                     warn!(error = %e, journal = %m.journal.path().display(), "the trajectory journal could not be written");
                 }
                 counters.flushes.fetch_add(1, Ordering::Release);
             }
             Job::Final(last) => {
                 let synced = m
-                    .apply(&last.changes, counters)
+                    .apply(&last.changes)
                     .with_context(|| format!("writing the journal {}", m.journal.path().display()));
                 let corrections = last
                     .closed
                     .as_ref()
                     .map(|c| &c.corrections)
                     .or(last.corrections.as_deref());
-                let apply =
-                    corrections.map(|c| move |j: u64, p: &crate::hal::sample::Pose2| c.apply(j, p));
+                let apply = corrections.map(|c| move |j: u64, p: &Pose2| c.apply(j, p));
                 let apply_ref = apply.as_ref().map(|f| f as Correct<'_>);
                 let o = m.outputs(
                     last.closed.as_deref(),
