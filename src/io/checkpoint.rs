@@ -215,14 +215,14 @@ pub fn write(out_dir: &Path, o: &Outputs<'_>) -> anyhow::Result<Written> {
 
 /// Writes every file of `o` into `dir`; returns their names.
 fn fill(dir: &Path, o: &Outputs<'_>) -> anyhow::Result<Vec<String>> {
-    for (name, _) in o
-        .extras
-        .iter()
-        .map(|(n, _)| (n, ()))
-        .chain(o.copies.iter().map(|(n, _)| (n, ())))
-    {
+    // Extras may only add names the generation does not write itself.
+    let added = o.extras.len() + o.copies.len();
+    let names = o.file_names();
+    let (own, more) = names.split_at(names.len() - added);
+    for name in more {
         ensure!(
             KNOWN_FILES.contains(name)
+                && !own.contains(name)
                 && !KNOWN_FILES[..6].contains(name)
                 && *name != JOURNAL_MANIFEST,
             "{name}: not an extra file the output directory knows"

@@ -6,7 +6,8 @@
 //! cannot play, as an [`Observer`] of the run: it presses the bumpers on
 //! contact, counts collisions, records the true trajectory (streamed to
 //! `truth.journal` in the output directory, never held whole) and scores
-//! the estimate against it at the end, reading both back from disk. Everything else is the shared [`House`]: in
+//! the estimate against it at the end, reading both back from disk
+//! (docs/outputs.md). Everything else is the shared [`House`]: in
 //! simulated time by default (one tokio runtime with a paused clock, so a
 //! run is deterministic and as fast as the CPU allows), or on the robot's
 //! threads in real time.
@@ -359,7 +360,7 @@ impl Observer for WorldObserver {
             .update_people(self.world.now_s(), (pose.x_m, pose.y_m), self.radius_m);
         if self.samples.is_multiple_of(TRUTH_EVERY) {
             self.truth.append(&[(now, self.start_inv.compose(&pose))]);
-            // Out of memory every 64 KiB (about 15 simulated minutes).
+            // Out to the file every 64 KiB (about 80 simulated seconds).
             if self.truth.buffered_bytes() >= 64 * 1024 {
                 self.write_truth();
             }
