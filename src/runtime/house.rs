@@ -21,7 +21,7 @@
 //! Only the clock and the links are handed in; an [`Observer`] (the
 //! simulator's world: truth, bumpers, collisions) may watch either.
 
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::Arc;
 use std::thread;
@@ -40,7 +40,7 @@ use super::stats::Schedule;
 use super::status::StatusWorker;
 use super::summary::{RunSummary, SimReport};
 use super::workers::{ControlWorker, MappingWorker, NavDelta, NavFeed, PoseEstimate};
-use super::writer::{LastGeneration, WriteFn, Writer};
+use super::writer::{JournalStart, LastGeneration, WriteFn, Writer};
 use crate::config::Config;
 use crate::control::{ControlOutput, Controller, DriveMode, Plan};
 use crate::hal::clock::Clock;
@@ -105,12 +105,18 @@ pub trait Observer: Send {
     /// simulated time only: on the robot's threads the maps live on the
     /// mapping thread, and [`report`](Self::report) sees them at the end).
     fn after_mapping(&mut self, _now: Stamp, _pipeline: &Pipeline) {}
-    /// The figures for the summary, given the final maps and trajectory.
-    fn report(&self, _pipeline: &Pipeline) -> Option<SimReport> {
+    /// The figures for the summary, given the final maps and the
+    /// trajectory (in the `journal`, synced, read back streaming).
+    fn report(&mut self, _pipeline: &Pipeline, _journal: &Path) -> Option<SimReport> {
         None
     }
     /// More files for the last generation (by name).
     fn files(&self) -> Vec<(&'static str, Vec<u8>)> {
+        Vec::new()
+    }
+    /// More files for the last generation streamed from these journals
+    /// (by name).
+    fn copies(&self) -> Vec<(&'static str, PathBuf)> {
         Vec::new()
     }
 }
@@ -209,7 +215,7 @@ impl House {
         for p in checkpoint::remove_stale(&out) {
             info!(file = %p.display(), "removed a temp file left by an earlier run");
         }
-        let pipeline = resume_or_new(cfg, &spec, &notifier)?;
+        let (pipeline, journal) = resume_or_new(cfg, &spec, &notifier)?;
         let health = Arc::new(Health::new(clock.now()));
         let (router, outputs) = Router::new(256);
         let flags = router.flags.clone();
@@ -234,6 +240,7 @@ impl House {
             true,
             spec.write.clone(),
             relay.clone(),
+            journal,
         )?;
         let mut control = ControlWorker::new(
             Controller::new(cfg.control.clone()),
@@ -511,11 +518,17 @@ impl House {
             .map_err(|_| anyhow::anyhow!("mapping thread panicked"))?;
         mapping.flush(clock.now());
         super::loops::rejoin(&mut mapping.pipeline, loops_thread);
+        // The writer's clock is the relay: keep it going while the writer
+        // takes the last poses into the journal, then the last generation,
+        // and writes it.
+        let mut flush = self.closing.flush(&mut mapping);
+        while !flush.done() {
+            thread::sleep(HAND_OVER_POLL);
+            relay.set(clock.now());
+        }
         let (last, mut hand_over) =
             self.closing
                 .last(mapping, &control, explore.as_ref(), observer)?;
-        // The writer's clock is the relay: keep it going while the writer
-        // takes the last generation and writes it.
         while !hand_over.done() {
             thread::sleep(HAND_OVER_POLL);
             relay.set(clock.now());
@@ -606,15 +619,20 @@ impl House {
             self.router.route(ev);
         }
         self.mapping.flush(clock.now());
+        // The writer works in the daemon's clock's time (a test's slow
+        // writer waits on it): let simulated time pass while it takes the
+        // last poses into the journal, the last generation, and writes it.
+        let mut flush = self.closing.flush(&mut self.mapping);
+        while !flush.done() {
+            tokio::time::sleep(HAND_OVER_POLL).await;
+            self.relay.set(clock.now());
+        }
         let (last, mut hand_over) =
             self.closing
                 .last(self.mapping, &self.control, self.explore.as_ref(), observer)?;
         for t in extra {
             t.abort();
         }
-        // The writer works in the daemon's clock's time (a test's slow
-        // writer waits on it): let simulated time pass while it takes the
-        // last generation and while it writes it.
         while !hand_over.done() {
             tokio::time::sleep(HAND_OVER_POLL).await;
             self.relay.set(clock.now());
@@ -662,6 +680,27 @@ impl ControlDue<'_> {
 /// the last generation.
 const HAND_OVER_POLL: Duration = Duration::from_millis(5);
 
+/// The last poses on their way into the journal.
+struct Flush<'a> {
+    writer: &'a Writer,
+    handle: super::writer::WriterHandle,
+    changes: Option<crate::pipeline::Changes>,
+}
+
+impl Flush<'_> {
+    /// One look, never blocking: hands the changes over if the writer
+    /// takes them now; true once it has synced a flush (or has stopped).
+    fn done(&mut self) -> bool {
+        if let Some(c) = self.changes.take() {
+            if let Err(back) = self.handle.try_flush(c) {
+                self.changes = Some(back);
+                return false;
+            }
+        }
+        self.handle.counters.flushes.load(Ordering::Acquire) > 0 || self.writer.is_finished()
+    }
+}
+
 /// The last generation on its way to the writer.
 struct HandOver {
     writer: Writer,
@@ -676,7 +715,7 @@ impl HandOver {
         if let Some(job) = self.job.take() {
             let taken = self.handle.as_ref().map(|h| h.try_finish(job));
             if let Some(Err(back)) = taken {
-                self.job = Some(back);
+                self.job = Some(*back);
                 return false;
             }
             self.handle = None;
@@ -707,6 +746,17 @@ struct Last<O> {
 }
 
 impl Closing {
+    /// The last poses on their way into the journal: poll
+    /// [`Flush::done`] until the writer has taken and synced them (or has
+    /// stopped), before the last generation reads the journal back.
+    fn flush(&self, mapping: &mut MappingWorker) -> Flush<'_> {
+        Flush {
+            writer: &self.writer,
+            handle: self.writer.handle(),
+            changes: Some(mapping.take_changes()),
+        }
+    }
+
     /// The last steps of every run once the loops and drivers have
     /// stopped: the recording closed, the summary, and the last generation
     /// (the last changes, the summary, the observer's files) on its way to
@@ -716,13 +766,13 @@ impl Closing {
         mut mapping: MappingWorker,
         control: &ControlWorker,
         explore: Option<&ExploreWorker>,
-        observer: O,
+        mut observer: O,
     ) -> anyhow::Result<(Last<O>, HandOver)> {
         let record = finish_recording(&mut mapping, self.recorder);
         let writer = self.writer;
         // The final solve and the maps redrawn at it (with loop closure).
         mapping.pipeline.finish_loops();
-        let sim = observer.report(&mapping.pipeline);
+        let sim = observer.report(&mapping.pipeline, writer.handle().journal_path());
         let mut summary = RunSummary::collect(
             self.started.elapsed(),
             &mapping,
@@ -735,19 +785,15 @@ impl Closing {
         );
         summary.record = record;
         let mut extras = observer.files();
-        if mapping.pipeline.loops().is_some() {
-            let mut online = Vec::new();
-            for (t, p) in mapping.pipeline.trajectory() {
-                // Writing into a Vec cannot fail.
-                let _ = crate::io::tum::write_line(&mut online, *t, p);
-            }
-            extras.push(("trajectory-online.tum", online));
-        }
         extras.push(("summary.json", summary.to_json()?));
+        // With loop closure, trajectory.tum is the journal through the
+        // solution's corrections and trajectory-online.tum the journal's own.
         let job = LastGeneration {
             changes: mapping.take_changes(),
             closed: mapping.pipeline.closed_outputs().map(Box::new),
+            corrections: mapping.pipeline.corrections().map(Box::new),
             extras,
+            copies: observer.copies(),
         };
         let handle = Some(writer.handle());
         Ok((
@@ -871,8 +917,13 @@ fn route_forever(router: Router, events: DriverEvents, stop: StopFlag) {
 
 /// The pipeline the run maps with: the checkpoint's when resuming and one
 /// is there, else a new one.
-fn resume_or_new(cfg: &Config, spec: &Spec, notifier: &Notifier) -> anyhow::Result<Pipeline> {
+fn resume_or_new(
+    cfg: &Config,
+    spec: &Spec,
+    notifier: &Notifier,
+) -> anyhow::Result<(Pipeline, JournalStart)> {
     let mut pipeline = Pipeline::new(cfg.pipeline_config());
+    let mut journal = JournalStart::New;
     let dir = &spec.out_dir;
     match (spec.resume, checkpoint::presence(dir)) {
         (true, Presence::Complete) => {
@@ -888,6 +939,7 @@ fn resume_or_new(cfg: &Config, spec: &Spec, notifier: &Notifier) -> anyhow::Resu
             let r = pipeline
                 .resume(&ckpt, &RelocaliseConfig::default())
                 .with_context(again)?;
+            journal = JournalStart::Continue(ckpt.trajectory.source.clone());
             info!(
                 poses = r.poses,
                 laser_occupied = r.laser_cells.0,
@@ -918,5 +970,5 @@ fn resume_or_new(cfg: &Config, spec: &Spec, notifier: &Notifier) -> anyhow::Resu
             "the output directory holds a checkpoint; this run replaces it (--resume continues it)"
         ),
     }
-    Ok(pipeline)
+    Ok((pipeline, journal))
 }
