@@ -1218,6 +1218,7 @@ fn validate_sensor_model(
     c.open(&k("p_max"), p.p_max, 0.5, 1.0)?;
     c.above(&k("max_usable_range_m"), p.max_usable_range_m, 0.0, 100.0)?;
     c.within(&k("no_return_free_m"), p.no_return_free_m, 0.0, 100.0)?;
+    c.within(&k("no_return_retract_m"), p.no_return_retract_m, 0.0, 100.0)?;
     Ok(())
 }
 

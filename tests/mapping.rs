@@ -220,15 +220,11 @@ fn stamp_s(t: f64) -> Stamp {
 
 /// Drives the mapper through `poses`, a scan then a sweep at each.
 fn drive(mapper: &mut Mapper, world: &[Seg], poses: &[Pose2]) -> Vec<Vec<SonarDecision>> {
-    let mut decisions = Vec::new();
-    for (k, p) in poses.iter().enumerate() {
-        let t = stamp_s(0.2 * k as f64);
-        let scan = scan_of(world, p, t);
-        mapper.integrate_laser(&scan, p);
-        let sweep = sweep_of(world, p, t);
-        decisions.push(mapper.integrate_sonar(&sweep, p, Some(&scan)));
-    }
-    decisions
+    poses
+        .iter()
+        .enumerate()
+        .map(|(k, p)| drive_from(mapper, world, p, k))
+        .collect()
 }
 
 fn room_poses() -> Vec<Pose2> {
@@ -365,6 +361,106 @@ fn no_return_rays_clear_only_the_configured_distance() {
         }
     });
     assert!(left_free > 100, "the rays cleared only {left_free} cells");
+}
+
+/// A corridor open beyond the laser's reach (side walls at y = ±1 m out to
+/// 12 m, no end wall), a closed glass door across it at x = 2 m, and, when
+/// `person`, someone standing behind the glass at x = 5 m.
+fn open_corridor(person: bool) -> Vec<Seg> {
+    let mut w = vec![
+        wall((-1.0, -1.0), (12.0, -1.0)),
+        wall((-1.0, 1.0), (12.0, 1.0)),
+        wall((-1.0, -1.0), (-1.0, 1.0)),
+        sonar_only((2.013, -1.0), (2.013, 1.0)),
+    ];
+    if person {
+        w.push(wall((5.013, -0.25), (5.013, 0.25)));
+    }
+    w
+}
+
+/// m_l and m_f after the robot looked down [`open_corridor`] with the
+/// person there (three scans and sweeps), then with the person gone
+/// (twelve), for a given `no_return_retract_m`; and the cells of the
+/// person's face.
+fn person_walks_off(retract_m: f64) -> (Mapper, Vec<CellIndex>) {
+    let mut config = MapperConfig::default();
+    config.laser.no_return_retract_m = retract_m;
+    let mut mapper = Mapper::new(config);
+    let poses: Vec<Pose2> = (0..15)
+        .map(|k| Pose2::new(0.02 * f64::from(k), 0.0, 0.01 * f64::from(k % 3)))
+        .collect();
+    for (k, p) in poses.iter().enumerate() {
+        let world = open_corridor(k < 3);
+        drive_from(&mut mapper, &world, p, k);
+    }
+    let face = column(mapper.laser_map(), 5.02, 0.0, 0.2);
+    (mapper, face)
+}
+
+/// One scan then one sweep of `world` from `p`, the `k`-th of a drive:
+/// the sweep's decisions.
+fn drive_from(mapper: &mut Mapper, world: &[Seg], p: &Pose2, k: usize) -> Vec<SonarDecision> {
+    let t = stamp_s(0.2 * k as f64);
+    let scan = scan_of(world, p, t);
+    mapper.integrate_laser(&scan, p);
+    let sweep = sweep_of(world, p, t);
+    mapper.integrate_sonar(&sweep, p, Some(&scan))
+}
+
+#[test]
+fn a_beam_with_no_return_takes_back_a_person_who_walked_off_but_frees_nothing() {
+    let count = |g: &OccupancyGrid, cells: &[CellIndex], class: Occupancy| {
+        cells.iter().filter(|c| g.occupancy(**c) == class).count()
+    };
+    // Without the rule (the old behaviour), the person stays in both maps
+    // for good: nothing behind the face returns, so nothing clears it.
+    let (kept, face) = person_walks_off(0.0);
+    for g in [kept.laser_map(), kept.fused_map()] {
+        assert!(
+            count(g, &face, Occupancy::Occupied) * 2 >= face.len(),
+            "the person was not mapped at all: {} of {} cells",
+            count(g, &face, Occupancy::Occupied),
+            face.len()
+        );
+    }
+    let (m, face) = person_walks_off(30.0);
+    assert!(m.stats().cells_retracted > 0, "{:?}", m.stats());
+    for (name, g) in [("m_l", m.laser_map()), ("m_f", m.fused_map())] {
+        assert_eq!(
+            count(g, &face, Occupancy::Occupied),
+            0,
+            "{name}: the person who walked off is still there"
+        );
+        // Nothing ever came back from there: no free space either.
+        assert_eq!(
+            count(g, &face, Occupancy::Free),
+            0,
+            "{name}: a beam with no return made the person's place free"
+        );
+    }
+    // The glass in front, heard by the sonar only, stays in m_f, and the
+    // side walls the laser keeps seeing stay in both maps.
+    let door = column(m.fused_map(), 2.02, 0.0, 0.5);
+    assert!(
+        count(m.fused_map(), &door, Occupancy::Occupied) * 10 >= door.len() * 9,
+        "the glass door left m_f: {} of {}",
+        count(m.fused_map(), &door, Occupancy::Occupied),
+        door.len()
+    );
+    let side = |g: &OccupancyGrid| {
+        (0..40)
+            .filter(|i| {
+                let c = g.cell_of(0.5 + 0.1 * f64::from(*i), 1.0);
+                g.occupancy(c) == Occupancy::Occupied
+            })
+            .count()
+    };
+    assert_eq!(
+        side(m.laser_map()),
+        side(kept.laser_map()),
+        "a side wall lost cells"
+    );
 }
 
 // ---------------------------------------------------------------- fusion

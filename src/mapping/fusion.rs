@@ -24,8 +24,10 @@
 use serde::Deserialize;
 
 use super::beam::{integrate_beam, Beam, ClaimRange, Protect};
-use super::grid::{CellIndex, GridParams, GridReader, GridWriter, Occupancy, OccupancyGrid};
-use super::raywalk::ConeTest;
+use super::grid::{
+    logit, nats_to_units, CellIndex, GridParams, GridReader, GridWriter, Occupancy, OccupancyGrid,
+};
+use super::raywalk::{walk_ray, ConeTest};
 use super::sensor_model::{deserialize_laser, deserialize_sonar, SensorModelParams};
 use super::update::{
     no_return_model, reading_model, sonar_cone, sonar_reading, ReadingUse, UnitsMemo,
@@ -242,6 +244,9 @@ pub struct MapperStats {
     /// Scans and sweeps taken from so far out that nothing of them could
     /// land inside the map's extent: left out.
     pub out_of_extent: u64,
+    /// Laser-occupied cells lowered by a beam with no return
+    /// ([`SensorModelParams::no_return_retract_m`]).
+    pub cells_retracted: u64,
 }
 
 /// An accepted sonar cone, in world coordinates, that keeps the laser's
@@ -398,10 +403,17 @@ impl Mapper {
         let protect = config.fusion.protect_sonar_obstacles.then(|| Protect {
             fused_occ: fused_map.occupied_above_units(),
         });
+        let retract = Retract::new(params, cell, device_max);
         for (i, (&range, &status)) in scan.ranges_m.iter().zip(scan.status.iter()).enumerate() {
             let (usage, model) = match status {
                 BeamStatus::Valid => reading_model(params, cell, f64::from(range), device_max),
-                BeamStatus::NoReturn => no_return_model(params, cell, device_max),
+                BeamStatus::NoReturn => {
+                    if let Some(r) = &retract {
+                        let heading = sensor.theta_rad + scan.beam_angle_rad(i);
+                        stats.cells_retracted += r.beam(laser_map, fused_map, origin, heading);
+                    }
+                    no_return_model(params, cell, device_max)
+                }
                 BeamStatus::Dazzled | BeamStatus::Error => {
                     stats.beams_skipped += 1;
                     continue;
@@ -759,6 +771,62 @@ impl LaserProfile {
 /// Whether `reading` was taken near enough in time to `scan` for
 /// [`FusionParams::sonar_replaces_laser_free`]
 /// ([`FusionParams::sonar_replace_within_ms`]).
+/// What a laser beam with no return takes back
+/// ([`SensorModelParams::no_return_retract_m`]): a free step off every
+/// laser-occupied cell along its first `length_m`, never below unknown.
+#[derive(Clone, Copy, Debug)]
+struct Retract {
+    cell_m: f64,
+    length_m: f64,
+    /// The free step, positive.
+    step: i16,
+}
+
+impl Retract {
+    /// `None` when switched off, or when the beam's reach is nothing.
+    fn new(params: &SensorModelParams, cell_m: f64, device_max_m: f64) -> Option<Retract> {
+        let length_m = params
+            .no_return_retract_m
+            .min(params.max_usable_range_m)
+            .min(device_max_m);
+        let step = nats_to_units(logit(params.p_min)).saturating_neg();
+        (length_m > 0.0 && step > 0).then_some(Retract {
+            cell_m,
+            length_m,
+            step,
+        })
+    }
+
+    /// Walks one beam from `origin` along `heading_rad`; returns how many
+    /// cells it lowered. In m_f only cells the laser holds occupied are
+    /// touched (by as much as in m_l, never below unknown): an obstacle only
+    /// the sonar holds is the sonar's to clear.
+    fn beam(
+        &self,
+        laser: &mut OccupancyGrid,
+        fused: &mut OccupancyGrid,
+        origin: (f64, f64),
+        heading_rad: f64,
+    ) -> u64 {
+        let (s, c) = heading_rad.sin_cos();
+        let mut lowered = 0;
+        walk_ray(self.cell_m, origin, (c, s), self.length_m, |cell, _, _| {
+            let l = laser.units(cell);
+            if l > 0 {
+                let d = self.step.min(l);
+                laser.add_units(cell, -d);
+                let f = fused.units(cell);
+                if f > 0 {
+                    fused.add_units(cell, -d.min(f));
+                }
+                lowered += 1;
+            }
+            true
+        });
+        lowered
+    }
+}
+
 fn fresh_for_replacing(
     config: &MapperConfig,
     reading: &SonarReading,
@@ -1030,10 +1098,17 @@ mod tests {
             ..
         } = m;
         let params = &config.laser;
+        let retract = Retract::new(params, cell, device_max);
         for (i, (&range, &status)) in scan.ranges_m.iter().zip(scan.status.iter()).enumerate() {
             let (usage, model) = match status {
                 BeamStatus::Valid => reading_model(params, cell, f64::from(range), device_max),
-                BeamStatus::NoReturn => no_return_model(params, cell, device_max),
+                BeamStatus::NoReturn => {
+                    if let Some(r) = &retract {
+                        let heading = sensor.theta_rad + scan.beam_angle_rad(i);
+                        stats.cells_retracted += r.beam(laser_map, fused_map, origin, heading);
+                    }
+                    no_return_model(params, cell, device_max)
+                }
                 BeamStatus::Dazzled | BeamStatus::Error => {
                     stats.beams_skipped += 1;
                     continue;

@@ -71,6 +71,15 @@ pub struct SensorModelParams {
     /// shiny surface a metre away gives the same code as an open hall (see
     /// `docs/mapping.md`, "Beams with no return"). Only the laser uses it.
     pub no_return_free_m: f64,
+    /// A laser beam with no return takes back, along its first this many
+    /// metres, what earlier returns put there: each laser-occupied cell it
+    /// crosses is lowered by one free step (`p_min`), never below unknown.
+    /// A surface that returned once and now lets a beam through unanswered
+    /// has gone (a person who walked on), and no later return may ever pass
+    /// that way to clear it when what lies behind is beyond the laser's
+    /// reach. Nothing is ever made free by it (`docs/mapping.md`, "Beams with
+    /// no return"); 0 switches it off. Only the laser uses it.
+    pub no_return_retract_m: f64,
 }
 
 impl SensorModelParams {
@@ -94,6 +103,10 @@ impl SensorModelParams {
             max_usable_range_m: 30.0,
             max_range: MaxRangePolicy::FreeSpace,
             no_return_free_m: 0.0,
+            // As far as the unit measures (the device's maximum bounds it:
+            // 8.18 m in mm mode): it answers from any ordinary surface in
+            // that reach, and a person last seen near its edge must go too.
+            no_return_retract_m: 30.0,
         }
     }
 
@@ -118,6 +131,7 @@ impl SensorModelParams {
             max_usable_range_m: 5.0,
             max_range: MaxRangePolicy::Drop,
             no_return_free_m: 0.0,
+            no_return_retract_m: 0.0,
         }
     }
 
@@ -315,6 +329,7 @@ struct SensorModelPatch {
     max_usable_range_m: Option<f64>,
     max_range: Option<MaxRangePolicy>,
     no_return_free_m: Option<f64>,
+    no_return_retract_m: Option<f64>,
 }
 
 impl SensorModelPatch {
@@ -334,7 +349,8 @@ impl SensorModelPatch {
             p_max,
             max_usable_range_m,
             max_range,
-            no_return_free_m
+            no_return_free_m,
+            no_return_retract_m
         );
         p
     }
