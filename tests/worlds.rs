@@ -453,7 +453,6 @@ explorations! {
     explore_opening_right => "opening-right";
     explore_narrow => "narrow";
     explore_t_junction => "t-junction";
-    #[ignore = "with the robot's 8 m laser a person crossing the stem as the robot looks down it can leave an obstacle there (sonar or laser) that no later beam clears, the stem's end being 12 m away: seed 2 ends at 84.5 % after 227 s with the fused map's sonar rules"]
     explore_people => "people";
 }
 

@@ -73,6 +73,10 @@ pub struct ExploreParams {
 /// Longest frontier the gain counts.
 pub const MAX_GAIN_M: f64 = 2.0;
 
+/// A stuck report farther than this from the goal sets the goal aside
+/// for a while instead of giving it up for good.
+pub const STUCK_NEAR_GOAL_M: f64 = 1.0;
+
 /// How often exploration may go back from returning to exploring (a
 /// frontier found on the way home); after that it goes home regardless.
 pub const MAX_RETURNS: u64 = 3;
@@ -238,6 +242,9 @@ pub struct ExploreStats {
     pub given_up_no_progress: u64,
     pub given_up_stuck: u64,
     pub given_up_unseen: u64,
+    /// Of the stuck reports, those that set a distant goal aside for a
+    /// while instead (counted in `given_up_stuck`, not in `given_up`).
+    pub set_aside: u64,
     /// Frontiers in the last plan.
     pub frontiers: usize,
     /// Times a frontier turned up on the way home.
@@ -287,6 +294,9 @@ pub struct Explorer {
     /// The last sweep asked for because there was nowhere to go.
     refresh: Option<(Stamp, u64)>,
     blacklist: Vec<(f64, f64)>,
+    /// Goals set aside after a stuck report far from them, each until the
+    /// time given (see [`STUCK_NEAR_GOAL_M`]).
+    set_aside: Vec<((f64, f64), Stamp)>,
     stuck_seen: u64,
     t0: Option<Stamp>,
     stats: ExploreStats,
@@ -302,6 +312,7 @@ impl Explorer {
             sweep_ids: 0,
             refresh: None,
             blacklist: Vec::new(),
+            set_aside: Vec::new(),
             stuck_seen: 0,
             t0: None,
             stats: ExploreStats::default(),
@@ -370,11 +381,34 @@ impl Explorer {
         self.goal = None;
     }
 
-    fn listed(&self, p: (f64, f64)) -> bool {
+    /// A stuck report says the robot got nowhere where it stands, not that
+    /// its goal cannot be reached: a goal farther than
+    /// [`STUCK_NEAR_GOAL_M`] is set aside for `goal_timeout` (the robot
+    /// goes elsewhere, and the place comes back), a goal the robot was
+    /// stuck near, or one set aside before, is given up.
+    fn give_up_stuck(&mut self, now: Stamp, at: (f64, f64), robot: (f64, f64)) {
         let r = self.p.blacklist_radius_m;
-        self.blacklist
+        let again = self
+            .set_aside
             .iter()
-            .any(|b| (b.0 - p.0).hypot(b.1 - p.1) < r)
+            .any(|(b, _)| (b.0 - at.0).hypot(b.1 - at.1) < r);
+        if again || (robot.0 - at.0).hypot(robot.1 - at.1) < STUCK_NEAR_GOAL_M {
+            self.give_up(at);
+        } else {
+            self.set_aside.push((at, now.plus(self.p.goal_timeout)));
+            self.stats.set_aside += 1;
+            self.goal = None;
+        }
+    }
+
+    fn listed(&self, now: Stamp, p: (f64, f64)) -> bool {
+        let r = self.p.blacklist_radius_m;
+        let near = |b: &(f64, f64)| (b.0 - p.0).hypot(b.1 - p.1) < r;
+        self.blacklist.iter().any(near)
+            || self
+                .set_aside
+                .iter()
+                .any(|(b, until)| now < *until && near(b))
     }
 
     /// Tracks the goal at `at` with path cost `cost`: a target that moved
@@ -426,7 +460,7 @@ impl Explorer {
             self.stuck_seen = inp.stuck_events;
             if let (Some(g), ExploreState::Exploring) = (self.goal, self.state) {
                 self.stats.given_up_stuck += 1;
-                self.give_up(g.at);
+                self.give_up_stuck(now, g.at, (pose.x_m, pose.y_m));
             }
         }
         let min_cells = (self.p.frontier_min_m / grid.cell_m()).ceil() as usize;
@@ -440,7 +474,7 @@ impl Explorer {
         if matches!(self.state, ExploreState::Starting | ExploreState::Exploring) {
             self.state = ExploreState::Exploring;
             for _ in 0..4 {
-                let found = frontiers(grid, &reach, min_cells, |c| self.listed(c));
+                let found = frontiers(grid, &reach, min_cells, |c| self.listed(now, c));
                 self.stats.frontiers = found.len();
                 let Some(best) = self.choose(grid, &found, &pose, home) else {
                     self.state = ExploreState::Returning;
@@ -480,7 +514,7 @@ impl Explorer {
             }
         }
         // Returning.
-        let found = frontiers(grid, &reach, 2 * min_cells, |c| self.listed(c));
+        let found = frontiers(grid, &reach, 2 * min_cells, |c| self.listed(now, c));
         if !found.is_empty() && self.stats.returns_to_exploring < MAX_RETURNS {
             self.stats.returns_to_exploring += 1;
             self.state = ExploreState::Exploring;
@@ -492,6 +526,10 @@ impl Explorer {
         let near = |(x, y): (f64, f64)| (pose.x_m - x).hypot(pose.y_m - y) < tol;
         // Home: at the start, or at the nearest the map lets it come to it.
         if near((0.0, 0.0)) || home.is_some_and(|h| near(grid.centre(h))) {
+            if self.set_aside.iter().any(|(_, until)| now < *until) {
+                // A goal set aside comes back soon: wait for it at home.
+                return self.stuck_here(now);
+            }
             self.finish(now, t0, true);
             return self.idle(now);
         }
@@ -812,6 +850,47 @@ mod tests {
         let p = e.step(&inp);
         assert_eq!(e.stats().given_up_stuck, 1);
         assert_eq!(p.state, ExploreState::Returning);
+    }
+
+    #[test]
+    fn stuck_far_from_the_goal_sets_it_aside_for_a_while_and_twice_gives_it_up() {
+        let g = corridor(3.0);
+        let mut e = Explorer::new(ExploreParams::default());
+        let pose = Pose2::new(0.5, 1.05, 0.0);
+        let first = e.step(&input(0.0, pose, &g)).goal().expect("a goal");
+        let mut inp = input(1.0, pose, &g);
+        inp.stuck_events = 1;
+        let p = e.step(&inp);
+        // 2.5 m from its goal: set aside, not listed for good.
+        assert_eq!((e.stats().set_aside, e.given_up().len()), (1, 0));
+        assert_ne!(p.state, ExploreState::Exploring, "{p:?}");
+        // Back once the goal's timeout is over (the way home found it).
+        let mut t = 2.0;
+        let back = loop {
+            let mut inp = input(t, pose, &g);
+            inp.stuck_events = 1;
+            let p = e.step(&inp);
+            if let (ExploreState::Exploring, Some(goal)) = (p.state, p.goal()) {
+                break (t, goal);
+            }
+            t += 1.0;
+            assert!(t < 30.0, "the goal never came back: {p:?}");
+        };
+        assert!(back.0 > 20.0, "back after {} s, before its timeout", back.0);
+        assert!((back.1 .0 - first.0).hypot(back.1 .1 - first.1) < 0.1);
+        // Stuck on the way to it again: given up for good.
+        let mut inp = input(back.0 + 1.0, pose, &g);
+        inp.stuck_events = 2;
+        e.step(&inp);
+        assert_eq!((e.stats().set_aside, e.given_up().len()), (1, 1));
+        // Stuck within a metre of a goal gives it up at once.
+        let mut e = Explorer::new(ExploreParams::default());
+        let near = Pose2::new(2.3, 1.05, 0.0);
+        e.step(&input(0.0, near, &g));
+        let mut inp = input(1.0, near, &g);
+        inp.stuck_events = 1;
+        e.step(&inp);
+        assert_eq!((e.stats().set_aside, e.given_up().len()), (0, 1));
     }
 
     #[test]
