@@ -1458,6 +1458,19 @@ fn validate_matcher(c: &Checker<'_>, m: &MatcherConfig) -> Result<(), ConfigErro
         0.0,
         360.0,
     )?;
+    c.within(
+        "matcher.insert_skip_free_nats",
+        m.insert_skip_free_nats,
+        0.0,
+        20.0,
+    )?;
+    c.within(
+        "matcher.match_skip_free_nats",
+        m.match_skip_free_nats,
+        0.0,
+        20.0,
+    )?;
+    c.within("matcher.match_skip_free_m", m.match_skip_free_m, 0.0, 2.0)?;
     c.above("matcher.odom_sigma_xy_m", m.odom_sigma_xy_m, 0.0, 10.0)?;
     c.within(
         "matcher.odom_sigma_xy_per_m",

@@ -264,7 +264,10 @@ impl Pipeline {
                 }
             }
         }
-        let m = self.matcher.step(scan, odom);
+        let ml = self.mapper.laser_map();
+        let m = self.matcher.step_with(scan, odom, |x, y, r, below| {
+            ml.seen_free_around(x, y, r, below)
+        });
         let match_time = t0.elapsed();
         self.mapper.integrate_laser(scan, &m.pose);
         self.correction = odom.map(|o| m.pose.compose(&o.inverse()));

@@ -678,6 +678,10 @@ fn wide_config() -> MapperConfig {
         ..MapperConfig::default()
     };
     c.fusion.rule = FusionRule::All;
+    // Nor a beam with no return taking back what earlier scans saw (it
+    // works on what is already there, so there order matters by design:
+    // `a_beam_with_no_return_takes_back_a_person_who_walked_off_but_frees_nothing`).
+    c.laser.no_return_retract_m = 0.0;
     c
 }
 

@@ -571,6 +571,17 @@ impl OccupancyGrid {
         probability_of(self.log_odds(c))
     }
 
+    /// Whether the cell holding (x, y) and those within `radius_m` of it
+    /// (a square of cells) all hold less than `below_nats` (negative: free
+    /// that firmly).
+    pub fn seen_free_around(&self, x_m: f64, y_m: f64, radius_m: f64, below_nats: f64) -> bool {
+        let r = (radius_m.max(0.0) / self.cell_size_m()).ceil().min(64.0) as i32;
+        let c = self.cell_of(x_m, y_m);
+        let limit = nats_to_units(below_nats);
+        (-r..=r)
+            .all(|dy| (-r..=r).all(|dx| self.units(CellIndex::new(c.ix + dx, c.iy + dy)) < limit))
+    }
+
     /// Class of a raw fixed-point value under this grid's thresholds.
     pub fn classify_units(&self, units: i16) -> Occupancy {
         let u = i32::from(units);

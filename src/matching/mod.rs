@@ -77,6 +77,22 @@ pub struct MatcherConfig {
     pub insert_min_travel_m: f64,
     /// ...or turned this much, degrees.
     pub insert_min_turn_deg: f64,
+    /// A scan point stays out of the local map when the laser map holds
+    /// its cell and the eight round it free below −this (nats): something
+    /// new standing where the laser has seen through again and again, most
+    /// likely a person walking, whose trail would otherwise stay in the
+    /// local map for its N scans and pull later matches towards it. What
+    /// stays put is taken once the laser map holds it (two or three hits).
+    /// 0 keeps every point.
+    pub insert_skip_free_nats: f64,
+    /// Likewise, a scan point is not matched when, at the predicted pose,
+    /// the laser map holds it and everything within `match_skip_free_m`
+    /// free below −this (nats): the person walking next to the robot in a
+    /// corridor that constrains nothing along it would otherwise set the
+    /// pose along it. 0 matches every point.
+    pub match_skip_free_nats: f64,
+    /// The radius of that test, metres.
+    pub match_skip_free_m: f64,
     /// Odometry motion model: σ of position, metres, plus...
     pub odom_sigma_xy_m: f64,
     /// ...this many metres per metre travelled.
@@ -159,6 +175,9 @@ impl Default for MatcherConfig {
             likelihood_weight: 1.0,
             insert_min_travel_m: 0.1,
             insert_min_turn_deg: 5.0,
+            insert_skip_free_nats: 2.0,
+            match_skip_free_nats: 1.0,
+            match_skip_free_m: 0.15,
             odom_sigma_xy_m: 0.05,
             odom_sigma_xy_per_m: 0.2,
             odom_sigma_theta_deg: 2.0,
@@ -545,6 +564,23 @@ impl ScanMatcher {
     /// One step of Eq. 7 for `scan`; `odom` is the odometry pose at the
     /// scan's stamp, if there is one.
     pub fn step(&mut self, scan: &LaserScan, odom: Option<Pose2>) -> MatchOutcome {
+        self.step_with(scan, odom, |_, _, _, _| false)
+    }
+
+    /// [`step`](Self::step), with `seen_free(x, y, radius_m, below_nats)`
+    /// telling whether the laser map holds every cell within `radius_m` of
+    /// (x, y) below `below_nats`: points of the scan in such places are not
+    /// matched (`match_skip_free_*`) or not remembered in the local map
+    /// (`insert_skip_free_nats`).
+    pub fn step_with<F>(
+        &mut self,
+        scan: &LaserScan,
+        odom: Option<Pose2>,
+        seen_free: F,
+    ) -> MatchOutcome
+    where
+        F: Fn(f64, f64, f64, f64) -> bool,
+    {
         let pred = self.predict(scan.stamp, odom);
         let cv = (pred.source == PredictionSource::Odometry)
             .then(|| self.predict(scan.stamp, None))
@@ -554,6 +590,27 @@ impl ScanMatcher {
         let mut points = std::mem::take(&mut self.points);
         let mut normals = std::mem::take(&mut self.normals);
         scan_points_with_normals(scan, &self.config, &mut points, &mut normals);
+        if self.config.match_skip_free_nats > 0.0 && !self.map.is_empty() {
+            // At the predicted pose, so the place tested is within the
+            // prediction's error of the point's: `match_skip_free_m` must
+            // exceed it, or a wall point predicted in front of its wall
+            // would be taken for something new.
+            let (r, below) = (
+                self.config.match_skip_free_m,
+                -self.config.match_skip_free_nats,
+            );
+            let keep: Vec<bool> = points
+                .iter()
+                .map(|&(x, y)| {
+                    let (wx, wy) = pred.pose.transform_point(x, y);
+                    !seen_free(wx, wy, r, below)
+                })
+                .collect();
+            let mut k = keep.iter();
+            points.retain(|_| k.next().copied().unwrap_or(true));
+            let mut k = keep.iter();
+            normals.retain(|_| k.next().copied().unwrap_or(true));
+        }
         let window = self.window_of(&pred);
         let mut buf = (
             std::mem::take(&mut self.covered),
@@ -658,7 +715,11 @@ impl ScanMatcher {
         let moved = self.last_inserted.is_none_or(|p| far(p.between(&pose)))
             || matches!((self.last_inserted_odom, odom), (Some(a), Some(b)) if far(a.between(&b)));
         if moved && !points.is_empty() {
-            let world = surface_points(scan, cfg, &pose);
+            let mut world = surface_points(scan, cfg, &pose);
+            if cfg.insert_skip_free_nats > 0.0 {
+                let below = -cfg.insert_skip_free_nats;
+                world.retain(|&(x, y)| !seen_free(x, y, cfg.cell_size_m, below));
+            }
             self.map.recentre(pose.x_m, pose.y_m);
             self.map.push_scan(world);
             self.coverage.push(scan, &pose, cfg);
@@ -939,5 +1000,85 @@ pub(crate) fn scan_points(scan: &LaserScan, cfg: &MatcherConfig, out: &mut Vec<(
         }
         last = Some(p);
         out.push(p);
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::hal::world::ray_hit;
+    use std::f64::consts::PI;
+
+    /// A 181-beam scan from `p` of a 6 m × 4 m room, with a 0.4 m wide
+    /// person standing across x = 1.5 when `person`.
+    fn scan(p: &Pose2, person: bool, t: f64) -> LaserScan {
+        let mut segs = vec![
+            ((-2.0, -2.0), (4.0, -2.0)),
+            ((4.0, -2.0), (4.0, 2.0)),
+            ((4.0, 2.0), (-2.0, 2.0)),
+            ((-2.0, 2.0), (-2.0, -2.0)),
+        ];
+        if person {
+            segs.push(((1.5, -0.2), (1.5, 0.2)));
+        }
+        let ranges = (0..181)
+            .map(|i| {
+                let a = p.theta_rad - PI / 2.0 + f64::from(i).to_radians();
+                segs.iter()
+                    .filter_map(|&(a0, b0)| ray_hit((p.x_m, p.y_m), (a.cos(), a.sin()), a0, b0))
+                    .fold(f64::INFINITY, f64::min) as f32
+            })
+            .collect();
+        LaserScan {
+            stamp: Stamp::from_secs_f64(t),
+            mount: Pose2::IDENTITY,
+            angle_min_rad: -PI / 2.0,
+            angle_increment_rad: PI / 180.0,
+            max_range_m: 30.0,
+            ranges_m: ranges,
+            status: vec![BeamStatus::Valid; 181],
+        }
+    }
+
+    /// The second scan's outcome and whether the local map then holds a
+    /// hit at the person's place, with `seen_free` saying the laser map
+    /// has seen through the person's place (`free_there`) or nowhere.
+    fn run(free_there: bool) -> (MatchOutcome, bool) {
+        let mut m = ScanMatcher::new(MatcherConfig::default());
+        let p0 = Pose2::IDENTITY;
+        m.step(&scan(&p0, false, 0.0), Some(p0));
+        let p1 = Pose2::new(0.2, 0.0, 0.0);
+        let seen_free = |x: f64, y: f64, r: f64, _below: f64| {
+            free_there && (x - 1.5).abs() < 0.3 - r && y.abs() < 0.5
+        };
+        let out = m.step_with(&scan(&p1, true, 0.2), Some(p1), seen_free);
+        assert!(out.inserted, "the scan joins the local map: {out:?}");
+        let held = m
+            .local_map()
+            .nearest_hit(1.5, 0.0)
+            .is_some_and(|(dx, dy)| dx.hypot(dy) < 0.05);
+        (out, held)
+    }
+
+    #[test]
+    fn points_where_the_laser_map_has_seen_through_are_neither_matched_nor_remembered() {
+        let (all, held_all) = run(false);
+        let (some, held_some) = run(true);
+        assert!(held_all, "without the rule the person joins the local map");
+        assert!(!held_some, "the person's points joined the local map");
+        assert!(
+            some.points < all.points,
+            "the person's points were matched: {} of {}",
+            some.points,
+            all.points
+        );
+        // The walls are matched the same either way.
+        assert_eq!(some.status, MatchStatus::Matched);
+        assert!(
+            some.pose.between(&all.pose).x_m.abs() < 0.02,
+            "{:?} {:?}",
+            some.pose,
+            all.pose
+        );
     }
 }
