@@ -1240,6 +1240,7 @@ fn validate_sensor_model(
         p_max: Open(0.5, 1.0),
         max_usable_range_m: Above(0.0, 100.0),
         no_return_free_m: Within(0.0, 100.0),
+        no_return_retract_m: Within(0.0, 100.0),
     })?;
     Ok(())
 }
@@ -1367,6 +1368,9 @@ fn validate_matcher(c: &Checker<'_>, m: &MatcherConfig) -> Result<(), ConfigErro
         likelihood_weight: Above(0.0, 100.0),
         insert_min_travel_m: Within(0.0, 100.0),
         insert_min_turn_deg: Within(0.0, 360.0),
+        insert_skip_free_nats: Within(0.0, 20.0),
+        match_skip_free_nats: Within(0.0, 20.0),
+        match_skip_free_m: Within(0.0, 2.0),
         odom_sigma_xy_m: Above(0.0, 10.0),
         odom_sigma_xy_per_m: Within(0.0, 10.0),
         odom_sigma_theta_deg: Above(0.0, 180.0),
