@@ -674,17 +674,7 @@ mod tests {
         let traj = [(Stamp(1_000), Pose2::new(0.1, 0.2, 0.3))];
         for k in 1..=4 {
             let l = grid(&[(k, 0)]);
-            let w = write(
-                &d,
-                &Outputs {
-                    laser: &l,
-                    fused: Some(&l),
-                    trajectory: Trajectory::Poses(&traj),
-                    copies: &[],
-                    extras: &[],
-                },
-            )
-            .expect("write");
+            let w = write(&d, &held(&l, &traj, &[])).expect("write");
             assert_eq!(w.generation, k as u64);
         }
         assert_eq!(presence(&d), Presence::Complete);
@@ -709,26 +699,15 @@ mod tests {
         let d = scratch("fail");
         let l = grid(&[(1, 1)]);
         let traj = [(Stamp(5), Pose2::IDENTITY)];
-        let ok = Outputs {
-            laser: &l,
-            fused: Some(&l),
-            trajectory: Trajectory::Poses(&traj),
-            copies: &[],
-            extras: &[],
-        };
+        let ok = held(&l, &traj, &[]);
         write(&d, &ok).expect("first");
         let before = fs::read(d.join("trajectory.tum")).expect("traj");
         // An extra with a name the directory does not know fails the
         // generation after the maps were written into it.
         let l2 = grid(&[(2, 2)]);
         let traj2 = [(Stamp(5), Pose2::IDENTITY), (Stamp(6), Pose2::IDENTITY)];
-        let bad = Outputs {
-            laser: &l2,
-            fused: Some(&l2),
-            trajectory: Trajectory::Poses(&traj2),
-            copies: &[],
-            extras: &[("../escape", b"x".to_vec())],
-        };
+        let escape = [("../escape", b"x".to_vec())];
+        let bad = held(&l2, &traj2, &escape);
         assert!(write(&d, &bad).is_err());
         assert_eq!(fs::read(d.join("trajectory.tum")).expect("traj"), before);
         let gens = generations(&d.join(GEN_DIR));
@@ -752,17 +731,7 @@ mod tests {
         assert_eq!(presence(&d), Presence::Complete);
         assert_eq!(read(&d).expect("old layout").trajectory.poses, 1);
         let traj = [(Stamp(10), Pose2::IDENTITY), (Stamp(11), Pose2::IDENTITY)];
-        write(
-            &d,
-            &Outputs {
-                laser: &l,
-                fused: Some(&l),
-                trajectory: Trajectory::Poses(&traj),
-                copies: &[],
-                extras: &[("summary.json", b"{}".to_vec())],
-            },
-        )
-        .expect("write");
+        write(&d, &held(&l, &traj, &[("summary.json", b"{}".to_vec())])).expect("write");
         assert!(fs::symlink_metadata(d.join("laser.pgm"))
             .expect("meta")
             .file_type()
@@ -819,6 +788,55 @@ mod tests {
             .collect()
     }
 
+    /// A generation of `l` as both maps and `traj` held whole, with
+    /// `extras`.
+    fn held<'a>(
+        l: &'a OccupancyGrid,
+        traj: &'a [(Stamp, Pose2)],
+        extras: &'a [(&'a str, Vec<u8>)],
+    ) -> Outputs<'a> {
+        Outputs {
+            laser: l,
+            fused: Some(l),
+            trajectory: Trajectory::Poses(traj),
+            copies: &[],
+            extras,
+        }
+    }
+
+    /// What a generation needs besides the journal: a scratch output
+    /// directory, a one-cell map and an empty path trace.
+    struct Gens {
+        d: PathBuf,
+        l: OccupancyGrid,
+        trace: PathTrace,
+    }
+
+    impl Gens {
+        fn new(name: &str) -> Gens {
+            Gens {
+                d: scratch(name),
+                l: grid(&[(1, 1)]),
+                trace: PathTrace::new(0.05),
+            }
+        }
+
+        /// One generation with what `j` has synced; `last`: the run's last.
+        fn write(&self, j: &journal::JournalWriter, last: bool) -> anyhow::Result<Written> {
+            write(&self.d, &journal_outputs(&self.l, j, &self.trace, last))
+        }
+    }
+
+    /// A new journal in `d` holding `n` synced poses from stamp 0, and its
+    /// path.
+    fn synced_journal(d: &Path, n: usize) -> (PathBuf, journal::JournalWriter) {
+        let path = new_journal_path(d);
+        let mut j = journal::JournalWriter::create(&path).expect("journal");
+        j.append(&journal_poses(n, 0));
+        j.sync().expect("sync");
+        (path, j)
+    }
+
     fn journal_outputs<'a>(
         l: &'a OccupancyGrid,
         j: &'a journal::JournalWriter,
@@ -842,13 +860,10 @@ mod tests {
 
     #[test]
     fn a_generation_shows_exactly_its_own_poses_however_far_the_journal_grew() {
-        let d = scratch("journal-gens");
-        let l = grid(&[(1, 1)]);
-        let trace = PathTrace::new(0.05);
-        let mut j = journal::JournalWriter::create(&new_journal_path(&d)).expect("journal");
-        j.append(&journal_poses(5, 0));
-        j.sync().expect("sync");
-        write(&d, &journal_outputs(&l, &j, &trace, false)).expect("gen 1");
+        let g = Gens::new("journal-gens");
+        let d = g.d.clone();
+        let (_, mut j) = synced_journal(&d, 5);
+        g.write(&j, false).expect("gen 1");
         // The checkpoint has no trajectory.tum of its own, only its mark.
         assert!(!d.join("current/trajectory.tum").exists());
         assert_eq!(presence(&d), Presence::Complete);
@@ -862,10 +877,10 @@ mod tests {
         assert_eq!(c.trajectory.poses, 5);
         assert_eq!(c.trajectory.last.map(|l| l.0), Some(Stamp(4_000_000)));
         // The next generation: all twelve. The last one writes them out.
-        write(&d, &journal_outputs(&l, &j, &trace, false)).expect("gen 2");
+        g.write(&j, false).expect("gen 2");
         assert_eq!(read_poses(&d).expect("read").len(), 12);
         j.append(&journal_poses(3, 12));
-        write(&d, &journal_outputs(&l, &j, &trace, true)).expect("gen 3");
+        g.write(&j, true).expect("gen 3");
         let tum = tum::read(&d.join("trajectory.tum")).expect("trajectory.tum");
         assert_eq!(tum.len(), 12, "the synced poses, not the 3 buffered");
         assert_eq!(tum, read_poses(&d).expect("read"));
@@ -875,14 +890,10 @@ mod tests {
     #[test]
     fn a_torn_journal_line_after_a_kill_is_skipped_and_resume_cuts_it_off() {
         use std::io::Write as _;
-        let d = scratch("journal-torn");
-        let l = grid(&[(1, 1)]);
-        let trace = PathTrace::new(0.05);
-        let path = new_journal_path(&d);
-        let mut j = journal::JournalWriter::create(&path).expect("journal");
-        j.append(&journal_poses(4, 0));
-        j.sync().expect("sync");
-        write(&d, &journal_outputs(&l, &j, &trace, false)).expect("gen 1");
+        let g = Gens::new("journal-torn");
+        let d = g.d.clone();
+        let (path, mut j) = synced_journal(&d, 4);
+        g.write(&j, false).expect("gen 1");
         j.append(&journal_poses(2, 4));
         j.sync().expect("sync");
         drop(j);
@@ -912,26 +923,19 @@ mod tests {
 
     #[test]
     fn journals_no_kept_generation_refers_to_are_removed() {
-        let d = scratch("journal-prune");
-        let l = grid(&[(1, 1)]);
-        let trace = PathTrace::new(0.05);
-        let first = new_journal_path(&d);
-        let mut j = journal::JournalWriter::create(&first).expect("journal");
-        j.append(&journal_poses(2, 0));
-        j.sync().expect("sync");
-        write(&d, &journal_outputs(&l, &j, &trace, true)).expect("run 1");
+        let g = Gens::new("journal-prune");
+        let d = g.d.clone();
+        let (first, j) = synced_journal(&d, 2);
+        g.write(&j, true).expect("run 1");
         // A new run: a new journal, named for its first generation.
-        let second = new_journal_path(&d);
+        let (second, k) = synced_journal(&d, 3);
         assert_ne!(first, second);
-        let mut k = journal::JournalWriter::create(&second).expect("journal");
-        k.append(&journal_poses(3, 0));
-        k.sync().expect("sync");
-        write(&d, &journal_outputs(&l, &k, &trace, false)).expect("run 2, gen 1");
+        g.write(&k, false).expect("run 2, gen 1");
         assert!(
             first.exists(),
             "the kept previous generation still refers to it"
         );
-        write(&d, &journal_outputs(&l, &k, &trace, false)).expect("run 2, gen 2");
+        g.write(&k, false).expect("run 2, gen 2");
         assert!(!first.exists(), "no kept generation refers to it");
         assert_eq!(read_poses(&d).expect("read").len(), 3);
         fs::remove_dir_all(&d).ok();
