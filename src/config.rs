@@ -1371,6 +1371,7 @@ fn validate_matcher(c: &Checker<'_>, m: &MatcherConfig) -> Result<(), ConfigErro
         insert_skip_free_nats: Within(0.0, 20.0),
         match_skip_free_nats: Within(0.0, 20.0),
         match_skip_free_m: Within(0.0, 2.0),
+        match_skip_free_max_share: Within(0.0, 1.0),
         odom_sigma_xy_m: Above(0.0, 10.0),
         odom_sigma_xy_per_m: Within(0.0, 10.0),
         odom_sigma_theta_deg: Above(0.0, 180.0),

@@ -93,6 +93,9 @@ pub struct MatcherConfig {
     pub match_skip_free_nats: f64,
     /// The radius of that test, metres.
     pub match_skip_free_m: f64,
+    /// ...and only while it leaves out at most this share of the scan's
+    /// points (people are a few of them; more means the prediction is off).
+    pub match_skip_free_max_share: f64,
     /// Odometry motion model: σ of position, metres, plus...
     pub odom_sigma_xy_m: f64,
     /// ...this many metres per metre travelled.
@@ -178,6 +181,7 @@ impl Default for MatcherConfig {
             insert_skip_free_nats: 2.0,
             match_skip_free_nats: 1.0,
             match_skip_free_m: 0.15,
+            match_skip_free_max_share: 0.2,
             odom_sigma_xy_m: 0.05,
             odom_sigma_xy_per_m: 0.2,
             odom_sigma_theta_deg: 2.0,
@@ -590,11 +594,13 @@ impl ScanMatcher {
         let mut points = std::mem::take(&mut self.points);
         let mut normals = std::mem::take(&mut self.normals);
         scan_points_with_normals(scan, &self.config, &mut points, &mut normals);
-        if self.config.match_skip_free_nats > 0.0 && !self.map.is_empty() {
+        if self.config.match_skip_free_nats > 0.0 && !self.map.is_empty() && !jumped {
             // At the predicted pose, so the place tested is within the
             // prediction's error of the point's: `match_skip_free_m` must
             // exceed it, or a wall point predicted in front of its wall
-            // would be taken for something new.
+            // would be taken for something new. Hence never when the
+            // odometry jumped, nor when much of the scan would go: then
+            // the prediction is what is wrong, not the world.
             let (r, below) = (
                 self.config.match_skip_free_m,
                 -self.config.match_skip_free_nats,
@@ -606,10 +612,13 @@ impl ScanMatcher {
                     !seen_free(wx, wy, r, below)
                 })
                 .collect();
-            let mut k = keep.iter();
-            points.retain(|_| k.next().copied().unwrap_or(true));
-            let mut k = keep.iter();
-            normals.retain(|_| k.next().copied().unwrap_or(true));
+            let gone = keep.iter().filter(|k| !**k).count();
+            if (gone as f64) <= self.config.match_skip_free_max_share * keep.len() as f64 {
+                let mut k = keep.iter();
+                points.retain(|_| k.next().copied().unwrap_or(true));
+                let mut k = keep.iter();
+                normals.retain(|_| k.next().copied().unwrap_or(true));
+            }
         }
         let window = self.window_of(&pred);
         let mut buf = (
@@ -1040,16 +1049,26 @@ mod tests {
         }
     }
 
+    /// Where the laser map says it has seen through, in [`run`].
+    #[derive(Clone, Copy, PartialEq)]
+    enum Seen {
+        Nowhere,
+        ThePerson,
+        Everywhere,
+    }
+
     /// The second scan's outcome and whether the local map then holds a
     /// hit at the person's place, with `seen_free` saying the laser map
-    /// has seen through the person's place (`free_there`) or nowhere.
-    fn run(free_there: bool) -> (MatchOutcome, bool) {
+    /// has seen through `seen`.
+    fn run(seen: Seen) -> (MatchOutcome, bool) {
         let mut m = ScanMatcher::new(MatcherConfig::default());
         let p0 = Pose2::IDENTITY;
         m.step(&scan(&p0, false, 0.0), Some(p0));
         let p1 = Pose2::new(0.2, 0.0, 0.0);
-        let seen_free = |x: f64, y: f64, r: f64, _below: f64| {
-            free_there && (x - 1.5).abs() < 0.3 - r && y.abs() < 0.5
+        let seen_free = |x: f64, y: f64, r: f64, _below: f64| match seen {
+            Seen::Nowhere => false,
+            Seen::ThePerson => (x - 1.5).abs() < 0.3 - r && y.abs() < 0.5,
+            Seen::Everywhere => true,
         };
         let out = m.step_with(&scan(&p1, true, 0.2), Some(p1), seen_free);
         assert!(out.inserted, "the scan joins the local map: {out:?}");
@@ -1062,8 +1081,8 @@ mod tests {
 
     #[test]
     fn points_where_the_laser_map_has_seen_through_are_neither_matched_nor_remembered() {
-        let (all, held_all) = run(false);
-        let (some, held_some) = run(true);
+        let (all, held_all) = run(Seen::Nowhere);
+        let (some, held_some) = run(Seen::ThePerson);
         assert!(held_all, "without the rule the person joins the local map");
         assert!(!held_some, "the person's points joined the local map");
         assert!(
@@ -1080,5 +1099,15 @@ mod tests {
             some.pose,
             all.pose
         );
+    }
+
+    #[test]
+    fn a_scan_mostly_where_the_laser_map_has_seen_through_is_matched_whole() {
+        // Then the prediction is what is wrong (odometry that slipped), not
+        // the world: leaving those points out would leave it wrong.
+        let (all, _) = run(Seen::Nowhere);
+        let (most, _) = run(Seen::Everywhere);
+        assert_eq!(most.points, all.points);
+        assert_eq!(most.status, MatchStatus::Matched);
     }
 }
