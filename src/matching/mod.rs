@@ -89,7 +89,7 @@ pub struct MatcherConfig {
     /// the laser map holds it and everything within `match_skip_free_m`
     /// free below −this (nats): the person walking next to the robot in a
     /// corridor that constrains nothing along it would otherwise set the
-    /// pose along it. 0 matches every point.
+    /// pose along it. 0 (the default) matches every point.
     pub match_skip_free_nats: f64,
     /// The radius of that test, metres.
     pub match_skip_free_m: f64,
@@ -179,7 +179,9 @@ impl Default for MatcherConfig {
             insert_min_travel_m: 0.1,
             insert_min_turn_deg: 5.0,
             insert_skip_free_nats: 2.0,
-            match_skip_free_nats: 1.0,
+            // Off: measured, it helps only with a loose motion model and
+            // costs the Intel log more than it gives (docs/mapping.md).
+            match_skip_free_nats: 0.0,
             match_skip_free_m: 0.15,
             match_skip_free_max_share: 0.2,
             odom_sigma_xy_m: 0.05,
@@ -1061,7 +1063,10 @@ mod tests {
     /// hit at the person's place, with `seen_free` saying the laser map
     /// has seen through `seen`.
     fn run(seen: Seen) -> (MatchOutcome, bool) {
-        let mut m = ScanMatcher::new(MatcherConfig::default());
+        let mut m = ScanMatcher::new(MatcherConfig {
+            match_skip_free_nats: 1.0,
+            ..MatcherConfig::default()
+        });
         let p0 = Pose2::IDENTITY;
         m.step(&scan(&p0, false, 0.0), Some(p0));
         let p1 = Pose2::new(0.2, 0.0, 0.0);
