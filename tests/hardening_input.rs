@@ -6,21 +6,12 @@
 use std::path::{Path, PathBuf};
 use std::process::{Command, Output};
 
-fn scratch(name: &str) -> PathBuf {
-    let d = std::env::temp_dir().join(format!("fusemap-hardening-{}-{}", name, std::process::id()));
-    let _ = std::fs::remove_dir_all(&d);
-    std::fs::create_dir_all(&d).expect("scratch dir");
-    d
-}
-
-fn repo(rel: &str) -> PathBuf {
-    Path::new(env!("CARGO_MANIFEST_DIR")).join(rel)
-}
+use crate::rig;
 
 /// Runs `fusemapd` with `args` and the environment changes `env` (a `None`
 /// value removes the variable), without a terminal.
 fn fusemapd(args: &[&str], env: &[(&str, Option<&str>)]) -> Output {
-    let mut cmd = Command::new(env!("CARGO_BIN_EXE_fusemapd"));
+    let mut cmd = rig::fusemapd();
     cmd.args(args).env_remove("JOURNAL_STREAM");
     for (k, v) in env {
         match v {
@@ -39,7 +30,7 @@ fn text(b: &[u8]) -> String {
 
 #[test]
 fn gitignore_covers_the_default_outputs_of_sim_and_replay() {
-    let ignore = std::fs::read_to_string(repo(".gitignore")).expect(".gitignore");
+    let ignore = std::fs::read_to_string(rig::repo(".gitignore")).expect(".gitignore");
     let lines: Vec<&str> = ignore.lines().map(str::trim).collect();
     for sub in ["sim", "replay"] {
         let help = text(&fusemapd(&[sub, "--help"], &[]).stdout);
@@ -65,9 +56,9 @@ const UNITS: [&str; 2] = ["fusemapd.service", "fusemapd@.service"];
 
 #[test]
 fn units_name_no_missing_unit_and_document_an_installed_file() {
-    let readme = std::fs::read_to_string(repo("README.md")).expect("README");
+    let readme = std::fs::read_to_string(rig::repo("README.md")).expect("README");
     for unit in UNITS {
-        let body = std::fs::read_to_string(repo(&format!("config/{unit}"))).expect("unit");
+        let body = std::fs::read_to_string(rig::repo(&format!("config/{unit}"))).expect("unit");
         let directives: Vec<&str> = body
             .lines()
             .map(str::trim)
@@ -110,11 +101,11 @@ fn units_verify_and_score_at_most_2_in_systemd_analyze_security() {
         return;
     };
     assert!(v.status.success());
-    let dir = scratch("units");
+    let dir = rig::scratch("hardening", "units");
     // verify checks that the binary exists: point the units at the one built.
-    let bin = env!("CARGO_BIN_EXE_fusemapd");
+    let bin = rig::FUSEMAPD;
     for unit in UNITS {
-        let body = std::fs::read_to_string(repo(&format!("config/{unit}"))).expect("unit");
+        let body = std::fs::read_to_string(rig::repo(&format!("config/{unit}"))).expect("unit");
         std::fs::write(dir.join(unit), body.replace("/usr/local/bin/fusemapd", bin))
             .expect("write unit");
     }
@@ -147,7 +138,7 @@ fn units_verify_and_score_at_most_2_in_systemd_analyze_security() {
 
 /// A 10 × 8 m room with a box and a pillar, so scans pin the pose.
 fn room_range(x: f64, y: f64, a: f64) -> f64 {
-    let segs: [((f64, f64), (f64, f64)); 8] = [
+    let segs = rig::walls(&[
         ((0.0, 0.0), (10.0, 0.0)),
         ((10.0, 0.0), (10.0, 8.0)),
         ((10.0, 8.0), (0.0, 8.0)),
@@ -156,23 +147,9 @@ fn room_range(x: f64, y: f64, a: f64) -> f64 {
         ((7.5, 5.5), (7.5, 6.5)),
         ((2.0, 1.0), (2.4, 1.0)),
         ((2.4, 1.0), (2.4, 1.4)),
-    ];
-    let d = (a.cos(), a.sin());
-    let mut best = 80.0f64;
-    for (p, q) in segs {
-        let e = (q.0 - p.0, q.1 - p.1);
-        let den = d.0 * e.1 - d.1 * e.0;
-        if den.abs() < 1e-12 {
-            continue;
-        }
-        let w = (p.0 - x, p.1 - y);
-        let t = (w.0 * e.1 - w.1 * e.0) / den;
-        let u = (w.0 * d.1 - w.1 * d.0) / den;
-        if t > 1e-9 && (0.0..=1.0).contains(&u) {
-            best = best.min(t);
-        }
-    }
-    best
+    ]);
+    // Nothing within the laser's 80 m: 80 m.
+    rig::range_at(&segs, (x, y), a, rig::Hits::PastOrigin).min(80.0)
 }
 
 /// One FLASER line (181 beams, 1°) seen from (x, y, θ), with that pose as
@@ -220,7 +197,7 @@ fn tum_positions(out: &Path) -> Vec<(f64, f64)> {
 
 #[test]
 fn replay_refuses_an_absurd_pose_with_a_warning_naming_its_line_and_maps_on() {
-    let dir = scratch("absurd-pose");
+    let dir = rig::scratch("hardening", "absurd-pose");
     let log = dir.join("absurd.log");
     let mut lines = room_log(40);
     // Line 21: a FLASER whose poses say 100 km on both axes (as a corrupt
@@ -262,7 +239,7 @@ fn replay_refuses_an_absurd_pose_with_a_warning_naming_its_line_and_maps_on() {
 
 #[test]
 fn replay_refuses_a_jump_longer_than_the_extent() {
-    let dir = scratch("jump");
+    let dir = rig::scratch("hardening", "jump");
     let log = dir.join("jump.log");
     let mut lines = room_log(30);
     // Inside a 50 m extent, but 60 m from the pose before it.
@@ -332,7 +309,7 @@ fn the_mapper_never_allocates_for_a_pose_beyond_its_extent() {
 
 #[test]
 fn replay_of_a_file_without_scans_or_an_empty_log_exits_1_saying_what_it_found() {
-    let dir = scratch("no-scans");
+    let dir = rig::scratch("hardening", "no-scans");
     let empty = dir.join("empty.log");
     std::fs::write(&empty, b"").expect("empty");
     let blank = dir.join("blank.log");
@@ -376,7 +353,7 @@ fn replay_of_a_file_without_scans_or_an_empty_log_exits_1_saying_what_it_found()
 
 #[test]
 fn replay_refuses_an_unwritable_out_before_reading_the_log() {
-    let dir = scratch("bad-out");
+    let dir = rig::scratch("hardening", "bad-out");
     let file = dir.join("a-file");
     std::fs::write(&file, b"x").expect("file");
     for out in [file.clone(), file.join("sub")] {
@@ -402,7 +379,7 @@ fn replay_refuses_an_unwritable_out_before_reading_the_log() {
 
 #[test]
 fn replay_counts_and_warns_about_timestamps_going_backwards() {
-    let dir = scratch("backwards");
+    let dir = rig::scratch("hardening", "backwards");
     let log = dir.join("back.log");
     let mut lines = room_log(30);
     // Line 16 claims to be 50 s older than the scans around it.
@@ -479,7 +456,7 @@ fn robot_toml(dir: &Path, extra: &str) -> PathBuf {
 
 #[test]
 fn check_config_refuses_a_device_that_is_not_a_character_device_and_an_unwritable_output_dir() {
-    let dir = scratch("check-config");
+    let dir = rig::scratch("hardening", "check-config");
     let good = robot_toml(&dir, "");
     let r = fusemapd(&["check-config", good.to_str().expect("path")], &[]);
     assert!(r.status.success(), "{}", text(&r.stderr));
@@ -536,7 +513,7 @@ fn check_config_refuses_a_device_that_is_not_a_character_device_and_an_unwritabl
 
 #[test]
 fn check_config_refuses_a_matcher_cell_of_zero_naming_its_line() {
-    let dir = scratch("matcher-zero");
+    let dir = rig::scratch("hardening", "matcher-zero");
     let cfg = robot_toml(&dir, "[matcher]   # the scan matcher\ncell_size_m = 0.0\n");
     let r = fusemapd(
         &["check-config", "--no-devices", cfg.to_str().expect("path")],
@@ -549,7 +526,7 @@ fn check_config_refuses_a_matcher_cell_of_zero_naming_its_line() {
 
 #[test]
 fn run_refuses_a_duration_it_cannot_represent_without_panicking() {
-    let dir = scratch("duration");
+    let dir = rig::scratch("hardening", "duration");
     let cfg = robot_toml(&dir, "");
     for d in ["1e20", "inf", "-1", "0"] {
         let arg = format!("--duration={d}");
@@ -570,12 +547,15 @@ fn run_refuses_a_duration_it_cannot_represent_without_panicking() {
 /// inode when `matching` is false); returns stderr.
 fn under_journald(args: &[&str], rust_log: &str, matching: bool) -> (Option<i32>, String) {
     use std::os::unix::fs::MetadataExt;
-    let dir = scratch(&format!("journal-{}", args.len() + usize::from(matching)));
+    let dir = rig::scratch(
+        "hardening",
+        &format!("journal-{}", args.len() + usize::from(matching)),
+    );
     let path = dir.join("stderr");
     let file = std::fs::File::create(&path).expect("stderr file");
     let m = file.metadata().expect("stat");
     let stream = format!("{}:{}", m.dev(), m.ino() + u64::from(!matching));
-    let status = Command::new(env!("CARGO_BIN_EXE_fusemapd"))
+    let status = rig::fusemapd()
         .args(args)
         .env("JOURNAL_STREAM", stream)
         .env("RUST_LOG", rust_log)
@@ -591,7 +571,7 @@ fn under_journald(args: &[&str], rust_log: &str, matching: bool) -> (Option<i32>
 
 #[test]
 fn under_journald_every_line_carries_its_priority_and_no_timestamp() {
-    let dir = scratch("journal-log");
+    let dir = rig::scratch("hardening", "journal-log");
     let log = dir.join("one-bad-line.log");
     let mut lines = room_log(12);
     lines.insert(3, "ODOM 1 2".to_string());
@@ -696,7 +676,7 @@ fn no_color_turns_colour_off_on_a_terminal() {
         eprintln!("script (util-linux) is not installed: skipped");
         return;
     }
-    let bin = env!("CARGO_BIN_EXE_fusemapd");
+    let bin = rig::FUSEMAPD;
     let run = |no_color: Option<&str>| {
         let mut cmd = Command::new("script");
         cmd.args([
@@ -729,7 +709,7 @@ fn no_color_turns_colour_off_on_a_terminal() {
 
 #[test]
 fn replay_and_sim_remove_the_temp_files_a_killed_run_left() {
-    let dir = scratch("stale-temps");
+    let dir = rig::scratch("hardening", "stale-temps");
     let log = dir.join("x.log");
     let mut lines = String::new();
     for i in 0..30 {

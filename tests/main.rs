@@ -1,4 +1,5 @@
-//! Daemon end-to-end tests: one binary, a module per area.
+//! Daemon end-to-end tests: one binary, a module per area, and `rig`, the
+//! helpers they share (directories, the binary, configs, segment worlds).
 
 mod control;
 mod e2e;
@@ -11,6 +12,7 @@ mod mapping;
 mod mock_cli;
 mod poses;
 mod replay;
+mod rig;
 mod sim;
 mod soak;
 mod worlds;

@@ -4,7 +4,8 @@
 //!
 //! The worlds are line segments; a segment can be visible to the laser, to
 //! the sonar, or both (glass: sonar only; a low box: sonar only). The small
-//! ray-caster below is the ground truth the maps are compared with.
+//! ray-caster of `tests/rig.rs` is the ground truth the maps are compared
+//! with.
 
 use std::collections::HashSet;
 use std::f64::consts::PI;
@@ -18,123 +19,11 @@ use fusemap::mapping::{
 };
 use proptest::prelude::*;
 
+use crate::rig::{
+    self, laser_mount, scan_of, sonar_mount, sonar_only, sweep_of, wall, Seg, LASER_MAX_M,
+};
+
 // ---------------------------------------------------------------- worlds
-
-#[derive(Clone, Copy, Debug)]
-struct Seg {
-    a: (f64, f64),
-    b: (f64, f64),
-    laser: bool,
-    sonar: bool,
-}
-
-fn wall(a: (f64, f64), b: (f64, f64)) -> Seg {
-    Seg {
-        a,
-        b,
-        laser: true,
-        sonar: true,
-    }
-}
-
-fn sonar_only(a: (f64, f64), b: (f64, f64)) -> Seg {
-    Seg {
-        a,
-        b,
-        laser: false,
-        sonar: true,
-    }
-}
-
-/// Distance along the unit ray to the nearest segment accepted by `keep`.
-fn cast(world: &[Seg], o: (f64, f64), d: (f64, f64), keep: impl Fn(&Seg) -> bool) -> Option<f64> {
-    world
-        .iter()
-        .filter(|s| keep(s))
-        .filter_map(|s| fusemap::hal::world::ray_hit(o, d, s.a, s.b))
-        .filter(|&t| t > 1e-9)
-        .fold(None, |best: Option<f64>, t| {
-            Some(best.map_or(t, |b| b.min(t)))
-        })
-}
-
-const LASER_MAX_M: f32 = 8.0;
-const SONAR_MAX_M: f32 = 5.0;
-
-fn laser_mount() -> Pose2 {
-    Pose2::new(0.1, 0.0, 0.0)
-}
-
-/// A 361-beam, 180° LMS 291 scan of `world` from `robot`.
-fn scan_of(world: &[Seg], robot: &Pose2, stamp: Stamp) -> LaserScan {
-    let mount = laser_mount();
-    let sensor = robot.compose(&mount);
-    let n = 361;
-    let angle_min = -PI / 2.0;
-    let inc = PI / 360.0;
-    let mut ranges = Vec::with_capacity(n);
-    let mut status = Vec::with_capacity(n);
-    for i in 0..n {
-        let a = sensor.theta_rad + angle_min + inc * i as f64;
-        match cast(world, (sensor.x_m, sensor.y_m), (a.cos(), a.sin()), |s| {
-            s.laser
-        }) {
-            Some(t) if t < f64::from(LASER_MAX_M) => {
-                ranges.push(t as f32);
-                status.push(BeamStatus::Valid);
-            }
-            _ => {
-                ranges.push(LASER_MAX_M);
-                status.push(BeamStatus::NoReturn);
-            }
-        }
-    }
-    LaserScan {
-        stamp,
-        mount,
-        angle_min_rad: angle_min,
-        angle_increment_rad: inc,
-        max_range_m: LASER_MAX_M,
-        ranges_m: ranges,
-        status,
-    }
-}
-
-/// The Magellan Pro's ring: 16 transducers every 22.5°, 0.2 m from the centre.
-fn sonar_mount(i: usize) -> Pose2 {
-    let a = i as f64 * PI / 8.0;
-    Pose2::new(0.2 * a.cos(), 0.2 * a.sin(), a)
-}
-
-/// A sweep: each transducer reports the nearest sonar-visible surface inside
-/// its 30° cone (sampled by 31 rays), or no echo.
-fn sweep_of(world: &[Seg], robot: &Pose2, stamp: Stamp) -> SonarSweep {
-    let readings = (0..16)
-        .map(|i| {
-            let mount = sonar_mount(i);
-            let s = robot.compose(&mount);
-            let best = (0..31)
-                .filter_map(|k| {
-                    let a = s.theta_rad + (f64::from(k) - 15.0).to_radians();
-                    cast(world, (s.x_m, s.y_m), (a.cos(), a.sin()), |g| g.sonar)
-                })
-                .fold(f64::INFINITY, f64::min);
-            let (range_m, status) = if best < f64::from(SONAR_MAX_M) {
-                (best as f32, SonarStatus::Echo)
-            } else {
-                (SONAR_MAX_M, SonarStatus::NoEcho)
-            };
-            SonarReading {
-                stamp,
-                index: i as u8,
-                mount,
-                range_m,
-                status,
-            }
-        })
-        .collect();
-    SonarSweep { stamp, readings }
-}
 
 /// A rectangular room, interior [x0, x1] × [y0, y1], its four inner faces.
 /// Corners sit off the cell boundaries on purpose.
@@ -872,20 +761,13 @@ fn segment_meets_cell(g: &OccupancyGrid, c: CellIndex, p0: (f64, f64), p1: (f64,
 
 // ---------------------------------------------------------------- map files
 
-fn scratch(name: &str) -> std::path::PathBuf {
-    let d = std::env::temp_dir().join(format!("fusemap-mapping-{name}-{}", std::process::id()));
-    let _ = std::fs::remove_dir_all(&d);
-    std::fs::create_dir_all(&d).expect("scratch dir");
-    d
-}
-
 #[test]
 fn pgm_and_yaml_read_back_give_the_same_occupancy_classes() {
     use fusemap::io::mapfile::{read_ros_map, write_ros_map};
     let world = glass_corridor();
     let mut mapper = Mapper::new(MapperConfig::default());
     drive(&mut mapper, &world, &corridor_poses()[..4]);
-    let dir = scratch("roundtrip");
+    let dir = rig::scratch("mapping", "roundtrip");
     for (name, g) in [("m_l", mapper.laser_map()), ("m_f", mapper.fused_map())] {
         let meta = write_ros_map(&dir, name, g).expect("write");
         assert_eq!(meta.mode, "trinary");
@@ -924,7 +806,7 @@ fn png_shows_sonar_only_obstacles_in_purple_and_the_trajectory_upscaled() {
     let poses = corridor_poses();
     let mut mapper = Mapper::new(MapperConfig::default());
     drive(&mut mapper, &world, &poses);
-    let dir = scratch("png");
+    let dir = rig::scratch("mapping", "png");
     let path = dir.join("m_f.png");
     write_png(&path, mapper.fused_map(), Some(mapper.laser_map()), &poses).expect("png");
     let file = std::io::BufReader::new(std::fs::File::open(&path).expect("open"));
@@ -1073,7 +955,7 @@ fn sensor_model_plot_shows_the_free_ramp_occupied_and_unknown_parts() {
 #[ignore]
 fn write_sensor_model_plot() {
     let (w, h, rgb) = sensor_model_plot();
-    let path = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("docs/sensor-model.png");
+    let path = rig::repo("docs/sensor-model.png");
     std::fs::create_dir_all(path.parent().expect("docs dir")).expect("mkdir docs");
     fusemap::io::mapimage::write_rgb_png(&path, w, h, &rgb).expect("write docs/sensor-model.png");
 }

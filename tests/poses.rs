@@ -5,47 +5,30 @@
 //! library's worlds with the robot's own laser (mm mode, 8.18 m: the
 //! shipped config/sim.toml) on several seeds.
 
-use std::f64::consts::PI;
 use std::fmt::Write as _;
 use std::path::{Path, PathBuf};
 use std::sync::atomic::AtomicBool;
-use std::time::Duration;
 
 use fusemap::hal::sample::Pose2;
 use fusemap::io::carmen::NoReturnEvidence;
 use fusemap::mapping::Occupancy;
 use fusemap::replay::{self, ReplayOptions, ReplaySummary};
-use fusemap::runtime::simrun::{run_sim, SimOptions, SIM_CONFIG_TOML};
+use fusemap::runtime::simrun::run_sim;
 use fusemap::runtime::summary::RunSummary;
-use fusemap::sim::{SimConfig, World};
 
-fn scratch(name: &str) -> PathBuf {
-    let d = std::env::temp_dir().join(format!("fusemap-poses-{}-{}", name, std::process::id()));
-    let _ = std::fs::remove_dir_all(&d);
-    std::fs::create_dir_all(&d).expect("scratch dir");
-    d
-}
-
-type Seg = ((f64, f64), (f64, f64));
+use crate::rig::{self, Fan, Hits, Seg};
 
 /// A 10 × 6 m room whose east wall has a 2 m opening onto nothing: the
 /// beams through it see no return.
 fn open_room() -> Vec<Seg> {
-    vec![
+    rig::walls(&[
         ((0.0, 0.0), (10.0, 0.0)),
         ((10.0, 0.0), (10.0, 2.0)),
         ((10.0, 4.0), (10.0, 6.0)),
         ((10.0, 6.0), (0.0, 6.0)),
         ((0.0, 6.0), (0.0, 0.0)),
         ((4.0, 2.5), (5.0, 2.5)),
-    ]
-}
-
-fn cast(world: &[Seg], o: (f64, f64), a: f64) -> f64 {
-    world
-        .iter()
-        .filter_map(|&(p, q)| fusemap::hal::world::ray_hit(o, (a.cos(), a.sin()), p, q))
-        .fold(f64::INFINITY, f64::min)
+    ])
 }
 
 /// A log of `scans` FLASER lines (181 beams) from poses along the room's
@@ -57,18 +40,15 @@ fn open_room_log(dir: &Path, header: &str, no_return_m: f64, scans: usize) -> Pa
     for k in 0..scans {
         let p = Pose2::new(2.0 + 0.05 * k as f64, 3.0, 0.0);
         let t = 100.0 + 0.2 * k as f64;
-        let _ = write!(text, "FLASER 181");
-        for i in 0..181 {
-            let a = p.theta_rad - PI / 2.0 + (i as f64).to_radians();
-            let r = cast(&world, (p.x_m, p.y_m), a);
-            let r = if r.is_finite() { r } else { no_return_m };
-            let _ = write!(text, " {r:.3}");
-        }
-        let _ = writeln!(
-            text,
-            " {0:.6} {1:.6} {2:.6} {0:.6} {1:.6} {2:.6} {3:.6} synth {3:.6}",
-            p.x_m, p.y_m, p.theta_rad, t
-        );
+        // Every hit counts, one at the sensor too (none is: the poses are
+        // inside the room); written as measured, unclamped.
+        let ranges: Vec<f64> = Fan::flaser()
+            .ranges(&world, &p, Hits::All, |_| true)
+            .into_iter()
+            .map(|r| if r.is_finite() { r } else { no_return_m })
+            .collect();
+        text.push_str(&rig::flaser_line(&ranges, &p, &p, t, f64::INFINITY));
+        text.push('\n');
     }
     let path = dir.join("open-room.log");
     std::fs::write(&path, text).expect("write log");
@@ -95,7 +75,7 @@ fn known_beyond_the_opening(out: &Path) -> usize {
 #[test]
 fn a_logs_no_return_value_is_detected_and_never_mapped_as_a_wall() {
     // 50 m: below the 80 m FLASER default, as the ACES log writes it.
-    let dir = scratch("detect50");
+    let dir = rig::scratch("poses", "detect50");
     let log = open_room_log(&dir, "", 50.0, 40);
     let out = dir.join("out");
     let s = replay_log(&log, &out, None);
@@ -126,7 +106,7 @@ fn a_logs_no_return_value_is_detected_and_never_mapped_as_a_wall() {
 
 #[test]
 fn a_param_line_states_the_max_range_and_wins_over_detection() {
-    let dir = scratch("param");
+    let dir = rig::scratch("poses", "param");
     let log = open_room_log(
         &dir,
         "PARAM robot_front_laser_max 8.0 nohost 0\n",
@@ -142,14 +122,14 @@ fn a_param_line_states_the_max_range_and_wins_over_detection() {
 
 #[test]
 fn the_classic_81_91_code_is_detected_and_the_default_used_without_one() {
-    let dir = scratch("classic");
+    let dir = rig::scratch("poses", "classic");
     let log = open_room_log(&dir, "", 81.91, 20);
     let s = replay_log(&log, &dir.join("out"), None);
     assert_eq!(s.laser_max_range_source, "detected");
     assert_eq!(s.laser_max_range_m, Some(81.91));
 
     // A closed room: every beam hits something, no value repeats at the top.
-    let dir = scratch("closed");
+    let dir = rig::scratch("poses", "closed");
     let mut text = String::new();
     for k in 0..20 {
         let _ = write!(text, "FLASER 3");
@@ -198,9 +178,8 @@ fn a_far_wall_seen_by_many_beams_is_not_taken_for_a_code() {
 /// The scan must win, and the disagreement be counted.
 #[test]
 fn the_csail_odometry_jump_is_outvoted_by_the_scan_and_reported() {
-    let log = Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/data/mit-csail/mit-csail.clf.gz");
-    assert!(log.is_file(), "test data missing: {}", log.display());
-    let dir = scratch("csail-jump");
+    let log = rig::test_data("mit-csail/mit-csail.clf.gz");
+    let dir = rig::scratch("poses", "csail-jump");
     let out = dir.join("out");
     let s = replay_log(&log, &out, None);
     assert!(s.odometry_disagreements >= 1, "{s:?}");
@@ -240,25 +219,15 @@ const WORLD_SEEDS: [u64; 3] = [1, 2, 3];
 /// (the robot's laser in mm mode, exploring) on `seed`, for at most
 /// [`WORLD_RUN_S`]: its summary and the length of the true path, metres.
 fn world_run(name: &str, seed: u64) -> (RunSummary, f64) {
-    let cfg = fusemap::config::Config::from_toml_str(SIM_CONFIG_TOML, "config/sim.toml")
-        .expect("shipped config");
+    let cfg = rig::sim_config();
     assert_eq!(
         cfg.laser.unit,
         fusemap::hal::lms2xx::message::Unit::Mm,
         "the simulator runs the robot's laser"
     );
-    let world = World::from_library(name)
-        .unwrap_or_else(|| panic!("{name} is in the library"))
-        .unwrap_or_else(|e| panic!("{e}"));
-    let dir = scratch(&format!("world-{name}-{seed}"));
-    let opts = SimOptions {
-        seed,
-        sim: SimConfig {
-            seed,
-            ..SimConfig::default()
-        },
-        ..SimOptions::new(world, Duration::from_secs_f64(WORLD_RUN_S), dir.clone())
-    };
+    let world = rig::library_world(name);
+    let dir = rig::scratch("poses", &format!("world-{name}-{seed}"));
+    let opts = rig::seeded(world, WORLD_RUN_S, seed, dir.clone());
     let o = run_sim(&cfg, &opts).unwrap_or_else(|e| panic!("{name} seed {seed}: {e:#}"));
     let distance: f64 = o
         .truth

@@ -4,29 +4,20 @@
 //! truth known; and the Intel 910-scan subset scored against its relations
 //! (Kümmerle et al. 2009) under a regression bound.
 
-use std::f64::consts::PI;
-use std::fmt::Write as _;
 use std::path::{Path, PathBuf};
 use std::sync::atomic::AtomicBool;
 
-use fusemap::hal::sample::{wrap_angle, BeamStatus, LaserScan, Pose2, Stamp};
+use fusemap::hal::sample::{wrap_angle, Pose2, Stamp};
 use fusemap::io::{eval, tum};
 use fusemap::pipeline::{Pipeline, PipelineConfig};
 use fusemap::replay::{self, ReplayOptions};
 
-fn scratch(name: &str) -> PathBuf {
-    let d = std::env::temp_dir().join(format!("fusemap-replay-{}-{}", name, std::process::id()));
-    let _ = std::fs::remove_dir_all(&d);
-    std::fs::create_dir_all(&d).expect("scratch dir");
-    d
-}
-
-type Seg = ((f64, f64), (f64, f64));
+use crate::rig::{self, wall, Fan, Hits, Seg};
 
 /// A 16 × 10 m room with an inner wall, pillars and a nook: no direction
 /// along which a scan slides freely.
 fn room() -> Vec<Seg> {
-    let mut w: Vec<Seg> = vec![
+    let mut w: Vec<Seg> = rig::walls(&[
         ((0.0, 0.0), (16.0, 0.0)),
         ((16.0, 0.0), (16.0, 10.0)),
         ((16.0, 10.0), (0.0, 10.0)),
@@ -36,24 +27,15 @@ fn room() -> Vec<Seg> {
         ((5.0, 6.0), (8.0, 6.0)),
         ((3.0, 10.0), (3.0, 8.5)),
         ((13.0, 0.0), (13.0, 1.5)),
-    ];
+    ]);
     for &(cx, cy) in &[(2.0, 2.0), (14.0, 8.0), (8.0, 8.5), (14.6, 5.0)] {
         let r = 0.2;
-        w.push(((cx - r, cy - r), (cx + r, cy - r)));
-        w.push(((cx + r, cy - r), (cx + r, cy + r)));
-        w.push(((cx + r, cy + r), (cx - r, cy + r)));
-        w.push(((cx - r, cy + r), (cx - r, cy - r)));
+        w.push(wall((cx - r, cy - r), (cx + r, cy - r)));
+        w.push(wall((cx + r, cy - r), (cx + r, cy + r)));
+        w.push(wall((cx + r, cy + r), (cx - r, cy + r)));
+        w.push(wall((cx - r, cy + r), (cx - r, cy - r)));
     }
     w
-}
-
-fn cast(world: &[Seg], o: (f64, f64), a: f64) -> f64 {
-    let d = (a.cos(), a.sin());
-    world
-        .iter()
-        .filter_map(|&(p, q)| fusemap::hal::world::ray_hit(o, d, p, q))
-        .filter(|&t| t > 1e-9)
-        .fold(f64::INFINITY, f64::min)
 }
 
 /// Deterministic noise in [−1, 1].
@@ -124,20 +106,6 @@ impl Default for LogSpec {
     }
 }
 
-/// One FLASER line: 181 beams over 180°, laser at the robot centre.
-fn flaser(ranges: &[f64], laser: &Pose2, odom: &Pose2, t: f64) -> String {
-    let mut s = format!("FLASER {}", ranges.len());
-    for r in ranges {
-        let _ = write!(s, " {:.3}", r.min(81.91));
-    }
-    let _ = write!(
-        s,
-        " {:.6} {:.6} {:.6} {:.6} {:.6} {:.6} {:.6} synth {:.6}",
-        laser.x_m, laser.y_m, laser.theta_rad, odom.x_m, odom.y_m, odom.theta_rad, t, t
-    );
-    s
-}
-
 /// Writes the log; returns its path and the true pose per scan stamp.
 fn write_log(dir: &Path, spec: &LogSpec) -> (PathBuf, Vec<(Stamp, Pose2)>) {
     let world = room();
@@ -165,13 +133,15 @@ fn write_log(dir: &Path, spec: &LogSpec) -> (PathBuf, Vec<(Stamp, Pose2)>) {
             let cx = p.x_m + 1.2 * phase.cos() + 0.5;
             let cy = p.y_m + 0.8 * phase.sin();
             let r = 0.25;
-            w.push(((cx - r, cy - r), (cx + r, cy + r)));
-            w.push(((cx - r, cy + r), (cx + r, cy - r)));
+            w.push(wall((cx - r, cy - r), (cx + r, cy + r)));
+            w.push(wall((cx - r, cy + r), (cx + r, cy - r)));
         }
-        let ranges: Vec<f64> = (0..181)
-            .map(|i| {
-                let a = p.theta_rad - PI / 2.0 + (i as f64).to_radians();
-                let r = cast(&w, (p.x_m, p.y_m), a);
+        // One FLASER line: 181 beams over 180°, the laser at the robot's
+        // centre, no return written as 81.91 m (and nothing beyond it).
+        let ranges: Vec<f64> = Fan::flaser()
+            .ranges(&w, p, Hits::PastOrigin, |_| true)
+            .into_iter()
+            .map(|r| {
                 if r.is_finite() {
                     r + spec.range_noise_m * noise.next()
                 } else {
@@ -179,7 +149,7 @@ fn write_log(dir: &Path, spec: &LogSpec) -> (PathBuf, Vec<(Stamp, Pose2)>) {
                 }
             })
             .collect();
-        text.push_str(&flaser(&ranges, &odom, &odom, t));
+        text.push_str(&rig::flaser_line(&ranges, &odom, &odom, t, 81.91));
         text.push('\n');
         out.push((Stamp::from_secs_f64(t), *p));
     }
@@ -215,7 +185,7 @@ fn replay_spec(
     spec: &LogSpec,
     use_odometry: bool,
 ) -> (replay::ReplaySummary, f64, f64, f64, PathBuf) {
-    let dir = scratch(name);
+    let dir = rig::scratch("replay", name);
     let (log, truth) = write_log(&dir, spec);
     let out = dir.join("out");
     let mut opts = ReplayOptions::new(&log, &out);
@@ -310,24 +280,7 @@ fn synthetic_replay_without_odometry_uses_constant_velocity() {
 #[test]
 fn poor_match_falls_back_to_the_prediction_and_is_flagged() {
     let world = room();
-    let scan_at = |p: &Pose2, w: &[Seg], t: f64| LaserScan {
-        stamp: Stamp::from_secs_f64(t),
-        mount: Pose2::IDENTITY,
-        angle_min_rad: -PI / 2.0,
-        angle_increment_rad: PI / 180.0,
-        max_range_m: 80.0,
-        ranges_m: (0..181)
-            .map(|i| {
-                let r = cast(
-                    w,
-                    (p.x_m, p.y_m),
-                    p.theta_rad - PI / 2.0 + (i as f64).to_radians(),
-                );
-                r.min(80.0) as f32
-            })
-            .collect(),
-        status: vec![BeamStatus::Valid; 181],
-    };
+    let scan_at = |p: &Pose2, w: &[Seg], t: f64| Fan::flaser().scan(w, p, Stamp::from_secs_f64(t));
     let mut pl = Pipeline::new(PipelineConfig::default());
     let truth = path(0.15);
     for (k, p) in truth.iter().take(10).enumerate() {
@@ -335,11 +288,11 @@ fn poor_match_falls_back_to_the_prediction_and_is_flagged() {
         assert!(!o.poor_match, "scan {k}");
     }
     // A scan of somewhere else entirely (a tiny closet): nothing fits.
-    let closet: Vec<Seg> = vec![
+    let closet: Vec<Seg> = rig::walls(&[
         ((-0.6, -0.5), (0.9, -0.7)),
         ((0.9, -0.7), (0.5, 0.8)),
         ((0.5, 0.8), (-0.6, -0.5)),
-    ];
+    ]);
     let p = truth[10];
     let local = Pose2::IDENTITY;
     let o = pl.on_scan(&scan_at(&local, &closet, 2.0), Some(p));
@@ -352,7 +305,7 @@ fn poor_match_falls_back_to_the_prediction_and_is_flagged() {
 
 #[test]
 fn malformed_line_is_skipped_and_counted_or_stops_a_strict_replay() {
-    let dir = scratch("malformed");
+    let dir = rig::scratch("replay", "malformed");
     let (log, _) = write_log(
         &dir,
         &LogSpec {
@@ -384,24 +337,13 @@ fn malformed_line_is_skipped_and_counted_or_stops_a_strict_replay() {
 
 #[test]
 fn stop_request_still_writes_outputs() {
-    let dir = scratch("stop");
+    let dir = rig::scratch("replay", "stop");
     let (log, _) = write_log(&dir, &LogSpec::default());
     let out = dir.join("out");
     let s = replay::run(&ReplayOptions::new(&log, &out), &AtomicBool::new(true)).expect("replay");
     assert!(s.interrupted);
     assert_eq!(s.scans, 0);
     assert!(out.join("summary.json").is_file() && out.join("trajectory.tum").is_file());
-}
-
-/// A file under `tests/data/` (origins and citations in `tests/data/SOURCE.md`).
-/// The data is part of the repository, so a missing file is a broken checkout
-/// and fails the test rather than letting a figure test pass by not running.
-fn test_data(rel: &str) -> PathBuf {
-    let p = Path::new(env!("CARGO_MANIFEST_DIR"))
-        .join("tests/data")
-        .join(rel);
-    assert!(p.is_file(), "test data missing: {}", p.display());
-    p
 }
 
 /// Regression bound on the Intel 910-scan subset with raw odometry: measured
@@ -412,13 +354,13 @@ fn test_data(rel: &str) -> PathBuf {
 /// 0.001 s window would add 8 relations of scans outside the subset).
 #[test]
 fn intel_subset_replay_stays_under_its_regression_bound() {
-    let dir = scratch("intel");
+    let dir = rig::scratch("replay", "intel");
     let out = dir.join("out");
-    let log = test_data("intel/intel-subset910-raw.clf.gz");
+    let log = rig::test_data("intel/intel-subset910-raw.clf.gz");
     let s = replay::run(&ReplayOptions::new(&log, &out), &AtomicBool::new(false)).expect("replay");
     assert_eq!(s.scans, 910);
     let est = tum::read(&out.join("trajectory.tum")).expect("trajectory");
-    let rels = eval::read_relations(&test_data("intel/intel.relations")).expect("relations");
+    let rels = eval::read_relations(&rig::test_data("intel/intel.relations")).expect("relations");
     let r = eval::evaluate(&est, &rels, 0.0, 0.0);
     assert_eq!(r.used, 90);
     assert!(
