@@ -14,6 +14,8 @@ use fusemap::hal::rflex::{MockBase, MockBaseConfig, MockBaseHandle};
 use fusemap::hal::world::WallWorld;
 use tokio_serial::SerialPort;
 
+use crate::rig::{fusemapd, scratch, FUSEMAPD, RUN_FILES};
+
 struct Devices {
     base: MockBaseHandle,
     laser: MockLmsHandle,
@@ -92,9 +94,7 @@ fn kill(child: &Child, sig: &str) {
 
 #[test]
 fn run_over_ptys_notifies_systemd_maps_and_stops_the_robot_on_sigterm() {
-    let dir = std::env::temp_dir().join(format!("fusemap-e2e-{}", std::process::id()));
-    let _ = std::fs::remove_dir_all(&dir);
-    std::fs::create_dir_all(&dir).expect("dir");
+    let dir = scratch("e2e", "run");
     let dev = start_devices(&dir);
     let out = dir.join("maps");
     let cfg = dir.join("robot.toml");
@@ -133,7 +133,7 @@ fn run_over_ptys_notifies_systemd_maps_and_stops_the_robot_on_sigterm() {
         }
     });
 
-    let mut child = Command::new(env!("CARGO_BIN_EXE_fusemapd"))
+    let mut child = fusemapd()
         .args(["run", "--config"])
         .arg(&cfg)
         .env("NOTIFY_SOCKET", &sock_path)
@@ -218,15 +218,7 @@ fn run_over_ptys_notifies_systemd_maps_and_stops_the_robot_on_sigterm() {
     assert_eq!(dev.laser.baud().bps(), 9600);
 
     // Valid map files, written atomically (no temp files left).
-    for f in [
-        "laser.pgm",
-        "laser.yaml",
-        "fused.pgm",
-        "fused.yaml",
-        "map.png",
-        "trajectory.tum",
-        "summary.json",
-    ] {
+    for f in RUN_FILES {
         assert!(out.join(f).exists(), "{f} written");
     }
     let leftovers: Vec<_> = std::fs::read_dir(&out)
@@ -282,9 +274,7 @@ struct Rig {
 
 impl Rig {
     fn new(tag: &str) -> Rig {
-        let dir = std::env::temp_dir().join(format!("fusemap-{tag}-{}", std::process::id()));
-        let _ = std::fs::remove_dir_all(&dir);
-        std::fs::create_dir_all(&dir).expect("dir");
+        let dir = scratch("e2e", tag);
         // A current-thread runtime driven by a thread of its own until the
         // rig is dropped; the test spawns the mocks onto it by handle.
         let runtime = tokio::runtime::Builder::new_current_thread()
@@ -450,7 +440,7 @@ fn start_daemon(cfg: &Path, notify: &NotifySocket, log: &Path, extra: &[&str]) -
     Command::new("bash")
         .arg("-c")
         .arg(r#"for fd in $(ls /proc/$$/fd); do if [ "$fd" -gt 2 ]; then eval "exec $fd>&-"; fi; done; exec "$0" "$@""#)
-        .arg(env!("CARGO_BIN_EXE_fusemapd"))
+        .arg(FUSEMAPD)
         .args(["run", "--config"])
         .arg(cfg)
         .args(extra)

@@ -5,16 +5,16 @@
 //! from `fusemapd bench sim --seeds 1-3 --duration 600` (release; the
 //! figures in `BENCHMARKS.md`, "The fused map"), with a margin.
 
-use std::path::PathBuf;
 use std::sync::{Mutex, OnceLock};
-use std::time::Duration;
 
 use fusemap::config::Config;
 use fusemap::control::DriveMode;
 use fusemap::hal::lms2xx::Unit;
-use fusemap::runtime::simrun::{run_sim, SimOptions, SIM_CONFIG_TOML};
+use fusemap::runtime::simrun::{run_sim, SIM_CONFIG_TOML};
 use fusemap::sim::score::MapScores;
-use fusemap::sim::{SimConfig, World};
+use fusemap::sim::World;
+
+use crate::rig;
 
 /// The shipped sim config (plus, for measurements only, `FUSED_EXTRA`'s
 /// TOML, `;` for new lines).
@@ -23,7 +23,7 @@ fn shipped_config() -> Config {
     if let Ok(extra) = std::env::var("FUSED_EXTRA") {
         text = format!("{text}\n{}\n", extra.replace(';', "\n"));
     }
-    let cfg = Config::from_toml_str(&text, "config/sim.toml").expect("shipped sim config");
+    let cfg = rig::sim_config_from(&text);
     assert_eq!(cfg.laser.unit, Unit::Mm, "the laser runs in mm mode");
     assert_eq!(cfg.control.mode, DriveMode::Explore, "the robot explores");
     cfg
@@ -33,15 +33,6 @@ fn shipped_config() -> Config {
 /// when the building is explored and the robot is home (every library world
 /// within 431 s on seeds 1-3).
 const RUN_S: f64 = 600.0;
-
-fn out_dir(name: &str, seed: u64) -> PathBuf {
-    let d = std::env::temp_dir().join(format!(
-        "fusemap-fused-{name}-{seed}-{}",
-        std::process::id()
-    ));
-    let _ = std::fs::remove_dir_all(&d);
-    d
-}
 
 /// The scores of one run of library world `name` on `seed`, computed once,
 /// with the run's trajectory RMS error.
@@ -57,18 +48,8 @@ fn scores(name: &str, seed: u64) -> (MapScores, f64) {
     {
         return s.clone();
     }
-    let world = World::from_library(name)
-        .expect("a library world")
-        .expect("it parses");
-    let dir = out_dir(name, seed);
-    let opts = SimOptions {
-        seed,
-        sim: SimConfig {
-            seed,
-            ..SimConfig::default()
-        },
-        ..SimOptions::new(world, Duration::from_secs_f64(RUN_S), dir.clone())
-    };
+    let dir = rig::out_dir("fused", &format!("{name}-{seed}"));
+    let opts = rig::seeded(rig::library_world(name), RUN_S, seed, dir.clone());
     let o = run_sim(&shipped_config(), &opts).unwrap_or_else(|e| panic!("{name}: {e:#}"));
     if std::env::var("FUSED_KEEP").is_err() {
         let _ = std::fs::remove_dir_all(&dir);

@@ -4,7 +4,7 @@
 
 use std::f64::consts::{FRAC_PI_2, FRAC_PI_4, PI};
 use std::io::{Read, Write};
-use std::path::{Path, PathBuf};
+use std::path::Path;
 
 use fusemap::hal::{BeamStatus, Pose2, SonarStatus, Stamp};
 use fusemap::io::carmen::{
@@ -12,23 +12,7 @@ use fusemap::io::carmen::{
 };
 use fusemap::io::{eval, tum};
 
-/// A file under `tests/data/` (origins and citations in `tests/data/SOURCE.md`).
-/// The data is part of the repository, so a missing file is a broken checkout
-/// and fails the test rather than letting a figure test pass by not running.
-fn test_data(rel: &str) -> PathBuf {
-    let p = Path::new(env!("CARGO_MANIFEST_DIR"))
-        .join("tests/data")
-        .join(rel);
-    assert!(p.is_file(), "test data missing: {}", p.display());
-    p
-}
-
-fn scratch(name: &str) -> PathBuf {
-    let d = std::env::temp_dir().join(format!("fusemap-io-{}-{}", name, std::process::id()));
-    let _ = std::fs::remove_dir_all(&d);
-    std::fs::create_dir_all(&d).expect("scratch dir");
-    d
-}
+use crate::rig;
 
 fn read_all(text: &str, opts: &CarmenOptions) -> (Vec<Record>, CarmenReader) {
     let mut r = CarmenReader::from_reader(std::io::Cursor::new(text.as_bytes().to_vec()), opts)
@@ -305,7 +289,7 @@ fn non_utf8_and_overlong_lines_are_errors_not_panics() {
 
 #[test]
 fn gzip_log_reads_the_same_as_plain() {
-    let d = scratch("gz");
+    let d = rig::scratch("io", "gz");
     let gz_path = d.join("sample.log.gz");
     let mut enc = flate2::write::GzEncoder::new(Vec::new(), flate2::Compression::fast());
     enc.write_all(SAMPLE.as_bytes()).expect("compress");
@@ -330,7 +314,7 @@ fn gzip_log_reads_the_same_as_plain() {
 
 #[test]
 fn tum_round_trip_keeps_the_logs_microseconds() {
-    let d = scratch("tum");
+    let d = rig::scratch("io", "tum");
     let p = d.join("trajectory.tum");
     let traj = vec![
         (
@@ -435,14 +419,14 @@ fn intel_json_to_tum(json_gz: &Path, out: &Path) -> usize {
 
 #[test]
 fn gmapping_corrected_intel_subset_scores_the_published_figure() {
-    let d = scratch("intel-corrected");
+    let d = rig::scratch("io", "intel-corrected");
     let tum_path = d.join("corrected.tum");
     let n = intel_json_to_tum(
-        &test_data("intel/intel_subset910_corrected.json.gz"),
+        &rig::test_data("intel/intel_subset910_corrected.json.gz"),
         &tum_path,
     );
     assert_eq!(n, 910);
-    let relations = test_data("intel/intel.relations");
+    let relations = rig::test_data("intel/intel.relations");
     // The figure stated with the data (`tests/data/SOURCE.md`): 0.036 ±
     // 0.027 m and 0.42 ± 0.46° on the 90 relations whose timestamps are
     // exactly those of subset scans. A window of zero is that exact match.
@@ -466,7 +450,7 @@ fn gmapping_corrected_intel_subset_scores_the_published_figure() {
 
 #[test]
 fn raw_odometry_intel_subset_through_the_carmen_reader_scores_3_3_m() {
-    let clf = test_data("intel/intel-subset910-raw.clf.gz");
+    let clf = rig::test_data("intel/intel-subset910-raw.clf.gz");
     let mut reader = CarmenReader::open(&clf, &CarmenOptions::default()).expect("open clf");
     let scans: Vec<_> = reader
         .by_ref()
@@ -494,7 +478,7 @@ fn raw_odometry_intel_subset_through_the_carmen_reader_scores_3_3_m() {
         .sum();
     assert_eq!(no_return, 4172);
 
-    let relations = test_data("intel/intel.relations");
+    let relations = rig::test_data("intel/intel.relations");
     let exact = eval::run_eval(&clf, &relations, 0.0, 0.0).expect("eval");
     println!("raw odometry, exact:\n{exact}");
     let ms = eval::run_eval(&clf, &relations, 0.001, 0.0).expect("eval");
@@ -513,7 +497,7 @@ fn raw_odometry_intel_subset_through_the_carmen_reader_scores_3_3_m() {
 #[test]
 fn classic_logs_parse_without_malformed_lines() {
     // GMapping-corrected Intel log: NEFF lines are unknown and counted.
-    let path = test_data("intel/intel-corrected.log.gz");
+    let path = rig::test_data("intel/intel-corrected.log.gz");
     let mut r = CarmenReader::open(&path, &CarmenOptions::default()).expect("open");
     let mut odom = 0usize;
     for rec in r.by_ref() {
@@ -531,7 +515,7 @@ fn classic_logs_parse_without_malformed_lines() {
     assert_eq!(c.unknown, 910);
 
     // MIT CSAIL raw log: 361 beams at 0.5°, 81.91 m for no return.
-    let path = test_data("mit-csail/mit-csail.clf.gz");
+    let path = rig::test_data("mit-csail/mit-csail.clf.gz");
     let mut r = CarmenReader::open(&path, &CarmenOptions::default()).expect("open");
     let first = r
         .by_ref()

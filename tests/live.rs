@@ -12,40 +12,25 @@ use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::Arc;
 use std::time::{Duration, Instant};
 
-use fusemap::config::Config;
 use fusemap::hal::sample::{Pose2, Stamp};
 use fusemap::io::tum;
 use fusemap::record::foxglove::CHANNELS;
 use fusemap::record::RecordOptions;
 use fusemap::replay::{self, ReplayOptions};
 use fusemap::runtime::live::LiveOptions;
-use fusemap::runtime::simrun::{run_sim, SimOptions, SIM_CONFIG_TOML};
-use fusemap::sim::{SimConfig, World};
+use fusemap::runtime::simrun::{run_sim, SimOptions};
+use fusemap::sim::World;
 
-fn scratch(name: &str) -> PathBuf {
-    let d = std::env::temp_dir().join(format!("fusemap-live-{name}-{}", std::process::id()));
-    let _ = std::fs::remove_dir_all(&d);
-    std::fs::create_dir_all(&d).expect("scratch dir");
-    d
-}
+use crate::rig;
 
-fn sim_config() -> Config {
-    Config::from_toml_str(SIM_CONFIG_TOML, "sim.toml").expect("sim config")
-}
-
+/// A run of the default world on `seed` into `dir/out`.
 fn options(dir: &std::path::Path, duration_s: f64, seed: u64) -> SimOptions {
-    SimOptions {
+    rig::seeded(
+        World::default_world().expect("default world"),
+        duration_s,
         seed,
-        sim: SimConfig {
-            seed,
-            ..SimConfig::default()
-        },
-        ..SimOptions::new(
-            World::default_world().expect("default world"),
-            Duration::from_secs_f64(duration_s),
-            dir.join("out"),
-        )
-    }
+        dir.join("out"),
+    )
 }
 
 fn max_distance(a: &[(Stamp, Pose2)], b: &[(Stamp, Pose2)]) -> f64 {
@@ -57,8 +42,8 @@ fn max_distance(a: &[(Stamp, Pose2)], b: &[(Stamp, Pose2)]) -> f64 {
 
 #[test]
 fn a_recorded_sim_replays_to_its_own_trajectory_within_a_millimetre() {
-    let dir = scratch("replay");
-    let cfg = sim_config();
+    let dir = rig::scratch("live", "replay");
+    let cfg = rig::sim_config();
     let mut opts = options(&dir, 45.0, 3);
     opts.record = RecordOptions {
         carmen_dir: Some(dir.join("rec")),
@@ -94,8 +79,8 @@ fn a_recorded_sim_replays_to_its_own_trajectory_within_a_millimetre() {
 
 #[test]
 fn recording_and_the_live_view_change_nothing_in_the_run() {
-    let dir = scratch("same");
-    let cfg = sim_config();
+    let dir = rig::scratch("live", "same");
+    let cfg = rig::sim_config();
     let plain = run_sim(&cfg, &options(&dir.join("a"), 20.0, 5)).expect("plain");
     let mut opts = options(&dir.join("b"), 20.0, 5);
     opts.record = RecordOptions {
@@ -126,8 +111,8 @@ fn read_mcap(bytes: &[u8]) -> Vec<(String, u64, Vec<u8>)> {
 
 #[test]
 fn the_mcap_file_reads_back_with_every_channel_its_schema_and_counts_in_time_order() {
-    let dir = scratch("mcap");
-    let cfg = sim_config();
+    let dir = rig::scratch("live", "mcap");
+    let cfg = rig::sim_config();
     let mut opts = options(&dir, 30.0, 2);
     let file = dir.join("run.mcap");
     opts.record = RecordOptions {
@@ -284,7 +269,7 @@ fn free_port() -> SocketAddr {
 
 #[test]
 fn a_websocket_client_subscribes_to_a_running_sims_map_and_scans() {
-    let dir = scratch("ws");
+    let dir = rig::scratch("live", "ws");
     let addr = free_port();
     let stop = Arc::new(AtomicBool::new(false));
     let mut opts = options(&dir, 600.0, 4);
@@ -296,7 +281,7 @@ fn a_websocket_client_subscribes_to_a_running_sims_map_and_scans() {
         }),
         ..RecordOptions::default()
     };
-    let sim = std::thread::spawn(move || run_sim(&sim_config(), &opts));
+    let sim = std::thread::spawn(move || run_sim(&rig::sim_config(), &opts));
     // The sim stops whatever the client does.
     struct StopOnDrop(Arc<AtomicBool>);
     impl Drop for StopOnDrop {

@@ -9,13 +9,13 @@
 
 use std::path::PathBuf;
 use std::sync::atomic::{AtomicUsize, Ordering};
-use std::time::Duration;
 
 use fusemap::config::Config;
 use fusemap::control::DriveMode;
 use fusemap::hal::sample::{wrap_angle, Pose2, Stamp};
-use fusemap::runtime::simrun::{run_sim, SimOptions, SimOutcome, SIM_CONFIG_TOML};
-use fusemap::sim::World;
+use fusemap::runtime::simrun::{run_sim, SimOutcome};
+
+use crate::rig;
 
 /// A loop whose relative pose is off the truth's by more than this is
 /// false: a right match is good to a few centimetres (the match grid's
@@ -34,17 +34,11 @@ const RUN_S: f64 = 300.0;
 fn out_dir(name: &str, seed: u64) -> PathBuf {
     static RUNS: AtomicUsize = AtomicUsize::new(0);
     let n = RUNS.fetch_add(1, Ordering::Relaxed);
-    let d = std::env::temp_dir().join(format!(
-        "fusemap-loops-{name}-{seed}-{}-{n}",
-        std::process::id()
-    ));
-    let _ = std::fs::remove_dir_all(&d);
-    d
+    rig::out_dir("loops", &format!("{name}-{seed}-{n}"))
 }
 
 fn config(loops: bool) -> Config {
-    let mut cfg =
-        Config::from_toml_str(SIM_CONFIG_TOML, "config/sim.toml").expect("shipped config");
+    let mut cfg = rig::sim_config();
     // Off by default (`docs/loops.md`): switched on here explicitly.
     cfg.loops.enabled = loops;
     // The wall follower drives the ring round and back along each
@@ -55,13 +49,8 @@ fn config(loops: bool) -> Config {
 }
 
 fn run(world: &str, seed: u64, loops: bool) -> SimOutcome {
-    let w = World::from_library(world)
-        .unwrap_or_else(|| panic!("{world} is in the library"))
-        .unwrap_or_else(|e| panic!("{e}"));
     let dir = out_dir(world, seed);
-    let mut opts = SimOptions::new(w, Duration::from_secs_f64(RUN_S), dir.clone());
-    opts.seed = seed;
-    opts.sim.seed = seed;
+    let opts = rig::seeded(rig::library_world(world), RUN_S, seed, dir.clone());
     let o = run_sim(&config(loops), &opts).unwrap_or_else(|e| panic!("{world}: {e:#}"));
     let _ = std::fs::remove_dir_all(&dir);
     o

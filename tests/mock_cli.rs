@@ -14,12 +14,13 @@ use fusemap::hal::rflex::{DriverConfig, DriverIo, Event, Sample, BAUD};
 use fusemap::hal::sample::VelocityCommand;
 use fusemap::hal::transport::open_serial;
 
+use crate::rig;
+
 #[test]
 fn mock_rflex_subprocess_serves_a_base_that_our_driver_drives() {
-    let dir = std::env::temp_dir().join(format!("fusemap-mockcli-{}", std::process::id()));
-    std::fs::create_dir_all(&dir).expect("dir");
+    let dir = rig::scratch("mockcli", "rflex");
     let link = dir.join("rflex");
-    let mut child = Command::new(env!("CARGO_BIN_EXE_fusemapd"))
+    let mut child = rig::fusemapd()
         .args(["mock", "rflex", "--link"])
         .arg(&link)
         .stdout(Stdio::null())

@@ -66,6 +66,18 @@ pub fn fusemapd() -> Command {
     Command::new(FUSEMAPD)
 }
 
+/// The names of the files a run (`run`, `sim`) writes at its end beside
+/// its summary.
+pub const RUN_FILES: [&str; 7] = [
+    "laser.pgm",
+    "laser.yaml",
+    "fused.pgm",
+    "fused.yaml",
+    "map.png",
+    "trajectory.tum",
+    "summary.json",
+];
+
 // --------------------------------------------------------------- simulator
 
 /// The shipped `config/sim.toml`.

@@ -5,7 +5,6 @@
 //! by the simulator's sensor physics. Deterministic: time only moves when
 //! every task waits.
 
-use std::path::PathBuf;
 use std::sync::{Arc, OnceLock};
 use std::time::Duration;
 
@@ -15,39 +14,26 @@ use fusemap::hal::clock::Clock;
 use fusemap::hal::sample::{Pose2, Stamp};
 use fusemap::io::checkpoint::{self, Outputs};
 use fusemap::mapping::grid::Occupancy;
-use fusemap::runtime::simrun::{run_sim, SimOptions, SimOutcome, SIM_CONFIG_TOML};
+use fusemap::runtime::simrun::{run_sim, SimOptions, SimOutcome};
 use fusemap::runtime::writer::WriteFn;
-use fusemap::sim::{SimConfig, World};
+use fusemap::sim::World;
 
-fn out_dir(name: &str) -> PathBuf {
-    let d = std::env::temp_dir().join(format!("fusemap-sim-{name}-{}", std::process::id()));
-    let _ = std::fs::remove_dir_all(&d);
-    d
-}
+use crate::rig;
 
+/// A run of the default world on seed 7.
 fn options(name: &str, duration_s: f64) -> SimOptions {
-    SimOptions {
-        seed: 7,
-        sim: SimConfig {
-            seed: 7,
-            ..SimConfig::default()
-        },
-        ..SimOptions::new(
-            World::default_world().expect("default world"),
-            Duration::from_secs_f64(duration_s),
-            out_dir(name),
-        )
-    }
-}
-
-fn config() -> Config {
-    Config::from_toml_str(SIM_CONFIG_TOML, "config/sim.toml").expect("shipped sim config")
+    rig::seeded(
+        World::default_world().expect("default world"),
+        duration_s,
+        7,
+        rig::out_dir("sim", name),
+    )
 }
 
 /// The shipped config in the paper's mode: follow the right wall for ever
 /// (`control.mode = "wall_follow"`; exploration is the default).
 fn wall_follow_config() -> Config {
-    let mut c = config();
+    let mut c = rig::sim_config();
     c.control.mode = DriveMode::WallFollow;
     c
 }
@@ -66,7 +52,9 @@ fn tour() -> &'static SimOutcome {
 /// 300 s is more than it needs), shared by the tests that read it.
 fn explore_run() -> &'static SimOutcome {
     static RUN: OnceLock<SimOutcome> = OnceLock::new();
-    RUN.get_or_init(|| run_sim(&config(), &options("explore", 300.0)).expect("simulation runs"))
+    RUN.get_or_init(|| {
+        run_sim(&rig::sim_config(), &options("explore", 300.0)).expect("simulation runs")
+    })
 }
 
 /// The world frame's point in the map frame (the start pose's frame).
@@ -242,16 +230,7 @@ fn the_run_writes_maps_trajectory_truth_and_summary() {
         .iter()
         .filter_map(|p| p.file_name().map(|n| n.to_string_lossy().to_string()))
         .collect();
-    for want in [
-        "laser.pgm",
-        "laser.yaml",
-        "fused.pgm",
-        "fused.yaml",
-        "map.png",
-        "trajectory.tum",
-        "truth.tum",
-        "summary.json",
-    ] {
+    for want in rig::RUN_FILES.into_iter().chain(["truth.tum"]) {
         assert!(
             names.iter().any(|n| n == want),
             "{want} missing from {names:?}"
@@ -270,7 +249,7 @@ fn the_run_writes_maps_trajectory_truth_and_summary() {
 
 #[test]
 fn cutting_the_laser_stops_the_robot_within_one_control_period() {
-    let cfg = config();
+    let cfg = rig::sim_config();
     let mut opts = options("cut", 40.0);
     let cut = Duration::from_secs(25);
     opts.cut_laser_at = Some(cut);
@@ -301,7 +280,7 @@ fn cutting_the_laser_stops_the_robot_within_one_control_period() {
 
 #[test]
 fn a_bumper_hit_stops_the_robot_and_backs_off() {
-    let cfg = config();
+    let cfg = rig::sim_config();
     let mut opts = options("bump", 30.0);
     let bump = Duration::from_secs(20);
     opts.bump_at = Some(bump);
@@ -326,7 +305,7 @@ fn a_bumper_hit_stops_the_robot_and_backs_off() {
 
 #[test]
 fn two_runs_with_the_same_seed_are_identical() {
-    let cfg = config();
+    let cfg = rig::sim_config();
     let a = run_sim(&cfg, &options("det-a", 15.0)).expect("run a");
     let b = run_sim(&cfg, &options("det-b", 15.0)).expect("run b");
     let pa: Vec<(Stamp, Pose2)> = a.trajectory.clone();
@@ -369,7 +348,7 @@ fn assert_loops_never_waited(s: &fusemap::runtime::summary::RunSummary) {
 
 #[test]
 fn a_disk_that_takes_two_seconds_a_file_never_stalls_the_loops() {
-    let mut cfg = config();
+    let mut cfg = rig::sim_config();
     cfg.checkpoint_interval = Duration::from_secs(10);
     // A checkpoint of six files takes 12 s: longer than the interval.
     let o = run_sim(
@@ -405,7 +384,7 @@ fn a_disk_that_takes_two_seconds_a_file_never_stalls_the_loops() {
 
 #[test]
 fn on_the_robots_threads_in_real_time_a_slow_disk_never_stops_the_robot() {
-    let mut cfg = config();
+    let mut cfg = rig::sim_config();
     cfg.checkpoint_interval = Duration::from_secs(1);
     // 0.4 s a file: a checkpoint takes 2.4 s of wall time, more than twice
     // the mapping loop's one-second staleness limit.
@@ -436,7 +415,7 @@ fn on_the_robots_threads_in_real_time_a_slow_disk_never_stops_the_robot() {
 
 #[test]
 fn a_battery_below_the_configured_stop_keeps_the_robot_standing() {
-    let mut cfg = config();
+    let mut cfg = rig::sim_config();
     cfg.control.low_battery_stop_v = 13.0;
     let o = run_sim(
         &cfg,
@@ -489,11 +468,11 @@ fn laser_cells_beyond(out: &std::path::Path, beyond_m: f64) -> usize {
 #[test]
 fn the_simulator_runs_the_robots_mm_laser_and_cm_on_request() {
     let run = |name: &str, extra: &[&str]| {
-        let dir = out_dir(name);
+        let dir = rig::out_dir("sim", name);
         let d = dir.display().to_string();
         let mut args = vec!["sim", "--duration", "15", "--out", &d];
         args.extend_from_slice(extra);
-        let o = std::process::Command::new(env!("CARGO_BIN_EXE_fusemapd"))
+        let o = rig::fusemapd()
             .args(&args)
             .env_remove("RUST_LOG")
             .output()
@@ -508,7 +487,7 @@ fn the_simulator_runs_the_robots_mm_laser_and_cm_on_request() {
         run("units-cm", &["--laser-units", "cm"]) > 10,
         "cm mode sees the east wall"
     );
-    let o = std::process::Command::new(env!("CARGO_BIN_EXE_fusemapd"))
+    let o = rig::fusemapd()
         .args(["sim", "--laser-units", "inch", "--duration", "1"])
         .output()
         .expect("fusemapd runs");

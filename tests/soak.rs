@@ -1,23 +1,13 @@
 //! The soak benchmark's instruments, on a short run: memory sampled in
 //! simulated time, the series a long run must not keep, and the report.
 
-use std::path::PathBuf;
 use std::time::Duration;
 
-use fusemap::config::Config;
-use fusemap::runtime::simrun::{run_sim, SimOptions, SIM_CONFIG_TOML, TRUTH_PERIOD};
+use fusemap::runtime::simrun::{run_sim, SimOptions, TRUTH_PERIOD};
 use fusemap::sim::World;
 use fusemap::soak::{run_soak, SoakOptions};
 
-fn out_dir(name: &str) -> PathBuf {
-    let d = std::env::temp_dir().join(format!("fusemap-soak-{name}-{}", std::process::id()));
-    let _ = std::fs::remove_dir_all(&d);
-    d
-}
-
-fn sim_config() -> Config {
-    Config::from_toml_str(SIM_CONFIG_TOML, "sim.toml").expect("sim config")
-}
+use crate::rig;
 
 #[test]
 fn memory_is_sampled_in_simulated_time_and_commands_are_kept_only_when_asked() {
@@ -25,9 +15,13 @@ fn memory_is_sampled_in_simulated_time_and_commands_are_kept_only_when_asked() {
     let opts = SimOptions {
         keep_commands: false,
         memory_every: Some(Duration::from_secs(5)),
-        ..SimOptions::new(world, Duration::from_secs(30), out_dir("sampled"))
+        ..SimOptions::new(
+            world,
+            Duration::from_secs(30),
+            rig::out_dir("soak", "sampled"),
+        )
     };
-    let o = run_sim(&sim_config(), &opts).expect("sim");
+    let o = run_sim(&rig::sim_config(), &opts).expect("sim");
     assert!(o.commands.is_empty(), "{} commands kept", o.commands.len());
     // 0, 5, ... 25 s (and 30 s if the last sample lands on the end).
     assert!(
@@ -61,7 +55,7 @@ fn memory_is_sampled_in_simulated_time_and_commands_are_kept_only_when_asked() {
 
 #[test]
 fn a_short_soak_reports_its_samples_and_a_slope_and_writes_soak_json() {
-    let dir = out_dir("report");
+    let dir = rig::out_dir("soak", "report");
     let opts = SoakOptions {
         world_name: "default".into(),
         world: World::default_world().expect("world"),
@@ -73,7 +67,7 @@ fn a_short_soak_reports_its_samples_and_a_slope_and_writes_soak_json() {
         stop: None,
         command: "test".into(),
     };
-    let r = run_soak(&sim_config(), &opts).expect("soak");
+    let r = run_soak(&rig::sim_config(), &opts).expect("soak");
     assert!(r.samples.len() >= 6, "{} samples", r.samples.len());
     assert!(
         (r.sim_hours * 3600.0 - 60.0).abs() < 1.0,
@@ -107,9 +101,13 @@ fn a_long_run_holds_only_a_recent_window_of_the_trajectory_and_writes_every_pose
         keep_commands: false,
         end_when_explored: false,
         load_trajectories: false,
-        ..SimOptions::new(world, Duration::from_secs(240), out_dir("bounded"))
+        ..SimOptions::new(
+            world,
+            Duration::from_secs(240),
+            rig::out_dir("soak", "bounded"),
+        )
     };
-    let o = run_sim(&sim_config(), &opts).expect("sim");
+    let o = run_sim(&rig::sim_config(), &opts).expect("sim");
     let scans = o.summary.mapping.scans;
     assert!(
         scans > 3 * RECENT_POSES as u64,

@@ -5,16 +5,16 @@
 //! makes the robot fail is not changed here (the test is ignored, with the
 //! reason, until the robot is fixed).
 
-use std::path::PathBuf;
 use std::sync::Arc;
 use std::time::Duration;
 
-use fusemap::config::Config;
 use fusemap::control::DriveMode;
 use fusemap::hal::clock::Clock;
 use fusemap::hal::sample::{Pose2, Stamp};
-use fusemap::runtime::simrun::{run_sim, SimOptions, SIM_CONFIG_TOML};
+use fusemap::runtime::simrun::{run_sim, SimOptions};
 use fusemap::sim::{FloodReach, SimConfig, SimWorld, World, LIBRARY};
+
+use crate::rig;
 
 /// The Magellan Pro's radius (0.41 m across).
 const ROBOT_RADIUS_M: f64 = 0.203;
@@ -25,12 +25,6 @@ impl Clock for Frozen {
     fn now(&self) -> Stamp {
         Stamp::ZERO
     }
-}
-
-fn world(name: &str) -> World {
-    World::from_library(name)
-        .unwrap_or_else(|| panic!("{name} is in the library"))
-        .unwrap_or_else(|e| panic!("{e}"))
 }
 
 fn frozen(w: World, cfg: SimConfig) -> SimWorld {
@@ -223,7 +217,7 @@ fn every_door_is_at_least_0_8_m_wide_and_leads_where_the_plan_says() {
 
 #[test]
 fn the_long_corridor_end_returns_nothing_to_the_laser_but_the_sonar_hears_it() {
-    let w = world("long-corridor-open");
+    let w = rig::library_world("long-corridor-open");
     let s = w.start();
     let sim = frozen(
         w.clone(),
@@ -243,8 +237,8 @@ fn the_long_corridor_end_returns_nothing_to_the_laser_but_the_sonar_hears_it() {
 
 #[test]
 fn people_is_the_t_junction_with_three_or_more_people_walking_in_free_space() {
-    let empty = world("t-junction");
-    let busy = world("people");
+    let empty = rig::library_world("t-junction");
+    let busy = rig::library_world("people");
     assert_eq!(empty.surfaces().len(), busy.surfaces().len());
     for (a, b) in empty.surfaces().iter().zip(busy.surfaces()) {
         assert_eq!((a.a_m, a.b_m, a.material), (b.a_m, b.b_m, b.material));
@@ -269,22 +263,16 @@ fn people_is_the_t_junction_with_three_or_more_people_walking_in_free_space() {
     }
 }
 
-fn out_dir(name: &str) -> PathBuf {
-    let d = std::env::temp_dir().join(format!("fusemap-worlds-{name}-{}", std::process::id()));
-    let _ = std::fs::remove_dir_all(&d);
-    d
-}
-
 /// Simulated seconds of each world's short run.
 const SHORT_RUN_S: f64 = 25.0;
 
 /// One short run of the library world `name` with the shipped simulator
 /// config on seed 1: it runs to the end and the robot touches nothing.
 fn short_run(name: &str) {
-    let cfg = Config::from_toml_str(SIM_CONFIG_TOML, "config/sim.toml").expect("shipped config");
-    let dir = out_dir(name);
+    let cfg = rig::sim_config();
+    let dir = rig::out_dir("worlds", name);
     let opts = SimOptions::new(
-        world(name),
+        rig::library_world(name),
         Duration::from_secs_f64(SHORT_RUN_S),
         dir.clone(),
     );
@@ -380,18 +368,11 @@ fn budget_s(name: &str) -> f64 {
 /// still, back at the start: where its map says it started, and within
 /// 0.5 m of where it really did.
 fn explore(name: &str, seed: u64) {
-    let cfg = Config::from_toml_str(SIM_CONFIG_TOML, "config/sim.toml").expect("shipped config");
+    let cfg = rig::sim_config();
     assert_eq!(cfg.control.mode, DriveMode::Explore, "the default mode");
     let budget = budget_s(name);
-    let dir = out_dir(&format!("explore-{name}-{seed}"));
-    let opts = SimOptions {
-        seed,
-        sim: SimConfig {
-            seed,
-            ..SimConfig::default()
-        },
-        ..SimOptions::new(world(name), Duration::from_secs_f64(budget), dir.clone())
-    };
+    let dir = rig::out_dir("worlds", &format!("explore-{name}-{seed}"));
+    let opts = rig::seeded(rig::library_world(name), budget, seed, dir.clone());
     let o = run_sim(&cfg, &opts).unwrap_or_else(|e| panic!("{name} seed {seed}: {e:#}"));
     let s = o.summary.sim.as_ref().expect("sim report");
     let e = o.summary.explore.as_ref().expect("explore report");
@@ -465,7 +446,7 @@ fn every_library_world_is_explored_within_its_budget() {
 }
 
 fn fusemapd(args: &[&str]) -> std::process::Output {
-    std::process::Command::new(env!("CARGO_BIN_EXE_fusemapd"))
+    rig::fusemapd()
         .args(args)
         .env_remove("RUST_LOG")
         .output()
@@ -483,7 +464,7 @@ fn sim_lists_the_library_and_takes_a_world_by_name() {
             "{name} missing from:\n{text}"
         );
     }
-    let dir = out_dir("cli-sim");
+    let dir = rig::out_dir("worlds", "cli-sim");
     let o = fusemapd(&[
         "sim",
         "--world",
@@ -507,7 +488,7 @@ fn sim_lists_the_library_and_takes_a_world_by_name() {
 
 #[test]
 fn bench_runs_each_world_and_seed_and_writes_the_table_as_json() {
-    let dir = out_dir("cli-bench");
+    let dir = rig::out_dir("worlds", "cli-bench");
     let o = fusemapd(&[
         "bench",
         "sim",
