@@ -26,6 +26,21 @@ fn text(b: &[u8]) -> String {
     String::from_utf8_lossy(b).into_owned()
 }
 
+/// Runs `fusemapd replay LOG --out OUT` and `extra`: what it returned and
+/// its stderr.
+fn replay_into(log: &Path, out: &Path, extra: &[&str]) -> (Output, String) {
+    let mut args = vec![
+        "replay",
+        log.to_str().expect("path"),
+        "--out",
+        out.to_str().expect("path"),
+    ];
+    args.extend_from_slice(extra);
+    let r = fusemapd(&args, &[]);
+    let err = text(&r.stderr);
+    (r, err)
+}
+
 // ------------------------------------------------------------ the repository
 
 #[test]
@@ -209,16 +224,7 @@ fn replay_refuses_an_absurd_pose_with_a_warning_naming_its_line_and_maps_on() {
     assert!(lines[20].contains("100000.0"), "{}", lines[20]);
     write_lines(&log, &lines);
     let out = dir.join("out");
-    let r = fusemapd(
-        &[
-            "replay",
-            log.to_str().expect("path"),
-            "--out",
-            out.to_str().expect("path"),
-        ],
-        &[],
-    );
-    let err = text(&r.stderr);
+    let (r, err) = replay_into(&log, &out, &[]);
     assert!(r.status.success(), "replay failed ({:?}): {err}", r.status);
     assert!(
         err.lines()
@@ -250,18 +256,7 @@ fn replay_refuses_a_jump_longer_than_the_extent() {
     assert!(lines[10].contains("-40.0"), "{}", lines[10]);
     write_lines(&log, &lines);
     let out = dir.join("out");
-    let r = fusemapd(
-        &[
-            "replay",
-            log.to_str().expect("path"),
-            "--out",
-            out.to_str().expect("path"),
-            "--max-extent",
-            "50",
-        ],
-        &[],
-    );
-    let err = text(&r.stderr);
+    let (r, err) = replay_into(&log, &out, &["--max-extent", "50"]);
     assert!(r.status.success(), "{err}");
     assert!(
         err.lines()
@@ -327,16 +322,7 @@ fn replay_of_a_file_without_scans_or_an_empty_log_exits_1_saying_what_it_found()
         (odom_only.as_path(), "1 ODOM, 1 PARAM, 1 comment"),
     ] {
         let out = dir.join("out");
-        let r = fusemapd(
-            &[
-                "replay",
-                log.to_str().expect("path"),
-                "--out",
-                out.to_str().expect("path"),
-            ],
-            &[],
-        );
-        let err = text(&r.stderr);
+        let (r, err) = replay_into(log, &out, &[]);
         assert_eq!(r.status.code(), Some(1), "{}: {err}", log.display());
         assert!(
             err.contains("no laser scans") || err.contains("empty"),
@@ -358,16 +344,7 @@ fn replay_refuses_an_unwritable_out_before_reading_the_log() {
     std::fs::write(&file, b"x").expect("file");
     for out in [file.clone(), file.join("sub")] {
         // The log does not exist: an error about it would mean it was read first.
-        let r = fusemapd(
-            &[
-                "replay",
-                "/nonexistent/fusemap.log",
-                "--out",
-                out.to_str().expect("path"),
-            ],
-            &[],
-        );
-        let err = text(&r.stderr);
+        let (r, err) = replay_into(Path::new("/nonexistent/fusemap.log"), &out, &[]);
         assert_eq!(r.status.code(), Some(1), "{err}");
         assert!(err.contains("--out"), "{err}");
         assert!(
@@ -386,16 +363,7 @@ fn replay_counts_and_warns_about_timestamps_going_backwards() {
     lines[15] = flaser_at(2.75, 4.0, 0.0, 53.0);
     write_lines(&log, &lines);
     let out = dir.join("out");
-    let r = fusemapd(
-        &[
-            "replay",
-            log.to_str().expect("path"),
-            "--out",
-            out.to_str().expect("path"),
-        ],
-        &[],
-    );
-    let err = text(&r.stderr);
+    let (r, err) = replay_into(&log, &out, &[]);
     assert!(r.status.success(), "{err}");
     assert!(
         err.lines()
@@ -439,54 +407,57 @@ fn odometry_interpolates_between_stamps_292_years_apart() {
 
 // ------------------------------------------------------------------- config
 
+/// Writes the config `path`: the base on `base_device`, the laser on
+/// /dev/null (a character device), the output in `output_dir` when given,
+/// then the lines `extra`.
+fn device_toml(path: &Path, base_device: &Path, output_dir: Option<&Path>, extra: &str) {
+    let mut text = format!(
+        "[base]\ndevice = \"{}\"\n[laser]\ndevice = \"/dev/null\"\n",
+        base_device.display()
+    );
+    if let Some(out) = output_dir {
+        text += &format!("[output]\ndir = \"{}\"\n", out.display());
+    }
+    text += extra;
+    std::fs::write(path, text).expect("config");
+}
+
 /// A config whose devices are /dev/null (a character device) unless given.
 fn robot_toml(dir: &Path, extra: &str) -> PathBuf {
-    let out = dir.join("maps");
     let p = dir.join("robot.toml");
-    std::fs::write(
-        &p,
-        format!(
-            "[base]\ndevice = \"/dev/null\"\n[laser]\ndevice = \"/dev/null\"\n[output]\ndir = \"{}\"\n{extra}",
-            out.display()
-        ),
-    )
-    .expect("config");
+    device_toml(&p, Path::new("/dev/null"), Some(&dir.join("maps")), extra);
     p
+}
+
+/// Runs `fusemapd check-config` with `args` then `cfg`: what it returned
+/// and its stderr.
+fn check_config(args: &[&str], cfg: &Path) -> (Output, String) {
+    let mut all = vec!["check-config"];
+    all.extend_from_slice(args);
+    all.push(cfg.to_str().expect("path"));
+    let r = fusemapd(&all, &[]);
+    let err = text(&r.stderr);
+    (r, err)
 }
 
 #[test]
 fn check_config_refuses_a_device_that_is_not_a_character_device_and_an_unwritable_output_dir() {
     let dir = rig::scratch("hardening", "check-config");
     let good = robot_toml(&dir, "");
-    let r = fusemapd(&["check-config", good.to_str().expect("path")], &[]);
+    let (r, _) = check_config(&[], &good);
     assert!(r.status.success(), "{}", text(&r.stderr));
 
     let regular = dir.join("ttyFAKE");
     std::fs::write(&regular, b"").expect("file");
     let bad_dev = dir.join("bad-dev.toml");
-    std::fs::write(
-        &bad_dev,
-        format!(
-            "[base]\ndevice = \"{}\"\n[laser]\ndevice = \"/dev/null\"\n",
-            regular.display()
-        ),
-    )
-    .expect("config");
-    let r = fusemapd(&["check-config", bad_dev.to_str().expect("path")], &[]);
-    let err = text(&r.stderr);
+    device_toml(&bad_dev, &regular, None, "");
+    let (r, err) = check_config(&[], &bad_dev);
     assert_eq!(r.status.code(), Some(1), "{err}");
     assert!(
         err.contains("base.device") && err.contains("not a character device"),
         "{err}"
     );
-    let r = fusemapd(
-        &[
-            "check-config",
-            "--no-devices",
-            bad_dev.to_str().expect("path"),
-        ],
-        &[],
-    );
+    let (r, _) = check_config(&["--no-devices"], &bad_dev);
     assert!(
         r.status.success(),
         "--no-devices checks values only: {}",
@@ -494,16 +465,8 @@ fn check_config_refuses_a_device_that_is_not_a_character_device_and_an_unwritabl
     );
 
     let bad_out = dir.join("bad-out.toml");
-    std::fs::write(
-        &bad_out,
-        format!(
-            "[base]\ndevice = \"/dev/null\"\n[laser]\ndevice = \"/dev/null\"\n[output]\ndir = \"{}\"\n",
-            regular.display()
-        ),
-    )
-    .expect("config");
-    let r = fusemapd(&["check-config", bad_out.to_str().expect("path")], &[]);
-    let err = text(&r.stderr);
+    device_toml(&bad_out, Path::new("/dev/null"), Some(&regular), "");
+    let (r, err) = check_config(&[], &bad_out);
     assert_eq!(r.status.code(), Some(1), "{err}");
     assert!(
         err.contains("output.dir") && err.contains("not a directory"),
@@ -515,11 +478,7 @@ fn check_config_refuses_a_device_that_is_not_a_character_device_and_an_unwritabl
 fn check_config_refuses_a_matcher_cell_of_zero_naming_its_line() {
     let dir = rig::scratch("hardening", "matcher-zero");
     let cfg = robot_toml(&dir, "[matcher]   # the scan matcher\ncell_size_m = 0.0\n");
-    let r = fusemapd(
-        &["check-config", "--no-devices", cfg.to_str().expect("path")],
-        &[],
-    );
-    let err = text(&r.stderr);
+    let (r, err) = check_config(&["--no-devices"], &cfg);
     assert_eq!(r.status.code(), Some(1), "{err}");
     assert!(err.contains("line 8: key `matcher.cell_size_m`"), "{err}");
 }
