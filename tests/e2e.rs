@@ -14,7 +14,7 @@ use fusemap::hal::rflex::{MockBase, MockBaseConfig, MockBaseHandle};
 use fusemap::hal::world::WallWorld;
 use tokio_serial::SerialPort;
 
-use crate::rig::{fusemapd, scratch, FUSEMAPD, RUN_FILES};
+use crate::rig::{fusemapd, kill, scratch, FUSEMAPD, RUN_FILES};
 
 struct Devices {
     base: MockBaseHandle,
@@ -83,13 +83,6 @@ fn wait_for(
         }
     }
     false
-}
-
-fn kill(child: &Child, sig: &str) {
-    Command::new("kill")
-        .args([sig, &child.id().to_string()])
-        .status()
-        .expect("kill");
 }
 
 #[test]

@@ -2,7 +2,7 @@
 //! pty our own driver opens, initialises and drives; SIGTERM ends it and the
 //! symlink goes away.
 
-use std::process::{Command, Stdio};
+use std::process::Stdio;
 use std::sync::Arc;
 use std::time::{Duration, Instant};
 
@@ -95,11 +95,7 @@ fn mock_rflex_subprocess_serves_a_base_that_our_driver_drives() {
     );
 
     // SIGTERM: the mock exits cleanly and removes its symlink.
-    let pid = child.id().to_string();
-    Command::new("kill")
-        .args(["-TERM", &pid])
-        .status()
-        .expect("kill");
+    rig::kill(&child, "-TERM");
     let t0 = Instant::now();
     let status = loop {
         if let Some(s) = child.try_wait().expect("wait") {

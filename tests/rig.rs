@@ -14,7 +14,7 @@
 use std::f64::consts::PI;
 use std::fmt::Write as _;
 use std::path::{Path, PathBuf};
-use std::process::Command;
+use std::process::{Child, Command};
 use std::time::Duration;
 
 use fusemap::config::Config;
@@ -64,6 +64,14 @@ pub const FUSEMAPD: &str = env!("CARGO_BIN_EXE_fusemapd");
 /// A command that runs [`FUSEMAPD`].
 pub fn fusemapd() -> Command {
     Command::new(FUSEMAPD)
+}
+
+/// Sends the signal `sig` (`-TERM`, `-KILL`) to `child`, as `kill` does.
+pub fn kill(child: &Child, sig: &str) {
+    Command::new("kill")
+        .args([sig, &child.id().to_string()])
+        .status()
+        .expect("kill");
 }
 
 /// The names of the files a run (`run`, `sim`) writes at its end beside
