@@ -74,8 +74,8 @@ pub fn kill(child: &Child, sig: &str) {
         .expect("kill");
 }
 
-/// The names of the files a run (`run`, `sim`) writes at its end beside
-/// its summary.
+/// The files a run (`run`, `sim`) leaves in its output directory at its
+/// end: both maps, the image, the trajectory and the summary.
 pub const RUN_FILES: [&str; 7] = [
     "laser.pgm",
     "laser.yaml",
@@ -121,18 +121,21 @@ pub fn seeded(world: World, duration_s: f64, seed: u64, out: PathBuf) -> SimOpti
 
 // ---------------------------------------------------------- segment worlds
 
+/// A point of a world, metres.
+pub type Point = (f64, f64);
+
 /// A segment of a test's world, visible to the laser, to the sonar, or to
 /// both (glass and a box below the laser's plane: sonar only).
 #[derive(Clone, Copy, Debug)]
 pub struct Seg {
-    pub a: (f64, f64),
-    pub b: (f64, f64),
+    pub a: Point,
+    pub b: Point,
     pub laser: bool,
     pub sonar: bool,
 }
 
 /// A wall both sensors see.
-pub fn wall(a: (f64, f64), b: (f64, f64)) -> Seg {
+pub fn wall(a: Point, b: Point) -> Seg {
     Seg {
         a,
         b,
@@ -142,7 +145,7 @@ pub fn wall(a: (f64, f64), b: (f64, f64)) -> Seg {
 }
 
 /// A surface only the sonar hears.
-pub fn sonar_only(a: (f64, f64), b: (f64, f64)) -> Seg {
+pub fn sonar_only(a: Point, b: Point) -> Seg {
     Seg {
         a,
         b,
@@ -150,9 +153,6 @@ pub fn sonar_only(a: (f64, f64), b: (f64, f64)) -> Seg {
         sonar: true,
     }
 }
-
-/// A point of a world, metres.
-pub type Point = (f64, f64);
 
 /// Walls from their end points.
 pub fn walls(ends: &[(Point, Point)]) -> Vec<Seg> {
