@@ -6,21 +6,12 @@
 use std::path::{Path, PathBuf};
 use std::process::{Command, Output};
 
-fn scratch(name: &str) -> PathBuf {
-    let d = std::env::temp_dir().join(format!("fusemap-hardening-{}-{}", name, std::process::id()));
-    let _ = std::fs::remove_dir_all(&d);
-    std::fs::create_dir_all(&d).expect("scratch dir");
-    d
-}
-
-fn repo(rel: &str) -> PathBuf {
-    Path::new(env!("CARGO_MANIFEST_DIR")).join(rel)
-}
+use crate::rig;
 
 /// Runs `fusemapd` with `args` and the environment changes `env` (a `None`
 /// value removes the variable), without a terminal.
 fn fusemapd(args: &[&str], env: &[(&str, Option<&str>)]) -> Output {
-    let mut cmd = Command::new(env!("CARGO_BIN_EXE_fusemapd"));
+    let mut cmd = rig::fusemapd();
     cmd.args(args).env_remove("JOURNAL_STREAM");
     for (k, v) in env {
         match v {
@@ -35,11 +26,26 @@ fn text(b: &[u8]) -> String {
     String::from_utf8_lossy(b).into_owned()
 }
 
+/// Runs `fusemapd replay LOG --out OUT` and `extra`: what it returned and
+/// its stderr.
+fn replay_into(log: &Path, out: &Path, extra: &[&str]) -> (Output, String) {
+    let mut args = vec![
+        "replay",
+        log.to_str().expect("path"),
+        "--out",
+        out.to_str().expect("path"),
+    ];
+    args.extend_from_slice(extra);
+    let r = fusemapd(&args, &[]);
+    let err = text(&r.stderr);
+    (r, err)
+}
+
 // ------------------------------------------------------------ the repository
 
 #[test]
 fn gitignore_covers_the_default_outputs_of_sim_and_replay() {
-    let ignore = std::fs::read_to_string(repo(".gitignore")).expect(".gitignore");
+    let ignore = std::fs::read_to_string(rig::repo(".gitignore")).expect(".gitignore");
     let lines: Vec<&str> = ignore.lines().map(str::trim).collect();
     for sub in ["sim", "replay"] {
         let help = text(&fusemapd(&[sub, "--help"], &[]).stdout);
@@ -65,9 +71,9 @@ const UNITS: [&str; 2] = ["fusemapd.service", "fusemapd@.service"];
 
 #[test]
 fn units_name_no_missing_unit_and_document_an_installed_file() {
-    let readme = std::fs::read_to_string(repo("README.md")).expect("README");
+    let readme = std::fs::read_to_string(rig::repo("README.md")).expect("README");
     for unit in UNITS {
-        let body = std::fs::read_to_string(repo(&format!("config/{unit}"))).expect("unit");
+        let body = std::fs::read_to_string(rig::repo(&format!("config/{unit}"))).expect("unit");
         let directives: Vec<&str> = body
             .lines()
             .map(str::trim)
@@ -110,11 +116,11 @@ fn units_verify_and_score_at_most_2_in_systemd_analyze_security() {
         return;
     };
     assert!(v.status.success());
-    let dir = scratch("units");
+    let dir = rig::scratch("hardening", "units");
     // verify checks that the binary exists: point the units at the one built.
-    let bin = env!("CARGO_BIN_EXE_fusemapd");
+    let bin = rig::FUSEMAPD;
     for unit in UNITS {
-        let body = std::fs::read_to_string(repo(&format!("config/{unit}"))).expect("unit");
+        let body = std::fs::read_to_string(rig::repo(&format!("config/{unit}"))).expect("unit");
         std::fs::write(dir.join(unit), body.replace("/usr/local/bin/fusemapd", bin))
             .expect("write unit");
     }
@@ -147,7 +153,7 @@ fn units_verify_and_score_at_most_2_in_systemd_analyze_security() {
 
 /// A 10 × 8 m room with a box and a pillar, so scans pin the pose.
 fn room_range(x: f64, y: f64, a: f64) -> f64 {
-    let segs: [((f64, f64), (f64, f64)); 8] = [
+    let segs = rig::walls(&[
         ((0.0, 0.0), (10.0, 0.0)),
         ((10.0, 0.0), (10.0, 8.0)),
         ((10.0, 8.0), (0.0, 8.0)),
@@ -156,23 +162,9 @@ fn room_range(x: f64, y: f64, a: f64) -> f64 {
         ((7.5, 5.5), (7.5, 6.5)),
         ((2.0, 1.0), (2.4, 1.0)),
         ((2.4, 1.0), (2.4, 1.4)),
-    ];
-    let d = (a.cos(), a.sin());
-    let mut best = 80.0f64;
-    for (p, q) in segs {
-        let e = (q.0 - p.0, q.1 - p.1);
-        let den = d.0 * e.1 - d.1 * e.0;
-        if den.abs() < 1e-12 {
-            continue;
-        }
-        let w = (p.0 - x, p.1 - y);
-        let t = (w.0 * e.1 - w.1 * e.0) / den;
-        let u = (w.0 * d.1 - w.1 * d.0) / den;
-        if t > 1e-9 && (0.0..=1.0).contains(&u) {
-            best = best.min(t);
-        }
-    }
-    best
+    ]);
+    // Nothing within the laser's 80 m: 80 m.
+    rig::range_at(&segs, (x, y), a, rig::Hits::PastOrigin).min(80.0)
 }
 
 /// One FLASER line (181 beams, 1°) seen from (x, y, θ), with that pose as
@@ -220,7 +212,7 @@ fn tum_positions(out: &Path) -> Vec<(f64, f64)> {
 
 #[test]
 fn replay_refuses_an_absurd_pose_with_a_warning_naming_its_line_and_maps_on() {
-    let dir = scratch("absurd-pose");
+    let dir = rig::scratch("hardening", "absurd-pose");
     let log = dir.join("absurd.log");
     let mut lines = room_log(40);
     // Line 21: a FLASER whose poses say 100 km on both axes (as a corrupt
@@ -232,16 +224,7 @@ fn replay_refuses_an_absurd_pose_with_a_warning_naming_its_line_and_maps_on() {
     assert!(lines[20].contains("100000.0"), "{}", lines[20]);
     write_lines(&log, &lines);
     let out = dir.join("out");
-    let r = fusemapd(
-        &[
-            "replay",
-            log.to_str().expect("path"),
-            "--out",
-            out.to_str().expect("path"),
-        ],
-        &[],
-    );
-    let err = text(&r.stderr);
+    let (r, err) = replay_into(&log, &out, &[]);
     assert!(r.status.success(), "replay failed ({:?}): {err}", r.status);
     assert!(
         err.lines()
@@ -262,7 +245,7 @@ fn replay_refuses_an_absurd_pose_with_a_warning_naming_its_line_and_maps_on() {
 
 #[test]
 fn replay_refuses_a_jump_longer_than_the_extent() {
-    let dir = scratch("jump");
+    let dir = rig::scratch("hardening", "jump");
     let log = dir.join("jump.log");
     let mut lines = room_log(30);
     // Inside a 50 m extent, but 60 m from the pose before it.
@@ -273,18 +256,7 @@ fn replay_refuses_a_jump_longer_than_the_extent() {
     assert!(lines[10].contains("-40.0"), "{}", lines[10]);
     write_lines(&log, &lines);
     let out = dir.join("out");
-    let r = fusemapd(
-        &[
-            "replay",
-            log.to_str().expect("path"),
-            "--out",
-            out.to_str().expect("path"),
-            "--max-extent",
-            "50",
-        ],
-        &[],
-    );
-    let err = text(&r.stderr);
+    let (r, err) = replay_into(&log, &out, &["--max-extent", "50"]);
     assert!(r.status.success(), "{err}");
     assert!(
         err.lines()
@@ -332,7 +304,7 @@ fn the_mapper_never_allocates_for_a_pose_beyond_its_extent() {
 
 #[test]
 fn replay_of_a_file_without_scans_or_an_empty_log_exits_1_saying_what_it_found() {
-    let dir = scratch("no-scans");
+    let dir = rig::scratch("hardening", "no-scans");
     let empty = dir.join("empty.log");
     std::fs::write(&empty, b"").expect("empty");
     let blank = dir.join("blank.log");
@@ -350,16 +322,7 @@ fn replay_of_a_file_without_scans_or_an_empty_log_exits_1_saying_what_it_found()
         (odom_only.as_path(), "1 ODOM, 1 PARAM, 1 comment"),
     ] {
         let out = dir.join("out");
-        let r = fusemapd(
-            &[
-                "replay",
-                log.to_str().expect("path"),
-                "--out",
-                out.to_str().expect("path"),
-            ],
-            &[],
-        );
-        let err = text(&r.stderr);
+        let (r, err) = replay_into(log, &out, &[]);
         assert_eq!(r.status.code(), Some(1), "{}: {err}", log.display());
         assert!(
             err.contains("no laser scans") || err.contains("empty"),
@@ -376,21 +339,12 @@ fn replay_of_a_file_without_scans_or_an_empty_log_exits_1_saying_what_it_found()
 
 #[test]
 fn replay_refuses_an_unwritable_out_before_reading_the_log() {
-    let dir = scratch("bad-out");
+    let dir = rig::scratch("hardening", "bad-out");
     let file = dir.join("a-file");
     std::fs::write(&file, b"x").expect("file");
     for out in [file.clone(), file.join("sub")] {
         // The log does not exist: an error about it would mean it was read first.
-        let r = fusemapd(
-            &[
-                "replay",
-                "/nonexistent/fusemap.log",
-                "--out",
-                out.to_str().expect("path"),
-            ],
-            &[],
-        );
-        let err = text(&r.stderr);
+        let (r, err) = replay_into(Path::new("/nonexistent/fusemap.log"), &out, &[]);
         assert_eq!(r.status.code(), Some(1), "{err}");
         assert!(err.contains("--out"), "{err}");
         assert!(
@@ -402,23 +356,14 @@ fn replay_refuses_an_unwritable_out_before_reading_the_log() {
 
 #[test]
 fn replay_counts_and_warns_about_timestamps_going_backwards() {
-    let dir = scratch("backwards");
+    let dir = rig::scratch("hardening", "backwards");
     let log = dir.join("back.log");
     let mut lines = room_log(30);
     // Line 16 claims to be 50 s older than the scans around it.
     lines[15] = flaser_at(2.75, 4.0, 0.0, 53.0);
     write_lines(&log, &lines);
     let out = dir.join("out");
-    let r = fusemapd(
-        &[
-            "replay",
-            log.to_str().expect("path"),
-            "--out",
-            out.to_str().expect("path"),
-        ],
-        &[],
-    );
-    let err = text(&r.stderr);
+    let (r, err) = replay_into(&log, &out, &[]);
     assert!(r.status.success(), "{err}");
     assert!(
         err.lines()
@@ -462,54 +407,57 @@ fn odometry_interpolates_between_stamps_292_years_apart() {
 
 // ------------------------------------------------------------------- config
 
+/// Writes the config `path`: the base on `base_device`, the laser on
+/// /dev/null (a character device), the output in `output_dir` when given,
+/// then the lines `extra`.
+fn device_toml(path: &Path, base_device: &Path, output_dir: Option<&Path>, extra: &str) {
+    let mut text = format!(
+        "[base]\ndevice = \"{}\"\n[laser]\ndevice = \"/dev/null\"\n",
+        base_device.display()
+    );
+    if let Some(out) = output_dir {
+        text += &format!("[output]\ndir = \"{}\"\n", out.display());
+    }
+    text += extra;
+    std::fs::write(path, text).expect("config");
+}
+
 /// A config whose devices are /dev/null (a character device) unless given.
 fn robot_toml(dir: &Path, extra: &str) -> PathBuf {
-    let out = dir.join("maps");
     let p = dir.join("robot.toml");
-    std::fs::write(
-        &p,
-        format!(
-            "[base]\ndevice = \"/dev/null\"\n[laser]\ndevice = \"/dev/null\"\n[output]\ndir = \"{}\"\n{extra}",
-            out.display()
-        ),
-    )
-    .expect("config");
+    device_toml(&p, Path::new("/dev/null"), Some(&dir.join("maps")), extra);
     p
+}
+
+/// Runs `fusemapd check-config` with `args` then `cfg`: what it returned
+/// and its stderr.
+fn check_config(args: &[&str], cfg: &Path) -> (Output, String) {
+    let mut all = vec!["check-config"];
+    all.extend_from_slice(args);
+    all.push(cfg.to_str().expect("path"));
+    let r = fusemapd(&all, &[]);
+    let err = text(&r.stderr);
+    (r, err)
 }
 
 #[test]
 fn check_config_refuses_a_device_that_is_not_a_character_device_and_an_unwritable_output_dir() {
-    let dir = scratch("check-config");
+    let dir = rig::scratch("hardening", "check-config");
     let good = robot_toml(&dir, "");
-    let r = fusemapd(&["check-config", good.to_str().expect("path")], &[]);
+    let (r, _) = check_config(&[], &good);
     assert!(r.status.success(), "{}", text(&r.stderr));
 
     let regular = dir.join("ttyFAKE");
     std::fs::write(&regular, b"").expect("file");
     let bad_dev = dir.join("bad-dev.toml");
-    std::fs::write(
-        &bad_dev,
-        format!(
-            "[base]\ndevice = \"{}\"\n[laser]\ndevice = \"/dev/null\"\n",
-            regular.display()
-        ),
-    )
-    .expect("config");
-    let r = fusemapd(&["check-config", bad_dev.to_str().expect("path")], &[]);
-    let err = text(&r.stderr);
+    device_toml(&bad_dev, &regular, None, "");
+    let (r, err) = check_config(&[], &bad_dev);
     assert_eq!(r.status.code(), Some(1), "{err}");
     assert!(
         err.contains("base.device") && err.contains("not a character device"),
         "{err}"
     );
-    let r = fusemapd(
-        &[
-            "check-config",
-            "--no-devices",
-            bad_dev.to_str().expect("path"),
-        ],
-        &[],
-    );
+    let (r, _) = check_config(&["--no-devices"], &bad_dev);
     assert!(
         r.status.success(),
         "--no-devices checks values only: {}",
@@ -517,16 +465,8 @@ fn check_config_refuses_a_device_that_is_not_a_character_device_and_an_unwritabl
     );
 
     let bad_out = dir.join("bad-out.toml");
-    std::fs::write(
-        &bad_out,
-        format!(
-            "[base]\ndevice = \"/dev/null\"\n[laser]\ndevice = \"/dev/null\"\n[output]\ndir = \"{}\"\n",
-            regular.display()
-        ),
-    )
-    .expect("config");
-    let r = fusemapd(&["check-config", bad_out.to_str().expect("path")], &[]);
-    let err = text(&r.stderr);
+    device_toml(&bad_out, Path::new("/dev/null"), Some(&regular), "");
+    let (r, err) = check_config(&[], &bad_out);
     assert_eq!(r.status.code(), Some(1), "{err}");
     assert!(
         err.contains("output.dir") && err.contains("not a directory"),
@@ -536,20 +476,16 @@ fn check_config_refuses_a_device_that_is_not_a_character_device_and_an_unwritabl
 
 #[test]
 fn check_config_refuses_a_matcher_cell_of_zero_naming_its_line() {
-    let dir = scratch("matcher-zero");
+    let dir = rig::scratch("hardening", "matcher-zero");
     let cfg = robot_toml(&dir, "[matcher]   # the scan matcher\ncell_size_m = 0.0\n");
-    let r = fusemapd(
-        &["check-config", "--no-devices", cfg.to_str().expect("path")],
-        &[],
-    );
-    let err = text(&r.stderr);
+    let (r, err) = check_config(&["--no-devices"], &cfg);
     assert_eq!(r.status.code(), Some(1), "{err}");
     assert!(err.contains("line 8: key `matcher.cell_size_m`"), "{err}");
 }
 
 #[test]
 fn run_refuses_a_duration_it_cannot_represent_without_panicking() {
-    let dir = scratch("duration");
+    let dir = rig::scratch("hardening", "duration");
     let cfg = robot_toml(&dir, "");
     for d in ["1e20", "inf", "-1", "0"] {
         let arg = format!("--duration={d}");
@@ -570,12 +506,15 @@ fn run_refuses_a_duration_it_cannot_represent_without_panicking() {
 /// inode when `matching` is false); returns stderr.
 fn under_journald(args: &[&str], rust_log: &str, matching: bool) -> (Option<i32>, String) {
     use std::os::unix::fs::MetadataExt;
-    let dir = scratch(&format!("journal-{}", args.len() + usize::from(matching)));
+    let dir = rig::scratch(
+        "hardening",
+        &format!("journal-{}", args.len() + usize::from(matching)),
+    );
     let path = dir.join("stderr");
     let file = std::fs::File::create(&path).expect("stderr file");
     let m = file.metadata().expect("stat");
     let stream = format!("{}:{}", m.dev(), m.ino() + u64::from(!matching));
-    let status = Command::new(env!("CARGO_BIN_EXE_fusemapd"))
+    let status = rig::fusemapd()
         .args(args)
         .env("JOURNAL_STREAM", stream)
         .env("RUST_LOG", rust_log)
@@ -591,7 +530,7 @@ fn under_journald(args: &[&str], rust_log: &str, matching: bool) -> (Option<i32>
 
 #[test]
 fn under_journald_every_line_carries_its_priority_and_no_timestamp() {
-    let dir = scratch("journal-log");
+    let dir = rig::scratch("hardening", "journal-log");
     let log = dir.join("one-bad-line.log");
     let mut lines = room_log(12);
     lines.insert(3, "ODOM 1 2".to_string());
@@ -696,7 +635,7 @@ fn no_color_turns_colour_off_on_a_terminal() {
         eprintln!("script (util-linux) is not installed: skipped");
         return;
     }
-    let bin = env!("CARGO_BIN_EXE_fusemapd");
+    let bin = rig::FUSEMAPD;
     let run = |no_color: Option<&str>| {
         let mut cmd = Command::new("script");
         cmd.args([
@@ -729,7 +668,7 @@ fn no_color_turns_colour_off_on_a_terminal() {
 
 #[test]
 fn replay_and_sim_remove_the_temp_files_a_killed_run_left() {
-    let dir = scratch("stale-temps");
+    let dir = rig::scratch("hardening", "stale-temps");
     let log = dir.join("x.log");
     let mut lines = String::new();
     for i in 0..30 {

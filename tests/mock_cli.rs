@@ -2,7 +2,7 @@
 //! pty our own driver opens, initialises and drives; SIGTERM ends it and the
 //! symlink goes away.
 
-use std::process::{Command, Stdio};
+use std::process::Stdio;
 use std::sync::Arc;
 use std::time::{Duration, Instant};
 
@@ -14,12 +14,13 @@ use fusemap::hal::rflex::{DriverConfig, DriverIo, Event, Sample, BAUD};
 use fusemap::hal::sample::VelocityCommand;
 use fusemap::hal::transport::open_serial;
 
+use crate::rig;
+
 #[test]
 fn mock_rflex_subprocess_serves_a_base_that_our_driver_drives() {
-    let dir = std::env::temp_dir().join(format!("fusemap-mockcli-{}", std::process::id()));
-    std::fs::create_dir_all(&dir).expect("dir");
+    let dir = rig::scratch("mockcli", "rflex");
     let link = dir.join("rflex");
-    let mut child = Command::new(env!("CARGO_BIN_EXE_fusemapd"))
+    let mut child = rig::fusemapd()
         .args(["mock", "rflex", "--link"])
         .arg(&link)
         .stdout(Stdio::null())
@@ -94,11 +95,7 @@ fn mock_rflex_subprocess_serves_a_base_that_our_driver_drives() {
     );
 
     // SIGTERM: the mock exits cleanly and removes its symlink.
-    let pid = child.id().to_string();
-    Command::new("kill")
-        .args(["-TERM", &pid])
-        .status()
-        .expect("kill");
+    rig::kill(&child, "-TERM");
     let t0 = Instant::now();
     let status = loop {
         if let Some(s) = child.try_wait().expect("wait") {
