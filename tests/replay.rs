@@ -347,9 +347,10 @@ fn stop_request_still_writes_outputs() {
 }
 
 /// Regression bound on the Intel 910-scan subset with raw odometry: measured
-/// 0.0191 ± 0.0164 m and 0.311 ± 0.284° with the scan's information fused
-/// with the motion model (0.0205 m before; the replay is deterministic; the
-/// command is in BENCHMARKS.md), bound 0.030 m and 0.5°. Scored with window 0: the 90 relations whose timestamps are
+/// 0.0200 ± 0.0174 m and 0.352 ± 0.379° (0.0191 m and 0.311° before scan
+/// points in seen-free places stayed out of the local map, 0.0205 m before
+/// the scan's information was fused with the motion model; the replay is
+/// deterministic; the command is in BENCHMARKS.md), bound 0.030 m and 0.5°. Scored with window 0: the 90 relations whose timestamps are
 /// exactly scans of the subset, the set on which GMapping scores 0.036 m (a
 /// 0.001 s window would add 8 relations of scans outside the subset).
 #[test]
