@@ -84,7 +84,8 @@ pub struct SensorModelParams {
 
 impl SensorModelParams {
     /// SICK LMS 291: σ_θ 0.5°, σ_r about 5 cm; returns past 30 m clear free
-    /// space out to 30 m, beams with no return clear nothing.
+    /// space out to 30 m, beams with no return make nothing free but take
+    /// back what the laser saw along them.
     pub fn laser() -> SensorModelParams {
         SensorModelParams {
             alpha: 0.2,
