@@ -82,57 +82,71 @@ pub struct SensorModelParams {
     pub no_return_retract_m: f64,
 }
 
+/// The two sensors whose defaults [`SensorModelParams`] knows.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+enum Sensor {
+    Laser,
+    Sonar,
+}
+
 impl SensorModelParams {
     /// SICK LMS 291: σ_θ 0.5°, σ_r about 5 cm; returns past 30 m clear free
     /// space out to 30 m, beams with no return make nothing free but take
     /// back what the laser saw along them.
     pub fn laser() -> SensorModelParams {
-        SensorModelParams {
-            alpha: 0.2,
-            sigma_theta_deg: 0.5,
-            cone_half_angle_deg: 0.25,
-            sigma_r_m: 0.05,
-            sigma_r_per_m: 0.0,
-            // The clamp turns the Δd1 ramp into a step at its middle,
-            // Δd2 + Δd1/2 before the reading: 2.5 cm here, half a cell, so
-            // the free cell in front of a wall stays free. Δd3 (obstacle
-            // thickness) is the full σ_r behind the reading.
-            band_sigmas: [0.5, 0.25, 1.0, 0.25],
-            band_min_cells: [0.5, 0.25, 0.5, 0.25],
-            p_min: 0.15,
-            p_max: 0.95,
-            max_usable_range_m: 30.0,
-            max_range: MaxRangePolicy::FreeSpace,
-            no_return_free_m: 0.0,
-            // As far as the unit measures (the device's maximum bounds it:
-            // 8.18 m in mm mode): it answers from any ordinary surface in
-            // that reach, and a person last seen near its edge must go too.
-            no_return_retract_m: 30.0,
-        }
+        Self::defaults(Sensor::Laser)
     }
 
     /// Polaroid sonar of the Magellan Pro: 30° beam, so σ_θ = 15°;
     /// σ_r = 0.01 + 0.015·r. A sonar with no echo says little (specular
     /// surfaces swallow echoes), so it is dropped.
     pub fn sonar() -> SensorModelParams {
+        Self::defaults(Sensor::Sonar)
+    }
+
+    /// Each parameter's laser and sonar values side by side.
+    fn defaults(sensor: Sensor) -> SensorModelParams {
+        let laser = sensor == Sensor::Laser;
+        // (laser, sonar)
+        let pick = |l: f64, s: f64| if laser { l } else { s };
         SensorModelParams {
             alpha: 0.2,
-            sigma_theta_deg: 15.0,
-            cone_half_angle_deg: 15.0,
-            sigma_r_m: 0.01,
-            sigma_r_per_m: 0.015,
-            // Δd3 = Δd2 = σ_r, not Fig. 1's 2 · Δd2 with a 2σ_r fade: what
-            // lies behind a sonar's surface stays unknown, so the occupied
-            // band is not carved from behind and its thickness is what m_f
-            // shows (`docs/mapping.md`, "Sonar in m_f").
-            band_sigmas: [2.0, 1.0, 1.0, 1.0],
-            band_min_cells: [1.0, 0.5, 1.0, 1.0],
-            p_min: 0.1,
-            p_max: 0.9,
-            max_usable_range_m: 5.0,
-            max_range: MaxRangePolicy::Drop,
+            sigma_theta_deg: pick(0.5, 15.0),
+            cone_half_angle_deg: pick(0.25, 15.0),
+            sigma_r_m: pick(0.05, 0.01),
+            sigma_r_per_m: pick(0.0, 0.015),
+            // Laser: the clamp turns the Δd1 ramp into a step at its
+            // middle, Δd2 + Δd1/2 before the reading: 2.5 cm here, half a
+            // cell, so the free cell in front of a wall stays free; Δd3
+            // (obstacle thickness) is the full σ_r behind the reading.
+            // Sonar: Δd3 = Δd2 = σ_r, not Fig. 1's 2 · Δd2 with a 2σ_r fade:
+            // what lies behind a sonar's surface stays unknown, so the
+            // occupied band is not carved from behind and its thickness is
+            // what m_f shows (`docs/mapping.md`, "Sonar in m_f").
+            band_sigmas: if laser {
+                [0.5, 0.25, 1.0, 0.25]
+            } else {
+                [2.0, 1.0, 1.0, 1.0]
+            },
+            band_min_cells: if laser {
+                [0.5, 0.25, 0.5, 0.25]
+            } else {
+                [1.0, 0.5, 1.0, 1.0]
+            },
+            p_min: pick(0.15, 0.1),
+            p_max: pick(0.95, 0.9),
+            max_usable_range_m: pick(30.0, 5.0),
+            max_range: if laser {
+                MaxRangePolicy::FreeSpace
+            } else {
+                MaxRangePolicy::Drop
+            },
             no_return_free_m: 0.0,
-            no_return_retract_m: 0.0,
+            // As far as the laser measures (the device's maximum bounds it:
+            // 8.18 m in mm mode): it answers from any ordinary surface in
+            // that reach, and a person last seen near its edge must go too.
+            // The sonar has no such reading.
+            no_return_retract_m: pick(30.0, 0.0),
         }
     }
 
