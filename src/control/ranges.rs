@@ -119,7 +119,7 @@ impl RangeView {
     /// bearings: glass, a table below the laser's plane). An echo the laser
     /// explains adds nothing: the laser already placed that obstacle to
     /// half a degree, where the cone would smear it over 30° and close
-    /// every door the robot fits through (the selective rule of model.md,
+    /// every door the robot fits through (the selective rule of docs/model.md,
     /// Eq. 8, applied to avoidance). Appends to `out`.
     pub fn obstacles(&self, unexplained_m: f64, out: &mut Vec<Polar>) {
         out.extend_from_slice(&self.laser);

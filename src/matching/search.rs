@@ -17,7 +17,7 @@
 //!    information matrix ([`Found::information`]): large across walls, near
 //!    zero along a featureless corridor. With the motion model's Gaussian in
 //!    the same objective, a direction the scan pins follows the scan and a
-//!    direction it leaves free follows the prediction (model.md Eq. 7: the
+//!    direction it leaves free follows the prediction (docs/model.md Eq. 7: the
 //!    likelihood times the motion model, now with the likelihood's own
 //!    shape rather than a point-to-point bowl that is round everywhere).
 //!
