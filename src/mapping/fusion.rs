@@ -812,21 +812,26 @@ impl Retract {
         heading_rad: f64,
     ) -> u64 {
         let (s, c) = heading_rad.sin_cos();
-        let mut lowered = 0;
+        // Reading is the walk's cost (a lowered cell is rare): one tile
+        // lookup per stretch of the ray inside a tile, the writes after.
+        let mut occupied: Vec<(CellIndex, i16)> = Vec::new();
+        let mut ml = GridReader::new(laser);
         walk_ray(self.cell_m, origin, (c, s), self.length_m, |cell, _, _| {
-            let l = laser.units(cell);
+            let l = ml.units(cell);
             if l > 0 {
-                let d = self.step.min(l);
-                laser.add_units(cell, -d);
-                let f = fused.units(cell);
-                if f > 0 {
-                    fused.add_units(cell, -d.min(f));
-                }
-                lowered += 1;
+                occupied.push((cell, l));
             }
             true
         });
-        lowered
+        for &(cell, l) in &occupied {
+            let d = self.step.min(l);
+            laser.add_units(cell, -d);
+            let f = fused.units(cell);
+            if f > 0 {
+                fused.add_units(cell, -d.min(f));
+            }
+        }
+        occupied.len() as u64
     }
 }
 

@@ -1017,38 +1017,23 @@ pub(crate) fn scan_points(scan: &LaserScan, cfg: &MatcherConfig, out: &mut Vec<(
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::hal::world::ray_hit;
-    use std::f64::consts::PI;
+    use crate::mapping::segworld::{rect, scan_with, Seg};
 
-    /// A 181-beam scan from `p` of a 6 m × 4 m room, with a 0.4 m wide
-    /// person standing across x = 1.5 when `person`.
+    /// A scan from `p` of a 6 m × 4 m room, with a 0.4 m wide person
+    /// standing across x = 1.5 when `person`.
     fn scan(p: &Pose2, person: bool, t: f64) -> LaserScan {
-        let mut segs = vec![
-            ((-2.0, -2.0), (4.0, -2.0)),
-            ((4.0, -2.0), (4.0, 2.0)),
-            ((4.0, 2.0), (-2.0, 2.0)),
-            ((-2.0, 2.0), (-2.0, -2.0)),
-        ];
+        let mut world = rect(-2.0, -2.0, 4.0, 2.0, true);
         if person {
-            segs.push(((1.5, -0.2), (1.5, 0.2)));
+            world.push(Seg {
+                a: (1.5, -0.2),
+                b: (1.5, 0.2),
+                laser: true,
+            });
         }
-        let ranges = (0..181)
-            .map(|i| {
-                let a = p.theta_rad - PI / 2.0 + f64::from(i).to_radians();
-                segs.iter()
-                    .filter_map(|&(a0, b0)| ray_hit((p.x_m, p.y_m), (a.cos(), a.sin()), a0, b0))
-                    .fold(f64::INFINITY, f64::min) as f32
-            })
-            .collect();
-        LaserScan {
-            stamp: Stamp::from_secs_f64(t),
-            mount: Pose2::IDENTITY,
-            angle_min_rad: -PI / 2.0,
-            angle_increment_rad: PI / 180.0,
-            max_range_m: 30.0,
-            ranges_m: ranges,
-            status: vec![BeamStatus::Valid; 181],
-        }
+        let stamp = Stamp::from_secs_f64(t);
+        scan_with(&world, p, Pose2::IDENTITY, 30.0, stamp, |_, r| {
+            (r as f32, BeamStatus::Valid)
+        })
     }
 
     /// Where the laser map says it has seen through, in [`run`].
