@@ -207,6 +207,119 @@ pub fn evaluate(
     }
 }
 
+/// A trajectory scored against reference poses (absolute trajectory
+/// error): the rigid 2D motion (rotation and translation, no scale) that
+/// brings the estimate's positions nearest the reference's in the least
+/// squares sense (Horn's closed form, in the plane), then the distance of
+/// each pose from its reference.
+#[derive(Clone, Debug, Default, PartialEq)]
+pub struct AbsoluteReport {
+    /// Estimated poses with a reference pose within the window.
+    pub used: usize,
+    /// Estimated poses without.
+    pub skipped: usize,
+    pub window_s: f64,
+    /// Root mean square of the position errors after alignment, metres.
+    pub rms_m: f64,
+    pub max_m: f64,
+    /// Root mean square of the heading errors after alignment, degrees.
+    pub heading_rms_deg: f64,
+    /// The alignment's rotation, degrees (the estimate's frame is its own).
+    pub rotation_deg: f64,
+}
+
+impl fmt::Display for AbsoluteReport {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        writeln!(
+            f,
+            "poses used: {} (skipped {}: no reference pose within {} s); aligned by a rotation of {:.1} deg",
+            self.used, self.skipped, self.window_s, self.rotation_deg
+        )?;
+        write!(
+            f,
+            "absolute error: rms {:.3} m, max {:.3} m, heading rms {:.2} deg",
+            self.rms_m, self.max_m, self.heading_rms_deg
+        )
+    }
+}
+
+/// Scores `trajectory` against the poses of `reference`, each estimated
+/// pose paired with the reference pose nearest in time (within `window_s`).
+pub fn absolute_error(
+    trajectory: &[(Stamp, Pose2)],
+    reference: &[(Stamp, Pose2)],
+    window_s: f64,
+) -> AbsoluteReport {
+    let mut refs = reference.to_vec();
+    refs.sort_by_key(|s| s.0);
+    let window_ns = Stamp::from_secs_f64(window_s.max(0.0)).as_nanos();
+    let pairs: Vec<(Pose2, Pose2)> = trajectory
+        .iter()
+        .filter_map(|&(t, p)| nearest(&refs, t, window_ns).map(|r| (p, r)))
+        .collect();
+    let mut report = AbsoluteReport {
+        used: pairs.len(),
+        skipped: trajectory.len() - pairs.len(),
+        window_s,
+        ..AbsoluteReport::default()
+    };
+    if pairs.is_empty() {
+        return report;
+    }
+    let n = pairs.len() as f64;
+    let (mut ax, mut ay, mut bx, mut by) = (0.0, 0.0, 0.0, 0.0);
+    for (a, b) in &pairs {
+        ax += a.x_m / n;
+        ay += a.y_m / n;
+        bx += b.x_m / n;
+        by += b.y_m / n;
+    }
+    let (mut dot, mut cross) = (0.0, 0.0);
+    for (a, b) in &pairs {
+        let (u, v) = ((a.x_m - ax, a.y_m - ay), (b.x_m - bx, b.y_m - by));
+        dot += u.0 * v.0 + u.1 * v.1;
+        cross += u.0 * v.1 - u.1 * v.0;
+    }
+    let angle = cross.atan2(dot);
+    let (s, c) = angle.sin_cos();
+    let (mut sq, mut max, mut hsq) = (0.0f64, 0.0f64, 0.0f64);
+    for (a, b) in &pairs {
+        let (u, v) = (a.x_m - ax, a.y_m - ay);
+        let e = (bx + c * u - s * v - b.x_m).hypot(by + s * u + c * v - b.y_m);
+        sq += e * e;
+        max = max.max(e);
+        let h = wrap_angle(a.theta_rad + angle - b.theta_rad).to_degrees();
+        hsq += h * h;
+    }
+    report.rms_m = (sq / n).sqrt();
+    report.max_m = max;
+    report.heading_rms_deg = (hsq / n).sqrt();
+    report.rotation_deg = angle.to_degrees();
+    report
+}
+
+/// The CLI's `eval --absolute`: both files hold poses (TUM or CARMEN log).
+pub fn run_absolute(
+    trajectory: &Path,
+    reference: &Path,
+    window_s: f64,
+) -> anyhow::Result<AbsoluteReport> {
+    if !(window_s.is_finite() && window_s >= 0.0) {
+        bail!("window must be a non-negative number of seconds, got {window_s}");
+    }
+    let traj = read_trajectory(trajectory)?;
+    let refs = read_trajectory(reference)?;
+    let r = absolute_error(&traj, &refs, window_s);
+    if r.used == 0 {
+        bail!(
+            "no pose of {} has a pose of {} within {window_s} s",
+            trajectory.display(),
+            reference.display()
+        );
+    }
+    Ok(r)
+}
+
 /// Reads an estimated trajectory: a TUM file, or a CARMEN log (plain or gzip)
 /// whose laser lines' logged laser poses are the estimate (as in
 /// GMapping-corrected logs). Told apart by content: a TUM line starts with a
@@ -339,5 +452,44 @@ mod tests {
         assert_eq!(nearest(&traj, Stamp(2_000), 999), None);
         assert_eq!(nearest(&traj, Stamp(2_000), 1_000), Some(Pose2::IDENTITY));
         assert_eq!(nearest(&[], Stamp(0), 1_000), None);
+    }
+
+    #[test]
+    fn a_rotated_and_shifted_copy_scores_zero_and_a_bent_one_its_bend() {
+        let s = |t: i64| Stamp(t * 1_000_000_000);
+        // An L: 4 m along x, then 3 m along y.
+        let truth: Vec<(Stamp, Pose2)> = (0..8)
+            .map(|k| {
+                let (x, y, th) = if k <= 4 {
+                    (f64::from(k), 0.0, 0.0)
+                } else {
+                    (4.0, f64::from(k - 4), std::f64::consts::FRAC_PI_2)
+                };
+                (s(k.into()), Pose2::new(x, y, th))
+            })
+            .collect();
+        // The same path in a frame turned 30° and moved (5, -2).
+        let frame = Pose2::new(5.0, -2.0, 30f64.to_radians());
+        let copy: Vec<_> = truth.iter().map(|&(t, p)| (t, frame.compose(&p))).collect();
+        let r = absolute_error(&copy, &truth, 0.001);
+        assert_eq!((r.used, r.skipped), (8, 0));
+        assert!(r.rms_m < 1e-9 && r.heading_rms_deg < 1e-9, "{r:?}");
+        assert!((r.rotation_deg + 30.0).abs() < 1e-9, "{r:?}");
+        // The last pose 0.8 m off: after the best fit the error is spread,
+        // its square sum no more than the one point's 0.64 m².
+        let mut bent = copy.clone();
+        bent[7].1 = frame.compose(&Pose2::new(4.8, 3.0, std::f64::consts::FRAC_PI_2));
+        let r = absolute_error(&bent, &truth, 0.001);
+        assert!(
+            r.rms_m > 0.05 && r.rms_m * r.rms_m * 8.0 <= 0.64 + 1e-9,
+            "{r:?}"
+        );
+        assert!(r.max_m < 0.8 && r.max_m > 0.4, "{r:?}");
+        // No reference within the window: nothing used.
+        let late: Vec<_> = truth
+            .iter()
+            .map(|&(t, p)| (Stamp(t.0 + 500_000_000), p))
+            .collect();
+        assert_eq!(absolute_error(&copy, &late, 0.1).used, 0);
     }
 }
