@@ -1382,7 +1382,11 @@ fn validate_matcher(c: &Checker<'_>, m: &MatcherConfig) -> Result<(), ConfigErro
         cv_sigma_xy_m_per_s: Within(0.0, 10.0),
         cv_sigma_theta_deg_per_s: Within(0.0, 180.0),
         window_sigmas: Above(0.0, 20.0),
+        wide_free_penalty_nats: Within(0.0, 20.0),
+        wide_free_below_nats: Above(0.0, 20.0),
+        wide_free_radius_m: Within(0.0, 1.0),
     })?;
+    c.int("matcher.wide_modes", m.wide_modes as u64, 1, 16)?;
     let wmax_xy = c.above("matcher.window_max_xy_m", m.window_max_xy_m, 0.0, 20.0)?;
     c.above("matcher.window_min_xy_m", m.window_min_xy_m, 0.0, wmax_xy)
         .map_err(at_most("matcher.window_max_xy_m"))?;

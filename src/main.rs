@@ -61,12 +61,18 @@ enum Cmd {
         #[arg(long)]
         no_devices: bool,
     },
-    /// Score a trajectory against ground-truth relations (Kümmerle et al. 2009).
+    /// Score a trajectory against ground-truth relations (Kümmerle et al. 2009),
+    /// or with --absolute against reference poses.
     Eval {
         /// Estimated trajectory: a TUM file or a CARMEN log.
         trajectory: PathBuf,
-        /// Relations file (`t1 t2 x y z roll pitch yaw` per line).
+        /// Relations file (`t1 t2 x y z roll pitch yaw` per line); with
+        /// --absolute, reference poses (a TUM file or a CARMEN log).
         relations: PathBuf,
+        /// The second file holds poses: score the absolute error after the
+        /// rigid 2D alignment that minimises it (--offset does not apply).
+        #[arg(long)]
+        absolute: bool,
         /// Largest time difference between a relation and a pose, seconds.
         #[arg(long, default_value_t = 0.0)]
         window: f64,
@@ -468,6 +474,15 @@ fn replay(args: ReplayArgs) -> anyhow::Result<()> {
     if s.stamps_backwards > 0 {
         doubts += &format!(", {} stamps going backwards", s.stamps_backwards);
     }
+    if s.odometry_disagreements > 0 {
+        doubts += &format!(
+            ", {} scans disagreeing with the odometry",
+            s.odometry_disagreements
+        );
+    }
+    if s.lookalikes_set_aside > 0 {
+        doubts += &format!(", {} look-alike poses set aside", s.lookalikes_set_aside);
+    }
     if s.refused_poses > 0 {
         doubts += &format!(", {} odometry poses refused", s.refused_poses);
     }
@@ -809,8 +824,18 @@ fn main() -> ExitCode {
         Cmd::Eval {
             trajectory,
             relations,
+            absolute: true,
+            window,
+            ..
+        } => fusemap::io::eval::run_absolute(&trajectory, &relations, window)
+            .with_context(|| format!("evaluating {}", trajectory.display()))
+            .map(|report| println!("{report}")),
+        Cmd::Eval {
+            trajectory,
+            relations,
             window,
             offset,
+            ..
         } => fusemap::io::eval::run_eval(&trajectory, &relations, window, offset)
             .with_context(|| format!("evaluating {}", trajectory.display()))
             .map(|report| println!("{report}")),

@@ -109,6 +109,10 @@ pub struct PipelineStats {
     /// Scans whose match disagreed with the odometry (the scan put the
     /// robot outside the window the odometry allowed) and was trusted.
     pub odometry_disagreements: u64,
+    /// Scans whose wide search set its best pose aside for another because
+    /// the best put scan points where the laser map has seen through (a
+    /// look-alike place); each is a debug line in the log.
+    pub lookalikes_set_aside: u64,
     pub sweeps: u64,
     /// Per-scan matching latency percentiles.
     pub match_p50: Duration,
@@ -160,6 +164,7 @@ pub struct Pipeline {
     sweeps: u64,
     weak: u64,
     disagreements: u64,
+    set_aside: u64,
     /// σ along the weakest direction of each matched scan, millimetres,
     /// bounded histogram (the figure is for the summary, not exact).
     weakest_mm: Histogram,
@@ -218,6 +223,7 @@ impl Pipeline {
             sweeps: 0,
             weak: 0,
             disagreements: 0,
+            set_aside: 0,
             weakest_mm: Histogram::new(),
             loaded_poses: 0,
             stamp_offset_ns: 0,
@@ -323,6 +329,14 @@ impl Pipeline {
             // histogram's unit, reused for millimetres.
             let mm = (m.constraint.weakest_sigma_m * 1e3).min(1e9);
             self.weakest_mm.record(Duration::from_micros(mm as u64));
+        }
+        if m.lookalike_set_aside {
+            self.set_aside += 1;
+            debug!(
+                stamp_s = scan.stamp.0 as f64 * 1e-9,
+                total = self.set_aside,
+                "a look-alike pose set aside: the best match put scan points in seen-through space"
+            );
         }
         if m.disagreement {
             self.disagreements += 1;
@@ -514,6 +528,7 @@ impl Pipeline {
             weakest_sigma_p50_m: self.weakest_mm.percentile(50.0).as_micros() as f64 * 1e-3,
             weakest_sigma_p90_m: self.weakest_mm.percentile(90.0).as_micros() as f64 * 1e-3,
             odometry_disagreements: self.disagreements,
+            lookalikes_set_aside: self.set_aside,
             sweeps: self.sweeps,
             match_p50: self.match_time.percentile(50.0),
             match_p99: self.match_time.percentile(99.0),
@@ -623,6 +638,7 @@ impl Pipeline {
                 disagreement: false,
                 chosen: PredictionSource::Odometry,
                 inserted: false,
+                lookalike_set_aside: false,
             },
         }
     }

@@ -133,6 +133,10 @@ pub struct ReplaySummary {
     /// (a slipping wheel, a frozen or jumping encoder): the scan was
     /// trusted, and each is a warning in the log.
     pub odometry_disagreements: u64,
+    /// Scans whose wide search set its best pose aside for another because
+    /// the best put scan points where the laser map has seen through (a
+    /// look-alike place); each is a debug line in the log.
+    pub lookalikes_set_aside: u64,
     pub unknown_lines: u64,
     pub unknown_by_name: BTreeMap<String, u64>,
     pub malformed_lines: u64,
@@ -447,6 +451,7 @@ pub fn run(opts: &ReplayOptions, stop: &AtomicBool) -> anyhow::Result<ReplaySumm
     summary.weakest_sigma_p50_m = stats.weakest_sigma_p50_m;
     summary.weakest_sigma_p90_m = stats.weakest_sigma_p90_m;
     summary.odometry_disagreements = stats.odometry_disagreements;
+    summary.lookalikes_set_aside = stats.lookalikes_set_aside;
     let with_fused = stats.sweeps > 0;
     // With loop closure, trajectory.tum is the optimised trajectory and
     // the frontend's own estimates go beside it.

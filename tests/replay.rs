@@ -347,7 +347,8 @@ fn stop_request_still_writes_outputs() {
 }
 
 /// Regression bound on the Intel 910-scan subset with raw odometry: measured
-/// 0.0200 ± 0.0174 m and 0.352 ± 0.379° (0.0191 m and 0.311° before scan
+/// 0.0202 ± 0.0172 m and 0.360 ± 0.315° (0.0200 m and 0.352° before wide
+/// searches priced their look-alikes, 0.0191 m and 0.311° before scan
 /// points in seen-free places stayed out of the local map, 0.0205 m before
 /// the scan's information was fused with the motion model; the replay is
 /// deterministic; the command is in BENCHMARKS.md), bound 0.030 m and 0.5°. Scored with window 0: the 90 relations whose timestamps are
@@ -374,4 +375,26 @@ fn intel_subset_replay_stays_under_its_regression_bound() {
         "rotational error {} deg",
         r.rot_deg.mean
     );
+}
+
+/// ACES (tests/data/SOURCE.md): 440 scans thinned to one about every metre
+/// or 2-4 s, turns of up to 78° between two, replayed laser only, so the
+/// prediction is a constant-velocity guess over seconds. Scored against the
+/// log's own GMapping-corrected poses after a rigid alignment; the bound is
+/// the target (0.3 m). Measured 0.090 m RMS, 0.24 m max
+/// (BENCHMARKS.md); before the wide search priced its look-alikes, 36 m.
+#[test]
+fn aces_laser_only_follows_the_logs_own_poses() {
+    let dir = rig::scratch("replay", "aces");
+    let out = dir.join("out");
+    let log = rig::test_data("aces/aces-corrected.log.gz");
+    let mut opts = ReplayOptions::new(&log, &out);
+    opts.pipeline.use_odometry = false;
+    let s = replay::run(&opts, &AtomicBool::new(false)).expect("replay");
+    assert_eq!(s.scans, 440);
+    let est = tum::read(&out.join("trajectory.tum")).expect("trajectory");
+    let reference = eval::read_trajectory(&log).expect("the log's poses");
+    let r = eval::absolute_error(&est, &reference, 0.001);
+    assert_eq!(r.used, 440);
+    assert!(r.rms_m < 0.3, "{r:?}");
 }

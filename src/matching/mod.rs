@@ -35,7 +35,7 @@ use crate::hal::sample::{wrap_angle, BeamStatus, LaserScan, Pose2, Stamp};
 use coverage::Coverage;
 use local_map::LocalMap;
 use nalgebra::Matrix3;
-use search::{Found, Prior, SearchParams, Window};
+use search::{Distinct, Found, Mode, Prior, SearchParams, Window};
 
 /// Scan matcher settings. Keys carry units.
 #[derive(Clone, Debug, PartialEq, Deserialize)]
@@ -128,6 +128,25 @@ pub struct MatcherConfig {
     /// On a poor match, search once more with the window scaled by this
     /// (1 disables the retry).
     pub retry_window_scale: f64,
+    /// A wide search (a weak prediction: scans seconds apart without
+    /// odometry, a jumping encoder) keeps this many distinct optima of its
+    /// grid (at least `window_min_xy_m` or `window_min_theta_deg` apart)
+    /// and takes the one whose score, less `wide_free_penalty_nats` for
+    /// each scan point it puts where the laser map has seen through again
+    /// and again, is best. 1: the grid's best alone.
+    pub wide_modes: usize,
+    /// The price of a scan point in seen-through space, nats (0: none).
+    /// In new territory the true pose puts the scan's new part where the
+    /// maps know nothing, and a look-alike pose puts it over the familiar
+    /// corridor behind the robot: both leave those points unexplained, and
+    /// only free space tells them apart.
+    pub wide_free_penalty_nats: f64,
+    /// Seen through: every laser-map cell within `wide_free_radius_m` of
+    /// the point below −this, nats. The radius keeps a point that lands a
+    /// cell or two in front of its wall (noise, the grid's quantisation)
+    /// from counting: only points out in open space do.
+    pub wide_free_below_nats: f64,
+    pub wide_free_radius_m: f64,
     /// Bounds of the search's angle step, degrees (chosen so the far points
     /// move about a cell per step).
     pub angle_step_min_deg: f64,
@@ -200,6 +219,10 @@ impl Default for MatcherConfig {
             window_min_theta_deg: 10.0,
             window_max_theta_deg: 180.0,
             retry_window_scale: 2.0,
+            wide_modes: 4,
+            wide_free_penalty_nats: 3.0,
+            wide_free_below_nats: 2.0,
+            wide_free_radius_m: 0.2,
             angle_step_min_deg: 0.1,
             angle_step_max_deg: 1.0,
             refine_iterations: 10,
@@ -332,10 +355,18 @@ pub struct MatchOutcome {
     pub chosen: PredictionSource,
     /// Whether the scan joined the local map.
     pub inserted: bool,
+    /// A wide search set its grid's best pose aside for another optimum:
+    /// the best put scan points where the laser map has seen through
+    /// (`wide_free_*`), a look-alike place.
+    pub lookalike_set_aside: bool,
 }
 
 /// The points a search matched and their normals (reused buffers).
 type CoveredBuf = (Vec<(f64, f64)>, Vec<Option<(f64, f64)>>);
+
+/// `seen_free(x, y, radius_m, below_nats)`: whether the laser map holds
+/// every cell within `radius_m` of (x, y) below `below_nats`.
+type SeenFree<'a> = &'a dyn Fn(f64, f64, f64, f64) -> bool;
 
 /// A prediction and its motion model.
 #[derive(Clone, Copy, Debug, PartialEq)]
@@ -486,6 +517,7 @@ impl ScanMatcher {
         points: &[(f64, f64)],
         normals: &[Option<(f64, f64)>],
         buf: &mut CoveredBuf,
+        seen_free: SeenFree,
     ) -> Option<Found> {
         let cfg = &self.config;
         let prior = Prior {
@@ -499,9 +531,8 @@ impl ScanMatcher {
             theta_rad: cfg.window_min_theta_deg.to_radians(),
             centre: None,
         };
-        let wide = window.xy_m > 2.0 * narrow.xy_m || window.theta_rad > 2.0 * narrow.theta_rad;
         let (pts, nrm) = buf;
-        if !wide {
+        if !self.is_wide(window) {
             self.cover(&pred.pose, window.xy_m, points, normals, pts, nrm);
             return (pts.len() >= cfg.min_points)
                 .then(|| search::search(&self.map, pts, nrm, &prior, window, &params));
@@ -509,7 +540,7 @@ impl ScanMatcher {
         if points.len() < cfg.min_points {
             return None;
         }
-        let basin = search::search(&self.map, points, normals, &prior, window, &params);
+        let basin = self.wide_basin(&prior, window, points, normals, seen_free);
         self.cover(&basin.pose, narrow.xy_m, points, normals, pts, nrm);
         if pts.len() < cfg.min_points {
             return None;
@@ -520,7 +551,88 @@ impl ScanMatcher {
         };
         let mut found = search::search(&self.map, pts, nrm, &prior, &around, &params);
         found.at_edge = basin.at_edge;
+        found.set_aside = basin.set_aside;
         Some(found)
+    }
+
+    /// Whether `window` is wide: more than twice the narrowest on an axis
+    /// (the prediction is weak).
+    fn is_wide(&self, window: &Window) -> bool {
+        let cfg = &self.config;
+        window.xy_m > 2.0 * cfg.window_min_xy_m
+            || window.theta_rad > 2.0 * cfg.window_min_theta_deg.to_radians()
+    }
+
+    /// The basin of a wide search: the grid's distinct optima
+    /// (`wide_modes`), each priced for the scan points it puts in space the
+    /// laser map has seen through (`wide_free_*`), the best refined. A
+    /// scan taken as the robot enters new territory explains only its old
+    /// part at the true pose; turned onto the corridor behind, it may
+    /// explain as much, but there its new part lies where the laser has
+    /// looked through many times, which the local map of hits alone cannot
+    /// see.
+    fn wide_basin(
+        &self,
+        prior: &Prior,
+        window: &Window,
+        points: &[(f64, f64)],
+        normals: &[Option<(f64, f64)>],
+        seen_free: SeenFree,
+    ) -> Found {
+        let cfg = &self.config;
+        let params = cfg.search_params();
+        let best = search::search(&self.map, points, normals, prior, window, &params);
+        if cfg.wide_modes <= 1 || cfg.wide_free_penalty_nats <= 0.0 {
+            return best;
+        }
+        let below = -cfg.wide_free_below_nats;
+        let seen = |pose: &Pose2| {
+            points
+                .iter()
+                .filter(|&&(x, y)| {
+                    let (wx, wy) = pose.transform_point(x, y);
+                    seen_free(wx, wy, cfg.wide_free_radius_m, below)
+                })
+                .count()
+        };
+        // The other optima are looked for only when the best puts scan
+        // points in seen-through space: most wide searches find a pose
+        // that contradicts nothing, and pay nothing more.
+        if seen(&best.pose) == 0 {
+            return best;
+        }
+        let distinct = Distinct {
+            count: cfg.wide_modes,
+            xy_m: cfg.window_min_xy_m,
+            theta_rad: cfg.window_min_theta_deg.to_radians(),
+        };
+        let grid = search::grid_search(&self.map, points, prior, window, &params, distinct);
+        let priced = |m: &Mode| m.score - cfg.wide_free_penalty_nats * seen(&m.pose) as f64;
+        let mut ranked: Vec<(f64, usize)> = grid
+            .modes
+            .iter()
+            .enumerate()
+            .map(|(i, m)| (priced(m), i))
+            .collect();
+        ranked.sort_by(|a, b| b.0.total_cmp(&a.0));
+        match ranked.first() {
+            // The grid's own best wins even priced: keep its refinement.
+            Some(&(_, 0)) | None => best,
+            Some(&(_, i)) => {
+                let mut f = search::refine_from(
+                    &self.map,
+                    points,
+                    normals,
+                    prior,
+                    window,
+                    &params,
+                    &grid,
+                    grid.modes[i].pose,
+                );
+                f.set_aside = true;
+                f
+            }
+        }
     }
 
     /// Searches around `pred` inside `window`, once more with the window
@@ -536,9 +648,10 @@ impl ScanMatcher {
         points: &[(f64, f64)],
         normals: &[Option<(f64, f64)>],
         buf: &mut CoveredBuf,
+        seen_free: SeenFree,
     ) -> Option<(Found, Window, usize)> {
         let cfg = &self.config;
-        let found = self.search_once(pred, &window, points, normals, buf);
+        let found = self.search_once(pred, &window, points, normals, buf, seen_free);
         let first = found.map(|f| (f, window, buf.0.len()));
         let poor = self.config.min_quality;
         let retry = first.is_none_or(|(f, _, _)| f.quality < poor || f.at_edge);
@@ -554,7 +667,7 @@ impl ScanMatcher {
         if wider == window {
             return first;
         }
-        let Some(second) = self.search_once(pred, &wider, points, normals, buf) else {
+        let Some(second) = self.search_once(pred, &wider, points, normals, buf, seen_free) else {
             return first;
         };
         let second = (second, wider, buf.0.len());
@@ -641,11 +754,12 @@ impl ScanMatcher {
             disagreement: false,
             chosen: pred.source,
             inserted: false,
+            lookalike_set_aside: false,
         };
         if !self.map.is_empty() {
             self.map.recentre(pred.pose.x_m, pred.pose.y_m);
             let mut best = self
-                .search_around(&pred, window, &points, &normals, &mut buf)
+                .search_around(&pred, window, &points, &normals, &mut buf, &seen_free)
                 .map(|h| (h, pred));
             // The odometry may be wrong (a wheel slipping, a frozen or
             // jumping encoder): when even the widened search around it
@@ -669,9 +783,14 @@ impl ScanMatcher {
                 d.x_m.abs().max(d.y_m.abs()) > window.xy_m || d.theta_rad.abs() > window.theta_rad
             };
             if let Some(cv) = cv.filter(|cv| doubtful && jumped && apart(cv)) {
-                if let Some(alt) =
-                    self.search_around(&cv, self.window_of(&cv), &points, &normals, &mut buf)
-                {
+                if let Some(alt) = self.search_around(
+                    &cv,
+                    self.window_of(&cv),
+                    &points,
+                    &normals,
+                    &mut buf,
+                    &seen_free,
+                ) {
                     let beats = best.as_ref().is_none_or(|(h, _)| {
                         alt.0.quality > h.0.quality + self.config.disagreement_margin
                     });
@@ -688,6 +807,18 @@ impl ScanMatcher {
                     outcome.window_theta_rad = searched.theta_rad;
                     outcome.quality = found.quality;
                     outcome.chosen = chosen.source;
+                    outcome.lookalike_set_aside = found.set_aside;
+                    // Well below the recent matches says the prediction is
+                    // the better guess; a constant-velocity guess over
+                    // seconds (a wide window) is not, so there only the
+                    // floor makes a match poor.
+                    let guess_weak = chosen.source == PredictionSource::ConstantVelocity
+                        && self.is_wide(&searched);
+                    let poor = if guess_weak {
+                        self.config.min_quality
+                    } else {
+                        poor
+                    };
                     if found.quality < poor {
                         outcome.status = MatchStatus::Poor;
                     } else {
@@ -1099,5 +1230,93 @@ mod tests {
         let (most, _) = run(Seen::Everywhere);
         assert_eq!(most.points, all.points);
         assert_eq!(most.status, MatchStatus::Matched);
+    }
+
+    /// A scan of the square room 6 m across around the origin, taken from
+    /// its centre facing +x, through a 1 m door in the east wall onto a
+    /// wall 3 m beyond; and the matcher that knows the room with the door
+    /// shut (its four walls seeded), last placed at the centre facing 80°,
+    /// 5 s ago, without odometry. The room looks the same turned by 90°, so
+    /// the scan fits facing 0° (the truth) and facing 90° (nearer the
+    /// prediction) equally, but facing 90° the door's far wall lands at
+    /// y = 6, north of the room.
+    fn turned_room(cfg: MatcherConfig) -> (ScanMatcher, LaserScan) {
+        let mut world = vec![
+            Seg {
+                a: (3.0, -3.0),
+                b: (3.0, -0.5),
+                laser: true,
+            },
+            Seg {
+                a: (3.0, 0.5),
+                b: (3.0, 3.0),
+                laser: true,
+            },
+            Seg {
+                a: (6.0, -3.0),
+                b: (6.0, 3.0),
+                laser: true,
+            },
+        ];
+        world.extend(
+            rect(-3.0, -3.0, 3.0, 3.0, true)
+                .into_iter()
+                .enumerate()
+                // All but the east wall (side 1 of `rect`).
+                .filter(|(i, _)| *i != 1)
+                .map(|(_, s)| s),
+        );
+        let scan = scan_with(
+            &world,
+            &Pose2::IDENTITY,
+            Pose2::IDENTITY,
+            30.0,
+            Stamp::from_secs_f64(5.0),
+            |_, r| (r as f32, BeamStatus::Valid),
+        );
+        let mut walls = Vec::new();
+        for k in 0..=120 {
+            let t = -3.0 + 0.05 * f64::from(k);
+            walls.extend([(3.0, t), (-3.0, t), (t, 3.0), (t, -3.0)]);
+        }
+        let mut m = ScanMatcher::new(cfg);
+        m.seed(walls, &Pose2::IDENTITY, 10.0);
+        m.set_initial_pose(
+            Stamp::from_secs_f64(0.0),
+            Pose2::new(0.0, 0.0, 80f64.to_radians()),
+        );
+        (m, scan)
+    }
+
+    #[test]
+    fn a_wide_search_sets_aside_a_look_alike_that_puts_the_scan_where_the_laser_saw_through() {
+        // North of the room the laser map has seen through, again and again.
+        let seen_free = |_x: f64, y: f64, r: f64, _below: f64| y - r > 3.3;
+        let (mut m, scan) = turned_room(MatcherConfig::default());
+        let out = m.step_with(&scan, None, seen_free);
+        assert_eq!(out.status, MatchStatus::Matched, "{out:?}");
+        assert!(out.lookalike_set_aside, "{out:?}");
+        assert!(out.pose.theta_rad.to_degrees().abs() < 2.0, "{out:?}");
+        assert!(out.pose.x_m.hypot(out.pose.y_m) < 0.1, "{out:?}");
+
+        // Without the price, or with nowhere seen through, the pose nearer
+        // the prediction wins: the look-alike.
+        let one = MatcherConfig {
+            wide_modes: 1,
+            ..MatcherConfig::default()
+        };
+        let (mut m, scan) = turned_room(one);
+        let out = m.step_with(&scan, None, seen_free);
+        assert!(
+            (out.pose.theta_rad.to_degrees() - 90.0).abs() < 2.0,
+            "{out:?}"
+        );
+        let (mut m, scan) = turned_room(MatcherConfig::default());
+        let out = m.step_with(&scan, None, |_, _, _, _| false);
+        assert!(!out.lookalike_set_aside);
+        assert!(
+            (out.pose.theta_rad.to_degrees() - 90.0).abs() < 2.0,
+            "{out:?}"
+        );
     }
 }

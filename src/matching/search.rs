@@ -126,6 +126,9 @@ pub struct Found {
     /// Blocks whose 16 translations were scored exactly.
     pub blocks_opened: usize,
     pub blocks_total: usize,
+    /// The grid's best optimum was set aside for this one by a caller that
+    /// priced them ([`grid_search`]'s other optima).
+    pub set_aside: bool,
 }
 
 /// Angle step: the farthest (90th percentile) point moves about one cell.
@@ -145,6 +148,91 @@ fn block_of(i: i32) -> i32 {
     i.div_euclid(BLOCK)
 }
 
+/// A local optimum of the grid search: its exact grid score (the scan's
+/// log-likelihood on the quantised field plus the motion model's log
+/// density) and its pose.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct Mode {
+    pub score: f64,
+    pub pose: Pose2,
+}
+
+/// How many optima the grid search keeps, and how far apart two must be
+/// (in position or in heading) to count as two.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct Distinct {
+    pub count: usize,
+    pub xy_m: f64,
+    pub theta_rad: f64,
+}
+
+impl Distinct {
+    /// The single best pose of the window.
+    pub const ONE: Distinct = Distinct {
+        count: 1,
+        xy_m: 0.0,
+        theta_rad: 0.0,
+    };
+}
+
+/// What the branch and bound found: its optima, best first, and what the
+/// refinement and the report need from it.
+#[derive(Clone, Debug)]
+pub struct GridSearch {
+    pub modes: Vec<Mode>,
+    /// The angle step searched.
+    pub dtheta: f64,
+    blocks_opened: usize,
+    blocks_total: usize,
+}
+
+/// The kept optima during the branch and bound: (score, angle index, a, b).
+struct Kept {
+    max: usize,
+    /// Two optima closer than this (angle steps, cells) on every axis are
+    /// one: the better stays.
+    near_k: i32,
+    near_ab: i32,
+    list: Vec<(f32, u32, i32, i32, i32)>,
+}
+
+impl Kept {
+    /// The score a block's bound must beat to be opened.
+    fn threshold(&self) -> f32 {
+        if self.list.len() < self.max {
+            f32::NEG_INFINITY
+        } else {
+            self.list.iter().map(|e| e.0).fold(f32::INFINITY, f32::min)
+        }
+    }
+
+    fn offer(&mut self, score: f32, ai: u32, k: i32, a: i32, b: i32) {
+        let near = self.list.iter().position(|e| {
+            (e.2 - k).abs() <= self.near_k
+                && (e.3 - a).abs() <= self.near_ab
+                && (e.4 - b).abs() <= self.near_ab
+        });
+        let slot = match near {
+            Some(i) => Some(i),
+            None if self.list.len() < self.max => {
+                self.list.push((f32::NEG_INFINITY, ai, k, a, b));
+                Some(self.list.len() - 1)
+            }
+            None => self
+                .list
+                .iter()
+                .enumerate()
+                .min_by(|x, y| x.1 .0.total_cmp(&y.1 .0))
+                .map(|(i, _)| i),
+        };
+        if let Some(e) = slot.and_then(|i| self.list.get_mut(i)) {
+            if score > e.0 {
+                *e = (score, ai, k, a, b);
+            }
+        }
+    }
+}
+
 /// The grid optimum by branch and bound, then refined. `normals_m` holds
 /// each point's surface normal in the robot frame, or `None` (an isolated
 /// point, a corner: measured to its nearest hit in both directions); an
@@ -157,6 +245,27 @@ pub fn search(
     window: &Window,
     p: &SearchParams,
 ) -> Found {
+    let grid = grid_search(map, points_m, prior, window, p, Distinct::ONE);
+    let start = grid
+        .modes
+        .first()
+        .map_or(window.centre.unwrap_or(prior.mean), |m| m.pose);
+    refine_from(map, points_m, normals_m, prior, window, p, &grid, start)
+}
+
+/// The branch and bound alone: the best `distinct.count` optima of the grid
+/// inside `window`, each the best of its neighbourhood, best first. With
+/// one kept it is the plain branch and bound; with more, a block is opened
+/// while its bound beats the worst kept optimum, so the best optimum is the
+/// same and the others are the best places elsewhere in the window.
+pub fn grid_search(
+    map: &LocalMap,
+    points_m: &[(f64, f64)],
+    prior: &Prior,
+    window: &Window,
+    p: &SearchParams,
+    distinct: Distinct,
+) -> GridSearch {
     let cell = map.cell_m();
     // ln(ε + v/255), weighted, for every quantised field value.
     let mut lut = [0f32; 256];
@@ -216,10 +325,15 @@ pub fn search(
         }
     }
     cands.sort_unstable_by(|x, y| y.0.total_cmp(&x.0));
-    let mut best = (f32::NEG_INFINITY, 0u32, 0i32, 0i32);
+    let mut kept = Kept {
+        max: distinct.count.max(1),
+        near_k: (distinct.theta_rad / dtheta).ceil() as i32,
+        near_ab: (distinct.xy_m / cell).ceil() as i32,
+        list: Vec::new(),
+    };
     let mut opened = 0;
     for &(bound, ai, a0, b0) in &cands {
-        if bound <= best.0 {
+        if bound <= kept.threshold() {
             break;
         }
         opened += 1;
@@ -240,21 +354,49 @@ pub fn search(
                     sum += lut[usize::from(fine_level(map.field_at(bx + aa, by + bb)))];
                 }
                 let score = sum + prior_at(k, aa, bb) as f32;
-                if score > best.0 {
-                    best = (score, ai, aa, bb);
-                }
+                kept.offer(score, ai, k, aa, bb);
             }
         }
     }
-    let grid_pose = Pose2::new(
-        c0.x_m + f64::from(best.2) * cell,
-        c0.y_m + f64::from(best.3) * cell,
-        wrap_angle(angles.get(best.1 as usize).map_or(c0.theta_rad, |a| a.1)),
-    );
+    kept.list.sort_by(|x, y| y.0.total_cmp(&x.0));
+    let modes = kept
+        .list
+        .iter()
+        .map(|&(score, ai, _, a, b)| Mode {
+            score: f64::from(score),
+            pose: Pose2::new(
+                c0.x_m + f64::from(a) * cell,
+                c0.y_m + f64::from(b) * cell,
+                wrap_angle(angles.get(ai as usize).map_or(c0.theta_rad, |a| a.1)),
+            ),
+        })
+        .collect();
+    GridSearch {
+        modes,
+        dtheta,
+        blocks_opened: opened,
+        blocks_total: cands.len(),
+    }
+}
+
+/// The refinement of a grid optimum `start` of `grid` (sub-cell, sub-step),
+/// with the scan's information and the report.
+#[allow(clippy::too_many_arguments)]
+pub fn refine_from(
+    map: &LocalMap,
+    points_m: &[(f64, f64)],
+    normals_m: &[Option<(f64, f64)>],
+    prior: &Prior,
+    window: &Window,
+    p: &SearchParams,
+    grid: &GridSearch,
+    start: Pose2,
+) -> Found {
+    let cell = map.cell_m();
+    let c0 = window.centre.unwrap_or(prior.mean);
     // The grid scored each point by the centre of the cell it falls in;
     // points fall at all fractions of a cell, so that rounding has no bias
     // and the refinement can start from the grid optimum as it is.
-    let start = grid_pose;
     let normal = |i: usize| normals_m.get(i).copied().flatten();
     let pose = refine(map, points_m, &normal, prior, p, start, window);
     let (_, information) = linearise(map, points_m, &normal, p, &pose);
@@ -262,15 +404,16 @@ pub fn search(
     let dy = pose.y_m - c0.y_m;
     let dt = wrap_angle(pose.theta_rad - c0.theta_rad);
     let at_edge = dx.abs().max(dy.abs()) >= window.xy_m - cell
-        || (window.theta_rad < PI && dt.abs() >= window.theta_rad - dtheta);
+        || (window.theta_rad < PI && dt.abs() >= window.theta_rad - grid.dtheta);
     Found {
         pose,
         score: objective(map, points_m, prior, p, &pose),
         quality: quality(map, points_m, &pose),
         information,
         at_edge,
-        blocks_opened: opened,
-        blocks_total: cands.len(),
+        blocks_opened: grid.blocks_opened,
+        blocks_total: grid.blocks_total,
+        set_aside: false,
     }
 }
 

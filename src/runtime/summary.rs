@@ -62,6 +62,10 @@ pub struct MappingReport {
     /// (a slipping wheel, a frozen or jumping encoder): the scan was
     /// trusted, and each is a warning in the log.
     pub odometry_disagreements: u64,
+    /// Scans whose wide search set its best pose aside for another because
+    /// the best put scan points where the laser map has seen through (a
+    /// look-alike place); each is a debug line in the log.
+    pub lookalikes_set_aside: u64,
     pub match_p50_ms: f64,
     pub match_p99_ms: f64,
     /// Matching plus both map updates, per scan.
@@ -163,6 +167,7 @@ impl RunSummary {
                 weakest_sigma_p50_m: ps.weakest_sigma_p50_m,
                 weakest_sigma_p90_m: ps.weakest_sigma_p90_m,
                 odometry_disagreements: ps.odometry_disagreements,
+                lookalikes_set_aside: ps.lookalikes_set_aside,
                 match_p50_ms: ps.match_p50.as_secs_f64() * 1e3,
                 match_p99_ms: ps.match_p99.as_secs_f64() * 1e3,
                 scan_p50_ms: ps.scan_p50.as_secs_f64() * 1e3,
