@@ -50,6 +50,9 @@ pub struct PngLayout {
     pub width: usize,
     pub height: usize,
     cell_size_m: f64,
+    /// Whether the map frame's origin is in the picture (else the strip
+    /// says it is off the map).
+    pub shows_origin: bool,
 }
 
 impl PngLayout {
@@ -68,18 +71,32 @@ impl PngLayout {
             min: CellIndex::new(0, 0),
             max: CellIndex::new(0, 0),
         });
-        // The origin and the trajectory are always in the picture.
-        let origin = CellIndex::new(0, 0);
-        rect = rect.union(&CellRect {
-            min: origin,
-            max: origin,
-        });
+        // The trajectory is always in the picture; the origin when it lies
+        // near what was mapped (at most half the picture's long side away,
+        // so it at most doubles it). A log in an odometry frame whose zero
+        // lies hundreds of metres off would otherwise be a picture of empty
+        // space with the building in a corner; the strip then says so.
         for p in trajectory {
             let c = map.cell_of(p.x_m, p.y_m);
             rect = rect.union(&CellRect { min: c, max: c });
         }
         if let Some(b) = trace.and_then(|t| t.bounds) {
             rect = rect.union(&b);
+        }
+        let reach = rect.width().max(rect.height()) as i64 / 2;
+        let off = |v: i32, lo: i32, hi: i32| {
+            (i64::from(lo) - i64::from(v))
+                .max(i64::from(v) - i64::from(hi))
+                .max(0)
+        };
+        let shows_origin =
+            off(0, rect.min.ix, rect.max.ix).max(off(0, rect.min.iy, rect.max.iy)) <= reach;
+        if shows_origin {
+            let origin = CellIndex::new(0, 0);
+            rect = rect.union(&CellRect {
+                min: origin,
+                max: origin,
+            });
         }
         let long = rect.width().max(rect.height()).max(1);
         let scale = (TARGET_LONG_SIDE_PX / long).clamp(1, MAX_SCALE);
@@ -90,6 +107,7 @@ impl PngLayout {
             width,
             height: rect.height() * scale + STRIP_PX,
             cell_size_m: map.cell_size_m(),
+            shows_origin,
         }
     }
 
@@ -272,6 +290,7 @@ fn glyph(c: char) -> [u8; 5] {
         'M' => [5, 7, 7, 5, 5],
         'A' => [2, 5, 7, 5, 5],
         'E' => [7, 4, 6, 4, 7],
+        'F' => [7, 4, 6, 4, 4],
         'G' => [7, 4, 5, 5, 7],
         'H' => [5, 5, 7, 5, 5],
         'I' => [7, 2, 2, 2, 7],
@@ -384,13 +403,15 @@ pub fn write_png_traced(
         cv.line(seg[0], seg[1], thick, PNG_TRAJECTORY);
     }
     // The origin: x and y axes half a metre long.
-    let o = layout.point_pixel(0.0, 0.0);
-    let half = layout.point_pixel(0.5, 0.5);
-    let axis = (half.0 - o.0).max(6);
-    let t = (s / 2).max(2);
-    cv.line(o, (o.0 + axis, o.1), t, AXIS_X);
-    cv.line(o, (o.0, o.1 - axis), t, AXIS_Y);
-    cv.rect(o.0 - t, o.1 - t, 2 * t + 1, 2 * t + 1, INK);
+    if layout.shows_origin {
+        let o = layout.point_pixel(0.0, 0.0);
+        let half = layout.point_pixel(0.5, 0.5);
+        let axis = (half.0 - o.0).max(6);
+        let t = (s / 2).max(2);
+        cv.line(o, (o.0 + axis, o.1), t, AXIS_X);
+        cv.line(o, (o.0, o.1 - axis), t, AXIS_Y);
+        cv.rect(o.0 - t, o.1 - t, 2 * t + 1, 2 * t + 1, INK);
+    }
     // The strip: the scale bar with ticks at its ends and its length, then
     // the legend.
     let top = layout.map_height() as i64;
@@ -408,16 +429,25 @@ pub fn write_png_traced(
     };
     let mut x = bx + bar_px + 12;
     x += cv.text(x, by - 6, &label, 2, INK) + 24;
-    for (swatch, name) in [
+    let axes: &[([u8; 3], &str)] = if layout.shows_origin {
+        &[(AXIS_X, "X"), (AXIS_Y, "Y")]
+    } else {
+        &[]
+    };
+    for &(swatch, name) in [
         (PNG_OCCUPIED, "LASER"),
         (PNG_SONAR_ONLY, "SONAR"),
         (PNG_TRAJECTORY, "PATH"),
-        (AXIS_X, "X"),
-        (AXIS_Y, "Y"),
-    ] {
+    ]
+    .iter()
+    .chain(axes)
+    {
         cv.rect(x, by - 6, 10, 10, swatch);
         x += 16;
         x += cv.text(x, by - 6, name, 2, INK) + 16;
+    }
+    if !layout.shows_origin {
+        cv.text(x, by - 6, "ORIGIN OFF MAP", 2, INK);
     }
     let (w32, h32) = (
         u32::try_from(w).context("PNG width")?,
@@ -502,8 +532,27 @@ mod tests {
 
     #[test]
     fn every_label_character_has_a_glyph() {
-        for c in "0123456789.M LASER SONAR PATH X Y".chars() {
+        for c in "0123456789.M LASER SONAR PATH X Y ORIGIN OFF MAP".chars() {
             assert!(c == ' ' || glyph(c) != [0; 5], "{c}");
         }
+    }
+
+    #[test]
+    fn the_origin_joins_the_picture_only_when_it_lies_near_the_map() {
+        // 20 m × 5 m of cells, 10 m from the origin: the origin is in.
+        let mut g = OccupancyGrid::new(&GridParams::default());
+        g.add_units(g.cell_of(10.0, 0.0), 100);
+        g.add_units(g.cell_of(29.99, 4.99), 100);
+        let l = PngLayout::of(&g, &[]);
+        assert!(l.shows_origin);
+        assert_eq!(l.rect.min.ix, 0);
+        // The same 20 m, 500 m off (a log's odometry frame): the picture is
+        // the map, and the strip says where the origin went.
+        let mut g = OccupancyGrid::new(&GridParams::default());
+        g.add_units(g.cell_of(500.0, 0.0), 100);
+        g.add_units(g.cell_of(519.99, 4.99), 100);
+        let l = PngLayout::of(&g, &[Pose2::new(505.0, 2.0, 0.0)]);
+        assert!(!l.shows_origin);
+        assert_eq!((l.rect.width(), l.rect.height()), (400, 100));
     }
 }
