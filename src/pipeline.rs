@@ -19,10 +19,13 @@
 //! decides what a malformed input means: that is the caller's policy.
 //!
 //! Resuming ([`Pipeline::resume`]) takes a checkpoint read by
-//! [`crate::io::checkpoint`]: both maps and the trajectory's count and last
-//! pose (the poses stay in the checkpoint's journal); the first scans
-//! are then relocalised in the loaded m_l ([`crate::matching::relocalise`])
-//! before mapping goes on from the pose found.
+//! [`crate::io::checkpoint`]: both maps (exactly from its `maps.state`,
+//! else each cell's class from the PGM pictures), with loop closure the
+//! pose graph from its `graph.state` (else a new graph starts), and the
+//! trajectory's count and last pose (the poses stay in the checkpoint's
+//! journal); the first scans are then relocalised in the loaded m_l
+//! ([`crate::matching::relocalise`]) before mapping goes on from the pose
+//! found.
 
 use std::collections::VecDeque;
 use std::time::{Duration, Instant};
@@ -33,7 +36,7 @@ use tracing::{debug, info, warn};
 use crate::hal::sample::{LaserScan, Pose2, SonarSweep, Stamp};
 use crate::io::checkpoint::{self, Checkpoint};
 use crate::loops::front::{Corrections, Link, LoopFront};
-use crate::loops::{Backend, LoopsConfig};
+use crate::loops::{Backend, GraphDelta, LoopsConfig};
 use crate::mapping::grid::GridDelta;
 use crate::mapping::{Mapper, MapperConfig};
 use crate::matching::relocalise::{Relocalisation, RelocaliseConfig, Relocaliser};
@@ -127,6 +130,9 @@ pub struct Changes {
     pub fused: GridDelta,
     /// Poses added to the trajectory, in order.
     pub poses: Vec<(Stamp, Pose2)>,
+    /// What the pose graph gained (with loop closure, once
+    /// [`Pipeline::keep_graph_state`] was called).
+    pub graph: Option<Box<GraphDelta>>,
 }
 
 impl Changes {
@@ -136,6 +142,11 @@ impl Changes {
         self.laser.absorb(later.laser);
         self.fused.absorb(later.fused);
         self.poses.extend(later.poses);
+        match (&mut self.graph, later.graph) {
+            (Some(g), Some(l)) => g.absorb(*l),
+            (g @ None, l) => *g = l,
+            (Some(_), None) => {}
+        }
     }
 }
 
@@ -295,7 +306,7 @@ impl Pipeline {
         let stamp = Stamp(scan.stamp.0.saturating_add(self.stamp_offset_ns));
         self.push_pose((stamp, m.pose));
         if let Some(l) = &mut self.loops {
-            l.on_scan(m.pose, &m.information, scan);
+            l.on_scan(stamp, m.pose, &m.information, scan);
         }
         let poor = m.status == MatchStatus::Poor || flag_poor;
         self.poor += u64::from(poor);
@@ -405,19 +416,34 @@ impl Pipeline {
     /// poses (by their index in it, a checkpoint's first); `None` without
     /// loop closure.
     pub fn corrections(&self) -> Option<Corrections> {
-        self.loops
-            .as_ref()
-            .map(|l| l.corrections(self.loaded_poses))
+        self.loops.as_ref().map(|l| {
+            // A restored graph covers the checkpoint's poses too.
+            l.corrections(self.loaded_poses.saturating_sub(l.restored_scans()))
+        })
+    }
+
+    /// From now on [`take_changes`](Self::take_changes) hands over what
+    /// the pose graph gained too (the writer's `graph.state`); without loop
+    /// closure nothing changes. A replay, which writes no state, does not
+    /// call this.
+    pub fn keep_graph_state(&mut self) {
+        if let Some(l) = &mut self.loops {
+            l.keep_state();
+        }
     }
 
     /// Ends a run with loop closure inline: the final solve, then both
     /// maps redrawn from the kept scans and sweeps at the optimised poses;
     /// [`outputs`](Self::outputs) holds those from then on. Without loop
-    /// closure (or with the back end on another thread, or after a resume,
-    /// whose loaded maps have no scans to redraw) nothing changes.
+    /// closure (or with the back end on another thread, or after a resume
+    /// from pictures without a graph, whose loaded maps have no scans to
+    /// redraw) nothing changes.
     pub fn finish_loops(&mut self) {
         let mapper_cfg = self.config.mapper.clone();
-        let resumed = self.loaded_poses > 0;
+        let resumed = self
+            .loops
+            .as_ref()
+            .is_some_and(|l| self.loaded_poses > l.restored_scans());
         let Some(l) = &mut self.loops else { return };
         let Some(_) = l.backend() else { return };
         l.finish_inline();
@@ -532,14 +558,22 @@ impl Pipeline {
             laser: laser.take_changes(),
             fused: fused.take_changes(),
             poses: std::mem::take(&mut self.untaken),
+            graph: self
+                .loops
+                .as_mut()
+                .and_then(LoopFront::take_delta)
+                .map(Box::new),
         }
     }
 
     /// Continues the checkpoint `ckpt` in this fresh pipeline: both maps
-    /// (lossy: each cell's class comes back at the grid's clamp bounds) and
-    /// the trajectory; the next scans are relocalised against the loaded
-    /// m_l around the trajectory's last pose (see [`RelocaliseConfig`]).
-    /// The pipeline is unchanged on error.
+    /// (exactly, from its maps state; else lossy: each cell's class comes
+    /// back at the grid's clamp bounds), with loop closure its pose graph
+    /// (from its graph state, so new nodes append to it and loops may close
+    /// against the nodes from before; else a new graph), and the
+    /// trajectory; the next scans are relocalised against the loaded m_l
+    /// around the trajectory's last pose (see [`RelocaliseConfig`]). The
+    /// pipeline is unchanged on error.
     pub fn resume(
         &mut self,
         ckpt: &Checkpoint,
@@ -556,9 +590,42 @@ impl Pipeline {
             "{}: resolution {res} m differs from the grid's cell size {cell} m",
             ckpt.dir.display()
         );
+        let exact = ckpt.maps_state.as_ref().filter(|m| {
+            let same = (m.cell_size_m - cell).abs() <= 1e-12 * cell;
+            if !same {
+                warn!(
+                    state_cell_m = m.cell_size_m,
+                    grid_cell_m = cell,
+                    "maps.state: another cell size; resuming from the PGM picture"
+                );
+            }
+            same
+        });
         let (grid_l, grid_f) = self.mapper.maps_mut();
-        let laser_cells = checkpoint::fill_grid(grid_l, &ckpt.laser);
-        let fused_cells = checkpoint::fill_grid(grid_f, &ckpt.fused);
+        let (laser_cells, fused_cells) = match exact {
+            Some(m) => {
+                let beyond = m.laser.load_into(grid_l) + m.fused.load_into(grid_f);
+                if beyond > 0 {
+                    warn!(
+                        tiles = beyond,
+                        "maps.state: tiles beyond the grid's extent left out"
+                    );
+                }
+                (class_counts(grid_l), class_counts(grid_f))
+            }
+            None => (
+                checkpoint::fill_grid(grid_l, &ckpt.laser),
+                checkpoint::fill_grid(grid_f, &ckpt.fused),
+            ),
+        };
+        let mut graph_nodes = None;
+        if let (Some(l), Some(g)) = (&mut self.loops, &ckpt.graph_state) {
+            if l.restore(g) {
+                graph_nodes = Some(g.nodes.len());
+            } else {
+                warn!("graph.state: not restored (inconsistent); a new pose graph is started");
+            }
+        }
         let last = ckpt.trajectory.last;
         self.loaded_poses = ckpt.trajectory.poses;
         self.poses = ckpt.trajectory.poses;
@@ -579,6 +646,8 @@ impl Pipeline {
             last,
             laser_cells,
             fused_cells,
+            exact_maps: exact.is_some(),
+            graph_nodes,
         })
     }
 
@@ -638,4 +707,19 @@ pub struct ResumeInfo {
     /// Cells loaded into m_l and m_f as (occupied, free).
     pub laser_cells: (usize, usize),
     pub fused_cells: (usize, usize),
+    /// The maps came from the state file, exactly (else from the pictures).
+    pub exact_maps: bool,
+    /// Nodes of the pose graph restored (`None`: no graph was restored).
+    pub graph_nodes: Option<usize>,
+}
+
+/// A grid's (occupied, free) cells.
+fn class_counts(g: &crate::mapping::OccupancyGrid) -> (usize, usize) {
+    let (mut occ, mut free) = (0, 0);
+    g.for_each_known(|_, u| match g.classify_units(u) {
+        crate::mapping::Occupancy::Occupied => occ += 1,
+        crate::mapping::Occupancy::Free => free += 1,
+        crate::mapping::Occupancy::Unknown => {}
+    });
+    (occ, free)
 }

@@ -468,6 +468,7 @@ pub fn run(opts: &ReplayOptions, stop: &AtomicBool) -> anyhow::Result<ReplaySumm
         trajectory,
         extras: &[],
         copies: &[],
+        state: None,
     };
     summary.files = o
         .file_names()

@@ -19,6 +19,13 @@
 //! between two of its opens. The generation before the current one is kept
 //! (a reader that opened it keeps a valid set); older ones are removed.
 //!
+//! Besides the pictures, a generation written by the daemon holds its
+//! state ([`crate::io::state`]): `maps.state`, both grids' exact log-odds,
+//! and with loop closure `graph.state`, the pose graph. [`read`] prefers
+//! them; one that is missing (a checkpoint from before state files) or
+//! refused (torn, damaged) leaves the resume to the PGM picture, with a
+//! warning for a refused one.
+//!
 //! A directory from before generations (regular files at the top) still
 //! reads as a checkpoint; its files are replaced by the links at the first
 //! write. Temp files and half-written generations that a killed process
@@ -30,13 +37,16 @@ use std::os::unix::fs::symlink;
 use std::path::{Path, PathBuf};
 
 use anyhow::{ensure, Context};
+use tracing::warn;
 
 use crate::hal::sample::{Pose2, Stamp};
 use crate::io::atomic::{temp_file_pid, temp_path, write_atomic, write_atomic_with};
 use crate::io::journal::{self, Mark};
 use crate::io::mapfile::{self, LoadedMap};
 use crate::io::mapimage::{write_png_traced, PathTrace};
+use crate::io::state::{self as state_file, MapsState, GRAPH_STATE, MAPS_STATE};
 use crate::io::tum;
+use crate::loops::GraphState;
 use crate::mapping::{CellIndex, Occupancy, OccupancyGrid};
 
 /// The map files a checkpoint needs to be resumed from; besides them, its
@@ -49,7 +59,7 @@ pub const JOURNAL_MANIFEST: &str = "journal.json";
 
 /// Every name a generation may hold, for the top-level links: the map
 /// files and the trajectory first, then what a caller may add.
-const KNOWN_FILES: [&str; 10] = [
+const KNOWN_FILES: [&str; 12] = [
     "laser.yaml",
     "laser.pgm",
     "fused.yaml",
@@ -60,6 +70,8 @@ const KNOWN_FILES: [&str; 10] = [
     "truth.tum",
     "summary.json",
     "journal.json",
+    MAPS_STATE,
+    GRAPH_STATE,
 ];
 
 /// Generations live here, under the output directory.
@@ -79,6 +91,21 @@ pub struct Outputs<'a> {
     /// More files streamed from these (whole lines of a journal, e.g. the
     /// simulator's `truth.tum`).
     pub copies: &'a [(&'a str, PathBuf)],
+    /// The state to resume from losslessly (`maps.state`, `graph.state`);
+    /// `None` writes only the pictures.
+    pub state: Option<StateOutputs<'a>>,
+}
+
+/// What a generation's state files hold.
+#[derive(Clone, Copy)]
+pub struct StateOutputs<'a> {
+    /// The grids the mapping goes on from (the online ones: with loop
+    /// closure the last generation's pictures may be redrawn, the state's
+    /// maps are still those the frontend matched against).
+    pub laser: &'a OccupancyGrid,
+    pub fused: &'a OccupancyGrid,
+    /// The pose graph, with loop closure.
+    pub graph: Option<&'a GraphState>,
 }
 
 /// The trajectory of a generation.
@@ -141,6 +168,12 @@ impl Outputs<'_> {
                 v.push(JOURNAL_MANIFEST);
             }
         }
+        if let Some(st) = &self.state {
+            v.push(MAPS_STATE);
+            if st.graph.is_some() {
+                v.push(GRAPH_STATE);
+            }
+        }
         v.extend(self.extras.iter().map(|(n, _)| *n));
         v.extend(self.copies.iter().map(|(n, _)| *n));
         v
@@ -155,6 +188,10 @@ pub struct Written {
     pub dir: PathBuf,
     /// The top-level names of its files, in the order written.
     pub files: Vec<PathBuf>,
+    /// The state files' bytes and the time they took to write (zero
+    /// without them).
+    pub state_bytes: u64,
+    pub state_time: std::time::Duration,
 }
 
 /// Writes `o` as a new generation in `out_dir` and makes it current. On an
@@ -168,12 +205,12 @@ pub fn write(out_dir: &Path, o: &Outputs<'_>) -> anyhow::Result<Written> {
     let tmp = temp_path(&gens.join(&name))?;
     fs::create_dir(&tmp).with_context(|| format!("creating {}", tmp.display()))?;
     let filled = fill(&tmp, o);
-    let names = match filled.and_then(|names| {
+    let (names, (state_bytes, state_time)) = match filled.and_then(|(names, state)| {
         sync_dir(&tmp)?;
         let dir = gens.join(&name);
         fs::rename(&tmp, &dir).with_context(|| format!("renaming {}", tmp.display()))?;
         sync_dir(&gens)?;
-        Ok(names)
+        Ok((names, state))
     }) {
         Ok(names) => names,
         Err(e) => {
@@ -210,11 +247,14 @@ pub fn write(out_dir: &Path, o: &Outputs<'_>) -> anyhow::Result<Written> {
         generation: n,
         dir: gens.join(&name),
         files: names.iter().map(|f| out_dir.join(f)).collect(),
+        state_bytes,
+        state_time,
     })
 }
 
-/// Writes every file of `o` into `dir`; returns their names.
-fn fill(dir: &Path, o: &Outputs<'_>) -> anyhow::Result<Vec<String>> {
+/// Writes every file of `o` into `dir`; returns their names, and the
+/// state files' bytes and write time.
+fn fill(dir: &Path, o: &Outputs<'_>) -> anyhow::Result<(Vec<String>, (u64, std::time::Duration))> {
     // Extras may only add names the generation does not write itself.
     let added = o.extras.len() + o.copies.len();
     let names = o.file_names();
@@ -224,7 +264,9 @@ fn fill(dir: &Path, o: &Outputs<'_>) -> anyhow::Result<Vec<String>> {
             KNOWN_FILES.contains(name)
                 && !own.contains(name)
                 && !KNOWN_FILES[..6].contains(name)
-                && *name != JOURNAL_MANIFEST,
+                && *name != JOURNAL_MANIFEST
+                && *name != MAPS_STATE
+                && *name != GRAPH_STATE,
             "{name}: not an extra file the output directory knows"
         );
     }
@@ -288,7 +330,23 @@ fn fill(dir: &Path, o: &Outputs<'_>) -> anyhow::Result<Vec<String>> {
     for (name, from) in o.copies {
         copy_journal(from, None, &dir.join(name))?;
     }
-    Ok(o.file_names().into_iter().map(String::from).collect())
+    let mut state = (0, std::time::Duration::ZERO);
+    if let Some(st) = &o.state {
+        let t0 = std::time::Instant::now();
+        let p = dir.join(MAPS_STATE);
+        state.0 += state_file::write_maps(&p, st.laser, st.fused)
+            .with_context(|| format!("writing {}", p.display()))?;
+        if let Some(g) = st.graph {
+            let p = dir.join(GRAPH_STATE);
+            state.0 += state_file::write_graph(&p, g)
+                .with_context(|| format!("writing {}", p.display()))?;
+        }
+        state.1 = t0.elapsed();
+    }
+    Ok((
+        o.file_names().into_iter().map(String::from).collect(),
+        state,
+    ))
 }
 
 /// Streams the whole lines of the journal `from` (up to `limit` bytes)
@@ -447,6 +505,16 @@ pub struct Checkpoint {
     pub laser: LoadedMap,
     pub fused: LoadedMap,
     pub trajectory: CheckpointTrajectory,
+    /// Both grids exactly (`maps.state`), when the generation has them and
+    /// they were read whole; else the resume fills the grids from the
+    /// pictures.
+    pub maps_state: Option<MapsState>,
+    /// The pose graph (`graph.state`), when the generation has one, it was
+    /// read whole and it covers exactly the trajectory's poses.
+    pub graph_state: Option<GraphState>,
+    /// Why a state file there was not used, one line each (also logged as
+    /// warnings).
+    pub refused: Vec<String>,
 }
 
 /// A checkpoint's trajectory, read through once (never held whole).
@@ -545,11 +613,52 @@ pub fn read(out_dir: &Path) -> anyhow::Result<Checkpoint> {
         laser.meta.resolution_m,
         fused.meta.resolution_m
     );
+    let mut refused = Vec::new();
+    let mut refuse = |what: &str, e: anyhow::Error| {
+        let line = format!("{what} not used ({e:#})");
+        warn!("{line}");
+        refused.push(line);
+    };
+    let p = dir.join(MAPS_STATE);
+    let maps_state = match p.is_file().then(|| state_file::read_maps(&p)) {
+        None => None,
+        Some(Ok(m)) => Some(m),
+        Some(Err(e)) => {
+            refuse(
+                "maps.state: the exact maps are lost, resuming from the PGM picture;",
+                e,
+            );
+            None
+        }
+    };
+    let p = dir.join(GRAPH_STATE);
+    let graph_state = match p.is_file().then(|| state_file::read_graph(&p)) {
+        None => None,
+        Some(Ok(g)) if g.scans() == trajectory.poses => Some(g),
+        Some(Ok(g)) => {
+            refuse(
+                "graph.state: a new pose graph is started;",
+                anyhow::anyhow!(
+                    "it covers {} scans, the trajectory has {} poses",
+                    g.scans(),
+                    trajectory.poses
+                ),
+            );
+            None
+        }
+        Some(Err(e)) => {
+            refuse("graph.state: a new pose graph is started;", e);
+            None
+        }
+    };
     Ok(Checkpoint {
         dir,
         laser,
         fused,
         trajectory,
+        maps_state,
+        graph_state,
+        refused,
     })
 }
 
@@ -754,6 +863,7 @@ mod tests {
                 trajectory: Trajectory::Poses(&traj),
                 copies: &[],
                 extras: &[],
+                state: None,
             },
         )
         .expect("write");
@@ -801,6 +911,7 @@ mod tests {
             trajectory: Trajectory::Poses(traj),
             copies: &[],
             extras,
+            state: None,
         }
     }
 
@@ -855,6 +966,7 @@ mod tests {
             }),
             extras: &[],
             copies: &[],
+            state: None,
         }
     }
 

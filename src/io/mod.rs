@@ -12,4 +12,5 @@ pub mod journal;
 pub mod lines;
 pub mod mapfile;
 pub mod mapimage;
+pub mod state;
 pub mod tum;

@@ -9,14 +9,21 @@
 //! node take that node's correction. The back end runs inline (a replay:
 //! after every node, deterministic) or on its own thread (the daemon:
 //! [`crate::runtime::loops`]), reached through channels that never block
-//! the sender.
+//! the sender. The frontend also decides which sonar sweeps are kept
+//! (`max_sweeps_per_node` per node) and places them relative to their
+//! node, so that it can hand the writer what the graph gained since the
+//! last checkpoint ([`GraphDelta`], `Arc`s the back end shares) without
+//! asking the back end; and it continues a graph read back from a state
+//! file ([`LoopFront::restore`]).
 
 use std::sync::Arc;
 
 use crossbeam_channel::{Receiver, Sender};
 use nalgebra::Matrix3;
 
-use super::{Backend, LoopStats, LoopsConfig, Solution};
+use super::{
+    Backend, GraphDelta, GraphState, KeptSweep, LoopStats, LoopsConfig, NodeInput, Solution,
+};
 use crate::hal::latest::LatestReceiver;
 use crate::hal::sample::{LaserScan, Pose2, SonarSweep, Stamp};
 
@@ -31,8 +38,8 @@ pub enum ToBackend {
         /// when the scan was not matched).
         information: Matrix3<f64>,
     },
-    /// A sweep whose readings' mounts are relative to `reference`.
-    Sweep { sweep: SonarSweep, reference: Pose2 },
+    /// A sweep kept for the redraw, placed relative to its node.
+    Sweep(KeptSweep),
 }
 
 /// Where the back end runs.
@@ -58,7 +65,17 @@ pub struct LoopFront {
     node_online: Vec<Pose2>,
     /// Per scan given to `on_scan`, the node at or before it.
     scan_node: Vec<u32>,
-    solution: Solution,
+    solution: Arc<Solution>,
+    /// The graph's growth since the last [`take_delta`](Self::take_delta),
+    /// when someone takes it ([`keep_state`](Self::keep_state)).
+    delta: Option<GraphDelta>,
+    /// The solution changed since the last delta was taken.
+    solution_changed: bool,
+    /// Sweeps kept at the newest node, and those left out over all.
+    sweeps_at_node: usize,
+    sweeps_not_kept: u64,
+    /// Scans of the trajectory that came with a restored graph.
+    restored_scans: u64,
     /// Inline: search and solve right after each node (a replay); false
     /// when the caller steps the back end itself ([`step_inline`](Self::step_inline)).
     step_on_scan: bool,
@@ -73,7 +90,12 @@ impl LoopFront {
             link,
             node_online: Vec::new(),
             scan_node: Vec::new(),
-            solution: Solution::default(),
+            solution: Arc::default(),
+            delta: None,
+            solution_changed: false,
+            sweeps_at_node: 0,
+            sweeps_not_kept: 0,
+            restored_scans: 0,
             step_on_scan: true,
             lost_nodes: 0,
         }
@@ -94,11 +116,95 @@ impl LoopFront {
         };
         match b.step() {
             Some(s) => {
-                self.solution = s;
+                self.set_solution(s);
                 true
             }
             None => false,
         }
+    }
+
+    fn set_solution(&mut self, s: Solution) {
+        self.solution = Arc::new(s);
+        self.solution_changed = true;
+    }
+
+    /// From now on, what the graph gains is kept for [`take_delta`](Self::take_delta)
+    /// (the writer's state file); a caller that never takes it does not
+    /// call this.
+    pub fn keep_state(&mut self) {
+        self.delta.get_or_insert_with(GraphDelta::default);
+    }
+
+    /// What the graph gained since the last call (since
+    /// [`keep_state`](Self::keep_state), or the restored graph whole, the
+    /// first time), with the latest solution when it changed: `None`
+    /// unless kept. Cheap: `Arc`s and the nodes' indices, no scan copied.
+    pub fn take_delta(&mut self) -> Option<GraphDelta> {
+        let searched = self.searched();
+        let stats = self.stats();
+        let d = self.delta.as_mut()?;
+        let mut out = std::mem::take(d);
+        if std::mem::take(&mut self.solution_changed) {
+            out.solution = Some(self.solution.clone());
+        }
+        out.searched = searched;
+        out.stats = stats;
+        Some(out)
+    }
+
+    /// Nodes the back end has searched for loops (inline: now; remote: as
+    /// its last report says).
+    fn searched(&self) -> usize {
+        match &self.link {
+            Link::Inline(b) => b.searched(),
+            Link::Remote { last_stats, .. } => usize::try_from(last_stats.nodes).unwrap_or(0),
+        }
+    }
+
+    /// Continues the graph `g` (read back from a state file) in this fresh
+    /// frontend and its inline back end: the nodes, the solution and which
+    /// node each of the trajectory's scans belongs to, so a resumed run's
+    /// nodes append to the same graph and its loops may close against the
+    /// nodes from before the restart. When taken, the first delta holds the
+    /// restored graph whole (a new writer starts with nothing). False, and
+    /// nothing changed, when the frontend is not fresh, the back end not
+    /// inline, or `g` inconsistent.
+    pub fn restore(&mut self, g: &GraphState) -> bool {
+        if !self.node_online.is_empty() || !self.scan_node.is_empty() {
+            return false;
+        }
+        let Link::Inline(b) = &mut self.link else {
+            return false;
+        };
+        if !b.restore(g) {
+            return false;
+        }
+        self.node_online = g.nodes.iter().map(|n| n.online).collect();
+        for &(node, count) in &g.scan_runs {
+            self.scan_node
+                .extend(std::iter::repeat_n(node, count as usize));
+        }
+        self.restored_scans = self.scan_node.len() as u64;
+        self.solution = g.solution.clone();
+        self.sweeps_at_node = g
+            .sweeps
+            .iter()
+            .rev()
+            .take_while(|s| s.node + 1 == g.nodes.len())
+            .count();
+        self.sweeps_not_kept = 0;
+        if let Some(d) = &mut self.delta {
+            d.nodes = g.nodes.clone();
+            d.sweeps = g.sweeps.clone();
+            d.scan_nodes = self.scan_node.clone();
+            self.solution_changed = true;
+        }
+        true
+    }
+
+    /// Scans of the trajectory that came with a restored graph (0 without).
+    pub fn restored_scans(&self) -> u64 {
+        self.restored_scans
     }
 
     /// Puts `link` in place of the current one; the back end it held, if it
@@ -140,7 +246,15 @@ impl LoopFront {
     /// One scan at the frontend's pose `online`, with the matcher's
     /// information about it: a node when the robot has moved enough since
     /// the last.
-    pub fn on_scan(&mut self, online: Pose2, information: &Matrix3<f64>, scan: &LaserScan) {
+    /// `stamp` is the scan's in the trajectory (a resumed run's continue
+    /// the checkpoint's).
+    pub fn on_scan(
+        &mut self,
+        stamp: Stamp,
+        online: Pose2,
+        information: &Matrix3<f64>,
+        scan: &LaserScan,
+    ) {
         let is_node = self.node_online.last().is_none_or(|last| {
             let d = last.between(&online);
             d.x_m.hypot(d.y_m) >= self.cfg.node_min_travel_m
@@ -149,13 +263,24 @@ impl LoopFront {
         if is_node {
             let k = self.node_online.len();
             self.node_online.push(online);
-            let scan = Arc::new(scan.clone());
+            self.sweeps_at_node = 0;
+            let mut own = scan.clone();
+            own.stamp = stamp;
+            let scan = Arc::new(own);
+            if let Some(d) = &mut self.delta {
+                d.nodes.push(NodeInput {
+                    stamp,
+                    online,
+                    information: *information,
+                    scan: scan.clone(),
+                });
+            }
             match &mut self.link {
                 Link::Inline(b) => {
                     b.add_node(scan.stamp, online, *information, scan);
                     if self.step_on_scan {
                         if let Some(s) = b.step() {
-                            self.solution = s;
+                            self.set_solution(s);
                         }
                     }
                 }
@@ -176,22 +301,43 @@ impl LoopFront {
             self.scan_node
                 .push(self.node_online.len().saturating_sub(1) as u32);
         }
+        if let (Some(d), Some(&k)) = (&mut self.delta, self.scan_node.last()) {
+            d.scan_nodes.push(k);
+        }
         self.poll();
     }
 
     /// A sweep placed by the pipeline: readings' mounts relative to
     /// `reference`.
+    /// At most `max_sweeps_per_node` are kept per node: a robot standing
+    /// still sends sweeps for ever, and at one place the first few say
+    /// what the rest would (memory grows with the path travelled, not with
+    /// the run's duration).
     pub fn on_sweep(&mut self, sweep: &SonarSweep, reference: &Pose2) {
-        if self.node_online.is_empty() {
+        let Some(node) = self.node_online.len().checked_sub(1) else {
+            return;
+        };
+        if self.sweeps_at_node >= self.cfg.max_sweeps_per_node {
+            self.sweeps_not_kept += 1;
             return;
         }
+        self.sweeps_at_node += 1;
+        let rel = self.node_online[node].between(reference);
+        let mut s = sweep.clone();
+        for r in &mut s.readings {
+            r.mount = rel.compose(&r.mount);
+        }
+        let kept = KeptSweep {
+            node,
+            sweep: Arc::new(s),
+        };
+        if let Some(d) = &mut self.delta {
+            d.sweeps.push(kept.clone());
+        }
         match &mut self.link {
-            Link::Inline(b) => b.add_sweep(sweep, reference),
+            Link::Inline(b) => b.add_kept_sweep(kept),
             Link::Remote { tx, .. } => {
-                let _ = tx.send(ToBackend::Sweep {
-                    sweep: sweep.clone(),
-                    reference: *reference,
-                });
+                let _ = tx.send(ToBackend::Sweep(kept));
             }
         }
     }
@@ -207,7 +353,8 @@ impl LoopFront {
         {
             if let Some(s) = solutions.take() {
                 if s.generation > self.solution.generation {
-                    self.solution = s;
+                    self.solution = Arc::new(s);
+                    self.solution_changed = true;
                 }
             }
             if let Some(s) = stats.try_iter().last() {
@@ -219,7 +366,7 @@ impl LoopFront {
     /// Installs a solution (the final one of a remote back end).
     pub fn apply(&mut self, s: Solution) {
         if s.generation >= self.solution.generation {
-            self.solution = s;
+            self.set_solution(s);
         }
     }
 
@@ -267,10 +414,12 @@ impl LoopFront {
 
     /// The back end's counts (inline: now; remote: as last reported).
     pub fn stats(&self) -> LoopStats {
-        match &self.link {
+        let mut s = match &self.link {
             Link::Inline(b) => b.stats(),
             Link::Remote { last_stats, .. } => (**last_stats).clone(),
-        }
+        };
+        s.sweeps_not_kept += self.sweeps_not_kept;
+        s
     }
 
     pub fn solution(&self) -> &Solution {
@@ -281,7 +430,7 @@ impl LoopFront {
     pub fn finish_inline(&mut self) {
         if let Link::Inline(b) = &mut self.link {
             let s = b.finish();
-            self.solution = s;
+            self.set_solution(s);
         }
     }
 }

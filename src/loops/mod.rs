@@ -37,6 +37,7 @@
 
 pub mod correlative;
 pub mod front;
+pub mod state;
 
 use std::cmp::Reverse;
 use std::collections::{BinaryHeap, VecDeque};
@@ -53,6 +54,7 @@ use crate::matching::local_map::LocalMap;
 use crate::matching::search::{self, Prior, Window};
 use crate::matching::{scan_points, scan_points_with_normals, surface_points, MatcherConfig};
 use correlative::{MatchGrid, SearchWindow};
+pub use state::{GraphDelta, GraphState, KeptSweep, NodeInput};
 
 /// `[loops]`: loop closure's settings.
 #[derive(Clone, Debug, PartialEq, Deserialize)]
@@ -236,7 +238,8 @@ impl Default for LoopsConfig {
     }
 }
 
-/// Counts and times for the summary.
+/// Counts and times for the summary (and a state file, which carries
+/// them over a restart).
 #[derive(Clone, Debug, Default, PartialEq, Serialize)]
 pub struct LoopStats {
     pub nodes: u64,
@@ -312,19 +315,17 @@ struct Pending {
 }
 
 /// The optimised poses of the first `poses.len()` nodes, handed to the
-/// mapping thread.
+/// mapping thread, with the graph they solve (what a state file needs to
+/// continue it: [`state`]).
 #[derive(Clone, Debug, Default, PartialEq)]
 pub struct Solution {
     /// Increases with every optimisation.
     pub generation: u64,
     pub poses: Vec<Pose2>,
-}
-
-/// A sweep kept for the redraw, its mounts relative to its node's pose.
-#[derive(Clone, Debug)]
-struct KeptSweep {
-    node: usize,
-    sweep: SonarSweep,
+    /// Every edge of the graph at the solve, in the back end's order.
+    pub edges: Arc<Vec<Edge>>,
+    /// Per submap, the newest node a loop to it was accepted from.
+    pub last_loop: Arc<Vec<Option<usize>>>,
 }
 
 /// What was recorded, in order (scans and sweeps interleave).
@@ -554,8 +555,82 @@ impl Backend {
         for r in &mut s.readings {
             r.mount = rel.compose(&r.mount);
         }
+        self.add_kept_sweep(KeptSweep {
+            node,
+            sweep: Arc::new(s),
+        });
+    }
+
+    /// Keeps a sweep already placed relative to its node (the frontend
+    /// keeps the sweeps: [`front::LoopFront::on_sweep`]). A sweep of a node
+    /// other than the newest is left out.
+    pub fn add_kept_sweep(&mut self, sweep: KeptSweep) {
+        if sweep.node + 1 != self.nodes.len() {
+            return;
+        }
         self.records.push(Record::Sweep(self.sweeps.len()));
-        self.sweeps.push(KeptSweep { node, sweep: s });
+        self.sweeps.push(sweep);
+    }
+
+    /// Nodes whose loop search is done.
+    pub fn searched(&self) -> usize {
+        self.nodes.len() - self.queue.len()
+    }
+
+    /// Continues the graph `g` (a state file's) in this fresh back end:
+    /// every node and sweep added again in order (their points, path
+    /// lengths, submaps and sequential edges rebuilt by the code that made
+    /// them), then the solution's poses and edges put in place of what
+    /// was rebuilt for the nodes it covers, the later nodes chained from
+    /// it as they were, the counts carried over and the nodes not yet
+    /// searched queued. Refused (false, nothing changed) unless the back
+    /// end is fresh and `g` is consistent ([`GraphState::check`]).
+    pub fn restore(&mut self, g: &GraphState) -> bool {
+        if !self.nodes.is_empty() || g.check().is_err() {
+            return false;
+        }
+        let solved = g.solution.poses.len();
+        let mut boundary = 0;
+        let mut sweeps = g.sweeps.iter().peekable();
+        for (k, n) in g.nodes.iter().enumerate() {
+            if k == solved {
+                boundary = self.edges.len();
+            }
+            self.add_node(n.stamp, n.online, n.information, n.scan.clone());
+            while let Some(s) = sweeps.next_if(|s| s.node == k) {
+                self.add_kept_sweep(s.clone());
+            }
+        }
+        if solved == g.nodes.len() {
+            boundary = self.edges.len();
+        }
+        if solved > 0 {
+            let later = self.edges.split_off(boundary);
+            self.edges = g.solution.edges.as_ref().clone();
+            self.edges.extend(later);
+            self.estimates[..solved].copy_from_slice(&g.solution.poses);
+            for k in solved.max(1)..self.nodes.len() {
+                let z = self.nodes[k - 1].online.between(&self.nodes[k].online);
+                self.estimates[k] = self.estimates[k - 1].compose(&z);
+            }
+        }
+        for (s, l) in g.solution.last_loop.iter().enumerate() {
+            if let Some(slot) = self.last_loop.get_mut(s) {
+                *slot = *l;
+            }
+        }
+        self.queue.clear();
+        self.queue
+            .extend(g.searched.min(self.nodes.len())..self.nodes.len());
+        self.generation = g.solution.generation;
+        self.stats = LoopStats {
+            nodes: self.stats.nodes,
+            submaps: self.stats.submaps,
+            memory_bytes: 0,
+            ..g.stats.clone()
+        };
+        self.dirty = false;
+        true
     }
 
     /// True when searches or an optimisation are waiting.
@@ -597,6 +672,8 @@ impl Backend {
         Solution {
             generation: self.generation,
             poses: self.estimates.clone(),
+            edges: Arc::new(self.edges.clone()),
+            last_loop: Arc::new(self.last_loop.clone()),
         }
     }
 
@@ -1195,4 +1272,165 @@ fn diag_information(sxy: f64, sth: f64) -> Matrix3<f64> {
         1.0 / (sxy * sxy),
         1.0 / (sth * sth),
     ))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::front::{Link, LoopFront};
+    use super::*;
+    use crate::hal::sample::BeamStatus;
+    use crate::mapping::segworld::{rect, scan_with, sweep, Seg};
+
+    fn world() -> Vec<Seg> {
+        let mut w = rect(-1.0, -2.0, 9.0, 3.0, true);
+        w.extend(rect(2.0, 0.8, 2.6, 1.4, true));
+        w.extend(rect(5.0, -1.4, 5.4, -0.9, true));
+        w
+    }
+
+    /// The robot's pose at step `i`: along x, weaving, turning now and then.
+    fn pose(i: usize) -> Pose2 {
+        let t = i as f64;
+        Pose2::new(0.05 * t, 0.3 * (0.05 * t).sin(), 0.2 * (0.03 * t).sin())
+    }
+
+    fn front(cfg: &LoopsConfig) -> LoopFront {
+        let b = Backend::new(cfg.clone(), MatcherConfig::default());
+        let mut f = LoopFront::new(cfg.clone(), Link::Inline(Box::new(b)));
+        f.keep_state();
+        f
+    }
+
+    /// Steps `range` of the path into `f`: a scan each, a sweep every
+    /// third.
+    fn drive(f: &mut LoopFront, w: &[Seg], range: std::ops::Range<usize>) {
+        for i in range {
+            let p = pose(i);
+            let stamp = Stamp(i as i64 * 100_000_000);
+            let scan = scan_with(w, &p, Pose2::IDENTITY, 8.0, stamp, |_, t| {
+                if t < 8.0 {
+                    (t as f32, BeamStatus::Valid)
+                } else {
+                    (8.0, BeamStatus::NoReturn)
+                }
+            });
+            let info = Matrix3::from_diagonal(&Vector3::new(400.0, 900.0, 2500.0));
+            f.on_scan(stamp, p, &info, &scan);
+            if i % 3 == 0 {
+                f.on_sweep(&sweep(w, &p, 5.0, stamp), &p);
+            }
+        }
+    }
+
+    /// A loop from node `from` to node `to`, a little off what the online
+    /// poses say, accepted and solved.
+    fn close(f: &mut LoopFront, from: usize, to: usize) {
+        let b = f.backend_mut().expect("inline");
+        let z = b.nodes[from].online.between(&b.nodes[to].online);
+        let z = Pose2::new(z.x_m + 0.03, z.y_m - 0.02, z.theta_rad + 0.01);
+        b.accept(Edge {
+            from,
+            to,
+            z,
+            information: loop_information(&b.cfg),
+            kind: EdgeKind::Loop,
+            robust: true,
+        });
+        assert!(f.step_inline(), "solved");
+    }
+
+    #[test]
+    fn a_graph_handed_over_written_read_and_restored_continues_as_the_same_graph() {
+        let cfg = LoopsConfig {
+            enabled: true,
+            ..LoopsConfig::default()
+        };
+        let w = world();
+        let mut a = front(&cfg);
+        let mut state = GraphState::default();
+        drive(&mut a, &w, 0..60);
+        state.apply(&a.take_delta().expect("kept"));
+        drive(&mut a, &w, 60..80);
+        close(&mut a, 2, 15);
+        drive(&mut a, &w, 80..100);
+        state.apply(&a.take_delta().expect("kept"));
+        assert_eq!(state.scans(), 100);
+        let nodes = a.backend().expect("inline").node_count();
+        assert_eq!(state.nodes.len(), nodes);
+        assert!(nodes > 20, "{nodes} nodes");
+        assert!(state.solution.poses.len() < nodes, "nodes after the solve");
+        assert!(!state.sweeps.is_empty());
+
+        // Through the file and back.
+        let dir = std::env::temp_dir().join(format!("fusemap-loops-state-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).expect("dir");
+        let p = dir.join("graph.state");
+        crate::io::state::write_graph(&p, &state).expect("write");
+        let read = crate::io::state::read_graph(&p).expect("read");
+        std::fs::remove_dir_all(&dir).ok();
+        assert_eq!(read, state);
+
+        let mut b = front(&cfg);
+        assert!(b.restore(&read));
+        let (ba, bb) = (a.backend().expect("a"), b.backend().expect("b"));
+        assert_eq!(bb.node_count(), ba.node_count());
+        assert_eq!(bb.estimates(), ba.estimates(), "the same poses");
+        assert_eq!(
+            bb.edges(),
+            ba.edges(),
+            "the same edges, information and order"
+        );
+        assert_eq!(bb.sweeps.len(), ba.sweeps.len());
+        assert_eq!(bb.submaps.len(), ba.submaps.len());
+        assert_eq!(bb.last_loop, ba.last_loop);
+        assert_eq!(b.stats().loops_accepted, 1);
+        assert_eq!(b.stats(), a.stats());
+        assert_eq!(b.solution(), a.solution());
+        let (ca, cb) = (a.corrections(0), b.corrections(0));
+        for j in 0..100u64 {
+            let p = pose(j as usize);
+            assert_eq!(cb.apply(j, &p), ca.apply(j, &p), "pose {j}");
+        }
+        // The first delta of the restored frontend is the graph whole.
+        let mut again = GraphState::default();
+        again.apply(&b.take_delta().expect("kept"));
+        assert_eq!(again, state);
+
+        // Both go on alike: new nodes append, a loop closes against a node
+        // from before the restart.
+        for f in [&mut a, &mut b] {
+            drive(f, &w, 100..130);
+            let last = f.backend().expect("inline").node_count() - 1;
+            close(f, 5, last);
+        }
+        let (ba, bb) = (a.backend().expect("a"), b.backend().expect("b"));
+        assert_eq!(bb.node_count(), ba.node_count());
+        assert_eq!(bb.edges(), ba.edges());
+        assert_eq!(bb.estimates(), ba.estimates());
+        assert_eq!(b.stats().loops_accepted, 2);
+    }
+
+    #[test]
+    fn an_inconsistent_graph_is_not_restored() {
+        let cfg = LoopsConfig {
+            enabled: true,
+            ..LoopsConfig::default()
+        };
+        let w = world();
+        let mut a = front(&cfg);
+        drive(&mut a, &w, 0..40);
+        let mut g = GraphState::default();
+        g.apply(&a.take_delta().expect("kept"));
+        let mut bad = g.clone();
+        bad.sweeps.push(KeptSweep {
+            node: bad.nodes.len(),
+            sweep: Arc::new(SonarSweep::default()),
+        });
+        let mut b = front(&cfg);
+        assert!(!b.restore(&bad));
+        assert_eq!(b.backend().expect("b").node_count(), 0);
+        assert!(b.restore(&g));
+        // Not twice.
+        assert!(!b.restore(&g));
+    }
 }

@@ -36,7 +36,8 @@ const TILE_SHIFT: u32 = 6;
 /// Tile side in cells.
 pub const TILE_SIDE: usize = 1 << TILE_SHIFT;
 const TILE_MASK: i32 = (TILE_SIDE as i32) - 1;
-const TILE_CELLS: usize = TILE_SIDE * TILE_SIDE;
+/// Cells in one tile.
+pub const TILE_CELLS: usize = TILE_SIDE * TILE_SIDE;
 /// Marks an index slot with no tile behind it.
 const NO_TILE: u32 = u32::MAX;
 /// The arena index handed out for a tile beyond the extent: no tile has it,
@@ -836,6 +837,40 @@ impl OccupancyGrid {
                     }
                 }
             }
+        }
+    }
+
+    /// Calls `f` with every allocated tile's coordinates and cells
+    /// (row-major: cell (ix, iy) at [`tile_local`]`(ix, iy)`), in the order
+    /// the tiles were allocated: the exact state, for a state file
+    /// (`crate::io::state`).
+    pub fn for_each_tile<F: FnMut(i32, i32, &[i16; TILE_CELLS])>(&self, mut f: F) {
+        for (t, cells) in self.cells.iter().enumerate() {
+            if let Some(&(tx, ty)) = self.coords.get(t) {
+                f(tx, ty, cells);
+            }
+        }
+    }
+
+    /// Sets tile (tx, ty) to `cells` exactly (each value clamped to this
+    /// grid's bounds, which a grid made with the same parameters never
+    /// needs): the inverse of [`for_each_tile`](Self::for_each_tile). The
+    /// tile counts as written for [`take_changes`](Self::take_changes).
+    /// False (and nothing stored) for a tile beyond the extent.
+    pub fn load_tile(&mut self, tx: i32, ty: i32, cells: &[i16; TILE_CELLS]) -> bool {
+        if !self.tile_in_extent(tx, ty) {
+            return false;
+        }
+        let (lo, hi) = (self.min_units, self.max_units);
+        let t = self.tile_for_write(tx, ty);
+        match self.cells.get_mut(t) {
+            Some(tile) => {
+                for (d, s) in tile.iter_mut().zip(cells.iter()) {
+                    *d = (*s).clamp(lo, hi);
+                }
+                true
+            }
+            None => false,
         }
     }
 

@@ -923,6 +923,8 @@ fn resume_or_new(
     notifier: &Notifier,
 ) -> anyhow::Result<(Pipeline, JournalStart)> {
     let mut pipeline = Pipeline::new(cfg.pipeline_config());
+    // The writer keeps the pose graph for its state files.
+    pipeline.keep_graph_state();
     let mut journal = JournalStart::New;
     let dir = &spec.out_dir;
     match (spec.resume, checkpoint::presence(dir)) {
@@ -945,6 +947,8 @@ fn resume_or_new(
                 laser_occupied = r.laser_cells.0,
                 laser_free = r.laser_cells.1,
                 fused_occupied = r.fused_cells.0,
+                exact_maps = r.exact_maps,
+                graph_nodes = r.graph_nodes.unwrap_or(0),
                 "resumed from the checkpoint; relocalising on the first scans"
             );
             notifier.status(&format!(

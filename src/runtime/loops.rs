@@ -130,6 +130,6 @@ fn take(backend: &mut Backend, m: ToBackend) {
         } => {
             backend.add_node(stamp, online, information, scan);
         }
-        ToBackend::Sweep { sweep, reference } => backend.add_sweep(&sweep, &reference),
+        ToBackend::Sweep(kept) => backend.add_kept_sweep(kept),
     }
 }

@@ -5,9 +5,12 @@
 //! hand-over, never the whole grid), the run's trajectory journal (the
 //! hand-over's poses appended to it and fsynced at each checkpoint, never
 //! held: [`crate::io::journal`], docs/outputs.md) with the path's trace for
-//! `map.png`, and the writing of checkpoints and of the final generation
+//! `map.png`, with loop closure a mirror of the pose graph (folded from
+//! the [`crate::loops::GraphDelta`]s, which share the back end's scans),
+//! and the writing of checkpoints and of the final generation
 //! through [`crate::io::checkpoint`], each recording the journal's prefix
-//! it belongs to. The mapping and control loops never touch the
+//! it belongs to and holding the state to resume from (`maps.state`,
+//! `graph.state`: [`crate::io::state`]). The mapping and control loops never touch the
 //! disk: a slow SD card slows this thread only. The inbox holds at most one
 //! hand-over; while it is taken, the mapping loop leaves its changes in the
 //! grids (their change lists grow, nothing is copied) and offers them again
@@ -25,11 +28,12 @@ use tracing::{info, warn};
 use crate::hal::clock::Clock;
 use crate::hal::sample::Pose2;
 use crate::io::checkpoint::{
-    self, Correct, JournalOutputs, Outputs, Trajectory, TrajectorySource, Written,
+    self, Correct, JournalOutputs, Outputs, StateOutputs, Trajectory, TrajectorySource, Written,
 };
 use crate::io::journal::{self, JournalWriter};
 use crate::io::mapimage::PathTrace;
 use crate::loops::front::Corrections;
+use crate::loops::GraphState;
 use crate::mapping::{GridParams, OccupancyGrid};
 use crate::pipeline::{Changes, ClosedOutputs};
 
@@ -246,6 +250,8 @@ fn open_journal(out_dir: &Path, start: &JournalStart) -> anyhow::Result<JournalW
 struct Mirror {
     laser: OccupancyGrid,
     fused: OccupancyGrid,
+    /// The pose graph, once the mapping loop hands one over.
+    graph: Option<GraphState>,
     journal: JournalWriter,
     trace: PathTrace,
 }
@@ -256,6 +262,9 @@ impl Mirror {
     fn apply(&mut self, c: &Changes) -> std::io::Result<()> {
         self.laser.apply(&c.laser);
         self.fused.apply(&c.fused);
+        if let Some(d) = &c.graph {
+            self.graph.get_or_insert_with(GraphState::default).apply(d);
+        }
         self.journal.append(&c.poses);
         for (_, p) in &c.poses {
             self.trace.add(p);
@@ -289,6 +298,11 @@ impl Mirror {
             }),
             extras,
             copies,
+            state: Some(StateOutputs {
+                laser: &self.laser,
+                fused: &self.fused,
+                graph: self.graph.as_ref(),
+            }),
         }
     }
 }
@@ -305,6 +319,7 @@ fn serve(
     let mut m = Mirror {
         laser: OccupancyGrid::new(grid),
         fused: OccupancyGrid::new(grid),
+        graph: None,
         journal,
         trace: PathTrace::new(grid.cell_size_m),
     };
@@ -324,6 +339,8 @@ fn serve(
                         info!(
                             generation = w.generation,
                             files = w.files.len(),
+                            state_bytes = w.state_bytes,
+                            state_ms = w.state_time.as_secs_f64() * 1e3,
                             "checkpoint written"
                         );
                     }
