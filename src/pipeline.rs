@@ -626,6 +626,10 @@ impl Pipeline {
                 warn!("graph.state: not restored (inconsistent); a new pose graph is started");
             }
         }
+        if let (Some(l), None) = (&mut self.loops, graph_nodes) {
+            // A new graph: the loaded poses have no nodes in it.
+            l.set_first_scan(ckpt.trajectory.poses);
+        }
         let last = ckpt.trajectory.last;
         self.loaded_poses = ckpt.trajectory.poses;
         self.poses = ckpt.trajectory.poses;

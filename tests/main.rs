@@ -15,4 +15,5 @@ mod replay;
 mod rig;
 mod sim;
 mod soak;
+mod state;
 mod worlds;

@@ -634,13 +634,14 @@ pub fn read(out_dir: &Path) -> anyhow::Result<Checkpoint> {
     let p = dir.join(GRAPH_STATE);
     let graph_state = match p.is_file().then(|| state_file::read_graph(&p)) {
         None => None,
-        Some(Ok(g)) if g.scans() == trajectory.poses => Some(g),
+        Some(Ok(g)) if g.first_scan.checked_add(g.scans()) == Some(trajectory.poses) => Some(g),
         Some(Ok(g)) => {
             refuse(
                 "graph.state: a new pose graph is started;",
                 anyhow::anyhow!(
-                    "it covers {} scans, the trajectory has {} poses",
+                    "it covers {} scans from pose {}, the trajectory has {} poses",
                     g.scans(),
+                    g.first_scan,
                     trajectory.poses
                 ),
             );

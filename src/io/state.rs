@@ -486,6 +486,7 @@ pub fn write_graph(path: &Path, g: &GraphState) -> io::Result<u64> {
     write_framed(path, GRAPH_MAGIC, |w| {
         w.write_all(&g.solution.generation.to_le_bytes())?;
         w.write_all(&(g.searched as u64).to_le_bytes())?;
+        w.write_all(&g.first_scan.to_le_bytes())?;
         let counts = stats_counts(&mut stats).map(|v| *v);
         put_count(w, counts.len())?;
         for v in counts {
@@ -579,6 +580,7 @@ fn decode_graph(payload: &[u8]) -> anyhow::Result<GraphState> {
     let mut c = Cursor { b: payload, at: 0 };
     let generation = c.u64()?;
     let searched = usize::try_from(c.u64()?).unwrap_or(usize::MAX);
+    let first_scan = c.u64()?;
     let mut stats = LoopStats::default();
     let n = c.count("counts", 8)?;
     let mut counts = Vec::with_capacity(n);
@@ -722,6 +724,7 @@ fn decode_graph(payload: &[u8]) -> anyhow::Result<GraphState> {
         searched,
         stats,
         scan_runs,
+        first_scan,
     })
 }
 
@@ -926,6 +929,7 @@ mod tests {
                 ..LoopStats::default()
             },
             scan_runs: vec![(0, 3), (1, 1), (4, 2)],
+            first_scan: 12,
         };
         let p = d.join(GRAPH_STATE);
         write_graph(&p, &g).expect("write");

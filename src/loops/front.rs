@@ -76,6 +76,8 @@ pub struct LoopFront {
     sweeps_not_kept: u64,
     /// Scans of the trajectory that came with a restored graph.
     restored_scans: u64,
+    /// The trajectory's index of the first scan this graph has.
+    first_scan: u64,
     /// Inline: search and solve right after each node (a replay); false
     /// when the caller steps the back end itself ([`step_inline`](Self::step_inline)).
     step_on_scan: bool,
@@ -96,6 +98,7 @@ impl LoopFront {
             sweeps_at_node: 0,
             sweeps_not_kept: 0,
             restored_scans: 0,
+            first_scan: 0,
             step_on_scan: true,
             lost_nodes: 0,
         }
@@ -149,7 +152,14 @@ impl LoopFront {
         }
         out.searched = searched;
         out.stats = stats;
+        out.first_scan = self.first_scan;
         Some(out)
+    }
+
+    /// The trajectory's first `n` poses came before this graph (a run
+    /// resumed from pictures, with no graph to continue).
+    pub fn set_first_scan(&mut self, n: u64) {
+        self.first_scan = n;
     }
 
     /// Nodes the back end has searched for loops (inline: now; remote: as
@@ -185,6 +195,7 @@ impl LoopFront {
                 .extend(std::iter::repeat_n(node, count as usize));
         }
         self.restored_scans = self.scan_node.len() as u64;
+        self.first_scan = g.first_scan;
         self.solution = g.solution.clone();
         self.sweeps_at_node = g
             .sweeps

@@ -60,6 +60,9 @@ pub struct GraphDelta {
     pub searched: usize,
     /// The back end's counts, as last known.
     pub stats: LoopStats,
+    /// The trajectory's index of the graph's first scan (see
+    /// [`GraphState::first_scan`]).
+    pub first_scan: u64,
 }
 
 impl GraphDelta {
@@ -73,6 +76,7 @@ impl GraphDelta {
         }
         self.searched = later.searched;
         self.stats = later.stats;
+        self.first_scan = later.first_scan;
     }
 }
 
@@ -92,6 +96,10 @@ pub struct GraphState {
     /// (node, scans), in order. Scans only ever go to the newest node,
     /// so a run per node.
     pub scan_runs: Vec<(u32, u32)>,
+    /// The trajectory's index of the first of those scans: 0 for a graph
+    /// begun with the trajectory, the poses loaded before it for one begun
+    /// by a run resumed from pictures (the loaded poses have no nodes).
+    pub first_scan: u64,
 }
 
 impl GraphState {
@@ -110,6 +118,7 @@ impl GraphState {
         }
         self.searched = d.searched;
         self.stats = d.stats.clone();
+        self.first_scan = d.first_scan;
     }
 
     /// Scans of the trajectory the state covers.

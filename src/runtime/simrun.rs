@@ -80,6 +80,8 @@ pub struct SimOptions {
     /// Read the written trajectories back into [`SimOutcome`] (tests; on
     /// by default). A soak leaves them on disk.
     pub load_trajectories: bool,
+    /// Continue the checkpoint in `out_dir` (`run --resume`'s path; tests).
+    pub resume: bool,
 }
 
 impl SimOptions {
@@ -105,6 +107,7 @@ impl SimOptions {
             memory_every: None,
             end_when_explored: true,
             load_trajectories: true,
+            resume: false,
         }
     }
 }
@@ -244,7 +247,7 @@ fn prepare(
     ];
     let spec = Spec {
         out_dir: opts.out_dir.clone(),
-        resume: false,
+        resume: opts.resume,
         notify: false,
         duration: Some(opts.duration),
         stop: opts

@@ -627,6 +627,13 @@ impl World {
         self.start
     }
 
+    /// The same world with the robot starting at `start` (a resumed run
+    /// going on from where the last one stopped).
+    pub fn with_start(mut self, start: Pose2) -> World {
+        self.start = start;
+        self
+    }
+
     /// Every straight surface: walls, glass, low obstacles, box outlines.
     pub fn surfaces(&self) -> &[Surface] {
         &self.surfaces
