@@ -144,7 +144,11 @@ impl LoopFront {
     /// unless kept. Cheap: `Arc`s and the nodes' indices, no scan copied.
     pub fn take_delta(&mut self) -> Option<GraphDelta> {
         let searched = self.searched();
-        let stats = self.stats();
+        let mut stats = match &self.link {
+            Link::Inline(b) => b.counts(),
+            Link::Remote { last_stats, .. } => (**last_stats).clone(),
+        };
+        stats.sweeps_not_kept += self.sweeps_not_kept;
         let d = self.delta.as_mut()?;
         let mut out = std::mem::take(d);
         if std::mem::take(&mut self.solution_changed) {

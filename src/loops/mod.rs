@@ -409,6 +409,12 @@ impl Backend {
         }
     }
 
+    /// The counts without the memory held (which takes a walk over the
+    /// nodes): cheap enough for the mapping tick.
+    pub fn counts(&self) -> LoopStats {
+        self.stats.clone()
+    }
+
     pub fn node_count(&self) -> usize {
         self.nodes.len()
     }
@@ -1384,7 +1390,7 @@ mod tests {
         assert_eq!(bb.submaps.len(), ba.submaps.len());
         assert_eq!(bb.last_loop, ba.last_loop);
         assert_eq!(b.stats().loops_accepted, 1);
-        assert_eq!(b.stats(), a.stats());
+        assert_eq!(b.stats(), a.stats(), "the counts and the memory held");
         assert_eq!(b.solution(), a.solution());
         let (ca, cb) = (a.corrections(0), b.corrections(0));
         for j in 0..100u64 {
