@@ -283,3 +283,36 @@ fn with_loops_a_run_stopped_and_resumed_keeps_its_graph_and_closes_loops_against
     }
     let _ = std::fs::remove_dir_all(&dir);
 }
+
+#[test]
+fn on_the_robots_threads_the_graph_handed_over_from_the_loop_thread_resumes_whole() {
+    // `run` and `sim --real-time`: the back end on its own thread, the
+    // frontend's hand-over built from what it sent and the solutions that
+    // came back. Whatever the timing, the last generation's graph covers
+    // exactly its trajectory and restores.
+    let mut cfg = config(true);
+    cfg.checkpoint_interval = std::time::Duration::from_secs(2);
+    let dir = out_dir("threads");
+    let opts = SimOptions {
+        real_time: true,
+        ..rig::seeded(World::default_world().expect("world"), 8.0, 1, dir.clone())
+    };
+    let o = run_sim(&cfg, &opts).expect("real-time run");
+    let ckpt = checkpoint::read(&dir).expect("checkpoint");
+    assert!(ckpt.refused.is_empty(), "{:?}", ckpt.refused);
+    let g = ckpt.graph_state.clone().expect("graph.state");
+    assert_eq!(g.first_scan + g.scans(), o.pipeline.pose_count());
+    let b = o
+        .pipeline
+        .loops()
+        .and_then(|l| l.backend())
+        .expect("rejoined");
+    assert_eq!(g.nodes.len(), b.node_count());
+    assert!(b.node_count() > 5, "{} nodes", b.node_count());
+    let (p, r) = resumed(&cfg, &ckpt);
+    assert!(r.exact_maps);
+    assert_eq!(r.graph_nodes, Some(b.node_count()));
+    let restored = p.loops().and_then(|l| l.backend()).expect("inline");
+    assert_eq!(restored.estimates(), b.estimates());
+    let _ = std::fs::remove_dir_all(&dir);
+}

@@ -785,6 +785,16 @@ mod tests {
         }
         // The all-prior tile is not written.
         assert_eq!(m.laser.tiles.len() + 1, l.tile_count());
+        // A grid with a smaller extent takes what lies inside it and counts
+        // the rest.
+        let small = GridParams {
+            max_extent_m: 5.0,
+            ..GridParams::default()
+        };
+        let mut l3 = OccupancyGrid::new(&small);
+        let beyond = m.laser.load_into(&mut l3);
+        assert!(beyond > 0 && beyond < m.laser.tiles.len(), "{beyond}");
+        assert_eq!(l3.tile_count() + beyond, m.laser.tiles.len());
         fs::remove_dir_all(&d).ok();
     }
 
