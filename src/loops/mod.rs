@@ -1389,6 +1389,7 @@ mod tests {
         assert_eq!(bb.sweeps.len(), ba.sweeps.len());
         assert_eq!(bb.submaps.len(), ba.submaps.len());
         assert_eq!(bb.last_loop, ba.last_loop);
+        assert_eq!(bb.searched(), ba.searched());
         assert_eq!(b.stats().loops_accepted, 1);
         assert_eq!(b.stats(), a.stats(), "the counts and the memory held");
         assert_eq!(b.solution(), a.solution());
@@ -1438,5 +1439,27 @@ mod tests {
         assert!(b.restore(&g));
         // Not twice.
         assert!(!b.restore(&g));
+    }
+
+    #[test]
+    fn nodes_not_yet_searched_when_the_state_was_taken_are_searched_after_the_restore() {
+        let cfg = LoopsConfig {
+            enabled: true,
+            ..LoopsConfig::default()
+        };
+        let w = world();
+        let mut a = front(&cfg);
+        drive(&mut a, &w, 0..40);
+        let mut g = GraphState::default();
+        g.apply(&a.take_delta().expect("kept"));
+        let n = g.nodes.len();
+        g.searched = 3;
+        let mut b = front(&cfg);
+        assert!(b.restore(&g));
+        let bb = b.backend_mut().expect("inline");
+        assert_eq!(bb.searched(), 3);
+        assert!(bb.busy());
+        bb.step();
+        assert_eq!(bb.searched(), n);
     }
 }
