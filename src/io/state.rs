@@ -885,9 +885,56 @@ mod tests {
         }
     }
 
+    /// The payload of a small graph file.
+    fn graph_payload() -> Vec<u8> {
+        let d = scratch("payload");
+        let p = d.join(GRAPH_STATE);
+        write_graph(&p, &small_graph()).expect("write");
+        let bytes = fs::read(&p).expect("bytes");
+        fs::remove_dir_all(&d).ok();
+        bytes[HEADER..bytes.len() - TRAILER].to_vec()
+    }
+
+    proptest::proptest! {
+        /// The checksum keeps damage out; behind it the decoder still
+        /// never panics, whatever the payload says (cut anywhere, bytes
+        /// overwritten), and what it accepts is checked before use.
+        #[test]
+        fn any_damage_behind_a_valid_checksum_is_refused_or_checked_never_a_panic(
+            cut in 0usize..4000,
+            edits in proptest::collection::vec((0usize..4000, proptest::num::u8::ANY), 0..8),
+        ) {
+            let mut b = graph_payload();
+            for (at, v) in edits {
+                let n = b.len();
+                b[at % n] = v;
+            }
+            b.truncate(cut.min(b.len()));
+            if let Ok(g) = decode_graph(&b) {
+                let _ = g.check();
+            }
+            let _ = decode_maps(&b);
+        }
+    }
+
     #[test]
     fn a_graph_written_and_read_is_the_same_graph() {
         let d = scratch("graph");
+        let g = small_graph();
+        let p = d.join(GRAPH_STATE);
+        write_graph(&p, &g).expect("write");
+        let back = read_graph(&p).expect("read");
+        assert_eq!(back, g);
+        // Damaged, it is refused.
+        let mut bytes = fs::read(&p).expect("bytes");
+        let k = bytes.len() / 2;
+        bytes[k] ^= 1;
+        fs::write(&p, &bytes).expect("write");
+        assert!(format!("{:#}", read_graph(&p).expect_err("refused")).contains("checksum"));
+        fs::remove_dir_all(&d).ok();
+    }
+
+    fn small_graph() -> GraphState {
         let nodes: Vec<NodeInput> = (0..5)
             .map(|k| NodeInput {
                 stamp: Stamp(k as i64 * 1_000_000 + 3),
@@ -906,7 +953,7 @@ mod tests {
                 status: SonarStatus::NoEcho,
             }],
         };
-        let g = GraphState {
+        GraphState {
             nodes,
             sweeps: vec![
                 KeptSweep {
@@ -940,17 +987,6 @@ mod tests {
             },
             scan_runs: vec![(0, 3), (1, 1), (4, 2)],
             first_scan: 12,
-        };
-        let p = d.join(GRAPH_STATE);
-        write_graph(&p, &g).expect("write");
-        let back = read_graph(&p).expect("read");
-        assert_eq!(back, g);
-        // Damaged, it is refused.
-        let mut bytes = fs::read(&p).expect("bytes");
-        let k = bytes.len() / 2;
-        bytes[k] ^= 1;
-        fs::write(&p, &bytes).expect("write");
-        assert!(format!("{:#}", read_graph(&p).expect_err("refused")).contains("checksum"));
-        fs::remove_dir_all(&d).ok();
+        }
     }
 }

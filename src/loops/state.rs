@@ -166,6 +166,17 @@ impl GraphState {
                 e.from, e.to
             ));
         }
+        if let Some(l) = self
+            .solution
+            .last_loop
+            .iter()
+            .flatten()
+            .find(|&&l| l >= solved)
+        {
+            return Err(format!(
+                "a submap's last loop from node {l}, beyond the solution's {solved} nodes"
+            ));
+        }
         Ok(())
     }
 }
