@@ -251,6 +251,15 @@ fn with_loops_a_run_stopped_and_resumed_keeps_its_graph_and_closes_loops_against
             "node {k} is the same node"
         );
     }
+    // The resumed run's state holds the whole graph again, from its first
+    // node: the writer of the new process was handed the restored graph.
+    let again = checkpoint::read(&dir).expect("checkpoint");
+    let g2 = again.graph_state.expect("graph.state");
+    assert_eq!(g2.first_scan, 0);
+    assert_eq!(g2.nodes.len(), b2.node_count());
+    assert_eq!(g2.scans(), o2.pipeline.pose_count());
+    let key = |n: &fusemap::loops::NodeInput| (n.stamp, n.online);
+    assert!(g2.nodes[..n1].iter().map(key).eq(g.nodes.iter().map(key)));
     let across: Vec<_> = b2
         .edges()
         .iter()
