@@ -96,6 +96,12 @@ pub struct MatcherConfig {
     /// ...and only while it leaves out at most this share of the scan's
     /// points (people are a few of them; more means the prediction is off).
     pub match_skip_free_max_share: f64,
+    /// A scan point that the last scan's beams passed by more than this
+    /// (metres) was not there a scan ago: someone walking. It is neither
+    /// matched nor remembered, while the last scan is at most
+    /// `dynamic_max_gap_s` old and the prediction's window narrow. 0 off.
+    pub dynamic_margin_m: f64,
+    pub dynamic_max_gap_s: f64,
     /// Odometry motion model: σ of position, metres, plus...
     pub odom_sigma_xy_m: f64,
     /// ...this many metres per metre travelled.
@@ -203,6 +209,8 @@ impl Default for MatcherConfig {
             match_skip_free_nats: 0.0,
             match_skip_free_m: 0.15,
             match_skip_free_max_share: 0.2,
+            dynamic_margin_m: 0.3,
+            dynamic_max_gap_s: 0.5,
             odom_sigma_xy_m: 0.05,
             odom_sigma_xy_per_m: 0.2,
             odom_sigma_theta_deg: 2.0,
@@ -401,6 +409,8 @@ pub struct ScanMatcher {
     covered_normals: Vec<Option<(f64, f64)>>,
     /// Running mean quality of the accepted matches.
     recent_quality: Option<f64>,
+    /// The last scan as its laser saw it, for [`LastView::saw_through`].
+    last_view: Option<LastView>,
 }
 
 /// Weight of one match in [`ScanMatcher`]'s running mean quality.
@@ -428,6 +438,7 @@ impl ScanMatcher {
             covered: Vec::new(),
             covered_normals: Vec::new(),
             recent_quality: None,
+            last_view: None,
         }
     }
 
@@ -735,6 +746,37 @@ impl ScanMatcher {
                 normals.retain(|_| k.next().copied().unwrap_or(true));
             }
         }
+        // Points where the last scan's beams went on past them: something
+        // that was not there 0.2 s ago, a person walking. Only while the
+        // last scan is that recent and the prediction narrow (a scan seconds
+        // or a metre away, or a wide window, would put the test's place
+        // off by more than its margin).
+        let view = self.last_view.take();
+        let margin = self.config.dynamic_margin_m;
+        let moving = view.as_ref().filter(|v| {
+            margin > 0.0
+                && !jumped
+                && scan.stamp.secs_since(v.stamp) <= self.config.dynamic_max_gap_s
+                && !self.is_wide(&self.window_of(&pred))
+        });
+        if let Some(v) = moving {
+            let keep: Vec<bool> = points
+                .iter()
+                .map(|&(x, y)| {
+                    let (wx, wy) = pred.pose.transform_point(x, y);
+                    !v.saw_through(wx, wy, margin)
+                })
+                .collect();
+            let gone = keep.iter().filter(|k| !**k).count();
+            // Most of the scan new means the prediction is off, not the
+            // world: then nothing goes.
+            if (gone as f64) <= DYNAMIC_MAX_SHARE * keep.len() as f64 {
+                let mut k = keep.iter();
+                points.retain(|_| k.next().copied().unwrap_or(true));
+                let mut k = keep.iter();
+                normals.retain(|_| k.next().copied().unwrap_or(true));
+            }
+        }
         let window = self.window_of(&pred);
         let mut buf = (
             std::mem::take(&mut self.covered),
@@ -862,6 +904,9 @@ impl ScanMatcher {
                 let below = -cfg.insert_skip_free_nats;
                 world.retain(|&(x, y)| !seen_free(x, y, cfg.cell_size_m, below));
             }
+            if let Some(v) = moving {
+                world.retain(|&(x, y)| !v.saw_through(x, y, margin));
+            }
             self.map.recentre(pose.x_m, pose.y_m);
             self.map.push_scan(world);
             self.coverage.push(scan, &pose, cfg);
@@ -869,6 +914,7 @@ impl ScanMatcher {
             self.last_inserted_odom = odom;
             outcome.inserted = true;
         }
+        self.last_view = Some(LastView::of(scan, &pose));
         self.before = self.last;
         self.last = Some((scan.stamp, pose));
         self.points = points;
@@ -935,6 +981,69 @@ impl ScanMatcher {
             sigma_xy_m: sxy,
             sigma_theta_rad: sth,
         }
+    }
+}
+
+/// Scan points that the last scan's beams passed (by more than the
+/// margin) are not matched nor remembered, unless more than this share of
+/// the scan would go.
+const DYNAMIC_MAX_SHARE: f64 = 1.0 / 3.0;
+
+/// A beam with no return saw through at least to this short of the
+/// laser's reach: near the reach a wall answers one scan and not the next,
+/// and a point there is no news.
+const NO_RETURN_SHORT_M: f32 = 1.0;
+
+/// The last scan as its laser saw it: where the laser stood (map frame)
+/// and how far each beam went.
+#[derive(Clone, Debug)]
+struct LastView {
+    stamp: Stamp,
+    laser: Pose2,
+    angle_min_rad: f64,
+    angle_increment_rad: f64,
+    /// Per beam: the range of a return; a metre short of the reach for no
+    /// return; 0 for a beam that says nothing (dazzled, an error).
+    reach_m: Vec<f32>,
+}
+
+impl LastView {
+    fn of(scan: &LaserScan, pose: &Pose2) -> LastView {
+        let reach_m = scan
+            .ranges_m
+            .iter()
+            .zip(&scan.status)
+            .map(|(&r, &st)| match st {
+                BeamStatus::Valid => r,
+                BeamStatus::NoReturn => (scan.max_range_m - NO_RETURN_SHORT_M).max(0.0),
+                BeamStatus::Dazzled | BeamStatus::Error => 0.0,
+            })
+            .collect();
+        LastView {
+            stamp: scan.stamp,
+            laser: pose.compose(&scan.mount),
+            angle_min_rad: scan.angle_min_rad,
+            angle_increment_rad: scan.angle_increment_rad,
+            reach_m,
+        }
+    }
+
+    /// Whether the beam towards (x, y) and its two neighbours all went on
+    /// past it by more than `margin_m` (the neighbours too, so an edge the
+    /// beam grid straddles is not taken for news).
+    fn saw_through(&self, x: f64, y: f64, margin_m: f64) -> bool {
+        let (lx, ly) = self.laser.inverse().transform_point(x, y);
+        let r = lx.hypot(ly);
+        if self.angle_increment_rad == 0.0 {
+            return false;
+        }
+        let k = ((ly.atan2(lx) - self.angle_min_rad) / self.angle_increment_rad).round() as i64;
+        (k - 1..=k + 1).all(|j| {
+            usize::try_from(j)
+                .ok()
+                .and_then(|j| self.reach_m.get(j))
+                .is_some_and(|&reach| f64::from(reach) > r + margin_m)
+        })
     }
 }
 
@@ -1179,8 +1288,12 @@ mod tests {
     /// hit at the person's place, with `seen_free` saying the laser map
     /// has seen through `seen`.
     fn run(seen: Seen) -> (MatchOutcome, bool) {
+        // The person stepped in where the first scan saw through: the rule
+        // for such news (`dynamic_margin_m`, its own test) would take the
+        // person out before this one is asked.
         let mut m = ScanMatcher::new(MatcherConfig {
             match_skip_free_nats: 1.0,
+            dynamic_margin_m: 0.0,
             ..MatcherConfig::default()
         });
         let p0 = Pose2::IDENTITY;
@@ -1230,6 +1343,46 @@ mod tests {
         let (most, _) = run(Seen::Everywhere);
         assert_eq!(most.points, all.points);
         assert_eq!(most.status, MatchStatus::Matched);
+    }
+
+    /// A person who stepped in front of the robot since the last scan
+    /// (0.2 s ago), where that scan's beams went on to the far wall: with
+    /// the rule the person's points are neither matched nor remembered;
+    /// without it they are. A scan a second later is not compared.
+    #[test]
+    fn a_person_where_the_last_scan_saw_through_is_neither_matched_nor_remembered() {
+        let run = |margin: f64, t1: f64| {
+            let mut m = ScanMatcher::new(MatcherConfig {
+                dynamic_margin_m: margin,
+                ..MatcherConfig::default()
+            });
+            let p0 = Pose2::IDENTITY;
+            m.step_with(&scan(&p0, false, 0.0), Some(p0), |_, _, _, _| false);
+            let p1 = Pose2::new(0.2, 0.0, 0.0);
+            let out = m.step_with(&scan(&p1, true, t1), Some(p1), |_, _, _, _| false);
+            let held = m
+                .local_map()
+                .nearest_hit(1.5, 0.0)
+                .is_some_and(|(dx, dy)| dx.hypot(dy) < 0.05);
+            (out, held)
+        };
+        let (with, held_with) = run(0.3, 0.2);
+        let (without, held_without) = run(0.0, 0.2);
+        let (late, held_late) = run(0.3, 1.2);
+        assert!(
+            held_without && held_late,
+            "without the rule the person is remembered"
+        );
+        assert!(!held_with, "the person joined the local map");
+        assert!(
+            with.points < without.points,
+            "{} of {}",
+            with.points,
+            without.points
+        );
+        assert_eq!(late.points, without.points);
+        assert_eq!(with.status, MatchStatus::Matched);
+        assert!(with.pose.between(&without.pose).x_m.abs() < 0.02);
     }
 
     /// A scan of the square room 6 m across around the origin, taken from
