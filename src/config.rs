@@ -1202,6 +1202,10 @@ fn validate_mapping(c: &Checker<'_>, m: &MapperConfig) -> Result<(), ConfigError
         sonar_replace_by_sigmas: Within(0.0, 100.0),
         sonar_replace_within_ms: Within(0.0, 10_000.0),
         sonar_glancing_deg: Within(0.0, 90.0),
+        sonar_arc_sigmas: Within(0.0, 20.0),
+        sonar_arc_within_deg: Within(0.0, 90.0),
+        sonar_arc_cone_deg: Within(0.0, 90.0),
+        sonar_arc_readings: Int(1, 65_536),
     })?;
     Ok(())
 }
@@ -1594,6 +1598,14 @@ mod tests {
             (
                 "[mapping.fusion]\nsonar_hold_ms = 100000000\n",
                 "mapping.fusion.sonar_hold_ms",
+            ),
+            (
+                "[mapping.fusion]\nsonar_arc_within_deg = 120.0\n",
+                "mapping.fusion.sonar_arc_within_deg",
+            ),
+            (
+                "[mapping.fusion]\nsonar_arc_readings = 0\n",
+                "mapping.fusion.sonar_arc_readings",
             ),
             ("[matcher]\ncell_size_m = 0.0\n", "matcher.cell_size_m"),
             (

@@ -23,6 +23,7 @@
 
 use serde::Deserialize;
 
+use super::arcs::{ArcParams, ArcStore, Heard};
 use super::beam::{integrate_beam, Beam, ClaimRange, Protect};
 use super::grid::{
     logit, nats_to_units, CellIndex, GridParams, GridReader, GridWriter, Occupancy, OccupancyGrid,
@@ -145,10 +146,61 @@ pub struct FusionParams {
     /// sonar cannot hear through a wall the laser sees. Its arc at a glass
     /// door heard down a corridor otherwise reaches through the side walls.
     pub sonar_not_behind_laser: bool,
+    /// Sonar arcs resolved against each other by the sonar's forward model
+    /// (`super::arcs`): a cell of an accepted reading's arc takes obstacle
+    /// evidence only while no other stored reading contradicts it (the cell
+    /// inside that reading's cone, [`FusionParams::sonar_arc_sigmas`]
+    /// nearer than its range, looked at from within
+    /// [`FusionParams::sonar_arc_within_deg`] of the arc's own line of
+    /// sight), and a later reading that contradicts a live arc cell takes
+    /// the sonar's evidence back off it. Off: every arc cell keeps what
+    /// Eq. 2 gave it.
+    pub sonar_arcs: bool,
+    /// How much nearer than a reading's range, in σ_r(z), a cell must lie
+    /// inside its cone to contradict an arc there.
+    pub sonar_arc_sigmas: f64,
+    /// The largest angle at a cell between an arc's line of sight and a
+    /// contradicting reading's, degrees: a surface one sonar heard is
+    /// taken to face another only when the two look at it from nearly the
+    /// same direction (smooth surfaces glance sound off).
+    pub sonar_arc_within_deg: f64,
+    /// Readings with no echo contradict too (nothing echoed within the
+    /// window).
+    pub sonar_arc_no_echo: bool,
+    /// Only the inner part of a cone, this far off its axis, contradicts,
+    /// degrees (at most the sonar's cone half-angle): near its rim a
+    /// sonar's sensitivity is low, and a surface there heard at grazing
+    /// incidence by one reading glances off for the next.
+    pub sonar_arc_cone_deg: f64,
+    /// Readings kept for [`FusionParams::sonar_arcs`] (a ring, the oldest
+    /// dropped first); arcs kept: a quarter of it.
+    pub sonar_arc_readings: u32,
 }
 
 /// See [`FusionParams::sonar_not_behind_laser`], metres.
 pub const BEHIND_LASER_MARGIN_M: f64 = 0.15;
+
+/// The store's settings from the fusion's.
+fn arc_params(config: &MapperConfig) -> ArcParams {
+    let f = &config.fusion;
+    let readings = f.sonar_arc_readings.max(1) as usize;
+    ArcParams {
+        contradict_sigmas: f.sonar_arc_sigmas.max(0.0),
+        cos_within: f.sonar_arc_within_deg.clamp(0.0, 90.0).to_radians().cos(),
+        no_echo: f.sonar_arc_no_echo,
+        half_rad: f.sonar_arc_cone_deg.clamp(0.0, 90.0).to_radians(),
+        max_heard: readings,
+        max_arcs: (readings / 4).max(1),
+    }
+}
+
+/// The store for [`FusionParams::sonar_arcs`], when on.
+fn arc_store(config: &MapperConfig) -> Option<ArcStore> {
+    config
+        .fusion
+        .sonar_arcs
+        .then(|| ArcStore::new(arc_params(config), config.grid.cell_size_m))
+}
 
 /// Two end points of neighbouring beams farther apart than this do not
 /// belong to one surface (for [`FusionParams::sonar_glancing_deg`]), metres.
@@ -175,6 +227,12 @@ impl Default for FusionParams {
             sonar_replace_by_sigmas: 5.0,
             sonar_replace_within_ms: 100.0,
             sonar_not_behind_laser: true,
+            sonar_arcs: true,
+            sonar_arc_sigmas: 3.0,
+            sonar_arc_within_deg: 30.0,
+            sonar_arc_no_echo: true,
+            sonar_arc_cone_deg: 12.0,
+            sonar_arc_readings: 1024,
         }
     }
 }
@@ -247,6 +305,9 @@ pub struct MapperStats {
     /// Laser-occupied cells lowered by a beam with no return
     /// ([`SensorModelParams::no_return_retract_m`]).
     pub cells_retracted: u64,
+    /// Arc cells of m_f whose sonar evidence a later reading contradicted
+    /// ([`FusionParams::sonar_arcs`]).
+    pub arc_cells_contradicted: u64,
 }
 
 /// An accepted sonar cone, in world coordinates, that keeps the laser's
@@ -298,6 +359,8 @@ pub struct Mapper {
     fused_map: OccupancyGrid,
     /// Sonar support per cell, for [`FusionParams::sonar_views`].
     support: SupportMap,
+    /// Stored readings and arcs, for [`FusionParams::sonar_arcs`].
+    arcs: Option<ArcStore>,
     claims: Vec<SonarClaim>,
     claims_stamp: Stamp,
     /// Scratch: the latest scan's beam end points in the robot frame.
@@ -314,6 +377,7 @@ impl Mapper {
         Mapper {
             laser_map: OccupancyGrid::new(&config.grid),
             fused_map: OccupancyGrid::new(&config.grid),
+            arcs: arc_store(&config),
             config,
             support: SupportMap::new(),
             claims: Vec::new(),
@@ -540,13 +604,40 @@ impl Mapper {
         let mut decisions = Vec::with_capacity(sweep.readings.len());
         for reading in &sweep.readings {
             let (d, fresh) = self.judge_counted(reading, latest_scan, &endpoints);
-            if let Some(u) = self.sonar_update(reading, robot_pose, d, &endpoints, fresh) {
+            let update = self.sonar_update(reading, robot_pose, d, &endpoints, fresh);
+            self.begin_arc(reading, update.as_ref());
+            if let Some(u) = update {
                 self.apply_sonar(u);
             }
+            self.end_arc(reading, robot_pose);
             decisions.push(d);
         }
         self.endpoints = endpoints;
         decisions
+    }
+
+    /// Opens the arc of a reading whose update puts obstacle evidence into
+    /// m_f ([`FusionParams::sonar_arcs`]).
+    fn begin_arc(&mut self, reading: &SonarReading, update: Option<&SonarUpdate>) {
+        if let (Some(arcs), Some(u)) = (&mut self.arcs, update) {
+            if u.mode != SonarMode::Carve && !u.model.is_free_only() {
+                arcs.begin(&u.cone, &u.model, reading.index);
+            }
+        }
+    }
+
+    /// What `reading` (of a sweep at `robot_pose`) says about the stored
+    /// arcs, then the open arc stored ([`FusionParams::sonar_arcs`]).
+    fn end_arc(&mut self, reading: &SonarReading, robot_pose: &Pose2) {
+        let Some(arcs) = &mut self.arcs else {
+            return;
+        };
+        let sensor = robot_pose.compose(&reading.mount);
+        if let Some(h) = Heard::new(arcs.params(), &self.config.sonar, reading, &sensor) {
+            self.stats.arc_cells_contradicted +=
+                arcs.heard(h, &mut self.fused_map, &self.laser_map);
+        }
+        arcs.end();
     }
 
     /// Eq. 8 for one reading of a sweep being integrated, counted in the
@@ -644,6 +735,7 @@ impl Mapper {
             fused_map,
             config,
             support,
+            arcs,
             ..
         } = self;
         if mode == SonarMode::Carve {
@@ -678,6 +770,14 @@ impl Mapper {
             }
             if u > 0 && mode != SonarMode::Carve && !gate.passes(support, c) {
                 return;
+            }
+            if u > 0 {
+                if let Some(a) = arcs.as_mut() {
+                    if !a.allows(c) {
+                        return;
+                    }
+                    a.took(c);
+                }
             }
             if u > 0 && replace && mode != SonarMode::ObstaclesOnly {
                 let lift = laser_free_lift(mf.get(c), ml.units(c));
@@ -1276,9 +1376,12 @@ mod tests {
         let mut decisions = Vec::new();
         for reading in &sweep.readings {
             let (d, fresh) = m.judge_counted(reading, latest_scan, &endpoints);
-            if let Some(u) = m.sonar_update(reading, robot_pose, d, &endpoints, fresh) {
+            let update = m.sonar_update(reading, robot_pose, d, &endpoints, fresh);
+            m.begin_arc(reading, update.as_ref());
+            if let Some(u) = update {
                 reference_apply_sonar(m, u);
             }
+            m.end_arc(reading, robot_pose);
             decisions.push(d);
         }
         decisions
@@ -1291,7 +1394,23 @@ mod tests {
         let replace = up.replace && matches!(mode, SonarMode::Full | SonarMode::Protected);
         // Obstacle evidence of an accepted reading: the laser's free
         // evidence dropped first.
-        let add_obstacle = |g: &mut OccupancyGrid, l: &OccupancyGrid, c: CellIndex, v: i16| {
+        // Positive evidence only where no stored reading contradicts it.
+        let arc_takes = |a: &mut Option<ArcStore>, c: CellIndex| match a {
+            Some(a) if a.allows(c) => {
+                a.took(c);
+                true
+            }
+            Some(_) => false,
+            None => true,
+        };
+        let add_obstacle = |g: &mut OccupancyGrid,
+                            l: &OccupancyGrid,
+                            a: &mut Option<ArcStore>,
+                            c: CellIndex,
+                            v: i16| {
+            if !arc_takes(a, c) {
+                return;
+            }
             if replace {
                 let lift = laser_free_lift(i32::from(g.units(c)), l.units(c));
                 if lift > 0 {
@@ -1320,6 +1439,7 @@ mod tests {
                     add_obstacle(
                         &mut m.fused_map,
                         &m.laser_map,
+                        &mut m.arcs,
                         c,
                         (f64::from(u) * occ_w).round() as i16,
                     )
@@ -1336,7 +1456,7 @@ mod tests {
                 }
                 _ if u > 0 && !gate.passes(&mut m.support, c) => {}
                 SonarMode::Full | SonarMode::Protected if u > 0 => {
-                    add_obstacle(&mut m.fused_map, &m.laser_map, c, u)
+                    add_obstacle(&mut m.fused_map, &m.laser_map, &mut m.arcs, c, u)
                 }
                 SonarMode::Full => m.fused_map.add_units(c, u),
                 SonarMode::Protected => {
@@ -1345,7 +1465,7 @@ mod tests {
                     }
                 }
                 SonarMode::ObstaclesOnly => {
-                    if u > 0 {
+                    if u > 0 && arc_takes(&mut m.arcs, c) {
                         m.fused_map.add_units(c, u);
                     }
                 }
@@ -1604,5 +1724,127 @@ mod tests {
         assert_eq!(f, 0, "150 ms after the scan: added, not replacing");
         let (f, _, _) = glass_down_a_corridor_lagged(MapperConfig::default(), 0.05);
         assert!(f >= 20, "50 ms after: glass in m_f at {f} of 25 points");
+    }
+}
+
+#[cfg(test)]
+mod arc_tests {
+    //! [`FusionParams::sonar_arcs`] on the view the exploring robot has of
+    //! the default world's lab tables: heard from its doorway only.
+
+    use super::*;
+    use crate::mapping::segworld::{rect, ring_sweep, scan_with, Seg};
+    use std::f64::consts::PI;
+
+    /// The distance from `p` to segment `s`.
+    fn to_segment(p: (f64, f64), s: &Seg) -> f64 {
+        let (dx, dy) = (s.b.0 - s.a.0, s.b.1 - s.a.1);
+        let l2 = dx * dx + dy * dy;
+        let t = (((p.0 - s.a.0) * dx + (p.1 - s.a.1) * dy) / l2).clamp(0.0, 1.0);
+        (p.0 - s.a.0 - t * dx).hypot(p.1 - s.a.1 - t * dy)
+    }
+
+    /// A sweep in which a ray meeting its first surface more than 60° from
+    /// the surface's normal hears nothing (as the simulator's sonar).
+    fn sweep(world: &[Seg], robot: &Pose2, stamp: Stamp) -> SonarSweep {
+        ring_sweep(robot, 5.0, stamp, |o, d| {
+            let (t, seg) = world
+                .iter()
+                .filter_map(|w| {
+                    crate::hal::world::ray_hit(o, d, w.a, w.b)
+                        .filter(|&t| t > 1e-9)
+                        .map(|t| (t, w))
+                })
+                .min_by(|x, y| x.0.total_cmp(&y.0))?;
+            let e = (seg.b.0 - seg.a.0, seg.b.1 - seg.a.1);
+            let sin_inc = ((d.0 * e.0 + d.1 * e.1) / e.0.hypot(e.1)).abs();
+            (sin_inc <= 60f64.to_radians().sin()).then_some(t)
+        })
+    }
+
+    /// A 12 m × 9 m room, two low tables 1.8 m apart that only the sonar
+    /// hears; the robot stands 2.6 m north of them, between the two, and
+    /// turns 90° in 6 s, scanning and pinging. Returns m_f's occupied cells
+    /// more than 0.15 m from every surface, the points of the tables'
+    /// north faces (every 5 cm) with an occupied cell within 0.15 m, and
+    /// m_l's occupied cells within 0.15 m of a table.
+    fn tables_from_a_doorway(config: MapperConfig) -> (usize, usize, usize) {
+        let mut world = rect(0.0, 0.0, 12.0, 9.0, true);
+        let tables = [(3.0, 3.0, 4.6, 3.8), (6.4, 3.0, 8.0, 3.8)];
+        for &(x0, y0, x1, y1) in &tables {
+            world.extend(rect(x0, y0, x1, y1, false));
+        }
+        let mut m = Mapper::new(config);
+        for k in 0..30u64 {
+            let a = -PI / 2.0 + (k as f64 / 29.0 - 0.5) * PI / 2.0;
+            let pose = Pose2::new(5.5, 6.4, a);
+            let t = 0.2 * k as f64;
+            let sc = scan_with(
+                &world,
+                &pose,
+                Pose2::new(0.1, 0.0, 0.0),
+                8.18,
+                Stamp::from_secs_f64(t),
+                |_, r| (r as f32, BeamStatus::Valid),
+            );
+            m.integrate_laser(&sc, &pose);
+            let sw = sweep(&world, &pose, Stamp::from_secs_f64(t + 0.05));
+            m.integrate_sonar(&sw, &pose, Some(&sc));
+        }
+        let (f, l) = (m.fused_map(), m.laser_map());
+        let mut stray = 0;
+        let mut on_tables = 0;
+        f.for_each_known(|c, u| {
+            let p = f.cell_center(c);
+            let near = world.iter().any(|s| to_segment(p, s) <= 0.15);
+            if f.classify_units(u) == Occupancy::Occupied && !near {
+                stray += 1;
+            }
+            let near_table = world
+                .iter()
+                .filter(|s| !s.laser)
+                .any(|s| to_segment(p, s) <= 0.15);
+            if l.occupancy(c) == Occupancy::Occupied && near_table {
+                on_tables += 1;
+            }
+        });
+        let mut faces = 0;
+        for &(x0, _, x1, y1) in &tables {
+            let n = ((x1 - x0) / 0.05).round() as i32;
+            for i in 0..=n {
+                let x = x0 + 0.05 * f64::from(i);
+                let covered = (-3..=3).any(|dx| {
+                    (-3..=3).any(|dy| {
+                        let (cx, cy) = (x + 0.05 * f64::from(dx), y1 + 0.05 * f64::from(dy));
+                        let c = f.cell_of(cx, cy);
+                        let q = f.cell_center(c);
+                        (q.0 - x).hypot(q.1 - y1) <= 0.15 && f.occupancy(c) == Occupancy::Occupied
+                    })
+                });
+                faces += usize::from(covered);
+            }
+        }
+        (stray, faces, on_tables)
+    }
+
+    #[test]
+    fn stored_arcs_keep_the_tables_and_drop_what_their_arcs_drew_between() {
+        let mut off = MapperConfig::default();
+        off.fusion.sonar_arcs = false;
+        let (stray_off, faces_off, _) = tables_from_a_doorway(off);
+        let (stray_on, faces_on, laser) = tables_from_a_doorway(MapperConfig::default());
+        // Measured: 1001 stray cells and all 66 face points without the
+        // store, 102 and 66 with it.
+        assert_eq!(laser, 0, "m_l never holds a table");
+        assert_eq!(faces_off, 66, "Eq. 2's arcs find every face point");
+        assert!(stray_off > 500, "the arcs drew {stray_off} stray cells");
+        assert!(
+            faces_on * 100 >= faces_off * 95,
+            "tables kept at {faces_on} of {faces_off} points"
+        );
+        assert!(
+            stray_on * 5 <= stray_off,
+            "stray cells {stray_on} with the store, {stray_off} without"
+        );
     }
 }

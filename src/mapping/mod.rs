@@ -15,6 +15,7 @@
 //! - [`update`]: one reading to per-cell increments.
 //! - [`fusion`]: [`Mapper`], the two maps and Eq. 8.
 
+mod arcs;
 mod beam;
 pub mod fusion;
 pub mod grid;

@@ -272,6 +272,12 @@ impl ReadingModel {
         }
     }
 
+    /// True for a maximum-range reading (free out to its range, nothing
+    /// occupied).
+    pub fn is_free_only(&self) -> bool {
+        self.free_only
+    }
+
     /// Distance beyond which no cell is changed, metres.
     pub fn reach_m(&self) -> f64 {
         self.reach_m

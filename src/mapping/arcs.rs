@@ -1,0 +1,495 @@
+//! Sonar arcs resolved against each other by the sonar's forward model, for
+//! m_f ([`super::FusionParams::sonar_arcs`], `docs/mapping.md`, "Sonar in
+//! m_f").
+//!
+//! Owns a bounded store of what recent sonar readings said and the cells
+//! each accepted reading's arc put obstacle evidence on. A reading says two
+//! things: the nearest thing that echoed lies somewhere on its arc, and
+//! nothing that would echo lies nearer inside its cone. The second part
+//! decides the first: a cell of reading A's arc that lies inside reading
+//! B's cone clearly nearer than B's range would have echoed to B, had it
+//! been a surface facing B, so it is not what A heard. "Facing B" is what
+//! a sonar cannot promise (smooth surfaces glance sound off), so only a B
+//! that looks at the cell from nearly A's direction counts: a surface A
+//! heard near its normal is then near its normal for B too.
+//!
+//! Both orders are resolved: cells of a new arc that stored readings
+//! already contradict get no obstacle evidence, and a new reading takes
+//! the sonar's evidence back off the live cells of stored arcs it
+//! contradicts. It never writes m_l, and never lowers a cell m_l holds
+//! occupied. No I/O, no clock.
+
+use super::grid::{CellIndex, GridWriter, Occupancy, OccupancyGrid};
+use super::raywalk::Cone;
+use super::sensor_model::{ReadingModel, SensorModelParams};
+use crate::hal::sample::{Pose2, SonarReading, SonarStatus};
+
+/// Two readings of one sonar whose axes lie within this of each other
+/// count as taken in the same direction, radians (half a degree).
+const SAME_AXIS_RAD: f64 = std::f64::consts::PI / 360.0;
+
+/// The sonar indices a reading may carry (`SonarReading::index` is a `u8`).
+const INDICES: usize = 256;
+
+/// Settings of the store, from [`super::FusionParams`].
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub(crate) struct ArcParams {
+    /// A cell contradicts a reading when it lies this many σ_r(z) nearer
+    /// than the reading's range.
+    pub contradict_sigmas: f64,
+    /// cos of the largest angle, at the cell, between the two readings'
+    /// lines of sight for one to contradict the other's arc.
+    pub cos_within: f64,
+    /// Whether a reading with no echo contradicts (nothing echoed within
+    /// its window).
+    pub no_echo: bool,
+    /// Half-angle of the part of a cone that contradicts, radians.
+    pub half_rad: f64,
+    /// Readings kept.
+    pub max_heard: usize,
+    /// Arcs kept.
+    pub max_arcs: usize,
+}
+
+/// What one reading says is not there: no surface facing it inside its
+/// cone nearer than `reach_m`.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub(crate) struct Heard {
+    apex: (f64, f64),
+    /// Unit vector along the cone's axis.
+    axis: (f64, f64),
+    /// cos and sin of [`ArcParams::half_rad`].
+    cos_half: f64,
+    sin_half: f64,
+    range_m: f64,
+    reach_m: f64,
+    index: u8,
+}
+
+impl Heard {
+    /// What `reading`, taken by a sonar at `sensor` (its pose in the map),
+    /// says is not there; `None` for a reading that says nothing usable
+    /// (no echo when those do not count, a bad range, a reach of nothing).
+    pub(crate) fn new(
+        params: &ArcParams,
+        sonar: &SensorModelParams,
+        reading: &SonarReading,
+        sensor: &Pose2,
+    ) -> Option<Heard> {
+        let z = f64::from(reading.range_m);
+        if !z.is_finite() || z <= 0.0 {
+            return None;
+        }
+        if reading.status == SonarStatus::NoEcho && !params.no_echo {
+            return None;
+        }
+        let reach_m = z - params.contradict_sigmas * sonar.sigma_r_at(z);
+        let half_rad = params
+            .half_rad
+            .min(sonar.cone_half_angle_deg.to_radians())
+            .clamp(0.0, 1.5);
+        if reach_m <= 0.0 || half_rad <= 0.0 || !sensor.x_m.is_finite() || !sensor.y_m.is_finite() {
+            return None;
+        }
+        let (s, c) = sensor.theta_rad.sin_cos();
+        Some(Heard {
+            apex: (sensor.x_m, sensor.y_m),
+            axis: (c, s),
+            cos_half: half_rad.cos(),
+            sin_half: half_rad.sin(),
+            range_m: z,
+            reach_m,
+            index: reading.index,
+        })
+    }
+
+    /// True when this reading contradicts a surface at `p` heard from
+    /// `from`: `p` inside its cone nearer than its reach, seen from nearly
+    /// `from`'s direction (`cos_within`).
+    #[inline]
+    fn contradicts(&self, p: (f64, f64), from: (f64, f64), cos_within: f64) -> bool {
+        let (vx, vy) = (p.0 - self.apex.0, p.1 - self.apex.1);
+        let d_sq = vx * vx + vy * vy;
+        if d_sq >= self.reach_m * self.reach_m {
+            return false;
+        }
+        let along = vx * self.axis.0 + vy * self.axis.1;
+        if along <= 0.0 || along * along < self.cos_half * self.cos_half * d_sq {
+            return false;
+        }
+        let (ux, uy) = (p.0 - from.0, p.1 - from.1);
+        let u_sq = ux * ux + uy * uy;
+        let dot = ux * vx + uy * vy;
+        dot > 0.0 && dot * dot >= cos_within * cos_within * u_sq * d_sq
+    }
+
+    /// True when this reading's contradicting part (its cone out to its
+    /// reach) may come within `r` of `c` (a test that may say yes where
+    /// it does not: within `r` of both edges' half-planes and of the
+    /// disc).
+    #[inline]
+    fn may_reach(&self, c: (f64, f64), r: f64) -> bool {
+        let (wx, wy) = (c.0 - self.apex.0, c.1 - self.apex.1);
+        let far = self.reach_m + r;
+        if wx * wx + wy * wy >= far * far {
+            return false;
+        }
+        // Distances of `c` beyond the two edges (outward positive): the
+        // edge at ±half has the outward normal (∓sin, ±cos) rotated by the
+        // axis; along·sin(h) and across·cos(h) give both.
+        let along = wx * self.axis.0 + wy * self.axis.1;
+        let across = wy * self.axis.0 - wx * self.axis.1;
+        across.abs() * self.cos_half - along * self.sin_half <= r
+    }
+}
+
+/// True when two readings were taken from within a centimetre of each
+/// other along axes within [`SAME_AXIS_RAD`].
+fn same_place(a: (f64, f64), a_axis: (f64, f64), b: (f64, f64), b_axis: (f64, f64)) -> bool {
+    let (dx, dy) = (a.0 - b.0, a.1 - b.1);
+    dx * dx + dy * dy < 1e-4 && a_axis.0 * b_axis.0 + a_axis.1 * b_axis.1 > SAME_AXIS_RAD.cos()
+}
+
+/// The live cells of one accepted reading's arc (those that took its
+/// obstacle evidence and no reading contradicted since).
+#[derive(Clone, Debug)]
+struct Arc {
+    apex: (f64, f64),
+    /// Unit vector along the reading's axis, and its sonar's index.
+    axis: (f64, f64),
+    index: u8,
+    /// A disc holding every cell of the arc.
+    centre: (f64, f64),
+    radius_m: f64,
+    cells: Vec<CellIndex>,
+}
+
+/// The arc being written ([`ArcStore::begin`] … [`ArcStore::end`]).
+#[derive(Clone, Debug, Default)]
+struct Open {
+    arc: Option<Arc>,
+    /// Indices into `heard` of the readings that may contradict it.
+    against: Vec<usize>,
+}
+
+/// The bounded store of readings and arcs.
+#[derive(Clone, Debug)]
+pub(crate) struct ArcStore {
+    params: ArcParams,
+    /// A ring of the latest readings, `next` the slot the next one takes.
+    heard: Vec<Heard>,
+    next: usize,
+    /// Per sonar index, the slot of its latest reading.
+    last: Vec<Option<usize>>,
+    arcs: std::collections::VecDeque<Arc>,
+    open: Open,
+    cell_m: f64,
+}
+
+impl ArcStore {
+    pub(crate) fn new(params: ArcParams, cell_m: f64) -> ArcStore {
+        ArcStore {
+            params,
+            heard: Vec::new(),
+            next: 0,
+            last: vec![None; INDICES],
+            arcs: std::collections::VecDeque::new(),
+            open: Open::default(),
+            cell_m,
+        }
+    }
+
+    /// Starts the arc of a reading about to put obstacle evidence on the
+    /// cells of `cone` by `model`: picks the stored readings that may
+    /// contradict some of it.
+    pub(crate) fn begin(&mut self, cone: &Cone, model: &ReadingModel, index: u8) {
+        let apex = (cone.apex_x_m, cone.apex_y_m);
+        let (s, c) = cone.axis_rad.sin_cos();
+        let z = model.z_m();
+        let centre = (apex.0 + z * c, apex.1 + z * s);
+        let cos_h = cone.half_angle_rad.cos();
+        // The farthest a cell of the arc (centre between the free part's
+        // end and the reach, inside the half-angle) lies from `centre`,
+        // plus half a cell diagonal.
+        let far = |rho: f64| (rho * rho + z * z - 2.0 * rho * z * cos_h).max(0.0).sqrt();
+        let radius_m = far(model.free_end_m().max(0.0)).max(far(model.reach_m())) + self.cell_m;
+        self.open.against.clear();
+        // A reading looks at some cell of the arc from within the allowed
+        // angle of the arc's own line of sight only if it looks at the
+        // centre from within that angle plus how much the lines of sight
+        // to the disc's cells can turn, seen from either apex.
+        let within = self.params.cos_within.clamp(-1.0, 1.0).acos();
+        let turn = |dist: f64| {
+            if dist > radius_m {
+                (radius_m / dist).asin()
+            } else {
+                std::f64::consts::PI
+            }
+        };
+        let (ax, ay) = (centre.0 - apex.0, centre.1 - apex.1);
+        let turn_a = turn(ax.hypot(ay));
+        for (k, h) in self.heard.iter().enumerate() {
+            if !h.may_reach(centre, radius_m) {
+                continue;
+            }
+            let (bx, by) = (centre.0 - h.apex.0, centre.1 - h.apex.1);
+            let bound = within + turn_a + turn(bx.hypot(by));
+            if bound < std::f64::consts::PI {
+                let angle = (ax * by - ay * bx).atan2(ax * bx + ay * by).abs();
+                if angle > bound {
+                    continue;
+                }
+            }
+            self.open.against.push(k);
+        }
+        self.open.arc = Some(Arc {
+            apex,
+            axis: (c, s),
+            index,
+            centre,
+            radius_m,
+            cells: Vec::new(),
+        });
+    }
+
+    /// True when cell `c` of the open arc may take obstacle evidence: no
+    /// stored reading contradicts it. Without an open arc, every cell may.
+    pub(crate) fn allows(&self, c: CellIndex) -> bool {
+        let Some(arc) = &self.open.arc else {
+            return true;
+        };
+        let p = self.centre_of(c);
+        let cw = self.params.cos_within;
+        !self.open.against.iter().any(|&k| {
+            self.heard
+                .get(k)
+                .is_some_and(|h| h.contradicts(p, arc.apex, cw))
+        })
+    }
+
+    /// Records that cell `c` took the open arc's obstacle evidence.
+    pub(crate) fn took(&mut self, c: CellIndex) {
+        if let Some(arc) = &mut self.open.arc {
+            arc.cells.push(c);
+        }
+    }
+
+    /// Closes the open arc and stores it (an arc with no cell is dropped):
+    /// merged into a stored arc of the same sonar from the same place (a
+    /// robot standing still hears one surface again and again), else as a
+    /// new one.
+    pub(crate) fn end(&mut self) {
+        self.open.against.clear();
+        let Some(arc) = self.open.arc.take() else {
+            return;
+        };
+        if arc.cells.is_empty() {
+            return;
+        }
+        let same = self
+            .arcs
+            .iter_mut()
+            .find(|a| a.index == arc.index && same_place(a.apex, a.axis, arc.apex, arc.axis));
+        if let Some(old) = same {
+            old.cells.extend_from_slice(&arc.cells);
+            old.cells.sort_unstable();
+            old.cells.dedup();
+            // A disc round the new centre that holds both discs.
+            let shift = (old.centre.0 - arc.centre.0).hypot(old.centre.1 - arc.centre.1);
+            old.radius_m = arc.radius_m.max(old.radius_m + shift);
+            old.centre = arc.centre;
+            return;
+        }
+        if self.arcs.len() >= self.params.max_arcs.max(1) {
+            self.arcs.pop_front();
+        }
+        self.arcs.push_back(arc);
+    }
+
+    /// What reading `h` says about the stored arcs: each live cell it
+    /// contradicts loses the sonar's evidence in m_f (down to what m_l
+    /// holds there, at most unknown; never a cell m_l holds occupied) and
+    /// leaves its arc. Then `h` is stored. Returns the cells lowered.
+    pub(crate) fn heard(
+        &mut self,
+        h: Heard,
+        fused: &mut OccupancyGrid,
+        laser: &OccupancyGrid,
+    ) -> u64 {
+        let mut lowered = 0;
+        let cw = self.params.cos_within;
+        let cell_m = self.cell_m;
+        let centre_of = |c: CellIndex| {
+            (
+                (f64::from(c.ix) + 0.5) * cell_m,
+                (f64::from(c.iy) + 0.5) * cell_m,
+            )
+        };
+        let mut mf = GridWriter::new(fused);
+        for arc in &mut self.arcs {
+            if !h.may_reach(arc.centre, arc.radius_m) {
+                continue;
+            }
+            let from = arc.apex;
+            arc.cells.retain(|&c| {
+                if !h.contradicts(centre_of(c), from, cw) {
+                    return true;
+                }
+                if laser.occupancy(c) != Occupancy::Occupied {
+                    let f = mf.get(c);
+                    let target = f.min(i32::from(laser.units(c)).max(0));
+                    if target < f {
+                        mf.add(c, (target - f).max(i32::from(i16::MIN)) as i16);
+                        lowered += 1;
+                    }
+                }
+                false
+            });
+        }
+        self.arcs.retain(|a| !a.cells.is_empty());
+        self.store(h);
+        lowered
+    }
+
+    /// Stores `h`: in place of the same sonar's latest reading when taken
+    /// from the same place (within a centimetre and half a degree) with a
+    /// range that agrees within the contradiction margin (keeping the
+    /// shorter: repeated noisy readings must not contradict more than one
+    /// does), else in the ring's next slot.
+    fn store(&mut self, h: Heard) {
+        let cap = self.params.max_heard.max(1);
+        if let Some(Some(k)) = self.last.get(usize::from(h.index)) {
+            if let Some(old) = self.heard.get_mut(*k) {
+                let same_place =
+                    old.index == h.index && same_place(old.apex, old.axis, h.apex, h.axis);
+                let margin = h.range_m - h.reach_m;
+                if same_place && (old.range_m - h.range_m).abs() <= margin {
+                    if h.range_m < old.range_m {
+                        *old = h;
+                    }
+                    return;
+                }
+            }
+        }
+        let slot = if self.heard.len() < cap {
+            self.heard.push(h);
+            self.heard.len() - 1
+        } else {
+            let slot = self.next % cap;
+            if let Some(old) = self.heard.get(slot) {
+                let i = usize::from(old.index);
+                if self.last.get(i).copied().flatten() == Some(slot) {
+                    self.last[i] = None;
+                }
+            }
+            self.heard[slot] = h;
+            slot
+        };
+        self.next = (slot + 1) % cap;
+        if let Some(l) = self.last.get_mut(usize::from(h.index)) {
+            *l = Some(slot);
+        }
+    }
+
+    pub(crate) fn params(&self) -> &ArcParams {
+        &self.params
+    }
+
+    fn centre_of(&self, c: CellIndex) -> (f64, f64) {
+        (
+            (f64::from(c.ix) + 0.5) * self.cell_m,
+            (f64::from(c.iy) + 0.5) * self.cell_m,
+        )
+    }
+
+    /// Readings and arcs stored, and live arc cells (for tests and logs).
+    #[cfg(test)]
+    pub(crate) fn sizes(&self) -> (usize, usize, usize) {
+        let cells = self.arcs.iter().map(|a| a.cells.len()).sum();
+        (self.heard.len(), self.arcs.len(), cells)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::hal::sample::Stamp;
+
+    fn params() -> ArcParams {
+        ArcParams {
+            contradict_sigmas: 3.0,
+            cos_within: 30f64.to_radians().cos(),
+            no_echo: true,
+            half_rad: 12f64.to_radians(),
+            max_heard: 8,
+            max_arcs: 4,
+        }
+    }
+
+    fn reading(index: u8, range_m: f32, status: SonarStatus) -> SonarReading {
+        SonarReading {
+            stamp: Stamp::ZERO,
+            index,
+            mount: Pose2::new(0.0, 0.0, 0.0),
+            range_m,
+            status,
+        }
+    }
+
+    fn heard(at: Pose2, range_m: f32, status: SonarStatus) -> Heard {
+        Heard::new(
+            &params(),
+            &SensorModelParams::sonar(),
+            &reading(0, range_m, status),
+            &at,
+        )
+        .expect("a usable reading")
+    }
+
+    #[test]
+    fn a_reading_contradicts_only_what_it_would_have_heard() {
+        // A sonar at the origin looking along +x reads 3 m (σ_r 0.055 m,
+        // so its reach is 2.835 m); an arc heard from (0, -0.5).
+        let h = heard(Pose2::new(0.0, 0.0, 0.0), 3.0, SonarStatus::Echo);
+        let from = (0.0, -0.5);
+        let cw = params().cos_within;
+        assert!(h.contradicts((2.0, 0.0), from, cw), "inside, nearer");
+        assert!(!h.contradicts((2.9, 0.0), from, cw), "within the margin");
+        // 14° off the axis: outside the inner 12°.
+        let a = 14f64.to_radians();
+        assert!(!h.contradicts((2.0 * a.cos(), 2.0 * a.sin()), (0.0, 0.0), cw));
+        // Looked at from 90° away: the surface need not face this sonar.
+        assert!(!h.contradicts((2.0, 0.0), (2.0, -2.0), cw));
+        // Behind the sonar.
+        assert!(!h.contradicts((-2.0, 0.0), (-2.0, -0.5), cw));
+        // No echo: nothing within its window.
+        let n = heard(Pose2::new(0.0, 0.0, 0.0), 5.0, SonarStatus::NoEcho);
+        assert!(n.contradicts((4.5, 0.0), (0.0, 0.3), cw));
+        let mut p = params();
+        p.no_echo = false;
+        let r = reading(0, 5.0, SonarStatus::NoEcho);
+        let none = Heard::new(&p, &SensorModelParams::sonar(), &r, &Pose2::default());
+        assert_eq!(none, None, "no-echo readings switched off");
+    }
+
+    #[test]
+    fn repeated_readings_from_one_place_are_stored_once() {
+        let mut store = ArcStore::new(params(), 0.05);
+        let grid = crate::mapping::GridParams::default();
+        let (mut f, l) = (OccupancyGrid::new(&grid), OccupancyGrid::new(&grid));
+        for k in 0..20 {
+            let z = 3.0 + 0.01 * (k % 3) as f32;
+            store.heard(
+                heard(Pose2::new(1.0, 1.0, 0.3), z, SonarStatus::Echo),
+                &mut f,
+                &l,
+            );
+        }
+        assert_eq!(store.sizes().0, 1, "one place, one reading");
+        for k in 0..20 {
+            let at = Pose2::new(1.0 + 0.1 * f64::from(k), 1.0, 0.3);
+            store.heard(heard(at, 3.0, SonarStatus::Echo), &mut f, &l);
+        }
+        assert_eq!(store.sizes().0, 8, "bounded by max_heard");
+    }
+}
