@@ -168,16 +168,16 @@ fn check(name: &str, material_floor: Option<f64>, precision_cost: f64, stray_sha
     }
 }
 
-// The worlds with glass or low obstacles pay for them in precision: a
-// sonar heard from one or two places draws its whole arc, and the robot
-// that explores with an 8 m laser passes them at 3-5 m (`docs/mapping.md`,
-// "Sonar in m_f").
+// The worlds with glass or low obstacles once paid for them in precision
+// (a sonar heard from one or two places drew its whole arc); the stored
+// arcs, resolved against the other readings (`docs/mapping.md`, "Sonar in
+// m_f"), keep little of that. Figures before them in brackets.
 
 #[test]
 fn fused_default() {
-    // Glass 1.0, low 1.0 on seeds 1-3; precision 0.869-0.878 (m_l 1.0),
-    // stray 638/1247-695/1302 (0.51-0.53).
-    check("default", Some(0.9), 0.16, 0.6);
+    // Glass 1.0, low 1.0 on seeds 1-3; precision 0.974-0.990 (0.871-0.895)
+    // against m_l's 1.0, stray 47/567-117/691 (0.08-0.17; was 0.48-0.53).
+    check("default", Some(0.95), 0.05, 0.25);
 }
 
 #[test]
@@ -185,8 +185,8 @@ fn fused_long_corridor_open() {
     // The glass at the far end is 45 m from the start: the pose drifts
     // along the corridor (rms 0.03-0.06 m), so walls and glass land off
     // their true place in both maps (a matching limit, not a sonar one):
-    // the glass is not asserted. Precision 0.927-0.979 against m_l's
-    // 0.937-0.987 (at most 0.010 lower); stray 6/211-69/296 (0.03-0.23).
+    // the glass is not asserted. Precision 0.943-0.963 against m_l's
+    // 0.951-0.976 (at most 0.014 lower); stray 37/198-82/263 (0.19-0.31).
     check("long-corridor-open", None, 0.03, 0.35);
 }
 
@@ -198,16 +198,18 @@ fn fused_featureless_corridor() {
 
 #[test]
 fn fused_hall_pillars() {
-    // Low 1.0; precision 0.849-0.884 (m_l 1.0): arcs of the pillars'
-    // corners and of the low box; stray 663/865-895/1072 (0.77-0.83).
-    check("hall-pillars", Some(0.9), 0.18, 0.9);
+    // Low 1.0; precision 0.992-1.000 (0.859-0.902: arcs of the pillars'
+    // corners and of the low box) against m_l's 1.0; stray 2/130-40/228
+    // (0.02-0.18; was 0.73-0.80).
+    check("hall-pillars", Some(0.95), 0.04, 0.3);
 }
 
 #[test]
 fn fused_offices() {
-    // Glass 1.0, low 0.93-1.0; precision 0.900-0.915 (m_l 1.0); stray
-    // 701/1027-811/1093 (0.68-0.74).
-    check("offices", Some(0.9), 0.12, 0.8);
+    // Glass 1.0, low 0.970-0.984 (1.0); precision 0.994-0.997
+    // (0.908-0.933) against m_l's 1.0; stray 23/262-43/314 (0.09-0.14;
+    // was 0.64-0.69).
+    check("offices", Some(0.95), 0.03, 0.25);
 }
 
 #[test]
@@ -219,9 +221,9 @@ fn fused_ring() {
 
 #[test]
 fn fused_dead_end_glass() {
-    // Glass 1.0; precision 0.979-0.992 (m_l 1.0); stray 22/156-64/262
-    // (0.14-0.24).
-    check("dead-end-glass", Some(0.9), 0.04, 0.35);
+    // Glass 1.0; precision 0.994-1.000 (0.998) against m_l's 1.0; stray
+    // 0/148-18/219 (0-0.08).
+    check("dead-end-glass", Some(0.95), 0.02, 0.2);
 }
 
 #[test]
@@ -246,9 +248,9 @@ fn fused_t_junction() {
 
 #[test]
 fn fused_people() {
-    // Precision 0.878-0.917 against m_l's 0.884-0.929 (people walking
-    // through both maps); 5-72 sonar-only cells, most of them people who
-    // walked on (31/35, 69/72): not asserted (1.0).
+    // Precision 0.959-0.977 against m_l's 0.956-0.975 (people walking
+    // through both maps); 3-5 sonar-only cells (10-35 before the stored
+    // arcs), most of them people who walked on: not asserted (1.0).
     check("people", Some(0.9), 0.03, 1.0);
 }
 
