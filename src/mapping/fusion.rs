@@ -1827,6 +1827,64 @@ mod arc_tests {
         (stray, faces, on_tables)
     }
 
+    /// A person the laser does not see (below its plane, or between two
+    /// scans) stands 2 m ahead of a robot for three sweeps, then walks
+    /// off; the robot, standing still, scans and pings once more. Returns
+    /// m_f's occupied cells within 0.3 m of where the person stood, while
+    /// there and after.
+    fn person_walks_off(config: MapperConfig) -> (usize, usize) {
+        let room = rect(0.0, 0.0, 12.0, 9.0, true);
+        let mut with_person = rect(0.0, 0.0, 12.0, 9.0, true);
+        with_person.extend(rect(4.0, 4.3, 4.3, 4.7, false));
+        let pose = Pose2::new(2.0, 4.5, 0.0);
+        let mut m = Mapper::new(config);
+        let near = |m: &Mapper| {
+            let f = m.fused_map();
+            let mut n = 0;
+            f.for_each_known(|c, u| {
+                let p = f.cell_center(c);
+                let d = (p.0 - 4.15).hypot(p.1 - 4.5);
+                if d <= 0.3 && f.classify_units(u) == Occupancy::Occupied {
+                    n += 1;
+                }
+            });
+            n
+        };
+        let mut there = 0;
+        for k in 0..4u64 {
+            let world = if k < 3 { &with_person } else { &room };
+            let t = 0.25 * k as f64;
+            let sc = scan_with(
+                &room,
+                &pose,
+                Pose2::new(0.1, 0.0, 0.0),
+                8.18,
+                Stamp::from_secs_f64(t),
+                |_, r| (r as f32, BeamStatus::Valid),
+            );
+            m.integrate_laser(&sc, &pose);
+            let sw = sweep(world, &pose, Stamp::from_secs_f64(t + 0.05));
+            m.integrate_sonar(&sw, &pose, Some(&sc));
+            if k == 2 {
+                there = near(&m);
+            }
+        }
+        (there, near(&m))
+    }
+
+    #[test]
+    fn a_person_only_the_sonar_heard_leaves_m_f_when_the_sonar_hears_past() {
+        let (there, after) = person_walks_off(MapperConfig::default());
+        assert!(there > 0, "the person is in m_f while there");
+        assert_eq!(after, 0, "one sweep past the person clears it");
+        // Without the store, the agreeing sonars' carving lowers it by
+        // Eq. 2's free part only, which one sweep does not undo.
+        let mut off = MapperConfig::default();
+        off.fusion.sonar_arcs = false;
+        let (there, after) = person_walks_off(off);
+        assert!(there > 0 && after > 0, "{there} {after}");
+    }
+
     #[test]
     fn stored_arcs_keep_the_tables_and_drop_what_their_arcs_drew_between() {
         let mut off = MapperConfig::default();

@@ -14,6 +14,8 @@
 //! - [`sensor_model`]: Eq. 2 with its per-sensor parameters.
 //! - [`update`]: one reading to per-cell increments.
 //! - [`fusion`]: [`Mapper`], the two maps and Eq. 8.
+//! - `arcs`: the sonar readings and arcs m_f keeps to resolve each arc
+//!   against the others (`docs/mapping.md`, "Sonar in m_f").
 
 mod arcs;
 mod beam;
