@@ -571,6 +571,11 @@ fn wide_config() -> MapperConfig {
     // works on what is already there, so there order matters by design:
     // `a_beam_with_no_return_takes_back_a_person_who_walked_off_but_frees_nothing`).
     c.laser.no_return_retract_m = 0.0;
+    // Nor the stored sonar arcs: a reading that contradicts a stored arc
+    // lowers what is there, all the sonar's evidence on the cell, so there
+    // too the order matters by design
+    // (`mapping::fusion::arc_tests` in the library tests what they do).
+    c.fusion.sonar_arcs = false;
     c
 }
 
