@@ -566,6 +566,75 @@ impl ScanMatcher {
         Some(found)
     }
 
+    /// The match again without the points the last scan `v` saw through
+    /// at the matched pose (by more than `margin_m`), in the narrowest
+    /// window round it, the motion model as before; kept unless it is poor.
+    /// Nothing changes when no point is news, or more than a third is (then
+    /// the pose, not the world, is what is off).
+    #[allow(clippy::too_many_arguments)]
+    fn without_news(
+        &self,
+        v: &LastView,
+        margin_m: f64,
+        pred: &Prediction,
+        points: &[(f64, f64)],
+        normals: &[Option<(f64, f64)>],
+        buf: &mut CoveredBuf,
+        outcome: &mut MatchOutcome,
+    ) {
+        let cfg = &self.config;
+        let at = outcome.pose;
+        let keep: Vec<bool> = points
+            .iter()
+            .map(|&(x, y)| {
+                let (wx, wy) = at.transform_point(x, y);
+                !v.saw_through(wx, wy, margin_m)
+            })
+            .collect();
+        let gone = keep.iter().filter(|k| !**k).count();
+        if gone == 0 || (gone as f64) > DYNAMIC_MAX_SHARE * keep.len() as f64 {
+            return;
+        }
+        let (pts, nrm): (Vec<_>, Vec<_>) = points
+            .iter()
+            .zip(normals)
+            .zip(&keep)
+            .filter(|(_, k)| **k)
+            .map(|((p, n), _)| (*p, *n))
+            .unzip();
+        let window = Window {
+            xy_m: cfg.window_min_xy_m,
+            theta_rad: cfg.window_min_theta_deg.to_radians(),
+            centre: Some(at),
+        };
+        self.cover(&at, window.xy_m, &pts, &nrm, &mut buf.0, &mut buf.1);
+        if buf.0.len() < cfg.min_points {
+            return;
+        }
+        let prior = Prior {
+            mean: pred.pose,
+            sigma_xy_m: pred.sigma_xy_m,
+            sigma_theta_rad: pred.sigma_theta_rad,
+        };
+        let found = search::search(
+            &self.map,
+            &buf.0,
+            &buf.1,
+            &prior,
+            &window,
+            &cfg.search_params(),
+        );
+        if found.quality < cfg.min_quality {
+            return;
+        }
+        outcome.pose = found.pose;
+        outcome.quality = found.quality;
+        outcome.points = buf.0.len();
+        outcome.information = found.information;
+        outcome.constraint =
+            Constraint::of(&found.information, pred.sigma_xy_m, pred.sigma_theta_rad);
+    }
+
     /// Whether `window` is wide: more than twice the narrowest on an axis
     /// (the prediction is weak).
     fn is_wide(&self, window: &Window) -> bool {
@@ -747,10 +816,10 @@ impl ScanMatcher {
             }
         }
         // Points where the last scan's beams went on past them: something
-        // that was not there 0.2 s ago, a person walking. Only while the
-        // last scan is that recent and the prediction narrow (a scan seconds
-        // or a metre away, or a wide window, would put the test's place
-        // off by more than its margin).
+        // that was not there 0.2 s ago, a person walking. Judged at the
+        // matched pose (at the prediction, a frozen encoder would make the
+        // scan's true disagreement look like news and take it away), only
+        // while the last scan is that recent and the prediction narrow.
         let view = self.last_view.take();
         let margin = self.config.dynamic_margin_m;
         let moving = view.as_ref().filter(|v| {
@@ -759,24 +828,6 @@ impl ScanMatcher {
                 && scan.stamp.secs_since(v.stamp) <= self.config.dynamic_max_gap_s
                 && !self.is_wide(&self.window_of(&pred))
         });
-        if let Some(v) = moving {
-            let keep: Vec<bool> = points
-                .iter()
-                .map(|&(x, y)| {
-                    let (wx, wy) = pred.pose.transform_point(x, y);
-                    !v.saw_through(wx, wy, margin)
-                })
-                .collect();
-            let gone = keep.iter().filter(|k| !**k).count();
-            // Most of the scan new means the prediction is off, not the
-            // world: then nothing goes.
-            if (gone as f64) <= DYNAMIC_MAX_SHARE * keep.len() as f64 {
-                let mut k = keep.iter();
-                points.retain(|_| k.next().copied().unwrap_or(true));
-                let mut k = keep.iter();
-                normals.retain(|_| k.next().copied().unwrap_or(true));
-            }
-        }
         let window = self.window_of(&pred);
         let mut buf = (
             std::mem::take(&mut self.covered),
@@ -884,6 +935,9 @@ impl ScanMatcher {
                     }
                 }
             }
+        }
+        if let (Some(v), MatchStatus::Matched) = (moving, outcome.status) {
+            self.without_news(v, margin, &pred, &points, &normals, &mut buf, &mut outcome);
         }
         let cfg = &self.config;
         let pose = outcome.pose;
