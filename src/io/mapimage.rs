@@ -67,22 +67,26 @@ impl PngLayout {
         trajectory: &[Pose2],
         trace: Option<&PathTrace>,
     ) -> PngLayout {
-        let mut rect = map.bounds().unwrap_or(CellRect {
-            min: CellIndex::new(0, 0),
-            max: CellIndex::new(0, 0),
-        });
-        // The trajectory is always in the picture; the origin when it lies
-        // near what was mapped (at most half the picture's long side away,
-        // so it at most doubles it). A log in an odometry frame whose zero
-        // lies hundreds of metres off would otherwise be a picture of empty
-        // space with the building in a corner; the strip then says so.
+        let mut known = map.bounds();
+        let mut add = |r: CellRect| known = Some(known.map_or(r, |k| k.union(&r)));
         for p in trajectory {
             let c = map.cell_of(p.x_m, p.y_m);
-            rect = rect.union(&CellRect { min: c, max: c });
+            add(CellRect { min: c, max: c });
         }
         if let Some(b) = trace.and_then(|t| t.bounds) {
-            rect = rect.union(&b);
+            add(b);
         }
+        // Nothing known and no path: the origin alone.
+        let origin = CellRect {
+            min: CellIndex::new(0, 0),
+            max: CellIndex::new(0, 0),
+        };
+        let mut rect = known.unwrap_or(origin);
+        // The map and the trajectory are always in the picture; the origin
+        // when it lies near them (at most half the picture's long side
+        // away). A log in an odometry frame whose zero lies hundreds of
+        // metres off would otherwise be a picture of empty space with the
+        // building in a corner; the strip then says so.
         let reach = rect.width().max(rect.height()) as i64 / 2;
         let off = |v: i32, lo: i32, hi: i32| {
             (i64::from(lo) - i64::from(v))
@@ -92,11 +96,7 @@ impl PngLayout {
         let shows_origin =
             off(0, rect.min.ix, rect.max.ix).max(off(0, rect.min.iy, rect.max.iy)) <= reach;
         if shows_origin {
-            let origin = CellIndex::new(0, 0);
-            rect = rect.union(&CellRect {
-                min: origin,
-                max: origin,
-            });
+            rect = rect.union(&origin);
         }
         let long = rect.width().max(rect.height()).max(1);
         let scale = (TARGET_LONG_SIDE_PX / long).clamp(1, MAX_SCALE);
@@ -554,5 +554,13 @@ mod tests {
         let l = PngLayout::of(&g, &[Pose2::new(505.0, 2.0, 0.0)]);
         assert!(!l.shows_origin);
         assert_eq!((l.rect.width(), l.rect.height()), (400, 100));
+        // Nothing mapped yet, the robot 500 m out: the picture is the path.
+        let empty = OccupancyGrid::new(&GridParams::default());
+        let l = PngLayout::of(
+            &empty,
+            &[Pose2::new(500.0, 0.0, 0.0), Pose2::new(502.0, 1.0, 0.0)],
+        );
+        assert!(!l.shows_origin);
+        assert!(l.rect.width() <= 41, "{:?}", l.rect);
     }
 }

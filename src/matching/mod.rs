@@ -906,7 +906,7 @@ impl ScanMatcher {
                     // seconds (a wide window) is not, so there only the
                     // floor makes a match poor.
                     let guess_weak = chosen.source == PredictionSource::ConstantVelocity
-                        && self.is_wide(&searched);
+                        && self.is_wide(&self.window_of(&chosen));
                     let poor = if guess_weak {
                         self.config.min_quality
                     } else {
@@ -958,6 +958,9 @@ impl ScanMatcher {
                 let below = -cfg.insert_skip_free_nats;
                 world.retain(|&(x, y)| !seen_free(x, y, cfg.cell_size_m, below));
             }
+            // News stays out of the local map also where the re-match
+            // stood down: a scan placed wrongly would otherwise write its
+            // contradiction of the last scan into it (docs/mapping.md).
             if let Some(v) = moving {
                 world.retain(|&(x, y)| !v.saw_through(x, y, margin));
             }
@@ -968,7 +971,10 @@ impl ScanMatcher {
             self.last_inserted_odom = odom;
             outcome.inserted = true;
         }
-        self.last_view = Some(LastView::of(scan, &pose));
+        // A scan not matched stands at the prediction: its beams would
+        // judge the next scan from a pose that may be wrong.
+        self.last_view = matches!(outcome.status, MatchStatus::Matched | MatchStatus::NoMap)
+            .then(|| LastView::of(scan, &pose));
         self.before = self.last;
         self.last = Some((scan.stamp, pose));
         self.points = points;
@@ -1088,10 +1094,13 @@ impl LastView {
     fn saw_through(&self, x: f64, y: f64, margin_m: f64) -> bool {
         let (lx, ly) = self.laser.inverse().transform_point(x, y);
         let r = lx.hypot(ly);
-        if self.angle_increment_rad == 0.0 {
+        let k = ((ly.atan2(lx) - self.angle_min_rad) / self.angle_increment_rad).round();
+        // A degenerate increment (0, tiny, NaN) or a bearing outside the
+        // scan: no beam went there.
+        if !(k.is_finite() && (0.0..self.reach_m.len() as f64).contains(&k)) {
             return false;
         }
-        let k = ((ly.atan2(lx) - self.angle_min_rad) / self.angle_increment_rad).round() as i64;
+        let k = k as i64;
         (k - 1..=k + 1).all(|j| {
             usize::try_from(j)
                 .ok()
@@ -1437,6 +1446,32 @@ mod tests {
         assert_eq!(late.points, without.points);
         assert_eq!(with.status, MatchStatus::Matched);
         assert!(with.pose.between(&without.pose).x_m.abs() < 0.02);
+    }
+
+    /// A scan with a degenerate beam spacing (0, tiny, NaN) says no beam
+    /// went anywhere, and never overflows the beam index.
+    #[test]
+    fn a_last_view_with_a_degenerate_beam_spacing_saw_through_nothing() {
+        for inc in [0.0, 1e-30, -1e-30, f64::NAN, f64::INFINITY] {
+            let v = LastView {
+                stamp: Stamp::from_secs_f64(0.0),
+                laser: Pose2::IDENTITY,
+                angle_min_rad: -1.5,
+                angle_increment_rad: inc,
+                reach_m: vec![30.0; 361],
+            };
+            assert!(!v.saw_through(1.0, 0.5, 0.3), "{inc}");
+        }
+        let ok = LastView {
+            stamp: Stamp::from_secs_f64(0.0),
+            laser: Pose2::IDENTITY,
+            angle_min_rad: -std::f64::consts::FRAC_PI_2,
+            angle_increment_rad: std::f64::consts::PI / 360.0,
+            reach_m: vec![30.0; 361],
+        };
+        assert!(ok.saw_through(1.0, 0.5, 0.3));
+        // Behind the scanner: outside its beams.
+        assert!(!ok.saw_through(-1.0, 0.0, 0.3));
     }
 
     /// A scan of the square room 6 m across around the origin, taken from
