@@ -616,13 +616,17 @@ impl ScanMatcher {
             sigma_xy_m: pred.sigma_xy_m,
             sigma_theta_rad: pred.sigma_theta_rad,
         };
-        let found = search::search(
+        // Refined from the pose found with them: a few points left out do
+        // not move the basin, and a second grid search would double the
+        // match's cost wherever someone walks.
+        let found = search::polish(
             &self.map,
             &buf.0,
             &buf.1,
             &prior,
             &window,
             &cfg.search_params(),
+            at,
         );
         if found.quality < cfg.min_quality {
             return;

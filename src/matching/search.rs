@@ -379,6 +379,26 @@ pub fn grid_search(
     }
 }
 
+/// The refinement alone from `start` (no grid search): for a pose already
+/// in its basin, with a few of the points it was found with left out.
+pub fn polish(
+    map: &LocalMap,
+    points_m: &[(f64, f64)],
+    normals_m: &[Option<(f64, f64)>],
+    prior: &Prior,
+    window: &Window,
+    p: &SearchParams,
+    start: Pose2,
+) -> Found {
+    let grid = GridSearch {
+        modes: Vec::new(),
+        dtheta: angle_step(points_m, map.cell_m(), p),
+        blocks_opened: 0,
+        blocks_total: 0,
+    };
+    refine_from(map, points_m, normals_m, prior, window, p, &grid, start)
+}
+
 /// The refinement of a grid optimum `start` of `grid` (sub-cell, sub-step),
 /// with the scan's information and the report.
 #[allow(clippy::too_many_arguments)]
