@@ -194,19 +194,21 @@ struct Kept {
     near_k: i32,
     near_ab: i32,
     list: Vec<(f32, u32, i32, i32, i32)>,
+    /// The worst kept score once `max` are kept (−∞ before): a score not
+    /// above it changes nothing, so the hot loop asks only this.
+    floor: f32,
 }
 
 impl Kept {
     /// The score a block's bound must beat to be opened.
     fn threshold(&self) -> f32 {
-        if self.list.len() < self.max {
-            f32::NEG_INFINITY
-        } else {
-            self.list.iter().map(|e| e.0).fold(f32::INFINITY, f32::min)
-        }
+        self.floor
     }
 
     fn offer(&mut self, score: f32, ai: u32, k: i32, a: i32, b: i32) {
+        if score <= self.floor {
+            return;
+        }
         let near = self.list.iter().position(|e| {
             (e.2 - k).abs() <= self.near_k
                 && (e.3 - a).abs() <= self.near_ab
@@ -229,6 +231,9 @@ impl Kept {
             if score > e.0 {
                 *e = (score, ai, k, a, b);
             }
+        }
+        if self.list.len() >= self.max {
+            self.floor = self.list.iter().map(|e| e.0).fold(f32::INFINITY, f32::min);
         }
     }
 }
@@ -330,6 +335,7 @@ pub fn grid_search(
         near_k: (distinct.theta_rad / dtheta).ceil() as i32,
         near_ab: (distinct.xy_m / cell).ceil() as i32,
         list: Vec::new(),
+        floor: f32::NEG_INFINITY,
     };
     let mut opened = 0;
     for &(bound, ai, a0, b0) in &cands {
