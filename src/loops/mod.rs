@@ -1417,17 +1417,23 @@ mod tests {
         assert_eq!(b.stats().loops_accepted, 2);
     }
 
-    #[test]
-    fn an_inconsistent_graph_is_not_restored() {
+    /// Loop closure on, the front end driven through the test world's
+    /// first 40 scans, and the graph state it handed over.
+    fn state_after_40_scans() -> (LoopsConfig, GraphState) {
         let cfg = LoopsConfig {
             enabled: true,
             ..LoopsConfig::default()
         };
-        let w = world();
         let mut a = front(&cfg);
-        drive(&mut a, &w, 0..40);
+        drive(&mut a, &world(), 0..40);
         let mut g = GraphState::default();
         g.apply(&a.take_delta().expect("kept"));
+        (cfg, g)
+    }
+
+    #[test]
+    fn an_inconsistent_graph_is_not_restored() {
+        let (cfg, g) = state_after_40_scans();
         let mut bad = g.clone();
         bad.sweeps.push(KeptSweep {
             node: bad.nodes.len(),
@@ -1443,15 +1449,7 @@ mod tests {
 
     #[test]
     fn nodes_not_yet_searched_when_the_state_was_taken_are_searched_after_the_restore() {
-        let cfg = LoopsConfig {
-            enabled: true,
-            ..LoopsConfig::default()
-        };
-        let w = world();
-        let mut a = front(&cfg);
-        drive(&mut a, &w, 0..40);
-        let mut g = GraphState::default();
-        g.apply(&a.take_delta().expect("kept"));
+        let (cfg, mut g) = state_after_40_scans();
         let n = g.nodes.len();
         g.searched = 3;
         let mut b = front(&cfg);

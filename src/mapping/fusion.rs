@@ -1582,7 +1582,12 @@ mod tests {
 
     /// As [`sweep`], but a ray that meets its first surface more than 60°
     /// from the surface's normal glances off (no echo from it).
-    fn glancing_sweep(world: &[Seg], robot: &Pose2, max_m: f32, stamp: Stamp) -> SonarSweep {
+    pub(super) fn glancing_sweep(
+        world: &[Seg],
+        robot: &Pose2,
+        max_m: f32,
+        stamp: Stamp,
+    ) -> SonarSweep {
         ring_sweep(robot, max_m, stamp, |o, d| {
             let (t, seg) = world
                 .iter()
@@ -1733,7 +1738,7 @@ mod arc_tests {
     //! the default world's lab tables: heard from its doorway only.
 
     use super::*;
-    use crate::mapping::segworld::{rect, ring_sweep, scan_with, Seg};
+    use crate::mapping::segworld::{rect, scan_with, Seg};
     use std::f64::consts::PI;
 
     /// The distance from `p` to segment `s`.
@@ -1747,19 +1752,7 @@ mod arc_tests {
     /// A sweep in which a ray meeting its first surface more than 60° from
     /// the surface's normal hears nothing (as the simulator's sonar).
     fn sweep(world: &[Seg], robot: &Pose2, stamp: Stamp) -> SonarSweep {
-        ring_sweep(robot, 5.0, stamp, |o, d| {
-            let (t, seg) = world
-                .iter()
-                .filter_map(|w| {
-                    crate::hal::world::ray_hit(o, d, w.a, w.b)
-                        .filter(|&t| t > 1e-9)
-                        .map(|t| (t, w))
-                })
-                .min_by(|x, y| x.0.total_cmp(&y.0))?;
-            let e = (seg.b.0 - seg.a.0, seg.b.1 - seg.a.1);
-            let sin_inc = ((d.0 * e.0 + d.1 * e.1) / e.0.hypot(e.1)).abs();
-            (sin_inc <= 60f64.to_radians().sin()).then_some(t)
-        })
+        super::tests::glancing_sweep(world, robot, 5.0, stamp)
     }
 
     /// A 12 m × 9 m room, two low tables 1.8 m apart that only the sonar
