@@ -5,13 +5,12 @@
 //!
 //! Owns the submap's match grid (hits rasterised with a Gaussian of width
 //! `sigma_m`, quantised to u8), its levels (level h holds the maximum of
-//! level 0 over the 2^h × 2^h box starting at each cell, built with a
-//! sliding-window maximum per row then per column), and the search. The
+//! level 0 over the 2^h × 2^h box starting at each cell, each level built
+//! from the one below it, along the rows then down the columns), and the
+//! search. The
 //! search also reports the best score found away from the optimum (the
 //! "second peak"), which verification uses to refuse look-alike places.
 //! Pure: points in, pose and scores out; no clock, no I/O.
-
-use std::collections::VecDeque;
 
 use crate::hal::sample::{wrap_angle, BeamStatus, LaserScan, Pose2};
 
@@ -80,12 +79,11 @@ impl MatchGrid {
             return None;
         }
         let mut base = vec![0u8; width * height];
-        let mut kernel = Vec::new();
-        for dy in -radius..=radius {
-            for dx in -radius..=radius {
-                kernel.push((dx, dy));
-            }
-        }
+        // The Gaussian is separable: per point, one factor per column and
+        // one per row of the kernel's square (2r + 1 exponentials each
+        // way, not (2r + 1)² of them).
+        let side = (2 * radius + 1) as usize;
+        let (mut gx, mut gy) = (vec![0.0f64; side], vec![0.0f64; side]);
         let inv2s2 = 1.0 / (2.0 * sigma_m * sigma_m);
         for &(x, y) in points_m {
             if !(x.is_finite() && y.is_finite()) {
@@ -94,17 +92,28 @@ impl MatchGrid {
             let fx = (x - origin_m.0) / cell_m;
             let fy = (y - origin_m.1) / cell_m;
             let (cx, cy) = (fx.floor() as i32, fy.floor() as i32);
-            for &(dx, dy) in &kernel {
-                let (ix, iy) = (cx + dx, cy + dy);
-                if ix < 0 || iy < 0 || ix as usize >= width || iy as usize >= height {
+            for (i, d) in (-radius..=radius).enumerate() {
+                // Distance from the cell's centre to the point, per axis.
+                let ddx = (f64::from(cx + d) + 0.5 - fx) * cell_m;
+                let ddy = (f64::from(cy + d) + 0.5 - fy) * cell_m;
+                gx[i] = (-(ddx * ddx) * inv2s2).exp();
+                gy[i] = 255.0 * (-(ddy * ddy) * inv2s2).exp();
+            }
+            for (j, dy) in (-radius..=radius).enumerate() {
+                let iy = cy + dy;
+                if iy < 0 || iy as usize >= height {
                     continue;
                 }
-                // Distance from the cell's centre to the point.
-                let ddx = (f64::from(ix) + 0.5 - fx) * cell_m;
-                let ddy = (f64::from(iy) + 0.5 - fy) * cell_m;
-                let v = (255.0 * (-(ddx * ddx + ddy * ddy) * inv2s2).exp()) as u8;
-                let c = &mut base[iy as usize * width + ix as usize];
-                *c = (*c).max(v);
+                let row = iy as usize * width;
+                for (i, dx) in (-radius..=radius).enumerate() {
+                    let ix = cx + dx;
+                    if ix < 0 || ix as usize >= width {
+                        continue;
+                    }
+                    let v = (gy[j] * gx[i]) as u8;
+                    let c = &mut base[row + ix as usize];
+                    *c = (*c).max(v);
+                }
             }
         }
         let mut levels = vec![Level {
@@ -115,7 +124,8 @@ impl MatchGrid {
         }];
         for h in 1..depth.max(1) {
             let b = 1usize << h;
-            levels.push(box_max(&levels[0], width, height, b));
+            let next = box_max(&levels[h - 1], width, height, b);
+            levels.push(next);
         }
         Some(MatchGrid {
             cell_m,
@@ -226,52 +236,35 @@ impl MatchGrid {
     }
 }
 
-/// Level of box width `b`: max over [x, x+b) × [y, y+b) of `base`, for
-/// x, y from −(b−1): a sliding-window maximum per row, then per column.
-fn box_max(base: &Level, width: usize, height: usize, b: usize) -> Level {
+/// The level of boxes `b` cells wide (a power of two) from the level of
+/// boxes `b / 2` wide: cell (x', y') holds the largest base cell of the box
+/// ending there (x' − b + 1 ..= x', the same in y; outside the base, 0).
+/// A box of `b` ending at x' is the larger of the two half boxes ending at
+/// x' and at x' − b/2: two sequential passes, along the rows and then down
+/// the columns.
+fn box_max(prev: &Level, width: usize, height: usize, b: usize) -> Level {
+    let s = b / 2;
     let pad = b - 1;
-    let w2 = width + pad;
-    let h2 = height + pad;
-    // Rows: out(x') = max base[x' - pad .. x' + 1) for x' in 0..w2.
-    let mut rows = vec![0u8; w2 * height];
-    let mut q: VecDeque<(usize, u8)> = VecDeque::new();
-    for y in 0..height {
-        q.clear();
-        let src = &base.cells[y * width..(y + 1) * width];
-        for xo in 0..w2 {
-            // Entering: base x = xo (if inside); leaving: x = xo − b.
-            if xo < width {
-                let v = src[xo];
-                while q.back().is_some_and(|&(_, bv)| bv <= v) {
-                    q.pop_back();
-                }
-                q.push_back((xo, v));
-            }
-            while q.front().is_some_and(|&(i, _)| i + b <= xo) {
-                q.pop_front();
-            }
-            rows[y * w2 + xo] = q.front().map_or(0, |&(_, v)| v);
+    let (w2, h2) = (width + pad, height + pad);
+    let (pw, ph) = (prev.width as usize, prev.height as usize);
+    debug_assert!(pw + s == w2 && ph + s == h2);
+    let mut rows = vec![0u8; w2 * ph];
+    for y in 0..ph {
+        let src = &prev.cells[y * pw..(y + 1) * pw];
+        let dst = &mut rows[y * w2..(y + 1) * w2];
+        dst[..pw].copy_from_slice(src);
+        for (d, &v) in dst[s..].iter_mut().zip(src) {
+            *d = (*d).max(v);
         }
     }
     let mut cells = vec![0u8; w2 * h2];
-    for x in 0..w2 {
-        q.clear();
-        for yo in 0..h2 {
-            if yo < height {
-                let v = rows[yo * w2 + x];
-                while q.back().is_some_and(|&(_, bv)| bv <= v) {
-                    q.pop_back();
-                }
-                q.push_back((yo, v));
-            }
-            while q.front().is_some_and(|&(i, _)| i + b <= yo) {
-                q.pop_front();
-            }
-            cells[yo * w2 + x] = q.front().map_or(0, |&(_, v)| v);
+    cells[..w2 * ph].copy_from_slice(&rows);
+    for y in s..h2 {
+        let src = &rows[(y - s) * w2..(y - s + 1) * w2];
+        for (d, &v) in cells[y * w2..(y + 1) * w2].iter_mut().zip(src) {
+            *d = (*d).max(v);
         }
     }
-    // Cell (x', y') of this array holds the max over base boxes ending at
-    // x', i.e. starting at x' − pad: index it by the box's start.
     Level {
         pad: pad as i32,
         width: w2 as i32,
@@ -613,9 +606,9 @@ mod tests {
 
     #[test]
     fn box_levels_bound_every_window_below_them() {
-        let g = MatchGrid::build(&room(), 0.05, 0.05, 4, 1 << 22).expect("grid");
+        let g = MatchGrid::build(&room(), 0.05, 0.05, 6, 1 << 22).expect("grid");
         let l0 = &g.levels[0];
-        for h in 1..4 {
+        for h in 1..6 {
             let l = &g.levels[h];
             let b = 1 << h;
             for y in (-b..l0.height).step_by(3) {
