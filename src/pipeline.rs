@@ -448,8 +448,9 @@ impl Pipeline {
 
     /// Ends a run with loop closure inline: the final solve, then both
     /// maps redrawn from the kept scans and sweeps at the optimised poses;
-    /// [`outputs`](Self::outputs) holds those from then on. Without loop
-    /// closure (or with the back end on another thread, or after a resume
+    /// [`outputs`](Self::outputs) holds those from then on. When no solve
+    /// moved a pose (no loop accepted) the online maps stay the outputs.
+    /// Without loop closure (or with the back end on another thread, or after a resume
     /// from pictures without a graph, whose loaded maps have no scans to
     /// redraw) nothing changes.
     pub fn finish_loops(&mut self) {
@@ -465,6 +466,11 @@ impl Pipeline {
             // The loaded maps are pictures, not the scans that made them:
             // a redraw from this run's scans alone would lose them.
             warn!("resumed run: the maps are not redrawn at the optimised poses");
+            return;
+        }
+        if !l.backend().is_some_and(Backend::moved) {
+            // No loop moved a pose: the online maps are the maps (a redraw
+            // at the same poses, from the kept scans only, adds nothing).
             return;
         }
         let mapper = l.backend_mut().and_then(|b| {

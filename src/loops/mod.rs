@@ -639,6 +639,13 @@ impl Backend {
         true
     }
 
+    /// Whether a solve has ever moved the estimates off the online poses
+    /// (this run's or a restored graph's): until then a redraw would draw
+    /// the online maps again, from fewer scans.
+    pub fn moved(&self) -> bool {
+        self.generation > 0
+    }
+
     /// True when searches or an optimisation are waiting.
     pub fn busy(&self) -> bool {
         !self.queue.is_empty() || self.dirty
