@@ -100,6 +100,10 @@ pub struct LocalMap {
     /// a hit in that cell, nearest first (the recompute stops once no
     /// farther cell can hold a nearer hit).
     kernel: Vec<(i32, i32, f64)>,
+    /// The same cells by rows (dy, first dx, last dx): a disc is one run of
+    /// cells per row, walked in memory order where the order of the cells
+    /// does not matter (publish, withdraw).
+    kernel_rows: Vec<(i32, i32, i32)>,
     sigma_m: f64,
     ring: VecDeque<RingScan>,
     capacity: usize,
@@ -132,6 +136,17 @@ impl LocalMap {
                 }
             }
         }
+        let mut kernel_rows: Vec<(i32, i32, i32)> = Vec::new();
+        for &(dx, dy, _) in &kernel {
+            match kernel_rows.iter_mut().find(|r| r.0 == dy) {
+                Some(r) => {
+                    r.1 = r.1.min(dx);
+                    r.2 = r.2.max(dx);
+                }
+                None => kernel_rows.push((dy, dx, dx)),
+            }
+        }
+        kernel_rows.sort_unstable();
         kernel.sort_by(|a, b| a.2.total_cmp(&b.2));
         LocalMap {
             cell_m,
@@ -145,6 +160,7 @@ impl LocalMap {
             bound: vec![0; nb],
             near: vec![(f32::NAN, f32::NAN); n],
             kernel,
+            kernel_rows,
             sigma_m,
             ring: VecDeque::with_capacity(capacity + 1),
             capacity: capacity.max(1),
@@ -339,8 +355,7 @@ impl LocalMap {
         let (px, py) = self.pub_m[i];
         let tol = REPUBLISH_CELLS * self.cell_m as f32;
         if (mean.0 - px).powi(2) + (mean.1 - py).powi(2) > tol * tol {
-            self.withdraw(i);
-            self.publish(i, mean);
+            self.republish(i, mean);
         }
     }
 
@@ -350,20 +365,84 @@ impl LocalMap {
         let c = self.cell_m as f32;
         let half = 0.5 * c + 1e-4;
         let (ix, iy) = (i as i32 % side, i as i32 / side);
-        for k in 0..self.kernel.len() {
-            let (dx, dy, _) = self.kernel[k];
-            let Some(j) = self.index(ix + dx, iy + dy) else {
-                continue;
-            };
-            let (ox, oy) = self.near[j];
-            if ox.is_nan() || self.dirty_mark[j] {
+        for r in 0..self.kernel_rows.len() {
+            let (dy, dx0, dx1) = self.kernel_rows[r];
+            let y = iy + dy;
+            let (x0, x1) = ((ix + dx0).max(0), (ix + dx1).min(side - 1));
+            if y < 0 || y >= side || x0 > x1 {
                 continue;
             }
-            // j's nearest hit relative to i's centre: inside cell i?
-            let (rx, ry) = (dx as f32 * c + ox, dy as f32 * c + oy);
-            if rx.abs() <= half && ry.abs() <= half {
-                self.dirty_mark[j] = true;
-                self.dirty.push(j as u32);
+            let row = y as usize * side as usize;
+            for x in x0..=x1 {
+                let j = row + x as usize;
+                let (ox, oy) = self.near[j];
+                if ox.is_nan() || self.dirty_mark[j] {
+                    continue;
+                }
+                // j's nearest hit relative to i's centre: inside cell i?
+                let (rx, ry) = ((x - ix) as f32 * c + ox, dy as f32 * c + oy);
+                if rx.abs() <= half && ry.abs() <= half {
+                    self.dirty_mark[j] = true;
+                    self.dirty.push(j as u32);
+                }
+            }
+        }
+    }
+
+    /// Moves cell `i`'s published mean hit to `mean` in one pass: a cell
+    /// whose nearest hit was `i`'s and that the move brings nearer keeps it
+    /// (nothing else can be nearer than before), one it takes farther is
+    /// recomputed at the flush, and any other cell takes the new mean when
+    /// it is nearer than its own: what a withdraw and a publish give,
+    /// without recomputing the cells the move brought nearer.
+    fn republish(&mut self, i: usize, mean: (f32, f32)) {
+        self.pub_m[i] = mean;
+        let side = self.side;
+        let c = self.cell_m;
+        let cf = c as f32;
+        let half = 0.5 * cf + 1e-4;
+        let s2 = self.sigma_m * self.sigma_m;
+        let (ix, iy) = (i as i32 % side, i as i32 / side);
+        for r in 0..self.kernel_rows.len() {
+            let (dy, dx0, dx1) = self.kernel_rows[r];
+            let y = iy + dy;
+            let (x0, x1) = ((ix + dx0).max(0), (ix + dx1).min(side - 1));
+            if y < 0 || y >= side || x0 > x1 {
+                continue;
+            }
+            let row = y as usize * side as usize;
+            let ey = f64::from(mean.1) - f64::from(dy) * c;
+            for x in x0..=x1 {
+                let j = row + x as usize;
+                let ex = f64::from(mean.0) - f64::from(x - ix) * c;
+                let d2 = ex * ex + ey * ey;
+                let (ox, oy) = self.near[j];
+                let (current, was_i) = if ox.is_nan() {
+                    (f64::INFINITY, false)
+                } else {
+                    let (rx, ry) = ((x - ix) as f32 * cf + ox, dy as f32 * cf + oy);
+                    (
+                        f64::from(ox).powi(2) + f64::from(oy).powi(2),
+                        rx.abs() <= half && ry.abs() <= half,
+                    )
+                };
+                if was_i && !(d2 < current && d2 <= 9.0 * s2) {
+                    if !self.dirty_mark[j] {
+                        self.dirty_mark[j] = true;
+                        self.dirty.push(j as u32);
+                    }
+                    continue;
+                }
+                if d2 > 9.0 * s2 || d2 >= current {
+                    continue;
+                }
+                self.near[j] = (ex as f32, ey as f32);
+                let v = (-0.5 * d2 / s2).exp();
+                let q = (v * 65535.0).round() as u16;
+                if self.field[j] != q {
+                    self.field[j] = q;
+                    self.mark_block(x, y);
+                }
             }
         }
     }
@@ -376,31 +455,37 @@ impl LocalMap {
         let c = self.cell_m;
         let s2 = self.sigma_m * self.sigma_m;
         let (ix, iy) = (i as i32 % side, i as i32 / side);
-        for k in 0..self.kernel.len() {
-            let (dx, dy, _) = self.kernel[k];
-            let Some(j) = self.index(ix + dx, iy + dy) else {
-                continue;
-            };
-            // From j's centre to the hit.
-            let ex = f64::from(mean.0) - f64::from(dx) * c;
-            let ey = f64::from(mean.1) - f64::from(dy) * c;
-            let d2 = ex * ex + ey * ey;
-            if d2 > 9.0 * s2 {
+        for r in 0..self.kernel_rows.len() {
+            let (dy, dx0, dx1) = self.kernel_rows[r];
+            let y = iy + dy;
+            let (x0, x1) = ((ix + dx0).max(0), (ix + dx1).min(side - 1));
+            if y < 0 || y >= side || x0 > x1 {
                 continue;
             }
-            let (ox, oy) = self.near[j];
-            let current = if ox.is_nan() {
-                f64::INFINITY
-            } else {
-                f64::from(ox).powi(2) + f64::from(oy).powi(2)
-            };
-            if d2 < current {
-                self.near[j] = (ex as f32, ey as f32);
-                let v = (-0.5 * d2 / s2).exp();
-                let q = (v * 65535.0).round() as u16;
-                if self.field[j] != q {
-                    self.field[j] = q;
-                    self.mark_block(ix + dx, iy + dy);
+            let row = y as usize * side as usize;
+            // From j's centre to the hit.
+            let ey = f64::from(mean.1) - f64::from(dy) * c;
+            for x in x0..=x1 {
+                let j = row + x as usize;
+                let ex = f64::from(mean.0) - f64::from(x - ix) * c;
+                let d2 = ex * ex + ey * ey;
+                if d2 > 9.0 * s2 {
+                    continue;
+                }
+                let (ox, oy) = self.near[j];
+                let current = if ox.is_nan() {
+                    f64::INFINITY
+                } else {
+                    f64::from(ox).powi(2) + f64::from(oy).powi(2)
+                };
+                if d2 < current {
+                    self.near[j] = (ex as f32, ey as f32);
+                    let v = (-0.5 * d2 / s2).exp();
+                    let q = (v * 65535.0).round() as u16;
+                    if self.field[j] != q {
+                        self.field[j] = q;
+                        self.mark_block(x, y);
+                    }
                 }
             }
         }
@@ -654,6 +739,43 @@ mod tests {
         assert_eq!(m.field, r.field);
         assert_eq!(m.block, r.block);
         assert_eq!(m.bound, r.bound);
+    }
+
+    #[test]
+    fn moving_mean_hits_keep_the_field_a_rebuild_would_give() {
+        // Walls seen again and again with a few centimetres of noise: the
+        // cells' mean hits wander, are republished, and the oldest scans
+        // leave the ring; after every scan the field is what the published
+        // means give when recomputed from scratch.
+        let mut m = LocalMap::new(0.05, 10.0, 0.1, 3);
+        let mut seed = 0x2545_f491_u64;
+        let mut noise = || {
+            seed = seed.wrapping_mul(6_364_136_223_846_793_005).wrapping_add(1);
+            ((seed >> 33) as f64 / f64::from(1u32 << 31) - 0.5) * 0.04
+        };
+        let mut moved = 0;
+        for scan in 0..12 {
+            let mut pts = Vec::new();
+            for k in 0..60 {
+                let t = -1.5 + 0.05 * f64::from(k);
+                pts.push((t + noise(), 1.0 + noise()));
+                pts.push((0.7 + noise(), t + noise()));
+                // A wall that turns a little each scan: cells along it gain
+                // and lose their hits.
+                pts.push((t + noise(), -1.2 + 0.01 * f64::from(scan) * t + noise()));
+            }
+            let before = m.pub_m.clone();
+            let had: Vec<bool> = m.counts.iter().map(|&c| c > 0).collect();
+            m.push_scan(pts);
+            moved += (0..m.pub_m.len())
+                .filter(|&i| had[i] && m.counts[i] > 0 && m.pub_m[i] != before[i])
+                .count();
+            let r = m.rebuilt();
+            assert_eq!(m.field, r.field, "scan {scan}");
+            assert_eq!(m.block, r.block, "scan {scan}");
+            assert_eq!(m.bound, r.bound, "scan {scan}");
+        }
+        assert!(moved > 100, "only {moved} mean hits were republished");
     }
 
     #[test]
