@@ -1210,6 +1210,10 @@ pub(crate) fn scan_points_with_normals(
         let Some(p) = ends[i] else { continue };
         let range = f64::from(scan.ranges_m[i]);
         let gap = cfg.surface_max_gap_m.max(cfg.surface_gap_per_m * range);
+        // Distances compared squared: this runs for every point of every
+        // scan, and `hypot` is slow.
+        let gap2 = gap * gap;
+        let d2 = |q: &(f64, f64), r: &(f64, f64)| (q.0 - r.0).powi(2) + (q.1 - r.1).powi(2);
         // The neighbours on the same surface: chained beam by beam while
         // consecutive end points stay within the surface gap. A wall seen at
         // a slant has its end points far apart, so the radius grows with the
@@ -1222,7 +1226,7 @@ pub(crate) fn scan_points_with_normals(
                 let Some(Some(q)) = usize::try_from(j).ok().and_then(|j| ends.get(j)) else {
                     break;
                 };
-                if (q.0 - prev.0).hypot(q.1 - prev.1) > gap {
+                if d2(q, &prev) > gap2 {
                     break;
                 }
                 found.push(*q);
@@ -1235,18 +1239,17 @@ pub(crate) fn scan_points_with_normals(
             .first()
             .into_iter()
             .chain(right.first())
-            .map(|q| (q.0 - p.0).hypot(q.1 - p.1))
-            .fold(f64::INFINITY, f64::min);
+            .map(|q| d2(q, &p))
+            .fold(f64::INFINITY, f64::min)
+            .sqrt();
         let radius = cfg.normal_radius_m.max(2.2 * nearest.min(gap));
+        let radius2 = radius * radius;
         let (mut n, mut sx, mut sy, mut sxx, mut sxy, mut syy) = (1.0, p.0, p.1, 0.0, 0.0, 0.0);
         sxx += p.0 * p.0;
         sxy += p.0 * p.1;
         syy += p.1 * p.1;
         for side in [&left, &right] {
-            for q in side
-                .iter()
-                .take_while(|q| (q.0 - p.0).hypot(q.1 - p.1) <= radius)
-            {
+            for q in side.iter().take_while(|q| d2(q, &p) <= radius2) {
                 n += 1.0;
                 sx += q.0;
                 sy += q.1;
