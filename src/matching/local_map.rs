@@ -50,6 +50,16 @@ pub fn fine_level(v: u16) -> u8 {
     (v / 257) as u8
 }
 
+/// `v.floor() as i32`, without the library call `floor` is on the
+/// baseline x86-64 target (no SSE4.1 rounding instruction): the cell index
+/// of every point of every pose the search tries. The same value for every
+/// input, saturating like the cast.
+#[inline]
+pub fn floor_i32(v: f64) -> i32 {
+    let t = v as i32;
+    t.saturating_sub(i32::from(v < f64::from(t)))
+}
+
 /// One hit as counted: the cell and the offset from its centre, metres.
 #[derive(Clone, Copy, Debug)]
 struct Hit {
@@ -194,8 +204,8 @@ impl LocalMap {
     #[inline]
     pub fn cell_of(&self, x_m: f64, y_m: f64) -> (i32, i32) {
         (
-            (x_m / self.cell_m).floor() as i32 - self.origin.0,
-            (y_m / self.cell_m).floor() as i32 - self.origin.1,
+            floor_i32(x_m / self.cell_m) - self.origin.0,
+            floor_i32(y_m / self.cell_m) - self.origin.1,
         )
     }
 
@@ -562,7 +572,7 @@ impl LocalMap {
         let c = self.cell_m;
         let u = x_m / c - f64::from(self.origin.0) - 0.5;
         let v = y_m / c - f64::from(self.origin.1) - 0.5;
-        let (i0, j0) = (u.floor() as i32, v.floor() as i32);
+        let (i0, j0) = (floor_i32(u), floor_i32(v));
         let mut best: Option<(f64, f64, f64)> = None;
         for (i, j) in [(i0, j0), (i0 + 1, j0), (i0, j0 + 1), (i0 + 1, j0 + 1)] {
             let Some(k) = self.index(i, j) else { continue };
@@ -739,6 +749,33 @@ mod tests {
         assert_eq!(m.field, r.field);
         assert_eq!(m.block, r.block);
         assert_eq!(m.bound, r.bound);
+    }
+
+    #[test]
+    fn floor_i32_is_the_floor_cast() {
+        for v in [
+            0.0,
+            -0.0,
+            0.5,
+            -0.5,
+            1.0,
+            -1.0,
+            2.999_999,
+            -2.000_001,
+            1e-300,
+            -1e-300,
+            2_147_483_646.5,
+            2_147_483_647.0,
+            3e9,
+            -2_147_483_647.5,
+            -2_147_483_648.0,
+            -3e9,
+            f64::INFINITY,
+            f64::NEG_INFINITY,
+            f64::NAN,
+        ] {
+            assert_eq!(floor_i32(v), v.floor() as i32, "{v}");
+        }
     }
 
     #[test]
