@@ -1455,6 +1455,38 @@ mod tests {
     }
 
     #[test]
+    fn a_graph_with_a_pose_that_is_not_a_number_is_not_restored() {
+        let (cfg, mut g) = state_after_40_scans();
+        // A solved graph: the online poses and one edge between the first
+        // two nodes.
+        let solution = Arc::make_mut(&mut g.solution);
+        solution.poses = g.nodes.iter().map(|n| n.online).collect();
+        solution.edges = Arc::new(vec![Edge {
+            from: 0,
+            to: 1,
+            z: g.nodes[0].online.between(&g.nodes[1].online),
+            information: Matrix3::identity(),
+            kind: EdgeKind::Sequential,
+            robust: false,
+        }]);
+        assert!(g.check().is_ok());
+        let mut in_node = g.clone();
+        in_node.nodes[5].online.y_m = f64::NAN;
+        let mut in_solution = g.clone();
+        Arc::make_mut(&mut in_solution.solution).poses[7].theta_rad = f64::INFINITY;
+        let mut in_edge = g.clone();
+        Arc::make_mut(&mut Arc::make_mut(&mut in_edge.solution).edges)[0].information[(1, 1)] =
+            f64::NAN;
+        for bad in [in_node, in_solution, in_edge] {
+            assert!(bad.check().is_err());
+            let mut b = front(&cfg);
+            assert!(!b.restore(&bad));
+            assert_eq!(b.backend().expect("b").node_count(), 0);
+        }
+        assert!(front(&cfg).restore(&g));
+    }
+
+    #[test]
     fn nodes_not_yet_searched_when_the_state_was_taken_are_searched_after_the_restore() {
         let (cfg, mut g) = state_after_40_scans();
         let n = g.nodes.len();

@@ -177,6 +177,30 @@ impl GraphState {
                 "a submap's last loop from node {l}, beyond the solution's {solved} nodes"
             ));
         }
+        let finite = |p: &Pose2| p.x_m.is_finite() && p.y_m.is_finite() && p.theta_rad.is_finite();
+        if let Some(k) = self
+            .nodes
+            .iter()
+            .position(|n| !finite(&n.online) || n.information.iter().any(|v| !v.is_finite()))
+        {
+            return Err(format!(
+                "node {k}: a pose or information that is not a number"
+            ));
+        }
+        if let Some(k) = self.solution.poses.iter().position(|p| !finite(p)) {
+            return Err(format!("the solution's pose {k} is not a number"));
+        }
+        if let Some(e) = self
+            .solution
+            .edges
+            .iter()
+            .find(|e| !finite(&e.z) || e.information.iter().any(|v| !v.is_finite()))
+        {
+            return Err(format!(
+                "an edge {} -> {} that is not a number",
+                e.from, e.to
+            ));
+        }
         Ok(())
     }
 }
