@@ -193,6 +193,9 @@ struct Kept {
     /// one: the better stays.
     near_k: i32,
     near_ab: i32,
+    /// Angle steps in a full turn when the window spans one (its two ends
+    /// are then the same heading), else `None`.
+    period_k: Option<i32>,
     list: Vec<(f32, u32, i32, i32, i32)>,
     /// The worst kept score once `max` are kept (−∞ before): a score not
     /// above it changes nothing, so the hot loop asks only this.
@@ -210,9 +213,9 @@ impl Kept {
             return;
         }
         let near = self.list.iter().position(|e| {
-            (e.2 - k).abs() <= self.near_k
-                && (e.3 - a).abs() <= self.near_ab
-                && (e.4 - b).abs() <= self.near_ab
+            let dk = (e.2 - k).abs();
+            let dk = self.period_k.map_or(dk, |p| (dk % p).min(p - dk % p));
+            dk <= self.near_k && (e.3 - a).abs() <= self.near_ab && (e.4 - b).abs() <= self.near_ab
         });
         let slot = match near {
             Some(i) => Some(i),
@@ -334,6 +337,8 @@ pub fn grid_search(
         max: distinct.count.max(1),
         near_k: (distinct.theta_rad / dtheta).ceil() as i32,
         near_ab: (distinct.xy_m / cell).ceil() as i32,
+        period_k: (f64::from(2 * n_theta + 1) * dtheta >= 2.0 * PI)
+            .then(|| (2.0 * PI / dtheta).round() as i32),
         list: Vec::new(),
         floor: f32::NEG_INFINITY,
     };
@@ -635,6 +640,34 @@ mod tests {
             pts.push((-1.0 + 0.02 * k as f64, -1.5));
         }
         pts
+    }
+
+    #[test]
+    fn kept_optima_at_either_end_of_a_full_turn_are_one() {
+        // 72 steps of 5 deg: k = -36 and k = 36 are both 180 deg.
+        let kept = |period_k| {
+            let mut kept = Kept {
+                max: 2,
+                near_k: 2,
+                near_ab: 2,
+                period_k,
+                list: Vec::new(),
+                floor: f32::NEG_INFINITY,
+            };
+            kept.offer(5.0, 0, -36, 0, 0);
+            kept.offer(4.0, 1, 35, 1, 0);
+            kept.offer(3.0, 2, 0, 0, 0);
+            kept.list
+        };
+        let full = kept(Some(72));
+        assert_eq!(full.len(), 2, "{full:?}");
+        assert_eq!((full[0].0, full[0].2), (5.0, -36));
+        assert_eq!((full[1].0, full[1].2), (3.0, 0));
+        // A window short of a full turn: its ends are different headings.
+        assert_eq!(
+            kept(None).iter().map(|e| e.2).collect::<Vec<_>>(),
+            [-36, 35]
+        );
     }
 
     #[test]
