@@ -141,7 +141,8 @@ pub struct MatcherConfig {
     /// each scan point it puts where the laser map has seen through again
     /// and again, is best. 1: the grid's best alone.
     pub wide_modes: usize,
-    /// The price of a scan point in seen-through space, nats (0: none).
+    /// The price of a scan point in seen-through space, nats (0: none),
+    /// weighed by `likelihood_weight` like the point's own term.
     /// In new territory the true pose puts the scan's new part where the
     /// maps know nothing, and a look-alike pose puts it over the familiar
     /// corridor behind the robot: both leave those points unexplained, and
@@ -691,7 +692,9 @@ impl ScanMatcher {
             theta_rad: cfg.window_min_theta_deg.to_radians(),
         };
         let grid = search::grid_search(&self.map, points, prior, window, &params, distinct);
-        let priced = |m: &Mode| m.score - cfg.wide_free_penalty_nats * seen(&m.pose) as f64;
+        // A point's price weighs like its own likelihood term in the score.
+        let price = cfg.likelihood_weight * cfg.wide_free_penalty_nats;
+        let priced = |m: &Mode| m.score - price * seen(&m.pose) as f64;
         let mut ranked: Vec<(f64, usize)> = grid
             .modes
             .iter()
