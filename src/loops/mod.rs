@@ -289,8 +289,6 @@ struct Node {
     /// The matcher's information about `online` (map frame).
     information: Matrix3<f64>,
     scan: Arc<LaserScan>,
-    /// The matchable points, robot frame.
-    points: Vec<(f64, f64)>,
     /// Path length along the online trajectory up to here.
     path_m: f64,
     /// How fast the robot turned since the previous node, rad/s.
@@ -439,12 +437,6 @@ impl Backend {
         information: Matrix3<f64>,
         scan: Arc<LaserScan>,
     ) -> usize {
-        let mut pts = Vec::new();
-        let mcfg = MatcherConfig {
-            point_spacing_m: self.cfg.point_spacing_m,
-            ..self.matcher.clone()
-        };
-        scan_points(&scan, &mcfg, &mut pts);
         let k = self.nodes.len();
         let turn_rate_radps = self.nodes.last().map_or(0.0, |prev| {
             let dt = stamp.0.saturating_sub(prev.stamp.0) as f64 * 1e-9;
@@ -515,7 +507,6 @@ impl Backend {
             online,
             information,
             scan,
-            points: pts,
             path_m,
             turn_rate_radps,
         });
@@ -779,9 +770,24 @@ impl Backend {
             return;
         }
         let graph_dist = self.graph_distances(k);
+        let points = self.node_points(k);
         for s in candidates {
-            self.try_loop(k, s, graph_dist[self.submaps[s].first]);
+            self.try_loop(k, s, &points, graph_dist[self.submaps[s].first]);
         }
+    }
+
+    /// Node `k`'s matchable points (robot frame), at the loop search's
+    /// spacing: made again from its scan when needed rather than kept, so a
+    /// node costs its scan alone (a grid is built once per submap and kept
+    /// while the estimates stand; a search makes one node's points).
+    fn node_points(&self, k: usize) -> Vec<(f64, f64)> {
+        let mut pts = Vec::new();
+        let mcfg = MatcherConfig {
+            point_spacing_m: self.cfg.point_spacing_m,
+            ..self.matcher.clone()
+        };
+        scan_points(&self.nodes[k].scan, &mcfg, &mut pts);
+        pts
     }
 
     /// Centre of a submap's nodes (current estimates).
@@ -841,8 +847,7 @@ impl Backend {
         for j in sm.first..sm.end {
             let rel = anchor_inv.compose(&self.estimates[j]);
             pts.extend(
-                self.nodes[j]
-                    .points
+                self.node_points(j)
                     .iter()
                     .map(|&(x, y)| rel.transform_point(x, y)),
             );
@@ -863,7 +868,7 @@ impl Backend {
 
     /// Searches node `k` in submap `s`, `dist_m` apart along the graph;
     /// verifies and records what it finds.
-    fn try_loop(&mut self, k: usize, s: usize, dist_m: f64) {
+    fn try_loop(&mut self, k: usize, s: usize, points: &[(f64, f64)], dist_m: f64) {
         let c = &self.cfg;
         let anchor = self.submaps[s].first;
         let sxy = c.drift_xy_m + c.drift_xy_per_m * dist_m;
@@ -881,7 +886,6 @@ impl Backend {
             return;
         };
         self.stats.loops_tried += 1;
-        let points = &self.nodes[k].points;
         let Some(m) = correlative::search(&grid, points, &predicted, &window, min_score, excl)
         else {
             self.stats.rejected_score += 1;
@@ -912,7 +916,7 @@ impl Backend {
             self.stats.loops_rejected += 1;
             return;
         }
-        if !self.reverse_free(k, s, &m.pose) {
+        if !self.reverse_free(k, s, points, &m.pose) {
             self.stats.rejected_crossing += 1;
             self.stats.loops_rejected += 1;
             return;
@@ -1048,10 +1052,9 @@ impl Backend {
     /// beams the submap's nodes cast (a look-alike place whose walls the
     /// scan sees nearer than the submap did: the shift the first check,
     /// from the node's beams, cannot see).
-    fn reverse_free(&self, k: usize, s: usize, pose: &Pose2) -> bool {
+    fn reverse_free(&self, k: usize, s: usize, points: &[(f64, f64)], pose: &Pose2) -> bool {
         let sm = self.submaps[s];
-        let pts: Vec<(f64, f64)> = self.nodes[k]
-            .points
+        let pts: Vec<(f64, f64)> = points
             .iter()
             .map(|&(x, y)| pose.transform_point(x, y))
             .collect();
@@ -1210,7 +1213,7 @@ impl Backend {
         let scans: usize = self
             .nodes
             .iter()
-            .map(|n| n.scan.ranges_m.len() * 5 + n.points.len() * 16 + 160)
+            .map(|n| n.scan.ranges_m.len() * 5 + 160)
             .sum();
         let sweeps: usize = self
             .sweeps
