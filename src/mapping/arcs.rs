@@ -161,6 +161,10 @@ struct Arc {
     /// A disc holding every cell of the arc.
     centre: (f64, f64),
     radius_m: f64,
+    /// The reading's range, and the ranges its band of obstacle evidence
+    /// spans (where the free part ends, where the reading stops).
+    z_m: f64,
+    band_m: (f64, f64),
     cells: Vec<CellIndex>,
 }
 
@@ -248,6 +252,8 @@ impl ArcStore {
             index,
             centre,
             radius_m,
+            z_m: z,
+            band_m: (model.free_end_m().max(0.0), model.reach_m()),
             cells: Vec::new(),
         });
     }
@@ -275,9 +281,12 @@ impl ArcStore {
     }
 
     /// Closes the open arc and stores it (an arc with no cell is dropped):
-    /// merged into a stored arc of the same sonar from the same place (a
-    /// robot standing still hears one surface again and again), else as a
-    /// new one.
+    /// merged into a stored arc of the same sonar from the same place whose
+    /// band holds its range (a robot standing still hears one surface again
+    /// and again), else as a new one. An echo from elsewhere in the cone
+    /// (a person walking through it, a nearer edge) is another arc: merged,
+    /// one arc's disc would grow to the whole cone and every later reading
+    /// near it would test all its cells.
     pub(crate) fn end(&mut self) {
         self.open.against.clear();
         let Some(arc) = self.open.arc.take() else {
@@ -286,10 +295,11 @@ impl ArcStore {
         if arc.cells.is_empty() {
             return;
         }
-        let same = self
-            .arcs
-            .iter_mut()
-            .find(|a| a.index == arc.index && same_place(a.apex, a.axis, arc.apex, arc.axis));
+        let same = self.arcs.iter_mut().find(|a| {
+            a.index == arc.index
+                && same_place(a.apex, a.axis, arc.apex, arc.axis)
+                && (a.band_m.0..=a.band_m.1).contains(&arc.z_m)
+        });
         if let Some(old) = same {
             old.cells.extend_from_slice(&arc.cells);
             old.cells.sort_unstable();
@@ -470,6 +480,35 @@ mod tests {
         let r = reading(0, 5.0, SonarStatus::NoEcho);
         let none = Heard::new(&p, &SensorModelParams::sonar(), &r, &Pose2::default());
         assert_eq!(none, None, "no-echo readings switched off");
+    }
+
+    /// Opens, fills with `cells` and closes the arc of a 15° reading of
+    /// `z` m taken at the origin along +x.
+    fn arc(store: &mut ArcStore, z: f64, cells: &[(i32, i32)]) {
+        let sonar = SensorModelParams::sonar();
+        let (_, model) = crate::mapping::update::reading_model(&sonar, 0.05, z, f64::INFINITY);
+        let model = model.expect("a usable reading");
+        let cone = crate::mapping::update::sonar_cone(&sonar, (0.0, 0.0), 0.0, &model);
+        store.begin(&cone, &model, 3);
+        for &(ix, iy) in cells {
+            store.took(CellIndex { ix, iy });
+        }
+        store.end();
+    }
+
+    #[test]
+    fn arcs_from_one_place_merge_only_when_they_heard_the_same_range() {
+        let mut store = ArcStore::new(params(), 0.05);
+        arc(&mut store, 2.0, &[(40, 0), (40, 1)]);
+        // The same echo again, by its noise: one arc.
+        arc(&mut store, 2.02, &[(40, 0), (40, -1)]);
+        assert_eq!(store.sizes(), (0, 1, 3));
+        // Something nearer in the same cone: an arc of its own, so the
+        // first keeps its small disc.
+        arc(&mut store, 1.0, &[(20, 0)]);
+        assert_eq!(store.sizes(), (0, 2, 4));
+        let radii: Vec<f64> = store.arcs.iter().map(|a| a.radius_m).collect();
+        assert!(radii.iter().all(|&r| r < 0.7), "{radii:?}");
     }
 
     #[test]
