@@ -2,8 +2,10 @@
 //! m_f ([`super::FusionParams::sonar_arcs`], `docs/mapping.md`, "Sonar in
 //! m_f").
 //!
-//! Owns a bounded store of what recent sonar readings said and the cells
-//! each accepted reading's arc put obstacle evidence on. A reading says two
+//! Owns a bounded store of what recent sonar readings said (filed by where
+//! they were taken, so an arc is tested only against readings that can
+//! reach it) and the cells each accepted reading's arc put obstacle
+//! evidence on. A reading says two
 //! things: the nearest thing that echoed lies somewhere on its arc, and
 //! nothing that would echo lies nearer inside its cone. The second part
 //! decides the first: a cell of reading A's arc that lies inside reading
@@ -30,6 +32,20 @@ const SAME_AXIS_RAD: f64 = std::f64::consts::PI / 360.0;
 
 /// The sonar indices a reading may carry (`SonarReading::index` is a `u8`).
 const INDICES: usize = 256;
+
+/// Side of the squares the stored readings are filed in by where they
+/// were taken, metres: an arc is tested only against readings filed within
+/// reach of it, however many the store holds.
+const BUCKET_M: f64 = 2.0;
+
+/// The square a reading taken at `p` is filed in.
+fn bucket_of(p: (f64, f64)) -> (i32, i32) {
+    // `as` saturates: a far-off (or non-finite) apex lands in an edge square.
+    (
+        (p.0 / BUCKET_M).floor() as i32,
+        (p.1 / BUCKET_M).floor() as i32,
+    )
+}
 
 /// Settings of the store, from [`super::FusionParams`].
 #[derive(Clone, Copy, Debug, PartialEq)]
@@ -185,6 +201,11 @@ pub(crate) struct ArcStore {
     next: usize,
     /// Per sonar index, the slot of its latest reading.
     last: Vec<Option<usize>>,
+    /// The slots of `heard` by the square their reading was taken in
+    /// ([`BUCKET_M`]); empty squares are removed.
+    buckets: std::collections::HashMap<(i32, i32), std::collections::VecDeque<usize>>,
+    /// The longest reach of any reading stored so far, metres.
+    reach_m: f64,
     arcs: std::collections::VecDeque<Arc>,
     open: Open,
     cell_m: f64,
@@ -197,6 +218,8 @@ impl ArcStore {
             heard: Vec::new(),
             next: 0,
             last: vec![None; INDICES],
+            buckets: std::collections::HashMap::new(),
+            reach_m: 0.0,
             arcs: std::collections::VecDeque::new(),
             open: Open::default(),
             cell_m,
@@ -232,7 +255,21 @@ impl ArcStore {
         };
         let (ax, ay) = (centre.0 - apex.0, centre.1 - apex.1);
         let turn_a = turn(ax.hypot(ay));
-        for (k, h) in self.heard.iter().enumerate() {
+        // Only readings taken within the longest reach of the disc can
+        // reach it.
+        let span = self.reach_m + radius_m;
+        let (lo, hi) = (
+            bucket_of((centre.0 - span, centre.1 - span)),
+            bucket_of((centre.0 + span, centre.1 + span)),
+        );
+        let slots = (lo.0..=hi.0)
+            .flat_map(|bx| (lo.1..=hi.1).map(move |by| (bx, by)))
+            .filter_map(|b| self.buckets.get(&b))
+            .flatten();
+        for &k in slots {
+            let Some(h) = self.heard.get(k) else {
+                continue;
+            };
             if !h.may_reach(centre, radius_m) {
                 continue;
             }
@@ -375,7 +412,13 @@ impl ArcStore {
                 let margin = h.range_m - h.reach_m;
                 if same_place && (old.range_m - h.range_m).abs() <= margin {
                     if h.range_m < old.range_m {
+                        let (from, to) = (bucket_of(old.apex), bucket_of(h.apex));
                         *old = h;
+                        let k = *k;
+                        if from != to {
+                            self.unfile(from, k);
+                            self.buckets.entry(to).or_default().push_back(k);
+                        }
                     }
                     return;
                 }
@@ -391,13 +434,35 @@ impl ArcStore {
                 if self.last.get(i).copied().flatten() == Some(slot) {
                     self.last[i] = None;
                 }
+                let from = bucket_of(old.apex);
+                self.unfile(from, slot);
             }
             self.heard[slot] = h;
             slot
         };
+        self.buckets
+            .entry(bucket_of(h.apex))
+            .or_default()
+            .push_back(slot);
+        self.reach_m = self.reach_m.max(h.reach_m);
         self.next = (slot + 1) % cap;
         if let Some(l) = self.last.get_mut(usize::from(h.index)) {
             *l = Some(slot);
+        }
+    }
+
+    /// Takes `slot` out of square `b`'s list (the ring overwrites its
+    /// oldest slot, which a square lists first).
+    fn unfile(&mut self, b: (i32, i32), slot: usize) {
+        if let Some(v) = self.buckets.get_mut(&b) {
+            if v.front() == Some(&slot) {
+                v.pop_front();
+            } else if let Some(i) = v.iter().position(|&x| x == slot) {
+                v.remove(i);
+            }
+            if v.is_empty() {
+                self.buckets.remove(&b);
+            }
         }
     }
 
@@ -509,6 +574,33 @@ mod tests {
         assert_eq!(store.sizes(), (0, 2, 4));
         let radii: Vec<f64> = store.arcs.iter().map(|a| a.radius_m).collect();
         assert!(radii.iter().all(|&r| r < 0.7), "{radii:?}");
+    }
+
+    #[test]
+    fn every_stored_reading_is_filed_once_by_where_it_was_taken() {
+        let mut store = ArcStore::new(params(), 0.05);
+        let grid = crate::mapping::GridParams::default();
+        let (mut f, l) = (OccupancyGrid::new(&grid), OccupancyGrid::new(&grid));
+        // A walk to and fro across several squares, past the ring's size,
+        // with readings repeated in place (stored once, some nearer).
+        for k in 0..40 {
+            let x = -3.0 + 0.37 * f64::from(k % 17);
+            // Nearer each time and across a square's edge (y = 2).
+            for (z, y) in [(3.0, 1.997), (2.99, 1.999), (2.98, 2.001)] {
+                store.heard(
+                    heard(Pose2::new(x, y, 0.3), z, SonarStatus::Echo),
+                    &mut f,
+                    &l,
+                );
+            }
+            let mut filed: Vec<usize> = store.buckets.values().flatten().copied().collect();
+            filed.sort_unstable();
+            let all: Vec<usize> = (0..store.heard.len()).collect();
+            assert_eq!(filed, all, "after reading {k}");
+            for (b, slots) in &store.buckets {
+                assert!(slots.iter().all(|&s| bucket_of(store.heard[s].apex) == *b));
+            }
+        }
     }
 
     #[test]
