@@ -136,9 +136,15 @@ pub struct FusionParams {
     /// 0.3 m nearer to its sonar after one 0.19 s scan, more than the
     /// margin at 3 m) is no contradiction, and its echo adds to the laser's
     /// evidence instead of replacing it. Glass and tables stand still, and
-    /// are heard again and again. In `people` seed 1, without it, a person
-    /// left an obstacle that closed the robot's way home; 40 ms lost the
-    /// glass door in two of six runs, 100 ms none.
+    /// are heard again and again. In `people` seed 1, before the stored
+    /// arcs, without it a person left an obstacle that closed the robot's
+    /// way home; 40 ms lost the glass door in two of six runs. The stored
+    /// arcs take a person's arc back with the first reading that hears
+    /// past, so the default, 200 ms, is about one scan period (0.19 s at
+    /// 38400 Bd): only readings judged against a scan older than the one
+    /// before them (a scan lost) are kept from replacing. 100 ms left half
+    /// the readings of a table's sides adding to the laser's free evidence
+    /// (`docs/mapping.md`, "Sonar in m_f").
     pub sonar_replace_within_ms: f64,
     /// An accepted reading's obstacle evidence stays off cells that lie,
     /// seen from the sonar, more than [`BEHIND_LASER_MARGIN_M`] behind the
@@ -173,9 +179,16 @@ pub struct FusionParams {
     /// incidence by one reading glances off for the next.
     pub sonar_arc_cone_deg: f64,
     /// Readings kept for [`FusionParams::sonar_arcs`] (a ring, the oldest
-    /// dropped first); arcs kept: a quarter of it.
+    /// dropped first); arcs kept: a quarter of it, at most [`MAX_ARCS`].
+    /// A robot that comes back to a place after minutes hears it again from
+    /// afar: the readings of its first visit must still be there to tell
+    /// which parts of the new arcs nothing echoed from.
     pub sonar_arc_readings: u32,
 }
+
+/// The most arcs [`FusionParams::sonar_arcs`] keeps: every reading tests
+/// them all (by a disc each), so their number is each sweep's cost.
+pub const MAX_ARCS: usize = 256;
 
 /// See [`FusionParams::sonar_not_behind_laser`], metres.
 pub const BEHIND_LASER_MARGIN_M: f64 = 0.15;
@@ -190,7 +203,7 @@ fn arc_params(config: &MapperConfig) -> ArcParams {
         no_echo: f.sonar_arc_no_echo,
         half_rad: f.sonar_arc_cone_deg.clamp(0.0, 90.0).to_radians(),
         max_heard: readings,
-        max_arcs: (readings / 4).max(1),
+        max_arcs: (readings / 4).clamp(1, MAX_ARCS),
     }
 }
 
@@ -225,14 +238,14 @@ impl Default for FusionParams {
             sonar_glancing_deg: 70.0,
             sonar_replaces_laser_free: true,
             sonar_replace_by_sigmas: 5.0,
-            sonar_replace_within_ms: 100.0,
+            sonar_replace_within_ms: 200.0,
             sonar_not_behind_laser: true,
             sonar_arcs: true,
             sonar_arc_sigmas: 3.0,
             sonar_arc_within_deg: 30.0,
             sonar_arc_no_echo: true,
             sonar_arc_cone_deg: 12.0,
-            sonar_arc_readings: 1024,
+            sonar_arc_readings: 16384,
         }
     }
 }
@@ -1723,12 +1736,13 @@ mod tests {
         c.fusion.sonar_replaces_laser_free = false;
         let (f, _, _) = glass_down_a_corridor(c);
         assert_eq!(f, 0, "added to the laser's free evidence");
-        // Readings well after the scan they contradict do not replace
-        // (something may have moved); a little after, they do.
+        // Readings judged against a scan older than one scan period do not
+        // replace (something may have moved, a scan was lost); within one,
+        // they do.
+        let (f, _, _) = glass_down_a_corridor_lagged(MapperConfig::default(), 0.25);
+        assert_eq!(f, 0, "250 ms after the scan: added, not replacing");
         let (f, _, _) = glass_down_a_corridor_lagged(MapperConfig::default(), 0.15);
-        assert_eq!(f, 0, "150 ms after the scan: added, not replacing");
-        let (f, _, _) = glass_down_a_corridor_lagged(MapperConfig::default(), 0.05);
-        assert!(f >= 20, "50 ms after: glass in m_f at {f} of 25 points");
+        assert!(f >= 20, "150 ms after: glass in m_f at {f} of 25 points");
     }
 }
 
