@@ -159,6 +159,30 @@ impl Heard {
     }
 }
 
+/// Readings of one sonar taken within one square of this side, metres,
+/// along axes within one [`PLACE_AXIS_RAD`] sector, whose ranges agree,
+/// are stored once: their cones cover nearly the same cells, and a robot
+/// that stays in a room for minutes would otherwise fill the store with
+/// readings that every arc there is tested against.
+const PLACE_M: f64 = 0.25;
+
+/// See [`PLACE_M`], radians (5°).
+const PLACE_AXIS_RAD: f64 = std::f64::consts::PI / 36.0;
+
+/// A sonar's index, and the square and sector of where and in which
+/// direction it looked ([`PLACE_M`]).
+type PlaceKey = (u8, i32, i32, i32);
+
+fn place_key(h: &Heard) -> PlaceKey {
+    let q = |v: f64, step: f64| (v / step).floor() as i32;
+    (
+        h.index,
+        q(h.apex.0, PLACE_M),
+        q(h.apex.1, PLACE_M),
+        q(h.axis.1.atan2(h.axis.0), PLACE_AXIS_RAD),
+    )
+}
+
 /// True when two readings were taken from within a centimetre of each
 /// other along axes within [`SAME_AXIS_RAD`].
 fn same_place(a: (f64, f64), a_axis: (f64, f64), b: (f64, f64), b_axis: (f64, f64)) -> bool {
@@ -206,6 +230,8 @@ pub(crate) struct ArcStore {
     buckets: std::collections::HashMap<(i32, i32), std::collections::VecDeque<usize>>,
     /// The longest reach of any reading stored so far, metres.
     reach_m: f64,
+    /// The latest stored reading per sonar and place ([`place_key`]).
+    places: std::collections::HashMap<PlaceKey, usize>,
     arcs: std::collections::VecDeque<Arc>,
     open: Open,
     cell_m: f64,
@@ -220,6 +246,7 @@ impl ArcStore {
             last: vec![None; INDICES],
             buckets: std::collections::HashMap::new(),
             reach_m: 0.0,
+            places: std::collections::HashMap::new(),
             arcs: std::collections::VecDeque::new(),
             open: Open::default(),
             cell_m,
@@ -398,31 +425,21 @@ impl ArcStore {
         lowered
     }
 
-    /// Stores `h`: in place of the same sonar's latest reading when taken
-    /// from the same place (within a centimetre and half a degree) with a
-    /// range that agrees within the contradiction margin (keeping the
-    /// shorter: repeated noisy readings must not contradict more than one
-    /// does), else in the ring's next slot.
+    /// Stores `h`: in place of a stored reading of the same sonar taken
+    /// from the same place (its latest, or the one filed at that place)
+    /// with a range that agrees within the contradiction margin (keeping
+    /// the shorter: repeated noisy readings must not contradict more than
+    /// one does, and a robot that passes one spot again and again must not
+    /// fill the store with it), else in the ring's next slot.
     fn store(&mut self, h: Heard) {
         let cap = self.params.max_heard.max(1);
-        if let Some(Some(k)) = self.last.get(usize::from(h.index)) {
-            if let Some(old) = self.heard.get_mut(*k) {
-                let same_place =
-                    old.index == h.index && same_place(old.apex, old.axis, h.apex, h.axis);
-                let margin = h.range_m - h.reach_m;
-                if same_place && (old.range_m - h.range_m).abs() <= margin {
-                    if h.range_m < old.range_m {
-                        let (from, to) = (bucket_of(old.apex), bucket_of(h.apex));
-                        *old = h;
-                        let k = *k;
-                        if from != to {
-                            self.unfile(from, k);
-                            self.buckets.entry(to).or_default().push_back(k);
-                        }
-                    }
-                    return;
-                }
-            }
+        let latest = self.last.get(usize::from(h.index)).copied().flatten();
+        let key = place_key(&h);
+        let filed = self.places.get(&key).copied();
+        if latest.is_some_and(|k| self.absorb(k, &h, true))
+            || filed.is_some_and(|k| self.absorb(k, &h, false))
+        {
+            return;
         }
         let slot = if self.heard.len() < cap {
             self.heard.push(h);
@@ -434,6 +451,10 @@ impl ArcStore {
                 if self.last.get(i).copied().flatten() == Some(slot) {
                     self.last[i] = None;
                 }
+                let old_key = place_key(old);
+                if self.places.get(&old_key) == Some(&slot) {
+                    self.places.remove(&old_key);
+                }
                 let from = bucket_of(old.apex);
                 self.unfile(from, slot);
             }
@@ -444,11 +465,48 @@ impl ArcStore {
             .entry(bucket_of(h.apex))
             .or_default()
             .push_back(slot);
+        self.places.insert(key, slot);
         self.reach_m = self.reach_m.max(h.reach_m);
         self.next = (slot + 1) % cap;
         if let Some(l) = self.last.get_mut(usize::from(h.index)) {
             *l = Some(slot);
         }
+    }
+
+    /// True when the reading in slot `k` already says what `h` says: the
+    /// same sonar, ranges within the contradiction margin, and (`near`)
+    /// from the same place within a centimetre and half a degree, or else
+    /// filed at the same [`place_key`]. It then keeps the shorter of the
+    /// two.
+    fn absorb(&mut self, k: usize, h: &Heard, near: bool) -> bool {
+        let Some(old) = self.heard.get_mut(k) else {
+            return false;
+        };
+        let margin = h.range_m - h.reach_m;
+        let place = if near {
+            same_place(old.apex, old.axis, h.apex, h.axis)
+        } else {
+            place_key(old) == place_key(h)
+        };
+        if old.index != h.index || !place || (old.range_m - h.range_m).abs() > margin {
+            return false;
+        }
+        if h.range_m < old.range_m {
+            let (from, to) = (bucket_of(old.apex), bucket_of(h.apex));
+            let (old_key, key) = (place_key(old), place_key(h));
+            *old = *h;
+            if from != to {
+                self.unfile(from, k);
+                self.buckets.entry(to).or_default().push_back(k);
+            }
+            if old_key != key {
+                if self.places.get(&old_key) == Some(&k) {
+                    self.places.remove(&old_key);
+                }
+                self.places.insert(key, k);
+            }
+        }
+        true
     }
 
     /// Takes `slot` out of square `b`'s list (the ring overwrites its
@@ -600,6 +658,9 @@ mod tests {
             for (b, slots) in &store.buckets {
                 assert!(slots.iter().all(|&s| bucket_of(store.heard[s].apex) == *b));
             }
+            for (key, &s) in &store.places {
+                assert_eq!(place_key(&store.heard[s]), *key, "after reading {k}");
+            }
         }
     }
 
@@ -617,6 +678,13 @@ mod tests {
             );
         }
         assert_eq!(store.sizes().0, 1, "one place, one reading");
+        // A robot passing two spots by turns: each stored once, though the
+        // sonar's latest reading is always from the other spot.
+        for k in 0..20 {
+            let at = Pose2::new(2.0 + f64::from(k % 2), 1.0, 0.3);
+            store.heard(heard(at, 3.0, SonarStatus::Echo), &mut f, &l);
+        }
+        assert_eq!(store.sizes().0, 3, "two more places, two more readings");
         for k in 0..20 {
             let at = Pose2::new(1.0 + 0.1 * f64::from(k), 1.0, 0.3);
             store.heard(heard(at, 3.0, SonarStatus::Echo), &mut f, &l);
