@@ -2,7 +2,7 @@
 //! runs it (`fusemapd sim`, the shipped config/sim.toml: exploration, the
 //! robot's LMS 291 in mm mode, 8.18 m), scored by `src/sim/score.rs`
 //! (precision and recall at 0.15 m, recall per material). The limits come
-//! from `fusemapd bench sim --seeds 1-3 --duration 600` (release; the
+//! from `fusemapd bench sim --seeds 1-6 --duration 600` (release; the
 //! figures in `BENCHMARKS.md`, "The fused map"), with a margin.
 
 use std::sync::{Mutex, OnceLock};
@@ -129,10 +129,11 @@ fn measure() {
 /// not in m_l) that may lie off every true surface, where there are 50 of
 /// them or more.
 ///
-/// The figures in the comments at the calls are seeds 1-3 of `fusemapd
-/// bench sim --seeds 1-3 --duration 600` (or `cargo test --test daemon
-/// fused::measure -- --ignored --nocapture`, the same runs): m_f precision
-/// against m_l's, and sonar-only cells stray / all.
+/// The figures in the comments at the calls are seeds 1-6 of `fusemapd
+/// bench sim --seeds 1-6 --duration 600` (or `cargo test --test daemon
+/// fused::measure -- --ignored --nocapture` with `FUSED_SEEDS=1,2,3,4,5,6`,
+/// the same runs): m_f precision against m_l's, and sonar-only cells
+/// stray / all. Each limit holds on all six seeds.
 fn check(name: &str, material_floor: Option<f64>, precision_cost: f64, stray_share: f64) {
     let (s, _) = scores(name, 1);
     let (l, f) = (&s.laser, &s.fused);
@@ -175,9 +176,9 @@ fn check(name: &str, material_floor: Option<f64>, precision_cost: f64, stray_sha
 
 #[test]
 fn fused_default() {
-    // Glass 1.0, low 1.0 on seeds 1-3; precision 0.974-0.990 (0.871-0.895)
-    // against m_l's 1.0, stray 47/567-117/691 (0.08-0.17; was 0.48-0.53).
-    check("default", Some(0.95), 0.05, 0.25);
+    // Glass 1.0, low 1.0; precision 0.974-0.989 (0.871-0.895) against
+    // m_l's 1.0, stray 49/587-120/707 (0.08-0.17; was 0.48-0.53).
+    check("default", Some(0.95), 0.03, 0.2);
 }
 
 #[test]
@@ -185,9 +186,9 @@ fn fused_long_corridor_open() {
     // The glass at the far end is 45 m from the start: the pose drifts
     // along the corridor (rms 0.03-0.06 m), so walls and glass land off
     // their true place in both maps (a matching limit, not a sonar one):
-    // the glass is not asserted. Precision 0.943-0.963 against m_l's
-    // 0.951-0.976 (at most 0.014 lower); stray 37/198-82/263 (0.19-0.31).
-    check("long-corridor-open", None, 0.03, 0.35);
+    // the glass is not asserted. Precision 0.943-0.992 against m_l's
+    // 0.950-1.000 (at most 0.014 lower); stray 37/198-82/269 (0.17-0.31).
+    check("long-corridor-open", None, 0.02, 0.35);
 }
 
 #[test]
@@ -198,32 +199,34 @@ fn fused_featureless_corridor() {
 
 #[test]
 fn fused_hall_pillars() {
-    // Low 1.0; precision 0.992-1.000 (0.859-0.902: arcs of the pillars'
-    // corners and of the low box) against m_l's 1.0; stray 2/130-40/228
-    // (0.02-0.18; was 0.73-0.80).
-    check("hall-pillars", Some(0.95), 0.04, 0.3);
+    // Low 1.0; precision 0.986-0.997 (0.859-0.902: arcs of the pillars'
+    // corners and of the low box) against m_l's 1.0; stray 15/149-71/271
+    // (0.10-0.26; was 0.73-0.80). With 1024 stored readings seed 4 had
+    // 0.944: arcs heard from afar on the way back, beside the low box.
+    check("hall-pillars", Some(0.95), 0.02, 0.3);
 }
 
 #[test]
 fn fused_offices() {
-    // Glass 1.0, low 0.970-0.984 (1.0); precision 0.994-0.997
-    // (0.908-0.933) against m_l's 1.0; stray 23/262-43/314 (0.09-0.14;
+    // Glass 1.0, low 0.969-1.000 (1.0; 0.937 in seed 4 with 1024 stored
+    // readings and the 100 ms replacement window); precision 0.993-0.997
+    // (0.908-0.933) against m_l's 1.0; stray 25/279-50/317 (0.09-0.16;
     // was 0.64-0.69).
-    check("offices", Some(0.95), 0.03, 0.25);
+    check("offices", Some(0.95), 0.02, 0.2);
 }
 
 #[test]
 fn fused_ring() {
-    // No sonar-only surfaces; m_f = m_l's precision (0.874-1.0, seed 2's
-    // pose error), 7-11 sonar-only cells.
+    // No sonar-only surfaces; m_f = m_l's precision (0.946-0.999, the
+    // pose error), 0-19 sonar-only cells, none stray.
     check("ring", Some(0.9), 0.02, 0.45);
 }
 
 #[test]
 fn fused_dead_end_glass() {
     // Glass 1.0; precision 0.994-1.000 (0.998) against m_l's 1.0; stray
-    // 0/148-18/219 (0-0.08).
-    check("dead-end-glass", Some(0.95), 0.02, 0.2);
+    // 0/149-18/219 (0-0.08).
+    check("dead-end-glass", Some(0.95), 0.02, 0.15);
 }
 
 #[test]
@@ -248,10 +251,11 @@ fn fused_t_junction() {
 
 #[test]
 fn fused_people() {
-    // Precision 0.959-0.977 against m_l's 0.956-0.975 (people walking
-    // through both maps); 3-5 sonar-only cells (10-35 before the stored
-    // arcs), most of them people who walked on: not asserted (1.0).
-    check("people", Some(0.9), 0.03, 1.0);
+    // Precision 0.948-0.968 against m_l's 0.946-0.967 (people walking
+    // through both maps; m_f at most 0.001 lower); 2-8 sonar-only cells
+    // (10-35 before the stored arcs), most of them people who walked on:
+    // not asserted (1.0).
+    check("people", Some(0.9), 0.02, 1.0);
 }
 
 #[test]
