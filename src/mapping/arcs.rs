@@ -2,8 +2,10 @@
 //! m_f ([`super::FusionParams::sonar_arcs`], `docs/mapping.md`, "Sonar in
 //! m_f").
 //!
-//! Owns a bounded store of what recent sonar readings said and the cells
-//! each accepted reading's arc put obstacle evidence on. A reading says two
+//! Owns a bounded store of what recent sonar readings said (filed by where
+//! they were taken, so an arc is tested only against readings that can
+//! reach it) and the cells each accepted reading's arc put obstacle
+//! evidence on. A reading says two
 //! things: the nearest thing that echoed lies somewhere on its arc, and
 //! nothing that would echo lies nearer inside its cone. The second part
 //! decides the first: a cell of reading A's arc that lies inside reading
@@ -30,6 +32,20 @@ const SAME_AXIS_RAD: f64 = std::f64::consts::PI / 360.0;
 
 /// The sonar indices a reading may carry (`SonarReading::index` is a `u8`).
 const INDICES: usize = 256;
+
+/// Side of the squares the stored readings are filed in by where they
+/// were taken, metres: an arc is tested only against readings filed within
+/// reach of it, however many the store holds.
+const BUCKET_M: f64 = 2.0;
+
+/// The square a reading taken at `p` is filed in.
+fn bucket_of(p: (f64, f64)) -> (i32, i32) {
+    // `as` saturates: a far-off (or non-finite) apex lands in an edge square.
+    (
+        (p.0 / BUCKET_M).floor() as i32,
+        (p.1 / BUCKET_M).floor() as i32,
+    )
+}
 
 /// Settings of the store, from [`super::FusionParams`].
 #[derive(Clone, Copy, Debug, PartialEq)]
@@ -143,6 +159,30 @@ impl Heard {
     }
 }
 
+/// Readings of one sonar taken within one square of this side, metres,
+/// along axes within one [`PLACE_AXIS_RAD`] sector, whose ranges agree,
+/// are stored once: their cones cover nearly the same cells, and a robot
+/// that stays in a room for minutes would otherwise fill the store with
+/// readings that every arc there is tested against.
+const PLACE_M: f64 = 0.25;
+
+/// See [`PLACE_M`], radians (5°).
+const PLACE_AXIS_RAD: f64 = std::f64::consts::PI / 36.0;
+
+/// A sonar's index, and the square and sector of where and in which
+/// direction it looked ([`PLACE_M`]).
+type PlaceKey = (u8, i32, i32, i32);
+
+fn place_key(h: &Heard) -> PlaceKey {
+    let q = |v: f64, step: f64| (v / step).floor() as i32;
+    (
+        h.index,
+        q(h.apex.0, PLACE_M),
+        q(h.apex.1, PLACE_M),
+        q(h.axis.1.atan2(h.axis.0), PLACE_AXIS_RAD),
+    )
+}
+
 /// True when two readings were taken from within a centimetre of each
 /// other along axes within [`SAME_AXIS_RAD`].
 fn same_place(a: (f64, f64), a_axis: (f64, f64), b: (f64, f64), b_axis: (f64, f64)) -> bool {
@@ -161,6 +201,10 @@ struct Arc {
     /// A disc holding every cell of the arc.
     centre: (f64, f64),
     radius_m: f64,
+    /// The reading's range, and the ranges its band of obstacle evidence
+    /// spans (where the free part ends, where the reading stops).
+    z_m: f64,
+    band_m: (f64, f64),
     cells: Vec<CellIndex>,
 }
 
@@ -181,6 +225,13 @@ pub(crate) struct ArcStore {
     next: usize,
     /// Per sonar index, the slot of its latest reading.
     last: Vec<Option<usize>>,
+    /// The slots of `heard` by the square their reading was taken in
+    /// ([`BUCKET_M`]); empty squares are removed.
+    buckets: std::collections::HashMap<(i32, i32), std::collections::VecDeque<usize>>,
+    /// The longest reach of any reading stored so far, metres.
+    reach_m: f64,
+    /// The latest stored reading per sonar and place ([`place_key`]).
+    places: std::collections::HashMap<PlaceKey, usize>,
     arcs: std::collections::VecDeque<Arc>,
     open: Open,
     cell_m: f64,
@@ -193,6 +244,9 @@ impl ArcStore {
             heard: Vec::new(),
             next: 0,
             last: vec![None; INDICES],
+            buckets: std::collections::HashMap::new(),
+            reach_m: 0.0,
+            places: std::collections::HashMap::new(),
             arcs: std::collections::VecDeque::new(),
             open: Open::default(),
             cell_m,
@@ -228,7 +282,21 @@ impl ArcStore {
         };
         let (ax, ay) = (centre.0 - apex.0, centre.1 - apex.1);
         let turn_a = turn(ax.hypot(ay));
-        for (k, h) in self.heard.iter().enumerate() {
+        // Only readings taken within the longest reach of the disc can
+        // reach it.
+        let span = self.reach_m + radius_m;
+        let (lo, hi) = (
+            bucket_of((centre.0 - span, centre.1 - span)),
+            bucket_of((centre.0 + span, centre.1 + span)),
+        );
+        let slots = (lo.0..=hi.0)
+            .flat_map(|bx| (lo.1..=hi.1).map(move |by| (bx, by)))
+            .filter_map(|b| self.buckets.get(&b))
+            .flatten();
+        for &k in slots {
+            let Some(h) = self.heard.get(k) else {
+                continue;
+            };
             if !h.may_reach(centre, radius_m) {
                 continue;
             }
@@ -248,6 +316,8 @@ impl ArcStore {
             index,
             centre,
             radius_m,
+            z_m: z,
+            band_m: (model.free_end_m().max(0.0), model.reach_m()),
             cells: Vec::new(),
         });
     }
@@ -275,9 +345,12 @@ impl ArcStore {
     }
 
     /// Closes the open arc and stores it (an arc with no cell is dropped):
-    /// merged into a stored arc of the same sonar from the same place (a
-    /// robot standing still hears one surface again and again), else as a
-    /// new one.
+    /// merged into a stored arc of the same sonar from the same place whose
+    /// band holds its range (a robot standing still hears one surface again
+    /// and again), else as a new one. An echo from elsewhere in the cone
+    /// (a person walking through it, a nearer edge) is another arc: merged,
+    /// one arc's disc would grow to the whole cone and every later reading
+    /// near it would test all its cells.
     pub(crate) fn end(&mut self) {
         self.open.against.clear();
         let Some(arc) = self.open.arc.take() else {
@@ -286,10 +359,11 @@ impl ArcStore {
         if arc.cells.is_empty() {
             return;
         }
-        let same = self
-            .arcs
-            .iter_mut()
-            .find(|a| a.index == arc.index && same_place(a.apex, a.axis, arc.apex, arc.axis));
+        let same = self.arcs.iter_mut().find(|a| {
+            a.index == arc.index
+                && same_place(a.apex, a.axis, arc.apex, arc.axis)
+                && (a.band_m.0..=a.band_m.1).contains(&arc.z_m)
+        });
         if let Some(old) = same {
             old.cells.extend_from_slice(&arc.cells);
             old.cells.sort_unstable();
@@ -351,25 +425,21 @@ impl ArcStore {
         lowered
     }
 
-    /// Stores `h`: in place of the same sonar's latest reading when taken
-    /// from the same place (within a centimetre and half a degree) with a
-    /// range that agrees within the contradiction margin (keeping the
-    /// shorter: repeated noisy readings must not contradict more than one
-    /// does), else in the ring's next slot.
+    /// Stores `h`: in place of a stored reading of the same sonar taken
+    /// from the same place (its latest, or the one filed at that place)
+    /// with a range that agrees within the contradiction margin (keeping
+    /// the shorter: repeated noisy readings must not contradict more than
+    /// one does, and a robot that passes one spot again and again must not
+    /// fill the store with it), else in the ring's next slot.
     fn store(&mut self, h: Heard) {
         let cap = self.params.max_heard.max(1);
-        if let Some(Some(k)) = self.last.get(usize::from(h.index)) {
-            if let Some(old) = self.heard.get_mut(*k) {
-                let same_place =
-                    old.index == h.index && same_place(old.apex, old.axis, h.apex, h.axis);
-                let margin = h.range_m - h.reach_m;
-                if same_place && (old.range_m - h.range_m).abs() <= margin {
-                    if h.range_m < old.range_m {
-                        *old = h;
-                    }
-                    return;
-                }
-            }
+        let latest = self.last.get(usize::from(h.index)).copied().flatten();
+        let key = place_key(&h);
+        let filed = self.places.get(&key).copied();
+        if latest.is_some_and(|k| self.absorb(k, &h, true))
+            || filed.is_some_and(|k| self.absorb(k, &h, false))
+        {
+            return;
         }
         let slot = if self.heard.len() < cap {
             self.heard.push(h);
@@ -381,13 +451,76 @@ impl ArcStore {
                 if self.last.get(i).copied().flatten() == Some(slot) {
                     self.last[i] = None;
                 }
+                let old_key = place_key(old);
+                if self.places.get(&old_key) == Some(&slot) {
+                    self.places.remove(&old_key);
+                }
+                let from = bucket_of(old.apex);
+                self.unfile(from, slot);
             }
             self.heard[slot] = h;
             slot
         };
+        self.buckets
+            .entry(bucket_of(h.apex))
+            .or_default()
+            .push_back(slot);
+        self.places.insert(key, slot);
+        self.reach_m = self.reach_m.max(h.reach_m);
         self.next = (slot + 1) % cap;
         if let Some(l) = self.last.get_mut(usize::from(h.index)) {
             *l = Some(slot);
+        }
+    }
+
+    /// True when the reading in slot `k` already says what `h` says: the
+    /// same sonar, ranges within the contradiction margin, and (`near`)
+    /// from the same place within a centimetre and half a degree, or else
+    /// filed at the same [`place_key`]. It then keeps the shorter of the
+    /// two.
+    fn absorb(&mut self, k: usize, h: &Heard, near: bool) -> bool {
+        let Some(old) = self.heard.get_mut(k) else {
+            return false;
+        };
+        let margin = h.range_m - h.reach_m;
+        let place = if near {
+            same_place(old.apex, old.axis, h.apex, h.axis)
+        } else {
+            place_key(old) == place_key(h)
+        };
+        if old.index != h.index || !place || (old.range_m - h.range_m).abs() > margin {
+            return false;
+        }
+        if h.range_m < old.range_m {
+            let (from, to) = (bucket_of(old.apex), bucket_of(h.apex));
+            let (old_key, key) = (place_key(old), place_key(h));
+            *old = *h;
+            if from != to {
+                self.unfile(from, k);
+                self.buckets.entry(to).or_default().push_back(k);
+            }
+            if old_key != key {
+                if self.places.get(&old_key) == Some(&k) {
+                    self.places.remove(&old_key);
+                }
+                self.places.insert(key, k);
+            }
+        }
+        true
+    }
+
+    /// Takes `slot` out of square `b`'s list (the ring overwrites its
+    /// oldest slot, which a square lists first).
+    fn unfile(&mut self, b: (i32, i32), slot: usize) {
+        if let Some(v) = self.buckets.get_mut(&b) {
+            if v.front() == Some(&slot) {
+                v.pop_front();
+            } else if let Some(i) = v.iter().position(|&x| x == slot) {
+                v.remove(i);
+            }
+            if v.is_empty() {
+                self.buckets.remove(&b);
+            }
         }
     }
 
@@ -472,6 +605,65 @@ mod tests {
         assert_eq!(none, None, "no-echo readings switched off");
     }
 
+    /// Opens, fills with `cells` and closes the arc of a 15° reading of
+    /// `z` m taken at the origin along +x.
+    fn arc(store: &mut ArcStore, z: f64, cells: &[(i32, i32)]) {
+        let sonar = SensorModelParams::sonar();
+        let (_, model) = crate::mapping::update::reading_model(&sonar, 0.05, z, f64::INFINITY);
+        let model = model.expect("a usable reading");
+        let cone = crate::mapping::update::sonar_cone(&sonar, (0.0, 0.0), 0.0, &model);
+        store.begin(&cone, &model, 3);
+        for &(ix, iy) in cells {
+            store.took(CellIndex { ix, iy });
+        }
+        store.end();
+    }
+
+    #[test]
+    fn arcs_from_one_place_merge_only_when_they_heard_the_same_range() {
+        let mut store = ArcStore::new(params(), 0.05);
+        arc(&mut store, 2.0, &[(40, 0), (40, 1)]);
+        // The same echo again, by its noise: one arc.
+        arc(&mut store, 2.02, &[(40, 0), (40, -1)]);
+        assert_eq!(store.sizes(), (0, 1, 3));
+        // Something nearer in the same cone: an arc of its own, so the
+        // first keeps its small disc.
+        arc(&mut store, 1.0, &[(20, 0)]);
+        assert_eq!(store.sizes(), (0, 2, 4));
+        let radii: Vec<f64> = store.arcs.iter().map(|a| a.radius_m).collect();
+        assert!(radii.iter().all(|&r| r < 0.7), "{radii:?}");
+    }
+
+    #[test]
+    fn every_stored_reading_is_filed_once_by_where_it_was_taken() {
+        let mut store = ArcStore::new(params(), 0.05);
+        let grid = crate::mapping::GridParams::default();
+        let (mut f, l) = (OccupancyGrid::new(&grid), OccupancyGrid::new(&grid));
+        // A walk to and fro across several squares, past the ring's size,
+        // with readings repeated in place (stored once, some nearer).
+        for k in 0..40 {
+            let x = -3.0 + 0.37 * f64::from(k % 17);
+            // Nearer each time and across a square's edge (y = 2).
+            for (z, y) in [(3.0, 1.997), (2.99, 1.999), (2.98, 2.001)] {
+                store.heard(
+                    heard(Pose2::new(x, y, 0.3), z, SonarStatus::Echo),
+                    &mut f,
+                    &l,
+                );
+            }
+            let mut filed: Vec<usize> = store.buckets.values().flatten().copied().collect();
+            filed.sort_unstable();
+            let all: Vec<usize> = (0..store.heard.len()).collect();
+            assert_eq!(filed, all, "after reading {k}");
+            for (b, slots) in &store.buckets {
+                assert!(slots.iter().all(|&s| bucket_of(store.heard[s].apex) == *b));
+            }
+            for (key, &s) in &store.places {
+                assert_eq!(place_key(&store.heard[s]), *key, "after reading {k}");
+            }
+        }
+    }
+
     #[test]
     fn repeated_readings_from_one_place_are_stored_once() {
         let mut store = ArcStore::new(params(), 0.05);
@@ -486,6 +678,13 @@ mod tests {
             );
         }
         assert_eq!(store.sizes().0, 1, "one place, one reading");
+        // A robot passing two spots by turns: each stored once, though the
+        // sonar's latest reading is always from the other spot.
+        for k in 0..20 {
+            let at = Pose2::new(2.0 + f64::from(k % 2), 1.0, 0.3);
+            store.heard(heard(at, 3.0, SonarStatus::Echo), &mut f, &l);
+        }
+        assert_eq!(store.sizes().0, 3, "two more places, two more readings");
         for k in 0..20 {
             let at = Pose2::new(1.0 + 0.1 * f64::from(k), 1.0, 0.3);
             store.heard(heard(at, 3.0, SonarStatus::Echo), &mut f, &l);
