@@ -54,6 +54,12 @@ pub struct ExploreParams {
     pub turn_cost_m_per_rad: f64,
     /// Another frontier must score this much better to replace the goal.
     pub hysteresis_m: f64,
+    /// A target with less clearance than this lies in a passage (a
+    /// corridor): its frontier leads on (see [`tour_costs`]).
+    pub passage_clearance_m: f64,
+    /// What a tour pays, per frontier still to come after it, for taking
+    /// a frontier that leads on before them.
+    pub leads_on_m: f64,
     /// The path to the goal must shorten by `goal_progress_m` within this.
     pub goal_timeout: Duration,
     pub goal_progress_m: f64,
@@ -95,6 +101,8 @@ impl Default for ExploreParams {
             gain_per_m: 1.0,
             turn_cost_m_per_rad: 0.3,
             hysteresis_m: 1.0,
+            passage_clearance_m: 1.2,
+            leads_on_m: 4.0,
             goal_timeout: Duration::from_secs(20),
             goal_progress_m: 0.3,
             blacklist_radius_m: 0.6,
@@ -598,7 +606,15 @@ impl Explorer {
         order.truncate(MAX_TOUR);
         let first: Vec<f64> = order.iter().map(|&i| score(&found[i])).collect();
         let targets: Vec<usize> = order.iter().map(|&i| found[i].target).collect();
-        let total = tour_costs(grid, &self.cost_params(), &first, &targets, home);
+        let leads_on: Vec<bool> = targets
+            .iter()
+            .map(|&t| grid.clearance_m(t) < self.p.passage_clearance_m)
+            .collect();
+        let later = Later {
+            leads_on: &leads_on,
+            per_frontier_m: self.p.leads_on_m,
+        };
+        let total = tour_costs(grid, &self.cost_params(), &first, &targets, home, &later);
         let best = (0..order.len()).min_by(|&a, &b| total[a].total_cmp(&total[b]))?;
         if let Some(g) = self.goal {
             let current = (0..order.len()).find(|&k| {
@@ -622,17 +638,53 @@ pub const MAX_TOUR: usize = 7;
 /// Stands for a path cost between two targets the search did not reach.
 const UNREACHED_M: f64 = 1.0e4;
 
+/// Which candidates lead on, and what taking one early costs.
+///
+/// Over the known floor, a tour that goes on along a corridor and comes
+/// back for a room it passed costs the same as one that enters the room
+/// first: the way back is known and passes the door again. But a frontier
+/// in a corridor leads on out of sight, and a corridor often joins others
+/// (round a ring, the way on is the way home), so the robot may never come
+/// back that way. A frontier in a room is bounded by the room's walls. So
+/// each tour pays `per_frontier_m` for every candidate it still has to visit
+/// after it takes a frontier that leads on: in a tie the rooms come first,
+/// and the corridor last.
+#[derive(Clone, Copy, Debug)]
+pub struct Later<'a> {
+    pub leads_on: &'a [bool],
+    pub per_frontier_m: f64,
+}
+
+impl Later<'_> {
+    /// No candidate leads on.
+    pub const NONE: Later<'static> = Later {
+        leads_on: &[],
+        per_frontier_m: 0.0,
+    };
+
+    /// What taking candidate `b` costs with `left` candidates still to come.
+    fn charge(&self, b: usize, left: usize) -> f64 {
+        if self.leads_on.get(b).copied().unwrap_or(false) {
+            self.per_frontier_m * left as f64
+        } else {
+            0.0
+        }
+    }
+}
+
 /// For each candidate k, the cost of the cheapest tour that starts with it
 /// (`first[k]`), visits every other candidate and ends at `home` (nowhere in
-/// particular when `None`). Exact (dynamic programming over subsets); the
-/// path costs between targets come from one early-stopping search per
-/// target on a coarse copy of the grid ([`planner::Coarse`]).
+/// particular when `None`), with the charges of `later` for frontiers that
+/// lead on. Exact (dynamic programming over subsets); the path costs
+/// between targets come from one early-stopping search per target on a
+/// coarse copy of the grid ([`planner::Coarse`]).
 fn tour_costs(
     grid: &NavGrid,
     p: &CostParams,
     first: &[f64],
     targets: &[usize],
     home: Option<usize>,
+    later: &Later,
 ) -> Vec<f64> {
     let k = targets.len();
     if k <= 1 {
@@ -658,7 +710,7 @@ fn tour_costs(
         })
         .collect();
     // rest[mask][a]: the cheapest way from target a through every target not
-    // in `mask` (a is in it) and home.
+    // in `mask` (a is in it) and home, with the charges for taking them.
     let full = (1usize << k) - 1;
     let mut rest = vec![vec![f64::INFINITY; k]; 1 << k];
     for a in 0..k {
@@ -672,13 +724,17 @@ fn tour_costs(
             let mut best = f64::INFINITY;
             for b in 0..k {
                 if mask & (1 << b) == 0 {
-                    best = best.min(d[a][b] + rest[mask | (1 << b)][b]);
+                    let m = mask | (1 << b);
+                    let left = k - m.count_ones() as usize;
+                    best = best.min(d[a][b] + later.charge(b, left) + rest[m][b]);
                 }
             }
             rest[mask][a] = best;
         }
     }
-    (0..k).map(|a| first[a] + rest[1 << a][a]).collect()
+    (0..k)
+        .map(|a| first[a] + later.charge(a, k - 1) + rest[1 << a][a])
+        .collect()
 }
 
 #[cfg(test)]
@@ -793,7 +849,7 @@ mod tests {
         // Home at the east end: the near target first, then the far one,
         // then home (2 + 4 + 3 = 9); the far one first must come back for
         // the near one and go all the way again (6 + 4 + 7 = 17).
-        let t = tour_costs(&g, &cp, &[2.0, 6.0], &targets, Some(at(9.0)));
+        let t = tour_costs(&g, &cp, &[2.0, 6.0], &targets, Some(at(9.0)), &Later::NONE);
         assert!(
             (t[0] - 9.0).abs() < 0.3 && (t[1] - 17.0).abs() < 0.3,
             "{t:?}"
@@ -801,17 +857,60 @@ mod tests {
         // Home at the west end, behind the robot: going on to the far one
         // and taking the near one on the way home costs no more than the
         // other way round (6 + 4 + 2 = 12 against 2 + 4 + 6 = 12).
-        let t = tour_costs(&g, &cp, &[2.0, 6.0], &targets, Some(at(0.3)));
+        let t = tour_costs(&g, &cp, &[2.0, 6.0], &targets, Some(at(0.3)), &Later::NONE);
         assert!(
             (t[0] - t[1]).abs() < 0.3 && (t[0] - 12.0).abs() < 0.4,
             "{t:?}"
         );
         // No home: an open path.
-        let t = tour_costs(&g, &cp, &[2.0, 6.0], &targets, None);
+        let t = tour_costs(&g, &cp, &[2.0, 6.0], &targets, None, &Later::NONE);
         assert!(
             (t[0] - 6.0).abs() < 0.3 && (t[1] - 10.0).abs() < 0.3,
             "{t:?}"
         );
+    }
+
+    /// A corridor 2 m wide running east, known for 6 m and unknown beyond,
+    /// with a 0.9 m door in its north wall at x 2 .. 2.9 m into a room
+    /// (x 0.55 .. 4.95 m) known for its first 2 m and unknown beyond.
+    fn corridor_passing_a_room() -> NavGrid {
+        let mut rows = vec!["#".repeat(120) + &"?".repeat(80)];
+        for _ in 0..40 {
+            rows.push(".".repeat(120) + &"?".repeat(80));
+        }
+        rows.push("#".repeat(40) + &".".repeat(18) + &"#".repeat(62) + &"?".repeat(80));
+        for _ in 0..40 {
+            rows.push("?".repeat(10) + "#" + &".".repeat(88) + "#" + &"?".repeat(101));
+        }
+        for _ in 0..40 {
+            rows.push("?".repeat(200));
+        }
+        let rows: Vec<&str> = rows.iter().map(String::as_str).collect();
+        NavGrid::from_rows(&rows, 0.05)
+    }
+
+    #[test]
+    fn passing_a_room_the_robot_enters_it_before_going_on_along_the_corridor() {
+        let g = corridor_passing_a_room();
+        // At the door, facing east along the corridor.
+        let pose = Pose2::new(2.45, 1.0, 0.0);
+        let goal_with = |p: ExploreParams| {
+            let mut e = Explorer::new(p);
+            let plan = e.step(&input(0.0, pose, &g));
+            assert_eq!(e.stats().frontiers, 2);
+            plan.goal().expect("a goal")
+        };
+        // Over the known floor alone, the corridor's end first and the room
+        // on the way back is the cheaper tour (no turn into the door now).
+        let plain = goal_with(ExploreParams {
+            leads_on_m: 0.0,
+            ..ExploreParams::default()
+        });
+        assert!(plain.0 > 5.0 && plain.1 < 2.0, "{plain:?}");
+        // The corridor's frontier leads on (the robot may not come back this
+        // way): the room first.
+        let goal = goal_with(ExploreParams::default());
+        assert!(goal.1 > 2.5, "{goal:?}");
     }
 
     #[test]
