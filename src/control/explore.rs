@@ -54,9 +54,10 @@ pub struct ExploreParams {
     pub turn_cost_m_per_rad: f64,
     /// Another frontier must score this much better to replace the goal.
     pub hysteresis_m: f64,
-    /// A target with less clearance than this lies in a passage (a
-    /// corridor): its frontier leads on (see [`tour_costs`]).
-    pub passage_clearance_m: f64,
+    /// A target between walls this near each other, across some direction,
+    /// lies in a passage (a corridor): its frontier leads on (see
+    /// [`Later`] and [`in_passage`]).
+    pub passage_width_m: f64,
     /// What a tour pays, per frontier still to come after it, for taking
     /// a frontier that leads on before them.
     pub leads_on_m: f64,
@@ -101,7 +102,7 @@ impl Default for ExploreParams {
             gain_per_m: 1.0,
             turn_cost_m_per_rad: 0.3,
             hysteresis_m: 1.0,
-            passage_clearance_m: 1.2,
+            passage_width_m: 2.4,
             leads_on_m: 4.0,
             goal_timeout: Duration::from_secs(20),
             goal_progress_m: 0.3,
@@ -236,6 +237,45 @@ pub fn frontiers(
         }
     }
     out
+}
+
+/// How far a passage must run on either side of a target for the target
+/// to lie in it (metres): a person standing 1.2 m from a wall makes no
+/// corridor.
+pub const PASSAGE_RUN_M: f64 = 1.0;
+
+/// Whether cell `i` lies in a passage: between two occupied cells at most
+/// `width_m` apart on a line through it (one of eight directions), and so
+/// do the points [`PASSAGE_RUN_M`] either side of it along the passage. In
+/// a corridor, that is, not by a single wall of a hall or a room, nor
+/// between a wall and a person. Unknown cells are no wall.
+pub fn in_passage(grid: &NavGrid, i: usize, width_m: f64) -> bool {
+    let step = grid.cell_m();
+    let wall_within = |(x0, y0): (f64, f64), c: f64, s: f64, reach: f64| -> Option<f64> {
+        let mut r = step;
+        while r <= reach {
+            let hit = grid
+                .index_of(x0 + r * c, y0 + r * s)
+                .is_some_and(|j| grid.class(j) == super::navgrid::OCCUPIED);
+            if hit {
+                return Some(r);
+            }
+            r += step;
+        }
+        None
+    };
+    let across = |p: (f64, f64), c: f64, s: f64| {
+        wall_within(p, c, s, width_m)
+            .and_then(|a| wall_within(p, -c, -s, width_m - a))
+            .is_some()
+    };
+    let (x, y) = grid.centre(i);
+    (0..8).any(|k| {
+        let (s, c) = (k as f64 * std::f64::consts::PI / 8.0).sin_cos();
+        // The passage runs across the direction (c, s): along (-s, c).
+        let (ax, ay) = (-s * PASSAGE_RUN_M, c * PASSAGE_RUN_M);
+        across((x, y), c, s) && across((x + ax, y + ay), c, s) && across((x - ax, y - ay), c, s)
+    })
 }
 
 /// What exploration has done, for the summary.
@@ -608,7 +648,7 @@ impl Explorer {
         let targets: Vec<usize> = order.iter().map(|&i| found[i].target).collect();
         let leads_on: Vec<bool> = targets
             .iter()
-            .map(|&t| grid.clearance_m(t) < self.p.passage_clearance_m)
+            .map(|&t| in_passage(grid, t, self.p.passage_width_m))
             .collect();
         let later = Later {
             leads_on: &leads_on,
@@ -870,15 +910,17 @@ mod tests {
         );
     }
 
-    /// A corridor 2 m wide running east, known for 6 m and unknown beyond,
-    /// with a 0.9 m door in its north wall at x 2 .. 2.9 m into a room
-    /// (x 0.55 .. 4.95 m) known for its first 2 m and unknown beyond.
+    /// A corridor 2 m wide running east, its floor known for 6 m and its
+    /// walls for 8 m (the laser sees them further than it clears the
+    /// floor on the corridor's axis), with a 0.9 m door in its north wall at
+    /// x 2 .. 2.9 m into a room (x 0.55 .. 4.95 m) known for its first 2 m
+    /// and unknown beyond.
     fn corridor_passing_a_room() -> NavGrid {
-        let mut rows = vec!["#".repeat(120) + &"?".repeat(80)];
+        let mut rows = vec!["#".repeat(160) + &"?".repeat(40)];
         for _ in 0..40 {
             rows.push(".".repeat(120) + &"?".repeat(80));
         }
-        rows.push("#".repeat(40) + &".".repeat(18) + &"#".repeat(62) + &"?".repeat(80));
+        rows.push("#".repeat(40) + &".".repeat(18) + &"#".repeat(102) + &"?".repeat(40));
         for _ in 0..40 {
             rows.push("?".repeat(10) + "#" + &".".repeat(88) + "#" + &"?".repeat(101));
         }
@@ -887,6 +929,37 @@ mod tests {
         }
         let rows: Vec<&str> = rows.iter().map(String::as_str).collect();
         NavGrid::from_rows(&rows, 0.05)
+    }
+
+    #[test]
+    fn a_corridor_is_a_passage_a_hall_by_its_wall_or_a_person_by_a_wall_is_not() {
+        // 6 m x 6 m known: a wall along the south edge (row 0); a corridor
+        // wall at y = 2.05 m from x = 0 to 4 m; a person (0.5 m blob) at
+        // x 4.75 .. 5.25 m, y 1.0 .. 1.5 m.
+        let rows: Vec<String> = (0..120)
+            .map(|r| {
+                (0..120)
+                    .map(|c| {
+                        let person = (95..105).contains(&c) && (20..30).contains(&r);
+                        if r == 0 || (r == 41 && c < 80) || person {
+                            '#'
+                        } else {
+                            '.'
+                        }
+                    })
+                    .collect()
+            })
+            .collect();
+        let rows: Vec<&str> = rows.iter().map(String::as_str).collect();
+        let g = NavGrid::from_rows(&rows, 0.05);
+        let cell = |x: f64, y: f64| g.index_of(x, y).expect("inside");
+        // Between the two walls, 2 m apart.
+        assert!(in_passage(&g, cell(2.0, 1.0), 2.4));
+        // Beside the south wall alone, 4 m on.
+        assert!(!in_passage(&g, cell(2.0, 4.0), 2.4));
+        // Between the south wall and the person: the way is 1 m wide there
+        // but not a metre either side.
+        assert!(!in_passage(&g, cell(5.0, 0.5), 2.4));
     }
 
     #[test]
