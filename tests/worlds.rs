@@ -424,10 +424,9 @@ explorations! {
     explore_default => "default";
     explore_long_corridor_open => "long-corridor-open";
     explore_featureless_corridor => "featureless-corridor";
-    #[ignore = "with the robot's 8 m laser the hall's middle is seen only past a pillar: explored in 300-333 s, over the 240 s budget"]
+    #[ignore = "with the robot's 8 m laser the hall's middle is seen only past a pillar: explored after 287-323 s, over the 240 s budget"]
     explore_hall_pillars => "hall-pillars";
     explore_offices => "offices";
-    #[ignore = "with the robot's 8 m laser the robot goes round the ring before it enters the rooms it passed: home after 409-424 s, over the 390 s budget"]
     explore_ring => "ring";
     explore_dead_end_glass => "dead-end-glass";
     explore_dead_end_wall => "dead-end-wall";
