@@ -1769,6 +1769,23 @@ mod arc_tests {
         super::tests::glancing_sweep(world, robot, 5.0, stamp)
     }
 
+    /// One scan of `laser_world` (the LMS 10 cm ahead of the centre, mm
+    /// mode) at `t` and one sweep of `sonar_world` 50 ms later, from `pose`,
+    /// into `m`.
+    fn look(m: &mut Mapper, laser_world: &[Seg], sonar_world: &[Seg], pose: &Pose2, t: f64) {
+        let sc = scan_with(
+            laser_world,
+            pose,
+            Pose2::new(0.1, 0.0, 0.0),
+            8.18,
+            Stamp::from_secs_f64(t),
+            |_, r| (r as f32, BeamStatus::Valid),
+        );
+        m.integrate_laser(&sc, pose);
+        let sw = sweep(sonar_world, pose, Stamp::from_secs_f64(t + 0.05));
+        m.integrate_sonar(&sw, pose, Some(&sc));
+    }
+
     /// A 12 m × 9 m room, two low tables 1.8 m apart that only the sonar
     /// hears; the robot stands 2.6 m north of them, between the two, and
     /// turns 90° in 6 s, scanning and pinging. Returns m_f's occupied cells
@@ -1785,18 +1802,7 @@ mod arc_tests {
         for k in 0..30u64 {
             let a = -PI / 2.0 + (k as f64 / 29.0 - 0.5) * PI / 2.0;
             let pose = Pose2::new(5.5, 6.4, a);
-            let t = 0.2 * k as f64;
-            let sc = scan_with(
-                &world,
-                &pose,
-                Pose2::new(0.1, 0.0, 0.0),
-                8.18,
-                Stamp::from_secs_f64(t),
-                |_, r| (r as f32, BeamStatus::Valid),
-            );
-            m.integrate_laser(&sc, &pose);
-            let sw = sweep(&world, &pose, Stamp::from_secs_f64(t + 0.05));
-            m.integrate_sonar(&sw, &pose, Some(&sc));
+            look(&mut m, &world, &world, &pose, 0.2 * k as f64);
         }
         let (f, l) = (m.fused_map(), m.laser_map());
         let mut stray = 0;
@@ -1860,18 +1866,7 @@ mod arc_tests {
         let mut there = 0;
         for k in 0..4u64 {
             let world = if k < 3 { &with_person } else { &room };
-            let t = 0.25 * k as f64;
-            let sc = scan_with(
-                &room,
-                &pose,
-                Pose2::new(0.1, 0.0, 0.0),
-                8.18,
-                Stamp::from_secs_f64(t),
-                |_, r| (r as f32, BeamStatus::Valid),
-            );
-            m.integrate_laser(&sc, &pose);
-            let sw = sweep(world, &pose, Stamp::from_secs_f64(t + 0.05));
-            m.integrate_sonar(&sw, &pose, Some(&sc));
+            look(&mut m, &room, world, &pose, 0.25 * k as f64);
             if k == 2 {
                 there = near(&m);
             }

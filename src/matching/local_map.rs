@@ -365,7 +365,7 @@ impl LocalMap {
         let (px, py) = self.pub_m[i];
         let tol = REPUBLISH_CELLS * self.cell_m as f32;
         if (mean.0 - px).powi(2) + (mean.1 - py).powi(2) > tol * tol {
-            self.republish(i, mean);
+            self.publish(i, mean);
         }
     }
 
@@ -399,13 +399,14 @@ impl LocalMap {
         }
     }
 
-    /// Moves cell `i`'s published mean hit to `mean` in one pass: a cell
-    /// whose nearest hit was `i`'s and that the move brings nearer keeps it
-    /// (nothing else can be nearer than before), one it takes farther is
-    /// recomputed at the flush, and any other cell takes the new mean when
-    /// it is nearer than its own: what a withdraw and a publish give,
-    /// without recomputing the cells the move brought nearer.
-    fn republish(&mut self, i: usize, mean: (f32, f32)) {
+    /// Publishes cell `i`'s mean hit at `mean` (offset from its centre),
+    /// first or moved, in one pass: every cell around takes it when it is
+    /// nearer than the cell's own nearest hit; a cell whose nearest hit was
+    /// `i`'s earlier mean and that the move takes farther is recomputed at
+    /// the flush (one it brings nearer keeps it: nothing else can be nearer
+    /// than before). For a cell's first hit no cell has `i` as its nearest,
+    /// so that part does nothing.
+    fn publish(&mut self, i: usize, mean: (f32, f32)) {
         self.pub_m[i] = mean;
         let side = self.side;
         let c = self.cell_m;
@@ -452,50 +453,6 @@ impl LocalMap {
                 if self.field[j] != q {
                     self.field[j] = q;
                     self.mark_block(x, y);
-                }
-            }
-        }
-    }
-
-    /// Publishes `mean` (offset from cell `i`'s centre) and lowers the
-    /// distance of every cell around for which it is the nearest hit now.
-    fn publish(&mut self, i: usize, mean: (f32, f32)) {
-        self.pub_m[i] = mean;
-        let side = self.side;
-        let c = self.cell_m;
-        let s2 = self.sigma_m * self.sigma_m;
-        let (ix, iy) = (i as i32 % side, i as i32 / side);
-        for r in 0..self.kernel_rows.len() {
-            let (dy, dx0, dx1) = self.kernel_rows[r];
-            let y = iy + dy;
-            let (x0, x1) = ((ix + dx0).max(0), (ix + dx1).min(side - 1));
-            if y < 0 || y >= side || x0 > x1 {
-                continue;
-            }
-            let row = y as usize * side as usize;
-            // From j's centre to the hit.
-            let ey = f64::from(mean.1) - f64::from(dy) * c;
-            for x in x0..=x1 {
-                let j = row + x as usize;
-                let ex = f64::from(mean.0) - f64::from(x - ix) * c;
-                let d2 = ex * ex + ey * ey;
-                if d2 > 9.0 * s2 {
-                    continue;
-                }
-                let (ox, oy) = self.near[j];
-                let current = if ox.is_nan() {
-                    f64::INFINITY
-                } else {
-                    f64::from(ox).powi(2) + f64::from(oy).powi(2)
-                };
-                if d2 < current {
-                    self.near[j] = (ex as f32, ey as f32);
-                    let v = (-0.5 * d2 / s2).exp();
-                    let q = (v * 65535.0).round() as u16;
-                    if self.field[j] != q {
-                        self.field[j] = q;
-                        self.mark_block(x, y);
-                    }
                 }
             }
         }
