@@ -36,9 +36,25 @@ pub struct NavGrid {
     w: usize,
     h: usize,
     class: Vec<u8>,
-    /// Metres from the cell's centre to the nearest occupied cell's centre
-    /// (`f32::INFINITY` when nothing is occupied).
-    clear: Vec<f32>,
+    /// Squared distance, in cells, from the cell's centre to the nearest
+    /// occupied cell's centre ([`FAR`] when nothing is occupied): an exact
+    /// integer, four bytes a cell, from which the clearance in metres is
+    /// one square root ([`clearance_of`]).
+    sq: Vec<u32>,
+}
+
+/// The squared distance of a cell with no occupied cell in the window.
+pub const FAR: u32 = u32::MAX;
+
+/// Metres from a centre to an occupied centre `sq` squared cells away, as
+/// the grid reports it (rounded to `f32`; infinite for [`FAR`]).
+#[inline]
+pub fn clearance_of(sq: u32, cell_m: f64) -> f32 {
+    if sq == FAR {
+        f32::INFINITY
+    } else {
+        (f64::from(sq).sqrt() * cell_m) as f32
+    }
 }
 
 impl NavGrid {
@@ -82,7 +98,7 @@ impl NavGrid {
                 Occupancy::Unknown => UNKNOWN,
             };
         });
-        let clear = distance_transform(&class, w, h, cell_m);
+        let sq = distance_transform(&class, w, h);
         Some(NavGrid {
             cell_m,
             ix0: x0,
@@ -90,7 +106,7 @@ impl NavGrid {
             w,
             h,
             class,
-            clear,
+            sq,
         })
     }
 
@@ -118,7 +134,7 @@ impl NavGrid {
     pub fn from_classes(class: Vec<u8>, w: usize, h: usize, cell_m: f64) -> NavGrid {
         let mut class = class;
         class.resize(w * h, UNKNOWN);
-        let clear = distance_transform(&class, w, h, cell_m);
+        let sq = distance_transform(&class, w, h);
         NavGrid {
             cell_m,
             ix0: 0,
@@ -126,7 +142,7 @@ impl NavGrid {
             w,
             h,
             class,
-            clear,
+            sq,
         }
     }
 
@@ -192,7 +208,40 @@ impl NavGrid {
 
     /// Metres from cell `i`'s centre to the nearest occupied cell's centre.
     pub fn clearance_m(&self, i: usize) -> f64 {
-        f64::from(self.clear.get(i).copied().unwrap_or(0.0))
+        self.sq
+            .get(i)
+            .map_or(0.0, |&k| f64::from(clearance_of(k, self.cell_m)))
+    }
+
+    /// Cell `i`'s squared distance in cells to the nearest occupied cell
+    /// ([`FAR`] when none; 0 outside the window).
+    pub fn clearance_sq(&self, i: usize) -> u32 {
+        self.sq.get(i).copied().unwrap_or(0)
+    }
+
+    /// The least squared cell distance whose clearance is at least
+    /// `radius_m`: a free cell is traversable exactly when its
+    /// [`NavGrid::clearance_sq`] is at least this (the clearance grows with
+    /// the squared distance, so one comparison of integers replaces a
+    /// square root). `u64::MAX` when no cell can be (a NaN radius).
+    pub fn traversable_sq(&self, radius_m: f64) -> u64 {
+        if radius_m.is_nan() {
+            return u64::MAX;
+        }
+        let reaches = |k: u32| f64::from(clearance_of(k, self.cell_m)) >= radius_m;
+        let guess = (radius_m / self.cell_m).max(0.0).powi(2);
+        let mut k = if guess >= f64::from(FAR) {
+            FAR
+        } else {
+            guess as u32
+        };
+        while k > 0 && reaches(k - 1) {
+            k -= 1;
+        }
+        while !reaches(k) {
+            k += 1;
+        }
+        u64::from(k)
     }
 
     /// Free, and at least `radius_m` from everything occupied.
@@ -294,47 +343,52 @@ impl NavGrid {
     }
 }
 
-/// Clearance of every cell: the exact Euclidean distance transform of the
-/// occupied cells (Felzenszwalb and Huttenlocher's lower envelope of
-/// parabolas, by columns then by rows), in metres.
-fn distance_transform(class: &[u8], w: usize, h: usize, cell_m: f64) -> Vec<f32> {
+/// Squared clearance of every cell, in cells: the exact Euclidean distance
+/// transform of the occupied cells (Felzenszwalb and Huttenlocher's lower
+/// envelope of parabolas, by columns then by rows). Squared distances
+/// between cell centres are integers, exact in `f64` and in `u32` (a
+/// window of [`MAX_CELLS`] has at most 1.3 · 10⁸), so the grid keeps four
+/// bytes a cell and the transform needs no other full-size buffer.
+fn distance_transform(class: &[u8], w: usize, h: usize) -> Vec<u32> {
     const INF: f64 = 1e20;
-    let mut g = vec![INF; w * h];
-    for (gi, &c) in g.iter_mut().zip(class) {
-        if c == OCCUPIED {
-            *gi = 0.0;
-        }
-    }
+    let mut g: Vec<u32> = class
+        .iter()
+        .map(|&c| if c == OCCUPIED { 0 } else { FAR })
+        .collect();
     let n = w.max(h);
     let mut f = vec![0.0f64; n];
     let mut d = vec![0.0f64; n];
     let mut v = vec![0usize; n];
     let mut z = vec![0.0f64; n + 1];
+    let to_f = |k: u32| if k == FAR { INF } else { f64::from(k) };
+    let to_k = |x: f64| {
+        if x >= INF * 0.5 || x >= f64::from(FAR) {
+            FAR
+        } else {
+            x as u32
+        }
+    };
     // Columns.
     for x in 0..w {
         for y in 0..h {
-            f[y] = g[y * w + x];
+            f[y] = to_f(g[y * w + x]);
         }
         dt_1d(&f[..h], &mut d[..h], &mut v, &mut z);
         for y in 0..h {
-            g[y * w + x] = d[y];
+            g[y * w + x] = to_k(d[y]);
         }
     }
     // Rows.
     for y in 0..h {
-        f[..w].copy_from_slice(&g[y * w..y * w + w]);
+        for (fx, &k) in f[..w].iter_mut().zip(&g[y * w..y * w + w]) {
+            *fx = to_f(k);
+        }
         dt_1d(&f[..w], &mut d[..w], &mut v, &mut z);
-        g[y * w..y * w + w].copy_from_slice(&d[..w]);
+        for (k, &dx) in g[y * w..y * w + w].iter_mut().zip(&d[..w]) {
+            *k = to_k(dx);
+        }
     }
-    g.iter()
-        .map(|&sq| {
-            if sq >= INF * 0.5 {
-                f32::INFINITY
-            } else {
-                (sq.sqrt() * cell_m) as f32
-            }
-        })
-        .collect()
+    g
 }
 
 /// One dimension of the squared distance transform: `d[q]` is the minimum

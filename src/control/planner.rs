@@ -12,7 +12,7 @@
 use std::cmp::Reverse;
 use std::collections::BinaryHeap;
 
-use super::navgrid::{NavGrid, FREE, OCCUPIED};
+use super::navgrid::{clearance_of, NavGrid, FREE, OCCUPIED};
 
 /// How steps are priced.
 #[derive(Clone, Copy, Debug, PartialEq)]
@@ -27,15 +27,31 @@ pub struct CostParams {
 }
 
 /// The result of one search: cost of the cheapest path to every reached
-/// cell (metres, weighted), and the way back.
+/// cell (metres, weighted), and the way back: five bytes a cell.
 #[derive(Clone, Debug)]
 pub struct Reach {
     pub start: usize,
+    /// Width of the grid searched (to step back along `pred`).
+    width: usize,
     cost: Vec<f32>,
-    pred: Vec<u32>,
+    /// Per reached cell, which of the eight [`STEPS`] led into it.
+    pred: Vec<u8>,
 }
 
-const NONE: u32 = u32::MAX;
+const NONE: u8 = u8::MAX;
+
+/// The eight steps, in the order they are tried: column and row offsets
+/// and the length in cells.
+const STEPS: [(i64, i64, f64); 8] = [
+    (1, 0, 1.0),
+    (-1, 0, 1.0),
+    (0, 1, 1.0),
+    (0, -1, 1.0),
+    (1, 1, std::f64::consts::SQRT_2),
+    (1, -1, std::f64::consts::SQRT_2),
+    (-1, 1, std::f64::consts::SQRT_2),
+    (-1, -1, std::f64::consts::SQRT_2),
+];
 
 impl Reach {
     /// The weighted cost of reaching cell `i`, if reached.
@@ -58,12 +74,14 @@ impl Reach {
         }
         let mut out = vec![goal];
         let mut i = goal;
+        let w = self.width as i64;
         while i != self.start {
             let p = *self.pred.get(i)?;
-            if p == NONE || out.len() > self.pred.len() {
+            let &(dx, dy, _) = STEPS.get(usize::from(p))?;
+            if out.len() > self.pred.len() {
                 return None;
             }
-            i = p as usize;
+            i = usize::try_from(i as i64 - dx - dy * w).ok()?;
             out.push(i);
         }
         out.reverse();
@@ -73,43 +91,104 @@ impl Reach {
 
 /// Each cell's price per metre of step: (1 + `soft_weight` · e^(−beyond /
 /// `soft_band_m`)) for a traversable cell `beyond` metres past the robot's
-/// radius from the nearest obstacle, 1 elsewhere; once a search.
-fn prices(grid: &NavGrid, p: &CostParams) -> Vec<f32> {
-    let band = p.soft_band_m.max(1e-3);
-    (0..grid.len())
-        .map(|i| {
-            if grid.traversable(i, p.radius_m) {
-                let beyond = (grid.clearance_m(i) - p.radius_m).max(0.0);
-                (1.0 + p.soft_weight * (-beyond / band).exp()) as f32
-            } else {
-                1.0
+/// radius from the nearest obstacle, 1 elsewhere. The price depends on the
+/// cell only through its squared clearance in cells, so it is tabled by
+/// that (a few thousand entries where a full-size grid of prices would
+/// take four bytes a cell), the same `f32` a direct computation gives.
+struct Prices {
+    /// Squared clearance at and above which a free cell is traversable.
+    from_sq: u64,
+    /// Prices for squared clearances `from_sq`, `from_sq + 1`, ….
+    table: Vec<f32>,
+    /// Past the table every price is exactly 1 (the band has died out).
+    flat_after: bool,
+    cell_m: f64,
+    radius_m: f64,
+    weight: f64,
+    band_m: f64,
+}
+
+/// The most entries a price table holds (4 MB); past it prices are
+/// computed one by one.
+const MAX_TABLE: u64 = 1 << 20;
+
+impl Prices {
+    fn new(grid: &NavGrid, p: &CostParams) -> Prices {
+        let mut prices = Prices {
+            from_sq: grid.traversable_sq(p.radius_m),
+            table: Vec::new(),
+            flat_after: false,
+            cell_m: grid.cell_m(),
+            radius_m: p.radius_m,
+            weight: p.soft_weight,
+            band_m: p.soft_band_m.max(1e-3),
+        };
+        let mut k = prices.from_sq;
+        while k < u64::from(u32::MAX) && k - prices.from_sq < MAX_TABLE {
+            let price = prices.compute(k as u32);
+            prices.table.push(price);
+            // The soft term only falls with distance: once the sum rounds
+            // to 1 it stays 1.
+            if price == 1.0 && prices.weight >= 0.0 {
+                prices.flat_after = true;
+                break;
             }
-        })
-        .collect()
+            k += 1;
+        }
+        prices
+    }
+
+    fn compute(&self, sq: u32) -> f32 {
+        let clear = f64::from(clearance_of(sq, self.cell_m));
+        let beyond = (clear - self.radius_m).max(0.0);
+        (1.0 + self.weight * (-beyond / self.band_m).exp()) as f32
+    }
+
+    /// The price of a cell with squared clearance `sq`, traversable or not.
+    #[inline]
+    fn at(&self, traversable: bool, sq: u32) -> f32 {
+        if !traversable {
+            return 1.0;
+        }
+        let k = u64::from(sq) - self.from_sq;
+        match self.table.get(k as usize) {
+            Some(&price) => price,
+            None if self.flat_after => 1.0,
+            None => self.compute(sq),
+        }
+    }
 }
 
 /// Dijkstra from `start` over the traversable cells of `grid`. A start that
 /// is not traversable itself is still expanded (the caller picked it as the
 /// nearest sensible cell), but only into traversable cells.
 pub fn search(grid: &NavGrid, start: usize, p: &CostParams) -> Reach {
-    dijkstra(grid, start, p, &prices(grid, p), &[])
+    dijkstra(grid, start, p, &[])
 }
 
 /// [`search`], stopped once every cell of `until` is settled: their costs
 /// are final, those of cells not yet settled are not.
 pub fn search_until(grid: &NavGrid, start: usize, p: &CostParams, until: &[usize]) -> Reach {
-    dijkstra(grid, start, p, &prices(grid, p), until)
+    dijkstra(grid, start, p, until)
 }
 
-fn dijkstra(grid: &NavGrid, start: usize, p: &CostParams, soft: &[f32], until: &[usize]) -> Reach {
+fn dijkstra(grid: &NavGrid, start: usize, p: &CostParams, until: &[usize]) -> Reach {
     let n = grid.len();
+    let w = grid.width();
     let mut cost = vec![f32::INFINITY; n];
     let mut pred = vec![NONE; n];
-    if start >= n || soft.len() != n {
-        return Reach { start, cost, pred };
+    if start >= n {
+        return Reach {
+            start,
+            width: w,
+            cost,
+            pred,
+        };
     }
+    let prices = Prices::new(grid, p);
     let cell = grid.cell_m();
-    let ok = |i: usize| grid.traversable(i, p.radius_m);
+    let ok = |i: usize| grid.class(i) == FREE && u64::from(grid.clearance_sq(i)) >= prices.from_sq;
+    let price = |i: usize| prices.at(ok(i), grid.clearance_sq(i));
     let mut waiting: Vec<usize> = until.iter().copied().filter(|&t| t < n).collect();
     waiting.sort_unstable();
     waiting.dedup();
@@ -117,6 +196,7 @@ fn dijkstra(grid: &NavGrid, start: usize, p: &CostParams, soft: &[f32], until: &
     let mut heap = BinaryHeap::new();
     cost[start] = 0.0;
     heap.push(Reverse((0u32, start as u32)));
+    let (wi, hi) = (w as i64, grid.height() as i64);
     while let Some(Reverse((bits, i))) = heap.pop() {
         let i = i as usize;
         let c = f32::from_bits(bits);
@@ -132,29 +212,40 @@ fn dijkstra(grid: &NavGrid, start: usize, p: &CostParams, soft: &[f32], until: &
             }
         }
         let (x, y) = grid.xy(i);
-        for (j, l) in grid.neighbours8(i) {
+        let soft_i = price(i);
+        for (d, &(dx, dy, l)) in STEPS.iter().enumerate() {
+            let (nx, ny) = (x as i64 + dx, y as i64 + dy);
+            if nx < 0 || ny < 0 || nx >= wi || ny >= hi {
+                continue;
+            }
+            let (jx, jy) = (nx as usize, ny as usize);
+            let j = jy * w + jx;
             if !ok(j) {
                 continue;
             }
             if l > 1.0 {
                 // Diagonal: both cells beside the step must be open.
-                let (jx, jy) = grid.xy(j);
-                let a = y * grid.width() + jx;
-                let b = jy * grid.width() + x;
+                let a = y * w + jx;
+                let b = jy * w + x;
                 if !ok(a) || !ok(b) {
                     continue;
                 }
             }
-            let nc = c + (l * cell) as f32 * 0.5 * (soft[i] + soft[j]);
+            let nc = c + (l * cell) as f32 * 0.5 * (soft_i + price(j));
             if nc < cost[j] {
                 cost[j] = nc;
-                pred[j] = i as u32;
+                pred[j] = d as u8;
                 // Non-negative floats order as their bits do.
                 heap.push(Reverse((nc.to_bits(), j as u32)));
             }
         }
     }
-    Reach { start, cost, pred }
+    Reach {
+        start,
+        width: w,
+        cost,
+        pred,
+    }
 }
 
 /// A coarse copy of the traversable cells, for comparing tours through
@@ -342,6 +433,67 @@ mod tests {
         let mid = path[path.len() / 2];
         let (_, y) = g.centre(mid);
         assert!(y > 0.45 && y < 0.85, "middle of the path at y = {y}");
+    }
+
+    #[test]
+    fn tabled_prices_are_the_prices_computed_directly() {
+        // Radii and bands on and off the cell grid; a band wide enough that
+        // the table is cut before it flattens out.
+        let g = NavGrid::from_rows(&["#...", "...."], 0.05);
+        for (radius_m, soft_weight, soft_band_m) in [
+            (0.2, 2.0, 0.2),
+            (0.203, 1.0, 0.05),
+            (0.0, 3.0, 0.5),
+            (0.21, 0.0, 0.2),
+        ] {
+            let p = CostParams {
+                radius_m,
+                soft_weight,
+                soft_band_m,
+            };
+            let prices = Prices::new(&g, &p);
+            for sq in (0..20_000u32).chain([1 << 24, u32::MAX - 1, u32::MAX]) {
+                let clear = f64::from(clearance_of(sq, 0.05));
+                let traversable = clear >= radius_m;
+                assert_eq!(
+                    traversable,
+                    u64::from(sq) >= prices.from_sq,
+                    "r {radius_m}, sq {sq}"
+                );
+                let want = if traversable {
+                    let beyond = (clear - radius_m).max(0.0);
+                    (1.0 + soft_weight * (-beyond / soft_band_m.max(1e-3)).exp()) as f32
+                } else {
+                    1.0
+                };
+                assert_eq!(prices.at(traversable, sq), want, "r {radius_m}, sq {sq}");
+            }
+        }
+    }
+
+    #[test]
+    fn a_path_steps_back_through_its_directions_to_the_start() {
+        // Open ground, 0.1 m cells: every step of the path is one of the
+        // eight to a neighbour, and it ends where it began.
+        let rows = vec!["..........".to_string(); 8];
+        let rows: Vec<&str> = rows.iter().map(String::as_str).collect();
+        let g = NavGrid::from_rows(&rows, 0.1);
+        let p = CostParams {
+            radius_m: 0.0,
+            soft_weight: 0.0,
+            soft_band_m: 0.2,
+        };
+        let start = g.index_of(0.15, 0.75).expect("start");
+        let goal = g.index_of(0.85, 0.05).expect("goal");
+        let path = search(&g, start, &p).path_to(goal).expect("path");
+        assert_eq!((path[0], path[path.len() - 1]), (start, goal));
+        for s in path.windows(2) {
+            let (a, b) = (g.xy(s[0]), g.xy(s[1]));
+            let d = (a.0.abs_diff(b.0), a.1.abs_diff(b.1));
+            assert!(d.0 <= 1 && d.1 <= 1 && d != (0, 0), "{a:?} -> {b:?}");
+        }
+        // Seven columns and seven rows apart: seven diagonal steps.
+        assert_eq!(path.len(), 8);
     }
 
     #[test]
