@@ -325,6 +325,19 @@ pub struct LaserSettings {
     pub stall_periods: u32,
 }
 
+impl LaserSettings {
+    /// The longest valid range in the configured unit, metres: the LMS's
+    /// largest 13-bit distance (the codes from 0x1FF7 up are no return),
+    /// 8.18 m in mm mode, 81.8 m in cm mode.
+    pub fn range_m(&self) -> f64 {
+        use crate::hal::lms2xx::message::MeasuringMode;
+        let max_raw = MeasuringMode::R13FieldsAbDazzle
+            .max_raw_distance()
+            .unwrap_or(8183);
+        f64::from(max_raw) * self.unit.metres_per_unit()
+    }
+}
+
 /// A validated configuration.
 #[derive(Debug, Clone)]
 pub struct Config {
@@ -960,9 +973,11 @@ impl Config {
 
     /// The mapping pipeline this robot runs (the same for `run` and `sim`).
     pub fn pipeline_config(&self) -> crate::pipeline::PipelineConfig {
+        let mut matcher = self.matcher.clone();
+        matcher.laser_range_m = Some(self.laser.range_m());
         crate::pipeline::PipelineConfig {
             mapper: self.mapping.clone(),
-            matcher: self.matcher.clone(),
+            matcher,
             use_odometry: true,
             loops: self.loops.clone(),
         }
@@ -1762,6 +1777,40 @@ mod tests {
         ] {
             Config::from_toml_str(text, name).unwrap_or_else(|e| panic!("{e}"));
         }
+    }
+
+    #[test]
+    fn the_local_map_is_sized_by_the_lasers_own_range() {
+        // The robot's mm mode: 8.18 m, so four times 9.182 m; cm mode's
+        // 81.8 m is past the matched 30 m and the 64 m cap.
+        let mm = Config::from_toml_str(include_str!("../config/sim.toml"), "sim.toml")
+            .unwrap_or_else(|e| panic!("{e}"));
+        let m = mm.pipeline_config().matcher;
+        let r = m.laser_range_m.expect("the daemon knows its laser");
+        assert!((r - 8.182).abs() < 1e-9, "{r}");
+        assert!((m.local_map_side_m() - 4.0 * (8.182 + 1.0)).abs() < 1e-9);
+        let cm = Config::from_toml_str(
+            &format!(
+                "{}
+",
+                include_str!("../config/sim.toml")
+            )
+            .replace("units = \"mm\"", "units = \"cm\""),
+            "sim-cm.toml",
+        )
+        .unwrap_or_else(|e| panic!("{e}"));
+        let m = cm.pipeline_config().matcher;
+        assert!((m.laser_range_m.expect("range") - 81.82).abs() < 1e-9);
+        assert_eq!(m.local_map_side_m(), m.local_map_extent_m);
+        // An unknown range (a log that does not say) keeps the key's side,
+        // and the key stays the largest the window may be.
+        let mut m = MatcherConfig::default();
+        assert_eq!(m.local_map_side_m(), 64.0);
+        m.laser_range_m = Some(8.183);
+        m.local_map_extent_m = 20.0;
+        assert_eq!(m.local_map_side_m(), 20.0);
+        m.laser_range_m = Some(f64::NAN);
+        assert_eq!(m.local_map_side_m(), 20.0);
     }
 
     #[test]

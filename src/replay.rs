@@ -316,7 +316,11 @@ pub fn run(opts: &ReplayOptions, stop: &AtomicBool) -> anyhow::Result<ReplaySumm
         .iter()
         .filter(|r| matches!(r, Record::Laser(_)))
         .count();
-    let mut pipeline = Pipeline::new(opts.pipeline.clone());
+    let mut pipeline_config = opts.pipeline.clone();
+    if pipeline_config.matcher.laser_range_m.is_none() {
+        pipeline_config.matcher.laser_range_m = max_range.value_m;
+    }
+    let mut pipeline = Pipeline::new(pipeline_config);
     // The trajectory goes to the journal as it comes (docs/outputs.md),
     // and the path's trace for map.png beside it.
     std::fs::create_dir_all(&opts.out_dir)

@@ -815,9 +815,13 @@ fn png_shows_sonar_only_obstacles_in_purple_and_the_trajectory_upscaled() {
     let path = dir.join("m_f.png");
     write_png(&path, mapper.fused_map(), Some(mapper.laser_map()), &poses).expect("png");
     let file = std::io::BufReader::new(std::fs::File::open(&path).expect("open"));
-    let mut reader = png::Decoder::new(file).read_info().expect("png header");
+    // As a viewer sees it: palette entries expanded to RGB.
+    let mut decoder = png::Decoder::new(file);
+    decoder.set_transformations(png::Transformations::EXPAND);
+    let mut reader = decoder.read_info().expect("png header");
     let mut buf = vec![0; reader.output_buffer_size().expect("size")];
     let info = reader.next_frame(&mut buf).expect("frame");
+    assert_eq!(info.color_type, png::ColorType::Rgb, "expanded to RGB");
     let g = mapper.fused_map();
     // The image covers the known cells, the origin and the trajectory
     // (which starts behind the first scan's reach), each cell several

@@ -200,30 +200,53 @@ impl PathTrace {
 struct Canvas {
     w: usize,
     h: usize,
-    rgb: Vec<u8>,
+    /// One palette index a pixel (the picture has a handful of colours:
+    /// a third of the memory of RGB, and an indexed PNG).
+    px: Vec<u8>,
+    /// The colours in use, in order of first use; at most 256.
+    palette: Vec<[u8; 3]>,
 }
 
 impl Canvas {
     fn new(w: usize, h: usize, fill: [u8; 3]) -> Canvas {
-        let mut rgb = Vec::with_capacity(w * h * 3);
-        for _ in 0..w * h {
-            rgb.extend_from_slice(&fill);
+        Canvas {
+            w,
+            h,
+            px: vec![0; w * h],
+            palette: vec![fill],
         }
-        Canvas { w, h, rgb }
     }
 
-    fn put(&mut self, x: i64, y: i64, c: [u8; 3]) {
-        if x >= 0 && y >= 0 && (x as usize) < self.w && (y as usize) < self.h {
-            let i = (y as usize * self.w + x as usize) * 3;
-            self.rgb[i..i + 3].copy_from_slice(&c);
+    /// The palette index of colour `c`, added when new (the last entry is
+    /// reused once the palette is full: never reached with the fixed
+    /// colours drawn here).
+    fn index_of(&mut self, c: [u8; 3]) -> u8 {
+        if let Some(i) = self.palette.iter().position(|&p| p == c) {
+            return i as u8;
         }
+        if self.palette.len() < 256 {
+            self.palette.push(c);
+        }
+        (self.palette.len() - 1) as u8
+    }
+
+    /// The colour at pixel (x, y), if inside.
+    #[cfg(test)]
+    fn colour(&self, x: usize, y: usize) -> Option<[u8; 3]> {
+        let i = *self.px.get(y.checked_mul(self.w)?.checked_add(x)?)?;
+        (x < self.w).then(|| self.palette[usize::from(i)])
     }
 
     fn rect(&mut self, x: i64, y: i64, w: i64, h: i64, c: [u8; 3]) {
-        for yy in y..y + h {
-            for xx in x..x + w {
-                self.put(xx, yy, c);
-            }
+        let k = self.index_of(c);
+        let (x0, x1) = (x.max(0), (x + w).min(self.w as i64));
+        let (y0, y1) = (y.max(0), (y + h).min(self.h as i64));
+        if x0 >= x1 {
+            return;
+        }
+        for yy in y0..y1 {
+            let row = yy as usize * self.w;
+            self.px[row + x0 as usize..row + x1 as usize].fill(k);
         }
     }
 
@@ -453,7 +476,19 @@ pub fn write_png_traced(
         u32::try_from(w).context("PNG width")?,
         u32::try_from(h).context("PNG height")?,
     );
-    write_rgb_png(path, w32, h32, &cv.rgb)
+    let palette: Vec<u8> = cv.palette.iter().flatten().copied().collect();
+    write_atomic_with(path, |out| {
+        let mut enc = png::Encoder::new(out, w32, h32);
+        enc.set_color(png::ColorType::Indexed);
+        enc.set_depth(png::BitDepth::Eight);
+        enc.set_palette(palette);
+        let mut writer = enc.write_header().map_err(std::io::Error::other)?;
+        writer
+            .write_image_data(&cv.px)
+            .map_err(std::io::Error::other)?;
+        writer.finish().map_err(std::io::Error::other)
+    })
+    .with_context(|| format!("writing {}", path.display()))
 }
 
 /// Writes `rgb` (8-bit RGB, row by row from the top) as a `w` × `h` PNG
@@ -515,7 +550,7 @@ mod tests {
     fn a_thick_line_covers_both_ends_and_stays_connected() {
         let mut cv = Canvas::new(40, 30, PNG_FREE);
         cv.line((3, 4), (30, 20), 3, INK);
-        let at = |cv: &Canvas, x: usize, y: usize| cv.rgb[(y * 40 + x) * 3];
+        let at = |cv: &Canvas, x: usize, y: usize| cv.colour(x, y).expect("inside")[0];
         for (x, y) in [(2, 3), (3, 4), (4, 5), (30, 20), (31, 21)] {
             assert_eq!(at(&cv, x, y), 0, "({x}, {y})");
         }

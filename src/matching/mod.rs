@@ -50,8 +50,17 @@ pub struct MatcherConfig {
     /// BENCHMARKS.md), while the field's cost does not grow with N (only
     /// the window's cells are stored).
     pub local_map_scans: usize,
-    /// Side of the square local map around the robot, metres.
+    /// Side of the square local map around the robot, metres: the largest
+    /// it may be. Where the laser's own range is known
+    /// ([`MatcherConfig::laser_range_m`]) the window is no larger than it
+    /// takes to hold every point the matcher may use
+    /// ([`MatcherConfig::local_map_side_m`]).
     pub local_map_extent_m: f64,
+    /// The laser's largest valid range, metres, when the runtime knows it
+    /// (the daemon from `laser.units`, a replay from the log's no-return
+    /// value); not a key of the file.
+    #[serde(skip)]
+    pub laser_range_m: Option<f64>,
     /// σ of the likelihood field (distance to the nearest hit), metres.
     pub field_sigma_m: f64,
     /// Beams shorter than this are not matched (the robot's own body),
@@ -194,6 +203,7 @@ impl Default for MatcherConfig {
             cell_size_m: 0.05,
             local_map_scans: 1000,
             local_map_extent_m: 64.0,
+            laser_range_m: None,
             field_sigma_m: 0.1,
             min_range_m: 0.1,
             max_range_m: 30.0,
@@ -242,6 +252,30 @@ impl Default for MatcherConfig {
             disagreement_margin: 0.05,
             odom_max_speed_mps: 2.0,
             odom_max_turn_deg_per_s: 180.0,
+        }
+    }
+}
+
+/// Room the local map keeps beyond the matched range on each side: the
+/// field's 3σ and the search's reach round a point (metres).
+const LOCAL_MAP_MARGIN_M: f64 = 1.0;
+
+impl MatcherConfig {
+    /// The local map's side, metres. The window re-centres once the robot
+    /// is a quarter of the side from its centre, so a side of four times
+    /// the longest matched beam (plus a margin) holds every point any scan
+    /// in it can bring: no larger window changes what is matched, and at
+    /// the Magellan's 8.18 m (mm mode) it is about 37 m where 64 m would
+    /// take three times the memory. `local_map_extent_m` when the laser's
+    /// range is not known or is longer.
+    pub fn local_map_side_m(&self) -> f64 {
+        match self.laser_range_m {
+            Some(r) if r.is_finite() && r > 0.0 => {
+                let matched = r.min(self.max_range_m);
+                self.local_map_extent_m
+                    .min(4.0 * (matched + LOCAL_MAP_MARGIN_M))
+            }
+            _ => self.local_map_extent_m,
         }
     }
 }
@@ -421,7 +455,7 @@ impl ScanMatcher {
     pub fn new(config: MatcherConfig) -> ScanMatcher {
         let map = LocalMap::new(
             config.cell_size_m,
-            config.local_map_extent_m,
+            config.local_map_side_m(),
             config.field_sigma_m,
             config.local_map_scans,
         );

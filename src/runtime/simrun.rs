@@ -601,16 +601,11 @@ pub fn resident_bytes() -> Option<u64> {
 /// configured unit (the LMS's largest 13-bit distance), its beam step, the
 /// sonars' range and the simulator's critical angle.
 fn score_params(cfg: &Config, sim: &SimConfig) -> ScoreParams {
-    use crate::hal::lms2xx::message::MeasuringMode;
-    let max_raw = MeasuringMode::R13FieldsAbDazzle
-        .max_raw_distance()
-        .unwrap_or(8183);
     let half_deg = sim
         .sonar_half_angle_deg
         .unwrap_or(cfg.mapping.sonar.cone_half_angle_deg);
     ScoreParams {
-        laser_range_m: (f64::from(max_raw) * cfg.laser.unit.metres_per_unit())
-            .min(sim.laser_max_range_m),
+        laser_range_m: cfg.laser.range_m().min(sim.laser_max_range_m),
         laser_step_rad: cfg.laser.variant.resolution_rad(),
         sonar_range_m: cfg
             .base
