@@ -37,20 +37,24 @@ pub struct NavGrid {
     h: usize,
     class: Vec<u8>,
     /// Squared distance, in cells, from the cell's centre to the nearest
-    /// occupied cell's centre ([`FAR`] when nothing is occupied): an exact
-    /// integer, four bytes a cell, from which the clearance in metres is
-    /// one square root ([`clearance_of`]).
-    sq: Vec<u32>,
+    /// occupied cell's centre: an exact integer below [`FAR`], two bytes a
+    /// cell, from which the clearance in metres is one square root
+    /// ([`clearance_of`]).
+    sq: Vec<u16>,
 }
 
-/// The squared distance of a cell with no occupied cell in the window.
-pub const FAR: u32 = u32::MAX;
+/// The squared distance of a cell with nothing occupied nearer than 255
+/// cells (12.75 m at 0.05 m): such a cell is "infinitely" clear. Nothing
+/// the planner asks needs more (the robot's radius is a few cells and the
+/// soft band's price has died out within a few metres), and two bytes a
+/// cell instead of four is 8 MB on a 100 m × 100 m floor.
+pub const FAR: u32 = u16::MAX as u32;
 
 /// Metres from a centre to an occupied centre `sq` squared cells away, as
-/// the grid reports it (rounded to `f32`; infinite for [`FAR`]).
+/// the grid reports it (rounded to `f32`; infinite for [`FAR`] and above).
 #[inline]
 pub fn clearance_of(sq: u32, cell_m: f64) -> f32 {
-    if sq == FAR {
+    if sq >= FAR {
         f32::INFINITY
     } else {
         (f64::from(sq).sqrt() * cell_m) as f32
@@ -210,13 +214,13 @@ impl NavGrid {
     pub fn clearance_m(&self, i: usize) -> f64 {
         self.sq
             .get(i)
-            .map_or(0.0, |&k| f64::from(clearance_of(k, self.cell_m)))
+            .map_or(0.0, |&k| f64::from(clearance_of(u32::from(k), self.cell_m)))
     }
 
     /// Cell `i`'s squared distance in cells to the nearest occupied cell
     /// ([`FAR`] when none; 0 outside the window).
     pub fn clearance_sq(&self, i: usize) -> u32 {
-        self.sq.get(i).copied().unwrap_or(0)
+        self.sq.get(i).copied().map_or(0, u32::from)
     }
 
     /// The least squared cell distance whose clearance is at least
@@ -345,27 +349,29 @@ impl NavGrid {
 
 /// Squared clearance of every cell, in cells: the exact Euclidean distance
 /// transform of the occupied cells (Felzenszwalb and Huttenlocher's lower
-/// envelope of parabolas, by columns then by rows). Squared distances
-/// between cell centres are integers, exact in `f64` and in `u32` (a
-/// window of [`MAX_CELLS`] has at most 1.3 · 10⁸), so the grid keeps four
-/// bytes a cell and the transform needs no other full-size buffer.
-fn distance_transform(class: &[u8], w: usize, h: usize) -> Vec<u32> {
+/// envelope of parabolas, by columns then by rows), saturated at [`FAR`].
+/// Squared distances between cell centres are integers, exact in `f64`;
+/// saturating the columns' pass loses nothing below the cap (a result
+/// under it comes from column values under it), so the transform works in
+/// the grid's own two bytes a cell and needs no other full-size buffer.
+fn distance_transform(class: &[u8], w: usize, h: usize) -> Vec<u16> {
     const INF: f64 = 1e20;
-    let mut g: Vec<u32> = class
+    let far = FAR as u16;
+    let mut g: Vec<u16> = class
         .iter()
-        .map(|&c| if c == OCCUPIED { 0 } else { FAR })
+        .map(|&c| if c == OCCUPIED { 0 } else { far })
         .collect();
     let n = w.max(h);
     let mut f = vec![0.0f64; n];
     let mut d = vec![0.0f64; n];
     let mut v = vec![0usize; n];
     let mut z = vec![0.0f64; n + 1];
-    let to_f = |k: u32| if k == FAR { INF } else { f64::from(k) };
+    let to_f = |k: u16| if k == far { INF } else { f64::from(k) };
     let to_k = |x: f64| {
-        if x >= INF * 0.5 || x >= f64::from(FAR) {
-            FAR
+        if x >= f64::from(far) {
+            far
         } else {
-            x as u32
+            x as u16
         }
     };
     // Columns.
@@ -465,6 +471,25 @@ mod tests {
                 .fold(f64::INFINITY, f64::min);
             assert!((g.clearance_m(i) - want).abs() < 1e-6, "cell {x},{y}");
         }
+    }
+
+    #[test]
+    fn clearance_is_exact_to_255_cells_and_infinite_beyond() {
+        // One occupied cell at the west end of a 300-cell row, and one row
+        // above it free: the cells straight east and one row up.
+        let row: String = std::iter::once('#')
+            .chain(std::iter::repeat_n('.', 299))
+            .collect();
+        let up = ".".repeat(300);
+        let g = NavGrid::from_rows(&[row.as_str(), up.as_str()], 0.05);
+        assert_eq!(g.clearance_sq(254), 254 * 254);
+        assert_eq!(g.clearance_sq(255), 255 * 255);
+        assert!((g.clearance_m(255) - 12.75).abs() < 1e-5);
+        // 255 cells east and one up: 255² + 1, still under the cap.
+        assert_eq!(g.clearance_sq(300 + 255), 255 * 255 + 1);
+        assert!(g.clearance_m(256).is_infinite());
+        assert!(g.clearance_m(299).is_infinite());
+        assert!(g.traversable(299, 0.2));
     }
 
     #[test]

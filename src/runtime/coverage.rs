@@ -24,10 +24,19 @@ pub const MAX_TRUTH_CELLS: usize = 8_000_000;
 /// The most cells of the world's box the flood may look at (one byte each).
 const MAX_BOX_CELLS: usize = 64_000_000;
 
-/// The floor the robot can reach, as cells of the map.
+/// The floor the robot can reach, as cells of the map: one bit a cell of
+/// the world's box (half a megabyte for a 100 m × 100 m floor, where a
+/// list of cells took 8 MB).
 #[derive(Clone, Debug)]
 pub struct ReachableSpace {
-    cells: Vec<CellIndex>,
+    /// Map cell of the box's first bit.
+    ix0: i64,
+    iy0: i64,
+    /// The box's width in cells.
+    w: usize,
+    bits: Vec<u64>,
+    /// Set bits.
+    count: usize,
     cell_m: f64,
     /// The flood hit [`MAX_TRUTH_CELLS`].
     pub truncated: bool,
@@ -66,7 +75,11 @@ impl ReachableSpace {
         let h = ((hi_y / cell_m).ceil() as i64 - iy0).max(1) as usize;
         if w.saturating_mul(h) > MAX_BOX_CELLS {
             return ReachableSpace {
-                cells: Vec::new(),
+                ix0,
+                iy0,
+                w: 0,
+                bits: Vec::new(),
+                count: 0,
                 cell_m,
                 truncated: true,
             };
@@ -83,7 +96,7 @@ impl ReachableSpace {
             let (wx, wy) = start.transform_point(mx, my);
             world.static_clearance_m(wx, wy) >= radius_m
         };
-        let mut cells = Vec::new();
+        let mut count = 0usize;
         let mut queue = std::collections::VecDeque::new();
         let mut truncated = false;
         // The map frame's origin is the start: cell (0, 0).
@@ -94,11 +107,15 @@ impl ReachableSpace {
             }
         }
         while let Some((x, y)) = queue.pop_front() {
-            if cells.len() >= MAX_TRUTH_CELLS {
+            if count >= MAX_TRUTH_CELLS {
                 truncated = true;
                 break;
             }
-            cells.push(CellIndex::new(x as i32, y as i32));
+            count += 1;
+            if let Some(i) = idx(x, y) {
+                // 3: in the truth (reachable and taken off the queue).
+                seen[i] = 3;
+            }
             for (nx, ny) in [(x + 1, y), (x - 1, y), (x, y + 1), (x, y - 1)] {
                 let Some(i) = idx(nx, ny) else { continue };
                 if seen[i] != 0 {
@@ -112,8 +129,16 @@ impl ReachableSpace {
                 }
             }
         }
+        let mut bits = vec![0u64; (w * h).div_ceil(64)];
+        for (i, _) in seen.iter().enumerate().filter(|(_, &v)| v == 3) {
+            bits[i / 64] |= 1 << (i % 64);
+        }
         ReachableSpace {
-            cells,
+            ix0,
+            iy0,
+            w,
+            bits,
+            count,
             cell_m,
             truncated,
         }
@@ -121,30 +146,49 @@ impl ReachableSpace {
 
     /// Cells in the truth.
     pub fn len(&self) -> usize {
-        self.cells.len()
+        self.count
     }
 
     pub fn is_empty(&self) -> bool {
-        self.cells.is_empty()
+        self.count == 0
+    }
+
+    /// The truth's cells, row by row.
+    pub fn cells(&self) -> impl Iterator<Item = CellIndex> + '_ {
+        let (ix0, iy0, w) = (self.ix0, self.iy0, self.w.max(1));
+        self.bits.iter().enumerate().flat_map(move |(k, &word)| {
+            let mut rest = word;
+            std::iter::from_fn(move || {
+                if rest == 0 {
+                    return None;
+                }
+                let b = rest.trailing_zeros() as usize;
+                rest &= rest - 1;
+                let i = k * 64 + b;
+                Some(CellIndex::new(
+                    (ix0 + (i % w) as i64) as i32,
+                    (iy0 + (i / w) as i64) as i32,
+                ))
+            })
+        })
     }
 
     /// The truth's area, square metres.
     pub fn area_m2(&self) -> f64 {
-        self.cells.len() as f64 * self.cell_m * self.cell_m
+        self.count as f64 * self.cell_m * self.cell_m
     }
 
     /// The share (0..1) of the truth that `fused` classes as free; 0 for an
     /// empty truth or a map of another cell size.
     pub fn known_free_share(&self, fused: &OccupancyGrid) -> f64 {
-        if self.cells.is_empty() || (fused.cell_size_m() - self.cell_m).abs() > 1e-9 {
+        if self.is_empty() || (fused.cell_size_m() - self.cell_m).abs() > 1e-9 {
             return 0.0;
         }
         let n = self
-            .cells
-            .iter()
-            .filter(|&&c| fused.occupancy(c) == Occupancy::Free)
+            .cells()
+            .filter(|&c| fused.occupancy(c) == Occupancy::Free)
             .count();
-        n as f64 / self.cells.len() as f64
+        n as f64 / self.count as f64
     }
 }
 
@@ -165,8 +209,8 @@ pub struct Alignment {
 impl ReachableSpace {
     /// The truth's centroid in the map frame.
     fn centroid(&self) -> (f64, f64) {
-        let n = self.cells.len().max(1) as f64;
-        let (sx, sy) = self.cells.iter().fold((0.0, 0.0), |(sx, sy), c| {
+        let n = self.count.max(1) as f64;
+        let (sx, sy) = self.cells().fold((0.0, 0.0), |(sx, sy), c| {
             (sx + f64::from(c.ix), sy + f64::from(c.iy))
         });
         ((sx / n + 0.5) * self.cell_m, (sy / n + 0.5) * self.cell_m)
@@ -174,24 +218,30 @@ impl ReachableSpace {
 
     /// The share of the truth cells in `cells` that `fused` knows as free
     /// once the map is moved by `a` (the truth moved the other way).
-    fn share_moved(&self, cells: &[CellIndex], fused: &OccupancyGrid, a: &Alignment) -> f64 {
-        if cells.is_empty() {
-            return 0.0;
-        }
+    fn share_moved(
+        &self,
+        cells: impl Iterator<Item = CellIndex>,
+        fused: &OccupancyGrid,
+        a: &Alignment,
+    ) -> f64 {
         let (cx, cy) = self.centroid();
         let (s, c) = (-a.turn_deg.to_radians()).sin_cos();
-        let n = cells
-            .iter()
-            .filter(|cell| {
+        let (mut n, mut all) = (0usize, 0usize);
+        for cell in cells {
+            all += 1;
+            n += usize::from({
                 let (x, y) = (
                     (f64::from(cell.ix) + 0.5) * self.cell_m - cx - a.dx_m,
                     (f64::from(cell.iy) + 0.5) * self.cell_m - cy - a.dy_m,
                 );
                 let (mx, my) = (c * x - s * y + cx, s * x + c * y + cy);
                 fused.occupancy(fused.cell_of(mx, my)) == Occupancy::Free
-            })
-            .count();
-        n as f64 / cells.len() as f64
+            });
+        }
+        if all == 0 {
+            return 0.0;
+        }
+        n as f64 / all as f64
     }
 
     /// The best share over rigid corrections of the map within
@@ -200,13 +250,13 @@ impl ReachableSpace {
     /// whatever a pose error early in the run did to the map's placement.
     /// A map split by a pose jump counts only its better-placed part.
     pub fn best_aligned(&self, fused: &OccupancyGrid) -> (f64, Alignment) {
-        if self.cells.is_empty() || (fused.cell_size_m() - self.cell_m).abs() > 1e-9 {
+        if self.is_empty() || (fused.cell_size_m() - self.cell_m).abs() > 1e-9 {
             return (0.0, Alignment::default());
         }
-        let every = (self.cells.len() / 3000).max(1);
-        let sample: Vec<CellIndex> = self.cells.iter().step_by(every).copied().collect();
+        let every = (self.count / 3000).max(1);
+        let sample: Vec<CellIndex> = self.cells().step_by(every).collect();
         let mut best = (
-            self.share_moved(&sample, fused, &Alignment::default()),
+            self.share_moved(sample.iter().copied(), fused, &Alignment::default()),
             Alignment::default(),
         );
         let search = |around: Alignment,
@@ -223,7 +273,7 @@ impl ReachableSpace {
                             dy_m: around.dy_m + f64::from(j) * step_m,
                             turn_deg: around.turn_deg + f64::from(k) * step_deg,
                         };
-                        let share = self.share_moved(&sample, fused, &a);
+                        let share = self.share_moved(sample.iter().copied(), fused, &a);
                         if share > best.0 {
                             *best = (share, a);
                         }
@@ -242,7 +292,7 @@ impl ReachableSpace {
         );
         search(best.1, 0.05, 3, 0.5, 2, &mut best);
         let a = best.1;
-        (self.share_moved(&self.cells, fused, &a), a)
+        (self.share_moved(self.cells(), fused, &a), a)
     }
 }
 
@@ -384,17 +434,18 @@ mod tests {
         // Nothing mapped: nothing covered; all of it free: all covered.
         let mut g = OccupancyGrid::new(&GridParams::default());
         assert_eq!(s.known_free_share(&g), 0.0);
-        for c in &s.cells {
-            g.add_log_odds(*c, -3.0);
+        for c in s.cells() {
+            g.add_log_odds(c, -3.0);
         }
         assert!((s.known_free_share(&g) - 1.0).abs() < 1e-12);
+        assert_eq!(s.cells().count(), s.len());
     }
 
     #[test]
     fn the_track_records_when_each_share_was_first_reached() {
         let sim = boxed();
         let s = ReachableSpace::of(&sim, sim.world().start(), 0.2, 0.05);
-        let cells = s.cells.clone();
+        let cells: Vec<CellIndex> = s.cells().collect();
         let mut t = CoverageTrack::new(s);
         let mut g = OccupancyGrid::new(&GridParams::default());
         t.sample(0.0, &g);
@@ -422,7 +473,7 @@ mod tests {
         let s = ReachableSpace::of(&sim, sim.world().start(), 0.2, 0.05);
         let mut g = OccupancyGrid::new(&GridParams::default());
         // The truth drawn 0.5 m east, 0.25 m north of where it is.
-        for c in &s.cells {
+        for c in s.cells() {
             g.add_log_odds(CellIndex::new(c.ix + 10, c.iy + 5), -3.0);
         }
         let placed = s.known_free_share(&g);
