@@ -140,15 +140,6 @@ fn extent(grid: &OccupancyGrid) -> CellRect {
     })
 }
 
-/// Calls `f(row, col, cell)` over `rect`, top row first.
-fn for_each_pixel(rect: &CellRect, mut f: impl FnMut(CellIndex)) {
-    for iy in (rect.min.iy..=rect.max.iy).rev() {
-        for ix in rect.min.ix..=rect.max.ix {
-            f(CellIndex::new(ix, iy));
-        }
-    }
-}
-
 /// Writes `dir/NAME.pgm` and `dir/NAME.yaml` for `grid`; returns what the
 /// YAML says. The image is written first, so a YAML never names a missing
 /// image.
@@ -159,14 +150,6 @@ pub fn write_ros_map(dir: &Path, name: &str, grid: &OccupancyGrid) -> anyhow::Re
     );
     let rect = extent(grid);
     let (w, h) = (rect.width(), rect.height());
-    let mut pixels = Vec::with_capacity(w * h);
-    for_each_pixel(&rect, |c| {
-        pixels.push(match grid.occupancy(c) {
-            Occupancy::Occupied => PGM_OCCUPIED,
-            Occupancy::Free => PGM_FREE,
-            Occupancy::Unknown => PGM_UNKNOWN,
-        })
-    });
     let res = grid.cell_size_m();
     let meta = RosMapMeta {
         image: format!("{name}.pgm"),
@@ -187,7 +170,20 @@ pub fn write_ros_map(dir: &Path, name: &str, grid: &OccupancyGrid) -> anyhow::Re
             out,
             "P5\n# fusemap occupancy grid, {res} m/cell\n{w} {h}\n255\n"
         )?;
-        out.write_all(&pixels)
+        // Row by row, top first: a row's buffer, not the whole image's.
+        let mut row = Vec::with_capacity(w);
+        for iy in (rect.min.iy..=rect.max.iy).rev() {
+            row.clear();
+            row.extend((rect.min.ix..=rect.max.ix).map(|ix| {
+                match grid.occupancy(CellIndex::new(ix, iy)) {
+                    Occupancy::Occupied => PGM_OCCUPIED,
+                    Occupancy::Free => PGM_FREE,
+                    Occupancy::Unknown => PGM_UNKNOWN,
+                }
+            }));
+            out.write_all(&row)?;
+        }
+        Ok(())
     })
     .with_context(|| format!("writing {}", pgm_path.display()))?;
     let yaml_path = dir.join(format!("{name}.yaml"));
