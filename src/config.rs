@@ -1378,6 +1378,8 @@ fn validate_matcher(c: &Checker<'_>, m: &MatcherConfig) -> Result<(), ConfigErro
         match_skip_free_max_share: Within(0.0, 1.0),
         dynamic_margin_m: Within(0.0, 5.0),
         dynamic_max_gap_s: Within(0.0, 10.0),
+        dynamic_history_s: Within(0.0, 60.0),
+        dynamic_beside_m: Within(0.0, 1.0),
         odom_sigma_xy_m: Above(0.0, 10.0),
         odom_sigma_xy_per_m: Within(0.0, 10.0),
         odom_sigma_theta_deg: Above(0.0, 180.0),

@@ -29,6 +29,8 @@ pub mod local_map;
 pub mod relocalise;
 pub mod search;
 
+use std::collections::VecDeque;
+
 use serde::Deserialize;
 
 use crate::hal::sample::{wrap_angle, BeamStatus, LaserScan, Pose2, Stamp};
@@ -96,12 +98,24 @@ pub struct MatcherConfig {
     /// ...and only while it leaves out at most this share of the scan's
     /// points (people are a few of them; more means the prediction is off).
     pub match_skip_free_max_share: f64,
-    /// A scan point that the last scan's beams passed by more than this
-    /// (metres) was not there a scan ago: someone walking. It is neither
+    /// A scan point that a recent scan's beams passed by more than this
+    /// (metres) was not there a moment ago: someone walking. It is neither
     /// matched nor remembered, while the last scan is at most
     /// `dynamic_max_gap_s` old and the prediction's window narrow. 0 off.
     pub dynamic_margin_m: f64,
     pub dynamic_max_gap_s: f64,
+    /// The scans of this many seconds before the current one judge it, not
+    /// the last alone (each at most `dynamic_max_gap_s` after the one
+    /// before): someone crossing a corridor at walking pace is a tenth of a
+    /// metre on from where the last scan saw them, mostly still inside
+    /// their own outline, but a second before they stood clear of where
+    /// they are now, and those beams went on past. 0: the last scan only.
+    pub dynamic_history_s: f64,
+    /// A point is news only if every beam of that scan that passed within
+    /// this many metres of it went on past it (see `dynamic_margin_m`):
+    /// the end of a door jamb seen edge-on a second before lies a few
+    /// millimetres beside beams that went on into the room.
+    pub dynamic_beside_m: f64,
     /// Odometry motion model: σ of position, metres, plus...
     pub odom_sigma_xy_m: f64,
     /// ...this many metres per metre travelled.
@@ -212,6 +226,8 @@ impl Default for MatcherConfig {
             match_skip_free_max_share: 0.2,
             dynamic_margin_m: 0.3,
             dynamic_max_gap_s: 0.5,
+            dynamic_history_s: 1.5,
+            dynamic_beside_m: 0.05,
             odom_sigma_xy_m: 0.05,
             odom_sigma_xy_per_m: 0.2,
             odom_sigma_theta_deg: 2.0,
@@ -410,8 +426,9 @@ pub struct ScanMatcher {
     covered_normals: Vec<Option<(f64, f64)>>,
     /// Running mean quality of the accepted matches.
     recent_quality: Option<f64>,
-    /// The last scan as its laser saw it, for [`LastView::saw_through`].
-    last_view: Option<LastView>,
+    /// The recent scans as their laser saw them, oldest first, for
+    /// [`LastView::saw_through`] (`dynamic_history_s`).
+    views: VecDeque<LastView>,
 }
 
 /// Weight of one match in [`ScanMatcher`]'s running mean quality.
@@ -439,7 +456,7 @@ impl ScanMatcher {
             covered: Vec::new(),
             covered_normals: Vec::new(),
             recent_quality: None,
-            last_view: None,
+            views: VecDeque::new(),
         }
     }
 
@@ -567,16 +584,16 @@ impl ScanMatcher {
         Some(found)
     }
 
-    /// The match again without the points the last scan `v` saw through
-    /// at the matched pose (by more than `margin_m`), in the narrowest
+    /// The match again without the points the recent scans `v` saw through
+    /// at the matched pose (`test`), in the narrowest
     /// window round it, the motion model as before; kept unless it is poor.
     /// Nothing changes when no point is news, or more than a third is (then
     /// the pose, not the world, is what is off).
     #[allow(clippy::too_many_arguments)]
     fn without_news(
         &self,
-        v: &LastView,
-        margin_m: f64,
+        v: &VecDeque<LastView>,
+        test: NewsTest,
         pred: &Prediction,
         points: &[(f64, f64)],
         normals: &[Option<(f64, f64)>],
@@ -589,7 +606,7 @@ impl ScanMatcher {
             .iter()
             .map(|&(x, y)| {
                 let (wx, wy) = at.transform_point(x, y);
-                !v.saw_through(wx, wy, margin_m)
+                !saw_through_any(v, wx, wy, test)
             })
             .collect();
         let gone = keep.iter().filter(|k| !**k).count();
@@ -822,19 +839,34 @@ impl ScanMatcher {
                 normals.retain(|_| k.next().copied().unwrap_or(true));
             }
         }
-        // Points where the last scan's beams went on past them: something
-        // that was not there 0.2 s ago, a person walking. Judged at the
+        // Points where the recent scans' beams went on past them: something
+        // that was not there a moment ago, a person walking. Judged at the
         // matched pose (at the prediction, a frozen encoder would make the
         // scan's true disagreement look like news and take it away), only
         // while the last scan is that recent and the prediction narrow.
-        let view = self.last_view.take();
-        let margin = self.config.dynamic_margin_m;
-        let moving = view.as_ref().filter(|v| {
-            margin > 0.0
-                && !jumped
-                && scan.stamp.secs_since(v.stamp) <= self.config.dynamic_max_gap_s
-                && !self.is_wide(&self.window_of(&pred))
-        });
+        let mut views = std::mem::take(&mut self.views);
+        if views
+            .back()
+            .is_none_or(|v| scan.stamp.secs_since(v.stamp) > self.config.dynamic_max_gap_s)
+        {
+            views.clear();
+        }
+        while views.len() > 1
+            && views
+                .front()
+                .is_some_and(|v| scan.stamp.secs_since(v.stamp) > self.config.dynamic_history_s)
+        {
+            views.pop_front();
+        }
+        let news = NewsTest {
+            margin_m: self.config.dynamic_margin_m,
+            beside_m: self.config.dynamic_beside_m,
+        };
+        let moving = (news.margin_m > 0.0
+            && !jumped
+            && !views.is_empty()
+            && !self.is_wide(&self.window_of(&pred)))
+        .then_some(&views);
         let window = self.window_of(&pred);
         let mut buf = (
             std::mem::take(&mut self.covered),
@@ -944,7 +976,7 @@ impl ScanMatcher {
             }
         }
         if let (Some(v), MatchStatus::Matched) = (moving, outcome.status) {
-            self.without_news(v, margin, &pred, &points, &normals, &mut buf, &mut outcome);
+            self.without_news(v, news, &pred, &points, &normals, &mut buf, &mut outcome);
         }
         let cfg = &self.config;
         let pose = outcome.pose;
@@ -969,7 +1001,7 @@ impl ScanMatcher {
             // stood down: a scan placed wrongly would otherwise write its
             // contradiction of the last scan into it (docs/mapping.md).
             if let Some(v) = moving {
-                world.retain(|&(x, y)| !v.saw_through(x, y, margin));
+                world.retain(|&(x, y)| !saw_through_any(v, x, y, news));
             }
             self.map.recentre(pose.x_m, pose.y_m);
             self.map.push_scan(world);
@@ -980,8 +1012,29 @@ impl ScanMatcher {
         }
         // A scan not matched stands at the prediction: its beams would
         // judge the next scan from a pose that may be wrong.
-        self.last_view = matches!(outcome.status, MatchStatus::Matched | MatchStatus::NoMap)
-            .then(|| LastView::of(scan, &pose));
+        if matches!(outcome.status, MatchStatus::Matched | MatchStatus::NoMap) {
+            // Across an odometry jump only the scan after it judges the
+            // next: the views before may disagree with it for real.
+            if jumped {
+                views.clear();
+            }
+            // The last scan always judges the next; before it, views at
+            // least a share of the history apart, so a fast laser keeps as
+            // long a history as a slow one in as many views.
+            let spacing = self.config.dynamic_history_s / (DYNAMIC_MAX_VIEWS - 1) as f64;
+            if let [.., a, b] = views.make_contiguous() {
+                if b.stamp.secs_since(a.stamp) < spacing {
+                    views.pop_back();
+                }
+            }
+            if views.len() >= DYNAMIC_MAX_VIEWS {
+                views.pop_front();
+            }
+            views.push_back(LastView::of(scan, &pose));
+        } else {
+            views.clear();
+        }
+        self.views = views;
         self.before = self.last;
         self.last = Some((scan.stamp, pose));
         self.points = points;
@@ -1056,6 +1109,28 @@ impl ScanMatcher {
 /// the scan would go.
 const DYNAMIC_MAX_SHARE: f64 = 1.0 / 3.0;
 
+/// Most views kept for [`saw_through_any`]: the last scan's and, before it,
+/// scans at least 1/15 of `dynamic_history_s` apart.
+const DYNAMIC_MAX_VIEWS: usize = 16;
+
+/// Most beams on each side of a point [`LastView::saw_through`] looks at.
+const MAX_BESIDE_BEAMS: i64 = 60;
+
+/// How a scan point is judged news: seen through by more than `margin_m`
+/// by every beam within `beside_m` of it.
+#[derive(Clone, Copy, Debug)]
+struct NewsTest {
+    margin_m: f64,
+    beside_m: f64,
+}
+
+/// Whether any of `views` saw through (x, y) (`test`).
+fn saw_through_any(views: &VecDeque<LastView>, x: f64, y: f64, test: NewsTest) -> bool {
+    views
+        .iter()
+        .any(|v| v.saw_through(x, y, test.margin_m, test.beside_m))
+}
+
 /// A beam with no return saw through at least to this short of the
 /// laser's reach: near the reach a wall answers one scan and not the next,
 /// and a point there is no news.
@@ -1095,10 +1170,13 @@ impl LastView {
         }
     }
 
-    /// Whether the beam towards (x, y) and its two neighbours all went on
-    /// past it by more than `margin_m` (the neighbours too, so an edge the
-    /// beam grid straddles is not taken for news).
-    fn saw_through(&self, x: f64, y: f64, margin_m: f64) -> bool {
+    /// Whether the beam towards (x, y), its two neighbours and every beam
+    /// that passed within `beside_m` of the point all went on past it by
+    /// more than `margin_m` (the neighbours too, so an edge the beam grid
+    /// straddles is not taken for news; and those beside it, so a surface
+    /// this view saw edge-on, whose points lie a few millimetres beside
+    /// its beams at a short range, is not either).
+    fn saw_through(&self, x: f64, y: f64, margin_m: f64, beside_m: f64) -> bool {
         let (lx, ly) = self.laser.inverse().transform_point(x, y);
         let r = lx.hypot(ly);
         let k = ((ly.atan2(lx) - self.angle_min_rad) / self.angle_increment_rad).round();
@@ -1108,7 +1186,15 @@ impl LastView {
             return false;
         }
         let k = k as i64;
-        (k - 1..=k + 1).all(|j| {
+        // Beams within `beside_m` of the point: its angle seen from here,
+        // at least one beam each side (NaN or infinite: the cap).
+        let side = (beside_m.max(0.0).atan2(r) / self.angle_increment_rad.abs()).ceil();
+        let side = if side.is_finite() {
+            side.clamp(1.0, MAX_BESIDE_BEAMS as f64) as i64
+        } else {
+            MAX_BESIDE_BEAMS
+        };
+        (k - side..=k + side).all(|j| {
             usize::try_from(j)
                 .ok()
                 .and_then(|j| self.reach_m.get(j))
@@ -1458,6 +1544,97 @@ mod tests {
         assert!(with.pose.between(&without.pose).x_m.abs() < 0.02);
     }
 
+    /// The 6 m × 4 m room of [`scan`] from `p` at `t`, with a 0.4 m wide
+    /// person across x = 1.5 centred at y = `person_y` when given.
+    fn scan_crossing(p: &Pose2, person_y: Option<f64>, t: f64) -> LaserScan {
+        let mut world = rect(-2.0, -2.0, 4.0, 2.0, true);
+        if let Some(y) = person_y {
+            world.push(Seg {
+                a: (1.5, y - 0.2),
+                b: (1.5, y + 0.2),
+                laser: true,
+            });
+        }
+        scan_with(
+            &world,
+            p,
+            Pose2::IDENTITY,
+            30.0,
+            Stamp::from_secs_f64(t),
+            |_, r| (r as f32, BeamStatus::Valid),
+        )
+    }
+
+    /// Someone crossing in front of the robot at 0.5 m/s is a tenth of a
+    /// metre on from where the last scan saw them, so the last scan alone
+    /// takes only their leading edge for news and the rest joins the local
+    /// map; the scans of the last 1.5 s saw through where they are now, so
+    /// with them none of the person joins.
+    #[test]
+    fn someone_crossing_is_news_to_the_scans_of_the_last_seconds() {
+        let run = |history_s: f64| {
+            let mut m = ScanMatcher::new(MatcherConfig {
+                dynamic_history_s: history_s,
+                ..MatcherConfig::default()
+            });
+            let mut last_y = 0.0;
+            for k in 0..6 {
+                let t = 0.2 * f64::from(k);
+                let p = Pose2::new(0.1 * f64::from(k), 0.0, 0.0);
+                // In from the first scan on, where the one before saw through.
+                let y = (k > 0).then(|| -0.6 + 0.5 * t);
+                last_y = y.unwrap_or(0.0);
+                let out = m.step_with(&scan_crossing(&p, y, t), Some(p), |_, _, _, _| false);
+                assert_eq!(
+                    out.status,
+                    if k == 0 {
+                        MatchStatus::NoMap
+                    } else {
+                        MatchStatus::Matched
+                    }
+                );
+                assert!(out.pose.between(&p).x_m.abs() < 0.02, "{k}: {out:?}");
+            }
+            m.local_map()
+                .nearest_hit(1.5, last_y)
+                .is_some_and(|(dx, dy)| dx.hypot(dy) < 0.05)
+        };
+        assert!(
+            run(0.0),
+            "with the last scan alone the person is remembered"
+        );
+        assert!(!run(1.5), "the person joined the local map");
+    }
+
+    /// A door jamb this view saw edge-on from close by: the beams up to its
+    /// end stop at 0.4 m, those past it go on into the room. A point on the
+    /// jamb's end face a beam or two past that edge (pose error, the other
+    /// viewpoint) is not news once the beams within `beside_m` count; a
+    /// point out in the open where every beam near it went on still is.
+    #[test]
+    fn a_surface_seen_edge_on_is_not_news_beside_its_edge() {
+        let inc = std::f64::consts::PI / 360.0;
+        let edge = 200;
+        let v = LastView {
+            stamp: Stamp::from_secs_f64(0.0),
+            laser: Pose2::IDENTITY,
+            angle_min_rad: -std::f64::consts::FRAC_PI_2,
+            angle_increment_rad: inc,
+            reach_m: (0..361).map(|k| if k < edge { 0.4 } else { 6.0 }).collect(),
+        };
+        // Two beams past the edge, 0.4 m out.
+        let a = -std::f64::consts::FRAC_PI_2 + inc * f64::from(edge + 2);
+        let (x, y) = (0.4 * a.cos(), 0.4 * a.sin());
+        assert!(
+            v.saw_through(x, y, 0.3, 0.0),
+            "the three beams alone call it news"
+        );
+        assert!(!v.saw_through(x, y, 0.3, 0.05));
+        // 2 m out, 30 beams past the edge: news either way.
+        let a = -std::f64::consts::FRAC_PI_2 + inc * f64::from(edge + 30);
+        assert!(v.saw_through(2.0 * a.cos(), 2.0 * a.sin(), 0.3, 0.05));
+    }
+
     /// A scan with a degenerate beam spacing (0, tiny, NaN) says no beam
     /// went anywhere, and never overflows the beam index.
     #[test]
@@ -1470,7 +1647,7 @@ mod tests {
                 angle_increment_rad: inc,
                 reach_m: vec![30.0; 361],
             };
-            assert!(!v.saw_through(1.0, 0.5, 0.3), "{inc}");
+            assert!(!v.saw_through(1.0, 0.5, 0.3, 0.05), "{inc}");
         }
         let ok = LastView {
             stamp: Stamp::from_secs_f64(0.0),
@@ -1479,9 +1656,9 @@ mod tests {
             angle_increment_rad: std::f64::consts::PI / 360.0,
             reach_m: vec![30.0; 361],
         };
-        assert!(ok.saw_through(1.0, 0.5, 0.3));
+        assert!(ok.saw_through(1.0, 0.5, 0.3, 0.05));
         // Behind the scanner: outside its beams.
-        assert!(!ok.saw_through(-1.0, 0.0, 0.3));
+        assert!(!ok.saw_through(-1.0, 0.0, 0.3, 0.05));
     }
 
     /// A scan of the square room 6 m across around the origin, taken from
