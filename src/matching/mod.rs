@@ -1136,12 +1136,14 @@ fn saw_through_any(views: &VecDeque<LastView>, x: f64, y: f64, test: NewsTest) -
 /// and a point there is no news.
 const NO_RETURN_SHORT_M: f32 = 1.0;
 
-/// The last scan as its laser saw it: where the laser stood (map frame)
-/// and how far each beam went.
+/// A recent scan as its laser saw it: where the laser stood and how far
+/// each beam went.
 #[derive(Clone, Debug)]
 struct LastView {
     stamp: Stamp,
-    laser: Pose2,
+    /// The map frame as the laser saw it: the inverse of the laser's pose
+    /// (taken once: every point of the next scans is judged from it).
+    to_laser: Pose2,
     angle_min_rad: f64,
     angle_increment_rad: f64,
     /// Per beam: the range of a return; a metre short of the reach for no
@@ -1163,7 +1165,7 @@ impl LastView {
             .collect();
         LastView {
             stamp: scan.stamp,
-            laser: pose.compose(&scan.mount),
+            to_laser: pose.compose(&scan.mount).inverse(),
             angle_min_rad: scan.angle_min_rad,
             angle_increment_rad: scan.angle_increment_rad,
             reach_m,
@@ -1177,7 +1179,7 @@ impl LastView {
     /// this view saw edge-on, whose points lie a few millimetres beside
     /// its beams at a short range, is not either).
     fn saw_through(&self, x: f64, y: f64, margin_m: f64, beside_m: f64) -> bool {
-        let (lx, ly) = self.laser.inverse().transform_point(x, y);
+        let (lx, ly) = self.to_laser.transform_point(x, y);
         let r = lx.hypot(ly);
         let k = ((ly.atan2(lx) - self.angle_min_rad) / self.angle_increment_rad).round();
         // A degenerate increment (0, tiny, NaN) or a bearing outside the
@@ -1617,7 +1619,7 @@ mod tests {
         let edge = 200;
         let v = LastView {
             stamp: Stamp::from_secs_f64(0.0),
-            laser: Pose2::IDENTITY,
+            to_laser: Pose2::IDENTITY,
             angle_min_rad: -std::f64::consts::FRAC_PI_2,
             angle_increment_rad: inc,
             reach_m: (0..361).map(|k| if k < edge { 0.4 } else { 6.0 }).collect(),
@@ -1642,7 +1644,7 @@ mod tests {
         for inc in [0.0, 1e-30, -1e-30, f64::NAN, f64::INFINITY] {
             let v = LastView {
                 stamp: Stamp::from_secs_f64(0.0),
-                laser: Pose2::IDENTITY,
+                to_laser: Pose2::IDENTITY,
                 angle_min_rad: -1.5,
                 angle_increment_rad: inc,
                 reach_m: vec![30.0; 361],
@@ -1651,7 +1653,7 @@ mod tests {
         }
         let ok = LastView {
             stamp: Stamp::from_secs_f64(0.0),
-            laser: Pose2::IDENTITY,
+            to_laser: Pose2::IDENTITY,
             angle_min_rad: -std::f64::consts::FRAC_PI_2,
             angle_increment_rad: std::f64::consts::PI / 360.0,
             reach_m: vec![30.0; 361],
