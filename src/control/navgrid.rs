@@ -11,42 +11,7 @@
 //! the map, read a clock or do I/O; it is rebuilt by the planning worker
 //! from its own mirror of m_f (never on the mapping or control thread).
 
-use std::cell::RefCell;
-
 use crate::mapping::grid::{CellIndex, Occupancy, OccupancyGrid};
-
-thread_local! {
-    /// The full-size buffers of the last navigation grid this thread let
-    /// go, for the next one: a planning thread rebuilds a grid of millions
-    /// of cells every plan, and handing the same memory back and forth
-    /// keeps the allocator from scattering it (on a 100 m × 100 m floor
-    /// the churn held about 10 MB more resident than the grids themselves).
-    static SPARE: RefCell<(Vec<u8>, Vec<u16>)> = const { RefCell::new((Vec::new(), Vec::new())) };
-}
-
-/// A class buffer of `n` cells, all unknown (the spare one when there is).
-fn class_buffer(n: usize) -> Vec<u8> {
-    let mut v = SPARE
-        .try_with(|s| s.try_borrow_mut().map(|mut b| std::mem::take(&mut b.0)))
-        .ok()
-        .and_then(Result::ok)
-        .unwrap_or_default();
-    v.clear();
-    v.resize(n, UNKNOWN);
-    v
-}
-
-/// A clearance buffer of `n` cells, all [`FAR`].
-fn clearance_buffer(n: usize) -> Vec<u16> {
-    let mut v = SPARE
-        .try_with(|s| s.try_borrow_mut().map(|mut b| std::mem::take(&mut b.1)))
-        .ok()
-        .and_then(Result::ok)
-        .unwrap_or_default();
-    v.clear();
-    v.resize(n, FAR as u16);
-    v
-}
 
 /// Cell classes, one byte each.
 pub const UNKNOWN: u8 = 0;
@@ -122,7 +87,7 @@ impl NavGrid {
         }
         let w = (i64::from(x1) - i64::from(x0) + 1) as usize;
         let h = (i64::from(y1) - i64::from(y0) + 1) as usize;
-        let mut class = class_buffer(w * h);
+        let mut class = vec![UNKNOWN; w * h];
         map.for_each_known(|cell, units| {
             let (dx, dy) = (
                 i64::from(cell.ix) - i64::from(x0),
@@ -382,24 +347,6 @@ impl NavGrid {
     }
 }
 
-impl Drop for NavGrid {
-    /// Gives the buffers to the thread's next grid when they are the
-    /// largest it has seen.
-    fn drop(&mut self) {
-        let _ = SPARE.try_with(|s| {
-            let Ok(mut s) = s.try_borrow_mut() else {
-                return;
-            };
-            if self.class.capacity() > s.0.capacity() {
-                s.0 = std::mem::take(&mut self.class);
-            }
-            if self.sq.capacity() > s.1.capacity() {
-                s.1 = std::mem::take(&mut self.sq);
-            }
-        });
-    }
-}
-
 /// Squared clearance of every cell, in cells: the exact Euclidean distance
 /// transform of the occupied cells (Felzenszwalb and Huttenlocher's lower
 /// envelope of parabolas, by columns then by rows), saturated at [`FAR`].
@@ -410,12 +357,10 @@ impl Drop for NavGrid {
 fn distance_transform(class: &[u8], w: usize, h: usize) -> Vec<u16> {
     const INF: f64 = 1e20;
     let far = FAR as u16;
-    let mut g = clearance_buffer(class.len());
-    for (k, &c) in g.iter_mut().zip(class) {
-        if c == OCCUPIED {
-            *k = 0;
-        }
-    }
+    let mut g: Vec<u16> = class
+        .iter()
+        .map(|&c| if c == OCCUPIED { 0 } else { far })
+        .collect();
     let n = w.max(h);
     let mut f = vec![0.0f64; n];
     let mut d = vec![0.0f64; n];
@@ -545,25 +490,6 @@ mod tests {
         assert!(g.clearance_m(256).is_infinite());
         assert!(g.clearance_m(299).is_infinite());
         assert!(g.traversable(299, 0.2));
-    }
-
-    #[test]
-    fn the_next_grid_reuses_the_last_ones_memory_and_none_of_its_values() {
-        let a = NavGrid::from_rows(&["#.........", "..........", ".........#"], 0.1);
-        let sq_at = a.sq.as_ptr();
-        let fresh_a: Vec<u32> = (0..a.len()).map(|i| a.clearance_sq(i)).collect();
-        drop(a);
-        // Another pattern over the same cells: the same memory, its own
-        // clearances (what a grid made with nothing spare gives).
-        let b = NavGrid::from_rows(&["..........", "....#.....", ".........."], 0.1);
-        assert_eq!(b.sq.as_ptr(), sq_at);
-        assert_eq!(b.clearance_sq(4 + 10), 0);
-        assert_eq!(b.clearance_sq(0), 16 + 1);
-        assert_ne!(b.clearance_sq(0), fresh_a[0]);
-        drop(b);
-        let c = NavGrid::from_rows(&["#.........", "..........", ".........#"], 0.1);
-        let again: Vec<u32> = (0..c.len()).map(|i| c.clearance_sq(i)).collect();
-        assert_eq!(again, fresh_a);
     }
 
     #[test]

@@ -9,7 +9,6 @@
 //! gives the cost of reaching every cell, which is what frontier selection
 //! needs. It must never change the grid, read a clock or do I/O.
 
-use std::cell::RefCell;
 use std::cmp::Reverse;
 use std::collections::BinaryHeap;
 
@@ -40,42 +39,6 @@ pub struct Reach {
 }
 
 const NONE: u8 = u8::MAX;
-
-thread_local! {
-    /// The buffers of the last search this thread let go, for the next
-    /// one (see the navigation grid's own spare buffers for why).
-    static SPARE: RefCell<(Vec<f32>, Vec<u8>)> = const { RefCell::new((Vec::new(), Vec::new())) };
-}
-
-impl Drop for Reach {
-    fn drop(&mut self) {
-        let _ = SPARE.try_with(|s| {
-            let Ok(mut s) = s.try_borrow_mut() else {
-                return;
-            };
-            if self.cost.capacity() > s.0.capacity() {
-                s.0 = std::mem::take(&mut self.cost);
-            }
-            if self.pred.capacity() > s.1.capacity() {
-                s.1 = std::mem::take(&mut self.pred);
-            }
-        });
-    }
-}
-
-/// Cost and way-back buffers of `n` cells, unreached.
-fn search_buffers(n: usize) -> (Vec<f32>, Vec<u8>) {
-    let (mut cost, mut pred) = SPARE
-        .try_with(|s| s.try_borrow_mut().map(|mut b| std::mem::take(&mut *b)))
-        .ok()
-        .and_then(Result::ok)
-        .unwrap_or_default();
-    cost.clear();
-    cost.resize(n, f32::INFINITY);
-    pred.clear();
-    pred.resize(n, NONE);
-    (cost, pred)
-}
 
 /// The eight steps, in the order they are tried: column and row offsets
 /// and the length in cells.
@@ -212,7 +175,8 @@ pub fn search_until(grid: &NavGrid, start: usize, p: &CostParams, until: &[usize
 fn dijkstra(grid: &NavGrid, start: usize, p: &CostParams, until: &[usize]) -> Reach {
     let n = grid.len();
     let w = grid.width();
-    let (mut cost, mut pred) = search_buffers(n);
+    let mut cost = vec![f32::INFINITY; n];
+    let mut pred = vec![NONE; n];
     if start >= n {
         return Reach {
             start,
