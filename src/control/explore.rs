@@ -15,7 +15,10 @@
 //!    centroid (not its cheapest: see `docs/control.md`); the score is the
 //!    path cost less a bonus for the group's length plus a cost for turning
 //!    towards it; the current goal is kept unless another scores better by
-//!    `hysteresis_m` (no flapping between two doors).
+//!    `hysteresis_m` (no flapping between two doors). Outside a passage the
+//!    target first moves to a nearby viewpoint from which walls or pillars
+//!    behind the frontier are within the laser's reach ([`view_gain`]): in
+//!    open space, beams that return nothing clear nothing.
 //! 4. A goal is given up (its place listed, so no frontier near it is
 //!    chosen again) when the path to it has not shortened by
 //!    `goal_progress_m` in `goal_timeout`, when the controller reports the
