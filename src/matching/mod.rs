@@ -1215,13 +1215,25 @@ impl LastView {
     fn saw_through(&self, x: f64, y: f64, margin_m: f64, beside_m: f64) -> bool {
         let (lx, ly) = self.to_laser.transform_point(x, y);
         let r = lx.hypot(ly);
-        let k = ((ly.atan2(lx) - self.angle_min_rad) / self.angle_increment_rad).round();
+        let k = round_half_away((ly.atan2(lx) - self.angle_min_rad) / self.angle_increment_rad);
         // A degenerate increment (0, tiny, NaN) or a bearing outside the
         // scan: no beam went there.
         if !(k.is_finite() && (0.0..self.reach_m.len() as f64).contains(&k)) {
             return false;
         }
         let k = k as i64;
+        let past = |j: i64| {
+            usize::try_from(j)
+                .ok()
+                .and_then(|j| self.reach_m.get(j))
+                .is_some_and(|&reach| f64::from(reach) > r + margin_m)
+        };
+        // The beam towards the point first: for a point on a surface this
+        // view saw too (most points) it ended there, and the beams beside
+        // it need not be worked out.
+        if !past(k) {
+            return false;
+        }
         // Beams within `beside_m` of the point: its angle seen from here,
         // at least one beam each side (NaN or infinite: the cap).
         let side = (beside_m.max(0.0).atan2(r) / self.angle_increment_rad.abs()).ceil();
@@ -1230,13 +1242,24 @@ impl LastView {
         } else {
             MAX_BESIDE_BEAMS
         };
-        (k - side..=k + side).all(|j| {
-            usize::try_from(j)
-                .ok()
-                .and_then(|j| self.reach_m.get(j))
-                .is_some_and(|&reach| f64::from(reach) > r + margin_m)
-        })
+        (k - side..=k + side).all(past)
     }
+}
+
+/// `v.round()` (half away from zero), without the library call `round` is
+/// on the baseline x86-64 target: the beam index of every point judged
+/// against every recent view. The same value for every input.
+#[inline]
+fn round_half_away(v: f64) -> f64 {
+    let a = v.abs();
+    // NaN, infinities and values with no fraction left are their own.
+    if !(a < 4_503_599_627_370_496.0) {
+        return v;
+    }
+    let t = (a as u64) as f64;
+    // Exact: t ≤ a < t + 1.
+    let r = if a - t >= 0.5 { t + 1.0 } else { t };
+    r.copysign(v)
 }
 
 /// What the scan adds to the local map, world frame: its end points and,
@@ -1446,6 +1469,42 @@ pub(crate) fn scan_points(scan: &LaserScan, cfg: &MatcherConfig, out: &mut Vec<(
         }
         last = Some(p);
         out.push(p);
+    }
+}
+
+#[cfg(test)]
+mod round_tests {
+    use super::round_half_away;
+
+    #[test]
+    fn rounding_half_away_from_zero_is_the_librarys() {
+        let mut v: Vec<f64> = vec![
+            0.0,
+            -0.0,
+            0.5,
+            -0.5,
+            1.5,
+            2.5,
+            -2.5,
+            0.49999999999999994,
+            -0.49999999999999994,
+            4_503_599_627_370_495.5,
+            4_503_599_627_370_497.0,
+            1e300,
+            f64::INFINITY,
+            f64::NEG_INFINITY,
+            f64::MIN_POSITIVE,
+        ];
+        let mut x = 0.123_456_789_f64;
+        for _ in 0..10_000 {
+            x = (x * 7919.0 + 0.37).rem_euclid(1000.0);
+            v.push(x - 500.0);
+            v.push((x * 2.0).round() / 2.0 - 250.0);
+        }
+        for &a in &v {
+            assert_eq!(round_half_away(a).to_bits(), a.round().to_bits(), "{a:e}");
+        }
+        assert!(round_half_away(f64::NAN).is_nan());
     }
 }
 
