@@ -1253,7 +1253,7 @@ impl LastView {
 fn round_half_away(v: f64) -> f64 {
     let a = v.abs();
     // NaN, infinities and values with no fraction left are their own.
-    if !(a < 4_503_599_627_370_496.0) {
+    if a.is_nan() || a >= 4_503_599_627_370_496.0 {
         return v;
     }
     let t = (a as u64) as f64;
