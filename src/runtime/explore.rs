@@ -33,22 +33,14 @@ pub struct ControlFeedback {
     pub stuck_events: u64,
 }
 
-/// The exploration planner's parameters from the control config and the
-/// laser's longest valid range (metres; what a viewpoint can see).
-pub fn explore_params(cfg: &ControlConfig, laser_range_m: f64) -> ExploreParams {
-    let defaults = ExploreParams::default();
-    let view_range_m = if laser_range_m.is_finite() && laser_range_m > 0.0 {
-        laser_range_m
-    } else {
-        defaults.view_range_m
-    };
+/// The exploration planner's parameters from the control config.
+pub fn explore_params(cfg: &ControlConfig) -> ExploreParams {
     ExploreParams {
-        view_range_m,
         radius_m: cfg.robot_radius_m,
         frontier_min_m: cfg.frontier_min_m,
         goal_timeout: Duration::from_secs_f64(cfg.goal_timeout_s),
         home_tolerance_m: cfg.home_tolerance_m,
-        ..defaults
+        ..ExploreParams::default()
     }
 }
 

@@ -267,7 +267,7 @@ impl House {
                 let (fb_tx, fb_rx) = latest::<ControlFeedback>();
                 control = control.with_explore(ctl_pose_rx, plan_rx, fb_tx);
                 Some(ExploreWorker::new(
-                    explore_params(&cfg.control, cfg.laser.range_m()),
+                    explore_params(&cfg.control),
                     &cfg.mapping.grid,
                     delta_rx,
                     plan_pose_rx,
