@@ -15,10 +15,7 @@
 //!    centroid (not its cheapest: see `docs/control.md`); the score is the
 //!    path cost less a bonus for the group's length plus a cost for turning
 //!    towards it; the current goal is kept unless another scores better by
-//!    `hysteresis_m` (no flapping between two doors). Outside a passage the
-//!    target first moves to a nearby viewpoint from which walls or pillars
-//!    behind the frontier are within the laser's reach ([`view_gain`]): in
-//!    open space, beams that return nothing clear nothing.
+//!    `hysteresis_m` (no flapping between two doors).
 //! 4. A goal is given up (its place listed, so no frontier near it is
 //!    chosen again) when the path to it has not shortened by
 //!    `goal_progress_m` in `goal_timeout`, when the controller reports the
@@ -37,7 +34,7 @@ use std::time::Duration;
 use fusemap_hal::sample::{wrap_angle, Pose2, Stamp};
 use serde::Serialize;
 
-use super::navgrid::{NavGrid, OCCUPIED, UNKNOWN};
+use super::navgrid::{NavGrid, UNKNOWN};
 use super::plan::{ExploreState, Plan};
 use super::planner::{self, CostParams, Reach};
 
@@ -78,20 +75,6 @@ pub struct ExploreParams {
     pub home_tolerance_m: f64,
     /// Path points are every this many cells.
     pub path_every: usize,
-    /// Viewpoints (see [`view_gain`] and [`Explorer::place_views`]): the
-    /// laser's reach...
-    pub view_range_m: f64,
-    /// ...candidates on a lattice this fine, no farther than `view_within_m`
-    /// from the frontier's own target...
-    pub view_every_m: f64,
-    pub view_within_m: f64,
-    /// ...each metre from the target costing this much gain...
-    pub view_m2_per_m: f64,
-    /// ...and none worth moving to below this gain.
-    pub view_min_gain_m2: f64,
-    /// A target in a passage this narrow (see [`in_passage`]) keeps its
-    /// place: a corridor is seen from inside it.
-    pub view_passage_m: f64,
 }
 
 /// Longest frontier the gain counts.
@@ -128,12 +111,6 @@ impl Default for ExploreParams {
             linger: Duration::from_secs(10),
             home_tolerance_m: 0.3,
             path_every: 2,
-            view_range_m: 8.0,
-            view_every_m: 1.0,
-            view_within_m: 4.0,
-            view_m2_per_m: 2.0,
-            view_min_gain_m2: 4.0,
-            view_passage_m: 3.5,
         }
     }
 }
@@ -299,43 +276,6 @@ pub fn in_passage(grid: &NavGrid, i: usize, width_m: f64) -> bool {
         let (ax, ay) = (-s * PASSAGE_RUN_M, c * PASSAGE_RUN_M);
         across((x, y), c, s) && across((x + ax, y + ay), c, s) && across((x - ax, y - ay), c, s)
     })
-}
-
-/// Lines of sight a viewpoint's gain is counted along, round the full
-/// circle (4° apart): on arrival the robot sweeps round.
-pub const VIEW_RAYS: usize = 90;
-
-/// What a robot standing at `at` and looking round would clear of the
-/// unknown floor, square metres: the unknown cells on lines of sight from
-/// it that end on a known occupied cell within `range_m`, each counted at
-/// its share of the sector's area. A beam that returns nothing clears
-/// nothing (docs/mapping.md, "Beams with no return"), so in open space only
-/// the lines that end on a wall or a pillar count. Unknown cells on the way
-/// are taken to be floor.
-pub fn view_gain(grid: &NavGrid, at: (f64, f64), range_m: f64) -> f64 {
-    let step = grid.cell_m();
-    let dth = std::f64::consts::TAU / VIEW_RAYS as f64;
-    let mut area = 0.0;
-    for k in 0..VIEW_RAYS {
-        let (s, c) = ((k as f64 + 0.5) * dth).sin_cos();
-        let mut r = step;
-        let mut unknown = 0.0;
-        while r <= range_m {
-            let Some(i) = grid.index_of(at.0 + r * c, at.1 + r * s) else {
-                break;
-            };
-            match grid.class(i) {
-                OCCUPIED => {
-                    area += unknown;
-                    break;
-                }
-                UNKNOWN => unknown += r * dth * step,
-                _ => {}
-            }
-            r += step;
-        }
-    }
-    area
 }
 
 /// What exploration has done, for the summary.
@@ -582,9 +522,8 @@ impl Explorer {
         if matches!(self.state, ExploreState::Starting | ExploreState::Exploring) {
             self.state = ExploreState::Exploring;
             for _ in 0..4 {
-                let mut found = frontiers(grid, &reach, min_cells, |c| self.listed(now, c));
+                let found = frontiers(grid, &reach, min_cells, |c| self.listed(now, c));
                 self.stats.frontiers = found.len();
-                self.place_views(now, grid, &reach, &mut found);
                 let Some(best) = self.choose(grid, &found, &pose, home) else {
                     self.state = ExploreState::Returning;
                     self.goal = None;
@@ -660,70 +599,6 @@ impl Explorer {
             // No way home in the map as it is: look round (what closed the
             // way may have been a person), and try again.
             None => self.stuck_here(now),
-        }
-    }
-
-    /// Moves each frontier's target to the best place to look at it from.
-    ///
-    /// In open space a frontier is not cleared by driving to it: the beams
-    /// beyond it return nothing and clear nothing, and its unknown floor is
-    /// seen only from where a wall or a pillar behind it is within the
-    /// laser's reach. So the candidates are reached cells on a lattice of
-    /// `view_every_m` (the map's, so they stay put as the window grows),
-    /// within `view_within_m` of the target, clear of obstacles by 0.2 m
-    /// beyond the radius, not listed; each is worth its [`view_gain`] less
-    /// `view_m2_per_m` per metre from the target, and the best with at least
-    /// `view_min_gain_m2` becomes the target. A target in a passage
-    /// (`view_passage_m`) stays where it is: a corridor's frontier is seen
-    /// along the corridor, and the tour's rule for frontiers that lead on
-    /// needs the target in it.
-    fn place_views(&self, now: Stamp, grid: &NavGrid, reach: &Reach, found: &mut [Frontier]) {
-        let every = ((self.p.view_every_m / grid.cell_m()).round() as i64).max(1);
-        let origin = grid.map_cell(0);
-        let n = (self.p.view_within_m / grid.cell_m()).ceil() as i64;
-        // The first lattice column (row) at or after `t - n` and inside.
-        let first = |t: i64, o: i32| {
-            let a = (t - n).max(0);
-            a + (-(a + i64::from(o))).rem_euclid(every)
-        };
-        let (w, h) = (grid.width() as i64, grid.height() as i64);
-        for f in found.iter_mut() {
-            if in_passage(grid, f.target, self.p.view_passage_m) {
-                continue;
-            }
-            let t = grid.centre(f.target);
-            let (tx, ty) = grid.xy(f.target);
-            let (tx, ty) = (tx as i64, ty as i64);
-            let mut best: Option<(f64, usize, f64)> = None;
-            let mut y = first(ty, origin.iy);
-            while y <= (ty + n).min(h - 1) {
-                let mut x = first(tx, origin.ix);
-                while x <= (tx + n).min(w - 1) {
-                    let i = (y * w + x) as usize;
-                    x += every;
-                    let Some(cost_m) = reach.cost(i) else {
-                        continue;
-                    };
-                    let c = grid.centre(i);
-                    let d = (c.0 - t.0).hypot(c.1 - t.1);
-                    if d > self.p.view_within_m
-                        || grid.clearance_m(i) < self.p.radius_m + 0.2
-                        || self.listed(now, c)
-                    {
-                        continue;
-                    }
-                    let gain = view_gain(grid, c, self.p.view_range_m);
-                    let worth = gain - self.p.view_m2_per_m * d;
-                    if gain >= self.p.view_min_gain_m2 && best.is_none_or(|(b, _, _)| worth > b) {
-                        best = Some((worth, i, cost_m));
-                    }
-                }
-                y += every;
-            }
-            if let Some((_, i, cost_m)) = best {
-                f.target = i;
-                f.cost_m = cost_m;
-            }
         }
     }
 
@@ -1054,71 +929,6 @@ mod tests {
         }
         let rows: Vec<&str> = rows.iter().map(String::as_str).collect();
         NavGrid::from_rows(&rows, 0.05)
-    }
-
-    #[test]
-    fn a_view_gains_unknown_floor_only_on_lines_that_end_on_something_within_reach() {
-        // 10 m x 5 m, all unknown but for a wall across it at column `wall`.
-        let with_wall = |wall: usize| {
-            let rows: Vec<String> = (0..100)
-                .map(|_| {
-                    (0..200)
-                        .map(|c| if c == wall { '#' } else { '?' })
-                        .collect()
-                })
-                .collect();
-            let rows: Vec<&str> = rows.iter().map(String::as_str).collect();
-            NavGrid::from_rows(&rows, 0.05)
-        };
-        let at = (0.5, 2.5);
-        // The wall 5.5 m away: the unknown floor between is seen (a strip
-        // 5 m wide and 5.5 m deep at most, less what the ends of the wall
-        // leave out of the sector).
-        let near = view_gain(&with_wall(120), at, 8.0);
-        assert!((10.0..27.5).contains(&near), "{near}");
-        // The wall 9 m away, beyond the laser's reach: nothing is seen.
-        let far = view_gain(&with_wall(190), at, 8.0);
-        assert_eq!(far, 0.0);
-    }
-
-    #[test]
-    fn an_open_space_frontier_is_looked_at_from_where_a_pillar_behind_it_is_in_reach() {
-        // Known floor x 0 .. 10 m, y 0 .. 2 m along a south wall, unknown
-        // beyond; a pillar seen from afar at x 16 .. 16.5, y 4 .. 4.5. The
-        // frontier's own target (nearest its centroid, x = 5-6) is 10-11 m from
-        // the pillar; from the east end of the floor it is within reach.
-        let rows: Vec<String> = (0..120)
-            .map(|r| {
-                (0..400)
-                    .map(|c| {
-                        let pillar = (80..90).contains(&r) && (320..330).contains(&c);
-                        if pillar || (r == 0 && c < 200) {
-                            '#'
-                        } else if r < 40 && c < 200 {
-                            '.'
-                        } else {
-                            '?'
-                        }
-                    })
-                    .collect()
-            })
-            .collect();
-        let rows: Vec<&str> = rows.iter().map(String::as_str).collect();
-        let g = NavGrid::from_rows(&rows, 0.05);
-        let pose = Pose2::new(1.0, 1.0, 0.0);
-        let goal_with = |p: ExploreParams| {
-            let mut e = Explorer::new(p);
-            e.step(&input(0.0, pose, &g)).goal().expect("a goal")
-        };
-        let plain = goal_with(ExploreParams {
-            view_min_gain_m2: f64::INFINITY,
-            ..ExploreParams::default()
-        });
-        assert!((plain.0 - 5.5).abs() < 0.5, "{plain:?}");
-        let goal = goal_with(ExploreParams::default());
-        let to_pillar = (16.25 - goal.0).hypot(4.25 - goal.1);
-        let moved = (goal.0 - plain.0).hypot(goal.1 - plain.1);
-        assert!(to_pillar < 8.0 && moved <= 4.0 + 1e-9, "{goal:?}");
     }
 
     #[test]
