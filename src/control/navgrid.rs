@@ -43,6 +43,19 @@ pub struct NavGrid {
     sq: Vec<u16>,
 }
 
+/// The eight steps to a neighbour, in the order they are tried: column and
+/// row offsets and the length in cells (1 or √2).
+pub const STEPS8: [(i64, i64, f64); 8] = [
+    (1, 0, 1.0),
+    (-1, 0, 1.0),
+    (0, 1, 1.0),
+    (0, -1, 1.0),
+    (1, 1, std::f64::consts::SQRT_2),
+    (1, -1, std::f64::consts::SQRT_2),
+    (-1, 1, std::f64::consts::SQRT_2),
+    (-1, -1, std::f64::consts::SQRT_2),
+];
+
 /// The squared distance of a cell with nothing occupied nearer than 255
 /// cells (12.75 m at 0.05 m): such a cell is "infinitely" clear. Nothing
 /// the planner asks needs more (the robot's radius is a few cells and the
@@ -273,17 +286,7 @@ impl NavGrid {
         let (x, y) = self.xy(i);
         let (w, h) = (self.w as i64, self.h as i64);
         let (x, y) = (x as i64, y as i64);
-        const D: [(i64, i64, f64); 8] = [
-            (1, 0, 1.0),
-            (-1, 0, 1.0),
-            (0, 1, 1.0),
-            (0, -1, 1.0),
-            (1, 1, std::f64::consts::SQRT_2),
-            (1, -1, std::f64::consts::SQRT_2),
-            (-1, 1, std::f64::consts::SQRT_2),
-            (-1, -1, std::f64::consts::SQRT_2),
-        ];
-        D.into_iter().filter_map(move |(dx, dy, l)| {
+        STEPS8.into_iter().filter_map(move |(dx, dy, l)| {
             let (nx, ny) = (x + dx, y + dy);
             (nx >= 0 && ny >= 0 && nx < w && ny < h).then_some(((ny * w + nx) as usize, l))
         })

@@ -12,7 +12,7 @@
 use std::cmp::Reverse;
 use std::collections::BinaryHeap;
 
-use super::navgrid::{clearance_of, NavGrid, FREE, OCCUPIED};
+use super::navgrid::{clearance_of, NavGrid, FREE, OCCUPIED, STEPS8};
 
 /// How steps are priced.
 #[derive(Clone, Copy, Debug, PartialEq)]
@@ -34,24 +34,11 @@ pub struct Reach {
     /// Width of the grid searched (to step back along `pred`).
     width: usize,
     cost: Vec<f32>,
-    /// Per reached cell, which of the eight [`STEPS`] led into it.
+    /// Per reached cell, which of the eight [`STEPS8`] led into it.
     pred: Vec<u8>,
 }
 
 const NONE: u8 = u8::MAX;
-
-/// The eight steps, in the order they are tried: column and row offsets
-/// and the length in cells.
-const STEPS: [(i64, i64, f64); 8] = [
-    (1, 0, 1.0),
-    (-1, 0, 1.0),
-    (0, 1, 1.0),
-    (0, -1, 1.0),
-    (1, 1, std::f64::consts::SQRT_2),
-    (1, -1, std::f64::consts::SQRT_2),
-    (-1, 1, std::f64::consts::SQRT_2),
-    (-1, -1, std::f64::consts::SQRT_2),
-];
 
 impl Reach {
     /// The weighted cost of reaching cell `i`, if reached.
@@ -77,7 +64,7 @@ impl Reach {
         let w = self.width as i64;
         while i != self.start {
             let p = *self.pred.get(i)?;
-            let &(dx, dy, _) = STEPS.get(usize::from(p))?;
+            let &(dx, dy, _) = STEPS8.get(usize::from(p))?;
             if out.len() > self.pred.len() {
                 return None;
             }
@@ -213,7 +200,7 @@ fn dijkstra(grid: &NavGrid, start: usize, p: &CostParams, until: &[usize]) -> Re
         }
         let (x, y) = grid.xy(i);
         let soft_i = price(i);
-        for (d, &(dx, dy, l)) in STEPS.iter().enumerate() {
+        for (d, &(dx, dy, l)) in STEPS8.iter().enumerate() {
             let (nx, ny) = (x as i64 + dx, y as i64 + dy);
             if nx < 0 || ny < 0 || nx >= wi || ny >= hi {
                 continue;
