@@ -177,22 +177,25 @@ pub fn frontiers(
     excluded: impl Fn((f64, f64)) -> bool,
 ) -> Vec<Frontier> {
     let n = grid.len();
-    let mut is_frontier = vec![false; n];
-    for (i, f) in is_frontier.iter_mut().enumerate() {
-        *f = reach.reached(i)
+    // Frontier cells not yet taken into a group, one bit a cell (the
+    // grid can hold millions of cells).
+    let mut open = Bits::new(n);
+    for i in 0..n {
+        if reach.reached(i)
             && grid.neighbours4(i).any(|j| grid.class(j) == UNKNOWN)
-            && !excluded(grid.centre(i));
+            && !excluded(grid.centre(i))
+        {
+            open.set(i);
+        }
     }
-    let mut seen = vec![false; n];
     let mut out = Vec::new();
     let mut stack = Vec::new();
     let mut members = Vec::new();
     let hole_cells = (MIN_UNKNOWN_M2 / (grid.cell_m() * grid.cell_m())).ceil() as usize;
     for s in 0..n {
-        if !is_frontier[s] || seen[s] {
+        if !open.take(s) {
             continue;
         }
-        seen[s] = true;
         stack.push(s);
         let (mut cells, mut sx, mut sy) = (0usize, 0.0, 0.0);
         members.clear();
@@ -203,8 +206,7 @@ pub fn frontiers(
             sx += x;
             sy += y;
             for (j, _) in grid.neighbours8(i) {
-                if is_frontier[j] && !seen[j] {
-                    seen[j] = true;
+                if open.take(j) {
                     stack.push(j);
                 }
             }
@@ -237,6 +239,32 @@ pub fn frontiers(
         }
     }
     out
+}
+
+/// A set of cell indices, one bit each.
+struct Bits(Vec<u64>);
+
+impl Bits {
+    fn new(n: usize) -> Bits {
+        Bits(vec![0; n.div_ceil(64)])
+    }
+
+    fn set(&mut self, i: usize) {
+        if let Some(w) = self.0.get_mut(i / 64) {
+            *w |= 1 << (i % 64);
+        }
+    }
+
+    /// Whether `i` was in the set; it is not afterwards.
+    fn take(&mut self, i: usize) -> bool {
+        let Some(w) = self.0.get_mut(i / 64) else {
+            return false;
+        };
+        let bit = 1u64 << (i % 64);
+        let was = *w & bit != 0;
+        *w &= !bit;
+        was
+    }
 }
 
 /// How far a passage must run on either side of a target for the target
