@@ -179,9 +179,22 @@ fn main() {
     }
     // MAPPING_BENCH_CASE=indoor|hall runs one case (for a profiler).
     let only = std::env::var("MAPPING_BENCH_CASE").unwrap_or_default();
+    // MAPPING_BENCH_MOVING=0 also runs each case without the test that
+    // holds hits in seen-free space back from m_f (`[mapping.moving]`), for
+    // its price in the same sitting.
+    let without_moving = std::env::var("MAPPING_BENCH_MOVING").is_ok_and(|v| v == "0");
     for case in [indoor(), hall()] {
         if only.is_empty() || case.name.starts_with(only.as_str()) {
             run(&case);
+            if without_moving {
+                let mut off = Case {
+                    name: "  (no moving test)",
+                    frames: case.frames.clone(),
+                    config: case.config.clone(),
+                };
+                off.config.moving.free_nats = 0.0;
+                run(&off);
+            }
         }
     }
 }

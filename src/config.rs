@@ -1222,6 +1222,12 @@ fn validate_mapping(c: &Checker<'_>, m: &MapperConfig) -> Result<(), ConfigError
         sonar_arc_cone_deg: Within(0.0, 90.0),
         sonar_arc_readings: Int(1, 65_536),
     })?;
+    let mv = &m.moving;
+    limits!(c, "mapping.moving", mv, {
+        free_nats: Within(0.0, 31.0),
+        confirm_after_s: Within(0.0, 60.0),
+        confirm_within_m: Within(0.0, 2.0),
+    })?;
     Ok(())
 }
 

@@ -116,6 +116,13 @@ pub struct PipelineStats {
     /// the best put scan points where the laser map has seen through (a
     /// look-alike place); each is a debug line in the log.
     pub lookalikes_set_aside: u64,
+    /// Laser hits kept out of the maps as someone moving: on news (only
+    /// their free part drawn), held back in seen-through space, and of
+    /// those the ones a later scan confirmed or not (`[mapping.moving]`).
+    pub hits_on_news: u64,
+    pub hits_held: u64,
+    pub held_confirmed: u64,
+    pub held_dropped: u64,
     pub sweeps: u64,
     /// Per-scan matching latency percentiles.
     pub match_p50: Duration,
@@ -300,7 +307,8 @@ impl Pipeline {
             ml.seen_free_around(x, y, r, below)
         });
         let match_time = t0.elapsed();
-        self.mapper.integrate_laser(scan, &m.pose);
+        self.mapper
+            .integrate_laser_news(scan, &m.pose, self.matcher.news_beams());
         self.correction = odom.map(|o| m.pose.compose(&o.inverse()));
         match &mut self.latest_scan {
             Some((s, p)) => {
@@ -561,6 +569,10 @@ impl Pipeline {
             weakest_sigma_p90_m: self.weakest_mm.percentile(90.0).as_micros() as f64 * 1e-3,
             odometry_disagreements: self.disagreements,
             lookalikes_set_aside: self.set_aside,
+            hits_on_news: self.mapper.stats().beams_news,
+            hits_held: self.mapper.stats().beams_held,
+            held_confirmed: self.mapper.stats().held_confirmed,
+            held_dropped: self.mapper.stats().held_dropped,
             sweeps: self.sweeps,
             match_p50: self.match_time.percentile(50.0),
             match_p99: self.match_time.percentile(99.0),

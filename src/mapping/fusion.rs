@@ -21,6 +21,8 @@
 //! an accepted reading's free part from lowering a cell that m_l holds
 //! occupied (walls the laser saw earlier and cannot see from here).
 
+use std::collections::VecDeque;
+
 use serde::Deserialize;
 
 use super::arcs::{ArcParams, ArcStore, Heard};
@@ -31,7 +33,7 @@ use super::grid::{
 use super::raywalk::{walk_ray, ConeTest};
 use super::sensor_model::{deserialize_laser, deserialize_sonar, ReadingModel, SensorModelParams};
 use super::update::{
-    no_return_model, reading_model, sonar_cone, sonar_reading, ReadingUse, UnitsMemo,
+    laser_beam, no_return_model, reading_model, sonar_cone, sonar_reading, ReadingUse, UnitsMemo,
 };
 use crate::hal::sample::{
     wrap_angle, BeamStatus, LaserScan, Pose2, SonarReading, SonarStatus, SonarSweep, Stamp,
@@ -262,6 +264,7 @@ pub struct MapperConfig {
     #[serde(deserialize_with = "deserialize_sonar")]
     pub sonar: SensorModelParams,
     pub fusion: FusionParams,
+    pub moving: MovingParams,
 }
 
 impl Default for MapperConfig {
@@ -271,8 +274,67 @@ impl Default for MapperConfig {
             laser: SensorModelParams::laser(),
             sonar: SensorModelParams::sonar(),
             fusion: FusionParams::default(),
+            moving: MovingParams::default(),
         }
     }
+}
+
+/// `[mapping.moving]`: what keeps people out of the fused map m_f. A
+/// laser hit that lands where m_f holds the cell and its neighbours well
+/// free (below −`free_nats`) is held back from m_f: the map had seen
+/// through that place, so something new stands there, often someone
+/// walking. A later scan, at least `confirm_after_s` on, decides: if one of
+/// its beams towards the point ends within `confirm_within_m` of it, the
+/// obstacle stayed and the held beam goes into m_f whole; otherwise (seen
+/// through, moved on, out of view) only its free part does. A person
+/// walking away from the laser, whose points the recent scans never saw
+/// through (the matcher's news test), leaves no trail in m_f this way; a
+/// door that shut enters m_f `confirm_after_s` late. m_l takes every such
+/// hit at once: the matcher asks m_l what it has seen free, and must hear
+/// of a new obstacle from the next scan on.
+#[derive(Clone, Debug, PartialEq, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct MovingParams {
+    /// Nats; 0 turns holding off (every hit enters at once, as Eq. 6).
+    pub free_nats: f64,
+    pub confirm_after_s: f64,
+    pub confirm_within_m: f64,
+}
+
+impl Default for MovingParams {
+    fn default() -> Self {
+        MovingParams {
+            free_nats: 2.0,
+            confirm_after_s: 1.0,
+            confirm_within_m: 0.1,
+        }
+    }
+}
+
+/// Most scans with held beams waiting ([`MovingParams`]); past it the
+/// oldest is decided at once (only its free part), so a stalled clock
+/// cannot grow the queue.
+const MAX_HELD_SCANS: usize = 256;
+
+/// How one beam of a scan enters the maps.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+enum BeamUse {
+    Whole,
+    /// Its free part only, into both maps: it ended on something that was
+    /// not there a moment ago.
+    FreeOnly,
+    /// Whole into m_l, not into m_f yet: held back ([`MovingParams`]).
+    LaserOnly,
+}
+
+/// A scan with beams held back ([`MovingParams`]): what drawing them
+/// later needs.
+#[derive(Clone, Debug)]
+struct Held {
+    scan: LaserScan,
+    pose: Pose2,
+    /// The held beams' indices and end points (map frame).
+    beams: Vec<(usize, (f64, f64))>,
 }
 
 /// What Eq. 8 made of one sonar reading.
@@ -306,6 +368,15 @@ pub struct MapperStats {
     pub scans: u64,
     pub beams_hit: u64,
     pub beams_free_only: u64,
+    /// Hits on news (someone walking) that added only their free part
+    /// (counted among `beams_hit` too).
+    pub beams_news: u64,
+    /// Hits held back as possibly moving ([`MovingParams`]), and of those
+    /// the ones a later scan confirmed (drawn whole) and the ones it did
+    /// not (drawn free only).
+    pub beams_held: u64,
+    pub held_confirmed: u64,
+    pub held_dropped: u64,
     pub beams_skipped: u64,
     pub sweeps: u64,
     pub sonar_shorter: u64,
@@ -383,6 +454,8 @@ pub struct Mapper {
     beam_dirs: Vec<(f64, f64)>,
     beam_dirs_key: (u64, u64, usize),
     stats: MapperStats,
+    /// Scans with beams held back, oldest first ([`MovingParams`]).
+    held: VecDeque<Held>,
 }
 
 impl Mapper {
@@ -399,6 +472,7 @@ impl Mapper {
             beam_dirs: Vec::new(),
             beam_dirs_key: (0, 0, 0),
             stats: MapperStats::default(),
+            held: VecDeque::new(),
         }
     }
 
@@ -464,7 +538,164 @@ impl Mapper {
     /// usable maximum follow the laser's `max_range` policy, beams with no
     /// return its `no_return_free_m` (by default they change nothing).
     pub fn integrate_laser(&mut self, scan: &LaserScan, robot_pose: &Pose2) {
+        self.integrate_laser_news(scan, robot_pose, &[]);
+    }
+
+    /// [`Mapper::integrate_laser`], where the beams `news` flags (by index;
+    /// missing ones count as false) ended on something that was not there a
+    /// moment ago: they add their free part to both maps and no obstacle.
+    /// Hits in space m_f has seen free are held back from m_f
+    /// ([`MovingParams`]).
+    pub fn integrate_laser_news(&mut self, scan: &LaserScan, robot_pose: &Pose2, news: &[bool]) {
         self.begin_scan(scan);
+        let mut uses: Vec<BeamUse> = (0..scan.ranges_m.len())
+            .map(|i| {
+                if news.get(i).copied().unwrap_or(false) {
+                    BeamUse::FreeOnly
+                } else {
+                    BeamUse::Whole
+                }
+            })
+            .collect();
+        let held = self.hold(scan, robot_pose, &mut uses);
+        self.integrate_beams(scan, robot_pose, &uses);
+        self.decide_held(scan, robot_pose);
+        if let Some(h) = held {
+            self.held.push_back(h);
+        }
+    }
+
+    /// Marks `Skip` the beams of `scan` to hold back ([`MovingParams`]),
+    /// and returns them.
+    fn hold(&mut self, scan: &LaserScan, robot_pose: &Pose2, uses: &mut [BeamUse]) -> Option<Held> {
+        let moving = &self.config.moving;
+        if moving.free_nats <= 0.0 {
+            return None;
+        }
+        let params = &self.config.laser;
+        let device_max = f64::from(scan.max_range_m);
+        let sensor = robot_pose.compose(&scan.mount);
+        let cell = self.laser_map.cell_size_m();
+        let mut beams = Vec::new();
+        for (i, (&range, &status)) in scan.ranges_m.iter().zip(&scan.status).enumerate() {
+            let r = f64::from(range);
+            if uses.get(i) != Some(&BeamUse::Whole)
+                || status != BeamStatus::Valid
+                || !(r.is_finite() && r > 0.0)
+                || params.is_max_range(r, device_max)
+            {
+                continue;
+            }
+            let (s, c) = scan.beam_angle_rad(i).sin_cos();
+            let p = sensor.transform_point(r * c, r * s);
+            // Asked of m_f, which held hits have not reached: a person
+            // standing a moment stays held in every scan until decided.
+            if self
+                .fused_map
+                .seen_free_around(p.0, p.1, cell, -moving.free_nats)
+            {
+                uses[i] = BeamUse::LaserOnly;
+                beams.push((i, p));
+            }
+        }
+        if beams.is_empty() {
+            return None;
+        }
+        self.stats.beams_held += beams.len() as u64;
+        Some(Held {
+            scan: scan.clone(),
+            pose: *robot_pose,
+            beams,
+        })
+    }
+
+    /// Decides the held scans at least `confirm_after_s` older than
+    /// `scan` (all of them if the clock went back, the oldest past
+    /// [`MAX_HELD_SCANS`]) and draws their held beams.
+    fn decide_held(&mut self, scan: &LaserScan, robot_pose: &Pose2) {
+        let moving = self.config.moving.clone();
+        let laser = robot_pose.compose(&scan.mount).inverse();
+        while let Some(front) = self.held.front() {
+            let age = scan.stamp.secs_since(front.scan.stamp);
+            let judge = age >= moving.confirm_after_s;
+            if !(judge || age < 0.0 || self.held.len() > MAX_HELD_SCANS) {
+                break;
+            }
+            let Some(h) = self.held.pop_front() else {
+                break;
+            };
+            let decided: Vec<(usize, bool)> = h
+                .beams
+                .iter()
+                .map(|&(i, p)| {
+                    let stayed = judge && still_there(scan, &laser, p, moving.confirm_within_m);
+                    if stayed {
+                        self.stats.held_confirmed += 1;
+                    } else {
+                        self.stats.held_dropped += 1;
+                    }
+                    (i, stayed)
+                })
+                .collect();
+            self.draw_fused_only(&h.scan, &h.pose, &decided);
+        }
+    }
+
+    /// Draws beams of `scan` (taken at `robot_pose`) into m_f alone, cell by
+    /// cell as the reference walk gives them: `(index, true)` whole,
+    /// `(index, false)` its free part only. As for any beam, m_f keeps what
+    /// only the sonar holds occupied and the cells of accepted sonar cones.
+    fn draw_fused_only(&mut self, scan: &LaserScan, robot_pose: &Pose2, beams: &[(usize, bool)]) {
+        let sensor = robot_pose.compose(&scan.mount);
+        let origin = (sensor.x_m, sensor.y_m);
+        let device_max = f64::from(scan.max_range_m);
+        let Mapper {
+            config,
+            laser_map,
+            fused_map,
+            claims,
+            ..
+        } = self;
+        let params = &config.laser;
+        let cell = fused_map.cell_size_m();
+        let protect = config.fusion.protect_sonar_obstacles.then(|| Protect {
+            fused_occ: fused_map.occupied_above_units(),
+        });
+        for &(i, whole) in beams {
+            let (Some(&range), Some(&status)) = (scan.ranges_m.get(i), scan.status.get(i)) else {
+                continue;
+            };
+            if status != BeamStatus::Valid {
+                continue;
+            }
+            let (_, Some(model)) = reading_model(params, cell, f64::from(range), device_max) else {
+                continue;
+            };
+            let model = if whole || model.is_free_only() {
+                model
+            } else if model.free_end_m() > 0.0 {
+                ReadingModel::free_only(params, model.free_end_m(), cell)
+            } else {
+                continue;
+            };
+            let heading = sensor.theta_rad + scan.beam_angle_rad(i);
+            laser_beam(params, cell, origin, heading, &model, |c, u| {
+                let kept = u < 0
+                    && Protect::keeps(
+                        protect,
+                        i32::from(fused_map.units(c)),
+                        i32::from(laser_map.units(c)),
+                    );
+                let centre = fused_map.cell_center(c);
+                if !kept && !claims.iter().any(|k| k.cone.contains(centre.0, centre.1)) {
+                    fused_map.add_units(c, u);
+                }
+            });
+        }
+    }
+
+    /// Draws the beams of `scan` taken at `robot_pose` as `uses` says.
+    fn integrate_beams(&mut self, scan: &LaserScan, robot_pose: &Pose2, uses: &[BeamUse]) {
         let sensor = robot_pose.compose(&scan.mount);
         let origin = (sensor.x_m, sensor.y_m);
         let cell = self.laser_map.cell_size_m();
@@ -501,18 +732,21 @@ impl Mapper {
                     stats.cells_retracted += r.beam(laser_map, fused_map, origin, heading);
                 }
             }
-            let Some(model) = beam_model(params, cell, device_max, range, status, stats) else {
+            let usage = uses.get(i).copied().unwrap_or(BeamUse::Whole);
+            let Some(mut model) = beam_model(params, cell, device_max, range, status, stats) else {
                 continue;
             };
+            if usage == BeamUse::FreeOnly && !model.is_free_only() {
+                stats.beams_news += 1;
+                let free_m = model.free_end_m();
+                if free_m <= 0.0 {
+                    continue;
+                }
+                model = ReadingModel::free_only(params, free_m, cell);
+            }
             let heading = sensor.theta_rad + scan.beam_angle_rad(i);
             let (s, c) = heading.sin_cos();
             let free_units = memo.units(&model, 0.0, n0);
-            // Cells an accepted sonar reading claims keep the laser out of
-            // m_f. Only the stretch of a beam near a claim pays for the exact
-            // test: cells whose centres project onto the beam within
-            // [a − margin, b + margin] (the projection never decreases along
-            // the walk, so this is one contiguous stretch of the beam).
-            let stretch = claimed_stretch(claims, origin, (c, s), model.reach_m(), margin);
             let beam = Beam {
                 cell_size_m: cell,
                 origin,
@@ -521,6 +755,18 @@ impl Mapper {
                 n0,
                 free_units,
             };
+            // Cells an accepted sonar reading claims keep the laser out of
+            // m_f. Only the stretch of a beam near a claim pays for the exact
+            // test: cells whose centres project onto the beam within
+            // [a − margin, b + margin] (the projection never decreases along
+            // the walk, so this is one contiguous stretch of the beam). A
+            // held beam claims it all: m_f skips every cell.
+            let stretch = if usage == BeamUse::LaserOnly {
+                Some((f64::NEG_INFINITY, f64::INFINITY))
+            } else {
+                claimed_stretch(claims, origin, (c, s), model.reach_m(), margin)
+            };
+            let all = usage == BeamUse::LaserOnly;
             match stretch {
                 None => integrate_beam(
                     &beam,
@@ -545,7 +791,7 @@ impl Mapper {
                             // `partition_point`'s two tests in the reference.
                             !t.lt(&lo) && t <= hi
                         };
-                        near && claims.iter().any(|k| k.cone.contains(x, y))
+                        all || near && claims.iter().any(|k| k.cone.contains(x, y))
                     };
                     // A centre projects within half a diagonal (`margin`) of
                     // its cell's chord, so a chord wholly outside
@@ -1135,6 +1381,27 @@ fn beam_model(
         ReadingUse::Dropped => {}
     }
     Some(model)
+}
+
+/// Whether `scan`, its laser at the inverse pose `to_laser`, saw an
+/// obstacle within `within_m` of point `p`: one of the three beams nearest
+/// its bearing came back within that of its distance.
+fn still_there(scan: &LaserScan, to_laser: &Pose2, p: (f64, f64), within_m: f64) -> bool {
+    let (lx, ly) = to_laser.transform_point(p.0, p.1);
+    let r = lx.hypot(ly);
+    let k = ((ly.atan2(lx) - scan.angle_min_rad) / scan.angle_increment_rad).round();
+    if !(k.is_finite() && (-1.0..=scan.ranges_m.len() as f64).contains(&k)) {
+        return false;
+    }
+    let k = k as i64;
+    (k - 1..=k + 1).any(|j| {
+        usize::try_from(j).ok().is_some_and(|j| {
+            matches!(
+                (scan.ranges_m.get(j), scan.status.get(j)),
+                (Some(&range), Some(BeamStatus::Valid)) if (f64::from(range) - r).abs() <= within_m
+            )
+        })
+    })
 }
 
 /// The stretch `[a, b]` (metres along the ray) of the ray from `origin`
@@ -1906,5 +2173,190 @@ mod arc_tests {
             stray_on * 5 <= stray_off,
             "stray cells {stray_on} with the store, {stray_off} without"
         );
+    }
+}
+
+#[cfg(test)]
+mod moving_tests {
+    //! People out of the maps: hits on news, and hits held back from m_f
+    //! ([`MovingParams`]).
+
+    use super::*;
+    use crate::mapping::segworld::{rect, scan_with, Seg};
+
+    /// A 7 m × 3 m corridor (its end within the laser's 8.18 m, so the
+    /// laser sees its middle free), and a person: a 0.4 m square at (x, 1.5).
+    fn corridor() -> Vec<Seg> {
+        rect(0.0, 0.0, 7.0, 3.0, true)
+    }
+
+    fn person(x: f64) -> Vec<Seg> {
+        rect(x - 0.2, 1.3, x + 0.2, 1.7, true)
+    }
+
+    /// The robot's view at 5 Hz: scan `k` at 0.2·k s from (1, 1.5) facing
+    /// along the corridor.
+    fn scan(world: &[Seg], k: u32) -> LaserScan {
+        scan_with(
+            world,
+            &robot(),
+            Pose2::new(0.0, 0.0, 0.0),
+            8.18,
+            Stamp::from_secs_f64(0.2 * f64::from(k)),
+            |_, t| {
+                if t < 8.18 {
+                    (t as f32, BeamStatus::Valid)
+                } else {
+                    (8.18, BeamStatus::NoReturn)
+                }
+            },
+        )
+    }
+
+    fn robot() -> Pose2 {
+        Pose2::new(1.0, 1.5, 0.0)
+    }
+
+    /// Occupied cells within 0.3 m of (x, 1.5) in `g`.
+    fn occupied_near(g: &OccupancyGrid, x: f64) -> usize {
+        let mut n = 0;
+        for dx in -6..=6 {
+            for dy in -6..=6 {
+                let c = g.cell_of(x + 0.05 * f64::from(dx), 1.5 + 0.05 * f64::from(dy));
+                n += usize::from(g.occupancy(c) == Occupancy::Occupied);
+            }
+        }
+        n
+    }
+
+    /// Ten scans of the empty corridor (the middle seen free many times),
+    /// then `then(k)` for the scans after.
+    fn run(config: MapperConfig, scans: u32, then: impl Fn(u32) -> Vec<Seg>) -> Mapper {
+        let mut m = Mapper::new(config);
+        let empty = corridor();
+        for k in 0..10 {
+            m.integrate_laser(&scan(&empty, k), &robot());
+        }
+        for k in 10..10 + scans {
+            m.integrate_laser(&scan(&then(k), k), &robot());
+        }
+        m
+    }
+
+    fn with_person_at(x: impl Fn(u32) -> f64) -> impl Fn(u32) -> Vec<Seg> {
+        move |k| {
+            let mut w = corridor();
+            w.extend(person(x(k)));
+            w
+        }
+    }
+
+    /// [`run`] with someone walking away at 1 m/s from x = 4 for 2 s, then
+    /// the robot turned round (the laser no longer sees them) for 2 s.
+    fn walk_away_then_look_away(config: MapperConfig) -> Mapper {
+        let mut m = run(
+            config,
+            10,
+            with_person_at(|k| 4.0 + 0.2 * f64::from(k - 10)),
+        );
+        let back = Pose2::new(1.0, 1.5, std::f64::consts::PI);
+        for k in 20..30 {
+            let turned = scan_with(
+                &corridor(),
+                &back,
+                Pose2::new(0.0, 0.0, 0.0),
+                8.18,
+                Stamp::from_secs_f64(0.2 * f64::from(k)),
+                |_, t| (t as f32, BeamStatus::Valid),
+            );
+            m.integrate_laser(&turned, &back);
+        }
+        m
+    }
+
+    #[test]
+    fn someone_walking_away_leaves_m_l_behind_and_never_enters_m_f() {
+        // The recent scans never saw through the person's back (they walk
+        // away from the laser), so only the hold keeps them out of m_f.
+        let m = walk_away_then_look_away(MapperConfig::default());
+        // m_l has where the laser last saw them; m_f has no place of theirs.
+        assert!(
+            occupied_near(m.laser_map(), 5.6) > 0,
+            "m_l keeps the last view"
+        );
+        for x in [4.0, 4.4, 4.8, 5.2, 5.6] {
+            assert_eq!(occupied_near(m.fused_map(), x), 0, "m_f at {x}");
+        }
+        let s = m.stats();
+        assert!(s.beams_held > 0 && s.held_dropped > 0, "{s:?}");
+        assert_eq!(s.held_confirmed, 0, "{s:?}");
+        assert!(m.held.is_empty(), "all decided");
+        // Without the hold m_f keeps the last view too.
+        let mut c = MapperConfig::default();
+        c.moving.free_nats = 0.0;
+        let m = walk_away_then_look_away(c);
+        assert!(occupied_near(m.fused_map(), 5.6) > 0);
+        assert_eq!(m.stats().beams_held, 0);
+    }
+
+    #[test]
+    fn something_that_stays_enters_m_f_a_moment_later() {
+        // A box put down at x = 5 (where the corridor was seen free).
+        let stays = with_person_at(|_| 5.0);
+        let m = run(MapperConfig::default(), 3, &stays);
+        assert!(occupied_near(m.laser_map(), 4.8) > 0, "m_l at once");
+        assert_eq!(occupied_near(m.fused_map(), 4.8), 0, "m_f not yet (0.4 s)");
+        let m = run(MapperConfig::default(), 10, &stays);
+        assert!(occupied_near(m.fused_map(), 4.8) > 0, "m_f after 2 s");
+        assert!(m.stats().held_confirmed > 0, "{:?}", m.stats());
+    }
+
+    #[test]
+    fn walls_seen_before_are_never_held() {
+        // The empty corridor again and again: every hit lands on a wall the
+        // map holds occupied, and both maps are those without the hold.
+        let m = run(MapperConfig::default(), 10, |_| corridor());
+        assert_eq!(m.stats().beams_held, 0);
+        let mut c = MapperConfig::default();
+        c.moving.free_nats = 0.0;
+        let off = run(c, 10, |_| corridor());
+        let cells = |g: &OccupancyGrid| {
+            let mut v = Vec::new();
+            g.for_each_known(|c, u| v.push((c, u)));
+            v
+        };
+        assert_eq!(cells(m.fused_map()), cells(off.fused_map()));
+        assert_eq!(cells(m.laser_map()), cells(off.laser_map()));
+    }
+
+    #[test]
+    fn beams_on_news_add_their_free_part_only() {
+        let mut c = MapperConfig::default();
+        c.moving.free_nats = 0.0;
+        let world = with_person_at(|_| 5.0)(0);
+        let sc = scan(&world, 0);
+        let news: Vec<bool> = (0..sc.ranges_m.len()).map(|_| true).collect();
+        let mut flagged = Mapper::new(c.clone());
+        flagged.integrate_laser_news(&sc, &robot(), &news);
+        let mut plain = Mapper::new(c);
+        plain.integrate_laser(&sc, &robot());
+        for g in [flagged.laser_map(), flagged.fused_map()] {
+            assert_eq!(occupied_near(g, 4.8), 0, "no obstacle from news");
+            // The free space before the person is there all the same.
+            assert_eq!(g.occupancy(g.cell_of(3.0, 1.5)), Occupancy::Free);
+        }
+        assert!(occupied_near(plain.laser_map(), 4.8) > 0);
+        assert!(occupied_near(plain.fused_map(), 4.8) > 0);
+        assert!(flagged.stats().beams_news > 0);
+    }
+
+    #[test]
+    fn a_clock_that_goes_back_decides_what_is_held() {
+        let mut m = run(MapperConfig::default(), 2, with_person_at(|_| 5.0));
+        assert!(!m.held.is_empty());
+        // A scan stamped before the held ones: they are drawn free only.
+        m.integrate_laser(&scan(&corridor(), 0), &robot());
+        assert!(m.held.is_empty());
+        assert_eq!(occupied_near(m.fused_map(), 4.8), 0);
     }
 }

@@ -125,6 +125,13 @@ pub struct MatcherConfig {
     /// the end of a door jamb seen edge-on a second before lies a few
     /// millimetres beside beams that went on into the room.
     pub dynamic_beside_m: f64,
+    /// The beams of a matched scan that end on news (the test above) add
+    /// only their free part to the maps m_l and m_f, not the obstacle at
+    /// their end: someone walking leaves no trail in the maps. Something
+    /// that stays (a door shut, a box put down) stops being news once the
+    /// recent scans all see it (`dynamic_history_s`), and enters the maps
+    /// then. False: every hit enters the maps, as the paper's Eq. 6.
+    pub dynamic_maps_free_only: bool,
     /// Odometry motion model: σ of position, metres, plus...
     pub odom_sigma_xy_m: f64,
     /// ...this many metres per metre travelled.
@@ -238,6 +245,7 @@ impl Default for MatcherConfig {
             dynamic_max_gap_s: 0.5,
             dynamic_history_s: 1.5,
             dynamic_beside_m: 0.05,
+            dynamic_maps_free_only: true,
             odom_sigma_xy_m: 0.05,
             odom_sigma_xy_per_m: 0.2,
             odom_sigma_theta_deg: 2.0,
@@ -463,6 +471,9 @@ pub struct ScanMatcher {
     /// The recent scans as their laser saw them, oldest first, for
     /// [`LastView::saw_through`] (`dynamic_history_s`).
     views: VecDeque<LastView>,
+    /// Per beam of the last scan: whether it ended on news (see
+    /// [`ScanMatcher::news_beams`]).
+    news_beams: Vec<bool>,
 }
 
 /// Weight of one match in [`ScanMatcher`]'s running mean quality.
@@ -491,6 +502,7 @@ impl ScanMatcher {
             covered_normals: Vec::new(),
             recent_quality: None,
             views: VecDeque::new(),
+            news_beams: Vec::new(),
         }
     }
 
@@ -1012,6 +1024,19 @@ impl ScanMatcher {
         if let (Some(v), MatchStatus::Matched) = (moving, outcome.status) {
             self.without_news(v, news, &pred, &points, &normals, &mut buf, &mut outcome);
         }
+        self.news_beams.clear();
+        if let (Some(v), MatchStatus::Matched, true) =
+            (moving, outcome.status, self.config.dynamic_maps_free_only)
+        {
+            news_beams(
+                scan,
+                &outcome.pose,
+                v,
+                news,
+                &seen_free,
+                &mut self.news_beams,
+            );
+        }
         let cfg = &self.config;
         let pose = outcome.pose;
         // Whether the robot moved enough for the scan to join the local
@@ -1075,6 +1100,15 @@ impl ScanMatcher {
         self.normals = normals;
         (self.covered, self.covered_normals) = buf;
         outcome
+    }
+
+    /// Per beam of the last scan stepped: true where it ended on news, a
+    /// point that the recent scans' beams went on past (someone walking);
+    /// empty when the scan was not judged (no recent views, a jump, a wide
+    /// search, no match, or `dynamic_maps_free_only` off). Such a beam adds
+    /// only its free part to the maps.
+    pub fn news_beams(&self) -> &[bool] {
+        &self.news_beams
     }
 
     /// Whether the odometry's increment since the last scan is faster than
@@ -1163,6 +1197,52 @@ fn saw_through_any(views: &VecDeque<LastView>, x: f64, y: f64, test: NewsTest) -
     views
         .iter()
         .any(|v| v.saw_through(x, y, test.margin_m, test.beside_m))
+}
+
+/// Marks in `out` (one flag per beam of `scan`) the valid beams whose end,
+/// seen from `pose`, one of `views` saw through (`test`). Only ends in a
+/// cell the laser map holds below zero are asked (`seen_free`, as for
+/// [`ScanMatcher::step_with`]): a view's beam that went on past the point
+/// passed that cell, while a wall's cell is held occupied, and one cell's
+/// look-up spares most beams the test against every view.
+fn news_beams<F>(
+    scan: &LaserScan,
+    pose: &Pose2,
+    views: &VecDeque<LastView>,
+    test: NewsTest,
+    seen_free: &F,
+    out: &mut Vec<bool>,
+) where
+    F: Fn(f64, f64, f64, f64) -> bool,
+{
+    out.clear();
+    let laser = pose.compose(&scan.mount);
+    out.extend(
+        scan.ranges_m
+            .iter()
+            .zip(&scan.status)
+            .enumerate()
+            .map(|(i, (&r, &st))| {
+                let r = f64::from(r);
+                if st != BeamStatus::Valid || !(r.is_finite() && r > 0.0) {
+                    return false;
+                }
+                let (s, c) = scan.beam_angle_rad(i).sin_cos();
+                let (x, y) = laser.transform_point(r * c, r * s);
+                seen_free(x, y, 0.0, 0.0) && saw_through_any(views, x, y, test)
+            }),
+    );
+    // Much of the scan news: more likely the pose than people (as for
+    // matching, `DYNAMIC_MAX_SHARE`); the maps take the scan whole.
+    let news = out.iter().filter(|&&b| b).count();
+    let valid = scan
+        .status
+        .iter()
+        .filter(|&&s| s == BeamStatus::Valid)
+        .count();
+    if news == 0 || news as f64 > DYNAMIC_MAX_SHARE * valid as f64 {
+        out.clear();
+    }
 }
 
 /// A beam with no return saw through at least to this short of the
@@ -1637,6 +1717,50 @@ mod tests {
         assert_eq!(late.points, without.points);
         assert_eq!(with.status, MatchStatus::Matched);
         assert!(with.pose.between(&without.pose).x_m.abs() < 0.02);
+    }
+
+    /// The beams that end on the person are flagged for the maps (only
+    /// those: the walls' are not), and none are without the rule or when
+    /// the person was there all along.
+    #[test]
+    fn the_beams_on_someone_new_are_flagged_for_the_maps() {
+        let run = |cfg: MatcherConfig, first_has_person: bool| {
+            let mut m = ScanMatcher::new(cfg);
+            let p0 = Pose2::IDENTITY;
+            // The laser map has seen through where the person stands.
+            let free = |x: f64, y: f64, _: f64, _: f64| (x - 1.5).abs() < 0.3 && y.abs() < 0.5;
+            m.step_with(&scan(&p0, first_has_person, 0.0), Some(p0), free);
+            let p1 = Pose2::new(0.2, 0.0, 0.0);
+            let sc = scan(&p1, true, 0.2);
+            let out = m.step_with(&sc, Some(p1), free);
+            assert_eq!(out.status, MatchStatus::Matched);
+            let flagged: Vec<usize> = (0..m.news_beams().len())
+                .filter(|&i| m.news_beams()[i])
+                .collect();
+            (sc, out.pose, flagged)
+        };
+        let (sc, pose, flagged) = run(MatcherConfig::default(), false);
+        assert!(!flagged.is_empty(), "the person's beams");
+        let laser = pose.compose(&sc.mount);
+        for &i in &flagged {
+            let r = f64::from(sc.ranges_m[i]);
+            let (s, c) = sc.beam_angle_rad(i).sin_cos();
+            let (x, y) = laser.transform_point(r * c, r * s);
+            // The person stands at x = 1.5 (see `scan`), nowhere near a wall.
+            assert!(
+                (x - 1.5).abs() < 0.1 && y.abs() < 0.5,
+                "beam {i} at ({x:.2}, {y:.2})"
+            );
+        }
+        let off = MatcherConfig {
+            dynamic_maps_free_only: false,
+            ..MatcherConfig::default()
+        };
+        assert!(run(off, false).2.is_empty(), "off: nothing flagged");
+        assert!(
+            run(MatcherConfig::default(), true).2.is_empty(),
+            "there all along"
+        );
     }
 
     /// The 6 m × 4 m room of [`scan`] from `p` at `t`, with a 0.4 m wide

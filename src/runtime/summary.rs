@@ -66,6 +66,14 @@ pub struct MappingReport {
     /// the best put scan points where the laser map has seen through (a
     /// look-alike place); each is a debug line in the log.
     pub lookalikes_set_aside: u64,
+    /// Laser hits on someone moving, kept out of both maps: hits on what
+    /// the recent scans saw through (drawn free only), hits held back in
+    /// space the map had seen free, and of those the ones a scan a moment
+    /// later confirmed (drawn whole) or not (`[mapping.moving]`).
+    pub hits_on_news: u64,
+    pub hits_held: u64,
+    pub held_confirmed: u64,
+    pub held_dropped: u64,
     pub match_p50_ms: f64,
     pub match_p99_ms: f64,
     /// Matching plus both map updates, per scan.
@@ -168,6 +176,10 @@ impl RunSummary {
                 weakest_sigma_p90_m: ps.weakest_sigma_p90_m,
                 odometry_disagreements: ps.odometry_disagreements,
                 lookalikes_set_aside: ps.lookalikes_set_aside,
+                hits_on_news: ps.hits_on_news,
+                hits_held: ps.hits_held,
+                held_confirmed: ps.held_confirmed,
+                held_dropped: ps.held_dropped,
                 match_p50_ms: ps.match_p50.as_secs_f64() * 1e3,
                 match_p99_ms: ps.match_p99.as_secs_f64() * 1e3,
                 scan_p50_ms: ps.scan_p50.as_secs_f64() * 1e3,
