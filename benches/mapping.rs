@@ -1,11 +1,12 @@
 //! Bench: one update of both maps (m_l and m_f) by a 361-beam laser scan and
-//! a 16-reading sonar sweep at 0.05 m cells, indoors (ranges up to 8 m) and
-//! in a large hall (ranges up to 30 m).
+//! a 16-reading sonar sweep at 0.05 m cells, indoors (ranges up to 8 m), in
+//! a large hall (ranges up to 30 m), and in the indoor room driven round a
+//! hundred times (the stored sonar readings full).
 //!
 //! A plain `Instant` harness (no criterion): warm-up until the tiles the
 //! scenario touches exist, then time each update separately and print the
 //! median, p90 and max. Run with `cargo bench --bench mapping`;
-//! `MAPPING_BENCH_CASE=indoor` (or `hall`) runs one case and
+//! `MAPPING_BENCH_CASE=indoor` (or `hall`, `laps`) runs one case and
 //! `MAPPING_BENCH_ITERS=n` sets the number of timed updates (2000), e.g. for
 //! `valgrind --tool=callgrind`.
 
@@ -38,26 +39,54 @@ struct Case {
     config: MapperConfig,
 }
 
-fn indoor() -> Case {
-    // A 12 m × 9 m room with a low box; poses along a loop so ranges reach
-    // the LMS's 8 m (mm mode) limit in places.
+/// The indoor room: 12 m × 9 m with a low box.
+fn room() -> Vec<Seg> {
     let mut world = rect(0.0, 0.0, 12.0, 9.0, true);
     world.extend(rect(5.0, 4.2, 5.4, 4.6, false));
-    let frames = (0..16)
-        .map(|k| {
-            let a = f64::from(k) * 2.0 * PI / 16.0;
-            let pose = Pose2::new(6.0 + 3.5 * a.cos(), 4.5 + 2.5 * a.sin(), a + PI / 2.0 + 0.8);
-            let t = Stamp::from_secs_f64(0.1 * f64::from(k));
-            (
-                pose,
-                scan(&world, &pose, 8.0, t),
-                sweep(&world, &pose, 5.0, t),
-            )
-        })
-        .collect();
+    world
+}
+
+/// Frame `k` of the indoor loop: lap `k / 16` of an ellipse round the
+/// room's middle, each lap `shrink_m` inside the last and turned `turn_deg`
+/// on, so ranges reach the LMS's 8 m (mm mode) limit in places.
+fn room_frame(
+    world: &[Seg],
+    k: u32,
+    shrink_m: f64,
+    turn_deg: f64,
+) -> (Pose2, LaserScan, SonarSweep) {
+    let lap = f64::from(k / 16);
+    let a = f64::from(k % 16) * 2.0 * PI / 16.0 + lap * turn_deg.to_radians();
+    let (rx, ry) = (3.5 - shrink_m * lap, 2.5 - shrink_m * lap);
+    let pose = Pose2::new(6.0 + rx * a.cos(), 4.5 + ry * a.sin(), a + PI / 2.0 + 0.8);
+    let t = Stamp::from_secs_f64(0.1 * f64::from(k));
+    (
+        pose,
+        scan(world, &pose, 8.0, t),
+        sweep(world, &pose, 5.0, t),
+    )
+}
+
+fn indoor() -> Case {
+    let world = room();
     Case {
         name: "indoor, ranges up to 8 m",
-        frames,
+        frames: (0..16).map(|k| room_frame(&world, k, 0.0, 0.0)).collect(),
+        config: MapperConfig::default(),
+    }
+}
+
+/// The indoor room driven round 100 times, each lap 1.3 cm inside the
+/// last and turned 0.6°: a robot that stays in one room for minutes, so
+/// that the stored sonar readings fill (every pose of a lap is new to the
+/// store, as a real robot's are).
+fn indoor_laps() -> Case {
+    let world = room();
+    Case {
+        name: "laps of the indoor room",
+        frames: (0..1600)
+            .map(|k| room_frame(&world, k, 0.013, 0.6))
+            .collect(),
         config: MapperConfig::default(),
     }
 }
@@ -177,13 +206,13 @@ fn main() {
         println!("mapping bench: pass --bench (cargo bench) for figures");
         return;
     }
-    // MAPPING_BENCH_CASE=indoor|hall runs one case (for a profiler).
+    // MAPPING_BENCH_CASE=indoor|hall|laps runs one case (for a profiler).
     let only = std::env::var("MAPPING_BENCH_CASE").unwrap_or_default();
     // MAPPING_BENCH_MOVING=0 also runs each case without the test that
     // holds hits in seen-free space back from m_f (`[mapping.moving]`), for
     // its price in the same sitting.
     let without_moving = std::env::var("MAPPING_BENCH_MOVING").is_ok_and(|v| v == "0");
-    for case in [indoor(), hall()] {
+    for case in [indoor(), hall(), indoor_laps()] {
         if only.is_empty() || case.name.starts_with(only.as_str()) {
             run(&case);
             if without_moving {
