@@ -9,9 +9,10 @@
 //! traversable when it is free and its clearance is at least the robot's
 //! radius: the configuration space of a round robot. It must never change
 //! the map, read a clock or do I/O; it is rebuilt by the planning worker
-//! from its own mirror of m_f (never on the mapping or control thread).
+//! from its own class-only mirror of m_f ([`ClassGrid`]; never on the
+//! mapping or control thread).
 
-use crate::mapping::grid::{CellIndex, Occupancy, OccupancyGrid};
+use crate::mapping::grid::{CellIndex, CellRect, ClassGrid, Occupancy, OccupancyGrid};
 
 /// Cell classes, one byte each.
 pub const UNKNOWN: u8 = 0;
@@ -26,8 +27,56 @@ pub const MAX_CELLS: usize = 64_000_000;
 /// its neighbours inside the window.
 const BORDER: i32 = 2;
 
+/// What a navigation grid is built from: a map's cells off the prior, with
+/// their classes. The log-odds grid itself, or the planning worker's
+/// class-only mirror of it ([`ClassGrid`]), which gives the same.
+pub trait KnownCells {
+    fn cell_size_m(&self) -> f64;
+    fn cell_of(&self, x_m: f64, y_m: f64) -> CellIndex;
+    /// The tight rectangle around every cell off the prior.
+    fn bounds(&self) -> Option<CellRect>;
+    /// Every cell off the prior with its class, in any order.
+    fn for_each_class<F: FnMut(CellIndex, Occupancy)>(&self, f: F);
+}
+
+impl KnownCells for OccupancyGrid {
+    fn cell_size_m(&self) -> f64 {
+        OccupancyGrid::cell_size_m(self)
+    }
+
+    fn cell_of(&self, x_m: f64, y_m: f64) -> CellIndex {
+        OccupancyGrid::cell_of(self, x_m, y_m)
+    }
+
+    fn bounds(&self) -> Option<CellRect> {
+        OccupancyGrid::bounds(self)
+    }
+
+    fn for_each_class<F: FnMut(CellIndex, Occupancy)>(&self, mut f: F) {
+        self.for_each_known(|cell, units| f(cell, self.classify_units(units)));
+    }
+}
+
+impl KnownCells for ClassGrid {
+    fn cell_size_m(&self) -> f64 {
+        ClassGrid::cell_size_m(self)
+    }
+
+    fn cell_of(&self, x_m: f64, y_m: f64) -> CellIndex {
+        ClassGrid::cell_of(self, x_m, y_m)
+    }
+
+    fn bounds(&self) -> Option<CellRect> {
+        ClassGrid::bounds(self)
+    }
+
+    fn for_each_class<F: FnMut(CellIndex, Occupancy)>(&self, f: F) {
+        self.for_each_known(f);
+    }
+}
+
 /// A dense window over m_f.
-#[derive(Clone, Debug)]
+#[derive(Clone, Debug, PartialEq)]
 pub struct NavGrid {
     cell_m: f64,
     /// Map cell index of the window's first cell.
@@ -79,7 +128,7 @@ impl NavGrid {
     /// nothing yet. When the known part is larger than [`MAX_CELLS`], the
     /// window is cut to a square of that many cells centred on `around`
     /// (the robot's position, metres).
-    pub fn from_map(map: &OccupancyGrid, around: (f64, f64)) -> Option<NavGrid> {
+    pub fn from_map<M: KnownCells>(map: &M, around: (f64, f64)) -> Option<NavGrid> {
         let b = map.bounds()?;
         let cell_m = map.cell_size_m();
         let (mut x0, mut y0) = (b.min.ix - BORDER, b.min.iy - BORDER);
@@ -101,7 +150,7 @@ impl NavGrid {
         let w = (i64::from(x1) - i64::from(x0) + 1) as usize;
         let h = (i64::from(y1) - i64::from(y0) + 1) as usize;
         let mut class = vec![UNKNOWN; w * h];
-        map.for_each_known(|cell, units| {
+        map.for_each_class(|cell, occupancy| {
             let (dx, dy) = (
                 i64::from(cell.ix) - i64::from(x0),
                 i64::from(cell.iy) - i64::from(y0),
@@ -109,7 +158,7 @@ impl NavGrid {
             if dx < 0 || dy < 0 || dx as usize >= w || dy as usize >= h {
                 return;
             }
-            class[dy as usize * w + dx as usize] = match map.classify_units(units) {
+            class[dy as usize * w + dx as usize] = match occupancy {
                 Occupancy::Free => FREE,
                 Occupancy::Occupied => OCCUPIED,
                 Occupancy::Unknown => UNKNOWN,
@@ -528,5 +577,68 @@ mod tests {
             .expect("the door's middle is near");
         let (x, _) = g.centre(near);
         assert!(x > -0.3 && x < 0.0, "between the jamb and the middle: {x}");
+    }
+
+    #[test]
+    fn the_class_mirror_gives_the_navigation_grid_the_log_odds_mirror_gives() {
+        // Random writes to a grid, its deltas applied to both kinds of
+        // mirror after every round: the same window, classes and
+        // clearances. With the default thresholds, and with a free one
+        // above one half, where a cell at the prior would classify as free
+        // but must stay unknown (it is not known at all).
+        let odd = GridParams {
+            free_threshold: 0.6,
+            occupied_threshold: 0.9,
+            ..GridParams::default()
+        };
+        for params in [GridParams::default(), odd] {
+            let mut grid = OccupancyGrid::new(&params);
+            let mut full = OccupancyGrid::new(&params);
+            let mut classes = ClassGrid::new(&params);
+            let mut state = 0x9e37_79b9_7f4a_7c15u64;
+            let mut next = move || {
+                state ^= state << 13;
+                state ^= state >> 7;
+                state ^= state << 17;
+                state
+            };
+            let mut written = Vec::new();
+            for round in 0..40 {
+                for _ in 0..400 {
+                    let r = next();
+                    // A few tiles' worth of cells, either side of zero.
+                    let c = CellIndex::new((r % 300) as i32 - 150, ((r >> 16) % 200) as i32 - 70);
+                    let delta = match (r >> 32) % 4 {
+                        0 => ((r >> 40) % 6000) as i16 - 3000,
+                        1 => ((r >> 40) % 5) as i16 - 2,
+                        // Back to the prior exactly.
+                        2 => -grid.units(c),
+                        _ => 700,
+                    };
+                    grid.add_units(c, delta);
+                    written.push(c);
+                }
+                if round % 7 == 3 {
+                    // Every cell written so far back to the prior: a grid
+                    // that knows nothing again.
+                    for &c in &written {
+                        let u = grid.units(c);
+                        grid.add_units(c, -u);
+                    }
+                }
+                let d = grid.take_changes();
+                full.apply(&d);
+                classes.apply(&d);
+                for around in [(0.0, 0.0), (-3.0, 2.0)] {
+                    let want = NavGrid::from_map(&full, around);
+                    assert_eq!(want.is_none(), round % 7 == 3, "round {round}");
+                    let got = NavGrid::from_map(&classes, around);
+                    // Not assert_eq!: a grid prints as megabytes.
+                    assert!(got == want, "round {round}: the grids differ");
+                }
+                assert_eq!(classes.bounds(), full.bounds(), "round {round}");
+            }
+            assert!(classes.memory_bytes() * 4 <= full.memory_bytes());
+        }
     }
 }

@@ -889,6 +889,187 @@ impl OccupancyGrid {
     }
 }
 
+/// Two-bit codes of a [`ClassGrid`] cell: never changed (or back at the
+/// prior), and the three classes of a cell that holds something.
+const CODE_PRIOR: u8 = 0;
+const CODE_UNKNOWN: u8 = 1;
+const CODE_FREE: u8 = 2;
+const CODE_OCCUPIED: u8 = 3;
+
+/// Bytes of one [`ClassGrid`] tile: four cells a byte.
+const CLASS_TILE_BYTES: usize = TILE_CELLS / 4;
+
+// [`ClassGrid::bounds`] marks a tile's rows and columns in one `u64` each.
+const _: () = assert!(TILE_SIDE == 64);
+
+/// A mirror of an [`OccupancyGrid`] that keeps only what a planner asks of
+/// it: per cell, whether its log-odds is off the prior (it counts for
+/// [`OccupancyGrid::bounds`] and [`OccupancyGrid::for_each_known`]) and its
+/// class under the grid's thresholds, two bits a cell (an eighth of the
+/// log-odds grid it mirrors: 1 MB for a 100 m × 100 m floor at 0.05 m).
+/// Tiled as the grid is, so its deltas ([`OccupancyGrid::take_changes`])
+/// apply tile by tile; it is never written any other way.
+#[derive(Clone, Debug)]
+pub struct ClassGrid {
+    cell_size_m: f64,
+    inv_cell: f64,
+    occupied_above_units: i32,
+    free_below_units: i32,
+    /// Tile t's codes, cell (ix, iy) of the tile in byte
+    /// `tile_local / 4`, bits `2 · (tile_local % 4)`.
+    tiles: Vec<[u8; CLASS_TILE_BYTES]>,
+    /// Tile coordinates of each tile, in the order they came.
+    coords: Vec<(i32, i32)>,
+    at: std::collections::HashMap<(i32, i32), usize>,
+}
+
+impl ClassGrid {
+    /// An empty mirror of grids made with `params` (repaired as
+    /// [`OccupancyGrid::new`] repairs them: the same cells and thresholds).
+    pub fn new(params: &GridParams) -> ClassGrid {
+        let g = OccupancyGrid::new(params);
+        ClassGrid {
+            cell_size_m: g.params.cell_size_m,
+            inv_cell: g.inv_cell,
+            occupied_above_units: g.occupied_above_units,
+            free_below_units: g.free_below_units,
+            tiles: Vec::new(),
+            coords: Vec::new(),
+            at: std::collections::HashMap::new(),
+        }
+    }
+
+    fn code_of(&self, units: i16) -> u8 {
+        let u = i32::from(units);
+        if u == 0 {
+            CODE_PRIOR
+        } else if u > self.occupied_above_units {
+            CODE_OCCUPIED
+        } else if u < self.free_below_units {
+            CODE_FREE
+        } else {
+            CODE_UNKNOWN
+        }
+    }
+
+    /// Brings the mirror up to date with a delta of the grid it mirrors.
+    pub fn apply(&mut self, delta: &GridDelta) {
+        for (tx, ty, cells) in &delta.tiles {
+            let mut codes = [0u8; CLASS_TILE_BYTES];
+            for (byte, four) in codes.iter_mut().zip(cells.chunks_exact(4)) {
+                *byte = four
+                    .iter()
+                    .enumerate()
+                    .fold(0u8, |b, (k, &u)| b | (self.code_of(u) << (2 * k)));
+            }
+            match self.at.get(&(*tx, *ty)) {
+                Some(&t) => self.tiles[t] = codes,
+                None => {
+                    self.at.insert((*tx, *ty), self.tiles.len());
+                    self.tiles.push(codes);
+                    self.coords.push((*tx, *ty));
+                }
+            }
+        }
+    }
+
+    /// Side of one cell, metres.
+    pub fn cell_size_m(&self) -> f64 {
+        self.cell_size_m
+    }
+
+    /// The cell holding world point (x, y), as [`OccupancyGrid::cell_of`].
+    pub fn cell_of(&self, x_m: f64, y_m: f64) -> CellIndex {
+        CellIndex::new(
+            (x_m * self.inv_cell).floor() as i32,
+            (y_m * self.inv_cell).floor() as i32,
+        )
+    }
+
+    /// Calls `f` with every cell off the prior and its class: the cells
+    /// and classes [`OccupancyGrid::for_each_known`] and
+    /// [`OccupancyGrid::classify_units`] give for the mirrored grid, in no
+    /// particular order.
+    pub fn for_each_known<F: FnMut(CellIndex, Occupancy)>(&self, mut f: F) {
+        for (codes, &(tx, ty)) in self.tiles.iter().zip(&self.coords) {
+            let (base_x, base_y) = (tx << TILE_SHIFT, ty << TILE_SHIFT);
+            for (b, &byte) in codes.iter().enumerate() {
+                if byte == 0 {
+                    continue;
+                }
+                for k in 0..4 {
+                    let class = match (byte >> (2 * k)) & 3 {
+                        CODE_PRIOR => continue,
+                        CODE_FREE => Occupancy::Free,
+                        CODE_OCCUPIED => Occupancy::Occupied,
+                        _ => Occupancy::Unknown,
+                    };
+                    let i = b * 4 + k;
+                    f(
+                        CellIndex::new(
+                            base_x + (i & (TILE_SIDE - 1)) as i32,
+                            base_y + (i >> TILE_SHIFT) as i32,
+                        ),
+                        class,
+                    );
+                }
+            }
+        }
+    }
+
+    /// The tight rectangle around every cell off the prior, as
+    /// [`OccupancyGrid::bounds`] gives it for the mirrored grid.
+    pub fn bounds(&self) -> Option<CellRect> {
+        let mut r: Option<CellRect> = None;
+        for (codes, &(tx, ty)) in self.tiles.iter().zip(&self.coords) {
+            // Rows and columns of the tile with a known cell, a bit each
+            // (a tile is 64 cells a side).
+            let (mut rows, mut cols) = (0u64, 0u64);
+            for (b, &byte) in codes.iter().enumerate() {
+                if byte == 0 {
+                    continue;
+                }
+                let i = b * 4;
+                rows |= 1u64 << (i >> TILE_SHIFT);
+                for k in 0..4 {
+                    if (byte >> (2 * k)) & 3 != CODE_PRIOR {
+                        cols |= 1u64 << ((i + k) & (TILE_SIDE - 1));
+                    }
+                }
+            }
+            if rows == 0 {
+                continue;
+            }
+            let (base_x, base_y) = (tx << TILE_SHIFT, ty << TILE_SHIFT);
+            let one = CellRect {
+                min: CellIndex::new(
+                    base_x + cols.trailing_zeros() as i32,
+                    base_y + rows.trailing_zeros() as i32,
+                ),
+                max: CellIndex::new(
+                    base_x + TILE_MASK - cols.leading_zeros() as i32,
+                    base_y + TILE_MASK - rows.leading_zeros() as i32,
+                ),
+            };
+            r = Some(match r {
+                Some(b) => b.union(&one),
+                None => one,
+            });
+        }
+        r
+    }
+
+    /// Number of tiles held.
+    pub fn tile_count(&self) -> usize {
+        self.tiles.len()
+    }
+
+    /// Bytes held for the codes (not counting the tile map).
+    pub fn memory_bytes(&self) -> usize {
+        self.tiles.capacity() * CLASS_TILE_BYTES
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

@@ -1,8 +1,9 @@
 //! The planning worker: exploration's planner, off the control thread.
 //!
-//! Owns the planner's own mirror of the fused map m_f (brought up to date
-//! from the tile deltas the mapping loop hands over about once a second:
-//! copies of what changed, never the whole map), the navigation grid built
+//! Owns the planner's own mirror of the fused map m_f, the cells' classes
+//! only (two bits a cell: a [`ClassGrid`], brought up to date from the
+//! tile deltas the mapping loop hands over about once a second: copies of
+//! what changed, never the whole map), the navigation grid built
 //! from it, and one [`Explorer`] step per tick: the newest pose from the
 //! mapping loop and the controller's stuck count in, a [`Plan`] out through
 //! a latest-value channel to the control loop. A plan costs milliseconds
@@ -23,7 +24,7 @@ use crate::control::navgrid::NavGrid;
 use crate::control::{ControlConfig, ExploreState, Plan};
 use crate::hal::latest::{LatestReceiver, LatestSender};
 use crate::hal::sample::Stamp;
-use crate::mapping::grid::{GridParams, OccupancyGrid};
+use crate::mapping::grid::{ClassGrid, GridParams};
 use crate::stats::Histogram;
 
 /// What the control loop tells the planner.
@@ -47,7 +48,7 @@ pub fn explore_params(cfg: &ControlConfig) -> ExploreParams {
 /// The planning loop.
 pub struct ExploreWorker {
     explorer: Explorer,
-    mirror: OccupancyGrid,
+    mirror: ClassGrid,
     inbox: Receiver<NavDelta>,
     pose: LatestReceiver<PoseEstimate>,
     last_pose: Option<PoseEstimate>,
@@ -74,7 +75,7 @@ impl ExploreWorker {
     ) -> ExploreWorker {
         ExploreWorker {
             explorer: Explorer::new(params),
-            mirror: OccupancyGrid::new(grid),
+            mirror: ClassGrid::new(grid),
             inbox,
             pose,
             last_pose: None,
