@@ -502,7 +502,7 @@ pub fn write_graph(path: &Path, g: &GraphState) -> io::Result<u64> {
             w.write_all(&n.stamp.0.to_le_bytes())?;
             put_pose(w, &n.online)?;
             put_matrix(w, &n.information)?;
-            let s = &n.scan;
+            let s = n.scan.scan();
             w.write_all(&s.stamp.0.to_le_bytes())?;
             put_pose(w, &s.mount)?;
             w.write_all(&s.angle_min_rad.to_le_bytes())?;
@@ -628,15 +628,18 @@ fn decode_graph(payload: &[u8]) -> anyhow::Result<GraphState> {
             stamp,
             online,
             information,
-            scan: Arc::new(LaserScan {
-                stamp: scan_stamp,
-                mount,
-                angle_min_rad,
-                angle_increment_rad,
-                max_range_m,
-                ranges_m,
-                status,
-            }),
+            scan: Arc::new(
+                LaserScan {
+                    stamp: scan_stamp,
+                    mount,
+                    angle_min_rad,
+                    angle_increment_rad,
+                    max_range_m,
+                    ranges_m,
+                    status,
+                }
+                .into(),
+            ),
         });
     }
     let n = c.count("sweeps", 16)?;
@@ -940,7 +943,7 @@ mod tests {
                 stamp: Stamp(k as i64 * 1_000_000 + 3),
                 online: Pose2::new(0.2 * k as f64, 0.01, 0.1 * k as f64),
                 information: Matrix3::new(1.0, 0.5, 0.0, 0.5, 2.0, 0.1, 0.0, 0.1, 3.0),
-                scan: Arc::new(scan(k)),
+                scan: Arc::new(scan(k).into()),
             })
             .collect();
         let sweep = SonarSweep {

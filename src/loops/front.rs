@@ -21,6 +21,7 @@ use std::sync::Arc;
 use crossbeam_channel::{Receiver, Sender};
 use nalgebra::Matrix3;
 
+use super::kept::KeptScan;
 use super::{
     Backend, GraphDelta, GraphState, KeptSweep, LoopStats, LoopsConfig, NodeInput, Solution,
 };
@@ -33,7 +34,7 @@ pub enum ToBackend {
     Node {
         stamp: Stamp,
         online: Pose2,
-        scan: Arc<LaserScan>,
+        scan: Arc<KeptScan>,
         /// The matcher's information about `online` (map frame; zero
         /// when the scan was not matched).
         information: Matrix3<f64>,
@@ -279,9 +280,7 @@ impl LoopFront {
             let k = self.node_online.len();
             self.node_online.push(online);
             self.sweeps_at_node = 0;
-            let mut own = scan.clone();
-            own.stamp = stamp;
-            let scan = Arc::new(own);
+            let scan = Arc::new(KeptScan::new(scan).with_stamp(stamp));
             if let Some(d) = &mut self.delta {
                 d.nodes.push(NodeInput {
                     stamp,
@@ -292,7 +291,7 @@ impl LoopFront {
             }
             match &mut self.link {
                 Link::Inline(b) => {
-                    b.add_node(scan.stamp, online, *information, scan);
+                    b.add_node(stamp, online, *information, scan);
                     if self.step_on_scan {
                         if let Some(s) = b.step() {
                             self.set_solution(s);
@@ -301,7 +300,7 @@ impl LoopFront {
                 }
                 Link::Remote { tx, .. } => {
                     let msg = ToBackend::Node {
-                        stamp: scan.stamp,
+                        stamp,
                         online,
                         scan,
                         information: *information,

@@ -37,6 +37,7 @@
 
 pub mod correlative;
 pub mod front;
+pub mod kept;
 pub mod state;
 
 use std::cmp::Reverse;
@@ -54,6 +55,7 @@ use crate::matching::local_map::LocalMap;
 use crate::matching::search::{self, Prior, Window};
 use crate::matching::{scan_points, scan_points_with_normals, surface_points, MatcherConfig};
 use correlative::{MatchGrid, SearchWindow};
+pub use kept::KeptScan;
 pub use state::{GraphDelta, GraphState, KeptSweep, NodeInput};
 
 /// `[loops]`: loop closure's settings.
@@ -288,7 +290,8 @@ struct Node {
     online: Pose2,
     /// The matcher's information about `online` (map frame).
     information: Matrix3<f64>,
-    scan: Arc<LaserScan>,
+    /// The scan, kept compactly: [`KeptScan::scan`] gives it back.
+    scan: Arc<KeptScan>,
     /// Path length along the online trajectory up to here.
     path_m: f64,
     /// How fast the robot turned since the previous node, rad/s.
@@ -435,7 +438,7 @@ impl Backend {
         stamp: Stamp,
         online: Pose2,
         information: Matrix3<f64>,
-        scan: Arc<LaserScan>,
+        scan: Arc<KeptScan>,
     ) -> usize {
         let k = self.nodes.len();
         let turn_rate_radps = self.nodes.last().map_or(0.0, |prev| {
@@ -786,7 +789,7 @@ impl Backend {
             point_spacing_m: self.cfg.point_spacing_m,
             ..self.matcher.clone()
         };
-        scan_points(&self.nodes[k].scan, &mcfg, &mut pts);
+        scan_points(&self.nodes[k].scan.scan(), &mcfg, &mut pts);
         pts
     }
 
@@ -898,7 +901,7 @@ impl Backend {
             return;
         }
         let (crossed, cast) = grid.crossings(
-            &self.nodes[k].scan,
+            &self.nodes[k].scan.scan(),
             &m.pose,
             self.cfg.crossing_margin_m,
             0.5,
@@ -991,7 +994,7 @@ impl Backend {
         let clouds: Vec<Vec<(f64, f64)>> = (sm.first..sm.end)
             .map(|j| {
                 let rel = anchor_inv.compose(&self.estimates[j]);
-                surface_points(&self.nodes[j].scan, mc, &rel)
+                surface_points(&self.nodes[j].scan.scan(), mc, &rel)
             })
             .collect();
         // The window: the scan's own points around the guess (what is
@@ -1008,7 +1011,7 @@ impl Backend {
             map.push_scan(c);
         }
         let (mut pts, mut nrm) = (Vec::new(), Vec::new());
-        scan_points_with_normals(&self.nodes[k].scan, mc, &mut pts, &mut nrm);
+        scan_points_with_normals(&self.nodes[k].scan.scan(), mc, &mut pts, &mut nrm);
         if pts.len() < mc.min_points {
             return None;
         }
@@ -1073,7 +1076,7 @@ impl Backend {
         for j in (sm.first..sm.end).step_by(3) {
             let at = anchor_inv.compose(&self.estimates[j]);
             let (c, n) = g.crossings(
-                &self.nodes[j].scan,
+                &self.nodes[j].scan.scan(),
                 &at,
                 self.cfg.crossing_margin_m,
                 0.5,
@@ -1173,18 +1176,30 @@ impl Backend {
         let Some(mapper) = self.redrawn.as_mut() else {
             return;
         };
+        // The scan of the node last drawn (its sweeps follow it), as it
+        // came.
+        let mut scan: Option<(usize, LaserScan)> = None;
+        let nodes = &self.nodes;
+        let scan_of = |last: Option<(usize, LaserScan)>, k: usize| match last {
+            Some((n, s)) if n == k => s,
+            _ => nodes[k].scan.scan(),
+        };
         for r in &self.records[first..] {
             match *r {
                 Record::Node(k) => {
-                    mapper.integrate_laser(&self.nodes[k].scan, &self.estimates[k]);
+                    let s = scan_of(scan.take(), k);
+                    mapper.integrate_laser(&s, &self.estimates[k]);
+                    scan = Some((k, s));
                     if self.drawn.len() == k {
                         self.drawn.push(self.estimates[k]);
                     }
                 }
                 Record::Sweep(i) => {
-                    let s = &self.sweeps[i];
-                    let n = s.node;
-                    mapper.integrate_sonar(&s.sweep, &self.estimates[n], Some(&self.nodes[n].scan));
+                    let sw = &self.sweeps[i];
+                    let n = sw.node;
+                    let s = scan_of(scan.take(), n);
+                    mapper.integrate_sonar(&sw.sweep, &self.estimates[n], Some(&s));
+                    scan = Some((n, s));
                 }
             }
         }
@@ -1210,11 +1225,7 @@ impl Backend {
     /// Bytes held for the redraw and the search (scans, points, sweeps,
     /// cached grids), roughly.
     pub fn memory_bytes(&self) -> usize {
-        let scans: usize = self
-            .nodes
-            .iter()
-            .map(|n| n.scan.ranges_m.len() * 5 + 160)
-            .sum();
+        let scans: usize = self.nodes.iter().map(|n| n.scan.memory_bytes() + 160).sum();
         let sweeps: usize = self
             .sweeps
             .iter()

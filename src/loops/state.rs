@@ -23,8 +23,9 @@ use std::sync::Arc;
 
 use nalgebra::Matrix3;
 
+use super::kept::KeptScan;
 use super::{LoopStats, Solution};
-use crate::hal::sample::{LaserScan, Pose2, SonarSweep, Stamp};
+use crate::hal::sample::{Pose2, SonarSweep, Stamp};
 
 /// A key scan as the frontend made it: what a node is built from.
 #[derive(Clone, Debug, PartialEq)]
@@ -35,7 +36,9 @@ pub struct NodeInput {
     /// The matcher's information about `online` (map frame; zero when the
     /// scan was not matched).
     pub information: Matrix3<f64>,
-    pub scan: Arc<LaserScan>,
+    /// The scan, as the back end keeps it ([`KeptScan::scan`] gives it
+    /// back exactly).
+    pub scan: Arc<KeptScan>,
 }
 
 /// A sonar sweep kept for the redraw: its readings' mounts relative to
