@@ -406,14 +406,18 @@ impl Pipeline {
         // Eq. 8 compares cone and beams in the same frame.
         let inv = reference.inverse();
         let mut local = sweep.clone();
+        // Where the robot was at each reading, seen from the reference:
+        // loop closure keeps the sweep as these and the mounts.
+        let mut places = Vec::with_capacity(local.readings.len());
         for r in &mut local.readings {
-            let at = pose_at(r.stamp);
-            r.mount = inv.compose(&at).compose(&r.mount);
+            let place = inv.compose(&pose_at(r.stamp));
+            r.mount = place.compose(&r.mount);
+            places.push(place);
         }
         let scan = self.latest_scan.as_ref().map(|s| &s.0);
         self.mapper.integrate_sonar(&local, &reference, scan);
         if let Some(l) = &mut self.loops {
-            l.on_sweep(&local, &reference);
+            l.on_sweep_placed(sweep, &places, &reference);
         }
     }
 

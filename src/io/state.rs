@@ -520,9 +520,10 @@ pub fn write_graph(path: &Path, g: &GraphState) -> io::Result<u64> {
         put_count(w, g.sweeps.len())?;
         for s in &g.sweeps {
             put_count(w, s.node)?;
-            w.write_all(&s.sweep.stamp.0.to_le_bytes())?;
-            put_count(w, s.sweep.readings.len())?;
-            for r in &s.sweep.readings {
+            let sweep = s.sweep.sweep();
+            w.write_all(&sweep.stamp.0.to_le_bytes())?;
+            put_count(w, sweep.readings.len())?;
+            for r in &sweep.readings {
                 w.write_all(&r.stamp.0.to_le_bytes())?;
                 w.write_all(&[r.index])?;
                 put_pose(w, &r.mount)?;
@@ -665,7 +666,7 @@ fn decode_graph(payload: &[u8]) -> anyhow::Result<GraphState> {
         }
         sweeps.push(KeptSweep {
             node,
-            sweep: Arc::new(SonarSweep { stamp, readings }),
+            sweep: Arc::new(SonarSweep { stamp, readings }.into()),
         });
     }
     let n = c.count("solved poses", 24)?;
@@ -961,11 +962,11 @@ mod tests {
             sweeps: vec![
                 KeptSweep {
                     node: 1,
-                    sweep: Arc::new(sweep.clone()),
+                    sweep: Arc::new(sweep.clone().into()),
                 },
                 KeptSweep {
                     node: 4,
-                    sweep: Arc::new(sweep),
+                    sweep: Arc::new(sweep.into()),
                 },
             ],
             solution: Arc::new(Solution {

@@ -21,7 +21,7 @@ use std::sync::Arc;
 use crossbeam_channel::{Receiver, Sender};
 use nalgebra::Matrix3;
 
-use super::kept::KeptScan;
+use super::kept::{KeptReadings, KeptScan, Layout};
 use super::{
     Backend, GraphDelta, GraphState, KeptSweep, LoopStats, LoopsConfig, NodeInput, Solution,
 };
@@ -82,6 +82,8 @@ pub struct LoopFront {
     /// Inline: search and solve right after each node (a replay); false
     /// when the caller steps the back end itself ([`step_inline`](Self::step_inline)).
     step_on_scan: bool,
+    /// The sonar's mounts on the robot, shared by the placed sweeps.
+    layout: Layout,
     /// Nodes lost because the back end's thread had gone.
     pub lost_nodes: u64,
 }
@@ -101,6 +103,7 @@ impl LoopFront {
             restored_scans: 0,
             first_scan: 0,
             step_on_scan: true,
+            layout: Layout::default(),
             lost_nodes: 0,
         }
     }
@@ -328,22 +331,44 @@ impl LoopFront {
     /// what the rest would (memory grows with the path travelled, not with
     /// the run's duration).
     pub fn on_sweep(&mut self, sweep: &SonarSweep, reference: &Pose2) {
-        let Some(node) = self.node_online.len().checked_sub(1) else {
+        let Some((node, rel)) = self.keep_sweep(reference) else {
             return;
         };
-        if self.sweeps_at_node >= self.cfg.max_sweeps_per_node {
-            self.sweeps_not_kept += 1;
-            return;
-        }
-        self.sweeps_at_node += 1;
-        let rel = self.node_online[node].between(reference);
         let mut s = sweep.clone();
         for r in &mut s.readings {
             r.mount = rel.compose(&r.mount);
         }
+        self.hand_over(node, KeptReadings::plain(&s));
+    }
+
+    /// A sweep as the sonar gave it (mounts on the robot), with the robot's
+    /// place at each reading seen from `reference`: the same sweep
+    /// [`on_sweep`](Self::on_sweep) keeps given the readings' mounts
+    /// `place ∘ mount`, kept as those parts ([`KeptReadings::placed`]).
+    pub fn on_sweep_placed(&mut self, sweep: &SonarSweep, places: &[Pose2], reference: &Pose2) {
+        let Some((node, rel)) = self.keep_sweep(reference) else {
+            return;
+        };
+        let kept = KeptReadings::placed(sweep, places, &rel, &mut self.layout);
+        self.hand_over(node, kept);
+    }
+
+    /// Whether a sweep now is kept: its node and the node's view of
+    /// `reference`, counted.
+    fn keep_sweep(&mut self, reference: &Pose2) -> Option<(usize, Pose2)> {
+        let node = self.node_online.len().checked_sub(1)?;
+        if self.sweeps_at_node >= self.cfg.max_sweeps_per_node {
+            self.sweeps_not_kept += 1;
+            return None;
+        }
+        self.sweeps_at_node += 1;
+        Some((node, self.node_online[node].between(reference)))
+    }
+
+    fn hand_over(&mut self, node: usize, sweep: KeptReadings) {
         let kept = KeptSweep {
             node,
-            sweep: Arc::new(s),
+            sweep: Arc::new(sweep),
         };
         if let Some(d) = &mut self.delta {
             d.sweeps.push(kept.clone());

@@ -55,7 +55,7 @@ use crate::matching::local_map::LocalMap;
 use crate::matching::search::{self, Prior, Window};
 use crate::matching::{scan_points, scan_points_with_normals, surface_points, MatcherConfig};
 use correlative::{MatchGrid, SearchWindow};
-pub use kept::KeptScan;
+pub use kept::{KeptReadings, KeptScan};
 pub use state::{GraphDelta, GraphState, KeptSweep, NodeInput};
 
 /// `[loops]`: loop closure's settings.
@@ -557,7 +557,7 @@ impl Backend {
         }
         self.add_kept_sweep(KeptSweep {
             node,
-            sweep: Arc::new(s),
+            sweep: Arc::new(KeptReadings::plain(&s)),
         });
     }
 
@@ -1198,7 +1198,7 @@ impl Backend {
                     let sw = &self.sweeps[i];
                     let n = sw.node;
                     let s = scan_of(scan.take(), n);
-                    mapper.integrate_sonar(&sw.sweep, &self.estimates[n], Some(&s));
+                    mapper.integrate_sonar(&sw.sweep.sweep(), &self.estimates[n], Some(&s));
                     scan = Some((n, s));
                 }
             }
@@ -1229,7 +1229,7 @@ impl Backend {
         let sweeps: usize = self
             .sweeps
             .iter()
-            .map(|s| s.sweep.readings.len() * 48 + 40)
+            .map(|s| s.sweep.memory_bytes() + 40)
             .sum();
         let grids: usize = self.grids.iter().map(|(_, g)| g.memory_bytes()).sum();
         scans + sweeps + grids + self.edges.len() * 120
@@ -1458,7 +1458,7 @@ mod tests {
         let mut bad = g.clone();
         bad.sweeps.push(KeptSweep {
             node: bad.nodes.len(),
-            sweep: Arc::new(SonarSweep::default()),
+            sweep: Arc::new(SonarSweep::default().into()),
         });
         let mut b = front(&cfg);
         assert!(!b.restore(&bad));

@@ -23,9 +23,9 @@ use std::sync::Arc;
 
 use nalgebra::Matrix3;
 
-use super::kept::KeptScan;
+use super::kept::{KeptReadings, KeptScan};
 use super::{LoopStats, Solution};
-use crate::hal::sample::{Pose2, SonarSweep, Stamp};
+use crate::hal::sample::{Pose2, Stamp};
 
 /// A key scan as the frontend made it: what a node is built from.
 #[derive(Clone, Debug, PartialEq)]
@@ -42,11 +42,11 @@ pub struct NodeInput {
 }
 
 /// A sonar sweep kept for the redraw: its readings' mounts relative to
-/// node `node`'s online pose.
+/// node `node`'s online pose ([`KeptReadings::sweep`] gives them).
 #[derive(Clone, Debug, PartialEq)]
 pub struct KeptSweep {
     pub node: usize,
-    pub sweep: Arc<SonarSweep>,
+    pub sweep: Arc<KeptReadings>,
 }
 
 /// What the graph gained since the last hand-over.
