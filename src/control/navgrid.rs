@@ -14,7 +14,9 @@
 
 use crate::mapping::grid::{CellIndex, CellRect, ClassGrid, Occupancy, OccupancyGrid};
 
-/// Cell classes, one byte each.
+/// Cell classes (as [`NavGrid::class`] gives them: the grid holds one bit
+/// a cell, whether free, an occupied cell being one at no distance from an
+/// occupied cell).
 pub const UNKNOWN: u8 = 0;
 pub const FREE: u8 = 1;
 pub const OCCUPIED: u8 = 2;
@@ -84,7 +86,10 @@ pub struct NavGrid {
     iy0: i32,
     w: usize,
     h: usize,
-    class: Vec<u8>,
+    /// One bit a cell, set for a free cell (cell i at bit i % 64 of word
+    /// i / 64). A cell is occupied when its `sq` is 0 (only an occupied
+    /// cell is at no distance from one), unknown when neither.
+    free: Vec<u64>,
     /// Squared distance, in cells, from the cell's centre to the nearest
     /// occupied cell's centre: an exact integer below [`FAR`], two bytes a
     /// cell, from which the clearance in metres is one square root
@@ -149,7 +154,10 @@ impl NavGrid {
         }
         let w = (i64::from(x1) - i64::from(x0) + 1) as usize;
         let h = (i64::from(y1) - i64::from(y0) + 1) as usize;
-        let mut class = vec![UNKNOWN; w * h];
+        // The classes go straight into the two grids: occupied cells are
+        // the distance transform's sources, free ones set their bit.
+        let mut sq = vec![FAR as u16; w * h];
+        let mut free = vec![0u64; (w * h).div_ceil(64)];
         map.for_each_class(|cell, occupancy| {
             let (dx, dy) = (
                 i64::from(cell.ix) - i64::from(x0),
@@ -158,20 +166,21 @@ impl NavGrid {
             if dx < 0 || dy < 0 || dx as usize >= w || dy as usize >= h {
                 return;
             }
-            class[dy as usize * w + dx as usize] = match occupancy {
-                Occupancy::Free => FREE,
-                Occupancy::Occupied => OCCUPIED,
-                Occupancy::Unknown => UNKNOWN,
-            };
+            let i = dy as usize * w + dx as usize;
+            match occupancy {
+                Occupancy::Free => free[i / 64] |= 1 << (i % 64),
+                Occupancy::Occupied => sq[i] = 0,
+                Occupancy::Unknown => {}
+            }
         });
-        let sq = distance_transform(&class, w, h);
+        distance_transform(&mut sq, w, h);
         Some(NavGrid {
             cell_m,
             ix0: x0,
             iy0: y0,
             w,
             h,
-            class,
+            free,
             sq,
         })
     }
@@ -196,18 +205,28 @@ impl NavGrid {
     }
 
     /// A grid of `w` × `h` cells from their classes (row by row, the
-    /// lowest y first), with cell (0, 0) of the map at its first cell.
+    /// lowest y first; missing cells and values other than [`FREE`] and
+    /// [`OCCUPIED`] are unknown), with cell (0, 0) of the map at its first
+    /// cell.
     pub fn from_classes(class: Vec<u8>, w: usize, h: usize, cell_m: f64) -> NavGrid {
-        let mut class = class;
-        class.resize(w * h, UNKNOWN);
-        let sq = distance_transform(&class, w, h);
+        let n = w * h;
+        let mut sq = vec![FAR as u16; n];
+        let mut free = vec![0u64; n.div_ceil(64)];
+        for (i, &c) in class.iter().take(n).enumerate() {
+            match c {
+                FREE => free[i / 64] |= 1 << (i % 64),
+                OCCUPIED => sq[i] = 0,
+                _ => {}
+            }
+        }
+        distance_transform(&mut sq, w, h);
         NavGrid {
             cell_m,
             ix0: 0,
             iy0: 0,
             w,
             h,
-            class,
+            free,
             sq,
         }
     }
@@ -226,11 +245,11 @@ impl NavGrid {
 
     /// Cells in the window.
     pub fn len(&self) -> usize {
-        self.class.len()
+        self.sq.len()
     }
 
     pub fn is_empty(&self) -> bool {
-        self.class.is_empty()
+        self.sq.is_empty()
     }
 
     /// The window index of the cell holding map point (x, y), if inside.
@@ -268,8 +287,23 @@ impl NavGrid {
         (i % self.w, i / self.w)
     }
 
+    /// Cell `i`'s class ([`UNKNOWN`] outside the window).
     pub fn class(&self, i: usize) -> u8 {
-        self.class.get(i).copied().unwrap_or(UNKNOWN)
+        match self.sq.get(i) {
+            None => UNKNOWN,
+            Some(0) => OCCUPIED,
+            Some(_) if self.is_free(i) => FREE,
+            Some(_) => UNKNOWN,
+        }
+    }
+
+    /// Whether cell `i` is free (false outside the window): `class(i) ==
+    /// FREE`, one bit read.
+    #[inline]
+    pub fn is_free(&self, i: usize) -> bool {
+        self.free
+            .get(i / 64)
+            .is_some_and(|word| word & (1 << (i % 64)) != 0)
     }
 
     /// Metres from cell `i`'s centre to the nearest occupied cell's centre.
@@ -312,7 +346,7 @@ impl NavGrid {
 
     /// Free, and at least `radius_m` from everything occupied.
     pub fn traversable(&self, i: usize, radius_m: f64) -> bool {
-        self.class(i) == FREE && self.clearance_m(i) >= radius_m
+        self.is_free(i) && self.clearance_m(i) >= radius_m
     }
 
     /// The 4-neighbours of cell `i` inside the window.
@@ -399,20 +433,17 @@ impl NavGrid {
     }
 }
 
-/// Squared clearance of every cell, in cells: the exact Euclidean distance
+/// Squared clearance of every cell, in cells, in place of `g` (0 at the
+/// occupied cells, [`FAR`] elsewhere): the exact Euclidean distance
 /// transform of the occupied cells (Felzenszwalb and Huttenlocher's lower
 /// envelope of parabolas, by columns then by rows), saturated at [`FAR`].
 /// Squared distances between cell centres are integers, exact in `f64`;
 /// saturating the columns' pass loses nothing below the cap (a result
 /// under it comes from column values under it), so the transform works in
 /// the grid's own two bytes a cell and needs no other full-size buffer.
-fn distance_transform(class: &[u8], w: usize, h: usize) -> Vec<u16> {
+fn distance_transform(g: &mut [u16], w: usize, h: usize) {
     const INF: f64 = 1e20;
     let far = FAR as u16;
-    let mut g: Vec<u16> = class
-        .iter()
-        .map(|&c| if c == OCCUPIED { 0 } else { far })
-        .collect();
     let n = w.max(h);
     let mut f = vec![0.0f64; n];
     let mut d = vec![0.0f64; n];
@@ -446,7 +477,6 @@ fn distance_transform(class: &[u8], w: usize, h: usize) -> Vec<u16> {
             *k = to_k(dx);
         }
     }
-    g
 }
 
 /// One dimension of the squared distance transform: `d[q]` is the minimum
@@ -542,6 +572,36 @@ mod tests {
         assert!(g.clearance_m(256).is_infinite());
         assert!(g.clearance_m(299).is_infinite());
         assert!(g.traversable(299, 0.2));
+    }
+
+    #[test]
+    fn each_cell_keeps_its_class_from_one_bit_and_its_clearance() {
+        // Rows of every class next to each other, on and off the 64-cell
+        // words of the free bits.
+        let rows: Vec<String> = (0..5)
+            .map(|r| {
+                (0..133)
+                    .map(|c| ['.', '#', '?'][(c * 7 + r * 3) % 3])
+                    .collect()
+            })
+            .collect();
+        let rows: Vec<&str> = rows.iter().map(String::as_str).collect();
+        let g = NavGrid::from_rows(&rows, 0.05);
+        for (y, r) in rows.iter().enumerate() {
+            for (x, ch) in r.chars().enumerate() {
+                let i = y * g.width() + x;
+                let want = match ch {
+                    '.' => FREE,
+                    '#' => OCCUPIED,
+                    _ => UNKNOWN,
+                };
+                assert_eq!(g.class(i), want, "{x},{y}");
+                assert_eq!(g.is_free(i), want == FREE, "{x},{y}");
+                assert_eq!(g.clearance_sq(i) == 0, want == OCCUPIED, "{x},{y}");
+            }
+        }
+        assert_eq!(g.class(g.len()), UNKNOWN);
+        assert!(!g.is_free(g.len() + 64));
     }
 
     #[test]

@@ -27,18 +27,34 @@ pub struct CostParams {
 }
 
 /// The result of one search: cost of the cheapest path to every reached
-/// cell (metres, weighted), and the way back: five bytes a cell.
+/// cell (metres, weighted), and the way back: four and a half bytes a cell.
 #[derive(Clone, Debug)]
 pub struct Reach {
     pub start: usize,
     /// Width of the grid searched (to step back along `pred`).
     width: usize,
     cost: Vec<f32>,
-    /// Per reached cell, which of the eight [`STEPS8`] led into it.
+    /// Per reached cell, which of the eight [`STEPS8`] led into it: four
+    /// bits a cell, cell i's in the low half of byte i / 2 for an even i,
+    /// the high half for an odd one; [`NONE`] where none did.
     pred: Vec<u8>,
 }
 
-const NONE: u8 = u8::MAX;
+const NONE: u8 = 0xf;
+
+/// Cell `i`'s way in.
+#[inline]
+fn pred_of(pred: &[u8], i: usize) -> Option<u8> {
+    pred.get(i / 2).map(|b| (b >> (4 * (i % 2))) & 0xf)
+}
+
+#[inline]
+fn set_pred(pred: &mut [u8], i: usize, d: u8) {
+    if let Some(b) = pred.get_mut(i / 2) {
+        let shift = 4 * (i % 2);
+        *b = (*b & !(0xf << shift)) | ((d & 0xf) << shift);
+    }
+}
 
 impl Reach {
     /// The weighted cost of reaching cell `i`, if reached.
@@ -63,9 +79,9 @@ impl Reach {
         let mut i = goal;
         let w = self.width as i64;
         while i != self.start {
-            let p = *self.pred.get(i)?;
+            let p = pred_of(&self.pred, i)?;
             let &(dx, dy, _) = STEPS8.get(usize::from(p))?;
-            if out.len() > self.pred.len() {
+            if out.len() > self.cost.len() {
                 return None;
             }
             i = usize::try_from(i as i64 - dx - dy * w).ok()?;
@@ -163,7 +179,7 @@ fn dijkstra(grid: &NavGrid, start: usize, p: &CostParams, until: &[usize]) -> Re
     let n = grid.len();
     let w = grid.width();
     let mut cost = vec![f32::INFINITY; n];
-    let mut pred = vec![NONE; n];
+    let mut pred = vec![NONE | (NONE << 4); n.div_ceil(2)];
     if start >= n {
         return Reach {
             start,
@@ -174,7 +190,7 @@ fn dijkstra(grid: &NavGrid, start: usize, p: &CostParams, until: &[usize]) -> Re
     }
     let prices = Prices::new(grid, p);
     let cell = grid.cell_m();
-    let ok = |i: usize| grid.class(i) == FREE && u64::from(grid.clearance_sq(i)) >= prices.from_sq;
+    let ok = |i: usize| grid.is_free(i) && u64::from(grid.clearance_sq(i)) >= prices.from_sq;
     let price = |i: usize| prices.at(ok(i), grid.clearance_sq(i));
     let mut waiting: Vec<usize> = until.iter().copied().filter(|&t| t < n).collect();
     waiting.sort_unstable();
@@ -221,7 +237,7 @@ fn dijkstra(grid: &NavGrid, start: usize, p: &CostParams, until: &[usize]) -> Re
             let nc = c + (l * cell) as f32 * 0.5 * (soft_i + price(j));
             if nc < cost[j] {
                 cost[j] = nc;
-                pred[j] = d as u8;
+                set_pred(&mut pred, j, d as u8);
                 // Non-negative floats order as their bits do.
                 heap.push(Reverse((nc.to_bits(), j as u32)));
             }
