@@ -502,7 +502,7 @@ pub fn write_graph(path: &Path, g: &GraphState) -> io::Result<u64> {
             w.write_all(&n.stamp.0.to_le_bytes())?;
             put_pose(w, &n.online)?;
             put_matrix(w, &n.information)?;
-            let s = &n.scan;
+            let s = n.scan.scan();
             w.write_all(&s.stamp.0.to_le_bytes())?;
             put_pose(w, &s.mount)?;
             w.write_all(&s.angle_min_rad.to_le_bytes())?;
@@ -520,9 +520,10 @@ pub fn write_graph(path: &Path, g: &GraphState) -> io::Result<u64> {
         put_count(w, g.sweeps.len())?;
         for s in &g.sweeps {
             put_count(w, s.node)?;
-            w.write_all(&s.sweep.stamp.0.to_le_bytes())?;
-            put_count(w, s.sweep.readings.len())?;
-            for r in &s.sweep.readings {
+            let sweep = s.sweep.sweep();
+            w.write_all(&sweep.stamp.0.to_le_bytes())?;
+            put_count(w, sweep.readings.len())?;
+            for r in &sweep.readings {
                 w.write_all(&r.stamp.0.to_le_bytes())?;
                 w.write_all(&[r.index])?;
                 put_pose(w, &r.mount)?;
@@ -628,15 +629,18 @@ fn decode_graph(payload: &[u8]) -> anyhow::Result<GraphState> {
             stamp,
             online,
             information,
-            scan: Arc::new(LaserScan {
-                stamp: scan_stamp,
-                mount,
-                angle_min_rad,
-                angle_increment_rad,
-                max_range_m,
-                ranges_m,
-                status,
-            }),
+            scan: Arc::new(
+                LaserScan {
+                    stamp: scan_stamp,
+                    mount,
+                    angle_min_rad,
+                    angle_increment_rad,
+                    max_range_m,
+                    ranges_m,
+                    status,
+                }
+                .into(),
+            ),
         });
     }
     let n = c.count("sweeps", 16)?;
@@ -662,7 +666,7 @@ fn decode_graph(payload: &[u8]) -> anyhow::Result<GraphState> {
         }
         sweeps.push(KeptSweep {
             node,
-            sweep: Arc::new(SonarSweep { stamp, readings }),
+            sweep: Arc::new(SonarSweep { stamp, readings }.into()),
         });
     }
     let n = c.count("solved poses", 24)?;
@@ -940,7 +944,7 @@ mod tests {
                 stamp: Stamp(k as i64 * 1_000_000 + 3),
                 online: Pose2::new(0.2 * k as f64, 0.01, 0.1 * k as f64),
                 information: Matrix3::new(1.0, 0.5, 0.0, 0.5, 2.0, 0.1, 0.0, 0.1, 3.0),
-                scan: Arc::new(scan(k)),
+                scan: Arc::new(scan(k).into()),
             })
             .collect();
         let sweep = SonarSweep {
@@ -958,11 +962,11 @@ mod tests {
             sweeps: vec![
                 KeptSweep {
                     node: 1,
-                    sweep: Arc::new(sweep.clone()),
+                    sweep: Arc::new(sweep.clone().into()),
                 },
                 KeptSweep {
                     node: 4,
-                    sweep: Arc::new(sweep),
+                    sweep: Arc::new(sweep.into()),
                 },
             ],
             solution: Arc::new(Solution {
