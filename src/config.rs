@@ -1225,6 +1225,7 @@ fn validate_mapping(c: &Checker<'_>, m: &MapperConfig) -> Result<(), ConfigError
     let mv = &m.moving;
     limits!(c, "mapping.moving", mv, {
         free_nats: Within(0.0, 31.0),
+        clear_m: Within(0.0, 2.0),
         confirm_after_s: Within(0.0, 60.0),
         confirm_within_m: Within(0.0, 2.0),
     })?;

@@ -251,11 +251,11 @@ fn fused_t_junction() {
 
 #[test]
 fn fused_people() {
-    // m_f precision 0.985-0.989 against m_l's 0.960-0.983 (0.948-0.968
+    // m_f precision 0.978-0.990 against m_l's 0.964-0.985 (0.948-0.968
     // and 0.946-0.967 while people walked through both maps: the hits on
     // what the recent scans saw through add only free space, and m_f holds
     // back hits in space it had seen free until a scan a second later
-    // finds them still there; 0.973-0.996 over seeds 1-30); a few
+    // finds them still there; 0.977-0.994 over seeds 1-30); a few
     // sonar-only cells, most of them people who walked on: not asserted
     // (1.0).
     check("people", Some(0.9), 0.02, 1.0);

@@ -297,6 +297,11 @@ impl Default for MapperConfig {
 pub struct MovingParams {
     /// Nats; 0 turns holding off (every hit enters at once, as Eq. 6).
     pub free_nats: f64,
+    /// Every cell within this many metres of the hit must be that free: a
+    /// wall seen again from a pose that has drifted lands a little in front
+    /// of where m_f has it, next to its occupied cells, and is not held
+    /// (holding it would only draw it later, or not at all).
+    pub clear_m: f64,
     pub confirm_after_s: f64,
     pub confirm_within_m: f64,
 }
@@ -305,6 +310,7 @@ impl Default for MovingParams {
     fn default() -> Self {
         MovingParams {
             free_nats: 2.0,
+            clear_m: 0.3,
             confirm_after_s: 1.0,
             confirm_within_m: 0.1,
         }
@@ -589,11 +595,14 @@ impl Mapper {
             let (s, c) = scan.beam_angle_rad(i).sin_cos();
             let p = sensor.transform_point(r * c, r * s);
             // Asked of m_f, which held hits have not reached: a person
-            // standing a moment stays held in every scan until decided.
-            if self
-                .fused_map
-                .seen_free_around(p.0, p.1, cell, -moving.free_nats)
-            {
+            // standing a moment stays held in every scan until decided. The
+            // cell, its neighbours, then the square out to `clear_m` (most
+            // hits, on walls, fail at the first).
+            let free = |r: f64| {
+                self.fused_map
+                    .seen_free_around(p.0, p.1, r, -moving.free_nats)
+            };
+            if free(0.0) && free(cell) && free(moving.clear_m.max(cell)) {
                 uses[i] = BeamUse::LaserOnly;
                 beams.push((i, p));
             }
@@ -2197,9 +2206,15 @@ mod moving_tests {
     /// The robot's view at 5 Hz: scan `k` at 0.2·k s from (1, 1.5) facing
     /// along the corridor.
     fn scan(world: &[Seg], k: u32) -> LaserScan {
+        scan_from(world, &robot(), k)
+    }
+
+    /// Scan `k` (at 0.2·k s) taken from `at`; beyond the laser's 8.18 m no
+    /// return.
+    fn scan_from(world: &[Seg], at: &Pose2, k: u32) -> LaserScan {
         scan_with(
             world,
-            &robot(),
+            at,
             Pose2::new(0.0, 0.0, 0.0),
             8.18,
             Stamp::from_secs_f64(0.2 * f64::from(k)),
@@ -2261,15 +2276,7 @@ mod moving_tests {
         );
         let back = Pose2::new(1.0, 1.5, std::f64::consts::PI);
         for k in 20..30 {
-            let turned = scan_with(
-                &corridor(),
-                &back,
-                Pose2::new(0.0, 0.0, 0.0),
-                8.18,
-                Stamp::from_secs_f64(0.2 * f64::from(k)),
-                |_, t| (t as f32, BeamStatus::Valid),
-            );
-            m.integrate_laser(&turned, &back);
+            m.integrate_laser(&scan_from(&corridor(), &back, k), &back);
         }
         m
     }
@@ -2327,6 +2334,30 @@ mod moving_tests {
         };
         assert_eq!(cells(m.fused_map()), cells(off.fused_map()));
         assert_eq!(cells(m.laser_map()), cells(off.laser_map()));
+    }
+
+    /// [`run`]'s empty corridor, then ten scans taken 0.15 m north of
+    /// where the robot believes it is: both side walls land 0.15 m off
+    /// their cells, in space m_f has seen free.
+    fn seen_from_a_drifted_pose(config: MapperConfig) -> Mapper {
+        let mut m = run(config, 0, |_| corridor());
+        let drifted = Pose2::new(1.0, 1.65, 0.0);
+        for k in 10..20 {
+            m.integrate_laser(&scan_from(&corridor(), &drifted, k), &robot());
+        }
+        m
+    }
+
+    #[test]
+    fn a_wall_seen_again_from_a_drifted_pose_is_not_held() {
+        // Beside walls m_f holds (`clear_m`): drawn at once, as before.
+        let m = seen_from_a_drifted_pose(MapperConfig::default());
+        assert_eq!(m.stats().beams_held, 0, "{:?}", m.stats());
+        // With no clearance asked, the same hits are held.
+        let mut c = MapperConfig::default();
+        c.moving.clear_m = 0.0;
+        let m = seen_from_a_drifted_pose(c);
+        assert!(m.stats().beams_held > 0, "{:?}", m.stats());
     }
 
     #[test]
