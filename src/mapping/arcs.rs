@@ -38,6 +38,41 @@ const INDICES: usize = 256;
 /// reach of it, however many the store holds.
 const BUCKET_M: f64 = 2.0;
 
+/// Within a square, readings are filed again by the direction of their
+/// axis, in this many sectors: an arc is tested only against readings
+/// that look its way (a reading contradicts a cell only inside its own
+/// cone, seen from within [`ArcParams::cos_within`] of the arc's line of
+/// sight, which lies inside the arc's cone).
+const SECTORS: usize = 12;
+
+/// Width of a sector, radians.
+const SECTOR_RAD: f64 = std::f64::consts::TAU / SECTORS as f64;
+
+/// The sector an axis at angle `theta_rad` is filed in (any real angle).
+fn sector_at(theta_rad: f64) -> usize {
+    // `as` saturates a non-finite angle into some sector; rem_euclid
+    // wraps every other.
+    (((theta_rad + std::f64::consts::PI) / SECTOR_RAD).floor() as i64).rem_euclid(SECTORS as i64)
+        as usize
+}
+
+/// The sector of a unit axis.
+fn sector_of(axis: (f64, f64)) -> usize {
+    sector_at(axis.1.atan2(axis.0))
+}
+
+/// The slots of the readings taken in one square, by sector.
+#[derive(Clone, Debug, Default)]
+struct Square {
+    by_sector: [std::collections::VecDeque<usize>; SECTORS],
+}
+
+impl Square {
+    fn is_empty(&self) -> bool {
+        self.by_sector.iter().all(|v| v.is_empty())
+    }
+}
+
 /// The square a reading taken at `p` is filed in.
 fn bucket_of(p: (f64, f64)) -> (i32, i32) {
     // `as` saturates: a far-off (or non-finite) apex lands in an edge square.
@@ -206,6 +241,26 @@ struct Arc {
     z_m: f64,
     band_m: (f64, f64),
     cells: Vec<CellIndex>,
+    /// cos of the widest angle between the axis and the line of sight
+    /// from the apex to a cell's centre (−1 for a cell at the apex).
+    spread_cos: f64,
+    /// A reading whose axis makes a cosine below this with the arc's
+    /// cannot contradict any of its cells (set when the arc is stored).
+    axis_cos: f64,
+}
+
+impl Arc {
+    /// Widens [`Arc::spread_cos`] to hold cell centre `p`.
+    fn spread_to(&mut self, p: (f64, f64)) {
+        let (ux, uy) = (p.0 - self.apex.0, p.1 - self.apex.1);
+        let n = ux.hypot(uy);
+        let cos = if n > 0.0 {
+            ((ux * self.axis.0 + uy * self.axis.1) / n).clamp(-1.0, 1.0)
+        } else {
+            -1.0
+        };
+        self.spread_cos = self.spread_cos.min(cos);
+    }
 }
 
 /// The arc being written ([`ArcStore::begin`] … [`ArcStore::end`]).
@@ -226,8 +281,9 @@ pub(crate) struct ArcStore {
     /// Per sonar index, the slot of its latest reading.
     last: Vec<Option<usize>>,
     /// The slots of `heard` by the square their reading was taken in
-    /// ([`BUCKET_M`]); empty squares are removed.
-    buckets: std::collections::HashMap<(i32, i32), std::collections::VecDeque<usize>>,
+    /// ([`BUCKET_M`]) and its axis's sector ([`SECTORS`]); empty squares
+    /// are removed.
+    buckets: std::collections::HashMap<(i32, i32), Square>,
     /// The longest reach of any reading stored so far, metres.
     reach_m: f64,
     /// The latest stored reading per sonar and place ([`place_key`]).
@@ -273,15 +329,52 @@ impl ArcStore {
         // centre from within that angle plus how much the lines of sight
         // to the disc's cells can turn, seen from either apex.
         let within = self.params.cos_within.clamp(-1.0, 1.0).acos();
-        let turn = |dist: f64| {
-            if dist > radius_m {
-                (radius_m / dist).asin()
+        let (ax, ay) = (centre.0 - apex.0, centre.1 - apex.1);
+        let dist_a = ax.hypot(ay);
+        // The bound on the angle at the centre between the two apexes is
+        // `alpha + beta`: the allowed angle plus the turn seen from this
+        // apex (`alpha`), plus the turn seen from the stored reading's
+        // (`beta` = asin(radius / its distance)). Compared by cosines
+        // (cos(alpha + beta) from alpha's and beta's sines and cosines),
+        // with a margin that only ever keeps a reading.
+        let alpha = within
+            + if dist_a > radius_m {
+                (radius_m / dist_a).asin()
             } else {
                 std::f64::consts::PI
+            };
+        let (sin_alpha, cos_alpha) = alpha.sin_cos();
+        const KEEP_MARGIN: f64 = 1e-9;
+        // A stored reading contradicts a cell of the arc only inside its
+        // own cone (at most [`ArcParams::half_rad`] off its axis), from
+        // within `within` of the arc's line of sight to the cell, which
+        // lies inside this cone: its axis is within the sum of the three
+        // of this one's (plus a degree for rounding at the cone's edge).
+        let axis_rad = within
+            + self.params.half_rad.clamp(0.0, 1.5)
+            + cone.half_angle_rad.clamp(0.0, 89.0_f64.to_radians())
+            + 1.0_f64.to_radians();
+        let (sectors, cos_axis) = if axis_rad < std::f64::consts::PI {
+            // One more sector each side: where an angle falls on a sector
+            // boundary, rounding may file it either side.
+            let k0 = (((cone.axis_rad - axis_rad + std::f64::consts::PI) / SECTOR_RAD).floor()
+                as i64)
+                - 1;
+            let k1 = (((cone.axis_rad + axis_rad + std::f64::consts::PI) / SECTOR_RAD).floor()
+                as i64)
+                + 1;
+            let mut on = [false; SECTORS];
+            if k1 - k0 + 1 >= SECTORS as i64 {
+                on = [true; SECTORS];
+            } else {
+                for k in k0..=k1 {
+                    on[k.rem_euclid(SECTORS as i64) as usize] = true;
+                }
             }
+            (on, axis_rad.cos())
+        } else {
+            ([true; SECTORS], -2.0)
         };
-        let (ax, ay) = (centre.0 - apex.0, centre.1 - apex.1);
-        let turn_a = turn(ax.hypot(ay));
         // Only readings taken within the longest reach of the disc can
         // reach it.
         let span = self.reach_m + radius_m;
@@ -292,20 +385,42 @@ impl ArcStore {
         let slots = (lo.0..=hi.0)
             .flat_map(|bx| (lo.1..=hi.1).map(move |by| (bx, by)))
             .filter_map(|b| self.buckets.get(&b))
-            .flatten();
+            .flat_map(|sq| {
+                sq.by_sector
+                    .iter()
+                    .zip(sectors)
+                    .filter(|(_, on)| *on)
+                    .flat_map(|(v, _)| v)
+            });
         for &k in slots {
             let Some(h) = self.heard.get(k) else {
                 continue;
             };
+            if h.axis.0 * c + h.axis.1 * s < cos_axis - KEEP_MARGIN {
+                continue;
+            }
             if !h.may_reach(centre, radius_m) {
                 continue;
             }
-            let (bx, by) = (centre.0 - h.apex.0, centre.1 - h.apex.1);
-            let bound = within + turn_a + turn(bx.hypot(by));
-            if bound < std::f64::consts::PI {
-                let angle = (ax * by - ay * bx).atan2(ax * bx + ay * by).abs();
-                if angle > bound {
-                    continue;
+            if alpha < std::f64::consts::PI {
+                let (bx, by) = (centre.0 - h.apex.0, centre.1 - h.apex.1);
+                let dist_b_sq = bx * bx + by * by;
+                if dist_b_sq > radius_m * radius_m {
+                    let dist_b = dist_b_sq.sqrt();
+                    let sin_beta = radius_m / dist_b;
+                    let cos_beta = (1.0 - sin_beta * sin_beta).max(0.0).sqrt();
+                    // alpha + beta < π exactly when its sine is positive
+                    // (alpha < π, beta ≤ π/2).
+                    let sin_bound = sin_alpha * cos_beta + cos_alpha * sin_beta;
+                    let cos_bound = cos_alpha * cos_beta - sin_alpha * sin_beta;
+                    if sin_bound > KEEP_MARGIN {
+                        // The angle exceeds the bound when its cosine is
+                        // below the bound's.
+                        let dot = ax * bx + ay * by;
+                        if dot < (cos_bound - KEEP_MARGIN) * dist_a * dist_b {
+                            continue;
+                        }
+                    }
                 }
             }
             self.open.against.push(k);
@@ -319,6 +434,8 @@ impl ArcStore {
             z_m: z,
             band_m: (model.free_end_m().max(0.0), model.reach_m()),
             cells: Vec::new(),
+            spread_cos: 1.0,
+            axis_cos: -2.0,
         });
     }
 
@@ -339,8 +456,26 @@ impl ArcStore {
 
     /// Records that cell `c` took the open arc's obstacle evidence.
     pub(crate) fn took(&mut self, c: CellIndex) {
+        let p = self.centre_of(c);
         if let Some(arc) = &mut self.open.arc {
             arc.cells.push(c);
+            arc.spread_to(p);
+        }
+    }
+
+    /// [`Arc::axis_cos`] for an arc of spread `spread_cos`: a reading
+    /// contradicts a cell only inside its own cone (at most
+    /// [`ArcParams::half_rad`] off its axis), seen from within the allowed
+    /// angle of the arc's line of sight to the cell, which is within the
+    /// spread of the arc's axis; with a margin for rounding.
+    fn axis_cos_for(params: &ArcParams, spread_cos: f64) -> f64 {
+        let within = params.cos_within.clamp(-1.0, 1.0).acos();
+        let bound =
+            within + params.half_rad.clamp(0.0, 1.5) + spread_cos.clamp(-1.0, 1.0).acos() + 1e-6;
+        if bound < std::f64::consts::PI {
+            bound.cos()
+        } else {
+            -2.0
         }
     }
 
@@ -353,18 +488,29 @@ impl ArcStore {
     /// near it would test all its cells.
     pub(crate) fn end(&mut self) {
         self.open.against.clear();
-        let Some(arc) = self.open.arc.take() else {
+        let Some(mut arc) = self.open.arc.take() else {
             return;
         };
         if arc.cells.is_empty() {
             return;
         }
+        let cell_m = self.cell_m;
+        let centre_of = |c: &CellIndex| {
+            (
+                (f64::from(c.ix) + 0.5) * cell_m,
+                (f64::from(c.iy) + 0.5) * cell_m,
+            )
+        };
         let same = self.arcs.iter_mut().find(|a| {
             a.index == arc.index
                 && same_place(a.apex, a.axis, arc.apex, arc.axis)
                 && (a.band_m.0..=a.band_m.1).contains(&arc.z_m)
         });
         if let Some(old) = same {
+            // The new cells as seen from the stored arc's apex.
+            for c in &arc.cells {
+                old.spread_to(centre_of(c));
+            }
             old.cells.extend_from_slice(&arc.cells);
             old.cells.sort_unstable();
             old.cells.dedup();
@@ -372,8 +518,11 @@ impl ArcStore {
             let shift = (old.centre.0 - arc.centre.0).hypot(old.centre.1 - arc.centre.1);
             old.radius_m = arc.radius_m.max(old.radius_m + shift);
             old.centre = arc.centre;
+            let spread = old.spread_cos;
+            old.axis_cos = Self::axis_cos_for(&self.params, spread);
             return;
         }
+        arc.axis_cos = Self::axis_cos_for(&self.params, arc.spread_cos);
         if self.arcs.len() >= self.params.max_arcs.max(1) {
             self.arcs.pop_front();
         }
@@ -401,6 +550,9 @@ impl ArcStore {
         };
         let mut mf = GridWriter::new(fused);
         for arc in &mut self.arcs {
+            if h.axis.0 * arc.axis.0 + h.axis.1 * arc.axis.1 < arc.axis_cos {
+                continue;
+            }
             if !h.may_reach(arc.centre, arc.radius_m) {
                 continue;
             }
@@ -455,16 +607,13 @@ impl ArcStore {
                 if self.places.get(&old_key) == Some(&slot) {
                     self.places.remove(&old_key);
                 }
-                let from = bucket_of(old.apex);
+                let from = (bucket_of(old.apex), sector_of(old.axis));
                 self.unfile(from, slot);
             }
             self.heard[slot] = h;
             slot
         };
-        self.buckets
-            .entry(bucket_of(h.apex))
-            .or_default()
-            .push_back(slot);
+        self.file((bucket_of(h.apex), sector_of(h.axis)), slot);
         self.places.insert(key, slot);
         self.reach_m = self.reach_m.max(h.reach_m);
         self.next = (slot + 1) % cap;
@@ -492,12 +641,15 @@ impl ArcStore {
             return false;
         }
         if h.range_m < old.range_m {
-            let (from, to) = (bucket_of(old.apex), bucket_of(h.apex));
+            let (from, to) = (
+                (bucket_of(old.apex), sector_of(old.axis)),
+                (bucket_of(h.apex), sector_of(h.axis)),
+            );
             let (old_key, key) = (place_key(old), place_key(h));
             *old = *h;
             if from != to {
                 self.unfile(from, k);
-                self.buckets.entry(to).or_default().push_back(k);
+                self.file(to, k);
             }
             if old_key != key {
                 if self.places.get(&old_key) == Some(&k) {
@@ -509,17 +661,32 @@ impl ArcStore {
         true
     }
 
-    /// Takes `slot` out of square `b`'s list (the ring overwrites its
-    /// oldest slot, which a square lists first).
-    fn unfile(&mut self, b: (i32, i32), slot: usize) {
-        if let Some(v) = self.buckets.get_mut(&b) {
-            if v.front() == Some(&slot) {
-                v.pop_front();
-            } else if let Some(i) = v.iter().position(|&x| x == slot) {
-                v.remove(i);
+    /// Files `slot` under square and sector `at`.
+    fn file(&mut self, at: ((i32, i32), usize), slot: usize) {
+        if let Some(v) = self
+            .buckets
+            .entry(at.0)
+            .or_default()
+            .by_sector
+            .get_mut(at.1)
+        {
+            v.push_back(slot);
+        }
+    }
+
+    /// Takes `slot` out of the list of square and sector `at` (the ring
+    /// overwrites its oldest slot, which a list holds first).
+    fn unfile(&mut self, at: ((i32, i32), usize), slot: usize) {
+        if let Some(sq) = self.buckets.get_mut(&at.0) {
+            if let Some(v) = sq.by_sector.get_mut(at.1) {
+                if v.front() == Some(&slot) {
+                    v.pop_front();
+                } else if let Some(i) = v.iter().position(|&x| x == slot) {
+                    v.remove(i);
+                }
             }
-            if v.is_empty() {
-                self.buckets.remove(&b);
+            if sq.is_empty() {
+                self.buckets.remove(&at.0);
             }
         }
     }
@@ -651,12 +818,20 @@ mod tests {
                     &l,
                 );
             }
-            let mut filed: Vec<usize> = store.buckets.values().flatten().copied().collect();
+            let mut filed: Vec<usize> = store
+                .buckets
+                .values()
+                .flat_map(|sq| sq.by_sector.iter().flatten())
+                .copied()
+                .collect();
             filed.sort_unstable();
             let all: Vec<usize> = (0..store.heard.len()).collect();
             assert_eq!(filed, all, "after reading {k}");
-            for (b, slots) in &store.buckets {
-                assert!(slots.iter().all(|&s| bucket_of(store.heard[s].apex) == *b));
+            for (b, sq) in &store.buckets {
+                for (sector, slots) in sq.by_sector.iter().enumerate() {
+                    assert!(slots.iter().all(|&s| bucket_of(store.heard[s].apex) == *b
+                        && sector_of(store.heard[s].axis) == sector));
+                }
             }
             for (key, &s) in &store.places {
                 assert_eq!(place_key(&store.heard[s]), *key, "after reading {k}");
