@@ -52,13 +52,30 @@ struct View {
     reach: Vec<Reach>,
 }
 
-/// How far a view saw along one sliver.
+/// How far a view saw along one sliver, metres, in four bytes: negative
+/// when the range is past a surface the local map holds (a point there may
+/// be on it; such a range is always positive), rather than the edge of
+/// what the view saw (never negative: a negative edge is stored as 0,
+/// which covers nothing either).
 #[derive(Clone, Copy, Debug)]
-struct Reach {
-    range_m: f32,
-    /// `range_m` is past a surface the local map holds (a point there may
-    /// be on it), rather than the edge of what the view saw.
-    surface: bool,
+struct Reach(f32);
+
+impl Reach {
+    fn surface(range_m: f32) -> Reach {
+        Reach(-range_m.abs())
+    }
+
+    fn edge(range_m: f32) -> Reach {
+        Reach(if range_m < 0.0 { 0.0 } else { range_m })
+    }
+
+    fn range_m(self) -> f32 {
+        self.0.abs()
+    }
+
+    fn is_surface(self) -> bool {
+        self.0.is_sign_negative()
+    }
 }
 
 impl View {
@@ -70,8 +87,8 @@ impl View {
         let Some(reach) = (k >= 0.0).then(|| self.reach.get(k as usize)).flatten() else {
             return false;
         };
-        let r = f64::from(reach.range_m);
-        let r = if reach.surface { r } else { r - margin_m };
+        let r = f64::from(reach.range_m());
+        let r = if reach.is_surface() { r } else { r - margin_m };
         r > 0.0 && dx * dx + dy * dy <= r * r
     }
 }
@@ -130,17 +147,13 @@ impl Coverage {
                 }
             })
             .collect();
-        let edge = |r: f64| Reach {
-            range_m: r as f32,
-            surface: false,
-        };
+        let edge = |r: f64| Reach::edge(r as f32);
         let mut reach: Vec<Reach> = beams
             .windows(2)
             .map(|w| match (w[0], w[1]) {
-                ((a, true), (b, true)) => Reach {
-                    range_m: (a.max(b) + 2.0 * cfg.window_max_xy_m) as f32,
-                    surface: true,
-                },
+                ((a, true), (b, true)) => {
+                    Reach::surface((a.max(b) + 2.0 * cfg.window_max_xy_m) as f32)
+                }
                 ((a, true), _) | (_, (a, true)) => edge(a),
                 ((a, false), (b, false)) => edge(a.min(b)),
             })
@@ -183,13 +196,7 @@ impl Coverage {
             heading_rad: 0.0,
             angle_first_rad: -std::f64::consts::PI,
             increment_rad: TAU / SLIVERS as f64,
-            reach: vec![
-                Reach {
-                    range_m: radius_m as f32,
-                    surface: true,
-                };
-                SLIVERS
-            ],
+            reach: vec![Reach::surface(radius_m as f32); SLIVERS],
         });
     }
 

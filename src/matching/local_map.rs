@@ -68,13 +68,14 @@ struct Hit {
     dy_m: f32,
 }
 
-/// One scan in the ring: its points in the world and the hits they counted
-/// as (so removal undoes exactly what adding did, even after the window
-/// moved).
+/// One scan in the ring: its points in the world. The hits they count as
+/// are worked out again when the scan leaves: they depend only on the
+/// window's origin, and a move of the window counts every scan again, so
+/// removal undoes exactly what adding did (and the ring keeps 16 bytes a
+/// point, not 28).
 #[derive(Clone, Debug, Default)]
 struct RingScan {
     points_m: Vec<(f64, f64)>,
-    hits: Vec<Hit>,
 }
 
 /// The smoothed local map.
@@ -279,10 +280,9 @@ impl LocalMap {
         self.bound.fill(0);
         self.near.fill((f32::NAN, f32::NAN));
         let ring = std::mem::take(&mut self.ring);
-        for mut scan in ring {
-            scan.hits = self.hits_of(&scan.points_m);
-            for k in 0..scan.hits.len() {
-                self.count(scan.hits[k], 1);
+        for scan in ring {
+            for h in self.hits_of(&scan.points_m) {
+                self.count(h, 1);
             }
             self.ring.push_back(scan);
         }
@@ -295,7 +295,7 @@ impl LocalMap {
     pub fn push_scan(&mut self, points_m: Vec<(f64, f64)>) {
         if self.ring.len() >= self.capacity {
             if let Some(old) = self.ring.pop_front() {
-                for &h in &old.hits {
+                for h in self.hits_of(&old.points_m) {
                     self.count(h, -1);
                 }
             }
@@ -304,7 +304,7 @@ impl LocalMap {
         for &h in &hits {
             self.count(h, 1);
         }
-        self.ring.push_back(RingScan { points_m, hits });
+        self.ring.push_back(RingScan { points_m });
         self.flush();
     }
 

@@ -1063,6 +1063,8 @@ impl ScanMatcher {
                 world.retain(|&(x, y)| !saw_through_any(v, x, y, news));
             }
             self.map.recentre(pose.x_m, pose.y_m);
+            // The ring keeps the points for 1000 scans: no spare capacity.
+            world.shrink_to_fit();
             self.map.push_scan(world);
             self.coverage.push(scan, &pose, cfg);
             self.last_inserted = Some(pose);
