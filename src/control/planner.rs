@@ -26,48 +26,104 @@ pub struct CostParams {
     pub soft_band_m: f64,
 }
 
+/// Side of the square tiles a search keeps its costs in, as a shift (16
+/// cells): only tiles holding a traversable cell get storage, so a search
+/// of a large floor of narrow corridors keeps costs for the corridors, not
+/// for the blocks between them.
+const TILE_SHIFT: usize = 4;
+const TILE: usize = 1 << TILE_SHIFT;
+const TILE_CELLS: usize = TILE * TILE;
+
 /// The result of one search: cost of the cheapest path to every reached
-/// cell (metres, weighted), and the way back: four and a half bytes a cell.
+/// cell (metres, weighted), and the way back: four and a half bytes a cell
+/// of the tiles that hold a traversable cell (the start's tile too).
 #[derive(Clone, Debug)]
 pub struct Reach {
     pub start: usize,
-    /// Width of the grid searched (to step back along `pred`).
+    /// Width and height of the grid searched, cells.
     width: usize,
+    height: usize,
+    /// Tiles a row of the grid.
+    tiles_w: usize,
+    /// Per tile (row-major), 0 when it has no storage, else one more than
+    /// its place in `cost` (in tiles).
+    slot: Vec<u32>,
+    /// Per cell of the stored tiles (tile after tile, each row-major).
     cost: Vec<f32>,
-    /// Per reached cell, which of the eight [`STEPS8`] led into it: four
-    /// bits a cell, cell i's in the low half of byte i / 2 for an even i,
-    /// the high half for an odd one; [`NONE`] where none did.
+    /// Per stored cell, which of the eight [`STEPS8`] led into it: four
+    /// bits a cell, stored cell e's in the low half of byte e / 2 for an
+    /// even e, the high half for an odd one; [`NONE`] where none did.
     pred: Vec<u8>,
 }
 
 const NONE: u8 = 0xf;
 
-/// Cell `i`'s way in.
+/// Cell `e`'s way in (`e` a stored cell).
 #[inline]
-fn pred_of(pred: &[u8], i: usize) -> Option<u8> {
-    pred.get(i / 2).map(|b| (b >> (4 * (i % 2))) & 0xf)
+fn pred_of(pred: &[u8], e: usize) -> Option<u8> {
+    pred.get(e / 2).map(|b| (b >> (4 * (e % 2))) & 0xf)
 }
 
 #[inline]
-fn set_pred(pred: &mut [u8], i: usize, d: u8) {
-    if let Some(b) = pred.get_mut(i / 2) {
-        let shift = 4 * (i % 2);
+fn set_pred(pred: &mut [u8], e: usize, d: u8) {
+    if let Some(b) = pred.get_mut(e / 2) {
+        let shift = 4 * (e % 2);
         *b = (*b & !(0xf << shift)) | ((d & 0xf) << shift);
     }
 }
 
 impl Reach {
+    /// An empty result over a `width` × `height` grid with storage for the
+    /// tiles `keep` says (by tile index).
+    fn with_tiles(start: usize, width: usize, height: usize, keep: &[bool]) -> Reach {
+        let tiles_w = width.div_ceil(TILE);
+        let mut slot = vec![0u32; keep.len()];
+        let mut kept = 0usize;
+        for (s, &k) in slot.iter_mut().zip(keep) {
+            if k {
+                kept += 1;
+                *s = kept as u32;
+            }
+        }
+        Reach {
+            start,
+            width,
+            height,
+            tiles_w,
+            slot,
+            cost: vec![f32::INFINITY; kept * TILE_CELLS],
+            pred: vec![NONE | (NONE << 4); (kept * TILE_CELLS).div_ceil(2)],
+        }
+    }
+
+    /// Where cell (x, y)'s cost is stored, if its tile has storage.
+    #[inline]
+    fn stored(&self, x: usize, y: usize) -> Option<usize> {
+        let t = (y >> TILE_SHIFT) * self.tiles_w + (x >> TILE_SHIFT);
+        let k = *self.slot.get(t)? as usize;
+        (k > 0 && x < self.width)
+            .then(|| (k - 1) * TILE_CELLS + ((y & (TILE - 1)) << TILE_SHIFT) + (x & (TILE - 1)))
+    }
+
+    /// Where cell `i`'s cost is stored.
+    #[inline]
+    fn stored_at(&self, i: usize) -> Option<usize> {
+        if self.width == 0 || i >= self.width * self.height {
+            return None;
+        }
+        self.stored(i % self.width, i / self.width)
+    }
+
     /// The weighted cost of reaching cell `i`, if reached.
     pub fn cost(&self, i: usize) -> Option<f64> {
-        self.cost
-            .get(i)
-            .copied()
+        self.stored_at(i)
+            .and_then(|e| self.cost.get(e).copied())
             .filter(|c| c.is_finite())
             .map(f64::from)
     }
 
     pub fn reached(&self, i: usize) -> bool {
-        self.cost.get(i).is_some_and(|c| c.is_finite())
+        self.cost(i).is_some()
     }
 
     /// Cells from the start to `goal` (both included), if reached.
@@ -78,10 +134,11 @@ impl Reach {
         let mut out = vec![goal];
         let mut i = goal;
         let w = self.width as i64;
+        let cells = self.width * self.height;
         while i != self.start {
-            let p = pred_of(&self.pred, i)?;
+            let p = pred_of(&self.pred, self.stored_at(i)?)?;
             let &(dx, dy, _) = STEPS8.get(usize::from(p))?;
-            if out.len() > self.cost.len() {
+            if out.len() > cells {
                 return None;
             }
             i = usize::try_from(i as i64 - dx - dy * w).ok()?;
@@ -177,33 +234,48 @@ pub fn search_until(grid: &NavGrid, start: usize, p: &CostParams, until: &[usize
 
 fn dijkstra(grid: &NavGrid, start: usize, p: &CostParams, until: &[usize]) -> Reach {
     let n = grid.len();
-    let w = grid.width();
-    let mut cost = vec![f32::INFINITY; n];
-    let mut pred = vec![NONE | (NONE << 4); n.div_ceil(2)];
+    let (w, h) = (grid.width(), grid.height());
     if start >= n {
-        return Reach {
-            start,
-            width: w,
-            cost,
-            pred,
-        };
+        return Reach::with_tiles(start, w, h, &[]);
     }
     let prices = Prices::new(grid, p);
     let cell = grid.cell_m();
     let ok = |i: usize| grid.is_free(i) && u64::from(grid.clearance_sq(i)) >= prices.from_sq;
     let price = |i: usize| prices.at(ok(i), grid.clearance_sq(i));
+    // Storage for the tiles a search can reach: those holding a
+    // traversable cell, and the start's.
+    let tiles_w = w.div_ceil(TILE);
+    let mut keep = vec![false; tiles_w * h.div_ceil(TILE)];
+    for y in 0..h {
+        let row = (y >> TILE_SHIFT) * tiles_w;
+        for x in 0..w {
+            let i = y * w + x;
+            if ok(i) {
+                keep[row + (x >> TILE_SHIFT)] = true;
+            }
+        }
+    }
+    let (sx, sy) = grid.xy(start);
+    if let Some(k) = keep.get_mut((sy >> TILE_SHIFT) * tiles_w + (sx >> TILE_SHIFT)) {
+        *k = true;
+    }
+    let mut reach = Reach::with_tiles(start, w, h, &keep);
+    drop(keep);
     let mut waiting: Vec<usize> = until.iter().copied().filter(|&t| t < n).collect();
     waiting.sort_unstable();
     waiting.dedup();
     let stop_early = !waiting.is_empty();
     let mut heap = BinaryHeap::new();
-    cost[start] = 0.0;
+    if let Some(e) = reach.stored(sx, sy) {
+        reach.cost[e] = 0.0;
+    }
     heap.push(Reverse((0u32, start as u32)));
-    let (wi, hi) = (w as i64, grid.height() as i64);
+    let (wi, hi) = (w as i64, h as i64);
     while let Some(Reverse((bits, i))) = heap.pop() {
         let i = i as usize;
         let c = f32::from_bits(bits);
-        if c > cost[i] {
+        let (x, y) = grid.xy(i);
+        if reach.stored(x, y).is_none_or(|e| c > reach.cost[e]) {
             continue;
         }
         if stop_early {
@@ -214,7 +286,6 @@ fn dijkstra(grid: &NavGrid, start: usize, p: &CostParams, until: &[usize]) -> Re
                 }
             }
         }
-        let (x, y) = grid.xy(i);
         let soft_i = price(i);
         for (d, &(dx, dy, l)) in STEPS8.iter().enumerate() {
             let (nx, ny) = (x as i64 + dx, y as i64 + dy);
@@ -234,21 +305,20 @@ fn dijkstra(grid: &NavGrid, start: usize, p: &CostParams, until: &[usize]) -> Re
                     continue;
                 }
             }
+            // A traversable cell's tile has storage.
+            let Some(e) = reach.stored(jx, jy) else {
+                continue;
+            };
             let nc = c + (l * cell) as f32 * 0.5 * (soft_i + price(j));
-            if nc < cost[j] {
-                cost[j] = nc;
-                set_pred(&mut pred, j, d as u8);
+            if nc < reach.cost[e] {
+                reach.cost[e] = nc;
+                set_pred(&mut reach.pred, e, d as u8);
                 // Non-negative floats order as their bits do.
                 heap.push(Reverse((nc.to_bits(), j as u32)));
             }
         }
     }
-    Reach {
-        start,
-        width: w,
-        cost,
-        pred,
-    }
+    reach
 }
 
 /// A coarse copy of the traversable cells, for comparing tours through
