@@ -1335,6 +1335,7 @@ fn validate_loops(c: &Checker<'_>, l: &crate::loops::LoopsConfig) -> Result<(), 
         max_iterations: Int(1, 1000),
         redraw_min_move_m: Within(0.0, 10.0),
         redraw_min_turn_deg: Within(0.0, 90.0),
+        redraw_live_min_move_m: Within(0.0, 10.0),
     })?;
     Ok(())
 }

@@ -200,6 +200,8 @@ pub struct Pipeline {
     /// After [`Pipeline::finish_loops`]: the optimised trajectory and the
     /// maps redrawn at it, which the outputs then hold.
     closed: Option<Closed>,
+    /// Where the live maps are ([`Pipeline::live_frame`]).
+    live_frame: Pose2,
 }
 
 /// Both maps redrawn at the optimised poses and the corrections that make
@@ -227,6 +229,7 @@ impl Pipeline {
         Pipeline {
             loops,
             closed: None,
+            live_frame: Pose2::IDENTITY,
             matcher: ScanMatcher::new(config.matcher.clone()),
             mapper: Mapper::new(config.mapper.clone()),
             config,
@@ -322,6 +325,7 @@ impl Pipeline {
         if let Some(l) = &mut self.loops {
             l.on_scan(stamp, m.pose, &m.information, scan);
         }
+        self.adopt_live_redraw();
         let poor = m.status == MatchStatus::Poor || flag_poor;
         self.poor += u64::from(poor);
         debug!(
@@ -492,6 +496,81 @@ impl Pipeline {
         if let Some(mapper) = mapper {
             self.set_closed(mapper);
         }
+    }
+
+    /// While running with the back end inline: once its latest solve has
+    /// moved a node far enough from where the live maps drew it
+    /// ([`crate::loops::LoopsConfig::redraw_live_min_move_m`]), both live
+    /// maps are redrawn from the kept scans and sweeps at the optimised
+    /// poses, in the frontend's frame ([`crate::loops::Backend::redraw_live`]),
+    /// and take the old ones' place (the next changes taken hold the whole
+    /// of both, for the writer's and the planner's mirrors). True when it
+    /// redrew. Not after a resume from pictures without a graph
+    /// (the loaded maps have no scans to redraw them from).
+    pub fn redraw_live(&mut self) -> bool {
+        let Some(mapper_cfg) = self.live_redraw_config() else {
+            return false;
+        };
+        let Some((redrawn, _, frame)) = self
+            .loops
+            .as_mut()
+            .and_then(|l| l.backend_mut())
+            .and_then(|b| b.redraw_live(&mapper_cfg))
+        else {
+            return false;
+        };
+        self.mapper.adopt(redrawn);
+        self.live_frame = frame;
+        info!("live maps redrawn at the optimised poses");
+        true
+    }
+
+    /// The mapping core's settings for redrawing the live maps, `None` when
+    /// they are not to be redrawn: no loop closure, or a resume from
+    /// pictures without a graph (the loaded maps have no scans to redraw
+    /// them from).
+    /// Where the live maps are: the optimised frame's point p lies at
+    /// this ∘ p in them (identity until a live redraw,
+    /// [`redraw_live`](Self::redraw_live)).
+    pub fn live_frame(&self) -> Pose2 {
+        self.live_frame
+    }
+
+    /// [`live_frame`](Self::live_frame) for the
+    /// [`output_mapper`](Self::output_mapper)'s maps: identity once the
+    /// maps were redrawn at the optimised poses.
+    pub fn output_frame(&self) -> Pose2 {
+        if self.closed.is_some() {
+            Pose2::IDENTITY
+        } else {
+            self.live_frame
+        }
+    }
+
+    pub fn live_redraw_config(&self) -> Option<MapperConfig> {
+        let l = self.loops.as_ref()?;
+        (self.loaded_poses <= l.restored_scans()).then(|| self.config.mapper.clone())
+    }
+
+    /// Takes a remote back end's redraw of the live maps, if one came
+    /// ([`LoopFront::take_live_redraw`]), and draws on it what it lacks.
+    fn adopt_live_redraw(&mut self) {
+        let Some((redrawn, frame, rest)) = self.loops.as_mut().and_then(|l| l.take_live_redraw())
+        else {
+            return;
+        };
+        self.mapper.adopt(redrawn);
+        self.live_frame = frame;
+        for (scan, pose, sweeps) in &rest {
+            self.mapper.integrate_laser(scan, pose);
+            for sweep in sweeps {
+                self.mapper.integrate_sonar(sweep, pose, Some(scan));
+            }
+        }
+        info!(
+            drawn_after = rest.len(),
+            "live maps redrawn at the optimised poses"
+        );
     }
 
     /// Copies of the outputs made by [`finish_loops`](Self::finish_loops):

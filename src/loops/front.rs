@@ -27,6 +27,7 @@ use super::{
 };
 use crate::hal::latest::LatestReceiver;
 use crate::hal::sample::{LaserScan, Pose2, SonarSweep, Stamp};
+use crate::mapping::Mapper;
 
 /// What the mapping thread hands the back end.
 #[derive(Clone, Debug)]
@@ -55,8 +56,35 @@ pub enum Link {
         solutions: LatestReceiver<Solution>,
         stats: Receiver<LoopStats>,
         last_stats: Box<LoopStats>,
+        /// Live maps the back end redrew ([`Backend::redraw_live`]).
+        redraws: LatestReceiver<LiveRedraw>,
     },
 }
+
+/// Both live maps redrawn by a remote back end, holding its first `nodes`
+/// nodes.
+pub struct LiveRedraw {
+    pub mapper: Mapper,
+    pub nodes: usize,
+    /// Where the maps are: the optimised frame's p is drawn at frame ∘ p.
+    pub frame: Pose2,
+}
+
+/// A node's scan and kept sweeps, kept by the frontend a while so that a
+/// remote back end's redraw, made before they reached it, can be completed.
+struct RecentNode {
+    k: usize,
+    scan: Arc<KeptScan>,
+    sweeps: Vec<Arc<KeptReadings>>,
+}
+
+/// Nodes the frontend keeps for completing a redraw (a remote back end
+/// lags by a few at most).
+const RECENT_NODES: usize = 256;
+
+/// What a redraw of the live maps needs drawn on top: scans at their
+/// online poses, each with its sweeps.
+pub type Completion = Vec<(LaserScan, Pose2, Vec<SonarSweep>)>;
 
 /// The frontend's loop-closure state.
 pub struct LoopFront {
@@ -86,6 +114,8 @@ pub struct LoopFront {
     layout: Layout,
     /// Nodes lost because the back end's thread had gone.
     pub lost_nodes: u64,
+    /// The latest nodes, with a remote back end ([`RECENT_NODES`]).
+    recent: std::collections::VecDeque<RecentNode>,
 }
 
 impl LoopFront {
@@ -105,6 +135,7 @@ impl LoopFront {
             step_on_scan: true,
             layout: Layout::default(),
             lost_nodes: 0,
+            recent: std::collections::VecDeque::new(),
         }
     }
 
@@ -302,6 +333,14 @@ impl LoopFront {
                     }
                 }
                 Link::Remote { tx, .. } => {
+                    if self.recent.len() >= RECENT_NODES {
+                        self.recent.pop_front();
+                    }
+                    self.recent.push_back(RecentNode {
+                        k,
+                        scan: scan.clone(),
+                        sweeps: Vec::new(),
+                    });
                     let msg = ToBackend::Node {
                         stamp,
                         online,
@@ -376,6 +415,9 @@ impl LoopFront {
         match &mut self.link {
             Link::Inline(b) => b.add_kept_sweep(kept),
             Link::Remote { tx, .. } => {
+                if let Some(r) = self.recent.back_mut().filter(|r| r.k == node) {
+                    r.sweeps.push(kept.sweep.clone());
+                }
                 let _ = tx.send(ToBackend::Sweep(kept));
             }
         }
@@ -400,6 +442,34 @@ impl LoopFront {
                 **last_stats = s;
             }
         }
+    }
+
+    /// A remote back end's newest redraw of the live maps, if one came,
+    /// with what it lacks: the scans and sweeps of the nodes it had not
+    /// had yet, at their online poses (the frame the redraw is in).
+    pub fn take_live_redraw(&mut self) -> Option<(Mapper, Pose2, Completion)> {
+        let Link::Remote { redraws, .. } = &mut self.link else {
+            return None;
+        };
+        let r = redraws.take()?;
+        if self.recent.front().is_some_and(|n| n.k > r.nodes) {
+            tracing::warn!(
+                drawn = r.nodes,
+                first_kept = self.recent.front().map_or(0, |n| n.k),
+                "the live maps' redraw lags more nodes than are kept: some are not drawn again"
+            );
+        }
+        let rest = self
+            .recent
+            .iter()
+            .filter(|n| n.k >= r.nodes)
+            .filter_map(|n| {
+                let online = *self.node_online.get(n.k)?;
+                let sweeps = n.sweeps.iter().map(|s| s.sweep()).collect();
+                Some((n.scan.scan(), online, sweeps))
+            })
+            .collect();
+        Some((r.mapper, r.frame, rest))
     }
 
     /// Installs a solution (the final one of a remote back end).

@@ -178,6 +178,13 @@ pub struct LoopsConfig {
     /// turned `redraw_min_turn_deg`) since it was drawn.
     pub redraw_min_move_m: f64,
     pub redraw_min_turn_deg: f64,
+    /// While running, redraw the live maps (the ones the planner and the
+    /// fused map's users read) from scratch once a solve has moved a node
+    /// this far from where they drew it (`sim` and `run`; a replay
+    /// redraws at the end only). Off by default: measured on the 100 m
+    /// floor it has not paid yet (`docs/loops.md`).
+    pub redraw_live: bool,
+    pub redraw_live_min_move_m: f64,
 }
 
 impl Default for LoopsConfig {
@@ -236,6 +243,8 @@ impl Default for LoopsConfig {
             max_sweeps_per_node: 8,
             redraw_min_move_m: 0.025,
             redraw_min_turn_deg: 0.2,
+            redraw_live: false,
+            redraw_live_min_move_m: 0.1,
         }
     }
 }
@@ -273,6 +282,8 @@ pub struct LoopStats {
     /// Full redraws of both maps and their total time.
     pub redraws: u64,
     pub redraw_ms_total: f64,
+    /// Of `redraws`, those of the live maps while running.
+    pub live_redraws: u64,
     /// How far the last optimisation moved the newest node, metres.
     pub last_correction_m: f64,
     /// Sweeps past `max_sweeps_per_node`, not kept.
@@ -360,6 +371,9 @@ pub struct Backend {
     stats: LoopStats,
     /// Poses each node was drawn at in the redrawn maps.
     drawn: Vec<Pose2>,
+    /// Poses each node was drawn at in the live maps (its online pose, or
+    /// where the last live redraw put it).
+    live: Vec<Pose2>,
     redrawn: Option<Mapper>,
     /// Records already drawn into `redrawn`.
     drawn_records: usize,
@@ -393,6 +407,7 @@ impl Backend {
             generation: 0,
             stats: LoopStats::default(),
             drawn: Vec::new(),
+            live: Vec::new(),
             redrawn: None,
             drawn_records: 0,
         }
@@ -649,6 +664,11 @@ impl Backend {
     /// optimisation if a loop was accepted. Returns the new solution, if
     /// the poses changed.
     pub fn step(&mut self) -> Option<Solution> {
+        // The nodes that came since the last step were drawn live at
+        // their estimates, which only a solve changes.
+        let n = self.live.len();
+        self.live
+            .extend(self.nodes.iter().skip(n).map(|node| node.online));
         while let Some(k) = self.queue.pop_front() {
             let t0 = Instant::now();
             self.search_node(k);
@@ -1160,6 +1180,67 @@ impl Backend {
             .get_or_insert_with(|| Mapper::new(mapper.clone()))
     }
 
+    /// Both maps drawn from scratch from every kept scan and sweep, to take
+    /// the place of the live maps, when the latest solve has moved a node
+    /// farther than [`LoopsConfig::redraw_live_min_move_m`] from where the
+    /// live maps drew it; `None` otherwise (or with
+    /// [`LoopsConfig::redraw_live`] off, or no node). The live maps are in
+    /// the frontend's own (online) frame, which the matcher and the planner
+    /// go on working in: the nodes are drawn at their optimised poses moved
+    /// as a whole so that the newest lands on its online pose (the loops
+    /// closed, the robot where it believes it is). Returns the maps, the
+    /// nodes they hold and that move (the optimised frame's p is drawn at
+    /// move ∘ p).
+    pub fn redraw_live(&mut self, mapper: &MapperConfig) -> Option<(Mapper, usize, Pose2)> {
+        if !self.cfg.redraw_live {
+            return None;
+        }
+        let (last, newest) = (self.nodes.last()?, self.estimates.last()?);
+        let to_online = last.online.compose(&newest.inverse());
+        let mv = self.cfg.redraw_live_min_move_m;
+        let moved = self.live.iter().zip(&self.estimates).any(|(d, e)| {
+            let e = to_online.compose(e);
+            (d.x_m - e.x_m).hypot(d.y_m - e.y_m) > mv
+        });
+        if !moved {
+            return None;
+        }
+        let t0 = Instant::now();
+        let at: Vec<Pose2> = self
+            .estimates
+            .iter()
+            .map(|e| to_online.compose(e))
+            .collect();
+        let mut drawn = Mapper::new(mapper.clone());
+        let mut scan: Option<(usize, LaserScan)> = None;
+        let nodes = &self.nodes;
+        let scan_of = |last: Option<(usize, LaserScan)>, k: usize| match last {
+            Some((n, s)) if n == k => s,
+            _ => nodes[k].scan.scan(),
+        };
+        for r in &self.records {
+            match *r {
+                Record::Node(k) => {
+                    let s = scan_of(scan.take(), k);
+                    drawn.integrate_laser(&s, &at[k]);
+                    scan = Some((k, s));
+                }
+                Record::Sweep(i) => {
+                    let sw = &self.sweeps[i];
+                    let n = sw.node;
+                    let s = scan_of(scan.take(), n);
+                    drawn.integrate_sonar(&sw.sweep.sweep(), &at[n], Some(&s));
+                    scan = Some((n, s));
+                }
+            }
+        }
+        self.stats.redraws += 1;
+        self.stats.live_redraws += 1;
+        self.stats.redraw_ms_total += t0.elapsed().as_secs_f64() * 1e3;
+        self.live = at;
+        Some((drawn, self.nodes.len(), to_online))
+    }
+
     /// The maps as last redrawn.
     pub fn redrawn(&self) -> Option<&Mapper> {
         self.redrawn.as_ref()
@@ -1364,6 +1445,173 @@ mod tests {
             robust: true,
         });
         assert!(f.step_inline(), "solved");
+    }
+
+    /// Share of `grid`'s occupied cells within 0.1 m of a wall of `w`
+    /// seen through `frame` (world point p lies at frame ∘ p in the map).
+    fn precision(grid: &crate::mapping::OccupancyGrid, w: &[Seg], frame: &Pose2) -> f64 {
+        let cell = grid.cell_size_m();
+        let (mut near, mut all) = (0usize, 0usize);
+        let back = frame.inverse();
+        grid.for_each_known(|c, _| {
+            if grid.occupancy(c) != crate::mapping::Occupancy::Occupied {
+                return;
+            }
+            all += 1;
+            let (x, y) = back.transform_point(
+                (f64::from(c.ix) + 0.5) * cell,
+                (f64::from(c.iy) + 0.5) * cell,
+            );
+            let d = w
+                .iter()
+                .map(|s| {
+                    let (dx, dy) = (s.b.0 - s.a.0, s.b.1 - s.a.1);
+                    let t = (((x - s.a.0) * dx + (y - s.a.1) * dy) / (dx * dx + dy * dy))
+                        .clamp(0.0, 1.0);
+                    (x - s.a.0 - t * dx).hypot(y - s.a.1 - t * dy)
+                })
+                .fold(f64::INFINITY, f64::min);
+            near += usize::from(d <= 0.1);
+        });
+        near as f64 / all.max(1) as f64
+    }
+
+    #[test]
+    fn a_live_redraw_closes_the_drifted_map_in_the_frame_the_robot_is_in() {
+        let cfg = LoopsConfig {
+            enabled: true,
+            redraw_live: true,
+            ..LoopsConfig::default()
+        };
+        let w = world();
+        let mut f = front(&cfg);
+        // The frontend drifts: its pose turns away from the truth by 0.03°
+        // and slides 2 mm a step, while the scans are the true ones.
+        let drift = |i: usize| Pose2::new(0.0, 0.002 * i as f64, 0.03_f64.to_radians() * i as f64);
+        let online_of = |i: usize| drift(i).compose(&pose(i));
+        for i in 0..120 {
+            let (truth, online) = (pose(i), online_of(i));
+            let stamp = Stamp(i as i64 * 100_000_000);
+            let scan = scan_with(&w, &truth, Pose2::IDENTITY, 8.0, stamp, |_, t| {
+                if t < 8.0 {
+                    (t as f32, BeamStatus::Valid)
+                } else {
+                    (8.0, BeamStatus::NoReturn)
+                }
+            });
+            let info = Matrix3::from_diagonal(&Vector3::new(400.0, 900.0, 2500.0));
+            f.on_scan(stamp, online, &info, &scan);
+        }
+        let mc = MapperConfig::default();
+        let b = f.backend_mut().expect("inline");
+        b.step();
+        assert!(b.redraw_live(&mc).is_none(), "no solve, nothing moved");
+        // The online map, every node at its online pose (the frame of the
+        // newest node's online pose).
+        let nodes = b.node_count();
+        let steps: Vec<usize> = b
+            .nodes
+            .iter()
+            .map(|n| (n.stamp.0 / 100_000_000) as usize)
+            .collect();
+        let step_of = |k: usize| steps[k];
+        let mut online_map = Mapper::new(mc.clone());
+        for k in 0..nodes {
+            online_map.integrate_laser(&b.nodes[k].scan.scan(), &b.nodes[k].online);
+        }
+        // Loops with the true relative poses from the first node to every
+        // third one (the robot sees the whole room from everywhere), held
+        // far more firmly than the drifted chain: the solve puts every
+        // node near the truth, up to one motion of the whole.
+        let last = nodes - 1;
+        for (from, to) in (4..nodes).step_by(3).map(|k| (1, k)) {
+            let z = pose(step_of(from)).between(&pose(step_of(to)));
+            b.accept(Edge {
+                from,
+                to,
+                z,
+                information: Matrix3::from_diagonal(&Vector3::new(1e6, 1e6, 1e7)),
+                kind: EdgeKind::Loop,
+                robust: true,
+            });
+        }
+        assert!(f.step_inline(), "solved");
+        let b = f.backend_mut().expect("inline");
+        let (m, drawn, _) = b.redraw_live(&mc).expect("the solve moved nodes");
+        assert_eq!(drawn, nodes);
+        assert_eq!(b.stats().live_redraws, 1);
+        assert!(b.redraw_live(&mc).is_none(), "drawn where they are now");
+        // Both maps are in the frame where the newest node sits at its
+        // online pose: the world seen through online ∘ truth⁻¹ there.
+        let i_last = step_of(last);
+        let frame = online_of(i_last).compose(&pose(i_last).inverse());
+        let before = precision(online_map.laser_map(), &w, &frame);
+        let after = precision(m.laser_map(), &w, &frame);
+        let fused = precision(m.fused_map(), &w, &frame);
+        assert!(
+            before < 0.8,
+            "the drift doubles the online map's walls: {before}"
+        );
+        assert!(after > 0.95, "redrawn {after} (online {before})");
+        assert!(fused > 0.95, "m_f redrawn {fused}");
+    }
+
+    #[test]
+    fn a_remote_redraw_comes_with_the_nodes_it_lacked_at_their_online_poses() {
+        let cfg = LoopsConfig {
+            enabled: true,
+            ..LoopsConfig::default()
+        };
+        let (tx, rx) = crossbeam_channel::unbounded::<super::front::ToBackend>();
+        let (_sol_tx, sol_rx) = crate::hal::latest::latest::<Solution>();
+        let (_stats_tx, stats_rx) = crossbeam_channel::bounded::<LoopStats>(1);
+        let (redraw_tx, redraw_rx) = crate::hal::latest::latest::<super::front::LiveRedraw>();
+        let mut f = LoopFront::new(
+            cfg.clone(),
+            Link::Remote {
+                tx,
+                solutions: sol_rx,
+                stats: stats_rx,
+                last_stats: Box::default(),
+                redraws: redraw_rx,
+            },
+        );
+        let w = world();
+        drive(&mut f, &w, 0..60);
+        // What the back end got: every node, with its sweeps.
+        let mut nodes = Vec::new();
+        let mut sweep_nodes = Vec::new();
+        for m in rx.try_iter() {
+            match m {
+                super::front::ToBackend::Node { online, .. } => nodes.push(online),
+                super::front::ToBackend::Sweep(s) => sweep_nodes.push(s.node),
+            }
+        }
+        assert!(nodes.len() > 14, "{} nodes", nodes.len());
+        assert!(f.take_live_redraw().is_none(), "nothing redrawn yet");
+        // A redraw of the first nodes but the last two.
+        let drawn = nodes.len() - 2;
+        redraw_tx.send(super::front::LiveRedraw {
+            mapper: Mapper::new(MapperConfig::default()),
+            nodes: drawn,
+            frame: Pose2::new(0.5, -0.2, 0.1),
+        });
+        let (_, frame, rest) = f.take_live_redraw().expect("sent");
+        assert_eq!(frame, Pose2::new(0.5, -0.2, 0.1));
+        assert_eq!(rest.len(), 2, "the two nodes it lacked");
+        for (k, (scan, pose, _)) in rest.iter().enumerate() {
+            assert_eq!(*pose, nodes[drawn + k], "at its online pose");
+            assert!(!scan.ranges_m.is_empty());
+        }
+        for (k, (_, _, s)) in rest.iter().enumerate() {
+            let sent = sweep_nodes.iter().filter(|&&n| n == drawn + k).count();
+            assert_eq!(s.len(), sent, "node {}: its sweeps", drawn + k);
+        }
+        assert!(
+            rest.iter().any(|(_, _, s)| !s.is_empty()),
+            "the last nodes have sweeps"
+        );
+        assert!(f.take_live_redraw().is_none(), "taken once");
     }
 
     #[test]

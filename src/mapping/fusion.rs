@@ -486,6 +486,17 @@ impl Mapper {
         &self.config
     }
 
+    /// Becomes `redrawn` (both maps and what goes with them, drawn again
+    /// at corrected poses), keeping this run's counts; the next changes
+    /// taken hold the whole of both maps, tiles only the old maps had as
+    /// unknown.
+    pub fn adopt(&mut self, mut redrawn: Mapper) {
+        redrawn.laser_map.supersede(&self.laser_map);
+        redrawn.fused_map.supersede(&self.fused_map);
+        redrawn.stats = std::mem::take(&mut self.stats);
+        *self = redrawn;
+    }
+
     /// m_l: laser only (what scan matching uses).
     pub fn laser_map(&self) -> &OccupancyGrid {
         &self.laser_map

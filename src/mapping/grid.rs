@@ -459,6 +459,20 @@ impl OccupancyGrid {
         self.forget_changes();
     }
 
+    /// Takes the place of `old` for whoever mirrors it (a map redrawn at
+    /// corrected poses replacing the live one): every tile `old` stores is
+    /// stored here too (unknown where this grid has nothing), and every
+    /// tile counts as changed for the next [`take_changes`](Self::take_changes),
+    /// so a mirror brought up to date holds this grid exactly.
+    pub fn supersede(&mut self, old: &OccupancyGrid) {
+        for &(tx, ty) in &old.coords {
+            self.tile_for_write(tx, ty);
+        }
+        for t in 0..self.coords.len() {
+            self.mark(t);
+        }
+    }
+
     fn forget_changes(&mut self) {
         for &t in &self.dirty_list {
             if let Some(d) = self.dirty.get_mut(t as usize) {

@@ -181,13 +181,31 @@ impl ReachableSpace {
     /// The share (0..1) of the truth that `fused` classes as free; 0 for an
     /// empty truth or a map of another cell size.
     pub fn known_free_share(&self, fused: &OccupancyGrid) -> f64 {
+        self.known_free_share_in(fused, &Pose2::IDENTITY)
+    }
+
+    /// [`known_free_share`](Self::known_free_share) of a map in another
+    /// frame: the truth's point p lies at `frame` ∘ p in `fused` (live maps
+    /// redrawn in the frontend's frame, `docs/loops.md`).
+    pub fn known_free_share_in(&self, fused: &OccupancyGrid, frame: &Pose2) -> f64 {
         if self.is_empty() || (fused.cell_size_m() - self.cell_m).abs() > 1e-9 {
             return 0.0;
         }
-        let n = self
-            .cells()
-            .filter(|&c| fused.occupancy(c) == Occupancy::Free)
-            .count();
+        let n = if *frame == Pose2::IDENTITY {
+            self.cells()
+                .filter(|&c| fused.occupancy(c) == Occupancy::Free)
+                .count()
+        } else {
+            self.cells()
+                .filter(|&c| {
+                    let (x, y) = frame.transform_point(
+                        (f64::from(c.ix) + 0.5) * self.cell_m,
+                        (f64::from(c.iy) + 0.5) * self.cell_m,
+                    );
+                    fused.occupancy(fused.cell_of(x, y)) == Occupancy::Free
+                })
+                .count()
+        };
         n as f64 / self.count as f64
     }
 }
@@ -351,8 +369,8 @@ impl CoverageTrack {
     }
 
     /// One look at the map `t_s` seconds into the run.
-    pub fn sample(&mut self, t_s: f64, fused: &OccupancyGrid) {
-        let pct = 100.0 * self.space.known_free_share(fused);
+    pub fn sample(&mut self, t_s: f64, fused: &OccupancyGrid, frame: &Pose2) {
+        let pct = 100.0 * self.space.known_free_share_in(fused, frame);
         let r = &mut self.report;
         for (mark, slot) in [
             (50.0, &mut r.t50_s),
@@ -448,16 +466,16 @@ mod tests {
         let cells: Vec<CellIndex> = s.cells().collect();
         let mut t = CoverageTrack::new(s);
         let mut g = OccupancyGrid::new(&GridParams::default());
-        t.sample(0.0, &g);
+        t.sample(0.0, &g, &Pose2::IDENTITY);
         let half = cells.len() * 6 / 10;
         for c in &cells[..half] {
             g.add_log_odds(*c, -3.0);
         }
-        t.sample(1.0, &g);
+        t.sample(1.0, &g, &Pose2::IDENTITY);
         for c in &cells[half..] {
             g.add_log_odds(*c, -3.0);
         }
-        t.sample(2.5, &g);
+        t.sample(2.5, &g, &Pose2::IDENTITY);
         let r = t.report();
         assert_eq!(r.t50_s, Some(1.0));
         assert_eq!(r.t90_s, Some(2.5));

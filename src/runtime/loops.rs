@@ -20,8 +20,9 @@ use crossbeam_channel::{bounded, unbounded, Receiver, RecvTimeoutError, Sender};
 use tracing::{info, warn};
 
 use crate::hal::latest::{latest, LatestSender};
-use crate::loops::front::{Link, ToBackend};
+use crate::loops::front::{Link, LiveRedraw, ToBackend};
 use crate::loops::{Backend, LoopStats, Solution};
+use crate::mapping::MapperConfig;
 use crate::pipeline::Pipeline;
 
 /// The running thread.
@@ -32,24 +33,40 @@ pub struct LoopThread {
 /// Moves `pipeline`'s inline back end onto its own thread. `None` without
 /// loop closure.
 pub fn spawn(pipeline: &mut Pipeline) -> anyhow::Result<Option<LoopThread>> {
+    // Resumed from pictures without a graph: the loaded maps have no
+    // scans to redraw them from.
+    let mapper_cfg = pipeline.live_redraw_config();
     let Some(front) = pipeline.loops_mut() else {
         return Ok(None);
     };
     let (tx, rx) = unbounded::<ToBackend>();
     let (sol_tx, sol_rx) = latest::<Solution>();
     let (stats_tx, stats_rx) = bounded::<LoopStats>(1);
+    let (redraw_tx, redraw_rx) = latest::<LiveRedraw>();
     let remote = Link::Remote {
         tx,
         solutions: sol_rx,
         stats: stats_rx,
         last_stats: Box::default(),
+        redraws: redraw_rx,
     };
     let Some(backend) = front.replace_link(remote) else {
         return Ok(None);
     };
     let handle = thread::Builder::new()
         .name("fusemap-loops".into())
-        .spawn(move || serve(backend, rx, sol_tx, stats_tx))
+        .spawn(move || {
+            serve(
+                backend,
+                rx,
+                Replies {
+                    solutions: sol_tx,
+                    stats: stats_tx,
+                    redraws: redraw_tx,
+                    mapper: mapper_cfg,
+                },
+            )
+        })
         .context("starting the loop-closure thread")?;
     Ok(Some(LoopThread { handle }))
 }
@@ -65,8 +82,11 @@ pub fn defer(pipeline: &mut Pipeline) {
 /// Simulated time: the searches and the solve waiting since the last
 /// tick, outside the tick (so its timing is the frontend's alone).
 pub fn step_simulated(pipeline: &mut Pipeline) {
-    if let Some(front) = pipeline.loops_mut() {
-        front.step_inline();
+    let solved = pipeline
+        .loops_mut()
+        .is_some_and(|front| front.step_inline());
+    if solved {
+        pipeline.redraw_live();
     }
 }
 
@@ -93,12 +113,17 @@ pub fn rejoin(pipeline: &mut Pipeline, t: Option<LoopThread>) {
     }
 }
 
-fn serve(
-    mut backend: Backend,
-    rx: Receiver<ToBackend>,
+/// Where the thread's results go.
+struct Replies {
     solutions: LatestSender<Solution>,
     stats: Sender<LoopStats>,
-) -> Backend {
+    redraws: LatestSender<LiveRedraw>,
+    /// The mapping core's settings for redrawing the live maps; `None`
+    /// when they are not to be redrawn.
+    mapper: Option<MapperConfig>,
+}
+
+fn serve(mut backend: Backend, rx: Receiver<ToBackend>, out: Replies) -> Backend {
     loop {
         // Take everything that is there, then work; wait when idle.
         let first = match rx.recv_timeout(Duration::from_millis(200)) {
@@ -110,9 +135,18 @@ fn serve(
             take(&mut backend, m);
         }
         if let Some(s) = backend.step() {
-            solutions.send(s);
+            out.solutions.send(s);
+            if let Some((mapper, nodes, frame)) =
+                out.mapper.as_ref().and_then(|cfg| backend.redraw_live(cfg))
+            {
+                out.redraws.send(LiveRedraw {
+                    mapper,
+                    nodes,
+                    frame,
+                });
+            }
         }
-        let _ = stats.try_send(backend.stats());
+        let _ = out.stats.try_send(backend.stats());
     }
     for m in rx.try_iter() {
         take(&mut backend, m);

@@ -435,7 +435,8 @@ impl Observer for WorldObserver {
         if now >= due {
             self.next_coverage = Some(due.plus(COVERAGE_PERIOD).max(now));
             let t = self.t0.map_or(0.0, |t0| now.secs_since(t0));
-            self.coverage.sample(t, pipeline.mapper().fused_map());
+            self.coverage
+                .sample(t, pipeline.mapper().fused_map(), &pipeline.live_frame());
         }
     }
 
@@ -443,9 +444,14 @@ impl Observer for WorldObserver {
         self.write_truth();
         // The last look at the map: the run's final coverage.
         let mut coverage = self.coverage.clone();
+        // The maps written: redrawn at the optimised poses when loops
+        // moved any (the optimised frame is the truth's, anchored at the
+        // start), else the live ones.
+        let out = pipeline.output_mapper();
         coverage.sample(
             self.t0.map_or(0.0, |t0| self.last.secs_since(t0)),
-            pipeline.mapper().fused_map(),
+            out.fused_map(),
+            &pipeline.output_frame(),
         );
         let end = self.base.true_pose();
         let speed = self.base.state().device.true_velocity;
@@ -471,15 +477,15 @@ impl Observer for WorldObserver {
             poses_compared: err.n,
             collisions: self.collisions,
             true_wall_distance: self.true_wall.report(),
-            coverage: coverage.final_report(pipeline.mapper().fused_map()),
+            coverage: coverage.final_report(out.fused_map()),
             end_distance_from_start_m: (end.x_m - self.start.x_m).hypot(end.y_m - self.start.y_m),
             end_speed_mps: speed.v_mps.abs(),
             end_turn_radps: speed.omega_radps.abs(),
             maps: score_maps(
                 self.world.world(),
                 &truth,
-                pipeline.mapper().laser_map(),
-                pipeline.mapper().fused_map(),
+                out.laser_map(),
+                out.fused_map(),
                 self.score.clone(),
             ),
         })
