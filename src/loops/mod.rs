@@ -379,6 +379,39 @@ pub struct Backend {
     drawn_records: usize,
 }
 
+/// Draws `records` (nodes' scans and their sweeps, in the order they came)
+/// into `mapper`, node k at `poses[k]`.
+fn draw_records(
+    mapper: &mut Mapper,
+    nodes: &[Node],
+    sweeps: &[KeptSweep],
+    records: &[Record],
+    poses: &[Pose2],
+) {
+    // The scan of the node last drawn (its sweeps follow it), as it came.
+    let mut scan: Option<(usize, LaserScan)> = None;
+    let scan_of = |last: Option<(usize, LaserScan)>, k: usize| match last {
+        Some((n, s)) if n == k => s,
+        _ => nodes[k].scan.scan(),
+    };
+    for r in records {
+        match *r {
+            Record::Node(k) => {
+                let s = scan_of(scan.take(), k);
+                mapper.integrate_laser(&s, &poses[k]);
+                scan = Some((k, s));
+            }
+            Record::Sweep(i) => {
+                let sw = &sweeps[i];
+                let n = sw.node;
+                let s = scan_of(scan.take(), n);
+                mapper.integrate_sonar(&sw.sweep.sweep(), &poses[n], Some(&s));
+                scan = Some((n, s));
+            }
+        }
+    }
+}
+
 /// Reach of the local map a loop is refined in, metres (beams beyond it
 /// are left out of the map, not the scan).
 const LOOP_MAP_REACH_M: f64 = 15.0;
@@ -1212,28 +1245,7 @@ impl Backend {
             .map(|e| to_online.compose(e))
             .collect();
         let mut drawn = Mapper::new(mapper.clone());
-        let mut scan: Option<(usize, LaserScan)> = None;
-        let nodes = &self.nodes;
-        let scan_of = |last: Option<(usize, LaserScan)>, k: usize| match last {
-            Some((n, s)) if n == k => s,
-            _ => nodes[k].scan.scan(),
-        };
-        for r in &self.records {
-            match *r {
-                Record::Node(k) => {
-                    let s = scan_of(scan.take(), k);
-                    drawn.integrate_laser(&s, &at[k]);
-                    scan = Some((k, s));
-                }
-                Record::Sweep(i) => {
-                    let sw = &self.sweeps[i];
-                    let n = sw.node;
-                    let s = scan_of(scan.take(), n);
-                    drawn.integrate_sonar(&sw.sweep.sweep(), &at[n], Some(&s));
-                    scan = Some((n, s));
-                }
-            }
-        }
+        draw_records(&mut drawn, &self.nodes, &self.sweeps, &self.records, &at);
         self.stats.redraws += 1;
         self.stats.live_redraws += 1;
         self.stats.redraw_ms_total += t0.elapsed().as_secs_f64() * 1e3;
@@ -1257,30 +1269,12 @@ impl Backend {
         let Some(mapper) = self.redrawn.as_mut() else {
             return;
         };
-        // The scan of the node last drawn (its sweeps follow it), as it
-        // came.
-        let mut scan: Option<(usize, LaserScan)> = None;
-        let nodes = &self.nodes;
-        let scan_of = |last: Option<(usize, LaserScan)>, k: usize| match last {
-            Some((n, s)) if n == k => s,
-            _ => nodes[k].scan.scan(),
-        };
-        for r in &self.records[first..] {
-            match *r {
-                Record::Node(k) => {
-                    let s = scan_of(scan.take(), k);
-                    mapper.integrate_laser(&s, &self.estimates[k]);
-                    scan = Some((k, s));
-                    if self.drawn.len() == k {
-                        self.drawn.push(self.estimates[k]);
-                    }
-                }
-                Record::Sweep(i) => {
-                    let sw = &self.sweeps[i];
-                    let n = sw.node;
-                    let s = scan_of(scan.take(), n);
-                    mapper.integrate_sonar(&sw.sweep.sweep(), &self.estimates[n], Some(&s));
-                    scan = Some((n, s));
+        let records = self.records.get(first..).unwrap_or_default();
+        draw_records(mapper, &self.nodes, &self.sweeps, records, &self.estimates);
+        for r in records {
+            if let Record::Node(k) = *r {
+                if self.drawn.len() == k {
+                    self.drawn.push(self.estimates[k]);
                 }
             }
         }
@@ -1409,19 +1403,24 @@ mod tests {
         f
     }
 
+    /// The scan of `w` from `at` (8 m, no return beyond).
+    fn scan_at(w: &[Seg], at: &Pose2, stamp: Stamp) -> LaserScan {
+        scan_with(w, at, Pose2::IDENTITY, 8.0, stamp, |_, t| {
+            if t < 8.0 {
+                (t as f32, BeamStatus::Valid)
+            } else {
+                (8.0, BeamStatus::NoReturn)
+            }
+        })
+    }
+
     /// Steps `range` of the path into `f`: a scan each, a sweep every
     /// third.
     fn drive(f: &mut LoopFront, w: &[Seg], range: std::ops::Range<usize>) {
         for i in range {
             let p = pose(i);
             let stamp = Stamp(i as i64 * 100_000_000);
-            let scan = scan_with(w, &p, Pose2::IDENTITY, 8.0, stamp, |_, t| {
-                if t < 8.0 {
-                    (t as f32, BeamStatus::Valid)
-                } else {
-                    (8.0, BeamStatus::NoReturn)
-                }
-            });
+            let scan = scan_at(w, &p, stamp);
             let info = Matrix3::from_diagonal(&Vector3::new(400.0, 900.0, 2500.0));
             f.on_scan(stamp, p, &info, &scan);
             if i % 3 == 0 {
@@ -1492,13 +1491,7 @@ mod tests {
         for i in 0..120 {
             let (truth, online) = (pose(i), online_of(i));
             let stamp = Stamp(i as i64 * 100_000_000);
-            let scan = scan_with(&w, &truth, Pose2::IDENTITY, 8.0, stamp, |_, t| {
-                if t < 8.0 {
-                    (t as f32, BeamStatus::Valid)
-                } else {
-                    (8.0, BeamStatus::NoReturn)
-                }
-            });
+            let scan = scan_at(&w, &truth, stamp);
             let info = Matrix3::from_diagonal(&Vector3::new(400.0, 900.0, 2500.0));
             f.on_scan(stamp, online, &info, &scan);
         }
