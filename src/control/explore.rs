@@ -313,6 +313,9 @@ pub struct ExploreStats {
     pub plans: u64,
     /// Goals chosen (a goal is a frontier target, or home).
     pub goals: u64,
+    /// Goals left for another and taken up again soon after (their clock
+    /// kept: see `Explorer::track`); not counted in `goals`.
+    pub goals_resumed: u64,
     /// Targets given up: no progress, stuck, or still unknown on arrival.
     pub given_up: u64,
     pub given_up_no_progress: u64,
@@ -376,6 +379,12 @@ pub struct Explorer {
     stuck_seen: u64,
     t0: Option<Stamp>,
     stats: ExploreStats,
+    /// Where the targets of the last plan's tour were: see
+    /// [`Explorer::choose`].
+    last_tour: Vec<(f64, f64)>,
+    /// Goals left for another (not given up), each with when it was left:
+    /// see [`Explorer::track`].
+    left: Vec<(Goal, Stamp)>,
 }
 
 impl Explorer {
@@ -392,6 +401,8 @@ impl Explorer {
             stuck_seen: 0,
             t0: None,
             stats: ExploreStats::default(),
+            last_tour: Vec::new(),
+            left: Vec::new(),
         }
     }
 
@@ -490,9 +501,15 @@ impl Explorer {
     /// Tracks the goal at `at` with path cost `cost`: a target that moved
     /// is a new goal (its clock starts again), one that came nearer by
     /// `goal_progress_m` resets the clock.
+    ///
+    /// A goal left for another within the last `goal_timeout` comes back
+    /// with its clock: a robot that goes to and fro between two goals
+    /// reaches neither, and were each switch a new goal, neither would ever
+    /// time out.
     fn track(&mut self, now: Stamp, at: (f64, f64), cost: f64) -> Goal {
+        let same = |a: (f64, f64), b: (f64, f64)| (a.0 - b.0).hypot(a.1 - b.1) < 0.5;
         match self.goal {
-            Some(mut g) if (g.at.0 - at.0).hypot(g.at.1 - at.1) < 0.5 => {
+            Some(mut g) if same(g.at, at) => {
                 g.at = at;
                 if cost < g.best_cost - self.p.goal_progress_m {
                     g.best_cost = cost;
@@ -501,13 +518,37 @@ impl Explorer {
                 self.goal = Some(g);
                 g
             }
-            _ => {
-                self.stats.goals += 1;
-                let g = Goal {
-                    at,
-                    best_cost: cost,
-                    since: now,
-                    arrived: None,
+            previous => {
+                let timeout = self.p.goal_timeout;
+                self.left.retain(|(_, t)| now.since(*t) <= timeout);
+                if let Some(old) = previous {
+                    self.left.retain(|(g, _)| !same(g.at, old.at));
+                    self.left.push((old, now));
+                }
+                // The same place as `same` takes it: a target that moves on
+                // as the robot sees further (down a corridor) is a new goal
+                // each time, as before.
+                let back = self.left.iter().position(|(g, _)| same(g.at, at));
+                let g = match back {
+                    Some(k) => {
+                        let (mut g, _) = self.left.swap_remove(k);
+                        self.stats.goals_resumed += 1;
+                        g.at = at;
+                        if cost < g.best_cost - self.p.goal_progress_m {
+                            g.best_cost = cost;
+                            g.since = now;
+                        }
+                        g
+                    }
+                    None => {
+                        self.stats.goals += 1;
+                        Goal {
+                            at,
+                            best_cost: cost,
+                            since: now,
+                            arrived: None,
+                        }
+                    }
                 };
                 self.goal = Some(g);
                 g
@@ -648,7 +689,7 @@ impl Explorer {
     /// tour explores faster than going to the nearest). A frontier the
     /// robot would otherwise have to come back for is taken on the way.
     fn choose<'f>(
-        &self,
+        &mut self,
         grid: &NavGrid,
         found: &'f [Frontier],
         pose: &Pose2,
@@ -665,13 +706,41 @@ impl Explorer {
             f.cost_m - self.p.gain_per_m * f.length_m.min(MAX_GAIN_M)
                 + self.p.turn_cost_m_per_rad * turn
         };
+        // The tour orders the best MAX_TOUR by the greedy score, where the
+        // last plan's candidates and the current goal count TOUR_KEEP_M
+        // better: a newcomer takes a place in the set only when it is
+        // clearly better than one there. Otherwise a near tie at the set's
+        // tail decides which goal's tour is shortest (a far candidate in or
+        // out changes the tours' totals by tens of metres, far beyond the
+        // hysteresis), and the tie turns with the robot: on a 100 m floor,
+        // turning towards one goal put a far frontier in, the other goal won,
+        // turning towards it put the far frontier out, and the robot went to
+        // and fro between two goals for 1700 s.
+        let near = |i: usize, p: (f64, f64)| {
+            let c = grid.centre(found[i].target);
+            (c.0 - p.0).hypot(c.1 - p.1) < SAME_TARGET_M
+        };
+        let goal = self.goal.map(|g| g.at);
+        let incumbent = |i: usize| {
+            goal.is_some_and(|g| near(i, g)) || self.last_tour.iter().any(|&p| near(i, p))
+        };
+        let ranked: Vec<f64> = (0..found.len())
+            .map(|i| score(&found[i]) - if incumbent(i) { TOUR_KEEP_M } else { 0.0 })
+            .collect();
         let mut order: Vec<usize> = (0..found.len()).collect();
-        order.sort_by(|&a, &b| {
-            score(&found[a])
-                .total_cmp(&score(&found[b]))
-                .then(a.cmp(&b))
-        });
+        order.sort_by(|&a, &b| ranked[a].total_cmp(&ranked[b]).then(a.cmp(&b)));
+        // The current goal is always compared, whatever its place.
+        if let Some(k) = goal.and_then(|g| order.iter().position(|&i| near(i, g))) {
+            if k >= MAX_TOUR {
+                let i = order.remove(k);
+                order.insert(MAX_TOUR - 1, i);
+            }
+        }
         order.truncate(MAX_TOUR);
+        self.last_tour = order
+            .iter()
+            .map(|&i| grid.centre(found[i].target))
+            .collect();
         let first: Vec<f64> = order.iter().map(|&i| score(&found[i])).collect();
         let targets: Vec<usize> = order.iter().map(|&i| found[i].target).collect();
         let leads_on: Vec<bool> = targets
@@ -684,12 +753,24 @@ impl Explorer {
         };
         let total = tour_costs(grid, &self.cost_params(), &first, &targets, home, &later);
         let best = (0..order.len()).min_by(|&a, &b| total[a].total_cmp(&total[b]))?;
-        if let Some(g) = self.goal {
-            let current = (0..order.len()).find(|&k| {
-                let c = grid.centre(found[order[k]].target);
-                (c.0 - g.at.0).hypot(c.1 - g.at.1) < 1.0
-            });
-            if let Some(cur) = current {
+        if tracing::enabled!(tracing::Level::TRACE) {
+            for (k, &i) in order.iter().enumerate() {
+                let c = grid.centre(found[i].target);
+                tracing::trace!(
+                    x = c.0,
+                    y = c.1,
+                    cost = found[i].cost_m,
+                    len = found[i].length_m,
+                    first = first[k],
+                    total = total[k],
+                    leads = leads_on[k],
+                    "cand"
+                );
+            }
+            tracing::trace!(px = pose.x_m, py = pose.y_m, th = pose.theta_rad, "pose");
+        }
+        if let Some(g) = goal {
+            if let Some(cur) = (0..order.len()).find(|&k| near(order[k], g)) {
                 if total[best] > total[cur] - self.p.hysteresis_m {
                     return Some(&found[order[cur]]);
                 }
@@ -702,6 +783,14 @@ impl Explorer {
 /// Candidates the tour orders at most (the best by the greedy score); the
 /// rest wait for a later plan. Each costs one coarse search a plan.
 pub const MAX_TOUR: usize = 7;
+
+/// How much better by the greedy score a candidate must be to take the
+/// place of one in the last plan's tour (see [`Explorer::choose`]).
+const TOUR_KEEP_M: f64 = 5.0;
+
+/// Two targets this close are one (a target moves a little as the map
+/// grows).
+const SAME_TARGET_M: f64 = 1.0;
 
 /// Stands for a path cost between two targets the search did not reach.
 const UNREACHED_M: f64 = 1.0e4;
@@ -1137,6 +1226,103 @@ mod tests {
         // kept (hysteresis) although the west one is now slightly nearer.
         let p = e.step(&input(1.0, Pose2::new(2.8, 1.05, 0.0), &g));
         assert!(p.goal().expect("goal").0 > 4.0, "{:?}", p.goal());
+    }
+
+    #[test]
+    fn going_to_and_fro_between_two_goals_runs_down_both_clocks() {
+        // The corridor of the test above: frontiers at x = 1 and x = 5.
+        let len = 120;
+        let line = |c: char| "?".repeat(20) + &c.to_string().repeat(80) + &"?".repeat(len - 100);
+        let mut rows = vec![line('#')];
+        rows.extend((0..40).map(|_| line('.')));
+        rows.push(line('#'));
+        let rows: Vec<&str> = rows.iter().map(String::as_str).collect();
+        let g = NavGrid::from_rows(&rows, 0.05);
+        let mut e = Explorer::new(ExploreParams::default());
+        // Something turns the robot back every 2 s: 0.7 m from the west
+        // frontier facing it, then 0.7 m from the east one facing it. Each
+        // time the frontier ahead wins, and neither ever comes nearer.
+        let mut goals = Vec::new();
+        for k in 0..30 {
+            let pose = if k % 2 == 0 {
+                Pose2::new(1.7, 1.05, PI)
+            } else {
+                Pose2::new(4.3, 1.05, 0.0)
+            };
+            for j in 0..2 {
+                let p = e.step(&input(f64::from(2 * k + j), pose, &g));
+                if let Some(goal) = p.goal() {
+                    goals.push(goal.0 > 3.0);
+                }
+            }
+        }
+        // It went to and fro (the premise), both goals came back with their
+        // clocks, and a goal was given up for want of progress once its
+        // clock, not reset by the switches, ran past goal_timeout (20 s).
+        assert!(
+            goals.windows(2).filter(|w| w[0] != w[1]).count() >= 8,
+            "{goals:?}"
+        );
+        let st = e.stats();
+        assert!(st.goals_resumed >= 6, "{st:?}");
+        assert!(st.given_up_no_progress >= 1, "{st:?}");
+        assert!(st.goals <= 4, "{st:?}");
+    }
+
+    #[test]
+    fn a_near_tie_at_the_tour_s_tail_does_not_turn_with_the_robot() {
+        // An open floor 30 m square (0.2 m cells), the robot in its middle;
+        // six frontiers round it within 3-6 m and two 12 m away, east and
+        // west, tied but for the turn towards them: the tour has room for
+        // seven, so the robot's heading alone decides which far one is in.
+        let n = 150;
+        let mut rows = vec!["#".repeat(n)];
+        rows.extend((0..n - 2).map(|_| "#".to_string() + &".".repeat(n - 2) + "#"));
+        rows.push("#".repeat(n));
+        let rows: Vec<&str> = rows.iter().map(String::as_str).collect();
+        let g = NavGrid::from_rows(&rows, 0.2);
+        let (cx, cy) = (15.1, 15.1);
+        let near = [
+            (3.0, 0.4),
+            (4.0, 1.3),
+            (3.5, 2.2),
+            (5.0, 3.1),
+            (6.0, 4.0),
+            (4.5, 5.0),
+        ];
+        let far = [(12.0, 0.0), (12.0, PI)];
+        let found: Vec<Frontier> = near
+            .iter()
+            .chain(far.iter())
+            .map(|&(r, a): &(f64, f64)| {
+                let (x, y) = (cx + r * a.cos(), cy + r * a.sin());
+                Frontier {
+                    cells: 10,
+                    length_m: 1.0,
+                    target: g.index_of(x, y).expect("on the floor"),
+                    cost_m: r,
+                    centroid: (x, y),
+                }
+            })
+            .collect();
+        let mut e = Explorer::new(ExploreParams::default());
+        let mut sets = Vec::new();
+        let mut goals = Vec::new();
+        for k in 0..6 {
+            // Facing east, then west, then east...
+            let heading = if k % 2 == 0 { 0.0 } else { PI };
+            let pose = Pose2::new(cx, cy, heading);
+            let best = e.choose(&g, &found, &pose, None).expect("a goal");
+            let goal_at = g.centre(best.target);
+            e.track(at(k as f64), goal_at, best.cost_m);
+            let mut set = e.last_tour.clone();
+            set.sort_by(|a, b| a.0.total_cmp(&b.0).then(a.1.total_cmp(&b.1)));
+            sets.push(set);
+            goals.push(best.target);
+        }
+        // Whichever far frontier the first heading let in stays in.
+        assert!(sets.iter().all(|s| *s == sets[0]), "{sets:?}");
+        assert!(goals.iter().all(|&t| t == goals[0]), "{goals:?}");
     }
 
     /// A corridor 2 m wide and 6 m long, all known, with a pocket of
