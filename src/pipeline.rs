@@ -561,12 +561,15 @@ impl Pipeline {
         };
         self.mapper.adopt(redrawn);
         self.live_frame = frame;
-        for (scan, pose, sweeps) in &rest {
-            self.mapper.integrate_laser(scan, pose);
-            for sweep in sweeps {
-                self.mapper.integrate_sonar(sweep, pose, Some(scan));
+        // The live maps counted these when they first drew them.
+        self.mapper.redraw_uncounted(|m| {
+            for (scan, pose, sweeps) in &rest {
+                m.integrate_laser(scan, pose);
+                for sweep in sweeps {
+                    m.integrate_sonar(sweep, pose, Some(scan));
+                }
             }
-        }
+        });
         info!(
             drawn_after = rest.len(),
             "live maps redrawn at the optimised poses"

@@ -497,6 +497,15 @@ impl Mapper {
         *self = redrawn;
     }
 
+    /// Runs `draw` (readings these maps drew already, drawn again into
+    /// maps that lacked them) without counting them a second time: the
+    /// counts are those from before.
+    pub fn redraw_uncounted(&mut self, draw: impl FnOnce(&mut Mapper)) {
+        let stats = self.stats;
+        draw(self);
+        self.stats = stats;
+    }
+
     /// m_l: laser only (what scan matching uses).
     pub fn laser_map(&self) -> &OccupancyGrid {
         &self.laser_map
@@ -1999,6 +2008,37 @@ mod tests {
             on_glass_now(m.laser_map()),
             beyond,
         )
+    }
+
+    #[test]
+    fn readings_drawn_again_into_redrawn_maps_are_not_counted_twice() {
+        let wall_at = |x: f64| {
+            vec![Seg {
+                a: (x, -2.0),
+                b: (x, 2.0),
+                laser: true,
+            }]
+        };
+        let robot = Pose2::new(0.0, 0.0, 0.0);
+        let first = scan(&wall_at(3.0), &robot, 8.18, Stamp::from_secs_f64(0.0), 0);
+        let later = scan(&wall_at(2.0), &robot, 8.18, Stamp::from_secs_f64(0.2), 1);
+        let mut m = Mapper::new(MapperConfig::default());
+        m.integrate_laser(&first, &robot);
+        let counted = *m.stats();
+        assert_eq!(counted.scans, 1);
+        // The most occupied cell round the middle of a wall at x.
+        let wall = |m: &Mapper, x: f64| {
+            (-3..=3)
+                .map(|k| {
+                    let g = m.laser_map();
+                    g.log_odds(g.cell_of(x + 0.02 * f64::from(k), 0.0))
+                })
+                .fold(f64::MIN, f64::max)
+        };
+        assert!(wall(&m, 2.0) <= 0.0);
+        m.redraw_uncounted(|m| m.integrate_laser(&later, &robot));
+        assert!(wall(&m, 2.0) > 0.0, "drawn");
+        assert_eq!(*m.stats(), counted, "not counted");
     }
 
     #[test]
