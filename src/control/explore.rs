@@ -346,6 +346,22 @@ struct Goal {
     arrived: Option<(Stamp, u64)>,
 }
 
+impl Goal {
+    /// The goal's target is now at `at`, `cost` away: nearer than its best
+    /// by `progress_m` restarts its clock.
+    fn seen_at(&mut self, now: Stamp, at: (f64, f64), cost: f64, progress_m: f64) {
+        self.at = at;
+        if cost < self.best_cost - progress_m {
+            self.best_cost = cost;
+            self.since = now;
+        }
+    }
+}
+
+/// Targets this near each other are the same goal (see
+/// [`Explorer::track`]).
+const SAME_GOAL_M: f64 = 0.5;
+
 /// A robot with nowhere to go sweeps round at most this often (the sweep
 /// refreshes the map round it: a person's trace across a corridor, seen
 /// free again, no longer closes the way).
@@ -507,14 +523,11 @@ impl Explorer {
     /// reaches neither, and were each switch a new goal, neither would ever
     /// time out.
     fn track(&mut self, now: Stamp, at: (f64, f64), cost: f64) -> Goal {
-        let same = |a: (f64, f64), b: (f64, f64)| (a.0 - b.0).hypot(a.1 - b.1) < 0.5;
+        let same = |a: (f64, f64), b: (f64, f64)| (a.0 - b.0).hypot(a.1 - b.1) < SAME_GOAL_M;
+        let progress_m = self.p.goal_progress_m;
         match self.goal {
             Some(mut g) if same(g.at, at) => {
-                g.at = at;
-                if cost < g.best_cost - self.p.goal_progress_m {
-                    g.best_cost = cost;
-                    g.since = now;
-                }
+                g.seen_at(now, at, cost, progress_m);
                 self.goal = Some(g);
                 g
             }
@@ -533,11 +546,7 @@ impl Explorer {
                     Some(k) => {
                         let (mut g, _) = self.left.swap_remove(k);
                         self.stats.goals_resumed += 1;
-                        g.at = at;
-                        if cost < g.best_cost - self.p.goal_progress_m {
-                            g.best_cost = cost;
-                            g.since = now;
-                        }
+                        g.seen_at(now, at, cost, progress_m);
                         g
                     }
                     None => {
@@ -724,8 +733,9 @@ impl Explorer {
         let incumbent = |i: usize| {
             goal.is_some_and(|g| near(i, g)) || self.last_tour.iter().any(|&p| near(i, p))
         };
+        let scores: Vec<f64> = found.iter().map(score).collect();
         let ranked: Vec<f64> = (0..found.len())
-            .map(|i| score(&found[i]) - if incumbent(i) { TOUR_KEEP_M } else { 0.0 })
+            .map(|i| scores[i] - if incumbent(i) { TOUR_KEEP_M } else { 0.0 })
             .collect();
         let mut order: Vec<usize> = (0..found.len()).collect();
         order.sort_by(|&a, &b| ranked[a].total_cmp(&ranked[b]).then(a.cmp(&b)));
@@ -741,7 +751,7 @@ impl Explorer {
             .iter()
             .map(|&i| grid.centre(found[i].target))
             .collect();
-        let first: Vec<f64> = order.iter().map(|&i| score(&found[i])).collect();
+        let first: Vec<f64> = order.iter().map(|&i| scores[i]).collect();
         let targets: Vec<usize> = order.iter().map(|&i| found[i].target).collect();
         let leads_on: Vec<bool> = targets
             .iter()
